@@ -1,1 +1,18 @@
-//! raceline
+//! raceline: spline-based minimum-curvature racing lines.
+#![warn(missing_docs)]
+
+pub mod error;
+pub mod metrics;
+pub mod options;
+pub mod pipeline;
+pub mod solution;
+pub mod track;
+pub mod vehicle;
+pub mod velocity;
+
+pub use error::{Error, Result};
+pub use options::{Options, OptionsParams};
+pub use pipeline::{evaluate, optimize, optimize_until, Problem};
+pub use solution::{Evaluation, Solution};
+pub use track::{Line, Track, TrackPoint};
+pub use vehicle::{Vehicle, VehicleParams};

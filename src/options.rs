@@ -1,0 +1,186 @@
+//! Optimizer options: discretization, control points, parameterization, iterations.
+//! [`OptionsParams`] is the raw, defaulted input; [`Options`] is the checked type.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// How the knots of the reference spline are placed (FORMULATION.md §2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum KnotPlacement {
+    /// Dense where the centre line curves, sparse on straights (the default).
+    #[default]
+    Adaptive,
+    /// Equal spacing in chord length (leaves metres of fit error at ~100 control points).
+    Uniform,
+}
+
+/// Which degrees of freedom the QP has (FORMULATION.md §4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Parameterization {
+    /// Each control point moves only along the reference normal at its Greville abscissa:
+    /// S variables, no tangential sliding (the default).
+    #[default]
+    Normal,
+    /// The paper's free x/y control points (2S variables) with a tangential trust region.
+    FreeXy,
+}
+
+/// How curvature is linearized at each iterate (FORMULATION.md §4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Linearization {
+    /// Gauss–Newton on the full Jacobian of `sqrt(w) κ`, first derivatives and arc-length
+    /// weights included (the default).
+    #[default]
+    Full,
+    /// The paper's: first derivatives and weights frozen at the iterate.
+    Frozen,
+}
+
+macro_rules! from_str_enum {
+    ($ty:ty, $field:literal, $($name:literal => $variant:expr),+) => {
+        impl std::str::FromStr for $ty {
+            type Err = Error;
+            fn from_str(s: &str) -> Result<$ty> {
+                match s {
+                    $($name => Ok($variant),)+
+                    other => Err(Error::invalid(
+                        $field,
+                        format!("unknown value {other:?}; use one of {}", [$($name),+].join(", ")),
+                    )),
+                }
+            }
+        }
+    };
+}
+from_str_enum!(KnotPlacement, "options.knots", "adaptive" => KnotPlacement::Adaptive, "uniform" => KnotPlacement::Uniform);
+from_str_enum!(Parameterization, "options.parameterization", "normal" => Parameterization::Normal, "free_xy" => Parameterization::FreeXy);
+from_str_enum!(Linearization, "options.linearization", "full" => Linearization::Full, "frozen" => Linearization::Frozen);
+
+/// Raw optimizer options with their defaults; every field is optional on input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptionsParams {
+    /// Station spacing along the line, m (default 3).
+    pub step_m: f64,
+    /// Number of control points S. Default: the paper's 102 on Monza, scaled with track
+    /// length (one per ~56.8 m of centre line). Exclusive with `control_spacing_m`.
+    pub control_points: Option<usize>,
+    /// Mean control-point spacing, m, instead of a count.
+    pub control_spacing_m: Option<f64>,
+    /// Knot placement (default adaptive).
+    pub knots: KnotPlacement,
+    /// QP degrees of freedom (default normal).
+    pub parameterization: Parameterization,
+    /// Curvature linearization (default full).
+    pub linearization: Linearization,
+    /// Maximum Gauss–Newton iterations (QP re-linearizations), default 6.
+    pub iterations: usize,
+    /// Stop when `∫κ² ds` falls by less than this fraction in an iteration (default 1e-4).
+    pub tolerance: f64,
+    /// Tangential trust region for `free_xy`, m (default 0.5).
+    pub trust_region_m: f64,
+}
+
+impl Default for OptionsParams {
+    fn default() -> Self {
+        OptionsParams {
+            step_m: 3.0,
+            control_points: None,
+            control_spacing_m: None,
+            knots: KnotPlacement::Adaptive,
+            parameterization: Parameterization::Normal,
+            linearization: Linearization::Full,
+            iterations: 6,
+            tolerance: 1e-4,
+            trust_region_m: 0.5,
+        }
+    }
+}
+
+/// Mean centre-line length per control point of the default count: Monza's 5790 m over the
+/// paper's 102 control points.
+pub const DEFAULT_CONTROL_SPACING_M: f64 = 5790.0 / 102.0;
+
+/// Checked options.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Options {
+    params: OptionsParams,
+}
+
+impl Options {
+    /// Check `params`; the only way to get [`Options`].
+    pub fn new(params: OptionsParams) -> Result<Options> {
+        let p = &params;
+        if !(p.step_m.is_finite() && (0.1..=50.0).contains(&p.step_m)) {
+            return Err(Error::invalid(
+                "options.step_m",
+                format!("must be between 0.1 and 50 m, got {}", p.step_m),
+            ));
+        }
+        if p.control_points.is_some() && p.control_spacing_m.is_some() {
+            return Err(Error::invalid(
+                "options.control_points",
+                "give either control_points or control_spacing_m, not both",
+            ));
+        }
+        if let Some(n) = p.control_points {
+            if !(8..=5000).contains(&n) {
+                return Err(Error::invalid(
+                    "options.control_points",
+                    format!("must be between 8 and 5000, got {n}"),
+                ));
+            }
+        }
+        if let Some(h) = p.control_spacing_m {
+            if !(h.is_finite() && (1.0..=1000.0).contains(&h)) {
+                return Err(Error::invalid(
+                    "options.control_spacing_m",
+                    format!("must be between 1 and 1000 m, got {h}"),
+                ));
+            }
+        }
+        if !(1..=100).contains(&p.iterations) {
+            return Err(Error::invalid(
+                "options.iterations",
+                format!("must be between 1 and 100, got {}", p.iterations),
+            ));
+        }
+        if !(p.tolerance.is_finite() && p.tolerance >= 0.0 && p.tolerance < 1.0) {
+            return Err(Error::invalid(
+                "options.tolerance",
+                format!("must be in [0, 1), got {}", p.tolerance),
+            ));
+        }
+        if !(p.trust_region_m.is_finite() && p.trust_region_m > 0.0) {
+            return Err(Error::invalid(
+                "options.trust_region_m",
+                format!("must be a finite number > 0, got {}", p.trust_region_m),
+            ));
+        }
+        Ok(Options { params })
+    }
+
+    /// The checked parameters.
+    pub fn params(&self) -> &OptionsParams {
+        &self.params
+    }
+
+    /// The control-point count for a centre line of `length_m`, at least 8.
+    pub fn control_point_count(&self, length_m: f64) -> usize {
+        let spacing = self.params.control_spacing_m.unwrap_or(DEFAULT_CONTROL_SPACING_M);
+        match self.params.control_points {
+            Some(n) => n,
+            None => ((length_m / spacing).round() as usize).max(8),
+        }
+    }
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options { params: OptionsParams::default() }
+    }
+}
