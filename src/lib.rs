@@ -16,3 +16,8 @@ pub use pipeline::{evaluate, optimize, optimize_until, Problem};
 pub use solution::{Evaluation, Solution};
 pub use track::{Line, Track, TrackPoint};
 pub use vehicle::{Vehicle, VehicleParams};
+pub mod geometry;
+pub mod limits;
+pub mod qp;
+pub mod reference;
+pub mod spline;

@@ -1,13 +1,29 @@
 //! The one core entry point: [`optimize`] (and [`evaluate`] for a given line). Sync, pure,
 //! no I/O: adapters convert, call, convert back.
+//!
+//! `optimize` runs: reference fit with adaptive knots → stations → edge-matched limit rows →
+//! Gauss–Newton iterations, each a sparse QP over the control points solved with constraint
+//! screening, a step accepted on the true `∫κ² ds`, and a dense limit check whose cuts join
+//! the rows → the final spline resampled at the step → QSS → metrics, for the optimized line
+//! and the reference line.
 
 use std::time::Instant;
 
-use crate::error::Result;
-use crate::options::Options;
-use crate::solution::{Evaluation, Solution};
+use crate::error::{Error, Result};
+use crate::geometry::TrackGeometry;
+use crate::limits::{dense_check, station_rows};
+use crate::metrics::{self, Metrics};
+use crate::options::{Options, Parameterization};
+use crate::qp::formulate::{exact_cost, linearize, row_value};
+use crate::qp::{solve, Dof, LimitRow, Qp, QpStatus};
+use crate::reference;
+use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings};
+use crate::spline::arclength::ArcTable;
+use crate::spline::fit::{chord_params, fit_periodic};
+use crate::spline::{PeriodicKnots, PeriodicSpline};
 use crate::track::{Line, Track};
 use crate::vehicle::Vehicle;
+use crate::velocity;
 
 /// A checked optimization problem.
 #[derive(Debug, Clone, PartialEq)]
@@ -20,21 +36,352 @@ pub struct Problem {
     pub options: Options,
 }
 
+/// Rows whose slack at the current iterate is below this join the QP up front, m.
+const SCREEN_SLACK_M: f64 = 0.05;
+/// On the first QP, every k-th station row joins too, so the first step stays bounded.
+const SCREEN_STRIDE: usize = 8;
+/// A row is violated by a QP step when its slack is below this, m.
+const ROW_TOL_M: f64 = 1e-6;
+/// After the iteration cap, at most this many extra iterations repair dense-check violations.
+const REPAIR_ITERATIONS: usize = 4;
+/// Dense-check violations below this are accepted as converged, m.
+const DENSE_TOL_M: f64 = 5e-3;
+/// Relative damping ε of the normal-only QP and the free x/y QP.
+const DAMPING_NORMAL: f64 = 1e-7;
+const DAMPING_FREE_XY: f64 = 1e-4;
+
 /// Optimize with no deadline.
 pub fn optimize(problem: &Problem) -> Result<Solution> {
     optimize_until(problem, None)
 }
 
-/// Optimize, abandoning the job with [`crate::Error::DeadlineExceeded`] past `deadline`
-/// (enforced through the QP solver's time limit and between stages).
+struct Clock {
+    start: Instant,
+    deadline: Option<Instant>,
+}
+
+impl Clock {
+    fn ms(&self) -> f64 {
+        self.start.elapsed().as_secs_f64() * 1e3
+    }
+    fn remaining_s(&self) -> Result<Option<f64>> {
+        match self.deadline {
+            None => Ok(None),
+            Some(d) => {
+                let now = Instant::now();
+                if now >= d {
+                    Err(self.exceeded())
+                } else {
+                    Ok(Some((d - now).as_secs_f64()))
+                }
+            }
+        }
+    }
+    fn exceeded(&self) -> Error {
+        let limit = self.deadline.map(|d| (d - self.start).as_secs_f64() * 1e3).unwrap_or(f64::INFINITY);
+        Error::DeadlineExceeded { elapsed_ms: self.ms(), limit_ms: limit }
+    }
+}
+
+/// The optimized spline before discretization, with what the solver did.
+#[derive(Debug, Clone)]
+pub struct OptimizedLine {
+    /// The optimized spline.
+    pub spline: PeriodicSpline,
+    /// The fitted reference spline.
+    pub reference: PeriodicSpline,
+    /// The track's edges.
+    pub geometry: TrackGeometry,
+    /// Solver report.
+    pub report: SolverReport,
+    /// Smallest clearance on the final dense check, m.
+    pub min_clearance_m: f64,
+    /// Largest distance from an input point to the reference fit, m.
+    pub fit_residual_max_m: f64,
+    /// ms spent fitting and in the QP loop.
+    pub fit_ms: f64,
+    /// ms spent in the QP loop.
+    pub qp_ms: f64,
+}
+
+/// Optimize, abandoning the job with [`Error::DeadlineExceeded`] past `deadline` (enforced
+/// through the QP solver's time limit and between stages).
 pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<Solution> {
-    let _ = (problem, deadline);
-    todo!()
+    let clock = Clock { start: Instant::now(), deadline };
+    let line = optimize_line(problem, &clock)?;
+    let opts = problem.options.params();
+    let m = problem.vehicle.clearance_m();
+    let (path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
+    let metrics_opt = path_metrics(&path, length, &problem.vehicle);
+    let (ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
+    let metrics_ref = path_metrics(&ref_path, ref_len, &problem.vehicle);
+    let total = clock.ms();
+    let t_qp = line.fit_ms + line.qp_ms;
+    Ok(Solution {
+        spline: spline_doc(&line.spline),
+        path,
+        metrics: metrics_opt,
+        reference: RefDoc { metrics: metrics_ref },
+        solver: line.report,
+        timings_ms: Timings { fit: line.fit_ms, qp: line.qp_ms, qss: total - t_qp, total },
+        max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
+        min_edge_distance_m: line.min_clearance_m,
+    })
+}
+
+/// Run the fit and the QP iterations of [`optimize`] without discretizing the result.
+pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
+    optimize_line(problem, &Clock { start: Instant::now(), deadline })
+}
+
+fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
+    let opts = problem.options.params();
+    let m = problem.vehicle.clearance_m();
+    let geo = TrackGeometry::new(&problem.track);
+    let refl = reference::build(&problem.track, &problem.options)?;
+    let knots = refl.spline.knots.clone();
+    let s_of_u = |u: f64| refl.arc.s_at(&refl.spline, knots.wrap(u));
+    let stride = ((6.0 / opts.step_m).round() as usize).max(1);
+    let limit_us: Vec<f64> = refl.stations.iter().step_by(stride).map(|s| s.u).collect();
+    let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, s_of_u)?;
+    let n_station_rows = rows.len();
+    let t_fit = clock.ms();
+    clock.remaining_s()?;
+
+    let c0 = refl.spline.ctrl.clone();
+    let s = c0.len();
+    let dof = match opts.parameterization {
+        Parameterization::Normal => {
+            Dof::normal((0..s).map(|i| refl.spline.eval(knots.greville(i)).normal()).collect())
+        }
+        Parameterization::FreeXy => Dof::free_xy(s),
+    };
+    let n = dof.n_vars();
+    let damping = match opts.parameterization {
+        Parameterization::Normal => DAMPING_NORMAL,
+        Parameterization::FreeXy => DAMPING_FREE_XY,
+    };
+    let frozen_w: Vec<f64> =
+        refl.stations.iter().map(|st| refl.spline.eval_basis(st.span, &st.b).speed() * st.du).collect();
+    let tangents: Vec<[f64; 2]> =
+        refl.stations.iter().step_by(stride).map(|st| refl.spline.eval_basis(st.span, &st.b).tangent()).collect();
+
+    let mut z = vec![0.0; n];
+    let mut ctrl = c0.clone();
+    let mut cost = exact_cost(&refl.stations, &knots, &ctrl);
+    let mut history = vec![cost];
+    let mut active = vec![false; rows.len()];
+    let mut qp_count = 0;
+    let mut iterations = 0;
+    let mut last_rows;
+    let mut repairing = false;
+    let mut status = "max_iterations";
+    let mut check;
+    loop {
+        iterations += 1;
+        let lin = linearize(&refl.stations, &knots, &ctrl, &dof, opts.linearization, &frozen_w);
+        let values: Vec<f64> = rows.iter().map(|r| row_value(r, &knots, &ctrl)).collect();
+        // the screened set: rows near the current line, every cut, and on the first QP a
+        // sparse subset of the stations so the first step stays bounded
+        for (i, r) in rows.iter().enumerate() {
+            active[i] = values[i] - r.bound < SCREEN_SLACK_M
+                || i >= n_station_rows
+                || (iterations == 1 && (i / 2) % SCREEN_STRIDE == 0);
+        }
+        // screening rounds: solve with the active rows, add any others the step violates
+        let step = loop {
+            let mut qp = Qp::objective(&lin, n, damping);
+            for (i, r) in rows.iter().enumerate() {
+                if active[i] {
+                    qp.push_limit(r, &knots, &dof, values[i]);
+                }
+            }
+            if opts.parameterization == Parameterization::FreeXy {
+                let dl = opts.trust_region_m;
+                for (st, t) in refl.stations.iter().step_by(stride).zip(&tangents) {
+                    qp.push_band(st.span, &st.b[0], *t, -dl, dl, &knots, &dof);
+                }
+            }
+            last_rows = qp.a.len();
+            let tq = Instant::now();
+            let out = solve(&qp, clock.remaining_s()?);
+            if std::env::var("RL_DEBUG").is_ok() { eprintln!("qp {} rows {} iters {} {:.2} ms", qp_count, qp.a.len(), out.iterations, tq.elapsed().as_secs_f64()*1e3); }
+            qp_count += 1;
+            match out.status {
+                QpStatus::Solved => {}
+                QpStatus::Infeasible => {
+                    return Err(Error::Infeasible {
+                        message: format!(
+                            "no line keeps {m:.2} m from both edges (QP {qp_count} reported {}); the track is too narrow for the vehicle somewhere",
+                            out.raw_status
+                        ),
+                    })
+                }
+                QpStatus::TimeLimit => return Err(clock.exceeded()),
+                QpStatus::Failed => {
+                    return Err(Error::Solver {
+                        message: format!("QP {qp_count} (iteration {iterations}) ended with status {}", out.raw_status),
+                    })
+                }
+            }
+            let trial: Vec<f64> = z.iter().zip(&out.x).map(|(a, b)| a + b).collect();
+            let trial_ctrl = dof.apply(&c0, &trial);
+            let mut added = 0;
+            for (i, r) in rows.iter().enumerate() {
+                if !active[i] && row_value(r, &knots, &trial_ctrl) - r.bound < -ROW_TOL_M {
+                    for k in [i.saturating_sub(4), i.saturating_sub(2), i, i + 2, i + 4] {
+                        if k < rows.len() && k < n_station_rows && !active[k] {
+                            active[k] = true;
+                            added += 1;
+                        }
+                    }
+                    if !active[i] {
+                        active[i] = true;
+                        added += 1;
+                    }
+                }
+            }
+            if added == 0 {
+                break out.x;
+            }
+        };
+        // accept on the true objective (or unconditionally while repairing violations)
+        let mut accepted = false;
+        for alpha in [1.0, 0.5, 0.25, 0.125] {
+            let trial: Vec<f64> = z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
+            let trial_ctrl = dof.apply(&c0, &trial);
+            let trial_cost = exact_cost(&refl.stations, &knots, &trial_ctrl);
+            if repairing || trial_cost < cost {
+                z = trial;
+                ctrl = trial_ctrl;
+                accepted = true;
+                let rel = (cost - trial_cost) / cost;
+                cost = trial_cost;
+                history.push(cost);
+                if rel < opts.tolerance && !repairing {
+                    status = "solved";
+                }
+                break;
+            }
+            if repairing {
+                break;
+            }
+        }
+        if !accepted {
+            status = "solved";
+        }
+        clock.remaining_s()?;
+        let td = Instant::now();
+        check = dense_check(&PeriodicSpline::new(knots.clone(), ctrl.clone()), &geo, m);
+        if std::env::var("RL_DEBUG").is_ok() { eprintln!("dense {:.2} ms cuts {} min {:.3}", td.elapsed().as_secs_f64()*1e3, check.cuts.len(), check.min_clearance_m); }
+        let mut new_cuts = 0;
+        for cut in check.cuts.drain(..) {
+            let dup = rows[n_station_rows..].iter().any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
+            if !dup {
+                rows.push(cut);
+                active.push(true);
+                new_cuts += 1;
+            }
+        }
+        let violated = check.min_clearance_m < m - DENSE_TOL_M;
+        repairing = violated && new_cuts > 0;
+        if status == "solved" && !violated {
+            break;
+        }
+        if iterations >= opts.iterations && !repairing {
+            break;
+        }
+        if iterations >= opts.iterations + REPAIR_ITERATIONS {
+            break;
+        }
+        if !violated {
+            status = "max_iterations";
+        }
+    }
+    let t_qp = clock.ms();
+    Ok(OptimizedLine {
+        spline: PeriodicSpline::new(knots, ctrl),
+        reference: refl.spline,
+        geometry: geo,
+        report: SolverReport {
+            status: status.to_string(),
+            qp_count,
+            iterations,
+            variables: n,
+            constraints: last_rows,
+            candidate_constraints: rows.len(),
+            objective_history: history,
+        },
+        min_clearance_m: check.min_clearance_m,
+        fit_residual_max_m: refl.fit_residual_max_m,
+        fit_ms: t_fit,
+        qp_ms: t_qp - t_fit,
+    })
+}
+
+fn spline_doc(spline: &PeriodicSpline) -> SplineDoc {
+    SplineDoc {
+        degree: 3,
+        periodic: true,
+        knots: spline.knots.as_slice().to_vec(),
+        control_points: spline.ctrl.clone(),
+    }
+}
+
+/// TUM's heading convention: 0 = north, positive counter-clockwise, in (−π, π].
+fn psi_tum(tangent: [f64; 2]) -> f64 {
+    let mut psi = tangent[1].atan2(tangent[0]) - std::f64::consts::FRAC_PI_2;
+    if psi <= -std::f64::consts::PI {
+        psi += std::f64::consts::TAU;
+    }
+    psi
+}
+
+/// Resample `spline` at ~`step_m` of arc length; with a track, the lateral offsets `n_m`
+/// (hinted by parameter when `follow` is `None`, else by following the line along the track).
+fn discretize(
+    spline: &PeriodicSpline,
+    step_m: f64,
+    geo: Option<&TrackGeometry>,
+    follow: Option<()>,
+) -> Result<(Path, f64)> {
+    let arc = ArcTable::new(spline);
+    let length = arc.length();
+    let m = ((length / step_m).round() as usize).max(8);
+    let (us, s) = arc.uniform(spline, m);
+    let mut path = Path { s_m: s, ..Path::default() };
+    let mut prev = None;
+    for &u in &us {
+        let c = spline.eval(u);
+        path.x_m.push(c.p[0]);
+        path.y_m.push(c.p[1]);
+        path.psi_rad.push(psi_tum(c.tangent()));
+        path.kappa_radpm.push(c.curvature());
+        if let Some(g) = geo {
+            let hint = match follow {
+                None => g.hint(u),
+                Some(()) => {
+                    let h = g.locate(c.p, prev);
+                    prev = Some(h);
+                    h
+                }
+            };
+            path.n_m.push(g.offset(c.p, hint).0);
+        }
+    }
+    Ok((path, length))
+}
+
+/// Fill the profile into `path` and compute its metrics.
+fn path_metrics(path: &Path, length: f64, vehicle: &Vehicle) -> Metrics {
+    let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
+    metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile)
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points,
 /// resampled at `step_m`, QSS and metrics; with a track, also the dense limit check.
 pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Result<Evaluation> {
-    let _ = (line, track, vehicle, step_m);
+    let _ = (line, track, vehicle, step_m, chord_params as fn(&[[f64; 2]]) -> (Vec<f64>, f64), fit_periodic as fn(PeriodicKnots, &[f64], &[[f64; 2]], f64) -> std::result::Result<PeriodicSpline, crate::spline::fit::FitError>);
+    let _: Option<LimitRow> = None;
     todo!()
 }

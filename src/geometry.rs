@@ -1,0 +1,336 @@
+//! The track's raw edges and distances to them (FORMULATION.md §3).
+//!
+//! The input centre polyline `p_i` with left normals `ν_i` (from the central difference
+//! `p_{i+1} − p_{i−1}`) gives the left edge `p_i + w_left,i ν_i` and the right edge
+//! `p_i − w_right,i ν_i`. All queries are *local*: they look only at segments within a window
+//! of the index a caller hints at (from the reference parameter, which is the centre line's
+//! chord length), so a self-crossing track (Suzuka's bridge) never sees the other branch.
+
+use crate::track::Track;
+
+type V2 = [f64; 2];
+
+#[inline]
+fn sub(a: V2, b: V2) -> V2 {
+    [a[0] - b[0], a[1] - b[1]]
+}
+#[inline]
+fn dot(a: V2, b: V2) -> f64 {
+    a[0] * b[0] + a[1] * b[1]
+}
+#[inline]
+fn cross(a: V2, b: V2) -> f64 {
+    a[0] * b[1] - a[1] * b[0]
+}
+#[inline]
+fn left_normal(d: V2) -> V2 {
+    let l = d[0].hypot(d[1]);
+    [-d[1] / l, d[0] / l]
+}
+
+/// The nearest point of a polyline to a query point.
+#[derive(Debug, Clone, Copy)]
+pub struct Nearest {
+    /// Signed distance, positive when the query point is left of the polyline's direction.
+    pub signed_left: f64,
+    /// The nearest point on the polyline.
+    pub point: V2,
+    /// Segment index (from vertex `seg` to `seg + 1`).
+    pub seg: usize,
+    /// Position along the segment in [0, 1].
+    pub t: f64,
+}
+
+/// Where a ray first comes within a distance of a polyline.
+#[derive(Debug, Clone, Copy)]
+pub enum RayHit {
+    /// At `t` along the ray; `edge` is the polyline point at that distance.
+    At {
+        /// Distance along the ray.
+        t: f64,
+        /// Nearest polyline point to the hit.
+        edge: V2,
+    },
+    /// The ray's origin is already within the distance.
+    StartsInside,
+    /// No segment in the window is reached.
+    Miss,
+}
+
+/// A closed polyline.
+#[derive(Debug, Clone)]
+pub struct ClosedPolyline {
+    /// Vertices.
+    pub pts: Vec<V2>,
+    /// Segment vectors `p_{k+1} − p_k`.
+    dirs: Vec<V2>,
+    /// `1 / |p_{k+1} − p_k|²`.
+    inv_len2: Vec<f64>,
+}
+
+impl ClosedPolyline {
+    /// A closed polyline through `pts` (no repeated closing point; consecutive points distinct).
+    pub fn new(pts: Vec<V2>) -> ClosedPolyline {
+        let n = pts.len();
+        let dirs: Vec<V2> = (0..n).map(|k| sub(pts[(k + 1) % n], pts[k])).collect();
+        let inv_len2 = dirs.iter().map(|d| 1.0 / dot(*d, *d)).collect();
+        ClosedPolyline { pts, dirs, inv_len2 }
+    }
+
+    fn seg(&self, k: usize) -> (V2, V2) {
+        let n = self.pts.len();
+        (self.pts[k % n], self.pts[(k + 1) % n])
+    }
+
+    /// Nearest point among segments `hint − window ..= hint + window`.
+    pub fn nearest(&self, q: V2, hint: usize, window: usize) -> Nearest {
+        let n = self.pts.len();
+        let mut best = (f64::INFINITY, 0usize, 0.0f64, [0.0; 2]);
+        for off in 0..=2 * window {
+            let k = (hint + n * 2 + off - window) % n;
+            let a = self.pts[k];
+            let ab = self.dirs[k];
+            let t = (dot(sub(q, a), ab) * self.inv_len2[k]).clamp(0.0, 1.0);
+            let p = [a[0] + t * ab[0], a[1] + t * ab[1]];
+            let d2 = dot(sub(q, p), sub(q, p));
+            if d2 < best.0 {
+                best = (d2, k, t, p);
+            }
+        }
+        let (d2, k, t, p) = best;
+        let (a, b) = self.seg(k);
+        // the sign from the segment, or at a vertex from the pseudo-normal of both segments
+        let side = if t <= 0.0 {
+            let (pa, _) = self.seg(k + n - 1);
+            let nrm = left_normal(sub(a, pa));
+            let nrm2 = left_normal(sub(b, a));
+            dot(sub(q, a), [nrm[0] + nrm2[0], nrm[1] + nrm2[1]])
+        } else if t >= 1.0 {
+            let (_, nb) = self.seg(k + 1);
+            let nrm = left_normal(sub(b, a));
+            let nrm2 = left_normal(sub(nb, b));
+            dot(sub(q, b), [nrm[0] + nrm2[0], nrm[1] + nrm2[1]])
+        } else {
+            cross(sub(b, a), sub(q, a))
+        };
+        let d = d2.sqrt();
+        Nearest { signed_left: if side < 0.0 { -d } else { d }, point: p, seg: k, t }
+    }
+
+    /// First point along `origin + t·dir` (`dir` a unit vector, `t ≥ 0`) whose distance to
+    /// a segment in the window falls to `dist`: the entry into the union of capsules of
+    /// radius `dist` around the segments.
+    pub fn ray_within(&self, origin: V2, dir: V2, dist: f64, hint: usize, window: usize) -> RayHit {
+        let n = self.pts.len();
+        let mut best: Option<(f64, V2)> = None;
+        let mut consider = |t: f64, e: V2| {
+            if best.is_none_or(|(bt, _)| t < bt) {
+                best = Some((t, e));
+            }
+        };
+        for off in 0..=2 * window {
+            let k = (hint + n * 2 + off - window) % n;
+            let (a, b) = self.seg(k);
+            let ab = sub(b, a);
+            let len = dot(ab, ab).sqrt();
+            let e = [ab[0] / len, ab[1] / len];
+            let nrm = [-e[1], e[0]];
+            // inside the capsule already?
+            let fa = sub(origin, a);
+            let along = dot(fa, e);
+            let h0 = dot(fa, nrm);
+            let inside_slab = (0.0..=len).contains(&along) && h0.abs() < dist;
+            let inside_caps = dot(fa, fa) < dist * dist || dot(sub(origin, b), sub(origin, b)) < dist * dist;
+            if inside_slab || inside_caps {
+                return RayHit::StartsInside;
+            }
+            for c in [a, b] {
+                let f = sub(origin, c);
+                let bb = dot(dir, f);
+                let disc = bb * bb - (dot(f, f) - dist * dist);
+                if disc >= 0.0 {
+                    let t = -bb - disc.sqrt();
+                    if t >= 0.0 {
+                        consider(t, c);
+                    }
+                }
+            }
+            let side = if h0 >= 0.0 { 1.0 } else { -1.0 };
+            let rate = dot(nrm, dir);
+            if side * rate < 0.0 {
+                let t = (side * dist - h0) / rate;
+                let hit = [origin[0] + t * dir[0], origin[1] + t * dir[1]];
+                let s = dot(sub(hit, a), e);
+                if t >= 0.0 && (0.0..=len).contains(&s) {
+                    consider(t, [a[0] + s * e[0], a[1] + s * e[1]]);
+                }
+            }
+        }
+        match best {
+            Some((t, edge)) => RayHit::At { t, edge },
+            None => RayHit::Miss,
+        }
+    }
+}
+
+/// Clearance of a point to both raw edges.
+#[derive(Debug, Clone, Copy)]
+pub struct Clearance {
+    /// Whether the nearest point of either edge is a vertex (where clearance can have a kink).
+    pub at_vertex: bool,
+    /// Distance to the left edge, positive inside the track.
+    pub left: f64,
+    /// Nearest left-edge point.
+    pub left_point: V2,
+    /// Distance to the right edge, positive inside the track.
+    pub right: f64,
+    /// Nearest right-edge point.
+    pub right_point: V2,
+}
+
+impl Clearance {
+    /// The smaller of the two.
+    pub fn min(&self) -> f64 {
+        self.left.min(self.right)
+    }
+}
+
+/// The input centre polyline, its widths and both raw edges, with chord-length stations.
+#[derive(Debug, Clone)]
+pub struct TrackGeometry {
+    /// Centre polyline.
+    pub centre: ClosedPolyline,
+    /// Left edge polyline.
+    pub left: ClosedPolyline,
+    /// Right edge polyline.
+    pub right: ClosedPolyline,
+    /// Width to the left edge at each vertex.
+    pub w_left: Vec<f64>,
+    /// Width to the right edge at each vertex.
+    pub w_right: Vec<f64>,
+    /// Chord length at each vertex (`chord[0] = 0`).
+    pub chord: Vec<f64>,
+    /// Closed chord length.
+    pub period: f64,
+    /// Segments searched on each side of a hinted index.
+    pub window: usize,
+}
+
+/// Half-width of the local search window, m of centre line.
+const WINDOW_M: f64 = 20.0;
+
+impl TrackGeometry {
+    /// Build from a checked track.
+    pub fn new(track: &Track) -> TrackGeometry {
+        let pts: Vec<V2> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
+        let n = pts.len();
+        let mut left = Vec::with_capacity(n);
+        let mut right = Vec::with_capacity(n);
+        for i in 0..n {
+            let nrm = left_normal(sub(pts[(i + 1) % n], pts[(i + n - 1) % n]));
+            let p = &track.points()[i];
+            left.push([pts[i][0] + p.w_tr_left_m * nrm[0], pts[i][1] + p.w_tr_left_m * nrm[1]]);
+            right.push([pts[i][0] - p.w_tr_right_m * nrm[0], pts[i][1] - p.w_tr_right_m * nrm[1]]);
+        }
+        let (chord, period) = crate::spline::fit::chord_params(&pts);
+        let mean = period / n as f64;
+        let window = ((WINDOW_M / mean).ceil() as usize + 2).min(n / 2 - 1).max(1);
+        TrackGeometry {
+            w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
+            w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),
+            centre: ClosedPolyline::new(pts),
+            left: ClosedPolyline::new(left),
+            right: ClosedPolyline::new(right),
+            chord,
+            period,
+            window,
+        }
+    }
+
+    /// The vertex index whose chord station precedes `u` (wrapped into the period).
+    pub fn hint(&self, u: f64) -> usize {
+        let u = u.rem_euclid(self.period);
+        self.chord.partition_point(|&c| c <= u).max(1) - 1
+    }
+
+    /// Clearance of `q` to both edges near `hint`.
+    pub fn clearance(&self, q: V2, hint: usize) -> Clearance {
+        self.clearance_near(q, [hint, hint], self.window).0
+    }
+
+    /// Clearance with a separate hint per edge (left, right) and a given window; also returns
+    /// the nearest segment of each edge, to hint the next query of a point moving along.
+    pub fn clearance_near(&self, q: V2, hints: [usize; 2], window: usize) -> (Clearance, [usize; 2]) {
+        let l = self.left.nearest(q, hints[0], window);
+        let r = self.right.nearest(q, hints[1], window);
+        (
+            Clearance {
+                at_vertex: l.t <= 0.0 || l.t >= 1.0 || r.t <= 0.0 || r.t >= 1.0,
+                left: -l.signed_left,
+                left_point: l.point,
+                right: r.signed_left,
+                right_point: r.point,
+            },
+            [l.seg, r.seg],
+        )
+    }
+
+    /// Signed offset of `q` from the centre polyline (positive left) and the interpolated
+    /// widths `(w_left, w_right)` there.
+    pub fn offset(&self, q: V2, hint: usize) -> (f64, f64, f64) {
+        let c = self.centre.nearest(q, hint, self.window);
+        let n = self.w_left.len();
+        let (i, j) = (c.seg, (c.seg + 1) % n);
+        let wl = self.w_left[i] * (1.0 - c.t) + self.w_left[j] * c.t;
+        let wr = self.w_right[i] * (1.0 - c.t) + self.w_right[j] * c.t;
+        (c.signed_left, wl, wr)
+    }
+
+    /// The centre vertex nearest `q`: over the whole track when `prev` is `None`, else
+    /// within the window around `prev` (for following a foreign line along the track).
+    pub fn locate(&self, q: V2, prev: Option<usize>) -> usize {
+        let n = self.centre.pts.len();
+        let d2 = |i: usize| {
+            let d = sub(q, self.centre.pts[i]);
+            dot(d, d)
+        };
+        let candidates: Box<dyn Iterator<Item = usize>> = match prev {
+            None => Box::new(0..n),
+            Some(p) => Box::new((0..=2 * self.window).map(move |o| (p + 2 * n + o - self.window) % n)),
+        };
+        candidates.min_by(|&a, &b| d2(a).total_cmp(&d2(b))).unwrap_or(0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square() -> ClosedPolyline {
+        ClosedPolyline::new(vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    }
+
+    #[test]
+    fn nearest_is_signed_left_positive() {
+        let p = square(); // counter-clockwise: inside is left
+        let a = p.nearest([5.0, 2.0], 0, 1);
+        assert!((a.signed_left - 2.0).abs() < 1e-12);
+        let b = p.nearest([5.0, -3.0], 0, 1);
+        assert!((b.signed_left + 3.0).abs() < 1e-12);
+        let c = p.nearest([-1.0, -1.0], 0, 1); // outside a convex corner
+        assert!((c.signed_left + 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ray_enters_the_capsule_at_the_offset_distance() {
+        let p = square();
+        match p.ray_within([5.0, 5.0], [0.0, -1.0], 1.0, 0, 1) {
+            RayHit::At { t, edge } => {
+                assert!((t - 4.0).abs() < 1e-12);
+                assert!((edge[0] - 5.0).abs() < 1e-12 && edge[1].abs() < 1e-12);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(p.ray_within([5.0, 0.5], [0.0, 1.0], 1.0, 0, 1), RayHit::StartsInside));
+    }
+}

@@ -1,0 +1,177 @@
+//! Track-limit rows and the dense check (FORMULATION.md §3).
+//!
+//! **Edge-matched rows.** At a constraint station with reference point `r` and normal `ν`,
+//! start from the track's middle `q0` (from the projected centre-line offset and widths) and
+//! cast a ray along `+ν` (left edge) and `−ν` (right edge) to where the clearance to the raw
+//! edge polyline equals `m` (half the vehicle width plus the margin). The row is the
+//! half-plane tangent to that clearance band there, `g · T(u) ≥ g · e + m`, with `e` the
+//! nearest edge point and `g = (q* − e)/m` pointing into the track: the same sparsity as a
+//! normal-offset row, but it follows the edge's direction instead of the interpolated widths.
+//!
+//! **Dense check.** The spline is sampled every [`COARSE_M`] of parameter; since clearance
+//! is 1-Lipschitz in position and `|T'| ≈ 1`, only where a coarse sample is within
+//! `m + 1.5·COARSE_M` of an edge can the line come closer than `m` in between, and only
+//! there is it resampled every [`FINE_M`]. Each local minimum of clearance below
+//! `m + CUT_BAND_M` becomes a cut: a linearized row at that parameter (this is also the
+//! constraint screening: rows exist only where the line is close to an edge).
+
+use crate::error::{Error, Result};
+use crate::geometry::{Clearance, RayHit, TrackGeometry};
+use crate::qp::LimitRow;
+use crate::spline::{PeriodicKnots, PeriodicSpline, PolySpline};
+
+/// Coarse spacing of the dense check, m of parameter.
+pub const COARSE_M: f64 = 1.0;
+/// Spacing of the dense check where the line is near an edge, m of parameter.
+pub const MID_M: f64 = 0.25;
+/// Spacing of the dense check where the nearest edge point is a polyline vertex.
+pub const FINE_M: f64 = 0.05;
+/// Local clearance minima below `m + CUT_BAND_M` become cut rows.
+pub const CUT_BAND_M: f64 = 0.01;
+
+fn limit_row(knots: &PeriodicKnots, u: f64, q: [f64; 2], edge: [f64; 2], m: f64, inside: bool, left: bool) -> Option<LimitRow> {
+    let d = [q[0] - edge[0], q[1] - edge[1]];
+    let len = d[0].hypot(d[1]);
+    if len < 1e-9 {
+        return None;
+    }
+    let s = if inside { 1.0 / len } else { -1.0 / len };
+    let g = [d[0] * s, d[1] * s];
+    let (span, b) = knots.basis(u);
+    Some(LimitRow { u, span, b0: b[0], g, bound: g[0] * edge[0] + g[1] * edge[1] + m, left })
+}
+
+/// Edge-matched rows at the parameters `us` of the reference spline: left then right for
+/// each parameter. Fails with [`Error::Infeasible`] where the track is too narrow.
+pub fn station_rows(reference: &PeriodicSpline, us: &[f64], geo: &TrackGeometry, m: f64, s_of_u: impl Fn(f64) -> f64) -> Result<Vec<LimitRow>> {
+    let mut rows = Vec::with_capacity(2 * us.len());
+    for &u in us {
+        let c = reference.eval(u);
+        let (r, nu) = (c.p, c.normal());
+        let hint = geo.hint(u);
+        let (e, wl, wr) = geo.offset(r, hint);
+        let t_mid = 0.5 * (wl - wr) - e;
+        let q0 = [r[0] + t_mid * nu[0], r[1] + t_mid * nu[1]];
+        let cl = geo.clearance(q0, hint);
+        if cl.min() < m {
+            return Err(Error::Infeasible {
+                message: format!(
+                    "the track is {:.2} m wide near s = {:.0} m of the centre line, the vehicle needs {:.2} m (vehicle_width_m + 2 margin_m)",
+                    cl.left + cl.right,
+                    s_of_u(u),
+                    2.0 * m
+                ),
+            });
+        }
+        for (left, poly, dir) in [(true, &geo.left, nu), (false, &geo.right, [-nu[0], -nu[1]])] {
+            match poly.ray_within(q0, dir, m, hint, geo.window) {
+                RayHit::At { t, edge } => {
+                    let q = [q0[0] + t * dir[0], q0[1] + t * dir[1]];
+                    rows.extend(limit_row(&reference.knots, u, q, edge, m, true, left));
+                }
+                RayHit::StartsInside | RayHit::Miss => {}
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// Result of a dense check.
+#[derive(Debug, Clone)]
+pub struct DenseCheck {
+    /// Smallest clearance to either edge found, m (negative: outside the track).
+    pub min_clearance_m: f64,
+    /// Cut rows at local clearance minima below `m + CUT_BAND_M`.
+    pub cuts: Vec<LimitRow>,
+}
+
+/// Segments searched on each side of the previous nearest one while following the line
+/// between fine samples (the nearest edge point moves continuously except at a concave
+/// vertex, where it jumps to a neighbouring segment).
+const TRACK_WINDOW: usize = 2;
+
+/// Check `spline` densely against the raw edges with clearance `m`.
+///
+/// Coarse samples every [`COARSE_M`]: clearance is Lipschitz (|T'| ≤ 1.2 assumed), so only
+/// coarse samples within `m + CUT_BAND_M + 0.6·COARSE_M·1.2` of an edge can have a closer
+/// point within half a spacing. Those neighbourhoods are resampled every [`MID_M`]: where
+/// the nearest edge point lies inside a segment, clearance is the distance to a line, whose
+/// second derivative along the spline is at most `|T''|` (≈ κ, below 0.2 m⁻¹), so linear
+/// interpolation between samples errs by at most `|T''| MID_M² / 8` (< 2 mm). Where the
+/// nearest point is a vertex (a kink of the clearance, the sharp inside vertices), the
+/// neighbourhood is resampled again every [`FINE_M`].
+pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> DenseCheck {
+    let poly = PolySpline::new(spline);
+    let t0 = spline.knots.start();
+    let period = spline.knots.period();
+    let n = (period / COARSE_M).ceil() as usize;
+    let h = period / n as f64;
+    let band = m + CUT_BAND_M + 0.6 * h * 1.2;
+    let mut min_cl = f64::INFINITY;
+    let mut flagged = vec![false; n];
+    let mut segs = vec![[0usize; 2]; n];
+    for k in 0..n {
+        let u = t0 + k as f64 * h;
+        let hint = geo.hint(u);
+        let (c, sg) = geo.clearance_near(poly.eval(u).p, [hint, hint], geo.window);
+        min_cl = min_cl.min(c.min());
+        flagged[k] = c.min() < band;
+        segs[k] = sg;
+    }
+    let mut cuts = Vec::new();
+    let start = (0..n).find(|&k| !flagged[k]).unwrap_or(0);
+    let mid_sub = (h / MID_M).ceil() as usize;
+    let fine_sub = (MID_M / FINE_M).ceil() as usize;
+    let mut run: Vec<(f64, [f64; 2], Clearance)> = Vec::new();
+    let mut i = 0;
+    while i < n {
+        if !flagged[(start + i) % n] {
+            i += 1;
+            continue;
+        }
+        let mut hints = segs[(start + i) % n];
+        let u_start = t0 + (start + i) as f64 * h - 0.5 * h;
+        while i < n && flagged[(start + i) % n] {
+            i += 1;
+        }
+        let u_end = t0 + (start + i - 1) as f64 * h + 0.5 * h;
+        let steps = (((u_end - u_start) / h) as usize) * mid_sub;
+        let hm = (u_end - u_start) / steps as f64;
+        run.clear();
+        let mut sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
+            let q = poly.eval(u).p;
+            let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
+            *hints = sg;
+            run.push((u, q, c));
+        };
+        for f in 0..=steps {
+            let u = u_start + f as f64 * hm;
+            sample(u, &mut hints, &mut run);
+            let len = run.len();
+            if len >= 2 && (run[len - 1].2.at_vertex || run[len - 2].2.at_vertex) {
+                // refine the last mid interval where a vertex is nearest
+                let last = run.pop().unwrap();
+                let mut h2 = hints;
+                for g in 1..fine_sub {
+                    sample(u - hm + g as f64 * hm / fine_sub as f64, &mut h2, &mut run);
+                }
+                run.push(last);
+            }
+        }
+        for side in [true, false] {
+            let val = |j: usize| if side { run[j].2.left } else { run[j].2.right };
+            for j in 0..run.len() {
+                let v = val(j);
+                min_cl = min_cl.min(v);
+                let lo = j == 0 || val(j - 1) >= v;
+                let hi = j + 1 == run.len() || val(j + 1) > v;
+                if lo && hi && v < m + CUT_BAND_M {
+                    let (u, q, c) = run[j];
+                    let edge = if side { c.left_point } else { c.right_point };
+                    cuts.extend(limit_row(&spline.knots, spline.knots.wrap(u), q, edge, m, v > 0.0, side));
+                }
+            }
+        }
+    }
+    DenseCheck { min_clearance_m: min_cl, cuts }
+}

@@ -1,0 +1,380 @@
+//! Building the QP (pure: no solver here).
+//!
+//! **Curvature residual.** At cost station j (parameter `u_j`, weight `Δu_j`) the cost
+//! `∫κ² ds ≈ Σ_j κ_j² |T'(u_j)| Δu_j = Σ_j r_j²` with
+//! `r_j = √Δu_j · (x'y'' − y'x'') · d^{−5/4}`, `d = x'² + y'²`.
+//!
+//! **Full linearization (Gauss–Newton).** With `N = x'y'' − y'x''`,
+//! `∂r/∂x'' = −√Δu y' d^{−5/4}`, `∂r/∂y'' = √Δu x' d^{−5/4}`,
+//! `∂r/∂x' = √Δu (y'' d^{−5/4} − 5/2 N x' d^{−9/4})`,
+//! `∂r/∂y' = √Δu (−x'' d^{−5/4} − 5/2 N y' d^{−9/4})`, and by the chain rule through
+//! `T' = Σ B_i' c_i`, `T'' = Σ B_i'' c_i` the Jacobian row `G_j` has four non-zeros per
+//! degree of freedom of a control point. This is the full Jacobian of FORMULATION.md §4 with
+//! the arc-length weight's derivative included.
+//!
+//! **Frozen linearization (the paper's).** First derivatives and the weight `w_j = |T'|Δu_j`
+//! are frozen at the iterate: `r_j = √w_j (x'y'' − y'x'') / d^{3/2}`, differentiated only
+//! through the second derivatives.
+//!
+//! Either way `P = 2 GᵀG + 2εI` (symmetric, PSD, banded; only its upper triangle is built)
+//! and `q = 2 Gᵀ r`. The objective is scaled so the mean of P's diagonal is 1 (the argmin is
+//! unchanged, the solver's tolerances see a well-scaled problem).
+
+use crate::options::{Linearization, Parameterization};
+use crate::spline::{BasisDerivs, PeriodicKnots};
+
+/// A cost station: fixed parameter, quadrature weight, and the basis there.
+#[derive(Debug, Clone)]
+pub struct Station {
+    /// Parameter on the reference spline.
+    pub u: f64,
+    /// Quadrature weight in parameter, `(u_{j+1} − u_{j−1}) / 2`.
+    pub du: f64,
+    /// Knot span of `u`.
+    pub span: usize,
+    /// Basis values and derivatives at `u`.
+    pub b: BasisDerivs,
+}
+
+/// One half-plane track-limit row: `g · T(u) ≥ bound` for the spline point at parameter `u`.
+#[derive(Debug, Clone)]
+pub struct LimitRow {
+    /// Parameter of the constrained spline point.
+    pub u: f64,
+    /// Knot span of `u`.
+    pub span: usize,
+    /// Basis values at `u`.
+    pub b0: [f64; 4],
+    /// Unit normal of the half-plane, pointing into the track.
+    pub g: [f64; 2],
+    /// Right-hand side: `g · e + m` for the edge point `e` and clearance m.
+    pub bound: f64,
+    /// Which edge the row keeps away from (false: right edge).
+    pub left: bool,
+}
+
+/// The degrees of freedom: how control points depend on the decision variables.
+#[derive(Debug, Clone)]
+pub struct Dof {
+    kind: Parameterization,
+    /// Fixed unit directions per control point (normal-only form), else empty.
+    normals: Vec<[f64; 2]>,
+    s: usize,
+    /// Control points that may move (section optimization); all by default.
+    free: Vec<bool>,
+}
+
+impl Dof {
+    /// Normal-only: control point i moves along `normals[i]`.
+    pub fn normal(normals: Vec<[f64; 2]>) -> Dof {
+        let s = normals.len();
+        Dof { kind: Parameterization::Normal, normals, s, free: vec![true; s] }
+    }
+
+    /// Free x/y for `s` control points.
+    pub fn free_xy(s: usize) -> Dof {
+        Dof { kind: Parameterization::FreeXy, normals: Vec::new(), s, free: vec![true; s] }
+    }
+
+    /// Restrict which control points may move.
+    pub fn with_free(mut self, free: Vec<bool>) -> Dof {
+        assert_eq!(free.len(), self.s);
+        self.free = free;
+        self
+    }
+
+    /// Number of decision variables.
+    pub fn n_vars(&self) -> usize {
+        match self.kind {
+            Parameterization::Normal => self.s,
+            Parameterization::FreeXy => 2 * self.s,
+        }
+    }
+
+    /// Whether control point i may move.
+    pub fn is_free(&self, i: usize) -> bool {
+        self.free[i]
+    }
+
+    /// The variables of control point i and the direction each moves it in.
+    #[inline]
+    pub fn cols(&self, i: usize) -> ([(usize, [f64; 2]); 2], usize) {
+        match self.kind {
+            Parameterization::Normal => ([(i, self.normals[i]), (0, [0.0; 2])], 1),
+            Parameterization::FreeXy => ([(i, [1.0, 0.0]), (self.s + i, [0.0, 1.0])], 2),
+        }
+    }
+
+    /// Control points `c_i = c0_i + Σ dir · z_col`.
+    pub fn apply(&self, c0: &[[f64; 2]], z: &[f64]) -> Vec<[f64; 2]> {
+        (0..self.s)
+            .map(|i| {
+                let (cols, k) = self.cols(i);
+                let mut c = c0[i];
+                for &(col, dir) in &cols[..k] {
+                    c[0] += dir[0] * z[col];
+                    c[1] += dir[1] * z[col];
+                }
+                c
+            })
+            .collect()
+    }
+}
+
+/// Residuals and Jacobian of `√w κ` at the stations.
+#[derive(Debug, Clone)]
+pub struct Linearized {
+    /// `r_j`.
+    pub r: Vec<f64>,
+    /// Sparse Jacobian rows: up to 8 `(column, value)` entries, `len` used.
+    pub g: Vec<([(usize, f64); 8], usize)>,
+}
+
+/// Exact `Σ κ_j² |T'(u_j)| Δu_j` at the stations for control points `ctrl`.
+pub fn exact_cost(stations: &[Station], knots: &PeriodicKnots, ctrl: &[[f64; 2]]) -> f64 {
+    stations
+        .iter()
+        .map(|st| {
+            let (d1, d2) = derivs(knots, ctrl, st);
+            let d = d1[0] * d1[0] + d1[1] * d1[1];
+            let n = d1[0] * d2[1] - d1[1] * d2[0];
+            n * n / (d * d) * d.sqrt().recip() * st.du
+        })
+        .sum()
+}
+
+#[inline]
+fn derivs(knots: &PeriodicKnots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], [f64; 2]) {
+    let (mut d1, mut d2) = ([0.0; 2], [0.0; 2]);
+    for r in 0..4 {
+        let c = ctrl[knots.ctrl_index(st.span, r)];
+        for k in 0..2 {
+            d1[k] += st.b[1][r] * c[k];
+            d2[k] += st.b[2][r] * c[k];
+        }
+    }
+    (d1, d2)
+}
+
+/// Linearize the residuals at `ctrl`. `frozen_w` holds the frozen weights `w_j` for the
+/// frozen linearization (ignored by the full one).
+pub fn linearize(
+    stations: &[Station],
+    knots: &PeriodicKnots,
+    ctrl: &[[f64; 2]],
+    dof: &Dof,
+    lin: Linearization,
+    frozen_w: &[f64],
+) -> Linearized {
+    let mut r = Vec::with_capacity(stations.len());
+    let mut g = Vec::with_capacity(stations.len());
+    for (j, st) in stations.iter().enumerate() {
+        let (d1, d2) = derivs(knots, ctrl, st);
+        let (x1, y1, x2, y2) = (d1[0], d1[1], d2[0], d2[1]);
+        let d = x1 * x1 + y1 * y1;
+        let n = x1 * y2 - y1 * x2;
+        // (∂r/∂x', ∂r/∂y', ∂r/∂x'', ∂r/∂y'') and r
+        let (rx1, ry1, rx2, ry2, rj) = match lin {
+            Linearization::Full => {
+                let sq = st.du.sqrt();
+                let d54 = d.powf(-1.25);
+                let d94 = d54 / d;
+                (
+                    sq * (y2 * d54 - 2.5 * n * x1 * d94),
+                    sq * (-x2 * d54 - 2.5 * n * y1 * d94),
+                    -sq * y1 * d54,
+                    sq * x1 * d54,
+                    sq * n * d54,
+                )
+            }
+            Linearization::Frozen => {
+                let sw = frozen_w[j].sqrt();
+                let d32 = d.powf(-1.5);
+                (0.0, 0.0, -sw * y1 * d32, sw * x1 * d32, sw * n * d32)
+            }
+        };
+        r.push(rj);
+        let mut row = [(0usize, 0.0f64); 8];
+        let mut len = 0;
+        for k in 0..4 {
+            let i = knots.ctrl_index(st.span, k);
+            if !dof.is_free(i) {
+                continue;
+            }
+            let (cols, nc) = dof.cols(i);
+            for &(col, dir) in &cols[..nc] {
+                let v = (rx1 * dir[0] + ry1 * dir[1]) * st.b[1][k] + (rx2 * dir[0] + ry2 * dir[1]) * st.b[2][k];
+                row[len] = (col, v);
+                len += 1;
+            }
+        }
+        g.push((row, len));
+    }
+    Linearized { r, g }
+}
+
+/// A QP in the step: `min ½ xᵀPx + qᵀx  s.t.  A x ≤ b`, P as upper-triangle triplets,
+/// A as sparse rows.
+#[derive(Debug, Clone)]
+pub struct Qp {
+    /// Number of variables.
+    pub n: usize,
+    /// Upper-triangle triplets of P: (row, col, value) with row ≤ col.
+    pub p: (Vec<usize>, Vec<usize>, Vec<f64>),
+    /// Linear term.
+    pub q: Vec<f64>,
+    /// Constraint rows `a · x ≤ b`: sparse coefficients.
+    pub a: Vec<Vec<(usize, f64)>>,
+    /// Right-hand sides.
+    pub b: Vec<f64>,
+}
+
+impl Qp {
+    /// The objective from a linearization: `P = σ(2GᵀG + 2εI)`, `q = σ 2Gᵀr`, with σ making
+    /// the mean diagonal of P one, and ε = `damping` times the mean diagonal of 2GᵀG.
+    pub fn objective(lin: &Linearized, n: usize, damping: f64) -> Qp {
+        let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+        let mut q = vec![0.0; n];
+        let mut diag = vec![0.0; n];
+        for ((row, len), &rj) in lin.g.iter().zip(&lin.r) {
+            let row = &row[..*len];
+            for &(a, va) in row {
+                q[a] += 2.0 * va * rj;
+                diag[a] += 2.0 * va * va;
+                for &(b, vb) in row {
+                    if a <= b {
+                        pi.push(a);
+                        pj.push(b);
+                        pv.push(2.0 * va * vb);
+                    }
+                }
+            }
+        }
+        let active: Vec<f64> = diag.iter().cloned().filter(|&d| d > 0.0).collect();
+        let mean = if active.is_empty() { 1.0 } else { active.iter().sum::<f64>() / active.len() as f64 };
+        let sigma = 1.0 / mean;
+        for v in pv.iter_mut() {
+            *v *= sigma;
+        }
+        for v in q.iter_mut() {
+            *v *= sigma;
+        }
+        // damping, and a unit diagonal for variables that nothing touches (fixed points)
+        for (i, &d) in diag.iter().enumerate() {
+            pi.push(i);
+            pj.push(i);
+            pv.push(if d > 0.0 { 2.0 * damping } else { 1.0 });
+        }
+        Qp { n, p: (pi, pj, pv), q, a: Vec::new(), b: Vec::new() }
+    }
+
+    /// Add a track-limit row in the step form: `g·T(u; z^k + Δz) ≥ bound` becomes
+    /// `−Σ B_r (g·dir) Δz ≤ g·T(u; z^k) − bound`, with `value_now = g·T(u; z^k)`.
+    pub fn push_limit(&mut self, row: &LimitRow, knots: &PeriodicKnots, dof: &Dof, value_now: f64) {
+        let mut coef = Vec::with_capacity(8);
+        for k in 0..4 {
+            let i = knots.ctrl_index(row.span, k);
+            if !dof.is_free(i) {
+                continue;
+            }
+            let (cols, nc) = dof.cols(i);
+            for &(col, dir) in &cols[..nc] {
+                coef.push((col, -row.b0[k] * (row.g[0] * dir[0] + row.g[1] * dir[1])));
+            }
+        }
+        self.a.push(coef);
+        self.b.push(value_now - row.bound);
+    }
+
+    /// Add `lo ≤ Σ B_r (t·dir) Δz ≤ hi` for a direction t at a spline point (the tangential
+    /// trust region of the free x/y form).
+    pub fn push_band(&mut self, span: usize, b0: &[f64; 4], t: [f64; 2], lo: f64, hi: f64, knots: &PeriodicKnots, dof: &Dof) {
+        let mut coef = Vec::with_capacity(8);
+        for k in 0..4 {
+            let i = knots.ctrl_index(span, k);
+            if !dof.is_free(i) {
+                continue;
+            }
+            let (cols, nc) = dof.cols(i);
+            for &(col, dir) in &cols[..nc] {
+                coef.push((col, b0[k] * (t[0] * dir[0] + t[1] * dir[1])));
+            }
+        }
+        let neg: Vec<(usize, f64)> = coef.iter().map(|&(c, v)| (c, -v)).collect();
+        self.a.push(coef);
+        self.b.push(hi);
+        self.a.push(neg);
+        self.b.push(-lo);
+    }
+}
+
+/// `g · T(u)` for a limit row and control points.
+pub fn row_value(row: &LimitRow, knots: &PeriodicKnots, ctrl: &[[f64; 2]]) -> f64 {
+    let mut p = [0.0; 2];
+    for k in 0..4 {
+        let c = ctrl[knots.ctrl_index(row.span, k)];
+        p[0] += row.b0[k] * c[0];
+        p[1] += row.b0[k] * c[1];
+    }
+    row.g[0] * p[0] + row.g[1] * p[1]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spline::fit::uniform_knots;
+
+    fn setup() -> (PeriodicKnots, Vec<[f64; 2]>, Vec<Station>) {
+        let knots = uniform_knots(16, 160.0);
+        let ctrl: Vec<[f64; 2]> = (0..16)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / 16.0;
+                [30.0 * a.cos() + (3 * i % 5) as f64, 20.0 * a.sin()]
+            })
+            .collect();
+        let stations = (0..80)
+            .map(|j| {
+                let u = j as f64 * 2.0 + 0.3;
+                let (span, b) = knots.basis(u);
+                Station { u, du: 2.0, span, b }
+            })
+            .collect();
+        (knots, ctrl, stations)
+    }
+
+    #[test]
+    fn full_jacobian_matches_finite_differences_of_the_exact_residual() {
+        let (knots, c0, st) = setup();
+        let normals: Vec<[f64; 2]> = (0..16).map(|i| [(i as f64).cos(), (i as f64).sin()]).collect();
+        for dof in [Dof::normal(normals), Dof::free_xy(16)] {
+            let n = dof.n_vars();
+            let z: Vec<f64> = (0..n).map(|i| 0.1 * (i as f64 * 0.37).sin()).collect();
+            let lin = linearize(&st, &knots, &dof.apply(&c0, &z), &dof, Linearization::Full, &[]);
+            let h = 1e-6;
+            for col in [0, 3, n - 1] {
+                let mut zp = z.clone();
+                zp[col] += h;
+                let lp = linearize(&st, &knots, &dof.apply(&c0, &zp), &dof, Linearization::Full, &[]);
+                for j in 0..st.len() {
+                    let fd = (lp.r[j] - lin.r[j]) / h;
+                    let (row, len) = &lin.g[j];
+                    let an: f64 = row[..*len].iter().filter(|e| e.0 == col).map(|e| e.1).sum();
+                    assert!((fd - an).abs() < 1e-5 * (1.0 + an.abs()), "col {col} station {j}: {fd} vs {an}");
+                }
+            }
+            // Σ r² is the exact cost
+            let c = exact_cost(&st, &knots, &dof.apply(&c0, &z));
+            let rr: f64 = lin.r.iter().map(|r| r * r).sum();
+            assert!((c - rr).abs() < 1e-12 * (1.0 + c));
+        }
+    }
+
+    #[test]
+    fn objective_is_upper_triangular_and_symmetric_in_value() {
+        let (knots, c0, st) = setup();
+        let dof = Dof::free_xy(16);
+        let lin = linearize(&st, &knots, &c0, &dof, Linearization::Full, &[]);
+        let qp = Qp::objective(&lin, dof.n_vars(), 1e-6);
+        assert!(qp.p.0.iter().zip(&qp.p.1).all(|(i, j)| i <= j));
+    }
+}

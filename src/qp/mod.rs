@@ -1,0 +1,11 @@
+//! The minimum-curvature QP over the control points (FORMULATION.md §4–5).
+//!
+//! [`formulate`] is pure: from the stations, the current control points and the candidate
+//! track-limit rows it builds the sparse QP `min ½ Δzᵀ P Δz + qᵀ Δz  s.t.  A Δz ≤ b` in the
+//! step `Δz = z − z^k`. [`solve`] is the only user of the solver (Clarabel).
+
+pub mod formulate;
+pub mod solve;
+
+pub use formulate::{Dof, LimitRow, Linearized, Qp, Station};
+pub use solve::{solve, QpOutcome, QpStatus};

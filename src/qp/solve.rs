@@ -1,0 +1,128 @@
+//! The only user of Clarabel. Two-sided and one-sided rows arrive as `A x ≤ b`, which is
+//! Clarabel's `A x + s = b, s ∈ R₊^m`. P goes in as its upper triangle (a lower-only P
+//! silently solves a different problem).
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+
+use super::formulate::Qp;
+
+/// What came of a solve, read from the solver's status every time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpStatus {
+    /// Solved (possibly to reduced accuracy).
+    Solved,
+    /// The track-limit rows cannot all hold.
+    Infeasible,
+    /// The time limit fired.
+    TimeLimit,
+    /// Anything else: numerical trouble, iteration limit.
+    Failed,
+}
+
+/// A solve's outcome.
+#[derive(Debug, Clone)]
+pub struct QpOutcome {
+    /// The status.
+    pub status: QpStatus,
+    /// Clarabel's own status, for reports.
+    pub raw_status: String,
+    /// The step (meaningful when solved).
+    pub x: Vec<f64>,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// Dual values of the rows (positive where a row is active).
+    pub z: Vec<f64>,
+}
+
+/// Solve `qp` within `time_limit_s` seconds (infinite when `None`).
+pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
+    let n = qp.n;
+    let p = CscMatrix::new_from_triplets(n, n, qp.p.0.clone(), qp.p.1.clone(), qp.p.2.clone());
+    let m = qp.a.len();
+    let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
+    for (r, row) in qp.a.iter().enumerate() {
+        for &(c, v) in row {
+            ai.push(r);
+            aj.push(c);
+            av.push(v);
+        }
+    }
+    let a = CscMatrix::new_from_triplets(m, n, ai, aj, av);
+    let cones = if m > 0 { vec![SupportedConeT::NonnegativeConeT(m)] } else { vec![] };
+    let mut settings = DefaultSettings::<f64> {
+        verbose: false,
+        time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
+        presolve_enable: false,
+        ..DefaultSettings::default()
+    };
+    if let Ok(v) = std::env::var("RL_TOL") { let t: f64 = v.parse().unwrap(); settings.tol_gap_abs = t; settings.tol_gap_rel = t; settings.tol_feas = t; }
+    if std::env::var("RL_NOEQ").is_ok() { settings.equilibrate_enable = false; }
+    if std::env::var("RL_NOIR").is_ok() { settings.iterative_refinement_enable = false; }
+    let mut solver = match DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings) {
+        Ok(s) => s,
+        Err(e) => {
+            return QpOutcome {
+                status: QpStatus::Failed,
+                raw_status: format!("setup error: {e}"),
+                x: vec![0.0; n],
+                iterations: 0,
+                z: vec![0.0; m],
+            }
+        }
+    };
+    solver.solve();
+    let sol = &solver.solution;
+    let status = match sol.status {
+        SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Solved,
+        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => QpStatus::Infeasible,
+        SolverStatus::MaxTime => QpStatus::TimeLimit,
+        SolverStatus::Unsolved
+        | SolverStatus::DualInfeasible
+        | SolverStatus::AlmostDualInfeasible
+        | SolverStatus::MaxIterations
+        | SolverStatus::NumericalError
+        | SolverStatus::InsufficientProgress
+        | SolverStatus::CallbackTerminated => QpStatus::Failed,
+    };
+    QpOutcome {
+        status,
+        raw_status: format!("{:?}", sol.status),
+        x: sol.x.clone(),
+        iterations: sol.iterations,
+        z: sol.z.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn solves_a_small_box_qp_from_an_upper_triangle() {
+        // min (x0−1)² + (x1−2)² + x0 x1 with x0 ≤ 0.5
+        let qp = Qp {
+            n: 2,
+            p: (vec![0, 0, 1], vec![0, 1, 1], vec![2.0, 1.0, 2.0]),
+            q: vec![-2.0, -4.0],
+            a: vec![vec![(0, 1.0)]],
+            b: vec![0.5],
+        };
+        let out = solve(&qp, None);
+        assert_eq!(out.status, QpStatus::Solved);
+        // x0 = 0.5 active; 2 x1 + x0 − 4 = 0 → x1 = 1.75
+        assert!((out.x[0] - 0.5).abs() < 1e-6 && (out.x[1] - 1.75).abs() < 1e-6, "{:?}", out.x);
+    }
+
+    #[test]
+    fn reports_infeasible_rows() {
+        let qp = Qp {
+            n: 1,
+            p: (vec![0], vec![0], vec![1.0]),
+            q: vec![0.0],
+            a: vec![vec![(0, 1.0)], vec![(0, -1.0)]],
+            b: vec![-1.0, -1.0], // x ≤ −1 and x ≥ 1
+        };
+        assert_eq!(solve(&qp, None).status, QpStatus::Infeasible);
+    }
+}

@@ -1,0 +1,89 @@
+//! The reference line: the centre-line fit with curvature-adaptive knots (FORMULATION.md §2)
+//! and the stations at constant arc length (§3).
+
+use crate::error::{Error, Result};
+use crate::options::{KnotPlacement, Options};
+use crate::qp::Station;
+use crate::spline::arclength::ArcTable;
+use crate::spline::fit::{adaptive_knots, chord_params, fit_periodic, uniform_knots, AdaptiveKnotSettings};
+use crate::spline::PeriodicSpline;
+use crate::track::Track;
+
+/// Second-difference smoothing weight of the fits (m² per m² of control-point second
+/// difference): small, for robustness against noisy input.
+pub const FIT_LAMBDA: f64 = 1e-3;
+
+/// The fitted reference spline and its stations.
+#[derive(Debug, Clone)]
+pub struct Reference {
+    /// The fitted centre line.
+    pub spline: PeriodicSpline,
+    /// Its arc-length table.
+    pub arc: ArcTable,
+    /// Cost stations at (nearly) constant arc length.
+    pub stations: Vec<Station>,
+    /// Largest distance from an input point to the fit, m.
+    pub fit_residual_max_m: f64,
+}
+
+/// Fit a periodic cubic B-spline with `count` control points to the track's centre line.
+pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Result<(PeriodicSpline, f64)> {
+    let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
+    let (u, period) = chord_params(&pts);
+    if count * 2 > pts.len() {
+        return Err(Error::invalid(
+            "options.control_points",
+            format!(
+                "{count} control points need at least {} track points, the track has {}; use fewer control points",
+                2 * count,
+                pts.len()
+            ),
+        ));
+    }
+    let fit = |k| fit_periodic(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.0));
+    let knots = match knots {
+        KnotPlacement::Uniform => uniform_knots(count, period),
+        KnotPlacement::Adaptive => {
+            let set = AdaptiveKnotSettings::default();
+            let prelim_count = ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
+            let prelim = fit(uniform_knots(prelim_count, period))?;
+            adaptive_knots(&prelim, count, &set)
+        }
+    };
+    let spline = fit(knots)?;
+    let resid = u
+        .iter()
+        .zip(&pts)
+        .map(|(&ui, p)| {
+            let c = spline.eval(ui).p;
+            (c[0] - p[0]).hypot(c[1] - p[1])
+        })
+        .fold(0.0, f64::max);
+    Ok((spline, resid))
+}
+
+/// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights.
+pub fn stations(spline: &PeriodicSpline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
+    let m = ((arc.length() / step_m).round() as usize).max(8);
+    let (u, _) = arc.uniform(spline, m);
+    let period = spline.knots.period();
+    (0..m)
+        .map(|j| {
+            let prev = if j == 0 { u[m - 1] - period } else { u[j - 1] };
+            let next = if j + 1 == m { u[0] + period } else { u[j + 1] };
+            let (span, b) = spline.knots.basis(u[j]);
+            Station { u: u[j], du: 0.5 * (next - prev), span, b }
+        })
+        .collect()
+}
+
+/// The full reference for a problem.
+pub fn build(track: &Track, options: &Options) -> Result<Reference> {
+    let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
+    let period = chord_params(&pts).1;
+    let count = options.control_point_count(period);
+    let (spline, fit_residual_max_m) = fit_centre_line(track, count, options.params().knots)?;
+    let arc = ArcTable::new(&spline);
+    let stations = stations(&spline, &arc, options.params().step_m);
+    Ok(Reference { spline, arc, stations, fit_residual_max_m })
+}

@@ -1,0 +1,325 @@
+//! Least-squares fit of a periodic cubic B-spline (FORMULATION.md §2) and curvature-adaptive
+//! knot placement.
+//!
+//! The fit minimizes `Σ_j |T(u_j) − p_j|² + λ Σ_i |c_{i−1} − 2c_i + c_{i+1}|²` over the control
+//! points. Its normal equations `(AᵀA + λDᵀD) c = Aᵀp` are symmetric positive definite and
+//! *cyclically* banded (half-bandwidth 3: the wrap couples the first and last rows); they are
+//! solved by an envelope (skyline) Cholesky factorization in `O(S)`, not a dense `O(S³)` one.
+
+use super::{PeriodicKnots, PeriodicSpline};
+
+/// Envelope Cholesky of a symmetric positive definite matrix: row i keeps columns
+/// `first[i]..=i` of the lower triangle. Cholesky creates no fill outside the envelope.
+#[derive(Debug, Clone)]
+pub struct SkylineCholesky {
+    first: Vec<usize>,
+    rows: Vec<Vec<f64>>,
+}
+
+impl SkylineCholesky {
+    /// An all-zero matrix of size `n` whose lower triangle is cyclic-banded with half-width
+    /// `band` (entries with `|i − j| ≤ band` or `|i − j| ≥ n − band`).
+    pub fn cyclic_band(n: usize, band: usize) -> SkylineCholesky {
+        let first: Vec<usize> =
+            (0..n).map(|i| if i + band >= n { 0 } else { i.saturating_sub(band) }).collect();
+        let rows = (0..n).map(|i| vec![0.0; i - first[i] + 1]).collect();
+        SkylineCholesky { first, rows }
+    }
+
+    /// Add `v` at (i, j) and (j, i) of the symmetric matrix.
+    #[inline]
+    pub fn add(&mut self, i: usize, j: usize, v: f64) {
+        let (r, c) = if i >= j { (i, j) } else { (j, i) };
+        debug_assert!(c >= self.first[r], "({r},{c}) outside the envelope");
+        self.rows[r][c - self.first[r]] += v;
+    }
+
+    /// Factor in place; `Err(i)` if the pivot of row i is not positive.
+    pub fn factor(&mut self) -> Result<(), usize> {
+        let n = self.rows.len();
+        for i in 0..n {
+            let fi = self.first[i];
+            for j in fi..=i {
+                let fj = self.first[j];
+                let k0 = fi.max(fj);
+                let mut sum = self.rows[i][j - fi];
+                for k in k0..j {
+                    sum -= self.rows[i][k - fi] * self.rows[j][k - fj];
+                }
+                if j < i {
+                    sum /= self.rows[j][j - fj];
+                } else if sum.is_finite() && sum > 0.0 {
+                    sum = sum.sqrt();
+                } else {
+                    return Err(i);
+                }
+                self.rows[i][j - fi] = sum;
+            }
+        }
+        Ok(())
+    }
+
+    /// Solve `L Lᵀ x = b` in place after [`SkylineCholesky::factor`].
+    pub fn solve(&self, b: &mut [f64]) {
+        let n = self.rows.len();
+        for i in 0..n {
+            let fi = self.first[i];
+            let mut s = b[i];
+            for k in fi..i {
+                s -= self.rows[i][k - fi] * b[k];
+            }
+            b[i] = s / self.rows[i][i - fi];
+        }
+        for i in (0..n).rev() {
+            let fi = self.first[i];
+            b[i] /= self.rows[i][i - fi];
+            let xi = b[i];
+            for k in fi..i {
+                b[k] -= self.rows[i][k - fi] * xi;
+            }
+        }
+    }
+}
+
+/// Why a fit failed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitError(pub String);
+
+/// Fit control points on `knots` to `points` at parameters `params` (any real values; they
+/// are wrapped into the period) with second-difference smoothing weight `lambda`.
+pub fn fit_periodic(
+    knots: PeriodicKnots,
+    params: &[f64],
+    points: &[[f64; 2]],
+    lambda: f64,
+) -> Result<PeriodicSpline, FitError> {
+    let s = knots.len();
+    let mut m = SkylineCholesky::cyclic_band(s, 3);
+    let mut rhs = [vec![0.0; s], vec![0.0; s]];
+    for (&u, p) in params.iter().zip(points) {
+        let (span, b) = knots.basis(u);
+        for r in 0..4 {
+            let i = knots.ctrl_index(span, r);
+            for (dim, v) in p.iter().enumerate() {
+                rhs[dim][i] += b[0][r] * v;
+            }
+            for c in 0..=r {
+                let j = knots.ctrl_index(span, c);
+                m.add(i, j, b[0][r] * b[0][c]);
+            }
+        }
+    }
+    if lambda > 0.0 {
+        // Σ_i |c_{i−1} − 2c_i + c_{i+1}|²: each term adds w wᵀ with w = (1, −2, 1).
+        let w = [1.0, -2.0, 1.0];
+        for i in 0..s {
+            let idx = [(i + s - 1) % s, i, (i + 1) % s];
+            for a in 0..3 {
+                for b in 0..=a {
+                    m.add(idx[a], idx[b], lambda * w[a] * w[b]);
+                }
+            }
+        }
+    }
+    m.factor().map_err(|row| {
+        FitError(format!(
+            "the fit's normal equations are singular at control point {row} of {s}: too few points per knot span"
+        ))
+    })?;
+    for r in rhs.iter_mut() {
+        m.solve(r);
+    }
+    let ctrl = (0..s).map(|i| [rhs[0][i], rhs[1][i]]).collect();
+    Ok(PeriodicSpline::new(knots, ctrl))
+}
+
+/// Chord-length parameters of a closed polyline: `u_0 = 0`, `u_{i+1} = u_i + |p_{i+1} − p_i|`,
+/// and the closing length (period) last.
+pub fn chord_params(points: &[[f64; 2]]) -> (Vec<f64>, f64) {
+    let n = points.len();
+    let mut u = Vec::with_capacity(n);
+    let mut acc = 0.0;
+    for i in 0..n {
+        u.push(acc);
+        let (a, b) = (points[i], points[(i + 1) % n]);
+        acc += (b[0] - a[0]).hypot(b[1] - a[1]);
+    }
+    (u, acc)
+}
+
+/// `count` uniform knots over `[0, period]`.
+pub fn uniform_knots(count: usize, period: f64) -> PeriodicKnots {
+    PeriodicKnots::new((0..=count).map(|i| period * i as f64 / count as f64).collect())
+}
+
+/// Settings of the curvature-adaptive knot placement (FORMULATION.md §2).
+#[derive(Debug, Clone, Copy)]
+pub struct AdaptiveKnotSettings {
+    /// Knot spacing of the preliminary fine fit, m.
+    pub prelim_spacing_m: f64,
+    /// Window of the moving max and of the moving mean applied to |κ|, m.
+    pub smooth_window_m: f64,
+    /// Largest knot spacing (on straights), m.
+    pub h_max_m: f64,
+    /// Smallest knot spacing (in the tightest corners), m.
+    pub h_min_m: f64,
+}
+
+impl Default for AdaptiveKnotSettings {
+    fn default() -> Self {
+        AdaptiveKnotSettings { prelim_spacing_m: 10.0, smooth_window_m: 40.0, h_max_m: 150.0, h_min_m: 12.0 }
+    }
+}
+
+/// Place `count` knots over `[0, period)` with density `ρ(u) = min(1/h_min, 1/h_max + |κ̃(u)|/θ)`,
+/// where κ̃ is the curvature of `prelim` smoothed by a moving max and then a moving mean,
+/// at equal quantiles of `∫ρ`, with θ found by bisection so that `∫ρ du = count`. Falls back
+/// to uniform knots when `count` is outside what the density can express.
+pub fn adaptive_knots(prelim: &PeriodicSpline, count: usize, set: &AdaptiveKnotSettings) -> PeriodicKnots {
+    let period = prelim.knots.period();
+    let t0 = prelim.knots.start();
+    let grid_m = 2.0;
+    let n = ((period / grid_m).ceil() as usize).max(8);
+    let g = period / n as f64;
+    let kappa: Vec<f64> = (0..n).map(|i| prelim.eval(t0 + (i as f64 + 0.5) * g).curvature().abs()).collect();
+    let half = ((0.5 * set.smooth_window_m / g).round() as usize).max(1);
+    let kmax = moving(&kappa, half, |w| w.iter().cloned().fold(0.0, f64::max));
+    let ksm = moving(&kmax, half, |w| w.iter().sum::<f64>() / w.len() as f64);
+    let (lo, hi) = (period / set.h_max_m, period / set.h_min_m);
+    let target = count as f64;
+    if target <= lo * 1.0001 || target >= hi * 0.9999 {
+        return uniform_knots(count, period);
+    }
+    let density = |theta: f64| -> Vec<f64> {
+        ksm.iter().map(|k| (1.0 / set.h_max_m + k / theta).min(1.0 / set.h_min_m)).collect()
+    };
+    let total = |theta: f64| density(theta).iter().sum::<f64>() * g;
+    // ∫ρ falls as θ grows; bisect on log θ.
+    let (mut a, mut b) = (1e-9f64.ln(), 1e3f64.ln());
+    if total(b.exp()) > target || total(a.exp()) < target {
+        return uniform_knots(count, period);
+    }
+    for _ in 0..100 {
+        let mid = 0.5 * (a + b);
+        if total(mid.exp()) > target {
+            a = mid;
+        } else {
+            b = mid;
+        }
+    }
+    let rho = density((0.5 * (a + b)).exp());
+    let mut cum = Vec::with_capacity(n + 1);
+    cum.push(0.0);
+    for r in &rho {
+        cum.push(cum.last().unwrap() + r * g);
+    }
+    let ftot = cum[n];
+    let mut knots = Vec::with_capacity(count + 1);
+    let mut cell = 0;
+    for i in 0..count {
+        let f = ftot * i as f64 / count as f64;
+        while cell + 1 < n && cum[cell + 1] <= f {
+            cell += 1;
+        }
+        let frac = (f - cum[cell]) / (cum[cell + 1] - cum[cell]);
+        knots.push(t0 + (cell as f64 + frac) * g);
+    }
+    knots.push(t0 + period);
+    PeriodicKnots::new(knots)
+}
+
+/// Periodic moving-window reduction with half-width `half` samples.
+fn moving(v: &[f64], half: usize, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
+    let n = v.len();
+    let mut buf = Vec::with_capacity(2 * half + 1);
+    (0..n)
+        .map(|i| {
+            buf.clear();
+            for d in 0..=2 * half {
+                buf.push(v[(i + n + d - half) % n]);
+            }
+            f(&buf)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn circle(n: usize, r: f64) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / n as f64;
+                [r * a.cos(), r * a.sin()]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn skyline_cholesky_solves_a_cyclic_banded_system() {
+        let n = 12;
+        let mut m = SkylineCholesky::cyclic_band(n, 3);
+        let mut dense = vec![vec![0.0; n]; n];
+        for i in 0..n {
+            for d in 0..=3usize {
+                let j = (i + d) % n;
+                let v = if d == 0 { 10.0 } else { 1.0 / (d as f64 + i as f64 * 0.1) };
+                m.add(i, j, v);
+                dense[i][j] += v;
+                if i != j {
+                    dense[j][i] += v;
+                }
+            }
+        }
+        let x: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
+        let mut b: Vec<f64> = (0..n).map(|i| (0..n).map(|j| dense[i][j] * x[j]).sum()).collect();
+        m.factor().unwrap();
+        m.solve(&mut b);
+        for i in 0..n {
+            assert!((b[i] - x[i]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn fit_of_a_circle_has_radius_and_curvature_of_the_circle() {
+        let pts = circle(200, 100.0);
+        let (u, period) = chord_params(&pts);
+        let s = fit_periodic(uniform_knots(40, period), &u, &pts, 0.0).unwrap();
+        for i in 0..100 {
+            let c = s.eval(i as f64 * period / 100.0);
+            assert!((c.p[0].hypot(c.p[1]) - 100.0).abs() < 1e-3);
+            assert!((c.curvature() - 0.01).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn adaptive_knots_are_denser_where_the_line_curves() {
+        // a stadium: two 300 m straights and two 60 m-radius half circles
+        let mut pts = Vec::new();
+        let r = 60.0;
+        for i in 0..60 {
+            pts.push([i as f64 * 5.0, -r]);
+        }
+        for i in 0..38 {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::PI * i as f64 / 38.0;
+            pts.push([300.0 + r * a.cos(), r * a.sin()]);
+        }
+        for i in 0..60 {
+            pts.push([300.0 - i as f64 * 5.0, r]);
+        }
+        for i in 0..38 {
+            let a = std::f64::consts::FRAC_PI_2 + std::f64::consts::PI * i as f64 / 38.0;
+            pts.push([r * a.cos(), r * a.sin()]);
+        }
+        let (u, period) = chord_params(&pts);
+        let prelim = fit_periodic(uniform_knots((period / 10.0) as usize, period), &u, &pts, 1e-3).unwrap();
+        let k = adaptive_knots(&prelim, 20, &AdaptiveKnotSettings::default());
+        assert_eq!(k.len(), 20);
+        let spans: Vec<f64> = k.as_slice().windows(2).map(|w| w[1] - w[0]).collect();
+        // the straight from u≈0..300 gets the longest spans
+        let straight = spans[..3].iter().cloned().fold(0.0, f64::max);
+        let corner = spans.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(straight > 2.0 * corner, "{spans:?}");
+    }
+}

@@ -1,0 +1,397 @@
+//! Cubic B-splines on non-uniform knots: periodic (closed lines) with evaluation of the
+//! position and its first two derivatives, the least-squares fit of §2 of FORMULATION.md, the
+//! curvature-adaptive knot placement, and arc length (§3).
+//!
+//! A periodic cubic B-spline with S control points `c_i` on knots `t_0 < … < t_S`
+//! (`t_S = t_0 + P`, P the period) is `T(u) = Σ_i c_i B_i(u)`, where `B_i` is the cubic
+//! basis on the periodically extended knots `t_{k+S} = t_k + P`, supported on
+//! `[t_i, t_{i+4}]`. On the span `[t_k, t_{k+1})` exactly `B_{k−3} … B_k` (indices mod S)
+//! are non-zero, so every evaluation touches four control points.
+
+pub mod arclength;
+pub mod fit;
+
+/// Spline degree (cubic).
+pub const DEGREE: usize = 3;
+
+/// Values of the four non-zero basis functions on a span and their first two derivatives:
+/// `d[order][r]` is `d^order B_{span−3+r} / du^order`.
+pub type BasisDerivs = [[f64; 4]; 3];
+
+/// A periodic knot vector: S+1 increasing knots, the last one period past the first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PeriodicKnots {
+    knots: Vec<f64>,
+}
+
+impl PeriodicKnots {
+    /// Knots `t_0..t_S` (S ≥ 4, strictly increasing). Panics on a malformed vector: callers
+    /// build knots themselves or check them first ([`PeriodicKnots::check`]).
+    pub fn new(knots: Vec<f64>) -> PeriodicKnots {
+        Self::check(&knots).expect("valid periodic knots");
+        PeriodicKnots { knots }
+    }
+
+    /// Why `knots` is not a valid periodic knot vector, if it is not.
+    pub fn check(knots: &[f64]) -> Result<(), String> {
+        if knots.len() < 5 {
+            return Err(format!("needs at least 5 knots (4 control points), got {}", knots.len()));
+        }
+        for (i, w) in knots.windows(2).enumerate() {
+            if !(w[0].is_finite() && w[1].is_finite() && w[1] > w[0]) {
+                return Err(format!(
+                    "knots must be finite and strictly increasing, but knot {} = {} and knot {} = {}",
+                    i,
+                    w[0],
+                    i + 1,
+                    w[1]
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of control points S (= number of spans).
+    pub fn len(&self) -> usize {
+        self.knots.len() - 1
+    }
+
+    /// Always false: a knot vector has at least four spans.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The raw knots `t_0..t_S`.
+    pub fn as_slice(&self) -> &[f64] {
+        &self.knots
+    }
+
+    /// First knot.
+    pub fn start(&self) -> f64 {
+        self.knots[0]
+    }
+
+    /// The period `t_S − t_0`.
+    pub fn period(&self) -> f64 {
+        self.knots[self.len()] - self.knots[0]
+    }
+
+    /// Knot `k` of the periodic extension, for any integer `k`.
+    #[inline]
+    pub fn knot(&self, k: isize) -> f64 {
+        let s = self.len() as isize;
+        let q = k.div_euclid(s);
+        let r = k.rem_euclid(s) as usize;
+        self.knots[r] + q as f64 * self.period()
+    }
+
+    /// Wrap `u` into `[t_0, t_0 + P)`.
+    #[inline]
+    pub fn wrap(&self, u: f64) -> f64 {
+        let p = self.period();
+        let mut w = (u - self.knots[0]).rem_euclid(p) + self.knots[0];
+        if w >= self.knots[0] + p {
+            w -= p;
+        }
+        w
+    }
+
+    /// The span `k` with `t_k ≤ u < t_{k+1}` for `u` already wrapped.
+    #[inline]
+    pub fn span(&self, u: f64) -> usize {
+        let s = self.len();
+        // partition_point: first index with knot > u, among t_1..t_{S}
+        let k = self.knots[1..s].partition_point(|&t| t <= u);
+        k.min(s - 1)
+    }
+
+    /// Greville abscissa of basis i, `(t_{i+1} + t_{i+2} + t_{i+3}) / 3`, wrapped: where
+    /// control point i has the most influence.
+    pub fn greville(&self, i: usize) -> f64 {
+        let i = i as isize;
+        self.wrap((self.knot(i + 1) + self.knot(i + 2) + self.knot(i + 3)) / 3.0)
+    }
+
+    /// Non-zero basis values and derivatives at `u` (wrapped first); returns the span.
+    /// This is algorithm A2.3 of Piegl & Tiller, *The NURBS Book*, for degree 3, two
+    /// derivatives, on the periodically extended knots.
+    pub fn basis(&self, u: f64) -> (usize, BasisDerivs) {
+        let u = self.wrap(u);
+        let k = self.span(u);
+        (k, self.basis_on_span(k, u))
+    }
+
+    /// As [`PeriodicKnots::basis`] with the span given (u may lie just outside it).
+    pub fn basis_on_span(&self, span: usize, u: f64) -> BasisDerivs {
+        const P: usize = DEGREE;
+        let i = span as isize;
+        let mut left = [0.0; P + 1];
+        let mut right = [0.0; P + 1];
+        let mut ndu = [[0.0f64; P + 1]; P + 1];
+        ndu[0][0] = 1.0;
+        for j in 1..=P {
+            left[j] = u - self.knot(i + 1 - j as isize);
+            right[j] = self.knot(i + j as isize) - u;
+            let mut saved = 0.0;
+            for r in 0..j {
+                ndu[j][r] = right[r + 1] + left[j - r];
+                let temp = ndu[r][j - 1] / ndu[j][r];
+                ndu[r][j] = saved + right[r + 1] * temp;
+                saved = left[j - r] * temp;
+            }
+            ndu[j][j] = saved;
+        }
+        let mut ders = [[0.0f64; P + 1]; 3];
+        for j in 0..=P {
+            ders[0][j] = ndu[j][P];
+        }
+        let p = P as isize;
+        for r in 0..=p {
+            let mut a = [[0.0f64; P + 1]; 2];
+            let (mut s1, mut s2) = (0usize, 1usize);
+            a[0][0] = 1.0;
+            for kk in 1..=2isize {
+                let mut d = 0.0;
+                let rk = r - kk;
+                let pk = p - kk;
+                if r >= kk {
+                    a[s2][0] = a[s1][0] / ndu[(pk + 1) as usize][rk as usize];
+                    d = a[s2][0] * ndu[rk as usize][pk as usize];
+                }
+                let j1 = if rk >= -1 { 1 } else { -rk };
+                let j2 = if r - 1 <= pk { kk - 1 } else { p - r };
+                for j in j1..=j2 {
+                    let (ju, rkj) = (j as usize, (rk + j) as usize);
+                    a[s2][ju] = (a[s1][ju] - a[s1][ju - 1]) / ndu[(pk + 1) as usize][rkj];
+                    d += a[s2][ju] * ndu[rkj][pk as usize];
+                }
+                if r <= pk {
+                    a[s2][kk as usize] = -a[s1][(kk - 1) as usize] / ndu[(pk + 1) as usize][r as usize];
+                    d += a[s2][kk as usize] * ndu[r as usize][pk as usize];
+                }
+                ders[kk as usize][r as usize] = d;
+                std::mem::swap(&mut s1, &mut s2);
+            }
+        }
+        // multiply by p!/(p−k)!
+        for j in 0..=P {
+            ders[1][j] *= 3.0;
+            ders[2][j] *= 6.0;
+        }
+        ders
+    }
+
+    /// Index of control point `r` (0..4) of `span`: `(span − 3 + r) mod S`.
+    #[inline]
+    pub fn ctrl_index(&self, span: usize, r: usize) -> usize {
+        let s = self.len();
+        (span + s + r - DEGREE) % s
+    }
+}
+
+/// Position and first two derivatives of a planar curve at one parameter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CurvePoint {
+    /// T(u).
+    pub p: [f64; 2],
+    /// T'(u).
+    pub d1: [f64; 2],
+    /// T''(u).
+    pub d2: [f64; 2],
+}
+
+impl CurvePoint {
+    /// Signed curvature `κ = (x'y'' − y'x'') / (x'² + y'²)^{3/2}`, positive in left turns.
+    pub fn curvature(&self) -> f64 {
+        let d = self.d1[0] * self.d1[0] + self.d1[1] * self.d1[1];
+        (self.d1[0] * self.d2[1] - self.d1[1] * self.d2[0]) / (d * d.sqrt())
+    }
+
+    /// Speed `|T'(u)|`.
+    pub fn speed(&self) -> f64 {
+        self.d1[0].hypot(self.d1[1])
+    }
+
+    /// Unit tangent.
+    pub fn tangent(&self) -> [f64; 2] {
+        let v = self.speed();
+        [self.d1[0] / v, self.d1[1] / v]
+    }
+
+    /// Unit left normal `(−τ_y, τ_x)`.
+    pub fn normal(&self) -> [f64; 2] {
+        let t = self.tangent();
+        [-t[1], t[0]]
+    }
+}
+
+/// A periodic cubic B-spline curve in the plane.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PeriodicSpline {
+    /// The knots.
+    pub knots: PeriodicKnots,
+    /// Control points, one per span.
+    pub ctrl: Vec<[f64; 2]>,
+}
+
+impl PeriodicSpline {
+    /// A spline from knots and as many control points as spans.
+    pub fn new(knots: PeriodicKnots, ctrl: Vec<[f64; 2]>) -> PeriodicSpline {
+        assert_eq!(knots.len(), ctrl.len(), "one control point per span");
+        PeriodicSpline { knots, ctrl }
+    }
+
+    /// Evaluate with precomputed basis (`span`, `b`).
+    #[inline]
+    pub fn eval_basis(&self, span: usize, b: &BasisDerivs) -> CurvePoint {
+        let mut out = CurvePoint { p: [0.0; 2], d1: [0.0; 2], d2: [0.0; 2] };
+        for r in 0..4 {
+            let c = self.ctrl[self.knots.ctrl_index(span, r)];
+            for (dim, cv) in c.iter().enumerate() {
+                out.p[dim] += b[0][r] * cv;
+                out.d1[dim] += b[1][r] * cv;
+                out.d2[dim] += b[2][r] * cv;
+            }
+        }
+        out
+    }
+
+    /// Evaluate at `u` (wrapped into the period).
+    pub fn eval(&self, u: f64) -> CurvePoint {
+        let (span, b) = self.knots.basis(u);
+        self.eval_basis(span, &b)
+    }
+}
+
+/// A periodic spline in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k` per span:
+/// the same curve as a [`PeriodicSpline`], evaluated by Horner's rule (for dense sampling).
+#[derive(Debug, Clone)]
+pub struct PolySpline {
+    knots: PeriodicKnots,
+    coef: Vec<[[f64; 2]; 4]>,
+}
+
+impl PolySpline {
+    /// Convert: on each span take T, T', T''/2 at the span's start and the (constant) third
+    /// derivative from the change of T'' over the span.
+    pub fn new(spline: &PeriodicSpline) -> PolySpline {
+        let k = &spline.knots;
+        let coef = (0..k.len())
+            .map(|span| {
+                let (a, b) = (k.knot(span as isize), k.knot(span as isize + 1));
+                let c0 = spline.eval_basis(span, &k.basis_on_span(span, a));
+                let c1 = spline.eval_basis(span, &k.basis_on_span(span, b));
+                let mut out = [[0.0; 2]; 4];
+                for d in 0..2 {
+                    out[0][d] = c0.p[d];
+                    out[1][d] = c0.d1[d];
+                    out[2][d] = 0.5 * c0.d2[d];
+                    out[3][d] = (c1.d2[d] - c0.d2[d]) / (6.0 * (b - a));
+                }
+                out
+            })
+            .collect();
+        PolySpline { knots: k.clone(), coef }
+    }
+
+    /// The knots.
+    pub fn knots(&self) -> &PeriodicKnots {
+        &self.knots
+    }
+
+    /// Evaluate at `u` (wrapped).
+    #[inline]
+    pub fn eval(&self, u: f64) -> CurvePoint {
+        let u = self.knots.wrap(u);
+        let span = self.knots.span(u);
+        self.eval_on_span(span, u)
+    }
+
+    /// Evaluate on a given span.
+    #[inline]
+    pub fn eval_on_span(&self, span: usize, u: f64) -> CurvePoint {
+        let c = &self.coef[span];
+        let x = u - self.knots.knot(span as isize);
+        let mut out = CurvePoint { p: [0.0; 2], d1: [0.0; 2], d2: [0.0; 2] };
+        for d in 0..2 {
+            out.p[d] = c[0][d] + x * (c[1][d] + x * (c[2][d] + x * c[3][d]));
+            out.d1[d] = c[1][d] + x * (2.0 * c[2][d] + x * 3.0 * c[3][d]);
+            out.d2[d] = 2.0 * c[2][d] + x * 6.0 * c[3][d];
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn power_form_matches_the_b_spline() {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()]).collect();
+        let s = PeriodicSpline::new(k, ctrl);
+        let p = PolySpline::new(&s);
+        for i in 0..300 {
+            let u = -2.0 + i as f64 * 0.041;
+            let (a, b) = (s.eval(u), p.eval(u));
+            for d in 0..2 {
+                assert!((a.p[d] - b.p[d]).abs() < 1e-10);
+                assert!((a.d1[d] - b.d1[d]).abs() < 1e-9);
+                assert!((a.d2[d] - b.d2[d]).abs() < 1e-9);
+            }
+        }
+    }
+
+    fn knots() -> PeriodicKnots {
+        PeriodicKnots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
+    }
+
+    #[test]
+    fn basis_is_a_partition_of_unity_with_zero_derivative_sums() {
+        let k = knots();
+        for i in 0..200 {
+            let u = -3.0 + i as f64 * 0.077;
+            let (_, b) = k.basis(u);
+            let s0: f64 = b[0].iter().sum();
+            let s1: f64 = b[1].iter().sum();
+            let s2: f64 = b[2].iter().sum();
+            assert!((s0 - 1.0).abs() < 1e-12, "sum {s0} at {u}");
+            assert!(s1.abs() < 1e-10 && s2.abs() < 1e-9, "{s1} {s2}");
+            assert!(b[0].iter().all(|&v| v >= -1e-15));
+        }
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [(i as f64).sin() * 3.0, (i as f64 * 0.7).cos()]).collect();
+        let s = PeriodicSpline::new(k, ctrl);
+        let h = 1e-5;
+        for i in 0..100 {
+            let u = 0.013 + i as f64 * 0.09;
+            let c = s.eval(u);
+            let (a, b) = (s.eval(u - h), s.eval(u + h));
+            for d in 0..2 {
+                assert!((c.d1[d] - (b.p[d] - a.p[d]) / (2.0 * h)).abs() < 1e-6);
+                assert!((c.d2[d] - (b.d1[d] - a.d1[d]) / (2.0 * h)).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn spline_is_c2_across_knots_and_the_period() {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [i as f64 * 1.3 % 4.0, (i * i) as f64 % 5.0]).collect();
+        let s = PeriodicSpline::new(k.clone(), ctrl);
+        for j in 0..=k.len() {
+            let t = k.knot(j as isize);
+            let (a, b) = (s.eval(t - 1e-9), s.eval(t + 1e-9));
+            for d in 0..2 {
+                assert!((a.p[d] - b.p[d]).abs() < 1e-7);
+                assert!((a.d1[d] - b.d1[d]).abs() < 1e-6);
+                assert!((a.d2[d] - b.d2[d]).abs() < 1e-5, "knot {j}");
+            }
+        }
+    }
+}
