@@ -5,10 +5,24 @@
 //! Conventions (FORMULATION.md §1): points in driving order, first point not repeated (a
 //! closing point equal to the first is dropped), widths measured along the local normal,
 //! left/right relative to the driving direction.
+//!
+//! The CSV reader is deliberately lenient about layout and strict about content: lines that
+//! start with `#` are comments (the last one that names the columns is the header), blank
+//! lines are skipped, fields may be separated by `,`, `, ` or `;` (whitespace when neither
+//! occurs), CRLF endings and a trailing separator are accepted; a row with the wrong number of
+//! fields or a field that is not a number is an error naming its line number and text.
+//! Self-crossing lines (Suzuka's figure-8) are valid: nothing here assumes a simple polygon.
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+
+/// Two points closer than this, m, count as the same point: a closing point this close to the
+/// first is dropped, and consecutive points this close are an error.
+pub const MIN_POINT_SPACING_M: f64 = 1e-6;
+
+/// The fewest points a closed track or line may have (after dropping a closing duplicate).
+pub const MIN_POINTS: usize = 5;
 
 /// One raw track point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -30,22 +44,118 @@ pub struct Track {
     points: Vec<TrackPoint>,
 }
 
+/// The JSON document `{"points": [...]}`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrackDoc {
+    points: Vec<TrackPoint>,
+}
+
 impl Track {
     /// Check `points` (field names in errors are `track.points[i].<name>`).
-    pub fn new(points: Vec<TrackPoint>) -> Result<Track> {
-        let _ = points;
-        todo!()
+    ///
+    /// Every number must be finite and both widths > 0; a last point within
+    /// [`MIN_POINT_SPACING_M`] of the first is dropped; then at least [`MIN_POINTS`] must
+    /// remain and no two consecutive points (last → first included) may be closer than
+    /// [`MIN_POINT_SPACING_M`].
+    pub fn new(mut points: Vec<TrackPoint>) -> Result<Track> {
+        for (i, p) in points.iter().enumerate() {
+            let fields = [
+                ("x_m", p.x_m),
+                ("y_m", p.y_m),
+                ("w_tr_right_m", p.w_tr_right_m),
+                ("w_tr_left_m", p.w_tr_left_m),
+            ];
+            for (name, value) in fields {
+                if !value.is_finite() {
+                    return Err(Error::invalid(
+                        format!("track.points[{i}].{name}"),
+                        format!("must be finite, got {value}"),
+                    ));
+                }
+            }
+            for (name, value) in &fields[2..] {
+                if *value <= 0.0 {
+                    return Err(Error::invalid(
+                        format!("track.points[{i}].{name}"),
+                        format!("must be > 0 m, got {value}"),
+                    ));
+                }
+            }
+        }
+        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
+        let kept = closed_point_count("track", &xy)?;
+        points.truncate(kept);
+        Ok(Track { points })
     }
+
     /// Parse TUM CSV text (4 columns, or 3 with total width); errors name the line number.
+    ///
+    /// Rows are `x_m,y_m,w_tr_right_m,w_tr_left_m`, or `x_m,y_m,w_total_m` with the total
+    /// width split evenly into right and left; every row must have the same form as the first.
+    /// Validation errors of [`Track::new`] also say which CSV line holds the point.
     pub fn from_csv(text: &str) -> Result<Track> {
-        let _ = text;
-        todo!()
+        let mut points = Vec::new();
+        let mut line_of_point = Vec::new();
+        let mut columns = None;
+        for (line_no, raw) in numbered_lines(text) {
+            let Some(fields) = data_fields(raw) else {
+                continue;
+            };
+            let wrong_count = |expected: &str| {
+                Error::invalid(
+                    "track.csv",
+                    format!("line {line_no}: expected {expected}, got {:?}", raw.trim()),
+                )
+            };
+            let n =
+                match (columns, fields.len()) {
+                    (None, n @ (3 | 4)) => n,
+                    (None, _) => return Err(wrong_count(
+                        "4 numbers (x_m,y_m,w_tr_right_m,w_tr_left_m) or 3 (x_m,y_m,total width)",
+                    )),
+                    (Some(n), m) if n == m => n,
+                    (Some(4), _) => {
+                        return Err(wrong_count(
+                            "4 numbers (x_m,y_m,w_tr_right_m,w_tr_left_m) like the first data row",
+                        ))
+                    }
+                    (Some(_), _) => {
+                        return Err(wrong_count(
+                            "3 numbers (x_m,y_m,total width) like the first data row",
+                        ))
+                    }
+                };
+            columns = Some(n);
+            let mut v = [0.0; 4];
+            for (slot, field) in v.iter_mut().zip(&fields) {
+                *slot = parse_number("track.csv", line_no, field, raw, points.is_empty())?;
+            }
+            let (right, left) = if n == 4 {
+                (v[2], v[3])
+            } else {
+                (0.5 * v[2], 0.5 * v[2])
+            };
+            points.push(TrackPoint {
+                x_m: v[0],
+                y_m: v[1],
+                w_tr_right_m: right,
+                w_tr_left_m: left,
+            });
+            line_of_point.push(line_no);
+        }
+        Track::new(points).map_err(|e| with_csv_line(e, "track.points[", &line_of_point))
     }
+
     /// Parse JSON `{"points": [{x_m, y_m, w_tr_right_m, w_tr_left_m}, ...]}`.
+    ///
+    /// Unknown fields are rejected; a malformed document is `invalid track: <serde's message>`.
     pub fn from_json(text: &str) -> Result<Track> {
-        let _ = text;
-        todo!()
+        let doc: TrackDoc =
+            serde_json::from_str(text).map_err(|e| Error::invalid("track", e.to_string()))?;
+        Track::new(doc.points)
     }
+
     /// The checked points.
     pub fn points(&self) -> &[TrackPoint] {
         &self.points
@@ -60,18 +170,473 @@ pub struct Line {
 
 impl Line {
     /// Check `points` (field names `line.points[i]`).
-    pub fn new(points: Vec<[f64; 2]>) -> Result<Line> {
-        let _ = points;
-        todo!()
+    ///
+    /// Every coordinate finite; a last point within [`MIN_POINT_SPACING_M`] of the first is
+    /// dropped; then at least [`MIN_POINTS`] must remain and no two consecutive points (last →
+    /// first included) may be closer than [`MIN_POINT_SPACING_M`].
+    pub fn new(mut points: Vec<[f64; 2]>) -> Result<Line> {
+        for (i, p) in points.iter().enumerate() {
+            for (name, value) in [("x_m", p[0]), ("y_m", p[1])] {
+                if !value.is_finite() {
+                    return Err(Error::invalid(
+                        format!("line.points[{i}]"),
+                        format!("{name} must be finite, got {value}"),
+                    ));
+                }
+            }
+        }
+        let kept = closed_point_count("line", &points)?;
+        points.truncate(kept);
+        Ok(Line { points })
     }
+
     /// Parse a CSV whose `#` header names the columns (x_m, y_m picked by name), or without
     /// a header the first two columns.
+    ///
+    /// The header is the last `#` line that names both `x_m` and `y_m` (or `x` and `y`), so
+    /// TUM's `# s_m,x_m,y_m,kappa_radpm,...`, a plain `# x_m,y_m` and f1tenth's racelines
+    /// (two comment lines, then `# s_m; x_m; y_m; ...`) all work. A first row without a `#`
+    /// whose fields are all non-numeric (such as `x,y,z`) is read as a header too. Columns
+    /// other than x and y are ignored and need not be numbers.
     pub fn from_csv(text: &str) -> Result<Line> {
-        let _ = text;
-        todo!()
+        let mut x_col = 0;
+        let mut y_col = 1;
+        let mut points = Vec::new();
+        let mut line_of_point = Vec::new();
+        for (line_no, raw) in numbered_lines(text) {
+            let trimmed = raw.trim();
+            if let Some(comment) = trimmed.strip_prefix('#') {
+                if let Some((x, y)) = xy_columns(&split_fields(comment)) {
+                    (x_col, y_col) = (x, y);
+                }
+                continue;
+            }
+            let Some(fields) = data_fields(raw) else {
+                continue;
+            };
+            if points.is_empty() && fields.iter().all(|f| f.parse::<f64>().is_err()) {
+                if let Some((x, y)) = xy_columns(&fields) {
+                    (x_col, y_col) = (x, y);
+                    continue;
+                }
+            }
+            let needed = x_col.max(y_col) + 1;
+            if fields.len() < needed {
+                return Err(Error::invalid(
+                    "line.csv",
+                    format!(
+                        "line {line_no}: expected at least {needed} columns (x in column {}, \
+                         y in column {}), got {:?}",
+                        x_col + 1,
+                        y_col + 1,
+                        trimmed
+                    ),
+                ));
+            }
+            let first = points.is_empty();
+            let x = parse_number("line.csv", line_no, fields[x_col], raw, first)?;
+            let y = parse_number("line.csv", line_no, fields[y_col], raw, first)?;
+            points.push([x, y]);
+            line_of_point.push(line_no);
+        }
+        Line::new(points).map_err(|e| with_csv_line(e, "line.points[", &line_of_point))
     }
+
     /// The points.
     pub fn points(&self) -> &[[f64; 2]] {
         &self.points
+    }
+}
+
+/// The number of points to keep of a closed point sequence (`what` is `track` or `line`):
+/// all, or all but the last when it repeats the first; errors if fewer than [`MIN_POINTS`]
+/// remain or two consecutive points coincide.
+fn closed_point_count(what: &str, xy: &[[f64; 2]]) -> Result<usize> {
+    let mut n = xy.len();
+    let closing_dropped = n >= 2 && distance(xy[0], xy[n - 1]) < MIN_POINT_SPACING_M;
+    if closing_dropped {
+        n -= 1;
+    }
+    if n < MIN_POINTS {
+        let note = if closing_dropped {
+            " (after dropping the last point, which repeats the first)"
+        } else {
+            ""
+        };
+        return Err(Error::invalid(
+            format!("{what}.points"),
+            format!("a closed {what} needs at least {MIN_POINTS} points, got {n}{note}"),
+        ));
+    }
+    for i in 0..n {
+        let j = (i + 1) % n;
+        let d = distance(xy[i], xy[j]);
+        if d < MIN_POINT_SPACING_M {
+            return Err(Error::invalid(
+                format!("{what}.points[{j}]"),
+                format!(
+                    "is {d:e} m from {what}.points[{i}]; consecutive points must be at least \
+                     {MIN_POINT_SPACING_M:e} m apart (remove the duplicate)"
+                ),
+            ));
+        }
+    }
+    Ok(n)
+}
+
+fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Lines with their 1-based numbers; `str::lines` already strips `\n` and `\r\n`.
+fn numbered_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.lines().enumerate().map(|(i, line)| (i + 1, line))
+}
+
+/// The fields of a data row, or `None` for a blank or `#` comment line.
+fn data_fields(raw: &str) -> Option<Vec<&str>> {
+    let trimmed = raw.trim();
+    if trimmed.is_empty() || trimmed.starts_with('#') {
+        None
+    } else {
+        Some(split_fields(trimmed))
+    }
+}
+
+/// Split a row on `;` if it has one, else on `,`, else on whitespace; fields are trimmed and
+/// one empty field after a trailing separator is dropped.
+fn split_fields(row: &str) -> Vec<&str> {
+    let row = row.trim();
+    let mut fields: Vec<&str> = if row.contains(';') {
+        row.split(';').map(str::trim).collect()
+    } else if row.contains(',') {
+        row.split(',').map(str::trim).collect()
+    } else {
+        row.split_whitespace().collect()
+    };
+    if fields.len() > 1 && fields.last() == Some(&"") {
+        fields.pop();
+    }
+    fields
+}
+
+/// The x and y column indices named by a header: `x_m`/`y_m`, or else `x`/`y`.
+fn xy_columns(names: &[&str]) -> Option<(usize, usize)> {
+    let find = |name: &str| names.iter().position(|n| n.eq_ignore_ascii_case(name));
+    match (find("x_m"), find("y_m")) {
+        (Some(x), Some(y)) => Some((x, y)),
+        _ => Some((find("x")?, find("y")?)),
+    }
+}
+
+fn parse_number(field: &str, line_no: usize, text: &str, raw: &str, first: bool) -> Result<f64> {
+    text.parse::<f64>().map_err(|_| {
+        let hint = if first {
+            " (header and comment lines must start with #)"
+        } else {
+            ""
+        };
+        Error::invalid(
+            field,
+            format!(
+                "line {line_no}: {text:?} is not a number in {:?}{hint}",
+                raw.trim()
+            ),
+        )
+    })
+}
+
+/// Add "(csv line N)" to a point-validation error whose field starts with `prefix` followed by
+/// a point index, so that a CSV user can find the row.
+fn with_csv_line(error: Error, prefix: &str, line_of_point: &[usize]) -> Error {
+    let Error::InvalidInput { field, message } = error else {
+        return error;
+    };
+    let index = field
+        .strip_prefix(prefix)
+        .and_then(|rest| rest.split(']').next())
+        .and_then(|i| i.parse::<usize>().ok());
+    match index.and_then(|i| line_of_point.get(i)) {
+        Some(line_no) => Error::invalid(field, format!("{message} (csv line {line_no})")),
+        None => Error::invalid(field, message),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A regular pentagon-ish closed square with 8 points, 4 columns.
+    const SQUARE: &str = "# x_m,y_m,w_tr_right_m,w_tr_left_m\n\
+        0,0,1,2\n10,0,1,2\n20,0,1,2\n20,10,1,2\n20,20,1,2\n10,20,1,2\n0,20,1,2\n0,10,1,2\n";
+
+    fn message(e: Error) -> String {
+        e.to_string()
+    }
+
+    #[test]
+    fn reads_tum_four_columns() {
+        let track = Track::from_csv(SQUARE).unwrap();
+        assert_eq!(track.points().len(), 8);
+        assert_eq!(
+            track.points()[1],
+            TrackPoint {
+                x_m: 10.0,
+                y_m: 0.0,
+                w_tr_right_m: 1.0,
+                w_tr_left_m: 2.0
+            }
+        );
+    }
+
+    #[test]
+    fn three_columns_split_the_total_width_evenly() {
+        let track = Track::from_csv("0,0,4\n10,0,4\n10,10,6\n5,15,4\n0,10,4\n").unwrap();
+        assert_eq!(track.points().len(), 5);
+        assert_eq!(track.points()[2].w_tr_right_m, 3.0);
+        assert_eq!(track.points()[2].w_tr_left_m, 3.0);
+    }
+
+    #[test]
+    fn accepts_semicolons_spaces_crlf_trailing_separators_and_blank_lines() {
+        let a = Track::from_csv(SQUARE).unwrap();
+        let semicolon = SQUARE.replace(',', ";");
+        let spaced = SQUARE.replace(',', ", ");
+        let crlf_trailing = SQUARE.replace('\n', ",\r\n\r\n");
+        for text in [semicolon, spaced, crlf_trailing] {
+            assert_eq!(Track::from_csv(&text).unwrap(), a, "{text:?}");
+        }
+    }
+
+    #[test]
+    fn closing_point_repeating_the_first_is_dropped() {
+        let closed = format!("{SQUARE}0,0,1,2\n");
+        assert_eq!(Track::from_csv(&closed).unwrap().points().len(), 8);
+        let line = Line::new(vec![
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [2.0, 1.0],
+            [1.0, 2.0],
+            [0.0, 1.0],
+            [0.0, 0.0],
+        ])
+        .unwrap();
+        assert_eq!(line.points().len(), 5);
+    }
+
+    #[test]
+    fn wrong_column_count_names_line_and_text() {
+        let text = SQUARE.replace("20,10,1,2", "1.0,abc");
+        let e = message(Track::from_csv(&text).unwrap_err());
+        assert!(
+            e.starts_with("invalid track.csv: line 5: expected 4 numbers"),
+            "{e}"
+        );
+        assert!(e.contains("\"1.0,abc\""), "{e}");
+        let e = message(Track::from_csv("1,2\n").unwrap_err());
+        assert!(e.contains("line 1") && e.contains("or 3"), "{e}");
+    }
+
+    #[test]
+    fn unparsable_number_names_line_and_value() {
+        let text = SQUARE.replace("20,10,1,2", "20,1O,1,2");
+        let err = Track::from_csv(&text).unwrap_err();
+        assert_eq!(err.field(), Some("track.csv"));
+        let e = message(err);
+        assert!(e.contains("line 5") && e.contains("\"1O\""), "{e}");
+    }
+
+    #[test]
+    fn header_without_hash_gets_a_hint() {
+        let e = message(Track::from_csv("x_m,y_m,w_tr_right_m,w_tr_left_m\n").unwrap_err());
+        assert!(
+            e.contains("line 1") && e.contains("must start with #"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn non_finite_value_names_the_point() {
+        let text = SQUARE.replace("20,10,1,2", "NaN,10,1,2");
+        let err = Track::from_csv(&text).unwrap_err();
+        assert_eq!(err.field(), Some("track.points[3].x_m"));
+        assert_eq!(
+            message(err),
+            "invalid track.points[3].x_m: must be finite, got NaN (csv line 5)"
+        );
+        let mut points = Track::from_csv(SQUARE).unwrap().points().to_vec();
+        points[6].w_tr_left_m = f64::INFINITY;
+        let e = message(Track::new(points).unwrap_err());
+        assert_eq!(
+            e,
+            "invalid track.points[6].w_tr_left_m: must be finite, got inf"
+        );
+    }
+
+    #[test]
+    fn non_positive_width_names_the_point_and_value() {
+        let mut points = Track::from_csv(SQUARE).unwrap().points().to_vec();
+        points[2].w_tr_right_m = -0.5;
+        let e = message(Track::new(points.clone()).unwrap_err());
+        assert_eq!(
+            e,
+            "invalid track.points[2].w_tr_right_m: must be > 0 m, got -0.5"
+        );
+        points[2].w_tr_right_m = 1.0;
+        points[4].w_tr_left_m = 0.0;
+        let e = message(Track::new(points).unwrap_err());
+        assert!(
+            e.starts_with("invalid track.points[4].w_tr_left_m: must be > 0 m, got 0"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn too_few_points_says_how_many() {
+        let e = message(Track::from_csv("0,0,1,1\n1,0,1,1\n1,1,1,1\n0,1,1,1\n").unwrap_err());
+        assert_eq!(
+            e,
+            "invalid track.points: a closed track needs at least 5 points, got 4"
+        );
+        let e = message(
+            Line::new(vec![
+                [0.0, 0.0],
+                [1.0, 0.0],
+                [1.0, 1.0],
+                [0.0, 1.0],
+                [0.0, 0.0],
+            ])
+            .unwrap_err(),
+        );
+        assert!(e.contains("got 4 (after dropping the last point"), "{e}");
+    }
+
+    #[test]
+    fn consecutive_duplicates_name_both_indices() {
+        let text = SQUARE.replace("20,10,1,2", "20,0,1,2");
+        let e = message(Track::from_csv(&text).unwrap_err());
+        assert!(
+            e.starts_with("invalid track.points[3]: is 0e0 m from track.points[2];"),
+            "{e}"
+        );
+        assert!(e.ends_with("(csv line 5)"), "{e}");
+        // The wrap-around segment counts too, when the duplicate is not the first point.
+        let e = message(
+            Line::new(vec![
+                [5.0, 5.0],
+                [0.0, 0.0],
+                [1.0, 0.0],
+                [1.0, 1.0],
+                [0.0, 1.0],
+                [0.0, 1.0],
+            ])
+            .unwrap_err(),
+        );
+        assert!(
+            e.starts_with("invalid line.points[5]: is 0e0 m from line.points[4]"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn self_crossing_figure_eight_is_valid() {
+        let eight: Vec<[f64; 2]> = (0..40)
+            .map(|k| {
+                let t = std::f64::consts::TAU * k as f64 / 40.0;
+                [100.0 * t.sin(), 50.0 * (2.0 * t).sin()]
+            })
+            .collect();
+        assert_eq!(Line::new(eight).unwrap().points().len(), 40);
+    }
+
+    #[test]
+    fn json_round_trip_and_unknown_fields() {
+        let track = Track::from_csv(SQUARE).unwrap();
+        let doc = serde_json::json!({ "points": track.points() }).to_string();
+        assert_eq!(Track::from_json(&doc).unwrap(), track);
+        let bad =
+            r#"{"points": [{"x_m": 0, "y_m": 0, "w_tr_right_m": 1, "w_tr_left_m": 1, "z_m": 3}]}"#;
+        let err = Track::from_json(bad).unwrap_err();
+        assert_eq!(err.field(), Some("track"));
+        assert!(err.to_string().contains("unknown field `z_m`"), "{err}");
+        let err = Track::from_json(r#"{"pts": []}"#).unwrap_err();
+        assert!(err.to_string().contains("unknown field `pts`"), "{err}");
+        let five: Vec<_> = track.points()[..4].to_vec();
+        let err = Track::from_json(&serde_json::json!({ "points": five }).to_string()).unwrap_err();
+        assert!(err.to_string().contains("got 4"), "{err}");
+    }
+
+    #[test]
+    fn line_without_header_takes_the_first_two_columns() {
+        let line = Line::from_csv("0,0,9\n1,0,9\n2,1,9\n1,2,9\n0,1,9\n").unwrap();
+        assert_eq!(line.points()[2], [2.0, 1.0]);
+    }
+
+    #[test]
+    fn line_header_selects_columns_by_name() {
+        let tum = "# s_m,x_m,y_m,kappa_radpm,vx_mps,ax_mps2,psi_rad\n\
+            0,10,20,0,1,0,0\n1,11,20,0,1,0,0\n2,12,21,0,1,0,0\n3,11,22,0,1,0,0\n4,10,21,0,1,0,0\n";
+        let line = Line::from_csv(tum).unwrap();
+        assert_eq!(line.points()[0], [10.0, 20.0]);
+        assert_eq!(line.points()[2], [12.0, 21.0]);
+    }
+
+    #[test]
+    fn line_reads_f1tenth_semicolon_raceline() {
+        // Two hash lines, then the header naming the columns; the first point is repeated.
+        let f1tenth =
+            "# 26815e17-1d5c-4ef3-9420-b0fa03b8fae9\n# 603fd3987364b09f9aacb70d1ed12c26\n\
+            # s_m; x_m; y_m; psi_rad; kappa_radpm; vx_mps; ax_mps2\n\
+            0.0;1.0;2.0;0;0;8;0\n0.2;1.2;2.0;0;0;8;0\n0.4;1.4;2.2;0;0;8;0\n\
+            0.6;1.2;2.4;0;0;8;0\n0.8;1.0;2.2;0;0;8;0\n1.0;1.0;2.0;0;0;8;0\n";
+        let line = Line::from_csv(f1tenth).unwrap();
+        assert_eq!(line.points().len(), 5);
+        assert_eq!(line.points()[1], [1.2, 2.0]);
+    }
+
+    #[test]
+    fn line_reads_plain_header_and_trailing_commas() {
+        let enu = "x,y,z\r\n0,0,0.1,\r\n1,0,0.1,\r\n2,1,0.1,\r\n1,2,0.1,\r\n0,1,0.1,\r\n";
+        let line = Line::from_csv(enu).unwrap();
+        assert_eq!(line.points()[2], [2.0, 1.0]);
+    }
+
+    #[test]
+    fn line_errors_name_the_line() {
+        let e = message(Line::from_csv("# s_m,x_m,y_m\n0,1,2\n1,2\n").unwrap_err());
+        assert!(
+            e.starts_with("invalid line.csv: line 3: expected at least 3 columns"),
+            "{e}"
+        );
+        let e = message(Line::from_csv("# x_m,y_m\n0,1\n1,y\n").unwrap_err());
+        assert!(e.contains("line 3: \"y\" is not a number"), "{e}");
+        let e = message(Line::from_csv("0,0\n1,0\n2,1\ninf,2\n0,1\n").unwrap_err());
+        assert_eq!(
+            e,
+            "invalid line.points[3]: x_m must be finite, got inf (csv line 4)"
+        );
+    }
+
+    #[test]
+    fn real_files_parse_when_present() {
+        // The shared developer set is not part of the crate; skip quietly where it is absent.
+        let dir = std::path::Path::new("/work/shared/tracks");
+        let read = |p: &str| std::fs::read_to_string(dir.join(p)).ok();
+        if let Some(text) = read("Monza.csv") {
+            assert_eq!(Track::from_csv(&text).unwrap().points().len(), 1159);
+        }
+        if let Some(text) = read("extra/f1tenth_racetracks/Monza_centerline.csv") {
+            Track::from_csv(&text).unwrap();
+        }
+        if let Some(text) = read("racelines/Monza.csv") {
+            assert_eq!(Line::from_csv(&text).unwrap().points().len(), 1152);
+        }
+        if let Some(text) = read("extra/f1tenth_racetracks/Monza_raceline.csv") {
+            let rows = text.lines().filter(|l| !l.starts_with('#')).count();
+            assert_eq!(Line::from_csv(&text).unwrap().points().len(), rows - 1);
+        }
+        if let Some(text) = read("extra/spline_trajectory_optimization/mgkt/MGKT_CENTER_enu.csv") {
+            assert_eq!(Line::from_csv(&text).unwrap().points().len(), 169);
+        }
     }
 }

@@ -1,5 +1,24 @@
 //! The quasi-steady-state velocity profile (FORMULATION.md §7).
-use crate::vehicle::Vehicle;
+//!
+//! On stations `s_j` with curvature `κ_j` and segment lengths `Δs_j = s_{j+1} − s_j`:
+//!
+//! - speed limit `v_lim,j = min(v_max, sqrt(a_y,lim(κ_j) / |κ_j|))`, where `a_y,lim` is the
+//!   left limit for `κ ≥ 0` and the right limit otherwise ([`Vehicle::lat_limit_mps2`]);
+//! - longitudinal acceleration left over by the lateral load, for a limit `a_x,lim`:
+//!   ellipse `a_x,avail = a_x,lim · sqrt(max(0, 1 − (v² |κ| / a_y,lim)²))`, diamond
+//!   `a_x,avail = a_x,lim · max(0, 1 − v² |κ| / a_y,lim)`;
+//! - forward pass `v_{j+1} = min(v_lim,{j+1}, sqrt(v_j² + 2 a_acc,avail(v_j, κ_j) Δs_j))`,
+//!   backward pass `v_{j−1} = min(v_lim,{j−1}, sqrt(v_j² + 2 a_brake,avail(v_j, κ_j) Δs_{j−1}))`,
+//!   and the profile is the pointwise minimum of both;
+//! - `a_x,j = (v_{j+1}² − v_j²) / (2 Δs_j)`, segment time `Δt_j = 2 Δs_j / (v_j + v_{j+1})`
+//!   (exact for constant acceleration), lap time `Σ Δt_j`.
+//!
+//! On a closed line both passes start at the bottleneck (the station with the smallest
+//! `v_lim`) at its limit speed and go once around the loop. Both passes only ever rise above
+//! that speed or are capped by limits that are at least as high, so the lap ends at the speed
+//! it started with: one lap from the bottleneck is already periodic.
+
+use crate::vehicle::{Traction, Vehicle};
 
 /// A velocity profile on the stations of a closed line.
 #[derive(Debug, Clone, PartialEq)]
@@ -12,10 +31,414 @@ pub struct Profile {
     pub lap_time_s: f64,
 }
 
+/// Steady-state speed limit at curvature `kappa_radpm`:
+/// `min(v_max, sqrt(a_y,lim(κ) / |κ|))` (`v_max` on a straight).
+pub fn speed_limit_mps(kappa_radpm: f64, vehicle: &Vehicle) -> f64 {
+    let v_max = vehicle.params().v_max_mps;
+    let k = kappa_radpm.abs();
+    if k > 0.0 {
+        v_max.min((vehicle.lat_limit_mps2(kappa_radpm) / k).sqrt())
+    } else {
+        v_max
+    }
+}
+
+/// Longitudinal acceleration available at speed `v_mps` on curvature `kappa_radpm` for the
+/// longitudinal limit `a_x_lim_mps2` (acceleration or braking magnitude), with `r = v² |κ| /
+/// a_y,lim`: ellipse `a_x,lim · sqrt(max(0, 1 − r²))`, diamond `a_x,lim · max(0, 1 − r)`.
+pub fn available_long_accel_mps2(
+    a_x_lim_mps2: f64,
+    v_mps: f64,
+    kappa_radpm: f64,
+    vehicle: &Vehicle,
+) -> f64 {
+    let r = v_mps * v_mps * kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm);
+    match vehicle.params().traction {
+        Traction::Ellipse => a_x_lim_mps2 * (1.0 - r * r).max(0.0).sqrt(),
+        Traction::Diamond => a_x_lim_mps2 * (1.0 - r).max(0.0),
+    }
+}
+
 /// QSS profile on a closed line: stations `s_m` (increasing, `s_m[0] = 0`), curvature at each,
 /// and the lap length (the segment from the last station back to the first is
 /// `length_m - s_m[last]`).
-pub fn closed_profile(s_m: &[f64], kappa_radpm: &[f64], length_m: f64, vehicle: &Vehicle) -> Profile {
-    let _ = (s_m, kappa_radpm, length_m, vehicle);
-    todo!()
+///
+/// # Panics
+/// If `s_m` and `kappa_radpm` differ in length (a caller bug, not an input error).
+pub fn closed_profile(
+    s_m: &[f64],
+    kappa_radpm: &[f64],
+    length_m: f64,
+    vehicle: &Vehicle,
+) -> Profile {
+    assert_eq!(s_m.len(), kappa_radpm.len(), "one curvature per station");
+    let n = s_m.len();
+    if n == 0 {
+        return Profile {
+            vx_mps: Vec::new(),
+            ax_mps2: Vec::new(),
+            lap_time_s: 0.0,
+        };
+    }
+    let ds: Vec<f64> = (0..n)
+        .map(|j| {
+            if j + 1 < n {
+                s_m[j + 1] - s_m[j]
+            } else {
+                length_m - s_m[j]
+            }
+        })
+        .collect();
+    let v_lim: Vec<f64> = kappa_radpm
+        .iter()
+        .map(|&k| speed_limit_mps(k, vehicle))
+        .collect();
+    let bottleneck = (0..n)
+        .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
+        .unwrap_or(0);
+    let p = vehicle.params();
+
+    let mut forward = v_lim.clone();
+    let steps = (0..n - 1).map(|k| {
+        let j = (bottleneck + k) % n;
+        (j, (j + 1) % n, ds[j])
+    });
+    sweep(&mut forward, kappa_radpm, steps, p.accel_mps2, vehicle);
+
+    let mut backward = v_lim;
+    let steps = (0..n - 1).map(|k| {
+        let j = (bottleneck + n - k) % n;
+        let prev = (j + n - 1) % n;
+        (j, prev, ds[prev])
+    });
+    sweep(&mut backward, kappa_radpm, steps, p.brake_mps2, vehicle);
+
+    let vx: Vec<f64> = forward
+        .iter()
+        .zip(&backward)
+        .map(|(f, b)| f.min(*b))
+        .collect();
+    let (ax, lap_time_s) = accel_and_time(&vx, &ds, (0..n).map(|j| (j, (j + 1) % n)));
+    Profile {
+        vx_mps: vx,
+        ax_mps2: ax,
+        lap_time_s,
+    }
+}
+
+/// QSS profile on an open segment of `M` stations: starts at `v_start_mps` (clipped to the
+/// speed limit at the first station and to `[0, ∞)`), and, if given, must end at or below
+/// `v_end_mps`. `ax_mps2` has `M` entries, the last repeating the one before (there is no
+/// segment after the last station); `lap_time_s` is the time over the `M − 1` segments.
+///
+/// If the car cannot brake from `v_start_mps` in time for a corner ahead, the backward pass
+/// lowers the start speed too: the profile is always within the limits.
+///
+/// # Panics
+/// If `s_m` and `kappa_radpm` differ in length (a caller bug, not an input error).
+pub fn open_profile(
+    s_m: &[f64],
+    kappa_radpm: &[f64],
+    v_start_mps: f64,
+    v_end_mps: Option<f64>,
+    vehicle: &Vehicle,
+) -> Profile {
+    assert_eq!(s_m.len(), kappa_radpm.len(), "one curvature per station");
+    let m = s_m.len();
+    if m == 0 {
+        return Profile {
+            vx_mps: Vec::new(),
+            ax_mps2: Vec::new(),
+            lap_time_s: 0.0,
+        };
+    }
+    let ds: Vec<f64> = s_m.windows(2).map(|w| w[1] - w[0]).collect();
+    let v_lim: Vec<f64> = kappa_radpm
+        .iter()
+        .map(|&k| speed_limit_mps(k, vehicle))
+        .collect();
+    let p = vehicle.params();
+
+    let mut forward = v_lim.clone();
+    forward[0] = forward[0].min(v_start_mps.max(0.0));
+    sweep(
+        &mut forward,
+        kappa_radpm,
+        (0..m - 1).map(|j| (j, j + 1, ds[j])),
+        p.accel_mps2,
+        vehicle,
+    );
+
+    let mut backward = v_lim;
+    if let Some(v_end) = v_end_mps {
+        backward[m - 1] = backward[m - 1].min(v_end.max(0.0));
+    }
+    let steps = (1..m).rev().map(|j| (j, j - 1, ds[j - 1]));
+    sweep(&mut backward, kappa_radpm, steps, p.brake_mps2, vehicle);
+
+    let vx: Vec<f64> = forward
+        .iter()
+        .zip(&backward)
+        .map(|(f, b)| f.min(*b))
+        .collect();
+    let (mut ax, time_s) = accel_and_time(&vx, &ds, (0..m - 1).map(|j| (j, j + 1)));
+    ax.push(ax.last().copied().unwrap_or(0.0));
+    Profile {
+        vx_mps: vx,
+        ax_mps2: ax,
+        lap_time_s: time_s,
+    }
+}
+
+/// One pass of the QSS recurrence over `steps` = (from, to, Δs):
+/// `v[to] = min(v[to], sqrt(v[from]² + 2 a_avail(v[from], κ_from) Δs))`, where `v` holds the
+/// speed limits on entry (and the start speed at the first `from`).
+fn sweep(
+    v: &mut [f64],
+    kappa_radpm: &[f64],
+    steps: impl Iterator<Item = (usize, usize, f64)>,
+    a_x_lim_mps2: f64,
+    vehicle: &Vehicle,
+) {
+    for (from, to, ds) in steps {
+        let a = available_long_accel_mps2(a_x_lim_mps2, v[from], kappa_radpm[from], vehicle);
+        let reachable = (v[from] * v[from] + 2.0 * a * ds.max(0.0)).sqrt();
+        v[to] = v[to].min(reachable);
+    }
+}
+
+/// `a_x` and the summed time over `segments` = (from, to) with `Δs = ds[from]`:
+/// `a_x = (v_to² − v_from²) / (2 Δs)`, `Δt = 2 Δs / (v_from + v_to)`; a zero-length segment
+/// (or one with both speeds zero) contributes no acceleration and no time.
+fn accel_and_time(
+    vx: &[f64],
+    ds: &[f64],
+    segments: impl Iterator<Item = (usize, usize)>,
+) -> (Vec<f64>, f64) {
+    let mut time_s = 0.0;
+    let ax = segments
+        .map(|(from, to)| {
+            let (v0, v1, d) = (vx[from], vx[to], ds[from]);
+            if d > 0.0 && v0 + v1 > 0.0 {
+                time_s += 2.0 * d / (v0 + v1);
+                (v1 * v1 - v0 * v0) / (2.0 * d)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    (ax, time_s)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::f64::consts::{PI, TAU};
+
+    use super::*;
+    use crate::vehicle::VehicleParams;
+
+    fn vehicle(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
+        let mut p = VehicleParams::default();
+        f(&mut p);
+        Vehicle::new(p).unwrap()
+    }
+
+    fn close(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol * b.abs().max(1.0)
+    }
+
+    /// Stations every `step` m on a circle of radius `r` (κ = ±1/r).
+    fn circle(r: f64, n: usize, left: bool) -> (Vec<f64>, Vec<f64>, f64) {
+        let length = TAU * r;
+        let s = (0..n).map(|j| j as f64 * length / n as f64).collect();
+        let k = if left { 1.0 / r } else { -1.0 / r };
+        (s, vec![k; n], length)
+    }
+
+    /// A stadium: two straights of `straight` m joined by half circles of radius `r`,
+    /// sampled every ~`step` m; returns stations, curvature, length.
+    fn stadium(straight: f64, r: f64, step: f64) -> (Vec<f64>, Vec<f64>, f64) {
+        let length = 2.0 * straight + TAU * r;
+        let n = (length / step).round() as usize;
+        let s: Vec<f64> = (0..n).map(|j| j as f64 * length / n as f64).collect();
+        let kappa = s
+            .iter()
+            .map(|&si| {
+                let t = si % (straight + PI * r);
+                if t < straight {
+                    0.0
+                } else {
+                    1.0 / r
+                }
+            })
+            .collect();
+        (s, kappa, length)
+    }
+
+    #[test]
+    fn circle_oracle_speed_and_lap_time() {
+        for (r, v_max) in [(50.0, 100.0), (2000.0, 100.0), (2000.0, 60.0)] {
+            let car = vehicle(|p| p.v_max_mps = v_max);
+            let (s, k, length) = circle(r, 400, true);
+            let profile = closed_profile(&s, &k, length, &car);
+            let v = v_max.min((15.0 * r).sqrt());
+            assert!(
+                profile.vx_mps.iter().all(|&vj| close(vj, v, 1e-12)),
+                "r = {r}"
+            );
+            assert!(profile.ax_mps2.iter().all(|a| a.abs() < 1e-9));
+            assert!(close(profile.lap_time_s, TAU * r / v, 1e-12), "r = {r}");
+        }
+    }
+
+    #[test]
+    fn asymmetric_lateral_limits_pick_the_turn_side() {
+        let car = vehicle(|p| {
+            p.lat_left_mps2 = 20.0;
+            p.lat_right_mps2 = 5.0;
+        });
+        let (s, k, length) = circle(80.0, 200, true);
+        let left = closed_profile(&s, &k, length, &car);
+        assert!(close(left.vx_mps[7], (20.0f64 * 80.0).sqrt(), 1e-12));
+        let (s, k, length) = circle(80.0, 200, false);
+        let right = closed_profile(&s, &k, length, &car);
+        assert!(close(right.vx_mps[7], (5.0f64 * 80.0).sqrt(), 1e-12));
+        assert!(close(right.lap_time_s / left.lap_time_s, 2.0, 1e-12));
+    }
+
+    #[test]
+    fn stadium_respects_the_longitudinal_limits() {
+        let car = Vehicle::default();
+        let (s, k, length) = stadium(800.0, 60.0, 2.0);
+        let profile = closed_profile(&s, &k, length, &car);
+        let p = car.params();
+        let max_ax = profile.ax_mps2.iter().copied().fold(f64::MIN, f64::max);
+        let min_ax = profile.ax_mps2.iter().copied().fold(f64::MAX, f64::min);
+        assert!(
+            max_ax <= p.accel_mps2 + 1e-9 && max_ax > 0.9 * p.accel_mps2,
+            "{max_ax}"
+        );
+        assert!(
+            min_ax >= -p.brake_mps2 - 1e-9 && min_ax < -0.9 * p.brake_mps2,
+            "{min_ax}"
+        );
+        let v_corner = (15.0f64 * 60.0).sqrt();
+        let v_top = profile.vx_mps.iter().copied().fold(0.0, f64::max);
+        assert!(v_top > 2.0 * v_corner && v_top <= p.v_max_mps);
+        for (j, (&v, &kj)) in profile.vx_mps.iter().zip(&k).enumerate() {
+            assert!(v <= speed_limit_mps(kj, &car) + 1e-12, "station {j}");
+        }
+        // Braking takes a shorter distance than accelerating: the peak is past mid-straight.
+        let peak = profile.vx_mps[..400]
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1));
+        assert!(peak.unwrap().0 as f64 * 2.0 > 400.0);
+    }
+
+    #[test]
+    fn diamond_is_slower_than_ellipse() {
+        // Curvature that varies smoothly, so corners are entered and left under combined load
+        // (on a stadium the car is at the corner limit or on a straight, and both agree).
+        let length = 3000.0;
+        let s: Vec<f64> = (0..1000).map(|j| j as f64 * 3.0).collect();
+        let k: Vec<f64> = s
+            .iter()
+            .map(|x| 0.02 * (TAU * 4.0 * x / length).sin().powi(2))
+            .collect();
+        let ellipse = closed_profile(&s, &k, length, &Vehicle::default());
+        let diamond = closed_profile(&s, &k, length, &vehicle(|p| p.traction = Traction::Diamond));
+        assert!(diamond.lap_time_s > ellipse.lap_time_s);
+        for (d, e) in diamond.vx_mps.iter().zip(&ellipse.vx_mps) {
+            assert!(d <= &(e + 1e-12));
+        }
+        assert!(available_long_accel_mps2(10.0, 20.0, 0.02, &Vehicle::default()) > 0.0);
+        let car = vehicle(|p| p.traction = Traction::Diamond);
+        assert!(close(
+            available_long_accel_mps2(10.0, 10.0, 0.075, &car),
+            5.0,
+            1e-12
+        ));
+    }
+
+    #[test]
+    fn closed_profile_is_periodic_under_a_cyclic_shift() {
+        let (s, k, length) = stadium(500.0, 30.0, 2.5);
+        let base = closed_profile(&s, &k, length, &Vehicle::default());
+        let n = s.len();
+        for shift in [1, 37, n / 2, n - 1] {
+            let k_shifted: Vec<f64> = (0..n).map(|j| k[(j + shift) % n]).collect();
+            let shifted = closed_profile(&s, &k_shifted, length, &Vehicle::default());
+            assert!(
+                close(shifted.lap_time_s, base.lap_time_s, 1e-12),
+                "shift {shift}"
+            );
+            for j in 0..n {
+                assert!(close(
+                    shifted.vx_mps[j],
+                    base.vx_mps[(j + shift) % n],
+                    1e-12
+                ));
+            }
+        }
+        // Running the loop twice changes nothing: the lap end meets its start.
+        let s2: Vec<f64> = (0..2 * n).map(|j| j as f64 * length / n as f64).collect();
+        let k2: Vec<f64> = k.iter().chain(k.iter()).copied().collect();
+        let twice = closed_profile(&s2, &k2, 2.0 * length, &Vehicle::default());
+        assert!(close(twice.lap_time_s, 2.0 * base.lap_time_s, 1e-12));
+    }
+
+    #[test]
+    fn open_profile_honours_start_and_end_speeds() {
+        let car = Vehicle::default();
+        let s: Vec<f64> = (0..201).map(|j| j as f64 * 2.0).collect();
+        let k = vec![0.0; 201];
+        let profile = open_profile(&s, &k, 10.0, Some(20.0), &car);
+        assert_eq!(profile.vx_mps.len(), 201);
+        assert_eq!(profile.ax_mps2.len(), 201);
+        assert_eq!(profile.vx_mps[0], 10.0);
+        assert!(close(profile.vx_mps[200], 20.0, 1e-12));
+        assert_eq!(profile.ax_mps2[200], profile.ax_mps2[199]);
+        // Accelerating from 10 m/s at 10 m/s²: v(s) = sqrt(100 + 20 s).
+        assert!(close(
+            profile.vx_mps[10],
+            (100.0f64 + 20.0 * 20.0).sqrt(),
+            1e-12
+        ));
+        let free = open_profile(&s, &k, 200.0, None, &car);
+        assert_eq!(free.vx_mps[0], 100.0);
+        assert!(free.vx_mps.iter().all(|&v| v == 100.0));
+        assert!(close(free.lap_time_s, 4.0, 1e-12));
+    }
+
+    #[test]
+    fn open_profile_brakes_for_a_corner_ahead() {
+        let car = Vehicle::default();
+        let s: Vec<f64> = (0..101).map(|j| j as f64).collect();
+        let k: Vec<f64> = (0..101)
+            .map(|j| if j >= 80 { 1.0 / 30.0 } else { 0.0 })
+            .collect();
+        let profile = open_profile(&s, &k, 100.0, None, &car);
+        let v_corner = (15.0f64 * 30.0).sqrt();
+        assert!(close(profile.vx_mps[80], v_corner, 1e-12));
+        assert!(
+            profile.vx_mps[0] < 100.0,
+            "cannot brake from 100 m/s in 80 m at 20 m/s²"
+        );
+        assert!(profile.ax_mps2.iter().all(|&a| a >= -20.0 - 1e-9));
+    }
+
+    #[test]
+    fn empty_and_single_station_inputs_do_not_panic() {
+        let car = Vehicle::default();
+        assert_eq!(closed_profile(&[], &[], 0.0, &car).lap_time_s, 0.0);
+        assert_eq!(open_profile(&[], &[], 1.0, None, &car).vx_mps.len(), 0);
+        let one = closed_profile(&[0.0], &[0.0], 100.0, &car);
+        assert!(close(one.lap_time_s, 1.0, 1e-12));
+        let one = open_profile(&[0.0], &[0.0], 5.0, None, &car);
+        assert_eq!(
+            (one.vx_mps.clone(), one.ax_mps2.clone(), one.lap_time_s),
+            (vec![5.0], vec![0.0], 0.0)
+        );
+    }
 }
