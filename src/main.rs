@@ -1,1 +1,27 @@
-fn main() {}
+//! `raceline`: the command-line front end. Thin by design: parse the flags, start tracing on
+//! stderr, hand over to [`cli::run`]. `cli.rs` holds the adapter, `demo.rs` the built-in
+//! demo circuit.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use tracing_subscriber::EnvFilter;
+
+mod cli;
+mod demo;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    let level = match args.verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(filter)
+        .init();
+    cli::run(args)
+}

@@ -1,0 +1,1017 @@
+//! The command-line adapter: parse flags into the core's checked types, call
+//! [`raceline::optimize`] or [`raceline::evaluate`], render the result. Like the REST and gRPC
+//! adapters it validates nothing itself: raw values are overlaid on the core's defaults
+//! ([`VehicleParams::default`], [`OptionsParams::default`]) and checked by [`Vehicle::new`] and
+//! [`Options::new`], so the CLI cannot drift from the service.
+//!
+//! Exit codes: 0 on success, 2 for invalid input (bad flags, bad track or line files), 1 for
+//! everything else (unreadable files, infeasible tracks, solver failures).
+
+use std::fmt::{self, Display, Write as _};
+use std::io::Write as _;
+use std::path::{Path as FsPath, PathBuf};
+use std::process::ExitCode;
+
+use clap::{ArgAction, Args, Parser, Subcommand};
+use raceline::metrics::Metrics;
+use raceline::options::{
+    KnotPlacement, Linearization, Parameterization, DEFAULT_CONTROL_SPACING_M,
+};
+use raceline::solution::{Path, Timings};
+use raceline::vehicle::Traction;
+use raceline::{
+    Error, Evaluation, Line, Options, OptionsParams, Problem, Solution, Track, Vehicle,
+    VehicleParams,
+};
+use serde::Serialize;
+use tracing::info;
+
+use crate::demo::demo_track;
+
+/// Spline-based minimum-curvature racing lines.
+#[derive(Debug, Parser)]
+#[command(name = "raceline", version, about, long_about = None)]
+pub struct Cli {
+    /// more log output on stderr: -v info, -vv debug, -vvv trace (RUST_LOG overrides).
+    #[arg(short, long, action = ArgAction::Count, global = true)]
+    pub verbose: u8,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Optimize a minimum-curvature line on a track and print its metrics next to the
+    /// reference (centre) line's.
+    Optimize(OptimizeArgs),
+    /// Evaluate a given closed line: resample, velocity profile, metrics, and with --track the
+    /// track-limit check.
+    Evaluate(EvaluateArgs),
+}
+
+/// `raceline optimize`.
+#[derive(Debug, Args)]
+pub struct OptimizeArgs {
+    /// Track file: TUM CSV (`# x_m,y_m,w_tr_right_m,w_tr_left_m`, or x,y,total width) or JSON
+    /// (`{"points": [...]}`); the built-in demo circuit when omitted.
+    #[arg(value_name = "TRACK.csv|TRACK.json")]
+    pub track: Option<PathBuf>,
+    /// Vehicle limits.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+    /// Optimizer options.
+    #[command(flatten)]
+    pub options: OptionsArgs,
+    /// Output format.
+    #[command(flatten)]
+    pub output: OutputArgs,
+}
+
+/// `raceline evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// The closed line: CSV with x_m and y_m named in a `#` header, or x, y in the first two
+    /// columns.
+    #[arg(value_name = "LINE.csv")]
+    pub line: PathBuf,
+    /// A track file to check the line's limits against (as for `optimize`).
+    #[arg(long, value_name = "TRACK.csv|TRACK.json")]
+    pub track: Option<PathBuf>,
+    /// Vehicle limits.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+    /// Resampling step along the line.
+    #[arg(long, value_name = "M", allow_negative_numbers = true,
+          help = with_default("station spacing along the line, m", OptionsParams::default().step_m))]
+    pub step_m: Option<f64>,
+    /// Output format.
+    #[command(flatten)]
+    pub output: OutputArgs,
+}
+
+/// Vehicle flags; every one unset keeps [`VehicleParams::default`].
+#[derive(Debug, Clone, Default, PartialEq, Args)]
+pub struct VehicleArgs {
+    /// Longitudinal acceleration limit.
+    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
+          help = with_default("longitudinal acceleration limit, m/s²", vehicle_default().accel_mps2))]
+    pub accel_mps2: Option<f64>,
+    /// Braking limit (a magnitude).
+    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
+          help = with_default("braking limit as a positive magnitude, m/s²", vehicle_default().brake_mps2))]
+    pub brake_mps2: Option<f64>,
+    /// Lateral limit in left turns.
+    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
+          help = with_default("lateral limit in left turns, m/s²", vehicle_default().lat_left_mps2))]
+    pub lat_left_mps2: Option<f64>,
+    /// Lateral limit in right turns.
+    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
+          help = with_default("lateral limit in right turns, m/s²", vehicle_default().lat_right_mps2))]
+    pub lat_right_mps2: Option<f64>,
+    /// Top speed.
+    #[arg(long, value_name = "M/S", allow_negative_numbers = true,
+          help = with_default("top speed, m/s", vehicle_default().v_max_mps))]
+    pub v_max_mps: Option<f64>,
+    /// Vehicle width.
+    #[arg(long, value_name = "M", allow_negative_numbers = true,
+          help = with_default("vehicle width, m", vehicle_default().vehicle_width_m))]
+    pub vehicle_width_m: Option<f64>,
+    /// Extra clearance to each edge.
+    #[arg(long, value_name = "M", allow_negative_numbers = true,
+          help = with_default("extra clearance to each edge on top of half the width, m", vehicle_default().margin_m))]
+    pub margin_m: Option<f64>,
+    /// Traction model.
+    #[arg(long, value_name = "ellipse|diamond",
+          help = with_default("combined traction limit shape", wire_name(vehicle_default().traction)))]
+    pub traction: Option<Traction>,
+}
+
+/// Optimizer flags; every one unset keeps [`OptionsParams::default`].
+#[derive(Debug, Clone, Default, PartialEq, Args)]
+pub struct OptionsArgs {
+    /// Station spacing.
+    #[arg(long, value_name = "M", allow_negative_numbers = true,
+          help = with_default("station spacing along the line, m", options_default().step_m))]
+    pub step_m: Option<f64>,
+    /// Control-point count.
+    #[arg(long, value_name = "N", conflicts_with = "control_spacing_m",
+          help = format!("number of spline control points [default: one per {DEFAULT_CONTROL_SPACING_M:.1} m of centre line]"))]
+    pub control_points: Option<usize>,
+    /// Control-point spacing.
+    #[arg(
+        long,
+        value_name = "M",
+        allow_negative_numbers = true,
+        help = "mean control-point spacing instead of a count, m"
+    )]
+    pub control_spacing_m: Option<f64>,
+    /// Knot placement.
+    #[arg(long, value_name = "adaptive|uniform",
+          help = with_default("knot placement of the reference spline", wire_name(options_default().knots)))]
+    pub knots: Option<KnotPlacement>,
+    /// QP degrees of freedom.
+    #[arg(long, value_name = "normal|free_xy",
+          help = with_default("QP degrees of freedom", wire_name(options_default().parameterization)))]
+    pub parameterization: Option<Parameterization>,
+    /// Curvature linearization.
+    #[arg(long, value_name = "full|frozen",
+          help = with_default("curvature linearization", wire_name(options_default().linearization)))]
+    pub linearization: Option<Linearization>,
+    /// Iteration cap.
+    #[arg(long, value_name = "N",
+          help = with_default("maximum Gauss-Newton iterations", options_default().iterations))]
+    pub iterations: Option<usize>,
+    /// Stopping tolerance.
+    #[arg(long, value_name = "FRACTION", allow_negative_numbers = true,
+          help = with_default("stop when ∫κ² ds falls by less than this fraction", options_default().tolerance))]
+    pub tolerance: Option<f64>,
+    /// Trust region.
+    #[arg(long, value_name = "M", allow_negative_numbers = true,
+          help = with_default("tangential trust region for free_xy, m", options_default().trust_region_m))]
+    pub trust_region_m: Option<f64>,
+}
+
+/// Output flags shared by both subcommands.
+#[derive(Debug, Clone, Default, PartialEq, Args)]
+pub struct OutputArgs {
+    /// print the whole result as pretty JSON on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// also write the line as TUM raceline CSV (`# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2`).
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
+}
+
+fn vehicle_default() -> VehicleParams {
+    VehicleParams::default()
+}
+
+fn options_default() -> OptionsParams {
+    OptionsParams::default()
+}
+
+/// Help text with the core's default appended, so that defaults live in one place.
+fn with_default(text: &str, default: impl Display) -> String {
+    format!("{text} [default: {default}]")
+}
+
+/// The serde (wire) name of an enum value such as [`Traction::Ellipse`] → `ellipse`.
+fn wire_name(value: impl Serialize) -> String {
+    match serde_json::to_value(value) {
+        Ok(serde_json::Value::String(name)) => name,
+        other => format!("{other:?}"),
+    }
+}
+
+fn overlay<T>(slot: &mut T, value: Option<T>) {
+    if let Some(value) = value {
+        *slot = value;
+    }
+}
+
+impl VehicleArgs {
+    /// The flags overlaid on [`VehicleParams::default`], unchecked.
+    pub fn params(&self) -> VehicleParams {
+        let mut p = VehicleParams::default();
+        overlay(&mut p.accel_mps2, self.accel_mps2);
+        overlay(&mut p.brake_mps2, self.brake_mps2);
+        overlay(&mut p.lat_left_mps2, self.lat_left_mps2);
+        overlay(&mut p.lat_right_mps2, self.lat_right_mps2);
+        overlay(&mut p.v_max_mps, self.v_max_mps);
+        overlay(&mut p.vehicle_width_m, self.vehicle_width_m);
+        overlay(&mut p.margin_m, self.margin_m);
+        overlay(&mut p.traction, self.traction);
+        p
+    }
+}
+
+impl OptionsArgs {
+    /// The flags overlaid on [`OptionsParams::default`], unchecked.
+    pub fn params(&self) -> OptionsParams {
+        let mut p = OptionsParams::default();
+        overlay(&mut p.step_m, self.step_m);
+        p.control_points = self.control_points.or(p.control_points);
+        p.control_spacing_m = self.control_spacing_m.or(p.control_spacing_m);
+        overlay(&mut p.knots, self.knots);
+        overlay(&mut p.parameterization, self.parameterization);
+        overlay(&mut p.linearization, self.linearization);
+        overlay(&mut p.iterations, self.iterations);
+        overlay(&mut p.tolerance, self.tolerance);
+        overlay(&mut p.trust_region_m, self.trust_region_m);
+        p
+    }
+}
+
+impl OptimizeArgs {
+    /// The checked problem: the track file (or the demo circuit), vehicle and options.
+    pub fn problem(&self) -> Result<Problem, Failure> {
+        let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
+        let options = Options::new(self.options.params()).map_err(Failure::from)?;
+        let track = match &self.track {
+            Some(path) => load_track(path)?,
+            None => {
+                info!("no track given: using the built-in demo circuit");
+                demo_track()
+            }
+        };
+        Ok(Problem {
+            track,
+            vehicle,
+            options,
+        })
+    }
+}
+
+/// What `evaluate` takes, checked.
+#[derive(Debug)]
+pub struct EvaluateInputs {
+    /// The line.
+    pub line: Line,
+    /// The track, if one was given.
+    pub track: Option<Track>,
+    /// The vehicle.
+    pub vehicle: Vehicle,
+    /// The resampling step, m.
+    pub step_m: f64,
+}
+
+impl EvaluateArgs {
+    /// Read and check the line, the optional track, the vehicle and the step (checked by
+    /// [`Options::new`] like `optimize`'s, so both accept the same range).
+    pub fn inputs(&self) -> Result<EvaluateInputs, Failure> {
+        let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
+        let mut options = OptionsParams::default();
+        overlay(&mut options.step_m, self.step_m);
+        let step_m = Options::new(options)
+            .map_err(Failure::from)?
+            .params()
+            .step_m;
+        let text = read(&self.line)?;
+        let line = Line::from_csv(&text).map_err(|e| Failure::in_file(&self.line, e))?;
+        info!(points = line.points().len(), path = %self.line.display(), "line read");
+        let track = self.track.as_deref().map(load_track).transpose()?;
+        Ok(EvaluateInputs {
+            line,
+            track,
+            vehicle,
+            step_m,
+        })
+    }
+}
+
+/// Why a command failed; [`Failure::exit_code`] maps it to the process exit code.
+#[derive(Debug)]
+pub enum Failure {
+    /// A file could not be read or written.
+    Io {
+        /// `read` or `write`.
+        action: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The core rejected the input or could not solve it.
+    Core {
+        /// The file the error is about, if any.
+        file: Option<PathBuf>,
+        /// The core's error.
+        error: Error,
+    },
+    /// The result could not be rendered (a bug in the core's result, e.g. ragged path columns).
+    Output(String),
+}
+
+impl From<Error> for Failure {
+    fn from(error: Error) -> Failure {
+        Failure::Core { file: None, error }
+    }
+}
+
+impl Failure {
+    fn in_file(path: &FsPath, error: Error) -> Failure {
+        Failure::Core {
+            file: Some(path.to_path_buf()),
+            error,
+        }
+    }
+
+    /// 2 for invalid input, 1 for everything else (one exhaustive match over the core's errors).
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Failure::Io { .. } | Failure::Output(_) => 1,
+            Failure::Core { error, .. } => match error {
+                Error::InvalidInput { .. } => 2,
+                Error::Infeasible { .. }
+                | Error::Solver { .. }
+                | Error::DeadlineExceeded { .. } => 1,
+            },
+        }
+    }
+}
+
+impl Display for Failure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Failure::Io {
+                action,
+                path,
+                source,
+            } => {
+                write!(f, "cannot {action} {}: {source}", path.display())
+            }
+            Failure::Core {
+                file: Some(path),
+                error,
+            } => write!(f, "{}: {error}", path.display()),
+            Failure::Core { file: None, error } => write!(f, "{error}"),
+            Failure::Output(message) => write!(f, "{message}"),
+        }
+    }
+}
+
+/// Run a parsed command line: print the result, or `error: <message>` on stderr.
+pub fn run(cli: Cli) -> ExitCode {
+    let outcome = match &cli.command {
+        Command::Optimize(args) => optimize(args),
+        Command::Evaluate(args) => evaluate(args),
+    };
+    match outcome {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            // Ignore a failing stderr: there is nowhere left to report to.
+            let _ = writeln!(std::io::stderr(), "error: {failure}");
+            ExitCode::from(failure.exit_code())
+        }
+    }
+}
+
+fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
+    let problem = args.problem()?;
+    info!(points = problem.track.points().len(), "optimizing");
+    let solution = raceline::optimize(&problem)?;
+    let written = write_out(args.output.out.as_deref(), &solution.path)?;
+    if args.output.json {
+        print(&to_json(&solution)?)
+    } else {
+        print(&solution_report(&solution, written.as_deref()))
+    }
+}
+
+fn evaluate(args: &EvaluateArgs) -> Result<(), Failure> {
+    let inputs = args.inputs()?;
+    let evaluation = raceline::evaluate(
+        &inputs.line,
+        inputs.track.as_ref(),
+        &inputs.vehicle,
+        inputs.step_m,
+    )?;
+    let written = write_out(args.output.out.as_deref(), &evaluation.path)?;
+    if args.output.json {
+        print(&to_json(&evaluation)?)
+    } else {
+        print(&evaluation_report(&evaluation, written.as_deref()))
+    }
+}
+
+fn read(path: &FsPath) -> Result<String, Failure> {
+    std::fs::read_to_string(path).map_err(|source| Failure::Io {
+        action: "read",
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Read a track file: JSON if it is named `*.json` or starts with `{`, TUM CSV otherwise.
+pub fn load_track(path: &FsPath) -> Result<Track, Failure> {
+    let text = read(path)?;
+    let named_json = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    let track = if named_json || text.trim_start().starts_with('{') {
+        Track::from_json(&text)
+    } else {
+        Track::from_csv(&text)
+    };
+    let track = track.map_err(|e| Failure::in_file(path, e))?;
+    info!(points = track.points().len(), path = %path.display(), "track read");
+    Ok(track)
+}
+
+/// Write `path` to `out` as TUM CSV if asked; returns the file written.
+fn write_out(out: Option<&FsPath>, path: &Path) -> Result<Option<PathBuf>, Failure> {
+    let Some(file) = out else {
+        return Ok(None);
+    };
+    let csv = path_csv(path)?;
+    std::fs::write(file, csv).map_err(|source| Failure::Io {
+        action: "write",
+        path: file.to_path_buf(),
+        source,
+    })?;
+    info!(stations = path.s_m.len(), path = %file.display(), "line written");
+    Ok(Some(file.to_path_buf()))
+}
+
+/// The path in TUM's raceline CSV convention: header
+/// `# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2` and one row per station.
+pub fn path_csv(path: &Path) -> Result<String, Failure> {
+    let columns = [
+        ("x_m", &path.x_m),
+        ("y_m", &path.y_m),
+        ("psi_rad", &path.psi_rad),
+        ("kappa_radpm", &path.kappa_radpm),
+        ("vx_mps", &path.vx_mps),
+        ("ax_mps2", &path.ax_mps2),
+    ];
+    let n = path.s_m.len();
+    if let Some((name, values)) = columns.iter().find(|(_, v)| v.len() != n) {
+        return Err(Failure::Output(format!(
+            "cannot write the path: it has {n} s_m values but {} {name} values",
+            values.len()
+        )));
+    }
+    let mut csv = String::from("# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2\n");
+    for j in 0..n {
+        let _ = write!(csv, "{:.7}", path.s_m[j]);
+        for (_, values) in &columns {
+            let _ = write!(csv, ",{:.7}", values[j]);
+        }
+        csv.push('\n');
+    }
+    Ok(csv)
+}
+
+fn to_json(value: &impl Serialize) -> Result<String, Failure> {
+    serde_json::to_string_pretty(value)
+        .map(|mut text| {
+            text.push('\n');
+            text
+        })
+        .map_err(|e| Failure::Output(format!("cannot render the result as JSON: {e}")))
+}
+
+/// Write to stdout; a closed pipe (`raceline ... | head`) is not an error.
+fn print(text: &str) -> Result<(), Failure> {
+    let mut stdout = std::io::stdout().lock();
+    match stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(Failure::Io {
+            action: "write",
+            path: PathBuf::from("stdout"),
+            source: e,
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// The rows of the metrics table (the paper's Table I): label, value, decimals.
+type Row = (&'static str, fn(&Metrics) -> f64, usize);
+
+const METRIC_ROWS: [Row; 10] = [
+    ("lap time (s)", |m| m.lap_time_s, 3),
+    ("length (m)", |m| m.length_m, 1),
+    ("avg speed (m/s)", |m| m.avg_speed_mps, 2),
+    ("max speed (m/s)", |m| m.max_speed_mps, 2),
+    ("min speed (m/s)", |m| m.min_speed_mps, 2),
+    ("max lateral accel (m/s²)", |m| m.max_lat_accel_mps2, 2),
+    ("max accel (m/s²)", |m| m.max_accel_mps2, 2),
+    ("max brake (m/s²)", |m| m.max_brake_mps2, 2),
+    ("∫κ² ds (rad²/m)", |m| m.kappa_sq_integral, 5),
+    ("max |κ| (rad/m)", |m| m.max_abs_kappa_radpm, 5),
+];
+
+const LABEL_WIDTH: usize = 26;
+
+/// Pad to `width` characters (not bytes: the labels hold `²`, `κ`, `∫`).
+fn pad(text: &str, width: usize) -> String {
+    let len = text.chars().count();
+    format!("{text}{}", " ".repeat(width.saturating_sub(len)))
+}
+
+/// A metrics table with one column per `(heading, metrics)`, and with two columns a third
+/// showing the first's change relative to the second, in percent.
+pub fn metrics_table(columns: &[(&str, &Metrics)]) -> String {
+    let mut out = pad("metric", LABEL_WIDTH);
+    for (heading, _) in columns {
+        let _ = write!(out, "{heading:>12}");
+    }
+    if columns.len() == 2 {
+        out.push_str("      change");
+    }
+    out.push('\n');
+    for (label, value, decimals) in METRIC_ROWS {
+        out.push_str(&pad(label, LABEL_WIDTH));
+        for (_, metrics) in columns {
+            let _ = write!(out, "{:>12.*}", decimals, value(metrics));
+        }
+        if let [(_, a), (_, b)] = columns {
+            let (a, b) = (value(a), value(b));
+            if b != 0.0 && a.is_finite() && b.is_finite() {
+                let _ = write!(out, "{:>+11.1}%", 100.0 * (a - b) / b);
+            }
+        }
+        out.push('\n');
+    }
+    out
+}
+
+fn timings_line(t: &Timings) -> String {
+    format!(
+        "{}fit {:.1}, qp {:.1}, qss {:.1}, total {:.1}\n",
+        pad("timings (ms)", LABEL_WIDTH),
+        t.fit,
+        t.qp,
+        t.qss,
+        t.total
+    )
+}
+
+fn written_line(written: Option<&FsPath>, stations: usize) -> String {
+    match written {
+        Some(file) => {
+            format!(
+                "{}{} ({stations} stations)\n",
+                pad("line written to", LABEL_WIDTH),
+                file.display()
+            )
+        }
+        None => String::new(),
+    }
+}
+
+/// The readable report of `optimize`: the metrics table (optimized vs reference), the solver
+/// summary, the track-limit check and the stage timings.
+pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String {
+    let mut out = metrics_table(&[
+        ("optimized", &solution.metrics),
+        ("reference", &solution.reference.metrics),
+    ]);
+    let s = &solution.solver;
+    out.push('\n');
+    let _ = writeln!(
+        out,
+        "{}{} after {} iterations ({} QPs), {} variables, {} of {} limit rows",
+        pad("solver", LABEL_WIDTH),
+        s.status,
+        s.iterations,
+        s.qp_count,
+        s.variables,
+        s.constraints,
+        s.candidate_constraints
+    );
+    if !s.objective_history.is_empty() {
+        let history: Vec<String> = s
+            .objective_history
+            .iter()
+            .map(|v| format!("{v:.5}"))
+            .collect();
+        let _ = writeln!(
+            out,
+            "{}{}",
+            pad("∫κ² ds per iteration", LABEL_WIDTH),
+            history.join(" → ")
+        );
+    }
+    let _ = writeln!(
+        out,
+        "{}max violation {:.3} m, min edge distance {:.3} m",
+        pad("track limits", LABEL_WIDTH),
+        solution.max_track_limit_violation_m,
+        solution.min_edge_distance_m
+    );
+    out.push_str(&timings_line(&solution.timings_ms));
+    out.push_str(&written_line(written, solution.path.s_m.len()));
+    out
+}
+
+/// The readable report of `evaluate`: the metrics table, the track-limit check when a track
+/// was given, and the stage timings.
+pub fn evaluation_report(evaluation: &Evaluation, written: Option<&FsPath>) -> String {
+    let mut out = metrics_table(&[("line", &evaluation.metrics)]);
+    out.push('\n');
+    if let (Some(violation), Some(distance)) = (
+        evaluation.max_track_limit_violation_m,
+        evaluation.min_edge_distance_m,
+    ) {
+        let _ = writeln!(
+            out,
+            "{}max violation {violation:.3} m, min edge distance {distance:.3} m",
+            pad("track limits", LABEL_WIDTH)
+        );
+    }
+    out.push_str(&timings_line(&evaluation.timings_ms));
+    out.push_str(&written_line(written, evaluation.path.s_m.len()));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+    use raceline::solution::{Reference, SolverReport, SplineDoc};
+
+    use super::*;
+
+    fn parse(args: &[&str]) -> Cli {
+        Cli::try_parse_from(std::iter::once("raceline").chain(args.iter().copied())).unwrap()
+    }
+
+    fn optimize_args(args: &[&str]) -> OptimizeArgs {
+        match parse(&[&["optimize"], args].concat()).command {
+            Command::Optimize(a) => a,
+            Command::Evaluate(_) => unreachable!("parsed optimize"),
+        }
+    }
+
+    /// A file in the temp dir, removed when dropped.
+    struct TempFile(PathBuf);
+
+    impl TempFile {
+        fn new(name: &str, contents: &str) -> TempFile {
+            let path =
+                std::env::temp_dir().join(format!("raceline-cli-{}-{name}", std::process::id()));
+            std::fs::write(&path, contents).unwrap();
+            TempFile(path)
+        }
+        fn arg(&self) -> &str {
+            self.0.to_str().unwrap()
+        }
+    }
+
+    impl Drop for TempFile {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+
+    const SQUARE: &str = "# x_m,y_m,w_tr_right_m,w_tr_left_m\n\
+        0,0,5,5\n50,0,5,5\n100,0,5,5\n100,50,5,5\n100,100,5,5\n50,100,5,5\n0,100,5,5\n0,50,5,5\n";
+
+    #[test]
+    fn clap_definition_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn unset_flags_keep_the_core_defaults_and_no_track_means_the_demo() {
+        let problem = optimize_args(&[]).problem().unwrap();
+        assert_eq!(problem.vehicle, Vehicle::default());
+        assert_eq!(problem.options, Options::default());
+        assert_eq!(problem.track, demo_track());
+    }
+
+    #[test]
+    fn every_flag_reaches_the_problem() {
+        let args = optimize_args(&[
+            "--accel-mps2",
+            "8",
+            "--brake-mps2",
+            "18",
+            "--lat-left-mps2",
+            "12",
+            "--lat-right-mps2",
+            "11",
+            "--v-max-mps",
+            "80",
+            "--vehicle-width-m",
+            "1.8",
+            "--margin-m",
+            "0.25",
+            "--traction",
+            "diamond",
+            "--step-m",
+            "2.5",
+            "--control-points",
+            "120",
+            "--knots",
+            "uniform",
+            "--parameterization",
+            "free_xy",
+            "--linearization",
+            "frozen",
+            "--iterations",
+            "4",
+            "--tolerance",
+            "1e-3",
+            "--trust-region-m",
+            "0.75",
+        ]);
+        let problem = args.problem().unwrap();
+        let v = problem.vehicle.params();
+        let expected = VehicleParams {
+            accel_mps2: 8.0,
+            brake_mps2: 18.0,
+            lat_left_mps2: 12.0,
+            lat_right_mps2: 11.0,
+            v_max_mps: 80.0,
+            vehicle_width_m: 1.8,
+            margin_m: 0.25,
+            traction: Traction::Diamond,
+        };
+        assert_eq!(v, &expected);
+        let o = problem.options.params();
+        let expected = OptionsParams {
+            step_m: 2.5,
+            control_points: Some(120),
+            control_spacing_m: None,
+            knots: KnotPlacement::Uniform,
+            parameterization: Parameterization::FreeXy,
+            linearization: Linearization::Frozen,
+            iterations: 4,
+            tolerance: 1e-3,
+            trust_region_m: 0.75,
+        };
+        assert_eq!(o, &expected);
+        let spacing = optimize_args(&["--control-spacing-m", "40"])
+            .options
+            .params();
+        assert_eq!(
+            (spacing.control_points, spacing.control_spacing_m),
+            (None, Some(40.0))
+        );
+    }
+
+    #[test]
+    fn out_of_range_values_are_invalid_input_with_exit_code_2() {
+        let failure = optimize_args(&["--accel-mps2", "-3"])
+            .problem()
+            .unwrap_err();
+        assert_eq!(failure.exit_code(), 2);
+        assert_eq!(
+            failure.to_string(),
+            "invalid vehicle.accel_mps2: must be a finite number > 0, got -3"
+        );
+        let failure = optimize_args(&["--step-m", "0"]).problem().unwrap_err();
+        assert!(failure.to_string().contains("options.step_m") && failure.exit_code() == 2);
+    }
+
+    #[test]
+    fn clap_rejects_unknown_enum_values_and_both_control_flags() {
+        let parse = |args: &[&str]| Cli::try_parse_from([&["raceline", "optimize"], args].concat());
+        let e = parse(&["--traction", "circle"]).unwrap_err().to_string();
+        assert!(e.contains("unknown traction model \"circle\""), "{e}");
+        assert!(parse(&["--knots", "random"]).is_err());
+        assert!(parse(&["--control-points", "100", "--control-spacing-m", "50"]).is_err());
+        assert_eq!(parse(&["--bogus"]).unwrap_err().exit_code(), 2);
+    }
+
+    #[test]
+    fn reads_csv_and_json_track_files() {
+        let csv = TempFile::new("square.csv", SQUARE);
+        let from_csv = optimize_args(&[csv.arg()]).problem().unwrap().track;
+        assert_eq!(from_csv.points().len(), 8);
+        let doc = serde_json::json!({ "points": from_csv.points() }).to_string();
+        let json = TempFile::new("square.json", &doc);
+        assert_eq!(
+            optimize_args(&[json.arg()]).problem().unwrap().track,
+            from_csv
+        );
+        // Sniffed by content, too.
+        let json_named_txt = TempFile::new("square-json.txt", &doc);
+        assert_eq!(
+            optimize_args(&[json_named_txt.arg()])
+                .problem()
+                .unwrap()
+                .track,
+            from_csv
+        );
+    }
+
+    #[test]
+    fn file_errors_name_the_file_and_map_to_exit_codes() {
+        let missing = optimize_args(&["/nonexistent/track.csv"])
+            .problem()
+            .unwrap_err();
+        assert_eq!(missing.exit_code(), 1);
+        assert!(missing
+            .to_string()
+            .starts_with("cannot read /nonexistent/track.csv: "));
+        let bad = TempFile::new("bad.csv", &SQUARE.replace("100,50,5,5", "100,5O,5,5"));
+        let failure = optimize_args(&[bad.arg()]).problem().unwrap_err();
+        assert_eq!(failure.exit_code(), 2);
+        let message = failure.to_string();
+        assert!(message.starts_with(bad.arg()), "{message}");
+        assert!(
+            message.contains("invalid track.csv: line 5: \"5O\" is not a number"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn evaluate_inputs_read_line_track_and_step() {
+        let line = TempFile::new("line.csv", "# x_m,y_m\n0,0\n10,0\n10,10\n5,15\n0,10\n");
+        let track = TempFile::new("eval-track.csv", SQUARE);
+        let cli = parse(&[
+            "evaluate",
+            line.arg(),
+            "--track",
+            track.arg(),
+            "--step-m",
+            "1.5",
+            "--v-max-mps",
+            "50",
+        ]);
+        let Command::Evaluate(args) = cli.command else {
+            unreachable!("parsed evaluate")
+        };
+        let inputs = args.inputs().unwrap();
+        assert_eq!(inputs.line.points().len(), 5);
+        assert_eq!(inputs.track.map(|t| t.points().len()), Some(8));
+        assert_eq!(inputs.step_m, 1.5);
+        assert_eq!(inputs.vehicle.params().v_max_mps, 50.0);
+        let Command::Evaluate(args) = parse(&["evaluate", line.arg()]).command else {
+            unreachable!()
+        };
+        let inputs = args.inputs().unwrap();
+        assert_eq!(inputs.step_m, OptionsParams::default().step_m);
+        assert!(inputs.track.is_none());
+        let Command::Evaluate(args) = parse(&["evaluate", line.arg(), "--step-m", "-1"]).command
+        else {
+            unreachable!()
+        };
+        assert_eq!(args.inputs().unwrap_err().exit_code(), 2);
+    }
+
+    #[test]
+    fn every_core_error_has_an_exit_code() {
+        let codes: Vec<u8> = [
+            Error::invalid("track", "x"),
+            Error::Infeasible {
+                message: "x".into(),
+            },
+            Error::Solver {
+                message: "x".into(),
+            },
+            Error::DeadlineExceeded {
+                elapsed_ms: 1.0,
+                limit_ms: 1.0,
+            },
+        ]
+        .into_iter()
+        .map(|e| Failure::from(e).exit_code())
+        .collect();
+        assert_eq!(codes, [2, 1, 1, 1]);
+    }
+
+    fn sample_path() -> Path {
+        Path {
+            s_m: vec![0.0, 3.0],
+            x_m: vec![1.0, 4.0],
+            y_m: vec![2.0, 2.0],
+            psi_rad: vec![-1.25, -1.25],
+            kappa_radpm: vec![0.0, 0.01],
+            vx_mps: vec![50.0, 51.0],
+            ax_mps2: vec![8.5, -2.0],
+            n_m: vec![0.0, 0.5],
+        }
+    }
+
+    fn sample_metrics(lap_time_s: f64) -> Metrics {
+        Metrics {
+            lap_time_s,
+            length_m: 4000.0,
+            avg_speed_mps: 4000.0 / lap_time_s,
+            max_speed_mps: 90.0,
+            min_speed_mps: 20.0,
+            max_lat_accel_mps2: 15.0,
+            max_accel_mps2: 10.0,
+            max_brake_mps2: 20.0,
+            kappa_sq_integral: 0.25,
+            max_abs_kappa_radpm: 0.05,
+        }
+    }
+
+    #[test]
+    fn path_csv_uses_tum_columns() {
+        let csv = path_csv(&sample_path()).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines[0], "# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2");
+        assert_eq!(
+            lines[2],
+            "3.0000000,4.0000000,2.0000000,-1.2500000,0.0100000,51.0000000,-2.0000000"
+        );
+        assert_eq!(lines.len(), 3);
+        // Our own line reader takes the x/y columns back by name.
+        let mut ragged = sample_path();
+        ragged.vx_mps.pop();
+        let failure = path_csv(&ragged).unwrap_err();
+        assert!(failure.to_string().contains("2 s_m values but 1 vx_mps"));
+    }
+
+    #[test]
+    fn reports_show_both_lines_solver_limits_and_timings() {
+        let solution = Solution {
+            spline: SplineDoc {
+                degree: 3,
+                periodic: true,
+                knots: vec![],
+                control_points: vec![],
+            },
+            path: sample_path(),
+            metrics: sample_metrics(80.0),
+            reference: Reference {
+                metrics: sample_metrics(100.0),
+            },
+            solver: SolverReport {
+                status: "solved".into(),
+                qp_count: 7,
+                iterations: 3,
+                variables: 70,
+                constraints: 55,
+                candidate_constraints: 2600,
+                objective_history: vec![0.5, 0.3, 0.25],
+            },
+            timings_ms: Timings {
+                fit: 1.0,
+                qp: 20.0,
+                qss: 2.0,
+                total: 23.5,
+            },
+            max_track_limit_violation_m: 0.0,
+            min_edge_distance_m: 1.0,
+        };
+        let text = solution_report(&solution, Some(FsPath::new("out.csv")));
+        assert!(text.contains("optimized   reference"), "{text}");
+        let lap = text
+            .lines()
+            .find(|l| l.starts_with("lap time (s)"))
+            .unwrap();
+        assert!(lap.ends_with("80.000     100.000      -20.0%"), "{lap}");
+        assert!(
+            text.contains("solved after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows")
+        );
+        assert!(text.contains("0.50000 → 0.30000 → 0.25000"));
+        assert!(text.contains("max violation 0.000 m, min edge distance 1.000 m"));
+        assert!(text.contains("fit 1.0, qp 20.0, qss 2.0, total 23.5"));
+        assert!(text.contains("out.csv (2 stations)"));
+        // Labels with multi-byte characters line up with the others.
+        let columns: Vec<usize> = text.lines().take(11).map(|l| l.chars().count()).collect();
+        assert!(columns[1..].iter().all(|&c| c == columns[1]), "{text}");
+        let json: serde_json::Value = serde_json::from_str(&to_json(&solution).unwrap()).unwrap();
+        assert_eq!(json["solver"]["qp_count"], 7);
+
+        let evaluation = Evaluation {
+            path: sample_path(),
+            metrics: sample_metrics(90.0),
+            timings_ms: Timings::default(),
+            max_track_limit_violation_m: Some(0.125),
+            min_edge_distance_m: Some(0.875),
+        };
+        let text = evaluation_report(&evaluation, None);
+        assert!(
+            text.contains("max violation 0.125 m, min edge distance 0.875 m"),
+            "{text}"
+        );
+        assert!(!text.contains("line written"));
+        let no_track = Evaluation {
+            max_track_limit_violation_m: None,
+            min_edge_distance_m: None,
+            ..evaluation
+        };
+        assert!(!evaluation_report(&no_track, None).contains("track limits"));
+    }
+}
