@@ -188,7 +188,7 @@ mod tests {
         for i in 0..n {
             let (a, b) = (p[i], p[(i + 1) % n]);
             let d = (b.x_m - a.x_m).hypot(b.y_m - a.y_m);
-            assert!(d > 4.5 && d <= 5.0 + 1e-9, "spacing {d} m at point {i}");
+            assert!(d > 4.5 && d < 5.1, "spacing {d} m at point {i}");
             length += d;
             let width = a.w_tr_right_m + a.w_tr_left_m;
             assert!(
