@@ -76,6 +76,15 @@ pub fn station_rows(reference: &PeriodicSpline, us: &[f64], geo: &TrackGeometry,
     Ok(rows)
 }
 
+/// How a dense check finds where along the track a spline point is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Hints {
+    /// The spline's parameter is the centre line's chord length (splines fitted here).
+    Parameter,
+    /// Follow the line along the track from a global search at its start (foreign lines).
+    Follow,
+}
+
 /// Result of a dense check.
 #[derive(Debug, Clone)]
 pub struct DenseCheck {
@@ -100,7 +109,7 @@ const TRACK_WINDOW: usize = 2;
 /// interpolation between samples errs by at most `|T''| MID_M² / 8` (< 2 mm). Where the
 /// nearest point is a vertex (a kink of the clearance, the sharp inside vertices), the
 /// neighbourhood is resampled again every [`FINE_M`].
-pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> DenseCheck {
+pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64, hints: Hints) -> DenseCheck {
     let poly = PolySpline::new(spline);
     let t0 = spline.knots.start();
     let period = spline.knots.period();
@@ -110,10 +119,19 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> Dens
     let mut min_cl = f64::INFINITY;
     let mut flagged = vec![false; n];
     let mut segs = vec![[0usize; 2]; n];
+    let mut prev = None;
     for k in 0..n {
         let u = t0 + k as f64 * h;
-        let hint = geo.hint(u);
-        let (c, sg) = geo.clearance_near(poly.eval(u).p, [hint, hint], geo.window);
+        let q = poly.eval(u).p;
+        let hint = match hints {
+            Hints::Parameter => geo.hint(u),
+            Hints::Follow => {
+                let h = geo.locate(q, prev);
+                prev = Some(h);
+                h
+            }
+        };
+        let (c, sg) = geo.clearance_near(q, [hint, hint], geo.window);
         min_cl = min_cl.min(c.min());
         flagged[k] = c.min() < band;
         segs[k] = sg;
@@ -135,10 +153,10 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> Dens
             i += 1;
         }
         let u_end = t0 + (start + i - 1) as f64 * h + 0.5 * h;
-        let steps = (((u_end - u_start) / h) as usize) * mid_sub;
+        let steps = (((u_end - u_start) / h).round().max(1.0) as usize) * mid_sub;
         let hm = (u_end - u_start) / steps as f64;
         run.clear();
-        let mut sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
+        let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
             let q = poly.eval(u).p;
             let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
             *hints = sg;

@@ -11,11 +11,11 @@ use std::time::Instant;
 
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
-use crate::limits::{dense_check, station_rows};
+use crate::limits::{dense_check, station_rows, Hints};
 use crate::metrics::{self, Metrics};
 use crate::options::{Options, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value};
-use crate::qp::{solve, Dof, LimitRow, Qp, QpStatus};
+use crate::qp::{solve, Dof, Qp, QpStatus};
 use crate::reference;
 use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings};
 use crate::spline::arclength::ArcTable;
@@ -40,12 +40,16 @@ pub struct Problem {
 const SCREEN_SLACK_M: f64 = 0.05;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
 const SCREEN_STRIDE: usize = 8;
+/// A row a step violates joins with this many station rows on either side (same edge).
+const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
 const ROW_TOL_M: f64 = 1e-6;
 /// After the iteration cap, at most this many extra iterations repair dense-check violations.
 const REPAIR_ITERATIONS: usize = 4;
+/// While repairing a dense-check violation, a step may raise `∫κ² ds` by this fraction.
+const REPAIR_COST_SLACK: f64 = 0.05;
 /// Dense-check violations below this are accepted as converged, m.
-const DENSE_TOL_M: f64 = 5e-3;
+const DENSE_TOL_M: f64 = 1e-2;
 /// Relative damping ε of the normal-only QP and the free x/y QP.
 const DAMPING_NORMAL: f64 = 1e-7;
 const DAMPING_FREE_XY: f64 = 1e-4;
@@ -181,12 +185,12 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         iterations += 1;
         let lin = linearize(&refl.stations, &knots, &ctrl, &dof, opts.linearization, &frozen_w);
         let values: Vec<f64> = rows.iter().map(|r| row_value(r, &knots, &ctrl)).collect();
-        // the screened set: rows near the current line, every cut, and on the first QP a
-        // sparse subset of the stations so the first step stays bounded
+        // the screened set: rows near the current line, every cut, and a sparse subset of the
+        // stations that keeps every step inside the track (the GN model is nearly flat in
+        // some directions, and without rows nothing bounds a step along them)
         for (i, r) in rows.iter().enumerate() {
-            active[i] = values[i] - r.bound < SCREEN_SLACK_M
-                || i >= n_station_rows
-                || (iterations == 1 && (i / 2) % SCREEN_STRIDE == 0);
+            let stride = if iterations == 1 { SCREEN_STRIDE } else { 2 * SCREEN_STRIDE };
+            active[i] = values[i] - r.bound < SCREEN_SLACK_M || i >= n_station_rows || (i / 2) % stride == 0;
         }
         // screening rounds: solve with the active rows, add any others the step violates
         let step = loop {
@@ -205,7 +209,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             last_rows = qp.a.len();
             let tq = Instant::now();
             let out = solve(&qp, clock.remaining_s()?);
-            if std::env::var("RL_DEBUG").is_ok() { eprintln!("qp {} rows {} iters {} {:.2} ms", qp_count, qp.a.len(), out.iterations, tq.elapsed().as_secs_f64()*1e3); }
+            if std::env::var("RL_DEBUG").is_ok() { eprintln!("qp {} rows {} iters {} {:.2} ms {} maxstep {:.3}", qp_count, qp.a.len(), out.iterations, tq.elapsed().as_secs_f64()*1e3, out.raw_status, out.x.iter().fold(0.0f64, |a, b| a.max(b.abs()))); }
             qp_count += 1;
             match out.status {
                 QpStatus::Solved => {}
@@ -229,8 +233,9 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let mut added = 0;
             for (i, r) in rows.iter().enumerate() {
                 if !active[i] && row_value(r, &knots, &trial_ctrl) - r.bound < -ROW_TOL_M {
-                    for k in [i.saturating_sub(4), i.saturating_sub(2), i, i + 2, i + 4] {
-                        if k < rows.len() && k < n_station_rows && !active[k] {
+                    let lo = if i >= 2 * SCREEN_NEIGHBOURS { i - 2 * SCREEN_NEIGHBOURS } else { i % 2 };
+                    for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
+                        if k < n_station_rows && !active[k] {
                             active[k] = true;
                             added += 1;
                         }
@@ -251,7 +256,8 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let trial: Vec<f64> = z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
             let trial_ctrl = dof.apply(&c0, &trial);
             let trial_cost = exact_cost(&refl.stations, &knots, &trial_ctrl);
-            if repairing || trial_cost < cost {
+            let admissible = trial_cost.is_finite() && (trial_cost < cost || (repairing && trial_cost < cost * (1.0 + REPAIR_COST_SLACK)));
+            if admissible {
                 z = trial;
                 ctrl = trial_ctrl;
                 accepted = true;
@@ -263,16 +269,13 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 }
                 break;
             }
-            if repairing {
-                break;
-            }
         }
         if !accepted {
             status = "solved";
         }
         clock.remaining_s()?;
         let td = Instant::now();
-        check = dense_check(&PeriodicSpline::new(knots.clone(), ctrl.clone()), &geo, m);
+        check = dense_check(&PeriodicSpline::new(knots.clone(), ctrl.clone()), &geo, m, Hints::Parameter);
         if std::env::var("RL_DEBUG").is_ok() { eprintln!("dense {:.2} ms cuts {} min {:.3}", td.elapsed().as_secs_f64()*1e3, check.cuts.len(), check.min_clearance_m); }
         let mut new_cuts = 0;
         for cut in check.cuts.drain(..) {
@@ -378,10 +381,37 @@ fn path_metrics(path: &Path, length: f64, vehicle: &Vehicle) -> Metrics {
     metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile)
 }
 
-/// Evaluate a given closed line: periodic interpolating cubic spline through its points,
-/// resampled at `step_m`, QSS and metrics; with a track, also the dense limit check.
+/// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
+/// at their chord-length parameters), resampled at `step_m`, QSS and metrics; with a track,
+/// also the dense limit check and the lateral offsets.
 pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Result<Evaluation> {
-    let _ = (line, track, vehicle, step_m, chord_params as fn(&[[f64; 2]]) -> (Vec<f64>, f64), fit_periodic as fn(PeriodicKnots, &[f64], &[[f64; 2]], f64) -> std::result::Result<PeriodicSpline, crate::spline::fit::FitError>);
-    let _: Option<LimitRow> = None;
-    todo!()
+    let clock = Clock { start: Instant::now(), deadline: None };
+    if !(step_m.is_finite() && (0.1..=50.0).contains(&step_m)) {
+        return Err(Error::invalid("options.step_m", format!("must be between 0.1 and 50 m, got {step_m}")));
+    }
+    let pts = line.points();
+    let (u, period) = chord_params(pts);
+    let mut knots = u.clone();
+    knots.push(period);
+    let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
+    let t_fit = clock.ms();
+    let geo = track.map(TrackGeometry::new);
+    let (path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
+    let metrics = path_metrics(&path, length, vehicle);
+    let (viol, min_edge) = match &geo {
+        Some(g) => {
+            let m = vehicle.clearance_m();
+            let c = dense_check(&spline, g, m, Hints::Follow);
+            (Some((m - c.min_clearance_m).max(0.0)), Some(c.min_clearance_m))
+        }
+        None => (None, None),
+    };
+    let total = clock.ms();
+    Ok(Evaluation {
+        path,
+        metrics,
+        timings_ms: Timings { fit: t_fit, qp: 0.0, qss: total - t_fit, total },
+        max_track_limit_violation_m: viol,
+        min_edge_distance_m: min_edge,
+    })
 }

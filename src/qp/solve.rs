@@ -35,20 +35,55 @@ pub struct QpOutcome {
     pub z: Vec<f64>,
 }
 
+/// A CSC matrix from (row, col, value) triplets, summing duplicates: a counting sort by
+/// column, then a small sort and merge within each column (columns here hold a handful of
+/// entries, so this is linear where a global sort of the triplets is not).
+fn csc_from_triplets(m: usize, n: usize, triplets: impl Iterator<Item = (usize, usize, f64)> + Clone) -> CscMatrix<f64> {
+    let mut count = vec![0usize; n + 1];
+    for (_, j, _) in triplets.clone() {
+        count[j + 1] += 1;
+    }
+    for j in 0..n {
+        count[j + 1] += count[j];
+    }
+    let mut next = count.clone();
+    let total = count[n];
+    let mut entries = vec![(0usize, 0.0f64); total];
+    for (i, j, v) in triplets {
+        entries[next[j]] = (i, v);
+        next[j] += 1;
+    }
+    let mut colptr = Vec::with_capacity(n + 1);
+    let mut rowval = Vec::with_capacity(total);
+    let mut nzval = Vec::with_capacity(total);
+    colptr.push(0);
+    for j in 0..n {
+        let col = &mut entries[count[j]..count[j + 1]];
+        col.sort_unstable_by_key(|e| e.0);
+        for &(i, v) in col.iter() {
+            if rowval.len() > *colptr.last().unwrap() && *rowval.last().unwrap() == i {
+                *nzval.last_mut().unwrap() += v;
+            } else {
+                rowval.push(i);
+                nzval.push(v);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(m, n, colptr, rowval, nzval)
+}
+
 /// Solve `qp` within `time_limit_s` seconds (infinite when `None`).
 pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
+    let t_build = std::time::Instant::now();
     let n = qp.n;
-    let p = CscMatrix::new_from_triplets(n, n, qp.p.0.clone(), qp.p.1.clone(), qp.p.2.clone());
+    let p = csc_from_triplets(n, n, qp.p.0.iter().zip(&qp.p.1).zip(&qp.p.2).map(|((&i, &j), &v)| (i, j, v)));
     let m = qp.a.len();
-    let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
-    for (r, row) in qp.a.iter().enumerate() {
-        for &(c, v) in row {
-            ai.push(r);
-            aj.push(c);
-            av.push(v);
-        }
-    }
-    let a = CscMatrix::new_from_triplets(m, n, ai, aj, av);
+    let a = csc_from_triplets(
+        m,
+        n,
+        qp.a.iter().enumerate().flat_map(|(r, row)| row.iter().map(move |&(c, v)| (r, c, v))),
+    );
     let cones = if m > 0 { vec![SupportedConeT::NonnegativeConeT(m)] } else { vec![] };
     let mut settings = DefaultSettings::<f64> {
         verbose: false,
@@ -71,7 +106,9 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
             }
         }
     };
+    let t_setup = std::time::Instant::now();
     solver.solve();
+    if std::env::var("RL_DEBUG").is_ok() { eprintln!("  clarabel solve {:.3} ms (setup+build before: {:.3} ms)", t_setup.elapsed().as_secs_f64()*1e3, t_build.elapsed().as_secs_f64()*1e3 - t_setup.elapsed().as_secs_f64()*1e3); }
     let sol = &solver.solution;
     let status = match sol.status {
         SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Solved,
