@@ -1,28 +1,38 @@
+//! Developer tool: run the pipeline on one track repeatedly and print the solver report
+//! (for profiling: `perf record ./target/release/examples/dev_opt TRACK.csv 20`).
 use raceline::*;
 use std::time::Instant;
 fn main() {
-    let path = std::env::args().nth(1).unwrap();
-    let cp: Option<usize> = std::env::args().nth(2).map(|s| s.parse().unwrap());
-    let text = std::fs::read_to_string(&path).unwrap();
-    let pts: Vec<TrackPoint> = text.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).map(|l| {
-        let v: Vec<f64> = l.split(',').map(|x| x.trim().parse().unwrap()).collect();
-        TrackPoint { x_m: v[0], y_m: v[1], w_tr_right_m: v[2], w_tr_left_m: v[3] }
-    }).collect();
-    let track = Track::new(pts).unwrap();
+    let path = std::env::args().nth(1).expect("track csv");
+    let reps: usize = std::env::args()
+        .nth(2)
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(5);
+    let track = Track::from_csv(&std::fs::read_to_string(&path).unwrap()).unwrap();
     let mut op = OptionsParams::default();
-    op.control_points = cp;
-    if let Ok(k) = std::env::var("KNOTS") { op.knots = k.parse().unwrap(); }
-    if let Ok(k) = std::env::var("PARAM") { op.parameterization = k.parse().unwrap(); }
-    if let Ok(k) = std::env::var("LIN") { op.linearization = k.parse().unwrap(); }
-    if let Ok(k) = std::env::var("ITERS") { op.iterations = k.parse().unwrap(); }
-    let problem = Problem { track, vehicle: Vehicle::default(), options: Options::new(op).unwrap() };
-    let t = Instant::now();
-    let mut r = None;
-    for _ in 0..5 { r = Some(raceline::pipeline::optimize_line_until(&problem, None)); }
-    let dt = t.elapsed().as_secs_f64() * 1e3 / 5.0;
-    match r.unwrap() {
-        Ok(l) => println!("{path}: {dt:.2} ms fit {:.2} qp {:.2} resid {:.2} minclr {:.3} hist {:?} qps {} it {} rows {}/{} {}",
-            l.fit_ms, l.qp_ms, l.fit_residual_max_m, l.min_clearance_m, l.report.objective_history.iter().map(|v| (v*1e4).round()/1e4).collect::<Vec<_>>(), l.report.qp_count, l.report.iterations, l.report.constraints, l.report.candidate_constraints, l.report.status),
+    if let Ok(k) = std::env::var("CP") {
+        op.control_points = Some(k.parse().unwrap());
+    }
+    if let Ok(k) = std::env::var("SPACING") {
+        op.control_spacing_m = Some(k.parse().unwrap());
+    }
+    let problem = Problem {
+        track,
+        vehicle: Vehicle::default(),
+        options: Options::new(op).unwrap(),
+    };
+    let mut times = Vec::new();
+    let mut last = None;
+    for _ in 0..reps {
+        let t = Instant::now();
+        last = Some(optimize(&problem));
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    match last.unwrap() {
+        Ok(s) => println!("{path}: median {:.2} ms; last: {:?}; qps {} it {} rows {}/{} lap {:.3} k2 {:.4} viol {:.3}",
+            times[times.len() / 2], s.timings_ms, s.solver.qp_count, s.solver.iterations, s.solver.constraints, s.solver.candidate_constraints,
+            s.metrics.lap_time_s, s.metrics.kappa_sq_integral, s.max_track_limit_violation_m),
         Err(e) => println!("{path}: error {e}"),
     }
 }

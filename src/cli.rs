@@ -26,7 +26,7 @@ use raceline::{
 use serde::Serialize;
 use tracing::info;
 
-use crate::demo::demo_track;
+use raceline::demo::demo_track;
 
 /// Spline-based minimum-curvature racing lines.
 #[derive(Debug, Parser)]

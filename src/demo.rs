@@ -10,7 +10,7 @@
 
 use std::f64::consts::TAU;
 
-use raceline::{Track, TrackPoint};
+use crate::{Track, TrackPoint};
 
 /// One piece of the centre line.
 #[derive(Clone, Copy)]

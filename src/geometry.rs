@@ -74,7 +74,11 @@ impl ClosedPolyline {
         let n = pts.len();
         let dirs: Vec<V2> = (0..n).map(|k| sub(pts[(k + 1) % n], pts[k])).collect();
         let inv_len2 = dirs.iter().map(|d| 1.0 / dot(*d, *d)).collect();
-        ClosedPolyline { pts, dirs, inv_len2 }
+        ClosedPolyline {
+            pts,
+            dirs,
+            inv_len2,
+        }
     }
 
     fn seg(&self, k: usize) -> (V2, V2) {
@@ -114,7 +118,12 @@ impl ClosedPolyline {
             cross(sub(b, a), sub(q, a))
         };
         let d = d2.sqrt();
-        Nearest { signed_left: if side < 0.0 { -d } else { d }, point: p, seg: k, t }
+        Nearest {
+            signed_left: if side < 0.0 { -d } else { d },
+            point: p,
+            seg: k,
+            t,
+        }
     }
 
     /// First point along `origin + t·dir` (`dir` a unit vector, `t ≥ 0`) whose distance to
@@ -140,7 +149,8 @@ impl ClosedPolyline {
             let along = dot(fa, e);
             let h0 = dot(fa, nrm);
             let inside_slab = (0.0..=len).contains(&along) && h0.abs() < dist;
-            let inside_caps = dot(fa, fa) < dist * dist || dot(sub(origin, b), sub(origin, b)) < dist * dist;
+            let inside_caps =
+                dot(fa, fa) < dist * dist || dot(sub(origin, b), sub(origin, b)) < dist * dist;
             if inside_slab || inside_caps {
                 return RayHit::StartsInside;
             }
@@ -229,12 +239,20 @@ impl TrackGeometry {
         for i in 0..n {
             let nrm = left_normal(sub(pts[(i + 1) % n], pts[(i + n - 1) % n]));
             let p = &track.points()[i];
-            left.push([pts[i][0] + p.w_tr_left_m * nrm[0], pts[i][1] + p.w_tr_left_m * nrm[1]]);
-            right.push([pts[i][0] - p.w_tr_right_m * nrm[0], pts[i][1] - p.w_tr_right_m * nrm[1]]);
+            left.push([
+                pts[i][0] + p.w_tr_left_m * nrm[0],
+                pts[i][1] + p.w_tr_left_m * nrm[1],
+            ]);
+            right.push([
+                pts[i][0] - p.w_tr_right_m * nrm[0],
+                pts[i][1] - p.w_tr_right_m * nrm[1],
+            ]);
         }
         let (chord, period) = crate::spline::fit::chord_params(&pts);
         let mean = period / n as f64;
-        let window = ((WINDOW_M / mean).ceil() as usize + 2).min(n / 2 - 1).max(1);
+        let window = ((WINDOW_M / mean).ceil() as usize + 2)
+            .min(n / 2 - 1)
+            .max(1);
         TrackGeometry {
             w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
             w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),
@@ -260,7 +278,12 @@ impl TrackGeometry {
 
     /// Clearance with a separate hint per edge (left, right) and a given window; also returns
     /// the nearest segment of each edge, to hint the next query of a point moving along.
-    pub fn clearance_near(&self, q: V2, hints: [usize; 2], window: usize) -> (Clearance, [usize; 2]) {
+    pub fn clearance_near(
+        &self,
+        q: V2,
+        hints: [usize; 2],
+        window: usize,
+    ) -> (Clearance, [usize; 2]) {
         let l = self.left.nearest(q, hints[0], window);
         let r = self.right.nearest(q, hints[1], window);
         (
@@ -296,9 +319,13 @@ impl TrackGeometry {
         };
         let candidates: Box<dyn Iterator<Item = usize>> = match prev {
             None => Box::new(0..n),
-            Some(p) => Box::new((0..=2 * self.window).map(move |o| (p + 2 * n + o - self.window) % n)),
+            Some(p) => {
+                Box::new((0..=2 * self.window).map(move |o| (p + 2 * n + o - self.window) % n))
+            }
         };
-        candidates.min_by(|&a, &b| d2(a).total_cmp(&d2(b))).unwrap_or(0)
+        candidates
+            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
+            .unwrap_or(0)
     }
 }
 
@@ -331,6 +358,9 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        assert!(matches!(p.ray_within([5.0, 0.5], [0.0, 1.0], 1.0, 0, 1), RayHit::StartsInside));
+        assert!(matches!(
+            p.ray_within([5.0, 0.5], [0.0, 1.0], 1.0, 0, 1),
+            RayHit::StartsInside
+        ));
     }
 }

@@ -1,6 +1,9 @@
 //! raceline: spline-based minimum-curvature racing lines.
 #![warn(missing_docs)]
+// Index loops mirror the formulas (basis index r, station j, control point i) they implement.
+#![allow(clippy::needless_range_loop)]
 
+pub mod demo;
 pub mod error;
 pub mod metrics;
 pub mod options;

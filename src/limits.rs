@@ -29,7 +29,15 @@ pub const FINE_M: f64 = 0.05;
 /// Local clearance minima below `m + CUT_BAND_M` become cut rows.
 pub const CUT_BAND_M: f64 = 0.01;
 
-fn limit_row(knots: &PeriodicKnots, u: f64, q: [f64; 2], edge: [f64; 2], m: f64, inside: bool, left: bool) -> Option<LimitRow> {
+fn limit_row(
+    knots: &PeriodicKnots,
+    u: f64,
+    q: [f64; 2],
+    edge: [f64; 2],
+    m: f64,
+    inside: bool,
+    left: bool,
+) -> Option<LimitRow> {
     let d = [q[0] - edge[0], q[1] - edge[1]];
     let len = d[0].hypot(d[1]);
     if len < 1e-9 {
@@ -38,12 +46,25 @@ fn limit_row(knots: &PeriodicKnots, u: f64, q: [f64; 2], edge: [f64; 2], m: f64,
     let s = if inside { 1.0 / len } else { -1.0 / len };
     let g = [d[0] * s, d[1] * s];
     let (span, b) = knots.basis(u);
-    Some(LimitRow { u, span, b0: b[0], g, bound: g[0] * edge[0] + g[1] * edge[1] + m, left })
+    Some(LimitRow {
+        u,
+        span,
+        b0: b[0],
+        g,
+        bound: g[0] * edge[0] + g[1] * edge[1] + m,
+        left,
+    })
 }
 
 /// Edge-matched rows at the parameters `us` of the reference spline: left then right for
 /// each parameter. Fails with [`Error::Infeasible`] where the track is too narrow.
-pub fn station_rows(reference: &PeriodicSpline, us: &[f64], geo: &TrackGeometry, m: f64, s_of_u: impl Fn(f64) -> f64) -> Result<Vec<LimitRow>> {
+pub fn station_rows(
+    reference: &PeriodicSpline,
+    us: &[f64],
+    geo: &TrackGeometry,
+    m: f64,
+    s_of_u: impl Fn(f64) -> f64,
+) -> Result<Vec<LimitRow>> {
     let mut rows = Vec::with_capacity(2 * us.len());
     for &u in us {
         let c = reference.eval(u);
@@ -99,6 +120,11 @@ pub struct DenseCheck {
 /// vertex, where it jumps to a neighbouring segment).
 const TRACK_WINDOW: usize = 2;
 
+/// Coarse samples between full-window searches.
+const RESYNC: usize = 8;
+/// Segments searched on each side of the previous nearest one between coarse samples.
+const COARSE_TRACK_WINDOW: usize = 3;
+
 /// Check `spline` densely against the raw edges with clearance `m`.
 ///
 /// Coarse samples every [`COARSE_M`]: clearance is Lipschitz (|T'| ≤ 1.2 assumed), so only
@@ -109,7 +135,12 @@ const TRACK_WINDOW: usize = 2;
 /// interpolation between samples errs by at most `|T''| MID_M² / 8` (< 2 mm). Where the
 /// nearest point is a vertex (a kink of the clearance, the sharp inside vertices), the
 /// neighbourhood is resampled again every [`FINE_M`].
-pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64, hints: Hints) -> DenseCheck {
+pub fn dense_check(
+    spline: &PeriodicSpline,
+    geo: &TrackGeometry,
+    m: f64,
+    hints: Hints,
+) -> DenseCheck {
     let poly = PolySpline::new(spline);
     let t0 = spline.knots.start();
     let period = spline.knots.period();
@@ -120,18 +151,25 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64, hints: 
     let mut flagged = vec![false; n];
     let mut segs = vec![[0usize; 2]; n];
     let mut prev = None;
+    let mut tracked = [0usize; 2];
     for k in 0..n {
         let u = t0 + k as f64 * h;
         let q = poly.eval(u).p;
-        let hint = match hints {
-            Hints::Parameter => geo.hint(u),
-            Hints::Follow => {
-                let h = geo.locate(q, prev);
-                prev = Some(h);
-                h
-            }
+        // a full-window search every RESYNC samples, tracking the nearest segments between
+        let (c, sg) = if k % RESYNC == 0 {
+            let hint = match hints {
+                Hints::Parameter => geo.hint(u),
+                Hints::Follow => {
+                    let h = geo.locate(q, prev);
+                    prev = Some(h);
+                    h
+                }
+            };
+            geo.clearance_near(q, [hint, hint], geo.window)
+        } else {
+            geo.clearance_near(q, tracked, COARSE_TRACK_WINDOW)
         };
-        let (c, sg) = geo.clearance_near(q, [hint, hint], geo.window);
+        tracked = sg;
         min_cl = min_cl.min(c.min());
         flagged[k] = c.min() < band;
         segs[k] = sg;
@@ -186,10 +224,21 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64, hints: 
                 if lo && hi && v < m + CUT_BAND_M {
                     let (u, q, c) = run[j];
                     let edge = if side { c.left_point } else { c.right_point };
-                    cuts.extend(limit_row(&spline.knots, spline.knots.wrap(u), q, edge, m, v > 0.0, side));
+                    cuts.extend(limit_row(
+                        &spline.knots,
+                        spline.knots.wrap(u),
+                        q,
+                        edge,
+                        m,
+                        v > 0.0,
+                        side,
+                    ));
                 }
             }
         }
     }
-    DenseCheck { min_clearance_m: min_cl, cuts }
+    DenseCheck {
+        min_clearance_m: min_cl,
+        cuts,
+    }
 }

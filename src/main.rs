@@ -8,7 +8,6 @@ use clap::Parser;
 use tracing_subscriber::EnvFilter;
 
 mod cli;
-mod demo;
 
 fn main() -> ExitCode {
     let args = cli::Cli::parse();

@@ -103,10 +103,10 @@ impl Default for OptionsParams {
 
 /// Mean centre-line length per control point of the default count: Monza's 5790 m over the
 /// paper's 102 control points.
-pub const DEFAULT_CONTROL_SPACING_M: f64 = 5790.0 / 102.0;
+pub const DEFAULT_CONTROL_SPACING_M: f64 = 30.0;
 
 /// Checked options.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Options {
     params: OptionsParams,
 }
@@ -171,16 +171,13 @@ impl Options {
 
     /// The control-point count for a centre line of `length_m`, at least 8.
     pub fn control_point_count(&self, length_m: f64) -> usize {
-        let spacing = self.params.control_spacing_m.unwrap_or(DEFAULT_CONTROL_SPACING_M);
+        let spacing = self
+            .params
+            .control_spacing_m
+            .unwrap_or(DEFAULT_CONTROL_SPACING_M);
         match self.params.control_points {
             Some(n) => n,
             None => ((length_m / spacing).round() as usize).max(8),
         }
-    }
-}
-
-impl Default for Options {
-    fn default() -> Self {
-        Options { params: OptionsParams::default() }
     }
 }

@@ -17,10 +17,12 @@ use crate::options::{Options, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value};
 use crate::qp::{solve, Dof, Qp, QpStatus};
 use crate::reference;
-use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings};
+use crate::solution::{
+    Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings,
+};
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::{chord_params, fit_periodic};
-use crate::spline::{PeriodicKnots, PeriodicSpline};
+use crate::spline::{PeriodicKnots, PeriodicSpline, PolySpline};
 use crate::track::{Line, Track};
 use crate::vehicle::Vehicle;
 use crate::velocity;
@@ -39,7 +41,8 @@ pub struct Problem {
 /// Rows whose slack at the current iterate is below this join the QP up front, m.
 const SCREEN_SLACK_M: f64 = 0.05;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
-const SCREEN_STRIDE: usize = 8;
+const SCREEN_STRIDE: usize = 16;
+const FIRST_STRIDE: usize = 8;
 /// A row a step violates joins with this many station rows on either side (same edge).
 const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
@@ -82,8 +85,14 @@ impl Clock {
         }
     }
     fn exceeded(&self) -> Error {
-        let limit = self.deadline.map(|d| (d - self.start).as_secs_f64() * 1e3).unwrap_or(f64::INFINITY);
-        Error::DeadlineExceeded { elapsed_ms: self.ms(), limit_ms: limit }
+        let limit = self
+            .deadline
+            .map(|d| (d - self.start).as_secs_f64() * 1e3)
+            .unwrap_or(f64::INFINITY);
+        Error::DeadlineExceeded {
+            elapsed_ms: self.ms(),
+            limit_ms: limit,
+        }
     }
 }
 
@@ -111,23 +120,33 @@ pub struct OptimizedLine {
 /// Optimize, abandoning the job with [`Error::DeadlineExceeded`] past `deadline` (enforced
 /// through the QP solver's time limit and between stages).
 pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<Solution> {
-    let clock = Clock { start: Instant::now(), deadline };
+    let clock = Clock {
+        start: Instant::now(),
+        deadline,
+    };
     let line = optimize_line(problem, &clock)?;
     let opts = problem.options.params();
     let m = problem.vehicle.clearance_m();
-    let (path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
-    let metrics_opt = path_metrics(&path, length, &problem.vehicle);
-    let (ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
-    let metrics_ref = path_metrics(&ref_path, ref_len, &problem.vehicle);
+    let (mut path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
+    let metrics_opt = path_metrics(&mut path, length, &problem.vehicle);
+    let (mut ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
+    let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
     Ok(Solution {
         spline: spline_doc(&line.spline),
         path,
         metrics: metrics_opt,
-        reference: RefDoc { metrics: metrics_ref },
+        reference: RefDoc {
+            metrics: metrics_ref,
+        },
         solver: line.report,
-        timings_ms: Timings { fit: line.fit_ms, qp: line.qp_ms, qss: total - t_qp, total },
+        timings_ms: Timings {
+            fit: line.fit_ms,
+            qp: line.qp_ms,
+            qss: total - t_qp,
+            total,
+        },
         max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
         min_edge_distance_m: line.min_clearance_m,
     })
@@ -135,7 +154,13 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
 
 /// Run the fit and the QP iterations of [`optimize`] without discretizing the result.
 pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
-    optimize_line(problem, &Clock { start: Instant::now(), deadline })
+    optimize_line(
+        problem,
+        &Clock {
+            start: Instant::now(),
+            deadline,
+        },
+    )
 }
 
 fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
@@ -144,7 +169,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let geo = TrackGeometry::new(&problem.track);
     let refl = reference::build(&problem.track, &problem.options)?;
     let knots = refl.spline.knots.clone();
-    let s_of_u = |u: f64| refl.arc.s_at(&refl.spline, knots.wrap(u));
+    let s_of_u = |u: f64| refl.arc.s_at(knots.wrap(u));
     let stride = ((6.0 / opts.step_m).round() as usize).max(1);
     let limit_us: Vec<f64> = refl.stations.iter().step_by(stride).map(|s| s.u).collect();
     let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, s_of_u)?;
@@ -155,9 +180,11 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let c0 = refl.spline.ctrl.clone();
     let s = c0.len();
     let dof = match opts.parameterization {
-        Parameterization::Normal => {
-            Dof::normal((0..s).map(|i| refl.spline.eval(knots.greville(i)).normal()).collect())
-        }
+        Parameterization::Normal => Dof::normal(
+            (0..s)
+                .map(|i| refl.spline.eval(knots.greville(i)).normal())
+                .collect(),
+        ),
         Parameterization::FreeXy => Dof::free_xy(s),
     };
     let n = dof.n_vars();
@@ -165,10 +192,17 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         Parameterization::Normal => DAMPING_NORMAL,
         Parameterization::FreeXy => DAMPING_FREE_XY,
     };
-    let frozen_w: Vec<f64> =
-        refl.stations.iter().map(|st| refl.spline.eval_basis(st.span, &st.b).speed() * st.du).collect();
-    let tangents: Vec<[f64; 2]> =
-        refl.stations.iter().step_by(stride).map(|st| refl.spline.eval_basis(st.span, &st.b).tangent()).collect();
+    let frozen_w: Vec<f64> = refl
+        .stations
+        .iter()
+        .map(|st| refl.spline.eval_basis(st.span, &st.b).speed() * st.du)
+        .collect();
+    let tangents: Vec<[f64; 2]> = refl
+        .stations
+        .iter()
+        .step_by(stride)
+        .map(|st| refl.spline.eval_basis(st.span, &st.b).tangent())
+        .collect();
 
     let mut z = vec![0.0; n];
     let mut ctrl = c0.clone();
@@ -183,14 +217,30 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut check;
     loop {
         iterations += 1;
-        let lin = linearize(&refl.stations, &knots, &ctrl, &dof, opts.linearization, &frozen_w);
+        if std::env::var("RL_DEBUG").is_ok() {
+            eprintln!("iteration {iterations}");
+        }
+        let lin = linearize(
+            &refl.stations,
+            &knots,
+            &ctrl,
+            &dof,
+            opts.linearization,
+            &frozen_w,
+        );
         let values: Vec<f64> = rows.iter().map(|r| row_value(r, &knots, &ctrl)).collect();
         // the screened set: rows near the current line, every cut, and a sparse subset of the
         // stations that keeps every step inside the track (the GN model is nearly flat in
         // some directions, and without rows nothing bounds a step along them)
         for (i, r) in rows.iter().enumerate() {
-            let stride = if iterations == 1 { SCREEN_STRIDE } else { 2 * SCREEN_STRIDE };
-            active[i] = values[i] - r.bound < SCREEN_SLACK_M || i >= n_station_rows || (i / 2) % stride == 0;
+            let stride = if iterations == 1 {
+                FIRST_STRIDE
+            } else {
+                SCREEN_STRIDE
+            };
+            active[i] = values[i] - r.bound < SCREEN_SLACK_M
+                || i >= n_station_rows
+                || (i / 2) % stride == 0;
         }
         // screening rounds: solve with the active rows, add any others the step violates
         let step = loop {
@@ -203,21 +253,31 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             if opts.parameterization == Parameterization::FreeXy {
                 let dl = opts.trust_region_m;
                 for (st, t) in refl.stations.iter().step_by(stride).zip(&tangents) {
-                    qp.push_band(st.span, &st.b[0], *t, -dl, dl, &knots, &dof);
+                    qp.push_band(st, *t, dl, &knots, &dof);
                 }
             }
-            last_rows = qp.a.len();
+            last_rows = active.iter().filter(|&&a| a).count();
             let tq = Instant::now();
             let out = solve(&qp, clock.remaining_s()?);
-            if std::env::var("RL_DEBUG").is_ok() { eprintln!("qp {} rows {} iters {} {:.2} ms {} maxstep {:.3}", qp_count, qp.a.len(), out.iterations, tq.elapsed().as_secs_f64()*1e3, out.raw_status, out.x.iter().fold(0.0f64, |a, b| a.max(b.abs()))); }
+            if std::env::var("RL_DEBUG").is_ok() {
+                eprintln!(
+                    "qp {} rows {} iters {} {:.2} ms {} maxstep {:.3}",
+                    qp_count,
+                    qp.a.len(),
+                    out.iterations,
+                    tq.elapsed().as_secs_f64() * 1e3,
+                    out.raw_status,
+                    out.x.iter().fold(0.0f64, |a, b| a.max(b.abs()))
+                );
+            }
             qp_count += 1;
             match out.status {
                 QpStatus::Solved => {}
                 QpStatus::Infeasible => {
                     return Err(Error::Infeasible {
                         message: format!(
-                            "no line keeps {m:.2} m from both edges (QP {qp_count} reported {}); the track is too narrow for the vehicle somewhere",
-                            out.raw_status
+                            "no line with {s} control points keeps {m:.2} m from both edges (QP {qp_count} reported {}); the reference fit is off the centre line by up to {:.2} m: use more control points or adaptive knots, or the track is too narrow for the vehicle",
+                            out.raw_status, refl.fit_residual_max_m
                         ),
                     })
                 }
@@ -233,7 +293,11 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let mut added = 0;
             for (i, r) in rows.iter().enumerate() {
                 if !active[i] && row_value(r, &knots, &trial_ctrl) - r.bound < -ROW_TOL_M {
-                    let lo = if i >= 2 * SCREEN_NEIGHBOURS { i - 2 * SCREEN_NEIGHBOURS } else { i % 2 };
+                    let lo = if i >= 2 * SCREEN_NEIGHBOURS {
+                        i - 2 * SCREEN_NEIGHBOURS
+                    } else {
+                        i % 2
+                    };
                     for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
                         if k < n_station_rows && !active[k] {
                             active[k] = true;
@@ -256,7 +320,9 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let trial: Vec<f64> = z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
             let trial_ctrl = dof.apply(&c0, &trial);
             let trial_cost = exact_cost(&refl.stations, &knots, &trial_ctrl);
-            let admissible = trial_cost.is_finite() && (trial_cost < cost || (repairing && trial_cost < cost * (1.0 + REPAIR_COST_SLACK)));
+            let admissible = trial_cost.is_finite()
+                && (trial_cost < cost
+                    || (repairing && trial_cost < cost * (1.0 + REPAIR_COST_SLACK)));
             if admissible {
                 z = trial;
                 ctrl = trial_ctrl;
@@ -275,11 +341,25 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         }
         clock.remaining_s()?;
         let td = Instant::now();
-        check = dense_check(&PeriodicSpline::new(knots.clone(), ctrl.clone()), &geo, m, Hints::Parameter);
-        if std::env::var("RL_DEBUG").is_ok() { eprintln!("dense {:.2} ms cuts {} min {:.3}", td.elapsed().as_secs_f64()*1e3, check.cuts.len(), check.min_clearance_m); }
+        check = dense_check(
+            &PeriodicSpline::new(knots.clone(), ctrl.clone()),
+            &geo,
+            m,
+            Hints::Parameter,
+        );
+        if std::env::var("RL_DEBUG").is_ok() {
+            eprintln!(
+                "dense {:.2} ms cuts {} min {:.3}",
+                td.elapsed().as_secs_f64() * 1e3,
+                check.cuts.len(),
+                check.min_clearance_m
+            );
+        }
         let mut new_cuts = 0;
         for cut in check.cuts.drain(..) {
-            let dup = rows[n_station_rows..].iter().any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
+            let dup = rows[n_station_rows..]
+                .iter()
+                .any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
             if !dup {
                 rows.push(cut);
                 active.push(true);
@@ -351,11 +431,15 @@ fn discretize(
     let arc = ArcTable::new(spline);
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
-    let (us, s) = arc.uniform(spline, m);
-    let mut path = Path { s_m: s, ..Path::default() };
+    let (us, s) = arc.uniform(m);
+    let mut path = Path {
+        s_m: s,
+        ..Path::default()
+    };
     let mut prev = None;
+    let poly = PolySpline::new(spline);
     for &u in &us {
-        let c = spline.eval(u);
+        let c = poly.eval(u);
         path.x_m.push(c.p[0]);
         path.y_m.push(c.p[1]);
         path.psi_rad.push(psi_tum(c.tangent()));
@@ -375,34 +459,53 @@ fn discretize(
     Ok((path, length))
 }
 
-/// Fill the profile into `path` and compute its metrics.
-fn path_metrics(path: &Path, length: f64, vehicle: &Vehicle) -> Metrics {
+/// Run the QSS profile on `path`, store its speeds and accelerations there, and compute the
+/// metrics.
+fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle) -> Metrics {
     let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
-    metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile)
+    let m = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
+    path.vx_mps = profile.vx_mps;
+    path.ax_mps2 = profile.ax_mps2;
+    m
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
 /// at their chord-length parameters), resampled at `step_m`, QSS and metrics; with a track,
 /// also the dense limit check and the lateral offsets.
-pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Result<Evaluation> {
-    let clock = Clock { start: Instant::now(), deadline: None };
+pub fn evaluate(
+    line: &Line,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+) -> Result<Evaluation> {
+    let clock = Clock {
+        start: Instant::now(),
+        deadline: None,
+    };
     if !(step_m.is_finite() && (0.1..=50.0).contains(&step_m)) {
-        return Err(Error::invalid("options.step_m", format!("must be between 0.1 and 50 m, got {step_m}")));
+        return Err(Error::invalid(
+            "options.step_m",
+            format!("must be between 0.1 and 50 m, got {step_m}"),
+        ));
     }
     let pts = line.points();
     let (u, period) = chord_params(pts);
     let mut knots = u.clone();
     knots.push(period);
-    let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
+    let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0)
+        .map_err(|e| Error::invalid("line", e.0))?;
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
-    let metrics = path_metrics(&path, length, vehicle);
+    let (mut path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
+    let metrics = path_metrics(&mut path, length, vehicle);
     let (viol, min_edge) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();
             let c = dense_check(&spline, g, m, Hints::Follow);
-            (Some((m - c.min_clearance_m).max(0.0)), Some(c.min_clearance_m))
+            (
+                Some((m - c.min_clearance_m).max(0.0)),
+                Some(c.min_clearance_m),
+            )
         }
         None => (None, None),
     };
@@ -410,7 +513,12 @@ pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f
     Ok(Evaluation {
         path,
         metrics,
-        timings_ms: Timings { fit: t_fit, qp: 0.0, qss: total - t_fit, total },
+        timings_ms: Timings {
+            fit: t_fit,
+            qp: 0.0,
+            qss: total - t_fit,
+            total,
+        },
         max_track_limit_violation_m: viol,
         min_edge_distance_m: min_edge,
     })

@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 use crate::options::{KnotPlacement, Options};
 use crate::qp::Station;
 use crate::spline::arclength::ArcTable;
-use crate::spline::fit::{adaptive_knots, chord_params, fit_periodic, uniform_knots, AdaptiveKnotSettings};
+use crate::spline::fit::{
+    adaptive_knots, chord_params, fit_periodic, uniform_knots, AdaptiveKnotSettings,
+};
 use crate::spline::PeriodicSpline;
 use crate::track::Track;
 
@@ -27,7 +29,11 @@ pub struct Reference {
 }
 
 /// Fit a periodic cubic B-spline with `count` control points to the track's centre line.
-pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Result<(PeriodicSpline, f64)> {
+pub fn fit_centre_line(
+    track: &Track,
+    count: usize,
+    knots: KnotPlacement,
+) -> Result<(PeriodicSpline, f64)> {
     let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
     let (u, period) = chord_params(&pts);
     if count * 2 > pts.len() {
@@ -45,7 +51,8 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
         KnotPlacement::Uniform => uniform_knots(count, period),
         KnotPlacement::Adaptive => {
             let set = AdaptiveKnotSettings::default();
-            let prelim_count = ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
+            let prelim_count =
+                ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
             let prelim = fit(uniform_knots(prelim_count, period))?;
             adaptive_knots(&prelim, count, &set)
         }
@@ -65,14 +72,19 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
 /// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights.
 pub fn stations(spline: &PeriodicSpline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
     let m = ((arc.length() / step_m).round() as usize).max(8);
-    let (u, _) = arc.uniform(spline, m);
+    let (u, _) = arc.uniform(m);
     let period = spline.knots.period();
     (0..m)
         .map(|j| {
             let prev = if j == 0 { u[m - 1] - period } else { u[j - 1] };
             let next = if j + 1 == m { u[0] + period } else { u[j + 1] };
             let (span, b) = spline.knots.basis(u[j]);
-            Station { u: u[j], du: 0.5 * (next - prev), span, b }
+            Station {
+                u: u[j],
+                du: 0.5 * (next - prev),
+                span,
+                b,
+            }
         })
         .collect()
 }
@@ -85,5 +97,10 @@ pub fn build(track: &Track, options: &Options) -> Result<Reference> {
     let (spline, fit_residual_max_m) = fit_centre_line(track, count, options.params().knots)?;
     let arc = ArcTable::new(&spline);
     let stations = stations(&spline, &arc, options.params().step_m);
-    Ok(Reference { spline, arc, stations, fit_residual_max_m })
+    Ok(Reference {
+        spline,
+        arc,
+        stations,
+        fit_residual_max_m,
+    })
 }

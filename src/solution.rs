@@ -60,7 +60,7 @@ pub struct SolverReport {
     pub iterations: usize,
     /// QP decision variables.
     pub variables: usize,
-    /// Track-limit rows in the last QP (after screening).
+    /// Track-limit rows in the last QP (after screening; trust-region rows not counted).
     pub constraints: usize,
     /// Candidate track-limit rows (stations × 2 sides + dense-check cuts).
     pub candidate_constraints: usize,

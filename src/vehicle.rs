@@ -69,7 +69,7 @@ impl Default for VehicleParams {
 }
 
 /// A checked vehicle: every limit finite and positive, width positive, margin non-negative.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Vehicle {
     params: VehicleParams,
 }
@@ -120,11 +120,5 @@ impl Vehicle {
         } else {
             self.params.lat_right_mps2
         }
-    }
-}
-
-impl Default for Vehicle {
-    fn default() -> Self {
-        Vehicle { params: VehicleParams::default() }
     }
 }

@@ -68,12 +68,22 @@ impl Dof {
     /// Normal-only: control point i moves along `normals[i]`.
     pub fn normal(normals: Vec<[f64; 2]>) -> Dof {
         let s = normals.len();
-        Dof { kind: Parameterization::Normal, normals, s, free: vec![true; s] }
+        Dof {
+            kind: Parameterization::Normal,
+            normals,
+            s,
+            free: vec![true; s],
+        }
     }
 
     /// Free x/y for `s` control points.
     pub fn free_xy(s: usize) -> Dof {
-        Dof { kind: Parameterization::FreeXy, normals: Vec::new(), s, free: vec![true; s] }
+        Dof {
+            kind: Parameterization::FreeXy,
+            normals: Vec::new(),
+            s,
+            free: vec![true; s],
+        }
     }
 
     /// Restrict which control points may move.
@@ -203,7 +213,8 @@ pub fn linearize(
             }
             let (cols, nc) = dof.cols(i);
             for &(col, dir) in &cols[..nc] {
-                let v = (rx1 * dir[0] + ry1 * dir[1]) * st.b[1][k] + (rx2 * dir[0] + ry2 * dir[1]) * st.b[2][k];
+                let v = (rx1 * dir[0] + ry1 * dir[1]) * st.b[1][k]
+                    + (rx2 * dir[0] + ry2 * dir[1]) * st.b[2][k];
                 row[len] = (col, v);
                 len += 1;
             }
@@ -251,7 +262,11 @@ impl Qp {
             }
         }
         let active: Vec<f64> = diag.iter().cloned().filter(|&d| d > 0.0).collect();
-        let mean = if active.is_empty() { 1.0 } else { active.iter().sum::<f64>() / active.len() as f64 };
+        let mean = if active.is_empty() {
+            1.0
+        } else {
+            active.iter().sum::<f64>() / active.len() as f64
+        };
         let sigma = 1.0 / mean;
         for v in pv.iter_mut() {
             *v *= sigma;
@@ -265,7 +280,13 @@ impl Qp {
             pj.push(i);
             pv.push(if d > 0.0 { 2.0 * damping } else { 1.0 });
         }
-        Qp { n, p: (pi, pj, pv), q, a: Vec::new(), b: Vec::new() }
+        Qp {
+            n,
+            p: (pi, pj, pv),
+            q,
+            a: Vec::new(),
+            b: Vec::new(),
+        }
     }
 
     /// Add a track-limit row in the step form: `g·T(u; z^k + Δz) ≥ bound` becomes
@@ -286,12 +307,20 @@ impl Qp {
         self.b.push(value_now - row.bound);
     }
 
-    /// Add `lo ≤ Σ B_r (t·dir) Δz ≤ hi` for a direction t at a spline point (the tangential
-    /// trust region of the free x/y form).
-    pub fn push_band(&mut self, span: usize, b0: &[f64; 4], t: [f64; 2], lo: f64, hi: f64, knots: &PeriodicKnots, dof: &Dof) {
+    /// Add `|Σ B_r (t·dir) Δz| ≤ half_width` at a station for a direction t: the tangential
+    /// trust region `|τ_j · (T(u_j) − T^k(u_j))| ≤ δ` of the free x/y form.
+    pub fn push_band(
+        &mut self,
+        st: &Station,
+        t: [f64; 2],
+        half_width: f64,
+        knots: &PeriodicKnots,
+        dof: &Dof,
+    ) {
+        let b0 = &st.b[0];
         let mut coef = Vec::with_capacity(8);
         for k in 0..4 {
-            let i = knots.ctrl_index(span, k);
+            let i = knots.ctrl_index(st.span, k);
             if !dof.is_free(i) {
                 continue;
             }
@@ -302,9 +331,9 @@ impl Qp {
         }
         let neg: Vec<(usize, f64)> = coef.iter().map(|&(c, v)| (c, -v)).collect();
         self.a.push(coef);
-        self.b.push(hi);
+        self.b.push(half_width);
         self.a.push(neg);
-        self.b.push(-lo);
+        self.b.push(half_width);
     }
 }
 
@@ -336,7 +365,12 @@ mod tests {
             .map(|j| {
                 let u = j as f64 * 2.0 + 0.3;
                 let (span, b) = knots.basis(u);
-                Station { u, du: 2.0, span, b }
+                Station {
+                    u,
+                    du: 2.0,
+                    span,
+                    b,
+                }
             })
             .collect();
         (knots, ctrl, stations)
@@ -345,21 +379,40 @@ mod tests {
     #[test]
     fn full_jacobian_matches_finite_differences_of_the_exact_residual() {
         let (knots, c0, st) = setup();
-        let normals: Vec<[f64; 2]> = (0..16).map(|i| [(i as f64).cos(), (i as f64).sin()]).collect();
+        let normals: Vec<[f64; 2]> = (0..16)
+            .map(|i| [(i as f64).cos(), (i as f64).sin()])
+            .collect();
         for dof in [Dof::normal(normals), Dof::free_xy(16)] {
             let n = dof.n_vars();
             let z: Vec<f64> = (0..n).map(|i| 0.1 * (i as f64 * 0.37).sin()).collect();
-            let lin = linearize(&st, &knots, &dof.apply(&c0, &z), &dof, Linearization::Full, &[]);
+            let lin = linearize(
+                &st,
+                &knots,
+                &dof.apply(&c0, &z),
+                &dof,
+                Linearization::Full,
+                &[],
+            );
             let h = 1e-6;
             for col in [0, 3, n - 1] {
                 let mut zp = z.clone();
                 zp[col] += h;
-                let lp = linearize(&st, &knots, &dof.apply(&c0, &zp), &dof, Linearization::Full, &[]);
+                let lp = linearize(
+                    &st,
+                    &knots,
+                    &dof.apply(&c0, &zp),
+                    &dof,
+                    Linearization::Full,
+                    &[],
+                );
                 for j in 0..st.len() {
                     let fd = (lp.r[j] - lin.r[j]) / h;
                     let (row, len) = &lin.g[j];
                     let an: f64 = row[..*len].iter().filter(|e| e.0 == col).map(|e| e.1).sum();
-                    assert!((fd - an).abs() < 1e-5 * (1.0 + an.abs()), "col {col} station {j}: {fd} vs {an}");
+                    assert!(
+                        (fd - an).abs() < 1e-5 * (1.0 + an.abs()),
+                        "col {col} station {j}: {fd} vs {an}"
+                    );
                 }
             }
             // Σ r² is the exact cost

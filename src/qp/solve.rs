@@ -38,7 +38,11 @@ pub struct QpOutcome {
 /// A CSC matrix from (row, col, value) triplets, summing duplicates: a counting sort by
 /// column, then a small sort and merge within each column (columns here hold a handful of
 /// entries, so this is linear where a global sort of the triplets is not).
-fn csc_from_triplets(m: usize, n: usize, triplets: impl Iterator<Item = (usize, usize, f64)> + Clone) -> CscMatrix<f64> {
+fn csc_from_triplets(
+    m: usize,
+    n: usize,
+    triplets: impl Iterator<Item = (usize, usize, f64)> + Clone,
+) -> CscMatrix<f64> {
     let mut count = vec![0usize; n + 1];
     for (_, j, _) in triplets.clone() {
         count[j + 1] += 1;
@@ -77,23 +81,46 @@ fn csc_from_triplets(m: usize, n: usize, triplets: impl Iterator<Item = (usize, 
 pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     let t_build = std::time::Instant::now();
     let n = qp.n;
-    let p = csc_from_triplets(n, n, qp.p.0.iter().zip(&qp.p.1).zip(&qp.p.2).map(|((&i, &j), &v)| (i, j, v)));
+    let p = csc_from_triplets(
+        n,
+        n,
+        qp.p.0
+            .iter()
+            .zip(&qp.p.1)
+            .zip(&qp.p.2)
+            .map(|((&i, &j), &v)| (i, j, v)),
+    );
     let m = qp.a.len();
     let a = csc_from_triplets(
         m,
         n,
-        qp.a.iter().enumerate().flat_map(|(r, row)| row.iter().map(move |&(c, v)| (r, c, v))),
+        qp.a.iter()
+            .enumerate()
+            .flat_map(|(r, row)| row.iter().map(move |&(c, v)| (r, c, v))),
     );
-    let cones = if m > 0 { vec![SupportedConeT::NonnegativeConeT(m)] } else { vec![] };
+    let cones = if m > 0 {
+        vec![SupportedConeT::NonnegativeConeT(m)]
+    } else {
+        vec![]
+    };
     let mut settings = DefaultSettings::<f64> {
         verbose: false,
         time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
         presolve_enable: false,
         ..DefaultSettings::default()
     };
-    if let Ok(v) = std::env::var("RL_TOL") { let t: f64 = v.parse().unwrap(); settings.tol_gap_abs = t; settings.tol_gap_rel = t; settings.tol_feas = t; }
-    if std::env::var("RL_NOEQ").is_ok() { settings.equilibrate_enable = false; }
-    if std::env::var("RL_NOIR").is_ok() { settings.iterative_refinement_enable = false; }
+    if let Ok(v) = std::env::var("RL_TOL") {
+        let t: f64 = v.parse().unwrap();
+        settings.tol_gap_abs = t;
+        settings.tol_gap_rel = t;
+        settings.tol_feas = t;
+    }
+    if std::env::var("RL_NOEQ").is_ok() {
+        settings.equilibrate_enable = false;
+    }
+    if std::env::var("RL_NOIR").is_ok() {
+        settings.iterative_refinement_enable = false;
+    }
     let mut solver = match DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings) {
         Ok(s) => s,
         Err(e) => {
@@ -108,11 +135,19 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     };
     let t_setup = std::time::Instant::now();
     solver.solve();
-    if std::env::var("RL_DEBUG").is_ok() { eprintln!("  clarabel solve {:.3} ms (setup+build before: {:.3} ms)", t_setup.elapsed().as_secs_f64()*1e3, t_build.elapsed().as_secs_f64()*1e3 - t_setup.elapsed().as_secs_f64()*1e3); }
+    if std::env::var("RL_DEBUG").is_ok() {
+        eprintln!(
+            "  clarabel solve {:.3} ms (setup+build before: {:.3} ms)",
+            t_setup.elapsed().as_secs_f64() * 1e3,
+            t_build.elapsed().as_secs_f64() * 1e3 - t_setup.elapsed().as_secs_f64() * 1e3
+        );
+    }
     let sol = &solver.solution;
     let status = match sol.status {
         SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Solved,
-        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => QpStatus::Infeasible,
+        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+            QpStatus::Infeasible
+        }
         SolverStatus::MaxTime => QpStatus::TimeLimit,
         SolverStatus::Unsolved
         | SolverStatus::DualInfeasible
@@ -137,18 +172,22 @@ mod tests {
 
     #[test]
     fn solves_a_small_box_qp_from_an_upper_triangle() {
-        // min (x0−1)² + (x1−2)² + x0 x1 with x0 ≤ 0.5
+        // min x0² + x0 x1 + x1² − 2 x0 − 4 x1 (unconstrained optimum (0, 2)) with x0 ≥ 0.5
         let qp = Qp {
             n: 2,
             p: (vec![0, 0, 1], vec![0, 1, 1], vec![2.0, 1.0, 2.0]),
             q: vec![-2.0, -4.0],
-            a: vec![vec![(0, 1.0)]],
-            b: vec![0.5],
+            a: vec![vec![(0, -1.0)]],
+            b: vec![-0.5],
         };
         let out = solve(&qp, None);
         assert_eq!(out.status, QpStatus::Solved);
         // x0 = 0.5 active; 2 x1 + x0 − 4 = 0 → x1 = 1.75
-        assert!((out.x[0] - 0.5).abs() < 1e-6 && (out.x[1] - 1.75).abs() < 1e-6, "{:?}", out.x);
+        assert!(
+            (out.x[0] - 0.5).abs() < 1e-6 && (out.x[1] - 1.75).abs() < 1e-6,
+            "{:?}",
+            out.x
+        );
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! paper forgot the square root), by 3-point Gauss–Legendre on pieces of at most
 //! [`PIECE_M`] of parameter, and its inversion for sampling at constant arc length.
 
-use super::PeriodicSpline;
+use super::{PeriodicSpline, PolySpline};
 
 /// Longest parameter piece integrated by one 3-point Gauss–Legendre rule, m.
 pub const PIECE_M: f64 = 4.0;
@@ -11,14 +11,21 @@ const GL3_X: [f64; 3] = [-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4]
 const GL3_W: [f64; 3] = [5.0 / 9.0, 8.0 / 9.0, 5.0 / 9.0];
 
 /// Arc length of `spline` from `a` to `b` (`a ≤ b`, one rule).
-fn gl3(spline: &PeriodicSpline, a: f64, b: f64) -> f64 {
+fn gl3(spline: &PolySpline, a: f64, b: f64) -> f64 {
     let (m, h) = (0.5 * (a + b), 0.5 * (b - a));
-    GL3_X.iter().zip(GL3_W).map(|(x, w)| w * spline.eval(m + h * x).speed()).sum::<f64>() * h
+    GL3_X
+        .iter()
+        .zip(GL3_W)
+        .map(|(x, w)| w * spline.eval(m + h * x).speed())
+        .sum::<f64>()
+        * h
 }
 
-/// Cumulative arc length at piece boundaries over one period.
+/// Cumulative arc length at piece boundaries over one period (of the power form of the
+/// spline it was built from, which it keeps for the inversions).
 #[derive(Debug, Clone)]
 pub struct ArcTable {
+    poly: PolySpline,
     /// Piece boundaries in parameter, from `t_0` to `t_0 + P`.
     pub u: Vec<f64>,
     /// Arc length at each boundary; the last entry is the length of the closed curve.
@@ -28,7 +35,9 @@ pub struct ArcTable {
 impl ArcTable {
     /// Build the table: each knot span is split into pieces of at most [`PIECE_M`].
     pub fn new(spline: &PeriodicSpline) -> ArcTable {
-        let k = spline.knots.as_slice();
+        let poly = PolySpline::new(spline);
+        let spline = &poly;
+        let k = spline.knots().as_slice();
         let mut u = vec![k[0]];
         let mut s = vec![0.0];
         for w in k.windows(2) {
@@ -40,7 +49,7 @@ impl ArcTable {
                 s.push(s.last().unwrap() + gl3(spline, a, b));
             }
         }
-        ArcTable { u, s }
+        ArcTable { poly, u, s }
     }
 
     /// Length of the closed curve.
@@ -49,15 +58,25 @@ impl ArcTable {
     }
 
     /// Arc length at parameter `u` within `[t_0, t_0 + P]`.
-    pub fn s_at(&self, spline: &PeriodicSpline, u: f64) -> f64 {
-        let i = self.u.partition_point(|&x| x <= u).clamp(1, self.u.len() - 1) - 1;
+    pub fn s_at(&self, u: f64) -> f64 {
+        let spline = &self.poly;
+        let i = self
+            .u
+            .partition_point(|&x| x <= u)
+            .clamp(1, self.u.len() - 1)
+            - 1;
         self.s[i] + gl3(spline, self.u[i], u)
     }
 
     /// The parameter at arc length `s` in `[0, length]`: linear guess within the piece, then
     /// Newton steps on `L(t_i, u) − s`.
-    pub fn u_at(&self, spline: &PeriodicSpline, s: f64) -> f64 {
-        let i = self.s.partition_point(|&x| x <= s).clamp(1, self.s.len() - 1) - 1;
+    pub fn u_at(&self, s: f64) -> f64 {
+        let spline = &self.poly;
+        let i = self
+            .s
+            .partition_point(|&x| x <= s)
+            .clamp(1, self.s.len() - 1)
+            - 1;
         let (u0, u1, s0, s1) = (self.u[i], self.u[i + 1], self.s[i], self.s[i + 1]);
         let mut u = u0 + (u1 - u0) * (s - s0) / (s1 - s0);
         for _ in 0..2 {
@@ -69,10 +88,10 @@ impl ArcTable {
 
     /// Parameters of `n` samples at equal arc length `length / n` from the start, with their
     /// arc lengths.
-    pub fn uniform(&self, spline: &PeriodicSpline, n: usize) -> (Vec<f64>, Vec<f64>) {
+    pub fn uniform(&self, n: usize) -> (Vec<f64>, Vec<f64>) {
         let ds = self.length() / n as f64;
         let s: Vec<f64> = (0..n).map(|j| j as f64 * ds).collect();
-        let u = s.iter().map(|&sj| self.u_at(spline, sj)).collect();
+        let u = s.iter().map(|&sj| self.u_at(sj)).collect();
         (u, s)
     }
 }
@@ -96,11 +115,16 @@ mod tests {
         // ellipse perimeter (Ramanujan II)
         let (a, b) = (50.0f64, 30.0f64);
         let h = ((a - b) / (a + b)).powi(2);
-        let exact = std::f64::consts::PI * (a + b) * (1.0 + 3.0 * h / (10.0 + (4.0 - 3.0 * h).sqrt()));
-        assert!((t.length() - exact).abs() < 1e-3, "{} vs {exact}", t.length());
-        let (us, ss) = t.uniform(&sp, 97);
+        let exact =
+            std::f64::consts::PI * (a + b) * (1.0 + 3.0 * h / (10.0 + (4.0 - 3.0 * h).sqrt()));
+        assert!(
+            (t.length() - exact).abs() < 1e-3,
+            "{} vs {exact}",
+            t.length()
+        );
+        let (us, ss) = t.uniform(97);
         for (uj, sj) in us.iter().zip(&ss) {
-            assert!((t.s_at(&sp, *uj) - sj).abs() < 1e-6);
+            assert!((t.s_at(*uj) - sj).abs() < 1e-6);
         }
     }
 }

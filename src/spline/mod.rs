@@ -35,7 +35,10 @@ impl PeriodicKnots {
     /// Why `knots` is not a valid periodic knot vector, if it is not.
     pub fn check(knots: &[f64]) -> Result<(), String> {
         if knots.len() < 5 {
-            return Err(format!("needs at least 5 knots (4 control points), got {}", knots.len()));
+            return Err(format!(
+                "needs at least 5 knots (4 control points), got {}",
+                knots.len()
+            ));
         }
         for (i, w) in knots.windows(2).enumerate() {
             if !(w[0].is_finite() && w[1].is_finite() && w[1] > w[0]) {
@@ -166,7 +169,8 @@ impl PeriodicKnots {
                     d += a[s2][ju] * ndu[rkj][pk as usize];
                 }
                 if r <= pk {
-                    a[s2][kk as usize] = -a[s1][(kk - 1) as usize] / ndu[(pk + 1) as usize][r as usize];
+                    a[s2][kk as usize] =
+                        -a[s1][(kk - 1) as usize] / ndu[(pk + 1) as usize][r as usize];
                     d += a[s2][kk as usize] * ndu[r as usize][pk as usize];
                 }
                 ders[kk as usize][r as usize] = d;
@@ -209,7 +213,7 @@ impl CurvePoint {
 
     /// Speed `|T'(u)|`.
     pub fn speed(&self) -> f64 {
-        self.d1[0].hypot(self.d1[1])
+        (self.d1[0] * self.d1[0] + self.d1[1] * self.d1[1]).sqrt()
     }
 
     /// Unit tangent.
@@ -244,7 +248,11 @@ impl PeriodicSpline {
     /// Evaluate with precomputed basis (`span`, `b`).
     #[inline]
     pub fn eval_basis(&self, span: usize, b: &BasisDerivs) -> CurvePoint {
-        let mut out = CurvePoint { p: [0.0; 2], d1: [0.0; 2], d2: [0.0; 2] };
+        let mut out = CurvePoint {
+            p: [0.0; 2],
+            d1: [0.0; 2],
+            d2: [0.0; 2],
+        };
         for r in 0..4 {
             let c = self.ctrl[self.knots.ctrl_index(span, r)];
             for (dim, cv) in c.iter().enumerate() {
@@ -291,7 +299,10 @@ impl PolySpline {
                 out
             })
             .collect();
-        PolySpline { knots: k.clone(), coef }
+        PolySpline {
+            knots: k.clone(),
+            coef,
+        }
     }
 
     /// The knots.
@@ -312,7 +323,11 @@ impl PolySpline {
     pub fn eval_on_span(&self, span: usize, u: f64) -> CurvePoint {
         let c = &self.coef[span];
         let x = u - self.knots.knot(span as isize);
-        let mut out = CurvePoint { p: [0.0; 2], d1: [0.0; 2], d2: [0.0; 2] };
+        let mut out = CurvePoint {
+            p: [0.0; 2],
+            d1: [0.0; 2],
+            d2: [0.0; 2],
+        };
         for d in 0..2 {
             out.p[d] = c[0][d] + x * (c[1][d] + x * (c[2][d] + x * c[3][d]));
             out.d1[d] = c[1][d] + x * (2.0 * c[2][d] + x * 3.0 * c[3][d]);
@@ -329,7 +344,9 @@ mod tests {
     #[test]
     fn power_form_matches_the_b_spline() {
         let k = knots();
-        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()]).collect();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
+            .collect();
         let s = PeriodicSpline::new(k, ctrl);
         let p = PolySpline::new(&s);
         for i in 0..300 {
@@ -365,7 +382,9 @@ mod tests {
     #[test]
     fn derivatives_match_finite_differences() {
         let k = knots();
-        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [(i as f64).sin() * 3.0, (i as f64 * 0.7).cos()]).collect();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [(i as f64).sin() * 3.0, (i as f64 * 0.7).cos()])
+            .collect();
         let s = PeriodicSpline::new(k, ctrl);
         let h = 1e-5;
         for i in 0..100 {
@@ -382,7 +401,9 @@ mod tests {
     #[test]
     fn spline_is_c2_across_knots_and_the_period() {
         let k = knots();
-        let ctrl: Vec<[f64; 2]> = (0..k.len()).map(|i| [i as f64 * 1.3 % 4.0, (i * i) as f64 % 5.0]).collect();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [i as f64 * 1.3 % 4.0, (i * i) as f64 % 5.0])
+            .collect();
         let s = PeriodicSpline::new(k.clone(), ctrl);
         for j in 0..=k.len() {
             let t = k.knot(j as isize);

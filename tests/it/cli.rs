@@ -1,0 +1,125 @@
+//! The `raceline` binary end to end.
+
+use std::process::Command;
+
+fn raceline() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_raceline"))
+}
+
+#[test]
+fn optimize_without_a_track_runs_the_demo_circuit_and_prints_the_table() {
+    let out = raceline().arg("optimize").output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.contains("lap time (s)") && text.contains("optimized") && text.contains("reference"),
+        "{text}"
+    );
+}
+
+#[test]
+fn json_output_is_the_result_document_and_csv_output_is_tums_raceline_format() {
+    let dir = std::env::temp_dir().join(format!("raceline-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let csv = dir.join("line.csv");
+    let out = raceline()
+        .args(["optimize", "--json", "--out"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for key in [
+        "spline",
+        "path",
+        "metrics",
+        "reference",
+        "solver",
+        "timings_ms",
+        "max_track_limit_violation_m",
+    ] {
+        assert!(doc.get(key).is_some(), "missing {key}");
+    }
+    for key in [
+        "s_m",
+        "x_m",
+        "y_m",
+        "psi_rad",
+        "kappa_radpm",
+        "vx_mps",
+        "ax_mps2",
+        "n_m",
+    ] {
+        assert!(
+            doc["path"][key].as_array().is_some_and(|a| !a.is_empty()),
+            "path.{key}"
+        );
+    }
+    assert_eq!(doc["spline"]["degree"], 3);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2"
+    );
+    assert_eq!(lines.count(), doc["path"]["s_m"].as_array().unwrap().len());
+    // evaluating our own output gives our own lap time back
+    let out = raceline()
+        .args(["evaluate", "--json"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (a, b) = (
+        ev["metrics"]["lap_time_s"].as_f64().unwrap(),
+        doc["metrics"]["lap_time_s"].as_f64().unwrap(),
+    );
+    assert!((a / b - 1.0).abs() < 2e-3, "{a} vs {b}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_input_is_an_error_message_and_exit_code_not_a_panic() {
+    let dir = std::env::temp_dir().join(format!("raceline-cli-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.csv");
+    std::fs::write(
+        &bad,
+        "# x_m,y_m,w_tr_right_m,w_tr_left_m\n0,0,5,5\n5,0,5,abc\n",
+    )
+    .unwrap();
+    let out = raceline().arg("optimize").arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        err.starts_with("error: ") && err.contains("line 3") && err.contains("abc"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"));
+    let out = raceline()
+        .args(["optimize", "--step-m", "-1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("step_m"));
+    let out = raceline()
+        .arg("optimize")
+        .arg(dir.join("missing.csv"))
+        .output()
+        .unwrap();
+    assert_ne!(out.status.code(), Some(0));
+    std::fs::remove_dir_all(&dir).ok();
+}

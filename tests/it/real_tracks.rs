@@ -1,0 +1,140 @@
+//! The developer set of real circuits (`../shared/tracks`) and TUM's lines on them
+//! (`../shared/peer`): the acceptance bars of issue 2, checked track by track.
+
+use std::path::Path;
+
+use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
+
+use super::fixtures::{peer_dir, rel, tracks_dir};
+
+fn load(path: &Path) -> Track {
+    Track::from_csv(&std::fs::read_to_string(path).unwrap())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn circuits(dir: &Path) -> Vec<(String, Track)> {
+    let mut out: Vec<(String, Track)> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            (p.extension().is_some_and(|x| x == "csv")).then(|| {
+                (
+                    p.file_stem().unwrap().to_string_lossy().into_owned(),
+                    load(&p),
+                )
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
+/// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
+/// faster than its centre line.
+#[test]
+fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
+    let Some(dir) = tracks_dir() else { return };
+    let all = circuits(&dir);
+    assert!(
+        all.len() >= 20,
+        "expected the 20 circuits, found {}",
+        all.len()
+    );
+    for (name, track) in all {
+        let sol = optimize(&Problem {
+            track,
+            vehicle: Vehicle::default(),
+            options: Options::default(),
+        })
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(
+            sol.max_track_limit_violation_m <= 0.05,
+            "{name}: violation {}",
+            sol.max_track_limit_violation_m
+        );
+        assert!(
+            sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s,
+            "{name}: no faster than the centre line"
+        );
+        assert!(
+            sol.metrics.kappa_sq_integral < sol.reference.metrics.kappa_sq_integral,
+            "{name}"
+        );
+    }
+}
+
+fn peer_json(dir: &Path, name: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join(name).join("peer.json")).unwrap())
+        .unwrap()
+}
+
+/// Our QSS reproduces TUM's lap time on TUM's own line (the peer README's 0.5%): the
+/// comparison below is fair.
+#[test]
+fn our_qss_reproduces_tums_lap_time_on_tums_line() {
+    let (Some(peer), Some(_)) = (peer_dir(), tracks_dir()) else {
+        return;
+    };
+    for name in ["Monza", "Spa", "Budapest", "Suzuka"] {
+        let line =
+            Line::from_csv(&std::fs::read_to_string(peer.join(name).join("iqp.csv")).unwrap())
+                .unwrap();
+        let ev = evaluate(&line, None, &Vehicle::default(), 3.0).unwrap();
+        let theirs = peer_json(&peer, name)["standard"]["iqp"]["lap_time_s"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            rel(ev.metrics.lap_time_s, theirs).abs() < 5e-3,
+            "{name}: {} vs TUM's {theirs}",
+            ev.metrics.lap_time_s
+        );
+    }
+}
+
+/// The quality bar: with the defaults, ∫κ² ds and lap time no more than 1% above those of
+/// TUM's iterative minimum-curvature line, both through our own evaluation.
+#[test]
+fn defaults_are_within_one_percent_of_tums_iterative_line() {
+    let (Some(peer), Some(tracks)) = (peer_dir(), tracks_dir()) else {
+        return;
+    };
+    let mut names: Vec<String> = std::fs::read_dir(&peer)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            p.join("iqp.csv")
+                .is_file()
+                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
+        })
+        .collect();
+    names.sort();
+    assert!(!names.is_empty());
+    let mut failures = Vec::new();
+    for name in names {
+        let track = load(&tracks.join(format!("{name}.csv")));
+        let ours = optimize(&Problem {
+            track: track.clone(),
+            vehicle: Vehicle::default(),
+            options: Options::default(),
+        })
+        .unwrap();
+        let line =
+            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
+                .unwrap();
+        let theirs = evaluate(&line, Some(&track), &Vehicle::default(), 3.0).unwrap();
+        let dl = rel(ours.metrics.lap_time_s, theirs.metrics.lap_time_s);
+        let dk = rel(
+            ours.metrics.kappa_sq_integral,
+            theirs.metrics.kappa_sq_integral,
+        );
+        if dl > 0.01 || dk > 0.01 {
+            failures.push(format!(
+                "{name}: lap {:+.2}%, ∫κ² {:+.2}%",
+                dl * 100.0,
+                dk * 100.0
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}

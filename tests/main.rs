@@ -1,0 +1,15 @@
+//! The integration tests: one binary, modules by concern.
+//!
+//! - `fixtures`: synthetic tracks of our own making (circle, annulus, transforms) and the
+//!   paths of the shared real-track data (`RACELINE_TRACKS`, `RACELINE_PEER`).
+//! - `oracles`: FORMULATION.md §8: circle, annulus, rigid motion, cyclic shift, reversal.
+//! - `real_tracks`: every circuit of the developer set stays inside its limits and beats its
+//!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
+//! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
+
+mod it {
+    pub mod cli;
+    pub mod fixtures;
+    pub mod oracles;
+    pub mod real_tracks;
+}
