@@ -1,1 +1,104 @@
-fn main() {}
+//! Criterion benchmarks of each stage and of the whole pipeline.
+//!
+//! Tracks come from `RACELINE_TRACKS` (default `../shared/tracks`); without them the
+//! built-in demo circuit stands in. Run: `cargo bench --bench pipeline` (one core is enough;
+//! criterion reports medians in `target/criterion`).
+
+use std::path::PathBuf;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use raceline::geometry::TrackGeometry;
+use raceline::limits::{dense_check, station_rows, Hints};
+use raceline::options::OptionsParams;
+use raceline::qp::formulate::{linearize, row_value};
+use raceline::qp::{solve, Dof, Qp};
+use raceline::{demo, optimize, reference, velocity, Options, Problem, Track, Vehicle};
+
+fn track(name: &str) -> (String, Track) {
+    let dir = std::env::var_os("RACELINE_TRACKS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"));
+    match std::fs::read_to_string(dir.join(format!("{name}.csv"))) {
+        Ok(text) => (name.to_string(), Track::from_csv(&text).expect("valid track")),
+        Err(_) => {
+            eprintln!("{} not found: benchmarking the demo circuit instead", dir.join(name).display());
+            ("demo".to_string(), demo::demo_track())
+        }
+    }
+}
+
+fn problem(track: Track, options: OptionsParams) -> Problem {
+    Problem { track, vehicle: Vehicle::default(), options: Options::new(options).unwrap() }
+}
+
+/// The whole pipeline, fit to metrics, all iterations, on Monza with the defaults.
+fn pipeline(c: &mut Criterion) {
+    let (name, t) = track("Monza");
+    let p = problem(t, OptionsParams::default());
+    c.bench_function(&format!("pipeline/{name}/defaults"), |b| b.iter(|| optimize(&p).unwrap()));
+    let p102 = problem(p.track.clone(), OptionsParams { control_points: Some(102), ..Default::default() });
+    c.bench_function(&format!("pipeline/{name}/paper_102_control_points"), |b| b.iter(|| optimize(&p102).unwrap()));
+}
+
+/// Each stage on Monza: reference fit with adaptive knots and stations, the edge-matched
+/// limit rows, one QP (the first iteration's first screened QP), the dense check, and the
+/// velocity profile.
+fn stages(c: &mut Criterion) {
+    let (name, t) = track("Monza");
+    let p = problem(t, OptionsParams::default());
+    let m = p.vehicle.clearance_m();
+    c.bench_function(&format!("stage/{name}/fit"), |b| b.iter(|| reference::build(&p.track, &p.options).unwrap()));
+    let refl = reference::build(&p.track, &p.options).unwrap();
+    let geo = TrackGeometry::new(&p.track);
+    let us: Vec<f64> = refl.stations.iter().step_by(2).map(|s| s.u).collect();
+    c.bench_function(&format!("stage/{name}/limit_rows"), |b| {
+        b.iter(|| station_rows(&refl.spline, &us, &geo, m, |u| u).unwrap())
+    });
+    let rows = station_rows(&refl.spline, &us, &geo, m, |u| u).unwrap();
+    let knots = &refl.spline.knots;
+    let dof = Dof::normal((0..knots.len()).map(|i| refl.spline.eval(knots.greville(i)).normal()).collect());
+    let lin = linearize(&refl.stations, knots, &refl.spline.ctrl, &dof, Default::default(), &[]);
+    let mut qp = Qp::objective(&lin, dof.n_vars(), 1e-7);
+    for (i, r) in rows.iter().enumerate() {
+        if (i / 2) % 8 == 0 {
+            qp.push_limit(r, knots, &dof, row_value(r, knots, &refl.spline.ctrl));
+        }
+    }
+    c.bench_function(&format!("stage/{name}/qp_solve_{}_rows", qp.a.len()), |b| b.iter(|| solve(&qp, None)));
+    let sol = optimize(&p).unwrap();
+    let spline = raceline::spline::PeriodicSpline::new(
+        raceline::spline::PeriodicKnots::new(sol.spline.knots.clone()),
+        sol.spline.control_points.clone(),
+    );
+    c.bench_function(&format!("stage/{name}/dense_check_final"), |b| {
+        b.iter(|| dense_check(&spline, &geo, m, Hints::Parameter))
+    });
+    let (s, k, len) = (&sol.path.s_m, &sol.path.kappa_radpm, sol.metrics.length_m);
+    c.bench_function(&format!("stage/{name}/qss"), |b| b.iter(|| velocity::closed_profile(s, k, len, &p.vehicle)));
+}
+
+/// Scaling with track length (Norisring 2.3 km, Monza 5.8 km, Spa 7.0 km) and with the
+/// control-point count on Monza.
+fn scaling(c: &mut Criterion) {
+    let mut g = c.benchmark_group("scaling/length");
+    for name in ["Norisring", "Monza", "Spa"] {
+        let (label, t) = track(name);
+        let p = problem(t, OptionsParams::default());
+        g.bench_with_input(BenchmarkId::from_parameter(label), &p, |b, p| b.iter(|| optimize(p).unwrap()));
+    }
+    g.finish();
+    let mut g = c.benchmark_group("scaling/control_points");
+    let (_, t) = track("Monza");
+    for n in [100, 150, 200, 300] {
+        let p = problem(t.clone(), OptionsParams { control_points: Some(n), ..Default::default() });
+        g.bench_with_input(BenchmarkId::from_parameter(n), &p, |b, p| b.iter(|| optimize(p).unwrap()));
+    }
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(20).measurement_time(std::time::Duration::from_secs(4));
+    targets = pipeline, stages, scaling
+}
+criterion_main!(benches);

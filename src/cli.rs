@@ -964,6 +964,7 @@ mod tests {
                 constraints: 55,
                 candidate_constraints: 2600,
                 objective_history: vec![0.5, 0.3, 0.25],
+                qp_solve_ms: vec![1.0],
             },
             timings_ms: Timings {
                 fit: 1.0,

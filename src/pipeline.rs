@@ -210,6 +210,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut history = vec![cost];
     let mut active = vec![false; rows.len()];
     let mut qp_count = 0;
+    let mut qp_ms = Vec::new();
     let mut iterations = 0;
     let mut last_rows;
     let mut repairing = false;
@@ -217,9 +218,6 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut check;
     loop {
         iterations += 1;
-        if std::env::var("RL_DEBUG").is_ok() {
-            eprintln!("iteration {iterations}");
-        }
         let lin = linearize(
             &refl.stations,
             &knots,
@@ -244,6 +242,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         }
         // screening rounds: solve with the active rows, add any others the step violates
         let step = loop {
+            let tq = Instant::now();
             let mut qp = Qp::objective(&lin, n, damping);
             for (i, r) in rows.iter().enumerate() {
                 if active[i] {
@@ -257,19 +256,8 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 }
             }
             last_rows = active.iter().filter(|&&a| a).count();
-            let tq = Instant::now();
             let out = solve(&qp, clock.remaining_s()?);
-            if std::env::var("RL_DEBUG").is_ok() {
-                eprintln!(
-                    "qp {} rows {} iters {} {:.2} ms {} maxstep {:.3}",
-                    qp_count,
-                    qp.a.len(),
-                    out.iterations,
-                    tq.elapsed().as_secs_f64() * 1e3,
-                    out.raw_status,
-                    out.x.iter().fold(0.0f64, |a, b| a.max(b.abs()))
-                );
-            }
+            qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             qp_count += 1;
             match out.status {
                 QpStatus::Solved => {}
@@ -340,21 +328,12 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             status = "solved";
         }
         clock.remaining_s()?;
-        let td = Instant::now();
         check = dense_check(
             &PeriodicSpline::new(knots.clone(), ctrl.clone()),
             &geo,
             m,
             Hints::Parameter,
         );
-        if std::env::var("RL_DEBUG").is_ok() {
-            eprintln!(
-                "dense {:.2} ms cuts {} min {:.3}",
-                td.elapsed().as_secs_f64() * 1e3,
-                check.cuts.len(),
-                check.min_clearance_m
-            );
-        }
         let mut new_cuts = 0;
         for cut in check.cuts.drain(..) {
             let dup = rows[n_station_rows..]
@@ -394,6 +373,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             constraints: last_rows,
             candidate_constraints: rows.len(),
             objective_history: history,
+            qp_solve_ms: qp_ms,
         },
         min_clearance_m: check.min_clearance_m,
         fit_residual_max_m: refl.fit_residual_max_m,

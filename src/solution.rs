@@ -66,6 +66,8 @@ pub struct SolverReport {
     pub candidate_constraints: usize,
     /// True `∫κ² ds` after each accepted iteration, the reference first.
     pub objective_history: Vec<f64>,
+    /// Wall-clock of each QP (assembly, solver setup and solve), ms.
+    pub qp_solve_ms: Vec<f64>,
 }
 
 /// Wall-clock per stage, ms.

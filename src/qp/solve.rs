@@ -79,7 +79,6 @@ fn csc_from_triplets(
 
 /// Solve `qp` within `time_limit_s` seconds (infinite when `None`).
 pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
-    let t_build = std::time::Instant::now();
     let n = qp.n;
     let p = csc_from_triplets(
         n,
@@ -103,24 +102,12 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     } else {
         vec![]
     };
-    let mut settings = DefaultSettings::<f64> {
+    let settings = DefaultSettings::<f64> {
         verbose: false,
         time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
         presolve_enable: false,
         ..DefaultSettings::default()
     };
-    if let Ok(v) = std::env::var("RL_TOL") {
-        let t: f64 = v.parse().unwrap();
-        settings.tol_gap_abs = t;
-        settings.tol_gap_rel = t;
-        settings.tol_feas = t;
-    }
-    if std::env::var("RL_NOEQ").is_ok() {
-        settings.equilibrate_enable = false;
-    }
-    if std::env::var("RL_NOIR").is_ok() {
-        settings.iterative_refinement_enable = false;
-    }
     let mut solver = match DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings) {
         Ok(s) => s,
         Err(e) => {
@@ -133,15 +120,7 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
             }
         }
     };
-    let t_setup = std::time::Instant::now();
     solver.solve();
-    if std::env::var("RL_DEBUG").is_ok() {
-        eprintln!(
-            "  clarabel solve {:.3} ms (setup+build before: {:.3} ms)",
-            t_setup.elapsed().as_secs_f64() * 1e3,
-            t_build.elapsed().as_secs_f64() * 1e3 - t_setup.elapsed().as_secs_f64() * 1e3
-        );
-    }
     let sol = &solver.solution;
     let status = match sol.status {
         SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Solved,
