@@ -19,25 +19,45 @@ fn track(name: &str) -> (String, Track) {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"));
     match std::fs::read_to_string(dir.join(format!("{name}.csv"))) {
-        Ok(text) => (name.to_string(), Track::from_csv(&text).expect("valid track")),
+        Ok(text) => (
+            name.to_string(),
+            Track::from_csv(&text).expect("valid track"),
+        ),
         Err(_) => {
-            eprintln!("{} not found: benchmarking the demo circuit instead", dir.join(name).display());
+            eprintln!(
+                "{} not found: benchmarking the demo circuit instead",
+                dir.join(name).display()
+            );
             ("demo".to_string(), demo::demo_track())
         }
     }
 }
 
 fn problem(track: Track, options: OptionsParams) -> Problem {
-    Problem { track, vehicle: Vehicle::default(), options: Options::new(options).unwrap() }
+    Problem {
+        track,
+        vehicle: Vehicle::default(),
+        options: Options::new(options).unwrap(),
+    }
 }
 
 /// The whole pipeline, fit to metrics, all iterations, on Monza with the defaults.
 fn pipeline(c: &mut Criterion) {
     let (name, t) = track("Monza");
     let p = problem(t, OptionsParams::default());
-    c.bench_function(&format!("pipeline/{name}/defaults"), |b| b.iter(|| optimize(&p).unwrap()));
-    let p102 = problem(p.track.clone(), OptionsParams { control_points: Some(102), ..Default::default() });
-    c.bench_function(&format!("pipeline/{name}/paper_102_control_points"), |b| b.iter(|| optimize(&p102).unwrap()));
+    c.bench_function(&format!("pipeline/{name}/defaults"), |b| {
+        b.iter(|| optimize(&p).unwrap())
+    });
+    let p102 = problem(
+        p.track.clone(),
+        OptionsParams {
+            control_points: Some(102),
+            ..Default::default()
+        },
+    );
+    c.bench_function(&format!("pipeline/{name}/paper_102_control_points"), |b| {
+        b.iter(|| optimize(&p102).unwrap())
+    });
 }
 
 /// Each stage on Monza: reference fit with adaptive knots and stations, the edge-matched
@@ -47,7 +67,9 @@ fn stages(c: &mut Criterion) {
     let (name, t) = track("Monza");
     let p = problem(t, OptionsParams::default());
     let m = p.vehicle.clearance_m();
-    c.bench_function(&format!("stage/{name}/fit"), |b| b.iter(|| reference::build(&p.track, &p.options).unwrap()));
+    c.bench_function(&format!("stage/{name}/fit"), |b| {
+        b.iter(|| reference::build(&p.track, &p.options).unwrap())
+    });
     let refl = reference::build(&p.track, &p.options).unwrap();
     let geo = TrackGeometry::new(&p.track);
     let us: Vec<f64> = refl.stations.iter().step_by(2).map(|s| s.u).collect();
@@ -56,15 +78,28 @@ fn stages(c: &mut Criterion) {
     });
     let rows = station_rows(&refl.spline, &us, &geo, m, |u| u).unwrap();
     let knots = &refl.spline.knots;
-    let dof = Dof::normal((0..knots.len()).map(|i| refl.spline.eval(knots.greville(i)).normal()).collect());
-    let lin = linearize(&refl.stations, knots, &refl.spline.ctrl, &dof, Default::default(), &[]);
+    let dof = Dof::normal(
+        (0..knots.len())
+            .map(|i| refl.spline.eval(knots.greville(i)).normal())
+            .collect(),
+    );
+    let lin = linearize(
+        &refl.stations,
+        knots,
+        &refl.spline.ctrl,
+        &dof,
+        Default::default(),
+        &[],
+    );
     let mut qp = Qp::objective(&lin, dof.n_vars(), 1e-7);
     for (i, r) in rows.iter().enumerate() {
         if (i / 2) % 8 == 0 {
             qp.push_limit(r, knots, &dof, row_value(r, knots, &refl.spline.ctrl));
         }
     }
-    c.bench_function(&format!("stage/{name}/qp_solve_{}_rows", qp.a.len()), |b| b.iter(|| solve(&qp, None)));
+    c.bench_function(&format!("stage/{name}/qp_solve_{}_rows", qp.a.len()), |b| {
+        b.iter(|| solve(&qp, None))
+    });
     let sol = optimize(&p).unwrap();
     let spline = raceline::spline::PeriodicSpline::new(
         raceline::spline::PeriodicKnots::new(sol.spline.knots.clone()),
@@ -74,7 +109,9 @@ fn stages(c: &mut Criterion) {
         b.iter(|| dense_check(&spline, &geo, m, Hints::Parameter))
     });
     let (s, k, len) = (&sol.path.s_m, &sol.path.kappa_radpm, sol.metrics.length_m);
-    c.bench_function(&format!("stage/{name}/qss"), |b| b.iter(|| velocity::closed_profile(s, k, len, &p.vehicle)));
+    c.bench_function(&format!("stage/{name}/qss"), |b| {
+        b.iter(|| velocity::closed_profile(s, k, len, &p.vehicle))
+    });
 }
 
 /// Scaling with track length (Norisring 2.3 km, Monza 5.8 km, Spa 7.0 km) and with the
@@ -84,14 +121,24 @@ fn scaling(c: &mut Criterion) {
     for name in ["Norisring", "Monza", "Spa"] {
         let (label, t) = track(name);
         let p = problem(t, OptionsParams::default());
-        g.bench_with_input(BenchmarkId::from_parameter(label), &p, |b, p| b.iter(|| optimize(p).unwrap()));
+        g.bench_with_input(BenchmarkId::from_parameter(label), &p, |b, p| {
+            b.iter(|| optimize(p).unwrap())
+        });
     }
     g.finish();
     let mut g = c.benchmark_group("scaling/control_points");
     let (_, t) = track("Monza");
     for n in [100, 150, 200, 300] {
-        let p = problem(t.clone(), OptionsParams { control_points: Some(n), ..Default::default() });
-        g.bench_with_input(BenchmarkId::from_parameter(n), &p, |b, p| b.iter(|| optimize(p).unwrap()));
+        let p = problem(
+            t.clone(),
+            OptionsParams {
+                control_points: Some(n),
+                ..Default::default()
+            },
+        );
+        g.bench_with_input(BenchmarkId::from_parameter(n), &p, |b, p| {
+            b.iter(|| optimize(p).unwrap())
+        });
     }
     g.finish();
 }

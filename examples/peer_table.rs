@@ -12,9 +12,11 @@ use std::time::Instant;
 use raceline::{evaluate, optimize, Line, Options, OptionsParams, Problem, Track, Vehicle};
 
 fn dir(var: &str, sub: &str) -> PathBuf {
-    std::env::var_os(var)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared").join(sub))
+    std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared")
+            .join(sub)
+    })
 }
 
 fn main() {
@@ -23,19 +25,28 @@ fn main() {
     let mut i = 0;
     while i < args.len() {
         match args[i].as_str() {
-            "--control-points" => options.control_points = Some(args[i + 1].parse().expect("a count")),
-            "--control-spacing-m" => options.control_spacing_m = Some(args[i + 1].parse().expect("metres")),
+            "--control-points" => {
+                options.control_points = Some(args[i + 1].parse().expect("a count"))
+            }
+            "--control-spacing-m" => {
+                options.control_spacing_m = Some(args[i + 1].parse().expect("metres"))
+            }
             other => panic!("unknown argument {other}"),
         }
         i += 2;
     }
     let options = Options::new(options).expect("valid options");
-    let (tracks, peer) = (dir("RACELINE_TRACKS", "tracks"), dir("RACELINE_PEER", "peer"));
+    let (tracks, peer) = (
+        dir("RACELINE_TRACKS", "tracks"),
+        dir("RACELINE_PEER", "peer"),
+    );
     let mut names: Vec<String> = std::fs::read_dir(&peer)
         .expect("peer directory")
         .filter_map(|e| {
             let p = e.ok()?.path();
-            p.join("iqp.csv").is_file().then(|| p.file_name().unwrap().to_string_lossy().into_owned())
+            p.join("iqp.csv")
+                .is_file()
+                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
         })
         .collect();
     names.sort();
@@ -43,8 +54,14 @@ fn main() {
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut worst_lap, mut worst_k2) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
     for name in names {
-        let track = Track::from_csv(&std::fs::read_to_string(tracks.join(format!("{name}.csv"))).unwrap()).unwrap();
-        let p = Problem { track: track.clone(), vehicle: Vehicle::default(), options: options.clone() };
+        let track =
+            Track::from_csv(&std::fs::read_to_string(tracks.join(format!("{name}.csv"))).unwrap())
+                .unwrap();
+        let p = Problem {
+            track: track.clone(),
+            vehicle: Vehicle::default(),
+            options: options.clone(),
+        };
         let t = Instant::now();
         let ours = match optimize(&p) {
             Ok(s) => s,
@@ -54,7 +71,9 @@ fn main() {
             }
         };
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let line = Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap()).unwrap();
+        let line =
+            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
+                .unwrap();
         let theirs = evaluate(&line, Some(&track), &Vehicle::default(), 3.0).unwrap();
         let dl = ours.metrics.lap_time_s / theirs.metrics.lap_time_s - 1.0;
         let dk = ours.metrics.kappa_sq_integral / theirs.metrics.kappa_sq_integral - 1.0;
@@ -74,5 +93,9 @@ fn main() {
             ms
         );
     }
-    println!("\nworst: lap {:+.2}%, ∫κ² {:+.2}%", worst_lap * 100.0, worst_k2 * 100.0);
+    println!(
+        "\nworst: lap {:+.2}%, ∫κ² {:+.2}%",
+        worst_lap * 100.0,
+        worst_k2 * 100.0
+    );
 }

@@ -41,8 +41,10 @@ pub struct Problem {
 /// Rows whose slack at the current iterate is below this join the QP up front, m.
 const SCREEN_SLACK_M: f64 = 0.05;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
-const SCREEN_STRIDE: usize = 16;
+const SCREEN_STRIDE: usize = 32;
 const FIRST_STRIDE: usize = 8;
+/// Screening rounds of the first iteration (later ones screen until no row is violated).
+const FIRST_ITERATION_ROUNDS: usize = 2;
 /// A row a step violates joins with this many station rows on either side (same edge).
 const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
@@ -241,7 +243,9 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 || (i / 2) % stride == 0;
         }
         // screening rounds: solve with the active rows, add any others the step violates
+        let mut rounds = 0;
         let step = loop {
+            rounds += 1;
             let tq = Instant::now();
             let mut qp = Qp::objective(&lin, n, damping);
             for (i, r) in rows.iter().enumerate() {
@@ -298,7 +302,9 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                     }
                 }
             }
-            if added == 0 {
+            // the first iteration's step is only a start: its few remaining violations are
+            // taken up by the next iteration (they are screened in, being violated)
+            if added == 0 || (iterations == 1 && rounds >= FIRST_ITERATION_ROUNDS) {
                 break out.x;
             }
         };

@@ -102,13 +102,34 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     } else {
         vec![]
     };
+    let out = solve_with(qp, &p, &a, &cones, time_limit_s, false);
+    if out.status == QpStatus::Failed {
+        // numerical trouble: once more with iterative refinement of the KKT solves
+        return solve_with(qp, &p, &a, &cones, time_limit_s, true);
+    }
+    out
+}
+
+/// One Clarabel solve. Iterative refinement is off by default: the objective is scaled to a
+/// unit diagonal and the rows have O(1) coefficients, and refinement cost a fifth of the
+/// pipeline's instructions on Monza for identical solutions (measured with callgrind).
+fn solve_with(
+    qp: &Qp,
+    p: &CscMatrix<f64>,
+    a: &CscMatrix<f64>,
+    cones: &[SupportedConeT<f64>],
+    time_limit_s: Option<f64>,
+    refine: bool,
+) -> QpOutcome {
+    let (n, m) = (qp.n, qp.a.len());
     let settings = DefaultSettings::<f64> {
         verbose: false,
         time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
         presolve_enable: false,
+        iterative_refinement_enable: refine,
         ..DefaultSettings::default()
     };
-    let mut solver = match DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings) {
+    let mut solver = match DefaultSolver::new(p, &qp.q, a, &qp.b, cones, settings) {
         Ok(s) => s,
         Err(e) => {
             return QpOutcome {
