@@ -7,7 +7,6 @@
 //! `../shared/peer`).
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use raceline::{evaluate, optimize, Line, Options, OptionsParams, Problem, Track, Vehicle};
 
@@ -50,8 +49,8 @@ fn main() {
         })
         .collect();
     names.sort();
-    println!("| track | S | lap ours (s) | lap TUM (s) | Δ lap | ∫κ² ours | ∫κ² TUM | Δ ∫κ² | our max violation (m) | TUM min edge distance (m) | ours (ms) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| track | S | lap ours (s) | lap TUM (s) | Δ lap | ∫κ² ours | ∫κ² TUM | Δ ∫κ² | our max violation (m) | TUM min edge distance (m) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut worst_lap, mut worst_k2) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
     for name in names {
         let track =
@@ -62,15 +61,13 @@ fn main() {
             vehicle: Vehicle::default(),
             options: options.clone(),
         };
-        let t = Instant::now();
         let ours = match optimize(&p) {
             Ok(s) => s,
             Err(e) => {
-                println!("| {name} | | error: {e} | | | | | | | | |");
+                println!("| {name} | | error: {e} | | | | | | | |");
                 continue;
             }
         };
-        let ms = t.elapsed().as_secs_f64() * 1e3;
         let line =
             Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
                 .unwrap();
@@ -80,7 +77,7 @@ fn main() {
         worst_lap = worst_lap.max(dl);
         worst_k2 = worst_k2.max(dk);
         println!(
-            "| {name} | {} | {:.3} | {:.3} | {:+.2}% | {:.4} | {:.4} | {:+.2}% | {:.3} | {:.3} | {:.1} |",
+            "| {name} | {} | {:.3} | {:.3} | {:+.2}% | {:.4} | {:.4} | {:+.2}% | {:.3} | {:.3} |",
             ours.spline.control_points.len(),
             ours.metrics.lap_time_s,
             theirs.metrics.lap_time_s,
@@ -90,7 +87,6 @@ fn main() {
             dk * 100.0,
             ours.max_track_limit_violation_m,
             theirs.min_edge_distance_m.unwrap_or(f64::NAN),
-            ms
         );
     }
     println!(

@@ -1,14 +1,62 @@
-//! raceline: spline-based minimum-curvature racing lines.
+//! # raceline: spline-based minimum-curvature racing lines
+//!
+//! An implementation of Xue, Yue & Dolan, *Spline-Based Minimum-Curvature Trajectory
+//! Optimization for Autonomous Racing*, with the corrections of `FORMULATION.md`: fit a
+//! periodic cubic B-spline to the track's centre line, solve a sparse QP over its control
+//! points (hundreds of variables instead of TUM's thousands) to minimize `∫κ² ds` inside the
+//! track limits, iterate Gauss–Newton on the full curvature Jacobian, and run a
+//! quasi-steady-state velocity profile under a traction ellipse for lap time and metrics.
+//!
+//! ## The pipeline ([`pipeline::optimize`])
+//! 1. [`track::Track`]: checked input (TUM CSV or JSON).
+//! 2. [`reference`](mod@reference): centre-line fit with curvature-adaptive knots ([`spline::fit`]) and
+//!    stations at constant arc length ([`spline::arclength`]).
+//! 3. [`limits`]: edge-matched half-plane rows from the raw edges ([`geometry`]), and the dense
+//!    check that adds cuts wherever the spline comes closer than the clearance.
+//! 4. [`qp`]: `formulate` (pure: residuals, Jacobian, sparse P, q and rows) and `solve` (the
+//!    only Clarabel user), inside the Gauss–Newton loop with constraint screening.
+//! 5. [`velocity`] and [`metrics`]: QSS profile and lap metrics, for the optimized and the
+//!    reference line; [`solution`] is the result document.
+//!
+//! ## Module map
+//! | module | concept |
+//! |---|---|
+//! | [`track`], [`vehicle`], [`options`] | raw input validated once into checked types |
+//! | [`error`] | the one error enum; adapters map it exhaustively |
+//! | [`spline`] | periodic cubic B-spline: basis, evaluation, power form, fit, arc length |
+//! | [`reference`](mod@reference) | the fitted centre line and its stations |
+//! | [`geometry`] | raw track edges, nearest points, ray casts |
+//! | [`limits`] | limit rows and the dense check |
+//! | [`qp`] | the QP: formulate / solve |
+//! | [`pipeline`] | `optimize`, `evaluate`: the core entry points |
+//! | [`velocity`], [`metrics`] | QSS profile, lap metrics |
+//! | [`solution`] | the result document (CLI `--json`, REST, gRPC) |
+//! | [`demo`] | the built-in demo circuit |
+//!
+//! ## Conventions
+//! Metres, seconds, radians; TUM's unit-suffixed names (`kappa_radpm`, `vx_mps`). Left and
+//! right are relative to the driving direction; curvature and lateral offsets are positive to
+//! the left; `psi_rad` is TUM's heading (0 = north). Spline parameters are metres of the
+//! centre line's chord length, so `|T'| ≈ 1`.
+//!
+//! ## The dependency rule
+//! The numerical modules never use tokio, axum, tonic or wire types; adapters (the CLI, and
+//! the service) convert, call the core, and convert back.
 #![warn(missing_docs)]
 // Index loops mirror the formulas (basis index r, station j, control point i) they implement.
 #![allow(clippy::needless_range_loop)]
 
 pub mod demo;
 pub mod error;
+pub mod geometry;
+pub mod limits;
 pub mod metrics;
 pub mod options;
 pub mod pipeline;
+pub mod qp;
+pub mod reference;
 pub mod solution;
+pub mod spline;
 pub mod track;
 pub mod vehicle;
 pub mod velocity;
@@ -19,8 +67,3 @@ pub use pipeline::{evaluate, optimize, optimize_until, Problem};
 pub use solution::{Evaluation, Solution};
 pub use track::{Line, Track, TrackPoint};
 pub use vehicle::{Vehicle, VehicleParams};
-pub mod geometry;
-pub mod limits;
-pub mod qp;
-pub mod reference;
-pub mod spline;

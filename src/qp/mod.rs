@@ -1,8 +1,8 @@
 //! The minimum-curvature QP over the control points (FORMULATION.md §4–5).
 //!
-//! [`formulate`] is pure: from the stations, the current control points and the candidate
+//! [`formulate`](mod@formulate) is pure: from the stations, the current control points and the candidate
 //! track-limit rows it builds the sparse QP `min ½ Δzᵀ P Δz + qᵀ Δz  s.t.  A Δz ≤ b` in the
-//! step `Δz = z − z^k`. [`solve`] is the only user of the solver (Clarabel).
+//! step `Δz = z − z^k`. [`solve()`] is the only user of the solver (Clarabel).
 
 pub mod formulate;
 pub mod solve;
