@@ -186,8 +186,10 @@ impl ClosedPolyline {
 /// Clearance of a point to both raw edges.
 #[derive(Debug, Clone, Copy)]
 pub struct Clearance {
-    /// Whether the nearest point of either edge is a vertex (where clearance can have a kink).
-    pub at_vertex: bool,
+    /// Whether the nearest left-edge point is a vertex (where clearance can have a kink).
+    pub left_at_vertex: bool,
+    /// Whether the nearest right-edge point is a vertex.
+    pub right_at_vertex: bool,
     /// Distance to the left edge, positive inside the track.
     pub left: f64,
     /// Nearest left-edge point.
@@ -199,6 +201,11 @@ pub struct Clearance {
 }
 
 impl Clearance {
+    /// Whether either nearest point is a vertex.
+    pub fn at_vertex(&self) -> bool {
+        self.left_at_vertex || self.right_at_vertex
+    }
+
     /// The smaller of the two.
     pub fn min(&self) -> f64 {
         self.left.min(self.right)
@@ -288,7 +295,8 @@ impl TrackGeometry {
         let r = self.right.nearest(q, hints[1], window);
         (
             Clearance {
-                at_vertex: l.t <= 0.0 || l.t >= 1.0 || r.t <= 0.0 || r.t >= 1.0,
+                left_at_vertex: l.t <= 0.0 || l.t >= 1.0,
+                right_at_vertex: r.t <= 0.0 || r.t >= 1.0,
                 left: -l.signed_left,
                 left_point: l.point,
                 right: r.signed_left,

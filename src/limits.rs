@@ -125,16 +125,20 @@ const RESYNC: usize = 8;
 /// Segments searched on each side of the previous nearest one between coarse samples.
 const COARSE_TRACK_WINDOW: usize = 3;
 
+/// One sample of the dense check.
+type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
+
 /// Check `spline` densely against the raw edges with clearance `m`.
 ///
-/// Coarse samples every [`COARSE_M`]: clearance is Lipschitz (|T'| ≤ 1.2 assumed), so only
-/// coarse samples within `m + CUT_BAND_M + 0.6·COARSE_M·1.2` of an edge can have a closer
-/// point within half a spacing. Those neighbourhoods are resampled every [`MID_M`]: where
-/// the nearest edge point lies inside a segment, clearance is the distance to a line, whose
-/// second derivative along the spline is at most `|T''|` (≈ κ, below 0.2 m⁻¹), so linear
-/// interpolation between samples errs by at most `|T''| MID_M² / 8` (< 2 mm). Where the
-/// nearest point is a vertex (a kink of the clearance, the sharp inside vertices), the
-/// neighbourhood is resampled again every [`FINE_M`].
+/// Coarse samples every [`COARSE_M`]. Between two coarse samples the clearance to one edge
+/// cannot fall below a bound: where both samples see the interior of the same edge segment,
+/// clearance is the distance to that segment's line, whose second derivative along the
+/// spline is at most `max |T''|`, so it falls at most `max|T''| h²/8` below the lower sample;
+/// elsewhere (a vertex is nearest, where clearance kinks) the Lipschitz bound
+/// `(c_a + c_b − max|T'| h)/2` holds. Only intervals whose bound is below `m + CUT_BAND_M`
+/// are resampled, every [`MID_M`], and where a vertex is nearest, every [`FINE_M`]; the
+/// same second-order argument bounds the error of the resampled minimum by
+/// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
 pub fn dense_check(
     spline: &PeriodicSpline,
     geo: &TrackGeometry,
@@ -142,14 +146,13 @@ pub fn dense_check(
     hints: Hints,
 ) -> DenseCheck {
     let poly = PolySpline::new(spline);
+    let (d1_max, d2_max) = poly.derivative_bounds();
     let t0 = spline.knots.start();
     let period = spline.knots.period();
     let n = (period / COARSE_M).ceil() as usize;
     let h = period / n as f64;
-    let band = m + CUT_BAND_M + 0.6 * h * 1.2;
     let mut min_cl = f64::INFINITY;
-    let mut flagged = vec![false; n];
-    let mut segs = vec![[0usize; 2]; n];
+    let mut coarse: Vec<Sample> = Vec::with_capacity(n);
     let mut prev = None;
     let mut tracked = [0usize; 2];
     for k in 0..n {
@@ -171,40 +174,71 @@ pub fn dense_check(
         };
         tracked = sg;
         min_cl = min_cl.min(c.min());
-        flagged[k] = c.min() < band;
-        segs[k] = sg;
+        coarse.push((u, q, c, sg));
     }
+    // interval k runs from coarse sample k to k+1 (wrapping)
+    let smooth_drop = d2_max * h * h / 8.0;
+    let flagged: Vec<bool> = (0..n)
+        .map(|k| {
+            let (a, b) = (&coarse[k], &coarse[(k + 1) % n]);
+            [
+                (
+                    a.2.left,
+                    b.2.left,
+                    a.2.left_at_vertex || b.2.left_at_vertex,
+                    a.3[0] == b.3[0],
+                ),
+                (
+                    a.2.right,
+                    b.2.right,
+                    a.2.right_at_vertex || b.2.right_at_vertex,
+                    a.3[1] == b.3[1],
+                ),
+            ]
+            .iter()
+            .any(|&(ca, cb, vertex, same)| {
+                let bound = if same && !vertex {
+                    ca.min(cb) - smooth_drop
+                } else {
+                    0.5 * (ca + cb - d1_max * h)
+                };
+                bound < m + CUT_BAND_M
+            })
+        })
+        .collect();
     let mut cuts = Vec::new();
     let start = (0..n).find(|&k| !flagged[k]).unwrap_or(0);
     let mid_sub = (h / MID_M).ceil() as usize;
     let fine_sub = (MID_M / FINE_M).ceil() as usize;
-    let mut run: Vec<(f64, [f64; 2], Clearance)> = Vec::new();
+    let mut run: Vec<Sample> = Vec::new();
     let mut i = 0;
     while i < n {
         if !flagged[(start + i) % n] {
             i += 1;
             continue;
         }
-        let mut hints = segs[(start + i) % n];
-        let u_start = t0 + (start + i) as f64 * h - 0.5 * h;
+        // a run of flagged intervals from coarse sample `first` to coarse sample `last + 1`
+        let first = start + i;
         while i < n && flagged[(start + i) % n] {
             i += 1;
         }
-        let u_end = t0 + (start + i - 1) as f64 * h + 0.5 * h;
-        let steps = (((u_end - u_start) / h).round().max(1.0) as usize) * mid_sub;
-        let hm = (u_end - u_start) / steps as f64;
+        let intervals = start + i - first;
+        let steps = intervals * mid_sub;
+        let u_start = t0 + first as f64 * h;
+        let hm = h / mid_sub as f64;
         run.clear();
-        let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
+        let mut hints = coarse[first % n].3;
+        let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<Sample>| {
             let q = poly.eval(u).p;
             let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
             *hints = sg;
-            run.push((u, q, c));
+            run.push((u, q, c, sg));
         };
         for f in 0..=steps {
             let u = u_start + f as f64 * hm;
             sample(u, &mut hints, &mut run);
             let len = run.len();
-            if len >= 2 && (run[len - 1].2.at_vertex || run[len - 2].2.at_vertex) {
+            if len >= 2 && (run[len - 1].2.at_vertex() || run[len - 2].2.at_vertex()) {
                 // refine the last mid interval where a vertex is nearest
                 let last = run.pop().unwrap();
                 let mut h2 = hints;
@@ -222,7 +256,7 @@ pub fn dense_check(
                 let lo = j == 0 || val(j - 1) >= v;
                 let hi = j + 1 == run.len() || val(j + 1) > v;
                 if lo && hi && v < m + CUT_BAND_M {
-                    let (u, q, c) = run[j];
+                    let (u, q, c, _) = run[j];
                     let edge = if side { c.left_point } else { c.right_point };
                     cuts.extend(limit_row(
                         &spline.knots,

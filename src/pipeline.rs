@@ -39,12 +39,14 @@ pub struct Problem {
 }
 
 /// Rows whose slack at the current iterate is below this join the QP up front, m.
-const SCREEN_SLACK_M: f64 = 0.05;
+const SCREEN_SLACK_M: f64 = 0.005;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
 const SCREEN_STRIDE: usize = 32;
 const FIRST_STRIDE: usize = 8;
 /// Screening rounds of the first iteration (later ones screen until no row is violated).
 const FIRST_ITERATION_ROUNDS: usize = 2;
+/// A row whose dual exceeds this (objective scaled to a unit diagonal) is active.
+const DUAL_ACTIVE: f64 = 1e-9;
 /// A row a step violates joins with this many station rows on either side (same edge).
 const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
@@ -211,6 +213,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut cost = exact_cost(&refl.stations, &knots, &ctrl);
     let mut history = vec![cost];
     let mut active = vec![false; rows.len()];
+    let mut tight: Vec<bool> = Vec::new();
     let mut qp_count = 0;
     let mut qp_ms = Vec::new();
     let mut iterations = 0;
@@ -232,15 +235,15 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         // the screened set: rows near the current line, every cut, and a sparse subset of the
         // stations that keeps every step inside the track (the GN model is nearly flat in
         // some directions, and without rows nothing bounds a step along them)
+        let stride = if iterations == 1 {
+            FIRST_STRIDE
+        } else {
+            SCREEN_STRIDE
+        };
         for (i, r) in rows.iter().enumerate() {
-            let stride = if iterations == 1 {
-                FIRST_STRIDE
-            } else {
-                SCREEN_STRIDE
-            };
-            active[i] = values[i] - r.bound < SCREEN_SLACK_M
-                || i >= n_station_rows
-                || (i / 2) % stride == 0;
+            active[i] = tight.get(i).copied().unwrap_or(false)
+                || values[i] - r.bound < SCREEN_SLACK_M
+                || (i < n_station_rows && (i / 2) % stride == 0);
         }
         // screening rounds: solve with the active rows, add any others the step violates
         let mut rounds = 0;
@@ -248,9 +251,11 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             rounds += 1;
             let tq = Instant::now();
             let mut qp = Qp::objective(&lin, n, damping);
+            let mut qp_rows = Vec::new();
             for (i, r) in rows.iter().enumerate() {
                 if active[i] {
                     qp.push_limit(r, &knots, &dof, values[i]);
+                    qp_rows.push(i);
                 }
             }
             if opts.parameterization == Parameterization::FreeXy {
@@ -305,6 +310,12 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             // the first iteration's step is only a start: its few remaining violations are
             // taken up by the next iteration (they are screened in, being violated)
             if added == 0 || (iterations == 1 && rounds >= FIRST_ITERATION_ROUNDS) {
+                // remember the rows the step leans on: the next iteration starts from them
+                tight = vec![false; rows.len()];
+                for (k, &i) in qp_rows.iter().enumerate() {
+                    tight[i] = out.z[k] > DUAL_ACTIVE
+                        || row_value(&rows[i], &knots, &trial_ctrl) - rows[i].bound < 1e-4;
+                }
                 break out.x;
             }
         };

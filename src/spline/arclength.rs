@@ -68,8 +68,8 @@ impl ArcTable {
         self.s[i] + gl3(spline, self.u[i], u)
     }
 
-    /// The parameter at arc length `s` in `[0, length]`: linear guess within the piece, then
-    /// Newton steps on `L(t_i, u) − s`.
+    /// The parameter at arc length `s` in `[0, length]`: linear guess within the piece (≤ 4 m,
+    /// where `|T'|` varies by well under a percent), then one Newton step on `L(t_i, u) − s`.
     pub fn u_at(&self, s: f64) -> f64 {
         let spline = &self.poly;
         let i = self
@@ -79,11 +79,8 @@ impl ArcTable {
             - 1;
         let (u0, u1, s0, s1) = (self.u[i], self.u[i + 1], self.s[i], self.s[i + 1]);
         let mut u = u0 + (u1 - u0) * (s - s0) / (s1 - s0);
-        for _ in 0..2 {
-            let err = s0 + gl3(spline, u0, u) - s;
-            u -= err / spline.eval(u).speed();
-        }
-        u
+        let err = s0 + gl3(spline, u0, u) - s;
+        u - err / spline.eval(u).speed()
     }
 
     /// Parameters of `n` samples at equal arc length `length / n` from the start, with their

@@ -217,13 +217,19 @@ pub fn adaptive_knots(
             .map(|k| (1.0 / set.h_max_m + k / theta).min(1.0 / set.h_min_m))
             .collect()
     };
-    let total = |theta: f64| density(theta).iter().sum::<f64>() * g;
+    let total = |theta: f64| {
+        ksm.iter()
+            .map(|k| (1.0 / set.h_max_m + k / theta).min(1.0 / set.h_min_m))
+            .sum::<f64>()
+            * g
+    };
     // ∫ρ falls as θ grows; bisect on log θ.
     let (mut a, mut b) = (1e-9f64.ln(), 1e3f64.ln());
     if total(b.exp()) > target || total(a.exp()) < target {
         return uniform_knots(count, period);
     }
-    for _ in 0..100 {
+    // 60 halvings of a log-range of ~30 resolve θ far below any effect on the knots
+    for _ in 0..60 {
         let mid = 0.5 * (a + b);
         if total(mid.exp()) > target {
             a = mid;

@@ -305,6 +305,19 @@ impl PolySpline {
         }
     }
 
+    /// Upper bounds of `|T'|` and `|T''|` over the whole curve, from the coefficients of each
+    /// span (`|T''(x)| ≤ 2|a₂| + 6|a₃| x` on a span of length ≥ x, likewise for `T'`).
+    pub fn derivative_bounds(&self) -> (f64, f64) {
+        let (mut b1, mut b2) = (0.0f64, 0.0f64);
+        for (span, c) in self.coef.iter().enumerate() {
+            let len = self.knots.knot(span as isize + 1) - self.knots.knot(span as isize);
+            let norm = |v: [f64; 2]| v[0].hypot(v[1]);
+            b1 = b1.max(norm(c[1]) + 2.0 * norm(c[2]) * len + 3.0 * norm(c[3]) * len * len);
+            b2 = b2.max(2.0 * norm(c[2]) + 6.0 * norm(c[3]) * len);
+        }
+        (b1, b2)
+    }
+
     /// The knots.
     pub fn knots(&self) -> &PeriodicKnots {
         &self.knots
