@@ -17,6 +17,7 @@ use raceline::metrics::Metrics;
 use raceline::options::{
     KnotPlacement, Linearization, Parameterization, DEFAULT_CONTROL_SPACING_M,
 };
+use raceline::render::{self, MapOptions, ProfileOptions};
 use raceline::solution::{Path, Timings};
 use raceline::vehicle::Traction;
 use raceline::{
@@ -67,6 +68,13 @@ pub struct OptimizeArgs {
     /// Output format.
     #[command(flatten)]
     pub output: OutputArgs,
+    /// also draw the track map as SVG: edges, reference line, racing line coloured by speed,
+    /// control points and a speed scale.
+    #[arg(long, value_name = "FILE.svg")]
+    pub svg: Option<PathBuf>,
+    /// also draw speed and curvature against distance as SVG, reference vs optimized.
+    #[arg(long, value_name = "FILE.svg")]
+    pub svg_profile: Option<PathBuf>,
 }
 
 /// `raceline evaluate`.
@@ -89,6 +97,13 @@ pub struct EvaluateArgs {
     /// Output format.
     #[command(flatten)]
     pub output: OutputArgs,
+    /// also draw speed and curvature against distance as SVG (with --compare, for both lines).
+    #[arg(long, value_name = "FILE.svg")]
+    pub svg_profile: Option<PathBuf>,
+    /// a second closed line (same CSV forms as LINE), evaluated the same way and drawn
+    /// against the first in --svg-profile.
+    #[arg(long, value_name = "OTHER.csv", requires = "svg_profile")]
+    pub compare: Option<PathBuf>,
 }
 
 /// Vehicle flags; every one unset keeps [`VehicleParams::default`].
@@ -275,6 +290,8 @@ pub struct EvaluateInputs {
     pub vehicle: Vehicle,
     /// The resampling step, m.
     pub step_m: f64,
+    /// The line to compare with, if one was given.
+    pub compare: Option<Line>,
 }
 
 impl EvaluateArgs {
@@ -288,15 +305,15 @@ impl EvaluateArgs {
             .map_err(Failure::from)?
             .params()
             .step_m;
-        let text = read(&self.line)?;
-        let line = Line::from_csv(&text).map_err(|e| Failure::in_file(&self.line, e))?;
-        info!(points = line.points().len(), path = %self.line.display(), "line read");
+        let line = load_line(&self.line)?;
         let track = self.track.as_deref().map(load_track).transpose()?;
+        let compare = self.compare.as_deref().map(load_line).transpose()?;
         Ok(EvaluateInputs {
             line,
             track,
             vehicle,
             step_m,
+            compare,
         })
     }
 }
@@ -393,11 +410,79 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
     info!(points = problem.track.points().len(), "optimizing");
     let solution = raceline::optimize(&problem)?;
     let written = write_out(args.output.out.as_deref(), &solution.path)?;
+    let pictures = optimize_pictures(args, &problem, &solution)?;
     if args.output.json {
         print(&to_json(&solution)?)
     } else {
-        print(&solution_report(&solution, written.as_deref()))
+        print(&(solution_report(&solution, written.as_deref()) + &pictures))
     }
+}
+
+/// Draw the pictures `optimize` was asked for; returns the report lines naming them.
+fn optimize_pictures(
+    args: &OptimizeArgs,
+    problem: &Problem,
+    solution: &Solution,
+) -> Result<String, Failure> {
+    if args.svg.is_none() && args.svg_profile.is_none() {
+        return Ok(String::new());
+    }
+    let reference = raceline::pipeline::reference_path(problem)?;
+    let name = args
+        .track
+        .as_deref()
+        .map_or_else(|| "demo circuit".to_string(), file_stem);
+    let mut report = String::new();
+    if let Some(file) = &args.svg {
+        let width_px = MapOptions::default().width_px;
+        let opts = MapOptions {
+            width_px,
+            height_px: render::fitted_height_px(&problem.track, width_px),
+            title: format!(
+                "{name}: minimum-curvature line, lap {:.2} s (centre line {:.2} s)",
+                solution.metrics.lap_time_s, solution.reference.metrics.lap_time_s
+            ),
+        };
+        let svg = render::track_map_svg(
+            &problem.track,
+            &reference,
+            &solution.path,
+            Some(&solution.spline.control_points),
+            &opts,
+        )?;
+        report += &write_picture("map written to", file, &svg)?;
+    }
+    if let Some(file) = &args.svg_profile {
+        let opts = ProfileOptions {
+            title: format!("{name}: speed and curvature, reference vs optimized"),
+            ..ProfileOptions::default()
+        };
+        let svg = render::profile_svg(
+            ("reference (centre line)", &reference),
+            Some(("optimized", &solution.path)),
+            &opts,
+        )?;
+        report += &write_picture("profile written to", file, &svg)?;
+    }
+    Ok(report)
+}
+
+/// Write an SVG picture; returns its report line.
+fn write_picture(label: &str, file: &FsPath, svg: &str) -> Result<String, Failure> {
+    std::fs::write(file, svg).map_err(|source| Failure::Io {
+        action: "write",
+        path: file.to_path_buf(),
+        source,
+    })?;
+    info!(bytes = svg.len(), path = %file.display(), "picture written");
+    Ok(format!("{}{}\n", pad(label, LABEL_WIDTH), file.display()))
+}
+
+fn file_stem(path: &FsPath) -> String {
+    path.file_stem().map_or_else(
+        || path.display().to_string(),
+        |s| s.to_string_lossy().into_owned(),
+    )
 }
 
 fn evaluate(args: &EvaluateArgs) -> Result<(), Failure> {
@@ -409,10 +494,34 @@ fn evaluate(args: &EvaluateArgs) -> Result<(), Failure> {
         inputs.step_m,
     )?;
     let written = write_out(args.output.out.as_deref(), &evaluation.path)?;
+    let mut pictures = String::new();
+    if let Some(file) = &args.svg_profile {
+        let name = file_stem(&args.line);
+        let other = match (&inputs.compare, &args.compare) {
+            (Some(line), Some(path)) => Some((
+                file_stem(path),
+                raceline::evaluate(line, inputs.track.as_ref(), &inputs.vehicle, inputs.step_m)?,
+            )),
+            _ => None,
+        };
+        let title = match &other {
+            Some((other_name, _)) => format!("speed and curvature: {name} vs {other_name}"),
+            None => format!("speed and curvature: {name}"),
+        };
+        let svg = render::profile_svg(
+            (&name, &evaluation.path),
+            other.as_ref().map(|(n, e)| (n.as_str(), &e.path)),
+            &ProfileOptions {
+                title,
+                ..ProfileOptions::default()
+            },
+        )?;
+        pictures += &write_picture("profile written to", file, &svg)?;
+    }
     if args.output.json {
         print(&to_json(&evaluation)?)
     } else {
-        print(&evaluation_report(&evaluation, written.as_deref()))
+        print(&(evaluation_report(&evaluation, written.as_deref()) + &pictures))
     }
 }
 
@@ -422,6 +531,14 @@ fn read(path: &FsPath) -> Result<String, Failure> {
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// Read a closed line file (CSV with x_m, y_m).
+fn load_line(path: &FsPath) -> Result<Line, Failure> {
+    let text = read(path)?;
+    let line = Line::from_csv(&text).map_err(|e| Failure::in_file(path, e))?;
+    info!(points = line.points().len(), path = %path.display(), "line read");
+    Ok(line)
 }
 
 /// Read a track file: JSON if it is named `*.json` or starts with `{`, TUM CSV otherwise.
@@ -874,6 +991,65 @@ mod tests {
             unreachable!()
         };
         assert_eq!(args.inputs().unwrap_err().exit_code(), 2);
+    }
+
+    fn svg_root(file: &TempFile) -> String {
+        let text = std::fs::read_to_string(&file.0).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap();
+        let texts: Vec<&str> = doc.descendants().filter_map(|n| n.text()).collect();
+        assert!(texts.iter().any(|t| t.contains("m/s")), "{texts:?}");
+        doc.root_element().tag_name().name().to_string()
+    }
+
+    #[test]
+    fn optimize_draws_the_map_and_the_profile() {
+        let map = TempFile::new("map.svg", "");
+        let profile = TempFile::new("profile.svg", "");
+        let args = optimize_args(&["--svg", map.arg(), "--svg-profile", profile.arg()]);
+        optimize(&args).unwrap();
+        assert_eq!(svg_root(&map), "svg");
+        assert_eq!(svg_root(&profile), "svg");
+        let text = std::fs::read_to_string(&profile.0).unwrap();
+        assert!(text.contains("reference (centre line)") && text.contains("optimized"));
+    }
+
+    #[test]
+    fn evaluate_compare_draws_both_lines_and_needs_a_profile_file() {
+        let circle = |r: f64| {
+            let mut csv = String::from("# x_m,y_m\n");
+            for i in 0..60 {
+                let t = std::f64::consts::TAU * f64::from(i) / 60.0;
+                csv += &format!("{},{}\n", r * t.cos(), 0.6 * r * t.sin());
+            }
+            csv
+        };
+        let ours = TempFile::new("ours.csv", &circle(200.0));
+        let theirs = TempFile::new("theirs.csv", &circle(190.0));
+        let profile = TempFile::new("compare.svg", "");
+        let cli = parse(&[
+            "evaluate",
+            ours.arg(),
+            "--compare",
+            theirs.arg(),
+            "--svg-profile",
+            profile.arg(),
+        ]);
+        let Command::Evaluate(args) = cli.command else {
+            unreachable!("parsed evaluate")
+        };
+        evaluate(&args).unwrap();
+        assert_eq!(svg_root(&profile), "svg");
+        let text = std::fs::read_to_string(&profile.0).unwrap();
+        let stem = |f: &TempFile| file_stem(&f.0);
+        assert!(text.contains(&stem(&ours)) && text.contains(&stem(&theirs)));
+        let without = Cli::try_parse_from([
+            "raceline",
+            "evaluate",
+            ours.arg(),
+            "--compare",
+            theirs.arg(),
+        ]);
+        assert!(without.is_err(), "--compare without --svg-profile");
     }
 
     #[test]

@@ -20,4 +20,5 @@ pub mod geometry;
 pub mod limits;
 pub mod qp;
 pub mod reference;
+pub mod render;
 pub mod spline;

@@ -115,10 +115,10 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
     let line = optimize_line(problem, &clock)?;
     let opts = problem.options.params();
     let m = problem.vehicle.clearance_m();
-    let (path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
-    let metrics_opt = path_metrics(&path, length, &problem.vehicle);
-    let (ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
-    let metrics_ref = path_metrics(&ref_path, ref_len, &problem.vehicle);
+    let (mut path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
+    let metrics_opt = path_metrics(&mut path, length, &problem.vehicle);
+    let (mut ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
+    let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
     Ok(Solution {
@@ -376,9 +376,23 @@ fn discretize(
 }
 
 /// Fill the profile into `path` and compute its metrics.
-fn path_metrics(path: &Path, length: f64, vehicle: &Vehicle) -> Metrics {
+fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle) -> Metrics {
     let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
-    metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile)
+    let metrics = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
+    path.vx_mps = profile.vx_mps;
+    path.ax_mps2 = profile.ax_mps2;
+    metrics
+}
+
+/// The reference (centre-line fit) of `problem` as [`optimize`] fits it, discretized at
+/// `step_m` with its velocity profile and lateral offsets: the line the optimized one is
+/// compared with, e.g. for a picture. Re-runs the fit, so it costs a few ms.
+pub fn reference_path(problem: &Problem) -> Result<Path> {
+    let refl = reference::build(&problem.track, &problem.options)?;
+    let geo = TrackGeometry::new(&problem.track);
+    let (mut path, length) = discretize(&refl.spline, problem.options.params().step_m, Some(&geo), None)?;
+    path_metrics(&mut path, length, &problem.vehicle);
+    Ok(path)
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
@@ -396,8 +410,8 @@ pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f
     let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
-    let metrics = path_metrics(&path, length, vehicle);
+    let (mut path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
+    let metrics = path_metrics(&mut path, length, vehicle);
     let (viol, min_edge) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();
