@@ -31,6 +31,7 @@
 //! | [`pipeline`] | `optimize`, `evaluate`: the core entry points |
 //! | [`velocity`], [`metrics`] | QSS profile, lap metrics |
 //! | [`solution`] | the result document (CLI `--json`, REST, gRPC) |
+//! | [`render`] | SVG pictures: track map coloured by speed, speed/curvature profiles |
 //! | [`demo`] | the built-in demo circuit |
 //!
 //! ## Conventions
@@ -55,6 +56,7 @@ pub mod options;
 pub mod pipeline;
 pub mod qp;
 pub mod reference;
+pub mod render;
 pub mod solution;
 pub mod spline;
 pub mod track;

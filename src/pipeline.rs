@@ -456,14 +456,29 @@ fn discretize(
     Ok((path, length))
 }
 
-/// Run the QSS profile on `path`, store its speeds and accelerations there, and compute the
-/// metrics.
+/// Fill the profile into `path` and compute its metrics.
 fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle) -> Metrics {
     let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
-    let m = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
+    let metrics = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
     path.vx_mps = profile.vx_mps;
     path.ax_mps2 = profile.ax_mps2;
-    m
+    metrics
+}
+
+/// The reference (centre-line fit) of `problem` as [`optimize`] fits it, discretized at
+/// `step_m` with its velocity profile and lateral offsets: the line the optimized one is
+/// compared with, e.g. for a picture. Re-runs the fit, so it costs a few ms.
+pub fn reference_path(problem: &Problem) -> Result<Path> {
+    let refl = reference::build(&problem.track, &problem.options)?;
+    let geo = TrackGeometry::new(&problem.track);
+    let (mut path, length) = discretize(
+        &refl.spline,
+        problem.options.params().step_m,
+        Some(&geo),
+        None,
+    )?;
+    path_metrics(&mut path, length, &problem.vehicle);
+    Ok(path)
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots

@@ -78,7 +78,7 @@ impl ArcTable {
             .clamp(1, self.s.len() - 1)
             - 1;
         let (u0, u1, s0, s1) = (self.u[i], self.u[i + 1], self.s[i], self.s[i + 1]);
-        let mut u = u0 + (u1 - u0) * (s - s0) / (s1 - s0);
+        let u = u0 + (u1 - u0) * (s - s0) / (s1 - s0);
         let err = s0 + gl3(spline, u0, u) - s;
         u - err / spline.eval(u).speed()
     }
