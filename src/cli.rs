@@ -15,10 +15,11 @@ use std::process::ExitCode;
 use clap::{ArgAction, Args, Parser, Subcommand};
 use raceline::metrics::Metrics;
 use raceline::options::{
-    KnotPlacement, Linearization, Parameterization, DEFAULT_CONTROL_SPACING_M,
+    KnotPlacement, LimitOverride, Linearization, Parameterization, Section,
+    DEFAULT_CONTROL_SPACING_M,
 };
 use raceline::render::{self, MapOptions, ProfileOptions};
-use raceline::solution::{Path, Timings};
+use raceline::solution::{Path, SplineDoc, Timings};
 use raceline::vehicle::Traction;
 use raceline::{
     Error, Evaluation, Line, Options, OptionsParams, Problem, Solution, Track, Vehicle,
@@ -81,8 +82,9 @@ pub struct OptimizeArgs {
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
     /// The closed line: CSV with x_m and y_m named in a `#` header, or x, y in the first two
-    /// columns.
-    #[arg(value_name = "LINE.csv")]
+    /// columns; or a spline as JSON (a result document of `optimize --json`, whose `spline`
+    /// is taken, or a bare `{degree, periodic, knots, control_points}`), possibly edited.
+    #[arg(value_name = "LINE.csv|SPLINE.json")]
     pub line: PathBuf,
     /// A track file to check the line's limits against (as for `optimize`).
     #[arg(long, value_name = "TRACK.csv|TRACK.json")]
@@ -186,6 +188,51 @@ pub struct OptionsArgs {
     #[arg(long, value_name = "M", allow_negative_numbers = true,
           help = with_default("tangential trust region for free_xy, m", options_default().trust_region_m))]
     pub trust_region_m: Option<f64>,
+    /// optimize only the section between two stations along the base line, m (`START:END`;
+    /// START > END wraps past the start line); control points outside it stay put.
+    #[arg(long, value_name = "START:END", value_parser = parse_section)]
+    pub section: Option<Section>,
+    /// narrow the admissible lateral range over a section: offsets from the centre line,
+    /// positive left (`START:END:LEFT:RIGHT`, e.g. `1200:1500:2.0:-3.5`); repeatable.
+    #[arg(long = "limit", value_name = "START:END:LEFT:RIGHT", value_parser = parse_limit, allow_hyphen_values = true)]
+    pub limits: Vec<LimitOverride>,
+    /// start from this spline instead of the centre-line fit: a result document of
+    /// `optimize --json` (its `spline`) or a bare spline, e.g. to re-optimize one section.
+    #[arg(long, value_name = "RESULT.json")]
+    pub initial_spline: Option<PathBuf>,
+}
+
+fn numbers(text: &str, count: usize, form: &str) -> Result<Vec<f64>, String> {
+    let parts: Vec<&str> = text.split(':').collect();
+    if parts.len() != count {
+        return Err(format!("expected {form}, got {text:?}"));
+    }
+    parts
+        .iter()
+        .map(|p| {
+            p.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("expected {form}, {p:?} is not a number"))
+        })
+        .collect()
+}
+
+fn parse_section(text: &str) -> Result<Section, String> {
+    let v = numbers(text, 2, "START:END in metres")?;
+    Ok(Section {
+        s_start_m: v[0],
+        s_end_m: v[1],
+    })
+}
+
+fn parse_limit(text: &str) -> Result<LimitOverride, String> {
+    let v = numbers(text, 4, "START:END:LEFT:RIGHT in metres")?;
+    Ok(LimitOverride {
+        s_start_m: v[0],
+        s_end_m: v[1],
+        left_m: v[2],
+        right_m: v[3],
+    })
 }
 
 /// Output flags shared by both subcommands.
@@ -255,6 +302,8 @@ impl OptionsArgs {
         overlay(&mut p.iterations, self.iterations);
         overlay(&mut p.tolerance, self.tolerance);
         overlay(&mut p.trust_region_m, self.trust_region_m);
+        p.section = self.section.or(p.section);
+        p.limits = self.limits.clone();
         p
     }
 }
@@ -263,7 +312,11 @@ impl OptimizeArgs {
     /// The checked problem: the track file (or the demo circuit), vehicle and options.
     pub fn problem(&self) -> Result<Problem, Failure> {
         let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
-        let options = Options::new(self.options.params()).map_err(Failure::from)?;
+        let mut params = self.options.params();
+        if let Some(path) = &self.options.initial_spline {
+            params.initial_spline = Some(load_spline(path)?);
+        }
+        let options = Options::new(params).map_err(Failure::from)?;
         let track = match &self.track {
             Some(path) => load_track(path)?,
             None => {
@@ -283,7 +336,7 @@ impl OptimizeArgs {
 #[derive(Debug)]
 pub struct EvaluateInputs {
     /// The line.
-    pub line: Line,
+    pub line: LineInput,
     /// The track, if one was given.
     pub track: Option<Track>,
     /// The vehicle.
@@ -292,6 +345,44 @@ pub struct EvaluateInputs {
     pub step_m: f64,
     /// The line to compare with, if one was given.
     pub compare: Option<Line>,
+}
+
+/// What `evaluate` evaluates.
+#[derive(Debug)]
+pub enum LineInput {
+    /// Points of a line, to be interpolated.
+    Points(Line),
+    /// A spline as `optimize` returns it.
+    Spline(SplineDoc),
+}
+
+impl LineInput {
+    fn evaluate(
+        &self,
+        track: Option<&Track>,
+        vehicle: &Vehicle,
+        step_m: f64,
+    ) -> Result<Evaluation, Error> {
+        match self {
+            LineInput::Points(line) => raceline::evaluate(line, track, vehicle, step_m),
+            LineInput::Spline(doc) => raceline::evaluate_spline(doc, track, vehicle, step_m),
+        }
+    }
+}
+
+/// Read a spline document: a result document's `spline`, or a bare spline.
+pub fn load_spline(path: &FsPath) -> Result<SplineDoc, Failure> {
+    let text = read(path)?;
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Failure::in_file(path, Error::invalid("spline", format!("not JSON: {e}"))))?;
+    let doc = value.get("spline").cloned().unwrap_or(value);
+    serde_json::from_value(doc)
+        .map_err(|e| Failure::in_file(path, Error::invalid("spline", e.to_string())))
+}
+
+fn is_json(path: &FsPath) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
 }
 
 impl EvaluateArgs {
@@ -305,7 +396,11 @@ impl EvaluateArgs {
             .map_err(Failure::from)?
             .params()
             .step_m;
-        let line = load_line(&self.line)?;
+        let line = if is_json(&self.line) {
+            LineInput::Spline(load_spline(&self.line)?)
+        } else {
+            LineInput::Points(load_line(&self.line)?)
+        };
         let track = self.track.as_deref().map(load_track).transpose()?;
         let compare = self.compare.as_deref().map(load_line).transpose()?;
         Ok(EvaluateInputs {
@@ -487,12 +582,9 @@ fn file_stem(path: &FsPath) -> String {
 
 fn evaluate(args: &EvaluateArgs) -> Result<(), Failure> {
     let inputs = args.inputs()?;
-    let evaluation = raceline::evaluate(
-        &inputs.line,
-        inputs.track.as_ref(),
-        &inputs.vehicle,
-        inputs.step_m,
-    )?;
+    let evaluation = inputs
+        .line
+        .evaluate(inputs.track.as_ref(), &inputs.vehicle, inputs.step_m)?;
     let written = write_out(args.output.out.as_deref(), &evaluation.path)?;
     let mut pictures = String::new();
     if let Some(file) = &args.svg_profile {
@@ -881,6 +973,7 @@ mod tests {
             iterations: 4,
             tolerance: 1e-3,
             trust_region_m: 0.75,
+            ..OptionsParams::default()
         };
         assert_eq!(o, &expected);
         let spacing = optimize_args(&["--control-spacing-m", "40"])
@@ -976,7 +1069,7 @@ mod tests {
             unreachable!("parsed evaluate")
         };
         let inputs = args.inputs().unwrap();
-        assert_eq!(inputs.line.points().len(), 5);
+        assert!(matches!(&inputs.line, LineInput::Points(l) if l.points().len() == 5));
         assert_eq!(inputs.track.map(|t| t.points().len()), Some(8));
         assert_eq!(inputs.step_m, 1.5);
         assert_eq!(inputs.vehicle.params().v_max_mps, 50.0);
@@ -1150,6 +1243,7 @@ mod tests {
             },
             max_track_limit_violation_m: 0.0,
             min_edge_distance_m: 1.0,
+            max_custom_limit_violation_m: None,
         };
         let text = solution_report(&solution, Some(FsPath::new("out.csv")));
         assert!(text.contains("optimized   reference"), "{text}");

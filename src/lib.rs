@@ -65,7 +65,7 @@ pub mod velocity;
 
 pub use error::{Error, Result};
 pub use options::{Options, OptionsParams};
-pub use pipeline::{evaluate, optimize, optimize_until, Problem};
+pub use pipeline::{evaluate, evaluate_spline, optimize, optimize_until, Problem};
 pub use solution::{Evaluation, Solution};
 pub use track::{Line, Track, TrackPoint};
 pub use vehicle::{Vehicle, VehicleParams};

@@ -4,6 +4,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::solution::SplineDoc;
+use crate::spline::PeriodicKnots;
 
 /// How the knots of the reference spline are placed (FORMULATION.md §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -83,6 +85,125 @@ pub struct OptionsParams {
     pub tolerance: f64,
     /// Tangential trust region for `free_xy`, m (default 0.5).
     pub trust_region_m: f64,
+    /// Optimize only this section of the lap; every control point whose support misses it
+    /// stays exactly where it was (FORMULATION.md §6).
+    pub section: Option<Section>,
+    /// Per-section overrides of the admissible lateral range; they narrow the track limits,
+    /// never widen them.
+    pub limits: Vec<LimitOverride>,
+    /// Start from this spline (e.g. a previous result's `spline`) instead of the centre-line
+    /// fit: its knots, control points and normals become the base of the optimization.
+    pub initial_spline: Option<SplineDoc>,
+}
+
+/// A stretch of the lap between two stations along the base line (the centre-line fit, or
+/// the initial spline), m. `s_start_m > s_end_m` wraps past the start line.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Section {
+    /// Where the section starts, m along the base line.
+    pub s_start_m: f64,
+    /// Where it ends, m along the base line.
+    pub s_end_m: f64,
+}
+
+/// An admissible lateral range over a section: offsets from the track's centre line,
+/// positive left, `right_m < left_m` (e.g. `left_m: 1.0, right_m: -4.0` keeps the car's
+/// centre from 4 m right to 1 m left of the centre line).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitOverride {
+    /// Where the override starts, m along the base line.
+    pub s_start_m: f64,
+    /// Where it ends, m along the base line (wraps when below `s_start_m`).
+    pub s_end_m: f64,
+    /// Largest offset to the left of the centre line, m.
+    pub left_m: f64,
+    /// Smallest offset (to the right when negative), m.
+    pub right_m: f64,
+}
+
+impl Section {
+    /// Whether station `s` (in `[0, length)`) lies in the section.
+    pub fn contains(&self, s: f64) -> bool {
+        if self.s_start_m <= self.s_end_m {
+            (self.s_start_m..=self.s_end_m).contains(&s)
+        } else {
+            s >= self.s_start_m || s <= self.s_end_m
+        }
+    }
+
+    /// Check the section against a lap of `length_m`; `field` names it in errors.
+    pub fn check(&self, field: &str, length_m: f64) -> Result<()> {
+        for (name, v) in [("s_start_m", self.s_start_m), ("s_end_m", self.s_end_m)] {
+            if !(v.is_finite() && v >= 0.0 && v <= length_m) {
+                return Err(Error::invalid(
+                    format!("{field}.{name}"),
+                    format!(
+                        "must be a station between 0 and the lap length {length_m:.1} m, got {v}"
+                    ),
+                ));
+            }
+        }
+        if self.s_start_m == self.s_end_m {
+            return Err(Error::invalid(
+                field,
+                format!("is empty: s_start_m = s_end_m = {}", self.s_start_m),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl LimitOverride {
+    /// The override's stretch as a [`Section`].
+    pub fn section(&self) -> Section {
+        Section {
+            s_start_m: self.s_start_m,
+            s_end_m: self.s_end_m,
+        }
+    }
+}
+
+/// Check a spline document (`field` names it in errors): cubic, periodic, valid knots, one
+/// control point per span, all finite.
+pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
+    let f = field;
+    if doc.degree != 3 {
+        return Err(Error::invalid(
+            format!("{f}.degree"),
+            format!("must be 3 (cubic), got {}", doc.degree),
+        ));
+    }
+    if !doc.periodic {
+        return Err(Error::invalid(
+            format!("{f}.periodic"),
+            "a closed track needs a periodic spline",
+        ));
+    }
+    PeriodicKnots::check(&doc.knots).map_err(|m| Error::invalid(format!("{f}.knots"), m))?;
+    if doc.control_points.len() + 1 != doc.knots.len() {
+        return Err(Error::invalid(
+            format!("{f}.control_points"),
+            format!(
+                "a periodic spline with {} knots has {} control points, got {}",
+                doc.knots.len(),
+                doc.knots.len() - 1,
+                doc.control_points.len()
+            ),
+        ));
+    }
+    if let Some(i) = doc
+        .control_points
+        .iter()
+        .position(|c| !(c[0].is_finite() && c[1].is_finite()))
+    {
+        return Err(Error::invalid(
+            format!("{f}.control_points[{i}]"),
+            format!("must be finite, got {:?}", doc.control_points[i]),
+        ));
+    }
+    Ok(())
 }
 
 impl Default for OptionsParams {
@@ -97,6 +218,9 @@ impl Default for OptionsParams {
             iterations: 6,
             tolerance: 1e-4,
             trust_region_m: 0.5,
+            section: None,
+            limits: Vec::new(),
+            initial_spline: None,
         }
     }
 }
@@ -154,6 +278,31 @@ impl Options {
                 "options.tolerance",
                 format!("must be in [0, 1), got {}", p.tolerance),
             ));
+        }
+        if let Some(sec) = &p.section {
+            sec.check("options.section", f64::INFINITY)?;
+        }
+        for (k, l) in p.limits.iter().enumerate() {
+            let f = format!("options.limits[{k}]");
+            l.section().check(&f, f64::INFINITY)?;
+            if !(l.left_m.is_finite() && l.right_m.is_finite()) {
+                return Err(Error::invalid(
+                    f,
+                    format!(
+                        "left_m and right_m must be finite, got {} and {}",
+                        l.left_m, l.right_m
+                    ),
+                ));
+            }
+            if l.right_m >= l.left_m {
+                return Err(Error::invalid(
+                    f,
+                    format!("empty range: right_m ({}) must be below left_m ({}); offsets are positive left", l.right_m, l.left_m),
+                ));
+            }
+        }
+        if let Some(doc) = &p.initial_spline {
+            check_spline(doc, "options.initial_spline")?;
         }
         if !(p.trust_region_m.is_finite() && p.trust_region_m > 0.0) {
             return Err(Error::invalid(

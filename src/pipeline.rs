@@ -13,9 +13,9 @@ use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::limits::{dense_check, station_rows, Hints};
 use crate::metrics::{self, Metrics};
-use crate::options::{Options, Parameterization};
+use crate::options::{LimitOverride, Options, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value};
-use crate::qp::{solve, Dof, Qp, QpStatus};
+use crate::qp::{solve, Dof, LimitRow, Qp, QpStatus};
 use crate::reference;
 use crate::solution::{
     Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings,
@@ -113,6 +113,8 @@ pub struct OptimizedLine {
     pub report: SolverReport,
     /// Smallest clearance on the final dense check, m.
     pub min_clearance_m: f64,
+    /// Largest excursion beyond the custom limits, m (when there are any).
+    pub max_custom_limit_violation_m: Option<f64>,
     /// Largest distance from an input point to the reference fit, m.
     pub fit_residual_max_m: f64,
     /// ms spent fitting and in the QP loop.
@@ -152,6 +154,7 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
             total,
         },
         max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
+        max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
     })
 }
@@ -178,6 +181,12 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let limit_us: Vec<f64> = refl.stations.iter().step_by(stride).map(|s| s.u).collect();
     let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, s_of_u)?;
     let n_station_rows = rows.len();
+    let length = refl.arc.length();
+    if let Some(sec) = &opts.section {
+        sec.check("options.section", length)?;
+    }
+    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
+    rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
     let t_fit = clock.ms();
     clock.remaining_s()?;
 
@@ -190,6 +199,10 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 .collect(),
         ),
         Parameterization::FreeXy => Dof::free_xy(s),
+    };
+    let dof = match &opts.section {
+        Some(sec) => dof.with_free(refl.free_in(sec)),
+        None => dof,
     };
     let n = dof.n_vars();
     let damping = match opts.parameterization {
@@ -221,6 +234,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut repairing = false;
     let mut status = "max_iterations";
     let mut check;
+    let mut max_custom;
     loop {
         iterations += 1;
         let lin = linearize(
@@ -253,8 +267,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let mut qp = Qp::objective(&lin, n, damping);
             let mut qp_rows = Vec::new();
             for (i, r) in rows.iter().enumerate() {
-                if active[i] {
-                    qp.push_limit(r, &knots, &dof, values[i]);
+                if active[i] && qp.push_limit(r, &knots, &dof, values[i]) {
                     qp_rows.push(i);
                 }
             }
@@ -289,7 +302,10 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             let trial_ctrl = dof.apply(&c0, &trial);
             let mut added = 0;
             for (i, r) in rows.iter().enumerate() {
-                if !active[i] && row_value(r, &knots, &trial_ctrl) - r.bound < -ROW_TOL_M {
+                if !active[i]
+                    && touches_free(r, &knots, &dof)
+                    && row_value(r, &knots, &trial_ctrl) - r.bound < -ROW_TOL_M
+                {
                     let lo = if i >= 2 * SCREEN_NEIGHBOURS {
                         i - 2 * SCREEN_NEIGHBOURS
                     } else {
@@ -352,7 +368,14 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             Hints::Parameter,
         );
         let mut new_cuts = 0;
-        for cut in check.cuts.drain(..) {
+        let spline_now = PeriodicSpline::new(knots.clone(), ctrl.clone());
+        let (custom_violation, custom_cuts) = custom_check(&spline_now, &overrides, &geo);
+        check.cuts.extend(custom_cuts);
+        for cut in check
+            .cuts
+            .drain(..)
+            .filter(|c| touches_free(c, &knots, &dof))
+        {
             let dup = rows[n_station_rows..]
                 .iter()
                 .any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
@@ -362,7 +385,8 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 new_cuts += 1;
             }
         }
-        let violated = check.min_clearance_m < m - DENSE_TOL_M;
+        let violated = check.min_clearance_m < m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
+        max_custom = custom_violation;
         repairing = violated && new_cuts > 0;
         if status == "solved" && !violated {
             break;
@@ -393,10 +417,137 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             qp_solve_ms: qp_ms,
         },
         min_clearance_m: check.min_clearance_m,
+        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
         fit_residual_max_m: refl.fit_residual_max_m,
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
     })
+}
+
+/// Whether a row involves any control point that may move.
+fn touches_free(row: &LimitRow, knots: &PeriodicKnots, dof: &Dof) -> bool {
+    (0..4).any(|k| dof.is_free(knots.ctrl_index(row.span, k)))
+}
+
+/// A custom lateral range over a section, with its rows.
+struct Override {
+    limit: LimitOverride,
+    u_range: (f64, f64),
+    rows: Vec<LimitRow>,
+}
+
+/// Rows `right_m ≤ ν_c · (T(u) − p_c) ≤ left_m` with `p_c`, `ν_c` the nearest centre-line point
+/// and its segment's left normal, at `u` on `spline`.
+fn offset_rows(
+    spline: &PeriodicSpline,
+    geo: &TrackGeometry,
+    u: f64,
+    q: [f64; 2],
+    l: &LimitOverride,
+) -> [LimitRow; 2] {
+    let c = geo.centre.nearest(q, geo.hint(u), geo.window);
+    let (a, b) = (
+        geo.centre.pts[c.seg],
+        geo.centre.pts[(c.seg + 1) % geo.centre.pts.len()],
+    );
+    let d = [b[0] - a[0], b[1] - a[1]];
+    let len = d[0].hypot(d[1]);
+    let nu = [-d[1] / len, d[0] / len];
+    let base = nu[0] * c.point[0] + nu[1] * c.point[1];
+    let (span, bs) = spline.knots.basis(u);
+    [
+        LimitRow {
+            u,
+            span,
+            b0: bs[0],
+            g: [-nu[0], -nu[1]],
+            bound: -(l.left_m + base),
+            left: true,
+        },
+        LimitRow {
+            u,
+            span,
+            b0: bs[0],
+            g: nu,
+            bound: l.right_m + base,
+            left: false,
+        },
+    ]
+}
+
+/// The custom limits' rows at every cost station of their sections; a range that misses the
+/// track's own admissible range somewhere is an error naming the override.
+fn custom_rows(
+    refl: &reference::Reference,
+    limits: &[LimitOverride],
+    geo: &TrackGeometry,
+    m: f64,
+) -> Result<Vec<Override>> {
+    let length = refl.arc.length();
+    limits
+        .iter()
+        .enumerate()
+        .map(|(k, l)| {
+            let field = format!("options.limits[{k}]");
+            l.section().check(&field, length)?;
+            let mut rows = Vec::new();
+            for st in &refl.stations {
+                let s = refl.arc.s_at(st.u);
+                if !l.section().contains(s) {
+                    continue;
+                }
+                let q = refl.spline.eval_basis(st.span, &st.b).p;
+                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
+                let (lo, hi) = (-(wr - m), wl - m);
+                if l.left_m < lo || l.right_m > hi {
+                    return Err(Error::invalid(
+                        field,
+                        format!(
+                            "the range [{}, {}] m conflicts with the track edges at s = {s:.0} m, where the car's centre can only be in [{lo:.2}, {hi:.2}] m (offsets positive left)",
+                            l.right_m, l.left_m
+                        ),
+                    ));
+                }
+                rows.extend(offset_rows(&refl.spline, geo, st.u, q, l));
+            }
+            Ok(Override { limit: *l, u_range: refl.u_range(&l.section()), rows })
+        })
+        .collect()
+}
+
+/// The largest excursion of `spline` beyond the custom ranges, sampled every 0.5 m of
+/// parameter over each section, and cut rows at the local maxima of excursion above −1 cm.
+fn custom_check(
+    spline: &PeriodicSpline,
+    overrides: &[Override],
+    geo: &TrackGeometry,
+) -> (f64, Vec<LimitRow>) {
+    let mut worst = 0.0f64;
+    let mut cuts = Vec::new();
+    for o in overrides {
+        let (ua, ub) = o.u_range;
+        let n = ((ub - ua) / 0.5).ceil().max(1.0) as usize;
+        let samples: Vec<(f64, [f64; 2], f64)> = (0..=n)
+            .map(|i| {
+                let u = ua + (ub - ua) * i as f64 / n as f64;
+                let q = spline.eval(u).p;
+                let off = geo.offset(q, geo.hint(u)).0;
+                (u, q, (off - o.limit.left_m).max(o.limit.right_m - off))
+            })
+            .collect();
+        for j in 0..samples.len() {
+            let v = samples[j].2;
+            worst = worst.max(v);
+            let lo = j == 0 || samples[j - 1].2 <= v;
+            let hi = j + 1 == samples.len() || samples[j + 1].2 < v;
+            if lo && hi && v > -0.01 {
+                let (u, q, _) = samples[j];
+                let u = spline.knots.wrap(u);
+                cuts.extend(offset_rows(spline, geo, u, q, &o.limit));
+            }
+        }
+    }
+    (worst, cuts)
 }
 
 fn spline_doc(spline: &PeriodicSpline) -> SplineDoc {
@@ -481,6 +632,39 @@ pub fn reference_path(problem: &Problem) -> Result<Path> {
     Ok(path)
 }
 
+/// Evaluate a spline as returned in a result's `spline` (possibly edited: dragged control
+/// points, moved knots): re-discretized at `step_m`, QSS and metrics, and with a track the
+/// dense limit check. The round trip optimize → `spline` → here gives the same metrics.
+pub fn evaluate_spline(
+    doc: &SplineDoc,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+) -> Result<Evaluation> {
+    check_step(step_m)?;
+    crate::options::check_spline(doc, "spline")?;
+    let clock = Clock {
+        start: Instant::now(),
+        deadline: None,
+    };
+    let spline = PeriodicSpline::new(
+        PeriodicKnots::new(doc.knots.clone()),
+        doc.control_points.clone(),
+    );
+    evaluate_built(&spline, track, vehicle, step_m, &clock)
+}
+
+fn check_step(step_m: f64) -> Result<()> {
+    if step_m.is_finite() && (0.1..=50.0).contains(&step_m) {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            "options.step_m",
+            format!("must be between 0.1 and 50 m, got {step_m}"),
+        ))
+    }
+}
+
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
 /// at their chord-length parameters), resampled at `step_m`, QSS and metrics; with a track,
 /// also the dense limit check and the lateral offsets.
@@ -490,30 +674,35 @@ pub fn evaluate(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
+    check_step(step_m)?;
     let clock = Clock {
         start: Instant::now(),
         deadline: None,
     };
-    if !(step_m.is_finite() && (0.1..=50.0).contains(&step_m)) {
-        return Err(Error::invalid(
-            "options.step_m",
-            format!("must be between 0.1 and 50 m, got {step_m}"),
-        ));
-    }
     let pts = line.points();
     let (u, period) = chord_params(pts);
     let mut knots = u.clone();
     knots.push(period);
     let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0)
         .map_err(|e| Error::invalid("line", e.0))?;
+    evaluate_built(&spline, track, vehicle, step_m, &clock)
+}
+
+fn evaluate_built(
+    spline: &PeriodicSpline,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+    clock: &Clock,
+) -> Result<Evaluation> {
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (mut path, length) = discretize(&spline, step_m, geo.as_ref(), Some(()))?;
+    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Some(()))?;
     let metrics = path_metrics(&mut path, length, vehicle);
     let (viol, min_edge) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();
-            let c = dense_check(&spline, g, m, Hints::Follow);
+            let c = dense_check(spline, g, m, Hints::Follow);
             (
                 Some((m - c.min_clearance_m).max(0.0)),
                 Some(c.min_clearance_m),

@@ -2,13 +2,13 @@
 //! and the stations at constant arc length (§3).
 
 use crate::error::{Error, Result};
-use crate::options::{KnotPlacement, Options};
+use crate::options::{KnotPlacement, Options, Section};
 use crate::qp::Station;
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::{
     adaptive_knots, chord_params, fit_periodic, uniform_knots, AdaptiveKnotSettings,
 };
-use crate::spline::PeriodicSpline;
+use crate::spline::{PeriodicKnots, PeriodicSpline};
 use crate::track::Track;
 
 /// Second-difference smoothing weight of the fits (m² per m² of control-point second
@@ -24,8 +24,39 @@ pub struct Reference {
     pub arc: ArcTable,
     /// Cost stations at (nearly) constant arc length.
     pub stations: Vec<Station>,
-    /// Largest distance from an input point to the fit, m.
+    /// Largest distance from an input point to the fit, m (0 for a given initial spline).
     pub fit_residual_max_m: f64,
+}
+
+impl Reference {
+    /// The parameter interval `[u_a, u_b]` (with `u_b > u_a`, possibly past the period) of a
+    /// section given in stations along this line.
+    pub fn u_range(&self, section: &Section) -> (f64, f64) {
+        let ua = self.arc.u_at(section.s_start_m);
+        let mut ub = self.arc.u_at(section.s_end_m);
+        if ub <= ua {
+            ub += self.spline.knots.period();
+        }
+        (ua, ub)
+    }
+
+    /// Which control points have a basis function whose support `[t_i, t_{i+4}]` meets the
+    /// section: the free ones of a section optimization (FORMULATION.md §6).
+    pub fn free_in(&self, section: &Section) -> Vec<bool> {
+        let (ua, ub) = self.u_range(section);
+        let k = &self.spline.knots;
+        let p = k.period();
+        (0..k.len())
+            .map(|i| {
+                let (a, b) = (k.knot(i as isize), k.knot(i as isize + 4));
+                // circular intervals [a, b] and [ua, ub] meet if some shift by the period does
+                (-1..=1).any(|q: i32| {
+                    let sh = q as f64 * p;
+                    a + sh < ub && b + sh > ua
+                })
+            })
+            .collect()
+    }
 }
 
 /// Fit a periodic cubic B-spline with `count` control points to the track's centre line.
@@ -89,8 +120,22 @@ pub fn stations(spline: &PeriodicSpline, arc: &ArcTable, step_m: f64) -> Vec<Sta
         .collect()
 }
 
-/// The full reference for a problem.
+/// The base line of a problem: the given initial spline, or else the centre-line fit.
 pub fn build(track: &Track, options: &Options) -> Result<Reference> {
+    if let Some(doc) = &options.params().initial_spline {
+        let spline = PeriodicSpline::new(
+            PeriodicKnots::new(doc.knots.clone()),
+            doc.control_points.clone(),
+        );
+        let arc = ArcTable::new(&spline);
+        let stations = stations(&spline, &arc, options.params().step_m);
+        return Ok(Reference {
+            spline,
+            arc,
+            stations,
+            fit_residual_max_m: 0.0,
+        });
+    }
     let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
     let period = chord_params(&pts).1;
     let count = options.control_point_count(period);

@@ -103,6 +103,10 @@ pub struct Solution {
     pub max_track_limit_violation_m: f64,
     /// Smallest distance from the line to an input edge on the same check, m.
     pub min_edge_distance_m: f64,
+    /// With `options.limits`: the largest excursion beyond the custom ranges, m, on a 0.5 m
+    /// check of the final spline over their sections (0 when they hold).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_custom_limit_violation_m: Option<f64>,
 }
 
 /// The result of `evaluate`.

@@ -5,10 +5,12 @@
 //! - `oracles`: FORMULATION.md §8: circle, annulus, rigid motion, cyclic shift, reversal.
 //! - `real_tracks`: every circuit of the developer set stays inside its limits and beats its
 //!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
+//! - `features`: section optimization, custom limits, the spline round trip (issue 4).
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 
 mod it {
     pub mod cli;
+    pub mod features;
     pub mod fixtures;
     pub mod oracles;
     pub mod real_tracks;

@@ -115,12 +115,15 @@ impl Dof {
         }
     }
 
-    /// Control points `c_i = c0_i + Σ dir · z_col`.
+    /// Control points `c_i = c0_i + Σ dir · z_col`; fixed points are `c0_i` exactly.
     pub fn apply(&self, c0: &[[f64; 2]], z: &[f64]) -> Vec<[f64; 2]> {
         (0..self.s)
             .map(|i| {
                 let (cols, k) = self.cols(i);
                 let mut c = c0[i];
+                if !self.free[i] {
+                    return c;
+                }
                 for &(col, dir) in &cols[..k] {
                     c[0] += dir[0] * z[col];
                     c[1] += dir[1] * z[col];
@@ -290,8 +293,15 @@ impl Qp {
     }
 
     /// Add a track-limit row in the step form: `g·T(u; z^k + Δz) ≥ bound` becomes
-    /// `−Σ B_r (g·dir) Δz ≤ g·T(u; z^k) − bound`, with `value_now = g·T(u; z^k)`.
-    pub fn push_limit(&mut self, row: &LimitRow, knots: &PeriodicKnots, dof: &Dof, value_now: f64) {
+    /// `−Σ B_r (g·dir) Δz ≤ g·T(u; z^k) − bound`, with `value_now = g·T(u; z^k)`. A row that
+    /// touches no free control point is left out (it returns false): nothing can change it.
+    pub fn push_limit(
+        &mut self,
+        row: &LimitRow,
+        knots: &PeriodicKnots,
+        dof: &Dof,
+        value_now: f64,
+    ) -> bool {
         let mut coef = Vec::with_capacity(8);
         for k in 0..4 {
             let i = knots.ctrl_index(row.span, k);
@@ -303,8 +313,12 @@ impl Qp {
                 coef.push((col, -row.b0[k] * (row.g[0] * dir[0] + row.g[1] * dir[1])));
             }
         }
+        if coef.is_empty() {
+            return false;
+        }
         self.a.push(coef);
         self.b.push(value_now - row.bound);
+        true
     }
 
     /// Add `|Σ B_r (t·dir) Δz| ≤ half_width` at a station for a direction t: the tangential
@@ -328,6 +342,9 @@ impl Qp {
             for &(col, dir) in &cols[..nc] {
                 coef.push((col, b0[k] * (t[0] * dir[0] + t[1] * dir[1])));
             }
+        }
+        if coef.is_empty() {
+            return;
         }
         let neg: Vec<(usize, f64)> = coef.iter().map(|&(c, v)| (c, -v)).collect();
         self.a.push(coef);

@@ -1,0 +1,220 @@
+//! What only a spline can do (issue 4): section optimization, custom limits, evaluating a
+//! (possibly edited) spline.
+
+use raceline::demo::demo_track;
+use raceline::geometry::TrackGeometry;
+use raceline::options::{LimitOverride, Section};
+use raceline::reference;
+use raceline::solution::SplineDoc;
+use raceline::spline::{PeriodicKnots, PeriodicSpline};
+use raceline::{evaluate_spline, optimize, Error, Options, OptionsParams, Problem, Vehicle};
+
+fn problem(options: OptionsParams) -> Problem {
+    Problem {
+        track: demo_track(),
+        vehicle: Vehicle::default(),
+        options: Options::new(options).unwrap(),
+    }
+}
+
+fn spline(doc: &SplineDoc) -> PeriodicSpline {
+    PeriodicSpline::new(
+        PeriodicKnots::new(doc.knots.clone()),
+        doc.control_points.clone(),
+    )
+}
+
+/// ∫κ² du·|T'| over the parameter interval, by the midpoint rule every 0.1 m.
+fn k2_between(s: &PeriodicSpline, (ua, ub): (f64, f64)) -> f64 {
+    let n = ((ub - ua) / 0.1).ceil() as usize;
+    let h = (ub - ua) / n as f64;
+    (0..n)
+        .map(|i| {
+            let c = s.eval(ua + (i as f64 + 0.5) * h);
+            c.curvature().powi(2) * c.speed() * h
+        })
+        .sum()
+}
+
+// the demo's hairpin complex (stations along the centre-line fit)
+const SECTION: Section = Section {
+    s_start_m: 2300.0,
+    s_end_m: 2800.0,
+};
+
+#[test]
+fn a_section_run_moves_only_its_control_points_and_lowers_curvature_inside() {
+    let opts = OptionsParams {
+        section: Some(SECTION),
+        ..Default::default()
+    };
+    let p = problem(opts);
+    let base = reference::build(&p.track, &p.options).unwrap();
+    let free = base.free_in(&SECTION);
+    assert!(free.iter().any(|&f| f) && free.iter().any(|&f| !f));
+    let sol = optimize(&p).unwrap();
+    for (i, (c, c0)) in sol
+        .spline
+        .control_points
+        .iter()
+        .zip(&base.spline.ctrl)
+        .enumerate()
+    {
+        if !free[i] {
+            assert_eq!(c[0].to_bits(), c0[0].to_bits(), "control point {i} moved");
+            assert_eq!(c[1].to_bits(), c0[1].to_bits(), "control point {i} moved");
+        }
+    }
+    let range = base.u_range(&SECTION);
+    let (before, after) = (
+        k2_between(&base.spline, range),
+        k2_between(&spline(&sol.spline), range),
+    );
+    assert!(
+        after < 0.8 * before,
+        "∫κ² in the section {before} → {after}"
+    );
+    assert!(sol.max_track_limit_violation_m < 0.05);
+}
+
+#[test]
+fn a_section_of_yesterdays_line_rejoins_it_with_c2_continuity() {
+    let full = optimize(&problem(OptionsParams::default())).unwrap();
+    let opts = OptionsParams {
+        section: Some(SECTION),
+        initial_spline: Some(full.spline.clone()),
+        ..Default::default()
+    };
+    let p = problem(opts);
+    let base = reference::build(&p.track, &p.options).unwrap();
+    let free = base.free_in(&SECTION);
+    let sol = optimize(&p).unwrap();
+    for (i, (c, c0)) in sol
+        .spline
+        .control_points
+        .iter()
+        .zip(&full.spline.control_points)
+        .enumerate()
+    {
+        if !free[i] {
+            assert_eq!(
+                (c[0].to_bits(), c[1].to_bits()),
+                (c0[0].to_bits(), c0[1].to_bits()),
+                "control point {i}"
+            );
+        }
+    }
+    let range = base.u_range(&SECTION);
+    let (before, after) = (
+        k2_between(&spline(&full.spline), range),
+        k2_between(&spline(&sol.spline), range),
+    );
+    assert!(after <= before * (1.0 + 1e-3), "{before} → {after}");
+    // C² at every knot, the joins between free and fixed control points included
+    let s = spline(&sol.spline);
+    for &t in &sol.spline.knots {
+        let (a, b) = (s.eval(t - 1e-7), s.eval(t + 1e-7));
+        for d in 0..2 {
+            assert!((a.p[d] - b.p[d]).abs() < 1e-6);
+            assert!((a.d1[d] - b.d1[d]).abs() < 1e-6);
+            assert!((a.d2[d] - b.d2[d]).abs() < 1e-6, "T'' jumps at knot {t}");
+        }
+    }
+}
+
+#[test]
+fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
+    let limit = LimitOverride {
+        s_start_m: 2300.0,
+        s_end_m: 2800.0,
+        left_m: 1.0,
+        right_m: -1.0,
+    };
+    let p = problem(OptionsParams {
+        limits: vec![limit],
+        ..Default::default()
+    });
+    let free = optimize(&problem(OptionsParams::default())).unwrap();
+    let sol = optimize(&p).unwrap();
+    let base = reference::build(&p.track, &p.options).unwrap();
+    let (ua, ub) = base.u_range(&limit.section());
+    let geo = TrackGeometry::new(&p.track);
+    let (s, s_free) = (spline(&sol.spline), spline(&free.spline));
+    let mut worst_free = 0.0f64;
+    for i in 0..=((ub - ua) / 0.25) as usize {
+        let u = ua + i as f64 * 0.25;
+        let n = geo.offset(s.eval(u).p, geo.hint(u)).0;
+        assert!(
+            (-1.0 - 0.01..=1.0 + 0.01).contains(&n),
+            "offset {n} at u = {u}"
+        );
+        worst_free = worst_free.max(geo.offset(s_free.eval(u).p, geo.hint(u)).0.abs());
+    }
+    assert!(
+        worst_free > 2.0,
+        "the free line must want to leave the range for the test to mean anything"
+    );
+    assert!(sol.max_custom_limit_violation_m.unwrap() <= 0.01);
+    assert!(sol.metrics.lap_time_s > free.metrics.lap_time_s);
+
+    let empty = OptionsParams {
+        limits: vec![LimitOverride {
+            left_m: -1.0,
+            right_m: 1.0,
+            ..limit
+        }],
+        ..Default::default()
+    };
+    match Options::new(empty) {
+        Err(Error::InvalidInput { field, message }) => {
+            assert_eq!(field, "options.limits[0]");
+            assert!(message.contains("empty range"), "{message}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let outside = problem(OptionsParams {
+        limits: vec![LimitOverride {
+            left_m: 40.0,
+            right_m: 30.0,
+            ..limit
+        }],
+        ..Default::default()
+    });
+    match optimize(&outside) {
+        Err(Error::InvalidInput { field, message }) => {
+            assert_eq!(field, "options.limits[0]");
+            assert!(
+                message.contains("conflicts with the track edges"),
+                "{message}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn the_spline_round_trip_gives_the_same_metrics_and_edits_are_evaluated() {
+    let p = problem(OptionsParams::default());
+    let sol = optimize(&p).unwrap();
+    let ev = evaluate_spline(&sol.spline, Some(&p.track), &p.vehicle, 3.0).unwrap();
+    assert_eq!(ev.metrics, sol.metrics);
+    assert!(
+        (ev.max_track_limit_violation_m.unwrap() - sol.max_track_limit_violation_m).abs() < 1e-3
+    );
+    // re-discretized at another spacing: the same line; the QSS lap converges with the step
+    // (measured on the demo: 78.455 s at 3 m, 78.295 s at 1 m, 78.255 s at 0.5 m)
+    let fine = evaluate_spline(&sol.spline, None, &p.vehicle, 1.0).unwrap();
+    assert!((fine.metrics.lap_time_s / sol.metrics.lap_time_s - 1.0).abs() < 5e-3);
+    assert!((fine.metrics.length_m / sol.metrics.length_m - 1.0).abs() < 1e-4);
+    // drag one control point 3 m to the side: still a valid spline, a different line
+    let mut edited = sol.spline.clone();
+    edited.control_points[10][0] += 3.0;
+    let ev2 = evaluate_spline(&edited, Some(&p.track), &p.vehicle, 3.0).unwrap();
+    assert_ne!(ev2.metrics, sol.metrics);
+    let mut broken = sol.spline.clone();
+    broken.control_points.pop();
+    assert!(matches!(
+        evaluate_spline(&broken, None, &p.vehicle, 3.0),
+        Err(Error::InvalidInput { .. })
+    ));
+}
