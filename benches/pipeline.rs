@@ -101,8 +101,8 @@ fn stages(c: &mut Criterion) {
         b.iter(|| solve(&qp, None))
     });
     let sol = optimize(&p).unwrap();
-    let spline = raceline::spline::PeriodicSpline::new(
-        raceline::spline::PeriodicKnots::new(sol.spline.knots.clone()),
+    let spline = raceline::spline::Spline::new(
+        raceline::spline::Knots::new(sol.spline.knots.clone()),
         sol.spline.control_points.clone(),
     );
     c.bench_function(&format!("stage/{name}/dense_check_final"), |b| {

@@ -60,6 +60,10 @@ pub struct OptimizeArgs {
     /// (`{"points": [...]}`); the built-in demo circuit when omitted.
     #[arg(value_name = "TRACK.csv|TRACK.json")]
     pub track: Option<PathBuf>,
+    /// the track is an open road segment (it does not close): clamped spline, end points and
+    /// headings held, QSS from --start-speed-mps (a JSON track says `"closed": false`).
+    #[arg(long)]
+    pub open: bool,
     /// Vehicle limits.
     #[command(flatten)]
     pub vehicle: VehicleArgs,
@@ -196,6 +200,12 @@ pub struct OptionsArgs {
     /// positive left (`START:END:LEFT:RIGHT`, e.g. `1200:1500:2.0:-3.5`); repeatable.
     #[arg(long = "limit", value_name = "START:END:LEFT:RIGHT", value_parser = parse_limit, allow_hyphen_values = true)]
     pub limits: Vec<LimitOverride>,
+    /// open tracks: the speed at the start, m/s [default: flying start at the top speed].
+    #[arg(long, value_name = "M/S")]
+    pub start_speed_mps: Option<f64>,
+    /// open tracks: the speed to reach at the end, m/s [default: free].
+    #[arg(long, value_name = "M/S")]
+    pub end_speed_mps: Option<f64>,
     /// start from this spline instead of the centre-line fit: a result document of
     /// `optimize --json` (its `spline`) or a bare spline, e.g. to re-optimize one section.
     #[arg(long, value_name = "RESULT.json")]
@@ -303,6 +313,8 @@ impl OptionsArgs {
         overlay(&mut p.tolerance, self.tolerance);
         overlay(&mut p.trust_region_m, self.trust_region_m);
         p.section = self.section.or(p.section);
+        p.start_speed_mps = self.start_speed_mps.or(p.start_speed_mps);
+        p.end_speed_mps = self.end_speed_mps.or(p.end_speed_mps);
         p.limits = self.limits.clone();
         p
     }
@@ -323,6 +335,11 @@ impl OptimizeArgs {
                 info!("no track given: using the built-in demo circuit");
                 demo_track()
             }
+        };
+        let track = if self.open {
+            track.into_closed(false).map_err(Failure::from)?
+        } else {
+            track
         };
         Ok(Problem {
             track,

@@ -57,28 +57,67 @@ pub enum RayHit {
     Miss,
 }
 
-/// A closed polyline.
+/// A polyline, closed (the segment from the last vertex back to the first included) or open.
 #[derive(Debug, Clone)]
-pub struct ClosedPolyline {
+pub struct Polyline {
     /// Vertices.
     pub pts: Vec<V2>,
+    /// Whether the last vertex joins the first.
+    pub closed: bool,
     /// Segment vectors `p_{k+1} − p_k`.
     dirs: Vec<V2>,
     /// `1 / |p_{k+1} − p_k|²`.
     inv_len2: Vec<f64>,
 }
 
-impl ClosedPolyline {
+impl Polyline {
     /// A closed polyline through `pts` (no repeated closing point; consecutive points distinct).
-    pub fn new(pts: Vec<V2>) -> ClosedPolyline {
+    pub fn new(pts: Vec<V2>) -> Polyline {
+        Polyline::with_closed(pts, true)
+    }
+
+    /// A closed or open polyline through `pts`.
+    pub fn with_closed(pts: Vec<V2>, closed: bool) -> Polyline {
         let n = pts.len();
         let dirs: Vec<V2> = (0..n).map(|k| sub(pts[(k + 1) % n], pts[k])).collect();
         let inv_len2 = dirs.iter().map(|d| 1.0 / dot(*d, *d)).collect();
-        ClosedPolyline {
+        Polyline {
             pts,
+            closed,
             dirs,
             inv_len2,
         }
+    }
+
+    /// Segments `hint − window ..= hint + window`: wrapping when closed, clipped to the
+    /// polyline when open.
+    fn window(&self, hint: usize, window: usize) -> impl Iterator<Item = usize> {
+        let n = self.pts.len();
+        let closed = self.closed;
+        let (lo, hi) = if closed {
+            (0, 2 * window)
+        } else {
+            let lo = hint.saturating_sub(window).min(n - 2);
+            (lo, (hint + window).clamp(lo, n - 2))
+        };
+        (lo..=hi).map(move |o| {
+            if closed {
+                (hint + n * 2 + o - window) % n
+            } else {
+                o
+            }
+        })
+    }
+
+    /// Whether a segment ends at vertex `k` (always when closed; not at the first vertex of
+    /// an open polyline).
+    fn has_prev(&self, k: usize) -> bool {
+        self.closed || k > 0
+    }
+
+    /// Whether a segment follows segment `k` (not after the last one of an open polyline).
+    fn has_next(&self, k: usize) -> bool {
+        self.closed || k + 2 < self.pts.len()
     }
 
     fn seg(&self, k: usize) -> (V2, V2) {
@@ -90,8 +129,7 @@ impl ClosedPolyline {
     pub fn nearest(&self, q: V2, hint: usize, window: usize) -> Nearest {
         let n = self.pts.len();
         let mut best = (f64::INFINITY, 0usize, 0.0f64, [0.0; 2]);
-        for off in 0..=2 * window {
-            let k = (hint + n * 2 + off - window) % n;
+        for k in self.window(hint, window) {
             let a = self.pts[k];
             let ab = self.dirs[k];
             let t = (dot(sub(q, a), ab) * self.inv_len2[k]).clamp(0.0, 1.0);
@@ -104,12 +142,12 @@ impl ClosedPolyline {
         let (d2, k, t, p) = best;
         let (a, b) = self.seg(k);
         // the sign from the segment, or at a vertex from the pseudo-normal of both segments
-        let side = if t <= 0.0 {
+        let side = if t <= 0.0 && self.has_prev(k) {
             let (pa, _) = self.seg(k + n - 1);
             let nrm = left_normal(sub(a, pa));
             let nrm2 = left_normal(sub(b, a));
             dot(sub(q, a), [nrm[0] + nrm2[0], nrm[1] + nrm2[1]])
-        } else if t >= 1.0 {
+        } else if t >= 1.0 && self.has_next(k) {
             let (_, nb) = self.seg(k + 1);
             let nrm = left_normal(sub(b, a));
             let nrm2 = left_normal(sub(nb, b));
@@ -130,15 +168,13 @@ impl ClosedPolyline {
     /// a segment in the window falls to `dist`: the entry into the union of capsules of
     /// radius `dist` around the segments.
     pub fn ray_within(&self, origin: V2, dir: V2, dist: f64, hint: usize, window: usize) -> RayHit {
-        let n = self.pts.len();
         let mut best: Option<(f64, V2)> = None;
         let mut consider = |t: f64, e: V2| {
             if best.is_none_or(|(bt, _)| t < bt) {
                 best = Some((t, e));
             }
         };
-        for off in 0..=2 * window {
-            let k = (hint + n * 2 + off - window) % n;
+        for k in self.window(hint, window) {
             let (a, b) = self.seg(k);
             let ab = sub(b, a);
             let len = dot(ab, ab).sqrt();
@@ -216,11 +252,11 @@ impl Clearance {
 #[derive(Debug, Clone)]
 pub struct TrackGeometry {
     /// Centre polyline.
-    pub centre: ClosedPolyline,
+    pub centre: Polyline,
     /// Left edge polyline.
-    pub left: ClosedPolyline,
+    pub left: Polyline,
     /// Right edge polyline.
-    pub right: ClosedPolyline,
+    pub right: Polyline,
     /// Width to the left edge at each vertex.
     pub w_left: Vec<f64>,
     /// Width to the right edge at each vertex.
@@ -243,8 +279,15 @@ impl TrackGeometry {
         let n = pts.len();
         let mut left = Vec::with_capacity(n);
         let mut right = Vec::with_capacity(n);
+        let closed = track.is_closed();
         for i in 0..n {
-            let nrm = left_normal(sub(pts[(i + 1) % n], pts[(i + n - 1) % n]));
+            // central differences; one-sided at the ends of an open track
+            let (a, b) = match (closed, i) {
+                (false, 0) => (pts[0], pts[1]),
+                (false, i) if i == n - 1 => (pts[n - 2], pts[n - 1]),
+                _ => (pts[(i + n - 1) % n], pts[(i + 1) % n]),
+            };
+            let nrm = left_normal(sub(b, a));
             let p = &track.points()[i];
             left.push([
                 pts[i][0] + p.w_tr_left_m * nrm[0],
@@ -255,7 +298,11 @@ impl TrackGeometry {
                 pts[i][1] - p.w_tr_right_m * nrm[1],
             ]);
         }
-        let (chord, period) = crate::spline::fit::chord_params(&pts);
+        let (chord, period) = if closed {
+            crate::spline::fit::chord_params(&pts)
+        } else {
+            crate::spline::fit::chord_params_open(&pts)
+        };
         let mean = period / n as f64;
         let window = ((WINDOW_M / mean).ceil() as usize + 2)
             .min(n / 2 - 1)
@@ -263,9 +310,9 @@ impl TrackGeometry {
         TrackGeometry {
             w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
             w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),
-            centre: ClosedPolyline::new(pts),
-            left: ClosedPolyline::new(left),
-            right: ClosedPolyline::new(right),
+            centre: Polyline::with_closed(pts, closed),
+            left: Polyline::with_closed(left, closed),
+            right: Polyline::with_closed(right, closed),
             chord,
             period,
             window,
@@ -274,8 +321,12 @@ impl TrackGeometry {
 
     /// The vertex index whose chord station precedes `u` (wrapped into the period).
     pub fn hint(&self, u: f64) -> usize {
-        let u = u.rem_euclid(self.period);
-        self.chord.partition_point(|&c| c <= u).max(1) - 1
+        let u = if self.centre.closed {
+            u.rem_euclid(self.period)
+        } else {
+            u.clamp(0.0, self.period)
+        };
+        (self.chord.partition_point(|&c| c <= u).max(1) - 1).min(self.chord.len() - 1)
     }
 
     /// Clearance of `q` to both edges near `hint`.
@@ -327,9 +378,10 @@ impl TrackGeometry {
         };
         let candidates: Box<dyn Iterator<Item = usize>> = match prev {
             None => Box::new(0..n),
-            Some(p) => {
+            Some(p) if self.centre.closed => {
                 Box::new((0..=2 * self.window).map(move |o| (p + 2 * n + o - self.window) % n))
             }
+            Some(p) => Box::new(p.saturating_sub(self.window)..(p + self.window + 1).min(n)),
         };
         candidates
             .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
@@ -341,8 +393,8 @@ impl TrackGeometry {
 mod tests {
     use super::*;
 
-    fn square() -> ClosedPolyline {
-        ClosedPolyline::new(vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    fn square() -> Polyline {
+        Polyline::new(vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     }
 
     #[test]

@@ -18,7 +18,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{Clearance, RayHit, TrackGeometry};
 use crate::qp::LimitRow;
-use crate::spline::{PeriodicKnots, PeriodicSpline, PolySpline};
+use crate::spline::{Knots, PolySpline, Spline};
 
 /// Coarse spacing of the dense check, m of parameter.
 pub const COARSE_M: f64 = 1.0;
@@ -30,7 +30,7 @@ pub const FINE_M: f64 = 0.05;
 pub const CUT_BAND_M: f64 = 0.01;
 
 fn limit_row(
-    knots: &PeriodicKnots,
+    knots: &Knots,
     u: f64,
     q: [f64; 2],
     edge: [f64; 2],
@@ -59,7 +59,7 @@ fn limit_row(
 /// Edge-matched rows at the parameters `us` of the reference spline: left then right for
 /// each parameter. Fails with [`Error::Infeasible`] where the track is too narrow.
 pub fn station_rows(
-    reference: &PeriodicSpline,
+    reference: &Spline,
     us: &[f64],
     geo: &TrackGeometry,
     m: f64,
@@ -139,23 +139,21 @@ type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
 /// are resampled, every [`MID_M`], and where a vertex is nearest, every [`FINE_M`]; the
 /// same second-order argument bounds the error of the resampled minimum by
 /// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
-pub fn dense_check(
-    spline: &PeriodicSpline,
-    geo: &TrackGeometry,
-    m: f64,
-    hints: Hints,
-) -> DenseCheck {
+pub fn dense_check(spline: &Spline, geo: &TrackGeometry, m: f64, hints: Hints) -> DenseCheck {
     let poly = PolySpline::new(spline);
     let (d1_max, d2_max) = poly.derivative_bounds();
     let t0 = spline.knots.start();
     let period = spline.knots.period();
     let n = (period / COARSE_M).ceil() as usize;
     let h = period / n as f64;
+    let closed = spline.knots.is_periodic();
+    // n intervals: between n samples around a closed line, n + 1 along an open one
+    let next = |k: usize| if closed { (k + 1) % n } else { k + 1 };
     let mut min_cl = f64::INFINITY;
-    let mut coarse: Vec<Sample> = Vec::with_capacity(n);
+    let mut coarse: Vec<Sample> = Vec::with_capacity(n + 1);
     let mut prev = None;
     let mut tracked = [0usize; 2];
-    for k in 0..n {
+    for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
         let q = poly.eval(u).p;
         // a full-window search every RESYNC samples, tracking the nearest segments between
@@ -180,7 +178,7 @@ pub fn dense_check(
     let smooth_drop = d2_max * h * h / 8.0;
     let flagged: Vec<bool> = (0..n)
         .map(|k| {
-            let (a, b) = (&coarse[k], &coarse[(k + 1) % n]);
+            let (a, b) = (&coarse[k], &coarse[next(k)]);
             [
                 (
                     a.2.left,
@@ -207,7 +205,11 @@ pub fn dense_check(
         })
         .collect();
     let mut cuts = Vec::new();
-    let start = (0..n).find(|&k| !flagged[k]).unwrap_or(0);
+    let start = if closed {
+        (0..n).find(|&k| !flagged[k]).unwrap_or(0)
+    } else {
+        0
+    };
     let mid_sub = (h / MID_M).ceil() as usize;
     let fine_sub = (MID_M / FINE_M).ceil() as usize;
     let mut run: Vec<Sample> = Vec::new();

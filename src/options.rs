@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::solution::SplineDoc;
-use crate::spline::PeriodicKnots;
+use crate::spline::Knots;
 
 /// How the knots of the reference spline are placed (FORMULATION.md §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -94,6 +94,11 @@ pub struct OptionsParams {
     /// Start from this spline (e.g. a previous result's `spline`) instead of the centre-line
     /// fit: its knots, control points and normals become the base of the optimization.
     pub initial_spline: Option<SplineDoc>,
+    /// Open tracks: the speed at the start, m/s (default: a flying start at the top speed,
+    /// capped by the first corner's limit).
+    pub start_speed_mps: Option<f64>,
+    /// Open tracks: the speed to reach at the end, m/s (default: free).
+    pub end_speed_mps: Option<f64>,
 }
 
 /// A stretch of the lap between two stations along the base line (the centre-line fit, or
@@ -175,20 +180,19 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
             format!("must be 3 (cubic), got {}", doc.degree),
         ));
     }
-    if !doc.periodic {
-        return Err(Error::invalid(
-            format!("{f}.periodic"),
-            "a closed track needs a periodic spline",
-        ));
-    }
-    PeriodicKnots::check(&doc.knots).map_err(|m| Error::invalid(format!("{f}.knots"), m))?;
-    if doc.control_points.len() + 1 != doc.knots.len() {
+    let (check, extra, kind) = if doc.periodic {
+        (Knots::check(&doc.knots), 1, "periodic")
+    } else {
+        (Knots::check_clamped(&doc.knots), 4, "clamped")
+    };
+    check.map_err(|m| Error::invalid(format!("{f}.knots"), m))?;
+    if doc.control_points.len() + extra != doc.knots.len() {
         return Err(Error::invalid(
             format!("{f}.control_points"),
             format!(
-                "a periodic spline with {} knots has {} control points, got {}",
+                "a {kind} spline with {} knots has {} control points, got {}",
                 doc.knots.len(),
-                doc.knots.len() - 1,
+                doc.knots.len() - extra,
                 doc.control_points.len()
             ),
         ));
@@ -221,6 +225,8 @@ impl Default for OptionsParams {
             section: None,
             limits: Vec::new(),
             initial_spline: None,
+            start_speed_mps: None,
+            end_speed_mps: None,
         }
     }
 }
@@ -299,6 +305,19 @@ impl Options {
                     f,
                     format!("empty range: right_m ({}) must be below left_m ({}); offsets are positive left", l.right_m, l.left_m),
                 ));
+            }
+        }
+        for (name, v) in [
+            ("start_speed_mps", p.start_speed_mps),
+            ("end_speed_mps", p.end_speed_mps),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(Error::invalid(
+                        format!("options.{name}"),
+                        format!("must be a finite speed >= 0 m/s, got {v}"),
+                    ));
+                }
             }
         }
         if let Some(doc) = &p.initial_spline {

@@ -21,8 +21,8 @@ use crate::solution::{
     Evaluation, Path, Reference as RefDoc, Solution, SolverReport, SplineDoc, Timings,
 };
 use crate::spline::arclength::ArcTable;
-use crate::spline::fit::{chord_params, fit_periodic};
-use crate::spline::{PeriodicKnots, PeriodicSpline, PolySpline};
+use crate::spline::fit::{chord_params, fit_spline};
+use crate::spline::{Knots, PolySpline, Spline};
 use crate::track::{Line, Track};
 use crate::vehicle::Vehicle;
 use crate::velocity;
@@ -104,9 +104,9 @@ impl Clock {
 #[derive(Debug, Clone)]
 pub struct OptimizedLine {
     /// The optimized spline.
-    pub spline: PeriodicSpline,
+    pub spline: Spline,
     /// The fitted reference spline.
-    pub reference: PeriodicSpline,
+    pub reference: Spline,
     /// The track's edges.
     pub geometry: TrackGeometry,
     /// Solver report.
@@ -134,9 +134,10 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
     let opts = problem.options.params();
     let m = problem.vehicle.clearance_m();
     let (mut path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
-    let metrics_opt = path_metrics(&mut path, length, &problem.vehicle);
+    let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
+    let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
     let (mut ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
-    let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle);
+    let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
     Ok(Solution {
@@ -182,8 +183,26 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, s_of_u)?;
     let n_station_rows = rows.len();
     let length = refl.arc.length();
+    let closed = problem.track.is_closed();
     if let Some(sec) = &opts.section {
         sec.check("options.section", length)?;
+        if !closed && sec.s_start_m > sec.s_end_m {
+            return Err(Error::invalid(
+                "options.section",
+                "an open track's section cannot wrap: s_start_m must be below s_end_m",
+            ));
+        }
+    }
+    if let Some(doc) = &opts.initial_spline {
+        if doc.periodic != closed {
+            return Err(Error::invalid(
+                "options.initial_spline.periodic",
+                format!(
+                    "must be {closed} for {} track",
+                    if closed { "a closed" } else { "an open" }
+                ),
+            ));
+        }
     }
     let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
@@ -200,10 +219,18 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         ),
         Parameterization::FreeXy => Dof::free_xy(s),
     };
-    let dof = match &opts.section {
-        Some(sec) => dof.with_free(refl.free_in(sec)),
-        None => dof,
+    let mut free = match &opts.section {
+        Some(sec) => refl.free_in(sec),
+        None => vec![true; s],
     };
+    if !closed {
+        // an open segment holds its end points and headings: T(start) = c_0 and T'(start) ∝
+        // c_1 − c_0, likewise at the end
+        for i in [0, 1, s - 2, s - 1] {
+            free[i] = false;
+        }
+    }
+    let dof = dof.with_free(free);
     let n = dof.n_vars();
     let damping = match opts.parameterization {
         Parameterization::Normal => DAMPING_NORMAL,
@@ -362,13 +389,13 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         }
         clock.remaining_s()?;
         check = dense_check(
-            &PeriodicSpline::new(knots.clone(), ctrl.clone()),
+            &Spline::new(knots.clone(), ctrl.clone()),
             &geo,
             m,
             Hints::Parameter,
         );
         let mut new_cuts = 0;
-        let spline_now = PeriodicSpline::new(knots.clone(), ctrl.clone());
+        let spline_now = Spline::new(knots.clone(), ctrl.clone());
         let (custom_violation, custom_cuts) = custom_check(&spline_now, &overrides, &geo);
         check.cuts.extend(custom_cuts);
         for cut in check
@@ -403,7 +430,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     }
     let t_qp = clock.ms();
     Ok(OptimizedLine {
-        spline: PeriodicSpline::new(knots, ctrl),
+        spline: Spline::new(knots, ctrl),
         reference: refl.spline,
         geometry: geo,
         report: SolverReport {
@@ -425,7 +452,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
 }
 
 /// Whether a row involves any control point that may move.
-fn touches_free(row: &LimitRow, knots: &PeriodicKnots, dof: &Dof) -> bool {
+fn touches_free(row: &LimitRow, knots: &Knots, dof: &Dof) -> bool {
     (0..4).any(|k| dof.is_free(knots.ctrl_index(row.span, k)))
 }
 
@@ -439,7 +466,7 @@ struct Override {
 /// Rows `right_m ≤ ν_c · (T(u) − p_c) ≤ left_m` with `p_c`, `ν_c` the nearest centre-line point
 /// and its segment's left normal, at `u` on `spline`.
 fn offset_rows(
-    spline: &PeriodicSpline,
+    spline: &Spline,
     geo: &TrackGeometry,
     u: f64,
     q: [f64; 2],
@@ -518,7 +545,7 @@ fn custom_rows(
 /// The largest excursion of `spline` beyond the custom ranges, sampled every 0.5 m of
 /// parameter over each section, and cut rows at the local maxima of excursion above −1 cm.
 fn custom_check(
-    spline: &PeriodicSpline,
+    spline: &Spline,
     overrides: &[Override],
     geo: &TrackGeometry,
 ) -> (f64, Vec<LimitRow>) {
@@ -550,10 +577,10 @@ fn custom_check(
     (worst, cuts)
 }
 
-fn spline_doc(spline: &PeriodicSpline) -> SplineDoc {
+fn spline_doc(spline: &Spline) -> SplineDoc {
     SplineDoc {
         degree: 3,
-        periodic: true,
+        periodic: spline.knots.is_periodic(),
         knots: spline.knots.as_slice().to_vec(),
         control_points: spline.ctrl.clone(),
     }
@@ -571,7 +598,7 @@ fn psi_tum(tangent: [f64; 2]) -> f64 {
 /// Resample `spline` at ~`step_m` of arc length; with a track, the lateral offsets `n_m`
 /// (hinted by parameter when `follow` is `None`, else by following the line along the track).
 fn discretize(
-    spline: &PeriodicSpline,
+    spline: &Spline,
     step_m: f64,
     geo: Option<&TrackGeometry>,
     follow: Option<()>,
@@ -579,7 +606,11 @@ fn discretize(
     let arc = ArcTable::new(spline);
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
-    let (us, s) = arc.uniform(m);
+    let (us, s) = if spline.knots.is_periodic() {
+        arc.uniform(m)
+    } else {
+        arc.uniform_open(m)
+    };
     let mut path = Path {
         s_m: s,
         ..Path::default()
@@ -607,9 +638,41 @@ fn discretize(
     Ok((path, length))
 }
 
+/// How the velocity profile treats the ends of a line.
+#[derive(Debug, Clone, Copy)]
+enum Ends {
+    /// A lap: the end meets the start.
+    Closed,
+    /// A segment from a given start speed, optionally to a given end speed.
+    Open {
+        start_mps: f64,
+        end_mps: Option<f64>,
+    },
+}
+
+impl Ends {
+    fn of(closed: bool, options: &crate::options::OptionsParams, vehicle: &Vehicle) -> Ends {
+        if closed {
+            Ends::Closed
+        } else {
+            Ends::Open {
+                start_mps: options
+                    .start_speed_mps
+                    .unwrap_or(vehicle.params().v_max_mps),
+                end_mps: options.end_speed_mps,
+            }
+        }
+    }
+}
+
 /// Fill the profile into `path` and compute its metrics.
-fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle) -> Metrics {
-    let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
+fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> Metrics {
+    let profile = match ends {
+        Ends::Closed => velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle),
+        Ends::Open { start_mps, end_mps } => {
+            velocity::open_profile(&path.s_m, &path.kappa_radpm, start_mps, end_mps, vehicle)
+        }
+    };
     let metrics = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
     path.vx_mps = profile.vx_mps;
     path.ax_mps2 = profile.ax_mps2;
@@ -628,7 +691,12 @@ pub fn reference_path(problem: &Problem) -> Result<Path> {
         Some(&geo),
         None,
     )?;
-    path_metrics(&mut path, length, &problem.vehicle);
+    let ends = Ends::of(
+        problem.track.is_closed(),
+        problem.options.params(),
+        &problem.vehicle,
+    );
+    path_metrics(&mut path, length, &problem.vehicle, ends);
     Ok(path)
 }
 
@@ -647,10 +715,7 @@ pub fn evaluate_spline(
         start: Instant::now(),
         deadline: None,
     };
-    let spline = PeriodicSpline::new(
-        PeriodicKnots::new(doc.knots.clone()),
-        doc.control_points.clone(),
-    );
+    let spline = Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
     evaluate_built(&spline, track, vehicle, step_m, &clock)
 }
 
@@ -683,13 +748,13 @@ pub fn evaluate(
     let (u, period) = chord_params(pts);
     let mut knots = u.clone();
     knots.push(period);
-    let spline = fit_periodic(PeriodicKnots::new(knots), &u, pts, 0.0)
-        .map_err(|e| Error::invalid("line", e.0))?;
+    let spline =
+        fit_spline(Knots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
     evaluate_built(&spline, track, vehicle, step_m, &clock)
 }
 
 fn evaluate_built(
-    spline: &PeriodicSpline,
+    spline: &Spline,
     track: Option<&Track>,
     vehicle: &Vehicle,
     step_m: f64,
@@ -698,7 +763,8 @@ fn evaluate_built(
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
     let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Some(()))?;
-    let metrics = path_metrics(&mut path, length, vehicle);
+    let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
+    let metrics = path_metrics(&mut path, length, vehicle, ends);
     let (viol, min_edge) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();

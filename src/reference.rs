@@ -6,9 +6,10 @@ use crate::options::{KnotPlacement, Options, Section};
 use crate::qp::Station;
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::{
-    adaptive_knots, chord_params, fit_periodic, uniform_knots, AdaptiveKnotSettings,
+    adaptive_knots, chord_params, chord_params_open, fit_spline, uniform_clamped, uniform_knots,
+    AdaptiveKnotSettings,
 };
-use crate::spline::{PeriodicKnots, PeriodicSpline};
+use crate::spline::Spline;
 use crate::track::Track;
 
 /// Second-difference smoothing weight of the fits (m² per m² of control-point second
@@ -19,7 +20,7 @@ pub const FIT_LAMBDA: f64 = 1e-3;
 #[derive(Debug, Clone)]
 pub struct Reference {
     /// The fitted centre line.
-    pub spline: PeriodicSpline,
+    pub spline: Spline,
     /// Its arc-length table.
     pub arc: ArcTable,
     /// Cost stations at (nearly) constant arc length.
@@ -50,7 +51,8 @@ impl Reference {
             .map(|i| {
                 let (a, b) = (k.knot(i as isize), k.knot(i as isize + 4));
                 // circular intervals [a, b] and [ua, ub] meet if some shift by the period does
-                (-1..=1).any(|q: i32| {
+                let shifts = if k.is_periodic() { -1..=1 } else { 0..=0 };
+                shifts.into_iter().any(|q: i32| {
                     let sh = q as f64 * p;
                     a + sh < ub && b + sh > ua
                 })
@@ -60,13 +62,21 @@ impl Reference {
 }
 
 /// Fit a periodic cubic B-spline with `count` control points to the track's centre line.
-pub fn fit_centre_line(
-    track: &Track,
-    count: usize,
-    knots: KnotPlacement,
-) -> Result<(PeriodicSpline, f64)> {
+pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Result<(Spline, f64)> {
     let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
-    let (u, period) = chord_params(&pts);
+    let closed = track.is_closed();
+    let (u, period) = if closed {
+        chord_params(&pts)
+    } else {
+        chord_params_open(&pts)
+    };
+    let uniform = |count| {
+        if closed {
+            uniform_knots(count, period)
+        } else {
+            uniform_clamped(count, period)
+        }
+    };
     if count * 2 > pts.len() {
         return Err(Error::invalid(
             "options.control_points",
@@ -77,18 +87,24 @@ pub fn fit_centre_line(
             ),
         ));
     }
-    let fit = |k| fit_periodic(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.0));
+    let fit = |k| fit_spline(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.0));
     let knots = match knots {
-        KnotPlacement::Uniform => uniform_knots(count, period),
+        KnotPlacement::Uniform => uniform(count),
         KnotPlacement::Adaptive => {
             let set = AdaptiveKnotSettings::default();
             let prelim_count =
                 ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
-            let prelim = fit(uniform_knots(prelim_count, period))?;
+            let prelim = fit(uniform(prelim_count))?;
             adaptive_knots(&prelim, count, &set)
         }
     };
-    let spline = fit(knots)?;
+    let mut spline = fit(knots)?;
+    if !closed {
+        // a clamped cubic passes through its end control points: pin them to the track's ends
+        let s = spline.ctrl.len();
+        spline.ctrl[0] = pts[0];
+        spline.ctrl[s - 1] = pts[pts.len() - 1];
+    }
     let resid = u
         .iter()
         .zip(&pts)
@@ -101,8 +117,24 @@ pub fn fit_centre_line(
 }
 
 /// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights.
-pub fn stations(spline: &PeriodicSpline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
+pub fn stations(spline: &Spline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
     let m = ((arc.length() / step_m).round() as usize).max(8);
+    if !spline.knots.is_periodic() {
+        let (u, _) = arc.uniform_open(m);
+        return (0..=m)
+            .map(|j| {
+                let prev = u[j.saturating_sub(1)];
+                let next = u[(j + 1).min(m)];
+                let (span, b) = spline.knots.basis(u[j]);
+                Station {
+                    u: u[j],
+                    du: 0.5 * (next - prev),
+                    span,
+                    b,
+                }
+            })
+            .collect();
+    }
     let (u, _) = arc.uniform(m);
     let period = spline.knots.period();
     (0..m)
@@ -123,10 +155,8 @@ pub fn stations(spline: &PeriodicSpline, arc: &ArcTable, step_m: f64) -> Vec<Sta
 /// The base line of a problem: the given initial spline, or else the centre-line fit.
 pub fn build(track: &Track, options: &Options) -> Result<Reference> {
     if let Some(doc) = &options.params().initial_spline {
-        let spline = PeriodicSpline::new(
-            PeriodicKnots::new(doc.knots.clone()),
-            doc.control_points.clone(),
-        );
+        let spline =
+            Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
         let arc = ArcTable::new(&spline);
         let stations = stations(&spline, &arc, options.params().step_m);
         return Ok(Reference {
@@ -137,7 +167,11 @@ pub fn build(track: &Track, options: &Options) -> Result<Reference> {
         });
     }
     let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
-    let period = chord_params(&pts).1;
+    let period = if track.is_closed() {
+        chord_params(&pts).1
+    } else {
+        chord_params_open(&pts).1
+    };
     let count = options.control_point_count(period);
     let (spline, fit_residual_max_m) = fit_centre_line(track, count, options.params().knots)?;
     let arc = ArcTable::new(&spline);

@@ -4,10 +4,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::metrics::Metrics;
 
-/// A cubic B-spline as data. Periodic: `knots` has S+1 increasing values `t_0..t_S`, the
-/// period is `t_S − t_0`, and basis i (control point i) is supported on `[t_i, t_{i+4}]` with
-/// the knots extended periodically (`t_{k+S} = t_k + period`). The parameter is in metres of
-/// the reference line's chord length, so `|T'| ≈ 1`.
+/// A cubic B-spline as data. Periodic (closed tracks): `knots` has S+1 increasing values
+/// `t_0..t_S`, the period is `t_S − t_0`, and basis i (control point i) is supported on
+/// `[t_i, t_{i+4}]` with the knots extended periodically (`t_{k+S} = t_k + period`). Clamped
+/// (open tracks, `periodic: false`): S+4 knots with the first and last repeated four times;
+/// the curve starts at the first control point and ends at the last. The parameter is in
+/// metres of the reference line's chord length, so `|T'| ≈ 1`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SplineDoc {

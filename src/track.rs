@@ -38,17 +38,24 @@ pub struct TrackPoint {
     pub w_tr_left_m: f64,
 }
 
-/// A checked closed track.
+/// A checked track: closed (a circuit, the default) or open (a road segment).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
     points: Vec<TrackPoint>,
+    closed: bool,
 }
 
-/// The JSON document `{"points": [...]}`.
+fn closed_default() -> bool {
+    true
+}
+
+/// The JSON document `{"points": [...], "closed": true}`.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TrackDoc {
     points: Vec<TrackPoint>,
+    #[serde(default = "closed_default")]
+    closed: bool,
 }
 
 impl Track {
@@ -58,7 +65,18 @@ impl Track {
     /// [`MIN_POINT_SPACING_M`] of the first is dropped; then at least [`MIN_POINTS`] must
     /// remain and no two consecutive points (last → first included) may be closer than
     /// [`MIN_POINT_SPACING_M`].
-    pub fn new(mut points: Vec<TrackPoint>) -> Result<Track> {
+    pub fn new(points: Vec<TrackPoint>) -> Result<Track> {
+        Track::with_closed(points, true)
+    }
+
+    /// An open track (a road segment that does not close): the same checks as
+    /// [`Track::new`], except that the last point is never dropped and may lie anywhere.
+    pub fn new_open(points: Vec<TrackPoint>) -> Result<Track> {
+        Track::with_closed(points, false)
+    }
+
+    /// [`Track::new`] or [`Track::new_open`].
+    pub fn with_closed(mut points: Vec<TrackPoint>, closed: bool) -> Result<Track> {
         for (i, p) in points.iter().enumerate() {
             let fields = [
                 ("x_m", p.x_m),
@@ -84,9 +102,23 @@ impl Track {
             }
         }
         let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
-        let kept = closed_point_count("track", &xy)?;
+        let kept = if closed {
+            closed_point_count("track", &xy)?
+        } else {
+            open_point_count("track", &xy)?
+        };
         points.truncate(kept);
-        Ok(Track { points })
+        Ok(Track { points, closed })
+    }
+
+    /// Whether the track is a closed circuit.
+    pub fn is_closed(&self) -> bool {
+        self.closed
+    }
+
+    /// The same points as an open road segment (or closed again).
+    pub fn into_closed(self, closed: bool) -> Result<Track> {
+        Track::with_closed(self.points, closed)
     }
 
     /// Parse TUM CSV text (4 columns, or 3 with total width); errors name the line number.
@@ -153,7 +185,7 @@ impl Track {
     pub fn from_json(text: &str) -> Result<Track> {
         let doc: TrackDoc =
             serde_json::from_str(text).map_err(|e| Error::invalid("track", e.to_string()))?;
-        Track::new(doc.points)
+        Track::with_closed(doc.points, doc.closed)
     }
 
     /// The checked points.
@@ -274,6 +306,30 @@ fn closed_point_count(what: &str, xy: &[[f64; 2]]) -> Result<usize> {
         if d < MIN_POINT_SPACING_M {
             return Err(Error::invalid(
                 format!("{what}.points[{j}]"),
+                format!(
+                    "is {d:e} m from {what}.points[{i}]; consecutive points must be at least \
+                     {MIN_POINT_SPACING_M:e} m apart (remove the duplicate)"
+                ),
+            ));
+        }
+    }
+    Ok(n)
+}
+
+/// An open line keeps every point: at least [`MIN_POINTS`], consecutive ones distinct.
+fn open_point_count(what: &str, xy: &[[f64; 2]]) -> Result<usize> {
+    let n = xy.len();
+    if n < MIN_POINTS {
+        return Err(Error::invalid(
+            format!("{what}.points"),
+            format!("an open {what} needs at least {MIN_POINTS} points, got {n}"),
+        ));
+    }
+    for i in 0..n - 1 {
+        let d = distance(xy[i], xy[i + 1]);
+        if d < MIN_POINT_SPACING_M {
+            return Err(Error::invalid(
+                format!("{what}.points[{}]", i + 1),
                 format!(
                     "is {d:e} m from {what}.points[{i}]; consecutive points must be at least \
                      {MIN_POINT_SPACING_M:e} m apart (remove the duplicate)"

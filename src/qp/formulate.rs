@@ -21,7 +21,7 @@
 //! unchanged, the solver's tolerances see a well-scaled problem).
 
 use crate::options::{Linearization, Parameterization};
-use crate::spline::{BasisDerivs, PeriodicKnots};
+use crate::spline::{BasisDerivs, Knots};
 
 /// A cost station: fixed parameter, quadrature weight, and the basis there.
 #[derive(Debug, Clone)]
@@ -144,7 +144,7 @@ pub struct Linearized {
 }
 
 /// Exact `Σ κ_j² |T'(u_j)| Δu_j` at the stations for control points `ctrl`.
-pub fn exact_cost(stations: &[Station], knots: &PeriodicKnots, ctrl: &[[f64; 2]]) -> f64 {
+pub fn exact_cost(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]]) -> f64 {
     stations
         .iter()
         .map(|st| {
@@ -157,7 +157,7 @@ pub fn exact_cost(stations: &[Station], knots: &PeriodicKnots, ctrl: &[[f64; 2]]
 }
 
 #[inline]
-fn derivs(knots: &PeriodicKnots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], [f64; 2]) {
+fn derivs(knots: &Knots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], [f64; 2]) {
     let (mut d1, mut d2) = ([0.0; 2], [0.0; 2]);
     for r in 0..4 {
         let c = ctrl[knots.ctrl_index(st.span, r)];
@@ -173,7 +173,7 @@ fn derivs(knots: &PeriodicKnots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], 
 /// frozen linearization (ignored by the full one).
 pub fn linearize(
     stations: &[Station],
-    knots: &PeriodicKnots,
+    knots: &Knots,
     ctrl: &[[f64; 2]],
     dof: &Dof,
     lin: Linearization,
@@ -295,13 +295,7 @@ impl Qp {
     /// Add a track-limit row in the step form: `g·T(u; z^k + Δz) ≥ bound` becomes
     /// `−Σ B_r (g·dir) Δz ≤ g·T(u; z^k) − bound`, with `value_now = g·T(u; z^k)`. A row that
     /// touches no free control point is left out (it returns false): nothing can change it.
-    pub fn push_limit(
-        &mut self,
-        row: &LimitRow,
-        knots: &PeriodicKnots,
-        dof: &Dof,
-        value_now: f64,
-    ) -> bool {
+    pub fn push_limit(&mut self, row: &LimitRow, knots: &Knots, dof: &Dof, value_now: f64) -> bool {
         let mut coef = Vec::with_capacity(8);
         for k in 0..4 {
             let i = knots.ctrl_index(row.span, k);
@@ -328,7 +322,7 @@ impl Qp {
         st: &Station,
         t: [f64; 2],
         half_width: f64,
-        knots: &PeriodicKnots,
+        knots: &Knots,
         dof: &Dof,
     ) {
         let b0 = &st.b[0];
@@ -355,7 +349,7 @@ impl Qp {
 }
 
 /// `g · T(u)` for a limit row and control points.
-pub fn row_value(row: &LimitRow, knots: &PeriodicKnots, ctrl: &[[f64; 2]]) -> f64 {
+pub fn row_value(row: &LimitRow, knots: &Knots, ctrl: &[[f64; 2]]) -> f64 {
     let mut p = [0.0; 2];
     for k in 0..4 {
         let c = ctrl[knots.ctrl_index(row.span, k)];
@@ -370,7 +364,7 @@ mod tests {
     use super::*;
     use crate::spline::fit::uniform_knots;
 
-    fn setup() -> (PeriodicKnots, Vec<[f64; 2]>, Vec<Station>) {
+    fn setup() -> (Knots, Vec<[f64; 2]>, Vec<Station>) {
         let knots = uniform_knots(16, 160.0);
         let ctrl: Vec<[f64; 2]> = (0..16)
             .map(|i| {

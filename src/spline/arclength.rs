@@ -2,7 +2,7 @@
 //! paper forgot the square root), by 3-point Gauss–Legendre on pieces of at most
 //! [`PIECE_M`] of parameter, and its inversion for sampling at constant arc length.
 
-use super::{PeriodicSpline, PolySpline};
+use super::{PolySpline, Spline};
 
 /// Longest parameter piece integrated by one 3-point Gauss–Legendre rule, m.
 pub const PIECE_M: f64 = 4.0;
@@ -34,13 +34,14 @@ pub struct ArcTable {
 
 impl ArcTable {
     /// Build the table: each knot span is split into pieces of at most [`PIECE_M`].
-    pub fn new(spline: &PeriodicSpline) -> ArcTable {
+    pub fn new(spline: &Spline) -> ArcTable {
         let poly = PolySpline::new(spline);
         let spline = &poly;
-        let k = spline.knots().as_slice();
-        let mut u = vec![k[0]];
+        let k = spline.knots();
+        let mut u = vec![k.start()];
         let mut s = vec![0.0];
-        for w in k.windows(2) {
+        for span in k.spans() {
+            let w = [k.knot(span as isize), k.knot(span as isize + 1)];
             let pieces = ((w[1] - w[0]) / PIECE_M).ceil().max(1.0) as usize;
             for p in 0..pieces {
                 let a = w[0] + (w[1] - w[0]) * p as f64 / pieces as f64;
@@ -83,6 +84,16 @@ impl ArcTable {
         u - err / spline.eval(u).speed()
     }
 
+    /// Parameters of `n + 1` samples at equal arc length `length / n` from the start to the
+    /// end (an open line's stations), with their arc lengths.
+    pub fn uniform_open(&self, n: usize) -> (Vec<f64>, Vec<f64>) {
+        let ds = self.length() / n as f64;
+        let s: Vec<f64> = (0..=n).map(|j| j as f64 * ds).collect();
+        let mut u: Vec<f64> = s.iter().map(|&sj| self.u_at(sj)).collect();
+        u[n] = self.u[self.u.len() - 1];
+        (u, s)
+    }
+
     /// Parameters of `n` samples at equal arc length `length / n` from the start, with their
     /// arc lengths.
     pub fn uniform(&self, n: usize) -> (Vec<f64>, Vec<f64>) {
@@ -96,7 +107,7 @@ impl ArcTable {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::spline::fit::{chord_params, fit_periodic, uniform_knots};
+    use crate::spline::fit::{chord_params, fit_spline, uniform_knots};
 
     #[test]
     fn circle_length_and_equal_spacing() {
@@ -107,7 +118,7 @@ mod tests {
             })
             .collect();
         let (u, p) = chord_params(&pts);
-        let sp = fit_periodic(uniform_knots(60, p), &u, &pts, 0.0).unwrap();
+        let sp = fit_spline(uniform_knots(60, p), &u, &pts, 0.0).unwrap();
         let t = ArcTable::new(&sp);
         // ellipse perimeter (Ramanujan II)
         let (a, b) = (50.0f64, 30.0f64);

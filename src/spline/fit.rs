@@ -6,7 +6,7 @@
 //! *cyclically* banded (half-bandwidth 3: the wrap couples the first and last rows); they are
 //! solved by an envelope (skyline) Cholesky factorization in `O(S)`, not a dense `O(S³)` one.
 
-use super::{PeriodicKnots, PeriodicSpline};
+use super::{Knots, Spline};
 
 /// Envelope Cholesky of a symmetric positive definite matrix: row i keeps columns
 /// `first[i]..=i` of the lower triangle. Cholesky creates no fill outside the envelope.
@@ -94,12 +94,12 @@ pub struct FitError(pub String);
 
 /// Fit control points on `knots` to `points` at parameters `params` (any real values; they
 /// are wrapped into the period) with second-difference smoothing weight `lambda`.
-pub fn fit_periodic(
-    knots: PeriodicKnots,
+pub fn fit_spline(
+    knots: Knots,
     params: &[f64],
     points: &[[f64; 2]],
     lambda: f64,
-) -> Result<PeriodicSpline, FitError> {
+) -> Result<Spline, FitError> {
     let s = knots.len();
     let mut m = SkylineCholesky::cyclic_band(s, 3);
     let mut rhs = [vec![0.0; s], vec![0.0; s]];
@@ -119,7 +119,8 @@ pub fn fit_periodic(
     if lambda > 0.0 {
         // Σ_i |c_{i−1} − 2c_i + c_{i+1}|²: each term adds w wᵀ with w = (1, −2, 1).
         let w = [1.0, -2.0, 1.0];
-        for i in 0..s {
+        let inner = if knots.is_periodic() { 0..s } else { 1..s - 1 };
+        for i in inner {
             let idx = [(i + s - 1) % s, i, (i + 1) % s];
             for a in 0..3 {
                 for b in 0..=a {
@@ -137,7 +138,7 @@ pub fn fit_periodic(
         m.solve(r);
     }
     let ctrl = (0..s).map(|i| [rhs[0][i], rhs[1][i]]).collect();
-    Ok(PeriodicSpline::new(knots, ctrl))
+    Ok(Spline::new(knots, ctrl))
 }
 
 /// Chord-length parameters of a closed polyline: `u_0 = 0`, `u_{i+1} = u_i + |p_{i+1} − p_i|`,
@@ -155,8 +156,8 @@ pub fn chord_params(points: &[[f64; 2]]) -> (Vec<f64>, f64) {
 }
 
 /// `count` uniform knots over `[0, period]`.
-pub fn uniform_knots(count: usize, period: f64) -> PeriodicKnots {
-    PeriodicKnots::new(
+pub fn uniform_knots(count: usize, period: f64) -> Knots {
+    Knots::new(
         (0..=count)
             .map(|i| period * i as f64 / count as f64)
             .collect(),
@@ -191,11 +192,30 @@ impl Default for AdaptiveKnotSettings {
 /// where κ̃ is the curvature of `prelim` smoothed by a moving max and then a moving mean,
 /// at equal quantiles of `∫ρ`, with θ found by bisection so that `∫ρ du = count`. Falls back
 /// to uniform knots when `count` is outside what the density can express.
-pub fn adaptive_knots(
-    prelim: &PeriodicSpline,
-    count: usize,
-    set: &AdaptiveKnotSettings,
-) -> PeriodicKnots {
+pub fn adaptive_knots(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) -> Knots {
+    let period = prelim.knots.period();
+    if prelim.knots.is_periodic() {
+        adaptive_breaks(prelim, count, set).map_or_else(|| uniform_knots(count, period), Knots::new)
+    } else {
+        let spans = count - 3;
+        adaptive_breaks(prelim, spans, set)
+            .map_or_else(|| uniform_clamped(count, period), |b| Knots::clamped(&b))
+    }
+}
+
+/// `count` control points of a clamped cubic over `[0, length]`: uniform interior knots.
+pub fn uniform_clamped(count: usize, length: f64) -> Knots {
+    let spans = count - 3;
+    let breaks: Vec<f64> = (0..=spans)
+        .map(|i| length * i as f64 / spans as f64)
+        .collect();
+    Knots::clamped(&breaks)
+}
+
+/// Breakpoints `b_0 < … < b_spans` over the prelim spline's domain with the density above;
+/// `None` where the count is outside what the density can express.
+fn adaptive_breaks(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) -> Option<Vec<f64>> {
+    let periodic = prelim.knots.is_periodic();
     let period = prelim.knots.period();
     let t0 = prelim.knots.start();
     let grid_m = 2.0;
@@ -205,12 +225,16 @@ pub fn adaptive_knots(
         .map(|i| prelim.eval(t0 + (i as f64 + 0.5) * g).curvature().abs())
         .collect();
     let half = ((0.5 * set.smooth_window_m / g).round() as usize).max(1);
-    let kmax = moving(&kappa, half, |w| w.iter().cloned().fold(0.0, f64::max));
-    let ksm = moving(&kmax, half, |w| w.iter().sum::<f64>() / w.len() as f64);
+    let kmax = moving(&kappa, half, periodic, |w| {
+        w.iter().cloned().fold(0.0, f64::max)
+    });
+    let ksm = moving(&kmax, half, periodic, |w| {
+        w.iter().sum::<f64>() / w.len() as f64
+    });
     let (lo, hi) = (period / set.h_max_m, period / set.h_min_m);
     let target = count as f64;
     if target <= lo * 1.0001 || target >= hi * 0.9999 {
-        return uniform_knots(count, period);
+        return None;
     }
     let density = |theta: f64| -> Vec<f64> {
         ksm.iter()
@@ -226,7 +250,7 @@ pub fn adaptive_knots(
     // ∫ρ falls as θ grows; bisect on log θ.
     let (mut a, mut b) = (1e-9f64.ln(), 1e3f64.ln());
     if total(b.exp()) > target || total(a.exp()) < target {
-        return uniform_knots(count, period);
+        return None;
     }
     // 60 halvings of a log-range of ~30 resolve θ far below any effect on the knots
     for _ in 0..60 {
@@ -255,22 +279,40 @@ pub fn adaptive_knots(
         knots.push(t0 + (cell as f64 + frac) * g);
     }
     knots.push(t0 + period);
-    PeriodicKnots::new(knots)
+    Some(knots)
 }
 
-/// Periodic moving-window reduction with half-width `half` samples.
-fn moving(v: &[f64], half: usize, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
+/// Moving-window reduction with half-width `half` samples: wrapping around (periodic) or
+/// truncated at the ends (open).
+fn moving(v: &[f64], half: usize, periodic: bool, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
     let n = v.len();
     let mut buf = Vec::with_capacity(2 * half + 1);
     (0..n)
         .map(|i| {
             buf.clear();
-            for d in 0..=2 * half {
-                buf.push(v[(i + n + d - half) % n]);
+            if periodic {
+                for d in 0..=2 * half {
+                    buf.push(v[(i + n + d - half) % n]);
+                }
+            } else {
+                buf.extend_from_slice(&v[i.saturating_sub(half)..(i + half + 1).min(n)]);
             }
             f(&buf)
         })
         .collect()
+}
+
+/// Chord-length parameters of an open polyline: `u_0 = 0`, and its length last.
+pub fn chord_params_open(points: &[[f64; 2]]) -> (Vec<f64>, f64) {
+    let mut u = Vec::with_capacity(points.len());
+    let mut acc = 0.0;
+    for (i, p) in points.iter().enumerate() {
+        if i > 0 {
+            acc += (p[0] - points[i - 1][0]).hypot(p[1] - points[i - 1][1]);
+        }
+        u.push(acc);
+    }
+    (u, acc)
 }
 
 #[cfg(test)]
@@ -321,7 +363,7 @@ mod tests {
     fn fit_of_a_circle_has_radius_and_curvature_of_the_circle() {
         let pts = circle(200, 100.0);
         let (u, period) = chord_params(&pts);
-        let s = fit_periodic(uniform_knots(40, period), &u, &pts, 0.0).unwrap();
+        let s = fit_spline(uniform_knots(40, period), &u, &pts, 0.0).unwrap();
         for i in 0..100 {
             let c = s.eval(i as f64 * period / 100.0);
             assert!((c.p[0].hypot(c.p[1]) - 100.0).abs() < 1e-3);
@@ -349,7 +391,7 @@ mod tests {
             pts.push([r * a.cos(), r * a.sin()]);
         }
         let (u, period) = chord_params(&pts);
-        let prelim = fit_periodic(
+        let prelim = fit_spline(
             uniform_knots((period / 10.0) as usize, period),
             &u,
             &pts,

@@ -18,18 +18,49 @@ pub const DEGREE: usize = 3;
 /// `d[order][r]` is `d^order B_{span−3+r} / du^order`.
 pub type BasisDerivs = [[f64; 4]; 3];
 
-/// A periodic knot vector: S+1 increasing knots, the last one period past the first.
+/// A knot vector for cubic B-splines with S control points, either
+/// - **periodic** (closed lines): S+1 increasing knots `t_0..t_S`, the last one period past the
+///   first, extended periodically (`t_{k+S} = t_k + P`); spans 0..S; or
+/// - **clamped** (open lines): S+4 knots, the first four equal (the start), the last four equal
+///   (the end), strictly increasing in between; spans 3..S, and the curve starts at the first
+///   control point tangent to the second, and ends likewise.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PeriodicKnots {
+pub struct Knots {
     knots: Vec<f64>,
+    periodic: bool,
 }
 
-impl PeriodicKnots {
-    /// Knots `t_0..t_S` (S ≥ 4, strictly increasing). Panics on a malformed vector: callers
-    /// build knots themselves or check them first ([`PeriodicKnots::check`]).
-    pub fn new(knots: Vec<f64>) -> PeriodicKnots {
+impl Knots {
+    /// Periodic knots `t_0..t_S` (S ≥ 4, strictly increasing). Panics on a malformed vector:
+    /// callers build knots themselves or check them first ([`Knots::check`]).
+    pub fn new(knots: Vec<f64>) -> Knots {
         Self::check(&knots).expect("valid periodic knots");
-        PeriodicKnots { knots }
+        Knots {
+            knots,
+            periodic: true,
+        }
+    }
+
+    /// Clamped knots from the breakpoints `b_0 < … < b_m` (m ≥ 1 spans): the ends repeated to
+    /// multiplicity four, S = m + 3 control points.
+    pub fn clamped(breaks: &[f64]) -> Knots {
+        let mut knots = vec![breaks[0]; 3];
+        knots.extend_from_slice(breaks);
+        knots.extend(std::iter::repeat_n(*breaks.last().unwrap(), 3));
+        Self::check_clamped(&knots).expect("valid clamped knots");
+        Knots {
+            knots,
+            periodic: false,
+        }
+    }
+
+    /// Clamped knots from a full knot vector (as in a spline document).
+    pub fn clamped_from_vector(knots: Vec<f64>) -> Knots {
+        Self::check_clamped(&knots).expect("valid clamped knots");
+        Knots {
+            knots,
+            periodic: false,
+        }
     }
 
     /// Why `knots` is not a valid periodic knot vector, if it is not.
@@ -54,62 +85,144 @@ impl PeriodicKnots {
         Ok(())
     }
 
-    /// Number of control points S (= number of spans).
-    pub fn len(&self) -> usize {
-        self.knots.len() - 1
+    /// Why `knots` is not a valid clamped knot vector, if it is not.
+    pub fn check_clamped(knots: &[f64]) -> Result<(), String> {
+        let n = knots.len();
+        if n < 8 {
+            return Err(format!(
+                "a clamped cubic needs at least 8 knots (4 control points), got {n}"
+            ));
+        }
+        if knots.iter().any(|k| !k.is_finite()) {
+            return Err("knots must be finite".to_string());
+        }
+        if knots[..4].iter().any(|&k| k != knots[0])
+            || knots[n - 4..].iter().any(|&k| k != knots[n - 1])
+        {
+            return Err(
+                "a clamped knot vector repeats its first and last knot four times".to_string(),
+            );
+        }
+        for i in 3..n - 4 {
+            if knots[i + 1] <= knots[i] {
+                return Err(format!(
+                    "interior knots must increase strictly, but knot {} = {} and knot {} = {}",
+                    i,
+                    knots[i],
+                    i + 1,
+                    knots[i + 1]
+                ));
+            }
+        }
+        Ok(())
     }
 
-    /// Always false: a knot vector has at least four spans.
+    /// Whether the knots are periodic.
+    pub fn is_periodic(&self) -> bool {
+        self.periodic
+    }
+
+    /// Number of control points S.
+    pub fn len(&self) -> usize {
+        if self.periodic {
+            self.knots.len() - 1
+        } else {
+            self.knots.len() - 4
+        }
+    }
+
+    /// Always false: a knot vector has at least four control points.
     pub fn is_empty(&self) -> bool {
         false
     }
 
-    /// The raw knots `t_0..t_S`.
+    /// The raw knots.
     pub fn as_slice(&self) -> &[f64] {
         &self.knots
     }
 
-    /// First knot.
+    /// The spans with non-zero length, by index: `0..S` periodic, `3..S` clamped.
+    pub fn spans(&self) -> std::ops::Range<usize> {
+        if self.periodic {
+            0..self.len()
+        } else {
+            3..self.len()
+        }
+    }
+
+    /// Start of the parameter domain.
     pub fn start(&self) -> f64 {
-        self.knots[0]
+        if self.periodic {
+            self.knots[0]
+        } else {
+            self.knots[3]
+        }
     }
 
-    /// The period `t_S − t_0`.
+    /// Length of the parameter domain (the period of a periodic spline).
     pub fn period(&self) -> f64 {
-        self.knots[self.len()] - self.knots[0]
+        if self.periodic {
+            self.knots[self.len()] - self.knots[0]
+        } else {
+            self.knots[self.len()] - self.knots[3]
+        }
     }
 
-    /// Knot `k` of the periodic extension, for any integer `k`.
+    /// Knot `k`: of the periodic extension for any integer `k`, or of the clamped vector
+    /// (indices outside it clamp to its ends).
     #[inline]
     pub fn knot(&self, k: isize) -> f64 {
+        if !self.periodic {
+            return self.knots[k.clamp(0, self.knots.len() as isize - 1) as usize];
+        }
         let s = self.len() as isize;
         let q = k.div_euclid(s);
         let r = k.rem_euclid(s) as usize;
         self.knots[r] + q as f64 * self.period()
     }
 
-    /// Wrap `u` into `[t_0, t_0 + P)`.
+    /// Wrap `u` into `[t_0, t_0 + P)` (periodic) or clamp it to the domain (clamped).
     #[inline]
     pub fn wrap(&self, u: f64) -> f64 {
-        let p = self.period();
-        let mut w = (u - self.knots[0]).rem_euclid(p) + self.knots[0];
-        if w >= self.knots[0] + p {
+        let (t0, p) = (self.start(), self.period());
+        if !self.periodic {
+            return u.clamp(t0, t0 + p);
+        }
+        let mut w = (u - t0).rem_euclid(p) + t0;
+        if w >= t0 + p {
             w -= p;
         }
         w
     }
 
-    /// The span `k` with `t_k ≤ u < t_{k+1}` for `u` already wrapped.
+    /// The span `k` with `t_k ≤ u < t_{k+1}` for `u` already wrapped (the last span for the
+    /// end of a clamped domain).
     #[inline]
     pub fn span(&self, u: f64) -> usize {
         let s = self.len();
-        // partition_point: first index with knot > u, among t_1..t_{S}
-        let k = self.knots[1..s].partition_point(|&t| t <= u);
-        k.min(s - 1)
+        if self.periodic {
+            let k = self.knots[1..s].partition_point(|&t| t <= u);
+            k.min(s - 1)
+        } else {
+            (3 + self.knots[4..s].partition_point(|&t| t <= u)).min(s - 1)
+        }
+    }
+
+    /// Index of control point `r` (0..4) of `span`: `(span − 3 + r) mod S` periodic,
+    /// `span − 3 + r` clamped.
+    #[inline]
+    pub fn ctrl_index(&self, span: usize, r: usize) -> usize {
+        if self.periodic {
+            let s = self.len();
+            (span + s + r - DEGREE) % s
+        } else {
+            span + r - DEGREE
+        }
     }
 
     /// Greville abscissa of basis i, `(t_{i+1} + t_{i+2} + t_{i+3}) / 3`, wrapped: where
-    /// control point i has the most influence.
+    /// control point i has the most influence (for clamped knots, the first and last are the
+    /// ends of the domain).
     pub fn greville(&self, i: usize) -> f64 {
         let i = i as isize;
         self.wrap((self.knot(i + 1) + self.knot(i + 2) + self.knot(i + 3)) / 3.0)
@@ -124,7 +237,7 @@ impl PeriodicKnots {
         (k, self.basis_on_span(k, u))
     }
 
-    /// As [`PeriodicKnots::basis`] with the span given (u may lie just outside it).
+    /// As [`Knots::basis`] with the span given (u may lie just outside it).
     pub fn basis_on_span(&self, span: usize, u: f64) -> BasisDerivs {
         const P: usize = DEGREE;
         let i = span as isize;
@@ -184,13 +297,6 @@ impl PeriodicKnots {
         }
         ders
     }
-
-    /// Index of control point `r` (0..4) of `span`: `(span − 3 + r) mod S`.
-    #[inline]
-    pub fn ctrl_index(&self, span: usize, r: usize) -> usize {
-        let s = self.len();
-        (span + s + r - DEGREE) % s
-    }
 }
 
 /// Position and first two derivatives of a planar curve at one parameter.
@@ -231,18 +337,29 @@ impl CurvePoint {
 
 /// A periodic cubic B-spline curve in the plane.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PeriodicSpline {
+pub struct Spline {
     /// The knots.
-    pub knots: PeriodicKnots,
+    pub knots: Knots,
     /// Control points, one per span.
     pub ctrl: Vec<[f64; 2]>,
 }
 
-impl PeriodicSpline {
+impl Spline {
     /// A spline from knots and as many control points as spans.
-    pub fn new(knots: PeriodicKnots, ctrl: Vec<[f64; 2]>) -> PeriodicSpline {
+    pub fn new(knots: Knots, ctrl: Vec<[f64; 2]>) -> Spline {
         assert_eq!(knots.len(), ctrl.len(), "one control point per span");
-        PeriodicSpline { knots, ctrl }
+        Spline { knots, ctrl }
+    }
+
+    /// A spline from a knot vector that is periodic or clamped (as in a spline document,
+    /// checked by the caller) and its control points.
+    pub fn from_parts(knots: Vec<f64>, periodic: bool, ctrl: Vec<[f64; 2]>) -> Spline {
+        let knots = if periodic {
+            Knots::new(knots)
+        } else {
+            Knots::clamped_from_vector(knots)
+        };
+        Spline::new(knots, ctrl)
     }
 
     /// Evaluate with precomputed basis (`span`, `b`).
@@ -272,19 +389,20 @@ impl PeriodicSpline {
 }
 
 /// A periodic spline in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k` per span:
-/// the same curve as a [`PeriodicSpline`], evaluated by Horner's rule (for dense sampling).
+/// the same curve as a [`Spline`], evaluated by Horner's rule (for dense sampling).
 #[derive(Debug, Clone)]
 pub struct PolySpline {
-    knots: PeriodicKnots,
+    knots: Knots,
     coef: Vec<[[f64; 2]; 4]>,
 }
 
 impl PolySpline {
     /// Convert: on each span take T, T', T''/2 at the span's start and the (constant) third
     /// derivative from the change of T'' over the span.
-    pub fn new(spline: &PeriodicSpline) -> PolySpline {
+    pub fn new(spline: &Spline) -> PolySpline {
         let k = &spline.knots;
-        let coef = (0..k.len())
+        let coef = k
+            .spans()
             .map(|span| {
                 let (a, b) = (k.knot(span as isize), k.knot(span as isize + 1));
                 let c0 = spline.eval_basis(span, &k.basis_on_span(span, a));
@@ -309,7 +427,7 @@ impl PolySpline {
     /// span (`|T''(x)| ≤ 2|a₂| + 6|a₃| x` on a span of length ≥ x, likewise for `T'`).
     pub fn derivative_bounds(&self) -> (f64, f64) {
         let (mut b1, mut b2) = (0.0f64, 0.0f64);
-        for (span, c) in self.coef.iter().enumerate() {
+        for (c, span) in self.coef.iter().zip(self.knots.spans()) {
             let len = self.knots.knot(span as isize + 1) - self.knots.knot(span as isize);
             let norm = |v: [f64; 2]| v[0].hypot(v[1]);
             b1 = b1.max(norm(c[1]) + 2.0 * norm(c[2]) * len + 3.0 * norm(c[3]) * len * len);
@@ -319,7 +437,7 @@ impl PolySpline {
     }
 
     /// The knots.
-    pub fn knots(&self) -> &PeriodicKnots {
+    pub fn knots(&self) -> &Knots {
         &self.knots
     }
 
@@ -334,7 +452,7 @@ impl PolySpline {
     /// Evaluate on a given span.
     #[inline]
     pub fn eval_on_span(&self, span: usize, u: f64) -> CurvePoint {
-        let c = &self.coef[span];
+        let c = &self.coef[span - self.knots.spans().start];
         let x = u - self.knots.knot(span as isize);
         let mut out = CurvePoint {
             p: [0.0; 2],
@@ -360,7 +478,7 @@ mod tests {
         let ctrl: Vec<[f64; 2]> = (0..k.len())
             .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
             .collect();
-        let s = PeriodicSpline::new(k, ctrl);
+        let s = Spline::new(k, ctrl);
         let p = PolySpline::new(&s);
         for i in 0..300 {
             let u = -2.0 + i as f64 * 0.041;
@@ -373,8 +491,8 @@ mod tests {
         }
     }
 
-    fn knots() -> PeriodicKnots {
-        PeriodicKnots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
+    fn knots() -> Knots {
+        Knots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
     }
 
     #[test]
@@ -398,7 +516,7 @@ mod tests {
         let ctrl: Vec<[f64; 2]> = (0..k.len())
             .map(|i| [(i as f64).sin() * 3.0, (i as f64 * 0.7).cos()])
             .collect();
-        let s = PeriodicSpline::new(k, ctrl);
+        let s = Spline::new(k, ctrl);
         let h = 1e-5;
         for i in 0..100 {
             let u = 0.013 + i as f64 * 0.09;
@@ -417,7 +535,7 @@ mod tests {
         let ctrl: Vec<[f64; 2]> = (0..k.len())
             .map(|i| [i as f64 * 1.3 % 4.0, (i * i) as f64 % 5.0])
             .collect();
-        let s = PeriodicSpline::new(k.clone(), ctrl);
+        let s = Spline::new(k.clone(), ctrl);
         for j in 0..=k.len() {
             let t = k.knot(j as isize);
             let (a, b) = (s.eval(t - 1e-9), s.eval(t + 1e-9));

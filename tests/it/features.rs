@@ -6,7 +6,7 @@ use raceline::geometry::TrackGeometry;
 use raceline::options::{LimitOverride, Section};
 use raceline::reference;
 use raceline::solution::SplineDoc;
-use raceline::spline::{PeriodicKnots, PeriodicSpline};
+use raceline::spline::{Knots, Spline};
 use raceline::{evaluate_spline, optimize, Error, Options, OptionsParams, Problem, Vehicle};
 
 fn problem(options: OptionsParams) -> Problem {
@@ -17,15 +17,12 @@ fn problem(options: OptionsParams) -> Problem {
     }
 }
 
-fn spline(doc: &SplineDoc) -> PeriodicSpline {
-    PeriodicSpline::new(
-        PeriodicKnots::new(doc.knots.clone()),
-        doc.control_points.clone(),
-    )
+fn spline(doc: &SplineDoc) -> Spline {
+    Spline::new(Knots::new(doc.knots.clone()), doc.control_points.clone())
 }
 
 /// ∫κ² du·|T'| over the parameter interval, by the midpoint rule every 0.1 m.
-fn k2_between(s: &PeriodicSpline, (ua, ub): (f64, f64)) -> f64 {
+fn k2_between(s: &Spline, (ua, ub): (f64, f64)) -> f64 {
     let n = ((ub - ua) / 0.1).ceil() as usize;
     let h = (ub - ua) / n as f64;
     (0..n)
@@ -217,4 +214,71 @@ fn the_spline_round_trip_gives_the_same_metrics_and_edits_are_evaluated() {
         evaluate_spline(&broken, None, &p.vehicle, 3.0),
         Err(Error::InvalidInput { .. })
     ));
+}
+
+/// An open road segment: clamped spline, its end points and headings held, QSS from a given
+/// start speed (and to a given end speed).
+fn check_open_segment(track: raceline::Track, label: &str) {
+    let opts = OptionsParams {
+        start_speed_mps: Some(40.0),
+        end_speed_mps: Some(30.0),
+        ..Default::default()
+    };
+    let p = Problem {
+        track,
+        vehicle: Vehicle::default(),
+        options: Options::new(opts).unwrap(),
+    };
+    let sol = optimize(&p).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let reference = raceline::pipeline::reference_path(&p).unwrap();
+    let (first, last) = (p.track.points()[0], *p.track.points().last().unwrap());
+    let n = sol.path.x_m.len() - 1;
+    assert!(!sol.spline.periodic);
+    assert!(
+        (sol.path.x_m[0] - first.x_m).abs() < 1e-9 && (sol.path.y_m[0] - first.y_m).abs() < 1e-9,
+        "{label}: start moved"
+    );
+    assert!(
+        (sol.path.x_m[n] - last.x_m).abs() < 1e-9 && (sol.path.y_m[n] - last.y_m).abs() < 1e-9,
+        "{label}: end moved"
+    );
+    let m = reference.psi_rad.len() - 1;
+    assert!(
+        (sol.path.psi_rad[0] - reference.psi_rad[0]).abs() < 1e-9,
+        "{label}: start heading"
+    );
+    assert!(
+        (sol.path.psi_rad[n] - reference.psi_rad[m]).abs() < 1e-9,
+        "{label}: end heading"
+    );
+    assert!((sol.path.vx_mps[0] - 40.0).abs() < 1e-9 && sol.path.vx_mps[n] <= 30.0 + 1e-9);
+    assert!(
+        sol.max_track_limit_violation_m < 0.05,
+        "{label}: {}",
+        sol.max_track_limit_violation_m
+    );
+    assert!(sol.metrics.kappa_sq_integral < sol.reference.metrics.kappa_sq_integral);
+    assert!(sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s);
+    // the spline round trip holds for clamped splines too
+    let ev = evaluate_spline(&sol.spline, Some(&p.track), &p.vehicle, 3.0).unwrap();
+    assert!((ev.metrics.length_m - sol.metrics.length_m).abs() < 1e-9);
+}
+
+#[test]
+fn an_open_segment_holds_its_end_points_and_headings() {
+    let demo = demo_track();
+    let cut = raceline::Track::new_open(demo.points()[150..450].to_vec()).unwrap();
+    check_open_segment(cut, "demo 150..450");
+}
+
+#[test]
+fn an_open_segment_of_spa_holds_its_end_points_and_headings() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let spa =
+        raceline::Track::from_csv(&std::fs::read_to_string(dir.join("Spa.csv")).unwrap()).unwrap();
+    // 1.5 km through Eau Rouge and Raidillon (points 100..400 at 5 m)
+    let cut = raceline::Track::new_open(spa.points()[100..400].to_vec()).unwrap();
+    check_open_segment(cut, "Spa 100..400");
 }
