@@ -60,6 +60,37 @@ fn pipeline(c: &mut Criterion) {
     });
 }
 
+/// Re-optimizing one corner of a previous result (Monza's first chicane, stations
+/// 800–1300 m) against the full lap from the same start.
+fn section(c: &mut Criterion) {
+    let (name, t) = track("Monza");
+    let full = optimize(&problem(t.clone(), OptionsParams::default())).unwrap();
+    let again = problem(
+        t.clone(),
+        OptionsParams {
+            initial_spline: Some(full.spline.clone()),
+            ..Default::default()
+        },
+    );
+    c.bench_function(&format!("section/{name}/full_lap_from_previous"), |b| {
+        b.iter(|| optimize(&again).unwrap())
+    });
+    let corner = problem(
+        t,
+        OptionsParams {
+            initial_spline: Some(full.spline.clone()),
+            section: Some(raceline::options::Section {
+                s_start_m: 800.0,
+                s_end_m: 1300.0,
+            }),
+            ..Default::default()
+        },
+    );
+    c.bench_function(&format!("section/{name}/one_corner_from_previous"), |b| {
+        b.iter(|| optimize(&corner).unwrap())
+    });
+}
+
 /// Each stage on Monza: reference fit with adaptive knots and stations, the edge-matched
 /// limit rows, one QP (the first iteration's first screened QP), the dense check, and the
 /// velocity profile.
@@ -146,6 +177,6 @@ fn scaling(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(20).measurement_time(std::time::Duration::from_secs(4));
-    targets = pipeline, stages, scaling
+    targets = pipeline, stages, section, scaling
 }
 criterion_main!(benches);

@@ -41,7 +41,6 @@ pub struct Problem {
 /// Rows whose slack at the current iterate is below this join the QP up front, m.
 const SCREEN_SLACK_M: f64 = 0.005;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
-const SCREEN_STRIDE: usize = 32;
 const FIRST_STRIDE: usize = 8;
 /// Screening rounds of the first iteration (later ones screen until no row is violated).
 const FIRST_ITERATION_ROUNDS: usize = 2;
@@ -57,6 +56,10 @@ const REPAIR_ITERATIONS: usize = 4;
 const REPAIR_COST_SLACK: f64 = 0.05;
 /// Dense-check violations below this are accepted as converged, m.
 const DENSE_TOL_M: f64 = 1e-2;
+/// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
+/// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
+/// lines within 0.01% of ∫κ², one QP fewer on Monza, and no stride rows needed).
+const DAMPING_LM: f64 = 1e-3;
 /// Relative damping ε of the normal-only QP and the free x/y QP.
 const DAMPING_NORMAL: f64 = 1e-7;
 const DAMPING_FREE_XY: f64 = 1e-4;
@@ -276,22 +279,26 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         // the screened set: rows near the current line, every cut, and a sparse subset of the
         // stations that keeps every step inside the track (the GN model is nearly flat in
         // some directions, and without rows nothing bounds a step along them)
-        let stride = if iterations == 1 {
-            FIRST_STRIDE
-        } else {
-            SCREEN_STRIDE
-        };
+        // only the first QP, from the centre line, needs a sparse subset of station rows to
+        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
+        // and by the rows they lean on
+        let first = iterations == 1;
         for (i, r) in rows.iter().enumerate() {
             active[i] = tight.get(i).copied().unwrap_or(false)
                 || values[i] - r.bound < SCREEN_SLACK_M
-                || (i < n_station_rows && (i / 2) % stride == 0);
+                || (first && i < n_station_rows && (i / 2) % FIRST_STRIDE == 0);
         }
         // screening rounds: solve with the active rows, add any others the step violates
         let mut rounds = 0;
         let step = loop {
             rounds += 1;
             let tq = Instant::now();
-            let mut qp = Qp::objective(&lin, n, damping);
+            let damp = if first {
+                damping
+            } else {
+                damping.max(DAMPING_LM)
+            };
+            let mut qp = Qp::objective(&lin, n, damp);
             let mut qp_rows = Vec::new();
             for (i, r) in rows.iter().enumerate() {
                 if active[i] && qp.push_limit(r, &knots, &dof, values[i]) {
