@@ -93,19 +93,18 @@ impl Polyline {
     /// polyline when open.
     fn window(&self, hint: usize, window: usize) -> impl Iterator<Item = usize> {
         let n = self.pts.len();
-        let closed = self.closed;
-        let (lo, hi) = if closed {
-            (0, 2 * window)
+        let (first, count) = if self.closed {
+            // one modulo for the start, then a wrapping increment (a division per segment
+            // cost more than the distance itself)
+            ((hint % n + n - window % n) % n, (2 * window + 1).min(n))
         } else {
             let lo = hint.saturating_sub(window).min(n - 2);
-            (lo, (hint + window).clamp(lo, n - 2))
+            (lo, (hint + window).clamp(lo, n - 2) - lo + 1)
         };
-        (lo..=hi).map(move |o| {
-            if closed {
-                (hint + n * 2 + o - window) % n
-            } else {
-                o
-            }
+        (0..count).scan(first, move |k, _| {
+            let cur = *k;
+            *k = if cur + 1 == n { 0 } else { cur + 1 };
+            Some(cur)
         })
     }
 

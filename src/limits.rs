@@ -198,7 +198,11 @@ pub fn dense_check(spline: &Spline, geo: &TrackGeometry, m: f64, hints: Hints) -
                 let bound = if same && !vertex {
                     ca.min(cb) - smooth_drop
                 } else {
-                    0.5 * (ca + cb - d1_max * h)
+                    // any feature, a vertex included: d'' ≤ |T'|²/d + |T''| for the distance
+                    // to a point, with d bounded below on the interval by the Lipschitz bound
+                    let lipschitz = 0.5 * (ca + cb - d1_max * h);
+                    let curv = d1_max * d1_max / lipschitz.max(1e-3) + d2_max;
+                    lipschitz.max(ca.min(cb) - curv * h * h / 8.0)
                 };
                 bound < m + CUT_BAND_M
             })
