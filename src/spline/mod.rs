@@ -176,6 +176,16 @@ impl Knots {
             return self.knots[k.clamp(0, self.knots.len() as isize - 1) as usize];
         }
         let s = self.len() as isize;
+        // the common cases without a division: within one period of the stored knots
+        if (0..s).contains(&k) {
+            return self.knots[k as usize];
+        }
+        if (s..2 * s).contains(&k) {
+            return self.knots[(k - s) as usize] + self.period();
+        }
+        if (-s..0).contains(&k) {
+            return self.knots[(k + s) as usize] - self.period();
+        }
         let q = k.div_euclid(s);
         let r = k.rem_euclid(s) as usize;
         self.knots[r] + q as f64 * self.period()
