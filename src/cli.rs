@@ -851,7 +851,11 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
         solution.min_edge_distance_m
     );
     if let Some(v) = solution.max_custom_limit_violation_m {
-        let _ = writeln!(out, "{}max violation {v:.3} m", pad("custom limits", LABEL_WIDTH));
+        let _ = writeln!(
+            out,
+            "{}max violation {v:.3} m",
+            pad("custom limits", LABEL_WIDTH)
+        );
     }
     out.push_str(&timings_line(&solution.timings_ms));
     out.push_str(&written_line(written, solution.path.s_m.len()));

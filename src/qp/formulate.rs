@@ -296,17 +296,7 @@ impl Qp {
     /// `−Σ B_r (g·dir) Δz ≤ g·T(u; z^k) − bound`, with `value_now = g·T(u; z^k)`. A row that
     /// touches no free control point is left out (it returns false): nothing can change it.
     pub fn push_limit(&mut self, row: &LimitRow, knots: &Knots, dof: &Dof, value_now: f64) -> bool {
-        let mut coef = Vec::with_capacity(8);
-        for k in 0..4 {
-            let i = knots.ctrl_index(row.span, k);
-            if !dof.is_free(i) {
-                continue;
-            }
-            let (cols, nc) = dof.cols(i);
-            for &(col, dir) in &cols[..nc] {
-                coef.push((col, -row.b0[k] * (row.g[0] * dir[0] + row.g[1] * dir[1])));
-            }
-        }
+        let coef = directional_coefs(row.span, &row.b0, [-row.g[0], -row.g[1]], knots, dof);
         if coef.is_empty() {
             return false;
         }
@@ -325,18 +315,7 @@ impl Qp {
         knots: &Knots,
         dof: &Dof,
     ) {
-        let b0 = &st.b[0];
-        let mut coef = Vec::with_capacity(8);
-        for k in 0..4 {
-            let i = knots.ctrl_index(st.span, k);
-            if !dof.is_free(i) {
-                continue;
-            }
-            let (cols, nc) = dof.cols(i);
-            for &(col, dir) in &cols[..nc] {
-                coef.push((col, b0[k] * (t[0] * dir[0] + t[1] * dir[1])));
-            }
-        }
+        let coef = directional_coefs(st.span, &st.b[0], t, knots, dof);
         if coef.is_empty() {
             return;
         }
@@ -346,6 +325,29 @@ impl Qp {
         self.a.push(neg);
         self.b.push(half_width);
     }
+}
+
+/// The coefficients of `v · T(u)` in the decision variables: `B_r(u) (v · dir)` for each
+/// variable of each free control point of the span.
+fn directional_coefs(
+    span: usize,
+    b0: &[f64; 4],
+    v: [f64; 2],
+    knots: &Knots,
+    dof: &Dof,
+) -> Vec<(usize, f64)> {
+    let mut coef = Vec::with_capacity(8);
+    for k in 0..4 {
+        let i = knots.ctrl_index(span, k);
+        if !dof.is_free(i) {
+            continue;
+        }
+        let (cols, nc) = dof.cols(i);
+        for &(col, dir) in &cols[..nc] {
+            coef.push((col, b0[k] * (v[0] * dir[0] + v[1] * dir[1])));
+        }
+    }
+    coef
 }
 
 /// `g · T(u)` for a limit row and control points.

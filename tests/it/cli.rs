@@ -6,6 +6,17 @@ fn raceline() -> Command {
     Command::new(env!("CARGO_BIN_EXE_raceline"))
 }
 
+/// Run `raceline` with `args`, assert it succeeded, and return its stdout.
+fn run_ok(args: &[&std::ffi::OsStr]) -> Vec<u8> {
+    let out = raceline().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
 #[test]
 fn optimize_without_a_track_runs_the_demo_circuit_and_prints_the_table() {
     let out = raceline().arg("optimize").output().unwrap();
@@ -26,17 +37,13 @@ fn json_output_is_the_result_document_and_csv_output_is_tums_raceline_format() {
     let dir = std::env::temp_dir().join(format!("raceline-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let csv = dir.join("line.csv");
-    let out = raceline()
-        .args(["optimize", "--json", "--out"])
-        .arg(&csv)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stdout = run_ok(&[
+        "optimize".as_ref(),
+        "--json".as_ref(),
+        "--out".as_ref(),
+        csv.as_os_str(),
+    ]);
+    let doc: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
     for key in [
         "spline",
         "path",
@@ -72,17 +79,8 @@ fn json_output_is_the_result_document_and_csv_output_is_tums_raceline_format() {
     );
     assert_eq!(lines.count(), doc["path"]["s_m"].as_array().unwrap().len());
     // evaluating our own output gives our own lap time back
-    let out = raceline()
-        .args(["evaluate", "--json"])
-        .arg(&csv)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stdout = run_ok(&["evaluate".as_ref(), "--json".as_ref(), csv.as_os_str()]);
+    let ev: serde_json::Value = serde_json::from_slice(&stdout).unwrap();
     let (a, b) = (
         ev["metrics"]["lap_time_s"].as_f64().unwrap(),
         doc["metrics"]["lap_time_s"].as_f64().unwrap(),
