@@ -28,6 +28,7 @@
 //! | [`geometry`] | raw track edges, nearest points, ray casts |
 //! | [`limits`] | limit rows and the dense check |
 //! | [`qp`] | the QP: formulate / solve |
+//! | [`iterate`] | the Gauss–Newton loop: screening, step acceptance, dense-check cuts |
 //! | [`pipeline`] | `optimize`, `evaluate`: the core entry points |
 //! | [`velocity`], [`metrics`] | QSS profile, lap metrics |
 //! | [`solution`] | the result document (CLI `--json`, REST, gRPC) |
@@ -50,6 +51,7 @@
 pub mod demo;
 pub mod error;
 pub mod geometry;
+pub mod iterate;
 pub mod limits;
 pub mod metrics;
 pub mod options;

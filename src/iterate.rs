@@ -1,0 +1,636 @@
+//! The Gauss–Newton iterations of FORMULATION.md §4–5 over the QP of [`crate::qp`], with
+//! constraint screening and the dense limit check.
+//!
+//! Each iteration linearizes `√w κ` at the current control points; solves the QP with only
+//! the rows near the line (screening: rows within 5 mm, the rows the previous step leaned on,
+//! the cuts, and on the first QP a sparse subset of stations), adding any rows the step
+//! violates together with their neighbours and solving again; accepts the step on the true
+//! `∫κ² ds` with backtracking (or, while repairing a dense-check violation, with up to 5% more);
+//! and then checks the spline densely, adding cut rows where it comes within the clearance.
+
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::geometry::TrackGeometry;
+use crate::limits::{dense_check, station_rows, Hints};
+use crate::options::{LimitOverride, OptionsParams, Parameterization};
+use crate::pipeline::Problem;
+use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
+use crate::qp::{solve, Dof, LimitRow, Qp, QpOutcome, QpStatus};
+use crate::reference::{self, Reference};
+use crate::solution::SolverReport;
+use crate::spline::{Knots, Spline};
+
+/// Rows whose slack at the current iterate is below this join the QP up front, m.
+const SCREEN_SLACK_M: f64 = 0.005;
+/// On the first QP, every k-th station row joins too, so the first step stays bounded.
+const FIRST_STRIDE: usize = 8;
+/// Screening rounds of the first iteration (later ones screen until no row is violated).
+const FIRST_ITERATION_ROUNDS: usize = 2;
+/// A row whose dual exceeds this (objective scaled to a unit diagonal) is active.
+const DUAL_ACTIVE: f64 = 1e-9;
+/// A row a step violates joins with this many station rows on either side (same edge).
+const SCREEN_NEIGHBOURS: usize = 3;
+/// A row is violated by a QP step when its slack is below this, m.
+const ROW_TOL_M: f64 = 1e-6;
+/// After the iteration cap, at most this many extra iterations repair dense-check violations.
+const REPAIR_ITERATIONS: usize = 4;
+/// While repairing a dense-check violation, a step may raise `∫κ² ds` by this fraction.
+const REPAIR_COST_SLACK: f64 = 0.05;
+/// Dense-check violations below this are accepted as converged, m.
+const DENSE_TOL_M: f64 = 1e-2;
+/// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
+/// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
+/// lines within 0.01% of ∫κ², one QP fewer on Monza, and no stride rows needed).
+const DAMPING_LM: f64 = 1e-3;
+/// Relative damping ε of the normal-only QP and the free x/y QP.
+const DAMPING_NORMAL: f64 = 1e-7;
+const DAMPING_FREE_XY: f64 = 1e-4;
+
+/// Wall-clock since the job started, and its deadline.
+pub(crate) struct Clock {
+    /// When the job started.
+    pub(crate) start: Instant,
+    /// When it must be abandoned.
+    pub(crate) deadline: Option<Instant>,
+}
+
+impl Clock {
+    pub(crate) fn ms(&self) -> f64 {
+        self.start.elapsed().as_secs_f64() * 1e3
+    }
+    pub(crate) fn remaining_s(&self) -> Result<Option<f64>> {
+        match self.deadline {
+            None => Ok(None),
+            Some(d) => {
+                let now = Instant::now();
+                if now >= d {
+                    Err(self.exceeded())
+                } else {
+                    Ok(Some((d - now).as_secs_f64()))
+                }
+            }
+        }
+    }
+    pub(crate) fn exceeded(&self) -> Error {
+        let limit = self
+            .deadline
+            .map(|d| (d - self.start).as_secs_f64() * 1e3)
+            .unwrap_or(f64::INFINITY);
+        Error::DeadlineExceeded {
+            elapsed_ms: self.ms(),
+            limit_ms: limit,
+        }
+    }
+}
+
+/// The optimized spline before discretization, with what the solver did.
+#[derive(Debug, Clone)]
+pub struct OptimizedLine {
+    /// The optimized spline.
+    pub spline: Spline,
+    /// The fitted reference spline.
+    pub reference: Spline,
+    /// The track's edges.
+    pub geometry: TrackGeometry,
+    /// Solver report.
+    pub report: SolverReport,
+    /// Smallest clearance on the final dense check, m.
+    pub min_clearance_m: f64,
+    /// Largest excursion beyond the custom limits, m (when there are any).
+    pub max_custom_limit_violation_m: Option<f64>,
+    /// Largest distance from an input point to the reference fit, m.
+    pub fit_residual_max_m: f64,
+    /// ms spent fitting and in the QP loop.
+    pub fit_ms: f64,
+    /// ms spent in the QP loop.
+    pub qp_ms: f64,
+}
+
+/// Run the fit and the QP iterations of [`crate::optimize`] without discretizing the result.
+pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
+    optimize_line(
+        problem,
+        &Clock {
+            start: Instant::now(),
+            deadline,
+        },
+    )
+}
+
+/// What stays fixed over the iterations.
+struct Setup<'a> {
+    opts: &'a OptionsParams,
+    refl: Reference,
+    geo: TrackGeometry,
+    knots: Knots,
+    dof: Dof,
+    /// Control points of the base line (the QP's `z = 0`).
+    c0: Vec<[f64; 2]>,
+    /// Clearance to the edges, m.
+    m: f64,
+    /// Station rows come first in the candidate rows, left and right alternating.
+    n_station_rows: usize,
+    overrides: Vec<Override>,
+    /// Frozen weights of the paper's linearization.
+    frozen_w: Vec<f64>,
+    /// Reference tangents at the constraint stations (free x/y trust region).
+    tangents: Vec<[f64; 2]>,
+    /// Cost stations per constraint station.
+    stride: usize,
+    damping: f64,
+}
+
+/// What the iterations change.
+struct State {
+    z: Vec<f64>,
+    ctrl: Vec<[f64; 2]>,
+    cost: f64,
+    history: Vec<f64>,
+    /// Candidate rows: station rows, custom rows, then cuts as the dense check adds them.
+    rows: Vec<LimitRow>,
+    /// Rows in the current QP.
+    active: Vec<bool>,
+    /// Rows the last step leaned on (active dual or zero slack).
+    tight: Vec<bool>,
+    qp_count: usize,
+    qp_ms: Vec<f64>,
+    last_rows: usize,
+}
+
+/// Check the options against the track, fit the base line, build the limit rows and the
+/// degrees of freedom.
+fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
+    let opts = problem.options.params();
+    let m = problem.vehicle.clearance_m();
+    let closed = problem.track.is_closed();
+    let geo = TrackGeometry::new(&problem.track);
+    let refl = reference::build(&problem.track, &problem.options)?;
+    let knots = refl.spline.knots.clone();
+    let length = refl.arc.length();
+    if let Some(sec) = &opts.section {
+        sec.check("options.section", length)?;
+        if !closed && sec.s_start_m > sec.s_end_m {
+            return Err(Error::invalid(
+                "options.section",
+                "an open track's section cannot wrap: s_start_m must be below s_end_m",
+            ));
+        }
+    }
+    if let Some(doc) = &opts.initial_spline {
+        if doc.periodic != closed {
+            let kind = if closed { "a closed" } else { "an open" };
+            return Err(Error::invalid(
+                "options.initial_spline.periodic",
+                format!("must be {closed} for {kind} track"),
+            ));
+        }
+    }
+    let stride = ((6.0 / opts.step_m).round() as usize).max(1);
+    let limit_us: Vec<f64> = refl.stations.iter().step_by(stride).map(|s| s.u).collect();
+    let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, |u| {
+        refl.arc.s_at(knots.wrap(u))
+    })?;
+    let n_station_rows = rows.len();
+    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
+    rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
+
+    let s = refl.spline.ctrl.len();
+    let dof = match opts.parameterization {
+        Parameterization::Normal => Dof::normal(
+            (0..s)
+                .map(|i| refl.spline.eval(knots.greville(i)).normal())
+                .collect(),
+        ),
+        Parameterization::FreeXy => Dof::free_xy(s),
+    };
+    let mut free = match &opts.section {
+        Some(sec) => refl.free_in(sec),
+        None => vec![true; s],
+    };
+    if !closed {
+        // an open segment holds its end points and headings: T(start) = c_0 and
+        // T'(start) ∝ c_1 − c_0, likewise at the end
+        for i in [0, 1, s - 2, s - 1] {
+            free[i] = false;
+        }
+    }
+    let damping = match opts.parameterization {
+        Parameterization::Normal => DAMPING_NORMAL,
+        Parameterization::FreeXy => DAMPING_FREE_XY,
+    };
+    let frozen_w = refl
+        .stations
+        .iter()
+        .map(|st| refl.spline.eval_basis(st.span, &st.b).speed() * st.du)
+        .collect();
+    let tangents = refl
+        .stations
+        .iter()
+        .step_by(stride)
+        .map(|st| refl.spline.eval_basis(st.span, &st.b).tangent())
+        .collect();
+    let c0 = refl.spline.ctrl.clone();
+    let setup = Setup {
+        opts,
+        dof: dof.with_free(free),
+        c0,
+        knots,
+        geo,
+        m,
+        n_station_rows,
+        overrides,
+        frozen_w,
+        tangents,
+        stride,
+        damping,
+        refl,
+    };
+    Ok((setup, rows))
+}
+
+impl Setup<'_> {
+    /// The QP of one screening round: the objective from `lin` and the active rows.
+    fn qp(&self, lin: &Linearized, st: &State, values: &[f64], first: bool) -> (Qp, Vec<usize>) {
+        let damp = if first {
+            self.damping
+        } else {
+            self.damping.max(DAMPING_LM)
+        };
+        let mut qp = Qp::objective(lin, self.dof.n_vars(), damp);
+        let mut qp_rows = Vec::new();
+        for (i, r) in st.rows.iter().enumerate() {
+            if st.active[i] && qp.push_limit(r, &self.knots, &self.dof, values[i]) {
+                qp_rows.push(i);
+            }
+        }
+        if self.opts.parameterization == Parameterization::FreeXy {
+            for (station, t) in self
+                .refl
+                .stations
+                .iter()
+                .step_by(self.stride)
+                .zip(&self.tangents)
+            {
+                qp.push_band(
+                    station,
+                    *t,
+                    self.opts.trust_region_m,
+                    &self.knots,
+                    &self.dof,
+                );
+            }
+        }
+        (qp, qp_rows)
+    }
+
+    /// Turn a solve's status into an error, or pass.
+    fn check(
+        &self,
+        out: &QpOutcome,
+        qp_count: usize,
+        iteration: usize,
+        clock: &Clock,
+    ) -> Result<()> {
+        match out.status {
+            QpStatus::Solved => Ok(()),
+            QpStatus::Infeasible => Err(Error::Infeasible {
+                message: format!(
+                    "no line with {} control points keeps {:.2} m from both edges (QP {qp_count} reported {}); the reference fit is off the centre line by up to {:.2} m: use more control points or adaptive knots, or the track is too narrow for the vehicle",
+                    self.c0.len(),
+                    self.m,
+                    out.raw_status,
+                    self.refl.fit_residual_max_m
+                ),
+            }),
+            QpStatus::TimeLimit => Err(clock.exceeded()),
+            QpStatus::Failed => Err(Error::Solver {
+                message: format!("QP {qp_count} (iteration {iteration}) ended with status {}", out.raw_status),
+            }),
+        }
+    }
+
+    /// Activate every inactive row that `trial_ctrl` violates, with its neighbouring station
+    /// rows on the same edge; returns how many rows joined.
+    fn activate_violated(&self, st: &mut State, trial_ctrl: &[[f64; 2]]) -> usize {
+        let mut added = 0;
+        for i in 0..st.rows.len() {
+            let r = &st.rows[i];
+            if st.active[i]
+                || !touches_free(r, &self.knots, &self.dof)
+                || row_value(r, &self.knots, trial_ctrl) - r.bound >= -ROW_TOL_M
+            {
+                continue;
+            }
+            let lo = if i >= 2 * SCREEN_NEIGHBOURS {
+                i - 2 * SCREEN_NEIGHBOURS
+            } else {
+                i % 2
+            };
+            for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
+                if k < self.n_station_rows && !st.active[k] {
+                    st.active[k] = true;
+                    added += 1;
+                }
+            }
+            if !st.active[i] {
+                st.active[i] = true;
+                added += 1;
+            }
+        }
+        added
+    }
+
+    /// One Gauss–Newton step: the screened QP at the current control points, solved until no
+    /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
+    fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
+        let (knots, dof) = (&self.knots, &self.dof);
+        let lin = linearize(
+            &self.refl.stations,
+            knots,
+            &st.ctrl,
+            dof,
+            self.opts.linearization,
+            &self.frozen_w,
+        );
+        let values: Vec<f64> = st
+            .rows
+            .iter()
+            .map(|r| row_value(r, knots, &st.ctrl))
+            .collect();
+        // only the first QP, from the centre line, needs a sparse subset of station rows to
+        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
+        // and by the rows they lean on
+        let first = iteration == 1;
+        for (i, r) in st.rows.iter().enumerate() {
+            st.active[i] = st.tight.get(i).copied().unwrap_or(false)
+                || values[i] - r.bound < SCREEN_SLACK_M
+                || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
+        }
+        let mut rounds = 0;
+        loop {
+            rounds += 1;
+            let tq = Instant::now();
+            let (qp, qp_rows) = self.qp(&lin, st, &values, first);
+            st.last_rows = st.active.iter().filter(|&&a| a).count();
+            let out = solve(&qp, clock.remaining_s()?);
+            st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
+            st.qp_count += 1;
+            self.check(&out, st.qp_count, iteration, clock)?;
+            let trial: Vec<f64> = st.z.iter().zip(&out.x).map(|(a, b)| a + b).collect();
+            let trial_ctrl = dof.apply(&self.c0, &trial);
+            let added = self.activate_violated(st, &trial_ctrl);
+            // the first iteration's step is only a start: its few remaining violations are
+            // taken up by the next iteration (they are screened in, being violated)
+            if added == 0 || (first && rounds >= FIRST_ITERATION_ROUNDS) {
+                // remember the rows the step leans on: the next iteration starts from them
+                st.tight = vec![false; st.rows.len()];
+                for (k, &i) in qp_rows.iter().enumerate() {
+                    st.tight[i] = out.z[k] > DUAL_ACTIVE
+                        || row_value(&st.rows[i], knots, &trial_ctrl) - st.rows[i].bound < 1e-4;
+                }
+                return Ok(out.x);
+            }
+        }
+    }
+
+    /// Accept `step` (backtracking) on the true objective, or with up to
+    /// [`REPAIR_COST_SLACK`] more while repairing; returns the relative decrease, or `None`
+    /// when no step length was admissible.
+    fn accept(&self, st: &mut State, step: &[f64], repairing: bool) -> Option<f64> {
+        for alpha in [1.0, 0.5, 0.25, 0.125] {
+            let trial: Vec<f64> = st.z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
+            let trial_ctrl = self.dof.apply(&self.c0, &trial);
+            let trial_cost = exact_cost(&self.refl.stations, &self.knots, &trial_ctrl);
+            let admissible = trial_cost.is_finite()
+                && (trial_cost < st.cost
+                    || (repairing && trial_cost < st.cost * (1.0 + REPAIR_COST_SLACK)));
+            if admissible {
+                let rel = (st.cost - trial_cost) / st.cost;
+                st.z = trial;
+                st.ctrl = trial_ctrl;
+                st.cost = trial_cost;
+                st.history.push(trial_cost);
+                return Some(rel);
+            }
+        }
+        None
+    }
+
+    /// Check the current spline densely (edges and custom limits) and add cut rows where it
+    /// comes within the clearance; returns the smallest clearance, the largest custom-limit
+    /// excursion and the number of new cuts.
+    fn cut(&self, st: &mut State) -> (f64, f64, usize) {
+        let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
+        let mut check = dense_check(&spline, &self.geo, self.m, Hints::Parameter);
+        let (custom_violation, custom_cuts) = custom_check(&spline, &self.overrides, &self.geo);
+        check.cuts.extend(custom_cuts);
+        let mut new_cuts = 0;
+        for cut in check
+            .cuts
+            .into_iter()
+            .filter(|c| touches_free(c, &self.knots, &self.dof))
+        {
+            let dup = st.rows[self.n_station_rows..]
+                .iter()
+                .any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
+            if !dup {
+                st.rows.push(cut);
+                st.active.push(true);
+                new_cuts += 1;
+            }
+        }
+        (check.min_clearance_m, custom_violation, new_cuts)
+    }
+}
+
+pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
+    let (setup, rows) = prepare(problem)?;
+    let t_fit = clock.ms();
+    clock.remaining_s()?;
+    let opts = setup.opts;
+    let ctrl = setup.c0.clone();
+    let cost = exact_cost(&setup.refl.stations, &setup.knots, &ctrl);
+    let mut st = State {
+        z: vec![0.0; setup.dof.n_vars()],
+        ctrl,
+        cost,
+        history: vec![cost],
+        active: vec![false; rows.len()],
+        rows,
+        tight: Vec::new(),
+        qp_count: 0,
+        qp_ms: Vec::new(),
+        last_rows: 0,
+    };
+    let (mut iterations, mut repairing, mut status) = (0, false, "max_iterations");
+    let (min_clearance, max_custom) = loop {
+        iterations += 1;
+        let step = setup.screened_step(&mut st, iterations, clock)?;
+        match setup.accept(&mut st, &step, repairing) {
+            Some(rel) if rel < opts.tolerance && !repairing => status = "solved",
+            Some(_) => {}
+            None => status = "solved",
+        }
+        clock.remaining_s()?;
+        let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st);
+        let violated = min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
+        repairing = violated && new_cuts > 0;
+        if (status == "solved" && !violated)
+            || (iterations >= opts.iterations && !repairing)
+            || iterations >= opts.iterations + REPAIR_ITERATIONS
+        {
+            break (min_clearance, custom_violation);
+        }
+        if !violated {
+            status = "max_iterations";
+        }
+    };
+    let t_qp = clock.ms();
+    Ok(OptimizedLine {
+        spline: Spline::new(setup.knots.clone(), st.ctrl),
+        report: SolverReport {
+            status: status.to_string(),
+            qp_count: st.qp_count,
+            iterations,
+            variables: setup.dof.n_vars(),
+            constraints: st.last_rows,
+            candidate_constraints: st.rows.len(),
+            objective_history: st.history,
+            qp_solve_ms: st.qp_ms,
+        },
+        min_clearance_m: min_clearance,
+        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
+        fit_residual_max_m: setup.refl.fit_residual_max_m,
+        fit_ms: t_fit,
+        qp_ms: t_qp - t_fit,
+        reference: setup.refl.spline,
+        geometry: setup.geo,
+    })
+}
+
+/// Whether a row involves any control point that may move.
+fn touches_free(row: &LimitRow, knots: &Knots, dof: &Dof) -> bool {
+    (0..4).any(|k| dof.is_free(knots.ctrl_index(row.span, k)))
+}
+
+/// A custom lateral range over a section, with its rows.
+struct Override {
+    limit: LimitOverride,
+    u_range: (f64, f64),
+    rows: Vec<LimitRow>,
+}
+
+/// Rows `right_m ≤ ν_c · (T(u) − p_c) ≤ left_m` with `p_c`, `ν_c` the nearest centre-line point
+/// and its segment's left normal, at `u` on `spline`.
+fn offset_rows(
+    spline: &Spline,
+    geo: &TrackGeometry,
+    u: f64,
+    q: [f64; 2],
+    l: &LimitOverride,
+) -> [LimitRow; 2] {
+    let c = geo.centre.nearest(q, geo.hint(u), geo.window);
+    let (a, b) = (
+        geo.centre.pts[c.seg],
+        geo.centre.pts[(c.seg + 1) % geo.centre.pts.len()],
+    );
+    let d = [b[0] - a[0], b[1] - a[1]];
+    let len = d[0].hypot(d[1]);
+    let nu = [-d[1] / len, d[0] / len];
+    let base = nu[0] * c.point[0] + nu[1] * c.point[1];
+    let (span, bs) = spline.knots.basis(u);
+    [
+        LimitRow {
+            u,
+            span,
+            b0: bs[0],
+            g: [-nu[0], -nu[1]],
+            bound: -(l.left_m + base),
+            left: true,
+        },
+        LimitRow {
+            u,
+            span,
+            b0: bs[0],
+            g: nu,
+            bound: l.right_m + base,
+            left: false,
+        },
+    ]
+}
+
+/// The custom limits' rows at every cost station of their sections; a range that misses the
+/// track's own admissible range somewhere is an error naming the override.
+fn custom_rows(
+    refl: &reference::Reference,
+    limits: &[LimitOverride],
+    geo: &TrackGeometry,
+    m: f64,
+) -> Result<Vec<Override>> {
+    let length = refl.arc.length();
+    limits
+        .iter()
+        .enumerate()
+        .map(|(k, l)| {
+            let field = format!("options.limits[{k}]");
+            l.section().check(&field, length)?;
+            let mut rows = Vec::new();
+            for st in &refl.stations {
+                let s = refl.arc.s_at(st.u);
+                if !l.section().contains(s) {
+                    continue;
+                }
+                let q = refl.spline.eval_basis(st.span, &st.b).p;
+                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
+                let (lo, hi) = (-(wr - m), wl - m);
+                if l.left_m < lo || l.right_m > hi {
+                    return Err(Error::invalid(
+                        field,
+                        format!(
+                            "the range [{}, {}] m conflicts with the track edges at s = {s:.0} m, where the car's centre can only be in [{lo:.2}, {hi:.2}] m (offsets positive left)",
+                            l.right_m, l.left_m
+                        ),
+                    ));
+                }
+                rows.extend(offset_rows(&refl.spline, geo, st.u, q, l));
+            }
+            Ok(Override { limit: *l, u_range: refl.u_range(&l.section()), rows })
+        })
+        .collect()
+}
+
+/// The largest excursion of `spline` beyond the custom ranges, sampled every 0.5 m of
+/// parameter over each section, and cut rows at the local maxima of excursion above −1 cm.
+fn custom_check(
+    spline: &Spline,
+    overrides: &[Override],
+    geo: &TrackGeometry,
+) -> (f64, Vec<LimitRow>) {
+    let mut worst = 0.0f64;
+    let mut cuts = Vec::new();
+    for o in overrides {
+        let (ua, ub) = o.u_range;
+        let n = ((ub - ua) / 0.5).ceil().max(1.0) as usize;
+        let samples: Vec<(f64, [f64; 2], f64)> = (0..=n)
+            .map(|i| {
+                let u = ua + (ub - ua) * i as f64 / n as f64;
+                let q = spline.eval(u).p;
+                let off = geo.offset(q, geo.hint(u)).0;
+                (u, q, (off - o.limit.left_m).max(o.limit.right_m - off))
+            })
+            .collect();
+        for j in 0..samples.len() {
+            let v = samples[j].2;
+            worst = worst.max(v);
+            let lo = j == 0 || samples[j - 1].2 <= v;
+            let hi = j + 1 == samples.len() || samples[j + 1].2 < v;
+            if lo && hi && v > -0.01 {
+                let (u, q, _) = samples[j];
+                let u = spline.knots.wrap(u);
+                cuts.extend(offset_rows(spline, geo, u, q, &o.limit));
+            }
+        }
+    }
+    (worst, cuts)
+}
