@@ -44,14 +44,19 @@ pub enum Error {
 impl Error {
     /// Shorthand for [`Error::InvalidInput`].
     pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Error {
-        Error::InvalidInput { field: field.into(), message: message.into() }
+        Error::InvalidInput {
+            field: field.into(),
+            message: message.into(),
+        }
     }
 
     /// The input field the error is about, if it is about one.
     pub fn field(&self) -> Option<&str> {
         match self {
             Error::InvalidInput { field, .. } => Some(field),
-            Error::Infeasible { .. } | Error::Solver { .. } | Error::DeadlineExceeded { .. } => None,
+            Error::Infeasible { .. } | Error::Solver { .. } | Error::DeadlineExceeded { .. } => {
+                None
+            }
         }
     }
 

@@ -16,3 +16,7 @@ pub use pipeline::{evaluate, optimize, optimize_until, Problem};
 pub use solution::{Evaluation, Solution};
 pub use track::{Line, Track, TrackPoint};
 pub use vehicle::{Vehicle, VehicleParams};
+
+pub mod cache;
+pub mod pool;
+pub mod server;

@@ -171,7 +171,10 @@ impl Options {
 
     /// The control-point count for a centre line of `length_m`, at least 8.
     pub fn control_point_count(&self, length_m: f64) -> usize {
-        let spacing = self.params.control_spacing_m.unwrap_or(DEFAULT_CONTROL_SPACING_M);
+        let spacing = self
+            .params
+            .control_spacing_m
+            .unwrap_or(DEFAULT_CONTROL_SPACING_M);
         match self.params.control_points {
             Some(n) => n,
             None => ((length_m / spacing).round() as usize).max(8),
@@ -181,6 +184,8 @@ impl Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { params: OptionsParams::default() }
+        Options {
+            params: OptionsParams::default(),
+        }
     }
 }

@@ -34,7 +34,12 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points,
 /// resampled at `step_m`, QSS and metrics; with a track, also the dense limit check.
-pub fn evaluate(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Result<Evaluation> {
+pub fn evaluate(
+    line: &Line,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+) -> Result<Evaluation> {
     let _ = (line, track, vehicle, step_m);
     todo!()
 }

@@ -125,6 +125,8 @@ impl Vehicle {
 
 impl Default for Vehicle {
     fn default() -> Self {
-        Vehicle { params: VehicleParams::default() }
+        Vehicle {
+            params: VehicleParams::default(),
+        }
     }
 }

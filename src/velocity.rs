@@ -15,7 +15,12 @@ pub struct Profile {
 /// QSS profile on a closed line: stations `s_m` (increasing, `s_m[0] = 0`), curvature at each,
 /// and the lap length (the segment from the last station back to the first is
 /// `length_m - s_m[last]`).
-pub fn closed_profile(s_m: &[f64], kappa_radpm: &[f64], length_m: f64, vehicle: &Vehicle) -> Profile {
+pub fn closed_profile(
+    s_m: &[f64],
+    kappa_radpm: &[f64],
+    length_m: f64,
+    vehicle: &Vehicle,
+) -> Profile {
     let _ = (s_m, kappa_radpm, length_m, vehicle);
     todo!()
 }

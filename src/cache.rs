@@ -1,0 +1,528 @@
+//! The result cache: content-addressed, bounded by bytes, single-flight.
+//!
+//! **Key.** blake3 over a canonical binary encoding of the *checked* inputs — every track
+//! point's `f64` bits in order, every vehicle and option parameter (enums by name, absent
+//! optionals tagged), a tag for the kind of job and [`ALGORITHM_VERSION`] — so equal inputs hit,
+//! different inputs never collide (short of a blake3 collision), and a new algorithm never
+//! serves stale results. Output selection (`include`) is not part of the key: it filters an
+//! entry, it does not change the computation.
+//!
+//! **Entries.** A value is stored once behind an [`Arc`] and shared by every hit; its size
+//! ([`Weighted::weight_bytes`]) counts against the byte budget, and the least recently used
+//! entries are evicted to make room. A value larger than the whole budget is returned but
+//! not stored.
+//!
+//! **Single flight.** The first request for a missing key computes it; identical requests that
+//! arrive meanwhile wait for that computation ([`Lookup::Joined`]) instead of starting their
+//! own. Errors are handed to the waiters but never stored. If the computing request is
+//! cancelled (its client went away), a waiter takes over.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use tokio::sync::watch;
+
+use crate::options::Options;
+use crate::track::{Line, Track};
+use crate::vehicle::Vehicle;
+
+/// Version of the numerical algorithm, part of every key: bump it when the same input would
+/// give a different result.
+pub const ALGORITHM_VERSION: &str = concat!("raceline/", env!("CARGO_PKG_VERSION"), "/algorithm-1");
+
+/// A 32-byte blake3 digest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Digest(pub [u8; 32]);
+
+impl Digest {
+    /// Lower-case hex, 64 characters.
+    pub fn to_hex(&self) -> String {
+        self.0.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// Canonical encoder: fixed-width little-endian numbers, length-prefixed strings, explicit
+/// tags for optionals, so two different inputs never encode to the same bytes.
+struct Canonical(blake3::Hasher);
+
+impl Canonical {
+    fn new(domain: &str) -> Canonical {
+        let mut c = Canonical(blake3::Hasher::new());
+        c.str(ALGORITHM_VERSION);
+        c.str(domain);
+        c
+    }
+    fn u64(&mut self, v: u64) {
+        self.0.update(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.u64(v.to_bits());
+    }
+    fn str(&mut self, s: &str) {
+        self.u64(s.len() as u64);
+        self.0.update(s.as_bytes());
+    }
+    fn opt_f64(&mut self, v: Option<f64>) {
+        match v {
+            None => self.u64(0),
+            Some(v) => {
+                self.u64(1);
+                self.f64(v);
+            }
+        }
+    }
+    fn opt_u64(&mut self, v: Option<u64>) {
+        match v {
+            None => self.u64(0),
+            Some(v) => {
+                self.u64(1);
+                self.u64(v);
+            }
+        }
+    }
+    /// An enum by its serde name, so the encoding does not depend on declaration order.
+    fn name<T: serde::Serialize>(&mut self, v: &T) {
+        let name = serde_json::to_string(v).unwrap_or_default();
+        self.str(&name);
+    }
+    fn track(&mut self, track: &Track) {
+        let points = track.points();
+        self.u64(points.len() as u64);
+        for p in points {
+            self.f64(p.x_m);
+            self.f64(p.y_m);
+            self.f64(p.w_tr_right_m);
+            self.f64(p.w_tr_left_m);
+        }
+    }
+    fn vehicle(&mut self, vehicle: &Vehicle) {
+        let v = vehicle.params();
+        for x in [
+            v.accel_mps2,
+            v.brake_mps2,
+            v.lat_left_mps2,
+            v.lat_right_mps2,
+            v.v_max_mps,
+            v.vehicle_width_m,
+            v.margin_m,
+        ] {
+            self.f64(x);
+        }
+        self.name(&v.traction);
+    }
+    fn options(&mut self, options: &Options) {
+        let o = options.params();
+        self.f64(o.step_m);
+        self.opt_u64(o.control_points.map(|n| n as u64));
+        self.opt_f64(o.control_spacing_m);
+        self.name(&o.knots);
+        self.name(&o.parameterization);
+        self.name(&o.linearization);
+        self.u64(o.iterations as u64);
+        self.f64(o.tolerance);
+        self.f64(o.trust_region_m);
+    }
+    fn finish(self) -> Digest {
+        Digest(*self.0.finalize().as_bytes())
+    }
+}
+
+/// Hash of a checked track's points alone: what a load balancer routes on for cache affinity.
+pub fn track_hash(track: &Track) -> Digest {
+    let mut c = Canonical::new("track");
+    c.track(track);
+    c.finish()
+}
+
+/// Hash of a checked line's points alone.
+pub fn line_hash(line: &Line) -> Digest {
+    let mut c = Canonical::new("line");
+    let points = line.points();
+    c.u64(points.len() as u64);
+    for [x, y] in points {
+        c.f64(*x);
+        c.f64(*y);
+    }
+    c.finish()
+}
+
+/// Cache key of an optimization.
+pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
+    let mut c = Canonical::new("optimize");
+    c.track(track);
+    c.vehicle(vehicle);
+    c.options(options);
+    c.finish()
+}
+
+/// Cache key of an evaluation.
+pub fn evaluate_key(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Digest {
+    let mut c = Canonical::new("evaluate");
+    c.str(&line_hash(line).to_hex());
+    match track {
+        None => c.u64(0),
+        Some(t) => {
+            c.u64(1);
+            c.track(t);
+        }
+    }
+    c.vehicle(vehicle);
+    c.f64(step_m);
+    c.finish()
+}
+
+/// A cached value's size in bytes, as charged against the budget.
+pub trait Weighted {
+    /// Approximate heap size, bytes.
+    fn weight_bytes(&self) -> usize;
+}
+
+/// How a lookup was served.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lookup {
+    /// Found in the cache.
+    Hit,
+    /// Computed by this request.
+    Miss,
+    /// Waited for an identical request's computation (single flight).
+    Joined,
+}
+
+impl Lookup {
+    /// `hit` or `miss` for the `x-raceline-cache` header: a joined request did not compute,
+    /// so it is a hit.
+    pub fn header_value(self) -> &'static str {
+        match self {
+            Lookup::Hit | Lookup::Joined => "hit",
+            Lookup::Miss => "miss",
+        }
+    }
+    /// `hit`, `miss` or `joined`, for metrics.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Lookup::Hit => "hit",
+            Lookup::Miss => "miss",
+            Lookup::Joined => "joined",
+        }
+    }
+}
+
+type Shared<V, E> = Option<Result<Arc<V>, E>>;
+
+enum Slot<V, E> {
+    Ready {
+        value: Arc<V>,
+        weight: usize,
+        last_used: u64,
+    },
+    Pending(watch::Receiver<Shared<V, E>>),
+}
+
+struct Inner<V, E> {
+    slots: HashMap<Digest, Slot<V, E>>,
+    bytes: usize,
+    clock: u64,
+}
+
+/// A byte-bounded, least-recently-used, single-flight cache.
+pub struct Cache<V, E> {
+    inner: Mutex<Inner<V, E>>,
+    capacity_bytes: usize,
+}
+
+impl<V, E> std::fmt::Debug for Cache<V, E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (entries, bytes) = self.usage();
+        f.debug_struct("Cache")
+            .field("entries", &entries)
+            .field("bytes", &bytes)
+            .field("capacity_bytes", &self.capacity_bytes)
+            .finish()
+    }
+}
+
+impl<V, E> Cache<V, E> {
+    /// An empty cache holding at most `capacity_bytes` of values.
+    pub fn new(capacity_bytes: usize) -> Cache<V, E> {
+        Cache {
+            inner: Mutex::new(Inner {
+                slots: HashMap::new(),
+                bytes: 0,
+                clock: 0,
+            }),
+            capacity_bytes,
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner<V, E>> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// (stored entries, stored bytes).
+    pub fn usage(&self) -> (usize, usize) {
+        let inner = self.lock();
+        let entries = inner
+            .slots
+            .values()
+            .filter(|s| matches!(s, Slot::Ready { .. }))
+            .count();
+        (entries, inner.bytes)
+    }
+
+    /// The byte budget.
+    pub fn capacity_bytes(&self) -> usize {
+        self.capacity_bytes
+    }
+}
+
+impl<V: Weighted, E: Clone> Cache<V, E> {
+    /// The value for `key`: a stored one, the result of an identical computation in flight,
+    /// or `compute()`'s, which is then stored if it succeeded.
+    pub async fn get_or_compute<F, Fut>(
+        &self,
+        key: Digest,
+        compute: F,
+    ) -> (Result<Arc<V>, E>, Lookup)
+    where
+        F: FnOnce() -> Fut,
+        Fut: Future<Output = Result<V, E>>,
+    {
+        let mut compute = Some(compute);
+        loop {
+            let step = {
+                let mut inner = self.lock();
+                inner.clock += 1;
+                let now = inner.clock;
+                match inner.slots.get_mut(&key) {
+                    Some(Slot::Ready {
+                        value, last_used, ..
+                    }) => {
+                        *last_used = now;
+                        Step::Hit(Arc::clone(value))
+                    }
+                    Some(Slot::Pending(rx)) => Step::Wait(rx.clone()),
+                    None => {
+                        let (tx, rx) = watch::channel(None);
+                        inner.slots.insert(key, Slot::Pending(rx));
+                        Step::Lead(tx)
+                    }
+                }
+            };
+            match step {
+                Step::Hit(value) => return (Ok(value), Lookup::Hit),
+                Step::Lead(tx) => {
+                    let Some(compute) = compute.take() else {
+                        unreachable!("a request leads at most one computation")
+                    };
+                    let mut guard = PendingGuard {
+                        cache: self,
+                        key,
+                        armed: true,
+                    };
+                    let result = compute().await.map(Arc::new);
+                    guard.armed = false;
+                    self.complete(key, &result);
+                    tx.send_replace(Some(result.clone()));
+                    return (result, Lookup::Miss);
+                }
+                Step::Wait(mut waiting) => {
+                    let outcome = match waiting.wait_for(Option::is_some).await {
+                        Ok(shared) => shared.clone(),
+                        Err(_) => None,
+                    };
+                    if let Some(result) = outcome {
+                        return (result, Lookup::Joined);
+                    }
+                    // The computing request was cancelled before it finished: try again,
+                    // possibly computing ourselves.
+                }
+            }
+        }
+    }
+
+    fn complete(&self, key: Digest, result: &Result<Arc<V>, E>) {
+        let mut inner = self.lock();
+        inner.slots.remove(&key);
+        let Ok(value) = result else { return };
+        let weight = value.weight_bytes();
+        if weight > self.capacity_bytes {
+            return;
+        }
+        while inner.bytes + weight > self.capacity_bytes {
+            let oldest = inner
+                .slots
+                .iter()
+                .filter_map(|(k, s)| match s {
+                    Slot::Ready { last_used, .. } => Some((*last_used, *k)),
+                    Slot::Pending(_) => None,
+                })
+                .min();
+            let Some((_, victim)) = oldest else { break };
+            if let Some(Slot::Ready { weight, .. }) = inner.slots.remove(&victim) {
+                inner.bytes -= weight;
+            }
+        }
+        inner.clock += 1;
+        let last_used = inner.clock;
+        inner.bytes += weight;
+        inner.slots.insert(
+            key,
+            Slot::Ready {
+                value: Arc::clone(value),
+                weight,
+                last_used,
+            },
+        );
+    }
+}
+
+enum Step<V, E> {
+    Hit(Arc<V>),
+    Lead(watch::Sender<Shared<V, E>>),
+    Wait(watch::Receiver<Shared<V, E>>),
+}
+
+/// Removes a pending slot whose computation was dropped half-way, so waiters retry.
+struct PendingGuard<'a, V, E> {
+    cache: &'a Cache<V, E>,
+    key: Digest,
+    armed: bool,
+}
+
+impl<V, E> Drop for PendingGuard<'_, V, E> {
+    fn drop(&mut self) {
+        if self.armed {
+            let mut inner = self.cache.inner.lock().unwrap_or_else(|e| e.into_inner());
+            if matches!(inner.slots.get(&self.key), Some(Slot::Pending(_))) {
+                inner.slots.remove(&self.key);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    struct Blob(usize);
+    impl Weighted for Blob {
+        fn weight_bytes(&self) -> usize {
+            self.0
+        }
+    }
+
+    fn key(i: u8) -> Digest {
+        Digest([i; 32])
+    }
+
+    #[tokio::test]
+    async fn second_lookup_hits_the_same_arc() {
+        let cache: Cache<Blob, ()> = Cache::new(100);
+        let (a, la) = cache
+            .get_or_compute(key(1), || async { Ok(Blob(10)) })
+            .await;
+        let (b, lb) = cache
+            .get_or_compute(key(1), || async { panic!("must not recompute") })
+            .await;
+        assert_eq!((la, lb), (Lookup::Miss, Lookup::Hit));
+        assert!(Arc::ptr_eq(&a.unwrap(), &b.unwrap()));
+        assert_eq!(cache.usage(), (1, 10));
+    }
+
+    #[tokio::test]
+    async fn evicts_least_recently_used_to_stay_within_bytes() {
+        let cache: Cache<Blob, ()> = Cache::new(25);
+        for i in 1..=2 {
+            let _ = cache
+                .get_or_compute(key(i), || async { Ok(Blob(10)) })
+                .await;
+        }
+        let _ = cache
+            .get_or_compute(key(1), || async { Ok(Blob(10)) })
+            .await; // touch 1
+        let _ = cache
+            .get_or_compute(key(3), || async { Ok(Blob(10)) })
+            .await; // evicts 2
+        assert_eq!(cache.usage(), (2, 20));
+        let (_, l1) = cache
+            .get_or_compute(key(1), || async { Ok(Blob(10)) })
+            .await;
+        let (_, l2) = cache
+            .get_or_compute(key(2), || async { Ok(Blob(10)) })
+            .await;
+        assert_eq!((l1, l2), (Lookup::Hit, Lookup::Miss));
+        let (_, big) = cache
+            .get_or_compute(key(9), || async { Ok(Blob(1000)) })
+            .await;
+        assert_eq!(big, Lookup::Miss);
+        assert!(cache.usage().1 <= 25);
+    }
+
+    #[tokio::test]
+    async fn errors_are_shared_but_not_stored() {
+        let cache: Cache<Blob, &'static str> = Cache::new(100);
+        let (r, _) = cache.get_or_compute(key(1), || async { Err("nope") }).await;
+        assert_eq!(r.err(), Some("nope"));
+        let (r, l) = cache.get_or_compute(key(1), || async { Ok(Blob(1)) }).await;
+        assert!(r.is_ok());
+        assert_eq!(l, Lookup::Miss);
+    }
+
+    #[tokio::test]
+    async fn concurrent_identical_lookups_compute_once() {
+        let cache: Arc<Cache<Blob, ()>> = Arc::new(Cache::new(100));
+        let runs = Arc::new(AtomicUsize::new(0));
+        let (release, gate) = watch::channel(false);
+        let tasks: Vec<_> = (0..8)
+            .map(|_| {
+                let (cache, runs, mut gate) = (Arc::clone(&cache), Arc::clone(&runs), gate.clone());
+                tokio::spawn(async move {
+                    cache
+                        .get_or_compute(key(7), || async move {
+                            runs.fetch_add(1, Ordering::SeqCst);
+                            let _ = gate.wait_for(|open| *open).await;
+                            Ok(Blob(1))
+                        })
+                        .await
+                        .1
+                })
+            })
+            .collect();
+        tokio::task::yield_now().await;
+        release.send_replace(true);
+        let mut lookups = Vec::new();
+        for t in tasks {
+            lookups.push(t.await.unwrap());
+        }
+        assert_eq!(runs.load(Ordering::SeqCst), 1);
+        assert_eq!(lookups.iter().filter(|l| **l == Lookup::Miss).count(), 1);
+    }
+
+    #[tokio::test]
+    async fn a_cancelled_leader_hands_over_to_a_waiter() {
+        let cache: Arc<Cache<Blob, ()>> = Arc::new(Cache::new(100));
+        let leader = {
+            let cache = Arc::clone(&cache);
+            tokio::spawn(async move {
+                cache
+                    .get_or_compute(key(5), || std::future::pending::<Result<Blob, ()>>())
+                    .await
+            })
+        };
+        tokio::task::yield_now().await;
+        let waiter = {
+            let cache = Arc::clone(&cache);
+            tokio::spawn(async move {
+                cache
+                    .get_or_compute(key(5), || async { Ok(Blob(2)) })
+                    .await
+                    .1
+            })
+        };
+        tokio::task::yield_now().await;
+        leader.abort();
+        assert_eq!(waiter.await.unwrap(), Lookup::Miss);
+    }
+}

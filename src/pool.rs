@@ -1,0 +1,271 @@
+//! The worker pool: CPU-bound jobs run on dedicated OS threads, never on the async executor
+//! (STYLE.md, principle 8), behind a bounded queue that refuses at once when full.
+//!
+//! Admission rule: a job is accepted while the number of waiting jobs is below
+//! `queue + idle workers`, so `queue = 0` still accepts work for an idle worker and at most
+//! `workers + queue` jobs are ever admitted. A refused job is [`SubmitError::Full`]: the caller
+//! answers 503 / `RESOURCE_EXHAUSTED` instead of letting the request hang.
+//!
+//! A job that panics is caught on its worker ([`std::panic::catch_unwind`]); the caller gets
+//! [`JobPanicked`] and the worker goes on with the next job.
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::pin::Pin;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::task::{Context, Poll};
+use std::thread::JoinHandle;
+
+use tokio::sync::oneshot;
+
+type Job = Box<dyn FnOnce() + Send + 'static>;
+
+/// Why a job was not admitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SubmitError {
+    /// Every worker is busy and the queue is full: retry later.
+    Full,
+    /// The pool is shutting down and takes no new work.
+    ShutDown,
+}
+
+/// The job panicked; the payload is dropped on purpose (no internals reach a client).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct JobPanicked;
+
+#[derive(Default)]
+struct Queue {
+    jobs: VecDeque<Job>,
+    idle: usize,
+    running: usize,
+    closed: bool,
+}
+
+struct Shared {
+    queue: Mutex<Queue>,
+    wake: Condvar,
+    capacity: usize,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, Queue> {
+        // Jobs run outside the lock and panics are caught, so poisoning cannot happen; recover
+        // anyway rather than take the service down.
+        self.queue.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// A fixed set of worker threads with a bounded queue.
+pub struct WorkerPool {
+    shared: Arc<Shared>,
+    workers: usize,
+    threads: Mutex<Vec<JoinHandle<()>>>,
+}
+
+impl std::fmt::Debug for WorkerPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WorkerPool")
+            .field("workers", &self.workers)
+            .field("queue", &self.shared.capacity)
+            .field("queued", &self.queued())
+            .finish()
+    }
+}
+
+impl WorkerPool {
+    /// Start `workers` threads (at least 1) admitting at most `queue` waiting jobs.
+    pub fn new(workers: usize, queue: usize) -> WorkerPool {
+        let workers = workers.max(1);
+        let shared = Arc::new(Shared {
+            queue: Mutex::new(Queue::default()),
+            wake: Condvar::new(),
+            capacity: queue,
+        });
+        let threads = (0..workers)
+            .map(|i| {
+                let shared = Arc::clone(&shared);
+                std::thread::Builder::new()
+                    .name(format!("raceline-worker-{i}"))
+                    .spawn(move || worker_loop(&shared))
+                    .expect("spawning a worker thread")
+            })
+            .collect();
+        WorkerPool {
+            shared,
+            workers,
+            threads: Mutex::new(threads),
+        }
+    }
+
+    /// Number of worker threads.
+    pub fn workers(&self) -> usize {
+        self.workers
+    }
+
+    /// Queue bound (waiting jobs beyond the idle workers).
+    pub fn capacity(&self) -> usize {
+        self.shared.capacity
+    }
+
+    /// Jobs admitted but not yet picked up by a worker.
+    pub fn queued(&self) -> usize {
+        self.shared.lock().jobs.len()
+    }
+
+    /// Jobs running now.
+    pub fn running(&self) -> usize {
+        self.shared.lock().running
+    }
+
+    /// Whether a job submitted now would be admitted.
+    pub fn has_room(&self) -> bool {
+        let q = self.shared.lock();
+        !q.closed && q.jobs.len() < self.shared.capacity + q.idle
+    }
+
+    /// Admit `job`, or refuse it at once. The returned handle resolves to its result.
+    pub fn submit<T, F>(&self, job: F) -> Result<JobHandle<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce() -> T + Send + 'static,
+    {
+        let (tx, rx) = oneshot::channel();
+        let boxed: Job = Box::new(move || {
+            let result = catch_unwind(AssertUnwindSafe(job)).map_err(|_| JobPanicked);
+            // The receiver may be gone (client disconnected); the result is then dropped.
+            let _ = tx.send(result);
+        });
+        let mut q = self.shared.lock();
+        if q.closed {
+            return Err(SubmitError::ShutDown);
+        }
+        if q.jobs.len() >= self.shared.capacity + q.idle {
+            return Err(SubmitError::Full);
+        }
+        q.jobs.push_back(boxed);
+        drop(q);
+        self.shared.wake.notify_one();
+        Ok(JobHandle { rx })
+    }
+
+    /// Stop admitting jobs; workers finish what was admitted and exit. Idempotent.
+    pub fn close(&self) {
+        self.shared.lock().closed = true;
+        self.shared.wake.notify_all();
+    }
+
+    /// [`close`](Self::close), then wait for every worker thread to exit (blocking).
+    pub fn join(&self) {
+        self.close();
+        let threads = std::mem::take(&mut *self.threads.lock().unwrap_or_else(|e| e.into_inner()));
+        for t in threads {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for WorkerPool {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+fn worker_loop(shared: &Shared) {
+    loop {
+        let job = {
+            let mut q = shared.lock();
+            loop {
+                if let Some(job) = q.jobs.pop_front() {
+                    q.running += 1;
+                    break job;
+                }
+                if q.closed {
+                    return;
+                }
+                q.idle += 1;
+                q = shared.wake.wait(q).unwrap_or_else(|e| e.into_inner());
+                q.idle -= 1;
+            }
+        };
+        job();
+        shared.lock().running -= 1;
+    }
+}
+
+/// The pending result of an admitted job.
+#[derive(Debug)]
+pub struct JobHandle<T> {
+    rx: oneshot::Receiver<Result<T, JobPanicked>>,
+}
+
+impl<T> Future for JobHandle<T> {
+    type Output = Result<T, JobPanicked>;
+    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
+        // A dropped sender means the job never ran to completion: treat it as a panic.
+        Pin::new(&mut self.rx)
+            .poll(cx)
+            .map(|r| r.unwrap_or(Err(JobPanicked)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc;
+
+    /// Occupy every worker and the queue with jobs that wait on a gate.
+    fn block(pool: &WorkerPool, n: usize) -> (Vec<JobHandle<()>>, mpsc::Sender<()>) {
+        let (gate_tx, gate_rx) = mpsc::channel::<()>();
+        let gate = Arc::new(Mutex::new(gate_rx));
+        let handles = (0..n)
+            .map(|_| {
+                let gate = Arc::clone(&gate);
+                pool.submit(move || {
+                    let _ = gate.lock().unwrap().recv();
+                })
+                .unwrap()
+            })
+            .collect();
+        (handles, gate_tx)
+    }
+
+    #[tokio::test]
+    async fn full_queue_refuses_at_once_and_recovers() {
+        let pool = WorkerPool::new(2, 1);
+        let (handles, gate) = block(&pool, 3);
+        assert_eq!(pool.submit(|| ()).unwrap_err(), SubmitError::Full);
+        assert!(!pool.has_room());
+        for _ in 0..3 {
+            gate.send(()).unwrap();
+        }
+        for h in handles {
+            h.await.unwrap();
+        }
+        assert_eq!(pool.submit(|| 7).unwrap().await, Ok(7));
+    }
+
+    #[tokio::test]
+    async fn panic_in_a_job_is_an_error_and_the_worker_survives() {
+        let pool = WorkerPool::new(1, 0);
+        let r = pool.submit(|| -> u32 { panic!("boom") }).unwrap().await;
+        assert_eq!(r, Err(JobPanicked));
+        assert_eq!(pool.submit(|| 3).unwrap().await, Ok(3));
+    }
+
+    #[tokio::test]
+    async fn close_drains_admitted_jobs() {
+        let pool = WorkerPool::new(1, 4);
+        let hs: Vec<_> = (0..4)
+            .map(|i| pool.submit(move || i * 2).unwrap())
+            .collect();
+        pool.close();
+        assert_eq!(pool.submit(|| 0).unwrap_err(), SubmitError::ShutDown);
+        let mut out = Vec::new();
+        for h in hs {
+            out.push(h.await.unwrap());
+        }
+        assert_eq!(out, vec![0, 2, 4, 6]);
+        pool.join();
+    }
+}

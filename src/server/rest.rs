@@ -1,0 +1,621 @@
+//! The REST adapter (axum): `POST /v1/optimize`, `POST /v1/evaluate`, `GET /healthz`,
+//! `GET /readyz`, `GET /metrics`.
+//!
+//! Bodies are JSON — `{track: {points: [...]}, vehicle: {...}, options: {...}}`, unknown
+//! fields refused with a 400 that names them — or, for optimize, a raw TUM CSV
+//! (`Content-Type: text/csv`) with vehicle and options as query parameters. The answer is the
+//! result document (`raceline optimize --json` plus `track_hash`), the header
+//! `x-raceline-cache: hit|miss`, and errors as `{error: {code, message, field}}` with the
+//! status from [`status_of`], the adapter's one mapping.
+
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, MatchedPath, RawQuery, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::serve::ListenerExt;
+use axum::Router;
+use bytes::Bytes;
+use serde::Deserialize;
+use serde_json::{Map, Value};
+use tokio::net::TcpListener;
+
+use super::errors::ServiceError;
+use super::service::{AppState, Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::{telemetry, ServeError};
+use crate::cache::Lookup;
+use crate::error::Error;
+use crate::options::{Options, OptionsParams};
+use crate::track::{Line, Track, TrackPoint};
+use crate::vehicle::{Vehicle, VehicleParams};
+
+/// The header that says whether the answer came from the cache.
+pub const CACHE_HEADER: &str = "x-raceline-cache";
+
+/// Vehicle parameters accepted as query parameters with a CSV body.
+const VEHICLE_FIELDS: &[&str] = &[
+    "accel_mps2",
+    "brake_mps2",
+    "lat_left_mps2",
+    "lat_right_mps2",
+    "v_max_mps",
+    "vehicle_width_m",
+    "margin_m",
+    "traction",
+];
+/// Option parameters accepted as query parameters with a CSV body.
+const OPTION_FIELDS: &[&str] = &[
+    "step_m",
+    "control_points",
+    "control_spacing_m",
+    "knots",
+    "parameterization",
+    "linearization",
+    "iterations",
+    "tolerance",
+    "trust_region_m",
+];
+
+/// The REST router over `state`.
+pub fn router(state: AppState) -> Router {
+    Router::new()
+        .route("/v1/optimize", post(optimize))
+        .route("/v1/evaluate", post(evaluate_line))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .fallback(not_found)
+        .layer(middleware::from_fn(log_request))
+        // Bodies are read with our own limit so the 413 has the JSON error body.
+        .layer(DefaultBodyLimit::disable())
+        .with_state(state)
+}
+
+/// Serve the router on `listener` until `signal`, then finish in-flight requests.
+pub async fn serve(
+    state: AppState,
+    listener: TcpListener,
+    signal: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let listener = listener.tap_io(|tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
+    axum::serve(listener, router(state))
+        .with_graceful_shutdown(signal)
+        .await
+        .map_err(|e| ServeError::Server {
+            server: "http",
+            message: e.to_string(),
+        })
+}
+
+/// The adapter's one mapping from errors to HTTP statuses.
+pub fn status_of(error: &ServiceError) -> StatusCode {
+    match error {
+        ServiceError::Core(core) => match core {
+            Error::InvalidInput { .. } => StatusCode::BAD_REQUEST,
+            Error::Infeasible { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            Error::Solver { .. } => StatusCode::SERVICE_UNAVAILABLE,
+            Error::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
+        },
+        ServiceError::Overloaded { .. } | ServiceError::ShuttingDown => {
+            StatusCode::SERVICE_UNAVAILABLE
+        }
+        ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        ServiceError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        ServiceError::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+/// `{error: {code, message, field}}` with the mapped status (and `Retry-After` when busy).
+pub fn error_response(error: &ServiceError) -> Response {
+    let body = serde_json::json!({
+        "error": { "code": error.code(), "message": error.to_string(), "field": error.field() }
+    });
+    let mut response = (status_of(error), axum::Json(body)).into_response();
+    if let ServiceError::Overloaded { retry_after_s, .. } = error {
+        response
+            .headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+    }
+    if matches!(error, ServiceError::ShuttingDown) {
+        response
+            .headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from(1u64));
+    }
+    response
+}
+
+fn document_response(body: Bytes, lookup: Lookup) -> Response {
+    let mut response = Response::new(Body::from(body));
+    let headers = response.headers_mut();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    headers.insert(
+        CACHE_HEADER,
+        HeaderValue::from_static(lookup.header_value()),
+    );
+    response
+}
+
+async fn optimize(
+    State(state): State<AppState>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    let result = async {
+        let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
+        let query = parse_query(query.as_deref())?;
+        let (track, vehicle, options, include) = match body_kind(&headers)? {
+            BodyKind::Json => optimize_from_json(&bytes, &query)?,
+            BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
+        };
+        let (computed, lookup) = state.optimize(track, vehicle, options).await?;
+        Ok::<_, ServiceError>(document_response(computed.json(&include), lookup))
+    };
+    result.await.unwrap_or_else(|e| error_response(&e))
+}
+
+async fn evaluate_line(
+    State(state): State<AppState>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    let result = async {
+        let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
+        let query = parse_query(query.as_deref())?;
+        let (line, track, vehicle, step_m, include) = match body_kind(&headers)? {
+            BodyKind::Json => evaluate_from_json(&bytes, &query)?,
+            BodyKind::Csv => {
+                return Err(ServiceError::UnsupportedMediaType {
+                    content_type: "text/csv (evaluate takes JSON)".into(),
+                })
+            }
+        };
+        let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
+        Ok::<_, ServiceError>(document_response(computed.json(&include), lookup))
+    };
+    result.await.unwrap_or_else(|e| error_response(&e))
+}
+
+async fn healthz() -> Response {
+    axum::Json(serde_json::json!({ "status": "alive" })).into_response()
+}
+
+async fn readyz(State(state): State<AppState>) -> Response {
+    let (status, word) = if state.is_draining() {
+        (StatusCode::SERVICE_UNAVAILABLE, "draining")
+    } else if !state.is_ready() {
+        (StatusCode::SERVICE_UNAVAILABLE, "busy")
+    } else {
+        (StatusCode::OK, "ready")
+    };
+    (status, axum::Json(serde_json::json!({ "status": word }))).into_response()
+}
+
+async fn metrics(State(state): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        telemetry::render(&state),
+    )
+        .into_response()
+}
+
+async fn not_found(request: Request) -> Response {
+    let body = serde_json::json!({ "error": {
+        "code": "not_found",
+        "message": format!("no endpoint {} {}; use POST /v1/optimize or POST /v1/evaluate", request.method(), request.uri().path()),
+        "field": null,
+    }});
+    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+}
+
+/// One log line and the request metrics per request.
+async fn log_request(request: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let method = request.method().clone();
+    let path = request.uri().path().to_string();
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let response = next.run(request).await;
+    let seconds = start.elapsed().as_secs_f64();
+    let status = response.status();
+    let cache = response
+        .headers()
+        .get(CACHE_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("-");
+    tracing::info!(api = "rest", %method, path, status = status.as_u16(), latency_ms = seconds * 1e3, cache, "request");
+    telemetry::record_request("rest", route, status.as_u16().to_string(), seconds);
+    response
+}
+
+enum BodyKind {
+    Json,
+    Csv,
+}
+
+fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ServiceError> {
+    let Some(value) = headers.get(header::CONTENT_TYPE) else {
+        return Ok(BodyKind::Json);
+    };
+    let text = value.to_str().unwrap_or("");
+    let mime = text
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    match mime.as_str() {
+        "application/json" | "" => Ok(BodyKind::Json),
+        "text/csv" => Ok(BodyKind::Csv),
+        _ => Err(ServiceError::UnsupportedMediaType {
+            content_type: text.to_string(),
+        }),
+    }
+}
+
+async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<Bytes, ServiceError> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ServiceError::PayloadTooLarge { limit_bytes: limit });
+    }
+    axum::body::to_bytes(body, limit).await.map_err(|e| {
+        let too_large = std::error::Error::source(&e)
+            .is_some_and(|s| s.is::<http_body_util::LengthLimitError>())
+            || e.to_string().contains("length limit");
+        if too_large {
+            ServiceError::PayloadTooLarge { limit_bytes: limit }
+        } else {
+            ServiceError::Core(Error::invalid(
+                "body",
+                format!("could not read the request body: {e}"),
+            ))
+        }
+    })
+}
+
+fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceError> {
+    let Some(query) = query else {
+        return Ok(Vec::new());
+    };
+    serde_urlencoded::from_str(query).map_err(|e| {
+        ServiceError::Core(Error::invalid(
+            "query",
+            format!("malformed query string: {e}"),
+        ))
+    })
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrackBody {
+    points: Vec<TrackPoint>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OptimizeBody {
+    track: TrackBody,
+    #[serde(default)]
+    vehicle: Option<VehicleParams>,
+    #[serde(default)]
+    options: Option<Map<String, Value>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LinePoint {
+    x_m: f64,
+    y_m: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LineBody {
+    points: Vec<LinePoint>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EvaluateBody {
+    line: LineBody,
+    #[serde(default)]
+    track: Option<TrackBody>,
+    #[serde(default)]
+    vehicle: Option<VehicleParams>,
+    #[serde(default)]
+    options: Option<Map<String, Value>>,
+}
+
+#[derive(Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct EvaluateOptions {
+    step_m: Option<f64>,
+}
+
+type OptimizeInput = (Track, Vehicle, Options, Include);
+
+/// Decode `T` from JSON, naming the offending field (`prefix` + path) on error.
+fn decode<'de, T: Deserialize<'de>, D: serde::Deserializer<'de, Error = serde_json::Error>>(
+    prefix: &str,
+    de: D,
+) -> Result<T, Error> {
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if inner.is_syntax() || inner.is_eof() {
+            return Error::invalid("body", format!("malformed JSON: {inner}"));
+        }
+        let message = inner.to_string();
+        let mut field: Vec<String> = Vec::new();
+        if !prefix.is_empty() {
+            field.push(prefix.to_string());
+        }
+        if path != "." && !path.is_empty() {
+            field.push(path.clone());
+        }
+        // serde names the unknown or missing key only in its message: add it to the path.
+        for marker in ["unknown field `", "missing field `"] {
+            if let Some(rest) = message.split(marker).nth(1) {
+                let name = rest.split('`').next().unwrap_or("");
+                if !name.is_empty() && !path.ends_with(name) {
+                    field.push(name.to_string());
+                }
+            }
+        }
+        let field = if field.is_empty() {
+            "body".to_string()
+        } else {
+            field.join(".")
+        };
+        let message = match message.rfind(" at line ") {
+            Some(i) => message[..i].to_string(),
+            None => message,
+        };
+        Error::invalid(field, message)
+    })
+}
+
+fn decode_json<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, Error> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let value = decode("", &mut de)?;
+    de.end()
+        .map_err(|e| Error::invalid("body", format!("malformed JSON: {e}")))?;
+    Ok(value)
+}
+
+fn decode_value<T: for<'de> Deserialize<'de>>(prefix: &str, value: Value) -> Result<T, Error> {
+    decode(prefix, value)
+}
+
+/// Take `include` out of an options object: a list of names or a comma-separated string.
+fn take_include(options: &mut Map<String, Value>) -> Result<Vec<String>, Error> {
+    match options.remove("include") {
+        None | Some(Value::Null) => Ok(Vec::new()),
+        Some(Value::String(s)) => Ok(vec![s]),
+        Some(Value::Array(items)) => items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| match v {
+                Value::String(s) => Ok(s),
+                other => Err(Error::invalid(
+                    format!("options.include[{i}]"),
+                    format!("must be a part name, got {other}"),
+                )),
+            })
+            .collect(),
+        Some(other) => Err(Error::invalid(
+            "options.include",
+            format!("must be a list of part names, got {other}"),
+        )),
+    }
+}
+
+/// `include` from the query string, which overrides the body's.
+fn query_include(query: &[(String, String)]) -> Option<Vec<String>> {
+    let names: Vec<String> = query
+        .iter()
+        .filter(|(k, _)| k == "include")
+        .map(|(_, v)| v.clone())
+        .collect();
+    if names.is_empty() {
+        None
+    } else {
+        Some(names)
+    }
+}
+
+fn only_include_in_query(query: &[(String, String)]) -> Result<(), Error> {
+    match query.iter().find(|(k, _)| k != "include") {
+        Some((k, v)) => Err(Error::invalid(
+            format!("query.{k}"),
+            format!("unknown query parameter {k}={v:?} for a JSON body; put it in the body, or use only include=..."),
+        )),
+        None => Ok(()),
+    }
+}
+
+fn track_from(points: Vec<TrackPoint>) -> Result<Track, Error> {
+    Track::new(points)
+}
+
+fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
+    only_include_in_query(query)?;
+    let body: OptimizeBody = decode_json(bytes)?;
+    let mut options = body.options.unwrap_or_default();
+    let mut include = take_include(&mut options)?;
+    if let Some(q) = query_include(query) {
+        include = q;
+    }
+    let params: OptionsParams = decode_value("options", Value::Object(options))?;
+    let track = track_from(body.track.points)?;
+    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
+    let options = Options::new(params)?;
+    Ok((
+        track,
+        vehicle,
+        options,
+        Include::parse(include, OPTIMIZE_PARTS)?,
+    ))
+}
+
+/// A query value as JSON: an integer or a number where it parses as one, else a string.
+fn query_value(v: &str) -> Value {
+    if let Ok(n) = v.parse::<u64>() {
+        return Value::from(n);
+    }
+    match v.parse::<f64>() {
+        Ok(x) if x.is_finite() => Value::from(x),
+        _ => Value::from(v),
+    }
+}
+
+fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
+    let text = std::str::from_utf8(bytes)
+        .map_err(|e| Error::invalid("body", format!("the CSV is not UTF-8: {e}")))?;
+    let mut vehicle = Map::new();
+    let mut options = Map::new();
+    let mut include = Vec::new();
+    for (k, v) in query {
+        if k == "include" {
+            include.push(v.clone());
+        } else if VEHICLE_FIELDS.contains(&k.as_str()) {
+            vehicle.insert(k.clone(), query_value(v));
+        } else if OPTION_FIELDS.contains(&k.as_str()) {
+            options.insert(k.clone(), query_value(v));
+        } else {
+            return Err(Error::invalid(
+                format!("query.{k}"),
+                format!(
+                    "unknown query parameter {k}={v:?}; use include, {}, {}",
+                    VEHICLE_FIELDS.join(", "),
+                    OPTION_FIELDS.join(", ")
+                ),
+            ));
+        }
+    }
+    let vehicle: VehicleParams = decode_value("vehicle", Value::Object(vehicle))?;
+    let options: OptionsParams = decode_value("options", Value::Object(options))?;
+    let track = Track::from_csv(text)?;
+    Ok((
+        track,
+        Vehicle::new(vehicle)?,
+        Options::new(options)?,
+        Include::parse(include, OPTIMIZE_PARTS)?,
+    ))
+}
+
+type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
+
+fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<EvaluateInput, Error> {
+    only_include_in_query(query)?;
+    let body: EvaluateBody = decode_json(bytes)?;
+    let mut options = body.options.unwrap_or_default();
+    let mut include = take_include(&mut options)?;
+    if let Some(q) = query_include(query) {
+        include = q;
+    }
+    let eval_options: EvaluateOptions = decode_value("options", Value::Object(options))?;
+    let line = Line::new(
+        body.line
+            .points
+            .into_iter()
+            .map(|p| [p.x_m, p.y_m])
+            .collect(),
+    )?;
+    let track = body.track.map(|t| track_from(t.points)).transpose()?;
+    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
+    let step_m = eval_options
+        .step_m
+        .unwrap_or(OptionsParams::default().step_m);
+    Ok((
+        line,
+        track,
+        vehicle,
+        step_m,
+        Include::parse(include, EVALUATE_PARTS)?,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_field_is_named_with_its_path() {
+        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": []}, "vehicel": {}}"#)
+            .err()
+            .unwrap();
+        assert_eq!(e.field(), Some("vehicel"), "{e}");
+        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": [{"x_m": 1, "y_m": 2, "w_tr_right_m": 1, "w_tr_left_m": 1, "z_m": 0}]}}"#)
+            .err()
+            .unwrap();
+        assert_eq!(e.field(), Some("track.points[0].z_m"), "{e}");
+        let e =
+            decode_value::<OptionsParams>("options", serde_json::json!({"stepm": 3})).unwrap_err();
+        assert_eq!(e.field(), Some("options.stepm"), "{e}");
+        let e = decode_json::<OptimizeBody>(br#"{"vehicle": {}}"#)
+            .err()
+            .unwrap();
+        assert_eq!(e.field(), Some("track"), "{e}");
+        let e = decode_json::<OptimizeBody>(br#"{"track": "#).err().unwrap();
+        assert_eq!(e.field(), Some("body"), "{e}");
+        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": [{"x_m": "a"}]}}"#)
+            .err()
+            .unwrap();
+        assert_eq!(e.field(), Some("track.points[0].x_m"), "{e}");
+    }
+
+    #[test]
+    fn every_error_has_a_status() {
+        let cases = [
+            (ServiceError::Core(Error::invalid("a", "b")), 400),
+            (
+                ServiceError::Core(Error::Infeasible {
+                    message: "x".into(),
+                }),
+                422,
+            ),
+            (
+                ServiceError::Core(Error::Solver {
+                    message: "x".into(),
+                }),
+                503,
+            ),
+            (
+                ServiceError::Core(Error::DeadlineExceeded {
+                    elapsed_ms: 1.0,
+                    limit_ms: 1.0,
+                }),
+                504,
+            ),
+            (
+                ServiceError::Overloaded {
+                    workers: 1,
+                    queue: 0,
+                    retry_after_s: 1,
+                },
+                503,
+            ),
+            (ServiceError::PayloadTooLarge { limit_bytes: 1 }, 413),
+            (ServiceError::Internal, 500),
+        ];
+        for (e, status) in cases {
+            assert_eq!(status_of(&e).as_u16(), status, "{e}");
+        }
+    }
+}

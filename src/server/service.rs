@@ -1,0 +1,441 @@
+//! [`AppState`]: the one path every request takes, whichever adapter it came through —
+//! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
+//! [`optimize_until`] / [`evaluate`] → [`Computed`], the result encoded once for both wires.
+//!
+//! Adapters only convert their wire types into checked core types, call [`AppState::optimize`]
+//! or [`AppState::evaluate`], and convert the [`Computed`] (or [`ServiceError`]) back.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use prost::Message;
+
+use super::config::ServeConfig;
+use super::errors::ServiceError;
+use super::proto;
+use crate::cache::{self, Cache, Digest, Lookup, Weighted};
+use crate::error::{Error, Result};
+use crate::options::Options;
+use crate::pipeline::{evaluate, optimize_until, Problem};
+use crate::pool::{JobPanicked, SubmitError, WorkerPool};
+use crate::solution::{Evaluation, Solution};
+use crate::track::{Line, Track};
+use crate::vehicle::Vehicle;
+
+/// Top-level parts of an optimize result document (besides `track_hash`, always present).
+pub const OPTIMIZE_PARTS: &[&str] = &[
+    "max_track_limit_violation_m",
+    "metrics",
+    "min_edge_distance_m",
+    "path",
+    "reference",
+    "solver",
+    "spline",
+    "timings_ms",
+];
+
+/// Top-level parts of an evaluate result document (besides `track_hash`).
+pub const EVALUATE_PARTS: &[&str] = &[
+    "max_track_limit_violation_m",
+    "metrics",
+    "min_edge_distance_m",
+    "path",
+    "timings_ms",
+];
+
+/// Which top-level parts of the document to return: all, or a chosen set. Not part of the
+/// cache key.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Include(Option<Vec<String>>);
+
+impl Include {
+    /// Every part.
+    pub fn all() -> Include {
+        Include(None)
+    }
+
+    /// Check `names` (each may itself be a comma-separated list) against `allowed`; no names
+    /// means every part.
+    pub fn parse<S: AsRef<str>>(
+        names: impl IntoIterator<Item = S>,
+        allowed: &[&str],
+    ) -> Result<Include> {
+        let mut chosen = Vec::new();
+        for name in names {
+            for part in name
+                .as_ref()
+                .split(',')
+                .map(str::trim)
+                .filter(|p| !p.is_empty())
+            {
+                if !allowed.contains(&part) {
+                    return Err(Error::invalid(
+                        "options.include",
+                        format!("unknown part {part:?}; use any of {}", allowed.join(", ")),
+                    ));
+                }
+                chosen.push(part.to_string());
+            }
+        }
+        chosen.sort();
+        chosen.dedup();
+        Ok(Include(if chosen.is_empty() {
+            None
+        } else {
+            Some(chosen)
+        }))
+    }
+
+    /// Whether `part` is returned.
+    pub fn wants(&self, part: &str) -> bool {
+        self.0
+            .as_ref()
+            .is_none_or(|chosen| chosen.iter().any(|c| c == part))
+    }
+}
+
+/// What was computed, as a core value.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    /// The result of `optimize`.
+    Optimize(Solution),
+    /// The result of `evaluate`.
+    Evaluate(Evaluation),
+}
+
+/// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
+/// the JSON document is assembled from the stored per-part bytes, so a hit returns exactly
+/// the bytes of the miss for the same `include`.
+#[derive(Debug)]
+pub struct Computed {
+    track_hash: String,
+    output: Output,
+    json_parts: Vec<(String, Bytes)>,
+    proto: ProtoDoc,
+    weight: usize,
+}
+
+#[derive(Debug)]
+enum ProtoDoc {
+    Optimize(proto::OptimizeResponse),
+    Evaluate(proto::EvaluateResponse),
+}
+
+impl Computed {
+    fn new(track_hash: String, output: Output) -> Computed {
+        let value = match &output {
+            Output::Optimize(s) => serde_json::to_value(s),
+            Output::Evaluate(e) => serde_json::to_value(e),
+        };
+        let json_parts: Vec<(String, Bytes)> = match value {
+            Ok(serde_json::Value::Object(map)) => map
+                .into_iter()
+                .map(|(k, v)| {
+                    (
+                        k,
+                        Bytes::from(serde_json::to_vec(&v).unwrap_or_else(|_| b"null".to_vec())),
+                    )
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        let proto = match &output {
+            Output::Optimize(s) => {
+                ProtoDoc::Optimize(super::grpc::optimize_response(s, &track_hash))
+            }
+            Output::Evaluate(e) => {
+                ProtoDoc::Evaluate(super::grpc::evaluate_response(e, &track_hash))
+            }
+        };
+        let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
+        let proto_bytes = match &proto {
+            ProtoDoc::Optimize(m) => m.encoded_len(),
+            ProtoDoc::Evaluate(m) => m.encoded_len(),
+        };
+        // The core value and the prost message hold roughly the proto's payload each.
+        let weight = json_bytes + 3 * proto_bytes + 512;
+        Computed {
+            track_hash,
+            output,
+            json_parts,
+            proto,
+            weight,
+        }
+    }
+
+    /// blake3 of the checked track (or, for an evaluation without a track, of the line), hex.
+    pub fn track_hash(&self) -> &str {
+        &self.track_hash
+    }
+
+    /// The core result.
+    pub fn output(&self) -> &Output {
+        &self.output
+    }
+
+    /// The JSON result document: `track_hash` and the included parts, compact.
+    pub fn json(&self, include: &Include) -> Bytes {
+        let mut out = Vec::with_capacity(self.weight);
+        out.extend_from_slice(b"{\"track_hash\":");
+        out.extend_from_slice(
+            serde_json::to_string(&self.track_hash)
+                .unwrap_or_default()
+                .as_bytes(),
+        );
+        for (name, bytes) in &self.json_parts {
+            if include.wants(name) {
+                out.push(b',');
+                out.extend_from_slice(serde_json::to_string(name).unwrap_or_default().as_bytes());
+                out.push(b':');
+                out.extend_from_slice(bytes);
+            }
+        }
+        out.push(b'}');
+        Bytes::from(out)
+    }
+
+    /// The gRPC `OptimizeResponse` with only the included parts set.
+    pub fn optimize_proto(&self, include: &Include) -> Option<proto::OptimizeResponse> {
+        let ProtoDoc::Optimize(full) = &self.proto else {
+            return None;
+        };
+        let mut m = full.clone();
+        let keep = |name: &str| include.wants(name);
+        if !keep("spline") {
+            m.spline = None;
+        }
+        if !keep("path") {
+            m.path = None;
+        }
+        if !keep("metrics") {
+            m.metrics = None;
+        }
+        if !keep("reference") {
+            m.reference = None;
+        }
+        if !keep("solver") {
+            m.solver = None;
+        }
+        if !keep("timings_ms") {
+            m.timings_ms = None;
+        }
+        if !keep("max_track_limit_violation_m") {
+            m.max_track_limit_violation_m = None;
+        }
+        if !keep("min_edge_distance_m") {
+            m.min_edge_distance_m = None;
+        }
+        Some(m)
+    }
+
+    /// The gRPC `EvaluateResponse` with only the included parts set.
+    pub fn evaluate_proto(&self, include: &Include) -> Option<proto::EvaluateResponse> {
+        let ProtoDoc::Evaluate(full) = &self.proto else {
+            return None;
+        };
+        let mut m = full.clone();
+        if !include.wants("path") {
+            m.path = None;
+        }
+        if !include.wants("metrics") {
+            m.metrics = None;
+        }
+        if !include.wants("timings_ms") {
+            m.timings_ms = None;
+        }
+        if !include.wants("max_track_limit_violation_m") {
+            m.max_track_limit_violation_m = None;
+        }
+        if !include.wants("min_edge_distance_m") {
+            m.min_edge_distance_m = None;
+        }
+        Some(m)
+    }
+}
+
+impl Weighted for Computed {
+    fn weight_bytes(&self) -> usize {
+        self.weight
+    }
+}
+
+/// The state shared by both servers: pool, cache, limits and counters. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    inner: Arc<Inner>,
+}
+
+#[derive(Debug)]
+struct Inner {
+    pool: WorkerPool,
+    cache: Cache<Computed, ServiceError>,
+    job_timeout: Duration,
+    max_body_bytes: usize,
+    draining: AtomicBool,
+    pipeline_runs: AtomicU64,
+}
+
+impl AppState {
+    /// Start the worker pool and an empty cache as `config` says.
+    pub fn new(config: &ServeConfig) -> AppState {
+        super::telemetry::metrics_handle();
+        AppState {
+            inner: Arc::new(Inner {
+                pool: WorkerPool::new(config.workers, config.queue),
+                cache: Cache::new(config.cache_bytes()),
+                job_timeout: Duration::from_millis(config.job_timeout_ms),
+                max_body_bytes: config.max_body_bytes(),
+                draining: AtomicBool::new(false),
+                pipeline_runs: AtomicU64::new(0),
+            }),
+        }
+    }
+
+    /// The worker pool (tests occupy it to provoke a full queue).
+    pub fn pool(&self) -> &WorkerPool {
+        &self.inner.pool
+    }
+
+    /// The result cache.
+    pub fn cache(&self) -> &Cache<Computed, ServiceError> {
+        &self.inner.cache
+    }
+
+    /// How many core computations (optimize or evaluate) have started.
+    pub fn pipeline_runs(&self) -> u64 {
+        self.inner.pipeline_runs.load(Ordering::SeqCst)
+    }
+
+    /// Largest accepted request body, bytes.
+    pub fn max_body_bytes(&self) -> usize {
+        self.inner.max_body_bytes
+    }
+
+    /// Mark the service as draining: not ready, no new jobs.
+    pub fn set_draining(&self) {
+        self.inner.draining.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether the service is draining.
+    pub fn is_draining(&self) -> bool {
+        self.inner.draining.load(Ordering::SeqCst)
+    }
+
+    /// Whether a new job would be accepted now (`/readyz`).
+    pub fn is_ready(&self) -> bool {
+        !self.is_draining() && self.inner.pool.has_room()
+    }
+
+    /// Optimize `track` for `vehicle` under `options`, from the cache when possible.
+    pub async fn optimize(
+        &self,
+        track: Track,
+        vehicle: Vehicle,
+        options: Options,
+    ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
+        let key = cache::optimize_key(&track, &vehicle, &options);
+        let track_hash = cache::track_hash(&track).to_hex();
+        let problem = Problem {
+            track,
+            vehicle,
+            options,
+        };
+        self.compute(key, move |deadline| {
+            let solution = optimize_until(&problem, Some(deadline))?;
+            Ok(Computed::new(track_hash, Output::Optimize(solution)))
+        })
+        .await
+    }
+
+    /// Evaluate `line` (optionally against `track`) for `vehicle` at `step_m`, from the cache
+    /// when possible.
+    pub async fn evaluate(
+        &self,
+        line: Line,
+        track: Option<Track>,
+        vehicle: Vehicle,
+        step_m: f64,
+    ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
+        let key = cache::evaluate_key(&line, track.as_ref(), &vehicle, step_m);
+        let track_hash = match &track {
+            Some(t) => cache::track_hash(t),
+            None => cache::line_hash(&line),
+        }
+        .to_hex();
+        self.compute(key, move |_deadline| {
+            let evaluation = evaluate(&line, track.as_ref(), &vehicle, step_m)?;
+            Ok(Computed::new(track_hash, Output::Evaluate(evaluation)))
+        })
+        .await
+    }
+
+    async fn compute<F>(&self, key: Digest, job: F) -> Result<(Arc<Computed>, Lookup), ServiceError>
+    where
+        F: FnOnce(Instant) -> Result<Computed> + Send + 'static,
+    {
+        if self.is_draining() {
+            return Err(ServiceError::ShuttingDown);
+        }
+        let inner = Arc::clone(&self.inner);
+        let (result, lookup) = self
+            .inner
+            .cache
+            .get_or_compute(key, || async move {
+                let timeout = inner.job_timeout;
+                let started = Arc::clone(&inner);
+                let handle = inner
+                    .pool
+                    .submit(move || {
+                        started.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                        drop(started);
+                        let t0 = Instant::now();
+                        let result = job(t0 + timeout);
+                        metrics::histogram!("raceline_solver_duration_seconds")
+                            .record(t0.elapsed().as_secs_f64());
+                        result
+                    })
+                    .map_err(|e| match e {
+                        SubmitError::Full => {
+                            metrics::counter!("raceline_jobs_rejected_total").increment(1);
+                            ServiceError::Overloaded {
+                                workers: inner.pool.workers(),
+                                queue: inner.pool.capacity(),
+                                retry_after_s: 1,
+                            }
+                        }
+                        SubmitError::ShutDown => ServiceError::ShuttingDown,
+                    })?;
+                match handle.await {
+                    Ok(Ok(computed)) => Ok(computed),
+                    Ok(Err(core)) => Err(ServiceError::Core(core)),
+                    Err(JobPanicked) => {
+                        tracing::error!("a job panicked; answering with an internal error");
+                        Err(ServiceError::Internal)
+                    }
+                }
+            })
+            .await;
+        metrics::counter!("raceline_cache_lookups_total", "result" => lookup.as_str()).increment(1);
+        result.map(|c| (c, lookup))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn include_checks_names_and_splits_commas() {
+        let inc = Include::parse(["metrics,solver", "metrics"], OPTIMIZE_PARTS).unwrap();
+        assert!(inc.wants("metrics") && inc.wants("solver") && !inc.wants("path"));
+        assert_eq!(
+            Include::parse(Vec::<String>::new(), OPTIMIZE_PARTS).unwrap(),
+            Include::all()
+        );
+        let err = Include::parse(["lap"], OPTIMIZE_PARTS).unwrap_err();
+        assert_eq!(err.field(), Some("options.include"));
+        assert!(err.to_string().contains("\"lap\""), "{err}");
+    }
+}

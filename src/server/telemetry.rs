@@ -1,0 +1,108 @@
+//! Logging and metrics. One `tracing` line per request (REST: the middleware in
+//! [`super::rest`]; gRPC: each RPC), text or JSON. Metrics go to one process-wide Prometheus
+//! recorder rendered at `GET /metrics`:
+//!
+//! | metric | kind | labels |
+//! | --- | --- | --- |
+//! | `raceline_requests_total` | counter | `api` (rest/grpc), `route`, `status` |
+//! | `raceline_request_duration_seconds` | histogram | `api`, `route` |
+//! | `raceline_cache_lookups_total` | counter | `result` (hit/miss/joined) |
+//! | `raceline_cache_entries`, `raceline_cache_bytes` | gauge | |
+//! | `raceline_queue_depth`, `raceline_jobs_running` | gauge | |
+//! | `raceline_jobs_rejected_total` | counter | |
+//! | `raceline_solver_duration_seconds` | histogram | |
+
+use std::sync::OnceLock;
+
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+
+use super::service::AppState;
+
+/// Histogram buckets, s: from a cache hit (sub-millisecond) to a long solve.
+const BUCKETS_S: &[f64] = &[
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+    60.0,
+];
+
+/// Install the global `tracing` subscriber (level from `RUST_LOG`, default `info`). Does
+/// nothing if one is already installed.
+pub fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false);
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+/// The process-wide Prometheus handle; the first call installs the recorder.
+pub fn metrics_handle() -> &'static PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE.get_or_init(|| {
+        let builder = PrometheusBuilder::new();
+        let builder = builder
+            .set_buckets(BUCKETS_S)
+            .unwrap_or_else(|_| PrometheusBuilder::new());
+        let recorder = builder.build_recorder();
+        let handle = recorder.handle();
+        // Fails only if another recorder was installed first; then this one renders nothing.
+        let _ = metrics::set_global_recorder(recorder);
+        describe();
+        handle
+    })
+}
+
+fn describe() {
+    metrics::describe_counter!(
+        "raceline_requests_total",
+        "Requests answered, by api, route and status."
+    );
+    metrics::describe_histogram!(
+        "raceline_request_duration_seconds",
+        metrics::Unit::Seconds,
+        "Request latency."
+    );
+    metrics::describe_counter!(
+        "raceline_cache_lookups_total",
+        "Cache lookups by result: hit, miss, joined (single flight)."
+    );
+    metrics::describe_gauge!("raceline_cache_entries", "Results stored in the cache.");
+    metrics::describe_gauge!(
+        "raceline_cache_bytes",
+        metrics::Unit::Bytes,
+        "Bytes charged to the cache."
+    );
+    metrics::describe_gauge!("raceline_queue_depth", "Jobs waiting for a worker.");
+    metrics::describe_gauge!("raceline_jobs_running", "Jobs running on the workers.");
+    metrics::describe_counter!(
+        "raceline_jobs_rejected_total",
+        "Jobs refused because the queue was full."
+    );
+    metrics::describe_histogram!(
+        "raceline_solver_duration_seconds",
+        metrics::Unit::Seconds,
+        "Time of one core computation on a worker."
+    );
+}
+
+/// Record one answered request.
+pub fn record_request(api: &'static str, route: String, status: String, seconds: f64) {
+    metrics::histogram!("raceline_request_duration_seconds", "api" => api, "route" => route.clone()).record(seconds);
+    metrics::counter!("raceline_requests_total", "api" => api, "route" => route, "status" => status).increment(1);
+}
+
+/// The Prometheus text exposition, with the gauges sampled now.
+pub fn render(state: &AppState) -> String {
+    let handle = metrics_handle();
+    let (entries, bytes) = state.cache().usage();
+    metrics::gauge!("raceline_cache_entries").set(entries as f64);
+    metrics::gauge!("raceline_cache_bytes").set(bytes as f64);
+    metrics::gauge!("raceline_queue_depth").set(state.pool().queued() as f64);
+    metrics::gauge!("raceline_jobs_running").set(state.pool().running() as f64);
+    handle.run_upkeep();
+    handle.render()
+}
