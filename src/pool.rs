@@ -1,9 +1,8 @@
 //! The worker pool: CPU-bound jobs run on dedicated OS threads, never on the async executor
 //! (STYLE.md, principle 8), behind a bounded queue that refuses at once when full.
 //!
-//! Admission rule: a job is accepted while the number of waiting jobs is below
-//! `queue + idle workers`, so `queue = 0` still accepts work for an idle worker and at most
-//! `workers + queue` jobs are ever admitted. A refused job is [`SubmitError::Full`]: the caller
+//! Admission rule: a job is accepted while fewer than `workers + queue` jobs are waiting or
+//! running, so `queue = 0` still accepts work for an idle worker. A refused job is [`SubmitError::Full`]: the caller
 //! answers 503 / `RESOURCE_EXHAUSTED` instead of letting the request hang.
 //!
 //! A job that panics is caught on its worker ([`std::panic::catch_unwind`]); the caller gets
@@ -37,7 +36,6 @@ pub struct JobPanicked;
 #[derive(Default)]
 struct Queue {
     jobs: VecDeque<Job>,
-    idle: usize,
     running: usize,
     closed: bool,
 }
@@ -46,9 +44,14 @@ struct Shared {
     queue: Mutex<Queue>,
     wake: Condvar,
     capacity: usize,
+    workers: usize,
 }
 
 impl Shared {
+    fn admits(&self, q: &Queue) -> bool {
+        !q.closed && q.jobs.len() + q.running < self.capacity + self.workers
+    }
+
     fn lock(&self) -> MutexGuard<'_, Queue> {
         // Jobs run outside the lock and panics are caught, so poisoning cannot happen; recover
         // anyway rather than take the service down.
@@ -81,6 +84,7 @@ impl WorkerPool {
             queue: Mutex::new(Queue::default()),
             wake: Condvar::new(),
             capacity: queue,
+            workers,
         });
         let threads = (0..workers)
             .map(|i| {
@@ -103,7 +107,7 @@ impl WorkerPool {
         self.workers
     }
 
-    /// Queue bound (waiting jobs beyond the idle workers).
+    /// Queue bound: jobs that may wait while every worker is busy.
     pub fn capacity(&self) -> usize {
         self.shared.capacity
     }
@@ -120,8 +124,7 @@ impl WorkerPool {
 
     /// Whether a job submitted now would be admitted.
     pub fn has_room(&self) -> bool {
-        let q = self.shared.lock();
-        !q.closed && q.jobs.len() < self.shared.capacity + q.idle
+        self.shared.admits(&self.shared.lock())
     }
 
     /// Admit `job`, or refuse it at once. The returned handle resolves to its result.
@@ -140,7 +143,7 @@ impl WorkerPool {
         if q.closed {
             return Err(SubmitError::ShutDown);
         }
-        if q.jobs.len() >= self.shared.capacity + q.idle {
+        if !self.shared.admits(&q) {
             return Err(SubmitError::Full);
         }
         q.jobs.push_back(boxed);
@@ -183,9 +186,7 @@ fn worker_loop(shared: &Shared) {
                 if q.closed {
                     return;
                 }
-                q.idle += 1;
                 q = shared.wake.wait(q).unwrap_or_else(|e| e.into_inner());
-                q.idle -= 1;
             }
         };
         job();
