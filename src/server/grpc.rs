@@ -254,19 +254,19 @@ fn options_params(o: &proto::Options) -> Result<OptionsParams, Error> {
     Ok(p)
 }
 
-fn optimize_input(
-    request: proto::OptimizeRequest,
-) -> Result<(Track, Vehicle, Options, Include), Error> {
+fn optimize_input(request: proto::OptimizeRequest) -> Result<OptimizeInput, Error> {
     let track = request
         .track
         .ok_or_else(|| Error::invalid("track", "missing; send track.points"))?;
-    let track = Track::new(track_points(track))?;
+    // The cheap checks first, the track last (the same order as REST).
     let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
     let options = request.options.unwrap_or_default();
     let include = Include::parse(&options.include, OPTIMIZE_PARTS)?;
     let options = Options::new(options_params(&options)?)?;
-    Ok((track, vehicle, options, include))
+    Ok((Track::new(track_points(track))?, vehicle, options, include))
 }
+
+type OptimizeInput = (Track, Vehicle, Options, Include);
 
 type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
 
@@ -274,15 +274,15 @@ fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Erro
     let line = request
         .line
         .ok_or_else(|| Error::invalid("line", "missing; send line.points"))?;
+    let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
+    let options = request.options.unwrap_or_default();
+    let include = Include::parse(&options.include, EVALUATE_PARTS)?;
+    let step_m = options.step_m.unwrap_or(OptionsParams::default().step_m);
     let line = Line::new(line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect())?;
     let track = request
         .track
         .map(|t| Track::new(track_points(t)))
         .transpose()?;
-    let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
-    let options = request.options.unwrap_or_default();
-    let include = Include::parse(&options.include, EVALUATE_PARTS)?;
-    let step_m = options.step_m.unwrap_or(OptionsParams::default().step_m);
     Ok((line, track, vehicle, step_m, include))
 }
 

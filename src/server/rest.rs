@@ -462,15 +462,11 @@ fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Optimi
         include = q;
     }
     let params: OptionsParams = decode_value("options", Value::Object(options))?;
-    let track = track_from(body.track.points)?;
+    // The cheap checks first, the track last (the same order as gRPC).
     let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
     let options = Options::new(params)?;
-    Ok((
-        track,
-        vehicle,
-        options,
-        Include::parse(include, OPTIMIZE_PARTS)?,
-    ))
+    let include = Include::parse(include, OPTIMIZE_PARTS)?;
+    Ok((track_from(body.track.points)?, vehicle, options, include))
 }
 
 /// A query value as JSON: an integer or a number where it parses as one, else a string.
@@ -510,13 +506,9 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
     }
     let vehicle: VehicleParams = decode_value("vehicle", Value::Object(vehicle))?;
     let options: OptionsParams = decode_value("options", Value::Object(options))?;
-    let track = Track::from_csv(text)?;
-    Ok((
-        track,
-        Vehicle::new(vehicle)?,
-        Options::new(options)?,
-        Include::parse(include, OPTIMIZE_PARTS)?,
-    ))
+    let (vehicle, options) = (Vehicle::new(vehicle)?, Options::new(options)?);
+    let include = Include::parse(include, OPTIMIZE_PARTS)?;
+    Ok((Track::from_csv(text)?, vehicle, options, include))
 }
 
 type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
@@ -530,6 +522,11 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
         include = q;
     }
     let eval_options: EvaluateOptions = decode_value("options", Value::Object(options))?;
+    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
+    let include = Include::parse(include, EVALUATE_PARTS)?;
+    let step_m = eval_options
+        .step_m
+        .unwrap_or(OptionsParams::default().step_m);
     let line = Line::new(
         body.line
             .points
@@ -538,17 +535,7 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
             .collect(),
     )?;
     let track = body.track.map(|t| track_from(t.points)).transpose()?;
-    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
-    let step_m = eval_options
-        .step_m
-        .unwrap_or(OptionsParams::default().step_m);
-    Ok((
-        line,
-        track,
-        vehicle,
-        step_m,
-        Include::parse(include, EVALUATE_PARTS)?,
-    ))
+    Ok((line, track, vehicle, step_m, include))
 }
 
 #[cfg(test)]

@@ -378,47 +378,58 @@ impl AppState {
         if self.is_draining() {
             return Err(ServiceError::ShuttingDown);
         }
-        let inner = Arc::clone(&self.inner);
         let (result, lookup) = self
             .inner
             .cache
             .get_or_compute(key, || async move {
-                let timeout = inner.job_timeout;
-                let started = Arc::clone(&inner);
-                let handle = inner
-                    .pool
-                    .submit(move || {
-                        started.pipeline_runs.fetch_add(1, Ordering::SeqCst);
-                        drop(started);
-                        let t0 = Instant::now();
-                        let result = job(t0 + timeout);
-                        metrics::histogram!("raceline_solver_duration_seconds")
-                            .record(t0.elapsed().as_secs_f64());
-                        result
-                    })
-                    .map_err(|e| match e {
-                        SubmitError::Full => {
-                            metrics::counter!("raceline_jobs_rejected_total").increment(1);
-                            ServiceError::Overloaded {
-                                workers: inner.pool.workers(),
-                                queue: inner.pool.capacity(),
-                                retry_after_s: 1,
-                            }
-                        }
-                        SubmitError::ShutDown => ServiceError::ShuttingDown,
-                    })?;
-                match handle.await {
-                    Ok(Ok(computed)) => Ok(computed),
-                    Ok(Err(core)) => Err(ServiceError::Core(core)),
-                    Err(JobPanicked) => {
-                        tracing::error!("a job panicked; answering with an internal error");
-                        Err(ServiceError::Internal)
-                    }
-                }
+                let runs = self.clone();
+                self.run_job(move |deadline| {
+                    runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                    drop(runs);
+                    job(deadline)
+                })
+                .await?
+                .map_err(ServiceError::Core)
             })
             .await;
         metrics::counter!("raceline_cache_lookups_total", "result" => lookup.as_str()).increment(1);
         result.map(|c| (c, lookup))
+    }
+
+    /// Run `job` on the worker pool with the job deadline (`--job-timeout-ms` from when it
+    /// starts), as every computation runs: refused at once with [`ServiceError::Overloaded`]
+    /// when the queue is full, and a panic becomes [`ServiceError::Internal`] (logged here,
+    /// never shown to the client).
+    pub async fn run_job<T, F>(&self, job: F) -> Result<T, ServiceError>
+    where
+        T: Send + 'static,
+        F: FnOnce(Instant) -> T + Send + 'static,
+    {
+        let pool = &self.inner.pool;
+        let timeout = self.inner.job_timeout;
+        let handle = pool
+            .submit(move || {
+                let t0 = Instant::now();
+                let result = job(t0 + timeout);
+                metrics::histogram!("raceline_solver_duration_seconds")
+                    .record(t0.elapsed().as_secs_f64());
+                result
+            })
+            .map_err(|e| match e {
+                SubmitError::Full => {
+                    metrics::counter!("raceline_jobs_rejected_total").increment(1);
+                    ServiceError::Overloaded {
+                        workers: pool.workers(),
+                        queue: pool.capacity(),
+                        retry_after_s: 1,
+                    }
+                }
+                SubmitError::ShutDown => ServiceError::ShuttingDown,
+            })?;
+        handle.await.map_err(|JobPanicked| {
+            tracing::error!("a job panicked; answering with an internal error");
+            ServiceError::Internal
+        })
     }
 }
 
