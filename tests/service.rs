@@ -1,0 +1,876 @@
+//! End-to-end tests of `raceline serve` against real listeners on 127.0.0.1:0.
+//!
+//! Modules (one test binary):
+//! - `equivalence`: REST = gRPC = the library for the same input; cached = uncached byte for
+//!   byte; CSV body = JSON body; `include` filters parts without recomputing.
+//! - `concurrency`: N identical concurrent requests run the pipeline once; a full queue is a
+//!   503 / RESOURCE_EXHAUSTED at once; shutdown lets the in-flight job finish.
+//! - `errors`: each bad-input class gets its status, code, field and message, and the server
+//!   stays up; a panicking job is a 500 without internals.
+//! - `ops`: health, readiness, metrics, gRPC health and reflection.
+//!
+//! No wall-clock thresholds: "at once" is shown by answering while every worker is held.
+//! Fixtures are synthetic ovals made here.
+
+use std::net::SocketAddr;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use bytes::Bytes;
+use http_body_util::{BodyExt, Full};
+use hyper::StatusCode;
+use hyper_util::client::legacy::Client;
+use hyper_util::rt::TokioExecutor;
+use raceline::server::proto;
+use raceline::server::proto::raceline_client::RacelineClient;
+use raceline::server::{AppState, ServeConfig, ServeError};
+use serde_json::{json, Value};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+// ---- fixtures -----------------------------------------------------------------------------
+
+/// A stadium oval: two straights of `straight_m` joined by half circles of `radius_m`,
+/// counter-clockwise, a point every ~5 m, `half_width_m` to each side.
+fn oval(straight_m: f64, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
+    let length = 2.0 * straight_m + 2.0 * std::f64::consts::PI * radius_m;
+    let n = (length / 5.0).round() as usize;
+    let arc = std::f64::consts::PI * radius_m;
+    (0..n)
+        .map(|i| {
+            let s = length * i as f64 / n as f64;
+            let (x, y) = if s < straight_m {
+                (s - straight_m / 2.0, -radius_m)
+            } else if s < straight_m + arc {
+                let a = (s - straight_m) / radius_m - std::f64::consts::FRAC_PI_2;
+                (straight_m / 2.0 + radius_m * a.cos(), radius_m * a.sin())
+            } else if s < 2.0 * straight_m + arc {
+                (straight_m / 2.0 - (s - straight_m - arc), radius_m)
+            } else {
+                let a = (s - 2.0 * straight_m - arc) / radius_m + std::f64::consts::FRAC_PI_2;
+                (-straight_m / 2.0 + radius_m * a.cos(), radius_m * a.sin())
+            };
+            [x, y, half_width_m, half_width_m]
+        })
+        .collect()
+}
+
+/// The standard fixture: ~777 m long, 10 m wide.
+fn track_points() -> Vec<[f64; 4]> {
+    oval(200.0, 60.0, 5.0)
+}
+
+fn track_json(points: &[[f64; 4]]) -> Value {
+    let points: Vec<Value> = points
+        .iter()
+        .map(|[x, y, r, l]| json!({"x_m": x, "y_m": y, "w_tr_right_m": r, "w_tr_left_m": l}))
+        .collect();
+    json!({ "points": points })
+}
+
+fn track_csv(points: &[[f64; 4]]) -> String {
+    let mut out = String::from("# x_m,y_m,w_tr_right_m,w_tr_left_m\n");
+    for [x, y, r, l] in points {
+        out.push_str(&format!("{x},{y},{r},{l}\n"));
+    }
+    out
+}
+
+fn track_proto(points: &[[f64; 4]]) -> proto::Track {
+    proto::Track {
+        points: points
+            .iter()
+            .map(|[x, y, r, l]| proto::TrackPoint {
+                x_m: *x,
+                y_m: *y,
+                w_tr_right_m: *r,
+                w_tr_left_m: *l,
+            })
+            .collect(),
+    }
+}
+
+/// A quick, still real, optimization: a few control points and iterations.
+fn quick_options() -> Value {
+    json!({ "step_m": 5.0, "control_points": 24, "iterations": 3 })
+}
+
+fn quick_options_proto() -> proto::Options {
+    proto::Options {
+        step_m: Some(5.0),
+        control_points: Some(24),
+        iterations: Some(3),
+        ..Default::default()
+    }
+}
+
+fn optimize_body() -> Value {
+    json!({ "track": track_json(&track_points()), "options": quick_options() })
+}
+
+// ---- a server under test ------------------------------------------------------------------
+
+struct Server {
+    http: SocketAddr,
+    grpc: SocketAddr,
+    state: AppState,
+    stop: Option<oneshot::Sender<()>>,
+    task: JoinHandle<Result<(), ServeError>>,
+}
+
+fn config(workers: usize, queue: usize) -> ServeConfig {
+    ServeConfig {
+        workers,
+        queue,
+        ..ServeConfig::default()
+    }
+}
+
+async fn start(config: ServeConfig) -> Server {
+    let http = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());
+    let state = AppState::new(&config);
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(raceline::server::serve(
+        state.clone(),
+        http,
+        grpc,
+        async move {
+            let _ = stopped.await;
+        },
+    ));
+    Server {
+        http: http_addr,
+        grpc: grpc_addr,
+        state,
+        stop: Some(stop),
+        task,
+    }
+}
+
+impl Server {
+    async fn stop(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.await.unwrap().unwrap();
+    }
+
+    async fn grpc_client(&self) -> RacelineClient<tonic::transport::Channel> {
+        RacelineClient::connect(format!("http://{}", self.grpc))
+            .await
+            .unwrap()
+    }
+}
+
+struct Reply {
+    status: StatusCode,
+    headers: hyper::HeaderMap,
+    body: Bytes,
+}
+
+impl Reply {
+    fn json(&self) -> Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {:?}", String::from_utf8_lossy(&self.body)))
+    }
+    fn cache(&self) -> &str {
+        self.headers
+            .get("x-raceline-cache")
+            .map(|v| v.to_str().unwrap())
+            .unwrap_or("-")
+    }
+}
+
+async fn request(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    content_type: &str,
+    body: Vec<u8>,
+) -> Reply {
+    let client = Client::builder(TokioExecutor::new()).build_http::<Full<Bytes>>();
+    let req = hyper::Request::builder()
+        .method(method)
+        .uri(format!("http://{addr}{path}"))
+        .header("content-type", content_type)
+        .body(Full::new(Bytes::from(body)))
+        .unwrap();
+    let response = client.request(req).await.unwrap();
+    let status = response.status();
+    let headers = response.headers().clone();
+    let body = response.into_body().collect().await.unwrap().to_bytes();
+    Reply {
+        status,
+        headers,
+        body,
+    }
+}
+
+async fn post_json(addr: SocketAddr, path: &str, body: &Value) -> Reply {
+    request(
+        addr,
+        "POST",
+        path,
+        "application/json",
+        serde_json::to_vec(body).unwrap(),
+    )
+    .await
+}
+
+async fn post_owned(addr: SocketAddr, path: &'static str, body: Value) -> Reply {
+    post_json(addr, path, &body).await
+}
+
+async fn get(addr: SocketAddr, path: &str) -> Reply {
+    request(addr, "GET", path, "application/json", Vec::new()).await
+}
+
+/// Occupies every worker with jobs that wait on the returned gate.
+struct Gate {
+    open: mpsc::Sender<()>,
+    jobs: Vec<JoinHandle<()>>,
+}
+
+async fn hold_workers(state: &AppState, n: usize) -> Gate {
+    let (open, wait) = mpsc::channel::<()>();
+    let wait = Arc::new(Mutex::new(wait));
+    let jobs = (0..n)
+        .map(|_| {
+            let (state, wait) = (state.clone(), Arc::clone(&wait));
+            tokio::spawn(async move {
+                state
+                    .run_job(move |_| {
+                        let _ = wait.lock().unwrap().recv();
+                    })
+                    .await
+                    .unwrap();
+            })
+        })
+        .collect();
+    until(|| state.pool().running() == n).await;
+    Gate { open, jobs }
+}
+
+impl Gate {
+    async fn release(self) {
+        for _ in 0..self.jobs.len() {
+            let _ = self.open.send(());
+        }
+        for j in self.jobs {
+            j.await.unwrap();
+        }
+    }
+}
+
+/// Waits for a condition that other tasks make true (no timing assumption; a broken server
+/// fails the test by hanging the bounded loop out).
+async fn until(mut condition: impl FnMut() -> bool) {
+    for _ in 0..100_000 {
+        if condition() {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    panic!("condition never became true");
+}
+
+// ---- equivalence --------------------------------------------------------------------------
+
+/// Drops wall-clock parts, which differ between runs by nature.
+fn without_timings(mut v: Value) -> Value {
+    if let Some(o) = v.as_object_mut() {
+        o.remove("timings_ms");
+    }
+    v
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rest_grpc_and_library_give_the_same_numbers() {
+    // Separate servers, so neither answer is the other's cache hit.
+    let (a, b) = (start(config(1, 4)).await, start(config(1, 4)).await);
+    let rest = post_json(a.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(rest.status, StatusCode::OK, "{:?}", rest.body);
+    assert_eq!(rest.cache(), "miss");
+    let rest = rest.json();
+
+    let mut client = b.grpc_client().await;
+    let request = proto::OptimizeRequest {
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(quick_options_proto()),
+    };
+    let response = client.optimize(request).await.unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "miss");
+    let grpc = response.into_inner();
+
+    assert_eq!(rest["track_hash"], json!(grpc.track_hash));
+    let m = grpc.metrics.unwrap();
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64().unwrap(),
+        m.lap_time_s
+    );
+    assert_eq!(
+        rest["metrics"]["kappa_sq_integral"].as_f64().unwrap(),
+        m.kappa_sq_integral
+    );
+    let path = grpc.path.unwrap();
+    assert_eq!(
+        serde_json::from_value::<Vec<f64>>(rest["path"]["vx_mps"].clone()).unwrap(),
+        path.vx_mps
+    );
+    assert_eq!(
+        serde_json::from_value::<Vec<f64>>(rest["path"]["x_m"].clone()).unwrap(),
+        path.x_m
+    );
+    assert_eq!(
+        rest["max_track_limit_violation_m"].as_f64(),
+        grpc.max_track_limit_violation_m
+    );
+    assert_eq!(rest["solver"]["status"], json!(grpc.solver.unwrap().status));
+    let points = grpc.spline.unwrap().control_points;
+    let first: Vec<f64> = points[0]
+        .values
+        .iter()
+        .map(|v| match v.kind {
+            Some(prost_types::value::Kind::NumberValue(x)) => x,
+            _ => f64::NAN,
+        })
+        .collect();
+    assert_eq!(json!(first), rest["spline"]["control_points"][0]);
+
+    // The library, directly: the same document but for timings.
+    let problem = raceline::Problem {
+        track: raceline::Track::new(
+            track_points()
+                .iter()
+                .map(|[x, y, r, l]| raceline::TrackPoint {
+                    x_m: *x,
+                    y_m: *y,
+                    w_tr_right_m: *r,
+                    w_tr_left_m: *l,
+                })
+                .collect(),
+        )
+        .unwrap(),
+        vehicle: raceline::Vehicle::default(),
+        options: raceline::Options::new(serde_json::from_value(quick_options()).unwrap()).unwrap(),
+    };
+    let mut library = serde_json::to_value(raceline::optimize(&problem).unwrap()).unwrap();
+    library["track_hash"] = rest["track_hash"].clone();
+    assert_eq!(without_timings(library), without_timings(rest));
+    a.stop().await;
+    b.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cache_hit_returns_the_bytes_of_the_miss() {
+    let s = start(config(1, 4)).await;
+    let miss = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    let hit = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!((miss.status, hit.status), (StatusCode::OK, StatusCode::OK));
+    assert_eq!((miss.cache(), hit.cache()), ("miss", "hit"));
+    assert_eq!(
+        miss.body, hit.body,
+        "a hit must be byte-identical to the miss"
+    );
+    assert_eq!(s.state.pipeline_runs(), 1);
+
+    // `include` filters the same entry: no new computation, only the parts asked for.
+    let metrics_only = post_json(
+        s.http,
+        "/v1/optimize?include=metrics,solver",
+        &optimize_body(),
+    )
+    .await;
+    assert_eq!(metrics_only.cache(), "hit");
+    let doc = metrics_only.json();
+    let keys: Vec<&str> = doc
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .collect();
+    assert_eq!(keys.len(), 3, "{keys:?}");
+    assert!(keys.contains(&"track_hash") && keys.contains(&"metrics") && keys.contains(&"solver"));
+    assert_eq!(doc["metrics"], miss.json()["metrics"]);
+    let mut body = optimize_body();
+    body["options"]["include"] = json!(["metrics"]);
+    let again = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(again.json()["metrics"], doc["metrics"]);
+
+    // gRPC hits the same entry.
+    let mut client = s.grpc_client().await;
+    let response = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(quick_options_proto()),
+        })
+        .await
+        .unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    assert_eq!(s.state.pipeline_runs(), 1);
+
+    // A different option is a different computation.
+    let mut other = optimize_body();
+    other["options"]["iterations"] = json!(2);
+    assert_eq!(
+        post_json(s.http, "/v1/optimize", &other).await.cache(),
+        "miss"
+    );
+    assert_eq!(s.state.pipeline_runs(), 2);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_csv_body_is_the_same_problem_as_its_json() {
+    let s = start(config(1, 4)).await;
+    let json_reply = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(json_reply.status, StatusCode::OK);
+    let csv = request(
+        s.http,
+        "POST",
+        "/v1/optimize?step_m=5&control_points=24&iterations=3",
+        "text/csv",
+        track_csv(&track_points()).into_bytes(),
+    )
+    .await;
+    assert_eq!(csv.status, StatusCode::OK, "{:?}", csv.body);
+    assert_eq!(
+        csv.cache(),
+        "hit",
+        "the same checked inputs must give the same key"
+    );
+    assert_eq!(csv.body, json_reply.body);
+    s.stop().await;
+}
+
+// ---- concurrency --------------------------------------------------------------------------
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_identical_requests_run_the_pipeline_once() {
+    let s = start(config(1, 4)).await;
+    let gate = hold_workers(&s.state, 1).await;
+    let requests: Vec<_> = (0..8)
+        .map(|_| tokio::spawn(post_owned(s.http, "/v1/optimize", optimize_body())))
+        .collect();
+    // One job is queued behind the held worker; the other seven wait on it.
+    until(|| s.state.pool().queued() == 1).await;
+    gate.release().await;
+    let mut bodies = Vec::new();
+    for r in requests {
+        let r = r.await.unwrap();
+        assert_eq!(r.status, StatusCode::OK);
+        bodies.push(r.body);
+    }
+    assert_eq!(s.state.pipeline_runs(), 1);
+    assert!(bodies.windows(2).all(|w| w[0] == w[1]));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_is_refused_at_once_and_the_server_recovers() {
+    let s = start(config(1, 0)).await;
+    let gate = hold_workers(&s.state, 1).await;
+    // Answered while the only worker is still held: the request did not wait for it.
+    let refused = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(refused.headers.get("retry-after").is_some());
+    assert_eq!(refused.json()["error"]["code"], "overloaded");
+    assert_eq!(
+        get(s.http, "/readyz").await.status,
+        StatusCode::SERVICE_UNAVAILABLE
+    );
+    let mut client = s.grpc_client().await;
+    let status = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(quick_options_proto()),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+    assert_eq!(s.state.pipeline_runs(), 0);
+    gate.release().await;
+    assert_eq!(get(s.http, "/readyz").await.status, StatusCode::OK);
+    assert_eq!(
+        post_json(s.http, "/v1/optimize", &optimize_body())
+            .await
+            .status,
+        StatusCode::OK
+    );
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_finishes_the_in_flight_job() {
+    let mut s = start(config(1, 2)).await;
+    let gate = hold_workers(&s.state, 1).await;
+    let in_flight = tokio::spawn(post_owned(s.http, "/v1/optimize", optimize_body()));
+    until(|| s.state.pool().queued() == 1).await;
+    let _ = s.stop.take().unwrap().send(());
+    until(|| s.state.is_draining()).await;
+    gate.release().await;
+    let reply = in_flight.await.unwrap();
+    assert_eq!(reply.status, StatusCode::OK, "{:?}", reply.body);
+    assert_eq!(reply.json()["solver"]["status"].as_str().is_some(), true);
+    s.task.await.unwrap().unwrap();
+}
+
+// ---- errors -------------------------------------------------------------------------------
+
+async fn expect_error(
+    s: &Server,
+    path: &str,
+    body: &Value,
+    status: StatusCode,
+    code: &str,
+    field: Option<&str>,
+    says: &str,
+) {
+    let reply = post_json(s.http, path, body).await;
+    assert_eq!(
+        reply.status,
+        status,
+        "{:?}",
+        String::from_utf8_lossy(&reply.body)
+    );
+    let error = &reply.json()["error"];
+    assert_eq!(error["code"], code, "{error}");
+    if let Some(field) = field {
+        assert_eq!(error["field"], field, "{error}");
+    }
+    assert!(
+        error["message"].as_str().unwrap().contains(says),
+        "{error} should say {says:?}"
+    );
+    assert_eq!(
+        get(s.http, "/healthz").await.status,
+        StatusCode::OK,
+        "the server must stay up"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_requests_are_400s_that_name_the_field() {
+    let s = start(config(1, 4)).await;
+    let bad = StatusCode::BAD_REQUEST;
+    let mut body = optimize_body();
+    body["vehicel"] = json!({});
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("vehicel"),
+        "unknown field",
+    )
+    .await;
+    let mut body = optimize_body();
+    body["options"]["stepm"] = json!(3);
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("options.stepm"),
+        "unknown field",
+    )
+    .await;
+    let mut body = optimize_body();
+    body["track"]["points"][3]["x_m"] = json!("east");
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("track.points[3].x_m"),
+        "invalid type",
+    )
+    .await;
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &json!({"options": {}}),
+        bad,
+        "invalid_input",
+        Some("track"),
+        "missing field",
+    )
+    .await;
+    let mut body = optimize_body();
+    body["vehicle"] = json!({"accel_mps2": -1.0});
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("vehicle.accel_mps2"),
+        "-1",
+    )
+    .await;
+    let mut body = optimize_body();
+    body["options"]["step_m"] = json!(0.0);
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("options.step_m"),
+        "got 0",
+    )
+    .await;
+    let mut body = optimize_body();
+    body["options"]["include"] = json!(["lap"]);
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        bad,
+        "invalid_input",
+        Some("options.include"),
+        "\"lap\"",
+    )
+    .await;
+
+    let reply = request(
+        s.http,
+        "POST",
+        "/v1/optimize",
+        "application/json",
+        b"{\"track\": ".to_vec(),
+    )
+    .await;
+    assert_eq!(
+        (reply.status, reply.json()["error"]["field"].clone()),
+        (bad, json!("body"))
+    );
+    let reply = request(
+        s.http,
+        "POST",
+        "/v1/optimize",
+        "application/xml",
+        b"<track/>".to_vec(),
+    )
+    .await;
+    assert_eq!(reply.status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let reply = request(
+        s.http,
+        "POST",
+        "/v1/optimize?colour=red",
+        "text/csv",
+        b"1,2,3,4\n".to_vec(),
+    )
+    .await;
+    assert_eq!(
+        (reply.status, reply.json()["error"]["field"].clone()),
+        (bad, json!("query.colour"))
+    );
+
+    let mut client = s.grpc_client().await;
+    let status = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: Some(proto::Vehicle {
+                accel_mps2: Some(-1.0),
+                ..Default::default()
+            }),
+            options: None,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(
+        status.message().contains("vehicle.accel_mps2"),
+        "{}",
+        status.message()
+    );
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_track_point_is_a_400_naming_the_point() {
+    let s = start(config(1, 4)).await;
+    let mut body = optimize_body();
+    body["track"]["points"][5]["w_tr_left_m"] = json!(-2.0);
+    let reply = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(reply.status, StatusCode::BAD_REQUEST);
+    let field = reply.json()["error"]["field"].as_str().unwrap().to_string();
+    assert!(field.starts_with("track.points[5]"), "{field}");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_over_the_limit_is_a_413() {
+    let s = start(ServeConfig {
+        max_body_mb: 1,
+        ..config(1, 4)
+    })
+    .await;
+    let big = vec![b' '; 2 << 20];
+    let reply = request(s.http, "POST", "/v1/optimize", "application/json", big).await;
+    assert_eq!(reply.status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert_eq!(reply.json()["error"]["code"], "payload_too_large");
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_too_narrow_for_the_car_is_a_422() {
+    let s = start(config(1, 4)).await;
+    let body = json!({ "track": track_json(&oval(200.0, 60.0, 0.8)), "options": quick_options() });
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &body,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "infeasible",
+        None,
+        "infeasible",
+    )
+    .await;
+    let mut client = s.grpc_client().await;
+    let status = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&oval(200.0, 60.0, 0.8))),
+            vehicle: None,
+            options: Some(quick_options_proto()),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_past_its_deadline_is_a_504() {
+    let s = start(ServeConfig {
+        job_timeout_ms: 0,
+        ..config(1, 4)
+    })
+    .await;
+    expect_error(
+        &s,
+        "/v1/optimize",
+        &optimize_body(),
+        StatusCode::GATEWAY_TIMEOUT,
+        "deadline_exceeded",
+        None,
+        "deadline",
+    )
+    .await;
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_job_is_a_500_without_internals_and_the_server_goes_on() {
+    let s = start(config(1, 0)).await;
+    let error = s
+        .state
+        .run_job(|_| -> u32 { panic!("secret internals") })
+        .await
+        .unwrap_err();
+    let response = raceline::server::rest::error_response(&error);
+    assert_eq!(response.status(), StatusCode::INTERNAL_SERVER_ERROR);
+    let body = response.into_body().collect().await.unwrap().to_bytes();
+    assert!(!String::from_utf8_lossy(&body).contains("secret"));
+    let status = raceline::server::grpc::status_of(&error);
+    assert_eq!(status.code(), tonic::Code::Internal);
+    assert!(!status.message().contains("secret"));
+    // The one worker survived the panic.
+    assert_eq!(s.state.run_job(|_| 5).await.unwrap(), 5);
+    assert_eq!(
+        post_json(s.http, "/v1/optimize", &optimize_body())
+            .await
+            .status,
+        StatusCode::OK
+    );
+    s.stop().await;
+}
+
+// ---- ops ----------------------------------------------------------------------------------
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_readiness_metrics_and_grpc_health() {
+    let s = start(config(1, 4)).await;
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    assert_eq!(get(s.http, "/readyz").await.status, StatusCode::OK);
+    assert_eq!(get(s.http, "/nowhere").await.status, StatusCode::NOT_FOUND);
+    let _ = post_json(s.http, "/v1/optimize", &json!({"bad": 1})).await;
+    let metrics = get(s.http, "/metrics").await;
+    let text = String::from_utf8_lossy(&metrics.body);
+    for name in [
+        "raceline_requests_total",
+        "raceline_request_duration_seconds_bucket",
+        "raceline_queue_depth",
+        "raceline_cache_entries",
+    ] {
+        assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
+    }
+
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    for service in ["", "raceline.v1.Raceline"] {
+        let reply = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            reply.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_lists_the_service() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let s = start(config(1, 4)).await;
+    let mut client = ServerReflectionClient::new(
+        tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap(),
+    );
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = client
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = stream.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else {
+        panic!("{reply:?}")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.contains(&"raceline.v1.Raceline".to_string()),
+        "{names:?}"
+    );
+    s.stop().await;
+}
