@@ -125,8 +125,6 @@ impl Vehicle {
 
 impl Default for Vehicle {
     fn default() -> Self {
-        Vehicle {
-            params: VehicleParams::default(),
-        }
+        Vehicle { params: VehicleParams::default() }
     }
 }
