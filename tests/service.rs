@@ -366,6 +366,30 @@ async fn rest_grpc_and_library_give_the_same_numbers() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rest_and_the_cli_give_the_same_document() {
+    let s = start(config(1, 4)).await;
+    let rest = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(rest.status, StatusCode::OK);
+    let dir = std::env::temp_dir().join(format!("raceline-service-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("oval.csv");
+    std::fs::write(&file, track_csv(&track_points())).unwrap();
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
+        .arg("optimize")
+        .arg(&file)
+        .args(["--json", "--step-m", "5", "--control-points", "24", "--iterations", "3"])
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let mut cli: Value = serde_json::from_slice(&output.stdout).unwrap();
+    let rest = rest.json();
+    cli["track_hash"] = rest["track_hash"].clone();
+    assert_eq!(without_timings(cli), without_timings(rest));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cache_hit_returns_the_bytes_of_the_miss() {
     let s = start(config(1, 4)).await;
     let miss = post_json(s.http, "/v1/optimize", &optimize_body()).await;
