@@ -377,11 +377,23 @@ async fn rest_and_the_cli_give_the_same_document() {
     let output = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
         .arg("optimize")
         .arg(&file)
-        .args(["--json", "--step-m", "5", "--control-points", "24", "--iterations", "3"])
+        .args([
+            "--json",
+            "--step-m",
+            "5",
+            "--control-points",
+            "24",
+            "--iterations",
+            "3",
+        ])
         .output()
         .unwrap();
     let _ = std::fs::remove_dir_all(&dir);
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let mut cli: Value = serde_json::from_slice(&output.stdout).unwrap();
     let rest = rest.json();
     cli["track_hash"] = rest["track_hash"].clone();
