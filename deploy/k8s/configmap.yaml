@@ -1,0 +1,18 @@
+# Service configuration, as environment variables (see ServeConfig in src/server/config.rs).
+# RACELINE_WORKERS must match the Deployment's CPU request: one worker per requested core.
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: raceline
+  labels:
+    app.kubernetes.io/name: raceline
+data:
+  RACELINE_HTTP: "0.0.0.0:8080"
+  RACELINE_GRPC: "0.0.0.0:50051"
+  RACELINE_WORKERS: "2"
+  RACELINE_QUEUE: "4"
+  RACELINE_JOB_TIMEOUT_MS: "30000"
+  RACELINE_CACHE_MB: "256"
+  RACELINE_MAX_BODY_MB: "8"
+  RACELINE_LOG_JSON: "true"
+  RUST_LOG: "info"
