@@ -507,7 +507,7 @@ mod tests {
             let cache = Arc::clone(&cache);
             tokio::spawn(async move {
                 cache
-                    .get_or_compute(key(5), || std::future::pending::<Result<Blob, ()>>())
+                    .get_or_compute(key(5), std::future::pending::<Result<Blob, ()>>)
                     .await
             })
         };

@@ -553,7 +553,7 @@ async fn shutdown_finishes_the_in_flight_job() {
     gate.release().await;
     let reply = in_flight.await.unwrap();
     assert_eq!(reply.status, StatusCode::OK, "{:?}", reply.body);
-    assert_eq!(reply.json()["solver"]["status"].as_str().is_some(), true);
+    assert!(reply.json()["solver"]["status"].as_str().is_some());
     s.task.await.unwrap().unwrap();
 }
 

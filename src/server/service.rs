@@ -100,9 +100,9 @@ impl Include {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Output {
     /// The result of `optimize`.
-    Optimize(Solution),
+    Optimize(Box<Solution>),
     /// The result of `evaluate`.
-    Evaluate(Evaluation),
+    Evaluate(Box<Evaluation>),
 }
 
 /// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
@@ -119,8 +119,8 @@ pub struct Computed {
 
 #[derive(Debug)]
 enum ProtoDoc {
-    Optimize(proto::OptimizeResponse),
-    Evaluate(proto::EvaluateResponse),
+    Optimize(Box<proto::OptimizeResponse>),
+    Evaluate(Box<proto::EvaluateResponse>),
 }
 
 impl Computed {
@@ -143,10 +143,10 @@ impl Computed {
         };
         let proto = match &output {
             Output::Optimize(s) => {
-                ProtoDoc::Optimize(super::grpc::optimize_response(s, &track_hash))
+                ProtoDoc::Optimize(Box::new(super::grpc::optimize_response(s, &track_hash)))
             }
             Output::Evaluate(e) => {
-                ProtoDoc::Evaluate(super::grpc::evaluate_response(e, &track_hash))
+                ProtoDoc::Evaluate(Box::new(super::grpc::evaluate_response(e, &track_hash)))
             }
         };
         let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
@@ -201,7 +201,7 @@ impl Computed {
         let ProtoDoc::Optimize(full) = &self.proto else {
             return None;
         };
-        let mut m = full.clone();
+        let mut m = (**full).clone();
         let keep = |name: &str| include.wants(name);
         if !keep("spline") {
             m.spline = None;
@@ -235,7 +235,7 @@ impl Computed {
         let ProtoDoc::Evaluate(full) = &self.proto else {
             return None;
         };
-        let mut m = full.clone();
+        let mut m = (**full).clone();
         if !include.wants("path") {
             m.path = None;
         }
@@ -344,7 +344,10 @@ impl AppState {
         };
         self.compute(key, move |deadline| {
             let solution = optimize_until(&problem, Some(deadline))?;
-            Ok(Computed::new(track_hash, Output::Optimize(solution)))
+            Ok(Computed::new(
+                track_hash,
+                Output::Optimize(Box::new(solution)),
+            ))
         })
         .await
     }
@@ -366,7 +369,10 @@ impl AppState {
         .to_hex();
         self.compute(key, move |_deadline| {
             let evaluation = evaluate(&line, track.as_ref(), &vehicle, step_m)?;
-            Ok(Computed::new(track_hash, Output::Evaluate(evaluation)))
+            Ok(Computed::new(
+                track_hash,
+                Output::Evaluate(Box::new(evaluation)),
+            ))
         })
         .await
     }
