@@ -29,7 +29,15 @@ pub const FINE_M: f64 = 0.05;
 /// Local clearance minima below `m + CUT_BAND_M` become cut rows.
 pub const CUT_BAND_M: f64 = 0.01;
 
-fn limit_row(knots: &PeriodicKnots, u: f64, q: [f64; 2], edge: [f64; 2], m: f64, inside: bool, left: bool) -> Option<LimitRow> {
+fn limit_row(
+    knots: &PeriodicKnots,
+    u: f64,
+    q: [f64; 2],
+    edge: [f64; 2],
+    m: f64,
+    inside: bool,
+    left: bool,
+) -> Option<LimitRow> {
     let d = [q[0] - edge[0], q[1] - edge[1]];
     let len = d[0].hypot(d[1]);
     if len < 1e-9 {
@@ -38,12 +46,25 @@ fn limit_row(knots: &PeriodicKnots, u: f64, q: [f64; 2], edge: [f64; 2], m: f64,
     let s = if inside { 1.0 / len } else { -1.0 / len };
     let g = [d[0] * s, d[1] * s];
     let (span, b) = knots.basis(u);
-    Some(LimitRow { u, span, b0: b[0], g, bound: g[0] * edge[0] + g[1] * edge[1] + m, left })
+    Some(LimitRow {
+        u,
+        span,
+        b0: b[0],
+        g,
+        bound: g[0] * edge[0] + g[1] * edge[1] + m,
+        left,
+    })
 }
 
 /// Edge-matched rows at the parameters `us` of the reference spline: left then right for
 /// each parameter. Fails with [`Error::Infeasible`] where the track is too narrow.
-pub fn station_rows(reference: &PeriodicSpline, us: &[f64], geo: &TrackGeometry, m: f64, s_of_u: impl Fn(f64) -> f64) -> Result<Vec<LimitRow>> {
+pub fn station_rows(
+    reference: &PeriodicSpline,
+    us: &[f64],
+    geo: &TrackGeometry,
+    m: f64,
+    s_of_u: impl Fn(f64) -> f64,
+) -> Result<Vec<LimitRow>> {
     let mut rows = Vec::with_capacity(2 * us.len());
     for &u in us {
         let c = reference.eval(u);
@@ -76,6 +97,15 @@ pub fn station_rows(reference: &PeriodicSpline, us: &[f64], geo: &TrackGeometry,
     Ok(rows)
 }
 
+/// How a dense check finds where along the track a spline point is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Hints {
+    /// The spline's parameter is the centre line's chord length (splines fitted here).
+    Parameter,
+    /// Follow the line along the track from a global search at its start (foreign lines).
+    Follow,
+}
+
 /// Result of a dense check.
 #[derive(Debug, Clone)]
 pub struct DenseCheck {
@@ -90,6 +120,11 @@ pub struct DenseCheck {
 /// vertex, where it jumps to a neighbouring segment).
 const TRACK_WINDOW: usize = 2;
 
+/// Coarse samples between full-window searches.
+const RESYNC: usize = 8;
+/// Segments searched on each side of the previous nearest one between coarse samples.
+const COARSE_TRACK_WINDOW: usize = 3;
+
 /// Check `spline` densely against the raw edges with clearance `m`.
 ///
 /// Coarse samples every [`COARSE_M`]: clearance is Lipschitz (|T'| ≤ 1.2 assumed), so only
@@ -100,7 +135,12 @@ const TRACK_WINDOW: usize = 2;
 /// interpolation between samples errs by at most `|T''| MID_M² / 8` (< 2 mm). Where the
 /// nearest point is a vertex (a kink of the clearance, the sharp inside vertices), the
 /// neighbourhood is resampled again every [`FINE_M`].
-pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> DenseCheck {
+pub fn dense_check(
+    spline: &PeriodicSpline,
+    geo: &TrackGeometry,
+    m: f64,
+    hints: Hints,
+) -> DenseCheck {
     let poly = PolySpline::new(spline);
     let t0 = spline.knots.start();
     let period = spline.knots.period();
@@ -110,10 +150,26 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> Dens
     let mut min_cl = f64::INFINITY;
     let mut flagged = vec![false; n];
     let mut segs = vec![[0usize; 2]; n];
+    let mut prev = None;
+    let mut tracked = [0usize; 2];
     for k in 0..n {
         let u = t0 + k as f64 * h;
-        let hint = geo.hint(u);
-        let (c, sg) = geo.clearance_near(poly.eval(u).p, [hint, hint], geo.window);
+        let q = poly.eval(u).p;
+        // a full-window search every RESYNC samples, tracking the nearest segments between
+        let (c, sg) = if k % RESYNC == 0 {
+            let hint = match hints {
+                Hints::Parameter => geo.hint(u),
+                Hints::Follow => {
+                    let h = geo.locate(q, prev);
+                    prev = Some(h);
+                    h
+                }
+            };
+            geo.clearance_near(q, [hint, hint], geo.window)
+        } else {
+            geo.clearance_near(q, tracked, COARSE_TRACK_WINDOW)
+        };
+        tracked = sg;
         min_cl = min_cl.min(c.min());
         flagged[k] = c.min() < band;
         segs[k] = sg;
@@ -135,10 +191,10 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> Dens
             i += 1;
         }
         let u_end = t0 + (start + i - 1) as f64 * h + 0.5 * h;
-        let steps = (((u_end - u_start) / h) as usize) * mid_sub;
+        let steps = (((u_end - u_start) / h).round().max(1.0) as usize) * mid_sub;
         let hm = (u_end - u_start) / steps as f64;
         run.clear();
-        let mut sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
+        let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<(f64, [f64; 2], Clearance)>| {
             let q = poly.eval(u).p;
             let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
             *hints = sg;
@@ -168,10 +224,21 @@ pub fn dense_check(spline: &PeriodicSpline, geo: &TrackGeometry, m: f64) -> Dens
                 if lo && hi && v < m + CUT_BAND_M {
                     let (u, q, c) = run[j];
                     let edge = if side { c.left_point } else { c.right_point };
-                    cuts.extend(limit_row(&spline.knots, spline.knots.wrap(u), q, edge, m, v > 0.0, side));
+                    cuts.extend(limit_row(
+                        &spline.knots,
+                        spline.knots.wrap(u),
+                        q,
+                        edge,
+                        m,
+                        v > 0.0,
+                        side,
+                    ));
                 }
             }
         }
     }
-    DenseCheck { min_clearance_m: min_cl, cuts }
+    DenseCheck {
+        min_clearance_m: min_cl,
+        cuts,
+    }
 }
