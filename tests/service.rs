@@ -1,8 +1,8 @@
 //! End-to-end tests of `raceline serve` against real listeners on 127.0.0.1:0.
 //!
 //! Modules (one test binary):
-//! - `equivalence`: REST = gRPC = the library for the same input; cached = uncached byte for
-//!   byte; CSV body = JSON body; `include` filters parts without recomputing.
+//! - `equivalence`: REST = gRPC = the library = the CLI for the same input; proto3 JSON of the
+//!   gRPC messages = the REST JSON; cached = uncached byte for byte; CSV body = JSON body; `include` filters parts without recomputing.
 //! - `concurrency`: N identical concurrent requests run the pipeline once; a full queue is a
 //!   503 / RESOURCE_EXHAUSTED at once; shutdown lets the in-flight job finish.
 //! - `errors`: each bad-input class gets its status, code, field and message, and the server
@@ -398,6 +398,56 @@ async fn rest_and_the_cli_give_the_same_document() {
     let rest = rest.json();
     cli["track_hash"] = rest["track_hash"].clone();
     assert_eq!(without_timings(cli), without_timings(rest));
+    s.stop().await;
+}
+
+/// Every JSON number as an f64 (serde_json keeps 3 and 3.0 apart; proto3 JSON writes 3).
+fn numbers_as_f64(v: Value) -> Value {
+    match v {
+        Value::Number(n) => json!(n.as_f64().unwrap()),
+        Value::Array(a) => Value::Array(a.into_iter().map(numbers_as_f64).collect()),
+        Value::Object(o) => {
+            Value::Object(o.into_iter().map(|(k, v)| (k, numbers_as_f64(v))).collect())
+        }
+        other => other,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn proto3_json_of_the_grpc_messages_is_the_rest_json() {
+    use prost::Message;
+    use prost_reflect::{DescriptorPool, DynamicMessage, SerializeOptions};
+    let pool = DescriptorPool::decode(raceline::server::proto::FILE_DESCRIPTOR_SET).unwrap();
+
+    // The REST body parses as a proto3-JSON OptimizeRequest, to the same request.
+    let body = optimize_body();
+    let request_desc = pool
+        .get_message_by_name("raceline.v1.OptimizeRequest")
+        .unwrap();
+    let dynamic = DynamicMessage::deserialize(request_desc, body.clone()).unwrap();
+    let request = proto::OptimizeRequest::decode(dynamic.encode_to_vec().as_slice()).unwrap();
+    assert_eq!(request.track, Some(track_proto(&track_points())));
+    assert_eq!(request.options, Some(quick_options_proto()));
+
+    // The gRPC answer, printed as proto3 JSON with defaults, is the REST document.
+    let s = start(config(1, 4)).await;
+    let rest = post_json(s.http, "/v1/optimize", &body).await.json();
+    let grpc = s
+        .grpc_client()
+        .await
+        .optimize(request)
+        .await
+        .unwrap()
+        .into_inner();
+    let response_desc = pool
+        .get_message_by_name("raceline.v1.OptimizeResponse")
+        .unwrap();
+    let dynamic = DynamicMessage::decode(response_desc, grpc.encode_to_vec().as_slice()).unwrap();
+    let options = SerializeOptions::new().skip_default_fields(false);
+    let printed = dynamic
+        .serialize_with_options(serde_json::value::Serializer, &options)
+        .unwrap();
+    assert_eq!(numbers_as_f64(printed), numbers_as_f64(rest));
     s.stop().await;
 }
 
