@@ -4,7 +4,8 @@
 //! - `equivalence`: REST = gRPC = the library = the CLI for the same input; proto3 JSON of the
 //!   gRPC messages = the REST JSON; cached = uncached byte for byte; CSV body = JSON body; `include` filters parts without recomputing.
 //! - `concurrency`: N identical concurrent requests run the pipeline once; a full queue is a
-//!   503 / RESOURCE_EXHAUSTED at once; shutdown lets the in-flight job finish.
+//!   503 / RESOURCE_EXHAUSTED at once; shutdown (the future, and a real
+//!   SIGTERM) lets the in-flight job finish.
 //! - `errors`: each bad-input class gets its status, code, field and message, and the server
 //!   stays up; a panicking job is a 500 without internals.
 //! - `ops`: health, readiness, metrics, gRPC health and reflection.
@@ -605,6 +606,30 @@ async fn shutdown_finishes_the_in_flight_job() {
     assert_eq!(reply.status, StatusCode::OK, "{:?}", reply.body);
     assert!(reply.json()["solver"]["status"].as_str().is_some());
     s.task.await.unwrap().unwrap();
+}
+
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_drains_the_in_flight_job_and_stops() {
+    // The handler is installed by this call, before the signal is sent.
+    let signal = raceline::server::shutdown::terminate_signal();
+    let http = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = http.local_addr().unwrap();
+    let state = AppState::new(&config(1, 2));
+    let task = tokio::spawn(raceline::server::serve(state.clone(), http, grpc, signal));
+    let gate = hold_workers(&state, 1).await;
+    let in_flight = tokio::spawn(post_owned(addr, "/v1/optimize", optimize_body()));
+    until(|| state.pool().queued() == 1).await;
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &std::process::id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    until(|| state.is_draining()).await;
+    gate.release().await;
+    assert_eq!(in_flight.await.unwrap().status, StatusCode::OK);
+    task.await.unwrap().unwrap();
 }
 
 // ---- errors -------------------------------------------------------------------------------

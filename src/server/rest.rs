@@ -19,6 +19,7 @@ use axum::routing::{get, post};
 use axum::serve::ListenerExt;
 use axum::Router;
 use bytes::Bytes;
+use http_body_util::BodyExt;
 use serde::Deserialize;
 use serde_json::{Map, Value};
 use tokio::net::TcpListener;
@@ -265,27 +266,45 @@ fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ServiceError> {
     }
 }
 
+/// Past the limit, read and drop up to this much more before answering 413, so the client
+/// has finished sending and sees the answer (closing on unread data resets the connection).
+/// A body declared or found larger than that is cut off at once.
+const DRAIN_CAP_BYTES: usize = 16 << 20;
+
 async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<Bytes, ServiceError> {
+    let too_large = ServiceError::PayloadTooLarge { limit_bytes: limit };
+    let hard_cap = limit.saturating_add(DRAIN_CAP_BYTES) as u64;
     let declared = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit as u64) {
-        return Err(ServiceError::PayloadTooLarge { limit_bytes: limit });
+    if declared.is_some_and(|n| n > hard_cap) {
+        return Err(too_large);
     }
-    axum::body::to_bytes(body, limit).await.map_err(|e| {
-        let too_large = std::error::Error::source(&e)
-            .is_some_and(|s| s.is::<http_body_util::LengthLimitError>())
-            || e.to_string().contains("length limit");
-        if too_large {
-            ServiceError::PayloadTooLarge { limit_bytes: limit }
-        } else {
+    let mut body = body;
+    let mut kept = Vec::new();
+    let mut total: usize = 0;
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|e| {
             ServiceError::Core(Error::invalid(
                 "body",
                 format!("could not read the request body: {e}"),
             ))
+        })?;
+        let Ok(data) = frame.into_data() else {
+            continue;
+        };
+        total = total.saturating_add(data.len());
+        if total <= limit {
+            kept.extend_from_slice(&data);
+        } else if total as u64 > hard_cap {
+            return Err(too_large);
         }
-    })
+    }
+    if total > limit {
+        return Err(too_large);
+    }
+    Ok(Bytes::from(kept))
 }
 
 fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceError> {
