@@ -39,10 +39,14 @@ pub struct Problem {
 }
 
 /// Rows whose slack at the current iterate is below this join the QP up front, m.
-const SCREEN_SLACK_M: f64 = 0.05;
+const SCREEN_SLACK_M: f64 = 0.005;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
-const SCREEN_STRIDE: usize = 16;
+const SCREEN_STRIDE: usize = 32;
 const FIRST_STRIDE: usize = 8;
+/// Screening rounds of the first iteration (later ones screen until no row is violated).
+const FIRST_ITERATION_ROUNDS: usize = 2;
+/// A row whose dual exceeds this (objective scaled to a unit diagonal) is active.
+const DUAL_ACTIVE: f64 = 1e-9;
 /// A row a step violates joins with this many station rows on either side (same edge).
 const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
@@ -209,7 +213,9 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut cost = exact_cost(&refl.stations, &knots, &ctrl);
     let mut history = vec![cost];
     let mut active = vec![false; rows.len()];
+    let mut tight: Vec<bool> = Vec::new();
     let mut qp_count = 0;
+    let mut qp_ms = Vec::new();
     let mut iterations = 0;
     let mut last_rows;
     let mut repairing = false;
@@ -217,9 +223,6 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
     let mut check;
     loop {
         iterations += 1;
-        if std::env::var("RL_DEBUG").is_ok() {
-            eprintln!("iteration {iterations}");
-        }
         let lin = linearize(
             &refl.stations,
             &knots,
@@ -232,22 +235,27 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
         // the screened set: rows near the current line, every cut, and a sparse subset of the
         // stations that keeps every step inside the track (the GN model is nearly flat in
         // some directions, and without rows nothing bounds a step along them)
+        let stride = if iterations == 1 {
+            FIRST_STRIDE
+        } else {
+            SCREEN_STRIDE
+        };
         for (i, r) in rows.iter().enumerate() {
-            let stride = if iterations == 1 {
-                FIRST_STRIDE
-            } else {
-                SCREEN_STRIDE
-            };
-            active[i] = values[i] - r.bound < SCREEN_SLACK_M
-                || i >= n_station_rows
-                || (i / 2) % stride == 0;
+            active[i] = tight.get(i).copied().unwrap_or(false)
+                || values[i] - r.bound < SCREEN_SLACK_M
+                || (i < n_station_rows && (i / 2) % stride == 0);
         }
         // screening rounds: solve with the active rows, add any others the step violates
+        let mut rounds = 0;
         let step = loop {
+            rounds += 1;
+            let tq = Instant::now();
             let mut qp = Qp::objective(&lin, n, damping);
+            let mut qp_rows = Vec::new();
             for (i, r) in rows.iter().enumerate() {
                 if active[i] {
                     qp.push_limit(r, &knots, &dof, values[i]);
+                    qp_rows.push(i);
                 }
             }
             if opts.parameterization == Parameterization::FreeXy {
@@ -257,19 +265,8 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                 }
             }
             last_rows = active.iter().filter(|&&a| a).count();
-            let tq = Instant::now();
             let out = solve(&qp, clock.remaining_s()?);
-            if std::env::var("RL_DEBUG").is_ok() {
-                eprintln!(
-                    "qp {} rows {} iters {} {:.2} ms {} maxstep {:.3}",
-                    qp_count,
-                    qp.a.len(),
-                    out.iterations,
-                    tq.elapsed().as_secs_f64() * 1e3,
-                    out.raw_status,
-                    out.x.iter().fold(0.0f64, |a, b| a.max(b.abs()))
-                );
-            }
+            qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             qp_count += 1;
             match out.status {
                 QpStatus::Solved => {}
@@ -310,7 +307,15 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
                     }
                 }
             }
-            if added == 0 {
+            // the first iteration's step is only a start: its few remaining violations are
+            // taken up by the next iteration (they are screened in, being violated)
+            if added == 0 || (iterations == 1 && rounds >= FIRST_ITERATION_ROUNDS) {
+                // remember the rows the step leans on: the next iteration starts from them
+                tight = vec![false; rows.len()];
+                for (k, &i) in qp_rows.iter().enumerate() {
+                    tight[i] = out.z[k] > DUAL_ACTIVE
+                        || row_value(&rows[i], &knots, &trial_ctrl) - rows[i].bound < 1e-4;
+                }
                 break out.x;
             }
         };
@@ -340,21 +345,12 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             status = "solved";
         }
         clock.remaining_s()?;
-        let td = Instant::now();
         check = dense_check(
             &PeriodicSpline::new(knots.clone(), ctrl.clone()),
             &geo,
             m,
             Hints::Parameter,
         );
-        if std::env::var("RL_DEBUG").is_ok() {
-            eprintln!(
-                "dense {:.2} ms cuts {} min {:.3}",
-                td.elapsed().as_secs_f64() * 1e3,
-                check.cuts.len(),
-                check.min_clearance_m
-            );
-        }
         let mut new_cuts = 0;
         for cut in check.cuts.drain(..) {
             let dup = rows[n_station_rows..]
@@ -394,6 +390,7 @@ fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
             constraints: last_rows,
             candidate_constraints: rows.len(),
             objective_history: history,
+            qp_solve_ms: qp_ms,
         },
         min_clearance_m: check.min_clearance_m,
         fit_residual_max_m: refl.fit_residual_max_m,
@@ -459,14 +456,29 @@ fn discretize(
     Ok((path, length))
 }
 
-/// Run the QSS profile on `path`, store its speeds and accelerations there, and compute the
-/// metrics.
+/// Fill the profile into `path` and compute its metrics.
 fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle) -> Metrics {
     let profile = velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle);
-    let m = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
+    let metrics = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
     path.vx_mps = profile.vx_mps;
     path.ax_mps2 = profile.ax_mps2;
-    m
+    metrics
+}
+
+/// The reference (centre-line fit) of `problem` as [`optimize`] fits it, discretized at
+/// `step_m` with its velocity profile and lateral offsets: the line the optimized one is
+/// compared with, e.g. for a picture. Re-runs the fit, so it costs a few ms.
+pub fn reference_path(problem: &Problem) -> Result<Path> {
+    let refl = reference::build(&problem.track, &problem.options)?;
+    let geo = TrackGeometry::new(&problem.track);
+    let (mut path, length) = discretize(
+        &refl.spline,
+        problem.options.params().step_m,
+        Some(&geo),
+        None,
+    )?;
+    path_metrics(&mut path, length, &problem.vehicle);
+    Ok(path)
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
