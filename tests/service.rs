@@ -284,6 +284,9 @@ async fn until(mut condition: impl FnMut() -> bool) {
 fn without_timings(mut v: Value) -> Value {
     if let Some(o) = v.as_object_mut() {
         o.remove("timings_ms");
+        if let Some(solver) = o.get_mut("solver").and_then(Value::as_object_mut) {
+            solver.remove("qp_solve_ms");
+        }
     }
     v
 }

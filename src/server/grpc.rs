@@ -361,6 +361,7 @@ pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeRespo
             constraints: s.solver.constraints as u32,
             candidate_constraints: s.solver.candidate_constraints as u32,
             objective_history: s.solver.objective_history.clone(),
+            qp_solve_ms: s.solver.qp_solve_ms.clone(),
         }),
         timings_ms: Some(timings(&s.timings_ms)),
         max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
