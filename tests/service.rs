@@ -538,6 +538,64 @@ async fn a_csv_body_is_the_same_problem_as_its_json() {
     s.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn evaluate_over_rest_and_grpc_agree_and_cache() {
+    let s = start(config(1, 4)).await;
+    let centre: Vec<Value> = track_points()
+        .iter()
+        .map(|p| json!({"x_m": p[0], "y_m": p[1]}))
+        .collect();
+    let body = json!({
+        "line": {"points": centre},
+        "track": track_json(&track_points()),
+        "options": {"step_m": 5.0},
+    });
+    let miss = post_json(s.http, "/v1/evaluate", &body).await;
+    assert_eq!(
+        miss.status,
+        StatusCode::OK,
+        "{:?}",
+        String::from_utf8_lossy(&miss.body)
+    );
+    let hit = post_json(s.http, "/v1/evaluate", &body).await;
+    assert_eq!((miss.cache(), hit.cache()), ("miss", "hit"));
+    assert_eq!(miss.body, hit.body);
+    let rest = miss.json();
+    assert!(rest["max_track_limit_violation_m"].is_number(), "{rest}");
+
+    let request = proto::EvaluateRequest {
+        line: Some(proto::Line {
+            points: track_points()
+                .iter()
+                .map(|p| proto::LinePoint {
+                    x_m: p[0],
+                    y_m: p[1],
+                })
+                .collect(),
+        }),
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(proto::EvaluateOptions {
+            step_m: Some(5.0),
+            include: vec!["metrics".into()],
+        }),
+    };
+    let response = s.grpc_client().await.evaluate(request).await.unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    let grpc = response.into_inner();
+    assert!(
+        grpc.path.is_none() && grpc.timings_ms.is_none(),
+        "include=metrics only"
+    );
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64().unwrap(),
+        grpc.metrics.unwrap().lap_time_s
+    );
+    assert_eq!(rest["track_hash"], json!(grpc.track_hash));
+    assert_eq!(s.state.pipeline_runs(), 1);
+    s.stop().await;
+}
+
 // ---- concurrency --------------------------------------------------------------------------
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -20,7 +20,7 @@ pub struct ServeConfig {
     /// Result cache budget, MiB, `--cache-mb` / `RACELINE_CACHE_MB` (default 256; 0 disables).
     pub cache_mb: usize,
     /// Largest request body, MiB, `--max-body-mb` / `RACELINE_MAX_BODY_MB` (default 8); larger
-    /// is 413 (gRPC: `RESOURCE_EXHAUSTED`).
+    /// is 413 (gRPC: `OUT_OF_RANGE` from the message-size limit).
     pub max_body_mb: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
