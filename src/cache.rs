@@ -23,9 +23,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::watch;
 
-use crate::options::Options;
-use crate::track::{Line, Track};
-use crate::vehicle::Vehicle;
+use crate::options::{LimitOverride, Options, OptionsParams, Section};
+use crate::solution::SplineDoc;
+use crate::track::{Line, Track, TrackPoint};
+use crate::vehicle::{Vehicle, VehicleParams};
 
 /// Version of the numerical algorithm, part of every key: bump it when the same input would
 /// give a different result.
@@ -86,42 +87,121 @@ impl Canonical {
         let name = serde_json::to_string(v).unwrap_or_default();
         self.str(&name);
     }
+    // The encoders below destructure every input struct without `..`: a field added to the
+    // core's inputs does not compile until it is part of the key, so no input can be missed.
     fn track(&mut self, track: &Track) {
         let points = track.points();
         self.u64(points.len() as u64);
-        for p in points {
-            self.f64(p.x_m);
-            self.f64(p.y_m);
-            self.f64(p.w_tr_right_m);
-            self.f64(p.w_tr_left_m);
+        for &TrackPoint {
+            x_m,
+            y_m,
+            w_tr_right_m,
+            w_tr_left_m,
+        } in points
+        {
+            for v in [x_m, y_m, w_tr_right_m, w_tr_left_m] {
+                self.f64(v);
+            }
         }
     }
     fn vehicle(&mut self, vehicle: &Vehicle) {
-        let v = vehicle.params();
-        for x in [
-            v.accel_mps2,
-            v.brake_mps2,
-            v.lat_left_mps2,
-            v.lat_right_mps2,
-            v.v_max_mps,
-            v.vehicle_width_m,
-            v.margin_m,
+        let VehicleParams {
+            accel_mps2,
+            brake_mps2,
+            lat_left_mps2,
+            lat_right_mps2,
+            v_max_mps,
+            vehicle_width_m,
+            margin_m,
+            traction,
+        } = vehicle.params();
+        for v in [
+            accel_mps2,
+            brake_mps2,
+            lat_left_mps2,
+            lat_right_mps2,
+            v_max_mps,
+            vehicle_width_m,
+            margin_m,
         ] {
-            self.f64(x);
+            self.f64(*v);
         }
-        self.name(&v.traction);
+        self.name(traction);
+    }
+    fn section(&mut self, section: &Section) {
+        let Section { s_start_m, s_end_m } = section;
+        self.f64(*s_start_m);
+        self.f64(*s_end_m);
+    }
+    fn spline(&mut self, spline: &SplineDoc) {
+        let SplineDoc {
+            degree,
+            periodic,
+            knots,
+            control_points,
+        } = spline;
+        self.u64(*degree as u64);
+        self.u64(u64::from(*periodic));
+        self.u64(knots.len() as u64);
+        for k in knots {
+            self.f64(*k);
+        }
+        self.u64(control_points.len() as u64);
+        for [x, y] in control_points {
+            self.f64(*x);
+            self.f64(*y);
+        }
     }
     fn options(&mut self, options: &Options) {
-        let o = options.params();
-        self.f64(o.step_m);
-        self.opt_u64(o.control_points.map(|n| n as u64));
-        self.opt_f64(o.control_spacing_m);
-        self.name(&o.knots);
-        self.name(&o.parameterization);
-        self.name(&o.linearization);
-        self.u64(o.iterations as u64);
-        self.f64(o.tolerance);
-        self.f64(o.trust_region_m);
+        let OptionsParams {
+            step_m,
+            control_points,
+            control_spacing_m,
+            knots,
+            parameterization,
+            linearization,
+            iterations,
+            tolerance,
+            trust_region_m,
+            section,
+            limits,
+            initial_spline,
+        } = options.params();
+        self.f64(*step_m);
+        self.opt_u64(control_points.map(|n| n as u64));
+        self.opt_f64(*control_spacing_m);
+        self.name(knots);
+        self.name(parameterization);
+        self.name(linearization);
+        self.u64(*iterations as u64);
+        self.f64(*tolerance);
+        self.f64(*trust_region_m);
+        match section {
+            None => self.u64(0),
+            Some(section) => {
+                self.u64(1);
+                self.section(section);
+            }
+        }
+        self.u64(limits.len() as u64);
+        for LimitOverride {
+            s_start_m,
+            s_end_m,
+            left_m,
+            right_m,
+        } in limits
+        {
+            for v in [s_start_m, s_end_m, left_m, right_m] {
+                self.f64(*v);
+            }
+        }
+        match initial_spline {
+            None => self.u64(0),
+            Some(spline) => {
+                self.u64(1);
+                self.spline(spline);
+            }
+        }
     }
     fn finish(self) -> Digest {
         Digest(*self.0.finalize().as_bytes())
@@ -415,6 +495,67 @@ mod tests {
 
     fn key(i: u8) -> Digest {
         Digest([i; 32])
+    }
+
+    #[test]
+    fn every_option_changes_the_key() {
+        let track = Track::new(
+            (0..40)
+                .map(|i| {
+                    let a = i as f64 * std::f64::consts::TAU / 40.0;
+                    TrackPoint {
+                        x_m: 100.0 * a.cos(),
+                        y_m: 100.0 * a.sin(),
+                        w_tr_right_m: 5.0,
+                        w_tr_left_m: 5.0,
+                    }
+                })
+                .collect(),
+        )
+        .unwrap();
+        let vehicle = Vehicle::default();
+        let key = |p: OptionsParams| optimize_key(&track, &vehicle, &Options::new(p).unwrap());
+        let base = key(OptionsParams::default());
+        assert_eq!(base, key(OptionsParams::default()));
+        let variants = [
+            OptionsParams {
+                step_m: 2.0,
+                ..Default::default()
+            },
+            OptionsParams {
+                control_points: Some(30),
+                ..Default::default()
+            },
+            OptionsParams {
+                tolerance: 1e-5,
+                ..Default::default()
+            },
+            OptionsParams {
+                section: Some(Section {
+                    s_start_m: 10.0,
+                    s_end_m: 200.0,
+                }),
+                ..Default::default()
+            },
+            OptionsParams {
+                limits: vec![LimitOverride {
+                    s_start_m: 10.0,
+                    s_end_m: 200.0,
+                    left_m: 1.0,
+                    right_m: -1.0,
+                }],
+                ..Default::default()
+            },
+        ];
+        for p in variants {
+            assert_ne!(key(p.clone()), base, "{p:?}");
+        }
+        let wide = VehicleParams {
+            vehicle_width_m: 1.5,
+            ..Default::default()
+        };
+        let other = optimize_key(&track, &Vehicle::new(wide).unwrap(), &Options::default());
+        assert_ne!(other, base);
     }
 
     #[tokio::test]
