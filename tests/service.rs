@@ -596,6 +596,67 @@ async fn evaluate_over_rest_and_grpc_agree_and_cache() {
     s.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn section_and_limits_reach_the_core_over_both_wires() {
+    let s = start(config(1, 4)).await;
+    let plain = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(plain.status, StatusCode::OK);
+    let mut body = optimize_body();
+    body["options"]["section"] = json!({"s_start_m": 100.0, "s_end_m": 400.0});
+    body["options"]["limits"] =
+        json!([{"s_start_m": 150.0, "s_end_m": 250.0, "left_m": 2.0, "right_m": -2.0}]);
+    let rest = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(
+        rest.status,
+        StatusCode::OK,
+        "{}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    assert_eq!(
+        rest.cache(),
+        "miss",
+        "section and limits are part of the key"
+    );
+    let rest = rest.json();
+    assert!(
+        rest["max_custom_limit_violation_m"].is_number(),
+        "{}",
+        rest["max_custom_limit_violation_m"]
+    );
+
+    let options = proto::Options {
+        section: Some(proto::Section {
+            s_start_m: 100.0,
+            s_end_m: 400.0,
+        }),
+        limits: vec![proto::LimitOverride {
+            s_start_m: 150.0,
+            s_end_m: 250.0,
+            left_m: 2.0,
+            right_m: -2.0,
+        }],
+        ..quick_options_proto()
+    };
+    let response = s
+        .grpc_client()
+        .await
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(options),
+        })
+        .await
+        .unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    let grpc = response.into_inner();
+    assert_eq!(
+        rest["max_custom_limit_violation_m"].as_f64(),
+        grpc.max_custom_limit_violation_m
+    );
+    assert_eq!(s.state.pipeline_runs(), 2);
+    s.stop().await;
+}
+
 // ---- concurrency --------------------------------------------------------------------------
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

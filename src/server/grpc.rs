@@ -20,8 +20,8 @@ use super::service::{AppState, Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
-use crate::options::{Options, OptionsParams};
-use crate::solution::{Evaluation, Path, Solution, Timings};
+use crate::options::{LimitOverride, Options, OptionsParams, Section};
+use crate::solution::{Evaluation, Path, Solution, SplineDoc, Timings};
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
 
@@ -251,7 +251,57 @@ fn options_params(o: &proto::Options) -> Result<OptionsParams, Error> {
     if let Some(x) = o.trust_region_m {
         p.trust_region_m = x;
     }
+    p.section = o.section.map(|s| Section {
+        s_start_m: s.s_start_m,
+        s_end_m: s.s_end_m,
+    });
+    p.limits = o
+        .limits
+        .iter()
+        .map(|l| LimitOverride {
+            s_start_m: l.s_start_m,
+            s_end_m: l.s_end_m,
+            left_m: l.left_m,
+            right_m: l.right_m,
+        })
+        .collect();
+    p.initial_spline = o.initial_spline.as_ref().map(spline_doc).transpose()?;
     Ok(p)
+}
+
+/// A proto spline as the core's document; each control point must be two numbers.
+fn spline_doc(s: &proto::Spline) -> Result<SplineDoc, Error> {
+    let control_points = s
+        .control_points
+        .iter()
+        .enumerate()
+        .map(|(i, list)| {
+            let xy: Vec<f64> = list
+                .values
+                .iter()
+                .filter_map(|v| match v.kind {
+                    Some(prost_types::value::Kind::NumberValue(x)) => Some(x),
+                    _ => None,
+                })
+                .collect();
+            match xy[..] {
+                [x, y] if list.values.len() == 2 => Ok([x, y]),
+                _ => Err(Error::invalid(
+                    format!("options.initial_spline.control_points[{i}]"),
+                    format!(
+                        "must be two numbers [x_m, y_m], got {} values",
+                        list.values.len()
+                    ),
+                )),
+            }
+        })
+        .collect::<Result<Vec<_>, Error>>()?;
+    Ok(SplineDoc {
+        degree: s.degree as usize,
+        periodic: s.periodic,
+        knots: s.knots.clone(),
+        control_points,
+    })
 }
 
 fn optimize_input(request: proto::OptimizeRequest) -> Result<OptimizeInput, Error> {
@@ -366,6 +416,7 @@ pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeRespo
         timings_ms: Some(timings(&s.timings_ms)),
         max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
         min_edge_distance_m: Some(s.min_edge_distance_m),
+        max_custom_limit_violation_m: s.max_custom_limit_violation_m,
     }
 }
 

@@ -26,6 +26,7 @@ use crate::vehicle::Vehicle;
 
 /// Top-level parts of an optimize result document (besides `track_hash`, always present).
 pub const OPTIMIZE_PARTS: &[&str] = &[
+    "max_custom_limit_violation_m",
     "max_track_limit_violation_m",
     "metrics",
     "min_edge_distance_m",
@@ -226,6 +227,9 @@ impl Computed {
         }
         if !keep("min_edge_distance_m") {
             m.min_edge_distance_m = None;
+        }
+        if !keep("max_custom_limit_violation_m") {
+            m.max_custom_limit_violation_m = None;
         }
         Some(m)
     }
