@@ -18,7 +18,10 @@ use std::thread::JoinHandle;
 
 use tokio::sync::oneshot;
 
-type Job = Box<dyn FnOnce() + Send + 'static>;
+/// A job runs, then hands back the delivery of its result, which the worker calls only after
+/// freeing the job's slot: whoever sees the result can submit again at once.
+type Job = Box<dyn FnOnce() -> Deliver + Send + 'static>;
+type Deliver = Box<dyn FnOnce() + Send + 'static>;
 
 /// Why a job was not admitted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -136,8 +139,10 @@ impl WorkerPool {
         let (tx, rx) = oneshot::channel();
         let boxed: Job = Box::new(move || {
             let result = catch_unwind(AssertUnwindSafe(job)).map_err(|_| JobPanicked);
-            // The receiver may be gone (client disconnected); the result is then dropped.
-            let _ = tx.send(result);
+            Box::new(move || {
+                // The receiver may be gone (client disconnected); the result is then dropped.
+                let _ = tx.send(result);
+            })
         });
         let mut q = self.shared.lock();
         if q.closed {
@@ -189,8 +194,9 @@ fn worker_loop(shared: &Shared) {
                 q = shared.wake.wait(q).unwrap_or_else(|e| e.into_inner());
             }
         };
-        job();
+        let deliver = job();
         shared.lock().running -= 1;
+        deliver();
     }
 }
 
