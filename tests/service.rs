@@ -1039,6 +1039,9 @@ async fn health_readiness_metrics_and_grpc_health() {
     assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
     assert_eq!(get(s.http, "/readyz").await.status, StatusCode::OK);
     assert_eq!(get(s.http, "/nowhere").await.status, StatusCode::NOT_FOUND);
+    let wrong_method = get(s.http, "/v1/optimize").await;
+    assert_eq!(wrong_method.status, StatusCode::METHOD_NOT_ALLOWED);
+    assert_eq!(wrong_method.json()["error"]["code"], "method_not_allowed");
     let _ = post_json(s.http, "/v1/optimize", &json!({"bad": 1})).await;
     let metrics = get(s.http, "/metrics").await;
     let text = String::from_utf8_lossy(&metrics.body);

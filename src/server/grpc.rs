@@ -70,8 +70,11 @@ impl RacelineService {
     }
 }
 
-fn with_cache_header<T>(message: T, lookup: Lookup) -> Response<T> {
+fn with_cache_header<T>(message: T, lookup: Lookup, track_hash: &str) -> Response<T> {
     let mut response = Response::new(message);
+    if let Ok(v) = MetadataValue::try_from(track_hash) {
+        response.metadata_mut().insert("x-raceline-track-hash", v);
+    }
     response.metadata_mut().insert(
         "x-raceline-cache",
         MetadataValue::from_static(lookup.header_value()),
@@ -109,7 +112,7 @@ impl Raceline for RacelineService {
             let message = computed
                 .optimize_proto(&include)
                 .ok_or(ServiceError::Internal)?;
-            Ok::<_, ServiceError>(with_cache_header(message, lookup))
+            Ok::<_, ServiceError>(with_cache_header(message, lookup, computed.track_hash()))
         }
         .await
         .map_err(|e| status_of(&e));
@@ -128,7 +131,7 @@ impl Raceline for RacelineService {
             let message = computed
                 .evaluate_proto(&include)
                 .ok_or(ServiceError::Internal)?;
-            Ok::<_, ServiceError>(with_cache_header(message, lookup))
+            Ok::<_, ServiceError>(with_cache_header(message, lookup, computed.track_hash()))
         }
         .await
         .map_err(|e| status_of(&e));

@@ -35,6 +35,8 @@ use crate::vehicle::{Vehicle, VehicleParams};
 
 /// The header that says whether the answer came from the cache.
 pub const CACHE_HEADER: &str = "x-raceline-cache";
+/// The header that repeats the document's `track_hash`, for a proxy that routes on it.
+pub const TRACK_HASH_HEADER: &str = "x-raceline-track-hash";
 
 /// Vehicle parameters accepted as query parameters with a CSV body.
 const VEHICLE_FIELDS: &[&str] = &[
@@ -63,8 +65,11 @@ const OPTION_FIELDS: &[&str] = &[
 /// The REST router over `state`.
 pub fn router(state: AppState) -> Router {
     Router::new()
-        .route("/v1/optimize", post(optimize))
-        .route("/v1/evaluate", post(evaluate_line))
+        .route("/v1/optimize", post(optimize).fallback(method_not_allowed))
+        .route(
+            "/v1/evaluate",
+            post(evaluate_line).fallback(method_not_allowed),
+        )
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -130,9 +135,12 @@ pub fn error_response(error: &ServiceError) -> Response {
     response
 }
 
-fn document_response(body: Bytes, lookup: Lookup) -> Response {
+fn document_response(body: Bytes, lookup: Lookup, track_hash: &str) -> Response {
     let mut response = Response::new(Body::from(body));
     let headers = response.headers_mut();
+    if let Ok(v) = HeaderValue::from_str(track_hash) {
+        headers.insert(TRACK_HASH_HEADER, v);
+    }
     headers.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/json"),
@@ -158,7 +166,11 @@ async fn optimize(
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
         let (computed, lookup) = state.optimize(track, vehicle, options).await?;
-        Ok::<_, ServiceError>(document_response(computed.json(&include), lookup))
+        Ok::<_, ServiceError>(document_response(
+            computed.json(&include),
+            lookup,
+            computed.track_hash(),
+        ))
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
@@ -181,7 +193,11 @@ async fn evaluate_line(
             }
         };
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
-        Ok::<_, ServiceError>(document_response(computed.json(&include), lookup))
+        Ok::<_, ServiceError>(document_response(
+            computed.json(&include),
+            lookup,
+            computed.track_hash(),
+        ))
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
@@ -205,6 +221,20 @@ async fn metrics(State(state): State<AppState>) -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         telemetry::render(&state),
+    )
+        .into_response()
+}
+
+async fn method_not_allowed(request: Request) -> Response {
+    let body = serde_json::json!({ "error": {
+        "code": "method_not_allowed",
+        "message": format!("{} {} is not served; use POST", request.method(), request.uri().path()),
+        "field": null,
+    }});
+    (
+        StatusCode::METHOD_NOT_ALLOWED,
+        [(header::ALLOW, "POST")],
+        axum::Json(body),
     )
         .into_response()
 }
