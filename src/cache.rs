@@ -90,6 +90,8 @@ impl Canonical {
     // The encoders below destructure every input struct without `..`: a field added to the
     // core's inputs does not compile until it is part of the key, so no input can be missed.
     fn track(&mut self, track: &Track) {
+        // `Track`'s fields are private: its accessors are the whole of its state.
+        self.u64(u64::from(track.is_closed()));
         let points = track.points();
         self.u64(points.len() as u64);
         for &TrackPoint {
@@ -166,6 +168,8 @@ impl Canonical {
             section,
             limits,
             initial_spline,
+            start_speed_mps,
+            end_speed_mps,
         } = options.params();
         self.f64(*step_m);
         self.opt_u64(control_points.map(|n| n as u64));
@@ -202,6 +206,8 @@ impl Canonical {
                 self.spline(spline);
             }
         }
+        self.opt_f64(*start_speed_mps);
+        self.opt_f64(*end_speed_mps);
     }
     fn finish(self) -> Digest {
         Digest(*self.0.finalize().as_bytes())

@@ -89,6 +89,7 @@ fn track_proto(points: &[[f64; 4]]) -> proto::Track {
                 w_tr_left_m: *l,
             })
             .collect(),
+        closed: None,
     }
 }
 
@@ -654,6 +655,46 @@ async fn section_and_limits_reach_the_core_over_both_wires() {
         grpc.max_custom_limit_violation_m
     );
     assert_eq!(s.state.pipeline_runs(), 2);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_open_track_is_a_different_problem_on_both_wires() {
+    let s = start(config(1, 4)).await;
+    let closed = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    let mut body = optimize_body();
+    body["track"]["closed"] = json!(false);
+    body["options"]["start_speed_mps"] = json!(20.0);
+    let open = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(
+        open.status,
+        StatusCode::OK,
+        "{}",
+        String::from_utf8_lossy(&open.body)
+    );
+    assert_eq!((closed.cache(), open.cache()), ("miss", "miss"));
+    assert_ne!(closed.json()["track_hash"], open.json()["track_hash"]);
+    let mut track = track_proto(&track_points());
+    track.closed = Some(false);
+    let options = proto::Options {
+        start_speed_mps: Some(20.0),
+        ..quick_options_proto()
+    };
+    let response = s
+        .grpc_client()
+        .await
+        .optimize(proto::OptimizeRequest {
+            track: Some(track),
+            vehicle: None,
+            options: Some(options),
+        })
+        .await
+        .unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    assert_eq!(
+        json!(response.into_inner().track_hash),
+        open.json()["track_hash"]
+    );
     s.stop().await;
 }
 

@@ -119,6 +119,7 @@ fn load_tracks(dir: &PathBuf, limit: usize) -> Result<Vec<Fixture>, String> {
                         w_tr_left_m: p.w_tr_left_m,
                     })
                     .collect(),
+                closed: Some(track.is_closed()),
             },
         });
     }

@@ -208,6 +208,11 @@ fn track_points(track: proto::Track) -> Vec<TrackPoint> {
         .collect()
 }
 
+fn checked_track(track: proto::Track) -> Result<Track, Error> {
+    let closed = track.closed.unwrap_or(true);
+    Track::with_closed(track_points(track), closed)
+}
+
 fn vehicle_params(v: Option<proto::Vehicle>) -> Result<VehicleParams, Error> {
     let mut p = VehicleParams::default();
     let Some(v) = v else { return Ok(p) };
@@ -269,6 +274,8 @@ fn options_params(o: &proto::Options) -> Result<OptionsParams, Error> {
         })
         .collect();
     p.initial_spline = o.initial_spline.as_ref().map(spline_doc).transpose()?;
+    p.start_speed_mps = o.start_speed_mps;
+    p.end_speed_mps = o.end_speed_mps;
     Ok(p)
 }
 
@@ -316,7 +323,7 @@ fn optimize_input(request: proto::OptimizeRequest) -> Result<OptimizeInput, Erro
     let options = request.options.unwrap_or_default();
     let include = Include::parse(&options.include, OPTIMIZE_PARTS)?;
     let options = Options::new(options_params(&options)?)?;
-    Ok((Track::new(track_points(track))?, vehicle, options, include))
+    Ok((checked_track(track)?, vehicle, options, include))
 }
 
 type OptimizeInput = (Track, Vehicle, Options, Include);
@@ -332,10 +339,7 @@ fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Erro
     let include = Include::parse(&options.include, EVALUATE_PARTS)?;
     let step_m = options.step_m.unwrap_or(OptionsParams::default().step_m);
     let line = Line::new(line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect())?;
-    let track = request
-        .track
-        .map(|t| Track::new(track_points(t)))
-        .transpose()?;
+    let track = request.track.map(checked_track).transpose()?;
     Ok((line, track, vehicle, step_m, include))
 }
 

@@ -60,6 +60,8 @@ const OPTION_FIELDS: &[&str] = &[
     "iterations",
     "tolerance",
     "trust_region_m",
+    "start_speed_mps",
+    "end_speed_mps",
 ];
 
 /// The REST router over `state`.
@@ -353,6 +355,8 @@ fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceErro
 #[serde(deny_unknown_fields)]
 struct TrackBody {
     points: Vec<TrackPoint>,
+    #[serde(default)]
+    closed: Option<bool>,
 }
 
 #[derive(Deserialize)]
@@ -498,8 +502,8 @@ fn only_include_in_query(query: &[(String, String)]) -> Result<(), Error> {
     }
 }
 
-fn track_from(points: Vec<TrackPoint>) -> Result<Track, Error> {
-    Track::new(points)
+fn track_from(body: TrackBody) -> Result<Track, Error> {
+    Track::with_closed(body.points, body.closed.unwrap_or(true))
 }
 
 fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
@@ -515,7 +519,7 @@ fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Optimi
     let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
     let options = Options::new(params)?;
     let include = Include::parse(include, OPTIMIZE_PARTS)?;
-    Ok((track_from(body.track.points)?, vehicle, options, include))
+    Ok((track_from(body.track)?, vehicle, options, include))
 }
 
 /// A query value as JSON: an integer or a number where it parses as one, else a string.
@@ -535,9 +539,14 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
     let mut vehicle = Map::new();
     let mut options = Map::new();
     let mut include = Vec::new();
+    let mut closed = true;
     for (k, v) in query {
         if k == "include" {
             include.push(v.clone());
+        } else if k == "closed" {
+            closed = v.parse().map_err(|_| {
+                Error::invalid("query.closed", format!("must be true or false, got {v:?}"))
+            })?;
         } else if VEHICLE_FIELDS.contains(&k.as_str()) {
             vehicle.insert(k.clone(), query_value(v));
         } else if OPTION_FIELDS.contains(&k.as_str()) {
@@ -546,7 +555,7 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
             return Err(Error::invalid(
                 format!("query.{k}"),
                 format!(
-                    "unknown query parameter {k}={v:?}; use include, {}, {}",
+                    "unknown query parameter {k}={v:?}; use include, closed, {}, {}",
                     VEHICLE_FIELDS.join(", "),
                     OPTION_FIELDS.join(", ")
                 ),
@@ -557,7 +566,13 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
     let options: OptionsParams = decode_value("options", Value::Object(options))?;
     let (vehicle, options) = (Vehicle::new(vehicle)?, Options::new(options)?);
     let include = Include::parse(include, OPTIMIZE_PARTS)?;
-    Ok((Track::from_csv(text)?, vehicle, options, include))
+    let track = Track::from_csv(text)?;
+    let track = if closed {
+        track
+    } else {
+        track.into_closed(false)?
+    };
+    Ok((track, vehicle, options, include))
 }
 
 type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
@@ -583,7 +598,7 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
             .map(|p| [p.x_m, p.y_m])
             .collect(),
     )?;
-    let track = body.track.map(|t| track_from(t.points)).transpose()?;
+    let track = body.track.map(track_from).transpose()?;
     Ok((line, track, vehicle, step_m, include))
 }
 
