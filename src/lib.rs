@@ -34,6 +34,8 @@
 //! | [`solution`] | the result document (CLI `--json`, REST, gRPC) |
 //! | [`render`] | SVG pictures: track map coloured by speed, speed/curvature profiles |
 //! | [`demo`] | the built-in demo circuit |
+//! | [`server`] | `raceline serve`: REST and gRPC adapters, shutdown, telemetry |
+//! | [`pool`], [`cache`] | the service's bounded worker pool and single-flight result cache |
 //!
 //! ## Conventions
 //! Metres, seconds, radians; TUM's unit-suffixed names (`kappa_radpm`, `vx_mps`). Left and
@@ -48,6 +50,7 @@
 // Index loops mirror the formulas (basis index r, station j, control point i) they implement.
 #![allow(clippy::needless_range_loop)]
 
+pub mod cache;
 pub mod demo;
 pub mod error;
 pub mod geometry;
@@ -56,9 +59,11 @@ pub mod limits;
 pub mod metrics;
 pub mod options;
 pub mod pipeline;
+pub mod pool;
 pub mod qp;
 pub mod reference;
 pub mod render;
+pub mod server;
 pub mod solution;
 pub mod spline;
 pub mod track;
