@@ -19,6 +19,7 @@ use raceline::options::{
     DEFAULT_CONTROL_SPACING_M,
 };
 use raceline::render::{self, MapOptions, ProfileOptions};
+use raceline::server::ServeConfig;
 use raceline::solution::{Path, SplineDoc, Timings};
 use raceline::vehicle::Traction;
 use raceline::{
@@ -51,6 +52,57 @@ pub enum Command {
     /// Evaluate a given closed line: resample, velocity profile, metrics, and with --track the
     /// track-limit check.
     Evaluate(EvaluateArgs),
+    /// Serve REST (HTTP) and gRPC until SIGTERM or Ctrl-C, draining in-flight jobs.
+    Serve(ServeArgs),
+}
+
+/// `raceline serve`: every flag also reads an environment variable; unset ones keep
+/// [`ServeConfig::default`].
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// HTTP listen address [default: 127.0.0.1:8080].
+    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_HTTP)]
+    pub http: Option<String>,
+    /// gRPC listen address [default: 127.0.0.1:50051].
+    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_GRPC)]
+    pub grpc: Option<String>,
+    /// worker threads running jobs [default: the available cores].
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_WORKERS)]
+    pub workers: Option<usize>,
+    /// jobs that may wait for a worker; beyond it requests get 503 [default: 2 × workers].
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_QUEUE)]
+    pub queue: Option<usize>,
+    /// deadline of one job once it runs, ms [default: 30000].
+    #[arg(long, value_name = "MS", env = ServeConfig::ENV_JOB_TIMEOUT_MS)]
+    pub job_timeout_ms: Option<u64>,
+    /// result cache budget, MiB; 0 disables it [default: 256].
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_CACHE_MB)]
+    pub cache_mb: Option<usize>,
+    /// largest request body, MiB [default: 8].
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BODY_MB)]
+    pub max_body_mb: Option<usize>,
+    /// one JSON object per log line.
+    #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
+    pub log_json: bool,
+}
+
+impl ServeArgs {
+    /// The service configuration: flags (or their environment variables) over the defaults.
+    pub fn config(&self) -> ServeConfig {
+        let mut c = ServeConfig::default();
+        if let Some(w) = self.workers {
+            c.workers = w;
+            c.queue = 2 * w;
+        }
+        c.http = self.http.clone().unwrap_or(c.http);
+        c.grpc = self.grpc.clone().unwrap_or(c.grpc);
+        overlay(&mut c.queue, self.queue);
+        overlay(&mut c.job_timeout_ms, self.job_timeout_ms);
+        overlay(&mut c.cache_mb, self.cache_mb);
+        overlay(&mut c.max_body_mb, self.max_body_mb);
+        c.json_logs = self.log_json;
+        c
+    }
 }
 
 /// `raceline optimize`.
@@ -506,6 +558,8 @@ pub fn run(cli: Cli) -> ExitCode {
     let outcome = match &cli.command {
         Command::Optimize(args) => optimize(args),
         Command::Evaluate(args) => evaluate(args),
+        Command::Serve(args) => raceline::server::serve_main(args.config())
+            .map_err(|e| Failure::Output(format!("cannot serve: {e}"))),
     };
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
@@ -896,7 +950,7 @@ mod tests {
     fn optimize_args(args: &[&str]) -> OptimizeArgs {
         match parse(&[&["optimize"], args].concat()).command {
             Command::Optimize(a) => a,
-            Command::Evaluate(_) => unreachable!("parsed optimize"),
+            Command::Evaluate(_) | Command::Serve(_) => unreachable!("parsed optimize"),
         }
     }
 

@@ -11,6 +11,10 @@ mod cli;
 
 fn main() -> ExitCode {
     let args = cli::Cli::parse();
+    if matches!(args.command, cli::Command::Serve(_)) {
+        // the service starts its own subscriber (text or JSON, one line per request)
+        return cli::run(args);
+    }
     let level = match args.verbose {
         0 => "warn",
         1 => "info",

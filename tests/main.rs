@@ -7,6 +7,8 @@
 //!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
 //! - `features`: section optimization, custom limits, the spline round trip (issue 4).
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
+//! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
+//!   flight, a full queue, the drain, every error class, health and reflection.
 
 mod it {
     pub mod cli;
@@ -14,4 +16,5 @@ mod it {
     pub mod fixtures;
     pub mod oracles;
     pub mod real_tracks;
+    pub mod service;
 }

@@ -1,6 +1,6 @@
 //! End-to-end tests of `raceline serve` against real listeners on 127.0.0.1:0.
 //!
-//! Modules (one test binary):
+//! Sections:
 //! - `equivalence`: REST = gRPC = the library = the CLI for the same input; proto3 JSON of the
 //!   gRPC messages = the REST JSON; cached = uncached byte for byte; CSV body = JSON body; `include` filters parts without recomputing.
 //! - `concurrency`: N identical concurrent requests run the pipeline once; a full queue is a
