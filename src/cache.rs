@@ -24,6 +24,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use tokio::sync::watch;
 
 use crate::options::{LimitOverride, Options, OptionsParams, Section};
+use crate::pipeline::Evaluand;
 use crate::solution::SplineDoc;
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
@@ -242,10 +243,40 @@ pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Dige
     c.finish()
 }
 
+/// Hash of a spline document: degree, periodicity, knots and control points (f64 bits).
+pub fn spline_hash(doc: &SplineDoc) -> Digest {
+    let mut c = Canonical::new("spline");
+    c.u64(doc.degree as u64);
+    c.u64(u64::from(doc.periodic));
+    c.u64(doc.knots.len() as u64);
+    for k in &doc.knots {
+        c.f64(*k);
+    }
+    c.u64(doc.control_points.len() as u64);
+    for [x, y] in &doc.control_points {
+        c.f64(*x);
+        c.f64(*y);
+    }
+    c.finish()
+}
+
+/// Hash of what an evaluation evaluates: [`line_hash`] or [`spline_hash`].
+pub fn evaluand_hash(what: &Evaluand) -> Digest {
+    match what {
+        Evaluand::Points(line) => line_hash(line),
+        Evaluand::Spline(doc) => spline_hash(doc),
+    }
+}
+
 /// Cache key of an evaluation.
-pub fn evaluate_key(line: &Line, track: Option<&Track>, vehicle: &Vehicle, step_m: f64) -> Digest {
+pub fn evaluate_key(
+    what: &Evaluand,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+) -> Digest {
     let mut c = Canonical::new("evaluate");
-    c.str(&line_hash(line).to_hex());
+    c.str(&evaluand_hash(what).to_hex());
     match track {
         None => c.u64(0),
         Some(t) => {

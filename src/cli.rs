@@ -23,7 +23,7 @@ use raceline::server::ServeConfig;
 use raceline::solution::{Path, SplineDoc, Timings};
 use raceline::vehicle::Traction;
 use raceline::{
-    Error, Evaluation, Line, Options, OptionsParams, Problem, Solution, Track, Vehicle,
+    Error, Evaluand, Evaluation, Line, Options, OptionsParams, Problem, Solution, Track, Vehicle,
     VehicleParams,
 };
 use serde::Serialize;
@@ -405,7 +405,7 @@ impl OptimizeArgs {
 #[derive(Debug)]
 pub struct EvaluateInputs {
     /// The line.
-    pub line: LineInput,
+    pub line: Evaluand,
     /// The track, if one was given.
     pub track: Option<Track>,
     /// The vehicle.
@@ -414,29 +414,6 @@ pub struct EvaluateInputs {
     pub step_m: f64,
     /// The line to compare with, if one was given.
     pub compare: Option<Line>,
-}
-
-/// What `evaluate` evaluates.
-#[derive(Debug)]
-pub enum LineInput {
-    /// Points of a line, to be interpolated.
-    Points(Line),
-    /// A spline as `optimize` returns it.
-    Spline(SplineDoc),
-}
-
-impl LineInput {
-    fn evaluate(
-        &self,
-        track: Option<&Track>,
-        vehicle: &Vehicle,
-        step_m: f64,
-    ) -> Result<Evaluation, Error> {
-        match self {
-            LineInput::Points(line) => raceline::evaluate(line, track, vehicle, step_m),
-            LineInput::Spline(doc) => raceline::evaluate_spline(doc, track, vehicle, step_m),
-        }
-    }
 }
 
 /// Read a spline document: a result document's `spline`, or a bare spline.
@@ -466,9 +443,9 @@ impl EvaluateArgs {
             .params()
             .step_m;
         let line = if is_json(&self.line) {
-            LineInput::Spline(load_spline(&self.line)?)
+            Evaluand::Spline(load_spline(&self.line)?)
         } else {
-            LineInput::Points(load_line(&self.line)?)
+            Evaluand::Points(load_line(&self.line)?)
         };
         let track = self.track.as_deref().map(load_track).transpose()?;
         let compare = self.compare.as_deref().map(load_line).transpose()?;
@@ -653,9 +630,12 @@ fn file_stem(path: &FsPath) -> String {
 
 fn evaluate(args: &EvaluateArgs) -> Result<(), Failure> {
     let inputs = args.inputs()?;
-    let evaluation = inputs
-        .line
-        .evaluate(inputs.track.as_ref(), &inputs.vehicle, inputs.step_m)?;
+    let evaluation = raceline::evaluate_any(
+        &inputs.line,
+        inputs.track.as_ref(),
+        &inputs.vehicle,
+        inputs.step_m,
+    )?;
     let written = write_out(args.output.out.as_deref(), &evaluation.path)?;
     let mut pictures = String::new();
     if let Some(file) = &args.svg_profile {
@@ -1147,7 +1127,7 @@ mod tests {
             unreachable!("parsed evaluate")
         };
         let inputs = args.inputs().unwrap();
-        assert!(matches!(&inputs.line, LineInput::Points(l) if l.points().len() == 5));
+        assert!(matches!(&inputs.line, Evaluand::Points(l) if l.points().len() == 5));
         assert_eq!(inputs.track.map(|t| t.points().len()), Some(8));
         assert_eq!(inputs.step_m, 1.5);
         assert_eq!(inputs.vehicle.params().v_max_mps, 50.0);

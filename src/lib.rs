@@ -72,7 +72,9 @@ pub mod velocity;
 
 pub use error::{Error, Result};
 pub use options::{Options, OptionsParams};
-pub use pipeline::{evaluate, evaluate_spline, optimize, optimize_until, Problem};
+pub use pipeline::{
+    evaluate, evaluate_any, evaluate_spline, optimize, optimize_until, Evaluand, Problem,
+};
 pub use solution::{Evaluation, Solution};
 pub use track::{Line, Track, TrackPoint};
 pub use vehicle::{Vehicle, VehicleParams};

@@ -201,6 +201,29 @@ pub fn reference_path(problem: &Problem) -> Result<Path> {
     Ok(path)
 }
 
+/// What `evaluate` takes: points of a closed line (from another tool), or a spline as
+/// `optimize` returns it (possibly edited).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Evaluand {
+    /// Points of a closed line, interpolated by a periodic cubic spline.
+    Points(Line),
+    /// A spline document.
+    Spline(SplineDoc),
+}
+
+/// [`evaluate`] or [`evaluate_spline`], as `what` says.
+pub fn evaluate_any(
+    what: &Evaluand,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+) -> Result<Evaluation> {
+    match what {
+        Evaluand::Points(line) => evaluate(line, track, vehicle, step_m),
+        Evaluand::Spline(doc) => evaluate_spline(doc, track, vehicle, step_m),
+    }
+}
+
 /// Evaluate a spline as returned in a result's `spline` (possibly edited: dragged control
 /// points, moved knots): re-discretized at `step_m`, QSS and metrics, and with a track the
 /// dense limit check. The round trip optimize → `spline` → here gives the same metrics.

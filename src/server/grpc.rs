@@ -21,6 +21,7 @@ use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
 use crate::options::{LimitOverride, Options, OptionsParams, Section};
+use crate::pipeline::Evaluand;
 use crate::solution::{Evaluation, Path, Solution, SplineDoc, Timings};
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
@@ -328,17 +329,31 @@ fn optimize_input(request: proto::OptimizeRequest) -> Result<OptimizeInput, Erro
 
 type OptimizeInput = (Track, Vehicle, Options, Include);
 
-type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
+type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
 
 fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Error> {
-    let line = request
-        .line
-        .ok_or_else(|| Error::invalid("line", "missing; send line.points"))?;
+    let line = match (request.line, &request.spline) {
+        (Some(line), None) => Evaluand::Points(Line::new(
+            line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect(),
+        )?),
+        (None, Some(s)) => Evaluand::Spline(spline_doc(s)?),
+        (Some(_), Some(_)) => {
+            return Err(Error::invalid(
+                "spline",
+                "give either line or spline, not both",
+            ))
+        }
+        (None, None) => {
+            return Err(Error::invalid(
+                "line",
+                "missing; send line.points or a spline",
+            ))
+        }
+    };
     let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
     let options = request.options.unwrap_or_default();
     let include = Include::parse(&options.include, EVALUATE_PARTS)?;
     let step_m = options.step_m.unwrap_or(OptionsParams::default().step_m);
-    let line = Line::new(line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect())?;
     let track = request.track.map(checked_track).transpose()?;
     Ok((line, track, vehicle, step_m, include))
 }

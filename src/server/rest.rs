@@ -30,6 +30,8 @@ use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
 use crate::options::{Options, OptionsParams};
+use crate::pipeline::Evaluand;
+use crate::solution::SplineDoc;
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
 
@@ -385,7 +387,11 @@ struct LineBody {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EvaluateBody {
-    line: LineBody,
+    #[serde(default)]
+    line: Option<LineBody>,
+    /// A spline as `optimize` returns it, instead of `line`.
+    #[serde(default)]
+    spline: Option<SplineDoc>,
     #[serde(default)]
     track: Option<TrackBody>,
     #[serde(default)]
@@ -575,7 +581,7 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
     Ok((track, vehicle, options, include))
 }
 
-type EvaluateInput = (Line, Option<Track>, Vehicle, f64, Include);
+type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
 
 fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<EvaluateInput, Error> {
     only_include_in_query(query)?;
@@ -591,13 +597,24 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
     let step_m = eval_options
         .step_m
         .unwrap_or(OptionsParams::default().step_m);
-    let line = Line::new(
-        body.line
-            .points
-            .into_iter()
-            .map(|p| [p.x_m, p.y_m])
-            .collect(),
-    )?;
+    let line = match (body.line, body.spline) {
+        (Some(line), None) => Evaluand::Points(Line::new(
+            line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect(),
+        )?),
+        (None, Some(doc)) => Evaluand::Spline(doc),
+        (Some(_), Some(_)) => {
+            return Err(Error::invalid(
+                "spline",
+                "give either line or spline, not both",
+            ))
+        }
+        (None, None) => {
+            return Err(Error::invalid(
+                "line",
+                "missing; send line.points or a spline",
+            ))
+        }
+    };
     let track = body.track.map(track_from).transpose()?;
     Ok((line, track, vehicle, step_m, include))
 }

@@ -18,10 +18,10 @@ use super::proto;
 use crate::cache::{self, Cache, Digest, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
-use crate::pipeline::{evaluate, optimize_until, Problem};
+use crate::pipeline::{evaluate_any, optimize_until, Evaluand, Problem};
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
-use crate::track::{Line, Track};
+use crate::track::Track;
 use crate::vehicle::Vehicle;
 
 /// Top-level parts of an optimize result document (besides `track_hash`, always present).
@@ -356,23 +356,23 @@ impl AppState {
         .await
     }
 
-    /// Evaluate `line` (optionally against `track`) for `vehicle` at `step_m`, from the cache
-    /// when possible.
+    /// Evaluate a line or a spline (optionally against `track`) for `vehicle` at `step_m`,
+    /// from the cache when possible.
     pub async fn evaluate(
         &self,
-        line: Line,
+        what: Evaluand,
         track: Option<Track>,
         vehicle: Vehicle,
         step_m: f64,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
-        let key = cache::evaluate_key(&line, track.as_ref(), &vehicle, step_m);
+        let key = cache::evaluate_key(&what, track.as_ref(), &vehicle, step_m);
         let track_hash = match &track {
             Some(t) => cache::track_hash(t),
-            None => cache::line_hash(&line),
+            None => cache::evaluand_hash(&what),
         }
         .to_hex();
         self.compute(key, move |_deadline| {
-            let evaluation = evaluate(&line, track.as_ref(), &vehicle, step_m)?;
+            let evaluation = evaluate_any(&what, track.as_ref(), &vehicle, step_m)?;
             Ok(Computed::new(
                 track_hash,
                 Output::Evaluate(Box::new(evaluation)),

@@ -580,6 +580,7 @@ async fn evaluate_over_rest_and_grpc_agree_and_cache() {
             step_m: Some(5.0),
             include: vec!["metrics".into()],
         }),
+        spline: None,
     };
     let response = s.grpc_client().await.evaluate(request).await.unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
@@ -594,6 +595,77 @@ async fn evaluate_over_rest_and_grpc_agree_and_cache() {
     );
     assert_eq!(rest["track_hash"], json!(grpc.track_hash));
     assert_eq!(s.state.pipeline_runs(), 1);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_returned_spline_evaluates_to_the_same_metrics_over_both_wires() {
+    let s = start(config(1, 4)).await;
+    let opt = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(opt.status, StatusCode::OK);
+    let opt = opt.json();
+    let body = json!({
+        "spline": opt["spline"],
+        "track": track_json(&track_points()),
+        "options": {"step_m": quick_options()["step_m"]},
+    });
+    let rest = post_json(s.http, "/v1/evaluate", &body).await;
+    assert_eq!(
+        rest.status,
+        StatusCode::OK,
+        "{:?}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    let rest = rest.json();
+    assert_eq!(
+        rest["metrics"], opt["metrics"],
+        "the round trip gives the optimized metrics"
+    );
+
+    let spline = s
+        .grpc_client()
+        .await
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(quick_options_proto()),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .spline;
+    let request = proto::EvaluateRequest {
+        line: None,
+        spline,
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(proto::EvaluateOptions {
+            step_m: quick_options()["step_m"].as_f64(),
+            include: vec!["metrics".into()],
+        }),
+    };
+    let grpc = s
+        .grpc_client()
+        .await
+        .evaluate(request)
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64().unwrap(),
+        grpc.metrics.unwrap().lap_time_s
+    );
+
+    // both or neither is a 400 naming the field, and the server stays up
+    let both = json!({"spline": opt["spline"], "line": {"points": []}});
+    let e = post_json(s.http, "/v1/evaluate", &both).await;
+    assert_eq!(e.status, StatusCode::BAD_REQUEST);
+    assert_eq!(e.json()["error"]["field"], "spline");
+    let neither = json!({"track": track_json(&track_points())});
+    assert_eq!(
+        post_json(s.http, "/v1/evaluate", &neither).await.json()["error"]["field"],
+        "line"
+    );
     s.stop().await;
 }
 
