@@ -25,12 +25,14 @@ use serde_json::{Map, Value};
 use tokio::net::TcpListener;
 
 use super::errors::ServiceError;
-use super::service::{AppState, Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::service::{AppState, Include, Output, EVALUATE_PARTS, OPTIMIZE_PARTS};
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
 use crate::options::{Options, OptionsParams};
-use crate::pipeline::Evaluand;
+use crate::pipeline::{reference_path, Evaluand, Problem};
+use crate::render;
+use crate::solution::Solution;
 use crate::solution::SplineDoc;
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
@@ -164,11 +166,34 @@ async fn optimize(
 ) -> Response {
     let result = async {
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
-        let query = parse_query(query.as_deref())?;
+        let mut query = parse_query(query.as_deref())?;
+        let picture = picture_request(&headers, &mut query)?;
         let (track, vehicle, options, include) = match body_kind(&headers)? {
             BodyKind::Json => optimize_from_json(&bytes, &query)?,
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
+        if let Some(view) = picture {
+            let problem = Problem {
+                track: track.clone(),
+                vehicle: vehicle.clone(),
+                options: options.clone(),
+            };
+            let (computed, lookup) = state.optimize(track, vehicle, options).await?;
+            let Output::Optimize(solution) = computed.output() else {
+                tracing::error!("an optimize cache key held an evaluate result");
+                return Err(ServiceError::Internal);
+            };
+            let solution = solution.clone();
+            let svg = state
+                .run_job(move |_| picture_svg(view, &problem, &solution))
+                .await??;
+            let mut response = document_response(Bytes::from(svg), lookup, computed.track_hash());
+            response.headers_mut().insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("image/svg+xml"),
+            );
+            return Ok(response);
+        }
         let (computed, lookup) = state.optimize(track, vehicle, options).await?;
         Ok::<_, ServiceError>(document_response(
             computed.json(&include),
@@ -339,6 +364,92 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<Byte
         return Err(too_large);
     }
     Ok(Bytes::from(kept))
+}
+
+/// Which picture `POST /v1/optimize` should return instead of the document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum View {
+    /// The track map, the line coloured by speed.
+    Map,
+    /// Speed and curvature against distance, reference vs optimized.
+    Profile,
+}
+
+/// `format=svg` (or `Accept: image/svg+xml`) asks for a picture, `view=map|profile` which one;
+/// both are taken out of the query so the rest of it is options.
+fn picture_request(
+    headers: &HeaderMap,
+    query: &mut Vec<(String, String)>,
+) -> Result<Option<View>, ServiceError> {
+    let take = |query: &mut Vec<(String, String)>, key: &str| {
+        let found = query
+            .iter()
+            .position(|(k, _)| k == key)
+            .map(|i| query.remove(i).1);
+        found
+    };
+    let format = take(query, "format");
+    let view = take(query, "view");
+    let accepts_svg = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains("image/svg+xml"));
+    let svg = match format.as_deref() {
+        Some("svg") => true,
+        Some("json") => false,
+        Some(other) => {
+            return Err(Error::invalid(
+                "format",
+                format!("unknown format {other:?}; use svg or json"),
+            )
+            .into())
+        }
+        None => accepts_svg,
+    };
+    if !svg {
+        return match view {
+            Some(_) => Err(Error::invalid(
+                "view",
+                "view needs format=svg (or Accept: image/svg+xml)",
+            )
+            .into()),
+            None => Ok(None),
+        };
+    }
+    match view.as_deref() {
+        None | Some("map") => Ok(Some(View::Map)),
+        Some("profile") => Ok(Some(View::Profile)),
+        Some(other) => Err(Error::invalid(
+            "view",
+            format!("unknown view {other:?}; use map or profile"),
+        )
+        .into()),
+    }
+}
+
+/// Draw the picture of a solution (on a worker: it refits the reference line).
+fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<String, Error> {
+    let reference = reference_path(problem)?;
+    match view {
+        View::Map => render::track_map_svg(
+            &problem.track,
+            &reference,
+            &solution.path,
+            Some(&solution.spline.control_points),
+            &render::MapOptions {
+                title: format!(
+                    "minimum-curvature line, lap {:.2} s (centre line {:.2} s)",
+                    solution.metrics.lap_time_s, solution.reference.metrics.lap_time_s
+                ),
+                ..render::MapOptions::default()
+            },
+        ),
+        View::Profile => render::profile_svg(
+            ("reference (centre line)", &reference),
+            Some(("optimized", &solution.path)),
+            &render::ProfileOptions::default(),
+        ),
+    }
 }
 
 fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceError> {

@@ -670,6 +670,40 @@ async fn a_returned_spline_evaluates_to_the_same_metrics_over_both_wires() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn format_svg_returns_the_pictures_of_the_cached_result() {
+    let s = start(config(1, 4)).await;
+    let doc = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(doc.status, StatusCode::OK);
+    for (path, marker) in [
+        ("/v1/optimize?format=svg", "speed (m/s)"),
+        ("/v1/optimize?format=svg&view=profile", "curvature"),
+    ] {
+        let r = post_json(s.http, path, &optimize_body()).await;
+        assert_eq!(
+            r.status,
+            StatusCode::OK,
+            "{path}: {:?}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_eq!(
+            r.cache(),
+            "hit",
+            "the picture is drawn from the cached solution"
+        );
+        let svg = String::from_utf8(r.body.to_vec()).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && svg.contains(marker),
+            "{path}"
+        );
+    }
+    assert_eq!(s.state.pipeline_runs(), 1);
+    let bad = post_json(s.http, "/v1/optimize?format=png", &optimize_body()).await;
+    assert_eq!(bad.status, StatusCode::BAD_REQUEST);
+    assert_eq!(bad.json()["error"]["field"], "format");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn section_and_limits_reach_the_core_over_both_wires() {
     let s = start(config(1, 4)).await;
     let plain = post_json(s.http, "/v1/optimize", &optimize_body()).await;
