@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
-use crate::limits::{dense_check, station_rows, Hints};
+use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
 use crate::options::{LimitOverride, OptionsParams, Parameterization};
 use crate::pipeline::Problem;
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
@@ -138,6 +138,12 @@ struct Setup<'a> {
     tangents: Vec<[f64; 2]>,
     /// Cost stations per constraint station.
     stride: usize,
+    /// With a section: the knot spans the free control points can move (the rest of the
+    /// spline is fixed, so only these are checked and constrained during the iterations).
+    live: Option<Vec<bool>>,
+    /// The cost stations on live spans (all of them without a section): the others have a
+    /// zero Jacobian row and add only a constant to the cost.
+    live_stations: Vec<crate::qp::Station>,
     damping: f64,
 }
 
@@ -186,24 +192,7 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
             ));
         }
     }
-    let stride = ((6.0 / opts.step_m).round() as usize).max(1);
-    let limit_us: Vec<f64> = refl.stations.iter().step_by(stride).map(|s| s.u).collect();
-    let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, |u| {
-        refl.arc.s_at(knots.wrap(u))
-    })?;
-    let n_station_rows = rows.len();
-    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
-    rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
-
     let s = refl.spline.ctrl.len();
-    let dof = match opts.parameterization {
-        Parameterization::Normal => Dof::normal(
-            (0..s)
-                .map(|i| refl.spline.eval(knots.greville(i)).normal())
-                .collect(),
-        ),
-        Parameterization::FreeXy => Dof::free_xy(s),
-    };
     let mut free = match &opts.section {
         Some(sec) => refl.free_in(sec),
         None => vec![true; s],
@@ -215,12 +204,49 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
             free[i] = false;
         }
     }
+    // the spans a free control point reaches; with every point free, all of them
+    let live: Option<Vec<bool>> = opts.section.is_some().then(|| {
+        let mut live = vec![false; knots.as_slice().len()];
+        for span in knots.spans() {
+            live[span] = (0..4).any(|r| free[knots.ctrl_index(span, r)]);
+        }
+        live
+    });
+    let is_live = |u: f64| live.as_ref().is_none_or(|l| l[knots.span(knots.wrap(u))]);
+    let live_stations: Vec<crate::qp::Station> = refl
+        .stations
+        .iter()
+        .filter(|st| is_live(st.u))
+        .cloned()
+        .collect();
+    let stride = ((6.0 / opts.step_m).round() as usize).max(1);
+    let limit_us: Vec<f64> = refl
+        .stations
+        .iter()
+        .step_by(stride)
+        .map(|s| s.u)
+        .filter(|&u| is_live(u))
+        .collect();
+    let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, |u| {
+        refl.arc.s_at(knots.wrap(u))
+    })?;
+    let n_station_rows = rows.len();
+    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
+    rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
+
+    let dof = match opts.parameterization {
+        Parameterization::Normal => Dof::normal(
+            (0..s)
+                .map(|i| refl.spline.eval(knots.greville(i)).normal())
+                .collect(),
+        ),
+        Parameterization::FreeXy => Dof::free_xy(s),
+    };
     let damping = match opts.parameterization {
         Parameterization::Normal => DAMPING_NORMAL,
         Parameterization::FreeXy => DAMPING_FREE_XY,
     };
-    let frozen_w = refl
-        .stations
+    let frozen_w = live_stations
         .iter()
         .map(|st| refl.spline.eval_basis(st.span, &st.b).speed() * st.du)
         .collect();
@@ -243,6 +269,8 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         frozen_w,
         tangents,
         stride,
+        live,
+        live_stations,
         damping,
         refl,
     };
@@ -346,7 +374,7 @@ impl Setup<'_> {
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
         let (knots, dof) = (&self.knots, &self.dof);
         let lin = linearize(
-            &self.refl.stations,
+            &self.live_stations,
             knots,
             &st.ctrl,
             dof,
@@ -422,7 +450,13 @@ impl Setup<'_> {
     /// excursion and the number of new cuts.
     fn cut(&self, st: &mut State) -> (f64, f64, usize) {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
-        let mut check = dense_check(&spline, &self.geo, self.m, Hints::Parameter);
+        let mut check = dense_check_spans(
+            &spline,
+            &self.geo,
+            self.m,
+            Hints::Parameter,
+            self.live.as_deref(),
+        );
         let (custom_violation, custom_cuts) = custom_check(&spline, &self.overrides, &self.geo);
         check.cuts.extend(custom_cuts);
         let mut new_cuts = 0;
@@ -485,6 +519,13 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         if !violated {
             status = "max_iterations";
         }
+    };
+    // a section run checked only the spans it can move; the report covers the whole line
+    let min_clearance = if setup.live.is_some() {
+        let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
+        dense_check(&spline, &setup.geo, setup.m, Hints::Parameter).min_clearance_m
+    } else {
+        min_clearance
     };
     let t_qp = clock.ms();
     Ok(OptimizedLine {

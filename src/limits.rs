@@ -140,6 +140,18 @@ type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
 /// same second-order argument bounds the error of the resampled minimum by
 /// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
 pub fn dense_check(spline: &Spline, geo: &TrackGeometry, m: f64, hints: Hints) -> DenseCheck {
+    dense_check_spans(spline, geo, m, hints, None)
+}
+
+/// [`dense_check`] of only the knot spans flagged in `live` (by span index), when given: a
+/// section optimization moves the spline only on the spans of its free control points.
+pub fn dense_check_spans(
+    spline: &Spline,
+    geo: &TrackGeometry,
+    m: f64,
+    hints: Hints,
+    live: Option<&[bool]>,
+) -> DenseCheck {
     let poly = PolySpline::new(spline);
     let (d1_max, d2_max) = poly.derivative_bounds();
     let t0 = spline.knots.start();
@@ -153,11 +165,27 @@ pub fn dense_check(spline: &Spline, geo: &TrackGeometry, m: f64, hints: Hints) -
     let mut coarse: Vec<Sample> = Vec::with_capacity(n + 1);
     let mut prev = None;
     let mut tracked = [0usize; 2];
+    let mut resync = true;
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
         let q = poly.eval(u).p;
+        if live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]) {
+            // a span that cannot move: never flagged, and the next live sample resyncs
+            let far = Clearance {
+                left_at_vertex: false,
+                right_at_vertex: false,
+                left: f64::INFINITY,
+                left_point: q,
+                right: f64::INFINITY,
+                right_point: q,
+            };
+            coarse.push((u, q, far, tracked));
+            resync = true;
+            continue;
+        }
         // a full-window search every RESYNC samples, tracking the nearest segments between
-        let (c, sg) = if k % RESYNC == 0 {
+        let (c, sg) = if resync || k % RESYNC == 0 {
+            resync = false;
             let hint = match hints {
                 Hints::Parameter => geo.hint(u),
                 Hints::Follow => {

@@ -62,42 +62,57 @@ pub struct Dof {
     s: usize,
     /// Control points that may move (section optimization); all by default.
     free: Vec<bool>,
+    /// The compact index of each free control point among the free ones (variables exist
+    /// only for free points, so a section's QP has only the section's variables).
+    slot: Vec<usize>,
+    n_free: usize,
 }
 
 impl Dof {
-    /// Normal-only: control point i moves along `normals[i]`.
-    pub fn normal(normals: Vec<[f64; 2]>) -> Dof {
-        let s = normals.len();
+    fn with_kind(kind: Parameterization, normals: Vec<[f64; 2]>, s: usize) -> Dof {
         Dof {
-            kind: Parameterization::Normal,
+            kind,
             normals,
             s,
             free: vec![true; s],
+            slot: (0..s).collect(),
+            n_free: s,
         }
+    }
+
+    /// Normal-only: control point i moves along `normals[i]`.
+    pub fn normal(normals: Vec<[f64; 2]>) -> Dof {
+        let s = normals.len();
+        Dof::with_kind(Parameterization::Normal, normals, s)
     }
 
     /// Free x/y for `s` control points.
     pub fn free_xy(s: usize) -> Dof {
-        Dof {
-            kind: Parameterization::FreeXy,
-            normals: Vec::new(),
-            s,
-            free: vec![true; s],
-        }
+        Dof::with_kind(Parameterization::FreeXy, Vec::new(), s)
     }
 
     /// Restrict which control points may move.
     pub fn with_free(mut self, free: Vec<bool>) -> Dof {
         assert_eq!(free.len(), self.s);
+        let mut next = 0;
+        self.slot = free
+            .iter()
+            .map(|&f| {
+                let k = next;
+                next += usize::from(f);
+                k
+            })
+            .collect();
+        self.n_free = next;
         self.free = free;
         self
     }
 
-    /// Number of decision variables.
+    /// Number of decision variables (of the free control points only).
     pub fn n_vars(&self) -> usize {
         match self.kind {
-            Parameterization::Normal => self.s,
-            Parameterization::FreeXy => 2 * self.s,
+            Parameterization::Normal => self.n_free,
+            Parameterization::FreeXy => 2 * self.n_free,
         }
     }
 
@@ -106,12 +121,13 @@ impl Dof {
         self.free[i]
     }
 
-    /// The variables of control point i and the direction each moves it in.
+    /// The variables of free control point i and the direction each moves it in.
     #[inline]
     pub fn cols(&self, i: usize) -> ([(usize, [f64; 2]); 2], usize) {
+        let k = self.slot[i];
         match self.kind {
-            Parameterization::Normal => ([(i, self.normals[i]), (0, [0.0; 2])], 1),
-            Parameterization::FreeXy => ([(i, [1.0, 0.0]), (self.s + i, [0.0, 1.0])], 2),
+            Parameterization::Normal => ([(k, self.normals[i]), (0, [0.0; 2])], 1),
+            Parameterization::FreeXy => ([(2 * k, [1.0, 0.0]), (2 * k + 1, [0.0, 1.0])], 2),
         }
     }
 
@@ -119,11 +135,11 @@ impl Dof {
     pub fn apply(&self, c0: &[[f64; 2]], z: &[f64]) -> Vec<[f64; 2]> {
         (0..self.s)
             .map(|i| {
-                let (cols, k) = self.cols(i);
                 let mut c = c0[i];
                 if !self.free[i] {
                     return c;
                 }
+                let (cols, k) = self.cols(i);
                 for &(col, dir) in &cols[..k] {
                     c[0] += dir[0] * z[col];
                     c[1] += dir[1] * z[col];
