@@ -246,17 +246,7 @@ pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Dige
 /// Hash of a spline document: degree, periodicity, knots and control points (f64 bits).
 pub fn spline_hash(doc: &SplineDoc) -> Digest {
     let mut c = Canonical::new("spline");
-    c.u64(doc.degree as u64);
-    c.u64(u64::from(doc.periodic));
-    c.u64(doc.knots.len() as u64);
-    for k in &doc.knots {
-        c.f64(*k);
-    }
-    c.u64(doc.control_points.len() as u64);
-    for [x, y] in &doc.control_points {
-        c.f64(*x);
-        c.f64(*y);
-    }
+    c.spline(doc);
     c.finish()
 }
 

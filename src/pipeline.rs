@@ -211,6 +211,25 @@ pub enum Evaluand {
     Spline(SplineDoc),
 }
 
+impl Evaluand {
+    /// Exactly one of a line's points or a spline, as the adapters receive them; errors name
+    /// `line` or `spline`.
+    pub fn one_of(line: Option<Vec<[f64; 2]>>, spline: Option<SplineDoc>) -> Result<Evaluand> {
+        match (line, spline) {
+            (Some(points), None) => Ok(Evaluand::Points(Line::new(points)?)),
+            (None, Some(doc)) => Ok(Evaluand::Spline(doc)),
+            (Some(_), Some(_)) => Err(Error::invalid(
+                "spline",
+                "give either line or spline, not both",
+            )),
+            (None, None) => Err(Error::invalid(
+                "line",
+                "missing; send line.points or a spline",
+            )),
+        }
+    }
+}
+
 /// [`evaluate`] or [`evaluate_spline`], as `what` says.
 pub fn evaluate_any(
     what: &Evaluand,

@@ -23,7 +23,7 @@ use crate::error::Error;
 use crate::options::{LimitOverride, Options, OptionsParams, Section};
 use crate::pipeline::Evaluand;
 use crate::solution::{Evaluation, Path, Solution, SplineDoc, Timings};
-use crate::track::{Line, Track, TrackPoint};
+use crate::track::{Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
 
 /// The adapter's one mapping from errors to gRPC statuses.
@@ -332,24 +332,13 @@ type OptimizeInput = (Track, Vehicle, Options, Include);
 type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
 
 fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Error> {
-    let line = match (request.line, &request.spline) {
-        (Some(line), None) => Evaluand::Points(Line::new(
-            line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect(),
-        )?),
-        (None, Some(s)) => Evaluand::Spline(spline_doc(s)?),
-        (Some(_), Some(_)) => {
-            return Err(Error::invalid(
-                "spline",
-                "give either line or spline, not both",
-            ))
-        }
-        (None, None) => {
-            return Err(Error::invalid(
-                "line",
-                "missing; send line.points or a spline",
-            ))
-        }
-    };
+    let spline = request.spline.as_ref().map(spline_doc).transpose()?;
+    let line = Evaluand::one_of(
+        request
+            .line
+            .map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
+        spline,
+    )?;
     let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
     let options = request.options.unwrap_or_default();
     let include = Include::parse(&options.include, EVALUATE_PARTS)?;

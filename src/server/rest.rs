@@ -34,7 +34,7 @@ use crate::pipeline::{reference_path, Evaluand, Problem};
 use crate::render;
 use crate::solution::Solution;
 use crate::solution::SplineDoc;
-use crate::track::{Line, Track, TrackPoint};
+use crate::track::{Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
 
 /// The header that says whether the answer came from the cache.
@@ -708,24 +708,11 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
     let step_m = eval_options
         .step_m
         .unwrap_or(OptionsParams::default().step_m);
-    let line = match (body.line, body.spline) {
-        (Some(line), None) => Evaluand::Points(Line::new(
-            line.points.into_iter().map(|p| [p.x_m, p.y_m]).collect(),
-        )?),
-        (None, Some(doc)) => Evaluand::Spline(doc),
-        (Some(_), Some(_)) => {
-            return Err(Error::invalid(
-                "spline",
-                "give either line or spline, not both",
-            ))
-        }
-        (None, None) => {
-            return Err(Error::invalid(
-                "line",
-                "missing; send line.points or a spline",
-            ))
-        }
-    };
+    let line = Evaluand::one_of(
+        body.line
+            .map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
+        body.spline,
+    )?;
     let track = body.track.map(track_from).transpose()?;
     Ok((line, track, vehicle, step_m, include))
 }
