@@ -71,7 +71,12 @@ const OPTION_FIELDS: &[&str] = &[
 /// The REST router over `state`.
 pub fn router(state: AppState) -> Router {
     Router::new()
-        .route("/v1/optimize", post(optimize).fallback(method_not_allowed))
+        .route(
+            "/v1/optimize",
+            post(optimize)
+                .get(optimize_demo)
+                .fallback(method_not_allowed),
+        )
         .route(
             "/v1/evaluate",
             post(evaluate_line).fallback(method_not_allowed),
@@ -168,40 +173,67 @@ async fn optimize(
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let mut query = parse_query(query.as_deref())?;
         let picture = picture_request(&headers, &mut query)?;
-        let (track, vehicle, options, include) = match body_kind(&headers)? {
+        let input = match body_kind(&headers)? {
             BodyKind::Json => optimize_from_json(&bytes, &query)?,
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
-        if let Some(view) = picture {
-            let problem = Problem {
-                track: track.clone(),
-                vehicle: vehicle.clone(),
-                options: options.clone(),
-            };
-            let (computed, lookup) = state.optimize(track, vehicle, options).await?;
-            let Output::Optimize(solution) = computed.output() else {
-                tracing::error!("an optimize cache key held an evaluate result");
-                return Err(ServiceError::Internal);
-            };
-            let solution = solution.clone();
-            let svg = state
-                .run_job(move |_| picture_svg(view, &problem, &solution))
-                .await??;
-            let mut response = document_response(Bytes::from(svg), lookup, computed.track_hash());
-            response.headers_mut().insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("image/svg+xml"),
-            );
-            return Ok(response);
-        }
+        answer_optimize(&state, input, picture).await
+    };
+    result.await.unwrap_or_else(|e| error_response(&e))
+}
+
+/// `GET /v1/optimize`: the built-in demo circuit with the query's options (as for a CSV
+/// body), e.g. `GET /v1/optimize?format=svg` in a browser.
+async fn optimize_demo(
+    State(state): State<AppState>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+) -> Response {
+    let result = async {
+        let mut query = parse_query(query.as_deref())?;
+        let picture = picture_request(&headers, &mut query)?;
+        let input = query_problem(&query, || Ok(crate::demo::demo_track()))?;
+        answer_optimize(&state, input, picture).await
+    };
+    result.await.unwrap_or_else(|e| error_response(&e))
+}
+
+/// The document of an optimization, or with `picture` its SVG (drawn on a worker from the
+/// cached solution).
+async fn answer_optimize(
+    state: &AppState,
+    input: OptimizeInput,
+    picture: Option<View>,
+) -> Result<Response, ServiceError> {
+    let (track, vehicle, options, include) = input;
+    let Some(view) = picture else {
         let (computed, lookup) = state.optimize(track, vehicle, options).await?;
-        Ok::<_, ServiceError>(document_response(
+        return Ok(document_response(
             computed.json(&include),
             lookup,
             computed.track_hash(),
-        ))
+        ));
     };
-    result.await.unwrap_or_else(|e| error_response(&e))
+    let problem = Problem {
+        track: track.clone(),
+        vehicle: vehicle.clone(),
+        options: options.clone(),
+    };
+    let (computed, lookup) = state.optimize(track, vehicle, options).await?;
+    let Output::Optimize(solution) = computed.output() else {
+        tracing::error!("an optimize cache key held an evaluate result");
+        return Err(ServiceError::Internal);
+    };
+    let solution = solution.clone();
+    let svg = state
+        .run_job(move |_| picture_svg(view, &problem, &solution))
+        .await??;
+    let mut response = document_response(Bytes::from(svg), lookup, computed.track_hash());
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("image/svg+xml"),
+    );
+    Ok(response)
 }
 
 async fn evaluate_line(
@@ -653,6 +685,15 @@ fn query_value(v: &str) -> Value {
 fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
     let text = std::str::from_utf8(bytes)
         .map_err(|e| Error::invalid("body", format!("the CSV is not UTF-8: {e}")))?;
+    query_problem(query, || Track::from_csv(text))
+}
+
+/// The vehicle, options, `include` and `closed` of a query string (the CSV body's and the
+/// GET form's), checked before the track that `track` makes.
+fn query_problem(
+    query: &[(String, String)],
+    track: impl FnOnce() -> Result<Track, Error>,
+) -> Result<OptimizeInput, Error> {
     let mut vehicle = Map::new();
     let mut options = Map::new();
     let mut include = Vec::new();
@@ -683,7 +724,7 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
     let options: OptionsParams = decode_value("options", Value::Object(options))?;
     let (vehicle, options) = (Vehicle::new(vehicle)?, Options::new(options)?);
     let include = Include::parse(include, OPTIMIZE_PARTS)?;
-    let track = Track::from_csv(text)?;
+    let track = track()?;
     let track = if closed {
         track
     } else {

@@ -697,6 +697,28 @@ async fn format_svg_returns_the_pictures_of_the_cached_result() {
         );
     }
     assert_eq!(s.state.pipeline_runs(), 1);
+    // GET: the demo circuit, options in the query, straight into a browser
+    let demo = get(
+        s.http,
+        "/v1/optimize?format=svg&step_m=5&control_points=40&iterations=3",
+    )
+    .await;
+    assert_eq!(
+        demo.status,
+        StatusCode::OK,
+        "{:?}",
+        String::from_utf8_lossy(&demo.body)
+    );
+    assert!(String::from_utf8(demo.body.to_vec())
+        .unwrap()
+        .contains("speed (m/s)"));
+    let demo_json = get(
+        s.http,
+        "/v1/optimize?step_m=5&control_points=40&iterations=3&include=metrics",
+    )
+    .await;
+    assert_eq!(demo_json.status, StatusCode::OK);
+    assert!(demo_json.json()["metrics"]["lap_time_s"].is_number());
     let bad = post_json(s.http, "/v1/optimize?format=png", &optimize_body()).await;
     assert_eq!(bad.status, StatusCode::BAD_REQUEST);
     assert_eq!(bad.json()["error"]["field"], "format");
@@ -1186,7 +1208,7 @@ async fn health_readiness_metrics_and_grpc_health() {
     assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
     assert_eq!(get(s.http, "/readyz").await.status, StatusCode::OK);
     assert_eq!(get(s.http, "/nowhere").await.status, StatusCode::NOT_FOUND);
-    let wrong_method = get(s.http, "/v1/optimize").await;
+    let wrong_method = get(s.http, "/v1/evaluate").await;
     assert_eq!(wrong_method.status, StatusCode::METHOD_NOT_ALLOWED);
     assert_eq!(wrong_method.json()["error"]["code"], "method_not_allowed");
     let _ = post_json(s.http, "/v1/optimize", &json!({"bad": 1})).await;
