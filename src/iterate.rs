@@ -502,7 +502,9 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
         match setup.accept(&mut st, &step, repairing) {
-            Some(rel) if rel < opts.tolerance && !repairing => status = "solved",
+            // converged: the objective barely moves (a repair step that barely moves it is
+            // converged too, once the dense check below finds the line clean)
+            Some(rel) if rel.abs() < opts.tolerance => status = "solved",
             Some(_) => {}
             None => status = "solved",
         }
