@@ -655,14 +655,21 @@ fn track_from(body: TrackBody) -> Result<Track, Error> {
     Track::with_closed(body.points, body.closed.unwrap_or(true))
 }
 
+/// The parts a JSON body asks for: `options.include`, overridden by an `include` query
+/// parameter; taken out of `options`.
+fn body_include(
+    options: &mut Map<String, Value>,
+    query: &[(String, String)],
+) -> Result<Vec<String>, Error> {
+    let include = take_include(options)?;
+    Ok(query_include(query).unwrap_or(include))
+}
+
 fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
     only_include_in_query(query)?;
     let body: OptimizeBody = decode_json(bytes)?;
     let mut options = body.options.unwrap_or_default();
-    let mut include = take_include(&mut options)?;
-    if let Some(q) = query_include(query) {
-        include = q;
-    }
+    let include = body_include(&mut options, query)?;
     let params: OptionsParams = decode_value("options", Value::Object(options))?;
     // The cheap checks first, the track last (the same order as gRPC).
     let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
@@ -739,10 +746,7 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
     only_include_in_query(query)?;
     let body: EvaluateBody = decode_json(bytes)?;
     let mut options = body.options.unwrap_or_default();
-    let mut include = take_include(&mut options)?;
-    if let Some(q) = query_include(query) {
-        include = q;
-    }
+    let include = body_include(&mut options, query)?;
     let eval_options: EvaluateOptions = decode_value("options", Value::Object(options))?;
     let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
     let include = Include::parse(include, EVALUATE_PARTS)?;
