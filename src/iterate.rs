@@ -144,6 +144,8 @@ struct Setup<'a> {
     /// The cost stations on live spans (all of them without a section): the others have a
     /// zero Jacobian row and add only a constant to the cost.
     live_stations: Vec<crate::qp::Station>,
+    /// `∫κ² ds` of the stations on spans no free control point reaches (constant).
+    dead_cost: f64,
     damping: f64,
 }
 
@@ -219,6 +221,13 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         .filter(|st| is_live(st.u))
         .cloned()
         .collect();
+    let dead: Vec<crate::qp::Station> = refl
+        .stations
+        .iter()
+        .filter(|st| !is_live(st.u))
+        .cloned()
+        .collect();
+    let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
     let stride = ((6.0 / opts.step_m).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
         .stations
@@ -271,6 +280,7 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         stride,
         live,
         live_stations,
+        dead_cost,
         damping,
         refl,
     };
@@ -278,6 +288,11 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
 }
 
 impl Setup<'_> {
+    /// The true `∫κ² ds` at `ctrl`: over the live stations, plus the fixed rest's constant.
+    fn cost(&self, ctrl: &[[f64; 2]]) -> f64 {
+        self.dead_cost + exact_cost(&self.live_stations, &self.knots, ctrl)
+    }
+
     /// The QP of one screening round: the objective from `lin` and the active rows.
     fn qp(&self, lin: &Linearized, st: &State, values: &[f64], first: bool) -> (Qp, Vec<usize>) {
         let damp = if first {
@@ -429,7 +444,7 @@ impl Setup<'_> {
         for alpha in [1.0, 0.5, 0.25, 0.125] {
             let trial: Vec<f64> = st.z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
             let trial_ctrl = self.dof.apply(&self.c0, &trial);
-            let trial_cost = exact_cost(&self.refl.stations, &self.knots, &trial_ctrl);
+            let trial_cost = self.cost(&trial_ctrl);
             let admissible = trial_cost.is_finite()
                 && (trial_cost < st.cost
                     || (repairing && trial_cost < st.cost * (1.0 + REPAIR_COST_SLACK)));
@@ -484,7 +499,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
     clock.remaining_s()?;
     let opts = setup.opts;
     let ctrl = setup.c0.clone();
-    let cost = exact_cost(&setup.refl.stations, &setup.knots, &ctrl);
+    let cost = setup.cost(&ctrl);
     let mut st = State {
         z: vec![0.0; setup.dof.n_vars()],
         ctrl,

@@ -168,8 +168,8 @@ pub fn dense_check_spans(
     let mut resync = true;
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
-        let q = poly.eval(u).p;
         if live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]) {
+            let q = [f64::NAN; 2];
             // a span that cannot move: never flagged, and the next live sample resyncs
             let far = Clearance {
                 left_at_vertex: false,
@@ -183,6 +183,7 @@ pub fn dense_check_spans(
             resync = true;
             continue;
         }
+        let q = poly.eval(u).p;
         // a full-window search every RESYNC samples, tracking the nearest segments between
         let (c, sg) = if resync || k % RESYNC == 0 {
             resync = false;
