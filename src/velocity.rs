@@ -21,7 +21,7 @@
 use crate::vehicle::{Traction, Vehicle};
 
 /// A velocity profile on the stations of a closed line.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Profile {
     /// Speed at each station, m/s.
     pub vx_mps: Vec<f64>,
@@ -74,11 +74,7 @@ pub fn closed_profile(
     assert_eq!(s_m.len(), kappa_radpm.len(), "one curvature per station");
     let n = s_m.len();
     if n == 0 {
-        return Profile {
-            vx_mps: Vec::new(),
-            ax_mps2: Vec::new(),
-            lap_time_s: 0.0,
-        };
+        return Profile::default();
     }
     let ds: Vec<f64> = (0..n)
         .map(|j| {
@@ -146,11 +142,7 @@ pub fn open_profile(
     assert_eq!(s_m.len(), kappa_radpm.len(), "one curvature per station");
     let m = s_m.len();
     if m == 0 {
-        return Profile {
-            vx_mps: Vec::new(),
-            ax_mps2: Vec::new(),
-            lap_time_s: 0.0,
-        };
+        return Profile::default();
     }
     let ds: Vec<f64> = s_m.windows(2).map(|w| w[1] - w[0]).collect();
     let v_lim: Vec<f64> = kappa_radpm

@@ -286,27 +286,36 @@ async fn metrics(State(state): State<AppState>) -> Response {
         .into_response()
 }
 
+/// A `{error: {code, message, field: null}}` answer for requests that reach no endpoint.
+fn routing_error(status: StatusCode, code: &str, message: String) -> Response {
+    let body = serde_json::json!({ "error": { "code": code, "message": message, "field": null } });
+    (status, axum::Json(body)).into_response()
+}
+
 async fn method_not_allowed(request: Request) -> Response {
-    let body = serde_json::json!({ "error": {
-        "code": "method_not_allowed",
-        "message": format!("{} {} is not served; use POST", request.method(), request.uri().path()),
-        "field": null,
-    }});
-    (
+    let message = format!(
+        "{} {} is not served; use POST",
+        request.method(),
+        request.uri().path()
+    );
+    let mut response = routing_error(
         StatusCode::METHOD_NOT_ALLOWED,
-        [(header::ALLOW, "POST")],
-        axum::Json(body),
-    )
-        .into_response()
+        "method_not_allowed",
+        message,
+    );
+    response
+        .headers_mut()
+        .insert(header::ALLOW, HeaderValue::from_static("POST"));
+    response
 }
 
 async fn not_found(request: Request) -> Response {
-    let body = serde_json::json!({ "error": {
-        "code": "not_found",
-        "message": format!("no endpoint {} {}; use POST /v1/optimize or POST /v1/evaluate", request.method(), request.uri().path()),
-        "field": null,
-    }});
-    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+    let message = format!(
+        "no endpoint {} {}; use POST /v1/optimize or POST /v1/evaluate",
+        request.method(),
+        request.uri().path()
+    );
+    routing_error(StatusCode::NOT_FOUND, "not_found", message)
 }
 
 /// One log line and the request metrics per request.
