@@ -21,8 +21,10 @@ use crate::reference::{self, Reference};
 use crate::solution::SolverReport;
 use crate::spline::{Knots, Spline};
 
-/// Rows whose slack at the current iterate is below this join the QP up front, m.
-const SCREEN_SLACK_M: f64 = 0.005;
+/// Rows whose slack at the current iterate is below this join the QP up front, m (2 cm:
+/// on the 20 circuits, 152 QPs in all against 158 at 5 mm, for the same lines; one QP
+/// fewer on Monza, whose last step no longer meets a row just outside the screen).
+const SCREEN_SLACK_M: f64 = 0.02;
 /// On the first QP, every k-th station row joins too, so the first step stays bounded.
 const FIRST_STRIDE: usize = 8;
 /// Screening rounds of the first iteration (later ones screen until no row is violated).
@@ -293,14 +295,19 @@ impl Setup<'_> {
         self.dead_cost + exact_cost(&self.live_stations, &self.knots, ctrl)
     }
 
-    /// The QP of one screening round: the objective from `lin` and the active rows.
-    fn qp(&self, lin: &Linearized, st: &State, values: &[f64], first: bool) -> (Qp, Vec<usize>) {
+    /// The objective of an iteration's QPs, from the linearization `lin`.
+    fn objective(&self, lin: &Linearized, first: bool) -> Qp {
         let damp = if first {
             self.damping
         } else {
             self.damping.max(DAMPING_LM)
         };
-        let mut qp = Qp::objective(lin, self.dof.n_vars(), damp);
+        Qp::objective(lin, self.dof.n_vars(), damp)
+    }
+
+    /// The QP of one screening round: the iteration's objective and the active rows.
+    fn qp(&self, objective: &Qp, st: &State, values: &[f64]) -> (Qp, Vec<usize>) {
+        let mut qp = objective.clone();
         let mut qp_rows = Vec::new();
         for (i, r) in st.rows.iter().enumerate() {
             if st.active[i] && qp.push_limit(r, &self.knots, &self.dof, values[i]) {
@@ -410,11 +417,12 @@ impl Setup<'_> {
                 || values[i] - r.bound < SCREEN_SLACK_M
                 || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
         }
+        let objective = self.objective(&lin, first);
         let mut rounds = 0;
         loop {
             rounds += 1;
             let tq = Instant::now();
-            let (qp, qp_rows) = self.qp(&lin, st, &values, first);
+            let (qp, qp_rows) = self.qp(&objective, st, &values);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
             let out = solve(&qp, clock.remaining_s()?);
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);

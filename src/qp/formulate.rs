@@ -243,14 +243,55 @@ pub fn linearize(
     Linearized { r, g }
 }
 
-/// A QP in the step: `min ½ xᵀPx + qᵀx  s.t.  A x ≤ b`, P as upper-triangle triplets,
+/// An upper triangle in compressed sparse columns: the entries of column `j` are
+/// `rowval[colptr[j]..colptr[j + 1]]` (increasing, all `≤ j`) with values `nzval`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpperCsc {
+    /// Column starts, `n + 1` of them.
+    pub colptr: Vec<usize>,
+    /// Row index of each entry.
+    pub rowval: Vec<usize>,
+    /// Value of each entry.
+    pub nzval: Vec<f64>,
+}
+
+impl UpperCsc {
+    /// From per-column `(row, value)` lists whose rows are distinct and `≤` the column.
+    fn from_columns(mut cols: Vec<Vec<(usize, f64)>>) -> UpperCsc {
+        let nnz = cols.iter().map(Vec::len).sum();
+        let mut out = UpperCsc {
+            colptr: Vec::with_capacity(cols.len() + 1),
+            rowval: Vec::with_capacity(nnz),
+            nzval: Vec::with_capacity(nnz),
+        };
+        out.colptr.push(0);
+        for col in cols.iter_mut() {
+            col.sort_unstable_by_key(|e| e.0);
+            for &(i, v) in col.iter() {
+                out.rowval.push(i);
+                out.nzval.push(v);
+            }
+            out.colptr.push(out.rowval.len());
+        }
+        out
+    }
+
+    /// The entries as `(row, column, value)`.
+    pub fn triplets(&self) -> impl Iterator<Item = (usize, usize, f64)> + '_ {
+        (0..self.colptr.len() - 1).flat_map(move |j| {
+            (self.colptr[j]..self.colptr[j + 1]).map(move |k| (self.rowval[k], j, self.nzval[k]))
+        })
+    }
+}
+
+/// A QP in the step: `min ½ xᵀPx + qᵀx  s.t.  A x ≤ b`, P as its upper triangle,
 /// A as sparse rows.
 #[derive(Debug, Clone)]
 pub struct Qp {
     /// Number of variables.
     pub n: usize,
-    /// Upper-triangle triplets of P: (row, col, value) with row ≤ col.
-    pub p: (Vec<usize>, Vec<usize>, Vec<f64>),
+    /// The upper triangle of P.
+    pub p: UpperCsc,
     /// Linear term.
     pub q: Vec<f64>,
     /// Constraint rows `a · x ≤ b`: sparse coefficients.
@@ -263,7 +304,10 @@ impl Qp {
     /// The objective from a linearization: `P = σ(2GᵀG + 2εI)`, `q = σ 2Gᵀr`, with σ making
     /// the mean diagonal of P one, and ε = `damping` times the mean diagonal of 2GᵀG.
     pub fn objective(lin: &Linearized, n: usize, damping: f64) -> Qp {
-        let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+        // P accumulates column by column: a Jacobian row touches at most 8 variables, so a
+        // column holds a handful of distinct rows and a linear search finds an entry (a
+        // triplet list would hold every station's products, ~10× as many, to be sorted)
+        let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
         let mut q = vec![0.0; n];
         let mut diag = vec![0.0; n];
         for ((row, len), &rj) in lin.g.iter().zip(&lin.r) {
@@ -273,9 +317,12 @@ impl Qp {
                 diag[a] += 2.0 * va * va;
                 for &(b, vb) in row {
                     if a <= b {
-                        pi.push(a);
-                        pj.push(b);
-                        pv.push(2.0 * va * vb);
+                        let v = 2.0 * va * vb;
+                        let col = &mut cols[b];
+                        match col.iter_mut().find(|e| e.0 == a) {
+                            Some(e) => e.1 += v,
+                            None => col.push((a, v)),
+                        }
                     }
                 }
             }
@@ -287,21 +334,23 @@ impl Qp {
             active.iter().sum::<f64>() / active.len() as f64
         };
         let sigma = 1.0 / mean;
-        for v in pv.iter_mut() {
-            *v *= sigma;
-        }
         for v in q.iter_mut() {
             *v *= sigma;
         }
         // damping, and a unit diagonal for variables that nothing touches (fixed points)
-        for (i, &d) in diag.iter().enumerate() {
-            pi.push(i);
-            pj.push(i);
-            pv.push(if d > 0.0 { 2.0 * damping } else { 1.0 });
+        for (i, col) in cols.iter_mut().enumerate() {
+            for e in col.iter_mut() {
+                e.1 *= sigma;
+            }
+            let extra = if diag[i] > 0.0 { 2.0 * damping } else { 1.0 };
+            match col.iter_mut().find(|e| e.0 == i) {
+                Some(e) => e.1 += extra,
+                None => col.push((i, extra)),
+            }
         }
         Qp {
             n,
-            p: (pi, pj, pv),
+            p: UpperCsc::from_columns(cols),
             q,
             a: Vec::new(),
             b: Vec::new(),
@@ -457,6 +506,32 @@ mod tests {
         let dof = Dof::free_xy(16);
         let lin = linearize(&st, &knots, &c0, &dof, Linearization::Full, &[]);
         let qp = Qp::objective(&lin, dof.n_vars(), 1e-6);
-        assert!(qp.p.0.iter().zip(&qp.p.1).all(|(i, j)| i <= j));
+        assert!(qp.p.triplets().all(|(i, j, _)| i <= j));
+        // P = σ(2GᵀG + 2εI): compare with the dense product
+        let n = dof.n_vars();
+        let mut dense = vec![vec![0.0; n]; n];
+        for (row, len) in &lin.g {
+            for &(a, va) in &row[..*len] {
+                for &(b, vb) in &row[..*len] {
+                    dense[a][b] += 2.0 * va * vb;
+                }
+            }
+        }
+        let mean = (0..n).map(|i| dense[i][i]).sum::<f64>() / n as f64;
+        let mut seen = vec![vec![false; n]; n];
+        for (i, j, v) in qp.p.triplets() {
+            assert!(!seen[i][j], "duplicate entry ({i}, {j})");
+            seen[i][j] = true;
+            let want = dense[i][j] / mean + if i == j { 2e-6 } else { 0.0 };
+            assert!(
+                (v - want).abs() < 1e-12 * (1.0 + want.abs()),
+                "({i}, {j}): {v} vs {want}"
+            );
+        }
+        for i in 0..n {
+            for j in i..n {
+                assert!(seen[i][j] || dense[i][j] == 0.0, "missing ({i}, {j})");
+            }
+        }
     }
 }

@@ -35,68 +35,44 @@ pub struct QpOutcome {
     pub z: Vec<f64>,
 }
 
-/// A CSC matrix from (row, col, value) triplets, summing duplicates: a counting sort by
-/// column, then a small sort and merge within each column (columns here hold a handful of
-/// entries, so this is linear where a global sort of the triplets is not).
-fn csc_from_triplets(
-    m: usize,
-    n: usize,
-    triplets: impl Iterator<Item = (usize, usize, f64)> + Clone,
-) -> CscMatrix<f64> {
-    let mut count = vec![0usize; n + 1];
-    for (_, j, _) in triplets.clone() {
-        count[j + 1] += 1;
-    }
-    for j in 0..n {
-        count[j + 1] += count[j];
-    }
-    let mut next = count.clone();
-    let total = count[n];
-    let mut entries = vec![(0usize, 0.0f64); total];
-    for (i, j, v) in triplets {
-        entries[next[j]] = (i, v);
-        next[j] += 1;
-    }
-    let mut colptr = Vec::with_capacity(n + 1);
-    let mut rowval = Vec::with_capacity(total);
-    let mut nzval = Vec::with_capacity(total);
-    colptr.push(0);
-    for j in 0..n {
-        let col = &mut entries[count[j]..count[j + 1]];
-        col.sort_unstable_by_key(|e| e.0);
-        for &(i, v) in col.iter() {
-            if rowval.len() > *colptr.last().unwrap() && *rowval.last().unwrap() == i {
-                *nzval.last_mut().unwrap() += v;
-            } else {
-                rowval.push(i);
-                nzval.push(v);
-            }
+/// The constraint matrix in CSC from its sparse rows: a counting sort by column. Rows are
+/// visited in order, so each column comes out sorted; a row never repeats a column (each
+/// coefficient is one variable of one control point).
+fn csc_from_rows(rows: &[Vec<(usize, f64)>], n: usize) -> CscMatrix<f64> {
+    let mut colptr = vec![0usize; n + 1];
+    for row in rows {
+        for &(j, _) in row {
+            colptr[j + 1] += 1;
         }
-        colptr.push(rowval.len());
     }
-    CscMatrix::new(m, n, colptr, rowval, nzval)
+    for j in 0..n {
+        colptr[j + 1] += colptr[j];
+    }
+    let total = colptr[n];
+    let mut next = colptr.clone();
+    let (mut rowval, mut nzval) = (vec![0usize; total], vec![0.0f64; total]);
+    for (r, row) in rows.iter().enumerate() {
+        for &(j, v) in row {
+            rowval[next[j]] = r;
+            nzval[next[j]] = v;
+            next[j] += 1;
+        }
+    }
+    CscMatrix::new(rows.len(), n, colptr, rowval, nzval)
 }
 
 /// Solve `qp` within `time_limit_s` seconds (infinite when `None`).
 pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     let n = qp.n;
-    let p = csc_from_triplets(
+    let p = CscMatrix::new(
         n,
         n,
-        qp.p.0
-            .iter()
-            .zip(&qp.p.1)
-            .zip(&qp.p.2)
-            .map(|((&i, &j), &v)| (i, j, v)),
+        qp.p.colptr.clone(),
+        qp.p.rowval.clone(),
+        qp.p.nzval.clone(),
     );
     let m = qp.a.len();
-    let a = csc_from_triplets(
-        m,
-        n,
-        qp.a.iter()
-            .enumerate()
-            .flat_map(|(r, row)| row.iter().map(move |&(c, v)| (r, c, v))),
-    );
+    let a = csc_from_rows(&qp.a, n);
     let cones = if m > 0 {
         vec![SupportedConeT::NonnegativeConeT(m)]
     } else {
@@ -169,13 +145,18 @@ fn solve_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::qp::formulate::UpperCsc;
 
     #[test]
     fn solves_a_small_box_qp_from_an_upper_triangle() {
         // min x0² + x0 x1 + x1² − 2 x0 − 4 x1 (unconstrained optimum (0, 2)) with x0 ≥ 0.5
         let qp = Qp {
             n: 2,
-            p: (vec![0, 0, 1], vec![0, 1, 1], vec![2.0, 1.0, 2.0]),
+            p: UpperCsc {
+                colptr: vec![0, 1, 3],
+                rowval: vec![0, 0, 1],
+                nzval: vec![2.0, 1.0, 2.0],
+            },
             q: vec![-2.0, -4.0],
             a: vec![vec![(0, -1.0)]],
             b: vec![-0.5],
@@ -194,7 +175,11 @@ mod tests {
     fn reports_infeasible_rows() {
         let qp = Qp {
             n: 1,
-            p: (vec![0], vec![0], vec![1.0]),
+            p: UpperCsc {
+                colptr: vec![0, 1],
+                rowval: vec![0],
+                nzval: vec![1.0],
+            },
             q: vec![0.0],
             a: vec![vec![(0, 1.0)], vec![(0, -1.0)]],
             b: vec![-1.0, -1.0], // x ≤ −1 and x ≥ 1
