@@ -64,10 +64,9 @@ pub struct Polyline {
     pub pts: Vec<V2>,
     /// Whether the last vertex joins the first.
     pub closed: bool,
-    /// Segment vectors `p_{k+1} − p_k`.
-    dirs: Vec<V2>,
-    /// `1 / |p_{k+1} − p_k|²`.
-    inv_len2: Vec<f64>,
+    /// Per segment: its start `p_k`, its vector `p_{k+1} − p_k` and `1 / |p_{k+1} − p_k|²`
+    /// (one record, read in one go by the nearest-point loop).
+    segs: Vec<[f64; 5]>,
 }
 
 impl Polyline {
@@ -79,33 +78,48 @@ impl Polyline {
     /// A closed or open polyline through `pts`.
     pub fn with_closed(pts: Vec<V2>, closed: bool) -> Polyline {
         let n = pts.len();
-        let dirs: Vec<V2> = (0..n).map(|k| sub(pts[(k + 1) % n], pts[k])).collect();
-        let inv_len2 = dirs.iter().map(|d| 1.0 / dot(*d, *d)).collect();
-        Polyline {
-            pts,
-            closed,
-            dirs,
-            inv_len2,
-        }
+        let segs = (0..n)
+            .map(|k| {
+                let d = sub(pts[(k + 1) % n], pts[k]);
+                [pts[k][0], pts[k][1], d[0], d[1], 1.0 / dot(d, d)]
+            })
+            .collect();
+        Polyline { pts, closed, segs }
     }
 
     /// Segments `hint − window ..= hint + window`: wrapping when closed, clipped to the
     /// polyline when open.
     fn window(&self, hint: usize, window: usize) -> impl Iterator<Item = usize> {
         let n = self.pts.len();
-        let (first, count) = if self.closed {
-            // one modulo for the start, then a wrapping increment (a division per segment
-            // cost more than the distance itself)
-            ((hint % n + n - window % n) % n, (2 * window + 1).min(n))
-        } else {
-            let lo = hint.saturating_sub(window).min(n - 2);
-            (lo, (hint + window).clamp(lo, n - 2) - lo + 1)
-        };
+        let (first, count) = self.window_range(hint, window);
         (0..count).scan(first, move |k, _| {
             let cur = *k;
             *k = if cur + 1 == n { 0 } else { cur + 1 };
             Some(cur)
         })
+    }
+
+    /// The first segment and the number of segments of a window.
+    fn window_range(&self, hint: usize, window: usize) -> (usize, usize) {
+        let n = self.pts.len();
+        if self.closed {
+            // the start without a division when the hint is in range (the usual case), then
+            // a wrapping increment (a division per segment cost more than the distance)
+            let count = (2 * window + 1).min(n);
+            let first = if hint < n && window < n {
+                if hint >= window {
+                    hint - window
+                } else {
+                    hint + n - window
+                }
+            } else {
+                (hint % n + n - window % n) % n
+            };
+            (first, count)
+        } else {
+            let lo = hint.saturating_sub(window).min(n - 2);
+            (lo, (hint + window).clamp(lo, n - 2) - lo + 1)
+        }
     }
 
     /// Whether a segment ends at vertex `k` (always when closed; not at the first vertex of
@@ -121,28 +135,36 @@ impl Polyline {
 
     fn seg(&self, k: usize) -> (V2, V2) {
         let n = self.pts.len();
-        (self.pts[k % n], self.pts[(k + 1) % n])
+        let k = if k < n { k } else { k % n };
+        (self.pts[k], self.pts[if k + 1 == n { 0 } else { k + 1 }])
     }
 
     /// Nearest point among segments `hint − window ..= hint + window`.
     pub fn nearest(&self, q: V2, hint: usize, window: usize) -> Nearest {
         let n = self.pts.len();
-        let mut best = (f64::INFINITY, 0usize, 0.0f64, [0.0; 2]);
-        for k in self.window(hint, window) {
-            let a = self.pts[k];
-            let ab = self.dirs[k];
-            let t = (dot(sub(q, a), ab) * self.inv_len2[k]).clamp(0.0, 1.0);
-            let p = [a[0] + t * ab[0], a[1] + t * ab[1]];
-            let d2 = dot(sub(q, p), sub(q, p));
-            if d2 < best.0 {
-                best = (d2, k, t, p);
+        let (first, count) = self.window_range(hint, window);
+        // the window as at most two contiguous runs of segments (it may wrap)
+        let head = count.min(n - first);
+        let mut best = (f64::INFINITY, 0usize, 0.0f64);
+        for (lo, len) in [(first, head), (0, count - head)] {
+            let segs = &self.segs[lo..lo + len];
+            for (i, sg) in segs.iter().enumerate() {
+                let (ax, ay, dx, dy, inv) = (sg[0], sg[1], sg[2], sg[3], sg[4]);
+                let t = (((q[0] - ax) * dx + (q[1] - ay) * dy) * inv).clamp(0.0, 1.0);
+                let (ex, ey) = (q[0] - ax - t * dx, q[1] - ay - t * dy);
+                let d2 = ex * ex + ey * ey;
+                if d2 < best.0 {
+                    best = (d2, lo + i, t);
+                }
             }
         }
-        let (d2, k, t, p) = best;
+        let (d2, k, t) = best;
+        let sg = &self.segs[k];
+        let p = [sg[0] + t * sg[2], sg[1] + t * sg[3]];
         let (a, b) = self.seg(k);
         // the sign from the segment, or at a vertex from the pseudo-normal of both segments
         let side = if t <= 0.0 && self.has_prev(k) {
-            let (pa, _) = self.seg(k + n - 1);
+            let (pa, _) = self.seg(if k == 0 { n - 1 } else { k - 1 });
             let nrm = left_normal(sub(a, pa));
             let nrm2 = left_normal(sub(b, a));
             dot(sub(q, a), [nrm[0] + nrm2[0], nrm[1] + nrm2[1]])

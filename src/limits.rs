@@ -125,6 +125,24 @@ const RESYNC: usize = 8;
 /// Segments searched on each side of the previous nearest one between coarse samples.
 const COARSE_TRACK_WINDOW: usize = 3;
 
+/// Coarse samples skipped at most after one evaluation (the nearest-segment hints must
+/// still be found within the search window afterwards).
+const MAX_SKIP: usize = 6;
+
+/// A coarse sample not evaluated: never flagged (its intervals are known clear), and the
+/// next evaluated one searches the full window.
+fn far_clearance() -> Clearance {
+    let q = [f64::NAN; 2];
+    Clearance {
+        left_at_vertex: false,
+        right_at_vertex: false,
+        left: f64::INFINITY,
+        left_point: q,
+        right: f64::INFINITY,
+        right_point: q,
+    }
+}
+
 /// One sample of the dense check.
 type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
 
@@ -135,7 +153,11 @@ type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
 /// clearance is the distance to that segment's line, whose second derivative along the
 /// spline is at most `max |T''|`, so it falls at most `max|T''| h²/8` below the lower sample;
 /// elsewhere (a vertex is nearest, where clearance kinks) the Lipschitz bound
-/// `(c_a + c_b − max|T'| h)/2` holds. Only intervals whose bound is below `m + CUT_BAND_M`
+/// `(c_a + c_b − max|T'| h)/2` holds. Where one edge is far, the same Lipschitz argument
+/// skips that edge's coarse samples (up to [`MAX_SKIP`] of them) whose intervals cannot
+/// come below `m + CUT_BAND_M` nor below the smallest clearance found so far: the cuts
+/// and the smallest clearance are those of evaluating every sample, at about half the
+/// distance queries on a racing line. Only intervals whose bound is below `m + CUT_BAND_M`
 /// are resampled, every [`MID_M`], and where a vertex is nearest, every [`FINE_M`]; the
 /// same second-order argument bounds the error of the resampled minimum by
 /// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
@@ -163,45 +185,88 @@ pub fn dense_check_spans(
     let next = |k: usize| if closed { (k + 1) % n } else { k + 1 };
     let mut min_cl = f64::INFINITY;
     let mut coarse: Vec<Sample> = Vec::with_capacity(n + 1);
+    // per coarse sample: whether both sides were evaluated (their segment hints are current,
+    // so a fine run may start there), and the last centre vertex located (Follow hints)
+    let mut fresh: Vec<bool> = Vec::with_capacity(n + 1);
+    let mut located: Vec<Option<usize>> = Vec::with_capacity(n + 1);
     let mut prev = None;
     let mut tracked = [0usize; 2];
-    let mut resync = true;
+    let mut resync = [true; 2];
+    // per side: coarse samples before this index are known clear without evaluation, and
+    // how many were skipped since the side was last evaluated
+    let mut clear_until = [0usize; 2];
+    let mut skipped = [0usize; 2];
+    let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
-        if live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]) {
-            let q = [f64::NAN; 2];
-            // a span that cannot move: never flagged, and the next live sample resyncs
-            let far = Clearance {
-                left_at_vertex: false,
-                right_at_vertex: false,
-                left: f64::INFINITY,
-                left_point: q,
-                right: f64::INFINITY,
-                right_point: q,
-            };
-            coarse.push((u, q, far, tracked));
-            resync = true;
+        // a sample whose intervals lie in spans that cannot move: never flagged
+        if dead(u) && dead(u - h) && dead(u + h) {
+            coarse.push((u, [f64::NAN; 2], far_clearance(), tracked));
+            fresh.push(false);
+            located.push(prev);
+            resync = [true; 2];
             continue;
         }
         let q = poly.eval(u).p;
-        // a full-window search every RESYNC samples, tracking the nearest segments between
-        let (c, sg) = if resync || k % RESYNC == 0 {
-            resync = false;
-            let hint = match hints {
-                Hints::Parameter => geo.hint(u),
-                Hints::Follow => {
-                    let h = geo.locate(q, prev);
-                    prev = Some(h);
-                    h
-                }
+        let mut c = far_clearance();
+        let mut centre = None;
+        let mut all = true;
+        for side in 0..2 {
+            if k < clear_until[side] {
+                skipped[side] += 1;
+                all = false;
+                continue;
+            }
+            // a full-window search every RESYNC samples, tracking the nearest segment in
+            // between (over a window grown by the samples skipped)
+            let (start, window) = if resync[side] || k % RESYNC == 0 {
+                let hint = *centre.get_or_insert_with(|| match hints {
+                    Hints::Parameter => geo.hint(u),
+                    Hints::Follow => {
+                        let h = geo.locate(q, prev);
+                        prev = Some(h);
+                        h
+                    }
+                });
+                (hint, geo.window)
+            } else {
+                (
+                    tracked[side],
+                    (COARSE_TRACK_WINDOW + skipped[side]).min(geo.window),
+                )
             };
-            geo.clearance_near(q, [hint, hint], geo.window)
-        } else {
-            geo.clearance_near(q, tracked, COARSE_TRACK_WINDOW)
-        };
-        tracked = sg;
-        min_cl = min_cl.min(c.min());
-        coarse.push((u, q, c, sg));
+            resync[side] = false;
+            skipped[side] = 0;
+            let edge = if side == 0 { &geo.left } else { &geo.right };
+            let near = edge.nearest(q, start, window);
+            let at_vertex = near.t <= 0.0 || near.t >= 1.0;
+            let cl = if side == 0 {
+                c.left = -near.signed_left;
+                c.left_point = near.point;
+                c.left_at_vertex = at_vertex;
+                c.left
+            } else {
+                c.right = near.signed_left;
+                c.right_point = near.point;
+                c.right_at_vertex = at_vertex;
+                c.right
+            };
+            tracked[side] = near.seg;
+            min_cl = min_cl.min(cl);
+            // skip ahead on this side: clearance is 1-Lipschitz in position, so the line
+            // stays at least cl − max|T'|·δ from this edge δ of parameter away; the coarse
+            // samples whose intervals stay above m + CUT_BAND_M (and above the smallest
+            // clearance found so far, which therefore comes out as with every sample)
+            // need no evaluation
+            let floor = (m + CUT_BAND_M).max(min_cl);
+            let ahead = ((cl - floor) / (d1_max * h)).floor() - 1.0;
+            if ahead >= 1.0 {
+                clear_until[side] = k + 1 + (ahead as usize).min(MAX_SKIP);
+            }
+        }
+        coarse.push((u, q, c, tracked));
+        fresh.push(all);
+        located.push(prev);
     }
     // interval k runs from coarse sample k to k+1 (wrapping)
     let smooth_drop = d2_max * h * h / 8.0;
@@ -224,6 +289,10 @@ pub fn dense_check_spans(
             ]
             .iter()
             .any(|&(ca, cb, vertex, same)| {
+                if !(ca.is_finite() && cb.is_finite()) {
+                    // a side skipped or dead at either end is clear over the interval
+                    return false;
+                }
                 let bound = if same && !vertex {
                     ca.min(cb) - smooth_drop
                 } else {
@@ -262,7 +331,18 @@ pub fn dense_check_spans(
         let u_start = t0 + first as f64 * h;
         let hm = h / mid_sub as f64;
         run.clear();
-        let mut hints = coarse[first % n].3;
+        let mut hints = if fresh[first % n] {
+            coarse[first % n].3
+        } else {
+            // a side was not evaluated there: its segment hint is stale
+            let u = t0 + first as f64 * h;
+            let q = poly.eval(u).p;
+            let centre = match hints {
+                Hints::Parameter => geo.hint(u),
+                Hints::Follow => geo.locate(q, located[first % n]),
+            };
+            geo.clearance_near(q, [centre, centre], geo.window).1
+        };
         let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<Sample>| {
             let q = poly.eval(u).p;
             let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);

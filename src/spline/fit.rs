@@ -287,20 +287,17 @@ fn adaptive_breaks(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) ->
 /// truncated at the ends (open).
 fn moving(v: &[f64], half: usize, periodic: bool, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
     let n = v.len();
-    let mut buf = Vec::with_capacity(2 * half + 1);
-    (0..n)
-        .map(|i| {
-            buf.clear();
-            if periodic {
-                for d in 0..=2 * half {
-                    buf.push(v[(i + n + d - half) % n]);
-                }
-            } else {
-                buf.extend_from_slice(&v[i.saturating_sub(half)..(i + half + 1).min(n)]);
-            }
-            f(&buf)
-        })
-        .collect()
+    if periodic {
+        // pad by `half` on each side, wrapping, so that every window is one slice
+        let ext: Vec<f64> = (0..n + 2 * half)
+            .map(|j| v[(j + n * (1 + half / n) - half) % n])
+            .collect();
+        (0..n).map(|i| f(&ext[i..=i + 2 * half])).collect()
+    } else {
+        (0..n)
+            .map(|i| f(&v[i.saturating_sub(half)..(i + half + 1).min(n)]))
+            .collect()
+    }
 }
 
 /// Chord-length parameters of an open polyline: `u_0 = 0`, and its length last.

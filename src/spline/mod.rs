@@ -398,6 +398,9 @@ impl Spline {
     }
 }
 
+/// Intervals per span at which [`PolySpline::derivative_bounds`] samples `|T'|`.
+const BOUND_SAMPLES: usize = 8;
+
 /// A periodic spline in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k` per span:
 /// the same curve as a [`Spline`], evaluated by Horner's rule (for dense sampling).
 #[derive(Debug, Clone)]
@@ -433,15 +436,34 @@ impl PolySpline {
         }
     }
 
-    /// Upper bounds of `|T'|` and `|T''|` over the whole curve, from the coefficients of each
-    /// span (`|T''(x)| ≤ 2|a₂| + 6|a₃| x` on a span of length ≥ x, likewise for `T'`).
+    /// Upper bounds of `|T'|` and `|T''|` over the whole curve. On a span `T''` is linear,
+    /// so `|T''|` peaks at an end (exact); `|T'|` is bounded by its largest value at
+    /// [`BOUND_SAMPLES`] + 1 equally spaced points plus `max|T''|` times the distance to the
+    /// nearest of them (within a few per cent of the true maximum on fitted tracks, where
+    /// the triangle inequality on the coefficients was about twice it).
     pub fn derivative_bounds(&self) -> (f64, f64) {
+        let norm = |v: [f64; 2]| v[0].hypot(v[1]);
         let (mut b1, mut b2) = (0.0f64, 0.0f64);
         for (c, span) in self.coef.iter().zip(self.knots.spans()) {
             let len = self.knots.knot(span as isize + 1) - self.knots.knot(span as isize);
-            let norm = |v: [f64; 2]| v[0].hypot(v[1]);
-            b1 = b1.max(norm(c[1]) + 2.0 * norm(c[2]) * len + 3.0 * norm(c[3]) * len * len);
-            b2 = b2.max(2.0 * norm(c[2]) + 6.0 * norm(c[3]) * len);
+            let d2 = |x: f64| {
+                norm([
+                    2.0 * c[2][0] + 6.0 * c[3][0] * x,
+                    2.0 * c[2][1] + 6.0 * c[3][1] * x,
+                ])
+            };
+            let span_b2 = d2(0.0).max(d2(len));
+            let d1 = |x: f64| {
+                norm([
+                    c[1][0] + x * (2.0 * c[2][0] + 3.0 * c[3][0] * x),
+                    c[1][1] + x * (2.0 * c[2][1] + 3.0 * c[3][1] * x),
+                ])
+            };
+            let sampled = (0..=BOUND_SAMPLES)
+                .map(|i| d1(len * i as f64 / BOUND_SAMPLES as f64))
+                .fold(0.0f64, f64::max);
+            b1 = b1.max(sampled + span_b2 * len / (2 * BOUND_SAMPLES) as f64);
+            b2 = b2.max(span_b2);
         }
         (b1, b2)
     }
@@ -503,6 +525,27 @@ mod tests {
 
     fn knots() -> Knots {
         Knots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
+    }
+
+    #[test]
+    fn derivative_bounds_hold_and_are_tight() {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
+            .collect();
+        let p = PolySpline::new(&Spline::new(k, ctrl));
+        let (b1, b2) = p.derivative_bounds();
+        let (mut m1, mut m2) = (0.0f64, 0.0f64);
+        for i in 0..=90_000 {
+            let c = p.eval(i as f64 * 1e-4);
+            m1 = m1.max(c.d1[0].hypot(c.d1[1]));
+            m2 = m2.max(c.d2[0].hypot(c.d2[1]));
+        }
+        assert!(b1 >= m1 && b1 < 1.1 * m1, "|T'| ≤ {b1}, sampled {m1}");
+        assert!(
+            b2 >= m2 - 1e-12 && b2 < m2 + 1e-9,
+            "|T''| ≤ {b2}, sampled {m2}"
+        );
     }
 
     #[test]
