@@ -127,7 +127,7 @@ const COARSE_TRACK_WINDOW: usize = 3;
 
 /// Coarse samples skipped at most after one evaluation (the nearest-segment hints must
 /// still be found within the search window afterwards).
-const MAX_SKIP: usize = 6;
+pub const MAX_SKIP: usize = 6;
 
 /// A coarse sample not evaluated: never flagged (its intervals are known clear), and the
 /// next evaluated one searches the full window.

@@ -399,7 +399,7 @@ impl Spline {
 }
 
 /// Intervals per span at which [`PolySpline::derivative_bounds`] samples `|T'|`.
-const BOUND_SAMPLES: usize = 8;
+pub const BOUND_SAMPLES: usize = 8;
 
 /// A periodic spline in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k` per span:
 /// the same curve as a [`Spline`], evaluated by Horner's rule (for dense sampling).
