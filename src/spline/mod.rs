@@ -198,9 +198,23 @@ impl Knots {
         if !self.periodic {
             return u.clamp(t0, t0 + p);
         }
-        let mut w = (u - t0).rem_euclid(p) + t0;
+        // already inside, or one period off: no division (a floating remainder is a
+        // library call costing more than the evaluation it precedes)
+        if u >= t0 && u < t0 + p {
+            return u;
+        }
+        let mut w = if u < t0 && u >= t0 - p {
+            u + p
+        } else if u >= t0 + p && u < t0 + 2.0 * p {
+            u - p
+        } else {
+            (u - t0).rem_euclid(p) + t0
+        };
         if w >= t0 + p {
             w -= p;
+        }
+        if w < t0 {
+            w = t0;
         }
         w
     }
@@ -224,7 +238,15 @@ impl Knots {
     pub fn ctrl_index(&self, span: usize, r: usize) -> usize {
         if self.periodic {
             let s = self.len();
-            (span + s + r - DEGREE) % s
+            let i = span + s + r - DEGREE;
+            // no division in the usual case (span < s, r < 4): i < 2s
+            if i < s {
+                i
+            } else if i < 2 * s {
+                i - s
+            } else {
+                i % s
+            }
         } else {
             span + r - DEGREE
         }
