@@ -196,6 +196,8 @@ pub fn dense_check_spans(
     // how many were skipped since the side was last evaluated
     let mut clear_until = [0usize; 2];
     let mut skipped = [0usize; 2];
+    // the knot span of the last evaluation (samples walk along the curve)
+    let mut cursor = spline.knots.spans().start;
     let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
@@ -207,7 +209,7 @@ pub fn dense_check_spans(
             resync = [true; 2];
             continue;
         }
-        let q = poly.eval(u).p;
+        let q = poly.eval_from(u, &mut cursor).p;
         let mut c = far_clearance();
         let mut centre = None;
         let mut all = true;
@@ -336,15 +338,15 @@ pub fn dense_check_spans(
         } else {
             // a side was not evaluated there: its segment hint is stale
             let u = t0 + first as f64 * h;
-            let q = poly.eval(u).p;
+            let q = poly.eval_from(u, &mut cursor).p;
             let centre = match hints {
                 Hints::Parameter => geo.hint(u),
                 Hints::Follow => geo.locate(q, located[first % n]),
             };
             geo.clearance_near(q, [centre, centre], geo.window).1
         };
-        let sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<Sample>| {
-            let q = poly.eval(u).p;
+        let mut sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<Sample>| {
+            let q = poly.eval_from(u, &mut cursor).p;
             let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
             *hints = sg;
             run.push((u, q, c, sg));

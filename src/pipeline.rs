@@ -118,8 +118,9 @@ fn discretize(
     };
     let mut prev = None;
     let poly = PolySpline::new(spline);
+    let mut cursor = spline.knots.spans().start;
     for &u in &us {
-        let c = poly.eval(u);
+        let c = poly.eval_from(u, &mut cursor);
         path.x_m.push(c.p[0]);
         path.y_m.push(c.p[1]);
         path.psi_rad.push(psi_tum(c.tangent()));

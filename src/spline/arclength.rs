@@ -10,13 +10,13 @@ pub const PIECE_M: f64 = 4.0;
 const GL3_X: [f64; 3] = [-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4];
 const GL3_W: [f64; 3] = [5.0 / 9.0, 8.0 / 9.0, 5.0 / 9.0];
 
-/// Arc length of `spline` from `a` to `b` (`a ≤ b`, one rule).
-fn gl3(spline: &PolySpline, a: f64, b: f64) -> f64 {
+/// Arc length of `spline` from `a` to `b` (`a ≤ b`, one rule) within knot span `span`.
+fn gl3(spline: &PolySpline, span: usize, a: f64, b: f64) -> f64 {
     let (m, h) = (0.5 * (a + b), 0.5 * (b - a));
     GL3_X
         .iter()
         .zip(GL3_W)
-        .map(|(x, w)| w * spline.eval(m + h * x).speed())
+        .map(|(x, w)| w * spline.eval_on_span(span, m + h * x).speed())
         .sum::<f64>()
         * h
 }
@@ -30,6 +30,8 @@ pub struct ArcTable {
     pub u: Vec<f64>,
     /// Arc length at each boundary; the last entry is the length of the closed curve.
     pub s: Vec<f64>,
+    /// The knot span of each piece (piece i runs from `u[i]` to `u[i + 1]`).
+    span: Vec<usize>,
 }
 
 impl ArcTable {
@@ -40,6 +42,7 @@ impl ArcTable {
         let k = spline.knots();
         let mut u = vec![k.start()];
         let mut s = vec![0.0];
+        let mut spans = Vec::new();
         for span in k.spans() {
             let w = [k.knot(span as isize), k.knot(span as isize + 1)];
             let pieces = ((w[1] - w[0]) / PIECE_M).ceil().max(1.0) as usize;
@@ -47,10 +50,16 @@ impl ArcTable {
                 let a = w[0] + (w[1] - w[0]) * p as f64 / pieces as f64;
                 let b = w[0] + (w[1] - w[0]) * (p + 1) as f64 / pieces as f64;
                 u.push(b);
-                s.push(s.last().unwrap() + gl3(spline, a, b));
+                s.push(s.last().unwrap() + gl3(spline, span, a, b));
+                spans.push(span);
             }
         }
-        ArcTable { poly, u, s }
+        ArcTable {
+            poly,
+            u,
+            s,
+            span: spans,
+        }
     }
 
     /// Length of the closed curve.
@@ -66,22 +75,43 @@ impl ArcTable {
             .partition_point(|&x| x <= u)
             .clamp(1, self.u.len() - 1)
             - 1;
-        self.s[i] + gl3(spline, self.u[i], u)
+        self.s[i] + gl3(spline, self.span[i], self.u[i], u)
     }
 
     /// The parameter at arc length `s` in `[0, length]`: linear guess within the piece (≤ 4 m,
     /// where `|T'|` varies by well under a percent), then one Newton step on `L(t_i, u) − s`.
     pub fn u_at(&self, s: f64) -> f64 {
-        let spline = &self.poly;
         let i = self
             .s
             .partition_point(|&x| x <= s)
             .clamp(1, self.s.len() - 1)
             - 1;
+        self.u_in_piece(i, s)
+    }
+
+    /// [`ArcTable::u_at`] for an `s` in piece `i` (or beyond the ends, for the first and
+    /// last piece).
+    fn u_in_piece(&self, i: usize, s: f64) -> f64 {
+        let spline = &self.poly;
         let (u0, u1, s0, s1) = (self.u[i], self.u[i + 1], self.s[i], self.s[i + 1]);
         let u = u0 + (u1 - u0) * (s - s0) / (s1 - s0);
-        let err = s0 + gl3(spline, u0, u) - s;
-        u - err / spline.eval(u).speed()
+        let err = s0 + gl3(spline, self.span[i], u0, u) - s;
+        u - err / spline.eval_on_span(self.span[i], u).speed()
+    }
+
+    /// [`ArcTable::u_at`] of increasing arc lengths, walking the pieces instead of
+    /// searching them.
+    fn u_at_increasing(&self, s: &[f64]) -> Vec<f64> {
+        let last = self.s.len() - 2;
+        let mut i = 0;
+        s.iter()
+            .map(|&sj| {
+                while i < last && self.s[i + 1] <= sj {
+                    i += 1;
+                }
+                self.u_in_piece(i, sj)
+            })
+            .collect()
     }
 
     /// Parameters of `n + 1` samples at equal arc length `length / n` from the start to the
@@ -89,7 +119,7 @@ impl ArcTable {
     pub fn uniform_open(&self, n: usize) -> (Vec<f64>, Vec<f64>) {
         let ds = self.length() / n as f64;
         let s: Vec<f64> = (0..=n).map(|j| j as f64 * ds).collect();
-        let mut u: Vec<f64> = s.iter().map(|&sj| self.u_at(sj)).collect();
+        let mut u = self.u_at_increasing(&s);
         u[n] = self.u[self.u.len() - 1];
         (u, s)
     }
@@ -99,7 +129,7 @@ impl ArcTable {
     pub fn uniform(&self, n: usize) -> (Vec<f64>, Vec<f64>) {
         let ds = self.length() / n as f64;
         let s: Vec<f64> = (0..n).map(|j| j as f64 * ds).collect();
-        let u = s.iter().map(|&sj| self.u_at(sj)).collect();
+        let u = self.u_at_increasing(&s);
         (u, s)
     }
 }
@@ -133,6 +163,7 @@ mod tests {
         let (us, ss) = t.uniform(97);
         for (uj, sj) in us.iter().zip(&ss) {
             assert!((t.s_at(*uj) - sj).abs() < 1e-6);
+            assert_eq!(*uj, t.u_at(*sj));
         }
     }
 }

@@ -222,8 +222,13 @@ fn adaptive_breaks(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) ->
     let n = ((period / grid_m).ceil() as usize).max(8);
     let g = period / n as f64;
     let poly = super::PolySpline::new(prelim);
+    let mut cursor = prelim.knots.spans().start;
     let kappa: Vec<f64> = (0..n)
-        .map(|i| poly.eval(t0 + (i as f64 + 0.5) * g).curvature().abs())
+        .map(|i| {
+            poly.eval_from(t0 + (i as f64 + 0.5) * g, &mut cursor)
+                .curvature()
+                .abs()
+        })
         .collect();
     let half = ((0.5 * set.smooth_window_m / g).round() as usize).max(1);
     let kmax = moving(&kappa, half, periodic, |w| {

@@ -503,6 +503,26 @@ impl PolySpline {
         self.eval_on_span(span, u)
     }
 
+    /// Evaluate at `u` (wrapped), looking for its span first at `*span` and the next one
+    /// (where a caller walking along the curve will find it) before searching; `*span`
+    /// becomes the span of `u`.
+    #[inline]
+    pub fn eval_from(&self, u: f64, span: &mut usize) -> CurvePoint {
+        let u = self.knots.wrap(u);
+        let t = self.knots.as_slice();
+        let spans = self.knots.spans();
+        let within = |k: usize| spans.contains(&k) && t[k] <= u && u < t[k + 1];
+        let k = if within(*span) {
+            *span
+        } else if within(*span + 1) {
+            *span + 1
+        } else {
+            self.knots.span(u)
+        };
+        *span = k;
+        self.eval_on_span(k, u)
+    }
+
     /// Evaluate on a given span.
     #[inline]
     pub fn eval_on_span(&self, span: usize, u: f64) -> CurvePoint {
@@ -547,6 +567,22 @@ mod tests {
 
     fn knots() -> Knots {
         Knots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
+    }
+
+    #[test]
+    fn eval_from_finds_the_span_of_any_parameter() {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
+            .collect();
+        let p = PolySpline::new(&Spline::new(k, ctrl));
+        let mut span = 0;
+        // forwards, backwards, jumps and wraps
+        for &u in &[0.3, 0.9, 1.2, 2.6, 2.4, 8.9, 9.4, -0.5, 4.0, 4.0, 6.9, 0.0] {
+            let (a, b) = (p.eval(u), p.eval_from(u, &mut span));
+            assert_eq!(a.p, b.p, "u = {u}");
+            assert_eq!(span, p.knots().span(p.knots().wrap(u)));
+        }
     }
 
     #[test]
