@@ -16,7 +16,7 @@
 //! constraint screening: rows exist only where the line is close to an edge).
 
 use crate::error::{Error, Result};
-use crate::geometry::{Clearance, RayHit, TrackGeometry};
+use crate::geometry::{RayHit, TrackGeometry};
 use crate::qp::LimitRow;
 use crate::spline::{Knots, PolySpline, Spline};
 
@@ -129,22 +129,48 @@ const COARSE_TRACK_WINDOW: usize = 3;
 /// still be found within the search window afterwards).
 pub const MAX_SKIP: usize = 6;
 
-/// A coarse sample not evaluated: never flagged (its intervals are known clear), and the
-/// next evaluated one searches the full window.
-fn far_clearance() -> Clearance {
-    let q = [f64::NAN; 2];
-    Clearance {
-        left_at_vertex: false,
-        right_at_vertex: false,
-        left: f64::INFINITY,
-        left_point: q,
-        right: f64::INFINITY,
-        right_point: q,
-    }
+/// The clearance of one spline point to one edge (0: left, 1: right).
+#[derive(Debug, Clone, Copy)]
+struct SideSample {
+    u: f64,
+    q: [f64; 2],
+    /// Distance to the edge, positive inside the track (infinite: not evaluated).
+    clearance: f64,
+    /// Nearest edge point.
+    edge: [f64; 2],
+    /// Whether the nearest edge point is a vertex (where clearance can have a kink).
+    at_vertex: bool,
+    /// Nearest edge segment.
+    seg: usize,
 }
 
-/// One sample of the dense check.
-type Sample = (f64, [f64; 2], Clearance, [usize; 2]);
+/// A coarse sample: both edges.
+type Sample = [SideSample; 2];
+
+/// The clearance of spline point `q` (at `u`) to edge `side` near segment `hint`.
+fn side_sample(
+    geo: &TrackGeometry,
+    side: usize,
+    u: f64,
+    q: [f64; 2],
+    hint: usize,
+    window: usize,
+) -> SideSample {
+    let (edge, sign) = if side == 0 {
+        (&geo.left, -1.0f64)
+    } else {
+        (&geo.right, 1.0)
+    };
+    let near = edge.nearest(q, hint, window);
+    SideSample {
+        u,
+        q,
+        clearance: sign * near.signed_left,
+        edge: near.point,
+        at_vertex: near.t <= 0.0 || near.t >= 1.0,
+        seg: near.seg,
+    }
+}
 
 /// Check `spline` densely against the raw edges with clearance `m`.
 ///
@@ -185,10 +211,6 @@ pub fn dense_check_spans(
     let next = |k: usize| if closed { (k + 1) % n } else { k + 1 };
     let mut min_cl = f64::INFINITY;
     let mut coarse: Vec<Sample> = Vec::with_capacity(n + 1);
-    // per coarse sample: whether both sides were evaluated (their segment hints are current,
-    // so a fine run may start there), and the last centre vertex located (Follow hints)
-    let mut fresh: Vec<bool> = Vec::with_capacity(n + 1);
-    let mut located: Vec<Option<usize>> = Vec::with_capacity(n + 1);
     let mut prev = None;
     let mut tracked = [0usize; 2];
     let mut resync = [true; 2];
@@ -199,24 +221,28 @@ pub fn dense_check_spans(
     // the knot span of the last evaluation (samples walk along the curve)
     let mut cursor = spline.knots.spans().start;
     let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
+    let far = SideSample {
+        u: f64::NAN,
+        q: [f64::NAN; 2],
+        clearance: f64::INFINITY,
+        edge: [f64::NAN; 2],
+        at_vertex: false,
+        seg: 0,
+    };
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
         // a sample whose intervals lie in spans that cannot move: never flagged
         if dead(u) && dead(u - h) && dead(u + h) {
-            coarse.push((u, [f64::NAN; 2], far_clearance(), tracked));
-            fresh.push(false);
-            located.push(prev);
+            coarse.push([far; 2]);
             resync = [true; 2];
             continue;
         }
         let q = poly.eval_from(u, &mut cursor).p;
-        let mut c = far_clearance();
+        let mut both = [far; 2];
         let mut centre = None;
-        let mut all = true;
         for side in 0..2 {
             if k < clear_until[side] {
                 skipped[side] += 1;
-                all = false;
                 continue;
             }
             // a full-window search every RESYNC samples, tracking the nearest segment in
@@ -239,150 +265,108 @@ pub fn dense_check_spans(
             };
             resync[side] = false;
             skipped[side] = 0;
-            let edge = if side == 0 { &geo.left } else { &geo.right };
-            let near = edge.nearest(q, start, window);
-            let at_vertex = near.t <= 0.0 || near.t >= 1.0;
-            let cl = if side == 0 {
-                c.left = -near.signed_left;
-                c.left_point = near.point;
-                c.left_at_vertex = at_vertex;
-                c.left
-            } else {
-                c.right = near.signed_left;
-                c.right_point = near.point;
-                c.right_at_vertex = at_vertex;
-                c.right
-            };
-            tracked[side] = near.seg;
-            min_cl = min_cl.min(cl);
+            let sm = side_sample(geo, side, u, q, start, window);
+            tracked[side] = sm.seg;
+            min_cl = min_cl.min(sm.clearance);
             // skip ahead on this side: clearance is 1-Lipschitz in position, so the line
-            // stays at least cl − max|T'|·δ from this edge δ of parameter away; the coarse
+            // stays at least c − max|T'|·δ from this edge δ of parameter away; the coarse
             // samples whose intervals stay above m + CUT_BAND_M (and above the smallest
             // clearance found so far, which therefore comes out as with every sample)
             // need no evaluation
             let floor = (m + CUT_BAND_M).max(min_cl);
-            let ahead = ((cl - floor) / (d1_max * h)).floor() - 1.0;
+            let ahead = ((sm.clearance - floor) / (d1_max * h)).floor() - 1.0;
             if ahead >= 1.0 {
                 clear_until[side] = k + 1 + (ahead as usize).min(MAX_SKIP);
             }
+            both[side] = sm;
         }
-        coarse.push((u, q, c, tracked));
-        fresh.push(all);
-        located.push(prev);
+        coarse.push(both);
     }
     // interval k runs from coarse sample k to k+1 (wrapping)
     let smooth_drop = d2_max * h * h / 8.0;
-    let flagged: Vec<bool> = (0..n)
-        .map(|k| {
-            let (a, b) = (&coarse[k], &coarse[next(k)]);
-            [
-                (
-                    a.2.left,
-                    b.2.left,
-                    a.2.left_at_vertex || b.2.left_at_vertex,
-                    a.3[0] == b.3[0],
-                ),
-                (
-                    a.2.right,
-                    b.2.right,
-                    a.2.right_at_vertex || b.2.right_at_vertex,
-                    a.3[1] == b.3[1],
-                ),
-            ]
-            .iter()
-            .any(|&(ca, cb, vertex, same)| {
-                if !(ca.is_finite() && cb.is_finite()) {
-                    // a side skipped or dead at either end is clear over the interval
-                    return false;
-                }
-                let bound = if same && !vertex {
-                    ca.min(cb) - smooth_drop
-                } else {
-                    // any feature, a vertex included: d'' ≤ |T'|²/d + |T''| for the distance
-                    // to a point, with d bounded below on the interval by the Lipschitz bound
-                    let lipschitz = 0.5 * (ca + cb - d1_max * h);
-                    let curv = d1_max * d1_max / lipschitz.max(1e-3) + d2_max;
-                    lipschitz.max(ca.min(cb) - curv * h * h / 8.0)
-                };
-                bound < m + CUT_BAND_M
-            })
-        })
-        .collect();
-    let mut cuts = Vec::new();
-    let start = if closed {
-        (0..n).find(|&k| !flagged[k]).unwrap_or(0)
-    } else {
-        0
+    let flagged = |k: usize, side: usize| {
+        let (a, b) = (&coarse[k][side], &coarse[next(k)][side]);
+        let (ca, cb) = (a.clearance, b.clearance);
+        if !(ca.is_finite() && cb.is_finite()) {
+            // skipped or dead at either end: clear over the interval
+            return false;
+        }
+        let bound = if a.seg == b.seg && !a.at_vertex && !b.at_vertex {
+            ca.min(cb) - smooth_drop
+        } else {
+            // any feature, a vertex included: d'' ≤ |T'|²/d + |T''| for the distance to a
+            // point, with d bounded below on the interval by the Lipschitz bound
+            let lipschitz = 0.5 * (ca + cb - d1_max * h);
+            let curv = d1_max * d1_max / lipschitz.max(1e-3) + d2_max;
+            lipschitz.max(ca.min(cb) - curv * h * h / 8.0)
+        };
+        bound < m + CUT_BAND_M
     };
+    let mut cuts = Vec::new();
     let mid_sub = (h / MID_M).ceil() as usize;
     let fine_sub = (MID_M / FINE_M).ceil() as usize;
-    let mut run: Vec<Sample> = Vec::new();
-    let mut i = 0;
-    while i < n {
-        if !flagged[(start + i) % n] {
-            i += 1;
-            continue;
-        }
-        // a run of flagged intervals from coarse sample `first` to coarse sample `last + 1`
-        let first = start + i;
-        while i < n && flagged[(start + i) % n] {
-            i += 1;
-        }
-        let intervals = start + i - first;
-        let steps = intervals * mid_sub;
-        let u_start = t0 + first as f64 * h;
-        let hm = h / mid_sub as f64;
-        run.clear();
-        let mut hints = if fresh[first % n] {
-            coarse[first % n].3
+    let hm = h / mid_sub as f64;
+    let mut run: Vec<SideSample> = Vec::new();
+    // each edge on its own: its runs of flagged intervals, resampled
+    for side in 0..2 {
+        let flags: Vec<bool> = (0..n).map(|k| flagged(k, side)).collect();
+        let start = if closed {
+            (0..n).find(|&k| !flags[k]).unwrap_or(0)
         } else {
-            // a side was not evaluated there: its segment hint is stale
-            let u = t0 + first as f64 * h;
-            let q = poly.eval_from(u, &mut cursor).p;
-            let centre = match hints {
-                Hints::Parameter => geo.hint(u),
-                Hints::Follow => geo.locate(q, located[first % n]),
-            };
-            geo.clearance_near(q, [centre, centre], geo.window).1
+            0
         };
-        let mut sample = |u: f64, hints: &mut [usize; 2], run: &mut Vec<Sample>| {
-            let q = poly.eval_from(u, &mut cursor).p;
-            let (c, sg) = geo.clearance_near(q, *hints, TRACK_WINDOW);
-            *hints = sg;
-            run.push((u, q, c, sg));
-        };
-        for f in 0..=steps {
-            let u = u_start + f as f64 * hm;
-            sample(u, &mut hints, &mut run);
-            let len = run.len();
-            if len >= 2 && (run[len - 1].2.at_vertex() || run[len - 2].2.at_vertex()) {
-                // refine the last mid interval where a vertex is nearest
-                let last = run.pop().unwrap();
-                let mut h2 = hints;
-                for g in 1..fine_sub {
-                    sample(u - hm + g as f64 * hm / fine_sub as f64, &mut h2, &mut run);
-                }
-                run.push(last);
+        let mut i = 0;
+        while i < n {
+            if !flags[(start + i) % n] {
+                i += 1;
+                continue;
             }
-        }
-        for side in [true, false] {
-            let val = |j: usize| if side { run[j].2.left } else { run[j].2.right };
+            // a run of flagged intervals from coarse sample `first` to `start + i`; the
+            // first was evaluated on this side (a flagged interval's ends were), so its
+            // nearest segment starts the tracking
+            let first = start + i;
+            while i < n && flags[(start + i) % n] {
+                i += 1;
+            }
+            let steps = (start + i - first) * mid_sub;
+            let u_start = t0 + first as f64 * h;
+            run.clear();
+            let mut hint = coarse[first % n][side].seg;
+            let mut sample = |u: f64, hint: &mut usize, run: &mut Vec<SideSample>| {
+                let q = poly.eval_from(u, &mut cursor).p;
+                let sm = side_sample(geo, side, u, q, *hint, TRACK_WINDOW);
+                *hint = sm.seg;
+                run.push(sm);
+            };
+            for f in 0..=steps {
+                let u = u_start + f as f64 * hm;
+                sample(u, &mut hint, &mut run);
+                let len = run.len();
+                if len >= 2 && (run[len - 1].at_vertex || run[len - 2].at_vertex) {
+                    // refine the last mid interval where a vertex is nearest
+                    let last = run.pop().unwrap();
+                    let mut h2 = hint;
+                    for g in 1..fine_sub {
+                        sample(u - hm + g as f64 * hm / fine_sub as f64, &mut h2, &mut run);
+                    }
+                    run.push(last);
+                }
+            }
             for j in 0..run.len() {
-                let v = val(j);
+                let v = run[j].clearance;
                 min_cl = min_cl.min(v);
-                let lo = j == 0 || val(j - 1) >= v;
-                let hi = j + 1 == run.len() || val(j + 1) > v;
+                let lo = j == 0 || run[j - 1].clearance >= v;
+                let hi = j + 1 == run.len() || run[j + 1].clearance > v;
                 if lo && hi && v < m + CUT_BAND_M {
-                    let (u, q, c, _) = run[j];
-                    let edge = if side { c.left_point } else { c.right_point };
+                    let sm = &run[j];
                     cuts.extend(limit_row(
                         &spline.knots,
-                        spline.knots.wrap(u),
-                        q,
-                        edge,
+                        spline.knots.wrap(sm.u),
+                        sm.q,
+                        sm.edge,
                         m,
                         v > 0.0,
-                        side,
+                        side == 0,
                     ));
                 }
             }
