@@ -270,7 +270,66 @@ impl Knots {
     }
 
     /// As [`Knots::basis`] with the span given (u may lie just outside it).
+    ///
+    /// Cox–de Boor for the values, keeping the degree-1 and degree-2 functions, whose
+    /// scaled differences are the derivatives: `N'_{k,3} = 3 (N_{k,2}/(t_{k+3} − t_k) −
+    /// N_{k+1,2}/(t_{k+4} − t_{k+1}))`, and `N''` likewise from `N'_{k,2}`. Every
+    /// denominator spans the (non-empty) span, so none is zero, clamped ends included.
+    #[inline]
     pub fn basis_on_span(&self, span: usize, u: f64) -> BasisDerivs {
+        let i = span as isize;
+        // t[j] = t_{i − 2 + j}, j = 0..6
+        let t = [
+            self.knot(i - 2),
+            self.knot(i - 1),
+            self.knot(i),
+            self.knot(i + 1),
+            self.knot(i + 2),
+            self.knot(i + 3),
+        ];
+        // degree 1: N_{i−1,1}, N_{i,1}
+        let h1 = [t[3] - t[1], t[4] - t[2]];
+        let w0 = t[3] - t[2];
+        let n1 = [(t[3] - u) / w0, (u - t[2]) / w0];
+        // degree 2: N_{i−2,2}, N_{i−1,2}, N_{i,2}
+        let a = [n1[0] / h1[0], n1[1] / h1[1]];
+        let n2 = [
+            (t[3] - u) * a[0],
+            (u - t[1]) * a[0] + (t[4] - u) * a[1],
+            (u - t[2]) * a[1],
+        ];
+        // degree 3 from the degree-2 functions over t_{k+3} − t_k
+        let h2 = [t[3] - t[0], t[4] - t[1], t[5] - t[2]];
+        let d2 = [n2[0] / h2[0], n2[1] / h2[1], n2[2] / h2[2]];
+        let n3 = [
+            (t[3] - u) * d2[0],
+            (u - t[0]) * d2[0] + (t[4] - u) * d2[1],
+            (u - t[1]) * d2[1] + (t[5] - u) * d2[2],
+            (u - t[2]) * d2[2],
+        ];
+        // N'_{k,2} = 2 (N_{k,1}/(t_{k+2} − t_k) − N_{k+1,1}/(t_{k+3} − t_{k+1}))
+        let dn2 = [-2.0 * a[0], 2.0 * (a[0] - a[1]), 2.0 * a[1]];
+        let e2 = [dn2[0] / h2[0], dn2[1] / h2[1], dn2[2] / h2[2]];
+        [
+            n3,
+            [
+                -3.0 * d2[0],
+                3.0 * (d2[0] - d2[1]),
+                3.0 * (d2[1] - d2[2]),
+                3.0 * d2[2],
+            ],
+            [
+                -3.0 * e2[0],
+                3.0 * (e2[0] - e2[1]),
+                3.0 * (e2[1] - e2[2]),
+                3.0 * e2[2],
+            ],
+        ]
+    }
+
+    /// The general algorithm (A2.3 of Piegl & Tiller), the reference of the unrolled one.
+    #[cfg(test)]
+    fn basis_on_span_general(&self, span: usize, u: f64) -> BasisDerivs {
         const P: usize = DEGREE;
         let i = span as isize;
         let mut left = [0.0; P + 1];
@@ -567,6 +626,28 @@ mod tests {
 
     fn knots() -> Knots {
         Knots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
+    }
+
+    #[test]
+    fn unrolled_cubic_basis_matches_the_general_algorithm() {
+        let clamped = Knots::clamped(&[0.0, 1.5, 2.0, 4.5, 5.0, 7.0]);
+        for k in [knots(), clamped] {
+            for j in 0..400 {
+                let u = k.start() + k.period() * j as f64 / 400.0;
+                let span = k.span(k.wrap(u));
+                let (a, b) = (k.basis_on_span(span, u), k.basis_on_span_general(span, u));
+                for d in 0..3 {
+                    for r in 0..4 {
+                        assert!(
+                            (a[d][r] - b[d][r]).abs() < 1e-12 * (1.0 + b[d][r].abs()),
+                            "u {u} derivative {d} basis {r}: {} vs {}",
+                            a[d][r],
+                            b[d][r]
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
