@@ -290,6 +290,14 @@ pub struct TrackGeometry {
     pub window: usize,
 }
 
+/// `u` modulo `period`, out of line: inlined, the compiler computes the floating remainder
+/// (a library call) on every query and selects it away.
+#[cold]
+#[inline(never)]
+fn rem_period(u: f64, period: f64) -> f64 {
+    u.rem_euclid(period)
+}
+
 /// Half-width of the local search window, m of centre line.
 const WINDOW_M: f64 = 20.0;
 
@@ -343,7 +351,11 @@ impl TrackGeometry {
     /// The vertex index whose chord station precedes `u` (wrapped into the period).
     pub fn hint(&self, u: f64) -> usize {
         let u = if self.centre.closed {
-            u.rem_euclid(self.period)
+            if (0.0..self.period).contains(&u) {
+                u
+            } else {
+                rem_period(u, self.period)
+            }
         } else {
             u.clamp(0.0, self.period)
         };

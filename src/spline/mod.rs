@@ -208,7 +208,7 @@ impl Knots {
         } else if u >= t0 + p && u < t0 + 2.0 * p {
             u - p
         } else {
-            (u - t0).rem_euclid(p) + t0
+            far_wrap(u, t0, p)
         };
         if w >= t0 + p {
             w -= p;
@@ -479,6 +479,14 @@ impl Spline {
     }
 }
 
+/// `u` wrapped into `[t0, t0 + p)` by a floating remainder: out of line, or the compiler
+/// computes the remainder (a library call) on every wrap and selects it away.
+#[cold]
+#[inline(never)]
+fn far_wrap(u: f64, t0: f64, p: f64) -> f64 {
+    (u - t0).rem_euclid(p) + t0
+}
+
 /// Intervals per span at which [`PolySpline::derivative_bounds`] samples `|T'|`.
 pub const BOUND_SAMPLES: usize = 8;
 
@@ -523,7 +531,7 @@ impl PolySpline {
     /// nearest of them (within a few per cent of the true maximum on fitted tracks, where
     /// the triangle inequality on the coefficients was about twice it).
     pub fn derivative_bounds(&self) -> (f64, f64) {
-        let norm = |v: [f64; 2]| v[0].hypot(v[1]);
+        let norm = |v: [f64; 2]| (v[0] * v[0] + v[1] * v[1]).sqrt();
         let (mut b1, mut b2) = (0.0f64, 0.0f64);
         for (c, span) in self.coef.iter().zip(self.knots.spans()) {
             let len = self.knots.knot(span as isize + 1) - self.knots.knot(span as isize);
@@ -586,7 +594,8 @@ impl PolySpline {
     #[inline]
     pub fn eval_on_span(&self, span: usize, u: f64) -> CurvePoint {
         let c = &self.coef[span - self.knots.spans().start];
-        let x = u - self.knots.knot(span as isize);
+        // a span's own start: a stored knot (spans are 0..S periodic, 3..S clamped)
+        let x = u - self.knots.as_slice()[span];
         let mut out = CurvePoint {
             p: [0.0; 2],
             d1: [0.0; 2],
