@@ -16,7 +16,7 @@ use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
 use crate::options::{LimitOverride, OptionsParams, Parameterization};
 use crate::pipeline::Problem;
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
-use crate::qp::{solve, Dof, LimitRow, Qp, QpOutcome, QpStatus};
+use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::SolverReport;
 use crate::spline::{Knots, Spline};
@@ -31,6 +31,10 @@ const FIRST_STRIDE: usize = 8;
 const FIRST_ITERATION_ROUNDS: usize = 2;
 /// A row whose dual exceeds this (objective scaled to a unit diagonal) is active.
 const DUAL_ACTIVE: f64 = 1e-9;
+/// After a coarse solve (the first iteration's), a row whose dual exceeds this fraction
+/// of the largest is active: an interior point stopped at a 1e-3 gap leaves duals of that
+/// order on rows far from their bound.
+const DUAL_ACTIVE_COARSE: f64 = 1e-4;
 /// A row a step violates joins with this many station rows on either side (same edge).
 const SCREEN_NEIGHBOURS: usize = 3;
 /// A row is violated by a QP step when its slack is below this, m.
@@ -424,7 +428,14 @@ impl Setup<'_> {
             let tq = Instant::now();
             let (qp, qp_rows) = self.qp(&objective, st, &values);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
-            let out = solve(&qp, clock.remaining_s()?);
+            // the first iteration's step is only a start (it stops with violations left):
+            // a coarse solve is enough
+            let accuracy = if first {
+                Accuracy::Coarse
+            } else {
+                Accuracy::Full
+            };
+            let out = solve_to(&qp, clock.remaining_s()?, accuracy);
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
             self.check(&out, st.qp_count, iteration, clock)?;
@@ -436,8 +447,14 @@ impl Setup<'_> {
             if added == 0 || (first && rounds >= FIRST_ITERATION_ROUNDS) {
                 // remember the rows the step leans on: the next iteration starts from them
                 st.tight = vec![false; st.rows.len()];
+                let dual_active = match accuracy {
+                    Accuracy::Full => DUAL_ACTIVE,
+                    Accuracy::Coarse => {
+                        DUAL_ACTIVE_COARSE * out.z.iter().cloned().fold(0.0f64, f64::max)
+                    }
+                };
                 for (k, &i) in qp_rows.iter().enumerate() {
-                    st.tight[i] = out.z[k] > DUAL_ACTIVE
+                    st.tight[i] = out.z[k] > dual_active
                         || row_value(&st.rows[i], knots, &trial_ctrl) - st.rows[i].bound < 1e-4;
                 }
                 return Ok(out.x);

@@ -8,4 +8,4 @@ pub mod formulate;
 pub mod solve;
 
 pub use formulate::{Dof, LimitRow, Linearized, Qp, Station};
-pub use solve::{solve, QpOutcome, QpStatus};
+pub use solve::{solve, solve_to, Accuracy, QpOutcome, QpStatus};

@@ -61,8 +61,25 @@ fn csc_from_rows(rows: &[Vec<(usize, f64)>], n: usize) -> CscMatrix<f64> {
     CscMatrix::new(rows.len(), n, colptr, rowval, nzval)
 }
 
-/// Solve `qp` within `time_limit_s` seconds (infinite when `None`).
+/// How accurately a QP is solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Accuracy {
+    /// Clarabel's tolerances (duality gap and feasibility to 1e-8).
+    Full,
+    /// Duality gap and feasibility to [`COARSE_TOL`]: for a step that is only a start.
+    Coarse,
+}
+
+/// Relative tolerance of an [`Accuracy::Coarse`] solve.
+pub const COARSE_TOL: f64 = 1e-3;
+
+/// Solve `qp` to full accuracy within `time_limit_s` seconds (infinite when `None`).
 pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
+    solve_to(qp, time_limit_s, Accuracy::Full)
+}
+
+/// Solve `qp` to `accuracy` within `time_limit_s` seconds (infinite when `None`).
+pub fn solve_to(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
     let p = CscMatrix::new(
         n,
@@ -78,10 +95,10 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     } else {
         vec![]
     };
-    let out = solve_with(qp, &p, &a, &cones, time_limit_s, false);
+    let out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, false);
     if out.status == QpStatus::Failed {
         // numerical trouble: once more with iterative refinement of the KKT solves
-        return solve_with(qp, &p, &a, &cones, time_limit_s, true);
+        return solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, true);
     }
     out
 }
@@ -95,16 +112,23 @@ fn solve_with(
     a: &CscMatrix<f64>,
     cones: &[SupportedConeT<f64>],
     time_limit_s: Option<f64>,
+    accuracy: Accuracy,
     refine: bool,
 ) -> QpOutcome {
     let (n, m) = (qp.n, qp.a.len());
-    let settings = DefaultSettings::<f64> {
+    let mut settings = DefaultSettings::<f64> {
         verbose: false,
         time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
         presolve_enable: false,
         iterative_refinement_enable: refine,
         ..DefaultSettings::default()
     };
+    if accuracy == Accuracy::Coarse {
+        settings.tol_gap_abs = COARSE_TOL;
+        settings.tol_gap_rel = COARSE_TOL;
+        settings.tol_feas = COARSE_TOL;
+        settings.tol_ktratio = COARSE_TOL;
+    }
     let mut solver = match DefaultSolver::new(p, &qp.q, a, &qp.b, cones, settings) {
         Ok(s) => s,
         Err(e) => {
@@ -169,6 +193,32 @@ mod tests {
             "{:?}",
             out.x
         );
+    }
+
+    #[test]
+    fn a_coarse_solve_is_close_and_takes_fewer_iterations() {
+        let qp = Qp {
+            n: 2,
+            p: UpperCsc {
+                colptr: vec![0, 1, 3],
+                rowval: vec![0, 0, 1],
+                nzval: vec![2.0, 1.0, 2.0],
+            },
+            q: vec![-2.0, -4.0],
+            a: vec![vec![(0, -1.0)], vec![(0, 1.0), (1, 1.0)]],
+            b: vec![-0.5, 2.0],
+        };
+        let (full, coarse) = (solve(&qp, None), solve_to(&qp, None, Accuracy::Coarse));
+        assert_eq!(coarse.status, QpStatus::Solved);
+        assert!(
+            coarse.iterations < full.iterations,
+            "{} vs {}",
+            coarse.iterations,
+            full.iterations
+        );
+        for (a, b) in coarse.x.iter().zip(&full.x) {
+            assert!((a - b).abs() < 1e-2, "{:?} vs {:?}", coarse.x, full.x);
+        }
     }
 
     #[test]
