@@ -64,9 +64,9 @@ pub struct Polyline {
     pub pts: Vec<V2>,
     /// Whether the last vertex joins the first.
     pub closed: bool,
-    /// Per segment: its start `p_k`, its vector `p_{k+1} − p_k` and `1 / |p_{k+1} − p_k|²`
-    /// (one record, read in one go by the nearest-point loop).
-    segs: Vec<[f64; 5]>,
+    /// Per segment: its start `p_k`, its vector `p_{k+1} − p_k`, `1 / |p_{k+1} − p_k|²`, its
+    /// length and the length's inverse (one record, read in one go by the loops).
+    segs: Vec<[f64; 7]>,
 }
 
 impl Polyline {
@@ -81,7 +81,16 @@ impl Polyline {
         let segs = (0..n)
             .map(|k| {
                 let d = sub(pts[(k + 1) % n], pts[k]);
-                [pts[k][0], pts[k][1], d[0], d[1], 1.0 / dot(d, d)]
+                let len = dot(d, d).sqrt();
+                [
+                    pts[k][0],
+                    pts[k][1],
+                    d[0],
+                    d[1],
+                    1.0 / dot(d, d),
+                    len,
+                    1.0 / len,
+                ]
             })
             .collect();
         Polyline { pts, closed, segs }
@@ -145,20 +154,21 @@ impl Polyline {
         let (first, count) = self.window_range(hint, window);
         // the window as at most two contiguous runs of segments (it may wrap)
         let head = count.min(n - first);
-        let mut best = (f64::INFINITY, 0usize, 0.0f64);
+        let (mut d2, mut k, mut t) = (f64::INFINITY, 0usize, 0.0f64);
         for (lo, len) in [(first, head), (0, count - head)] {
             let segs = &self.segs[lo..lo + len];
             for (i, sg) in segs.iter().enumerate() {
                 let (ax, ay, dx, dy, inv) = (sg[0], sg[1], sg[2], sg[3], sg[4]);
-                let t = (((q[0] - ax) * dx + (q[1] - ay) * dy) * inv).clamp(0.0, 1.0);
-                let (ex, ey) = (q[0] - ax - t * dx, q[1] - ay - t * dy);
-                let d2 = ex * ex + ey * ey;
-                if d2 < best.0 {
-                    best = (d2, lo + i, t);
-                }
+                let ti = (((q[0] - ax) * dx + (q[1] - ay) * dy) * inv).clamp(0.0, 1.0);
+                let (ex, ey) = (q[0] - ax - ti * dx, q[1] - ay - ti * dy);
+                let di = ex * ex + ey * ey;
+                // selects, not a branch: which segment is nearer is not predictable
+                let better = di < d2;
+                d2 = if better { di } else { d2 };
+                k = if better { lo + i } else { k };
+                t = if better { ti } else { t };
             }
         }
-        let (d2, k, t) = best;
         let sg = &self.segs[k];
         let p = [sg[0] + t * sg[2], sg[1] + t * sg[3]];
         let (a, b) = self.seg(k);
@@ -197,9 +207,9 @@ impl Polyline {
         };
         for k in self.window(hint, window) {
             let (a, b) = self.seg(k);
-            let ab = sub(b, a);
-            let len = dot(ab, ab).sqrt();
-            let e = [ab[0] / len, ab[1] / len];
+            let sg = &self.segs[k];
+            let (len, inv_len) = (sg[5], sg[6]);
+            let e = [sg[2] * inv_len, sg[3] * inv_len];
             let nrm = [-e[1], e[0]];
             // inside the capsule already?
             let fa = sub(origin, a);
