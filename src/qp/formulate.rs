@@ -206,7 +206,8 @@ pub fn linearize(
         let (rx1, ry1, rx2, ry2, rj) = match lin {
             Linearization::Full => {
                 let sq = st.du.sqrt();
-                let d54 = d.powf(-1.25);
+                // d^(−5/4) = 1 / (d · d^(1/4)): two square roots instead of a pow call
+                let d54 = (d * d.sqrt().sqrt()).recip();
                 let d94 = d54 / d;
                 (
                     sq * (y2 * d54 - 2.5 * n * x1 * d94),
@@ -218,7 +219,7 @@ pub fn linearize(
             }
             Linearization::Frozen => {
                 let sw = frozen_w[j].sqrt();
-                let d32 = d.powf(-1.5);
+                let d32 = (d * d.sqrt()).recip();
                 (0.0, 0.0, -sw * y1 * d32, sw * x1 * d32, sw * n * d32)
             }
         };

@@ -253,18 +253,48 @@ fn adaptive_breaks(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) ->
             .sum::<f64>()
             * g
     };
-    // ∫ρ falls as θ grows; bisect on log θ.
+    // ∫ρ falls as θ grows: regula falsi (Illinois) on log θ, bracketed; ∫ρ is smooth in
+    // log θ but for where ρ meets its caps, so this needs ~10 evaluations where bisection
+    // to the same precision took 60
     let (mut a, mut b) = (1e-9f64.ln(), 1e3f64.ln());
-    if total(b.exp()) > target || total(a.exp()) < target {
+    let (mut fa, mut fb) = (total(a.exp()) - target, total(b.exp()) - target);
+    if fb > 0.0 || fa < 0.0 {
         return None;
     }
-    // 60 halvings of a log-range of ~30 resolve θ far below any effect on the knots
-    for _ in 0..60 {
-        let mid = 0.5 * (a + b);
-        if total(mid.exp()) > target {
-            a = mid;
+    let mut side = 0i8;
+    for _ in 0..100 {
+        let c = if fa == fb {
+            0.5 * (a + b)
         } else {
-            b = mid;
+            (a * fb - b * fa) / (fb - fa)
+        };
+        // keep the new point strictly inside the bracket
+        let c = if c > a.min(b) && c < a.max(b) {
+            c
+        } else {
+            0.5 * (a + b)
+        };
+        let fc = total(c.exp()) - target;
+        if fc.abs() <= 1e-12 * target || (b - a).abs() < 1e-13 {
+            a = c;
+            b = c;
+            break;
+        }
+        if fc > 0.0 {
+            // the root is above c
+            a = c;
+            fa = fc;
+            if side == 1 {
+                fb *= 0.5;
+            }
+            side = 1;
+        } else {
+            b = c;
+            fb = fc;
+            if side == -1 {
+                fa *= 0.5;
+            }
+            side = -1;
         }
     }
     let rho = density((0.5 * (a + b)).exp());
