@@ -121,6 +121,11 @@ fn solve_with(
         time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
         presolve_enable: false,
         iterative_refinement_enable: refine,
+        // one Ruiz pass: the objective comes scaled to a unit mean diagonal and the rows
+        // have O(1) coefficients, so further passes (the default is 10) only cost time
+        // (measured over the 20 circuits: the same 153 QPs, the same lines within 0.003%,
+        // 6% fewer instructions)
+        equilibrate_max_iter: 1,
         ..DefaultSettings::default()
     };
     if accuracy == Accuracy::Coarse {
