@@ -144,8 +144,20 @@ struct SideSample {
     seg: usize,
 }
 
+/// What a coarse sample keeps of one edge (the flagging needs no more; cuts come from the
+/// resampled runs): compact, as a lap holds thousands.
+#[derive(Debug, Clone, Copy)]
+struct Coarse {
+    /// Distance to the edge, positive inside the track (infinite: not evaluated).
+    clearance: f64,
+    /// Nearest edge segment.
+    seg: u32,
+    /// Whether the nearest edge point is a vertex.
+    at_vertex: bool,
+}
+
 /// A coarse sample: both edges.
-type Sample = [SideSample; 2];
+type Sample = [Coarse; 2];
 
 /// The clearance of spline point `q` (at `u`) to edge `side` near segment `hint`.
 fn side_sample(
@@ -221,13 +233,10 @@ pub fn dense_check_spans(
     // the knot span of the last evaluation (samples walk along the curve)
     let mut cursor = spline.knots.spans().start;
     let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
-    let far = SideSample {
-        u: f64::NAN,
-        q: [f64::NAN; 2],
+    let far = Coarse {
         clearance: f64::INFINITY,
-        edge: [f64::NAN; 2],
-        at_vertex: false,
         seg: 0,
+        at_vertex: false,
     };
     for k in 0..n + usize::from(!closed) {
         let u = t0 + k as f64 * h;
@@ -278,7 +287,11 @@ pub fn dense_check_spans(
             if ahead >= 1.0 {
                 clear_until[side] = k + 1 + (ahead as usize).min(MAX_SKIP);
             }
-            both[side] = sm;
+            both[side] = Coarse {
+                clearance: sm.clearance,
+                seg: sm.seg as u32,
+                at_vertex: sm.at_vertex,
+            };
         }
         coarse.push(both);
     }
@@ -331,7 +344,7 @@ pub fn dense_check_spans(
             let steps = (start + i - first) * mid_sub;
             let u_start = t0 + first as f64 * h;
             run.clear();
-            let mut hint = coarse[first % n][side].seg;
+            let mut hint = coarse[first % n][side].seg as usize;
             let mut sample = |u: f64, hint: &mut usize, run: &mut Vec<SideSample>| {
                 let q = poly.eval_from(u, &mut cursor).p;
                 let sm = side_sample(geo, side, u, q, *hint, TRACK_WINDOW);
