@@ -19,6 +19,7 @@ use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::SolverReport;
+use crate::spline::arclength::ArcTable;
 use crate::spline::{Knots, Spline};
 
 /// Rows whose slack at the current iterate is below this join the QP up front, m (2 cm:
@@ -97,6 +98,8 @@ pub struct OptimizedLine {
     pub spline: Spline,
     /// The fitted reference spline.
     pub reference: Spline,
+    /// Its arc-length table (for resampling it without integrating again).
+    pub reference_arc: ArcTable,
     /// The track's edges.
     pub geometry: TrackGeometry,
     /// Solver report.
@@ -588,6 +591,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
         reference: setup.refl.spline,
+        reference_arc: setup.refl.arc,
         geometry: setup.geo,
     })
 }

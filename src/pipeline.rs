@@ -54,7 +54,13 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
     let (mut path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
     let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
     let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
-    let (mut ref_path, ref_len) = discretize(&line.reference, opts.step_m, None, None)?;
+    let (mut ref_path, ref_len) = discretize_with(
+        &line.reference,
+        &line.reference_arc,
+        opts.step_m,
+        None,
+        None,
+    )?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
@@ -104,7 +110,17 @@ fn discretize(
     geo: Option<&TrackGeometry>,
     follow: Option<()>,
 ) -> Result<(Path, f64)> {
-    let arc = ArcTable::new(spline);
+    discretize_with(spline, &ArcTable::new(spline), step_m, geo, follow)
+}
+
+/// [`discretize`] with the spline's arc-length table at hand.
+fn discretize_with(
+    spline: &Spline,
+    arc: &ArcTable,
+    step_m: f64,
+    geo: Option<&TrackGeometry>,
+    follow: Option<()>,
+) -> Result<(Path, f64)> {
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
     let (us, s) = if spline.knots.is_periodic() {
