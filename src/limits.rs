@@ -18,7 +18,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{RayHit, TrackGeometry};
 use crate::qp::LimitRow;
-use crate::spline::{Knots, PolySpline, Spline};
+use crate::spline::{PolySpline, Spline};
 
 /// Coarse spacing of the dense check, m of parameter.
 pub const COARSE_M: f64 = 1.0;
@@ -29,9 +29,13 @@ pub const FINE_M: f64 = 0.05;
 /// Local clearance minima below `m + CUT_BAND_M` become cut rows.
 pub const CUT_BAND_M: f64 = 0.01;
 
+/// The half-plane row at parameter `u` (knot span `span`, basis values `b0` there) through
+/// the clearance band at `q`, whose nearest edge point is `edge`.
+#[allow(clippy::too_many_arguments)]
 fn limit_row(
-    knots: &Knots,
     u: f64,
+    span: usize,
+    b0: [f64; 4],
     q: [f64; 2],
     edge: [f64; 2],
     m: f64,
@@ -45,11 +49,10 @@ fn limit_row(
     }
     let s = if inside { 1.0 / len } else { -1.0 / len };
     let g = [d[0] * s, d[1] * s];
-    let (span, b) = knots.basis(u);
     Some(LimitRow {
         u,
         span,
-        b0: b[0],
+        b0,
         g,
         bound: g[0] * edge[0] + g[1] * edge[1] + m,
         left,
@@ -67,7 +70,9 @@ pub fn station_rows(
 ) -> Result<Vec<LimitRow>> {
     let mut rows = Vec::with_capacity(2 * us.len());
     for &u in us {
-        let c = reference.eval(u);
+        // one basis for the point and both rows
+        let (span, b) = reference.knots.basis(u);
+        let c = reference.eval_basis(span, &b);
         let (r, nu) = (c.p, c.normal());
         let hint = geo.hint(u);
         let (e, wl, wr) = geo.offset(r, hint);
@@ -88,7 +93,8 @@ pub fn station_rows(
             match poly.ray_within(q0, dir, m, hint, geo.window) {
                 RayHit::At { t, edge } => {
                     let q = [q0[0] + t * dir[0], q0[1] + t * dir[1]];
-                    rows.extend(limit_row(&reference.knots, u, q, edge, m, true, left));
+                    let u = reference.knots.wrap(u);
+                    rows.extend(limit_row(u, span, b[0], q, edge, m, true, left));
                 }
                 RayHit::StartsInside | RayHit::Miss => {}
             }
@@ -372,9 +378,12 @@ pub fn dense_check_spans(
                 let hi = j + 1 == run.len() || run[j + 1].clearance > v;
                 if lo && hi && v < m + CUT_BAND_M {
                     let sm = &run[j];
+                    let u = spline.knots.wrap(sm.u);
+                    let (span, b) = spline.knots.basis(u);
                     cuts.extend(limit_row(
-                        &spline.knots,
-                        spline.knots.wrap(sm.u),
+                        u,
+                        span,
+                        b[0],
                         sm.q,
                         sm.edge,
                         m,
