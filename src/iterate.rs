@@ -44,6 +44,9 @@ const ROW_TOL_M: f64 = 1e-6;
 const REPAIR_ITERATIONS: usize = 4;
 /// While repairing a dense-check violation, a step may raise `∫κ² ds` by this fraction.
 const REPAIR_COST_SLACK: f64 = 0.05;
+/// Repair steps of a converged line go on while each shrinks the excursion beyond the
+/// clearance to at most this fraction of the previous one.
+const STALL_RATIO: f64 = 0.75;
 /// Dense-check violations below this are accepted as converged, m.
 const DENSE_TOL_M: f64 = 1e-2;
 /// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
@@ -541,6 +544,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         last_rows: 0,
     };
     let (mut iterations, mut repairing, mut status) = (0, false, "max_iterations");
+    let mut prev_excess = f64::INFINITY;
     let (min_clearance, max_custom) = loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
@@ -555,7 +559,13 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st);
         let violated = min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
         repairing = violated && new_cuts > 0;
-        if (status == "solved" && !violated)
+        // a converged line whose repair steps stopped shrinking the excursion: more cuts
+        // only zig-zag around an edge vertex (measured: 200 control points on Monza spent
+        // six more iterations at 1.1 cm)
+        let excess = (setup.m - min_clearance).max(custom_violation);
+        let stalled = status == "solved" && excess > STALL_RATIO * prev_excess;
+        prev_excess = excess;
+        if (status == "solved" && (!violated || stalled))
             || (iterations >= opts.iterations && !repairing)
             || iterations >= opts.iterations + REPAIR_ITERATIONS
         {

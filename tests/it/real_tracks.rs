@@ -64,6 +64,35 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
     }
 }
 
+/// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
+/// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex.
+#[test]
+fn stalled_repairs_stop_with_the_excursion_reported() {
+    let Some(dir) = tracks_dir() else { return };
+    let sol = optimize(&Problem {
+        track: load(&dir.join("Monza.csv")),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams {
+            control_points: Some(200),
+            ..Default::default()
+        })
+        .unwrap(),
+    })
+    .unwrap();
+    assert_eq!(sol.solver.status, "solved");
+    assert!(
+        sol.solver.iterations <= 5,
+        "{} iterations, history {:?}",
+        sol.solver.iterations,
+        sol.solver.objective_history
+    );
+    assert!(
+        sol.max_track_limit_violation_m <= 0.02,
+        "{}",
+        sol.max_track_limit_violation_m
+    );
+}
+
 fn peer_json(dir: &Path, name: &str) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join(name).join("peer.json")).unwrap())
         .unwrap()
