@@ -2,11 +2,15 @@
 //! constraint screening and the dense limit check.
 //!
 //! Each iteration linearizes `√w κ` at the current control points; solves the QP with only
-//! the rows near the line (screening: rows within 5 mm, the rows the previous step leaned on,
+//! the rows near the line (screening: rows within 2 cm, the rows the previous step leaned on,
 //! the cuts, and on the first QP a sparse subset of stations), adding any rows the step
 //! violates together with their neighbours and solving again; accepts the step on the true
 //! `∫κ² ds` with backtracking (or, while repairing a dense-check violation, with up to 5% more);
 //! and then checks the spline densely, adding cut rows where it comes within the clearance.
+//! The first iteration, from the centre line, is only a start: two screening rounds solved
+//! to a 1e-3 gap, its remaining violations left to the next. The loop ends when the
+//! objective settles with the dense check clean, or when repair steps stop shrinking the
+//! excursion.
 
 use std::time::Instant;
 

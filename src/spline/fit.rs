@@ -190,7 +190,7 @@ impl Default for AdaptiveKnotSettings {
 
 /// Place `count` knots over `[0, period)` with density `ρ(u) = min(1/h_min, 1/h_max + |κ̃(u)|/θ)`,
 /// where κ̃ is the curvature of `prelim` smoothed by a moving max and then a moving mean,
-/// at equal quantiles of `∫ρ`, with θ found by bisection so that `∫ρ du = count`. Falls back
+/// at equal quantiles of `∫ρ`, with θ found by bracketed regula falsi so that `∫ρ du = count`. Falls back
 /// to uniform knots when `count` is outside what the density can express.
 pub fn adaptive_knots(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) -> Knots {
     let period = prelim.knots.period();
