@@ -199,7 +199,7 @@ fn the_spline_round_trip_gives_the_same_metrics_and_edits_are_evaluated() {
         (ev.max_track_limit_violation_m.unwrap() - sol.max_track_limit_violation_m).abs() < 1e-3
     );
     // re-discretized at another spacing: the same line; the QSS lap converges with the step
-    // (measured on the demo: 78.459 s at 3 m, 78.297 s at 1 m, 78.258 s at 0.5 m)
+    // (measured on the demo, optimized at each step: 78.458 s at 3 m, 78.288 s at 1 m, 78.254 s at 0.5 m)
     let fine = evaluate_spline(&sol.spline, None, &p.vehicle, 1.0).unwrap();
     assert!((fine.metrics.lap_time_s / sol.metrics.lap_time_s - 1.0).abs() < 5e-3);
     assert!((fine.metrics.length_m / sol.metrics.length_m - 1.0).abs() < 1e-4);
