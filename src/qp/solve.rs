@@ -176,10 +176,9 @@ mod tests {
     use super::*;
     use crate::qp::formulate::UpperCsc;
 
-    #[test]
-    fn solves_a_small_box_qp_from_an_upper_triangle() {
-        // min x0² + x0 x1 + x1² − 2 x0 − 4 x1 (unconstrained optimum (0, 2)) with x0 ≥ 0.5
-        let qp = Qp {
+    /// `min x0² + x0 x1 + x1² − 2 x0 − 4 x1` (unconstrained optimum (0, 2)) subject to rows.
+    fn small_qp(a: Vec<Vec<(usize, f64)>>, b: Vec<f64>) -> Qp {
+        Qp {
             n: 2,
             p: UpperCsc {
                 colptr: vec![0, 1, 3],
@@ -187,9 +186,15 @@ mod tests {
                 nzval: vec![2.0, 1.0, 2.0],
             },
             q: vec![-2.0, -4.0],
-            a: vec![vec![(0, -1.0)]],
-            b: vec![-0.5],
-        };
+            a,
+            b,
+        }
+    }
+
+    #[test]
+    fn solves_a_small_box_qp_from_an_upper_triangle() {
+        // with x0 ≥ 0.5
+        let qp = small_qp(vec![vec![(0, -1.0)]], vec![-0.5]);
         let out = solve(&qp, None);
         assert_eq!(out.status, QpStatus::Solved);
         // x0 = 0.5 active; 2 x1 + x0 − 4 = 0 → x1 = 1.75
@@ -202,17 +207,11 @@ mod tests {
 
     #[test]
     fn a_coarse_solve_is_close_and_takes_fewer_iterations() {
-        let qp = Qp {
-            n: 2,
-            p: UpperCsc {
-                colptr: vec![0, 1, 3],
-                rowval: vec![0, 0, 1],
-                nzval: vec![2.0, 1.0, 2.0],
-            },
-            q: vec![-2.0, -4.0],
-            a: vec![vec![(0, -1.0)], vec![(0, 1.0), (1, 1.0)]],
-            b: vec![-0.5, 2.0],
-        };
+        // with x0 ≥ 0.5 and x0 + x1 ≤ 2
+        let qp = small_qp(
+            vec![vec![(0, -1.0)], vec![(0, 1.0), (1, 1.0)]],
+            vec![-0.5, 2.0],
+        );
         let (full, coarse) = (solve(&qp, None), solve_to(&qp, None, Accuracy::Coarse));
         assert_eq!(coarse.status, QpStatus::Solved);
         assert!(

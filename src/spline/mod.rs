@@ -637,6 +637,15 @@ mod tests {
         Knots::new(vec![0.0, 1.0, 2.5, 3.0, 5.0, 6.5, 7.0, 9.0])
     }
 
+    /// A wiggly curve on [`knots`], in power form.
+    fn wiggly() -> PolySpline {
+        let k = knots();
+        let ctrl: Vec<[f64; 2]> = (0..k.len())
+            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
+            .collect();
+        PolySpline::new(&Spline::new(k, ctrl))
+    }
+
     #[test]
     fn unrolled_cubic_basis_matches_the_general_algorithm() {
         let clamped = Knots::clamped(&[0.0, 1.5, 2.0, 4.5, 5.0, 7.0]);
@@ -661,11 +670,7 @@ mod tests {
 
     #[test]
     fn eval_from_finds_the_span_of_any_parameter() {
-        let k = knots();
-        let ctrl: Vec<[f64; 2]> = (0..k.len())
-            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
-            .collect();
-        let p = PolySpline::new(&Spline::new(k, ctrl));
+        let p = wiggly();
         let mut span = 0;
         // forwards, backwards, jumps and wraps
         for &u in &[0.3, 0.9, 1.2, 2.6, 2.4, 8.9, 9.4, -0.5, 4.0, 4.0, 6.9, 0.0] {
@@ -677,11 +682,7 @@ mod tests {
 
     #[test]
     fn derivative_bounds_hold_and_are_tight() {
-        let k = knots();
-        let ctrl: Vec<[f64; 2]> = (0..k.len())
-            .map(|i| [(i as f64 * 1.7).sin() * 3.0, (i as f64).cos()])
-            .collect();
-        let p = PolySpline::new(&Spline::new(k, ctrl));
+        let p = wiggly();
         let (b1, b2) = p.derivative_bounds();
         let (mut m1, mut m2) = (0.0f64, 0.0f64);
         for i in 0..=90_000 {
