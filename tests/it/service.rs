@@ -961,88 +961,57 @@ async fn expect_error(
 async fn malformed_requests_are_400s_that_name_the_field() {
     let s = start(config(1, 4)).await;
     let bad = StatusCode::BAD_REQUEST;
-    let mut body = optimize_body();
-    body["vehicel"] = json!({});
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("vehicel"),
-        "unknown field",
-    )
-    .await;
-    let mut body = optimize_body();
-    body["options"]["stepm"] = json!(3);
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("options.stepm"),
-        "unknown field",
-    )
-    .await;
-    let mut body = optimize_body();
-    body["track"]["points"][3]["x_m"] = json!("east");
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("track.points[3].x_m"),
-        "invalid type",
-    )
-    .await;
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &json!({"options": {}}),
-        bad,
-        "invalid_input",
-        Some("track"),
-        "missing field",
-    )
-    .await;
-    let mut body = optimize_body();
-    body["vehicle"] = json!({"accel_mps2": -1.0});
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("vehicle.accel_mps2"),
-        "-1",
-    )
-    .await;
-    let mut body = optimize_body();
-    body["options"]["step_m"] = json!(0.0);
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("options.step_m"),
-        "got 0",
-    )
-    .await;
-    let mut body = optimize_body();
-    body["options"]["include"] = json!(["lap"]);
-    expect_error(
-        &s,
-        "/v1/optimize",
-        &body,
-        bad,
-        "invalid_input",
-        Some("options.include"),
-        "\"lap\"",
-    )
-    .await;
+    // (a change to a valid body, the field the error names, what its message says)
+    let edited = |edit: fn(&mut Value)| {
+        let mut body = optimize_body();
+        edit(&mut body);
+        body
+    };
+    let cases: [(Value, &str, &str); 7] = [
+        (
+            edited(|b| b["vehicel"] = json!({})),
+            "vehicel",
+            "unknown field",
+        ),
+        (
+            edited(|b| b["options"]["stepm"] = json!(3)),
+            "options.stepm",
+            "unknown field",
+        ),
+        (
+            edited(|b| b["track"]["points"][3]["x_m"] = json!("east")),
+            "track.points[3].x_m",
+            "invalid type",
+        ),
+        (json!({"options": {}}), "track", "missing field"),
+        (
+            edited(|b| b["vehicle"] = json!({"accel_mps2": -1.0})),
+            "vehicle.accel_mps2",
+            "-1",
+        ),
+        (
+            edited(|b| b["options"]["step_m"] = json!(0.0)),
+            "options.step_m",
+            "got 0",
+        ),
+        (
+            edited(|b| b["options"]["include"] = json!(["lap"])),
+            "options.include",
+            "\"lap\"",
+        ),
+    ];
+    for (body, field, says) in &cases {
+        expect_error(
+            &s,
+            "/v1/optimize",
+            body,
+            bad,
+            "invalid_input",
+            Some(field),
+            says,
+        )
+        .await;
+    }
 
     let reply = request(
         s.http,
