@@ -155,7 +155,9 @@ impl Canonical {
             self.f64(*y);
         }
     }
-    fn options(&mut self, options: &Options) {
+    /// The options as resolved on a track of length scale `scale` (a default step and the
+    /// same step given explicitly are one key).
+    fn options(&mut self, options: &Options, scale: f64) {
         let OptionsParams {
             step_m,
             control_points,
@@ -172,7 +174,7 @@ impl Canonical {
             start_speed_mps,
             end_speed_mps,
         } = options.params();
-        self.f64(*step_m);
+        self.f64(crate::options::step_or_default(*step_m, scale));
         self.opt_u64(control_points.map(|n| n as u64));
         self.opt_f64(*control_spacing_m);
         self.name(knots);
@@ -239,7 +241,7 @@ pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Dige
     let mut c = Canonical::new("optimize");
     c.track(track);
     c.vehicle(vehicle);
-    c.options(options);
+    c.options(options, track.length_scale());
     c.finish()
 }
 
@@ -546,7 +548,7 @@ mod tests {
         assert_eq!(base, key(OptionsParams::default()));
         let variants = [
             OptionsParams {
-                step_m: 2.0,
+                step_m: Some(2.0),
                 ..Default::default()
             },
             OptionsParams {

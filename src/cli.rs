@@ -149,8 +149,12 @@ pub struct EvaluateArgs {
     #[command(flatten)]
     pub vehicle: VehicleArgs,
     /// Resampling step along the line.
-    #[arg(long, value_name = "M", allow_negative_numbers = true,
-          help = with_default("station spacing along the line, m", OptionsParams::default().step_m))]
+    #[arg(
+        long,
+        value_name = "M",
+        allow_negative_numbers = true,
+        help = "station spacing along the line, m [default: 3 on a full-size track, times the track's (or line's) length scale on a scaled-down one]"
+    )]
     pub step_m: Option<f64>,
     /// Output format.
     #[command(flatten)]
@@ -205,8 +209,12 @@ pub struct VehicleArgs {
 #[derive(Debug, Clone, Default, PartialEq, Args)]
 pub struct OptionsArgs {
     /// Station spacing.
-    #[arg(long, value_name = "M", allow_negative_numbers = true,
-          help = with_default("station spacing along the line, m", options_default().step_m))]
+    #[arg(
+        long,
+        value_name = "M",
+        allow_negative_numbers = true,
+        help = "station spacing along the line, m [default: 3 on a full-size track, times its length scale on a scaled-down one]"
+    )]
     pub step_m: Option<f64>,
     /// Control-point count.
     #[arg(long, value_name = "N", conflicts_with = "control_spacing_m",
@@ -355,7 +363,7 @@ impl OptionsArgs {
     /// The flags overlaid on [`OptionsParams::default`], unchecked.
     pub fn params(&self) -> OptionsParams {
         let mut p = OptionsParams::default();
-        overlay(&mut p.step_m, self.step_m);
+        p.step_m = self.step_m.or(p.step_m);
         p.control_points = self.control_points.or(p.control_points);
         p.control_spacing_m = self.control_spacing_m.or(p.control_spacing_m);
         overlay(&mut p.knots, self.knots);
@@ -436,18 +444,16 @@ impl EvaluateArgs {
     /// [`Options::new`] like `optimize`'s, so both accept the same range).
     pub fn inputs(&self) -> Result<EvaluateInputs, Failure> {
         let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
-        let mut options = OptionsParams::default();
-        overlay(&mut options.step_m, self.step_m);
-        let step_m = Options::new(options)
-            .map_err(Failure::from)?
-            .params()
-            .step_m;
+        if let Some(step) = self.step_m {
+            raceline::options::check_step(step).map_err(Failure::from)?;
+        }
         let line = if is_json(&self.line) {
             Evaluand::Spline(load_spline(&self.line)?)
         } else {
             Evaluand::Points(load_line(&self.line)?)
         };
         let track = self.track.as_deref().map(load_track).transpose()?;
+        let step_m = raceline::pipeline::evaluate_step_m(self.step_m, &line, track.as_ref());
         let compare = self.compare.as_deref().map(load_line).transpose()?;
         Ok(EvaluateInputs {
             line,
@@ -1022,7 +1028,7 @@ mod tests {
         assert_eq!(v, &expected);
         let o = problem.options.params();
         let expected = OptionsParams {
-            step_m: 2.5,
+            step_m: Some(2.5),
             control_points: Some(120),
             control_spacing_m: None,
             knots: KnotPlacement::Uniform,
@@ -1135,7 +1141,7 @@ mod tests {
             unreachable!()
         };
         let inputs = args.inputs().unwrap();
-        assert_eq!(inputs.step_m, OptionsParams::default().step_m);
+        assert_eq!(inputs.step_m, raceline::options::DEFAULT_STEP_M);
         assert!(inputs.track.is_none());
         let Command::Evaluate(args) = parse(&["evaluate", line.arg(), "--step-m", "-1"]).command
         else {

@@ -308,7 +308,79 @@ fn rem_period(u: f64, period: f64) -> f64 {
     u.rem_euclid(period)
 }
 
-/// Half-width of the local search window, m of centre line.
+/// Where segment `p → p + r` properly crosses segment `q → q + v` (inside both, not at an
+/// end): the parameter along the first and the crossing point.
+fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
+    let den = cross(r, v);
+    if den.abs() <= 1e-12 * (dot(r, r) * dot(v, v)).sqrt() {
+        return None;
+    }
+    let d = sub(q, p);
+    let (s, t) = (cross(d, v) / den, cross(d, r) / den);
+    let inside = |x: f64| x > 1e-9 && x < 1.0 - 1e-9;
+    (inside(s) && inside(t)).then(|| (s, [p[0] + s * r[0], p[1] + s * r[1]]))
+}
+
+/// Cut the loops out of an edge polyline where it crosses itself within `reach` segments.
+///
+/// On the inside of a corner tighter than the width (a radius below `w`, as on the 1:13
+/// F1TENTH copies of the TUM circuits with their 1.1 m half widths), the offset points run
+/// backwards and the edge forms a swallowtail; the drivable region's edge is the polyline
+/// with the loop cut off at the crossing. Indices stay those of the centre line: the loop's
+/// vertices move onto the trimmed path, the first to the crossing point and the others evenly
+/// along the rest of the segment the crossing lies on. Repeats until no local crossing is
+/// left (at most a few passes). Returns how many loops were cut.
+pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
+    let n = pts.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    let mut cuts = 0;
+    for _pass in 0..4 {
+        let before = cuts;
+        let mut i = 0;
+        while i < segs {
+            let (p, p1) = (pts[i], pts[(i + 1) % n]);
+            let r = sub(p1, p);
+            // the farthest crossing within reach cuts the largest loop
+            let last = if closed {
+                i + reach
+            } else {
+                (i + reach).min(segs - 1)
+            };
+            let mut cut = None;
+            for j in (i + 2..=last).rev() {
+                if closed && j + 1 >= i + n {
+                    continue;
+                }
+                let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
+                if let Some((_, x)) = crossing(p, r, q, sub(q1, q)) {
+                    cut = Some((j, x));
+                    break;
+                }
+            }
+            match cut {
+                Some((j, x)) => {
+                    let end = pts[(j + 1) % n];
+                    let c = j - i;
+                    for k in 0..c {
+                        let f = k as f64 / c as f64;
+                        pts[(i + 1 + k) % n] =
+                            [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
+                    }
+                    cuts += 1;
+                    i = j;
+                }
+                None => i += 1,
+            }
+        }
+        if cuts == before {
+            break;
+        }
+    }
+    cuts
+}
+
+/// Half-width of the local search window, m of centre line on a full-size track (times the
+/// track's length scale).
 const WINDOW_M: f64 = 20.0;
 
 impl TrackGeometry {
@@ -343,9 +415,18 @@ impl TrackGeometry {
             crate::spline::fit::chord_params_open(&pts)
         };
         let mean = period / n as f64;
-        let window = ((WINDOW_M / mean).ceil() as usize + 2)
+        let window = ((WINDOW_M * track.length_scale() / mean).ceil() as usize + 2)
             .min(n / 2 - 1)
             .max(1);
+        // a loop spans about the corner's length plus twice the width
+        let w_max = track
+            .points()
+            .iter()
+            .map(|p| p.w_tr_left_m.max(p.w_tr_right_m))
+            .fold(0.0, f64::max);
+        let reach = (window + (4.0 * w_max / mean).ceil() as usize).min(n / 4);
+        trim_loops(&mut left, closed, reach);
+        trim_loops(&mut right, closed, reach);
         TrackGeometry {
             w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
             w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),

@@ -244,7 +244,9 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         .cloned()
         .collect();
     let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
-    let stride = ((6.0 / opts.step_m).round() as usize).max(1);
+    // a row pair every ~6 m (times the length scale) of the stations
+    let scale = problem.track.length_scale();
+    let stride = ((6.0 * scale / problem.options.step_m(scale)).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
         .stations
         .iter()

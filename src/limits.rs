@@ -77,8 +77,15 @@ pub fn station_rows(
         let hint = geo.hint(u);
         let (e, wl, wr) = geo.offset(r, hint);
         let t_mid = 0.5 * (wl - wr) - e;
-        let q0 = [r[0] + t_mid * nu[0], r[1] + t_mid * nu[1]];
-        let cl = geo.clearance(q0, hint);
+        let mut q0 = [r[0] + t_mid * nu[0], r[1] + t_mid * nu[1]];
+        let mut cl = geo.clearance(q0, hint);
+        if cl.min() < m && cl.left + cl.right >= 2.0 * m {
+            // the widths' middle is off the middle of the edges (a trimmed inner edge):
+            // centre between the edges along the normal
+            let shift = 0.5 * (cl.left - cl.right);
+            q0 = [q0[0] + shift * nu[0], q0[1] + shift * nu[1]];
+            cl = geo.clearance(q0, hint);
+        }
         if cl.min() < m {
             return Err(Error::Infeasible {
                 message: format!(

@@ -66,10 +66,11 @@ from_str_enum!(Linearization, "options.linearization", "full" => Linearization::
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct OptionsParams {
-    /// Station spacing along the line, m (default 3).
-    pub step_m: f64,
-    /// Number of control points S. Default: the paper's 102 on Monza, scaled with track
-    /// length (one per ~56.8 m of centre line). Exclusive with `control_spacing_m`.
+    /// Station spacing along the line, m. Default 3 m times the track's length scale
+    /// ([`Track::length_scale`](crate::Track::length_scale): 3 m on a full-size circuit).
+    pub step_m: Option<f64>,
+    /// Number of control points S. Default: one per [`DEFAULT_CONTROL_SPACING_M`] of centre
+    /// line times the track's length scale. Exclusive with `control_spacing_m`.
     pub control_points: Option<usize>,
     /// Mean control-point spacing, m, instead of a count.
     pub control_spacing_m: Option<f64>,
@@ -213,7 +214,7 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
 impl Default for OptionsParams {
     fn default() -> Self {
         OptionsParams {
-            step_m: 3.0,
+            step_m: None,
             control_points: None,
             control_spacing_m: None,
             knots: KnotPlacement::Adaptive,
@@ -231,9 +232,34 @@ impl Default for OptionsParams {
     }
 }
 
-/// Mean centre-line length per control point of the default count: Monza's 5790 m over the
-/// paper's 102 control points.
+/// Mean centre-line length per control point of the default count on a full-size track
+/// (193 on Monza; the paper's 102 is one per 56.8 m and misses the 1% bar against TUM on 11
+/// of the 20 circuits, see the README).
 pub const DEFAULT_CONTROL_SPACING_M: f64 = 30.0;
+
+/// Station step on a full-size track, m.
+pub const DEFAULT_STEP_M: f64 = 3.0;
+
+/// The range of a station step, m.
+pub const STEP_RANGE_M: std::ops::RangeInclusive<f64> = 0.1..=50.0;
+
+/// Check a station step given as `options.step_m`.
+pub fn check_step(step_m: f64) -> Result<()> {
+    if step_m.is_finite() && STEP_RANGE_M.contains(&step_m) {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            "options.step_m",
+            format!("must be between 0.1 and 50 m, got {step_m}"),
+        ))
+    }
+}
+
+/// The station step: `given`, or [`DEFAULT_STEP_M`] times the length `scale` (at least the
+/// smallest step allowed).
+pub fn step_or_default(given: Option<f64>, scale: f64) -> f64 {
+    given.unwrap_or_else(|| (DEFAULT_STEP_M * scale).max(*STEP_RANGE_M.start()))
+}
 
 /// Checked options.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -245,11 +271,8 @@ impl Options {
     /// Check `params`; the only way to get [`Options`].
     pub fn new(params: OptionsParams) -> Result<Options> {
         let p = &params;
-        if !(p.step_m.is_finite() && (0.1..=50.0).contains(&p.step_m)) {
-            return Err(Error::invalid(
-                "options.step_m",
-                format!("must be between 0.1 and 50 m, got {}", p.step_m),
-            ));
+        if let Some(step) = p.step_m {
+            check_step(step)?;
         }
         if p.control_points.is_some() && p.control_spacing_m.is_some() {
             return Err(Error::invalid(
@@ -337,12 +360,18 @@ impl Options {
         &self.params
     }
 
-    /// The control-point count for a centre line of `length_m`, at least 8.
-    pub fn control_point_count(&self, length_m: f64) -> usize {
+    /// The station step on a track of length scale `scale`.
+    pub fn step_m(&self, scale: f64) -> f64 {
+        step_or_default(self.params.step_m, scale)
+    }
+
+    /// The control-point count for a centre line of `length_m` and length scale `scale`, at
+    /// least 8.
+    pub fn control_point_count(&self, length_m: f64, scale: f64) -> usize {
         let spacing = self
             .params
             .control_spacing_m
-            .unwrap_or(DEFAULT_CONTROL_SPACING_M);
+            .unwrap_or(DEFAULT_CONTROL_SPACING_M * scale);
         match self.params.control_points {
             Some(n) => n,
             None => ((length_m / spacing).round() as usize).max(8),

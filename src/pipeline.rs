@@ -36,6 +36,13 @@ pub struct Problem {
     pub options: Options,
 }
 
+impl Problem {
+    /// The station step: the given one, or the default for this track's length scale.
+    pub fn step_m(&self) -> f64 {
+        self.options.step_m(self.track.length_scale())
+    }
+}
+
 /// Optimize with no deadline.
 pub fn optimize(problem: &Problem) -> Result<Solution> {
     optimize_until(problem, None)
@@ -50,17 +57,13 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
     };
     let line = optimize_line(problem, &clock)?;
     let opts = problem.options.params();
+    let step_m = problem.step_m();
     let m = problem.vehicle.clearance_m();
-    let (mut path, length) = discretize(&line.spline, opts.step_m, Some(&line.geometry), None)?;
+    let (mut path, length) = discretize(&line.spline, step_m, Some(&line.geometry), None)?;
     let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
     let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
-    let (mut ref_path, ref_len) = discretize_with(
-        &line.reference,
-        &line.reference_arc,
-        opts.step_m,
-        None,
-        None,
-    )?;
+    let (mut ref_path, ref_len) =
+        discretize_with(&line.reference, &line.reference_arc, step_m, None, None)?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
@@ -203,12 +206,7 @@ fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> 
 pub fn reference_path(problem: &Problem) -> Result<Path> {
     let refl = reference::build(&problem.track, &problem.options)?;
     let geo = TrackGeometry::new(&problem.track);
-    let (mut path, length) = discretize(
-        &refl.spline,
-        problem.options.params().step_m,
-        Some(&geo),
-        None,
-    )?;
+    let (mut path, length) = discretize(&refl.spline, problem.step_m(), Some(&geo), None)?;
     let ends = Ends::of(
         problem.track.is_closed(),
         problem.options.params(),
@@ -269,7 +267,7 @@ pub fn evaluate_spline(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
-    check_step(step_m)?;
+    crate::options::check_step(step_m)?;
     crate::options::check_spline(doc, "spline")?;
     let clock = Clock {
         start: Instant::now(),
@@ -279,15 +277,17 @@ pub fn evaluate_spline(
     evaluate_built(&spline, track, vehicle, step_m, &clock)
 }
 
-fn check_step(step_m: f64) -> Result<()> {
-    if step_m.is_finite() && (0.1..=50.0).contains(&step_m) {
-        Ok(())
-    } else {
-        Err(Error::invalid(
-            "options.step_m",
-            format!("must be between 0.1 and 50 m, got {step_m}"),
-        ))
-    }
+/// The step `evaluate` uses: `given`, or the default for the length scale of the track if
+/// there is one, else of the line's points (3 m for full-size ones).
+pub fn evaluate_step_m(given: Option<f64>, what: &Evaluand, track: Option<&Track>) -> f64 {
+    let scale = match (track, what) {
+        (Some(t), _) => t.length_scale(),
+        (None, Evaluand::Points(line)) => crate::track::length_scale(line.points(), true),
+        (None, Evaluand::Spline(doc)) => {
+            crate::track::length_scale(&doc.control_points, doc.periodic)
+        }
+    };
+    crate::options::step_or_default(given, scale)
 }
 
 /// Evaluate a given closed line: periodic interpolating cubic spline through its points (knots
@@ -299,7 +299,7 @@ pub fn evaluate(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
-    check_step(step_m)?;
+    crate::options::check_step(step_m)?;
     let clock = Clock {
         start: Instant::now(),
         deadline: None,

@@ -91,7 +91,7 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
     let knots = match knots {
         KnotPlacement::Uniform => uniform(count),
         KnotPlacement::Adaptive => {
-            let set = AdaptiveKnotSettings::default();
+            let set = AdaptiveKnotSettings::scaled(track.length_scale());
             let prelim_count =
                 ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
             let prelim = fit(uniform(prelim_count))?;
@@ -158,7 +158,7 @@ pub fn build(track: &Track, options: &Options) -> Result<Reference> {
         let spline =
             Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
         let arc = ArcTable::new(&spline);
-        let stations = stations(&spline, &arc, options.params().step_m);
+        let stations = stations(&spline, &arc, options.step_m(track.length_scale()));
         return Ok(Reference {
             spline,
             arc,
@@ -172,10 +172,11 @@ pub fn build(track: &Track, options: &Options) -> Result<Reference> {
     } else {
         chord_params_open(&pts).1
     };
-    let count = options.control_point_count(period);
+    let scale = track.length_scale();
+    let count = options.control_point_count(period, scale);
     let (spline, fit_residual_max_m) = fit_centre_line(track, count, options.params().knots)?;
     let arc = ArcTable::new(&spline);
-    let stations = stations(&spline, &arc, options.params().step_m);
+    let stations = stations(&spline, &arc, options.step_m(scale));
     Ok(Reference {
         spline,
         arc,

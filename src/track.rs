@@ -24,6 +24,13 @@ pub const MIN_POINT_SPACING_M: f64 = 1e-6;
 /// The fewest points a closed track or line may have (after dropping a closing duplicate).
 pub const MIN_POINTS: usize = 5;
 
+/// A track whose tightest corners (the 1st percentile of the centre line's radius of
+/// curvature) are at least this tight is full size: its length scale is 1, m.
+pub const FULL_SIZE_RADIUS_M: f64 = 8.0;
+
+/// The smallest length scale (a 1:100 model), so that scaled defaults stay in range.
+pub const MIN_LENGTH_SCALE: f64 = 0.01;
+
 /// One raw track point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -43,6 +50,7 @@ pub struct TrackPoint {
 pub struct Track {
     points: Vec<TrackPoint>,
     closed: bool,
+    scale: f64,
 }
 
 fn closed_default() -> bool {
@@ -108,7 +116,22 @@ impl Track {
             open_point_count("track", &xy)?
         };
         points.truncate(kept);
-        Ok(Track { points, closed })
+        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
+        let scale = length_scale(&xy, closed);
+        Ok(Track {
+            points,
+            closed,
+            scale,
+        })
+    }
+
+    /// The track's length scale σ ∈ [0.01, 1]: 1 for a full-size circuit, about the model
+    /// scale for a scaled-down one (an F1TENTH copy of Monza has about 0.08). The defaults
+    /// that are lengths (station step, control-point spacing, the adaptive knots' spacings
+    /// and windows) are multiplied by it, so a 1:10 track gets the same resolution relative
+    /// to its corners as a full-size one. See [`length_scale`].
+    pub fn length_scale(&self) -> f64 {
+        self.scale
     }
 
     /// Whether the track is a closed circuit.
@@ -338,6 +361,42 @@ fn open_point_count(what: &str, xy: &[[f64; 2]]) -> Result<usize> {
         }
     }
     Ok(n)
+}
+
+/// The length scale of a centre line (closed or open): `min(1, r₁ / FULL_SIZE_RADIUS_M)`,
+/// clamped to [`MIN_LENGTH_SCALE`], where `r₁` is the 1st percentile of the radius of the
+/// circle through points `i − k, i, i + k` (k = max(2, N/500), so the chords span a few
+/// sample spacings whatever the density; the circle is exact on a circular arc).
+///
+/// A tight corner is what sets the resolution a line needs. The 20 TUM circuits have
+/// r₁ = 12.7–27.7 m (Berlin's street circuit 11 m), their 1:13 F1TENTH copies 0.9–2.5 m: the
+/// full-size ones all get 1, so their defaults are the documented ones exactly.
+pub fn length_scale(xy: &[[f64; 2]], closed: bool) -> f64 {
+    let n = xy.len();
+    let k = (n / 500).max(2);
+    let range = if closed {
+        0..n
+    } else {
+        k.min(n)..n.saturating_sub(k)
+    };
+    let mut radii: Vec<f64> = range
+        .map(|i| {
+            let (a, b, c) = (xy[(i + n - k) % n], xy[i], xy[(i + k) % n]);
+            let cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+            let chords = distance(a, b) * distance(b, c) * distance(c, a);
+            if cross.abs() > 0.0 {
+                chords / (2.0 * cross.abs())
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
+    if radii.len() < 10 {
+        return 1.0;
+    }
+    let q = radii.len() / 100;
+    let (_, r1, _) = radii.select_nth_unstable_by(q, f64::total_cmp);
+    (*r1 / FULL_SIZE_RADIUS_M).clamp(MIN_LENGTH_SCALE, 1.0)
 }
 
 fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {

@@ -21,7 +21,7 @@ use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
 use crate::options::{LimitOverride, Options, OptionsParams, Section};
-use crate::pipeline::Evaluand;
+use crate::pipeline::{evaluate_step_m, Evaluand};
 use crate::solution::{Evaluation, Path, Solution, SplineDoc, Timings};
 use crate::track::{Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
@@ -236,12 +236,12 @@ fn vehicle_params(v: Option<proto::Vehicle>) -> Result<VehicleParams, Error> {
 }
 
 fn options_params(o: &proto::Options) -> Result<OptionsParams, Error> {
-    let mut p = OptionsParams::default();
-    if let Some(x) = o.step_m {
-        p.step_m = x;
-    }
-    p.control_points = o.control_points.map(|n| n as usize);
-    p.control_spacing_m = o.control_spacing_m;
+    let mut p = OptionsParams {
+        step_m: o.step_m,
+        control_points: o.control_points.map(|n| n as usize),
+        control_spacing_m: o.control_spacing_m,
+        ..Default::default()
+    };
     if let Some(k) = &o.knots {
         p.knots = k.parse()?;
     }
@@ -342,8 +342,8 @@ fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Erro
     let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
     let options = request.options.unwrap_or_default();
     let include = Include::parse(&options.include, EVALUATE_PARTS)?;
-    let step_m = options.step_m.unwrap_or(OptionsParams::default().step_m);
     let track = request.track.map(checked_track).transpose()?;
+    let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
     Ok((line, track, vehicle, step_m, include))
 }
 

@@ -30,7 +30,7 @@ use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
 use crate::options::{Options, OptionsParams};
-use crate::pipeline::{reference_path, Evaluand, Problem};
+use crate::pipeline::{evaluate_step_m, reference_path, Evaluand, Problem};
 use crate::render;
 use crate::solution::Solution;
 use crate::solution::SplineDoc;
@@ -759,15 +759,13 @@ fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<Evalua
     let eval_options: EvaluateOptions = decode_value("options", Value::Object(options))?;
     let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
     let include = Include::parse(include, EVALUATE_PARTS)?;
-    let step_m = eval_options
-        .step_m
-        .unwrap_or(OptionsParams::default().step_m);
     let line = Evaluand::one_of(
         body.line
             .map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
         body.spline,
     )?;
     let track = body.track.map(track_from).transpose()?;
+    let step_m = evaluate_step_m(eval_options.step_m, &line, track.as_ref());
     Ok((line, track, vehicle, step_m, include))
 }
 

@@ -175,15 +175,26 @@ pub struct AdaptiveKnotSettings {
     pub h_max_m: f64,
     /// Smallest knot spacing (in the tightest corners), m.
     pub h_min_m: f64,
+    /// Spacing of the grid on which the curvature is sampled and smoothed, m.
+    pub grid_m: f64,
 }
 
 impl Default for AdaptiveKnotSettings {
     fn default() -> Self {
+        AdaptiveKnotSettings::scaled(1.0)
+    }
+}
+
+impl AdaptiveKnotSettings {
+    /// FORMULATION.md §2's settings for a full-size track (10, 40, 150 and 12 m; a 2 m grid) times the
+    /// track's length scale.
+    pub fn scaled(scale: f64) -> Self {
         AdaptiveKnotSettings {
-            prelim_spacing_m: 10.0,
-            smooth_window_m: 40.0,
-            h_max_m: 150.0,
-            h_min_m: 12.0,
+            prelim_spacing_m: 10.0 * scale,
+            smooth_window_m: 40.0 * scale,
+            h_max_m: 150.0 * scale,
+            h_min_m: 12.0 * scale,
+            grid_m: 2.0 * scale,
         }
     }
 }
@@ -218,8 +229,7 @@ fn adaptive_breaks(prelim: &Spline, count: usize, set: &AdaptiveKnotSettings) ->
     let periodic = prelim.knots.is_periodic();
     let period = prelim.knots.period();
     let t0 = prelim.knots.start();
-    let grid_m = 2.0;
-    let n = ((period / grid_m).ceil() as usize).max(8);
+    let n = ((period / set.grid_m).ceil() as usize).max(8);
     let g = period / n as f64;
     let poly = super::PolySpline::new(prelim);
     let mut cursor = prelim.knots.spans().start;
