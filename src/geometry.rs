@@ -298,6 +298,11 @@ pub struct TrackGeometry {
     pub period: f64,
     /// Segments searched on each side of a hinted index.
     pub window: usize,
+    /// Segments a point moving 1 m along the line can pass (1 where they are 1 m or longer).
+    pub segs_per_m: usize,
+    /// Segments of the longest loop cut from an edge (0 if none): the cut vertices sit close
+    /// together, so tracking along an edge must be able to step over that many at once.
+    pub loop_segs: usize,
 }
 
 /// `u` modulo `period`, out of line: inlined, the compiler computes the floating remainder
@@ -308,8 +313,8 @@ fn rem_period(u: f64, period: f64) -> f64 {
     u.rem_euclid(period)
 }
 
-/// Where segment `p → p + r` properly crosses segment `q → q + v` (inside both, not at an
-/// end): the parameter along the first and the crossing point.
+/// Where segment `p → p + r` crosses segment `q → q + v` (inside both, or the first's end on
+/// the second's start): the parameter along the first and the crossing point.
 fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
     let den = cross(r, v);
     if den.abs() <= 1e-12 * (dot(r, r) * dot(v, v)).sqrt() {
@@ -317,8 +322,9 @@ fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
     }
     let d = sub(q, p);
     let (s, t) = (cross(d, v) / den, cross(d, r) / den);
-    let inside = |x: f64| x > 1e-9 && x < 1.0 - 1e-9;
-    (inside(s) && inside(t)).then(|| (s, [p[0] + s * r[0], p[1] + s * r[1]]))
+    // the first segment's end may touch the second's start (a crossing exactly at vertices)
+    let (e, f) = (1e-9, 1.0 + 1e-9);
+    (s > e && s < f && t > -e && t < 1.0 - e).then(|| (s, [p[0] + s * r[0], p[1] + s * r[1]]))
 }
 
 /// Cut the loops out of an edge polyline where it crosses itself within `reach` segments.
@@ -329,11 +335,12 @@ fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
 /// with the loop cut off at the crossing. Indices stay those of the centre line: the loop's
 /// vertices move onto the trimmed path, the first to the crossing point and the others evenly
 /// along the rest of the segment the crossing lies on. Repeats until no local crossing is
-/// left (at most a few passes). Returns how many loops were cut.
+/// left (at most a few passes). Returns the segment count of the longest loop cut (0: none).
 pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
     let n = pts.len();
     let segs = if closed { n } else { n.saturating_sub(1) };
     let mut cuts = 0;
+    let mut longest = 0;
     for _pass in 0..4 {
         let before = cuts;
         let mut i = 0;
@@ -367,6 +374,7 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
                             [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
                     }
                     cuts += 1;
+                    longest = longest.max(c);
                     i = j;
                 }
                 None => i += 1,
@@ -376,7 +384,7 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
             break;
         }
     }
-    cuts
+    longest
 }
 
 /// Half-width of the local search window, m of centre line on a full-size track (times the
@@ -415,7 +423,7 @@ impl TrackGeometry {
             crate::spline::fit::chord_params_open(&pts)
         };
         let mean = period / n as f64;
-        let window = ((WINDOW_M * track.length_scale() / mean).ceil() as usize + 2)
+        let base = ((WINDOW_M * track.length_scale() / mean).ceil() as usize + 2)
             .min(n / 2 - 1)
             .max(1);
         // a loop spans about the corner's length plus twice the width
@@ -424,9 +432,11 @@ impl TrackGeometry {
             .iter()
             .map(|p| p.w_tr_left_m.max(p.w_tr_right_m))
             .fold(0.0, f64::max);
-        let reach = (window + (4.0 * w_max / mean).ceil() as usize).min(n / 4);
-        trim_loops(&mut left, closed, reach);
-        trim_loops(&mut right, closed, reach);
+        let reach = (base + (4.0 * w_max / mean).ceil() as usize).min(n / 4);
+        let loop_segs =
+            trim_loops(&mut left, closed, reach).max(trim_loops(&mut right, closed, reach));
+        let window = (base + loop_segs).min(n / 2 - 1).max(1);
+        let segs_per_m = (1.0 / mean).ceil().max(1.0) as usize;
         TrackGeometry {
             w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
             w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),
@@ -436,6 +446,8 @@ impl TrackGeometry {
             chord,
             period,
             window,
+            segs_per_m,
+            loop_segs,
         }
     }
 
@@ -530,6 +542,35 @@ mod tests {
         assert!((b.signed_left + 3.0).abs() < 1e-12);
         let c = p.nearest([-1.0, -1.0], 0, 1); // outside a convex corner
         assert!((c.signed_left + 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_local_loop_is_cut_at_its_crossing_and_the_vertex_count_kept() {
+        // along +x, up, back left and down across the first segment, then on to the right
+        let mut pts = vec![
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [2.0, 0.0],
+            [2.0, 1.0],
+            [1.5, 1.0],
+            [1.5, -1.0],
+            [3.0, -1.0],
+            [4.0, -1.0],
+        ];
+        assert_eq!(trim_loops(&mut pts, false, 5), 3);
+        assert_eq!(pts.len(), 8);
+        let close = |a: V2, b: V2| (a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12;
+        // segment 1 crosses segment 4 at (1.5, 0): vertices 2..=4 move onto (1.5, 0) → (1.5, −1)
+        assert!(close(pts[2], [1.5, 0.0]));
+        assert!(close(pts[3], [1.5, -1.0 / 3.0]));
+        assert!(close(pts[4], [1.5, -2.0 / 3.0]));
+        assert!(close(pts[5], [1.5, -1.0]) && close(pts[1], [1.0, 0.0]));
+        // nothing left to cut; a simple polyline is untouched
+        assert_eq!(trim_loops(&mut pts, false, 5), 0);
+        let mut sq = square().pts;
+        let before = sq.clone();
+        assert_eq!(trim_loops(&mut sq, true, 2), 0);
+        assert_eq!(sq, before);
     }
 
     #[test]

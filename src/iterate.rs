@@ -163,6 +163,9 @@ struct Setup<'a> {
     /// `∫κ² ds` of the stations on spans no free control point reaches (constant).
     dead_cost: f64,
     damping: f64,
+    /// A new cut within this much parameter of an old one on the same side duplicates it:
+    /// 0.2 m times the track's length scale.
+    dup_u: f64,
 }
 
 /// What the iterations change.
@@ -301,6 +304,7 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         dead_cost,
         damping,
         refl,
+        dup_u: 0.2 * scale,
     };
     Ok((setup, rows))
 }
@@ -519,7 +523,7 @@ impl Setup<'_> {
         {
             let dup = st.rows[self.n_station_rows..]
                 .iter()
-                .any(|r| r.left == cut.left && (r.u - cut.u).abs() < 0.2);
+                .any(|r| r.left == cut.left && (r.u - cut.u).abs() < self.dup_u);
             if !dup {
                 st.rows.push(cut);
                 st.active.push(true);
@@ -569,8 +573,9 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         // only zig-zag around an edge vertex (measured: 200 control points on Monza spent
         // six more iterations at 1.1 cm)
         let excess = (setup.m - min_clearance).max(custom_violation);
+        // (only against a previous excursion: a fresh one after a clean check is repaired)
         let stalled = status == "solved" && excess > STALL_RATIO * prev_excess;
-        prev_excess = excess;
+        prev_excess = if violated { excess } else { f64::INFINITY };
         if (status == "solved" && (!violated || stalled))
             || (iterations >= opts.iterations && !repairing)
             || iterations >= opts.iterations + REPAIR_ITERATIONS

@@ -260,6 +260,11 @@ pub fn dense_check_spans(
             continue;
         }
         let q = poly.eval_from(u, &mut cursor).p;
+        if hints == Hints::Follow {
+            // follow at every sample, skipped or not: a hint left behind by a run of skips
+            // longer than the search window loses the line for good
+            prev = Some(geo.locate(q, prev));
+        }
         let mut both = [far; 2];
         let mut centre = None;
         for side in 0..2 {
@@ -272,17 +277,14 @@ pub fn dense_check_spans(
             let (start, window) = if resync[side] || k % RESYNC == 0 {
                 let hint = *centre.get_or_insert_with(|| match hints {
                     Hints::Parameter => geo.hint(u),
-                    Hints::Follow => {
-                        let h = geo.locate(q, prev);
-                        prev = Some(h);
-                        h
-                    }
+                    Hints::Follow => prev.unwrap_or(0),
                 });
                 (hint, geo.window)
             } else {
                 (
                     tracked[side],
-                    (COARSE_TRACK_WINDOW + skipped[side]).min(geo.window),
+                    ((COARSE_TRACK_WINDOW + skipped[side]) * geo.segs_per_m + geo.loop_segs)
+                        .min(geo.window),
                 )
             };
             resync[side] = false;
@@ -360,7 +362,7 @@ pub fn dense_check_spans(
             let mut hint = coarse[first % n][side].seg as usize;
             let mut sample = |u: f64, hint: &mut usize, run: &mut Vec<SideSample>| {
                 let q = poly.eval_from(u, &mut cursor).p;
-                let sm = side_sample(geo, side, u, q, *hint, TRACK_WINDOW);
+                let sm = side_sample(geo, side, u, q, *hint, TRACK_WINDOW + geo.loop_segs);
                 *hint = sm.seg;
                 run.push(sm);
             };

@@ -481,6 +481,26 @@ fn with_csv_line(error: Error, prefix: &str, line_of_point: &[usize]) -> Error {
 mod tests {
     use super::*;
 
+    fn circle(r: f64, n: usize) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / n as f64;
+                [r * a.cos(), r * a.sin()]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn length_scale_is_the_tightest_radius_over_8_m_up_to_1() {
+        assert_eq!(length_scale(&circle(100.0, 200), true), 1.0);
+        assert!((length_scale(&circle(2.0, 200), true) - 0.25).abs() < 1e-9);
+        // invariant to the sampling density (the circle through 3 points on it is exact)
+        assert!((length_scale(&circle(2.0, 3000), true) - 0.25).abs() < 1e-9);
+        assert_eq!(length_scale(&circle(1e-4, 100), true), MIN_LENGTH_SCALE);
+        // too few points to tell: full size
+        assert_eq!(length_scale(&circle(1.0, 8), true), 1.0);
+    }
+
     /// A regular pentagon-ish closed square with 8 points, 4 columns.
     const SQUARE: &str = "# x_m,y_m,w_tr_right_m,w_tr_left_m\n\
         0,0,1,2\n10,0,1,2\n20,0,1,2\n20,10,1,2\n20,20,1,2\n10,20,1,2\n0,20,1,2\n0,10,1,2\n";

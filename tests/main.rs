@@ -6,6 +6,7 @@
 //! - `real_tracks`: every circuit of the developer set stays inside its limits and beats its
 //!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
 //! - `features`: section optimization, custom limits, the spline round trip (issue 4).
+//! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
@@ -16,5 +17,6 @@ mod it {
     pub mod fixtures;
     pub mod oracles;
     pub mod real_tracks;
+    pub mod scale;
     pub mod service;
 }

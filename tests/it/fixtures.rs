@@ -93,3 +93,57 @@ pub fn peer_dir() -> Option<PathBuf> {
 pub fn rel(a: f64, b: f64) -> f64 {
     a / b - 1.0
 }
+
+/// `track` scaled by `k` about the origin, widths included (a model of it at 1:1/k).
+pub fn scaled(track: &Track, k: f64) -> Track {
+    let pts = track
+        .points()
+        .iter()
+        .map(|p| TrackPoint {
+            x_m: k * p.x_m,
+            y_m: k * p.y_m,
+            w_tr_right_m: k * p.w_tr_right_m,
+            w_tr_left_m: k * p.w_tr_left_m,
+        })
+        .collect();
+    Track::new(pts).unwrap()
+}
+
+/// A counter-clockwise rounded square (left is the inside): four straights of `side` m
+/// joined by quarter circles of radius `r`, points every ~`spacing` m, `w_in` to the inside
+/// edge and `w_out` to the outside. With `w_in > r` the inside edge, offset along the
+/// normals, folds over itself in every corner.
+pub fn rounded_square(side: f64, r: f64, w_in: f64, w_out: f64, spacing: f64) -> Track {
+    use std::f64::consts::FRAC_PI_2;
+    let ns = (side / spacing).round() as usize;
+    let nc = (FRAC_PI_2 * r / spacing).round() as usize;
+    let mut pts = Vec::new();
+    let (mut x, mut y) = (0.0f64, 0.0f64);
+    for q in 0..4 {
+        let heading = q as f64 * FRAC_PI_2;
+        let (dx, dy) = (heading.cos(), heading.sin());
+        for i in 0..ns {
+            let t = side * i as f64 / ns as f64;
+            pts.push([x + t * dx, y + t * dy]);
+        }
+        (x, y) = (x + side * dx, y + side * dy);
+        // the corner's centre is r to the left
+        let (cx, cy) = (x - r * dy, y + r * dx);
+        for i in 0..nc {
+            let a = heading - FRAC_PI_2 + FRAC_PI_2 * i as f64 / nc as f64;
+            pts.push([cx + r * a.cos(), cy + r * a.sin()]);
+        }
+        let a = heading;
+        (x, y) = (cx + r * a.cos(), cy + r * a.sin());
+    }
+    let pts = pts
+        .into_iter()
+        .map(|[x_m, y_m]| TrackPoint {
+            x_m,
+            y_m,
+            w_tr_right_m: w_out,
+            w_tr_left_m: w_in,
+        })
+        .collect();
+    Track::new(pts).unwrap()
+}

@@ -1,0 +1,161 @@
+//! Tracks at other scales than a full-size circuit: defaults that follow the track's length
+//! scale, and edges that fold over themselves inside corners tighter than the width.
+
+use raceline::demo::demo_track;
+use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle, VehicleParams};
+
+use super::fixtures::{rel, rounded_square, scaled, tracks_dir};
+
+fn car(width: f64) -> Vehicle {
+    Vehicle::new(VehicleParams {
+        vehicle_width_m: width,
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+fn run(track: Track, width: f64) -> raceline::Solution {
+    optimize(&Problem {
+        track,
+        vehicle: car(width),
+        options: Options::default(),
+    })
+    .unwrap()
+}
+
+/// The optimized path's points as a line from another tool, evaluated against the track
+/// (the dense check follows the line along the track instead of using the fit's parameter).
+fn reevaluated(sol: &raceline::Solution, track: &Track, width: f64) -> f64 {
+    let pts: Vec<[f64; 2]> = sol
+        .path
+        .x_m
+        .iter()
+        .zip(&sol.path.y_m)
+        .map(|(&x, &y)| [x, y])
+        .collect();
+    let ev = evaluate(&Line::new(pts).unwrap(), Some(track), &car(width), 1.0).unwrap();
+    ev.min_edge_distance_m.unwrap()
+}
+
+/// The demo circuit at 1:10, car included: the same line in shape. Without scaled defaults a
+/// 390 m loop got 13 control points and 3 m stations for its 2.5 m hairpin.
+#[test]
+fn a_tenth_scale_copy_gives_the_same_line_scaled() {
+    let full = run(demo_track(), 2.0);
+    let small_track = scaled(&demo_track(), 0.1);
+    assert_eq!(demo_track().length_scale(), 1.0);
+    assert!(
+        small_track.length_scale() < 0.5,
+        "{}",
+        small_track.length_scale()
+    );
+    let small = run(small_track.clone(), 0.2);
+    assert!(
+        small.max_track_limit_violation_m <= 0.01,
+        "{}",
+        small.max_track_limit_violation_m
+    );
+    assert!(small.metrics.lap_time_s < small.reference.metrics.lap_time_s);
+    // ∫κ² ds scales as 1/length. The copy's tightest corner (2.5 m) gives it a length scale
+    // of 0.31, not 0.1 (the full-size demo's 25 m hairpin is clipped to 1), so its control
+    // points are about 3x sparser relative to the corners: measured +11%
+    let k2 = small.metrics.kappa_sq_integral * 0.1;
+    assert!(
+        rel(k2, full.metrics.kappa_sq_integral) < 0.15
+            && rel(k2, full.metrics.kappa_sq_integral) > -0.05,
+        "{k2} vs {}",
+        full.metrics.kappa_sq_integral
+    );
+    assert!(rel(small.metrics.length_m * 10.0, full.metrics.length_m).abs() < 0.01);
+    // the default step followed the scale: stations well under the hairpin's radius
+    let step = small.path.s_m[1] - small.path.s_m[0];
+    assert!(step < 1.0, "{step}");
+    // the line from another tool's point of view: the same clearance
+    let again = reevaluated(&small, &small_track, 0.2);
+    assert!(
+        (again - small.min_edge_distance_m).abs() < 0.005,
+        "{again} vs {}",
+        small.min_edge_distance_m
+    );
+}
+
+/// Inside a turn tighter than the inside width the offset edge forms a swallowtail; the
+/// edge with its loops cut is the real one, and the line keeps its clearance from it.
+#[test]
+fn a_corner_tighter_than_the_width_folds_the_inside_edge_and_still_solves() {
+    let track = rounded_square(80.0, 5.0, 8.0, 4.0, 1.0);
+    let sol = run(track.clone(), 2.0);
+    assert!(
+        sol.max_track_limit_violation_m <= 0.01,
+        "{}",
+        sol.max_track_limit_violation_m
+    );
+    assert!(sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s);
+    let again = reevaluated(&sol, &track, 2.0);
+    assert!(
+        (again - sol.min_edge_distance_m).abs() < 0.01,
+        "{again} vs {}",
+        sol.min_edge_distance_m
+    );
+}
+
+fn f1tenth(dir: &std::path::Path) -> Vec<(String, Track)> {
+    let mut out: Vec<(String, Track)> = std::fs::read_dir(dir.join("extra/f1tenth_racetracks"))
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            let name = p
+                .file_name()?
+                .to_str()?
+                .strip_suffix("_centerline.csv")?
+                .to_string();
+            let track = Track::from_csv(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            Some((name, track))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// The 18 F1TENTH copies of the TUM circuits (scaled 0.065–0.092, a constant 1.1 m half
+/// width that exceeds the radius of several corners) with an F1TENTH car 0.3 m wide, on the
+/// defaults: every one inside its limits and faster than its centre line. Before the scaled
+/// defaults and the edge trimming, every one failed.
+#[test]
+fn the_f1tenth_copies_solve_on_the_defaults() {
+    let Some(dir) = tracks_dir() else { return };
+    let all = f1tenth(&dir);
+    assert_eq!(all.len(), 18);
+    for (name, track) in all {
+        assert!(
+            track.length_scale() < 0.35,
+            "{name}: {}",
+            track.length_scale()
+        );
+        let sol = run(track.clone(), 0.3);
+        assert!(
+            sol.max_track_limit_violation_m <= 0.01,
+            "{name}: {}",
+            sol.max_track_limit_violation_m
+        );
+        assert!(
+            sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s,
+            "{name}"
+        );
+        let again = reevaluated(&sol, &track, 0.3);
+        assert!(again > 0.13, "{name}: re-evaluated edge distance {again}");
+    }
+}
+
+/// Full-size circuits keep the documented defaults exactly: their length scale is 1.
+#[test]
+fn full_size_circuits_have_length_scale_one() {
+    let Some(dir) = tracks_dir() else { return };
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "csv") {
+            let t = Track::from_csv(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            assert_eq!(t.length_scale(), 1.0, "{}", p.display());
+        }
+    }
+}
