@@ -327,6 +327,17 @@ fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
     (s > e && s < f && t > -e && t < 1.0 - e).then(|| (s, [p[0] + s * r[0], p[1] + s * r[1]]))
 }
 
+/// Whether some segment of `edge` points against the matching centre-line segment (where
+/// the edge folds over itself inside a corner tighter than the width).
+fn runs_backwards(edge: &[V2], centre: &[V2], closed: bool) -> bool {
+    let n = edge.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    (0..segs).any(|k| {
+        let j = (k + 1) % n;
+        dot(sub(edge[j], edge[k]), sub(centre[j], centre[k])) <= 0.0
+    })
+}
+
 /// Cut the loops out of an edge polyline where it crosses itself within `reach` segments.
 ///
 /// On the inside of a corner tighter than the width (a radius below `w`, as on the 1:13
@@ -433,8 +444,16 @@ impl TrackGeometry {
             .map(|p| p.w_tr_left_m.max(p.w_tr_right_m))
             .fold(0.0, f64::max);
         let reach = (base + (4.0 * w_max / mean).ceil() as usize).min(n / 4);
-        let loop_segs =
-            trim_loops(&mut left, closed, reach).max(trim_loops(&mut right, closed, reach));
+        // a loop needs a stretch of edge that runs against the centre line: the O(n) test
+        // spares the O(n · reach) search on the (usual) tracks without one
+        let trim = |edge: &mut Vec<V2>| {
+            if runs_backwards(edge, &pts, closed) {
+                trim_loops(edge, closed, reach)
+            } else {
+                0
+            }
+        };
+        let loop_segs = trim(&mut left).max(trim(&mut right));
         let window = (base + loop_segs).min(n / 2 - 1).max(1);
         let segs_per_m = (1.0 / mean).ceil().max(1.0) as usize;
         TrackGeometry {
