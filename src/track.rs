@@ -480,25 +480,17 @@ fn with_csv_line(error: Error, prefix: &str, line_of_point: &[usize]) -> Error {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn circle(r: f64, n: usize) -> Vec<[f64; 2]> {
-        (0..n)
-            .map(|i| {
-                let a = std::f64::consts::TAU * i as f64 / n as f64;
-                [r * a.cos(), r * a.sin()]
-            })
-            .collect()
-    }
+    use crate::spline::fit::tests::circle;
 
     #[test]
     fn length_scale_is_the_tightest_radius_over_8_m_up_to_1() {
-        assert_eq!(length_scale(&circle(100.0, 200), true), 1.0);
-        assert!((length_scale(&circle(2.0, 200), true) - 0.25).abs() < 1e-9);
+        assert_eq!(length_scale(&circle(200, 100.0), true), 1.0);
+        assert!((length_scale(&circle(200, 2.0), true) - 0.25).abs() < 1e-9);
         // invariant to the sampling density (the circle through 3 points on it is exact)
-        assert!((length_scale(&circle(2.0, 3000), true) - 0.25).abs() < 1e-9);
-        assert_eq!(length_scale(&circle(1e-4, 100), true), MIN_LENGTH_SCALE);
+        assert!((length_scale(&circle(3000, 2.0), true) - 0.25).abs() < 1e-9);
+        assert_eq!(length_scale(&circle(100, 1e-4), true), MIN_LENGTH_SCALE);
         // too few points to tell: full size
-        assert_eq!(length_scale(&circle(1.0, 8), true), 1.0);
+        assert_eq!(length_scale(&circle(8, 1.0), true), 1.0);
     }
 
     /// A regular pentagon-ish closed square with 8 points, 4 columns.

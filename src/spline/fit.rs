@@ -359,10 +359,11 @@ pub fn chord_params_open(points: &[[f64; 2]]) -> (Vec<f64>, f64) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn circle(n: usize, r: f64) -> Vec<[f64; 2]> {
+    /// `n` points on a circle of radius `r` about the origin, counter-clockwise.
+    pub(crate) fn circle(n: usize, r: f64) -> Vec<[f64; 2]> {
         (0..n)
             .map(|i| {
                 let a = std::f64::consts::TAU * i as f64 / n as f64;

@@ -1,6 +1,6 @@
 //! Fixtures made here, and where the shared real-track data lives.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use raceline::{Track, TrackPoint};
 
@@ -146,4 +146,24 @@ pub fn rounded_square(side: f64, r: f64, w_in: f64, w_out: f64, spacing: f64) ->
         })
         .collect();
     Track::new(pts).unwrap()
+}
+
+/// A track file, or a panic naming it.
+pub fn load(path: &Path) -> Track {
+    Track::from_csv(&std::fs::read_to_string(path).unwrap())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Every track file in `dir` whose name ends in `suffix`, named by the rest, sorted by name.
+pub fn tracks_in(dir: &Path, suffix: &str) -> Vec<(String, Track)> {
+    let mut out: Vec<(String, Track)> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            let name = p.file_name()?.to_str()?.strip_suffix(suffix)?.to_string();
+            Some((name, load(&p)))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
 }

@@ -3,31 +3,9 @@
 
 use std::path::Path;
 
-use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
+use raceline::{evaluate, optimize, Line, Options, Problem, Vehicle};
 
-use super::fixtures::{peer_dir, rel, tracks_dir};
-
-fn load(path: &Path) -> Track {
-    Track::from_csv(&std::fs::read_to_string(path).unwrap())
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-fn circuits(dir: &Path) -> Vec<(String, Track)> {
-    let mut out: Vec<(String, Track)> = std::fs::read_dir(dir)
-        .unwrap()
-        .filter_map(|e| {
-            let p = e.unwrap().path();
-            (p.extension().is_some_and(|x| x == "csv")).then(|| {
-                (
-                    p.file_stem().unwrap().to_string_lossy().into_owned(),
-                    load(&p),
-                )
-            })
-        })
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    out
-}
+use super::fixtures::{load, peer_dir, rel, tracks_dir, tracks_in};
 
 /// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
 /// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
@@ -35,7 +13,7 @@ fn circuits(dir: &Path) -> Vec<(String, Track)> {
 #[test]
 fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
     let Some(dir) = tracks_dir() else { return };
-    let all = circuits(&dir);
+    let all = tracks_in(&dir, ".csv");
     assert!(
         all.len() >= 20,
         "expected the 20 circuits, found {}",

@@ -4,7 +4,7 @@
 use raceline::demo::demo_track;
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle, VehicleParams};
 
-use super::fixtures::{rel, rounded_square, scaled, tracks_dir};
+use super::fixtures::{rel, rounded_square, scaled, tracks_dir, tracks_in};
 
 fn car(width: f64) -> Vehicle {
     Vehicle::new(VehicleParams {
@@ -99,24 +99,6 @@ fn a_corner_tighter_than_the_width_folds_the_inside_edge_and_still_solves() {
     );
 }
 
-fn f1tenth(dir: &std::path::Path) -> Vec<(String, Track)> {
-    let mut out: Vec<(String, Track)> = std::fs::read_dir(dir.join("extra/f1tenth_racetracks"))
-        .unwrap()
-        .filter_map(|e| {
-            let p = e.unwrap().path();
-            let name = p
-                .file_name()?
-                .to_str()?
-                .strip_suffix("_centerline.csv")?
-                .to_string();
-            let track = Track::from_csv(&std::fs::read_to_string(&p).unwrap()).unwrap();
-            Some((name, track))
-        })
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    out
-}
-
 /// The 18 F1TENTH copies of the TUM circuits (scaled 0.065–0.092, a constant 1.1 m half
 /// width that exceeds the radius of several corners) with an F1TENTH car 0.3 m wide, on the
 /// defaults: every one inside its limits and faster than its centre line. Before the scaled
@@ -124,7 +106,7 @@ fn f1tenth(dir: &std::path::Path) -> Vec<(String, Track)> {
 #[test]
 fn the_f1tenth_copies_solve_on_the_defaults() {
     let Some(dir) = tracks_dir() else { return };
-    let all = f1tenth(&dir);
+    let all = tracks_in(&dir.join("extra/f1tenth_racetracks"), "_centerline.csv");
     assert_eq!(all.len(), 18);
     for (name, track) in all {
         assert!(
@@ -151,11 +133,9 @@ fn the_f1tenth_copies_solve_on_the_defaults() {
 #[test]
 fn full_size_circuits_have_length_scale_one() {
     let Some(dir) = tracks_dir() else { return };
-    for e in std::fs::read_dir(&dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "csv") {
-            let t = Track::from_csv(&std::fs::read_to_string(&p).unwrap()).unwrap();
-            assert_eq!(t.length_scale(), 1.0, "{}", p.display());
-        }
+    let all = tracks_in(&dir, ".csv");
+    assert!(all.len() >= 20, "{}", all.len());
+    for (name, track) in all {
+        assert_eq!(track.length_scale(), 1.0, "{name}");
     }
 }
