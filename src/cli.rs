@@ -218,7 +218,7 @@ pub struct OptionsArgs {
     pub step_m: Option<f64>,
     /// Control-point count.
     #[arg(long, value_name = "N", conflicts_with = "control_spacing_m",
-          help = format!("number of spline control points [default: one per {DEFAULT_CONTROL_SPACING_M:.1} m of centre line]"))]
+          help = format!("number of spline control points [default: one per {DEFAULT_CONTROL_SPACING_M:.1} m of centre line, times the length scale on a scaled-down track]"))]
     pub control_points: Option<usize>,
     /// Control-point spacing.
     #[arg(

@@ -250,7 +250,11 @@ pub fn check_step(step_m: f64) -> Result<()> {
     } else {
         Err(Error::invalid(
             "options.step_m",
-            format!("must be between 0.1 and 50 m, got {step_m}"),
+            format!(
+                "must be between {} and {} m, got {step_m}",
+                STEP_RANGE_M.start(),
+                STEP_RANGE_M.end()
+            ),
         ))
     }
 }
