@@ -314,8 +314,8 @@ fn rem_period(u: f64, period: f64) -> f64 {
 }
 
 /// Where segment `p → p + r` crosses segment `q → q + v` (inside both, or the first's end on
-/// the second's start): the parameter along the first and the crossing point.
-fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
+/// the second's start).
+fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<V2> {
     let den = cross(r, v);
     if den.abs() <= 1e-12 * (dot(r, r) * dot(v, v)).sqrt() {
         return None;
@@ -324,7 +324,7 @@ fn crossing(p: V2, r: V2, q: V2, v: V2) -> Option<(f64, V2)> {
     let (s, t) = (cross(d, v) / den, cross(d, r) / den);
     // the first segment's end may touch the second's start (a crossing exactly at vertices)
     let (e, f) = (1e-9, 1.0 + 1e-9);
-    (s > e && s < f && t > -e && t < 1.0 - e).then(|| (s, [p[0] + s * r[0], p[1] + s * r[1]]))
+    (s > e && s < f && t > -e && t < 1.0 - e).then(|| [p[0] + s * r[0], p[1] + s * r[1]])
 }
 
 /// Whether some segment of `edge` points against the matching centre-line segment (where
@@ -370,7 +370,7 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
                     continue;
                 }
                 let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
-                if let Some((_, x)) = crossing(p, r, q, sub(q1, q)) {
+                if let Some(x) = crossing(p, r, q, sub(q1, q)) {
                     cut = Some((j, x));
                     break;
                 }

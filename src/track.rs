@@ -109,14 +109,14 @@ impl Track {
                 }
             }
         }
-        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
+        let mut xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
         let kept = if closed {
             closed_point_count("track", &xy)?
         } else {
             open_point_count("track", &xy)?
         };
         points.truncate(kept);
-        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x_m, p.y_m]).collect();
+        xy.truncate(kept);
         let scale = length_scale(&xy, closed);
         Ok(Track {
             points,
@@ -125,11 +125,12 @@ impl Track {
         })
     }
 
-    /// The track's length scale σ ∈ [0.01, 1]: 1 for a full-size circuit, about the model
-    /// scale for a scaled-down one (an F1TENTH copy of Monza has about 0.08). The defaults
-    /// that are lengths (station step, control-point spacing, the adaptive knots' spacings
-    /// and windows) are multiplied by it, so a 1:10 track gets the same resolution relative
-    /// to its corners as a full-size one. See [`length_scale`].
+    /// The track's length scale σ ∈ [0.01, 1]: 1 for a full-size circuit, below 1 for a
+    /// scaled-down one, at or above its model scale (the F1TENTH copy of Monza, scaled by
+    /// 0.077, has 0.19: its tightest corners are judged against 8 m, not against Monza's own).
+    /// The defaults that are lengths (station step, control-point spacing, the adaptive knots'
+    /// spacings and windows) are multiplied by it, so a small track gets a resolution on the
+    /// order of its corners instead of a full-size circuit's. See [`length_scale`].
     pub fn length_scale(&self) -> f64 {
         self.scale
     }

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use raceline::{Track, TrackPoint};
+use raceline::{Solution, Track, TrackPoint};
 
 /// A closed circle of radius `r` with `w_right`/`w_left` widths, counter-clockwise (left is
 /// the inside), points every ~`spacing` m, starting at angle `phase`.
@@ -166,4 +166,18 @@ pub fn tracks_in(dir: &Path, suffix: &str) -> Vec<(String, Track)> {
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
+}
+
+/// The acceptance bar of a solved line: within `max_violation_m` of its limits on the dense
+/// check and faster than its centre line.
+pub fn assert_inside_and_faster(label: &str, sol: &Solution, max_violation_m: f64) {
+    assert!(
+        sol.max_track_limit_violation_m <= max_violation_m,
+        "{label}: violation {}",
+        sol.max_track_limit_violation_m
+    );
+    assert!(
+        sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s,
+        "{label}: no faster than the centre line"
+    );
 }

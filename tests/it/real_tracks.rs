@@ -5,7 +5,7 @@ use std::path::Path;
 
 use raceline::{evaluate, optimize, Line, Options, Problem, Vehicle};
 
-use super::fixtures::{load, peer_dir, rel, tracks_dir, tracks_in};
+use super::fixtures::{assert_inside_and_faster, load, peer_dir, rel, tracks_dir, tracks_in};
 
 /// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
 /// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
@@ -26,15 +26,7 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
             options: Options::default(),
         })
         .unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert!(
-            sol.max_track_limit_violation_m <= 0.05,
-            "{name}: violation {}",
-            sol.max_track_limit_violation_m
-        );
-        assert!(
-            sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s,
-            "{name}: no faster than the centre line"
-        );
+        assert_inside_and_faster(&name, &sol, 0.05);
         assert!(
             sol.metrics.kappa_sq_integral < sol.reference.metrics.kappa_sq_integral,
             "{name}"

@@ -4,7 +4,9 @@
 use raceline::demo::demo_track;
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle, VehicleParams};
 
-use super::fixtures::{rel, rounded_square, scaled, tracks_dir, tracks_in};
+use super::fixtures::{
+    assert_inside_and_faster, rel, rounded_square, scaled, tracks_dir, tracks_in,
+};
 
 fn car(width: f64) -> Vehicle {
     Vehicle::new(VehicleParams {
@@ -24,7 +26,19 @@ fn run(track: Track, width: f64) -> raceline::Solution {
 }
 
 /// The optimized path's points as a line from another tool, evaluated against the track
-/// (the dense check follows the line along the track instead of using the fit's parameter).
+/// (the dense check follows the line along the track instead of using the fit's parameter):
+/// its edge distance within `tol` of the one `optimize` reported.
+fn assert_reevaluated_within(sol: &raceline::Solution, track: &Track, width: f64, tol: f64) {
+    let again = reevaluated(sol, track, width);
+    assert!(
+        (again - sol.min_edge_distance_m).abs() < tol,
+        "re-evaluated {again} vs {}",
+        sol.min_edge_distance_m
+    );
+}
+
+/// The optimized path's points as a line from another tool, evaluated against the track:
+/// its smallest edge distance.
 fn reevaluated(sol: &raceline::Solution, track: &Track, width: f64) -> f64 {
     let pts: Vec<[f64; 2]> = sol
         .path
@@ -50,12 +64,7 @@ fn a_tenth_scale_copy_gives_the_same_line_scaled() {
         small_track.length_scale()
     );
     let small = run(small_track.clone(), 0.2);
-    assert!(
-        small.max_track_limit_violation_m <= 0.01,
-        "{}",
-        small.max_track_limit_violation_m
-    );
-    assert!(small.metrics.lap_time_s < small.reference.metrics.lap_time_s);
+    assert_inside_and_faster("1:10 demo", &small, 0.01);
     // ∫κ² ds scales as 1/length. The copy's tightest corner (2.5 m) gives it a length scale
     // of 0.31, not 0.1 (the full-size demo's 25 m hairpin is clipped to 1), so its control
     // points are about 3x sparser relative to the corners: measured +11%
@@ -71,12 +80,7 @@ fn a_tenth_scale_copy_gives_the_same_line_scaled() {
     let step = small.path.s_m[1] - small.path.s_m[0];
     assert!(step < 1.0, "{step}");
     // the line from another tool's point of view: the same clearance
-    let again = reevaluated(&small, &small_track, 0.2);
-    assert!(
-        (again - small.min_edge_distance_m).abs() < 0.005,
-        "{again} vs {}",
-        small.min_edge_distance_m
-    );
+    assert_reevaluated_within(&small, &small_track, 0.2, 0.005);
 }
 
 /// Inside a turn tighter than the inside width the offset edge forms a swallowtail; the
@@ -85,18 +89,8 @@ fn a_tenth_scale_copy_gives_the_same_line_scaled() {
 fn a_corner_tighter_than_the_width_folds_the_inside_edge_and_still_solves() {
     let track = rounded_square(80.0, 5.0, 8.0, 4.0, 1.0);
     let sol = run(track.clone(), 2.0);
-    assert!(
-        sol.max_track_limit_violation_m <= 0.01,
-        "{}",
-        sol.max_track_limit_violation_m
-    );
-    assert!(sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s);
-    let again = reevaluated(&sol, &track, 2.0);
-    assert!(
-        (again - sol.min_edge_distance_m).abs() < 0.01,
-        "{again} vs {}",
-        sol.min_edge_distance_m
-    );
+    assert_inside_and_faster("rounded square", &sol, 0.01);
+    assert_reevaluated_within(&sol, &track, 2.0, 0.01);
 }
 
 /// The 18 F1TENTH copies of the TUM circuits (scaled 0.065–0.092, a constant 1.1 m half
@@ -115,15 +109,7 @@ fn the_f1tenth_copies_solve_on_the_defaults() {
             track.length_scale()
         );
         let sol = run(track.clone(), 0.3);
-        assert!(
-            sol.max_track_limit_violation_m <= 0.01,
-            "{name}: {}",
-            sol.max_track_limit_violation_m
-        );
-        assert!(
-            sol.metrics.lap_time_s < sol.reference.metrics.lap_time_s,
-            "{name}"
-        );
+        assert_inside_and_faster(&name, &sol, 0.01);
         let again = reevaluated(&sol, &track, 0.3);
         assert!(again > 0.13, "{name}: re-evaluated edge distance {again}");
     }
