@@ -98,16 +98,17 @@ fn stages(c: &mut Criterion) {
     let (name, t) = track("Monza");
     let p = problem(t, OptionsParams::default());
     let m = p.vehicle.clearance_m();
+    let clock = raceline::clock::Clock::new(None);
     c.bench_function(&format!("stage/{name}/fit"), |b| {
-        b.iter(|| reference::build(&p.track, &p.options).unwrap())
+        b.iter(|| reference::build(&p.track, &p.options, &clock).unwrap())
     });
-    let refl = reference::build(&p.track, &p.options).unwrap();
+    let refl = reference::build(&p.track, &p.options, &clock).unwrap();
     let geo = TrackGeometry::new(&p.track);
     let us: Vec<f64> = refl.stations.iter().step_by(2).map(|s| s.u).collect();
     c.bench_function(&format!("stage/{name}/limit_rows"), |b| {
-        b.iter(|| station_rows(&refl.spline, &us, &geo, m, |u| u).unwrap())
+        b.iter(|| station_rows(&refl.spline, &us, &geo, m, |u| u, &clock).unwrap())
     });
-    let rows = station_rows(&refl.spline, &us, &geo, m, |u| u).unwrap();
+    let rows = station_rows(&refl.spline, &us, &geo, m, |u| u, &clock).unwrap();
     let knots = &refl.spline.knots;
     let dof = Dof::normal(
         (0..knots.len())
@@ -137,7 +138,7 @@ fn stages(c: &mut Criterion) {
         sol.spline.control_points.clone(),
     );
     c.bench_function(&format!("stage/{name}/dense_check_final"), |b| {
-        b.iter(|| dense_check(&spline, &geo, m, Hints::Parameter))
+        b.iter(|| dense_check(&spline, &geo, m, Hints::Parameter, &clock).unwrap())
     });
     let (s, k, len) = (&sol.path.s_m, &sol.path.kappa_radpm, sol.metrics.length_m);
     c.bench_function(&format!("stage/{name}/qss"), |b| {

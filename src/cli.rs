@@ -81,6 +81,10 @@ pub struct ServeArgs {
     /// largest request body, MiB [default: 8].
     #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BODY_MB)]
     pub max_body_mb: Option<usize>,
+    /// the most stations (line length / step) of one job; beyond it a request is a 400
+    /// [default: 200000].
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_STATIONS)]
+    pub max_stations: Option<usize>,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -100,6 +104,7 @@ impl ServeArgs {
         overlay(&mut c.job_timeout_ms, self.job_timeout_ms);
         overlay(&mut c.cache_mb, self.cache_mb);
         overlay(&mut c.max_body_mb, self.max_body_mb);
+        overlay(&mut c.max_stations, self.max_stations);
         c.json_logs = self.log_json;
         c
     }
@@ -1057,7 +1062,7 @@ mod tests {
         assert_eq!(failure.exit_code(), 2);
         assert_eq!(
             failure.to_string(),
-            "invalid vehicle.accel_mps2: must be a finite number > 0, got -3"
+            "invalid vehicle.accel_mps2: must be between 0.01 and 1000 m/s², got -3"
         );
         let failure = optimize_args(&["--step-m", "0"]).problem().unwrap_err();
         assert!(failure.to_string().contains("options.step_m") && failure.exit_code() == 2);

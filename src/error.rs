@@ -72,5 +72,38 @@ impl Error {
     }
 }
 
+/// `value` finite and in `range`, else an error naming `field` with the range and `unit`.
+pub(crate) fn in_range(
+    field: &str,
+    value: f64,
+    range: &std::ops::RangeInclusive<f64>,
+    unit: &str,
+) -> Result<()> {
+    if value.is_finite() && range.contains(&value) {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            field,
+            format!(
+                "must be between {} and {} {unit}, got {}",
+                range.start(),
+                range.end(),
+                num(value)
+            ),
+        ))
+    }
+}
+
+/// A number for a message: as written for ordinary magnitudes, in exponent form beyond
+/// them (`1e308`, not three hundred digits).
+pub fn num(value: f64) -> String {
+    let a = value.abs();
+    if value.is_finite() && a != 0.0 && !(1e-4..1e7).contains(&a) {
+        format!("{value:e}")
+    } else {
+        format!("{value}")
+    }
+}
+
 /// Result with the core's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -14,6 +14,7 @@
 
 use std::time::Instant;
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
@@ -61,43 +62,6 @@ const DAMPING_LM: f64 = 1e-3;
 const DAMPING_NORMAL: f64 = 1e-7;
 const DAMPING_FREE_XY: f64 = 1e-4;
 
-/// Wall-clock since the job started, and its deadline.
-pub(crate) struct Clock {
-    /// When the job started.
-    pub(crate) start: Instant,
-    /// When it must be abandoned.
-    pub(crate) deadline: Option<Instant>,
-}
-
-impl Clock {
-    pub(crate) fn ms(&self) -> f64 {
-        self.start.elapsed().as_secs_f64() * 1e3
-    }
-    pub(crate) fn remaining_s(&self) -> Result<Option<f64>> {
-        match self.deadline {
-            None => Ok(None),
-            Some(d) => {
-                let now = Instant::now();
-                if now >= d {
-                    Err(self.exceeded())
-                } else {
-                    Ok(Some((d - now).as_secs_f64()))
-                }
-            }
-        }
-    }
-    pub(crate) fn exceeded(&self) -> Error {
-        let limit = self
-            .deadline
-            .map(|d| (d - self.start).as_secs_f64() * 1e3)
-            .unwrap_or(f64::INFINITY);
-        Error::DeadlineExceeded {
-            elapsed_ms: self.ms(),
-            limit_ms: limit,
-        }
-    }
-}
-
 /// The optimized spline before discretization, with what the solver did.
 #[derive(Debug, Clone)]
 pub struct OptimizedLine {
@@ -125,13 +89,7 @@ pub struct OptimizedLine {
 
 /// Run the fit and the QP iterations of [`crate::optimize`] without discretizing the result.
 pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
-    optimize_line(
-        problem,
-        &Clock {
-            start: Instant::now(),
-            deadline,
-        },
-    )
+    optimize_line(problem, &Clock::new(deadline))
 }
 
 /// What stays fixed over the iterations.
@@ -187,12 +145,12 @@ struct State {
 
 /// Check the options against the track, fit the base line, build the limit rows and the
 /// degrees of freedom.
-fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
+fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitRow>)> {
     let opts = problem.options.params();
     let m = problem.vehicle.clearance_m();
     let closed = problem.track.is_closed();
     let geo = TrackGeometry::new(&problem.track);
-    let refl = reference::build(&problem.track, &problem.options)?;
+    let refl = reference::build(&problem.track, &problem.options, clock)?;
     let knots = refl.spline.knots.clone();
     let length = refl.arc.length();
     if let Some(sec) = &opts.section {
@@ -257,9 +215,14 @@ fn prepare<'a>(problem: &'a Problem) -> Result<(Setup<'a>, Vec<LimitRow>)> {
         .map(|s| s.u)
         .filter(|&u| is_live(u))
         .collect();
-    let mut rows = station_rows(&refl.spline, &limit_us, &geo, m, |u| {
-        refl.arc.s_at(knots.wrap(u))
-    })?;
+    let mut rows = station_rows(
+        &refl.spline,
+        &limit_us,
+        &geo,
+        m,
+        |u| refl.arc.s_at(knots.wrap(u)),
+        clock,
+    )?;
     let n_station_rows = rows.len();
     let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
@@ -504,7 +467,7 @@ impl Setup<'_> {
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
     /// comes within the clearance; returns the smallest clearance, the largest custom-limit
     /// excursion and the number of new cuts.
-    fn cut(&self, st: &mut State) -> (f64, f64, usize) {
+    fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize)> {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
         let mut check = dense_check_spans(
             &spline,
@@ -512,7 +475,8 @@ impl Setup<'_> {
             self.m,
             Hints::Parameter,
             self.live.as_deref(),
-        );
+            clock,
+        )?;
         let (custom_violation, custom_cuts) = custom_check(&spline, &self.overrides, &self.geo);
         check.cuts.extend(custom_cuts);
         let mut new_cuts = 0;
@@ -530,12 +494,12 @@ impl Setup<'_> {
                 new_cuts += 1;
             }
         }
-        (check.min_clearance_m, custom_violation, new_cuts)
+        Ok((check.min_clearance_m, custom_violation, new_cuts))
     }
 }
 
 pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
-    let (setup, rows) = prepare(problem)?;
+    let (setup, rows) = prepare(problem, clock)?;
     let t_fit = clock.ms();
     clock.remaining_s()?;
     let opts = setup.opts;
@@ -566,7 +530,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
             None => status = "solved",
         }
         clock.remaining_s()?;
-        let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st);
+        let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st, clock)?;
         let violated = min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
         repairing = violated && new_cuts > 0;
         // a converged line whose repair steps stopped shrinking the excursion: more cuts
@@ -589,7 +553,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
     // a section run checked only the spans it can move; the report covers the whole line
     let min_clearance = if setup.live.is_some() {
         let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
-        dense_check(&spline, &setup.geo, setup.m, Hints::Parameter).min_clearance_m
+        dense_check(&spline, &setup.geo, setup.m, Hints::Parameter, clock)?.min_clearance_m
     } else {
         min_clearance
     };

@@ -51,6 +51,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod cache;
+pub mod clock;
 pub mod demo;
 pub mod error;
 pub mod geometry;

@@ -15,6 +15,7 @@
 //! `m + CUT_BAND_M` becomes a cut: a linearized row at that parameter (this is also the
 //! constraint screening: rows exist only where the line is close to an edge).
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::{RayHit, TrackGeometry};
 use crate::qp::LimitRow;
@@ -67,9 +68,11 @@ pub fn station_rows(
     geo: &TrackGeometry,
     m: f64,
     s_of_u: impl Fn(f64) -> f64,
+    clock: &Clock,
 ) -> Result<Vec<LimitRow>> {
     let mut rows = Vec::with_capacity(2 * us.len());
-    for &u in us {
+    for (i, &u) in us.iter().enumerate() {
+        clock.check_every(i)?;
         // one basis for the point and both rows
         let (span, b) = reference.knots.basis(u);
         let c = reference.eval_basis(span, &b);
@@ -212,8 +215,14 @@ fn side_sample(
 /// are resampled, every [`MID_M`], and where a vertex is nearest, every [`FINE_M`]; the
 /// same second-order argument bounds the error of the resampled minimum by
 /// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
-pub fn dense_check(spline: &Spline, geo: &TrackGeometry, m: f64, hints: Hints) -> DenseCheck {
-    dense_check_spans(spline, geo, m, hints, None)
+pub fn dense_check(
+    spline: &Spline,
+    geo: &TrackGeometry,
+    m: f64,
+    hints: Hints,
+    clock: &Clock,
+) -> Result<DenseCheck> {
+    dense_check_spans(spline, geo, m, hints, None, clock)
 }
 
 /// [`dense_check`] of only the knot spans flagged in `live` (by span index), when given: a
@@ -224,7 +233,8 @@ pub fn dense_check_spans(
     m: f64,
     hints: Hints,
     live: Option<&[bool]>,
-) -> DenseCheck {
+    clock: &Clock,
+) -> Result<DenseCheck> {
     let poly = PolySpline::new(spline);
     let (d1_max, d2_max) = poly.derivative_bounds();
     let t0 = spline.knots.start();
@@ -252,6 +262,7 @@ pub fn dense_check_spans(
         at_vertex: false,
     };
     for k in 0..n + usize::from(!closed) {
+        clock.check_every(k)?;
         let u = t0 + k as f64 * h;
         // a sample whose intervals lie in spans that cannot move: never flagged
         if dead(u) && dead(u - h) && dead(u + h) {
@@ -334,6 +345,15 @@ pub fn dense_check_spans(
     let mid_sub = (h / MID_M).ceil() as usize;
     let fine_sub = (MID_M / FINE_M).ceil() as usize;
     let hm = h / mid_sub as f64;
+    // segments the nearest edge point can pass between two resamples: the point moves at
+    // most max|T'|·hm, and the nearest point on an outside edge moves faster than it (by
+    // (r + w)/r in a corner of radius r), so twice that many, at the centre line's density
+    // beyond the fixed TRACK_WINDOW (on a 1 m circle of 200 points, 0.25 m is 8 segments:
+    // the fixed window alone lost the edge; on a full-size circuit this adds nothing)
+    let run_window = (TRACK_WINDOW
+        + (2.0 * d1_max * hm * geo.segs_per_m as f64).floor() as usize
+        + geo.loop_segs)
+        .min(geo.window);
     let mut run: Vec<SideSample> = Vec::new();
     // each edge on its own: its runs of flagged intervals, resampled
     for side in 0..2 {
@@ -349,6 +369,7 @@ pub fn dense_check_spans(
                 i += 1;
                 continue;
             }
+            clock.check()?;
             // a run of flagged intervals from coarse sample `first` to `start + i`; the
             // first was evaluated on this side (a flagged interval's ends were), so its
             // nearest segment starts the tracking
@@ -362,11 +383,12 @@ pub fn dense_check_spans(
             let mut hint = coarse[first % n][side].seg as usize;
             let mut sample = |u: f64, hint: &mut usize, run: &mut Vec<SideSample>| {
                 let q = poly.eval_from(u, &mut cursor).p;
-                let sm = side_sample(geo, side, u, q, *hint, TRACK_WINDOW + geo.loop_segs);
+                let sm = side_sample(geo, side, u, q, *hint, run_window);
                 *hint = sm.seg;
                 run.push(sm);
             };
             for f in 0..=steps {
+                clock.check_every(f)?;
                 let u = u_start + f as f64 * hm;
                 sample(u, &mut hint, &mut run);
                 let len = run.len();
@@ -403,8 +425,8 @@ pub fn dense_check_spans(
             }
         }
     }
-    DenseCheck {
+    Ok(DenseCheck {
         min_clearance_m: min_cl,
         cuts,
-    }
+    })
 }

@@ -3,9 +3,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::error::{in_range, Error, Result};
 use crate::solution::SplineDoc;
 use crate::spline::Knots;
+use crate::track::MAX_LENGTH_M;
 
 /// How the knots of the reference spline are placed (FORMULATION.md §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -208,8 +209,83 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
             format!("must be finite, got {:?}", doc.control_points[i]),
         ));
     }
+    let n = doc.control_points.len();
+    if n > *CONTROL_POINT_RANGE.end() {
+        return Err(Error::invalid(
+            format!("{f}.control_points"),
+            format!(
+                "has {n} control points, at most {} are accepted",
+                CONTROL_POINT_RANGE.end()
+            ),
+        ));
+    }
+    for (i, c) in doc.control_points.iter().enumerate() {
+        for v in c {
+            crate::track::check_coordinate(&format!("{f}.control_points[{i}]"), *v)?;
+        }
+    }
+    // The parameter is metres of arc length (|T'| ≈ 1): the knots' span sets the work of
+    // every sampling of the spline, and the control polygon bounds its length.
+    let (first, last) = (doc.knots[0], doc.knots[doc.knots.len() - 1]);
+    crate::track::check_coordinate(&format!("{f}.knots[0]"), first)?;
+    if last - first > MAX_LENGTH_M {
+        return Err(Error::invalid(
+            format!("{f}.knots"),
+            format!(
+                "span {:.1} km of parameter, at most {:.0} km: the parameter is metres along the line",
+                (last - first) / 1e3,
+                MAX_LENGTH_M / 1e3
+            ),
+        ));
+    }
+    if let Some(i) = doc
+        .knots
+        .windows(2)
+        .position(|w| w[1] > w[0] && w[1] - w[0] < MIN_KNOT_SPACING_M)
+    {
+        return Err(Error::invalid(
+            format!("{f}.knots[{}]", i + 1),
+            format!(
+                "is {:e} m of parameter after knot {i}; distinct knots must be at least \
+                 {MIN_KNOT_SPACING_M:e} m apart (the parameter is metres along the line)",
+                doc.knots[i + 1] - doc.knots[i]
+            ),
+        ));
+    }
+    let polygon = control_polygon_length(doc);
+    if polygon > MAX_LENGTH_M {
+        return Err(Error::invalid(
+            format!("{f}.control_points"),
+            format!(
+                "the control polygon is {:.1} km long, at most {:.0} km is accepted \
+                 (coordinates are metres)",
+                polygon / 1e3,
+                MAX_LENGTH_M / 1e3
+            ),
+        ));
+    }
     Ok(())
 }
+
+/// The control polygon's length of a checked spline document, m: an upper bound of the
+/// curve's length (a B-spline is a limit of corner cutting of its control polygon).
+pub fn control_polygon_length(doc: &SplineDoc) -> f64 {
+    let pts = &doc.control_points;
+    let n = pts.len();
+    let segs = if doc.periodic { n } else { n.saturating_sub(1) };
+    (0..segs)
+        .map(|i| {
+            let (a, b) = (pts[i], pts[(i + 1) % n]);
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        })
+        .sum()
+}
+
+/// The smallest gap between two distinct knots of a spline document, m of parameter.
+pub const MIN_KNOT_SPACING_M: f64 = 1e-4;
+
+/// The accepted range of `options.control_points`.
+pub const CONTROL_POINT_RANGE: std::ops::RangeInclusive<usize> = 8..=5000;
 
 impl Default for OptionsParams {
     fn default() -> Self {
@@ -242,6 +318,12 @@ pub const DEFAULT_STEP_M: f64 = 3.0;
 
 /// The range of a station step, m.
 pub const STEP_RANGE_M: std::ops::RangeInclusive<f64> = 0.1..=50.0;
+
+/// The range of the open-track start and end speeds, m/s (0: a standing start or stop).
+pub const END_SPEED_RANGE_MPS: std::ops::RangeInclusive<f64> = 0.0..=1000.0;
+
+/// The range of the tangential trust region of `free_xy`, m.
+pub const TRUST_REGION_RANGE_M: std::ops::RangeInclusive<f64> = 0.001..=100.0;
 
 /// Check a station step given as `options.step_m`.
 pub fn check_step(step_m: f64) -> Result<()> {
@@ -285,10 +367,14 @@ impl Options {
             ));
         }
         if let Some(n) = p.control_points {
-            if !(8..=5000).contains(&n) {
+            if !CONTROL_POINT_RANGE.contains(&n) {
                 return Err(Error::invalid(
                     "options.control_points",
-                    format!("must be between 8 and 5000, got {n}"),
+                    format!(
+                        "must be between {} and {}, got {n}",
+                        CONTROL_POINT_RANGE.start(),
+                        CONTROL_POINT_RANGE.end()
+                    ),
                 ));
             }
         }
@@ -339,23 +425,18 @@ impl Options {
             ("end_speed_mps", p.end_speed_mps),
         ] {
             if let Some(v) = v {
-                if !(v.is_finite() && v >= 0.0) {
-                    return Err(Error::invalid(
-                        format!("options.{name}"),
-                        format!("must be a finite speed >= 0 m/s, got {v}"),
-                    ));
-                }
+                in_range(&format!("options.{name}"), v, &END_SPEED_RANGE_MPS, "m/s")?;
             }
         }
         if let Some(doc) = &p.initial_spline {
             check_spline(doc, "options.initial_spline")?;
         }
-        if !(p.trust_region_m.is_finite() && p.trust_region_m > 0.0) {
-            return Err(Error::invalid(
-                "options.trust_region_m",
-                format!("must be a finite number > 0, got {}", p.trust_region_m),
-            ));
-        }
+        in_range(
+            "options.trust_region_m",
+            p.trust_region_m,
+            &TRUST_REGION_RANGE_M,
+            "m",
+        )?;
         Ok(Options { params })
     }
 

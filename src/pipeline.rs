@@ -9,9 +9,10 @@
 
 use std::time::Instant;
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
-use crate::iterate::{optimize_line, Clock};
+use crate::iterate::optimize_line;
 pub use crate::iterate::{optimize_line_until, OptimizedLine};
 use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
@@ -36,11 +37,130 @@ pub struct Problem {
     pub options: Options,
 }
 
+/// The most stations (line length / station step) one job may have by default: 100 km at
+/// 0.5 m, Monza at 3 cm. The service's `--max-stations` sets it per replica.
+pub const DEFAULT_MAX_STATIONS: usize = 200_000;
+
+/// The fewest stations per control point an optimization accepts (the default on a
+/// full-size circuit is 10: a 3 m step and one control point per 30 m).
+pub const MIN_STATIONS_PER_CONTROL_POINT: f64 = 3.0;
+
+/// The work a job may imply, checked before it starts ([`Problem::check`],
+/// [`check_evaluation`]): the stations of the line (length / step), which bound every other
+/// stage's samples, rows and memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Budget {
+    /// The most stations of one job.
+    pub max_stations: usize,
+}
+
+impl Default for Budget {
+    fn default() -> Budget {
+        Budget {
+            max_stations: DEFAULT_MAX_STATIONS,
+        }
+    }
+}
+
+impl Budget {
+    /// Refuse a line of `length_m` sampled every `step_m` beyond [`Budget::max_stations`];
+    /// `what` names the line in the message.
+    fn check_stations(&self, what: &str, length_m: f64, step_m: f64) -> Result<()> {
+        let stations = length_m / step_m;
+        if stations <= self.max_stations as f64 {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            "options.step_m",
+            format!(
+                "{what} of {length_m:.1} m at a {step_m} m step needs {stations:.0} stations, more \
+                 than the limit of {}; use a step of at least {:.3} m",
+                self.max_stations,
+                length_m / self.max_stations as f64
+            ),
+        ))
+    }
+}
+
 impl Problem {
+    /// A checked problem with the default [`Budget`]: see [`Problem::with_budget`].
+    pub fn new(track: Track, vehicle: Vehicle, options: Options) -> Result<Problem> {
+        Problem::with_budget(track, vehicle, options, &Budget::default())
+    }
+
+    /// A problem whose parts agree with each other and whose work fits `budget`
+    /// ([`Problem::check`]); every adapter builds its problem here, before a job is queued.
+    pub fn with_budget(
+        track: Track,
+        vehicle: Vehicle,
+        options: Options,
+        budget: &Budget,
+    ) -> Result<Problem> {
+        let problem = Problem {
+            track,
+            vehicle,
+            options,
+        };
+        problem.check(budget)?;
+        Ok(problem)
+    }
+
+    /// The cross-field checks: the stations within `budget`, an initial spline that is
+    /// periodic exactly when the track is closed and no longer than the budget allows.
+    pub fn check(&self, budget: &Budget) -> Result<()> {
+        let step = self.step_m();
+        let length = self.track.centre_length_m();
+        budget.check_stations("the centre line", length, step)?;
+        if self.options.params().initial_spline.is_none() {
+            // the QP sees curvature only at the stations: with fewer than a few per control
+            // point the spline wiggles between them (Monza's 193 control points at a 15 m
+            // step: a line 35% slower than the centre line), or no step keeps it inside
+            let scale = self.track.length_scale();
+            let count = self.options.control_point_count(length, scale);
+            let stations = length / step;
+            if stations < MIN_STATIONS_PER_CONTROL_POINT * count as f64 {
+                return Err(Error::invalid(
+                    "options.step_m",
+                    format!(
+                        "a {step} m step gives {stations:.0} stations on the {length:.1} m centre \
+                         line for {count} control points; the optimization needs at least \
+                         {MIN_STATIONS_PER_CONTROL_POINT} stations per control point: use a step \
+                         of at most {:.2} m, or fewer control points (control_spacing_m)",
+                        length / (MIN_STATIONS_PER_CONTROL_POINT * count as f64)
+                    ),
+                ));
+            }
+        }
+        if let Some(doc) = &self.options.params().initial_spline {
+            let closed = self.track.is_closed();
+            if doc.periodic != closed {
+                let kind = if closed { "a closed" } else { "an open" };
+                return Err(Error::invalid(
+                    "options.initial_spline.periodic",
+                    format!("must be {closed} for {kind} track"),
+                ));
+            }
+            let polygon = crate::options::control_polygon_length(doc);
+            budget.check_stations("the initial spline", polygon, step)?;
+        }
+        Ok(())
+    }
+
     /// The station step: the given one, or the default for this track's length scale.
     pub fn step_m(&self) -> f64 {
         self.options.step_m(self.track.length_scale())
     }
+}
+
+/// Refuse an evaluation whose line (its points' polyline, or a spline's control polygon,
+/// which bounds the curve's length) needs more stations at `step_m` than `budget` allows.
+pub fn check_evaluation(what: &Evaluand, step_m: f64, budget: &Budget) -> Result<()> {
+    crate::options::check_step(step_m)?;
+    let length = match what {
+        Evaluand::Points(line) => line.length_m(),
+        Evaluand::Spline(doc) => crate::options::control_polygon_length(doc),
+    };
+    budget.check_stations("the line", length, step_m)
 }
 
 /// Optimize with no deadline.
@@ -51,23 +171,27 @@ pub fn optimize(problem: &Problem) -> Result<Solution> {
 /// Optimize, abandoning the job with [`Error::DeadlineExceeded`] past `deadline` (enforced
 /// through the QP solver's time limit and between stages).
 pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<Solution> {
-    let clock = Clock {
-        start: Instant::now(),
-        deadline,
-    };
+    let clock = Clock::new(deadline);
+    problem.check(&Budget::default())?;
     let line = optimize_line(problem, &clock)?;
     let opts = problem.options.params();
     let step_m = problem.step_m();
     let m = problem.vehicle.clearance_m();
-    let (mut path, length) = discretize(&line.spline, step_m, Some(&line.geometry), None)?;
+    let (mut path, length) = discretize(&line.spline, step_m, Some(&line.geometry), None, &clock)?;
     let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
     let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
-    let (mut ref_path, ref_len) =
-        discretize_with(&line.reference, &line.reference_arc, step_m, None, None)?;
+    let (mut ref_path, ref_len) = discretize_with(
+        &line.reference,
+        &line.reference_arc,
+        step_m,
+        None,
+        None,
+        &clock,
+    )?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
-    Ok(Solution {
+    let solution = Solution {
         spline: spline_doc(&line.spline),
         path,
         metrics: metrics_opt,
@@ -84,7 +208,50 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
         max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
         max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
-    })
+    };
+    finite("the optimized line", &serde_json::to_value(&solution), &[])?;
+    Ok(solution)
+}
+
+/// A result document must carry finite numbers only (serde writes a non-finite `f64` as
+/// `null`): with every input bounded this holds, so a `null` anywhere but in the top-level
+/// members `may_be_absent` (`None` options) is a bug, reported as [`Error::Solver`] instead
+/// of being sent as a success.
+fn finite(
+    what: &str,
+    doc: &serde_json::Result<serde_json::Value>,
+    may_be_absent: &[&str],
+) -> Result<()> {
+    fn has_null(v: &serde_json::Value) -> bool {
+        match v {
+            serde_json::Value::Null => true,
+            serde_json::Value::Array(items) => items.iter().any(has_null),
+            serde_json::Value::Object(map) => map.values().any(has_null),
+            _ => false,
+        }
+    }
+    let map = match doc {
+        Ok(serde_json::Value::Object(map)) => map,
+        Ok(_) => {
+            return Err(Error::Solver {
+                message: format!("{what} is not a document"),
+            })
+        }
+        Err(e) => {
+            return Err(Error::Solver {
+                message: format!("{what} cannot be encoded: {e}"),
+            })
+        }
+    };
+    match map
+        .iter()
+        .find(|(k, v)| !(v.is_null() && may_be_absent.contains(&k.as_str())) && has_null(v))
+    {
+        None => Ok(()),
+        Some((k, _)) => Err(Error::Solver {
+            message: format!("{what} has a non-finite number in `{k}`"),
+        }),
+    }
 }
 
 fn spline_doc(spline: &Spline) -> SplineDoc {
@@ -112,8 +279,9 @@ fn discretize(
     step_m: f64,
     geo: Option<&TrackGeometry>,
     follow: Option<()>,
+    clock: &Clock,
 ) -> Result<(Path, f64)> {
-    discretize_with(spline, &ArcTable::new(spline), step_m, geo, follow)
+    discretize_with(spline, &ArcTable::new(spline), step_m, geo, follow, clock)
 }
 
 /// [`discretize`] with the spline's arc-length table at hand.
@@ -123,6 +291,7 @@ fn discretize_with(
     step_m: f64,
     geo: Option<&TrackGeometry>,
     follow: Option<()>,
+    clock: &Clock,
 ) -> Result<(Path, f64)> {
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
@@ -138,7 +307,8 @@ fn discretize_with(
     let mut prev = None;
     let poly = PolySpline::new(spline);
     let mut cursor = spline.knots.spans().start;
-    for &u in &us {
+    for (i, &u) in us.iter().enumerate() {
+        clock.check_every(i)?;
         let c = poly.eval_from(u, &mut cursor);
         path.x_m.push(c.p[0]);
         path.y_m.push(c.p[1]);
@@ -204,9 +374,10 @@ fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> 
 /// `step_m` with its velocity profile and lateral offsets: the line the optimized one is
 /// compared with, e.g. for a picture. Re-runs the fit, so it costs a few ms.
 pub fn reference_path(problem: &Problem) -> Result<Path> {
-    let refl = reference::build(&problem.track, &problem.options)?;
+    let clock = Clock::new(None);
+    let refl = reference::build(&problem.track, &problem.options, &clock)?;
     let geo = TrackGeometry::new(&problem.track);
-    let (mut path, length) = discretize(&refl.spline, problem.step_m(), Some(&geo), None)?;
+    let (mut path, length) = discretize(&refl.spline, problem.step_m(), Some(&geo), None, &clock)?;
     let ends = Ends::of(
         problem.track.is_closed(),
         problem.options.params(),
@@ -252,10 +423,34 @@ pub fn evaluate_any(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
-    match what {
-        Evaluand::Points(line) => evaluate(line, track, vehicle, step_m),
-        Evaluand::Spline(doc) => evaluate_spline(doc, track, vehicle, step_m),
-    }
+    evaluate_until(what, track, vehicle, step_m, None)
+}
+
+/// [`evaluate_any`], abandoned with [`Error::DeadlineExceeded`] past `deadline` (checked in
+/// every stage), after [`check_evaluation`] with the default [`Budget`].
+pub fn evaluate_until(
+    what: &Evaluand,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+    deadline: Option<Instant>,
+) -> Result<Evaluation> {
+    let clock = Clock::new(deadline);
+    check_evaluation(what, step_m, &Budget::default())?;
+    let evaluation = match what {
+        Evaluand::Points(line) => evaluate_line(line, track, vehicle, step_m, &clock),
+        Evaluand::Spline(doc) => evaluate_doc(doc, track, vehicle, step_m, &clock),
+    }?;
+    let without_track: &[&str] = match track {
+        None => &["max_track_limit_violation_m", "min_edge_distance_m"],
+        Some(_) => &[],
+    };
+    finite(
+        "the evaluated line",
+        &serde_json::to_value(&evaluation),
+        without_track,
+    )?;
+    Ok(evaluation)
 }
 
 /// Evaluate a spline as returned in a result's `spline` (possibly edited: dragged control
@@ -267,14 +462,19 @@ pub fn evaluate_spline(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
-    crate::options::check_step(step_m)?;
+    evaluate_until(&Evaluand::Spline(doc.clone()), track, vehicle, step_m, None)
+}
+
+fn evaluate_doc(
+    doc: &SplineDoc,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+    clock: &Clock,
+) -> Result<Evaluation> {
     crate::options::check_spline(doc, "spline")?;
-    let clock = Clock {
-        start: Instant::now(),
-        deadline: None,
-    };
     let spline = Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
-    evaluate_built(&spline, track, vehicle, step_m, &clock)
+    evaluate_built(&spline, track, vehicle, step_m, clock)
 }
 
 /// The step `evaluate` uses: `given`, or the default for the length scale of the track if
@@ -299,18 +499,29 @@ pub fn evaluate(
     vehicle: &Vehicle,
     step_m: f64,
 ) -> Result<Evaluation> {
-    crate::options::check_step(step_m)?;
-    let clock = Clock {
-        start: Instant::now(),
-        deadline: None,
-    };
+    evaluate_until(
+        &Evaluand::Points(line.clone()),
+        track,
+        vehicle,
+        step_m,
+        None,
+    )
+}
+
+fn evaluate_line(
+    line: &Line,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+    clock: &Clock,
+) -> Result<Evaluation> {
     let pts = line.points();
     let (u, period) = chord_params(pts);
     let mut knots = u.clone();
     knots.push(period);
     let spline =
         fit_spline(Knots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
-    evaluate_built(&spline, track, vehicle, step_m, &clock)
+    evaluate_built(&spline, track, vehicle, step_m, clock)
 }
 
 fn evaluate_built(
@@ -320,15 +531,16 @@ fn evaluate_built(
     step_m: f64,
     clock: &Clock,
 ) -> Result<Evaluation> {
+    clock.check()?;
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Some(()))?;
+    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Some(()), clock)?;
     let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
     let metrics = path_metrics(&mut path, length, vehicle, ends);
     let (viol, min_edge) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();
-            let c = dense_check(spline, g, m, Hints::Follow);
+            let c = dense_check(spline, g, m, Hints::Follow, clock)?;
             (
                 Some((m - c.min_clearance_m).max(0.0)),
                 Some(c.min_clearance_m),

@@ -1,6 +1,7 @@
 //! The reference line: the centre-line fit with curvature-adaptive knots (FORMULATION.md §2)
 //! and the stations at constant arc length (§3).
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::options::{KnotPlacement, Options, Section};
 use crate::qp::Station;
@@ -61,8 +62,14 @@ impl Reference {
     }
 }
 
-/// Fit a periodic cubic B-spline with `count` control points to the track's centre line.
-pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Result<(Spline, f64)> {
+/// Fit a cubic B-spline (periodic, or clamped on an open track) with `count` control points
+/// to the track's centre line; also its distance from each track point, m.
+pub fn fit_centre_line(
+    track: &Track,
+    count: usize,
+    knots: KnotPlacement,
+    clock: &Clock,
+) -> Result<(Spline, Vec<f64>)> {
     let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
     let closed = track.is_closed();
     let (u, period) = if closed {
@@ -77,16 +84,11 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
             uniform_clamped(count, period)
         }
     };
-    if count * 2 > pts.len() {
-        return Err(Error::invalid(
-            "options.control_points",
-            format!(
-                "{count} control points need at least {} track points, the track has {}; use fewer control points",
-                2 * count,
-                pts.len()
-            ),
-        ));
-    }
+    // the fit needs about two points per control point: where the track has fewer, the
+    // polyline is subdivided evenly (its chord-length parameters stay those of its vertices)
+    let (dense_u, dense_pts) = densify(&u, &pts, period, closed, 2 * count);
+    let (u_in, pts_in) = (u, pts);
+    let (u, pts) = (dense_u, dense_pts);
     let fit = |k| fit_spline(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.0));
     let knots = match knots {
         KnotPlacement::Uniform => uniform(count),
@@ -95,6 +97,7 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
             let prelim_count =
                 ((period / set.prelim_spacing_m).round() as usize).clamp(8, pts.len() / 2);
             let prelim = fit(uniform(prelim_count))?;
+            clock.check()?;
             adaptive_knots(&prelim, count, &set)
         }
     };
@@ -105,15 +108,98 @@ pub fn fit_centre_line(track: &Track, count: usize, knots: KnotPlacement) -> Res
         spline.ctrl[0] = pts[0];
         spline.ctrl[s - 1] = pts[pts.len() - 1];
     }
-    let resid = u
+    let resid: Vec<f64> = u_in
         .iter()
-        .zip(&pts)
+        .zip(&pts_in)
         .map(|(&ui, p)| {
             let c = spline.eval(ui).p;
             (c[0] - p[0]).hypot(c[1] - p[1])
         })
-        .fold(0.0, f64::max);
+        .collect();
     Ok((spline, resid))
+}
+
+/// `pts` (at chord parameters `u`, closed or open, of chord length `period`) with every
+/// segment split evenly so that there are at least `at_least` points; the same points when
+/// there are enough.
+fn densify(
+    u: &[f64],
+    pts: &[[f64; 2]],
+    period: f64,
+    closed: bool,
+    at_least: usize,
+) -> (Vec<f64>, Vec<[f64; 2]>) {
+    let n = pts.len();
+    if n >= at_least {
+        return (u.to_vec(), pts.to_vec());
+    }
+    let segs = if closed { n } else { n - 1 };
+    let split = at_least.div_ceil(segs).max(1);
+    let mut out_u = Vec::with_capacity(segs * split + 1);
+    let mut out_p = Vec::with_capacity(segs * split + 1);
+    for i in 0..segs {
+        let j = (i + 1) % n;
+        let (ua, ub) = (u[i], if j == 0 { period } else { u[j] });
+        for k in 0..split {
+            let f = k as f64 / split as f64;
+            out_u.push(ua + f * (ub - ua));
+            out_p.push([
+                pts[i][0] + f * (pts[j][0] - pts[i][0]),
+                pts[i][1] + f * (pts[j][1] - pts[i][1]),
+            ]);
+        }
+    }
+    if !closed {
+        out_u.push(u[n - 1]);
+        out_p.push(pts[n - 1]);
+    }
+    (out_u, out_p)
+}
+
+/// The largest distance of the centre-line fit from an input point, as a fraction of the
+/// track's full width there, beyond which the fit is refused: a reference line that far off
+/// has its stations' rows built against the wrong part of the edges, and the optimization
+/// would blame the width (a 1:10 copy of the demo circuit fits within 0.56 of its width).
+pub const MAX_FIT_EXCURSION: f64 = 1.0;
+
+/// Refuse a centre-line fit (`resid[i]`: its distance from track point i) that leaves the
+/// track somewhere: too few control points for the track's corners. The error names the
+/// option the client can change.
+fn check_fit(track: &Track, resid: &[f64], count: usize, options: &Options) -> Result<()> {
+    let worst = resid
+        .iter()
+        .zip(track.points())
+        .enumerate()
+        .map(|(i, (r, p))| (i, r / (p.w_tr_left_m + p.w_tr_right_m)))
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((i, ratio)) = worst else {
+        return Ok(());
+    };
+    if ratio <= MAX_FIT_EXCURSION {
+        return Ok(());
+    }
+    let p = &track.points()[i];
+    let params = options.params();
+    let (field, given) = match (params.control_points, params.control_spacing_m) {
+        (_, Some(h)) => (
+            "options.control_spacing_m",
+            format!("a spacing of {h} m ({count} control points)"),
+        ),
+        (Some(_), None) => ("options.control_points", format!("{count} control points")),
+        (None, None) => (
+            "options.control_points",
+            format!("the default {count} control points"),
+        ),
+    };
+    Err(Error::invalid(
+        field,
+        format!(
+            "with {given} the centre-line fit passes {:.2} m from track.points[{i}], farther \
+             than the track is wide there ({:.2} m to the left edge, {:.2} m to the right): use \
+             more control points (or a smaller control_spacing_m), or adaptive knots",
+            resid[i], p.w_tr_left_m, p.w_tr_right_m
+        ),
+    ))
 }
 
 /// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights.
@@ -153,7 +239,7 @@ pub fn stations(spline: &Spline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
 }
 
 /// The base line of a problem: the given initial spline, or else the centre-line fit.
-pub fn build(track: &Track, options: &Options) -> Result<Reference> {
+pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Reference> {
     if let Some(doc) = &options.params().initial_spline {
         let spline =
             Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
@@ -174,7 +260,10 @@ pub fn build(track: &Track, options: &Options) -> Result<Reference> {
     };
     let scale = track.length_scale();
     let count = options.control_point_count(period, scale);
-    let (spline, fit_residual_max_m) = fit_centre_line(track, count, options.params().knots)?;
+    let (spline, resid) = fit_centre_line(track, count, options.params().knots, clock)?;
+    check_fit(track, &resid, count, options)?;
+    let fit_residual_max_m = resid.iter().copied().fold(0.0, f64::max);
+    clock.check()?;
     let arc = ArcTable::new(&spline);
     let stations = stations(&spline, &arc, options.step_m(scale));
     Ok(Reference {

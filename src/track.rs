@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::error::{num, Error, Result};
 
 /// Two points closer than this, m, count as the same point: a closing point this close to the
 /// first is dropped, and consecutive points this close are an error.
@@ -30,6 +30,20 @@ pub const FULL_SIZE_RADIUS_M: f64 = 8.0;
 
 /// The smallest length scale (a 1:100 model), so that scaled defaults stay in range.
 pub const MIN_LENGTH_SCALE: f64 = 0.01;
+
+/// Largest `|x|` or `|y|` of a point, m (10 000 km: projected coordinates such as UTM fit).
+/// Coordinates are metres.
+pub const MAX_COORDINATE_M: f64 = 1e7;
+
+/// Longest centre line (or line) through the points, m: a circuit or road segment of at most
+/// 100 km.
+pub const MAX_LENGTH_M: f64 = 100_000.0;
+
+/// Largest width to either side of the centre line, m: a track is at most 1 km wide.
+pub const MAX_HALF_WIDTH_M: f64 = 500.0;
+
+/// The most points a track or line may have.
+pub const MAX_POINTS: usize = 100_000;
 
 /// One raw track point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -85,6 +99,7 @@ impl Track {
 
     /// [`Track::new`] or [`Track::new_open`].
     pub fn with_closed(mut points: Vec<TrackPoint>, closed: bool) -> Result<Track> {
+        check_point_count("track", points.len())?;
         for (i, p) in points.iter().enumerate() {
             let fields = [
                 ("x_m", p.x_m),
@@ -99,6 +114,9 @@ impl Track {
                         format!("must be finite, got {value}"),
                     ));
                 }
+            }
+            for (name, value) in &fields[..2] {
+                check_coordinate(&format!("track.points[{i}].{name}"), *value)?;
             }
             for (name, value) in &fields[2..] {
                 if *value <= 0.0 {
@@ -117,6 +135,25 @@ impl Track {
         };
         points.truncate(kept);
         xy.truncate(kept);
+        // the length first: a track in millimetres is named as such, not by its widths
+        check_length("track", &xy, closed)?;
+        for (i, p) in points.iter().enumerate() {
+            for (name, value) in [
+                ("w_tr_right_m", p.w_tr_right_m),
+                ("w_tr_left_m", p.w_tr_left_m),
+            ] {
+                if value > MAX_HALF_WIDTH_M {
+                    return Err(Error::invalid(
+                        format!("track.points[{i}].{name}"),
+                        format!(
+                            "must be at most {MAX_HALF_WIDTH_M} m (a track is at most 1 km wide; \
+                             widths are metres), got {}",
+                            num(value)
+                        ),
+                    ));
+                }
+            }
+        }
         let scale = length_scale(&xy, closed);
         Ok(Track {
             points,
@@ -133,6 +170,13 @@ impl Track {
     /// order of its corners instead of a full-size circuit's. See [`length_scale`].
     pub fn length_scale(&self) -> f64 {
         self.scale
+    }
+
+    /// The length of the centre polyline through the points (closing segment included when
+    /// closed), m.
+    pub fn centre_length_m(&self) -> f64 {
+        let xy: Vec<[f64; 2]> = self.points.iter().map(|p| [p.x_m, p.y_m]).collect();
+        polyline_length(&xy, self.closed)
     }
 
     /// Whether the track is a closed circuit.
@@ -207,8 +251,8 @@ impl Track {
     ///
     /// Unknown fields are rejected; a malformed document is `invalid track: <serde's message>`.
     pub fn from_json(text: &str) -> Result<Track> {
-        let doc: TrackDoc =
-            serde_json::from_str(text).map_err(|e| Error::invalid("track", e.to_string()))?;
+        let doc: TrackDoc = serde_json::from_str(strip_bom(text))
+            .map_err(|e| Error::invalid("track", e.to_string()))?;
         Track::with_closed(doc.points, doc.closed)
     }
 
@@ -231,6 +275,7 @@ impl Line {
     /// dropped; then at least [`MIN_POINTS`] must remain and no two consecutive points (last →
     /// first included) may be closer than [`MIN_POINT_SPACING_M`].
     pub fn new(mut points: Vec<[f64; 2]>) -> Result<Line> {
+        check_point_count("line", points.len())?;
         for (i, p) in points.iter().enumerate() {
             for (name, value) in [("x_m", p[0]), ("y_m", p[1])] {
                 if !value.is_finite() {
@@ -239,10 +284,12 @@ impl Line {
                         format!("{name} must be finite, got {value}"),
                     ));
                 }
+                check_coordinate(&format!("line.points[{i}]"), value)?;
             }
         }
         let kept = closed_point_count("line", &points)?;
         points.truncate(kept);
+        check_length("line", &points, true)?;
         Ok(Line { points })
     }
 
@@ -302,6 +349,67 @@ impl Line {
     pub fn points(&self) -> &[[f64; 2]] {
         &self.points
     }
+
+    /// The length of the closed polyline through the points, m.
+    pub fn length_m(&self) -> f64 {
+        polyline_length(&self.points, true)
+    }
+}
+
+/// The length of the polyline through `xy`, closing segment included when `closed`, m.
+fn polyline_length(xy: &[[f64; 2]], closed: bool) -> f64 {
+    let n = xy.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    (0..segs).map(|i| distance(xy[i], xy[(i + 1) % n])).sum()
+}
+
+/// At most [`MAX_POINTS`] points (`what` is `track` or `line`).
+fn check_point_count(what: &str, n: usize) -> Result<()> {
+    if n > MAX_POINTS {
+        return Err(Error::invalid(
+            format!("{what}.points"),
+            format!(
+                "has {n} points, at most {MAX_POINTS} are accepted; sample the line more coarsely"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `|value| ≤` [`MAX_COORDINATE_M`]; `field` names the coordinate.
+pub(crate) fn check_coordinate(field: &str, value: f64) -> Result<()> {
+    if value.abs() > MAX_COORDINATE_M {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "coordinate {} m is beyond ±{MAX_COORDINATE_M:e} m; coordinates are metres \
+                 (shift the track near the origin, or convert it to metres)",
+                num(value)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The polyline through `xy` (closed or open) is at most [`MAX_LENGTH_M`] long; the message
+/// says how far apart the points are, so that a track in millimetres is recognized.
+fn check_length(what: &str, xy: &[[f64; 2]], closed: bool) -> Result<()> {
+    let n = xy.len();
+    let segs = if closed { n } else { n - 1 };
+    let length = polyline_length(xy, closed);
+    if length > MAX_LENGTH_M {
+        return Err(Error::invalid(
+            format!("{what}.points"),
+            format!(
+                "the {what} is {:.1} km long with points {:.1} m apart on average; at most {:.0} km \
+                 is accepted, and coordinates are metres (a track in millimetres is 1000 times too long)",
+                length / 1e3,
+                length / segs as f64,
+                MAX_LENGTH_M / 1e3
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The number of points to keep of a closed point sequence (`what` is `track` or `line`):
@@ -404,9 +512,18 @@ fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
-/// Lines with their 1-based numbers; `str::lines` already strips `\n` and `\r\n`.
+/// Lines with their 1-based numbers, after a leading UTF-8 byte-order mark (which some
+/// spreadsheet exports write) is skipped; `str::lines` already strips `\n` and `\r\n`.
 fn numbered_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines().enumerate().map(|(i, line)| (i + 1, line))
+    strip_bom(text)
+        .lines()
+        .enumerate()
+        .map(|(i, line)| (i + 1, line))
+}
+
+/// `text` without a leading UTF-8 byte-order mark.
+pub fn strip_bom(text: &str) -> &str {
+    text.strip_prefix('\u{feff}').unwrap_or(text)
 }
 
 /// The fields of a data row, or `None` for a blank or `#` comment line.

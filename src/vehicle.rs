@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::error::{in_range, Error, Result};
 
 /// Shape of the combined longitudinal/lateral limit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -68,38 +68,44 @@ impl Default for VehicleParams {
     }
 }
 
-/// A checked vehicle: every limit finite and positive, width positive, margin non-negative.
+/// The accepted range of every acceleration limit (`accel_mps2`, `brake_mps2`,
+/// `lat_left_mps2`, `lat_right_mps2`), m/s².
+pub const ACCEL_RANGE_MPS2: std::ops::RangeInclusive<f64> = 0.01..=1000.0;
+/// The accepted range of the top speed, m/s.
+pub const SPEED_RANGE_MPS: std::ops::RangeInclusive<f64> = 0.1..=1000.0;
+/// The accepted range of the vehicle width, m.
+pub const WIDTH_RANGE_M: std::ops::RangeInclusive<f64> = 0.01..=100.0;
+/// The accepted range of the margin, m.
+pub const MARGIN_RANGE_M: std::ops::RangeInclusive<f64> = 0.0..=100.0;
+
+/// A checked vehicle: every limit, the top speed and the width in their ranges
+/// ([`ACCEL_RANGE_MPS2`], [`SPEED_RANGE_MPS`], [`WIDTH_RANGE_M`], [`MARGIN_RANGE_M`]), so
+/// that every lap time and metric of a result is a finite number.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Vehicle {
     params: VehicleParams,
 }
 
-fn positive(field: &str, value: f64) -> Result<()> {
-    if value.is_finite() && value > 0.0 {
-        Ok(())
-    } else {
-        Err(Error::invalid(
-            format!("vehicle.{field}"),
-            format!("must be a finite number > 0, got {value}"),
-        ))
-    }
-}
-
 impl Vehicle {
     /// Check `params`; the only way to get a [`Vehicle`].
     pub fn new(params: VehicleParams) -> Result<Vehicle> {
-        positive("accel_mps2", params.accel_mps2)?;
-        positive("brake_mps2", params.brake_mps2)?;
-        positive("lat_left_mps2", params.lat_left_mps2)?;
-        positive("lat_right_mps2", params.lat_right_mps2)?;
-        positive("v_max_mps", params.v_max_mps)?;
-        positive("vehicle_width_m", params.vehicle_width_m)?;
-        if !(params.margin_m.is_finite() && params.margin_m >= 0.0) {
-            return Err(Error::invalid(
-                "vehicle.margin_m",
-                format!("must be a finite number >= 0, got {}", params.margin_m),
-            ));
+        let p = &params;
+        for (name, value) in [
+            ("accel_mps2", p.accel_mps2),
+            ("brake_mps2", p.brake_mps2),
+            ("lat_left_mps2", p.lat_left_mps2),
+            ("lat_right_mps2", p.lat_right_mps2),
+        ] {
+            in_range(&format!("vehicle.{name}"), value, &ACCEL_RANGE_MPS2, "m/s²")?;
         }
+        in_range("vehicle.v_max_mps", p.v_max_mps, &SPEED_RANGE_MPS, "m/s")?;
+        in_range(
+            "vehicle.vehicle_width_m",
+            p.vehicle_width_m,
+            &WIDTH_RANGE_M,
+            "m",
+        )?;
+        in_range("vehicle.margin_m", p.margin_m, &MARGIN_RANGE_M, "m")?;
         Ok(Vehicle { params })
     }
 

@@ -1,6 +1,8 @@
 //! [`ServeConfig`]: everything `raceline serve` takes, free of any CLI parser so the CLI
 //! (clap, with these env vars) and tests build it alike.
 
+use crate::pipeline::DEFAULT_MAX_STATIONS;
+
 /// Configuration of the service. Each field has a CLI flag and an environment variable
 /// (the constants below name them); [`Default`] gives the documented defaults.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,6 +24,10 @@ pub struct ServeConfig {
     /// Largest request body, MiB, `--max-body-mb` / `RACELINE_MAX_BODY_MB` (default 8); larger
     /// is 413 (gRPC: `OUT_OF_RANGE` from the message-size limit).
     pub max_body_mb: usize,
+    /// The most stations (line length / step) of one job, `--max-stations` /
+    /// `RACELINE_MAX_STATIONS` (default [`DEFAULT_MAX_STATIONS`]); a request beyond it is a
+    /// 400 naming `options.step_m`, refused before it is queued.
+    pub max_stations: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
@@ -42,6 +48,8 @@ impl ServeConfig {
     pub const ENV_CACHE_MB: &'static str = "RACELINE_CACHE_MB";
     /// Env var of [`ServeConfig::max_body_mb`].
     pub const ENV_MAX_BODY_MB: &'static str = "RACELINE_MAX_BODY_MB";
+    /// Env var of [`ServeConfig::max_stations`].
+    pub const ENV_MAX_STATIONS: &'static str = "RACELINE_MAX_STATIONS";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
 
@@ -74,6 +82,7 @@ impl Default for ServeConfig {
             job_timeout_ms: 30_000,
             cache_mb: 256,
             max_body_mb: 8,
+            max_stations: DEFAULT_MAX_STATIONS,
             json_logs: false,
         }
     }

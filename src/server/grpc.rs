@@ -32,7 +32,7 @@ pub fn status_of(error: &ServiceError) -> Status {
         ServiceError::Core(core) => match core {
             Error::InvalidInput { .. } => Code::InvalidArgument,
             Error::Infeasible { .. } => Code::FailedPrecondition,
-            Error::Solver { .. } => Code::Unavailable,
+            Error::Solver { .. } => Code::Internal,
             Error::DeadlineExceeded { .. } => Code::DeadlineExceeded,
         },
         ServiceError::Overloaded { .. } | ServiceError::PayloadTooLarge { .. } => {
@@ -464,7 +464,7 @@ mod tests {
                 ServiceError::Core(Error::Solver {
                     message: "x".into(),
                 }),
-                Code::Unavailable,
+                Code::Internal,
             ),
             (
                 ServiceError::Core(Error::DeadlineExceeded {

@@ -115,7 +115,9 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
         ServiceError::Core(core) => match core {
             Error::InvalidInput { .. } => StatusCode::BAD_REQUEST,
             Error::Infeasible { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            Error::Solver { .. } => StatusCode::SERVICE_UNAVAILABLE,
+            // valid, bounded input the solver could not solve is our failure, not overload:
+            // 503 would make clients and load balancers retry it
+            Error::Solver { .. } => StatusCode::INTERNAL_SERVER_ERROR,
             Error::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
         },
         ServiceError::Overloaded { .. } | ServiceError::ShuttingDown => {
@@ -493,16 +495,28 @@ fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<Str
     }
 }
 
+/// The query's key–value pairs; a key given twice is refused (as in a JSON body), except
+/// `include`, whose values add up.
 fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceError> {
     let Some(query) = query else {
         return Ok(Vec::new());
     };
-    serde_urlencoded::from_str(query).map_err(|e| {
+    let pairs: Vec<(String, String)> = serde_urlencoded::from_str(query).map_err(|e| {
         ServiceError::Core(Error::invalid(
             "query",
             format!("malformed query string: {e}"),
         ))
-    })
+    })?;
+    for (i, (k, _)) in pairs.iter().enumerate() {
+        if k != "include" && pairs[..i].iter().any(|(seen, _)| seen == k) {
+            return Err(Error::invalid(
+                format!("query.{k}"),
+                format!("duplicate query parameter {k}: give it once"),
+            )
+            .into());
+        }
+    }
+    Ok(pairs)
 }
 
 #[derive(Deserialize)]
@@ -579,8 +593,9 @@ fn decode<'de, T: Deserialize<'de>, D: serde::Deserializer<'de, Error = serde_js
         if path != "." && !path.is_empty() {
             field.push(path.clone());
         }
-        // serde names the unknown or missing key only in its message: add it to the path.
-        for marker in ["unknown field `", "missing field `"] {
+        // serde names the unknown, missing or repeated key only in its message: add it to
+        // the path.
+        for marker in ["unknown field `", "missing field `", "duplicate field `"] {
             if let Some(rest) = message.split(marker).nth(1) {
                 let name = rest.split('`').next().unwrap_or("");
                 if !name.is_empty() && !path.ends_with(name) {
@@ -601,12 +616,87 @@ fn decode<'de, T: Deserialize<'de>, D: serde::Deserializer<'de, Error = serde_js
     })
 }
 
+/// Decode a JSON body in two steps: the text into a [`Strict`] value (only malformed text
+/// is "malformed JSON"; a key given twice in any object is refused with its path), then that
+/// value into `T` (type errors name their field). A leading byte-order mark is skipped.
 fn decode_json<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, Error> {
+    let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let value = decode("", &mut de)?;
+    let Strict(value) = decode("", &mut de)?;
     de.end()
         .map_err(|e| Error::invalid("body", format!("malformed JSON: {e}")))?;
-    Ok(value)
+    decode_value("", value)
+}
+
+/// A JSON value read with two rules of our own, the same at every depth: a key given twice in
+/// one object is an error (serde_json's `Value` would keep the last silently), and a member
+/// whose value is `null` is the same as an absent one (so `"traction": null` is the default).
+struct Strict(Value);
+
+impl<'de> Deserialize<'de> for Strict {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Strict, D::Error> {
+        d.deserialize_any(StrictVisitor).map(Strict)
+    }
+}
+
+struct StrictVisitor;
+
+impl<'de> serde::de::Visitor<'de> for StrictVisitor {
+    type Value = Value;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("a JSON value")
+    }
+    fn visit_bool<E>(self, v: bool) -> Result<Value, E> {
+        Ok(Value::Bool(v))
+    }
+    fn visit_i64<E>(self, v: i64) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+    fn visit_u64<E>(self, v: u64) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+    fn visit_f64<E>(self, v: f64) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+    fn visit_str<E>(self, v: &str) -> Result<Value, E> {
+        Ok(Value::from(v))
+    }
+    fn visit_string<E>(self, v: String) -> Result<Value, E> {
+        Ok(Value::String(v))
+    }
+    fn visit_unit<E>(self) -> Result<Value, E> {
+        Ok(Value::Null)
+    }
+    fn visit_none<E>(self) -> Result<Value, E> {
+        Ok(Value::Null)
+    }
+    fn visit_some<D: serde::Deserializer<'de>>(self, d: D) -> Result<Value, D::Error> {
+        Strict::deserialize(d).map(|s| s.0)
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Value, A::Error> {
+        let mut items = Vec::new();
+        while let Some(Strict(v)) = seq.next_element()? {
+            items.push(v);
+        }
+        Ok(Value::Array(items))
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Value, A::Error> {
+        let mut seen = std::collections::HashSet::new();
+        let mut object = Map::new();
+        while let Some(key) = map.next_key::<String>()? {
+            let Strict(v) = map.next_value()?;
+            if !seen.insert(key.clone()) {
+                return Err(serde::de::Error::custom(format!(
+                    "duplicate field `{key}`: give each field once"
+                )));
+            }
+            if !v.is_null() {
+                object.insert(key, v);
+            }
+        }
+        Ok(Value::Object(object))
+    }
 }
 
 fn decode_value<T: for<'de> Deserialize<'de>>(prefix: &str, value: Value) -> Result<T, Error> {
@@ -812,7 +902,7 @@ mod tests {
                 ServiceError::Core(Error::Solver {
                     message: "x".into(),
                 }),
-                503,
+                500,
             ),
             (
                 ServiceError::Core(Error::DeadlineExceeded {

@@ -18,7 +18,9 @@ use super::proto;
 use crate::cache::{self, Cache, Digest, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
-use crate::pipeline::{evaluate_any, optimize_until, Evaluand, Problem};
+use crate::pipeline::{
+    check_evaluation, evaluate_until, optimize_until, Budget, Evaluand, Problem,
+};
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
 use crate::track::Track;
@@ -276,6 +278,7 @@ struct Inner {
     pool: WorkerPool,
     cache: Cache<Computed, ServiceError>,
     job_timeout: Duration,
+    budget: Budget,
     max_body_bytes: usize,
     draining: AtomicBool,
     pipeline_runs: AtomicU64,
@@ -290,6 +293,9 @@ impl AppState {
                 pool: WorkerPool::new(config.workers, config.queue),
                 cache: Cache::new(config.cache_bytes()),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
+                budget: Budget {
+                    max_stations: config.max_stations,
+                },
                 max_body_bytes: config.max_body_bytes(),
                 draining: AtomicBool::new(false),
                 pipeline_runs: AtomicU64::new(0),
@@ -339,13 +345,10 @@ impl AppState {
         vehicle: Vehicle,
         options: Options,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
-        let key = cache::optimize_key(&track, &vehicle, &options);
-        let track_hash = cache::track_hash(&track).to_hex();
-        let problem = Problem {
-            track,
-            vehicle,
-            options,
-        };
+        // every cross-field check and the work bound, before the job is queued
+        let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
+        let key = cache::optimize_key(&problem.track, &problem.vehicle, &problem.options);
+        let track_hash = cache::track_hash(&problem.track).to_hex();
         self.compute(key, move |deadline| {
             let solution = optimize_until(&problem, Some(deadline))?;
             Ok(Computed::new(
@@ -365,14 +368,16 @@ impl AppState {
         vehicle: Vehicle,
         step_m: f64,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
+        check_evaluation(&what, step_m, &self.inner.budget)?;
         let key = cache::evaluate_key(&what, track.as_ref(), &vehicle, step_m);
         let track_hash = match &track {
             Some(t) => cache::track_hash(t),
             None => cache::evaluand_hash(&what),
         }
         .to_hex();
-        self.compute(key, move |_deadline| {
-            let evaluation = evaluate_any(&what, track.as_ref(), &vehicle, step_m)?;
+        self.compute(key, move |deadline| {
+            let evaluation =
+                evaluate_until(&what, track.as_ref(), &vehicle, step_m, Some(deadline))?;
             Ok(Computed::new(
                 track_hash,
                 Output::Evaluate(Box::new(evaluation)),

@@ -46,7 +46,7 @@ fn a_section_run_moves_only_its_control_points_and_lowers_curvature_inside() {
         ..Default::default()
     };
     let p = problem(opts);
-    let base = reference::build(&p.track, &p.options).unwrap();
+    let base = reference::build(&p.track, &p.options, &raceline::clock::Clock::new(None)).unwrap();
     let free = base.free_in(&SECTION);
     assert!(free.iter().any(|&f| f) && free.iter().any(|&f| !f));
     let sol = optimize(&p).unwrap();
@@ -83,7 +83,7 @@ fn a_section_of_yesterdays_line_rejoins_it_with_c2_continuity() {
         ..Default::default()
     };
     let p = problem(opts);
-    let base = reference::build(&p.track, &p.options).unwrap();
+    let base = reference::build(&p.track, &p.options, &raceline::clock::Clock::new(None)).unwrap();
     let free = base.free_in(&SECTION);
     let sol = optimize(&p).unwrap();
     for (i, (c, c0)) in sol
@@ -133,7 +133,7 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
     });
     let free = optimize(&problem(OptionsParams::default())).unwrap();
     let sol = optimize(&p).unwrap();
-    let base = reference::build(&p.track, &p.options).unwrap();
+    let base = reference::build(&p.track, &p.options, &raceline::clock::Clock::new(None)).unwrap();
     let (ua, ub) = base.u_range(&limit.section());
     let geo = TrackGeometry::new(&p.track);
     let (s, s_free) = (spline(&sol.spline), spline(&free.spline));
