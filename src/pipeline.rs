@@ -209,19 +209,15 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
         max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
     };
-    finite("the optimized line", &serde_json::to_value(&solution), &[])?;
+    check_solution(&solution)?;
     Ok(solution)
 }
 
-/// A result document must carry finite numbers only (serde writes a non-finite `f64` as
-/// `null`): with every input bounded this holds, so a `null` anywhere but in the top-level
-/// members `may_be_absent` (`None` options) is a bug, reported as [`Error::Solver`] instead
-/// of being sent as a success.
-fn finite(
-    what: &str,
-    doc: &serde_json::Result<serde_json::Value>,
-    may_be_absent: &[&str],
-) -> Result<()> {
+/// A result must carry finite numbers only (serde would write a non-finite `f64` as `null`):
+/// with every input bounded this holds, so a non-finite number is a bug, reported as
+/// [`Error::Solver`] instead of being sent as a success. `parts` are the result's members:
+/// the large columns are scanned as they are, the small records through serde.
+fn finite(what: &str, columns: &[(&str, &[f64])], records: &[(&str, serde_json::Value)]) -> Result<()> {
     fn has_null(v: &serde_json::Value) -> bool {
         match v {
             serde_json::Value::Null => true,
@@ -230,28 +226,68 @@ fn finite(
             _ => false,
         }
     }
-    let map = match doc {
-        Ok(serde_json::Value::Object(map)) => map,
-        Ok(_) => {
-            return Err(Error::Solver {
-                message: format!("{what} is not a document"),
-            })
-        }
-        Err(e) => {
-            return Err(Error::Solver {
-                message: format!("{what} cannot be encoded: {e}"),
-            })
-        }
-    };
-    match map
+    let bad = columns
         .iter()
-        .find(|(k, v)| !(v.is_null() && may_be_absent.contains(&k.as_str())) && has_null(v))
-    {
+        .find(|(_, c)| c.iter().any(|x| !x.is_finite()))
+        .map(|(name, _)| *name)
+        .or_else(|| records.iter().find(|(_, v)| has_null(v)).map(|(name, _)| *name));
+    match bad {
         None => Ok(()),
-        Some((k, _)) => Err(Error::Solver {
-            message: format!("{what} has a non-finite number in `{k}`"),
+        Some(name) => Err(Error::Solver {
+            message: format!("{what} has a non-finite number in `{name}`"),
         }),
     }
+}
+
+/// [`finite`] over a solution.
+fn check_solution(s: &Solution) -> Result<()> {
+    let ctrl: Vec<f64> = s.spline.control_points.iter().flatten().copied().collect();
+    let mut columns = s.path.columns().to_vec();
+    columns.extend([
+        ("spline.knots", &s.spline.knots[..]),
+        ("spline.control_points", &ctrl[..]),
+        ("solver.objective_history", &s.solver.objective_history[..]),
+        (
+            "max_track_limit_violation_m",
+            std::slice::from_ref(&s.max_track_limit_violation_m),
+        ),
+        ("min_edge_distance_m", std::slice::from_ref(&s.min_edge_distance_m)),
+    ]);
+    let custom: Vec<f64> = s.max_custom_limit_violation_m.into_iter().collect();
+    columns.push(("max_custom_limit_violation_m", &custom));
+    finite(
+        "the optimized line",
+        &columns,
+        &[
+            ("metrics", record(&s.metrics)),
+            ("reference.metrics", record(&s.reference.metrics)),
+            ("timings_ms", record(&s.timings_ms)),
+        ],
+    )
+}
+
+/// [`finite`] over an evaluation.
+fn check_evaluation_result(e: &Evaluation) -> Result<()> {
+    let limits: Vec<f64> = e
+        .max_track_limit_violation_m
+        .into_iter()
+        .chain(e.min_edge_distance_m)
+        .collect();
+    let mut columns = e.path.columns().to_vec();
+    columns.push(("track limits", &limits));
+    finite(
+        "the evaluated line",
+        &columns,
+        &[
+            ("metrics", record(&e.metrics)),
+            ("timings_ms", record(&e.timings_ms)),
+        ],
+    )
+}
+
+/// A small record as a JSON value (`null` if it cannot be encoded).
+fn record<T: serde::Serialize>(value: &T) -> serde_json::Value {
+    serde_json::to_value(value).unwrap_or(serde_json::Value::Null)
 }
 
 fn spline_doc(spline: &Spline) -> SplineDoc {
@@ -441,15 +477,7 @@ pub fn evaluate_until(
         Evaluand::Points(line) => evaluate_line(line, track, vehicle, step_m, &clock),
         Evaluand::Spline(doc) => evaluate_doc(doc, track, vehicle, step_m, &clock),
     }?;
-    let without_track: &[&str] = match track {
-        None => &["max_track_limit_violation_m", "min_edge_distance_m"],
-        Some(_) => &[],
-    };
-    finite(
-        "the evaluated line",
-        &serde_json::to_value(&evaluation),
-        without_track,
-    )?;
+    check_evaluation_result(&evaluation)?;
     Ok(evaluation)
 }
 

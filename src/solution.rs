@@ -44,6 +44,22 @@ pub struct Path {
     pub n_m: Vec<f64>,
 }
 
+impl Path {
+    /// Every column with its name, in the order of the fields.
+    pub fn columns(&self) -> [(&'static str, &[f64]); 8] {
+        [
+            ("path.s_m", &self.s_m),
+            ("path.x_m", &self.x_m),
+            ("path.y_m", &self.y_m),
+            ("path.psi_rad", &self.psi_rad),
+            ("path.kappa_radpm", &self.kappa_radpm),
+            ("path.vx_mps", &self.vx_mps),
+            ("path.ax_mps2", &self.ax_mps2),
+            ("path.n_m", &self.n_m),
+        ]
+    }
+}
+
 /// The reference (centre) line's result, for comparison.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Reference {
