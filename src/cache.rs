@@ -157,9 +157,10 @@ impl Canonical {
     }
     /// The options as resolved on a track of length scale `scale` (a default step and the
     /// same step given explicitly are one key).
-    fn options(&mut self, options: &Options, scale: f64) {
+    fn options(&mut self, options: &Options, track: &Track) {
         let OptionsParams {
-            step_m,
+            // hashed resolved (below): a default and the same value given are one problem
+            step_m: _,
             control_points,
             control_spacing_m,
             knots,
@@ -174,7 +175,7 @@ impl Canonical {
             start_speed_mps,
             end_speed_mps,
         } = options.params();
-        self.f64(crate::options::step_or_default(*step_m, scale));
+        self.f64(options.step_m(track));
         self.opt_u64(control_points.map(|n| n as u64));
         self.opt_f64(*control_spacing_m);
         self.name(knots);
@@ -241,7 +242,7 @@ pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Dige
     let mut c = Canonical::new("optimize");
     c.track(track);
     c.vehicle(vehicle);
-    c.options(options, track.length_scale());
+    c.options(options, track);
     c.finish()
 }
 

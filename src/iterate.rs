@@ -207,7 +207,7 @@ fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<Li
     let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
     // a row pair every ~6 m (times the length scale) of the stations
     let scale = problem.track.length_scale();
-    let stride = ((6.0 * scale / problem.options.step_m(scale)).round() as usize).max(1);
+    let stride = ((6.0 * scale / problem.step_m()).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
         .stations
         .iter()

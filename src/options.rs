@@ -347,6 +347,10 @@ pub fn step_or_default(given: Option<f64>, scale: f64) -> f64 {
     given.unwrap_or_else(|| (DEFAULT_STEP_M * scale).max(*STEP_RANGE_M.start()))
 }
 
+/// The fewest stations per control point an optimization accepts (the default on a
+/// full-size circuit is 10: a 3 m step and one control point per 30 m).
+pub const MIN_STATIONS_PER_CONTROL_POINT: f64 = 3.0;
+
 /// Checked options.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Options {
@@ -445,9 +449,18 @@ impl Options {
         &self.params
     }
 
-    /// The station step on a track of length scale `scale`.
-    pub fn step_m(&self, scale: f64) -> f64 {
-        step_or_default(self.params.step_m, scale)
+    /// The station step on `track`: the given one, or [`DEFAULT_STEP_M`] times its length
+    /// scale, and on a track so small that the smallest control-point count applies, fine
+    /// enough for [`MIN_STATIONS_PER_CONTROL_POINT`] (a 1 m circle: 0.26 m, not 0.375 m).
+    pub fn step_m(&self, track: &crate::Track) -> f64 {
+        let scale = track.length_scale();
+        self.params.step_m.unwrap_or_else(|| {
+            let length = track.centre_length_m();
+            let count = self.control_point_count(length, scale) as f64;
+            step_or_default(None, scale)
+                .min(length / (MIN_STATIONS_PER_CONTROL_POINT * count))
+                .max(*STEP_RANGE_M.start())
+        })
     }
 
     /// The control-point count for a centre line of `length_m` and length scale `scale`, at

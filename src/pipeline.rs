@@ -16,7 +16,7 @@ use crate::iterate::optimize_line;
 pub use crate::iterate::{optimize_line_until, OptimizedLine};
 use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
-use crate::options::Options;
+use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
 use crate::reference;
 use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SplineDoc, Timings};
 use crate::spline::arclength::ArcTable;
@@ -40,10 +40,6 @@ pub struct Problem {
 /// The most stations (line length / station step) one job may have by default: 100 km at
 /// 0.5 m, Monza at 3 cm. The service's `--max-stations` sets it per replica.
 pub const DEFAULT_MAX_STATIONS: usize = 200_000;
-
-/// The fewest stations per control point an optimization accepts (the default on a
-/// full-size circuit is 10: a 3 m step and one control point per 30 m).
-pub const MIN_STATIONS_PER_CONTROL_POINT: f64 = 3.0;
 
 /// The work a job may imply, checked before it starts ([`Problem::check`],
 /// [`check_evaluation`]): the stations of the line (length / step), which bound every other
@@ -148,7 +144,7 @@ impl Problem {
 
     /// The station step: the given one, or the default for this track's length scale.
     pub fn step_m(&self) -> f64 {
-        self.options.step_m(self.track.length_scale())
+        self.options.step_m(&self.track)
     }
 }
 
@@ -156,6 +152,9 @@ impl Problem {
 /// which bounds the curve's length) needs more stations at `step_m` than `budget` allows.
 pub fn check_evaluation(what: &Evaluand, step_m: f64, budget: &Budget) -> Result<()> {
     crate::options::check_step(step_m)?;
+    if let Evaluand::Spline(doc) = what {
+        crate::options::check_spline(doc, "spline")?;
+    }
     let length = match what {
         Evaluand::Points(line) => line.length_m(),
         Evaluand::Spline(doc) => crate::options::control_polygon_length(doc),
@@ -217,7 +216,11 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
 /// with every input bounded this holds, so a non-finite number is a bug, reported as
 /// [`Error::Solver`] instead of being sent as a success. `parts` are the result's members:
 /// the large columns are scanned as they are, the small records through serde.
-fn finite(what: &str, columns: &[(&str, &[f64])], records: &[(&str, serde_json::Value)]) -> Result<()> {
+fn finite(
+    what: &str,
+    columns: &[(&str, &[f64])],
+    records: &[(&str, serde_json::Value)],
+) -> Result<()> {
     fn has_null(v: &serde_json::Value) -> bool {
         match v {
             serde_json::Value::Null => true,
@@ -230,7 +233,12 @@ fn finite(what: &str, columns: &[(&str, &[f64])], records: &[(&str, serde_json::
         .iter()
         .find(|(_, c)| c.iter().any(|x| !x.is_finite()))
         .map(|(name, _)| *name)
-        .or_else(|| records.iter().find(|(_, v)| has_null(v)).map(|(name, _)| *name));
+        .or_else(|| {
+            records
+                .iter()
+                .find(|(_, v)| has_null(v))
+                .map(|(name, _)| *name)
+        });
     match bad {
         None => Ok(()),
         Some(name) => Err(Error::Solver {
@@ -251,7 +259,10 @@ fn check_solution(s: &Solution) -> Result<()> {
             "max_track_limit_violation_m",
             std::slice::from_ref(&s.max_track_limit_violation_m),
         ),
-        ("min_edge_distance_m", std::slice::from_ref(&s.min_edge_distance_m)),
+        (
+            "min_edge_distance_m",
+            std::slice::from_ref(&s.min_edge_distance_m),
+        ),
     ]);
     let custom: Vec<f64> = s.max_custom_limit_violation_m.into_iter().collect();
     columns.push(("max_custom_limit_violation_m", &custom));
@@ -500,7 +511,7 @@ fn evaluate_doc(
     step_m: f64,
     clock: &Clock,
 ) -> Result<Evaluation> {
-    crate::options::check_spline(doc, "spline")?;
+    // checked by check_evaluation
     let spline = Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
     evaluate_built(&spline, track, vehicle, step_m, clock)
 }

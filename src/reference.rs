@@ -244,7 +244,7 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
         let spline =
             Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
         let arc = ArcTable::new(&spline);
-        let stations = stations(&spline, &arc, options.step_m(track.length_scale()));
+        let stations = stations(&spline, &arc, options.step_m(track));
         return Ok(Reference {
             spline,
             arc,
@@ -265,7 +265,7 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
     let fit_residual_max_m = resid.iter().copied().fold(0.0, f64::max);
     clock.check()?;
     let arc = ArcTable::new(&spline);
-    let stations = stations(&spline, &arc, options.step_m(scale));
+    let stations = stations(&spline, &arc, options.step_m(track));
     Ok(Reference {
         spline,
         arc,

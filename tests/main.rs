@@ -8,10 +8,13 @@
 //! - `features`: section optimization, custom limits, the spline round trip (issue 4).
 //! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
+//! - `bounds`: hostile and careless requests (issue 8): unbounded work, out-of-range numbers,
+//!   duplicate keys, deadlines in every stage, edge distances on small circles.
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
 
 mod it {
+    pub mod bounds;
     pub mod cli;
     pub mod features;
     pub mod fixtures;

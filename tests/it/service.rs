@@ -34,7 +34,7 @@ use tokio::task::JoinHandle;
 
 /// A stadium oval: two straights of `straight_m` joined by half circles of `radius_m`,
 /// counter-clockwise, a point every ~5 m, `half_width_m` to each side.
-fn oval(straight_m: f64, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
+pub(super) fn oval(straight_m: f64, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
     let length = 2.0 * straight_m + 2.0 * std::f64::consts::PI * radius_m;
     let n = (length / 5.0).round() as usize;
     let arc = std::f64::consts::PI * radius_m;
@@ -58,11 +58,11 @@ fn oval(straight_m: f64, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
 }
 
 /// The standard fixture: ~777 m long, 10 m wide.
-fn track_points() -> Vec<[f64; 4]> {
+pub(super) fn track_points() -> Vec<[f64; 4]> {
     oval(200.0, 60.0, 5.0)
 }
 
-fn track_json(points: &[[f64; 4]]) -> Value {
+pub(super) fn track_json(points: &[[f64; 4]]) -> Value {
     let points: Vec<Value> = points
         .iter()
         .map(|[x, y, r, l]| json!({"x_m": x, "y_m": y, "w_tr_right_m": r, "w_tr_left_m": l}))
@@ -70,7 +70,7 @@ fn track_json(points: &[[f64; 4]]) -> Value {
     json!({ "points": points })
 }
 
-fn track_csv(points: &[[f64; 4]]) -> String {
+pub(super) fn track_csv(points: &[[f64; 4]]) -> String {
     let mut out = String::from("# x_m,y_m,w_tr_right_m,w_tr_left_m\n");
     for [x, y, r, l] in points {
         out.push_str(&format!("{x},{y},{r},{l}\n"));
@@ -78,7 +78,7 @@ fn track_csv(points: &[[f64; 4]]) -> String {
     out
 }
 
-fn track_proto(points: &[[f64; 4]]) -> proto::Track {
+pub(super) fn track_proto(points: &[[f64; 4]]) -> proto::Track {
     proto::Track {
         points: points
             .iter()
@@ -94,11 +94,11 @@ fn track_proto(points: &[[f64; 4]]) -> proto::Track {
 }
 
 /// A quick, still real, optimization: a few control points and iterations.
-fn quick_options() -> Value {
+pub(super) fn quick_options() -> Value {
     json!({ "step_m": 5.0, "control_points": 24, "iterations": 3 })
 }
 
-fn quick_options_proto() -> proto::Options {
+pub(super) fn quick_options_proto() -> proto::Options {
     proto::Options {
         step_m: Some(5.0),
         control_points: Some(24),
@@ -107,21 +107,21 @@ fn quick_options_proto() -> proto::Options {
     }
 }
 
-fn optimize_body() -> Value {
+pub(super) fn optimize_body() -> Value {
     json!({ "track": track_json(&track_points()), "options": quick_options() })
 }
 
 // ---- a server under test ------------------------------------------------------------------
 
-struct Server {
-    http: SocketAddr,
-    grpc: SocketAddr,
-    state: AppState,
+pub(super) struct Server {
+    pub(super) http: SocketAddr,
+    pub(super) grpc: SocketAddr,
+    pub(super) state: AppState,
     stop: Option<oneshot::Sender<()>>,
     task: JoinHandle<Result<(), ServeError>>,
 }
 
-fn config(workers: usize, queue: usize) -> ServeConfig {
+pub(super) fn config(workers: usize, queue: usize) -> ServeConfig {
     ServeConfig {
         workers,
         queue,
@@ -129,7 +129,7 @@ fn config(workers: usize, queue: usize) -> ServeConfig {
     }
 }
 
-async fn start(config: ServeConfig) -> Server {
+pub(super) async fn start(config: ServeConfig) -> Server {
     let http = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let grpc = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());
@@ -153,28 +153,28 @@ async fn start(config: ServeConfig) -> Server {
 }
 
 impl Server {
-    async fn stop(mut self) {
+    pub(super) async fn stop(mut self) {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
         self.task.await.unwrap().unwrap();
     }
 
-    async fn grpc_client(&self) -> RacelineClient<tonic::transport::Channel> {
+    pub(super) async fn grpc_client(&self) -> RacelineClient<tonic::transport::Channel> {
         RacelineClient::connect(format!("http://{}", self.grpc))
             .await
             .unwrap()
     }
 }
 
-struct Reply {
-    status: StatusCode,
-    headers: hyper::HeaderMap,
-    body: Bytes,
+pub(super) struct Reply {
+    pub(super) status: StatusCode,
+    pub(super) headers: hyper::HeaderMap,
+    pub(super) body: Bytes,
 }
 
 impl Reply {
-    fn json(&self) -> Value {
+    pub(super) fn json(&self) -> Value {
         serde_json::from_slice(&self.body)
             .unwrap_or_else(|e| panic!("not JSON ({e}): {:?}", String::from_utf8_lossy(&self.body)))
     }
@@ -186,7 +186,7 @@ impl Reply {
     }
 }
 
-async fn request(
+pub(super) async fn request(
     addr: SocketAddr,
     method: &str,
     path: &str,
@@ -211,7 +211,7 @@ async fn request(
     }
 }
 
-async fn post_json(addr: SocketAddr, path: &str, body: &Value) -> Reply {
+pub(super) async fn post_json(addr: SocketAddr, path: &str, body: &Value) -> Reply {
     request(
         addr,
         "POST",
@@ -226,7 +226,7 @@ async fn post_owned(addr: SocketAddr, path: &'static str, body: Value) -> Reply 
     post_json(addr, path, &body).await
 }
 
-async fn get(addr: SocketAddr, path: &str) -> Reply {
+pub(super) async fn get(addr: SocketAddr, path: &str) -> Reply {
     request(addr, "GET", path, "application/json", Vec::new()).await
 }
 
@@ -925,7 +925,7 @@ async fn sigterm_drains_the_in_flight_job_and_stops() {
 
 // ---- errors -------------------------------------------------------------------------------
 
-async fn expect_error(
+pub(super) async fn expect_error(
     s: &Server,
     path: &str,
     body: &Value,
