@@ -10,6 +10,8 @@
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 //! - `bounds`: hostile and careless requests (issue 8): unbounded work, out-of-range numbers,
 //!   duplicate keys, deadlines in every stage, edge distances on small circles.
+//! - `fuzz`: property tests over hostile input: bytes and structured requests through the
+//!   parsers, the REST conversion and the core (fixed seed and case counts).
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
 
@@ -18,6 +20,7 @@ mod it {
     pub mod cli;
     pub mod features;
     pub mod fixtures;
+    pub mod fuzz;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;
