@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use raceline::{evaluate, optimize, Line, Options, Problem, Vehicle};
+use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
 
 use super::fixtures::{assert_inside_and_faster, load, peer_dir, rel, tracks_dir, tracks_in};
 
@@ -136,4 +136,64 @@ fn defaults_are_within_one_percent_of_tums_iterative_line() {
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+#[test]
+fn every_shared_track_and_line_file_parses() {
+    // RACELINE_TRACKS or ../shared/tracks; absent outside CI, a skip note; in CI, a failure
+    let Some(dir) = tracks_dir() else { return };
+    let read = |p: &str| std::fs::read_to_string(dir.join(p)).ok();
+    if let Some(text) = read("Monza.csv") {
+        assert_eq!(Track::from_csv(&text).unwrap().points().len(), 1159);
+    }
+    if let Some(text) = read("extra/f1tenth_racetracks/Monza_centerline.csv") {
+        Track::from_csv(&text).unwrap();
+    }
+    if let Some(text) = read("racelines/Monza.csv") {
+        assert_eq!(Line::from_csv(&text).unwrap().points().len(), 1152);
+    }
+    if let Some(text) = read("extra/f1tenth_racetracks/Monza_raceline.csv") {
+        let rows = text.lines().filter(|l| !l.starts_with('#')).count();
+        assert_eq!(Line::from_csv(&text).unwrap().points().len(), rows - 1);
+    }
+    for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.ends_with(".csv") {
+            let track = read(&name).map(|text| Track::from_csv(&text));
+            assert!(matches!(track, Some(Ok(_))), "{name}: {track:?}");
+            let line = read(&format!("racelines/{name}")).map(|text| Line::from_csv(&text));
+            assert!(line.is_none_or(|l| l.is_ok()), "racelines/{name}");
+        }
+    }
+    for entry in std::fs::read_dir(dir.join("extra/f1tenth_racetracks"))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let name = format!(
+            "extra/f1tenth_racetracks/{}",
+            entry.file_name().to_string_lossy()
+        );
+        if name.ends_with("_centerline.csv") {
+            assert!(
+                read(&name).map(|t| Track::from_csv(&t).is_ok()) == Some(true),
+                "{name}"
+            );
+        } else if name.ends_with("_raceline.csv") {
+            assert!(
+                read(&name).map(|t| Line::from_csv(&t).is_ok()) == Some(true),
+                "{name}"
+            );
+        }
+    }
+    if let Some(text) = read("extra/tumftm_global_racetrajectory_optimization/berlin_2018.csv") {
+        assert_eq!(Track::from_csv(&text).unwrap().points().len(), 2366);
+    }
+    if let Some(text) = read("extra/spline_trajectory_optimization/lvms/tum_lvms_corrected.csv") {
+        // No header, x,y,z,bank, last row repeating the first.
+        assert_eq!(Line::from_csv(&text).unwrap().points().len(), 1637);
+    }
+    if let Some(text) = read("extra/spline_trajectory_optimization/mgkt/MGKT_CENTER_enu.csv") {
+        assert_eq!(Line::from_csv(&text).unwrap().points().len(), 169);
+    }
 }
