@@ -13,15 +13,23 @@ use raceline::limits::{dense_check, station_rows, Hints};
 use raceline::server::proto;
 use raceline::server::ServeConfig;
 use raceline::{
-    evaluate, optimize, Error, Evaluand, Line, Options, OptionsParams, Problem, Track, TrackPoint,
-    Vehicle, VehicleParams,
+    evaluate, optimize, Error, Evaluand, Line, Options, OptionsParams, Problem, Track, Vehicle,
+    VehicleParams,
 };
 use serde_json::{json, Value};
 
+use super::fixtures::track_from_rows;
 use super::service::{
     config, expect_error, get, optimize_body, oval, post_json, request, start, track_csv,
     track_json, track_points,
 };
+
+/// The standard optimize body with `edit` applied.
+fn edited(edit: &dyn Fn(&mut Value)) -> Value {
+    let mut body = optimize_body();
+    edit(&mut body);
+    body
+}
 
 /// `n` points on a circle of `radius_m`, `half_width_m` to each side.
 fn circle(n: usize, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
@@ -81,11 +89,6 @@ fn line_json(points: &[[f64; 4]]) -> Value {
 async fn requests_implying_unbounded_work_are_400s_before_any_work() {
     let s = start(config(1, 4)).await;
     let bad = StatusCode::BAD_REQUEST;
-    let with = |edit: &dyn Fn(&mut Value)| {
-        let mut body = optimize_body();
-        edit(&mut body);
-        body
-    };
     let big_circle = json!({ "track": track_json(&circle(200, 1e7, 5.0)),
         "options": {"control_points": 8} });
     // (path, body, the field named, what the message says)
@@ -98,7 +101,7 @@ async fn requests_implying_unbounded_work_are_400s_before_any_work() {
         ),
         (
             "/v1/optimize",
-            with(&|b| b["options"]["initial_spline"] = huge_spline()),
+            edited(&|b| b["options"]["initial_spline"] = huge_spline()),
             "options.initial_spline.control_points[0]",
             "coordinates are metres",
         ),
@@ -123,7 +126,7 @@ async fn requests_implying_unbounded_work_are_400s_before_any_work() {
         ),
         (
             "/v1/optimize",
-            with(&|b| b["track"]["points"][7]["x_m"] = json!(1e308)),
+            edited(&|b| b["track"]["points"][7]["x_m"] = json!(1e308)),
             "track.points[7].x_m",
             "1e308",
         ),
@@ -177,23 +180,18 @@ async fn requests_implying_unbounded_work_are_400s_before_any_work() {
 async fn out_of_range_numbers_are_400s_that_name_the_field_and_the_cause() {
     let s = start(config(1, 4)).await;
     let bad = StatusCode::BAD_REQUEST;
-    let with = |edit: &dyn Fn(&mut Value)| {
-        let mut body = optimize_body();
-        edit(&mut body);
-        body
-    };
     let millimetres: Vec<[f64; 4]> = track_points()
         .iter()
         .map(|p| p.map(|v| v * 1000.0))
         .collect();
     let cases: Vec<(Value, &str, &str)> = vec![
         (
-            with(&|b| b["vehicle"] = json!({"v_max_mps": 1e308, "lat_left_mps2": 1e308})),
+            edited(&|b| b["vehicle"] = json!({"v_max_mps": 1e308, "lat_left_mps2": 1e308})),
             "vehicle.lat_left_mps2",
             "between 0.01 and 1000",
         ),
         (
-            with(&|b| b["vehicle"] = json!({"v_max_mps": 5e-324})),
+            edited(&|b| b["vehicle"] = json!({"v_max_mps": 5e-324})),
             "vehicle.v_max_mps",
             "between 0.1 and 1000",
         ),
@@ -203,12 +201,12 @@ async fn out_of_range_numbers_are_400s_that_name_the_field_and_the_cause() {
             "a track in millimetres",
         ),
         (
-            with(&|b| b["track"]["points"][2]["w_tr_left_m"] = json!(1e6)),
+            edited(&|b| b["track"]["points"][2]["w_tr_left_m"] = json!(1e6)),
             "track.points[2].w_tr_left_m",
             "at most 500 m",
         ),
         (
-            with(&|b| {
+            edited(&|b| {
                 b["options"]["parameterization"] = json!("free_xy");
                 b["options"]["trust_region_m"] = json!(1e308);
             }),
@@ -216,7 +214,7 @@ async fn out_of_range_numbers_are_400s_that_name_the_field_and_the_cause() {
             "between",
         ),
         (
-            with(&|b| b["options"]["step_m"] = json!(50.0)),
+            edited(&|b| b["options"]["step_m"] = json!(50.0)),
             "options.step_m",
             "stations per control point",
         ),
@@ -356,18 +354,7 @@ async fn a_small_circle_evaluates_to_its_true_edge_distance_over_rest() {
 // ---- the core ---------------------------------------------------------------------------
 
 fn track_of(points: &[[f64; 4]]) -> Track {
-    Track::new(
-        points
-            .iter()
-            .map(|&[x_m, y_m, w_tr_right_m, w_tr_left_m]| TrackPoint {
-                x_m,
-                y_m,
-                w_tr_right_m,
-                w_tr_left_m,
-            })
-            .collect(),
-    )
-    .unwrap()
+    track_from_rows(points).unwrap()
 }
 
 fn car(width: f64) -> Vehicle {

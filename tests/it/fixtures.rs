@@ -78,6 +78,20 @@ fn shared(var: &str, sub: &str) -> Option<PathBuf> {
     }
 }
 
+/// A track from rows `[x_m, y_m, w_tr_right_m, w_tr_left_m]`, checked.
+pub fn track_from_rows(rows: &[[f64; 4]]) -> Result<Track, raceline::Error> {
+    Track::new(
+        rows.iter()
+            .map(|&[x_m, y_m, w_tr_right_m, w_tr_left_m]| TrackPoint {
+                x_m,
+                y_m,
+                w_tr_right_m,
+                w_tr_left_m,
+            })
+            .collect(),
+    )
+}
+
 /// The real tracks (`RACELINE_TRACKS`, default `../shared/tracks`); `None` outside CI when
 /// they are absent, so a fresh clone's tests still run.
 pub fn tracks_dir() -> Option<PathBuf> {

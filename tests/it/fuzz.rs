@@ -14,11 +14,12 @@ use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use raceline::server::{rest, AppState, ServeConfig};
 use raceline::{
-    evaluate, optimize, Error, Line, Options, OptionsParams, Problem, Track, TrackPoint, Vehicle,
-    VehicleParams,
+    evaluate, optimize, Error, Line, Options, OptionsParams, Problem, Track, Vehicle, VehicleParams,
 };
 use serde_json::{json, Value};
 use tower::ServiceExt;
+
+use super::fixtures::track_from_rows;
 
 /// A runner with a fixed seed and `cases` cases (or `RACELINE_FUZZ_CASES`).
 fn runner(cases: u32) -> TestRunner {
@@ -292,20 +293,6 @@ fn arbitrary_structured_requests_are_never_5xx_and_successes_are_finite() {
     );
 }
 
-fn checked_track(points: &[[f64; 4]]) -> Result<Track, Error> {
-    Track::new(
-        points
-            .iter()
-            .map(|&[x_m, y_m, w_tr_right_m, w_tr_left_m]| TrackPoint {
-                x_m,
-                y_m,
-                w_tr_right_m,
-                w_tr_left_m,
-            })
-            .collect(),
-    )
-}
-
 #[test]
 fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
     let problem = (small_track(), 0.05..3.0f64, prop::option::of(8usize..40));
@@ -314,7 +301,7 @@ fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
     runner
         .run(&problem, |(points, width, control_points)| {
             let outcome = (|| -> Result<(), Error> {
-                let track = checked_track(&points)?;
+                let track = track_from_rows(&points)?;
                 let vehicle = Vehicle::new(VehicleParams {
                     vehicle_width_m: width,
                     ..Default::default()
