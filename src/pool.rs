@@ -15,6 +15,7 @@ use std::pin::Pin;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::task::{Context, Poll};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
@@ -41,11 +42,15 @@ struct Queue {
     jobs: VecDeque<Job>,
     running: usize,
     closed: bool,
+    /// Worker threads that have not returned yet.
+    alive: usize,
 }
 
 struct Shared {
     queue: Mutex<Queue>,
     wake: Condvar,
+    /// Signalled by each worker thread as it returns, for [`WorkerPool::join_within`].
+    exited: Condvar,
     capacity: usize,
     workers: usize,
 }
@@ -84,8 +89,12 @@ impl WorkerPool {
     pub fn new(workers: usize, queue: usize) -> WorkerPool {
         let workers = workers.max(1);
         let shared = Arc::new(Shared {
-            queue: Mutex::new(Queue::default()),
+            queue: Mutex::new(Queue {
+                alive: workers,
+                ..Queue::default()
+            }),
             wake: Condvar::new(),
+            exited: Condvar::new(),
             capacity: queue,
             workers,
         });
@@ -171,6 +180,31 @@ impl WorkerPool {
             let _ = t.join();
         }
     }
+
+    /// [`close`](Self::close), then wait at most `timeout` for every worker thread to exit
+    /// (blocking). `false` if some were still running a job at the deadline: they are left to
+    /// finish or to die with the process, so a shutdown never waits past its deadline.
+    pub fn join_within(&self, timeout: Duration) -> bool {
+        self.close();
+        let deadline = Instant::now() + timeout;
+        let mut q = self.shared.lock();
+        while q.alive > 0 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            q = self
+                .shared
+                .exited
+                .wait_timeout(q, left)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        drop(q);
+        // Every worker has left its loop: these joins return at once.
+        self.join();
+        true
+    }
 }
 
 impl Drop for WorkerPool {
@@ -189,6 +223,8 @@ fn worker_loop(shared: &Shared) {
                     break job;
                 }
                 if q.closed {
+                    q.alive -= 1;
+                    shared.exited.notify_all();
                     return;
                 }
                 q = shared.wake.wait(q).unwrap_or_else(|e| e.into_inner());
@@ -274,5 +310,20 @@ mod tests {
         }
         assert_eq!(out, vec![0, 2, 4, 6]);
         pool.join();
+    }
+
+    #[tokio::test]
+    async fn join_within_gives_up_on_a_stuck_job_and_joins_idle_workers() {
+        let pool = WorkerPool::new(1, 0);
+        let (handles, gate) = block(&pool, 1);
+        while pool.running() == 0 {
+            tokio::task::yield_now().await;
+        }
+        assert!(!pool.join_within(Duration::ZERO), "a worker is held");
+        gate.send(()).unwrap();
+        for h in handles {
+            h.await.unwrap();
+        }
+        assert!(pool.join_within(Duration::from_secs(60)));
     }
 }
