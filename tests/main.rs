@@ -8,6 +8,8 @@
 //! - `features`: section optimization, custom limits, the spline round trip (issue 4).
 //! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
+//! - `harness`: a `raceline serve` under test on 127.0.0.1:0 and its small clients (shared by
+//!   the end-to-end modules).
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
 
@@ -15,6 +17,7 @@ mod it {
     pub mod cli;
     pub mod features;
     pub mod fixtures;
+    pub mod harness;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;

@@ -1,0 +1,233 @@
+//! A `raceline serve` under test on 127.0.0.1:0 and the small clients the end-to-end
+//! modules (`service`, `hostile`) share, with the synthetic oval they send.
+
+use std::net::SocketAddr;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use bytes::Bytes;
+use http_body_util::{BodyExt, Full};
+use hyper::StatusCode;
+use hyper_util::client::legacy::Client;
+use hyper_util::rt::TokioExecutor;
+use raceline::server::proto::raceline_client::RacelineClient;
+use raceline::server::{AppState, ServeConfig, ServeError};
+use serde_json::{json, Value};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+// ---- fixtures -----------------------------------------------------------------------------
+
+/// A stadium oval: two straights of `straight_m` joined by half circles of `radius_m`,
+/// counter-clockwise, a point every ~5 m, `half_width_m` to each side.
+pub fn oval(straight_m: f64, radius_m: f64, half_width_m: f64) -> Vec<[f64; 4]> {
+    let length = 2.0 * straight_m + 2.0 * std::f64::consts::PI * radius_m;
+    let n = (length / 5.0).round() as usize;
+    let arc = std::f64::consts::PI * radius_m;
+    (0..n)
+        .map(|i| {
+            let s = length * i as f64 / n as f64;
+            let (x, y) = if s < straight_m {
+                (s - straight_m / 2.0, -radius_m)
+            } else if s < straight_m + arc {
+                let a = (s - straight_m) / radius_m - std::f64::consts::FRAC_PI_2;
+                (straight_m / 2.0 + radius_m * a.cos(), radius_m * a.sin())
+            } else if s < 2.0 * straight_m + arc {
+                (straight_m / 2.0 - (s - straight_m - arc), radius_m)
+            } else {
+                let a = (s - 2.0 * straight_m - arc) / radius_m + std::f64::consts::FRAC_PI_2;
+                (-straight_m / 2.0 + radius_m * a.cos(), radius_m * a.sin())
+            };
+            [x, y, half_width_m, half_width_m]
+        })
+        .collect()
+}
+
+/// The standard fixture: ~777 m long, 10 m wide.
+pub fn track_points() -> Vec<[f64; 4]> {
+    oval(200.0, 60.0, 5.0)
+}
+
+pub fn track_json(points: &[[f64; 4]]) -> Value {
+    let points: Vec<Value> = points
+        .iter()
+        .map(|[x, y, r, l]| json!({"x_m": x, "y_m": y, "w_tr_right_m": r, "w_tr_left_m": l}))
+        .collect();
+    json!({ "points": points })
+}
+
+/// A quick, still real, optimization: a few control points and iterations.
+pub fn quick_options() -> Value {
+    json!({ "step_m": 5.0, "control_points": 24, "iterations": 3 })
+}
+pub fn optimize_body() -> Value {
+    json!({ "track": track_json(&track_points()), "options": quick_options() })
+}
+// ---- a server under test ------------------------------------------------------------------
+
+pub struct Server {
+    pub http: SocketAddr,
+    pub grpc: SocketAddr,
+    pub state: AppState,
+    pub stop: Option<oneshot::Sender<()>>,
+    pub task: JoinHandle<Result<(), ServeError>>,
+}
+
+pub fn config(workers: usize, queue: usize) -> ServeConfig {
+    ServeConfig {
+        workers,
+        queue,
+        ..ServeConfig::default()
+    }
+}
+
+pub async fn start(config: ServeConfig) -> Server {
+    let http = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (http_addr, grpc_addr) = (http.local_addr().unwrap(), grpc.local_addr().unwrap());
+    let state = AppState::new(&config);
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(raceline::server::serve(
+        state.clone(),
+        http,
+        grpc,
+        async move {
+            let _ = stopped.await;
+        },
+    ));
+    Server {
+        http: http_addr,
+        grpc: grpc_addr,
+        state,
+        stop: Some(stop),
+        task,
+    }
+}
+
+impl Server {
+    pub async fn stop(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.await.unwrap().unwrap();
+    }
+
+    pub async fn grpc_client(&self) -> RacelineClient<tonic::transport::Channel> {
+        RacelineClient::connect(format!("http://{}", self.grpc))
+            .await
+            .unwrap()
+    }
+}
+
+pub struct Reply {
+    pub status: StatusCode,
+    pub headers: hyper::HeaderMap,
+    pub body: Bytes,
+}
+
+impl Reply {
+    pub fn json(&self) -> Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {:?}", String::from_utf8_lossy(&self.body)))
+    }
+    pub fn cache(&self) -> &str {
+        self.headers
+            .get("x-raceline-cache")
+            .map(|v| v.to_str().unwrap())
+            .unwrap_or("-")
+    }
+}
+
+pub async fn request(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    content_type: &str,
+    body: Vec<u8>,
+) -> Reply {
+    let client = Client::builder(TokioExecutor::new()).build_http::<Full<Bytes>>();
+    let req = hyper::Request::builder()
+        .method(method)
+        .uri(format!("http://{addr}{path}"))
+        .header("content-type", content_type)
+        .body(Full::new(Bytes::from(body)))
+        .unwrap();
+    let response = client.request(req).await.unwrap();
+    let status = response.status();
+    let headers = response.headers().clone();
+    let body = response.into_body().collect().await.unwrap().to_bytes();
+    Reply {
+        status,
+        headers,
+        body,
+    }
+}
+
+pub async fn post_json(addr: SocketAddr, path: &str, body: &Value) -> Reply {
+    request(
+        addr,
+        "POST",
+        path,
+        "application/json",
+        serde_json::to_vec(body).unwrap(),
+    )
+    .await
+}
+
+pub async fn post_owned(addr: SocketAddr, path: &'static str, body: Value) -> Reply {
+    post_json(addr, path, &body).await
+}
+
+pub async fn get(addr: SocketAddr, path: &str) -> Reply {
+    request(addr, "GET", path, "application/json", Vec::new()).await
+}
+
+/// Occupies every worker with jobs that wait on the returned gate.
+pub struct Gate {
+    open: mpsc::Sender<()>,
+    jobs: Vec<JoinHandle<()>>,
+}
+
+pub async fn hold_workers(state: &AppState, n: usize) -> Gate {
+    let (open, wait) = mpsc::channel::<()>();
+    let wait = Arc::new(Mutex::new(wait));
+    let jobs = (0..n)
+        .map(|_| {
+            let (state, wait) = (state.clone(), Arc::clone(&wait));
+            tokio::spawn(async move {
+                state
+                    .run_job(move |_| {
+                        let _ = wait.lock().unwrap().recv();
+                    })
+                    .await
+                    .unwrap();
+            })
+        })
+        .collect();
+    until(|| state.pool().running() == n).await;
+    Gate { open, jobs }
+}
+
+impl Gate {
+    pub async fn release(self) {
+        for _ in 0..self.jobs.len() {
+            let _ = self.open.send(());
+        }
+        for j in self.jobs {
+            j.await.unwrap();
+        }
+    }
+}
+
+/// Waits for a condition that other tasks make true (no timing assumption; a broken server
+/// fails the test by hanging the bounded loop out).
+pub async fn until(mut condition: impl FnMut() -> bool) {
+    for _ in 0..100_000 {
+        if condition() {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    panic!("condition never became true");
+}
