@@ -72,9 +72,11 @@ pub struct ServeArgs {
     /// jobs that may wait for a worker; beyond it requests get 503 [default: 2 × workers].
     #[arg(long, value_name = "N", env = ServeConfig::ENV_QUEUE)]
     pub queue: Option<usize>,
-    /// deadline of one job once it runs, ms [default: 30000].
-    #[arg(long, value_name = "MS", env = ServeConfig::ENV_JOB_TIMEOUT_MS)]
-    pub job_timeout_ms: Option<u64>,
+    /// deadline of one job once it runs, ms; below --drain-timeout-s, so that a job started
+    /// just before SIGTERM can finish.
+    #[arg(long, value_name = "MS", env = ServeConfig::ENV_JOB_TIMEOUT_MS,
+          default_value_t = ServeConfig::DEFAULT_JOB_TIMEOUT_MS)]
+    pub job_timeout_ms: u64,
     /// result cache budget, MiB; 0 disables it [default: 256].
     #[arg(long, value_name = "MIB", env = ServeConfig::ENV_CACHE_MB)]
     pub cache_mb: Option<usize>,
@@ -84,6 +86,49 @@ pub struct ServeArgs {
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
+    /// REST: seconds for a request head to arrive, from the connection's start or its first
+    /// byte; then the connection is closed.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_HEADER_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_HEADER_TIMEOUT_S)]
+    pub header_timeout_s: u64,
+    /// seconds for a request body to arrive after its head (REST and gRPC); then 408.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_BODY_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_BODY_TIMEOUT_S)]
+    pub body_timeout_s: u64,
+    /// seconds a kept-alive connection may idle (REST: between requests or with an answer
+    /// not read; gRPC: nothing read, pings included).
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_IDLE_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_IDLE_TIMEOUT_S)]
+    pub idle_timeout_s: u64,
+    /// open connections per listener; beyond, new ones are closed at once (REST: 503).
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_CONNECTIONS,
+          default_value_t = ServeConfig::DEFAULT_MAX_CONNECTIONS)]
+    pub max_connections: usize,
+    /// request body bytes buffered at once over all requests, MiB; beyond, 503.
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BUFFERED_MB,
+          default_value_t = ServeConfig::DEFAULT_MAX_BUFFERED_MB)]
+    pub max_buffered_mb: usize,
+    /// gRPC: seconds for a new connection to send the HTTP/2 preface; then it is closed.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_GRPC_HANDSHAKE_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S)]
+    pub grpc_handshake_timeout_s: u64,
+    /// gRPC: concurrent streams (calls) per connection.
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_GRPC_MAX_STREAMS,
+          default_value_t = ServeConfig::DEFAULT_GRPC_MAX_STREAMS)]
+    pub grpc_max_streams: u32,
+    /// gRPC: seconds between HTTP/2 keep-alive pings.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_GRPC_KEEPALIVE_INTERVAL_S,
+          default_value_t = ServeConfig::DEFAULT_GRPC_KEEPALIVE_INTERVAL_S)]
+    pub grpc_keepalive_interval_s: u64,
+    /// gRPC: seconds for a keep-alive ping's answer; then the connection is closed.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_GRPC_KEEPALIVE_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_GRPC_KEEPALIVE_TIMEOUT_S)]
+    pub grpc_keepalive_timeout_s: u64,
+    /// seconds after SIGTERM to finish the jobs in flight; then every connection is closed
+    /// and the process exits, whatever clients do.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_DRAIN_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_DRAIN_TIMEOUT_S)]
+    pub drain_timeout_s: u64,
 }
 
 impl ServeArgs {
@@ -97,11 +142,23 @@ impl ServeArgs {
         c.http = self.http.clone().unwrap_or(c.http);
         c.grpc = self.grpc.clone().unwrap_or(c.grpc);
         overlay(&mut c.queue, self.queue);
-        overlay(&mut c.job_timeout_ms, self.job_timeout_ms);
         overlay(&mut c.cache_mb, self.cache_mb);
         overlay(&mut c.max_body_mb, self.max_body_mb);
         c.json_logs = self.log_json;
-        c
+        ServeConfig {
+            job_timeout_ms: self.job_timeout_ms,
+            header_timeout_s: self.header_timeout_s,
+            body_timeout_s: self.body_timeout_s,
+            idle_timeout_s: self.idle_timeout_s,
+            max_connections: self.max_connections,
+            max_buffered_mb: self.max_buffered_mb,
+            grpc_handshake_timeout_s: self.grpc_handshake_timeout_s,
+            grpc_max_streams: self.grpc_max_streams,
+            grpc_keepalive_interval_s: self.grpc_keepalive_interval_s,
+            grpc_keepalive_timeout_s: self.grpc_keepalive_timeout_s,
+            drain_timeout_s: self.drain_timeout_s,
+            ..c
+        }
     }
 }
 
@@ -967,6 +1024,61 @@ mod tests {
     #[test]
     fn clap_definition_is_consistent() {
         Cli::command().debug_assert();
+    }
+
+    fn serve_args(args: &[&str]) -> ServeArgs {
+        match parse(&[&["serve"], args].concat()).command {
+            Command::Serve(a) => a,
+            Command::Optimize(_) | Command::Evaluate(_) => unreachable!("parsed serve"),
+        }
+    }
+
+    #[test]
+    fn unset_serve_flags_keep_the_config_defaults_and_set_ones_reach_it() {
+        assert_eq!(serve_args(&[]).config(), ServeConfig::default());
+        let config = serve_args(&[
+            "--header-timeout-s",
+            "3",
+            "--drain-timeout-s",
+            "9",
+            "--max-connections",
+            "7",
+        ])
+        .config();
+        assert_eq!(
+            (
+                config.header_timeout_s,
+                config.drain_timeout_s,
+                config.max_connections
+            ),
+            (3, 9, 7)
+        );
+    }
+
+    /// The README's table of service flags is written by hand: every flag must have its row,
+    /// with its env var and clap's default (which is `ServeConfig`'s constant).
+    #[test]
+    fn the_readme_lists_every_serve_flag_with_its_env_var_and_default() {
+        let readme =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+        let cli = Cli::command();
+        let serve = cli.find_subcommand("serve").unwrap();
+        for arg in serve.get_arguments() {
+            let Some(long) = arg.get_long() else { continue };
+            let env = arg
+                .get_env()
+                .map(|e| e.to_string_lossy().into_owned())
+                .unwrap_or_else(|| panic!("--{long} reads no environment variable"));
+            let row = readme
+                .lines()
+                .find(|l| l.starts_with(&format!("| `--{long}` |")))
+                .unwrap_or_else(|| panic!("README.md has no row for --{long}"));
+            let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+            assert_eq!(cells[2], format!("`{env}`"), "{row}");
+            if let ([default], true) = (arg.get_default_values(), arg.get_action().takes_values()) {
+                assert_eq!(cells[3], default.to_string_lossy(), "{row}");
+            }
+        }
     }
 
     #[test]

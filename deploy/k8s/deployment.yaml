@@ -19,8 +19,9 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
-      # Long enough for the longest job (RACELINE_JOB_TIMEOUT_MS) to drain after SIGTERM.
-      terminationGracePeriodSeconds: 45
+      # The drain ends by RACELINE_DRAIN_TIMEOUT_S (25 s) whatever clients do, and a job
+      # started just before SIGTERM ends by RACELINE_JOB_TIMEOUT_MS (20 s): both inside this.
+      terminationGracePeriodSeconds: 30
       securityContext:
         runAsNonRoot: true
         runAsUser: 65532

@@ -1,5 +1,8 @@
 //! [`ServeConfig`]: everything `raceline serve` takes, free of any CLI parser so the CLI
-//! (clap, with these env vars) and tests build it alike.
+//! (clap, with these env vars) and tests build it alike. Each limit has its default, its env
+//! var and its doc here and nowhere else: the CLI's defaults are these constants.
+
+use std::time::Duration;
 
 /// Configuration of the service. Each field has a CLI flag and an environment variable
 /// (the constants below name them); [`Default`] gives the documented defaults.
@@ -15,7 +18,9 @@ pub struct ServeConfig {
     /// beyond it requests are refused with 503 / `RESOURCE_EXHAUSTED`.
     pub queue: usize,
     /// Deadline of one job once it runs, ms, `--job-timeout-ms` / `RACELINE_JOB_TIMEOUT_MS`
-    /// (default 30000); past it the answer is 504 / `DEADLINE_EXCEEDED`.
+    /// (default [`Self::DEFAULT_JOB_TIMEOUT_MS`]); past it the answer is 504 /
+    /// `DEADLINE_EXCEEDED`. Must be below the drain timeout, so that a job started just
+    /// before SIGTERM still finishes ([`Self::check`]).
     pub job_timeout_ms: u64,
     /// Result cache budget, MiB, `--cache-mb` / `RACELINE_CACHE_MB` (default 256; 0 disables).
     pub cache_mb: usize,
@@ -25,7 +30,55 @@ pub struct ServeConfig {
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
+    /// REST: a request head must be complete this many seconds after the connection opened,
+    /// or after its first byte on a kept-alive connection; else the connection is closed.
+    /// `--header-timeout-s` / `RACELINE_HEADER_TIMEOUT_S` (default
+    /// [`Self::DEFAULT_HEADER_TIMEOUT_S`]).
+    pub header_timeout_s: u64,
+    /// A request body (REST and gRPC) must have arrived this many seconds after its head;
+    /// else 408 / `DEADLINE_EXCEEDED`. `--body-timeout-s` / `RACELINE_BODY_TIMEOUT_S`
+    /// (default [`Self::DEFAULT_BODY_TIMEOUT_S`]).
+    pub body_timeout_s: u64,
+    /// REST: a kept-alive connection between requests, or one whose client stops reading its
+    /// answer, is closed after this many seconds; gRPC: a connection from which nothing at
+    /// all is read for this long (a live client answers the keep-alive pings).
+    /// `--idle-timeout-s` / `RACELINE_IDLE_TIMEOUT_S` (default [`Self::DEFAULT_IDLE_TIMEOUT_S`]).
+    pub idle_timeout_s: u64,
+    /// Open connections per listener (REST and gRPC each); beyond it a new connection is
+    /// closed at once (REST first gets a bare 503 with `Retry-After`), so file descriptors
+    /// stay bounded. `--max-connections` / `RACELINE_MAX_CONNECTIONS` (default
+    /// [`Self::DEFAULT_MAX_CONNECTIONS`]).
+    pub max_connections: usize,
+    /// Request body bytes being received at once, MiB, over all requests of both wires;
+    /// beyond it a request is refused with 503 + `Retry-After` / `RESOURCE_EXHAUSTED`.
+    /// `--max-buffered-mb` / `RACELINE_MAX_BUFFERED_MB` (default
+    /// [`Self::DEFAULT_MAX_BUFFERED_MB`]); at least `max_body_mb`.
+    pub max_buffered_mb: usize,
+    /// gRPC: a connection that has not sent the HTTP/2 preface this many seconds after it
+    /// opened is closed. `--grpc-handshake-timeout-s` / `RACELINE_GRPC_HANDSHAKE_TIMEOUT_S`
+    /// (default [`Self::DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S`]).
+    pub grpc_handshake_timeout_s: u64,
+    /// gRPC: concurrent streams (calls) per connection, `--grpc-max-streams` /
+    /// `RACELINE_GRPC_MAX_STREAMS` (default [`Self::DEFAULT_GRPC_MAX_STREAMS`]).
+    pub grpc_max_streams: u32,
+    /// gRPC: seconds between HTTP/2 keep-alive pings, `--grpc-keepalive-interval-s` /
+    /// `RACELINE_GRPC_KEEPALIVE_INTERVAL_S` (default [`Self::DEFAULT_GRPC_KEEPALIVE_INTERVAL_S`]).
+    pub grpc_keepalive_interval_s: u64,
+    /// gRPC: a ping not acknowledged within this many seconds closes the connection,
+    /// `--grpc-keepalive-timeout-s` / `RACELINE_GRPC_KEEPALIVE_TIMEOUT_S` (default
+    /// [`Self::DEFAULT_GRPC_KEEPALIVE_TIMEOUT_S`]).
+    pub grpc_keepalive_timeout_s: u64,
+    /// After SIGTERM, seconds to finish the jobs in flight before every connection is closed
+    /// and the process exits, whatever clients do. `--drain-timeout-s` /
+    /// `RACELINE_DRAIN_TIMEOUT_S` (default [`Self::DEFAULT_DRAIN_TIMEOUT_S`], below
+    /// Kubernetes' 30 s grace period).
+    pub drain_timeout_s: u64,
 }
+
+/// A configuration that cannot work, found by [`ServeConfig::check`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("invalid service configuration: {0}")]
+pub struct ConfigError(String);
 
 impl ServeConfig {
     /// Env var of [`ServeConfig::http`].
@@ -44,6 +97,49 @@ impl ServeConfig {
     pub const ENV_MAX_BODY_MB: &'static str = "RACELINE_MAX_BODY_MB";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
+    /// Env var of [`ServeConfig::header_timeout_s`].
+    pub const ENV_HEADER_TIMEOUT_S: &'static str = "RACELINE_HEADER_TIMEOUT_S";
+    /// Env var of [`ServeConfig::body_timeout_s`].
+    pub const ENV_BODY_TIMEOUT_S: &'static str = "RACELINE_BODY_TIMEOUT_S";
+    /// Env var of [`ServeConfig::idle_timeout_s`].
+    pub const ENV_IDLE_TIMEOUT_S: &'static str = "RACELINE_IDLE_TIMEOUT_S";
+    /// Env var of [`ServeConfig::max_connections`].
+    pub const ENV_MAX_CONNECTIONS: &'static str = "RACELINE_MAX_CONNECTIONS";
+    /// Env var of [`ServeConfig::max_buffered_mb`].
+    pub const ENV_MAX_BUFFERED_MB: &'static str = "RACELINE_MAX_BUFFERED_MB";
+    /// Env var of [`ServeConfig::grpc_handshake_timeout_s`].
+    pub const ENV_GRPC_HANDSHAKE_TIMEOUT_S: &'static str = "RACELINE_GRPC_HANDSHAKE_TIMEOUT_S";
+    /// Env var of [`ServeConfig::grpc_max_streams`].
+    pub const ENV_GRPC_MAX_STREAMS: &'static str = "RACELINE_GRPC_MAX_STREAMS";
+    /// Env var of [`ServeConfig::grpc_keepalive_interval_s`].
+    pub const ENV_GRPC_KEEPALIVE_INTERVAL_S: &'static str = "RACELINE_GRPC_KEEPALIVE_INTERVAL_S";
+    /// Env var of [`ServeConfig::grpc_keepalive_timeout_s`].
+    pub const ENV_GRPC_KEEPALIVE_TIMEOUT_S: &'static str = "RACELINE_GRPC_KEEPALIVE_TIMEOUT_S";
+    /// Env var of [`ServeConfig::drain_timeout_s`].
+    pub const ENV_DRAIN_TIMEOUT_S: &'static str = "RACELINE_DRAIN_TIMEOUT_S";
+
+    /// Default of [`ServeConfig::job_timeout_ms`]: 20 s, so it ends before the drain does.
+    pub const DEFAULT_JOB_TIMEOUT_MS: u64 = 20_000;
+    /// Default of [`ServeConfig::header_timeout_s`] (a reverse proxy's usual 10 s).
+    pub const DEFAULT_HEADER_TIMEOUT_S: u64 = 10;
+    /// Default of [`ServeConfig::body_timeout_s`]: an 8 MiB body at ≥ 280 kB/s.
+    pub const DEFAULT_BODY_TIMEOUT_S: u64 = 30;
+    /// Default of [`ServeConfig::idle_timeout_s`].
+    pub const DEFAULT_IDLE_TIMEOUT_S: u64 = 60;
+    /// Default of [`ServeConfig::max_connections`], per listener.
+    pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
+    /// Default of [`ServeConfig::max_buffered_mb`]: eight bodies of the default largest size.
+    pub const DEFAULT_MAX_BUFFERED_MB: usize = 64;
+    /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
+    pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
+    /// Default of [`ServeConfig::grpc_max_streams`].
+    pub const DEFAULT_GRPC_MAX_STREAMS: u32 = 64;
+    /// Default of [`ServeConfig::grpc_keepalive_interval_s`].
+    pub const DEFAULT_GRPC_KEEPALIVE_INTERVAL_S: u64 = 20;
+    /// Default of [`ServeConfig::grpc_keepalive_timeout_s`].
+    pub const DEFAULT_GRPC_KEEPALIVE_TIMEOUT_S: u64 = 10;
+    /// Default of [`ServeConfig::drain_timeout_s`]: below Kubernetes' default 30 s grace.
+    pub const DEFAULT_DRAIN_TIMEOUT_S: u64 = 25;
 
     /// The number of available cores (at least 1): the default worker count.
     pub fn available_cores() -> usize {
@@ -61,6 +157,74 @@ impl ServeConfig {
     pub fn cache_bytes(&self) -> usize {
         self.cache_mb.saturating_mul(1 << 20)
     }
+
+    /// Request body bytes that may be buffered at once, bytes.
+    pub fn max_buffered_bytes(&self) -> usize {
+        self.max_buffered_mb.saturating_mul(1 << 20)
+    }
+
+    /// [`ServeConfig::header_timeout_s`] as a duration.
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_secs(self.header_timeout_s)
+    }
+
+    /// [`ServeConfig::body_timeout_s`] as a duration.
+    pub fn body_timeout(&self) -> Duration {
+        Duration::from_secs(self.body_timeout_s)
+    }
+
+    /// [`ServeConfig::idle_timeout_s`] as a duration.
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_secs(self.idle_timeout_s)
+    }
+
+    /// [`ServeConfig::grpc_handshake_timeout_s`] as a duration.
+    pub fn grpc_handshake_timeout(&self) -> Duration {
+        Duration::from_secs(self.grpc_handshake_timeout_s)
+    }
+
+    /// [`ServeConfig::drain_timeout_s`] as a duration.
+    pub fn drain_timeout(&self) -> Duration {
+        Duration::from_secs(self.drain_timeout_s)
+    }
+
+    /// Refuse a configuration that cannot work: a zero timeout or cap, a job deadline that
+    /// outlasts the drain, or a buffer budget smaller than one largest body.
+    pub fn check(&self) -> Result<(), ConfigError> {
+        let positive = [
+            ("--header-timeout-s", self.header_timeout_s),
+            ("--body-timeout-s", self.body_timeout_s),
+            ("--idle-timeout-s", self.idle_timeout_s),
+            ("--grpc-handshake-timeout-s", self.grpc_handshake_timeout_s),
+            (
+                "--grpc-keepalive-interval-s",
+                self.grpc_keepalive_interval_s,
+            ),
+            ("--grpc-keepalive-timeout-s", self.grpc_keepalive_timeout_s),
+            ("--drain-timeout-s", self.drain_timeout_s),
+            ("--max-connections", self.max_connections as u64),
+            ("--grpc-max-streams", u64::from(self.grpc_max_streams)),
+        ];
+        if let Some((flag, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(ConfigError(format!("{flag} must be at least 1, got 0")));
+        }
+        if self.job_timeout_ms >= self.drain_timeout_s.saturating_mul(1000) {
+            return Err(ConfigError(format!(
+                "--job-timeout-ms ({}) must be below --drain-timeout-s ({} s) so that a job \
+                 started just before SIGTERM can finish; lower the job timeout or raise the \
+                 drain timeout (and the pod's terminationGracePeriodSeconds with it)",
+                self.job_timeout_ms, self.drain_timeout_s
+            )));
+        }
+        if self.max_buffered_mb < self.max_body_mb {
+            return Err(ConfigError(format!(
+                "--max-buffered-mb ({}) is below --max-body-mb ({}): a body of the largest \
+                 size could never be received; raise it to at least {}",
+                self.max_buffered_mb, self.max_body_mb, self.max_body_mb
+            )));
+        }
+        Ok(())
+    }
 }
 
 impl Default for ServeConfig {
@@ -71,10 +235,65 @@ impl Default for ServeConfig {
             grpc: "127.0.0.1:50051".into(),
             workers,
             queue: 2 * workers,
-            job_timeout_ms: 30_000,
+            job_timeout_ms: ServeConfig::DEFAULT_JOB_TIMEOUT_MS,
             cache_mb: 256,
             max_body_mb: 8,
             json_logs: false,
+            header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
+            body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,
+            idle_timeout_s: ServeConfig::DEFAULT_IDLE_TIMEOUT_S,
+            max_connections: ServeConfig::DEFAULT_MAX_CONNECTIONS,
+            max_buffered_mb: ServeConfig::DEFAULT_MAX_BUFFERED_MB,
+            grpc_handshake_timeout_s: ServeConfig::DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S,
+            grpc_max_streams: ServeConfig::DEFAULT_GRPC_MAX_STREAMS,
+            grpc_keepalive_interval_s: ServeConfig::DEFAULT_GRPC_KEEPALIVE_INTERVAL_S,
+            grpc_keepalive_timeout_s: ServeConfig::DEFAULT_GRPC_KEEPALIVE_TIMEOUT_S,
+            drain_timeout_s: ServeConfig::DEFAULT_DRAIN_TIMEOUT_S,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_pass_their_own_check() {
+        assert_eq!(ServeConfig::default().check(), Ok(()));
+    }
+
+    #[test]
+    fn a_job_deadline_past_the_drain_is_refused_with_the_fix() {
+        let config = ServeConfig {
+            job_timeout_ms: 30_000,
+            ..ServeConfig::default()
+        };
+        let message = config.check().unwrap_err().to_string();
+        assert!(
+            message.contains("--job-timeout-ms (30000) must be below --drain-timeout-s (25 s)"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn zero_limits_and_a_budget_below_one_body_are_refused() {
+        let zero = ServeConfig {
+            header_timeout_s: 0,
+            ..ServeConfig::default()
+        };
+        assert!(zero
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("--header-timeout-s"));
+        let small = ServeConfig {
+            max_buffered_mb: 4,
+            ..ServeConfig::default()
+        };
+        assert!(small
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("at least 8"));
     }
 }
