@@ -28,6 +28,29 @@ pub enum ServiceError {
         /// The limit, bytes.
         limit_bytes: usize,
     },
+    /// The request body did not arrive within `--body-timeout-s` of its head.
+    #[error("request body not received within {timeout_s} s; send it at once, or raise --body-timeout-s")]
+    BodyTimeout {
+        /// The body timeout, s.
+        timeout_s: u64,
+    },
+    /// The request bodies being received already fill `--max-buffered-mb`.
+    #[error("server busy: {budget_bytes} bytes of request bodies are being received already; retry after {retry_after_s} s")]
+    BufferFull {
+        /// The budget, bytes.
+        budget_bytes: usize,
+        /// Suggested wait before retrying, s.
+        retry_after_s: u64,
+    },
+    /// The listener already holds `--max-connections` connections (answered before the
+    /// connection is closed at once).
+    #[error("server busy: {limit} connections are open already; retry after {retry_after_s} s")]
+    TooManyConnections {
+        /// The cap per listener.
+        limit: usize,
+        /// Suggested wait before retrying, s.
+        retry_after_s: u64,
+    },
     /// A content type the endpoint does not read.
     #[error("unsupported content type {content_type:?}; send application/json or text/csv")]
     UnsupportedMediaType {
@@ -40,6 +63,33 @@ pub enum ServiceError {
 }
 
 impl ServiceError {
+    /// Seconds a client should wait before retrying (`Retry-After`), for the errors that
+    /// pass with time.
+    pub fn retry_after_s(&self) -> Option<u64> {
+        match self {
+            ServiceError::Overloaded { retry_after_s, .. }
+            | ServiceError::BufferFull { retry_after_s, .. }
+            | ServiceError::TooManyConnections { retry_after_s, .. } => Some(*retry_after_s),
+            ServiceError::ShuttingDown => Some(1),
+            ServiceError::Core(_)
+            | ServiceError::PayloadTooLarge { .. }
+            | ServiceError::BodyTimeout { .. }
+            | ServiceError::UnsupportedMediaType { .. }
+            | ServiceError::Internal => None,
+        }
+    }
+
+    /// Whether the connection should be closed after this answer: the request body was not
+    /// read to its end, so the connection cannot carry another request.
+    pub fn closes_connection(&self) -> bool {
+        matches!(
+            self,
+            ServiceError::BodyTimeout { .. }
+                | ServiceError::BufferFull { .. }
+                | ServiceError::TooManyConnections { .. }
+        )
+    }
+
     /// A stable machine-readable code for the `{error: {code}}` body.
     pub fn code(&self) -> &'static str {
         match self {
@@ -47,6 +97,9 @@ impl ServiceError {
             ServiceError::Overloaded { .. } => "overloaded",
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::PayloadTooLarge { .. } => "payload_too_large",
+            ServiceError::BodyTimeout { .. } => "body_timeout",
+            ServiceError::BufferFull { .. } => "buffer_full",
+            ServiceError::TooManyConnections { .. } => "too_many_connections",
             ServiceError::UnsupportedMediaType { .. } => "unsupported_media_type",
             ServiceError::Internal => "internal",
         }
@@ -59,6 +112,9 @@ impl ServiceError {
             ServiceError::Overloaded { .. }
             | ServiceError::ShuttingDown
             | ServiceError::PayloadTooLarge { .. }
+            | ServiceError::BodyTimeout { .. }
+            | ServiceError::BufferFull { .. }
+            | ServiceError::TooManyConnections { .. }
             | ServiceError::UnsupportedMediaType { .. }
             | ServiceError::Internal => None,
         }

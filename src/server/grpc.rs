@@ -5,18 +5,19 @@
 //! [`Computed`](super::service::Computed) → proto. [`status_of`] is its one error mapping. The
 //! response metadata `x-raceline-cache` says `hit` or `miss`.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
-use tokio_stream::StreamExt;
 use tonic::metadata::MetadataValue;
 use tonic::{Code, Request, Response, Status};
 
+use super::body::{BodyLimits, GrpcBodyLimitsLayer};
+use super::conn;
 use super::errors::ServiceError;
 use super::proto::raceline_server::{Raceline, RacelineServer};
 use super::proto::{self};
 use super::service::{AppState, Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::shutdown::Drain;
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
@@ -35,10 +36,12 @@ pub fn status_of(error: &ServiceError) -> Status {
             Error::Solver { .. } => Code::Unavailable,
             Error::DeadlineExceeded { .. } => Code::DeadlineExceeded,
         },
-        ServiceError::Overloaded { .. } | ServiceError::PayloadTooLarge { .. } => {
-            Code::ResourceExhausted
-        }
+        ServiceError::Overloaded { .. }
+        | ServiceError::PayloadTooLarge { .. }
+        | ServiceError::BufferFull { .. }
+        | ServiceError::TooManyConnections { .. } => Code::ResourceExhausted,
         ServiceError::ShuttingDown => Code::Unavailable,
+        ServiceError::BodyTimeout { .. } => Code::DeadlineExceeded,
         ServiceError::UnsupportedMediaType { .. } => Code::InvalidArgument,
         ServiceError::Internal => Code::Internal,
     };
@@ -52,8 +55,8 @@ pub fn status_of(error: &ServiceError) -> Status {
             md.insert("x-raceline-error-field", v);
         }
     }
-    if let ServiceError::Overloaded { retry_after_s, .. } = error {
-        md.insert("retry-after", MetadataValue::from(*retry_after_s));
+    if let Some(retry_after_s) = error.retry_after_s() {
+        md.insert("retry-after", MetadataValue::from(retry_after_s));
     }
     status
 }
@@ -141,13 +144,10 @@ impl Raceline for RacelineService {
     }
 }
 
-/// Serve Raceline, health and reflection on `listener` until `signal`, then finish in-flight
-/// calls.
-pub async fn serve(
-    state: AppState,
-    listener: TcpListener,
-    signal: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), ServeError> {
+/// Serve Raceline, health and reflection on `listener` until the drain starts, then finish
+/// in-flight calls until it expires. Connection limits and timeouts: [`super::conn`] (the
+/// handshake and idle timeouts, the cap) and [`super::body`] (the body deadline, the budget).
+pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Result<(), ServeError> {
     let failed = |message: String| ServeError::Server {
         server: "grpc",
         message,
@@ -167,16 +167,15 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .build_v1alpha()
         .map_err(|e| failed(e.to_string()))?;
+    let config = state.config().clone();
+    let body_limits = BodyLimits::new(&state, drain.clone());
+    let incoming = conn::grpc_incoming(listener, &state, &drain);
     let max_body = state.max_body_bytes();
     let raceline =
         RacelineServer::new(RacelineService::new(state)).max_decoding_message_size(max_body);
-    let incoming = TcpListenerStream::new(listener).map(|conn| {
-        conn.inspect(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        })
-    });
+    let started = drain.signal();
     let signal = async move {
-        signal.await;
+        started.await;
         health
             .set_not_serving::<RacelineServer<RacelineService>>()
             .await;
@@ -184,7 +183,12 @@ pub async fn serve(
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
     };
+    let seconds = Duration::from_secs;
     tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(seconds(config.grpc_keepalive_interval_s)))
+        .http2_keepalive_timeout(Some(seconds(config.grpc_keepalive_timeout_s)))
+        .max_concurrent_streams(config.grpc_max_streams)
+        .layer(GrpcBodyLimitsLayer(body_limits))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -477,6 +481,17 @@ mod tests {
                 ServiceError::Overloaded {
                     workers: 1,
                     queue: 0,
+                    retry_after_s: 1,
+                },
+                Code::ResourceExhausted,
+            ),
+            (
+                ServiceError::BodyTimeout { timeout_s: 1 },
+                Code::DeadlineExceeded,
+            ),
+            (
+                ServiceError::BufferFull {
+                    budget_bytes: 1,
                     retry_after_s: 1,
                 },
                 Code::ResourceExhausted,

@@ -3,12 +3,14 @@
 //!
 //! | file | concept |
 //! | --- | --- |
-//! | [`config`] | [`ServeConfig`]: addresses, pool, cache and body limits, with their env vars |
+//! | [`config`] | [`ServeConfig`]: addresses, pool, cache, body and connection limits, timeouts, with their env vars |
 //! | [`service`] | [`AppState`]: the shared core-facing logic both adapters call (cache → pool → core) |
 //! | [`errors`] | [`ServiceError`]: what can go wrong around the core (queue full, panic, …) |
 //! | [`rest`] | the REST adapter: JSON/CSV in, result document out, one error mapping |
 //! | [`grpc`] | the gRPC adapter: `raceline.v1.Raceline`, health and reflection, one error mapping |
-//! | [`shutdown`] | SIGTERM/Ctrl-C and the drain |
+//! | [`conn`] | connections under a cap and timeouts: REST's accept loop and watchdog, gRPC's IO |
+//! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
+//! | [`shutdown`] | SIGTERM/Ctrl-C and the drain, bounded by `--drain-timeout-s` |
 //! | [`telemetry`] | tracing (one line per request) and the Prometheus recorder |
 //! | [`proto`] | the generated `raceline.v1` messages, client and server |
 //!
@@ -16,7 +18,9 @@
 //! `server::run(listener, shutdown)`), so tests bind `127.0.0.1:0`; [`serve_main`] is the
 //! blocking entry point of the CLI's `serve` subcommand.
 
+pub mod body;
 pub mod config;
+pub mod conn;
 pub mod errors;
 pub mod grpc;
 pub mod rest;
@@ -37,8 +41,9 @@ pub mod proto {
 use std::future::Future;
 
 use tokio::net::TcpListener;
+use tokio::time::Instant;
 
-pub use config::ServeConfig;
+pub use config::{ConfigError, ServeConfig};
 pub use errors::ServiceError;
 pub use service::AppState;
 
@@ -53,6 +58,9 @@ pub enum ServeError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// The configuration cannot work.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
     /// The async runtime could not start.
     #[error("cannot start the async runtime: {0}")]
     Runtime(std::io::Error),
@@ -67,7 +75,8 @@ pub enum ServeError {
 }
 
 /// Serve REST on `http` and gRPC on `grpc` until `shutdown` resolves, then stop accepting,
-/// let in-flight requests (and their jobs) finish, and return.
+/// let in-flight requests (and their jobs) finish, and return: within the drain timeout
+/// whatever clients do.
 pub async fn run(
     http: TcpListener,
     grpc: TcpListener,
@@ -85,22 +94,46 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     let drain = shutdown::Drain::new();
-    let trigger = drain.clone();
-    let drain_state = state.clone();
-    tokio::spawn(async move {
-        shutdown.await;
-        tracing::info!("shutdown requested: draining in-flight requests");
-        drain_state.set_draining();
-        trigger.start();
-    });
+    let drain_timeout = state.config().drain_timeout();
+    let clock = {
+        let (drain, state) = (drain.clone(), state.clone());
+        tokio::spawn(async move {
+            shutdown.await;
+            tracing::info!(
+                drain_timeout_s = drain_timeout.as_secs(),
+                "shutdown requested: draining in-flight requests"
+            );
+            state.set_draining();
+            drain.start(drain_timeout);
+            tokio::time::sleep(drain_timeout).await;
+            tracing::warn!("drain timeout: closing the connections still open");
+            drain.expire();
+        })
+    };
 
-    let rest = rest::serve(state.clone(), http, drain.signal());
-    let grpc = grpc::serve(state.clone(), grpc, drain.signal());
-    let (rest, grpc) = tokio::join!(rest, grpc);
+    let rest = rest::serve(state.clone(), http, drain.clone());
+    let grpc = grpc::serve(state.clone(), grpc, drain.clone());
+    let servers = async { tokio::join!(rest, grpc) };
+    // Each server closes its own connections when the drain expires; this is the backstop.
+    let (rest, grpc) = tokio::select! {
+        results = servers => results,
+        () = drain.expired() => (Ok(()), Ok(())),
+    };
+    clock.abort();
     state.set_draining();
+    // Every request has been answered, so only the jobs of clients that went away can still
+    // be running: wait for them for what is left of the drain, not longer.
+    let left = drain.deadline().map_or(drain_timeout, |d| {
+        d.saturating_duration_since(Instant::now())
+    });
     let pool_state = state.clone();
-    // Every request has been answered, so the queue is empty: this only joins idle threads.
-    let _ = tokio::task::spawn_blocking(move || pool_state.pool().join()).await;
+    let joined = tokio::task::spawn_blocking(move || pool_state.pool().join_within(left)).await;
+    if !matches!(joined, Ok(true)) {
+        tracing::warn!(
+            running = state.pool().running(),
+            "drain timeout: leaving the jobs still running"
+        );
+    }
     tracing::info!("drained; bye");
     rest?;
     grpc?;
@@ -110,12 +143,13 @@ pub async fn serve(
 /// The CLI's `raceline serve`: start logging, bind both listeners, serve until SIGTERM or
 /// Ctrl-C, drain, return. Blocks the calling thread (it builds its own tokio runtime).
 pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
+    config.check()?;
     telemetry::init_tracing(config.json_logs);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .map_err(ServeError::Runtime)?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         let http = TcpListener::bind(&config.http)
             .await
             .map_err(|source| ServeError::Bind {
@@ -136,5 +170,8 @@ pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
             "raceline serving"
         );
         run(http, grpc, config, shutdown::terminate_signal()).await
-    })
+    });
+    // The drain is over (or its deadline passed): wait for no task left behind.
+    runtime.shutdown_background();
+    served
 }

@@ -16,7 +16,6 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use axum::serve::ListenerExt;
 use axum::Router;
 use bytes::Bytes;
 use http_body_util::BodyExt;
@@ -24,8 +23,11 @@ use serde::Deserialize;
 use serde_json::{Map, Value};
 use tokio::net::TcpListener;
 
+use super::body::BodyError;
+use super::conn;
 use super::errors::ServiceError;
 use super::service::{AppState, Include, Output, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::shutdown::Drain;
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
@@ -91,22 +93,34 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// Serve the router on `listener` until `signal`, then finish in-flight requests.
-pub async fn serve(
-    state: AppState,
-    listener: TcpListener,
-    signal: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), ServeError> {
-    let listener = listener.tap_io(|tcp| {
-        let _ = tcp.set_nodelay(true);
-    });
-    axum::serve(listener, router(state))
-        .with_graceful_shutdown(signal)
-        .await
-        .map_err(|e| ServeError::Server {
-            server: "http",
-            message: e.to_string(),
-        })
+/// Serve the router on `listener` until the drain starts, then finish in-flight requests
+/// until it expires. Connection limits and timeouts: [`super::conn`].
+pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Result<(), ServeError> {
+    let over_cap = ServiceError::TooManyConnections {
+        limit: state.config().max_connections,
+        retry_after_s: 1,
+    };
+    let refusal = raw_error_response(&over_cap);
+    conn::serve_http1(listener, router(state.clone()), &state, drain, refusal).await;
+    Ok(())
+}
+
+/// `error`'s answer as bytes on the wire, for a connection that is closed before any request
+/// is read (over `--max-connections`).
+fn raw_error_response(error: &ServiceError) -> Bytes {
+    let status = status_of(error);
+    let body = error_body(error).to_string();
+    let mut head = format!(
+        "HTTP/1.1 {} {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\n",
+        status.as_u16(),
+        status.canonical_reason().unwrap_or(""),
+        body.len()
+    );
+    if let Some(retry_after_s) = error.retry_after_s() {
+        head.push_str(&format!("retry-after: {retry_after_s}\r\n"));
+    }
+    head.push_str("connection: close\r\n\r\n");
+    Bytes::from(head + &body)
 }
 
 /// The adapter's one mapping from errors to HTTP statuses.
@@ -118,32 +132,39 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
             Error::Solver { .. } => StatusCode::SERVICE_UNAVAILABLE,
             Error::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
         },
-        ServiceError::Overloaded { .. } | ServiceError::ShuttingDown => {
-            StatusCode::SERVICE_UNAVAILABLE
-        }
+        ServiceError::Overloaded { .. }
+        | ServiceError::ShuttingDown
+        | ServiceError::BufferFull { .. }
+        | ServiceError::TooManyConnections { .. } => StatusCode::SERVICE_UNAVAILABLE,
         ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        ServiceError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
         ServiceError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         ServiceError::Internal => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
-/// `{error: {code, message, field}}` with the mapped status (and `Retry-After` when busy).
+/// `{error: {code, message, field}}` with the mapped status, `Retry-After` when waiting
+/// helps, and `Connection: close` when the request body was left unread.
 pub fn error_response(error: &ServiceError) -> Response {
-    let body = serde_json::json!({
-        "error": { "code": error.code(), "message": error.to_string(), "field": error.field() }
-    });
-    let mut response = (status_of(error), axum::Json(body)).into_response();
-    if let ServiceError::Overloaded { retry_after_s, .. } = error {
+    let mut response = (status_of(error), axum::Json(error_body(error))).into_response();
+    if let Some(retry_after_s) = error.retry_after_s() {
         response
             .headers_mut()
-            .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+            .insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
     }
-    if matches!(error, ServiceError::ShuttingDown) {
+    if error.closes_connection() {
         response
             .headers_mut()
-            .insert(header::RETRY_AFTER, HeaderValue::from(1u64));
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
     }
     response
+}
+
+/// `{error: {code, message, field}}`.
+fn error_body(error: &ServiceError) -> Value {
+    serde_json::json!({
+        "error": { "code": error.code(), "message": error.to_string(), "field": error.field() }
+    })
 }
 
 fn document_response(body: Bytes, lookup: Lookup, track_hash: &str) -> Response {
@@ -385,12 +406,7 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<Byte
     let mut kept = Vec::new();
     let mut total: usize = 0;
     while let Some(frame) = body.frame().await {
-        let frame = frame.map_err(|e| {
-            ServiceError::Core(Error::invalid(
-                "body",
-                format!("could not read the request body: {e}"),
-            ))
-        })?;
+        let frame = frame.map_err(body_error)?;
         let Ok(data) = frame.into_data() else {
             continue;
         };
@@ -405,6 +421,24 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<Byte
         return Err(too_large);
     }
     Ok(Bytes::from(kept))
+}
+
+/// What a failed read of a body under [`super::body`]'s limits answers: the limit's own error
+/// (408, 503), or a 400 when the client sent a broken body.
+fn body_error(error: axum::Error) -> ServiceError {
+    let unreadable = |e: &dyn std::fmt::Display| {
+        ServiceError::Core(Error::invalid(
+            "body",
+            format!("could not read the request body: {e}"),
+        ))
+    };
+    match error.into_inner().downcast::<BodyError>() {
+        Ok(refused) => match *refused {
+            BodyError::Refused(e) => e,
+            BodyError::Transport(e) => unreadable(&e),
+        },
+        Err(other) => unreadable(&other),
+    }
 }
 
 /// Which picture `POST /v1/optimize` should return instead of the document.
@@ -830,6 +864,21 @@ mod tests {
                 503,
             ),
             (ServiceError::PayloadTooLarge { limit_bytes: 1 }, 413),
+            (ServiceError::BodyTimeout { timeout_s: 1 }, 408),
+            (
+                ServiceError::BufferFull {
+                    budget_bytes: 1,
+                    retry_after_s: 1,
+                },
+                503,
+            ),
+            (
+                ServiceError::TooManyConnections {
+                    limit: 1,
+                    retry_after_s: 1,
+                },
+                503,
+            ),
             (ServiceError::Internal, 500),
         ];
         for (e, status) in cases {

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use prost::Message;
+use tokio::sync::Semaphore;
 
 use super::config::ServeConfig;
 use super::errors::ServiceError;
@@ -279,6 +280,10 @@ struct Inner {
     max_body_bytes: usize,
     draining: AtomicBool,
     pipeline_runs: AtomicU64,
+    /// One permit per request body byte that may be buffered at once (`--max-buffered-mb`),
+    /// shared by both wires ([`super::body`]).
+    body_budget: Arc<Semaphore>,
+    config: ServeConfig,
 }
 
 impl AppState {
@@ -293,8 +298,33 @@ impl AppState {
                 max_body_bytes: config.max_body_bytes(),
                 draining: AtomicBool::new(false),
                 pipeline_runs: AtomicU64::new(0),
+                body_budget: Arc::new(Semaphore::new(
+                    config.max_buffered_bytes().min(Semaphore::MAX_PERMITS),
+                )),
+                config: config.clone(),
             }),
         }
+    }
+
+    /// The configuration the state was built with (the servers read their connection limits
+    /// and timeouts from it).
+    pub fn config(&self) -> &ServeConfig {
+        &self.inner.config
+    }
+
+    /// The buffered-bytes budget: one permit per byte.
+    pub(crate) fn body_budget(&self) -> &Arc<Semaphore> {
+        &self.inner.body_budget
+    }
+
+    /// Request body bytes being buffered now, over all requests.
+    pub fn buffered_bytes(&self) -> usize {
+        let budget = self
+            .inner
+            .config
+            .max_buffered_bytes()
+            .min(Semaphore::MAX_PERMITS);
+        budget.saturating_sub(self.inner.body_budget.available_permits())
     }
 
     /// The worker pool (tests occupy it to provoke a full queue).

@@ -11,6 +11,10 @@
 //! | `raceline_queue_depth`, `raceline_jobs_running` | gauge | |
 //! | `raceline_jobs_rejected_total` | counter | |
 //! | `raceline_solver_duration_seconds` | histogram | |
+//! | `raceline_connections_open` | gauge | `api` |
+//! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
+//! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`) |
+//! | `raceline_request_bytes_buffered` | gauge | |
 
 use std::sync::OnceLock;
 
@@ -82,6 +86,23 @@ fn describe() {
         "raceline_jobs_rejected_total",
         "Jobs refused because the queue was full."
     );
+    metrics::describe_gauge!(
+        "raceline_connections_open",
+        "Open connections, by api (each listener holds at most --max-connections)."
+    );
+    metrics::describe_counter!(
+        "raceline_connections_refused_total",
+        "Connections closed at once because their listener was at --max-connections."
+    );
+    metrics::describe_counter!(
+        "raceline_connections_closed_total",
+        "Connections the server closed, by api and reason (a timeout or the drain)."
+    );
+    metrics::describe_gauge!(
+        "raceline_request_bytes_buffered",
+        metrics::Unit::Bytes,
+        "Request body bytes being buffered now (at most --max-buffered-mb)."
+    );
     metrics::describe_histogram!(
         "raceline_solver_duration_seconds",
         metrics::Unit::Seconds,
@@ -103,6 +124,7 @@ pub fn render(state: &AppState) -> String {
     metrics::gauge!("raceline_cache_bytes").set(bytes as f64);
     metrics::gauge!("raceline_queue_depth").set(state.pool().queued() as f64);
     metrics::gauge!("raceline_jobs_running").set(state.pool().running() as f64);
+    metrics::gauge!("raceline_request_bytes_buffered").set(state.buffered_bytes() as f64);
     handle.run_upkeep();
     handle.render()
 }

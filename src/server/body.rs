@@ -1,0 +1,311 @@
+//! Request bodies under the limits both wires share, enforced as the bytes arrive:
+//!
+//! - the body deadline (`--body-timeout-s`, counted from the request head, not per read, so a
+//!   body trickled a byte at a time cannot hold a connection either): past it,
+//!   [`ServiceError::BodyTimeout`] (408 / `DEADLINE_EXCEEDED`);
+//! - the buffered-bytes budget (`--max-buffered-mb` over all requests at once, one semaphore
+//!   permit per byte, taken with `try_acquire` as each chunk arrives and given back when the
+//!   request is done): exhausted, [`ServiceError::BufferFull`] (503 + `Retry-After` /
+//!   `RESOURCE_EXHAUSTED`), so a few hundred unfinished uploads cannot exhaust memory;
+//! - the drain: a body still arriving when it starts is [`ServiceError::ShuttingDown`] at
+//!   once (its request could not start a job any more).
+//!
+//! `BodyLimits::wrap` puts an incoming body under them; REST's `read_body` and gRPC's
+//! decoder see a refusal as an error of the body (`BodyError`).
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::task::{ready, Context, Poll};
+
+use bytes::Bytes;
+use http_body::{Body, Frame, SizeHint};
+use http_body_util::BodyExt as _;
+use tokio::sync::Semaphore;
+use tokio::time::Sleep;
+
+use super::errors::ServiceError;
+use super::service::AppState;
+use super::shutdown::{Drain, Signal};
+
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Why a body could not be read: refused by a limit, or the transport failed (the client
+/// went away, a protocol error).
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum BodyError {
+    /// Refused by the body deadline, the budget or the drain.
+    #[error(transparent)]
+    Refused(ServiceError),
+    /// The connection failed.
+    #[error(transparent)]
+    Transport(BoxError),
+}
+
+/// The shared limits, built once per server from the [`AppState`].
+#[derive(Debug, Clone)]
+pub(crate) struct BodyLimits {
+    timeout_s: u64,
+    /// Bytes past this are dropped by the reader, not buffered, so they are not charged.
+    max_body_bytes: usize,
+    budget: Arc<Semaphore>,
+    budget_bytes: usize,
+    drain: Drain,
+}
+
+impl BodyLimits {
+    /// The limits of `state`'s configuration, refusing bodies once `drain` starts.
+    pub(crate) fn new(state: &AppState, drain: Drain) -> BodyLimits {
+        let config = state.config();
+        BodyLimits {
+            timeout_s: config.body_timeout_s,
+            max_body_bytes: config.max_body_bytes(),
+            budget: Arc::clone(state.body_budget()),
+            budget_bytes: config.max_buffered_bytes(),
+            drain,
+        }
+    }
+
+    /// `body` under the limits, its deadline starting now, and the request's [`Charge`]: the
+    /// budget taken by the bytes received, given back when both the body and the charge are
+    /// dropped (the caller holds it until the request is done).
+    pub(crate) fn wrap<B>(&self, body: B) -> (LimitedBody<B>, Arc<Charge>) {
+        let charge = Arc::new(Charge {
+            budget: Arc::clone(&self.budget),
+            held: AtomicUsize::new(0),
+        });
+        let limited = LimitedBody {
+            inner: body,
+            deadline: Box::pin(tokio::time::sleep(std::time::Duration::from_secs(
+                self.timeout_s,
+            ))),
+            timeout_s: self.timeout_s,
+            draining: self.drain.started_signal(),
+            charge: Arc::clone(&charge),
+            chargeable: self.max_body_bytes,
+            budget_bytes: self.budget_bytes,
+        };
+        (limited, charge)
+    }
+}
+
+/// The budget one request holds; released on drop.
+#[derive(Debug)]
+pub(crate) struct Charge {
+    budget: Arc<Semaphore>,
+    held: AtomicUsize,
+}
+
+impl Charge {
+    /// Take `n` more bytes of the budget, or `false` if it is exhausted.
+    fn take(&self, n: usize) -> bool {
+        let Ok(n32) = u32::try_from(n) else {
+            return false;
+        };
+        match self.budget.try_acquire_many(n32) {
+            Ok(permit) => {
+                permit.forget();
+                self.held.fetch_add(n, Ordering::Relaxed);
+                true
+            }
+            Err(_) => false,
+        }
+    }
+}
+
+impl Drop for Charge {
+    fn drop(&mut self) {
+        let held = *self.held.get_mut();
+        if held > 0 {
+            self.budget.add_permits(held);
+        }
+    }
+}
+
+/// A request body under [`BodyLimits`].
+pub(crate) struct LimitedBody<B> {
+    inner: B,
+    deadline: Pin<Box<Sleep>>,
+    timeout_s: u64,
+    draining: Signal,
+    charge: Arc<Charge>,
+    chargeable: usize,
+    budget_bytes: usize,
+}
+
+impl<B> LimitedBody<B> {
+    fn refuse(error: ServiceError) -> Poll<Option<Result<Frame<Bytes>, BodyError>>> {
+        Poll::Ready(Some(Err(BodyError::Refused(error))))
+    }
+}
+
+impl<B> Body for LimitedBody<B>
+where
+    B: Body<Data = Bytes> + Unpin,
+    B::Error: Into<BoxError>,
+{
+    type Data = Bytes;
+    type Error = BodyError;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, BodyError>>> {
+        let this = &mut *self;
+        if this.draining.poll_fired(cx) {
+            return Self::refuse(ServiceError::ShuttingDown);
+        }
+        // Checked before every read, so a steady trickle cannot outlast it either.
+        if this.deadline.as_mut().poll(cx).is_ready() {
+            return Self::refuse(ServiceError::BodyTimeout {
+                timeout_s: this.timeout_s,
+            });
+        }
+        let frame = match ready!(Pin::new(&mut this.inner).poll_frame(cx)) {
+            None => return Poll::Ready(None),
+            Some(Err(e)) => return Poll::Ready(Some(Err(BodyError::Transport(e.into())))),
+            Some(Ok(frame)) => frame,
+        };
+        if let Some(data) = frame.data_ref() {
+            let n = data.len().min(this.chargeable);
+            if n > 0 {
+                if !this.charge.take(n) {
+                    return Self::refuse(ServiceError::BufferFull {
+                        budget_bytes: this.budget_bytes,
+                        retry_after_s: 1,
+                    });
+                }
+                this.chargeable -= n;
+            }
+        }
+        Poll::Ready(Some(Ok(frame)))
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+impl BodyError {
+    /// The gRPC status a failed read ends the call with: the limit's own status, or what
+    /// tonic makes of a transport error.
+    fn into_status(self) -> tonic::Status {
+        match self {
+            BodyError::Refused(e) => super::grpc::status_of(&e),
+            BodyError::Transport(e) => tonic::Status::from_error(e),
+        }
+    }
+}
+
+/// [`BodyLimits`] for gRPC: a tower layer over tonic's routes that puts each call's request
+/// body under the limits and holds its [`Charge`] until the call has its response.
+#[derive(Debug, Clone)]
+pub(crate) struct GrpcBodyLimitsLayer(pub(crate) BodyLimits);
+
+impl<S> tower::Layer<S> for GrpcBodyLimitsLayer {
+    type Service = GrpcBodyLimits<S>;
+
+    fn layer(&self, inner: S) -> GrpcBodyLimits<S> {
+        GrpcBodyLimits {
+            inner,
+            limits: self.0.clone(),
+        }
+    }
+}
+
+/// The service of [`GrpcBodyLimitsLayer`].
+#[derive(Debug, Clone)]
+pub(crate) struct GrpcBodyLimits<S> {
+    inner: S,
+    limits: BodyLimits,
+}
+
+type GrpcRequest = axum::http::Request<tonic::body::Body>;
+
+impl<S> tower::Service<GrpcRequest> for GrpcBodyLimits<S>
+where
+    S: tower::Service<GrpcRequest>,
+    S::Future: Send + 'static,
+{
+    type Response = S::Response;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<S::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: GrpcRequest) -> Self::Future {
+        let (parts, body) = request.into_parts();
+        let (limited, charge) = self.limits.wrap(body);
+        let body = tonic::body::Body::new(limited.map_err(BodyError::into_status));
+        let response = self
+            .inner
+            .call(axum::http::Request::from_parts(parts, body));
+        Box::pin(async move {
+            let response = response.await;
+            drop(charge);
+            response
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::ServeConfig;
+    use http_body_util::{BodyExt, Full, StreamBody};
+
+    fn limits(max_buffered_mb: usize) -> (AppState, BodyLimits) {
+        let state = AppState::new(&ServeConfig {
+            workers: 1,
+            max_body_mb: 1,
+            max_buffered_mb,
+            body_timeout_s: 1,
+            ..ServeConfig::default()
+        });
+        let limits = BodyLimits::new(&state, Drain::new());
+        (state, limits)
+    }
+
+    #[tokio::test]
+    async fn the_budget_is_held_until_the_charge_and_the_body_are_dropped() {
+        let (state, limits) = limits(1);
+        let (body, charge) = limits.wrap(Full::new(Bytes::from(vec![7u8; 1000])));
+        let bytes = body.collect().await.unwrap().to_bytes();
+        assert_eq!(bytes.len(), 1000);
+        assert_eq!(state.buffered_bytes(), 1000);
+        drop(charge);
+        assert_eq!(state.buffered_bytes(), 0);
+    }
+
+    #[tokio::test]
+    async fn an_exhausted_budget_refuses_the_chunk_that_does_not_fit() {
+        let (_state, limits) = limits(1);
+        let (first, _held) = limits.wrap(Full::new(Bytes::from(vec![0u8; (1 << 20) - 10])));
+        first.collect().await.unwrap();
+        let (second, _charge) = limits.wrap(Full::new(Bytes::from(vec![0u8; 11])));
+        match second.collect().await {
+            Err(BodyError::Refused(ServiceError::BufferFull { .. })) => {}
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_stalled_body_is_refused_at_the_deadline() {
+        let (_state, limits) = limits(1);
+        let stalled = StreamBody::new(tokio_stream::pending::<Result<Frame<Bytes>, BoxError>>());
+        let (body, _charge) = limits.wrap(stalled);
+        match body.collect().await {
+            Err(BodyError::Refused(ServiceError::BodyTimeout { timeout_s })) => {
+                assert_eq!(timeout_s, 1);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
