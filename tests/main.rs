@@ -9,15 +9,19 @@
 //! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 //! - `harness`: a `raceline serve` under test on 127.0.0.1:0 and its small clients (shared by
-//!   the end-to-end modules).
+//!   `service` and `hostile`).
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
+//! - `hostile`: careless or hostile clients: partial heads, stalled bodies, idle and
+//!   half-open connections, the connection cap, the buffered-bytes budget, a missing HTTP/2
+//!   preface, and a drain that ends while they hold on.
 
 mod it {
     pub mod cli;
     pub mod features;
     pub mod fixtures;
     pub mod harness;
+    pub mod hostile;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;

@@ -1,0 +1,573 @@
+//! `raceline serve` against careless or hostile clients, on real listeners on 127.0.0.1:0:
+//! partial request heads, stalled bodies, idle and half-open connections, more connections
+//! than the cap, uploads beyond the buffered-bytes budget, a missing HTTP/2 preface, and a
+//! drain (in process and of the real binary on SIGTERM) that ends while clients hold on.
+//!
+//! Timeouts are configured short (1–4 s) so the tests run fast, and every wait is bounded by
+//! a tokio timeout: a server that never closes a connection fails the test at [`BOUND`]
+//! instead of hanging. No performance threshold is asserted; a bound is only ever "closed
+//! by the server well after its timeout could fire", never "fast enough".
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use hyper::StatusCode;
+use raceline::server::ServeConfig;
+use serde_json::Value;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+
+use super::harness::{
+    get, hold_workers, optimize_body, post_json, post_owned, start, track_points, until, Server,
+};
+
+/// How long any wait may take before the test fails: far beyond every timeout configured
+/// here, so reaching it means the server did not act, not that it was slow.
+const BOUND: Duration = Duration::from_secs(20);
+
+/// A head that never ends (no blank line).
+const PARTIAL_HEAD: &[u8] =
+    b"POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\n";
+
+/// The HTTP/2 client preface and an empty SETTINGS frame: a handshake, then silence.
+const H2_HANDSHAKE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00";
+
+/// Every timeout long, so that a test shortens only the one it is about.
+fn patient(workers: usize) -> ServeConfig {
+    ServeConfig {
+        workers,
+        queue: 2,
+        header_timeout_s: 60,
+        body_timeout_s: 60,
+        idle_timeout_s: 60,
+        grpc_handshake_timeout_s: 60,
+        drain_timeout_s: 60,
+        ..ServeConfig::default()
+    }
+}
+
+/// `future`, or a failure naming `what` after [`BOUND`].
+async fn bounded<T>(what: &str, future: impl Future<Output = T>) -> T {
+    tokio::time::timeout(BOUND, future)
+        .await
+        .unwrap_or_else(|_| panic!("{what}: nothing happened within {BOUND:?}"))
+}
+
+async fn connect(addr: SocketAddr) -> TcpStream {
+    bounded("connect", TcpStream::connect(addr)).await.unwrap()
+}
+
+/// Read until the server closes the connection (EOF or reset); what it sent before.
+async fn read_until_closed(stream: &mut TcpStream, what: &str) -> Vec<u8> {
+    bounded(what, async {
+        let mut received = Vec::new();
+        let mut buf = [0u8; 4096];
+        loop {
+            match stream.read(&mut buf).await {
+                Ok(0) | Err(_) => return received,
+                Ok(n) => received.extend_from_slice(&buf[..n]),
+            }
+        }
+    })
+    .await
+}
+
+/// One HTTP/1.1 response (head and `content-length` body) from a kept-alive connection.
+async fn read_response(stream: &mut TcpStream) -> (String, String) {
+    bounded("a response", async {
+        let mut received = Vec::new();
+        let mut buf = [0u8; 4096];
+        loop {
+            let text = String::from_utf8_lossy(&received).to_string();
+            if let Some(end) = text.find("\r\n\r\n") {
+                let head = text[..end].to_ascii_lowercase();
+                let length: usize = head
+                    .lines()
+                    .find_map(|l| l.strip_prefix("content-length: "))
+                    .map_or(0, |v| v.trim().parse().unwrap());
+                if received.len() >= end + 4 + length {
+                    return (head, text[end + 4..end + 4 + length].to_string());
+                }
+            }
+            let n = stream.read(&mut buf).await.unwrap();
+            assert!(n > 0, "closed mid-response: {text:?}");
+            received.extend_from_slice(&buf[..n]);
+        }
+    })
+    .await
+}
+
+/// The gRPC health service's status for the whole server, over a fresh connection (retried
+/// while the listener refuses it: a freed slot is given back just after its socket closes).
+async fn grpc_health(addr: SocketAddr) -> i32 {
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::HealthCheckRequest;
+    bounded("gRPC health", async {
+        loop {
+            let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"));
+            if let Ok(channel) = endpoint.unwrap().connect().await {
+                let check = HealthClient::new(channel)
+                    .check(HealthCheckRequest {
+                        service: String::new(),
+                    })
+                    .await;
+                if let Ok(reply) = check {
+                    return reply.into_inner().status;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await
+}
+
+/// `GET /healthz`'s status over a fresh connection, `None` if the connection was reset.
+async fn healthz_status(addr: SocketAddr) -> Option<u16> {
+    let mut stream = connect(addr).await;
+    stream
+        .write_all(b"GET /healthz HTTP/1.1\r\nhost: raceline\r\nconnection: close\r\n\r\n")
+        .await
+        .ok()?;
+    let answer = read_until_closed(&mut stream, "/healthz").await;
+    String::from_utf8_lossy(&answer)
+        .strip_prefix("HTTP/1.1 ")?
+        .get(..3)?
+        .parse()
+        .ok()
+}
+
+const SERVING: i32 = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+
+fn error_code(body: &str) -> String {
+    let value: Value = serde_json::from_str(body).unwrap_or_else(|e| panic!("{e}: {body:?}"));
+    value["error"]["code"].as_str().unwrap_or("").to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn partial_headers_are_closed_after_the_header_timeout() {
+    let s = start(ServeConfig {
+        header_timeout_s: 1,
+        ..patient(1)
+    })
+    .await;
+    let mut slow = connect(s.http).await;
+    slow.write_all(PARTIAL_HEAD).await.unwrap();
+    let sent = read_until_closed(&mut slow, "closing a partial head").await;
+    assert!(sent.is_empty(), "{:?}", String::from_utf8_lossy(&sent));
+    // A connection that sends nothing at all is held no longer.
+    let mut silent = connect(s.http).await;
+    read_until_closed(&mut silent, "closing a silent connection").await;
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_body_gets_408_after_the_body_timeout() {
+    let s = start(ServeConfig {
+        body_timeout_s: 1,
+        ..patient(1)
+    })
+    .await;
+    let mut stalled = connect(s.http).await;
+    stalled
+        .write_all(b"POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\ncontent-length: 1000\r\n\r\n{\"track\": ")
+        .await
+        .unwrap();
+    let answer = read_until_closed(&mut stalled, "answering a stalled body").await;
+    let answer = String::from_utf8_lossy(&answer).to_string();
+    let (head, body) = answer.split_once("\r\n\r\n").unwrap();
+    assert!(head.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(
+        head.to_ascii_lowercase().contains("connection: close"),
+        "{answer}"
+    );
+    assert_eq!(error_code(body), "body_timeout");
+    assert_eq!(s.state.buffered_bytes(), 0, "the budget is given back");
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_keep_alive_connection_is_closed_after_the_idle_timeout_not_the_header_timeout() {
+    let s = start(ServeConfig {
+        header_timeout_s: 1,
+        idle_timeout_s: 4,
+        ..patient(1)
+    })
+    .await;
+    let healthz = b"GET /healthz HTTP/1.1\r\nhost: raceline\r\n\r\n";
+    let mut kept = connect(s.http).await;
+    kept.write_all(healthz).await.unwrap();
+    assert!(read_response(&mut kept).await.0.starts_with("http/1.1 200"));
+    // Idle past the header timeout, within the idle timeout: still open for the next request.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    kept.write_all(healthz).await.unwrap();
+    assert!(read_response(&mut kept).await.0.starts_with("http/1.1 200"));
+    let sent = read_until_closed(&mut kept, "closing an idle connection").await;
+    assert!(sent.is_empty(), "{:?}", String::from_utf8_lossy(&sent));
+    s.stop().await;
+}
+
+/// `n` REST connections that send nothing, each holding a slot under the cap.
+async fn hold_connections(addr: SocketAddr, n: usize) -> Vec<TcpStream> {
+    let mut held = Vec::new();
+    for _ in 0..n {
+        held.push(connect(addr).await);
+    }
+    held
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn beyond_the_rest_connection_cap_new_connections_get_503_and_close_while_grpc_answers() {
+    let s = start(ServeConfig {
+        max_connections: 4,
+        header_timeout_s: 3,
+        ..patient(1)
+    })
+    .await;
+    let mut held = hold_connections(s.http, 4).await;
+    // The fifth is answered and closed as it is accepted, long before any timeout: only the
+    // cap writes this answer.
+    let mut fifth = connect(s.http).await;
+    let answer = read_until_closed(&mut fifth, "refusing a connection over the cap").await;
+    let answer = String::from_utf8_lossy(&answer).to_string();
+    let (head, body) = answer.split_once("\r\n\r\n").unwrap();
+    assert!(head.starts_with("HTTP/1.1 503"), "{answer}");
+    assert!(head.contains("retry-after: 1"), "{answer}");
+    assert_eq!(error_code(body), "too_many_connections");
+    assert_eq!(
+        grpc_health(s.grpc).await,
+        SERVING,
+        "the gRPC listener has its own cap"
+    );
+    // The held connections time out, and their slots come back.
+    for h in &mut held {
+        read_until_closed(h, "closing a held connection").await;
+    }
+    bounded("/healthz answering again", async {
+        while healthz_status(s.http).await != Some(200) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await;
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn beyond_the_grpc_connection_cap_new_connections_close_at_once_while_rest_answers() {
+    let s = start(ServeConfig {
+        max_connections: 3,
+        grpc_handshake_timeout_s: 3,
+        ..patient(1)
+    })
+    .await;
+    let mut held = hold_connections(s.grpc, 3).await;
+    let mut fourth = connect(s.grpc).await;
+    fourth.write_all(H2_HANDSHAKE).await.unwrap();
+    let sent = read_until_closed(&mut fourth, "refusing a connection over the cap").await;
+    assert!(sent.is_empty(), "closed before any HTTP/2 frame: {sent:?}");
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    for h in &mut held {
+        read_until_closed(h, "closing a held connection").await;
+    }
+    assert_eq!(grpc_health(s.grpc).await, SERVING);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_buffered_bytes_budget_refuses_new_uploads_with_retry_after_while_one_holds_it() {
+    let s = start(ServeConfig {
+        max_body_mb: 1,
+        max_buffered_mb: 1,
+        ..patient(1)
+    })
+    .await;
+    // One upload holds all of the budget but a byte, and stalls.
+    let budget = 1 << 20;
+    let mut holder = connect(s.http).await;
+    let head = format!("POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\ncontent-length: {budget}\r\n\r\n");
+    holder.write_all(head.as_bytes()).await.unwrap();
+    holder.write_all(&vec![b' '; budget - 1]).await.unwrap();
+    until(|| s.state.buffered_bytes() == budget - 1).await;
+
+    let refused = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(refused.headers["retry-after"], "1");
+    assert_eq!(refused.json()["error"]["code"], "buffer_full");
+    let status = s
+        .grpc_client()
+        .await
+        .optimize(raceline::server::proto::OptimizeRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(status.metadata().get("retry-after").unwrap(), "1");
+
+    // The holder finishes (an empty JSON document: a 400); the budget is free again.
+    holder.write_all(b" ").await.unwrap();
+    let (head, _) = read_response(&mut holder).await;
+    assert!(head.starts_with("http/1.1 400"), "{head}");
+    until(|| s.state.buffered_bytes() == 0).await;
+    let served = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(served.status, StatusCode::OK);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_connection_that_never_sends_the_http2_preface_is_closed_after_the_handshake_timeout(
+) {
+    let s = start(ServeConfig {
+        grpc_handshake_timeout_s: 1,
+        ..patient(1)
+    })
+    .await;
+    let mut silent = connect(s.grpc).await;
+    let mut half = connect(s.grpc).await;
+    half.write_all(&H2_HANDSHAKE[..10]).await.unwrap();
+    read_until_closed(&mut silent, "closing a connection without a preface").await;
+    read_until_closed(&mut half, "closing a connection with half a preface").await;
+    assert_eq!(grpc_health(s.grpc).await, SERVING);
+    s.stop().await;
+}
+
+/// The hostile clients of the drain tests, each holding a connection its own way.
+struct Hostile {
+    partial_head: TcpStream,
+    stalled_body: TcpStream,
+    no_preface: TcpStream,
+    /// Shook hands, then answers nothing (not the GOAWAY's ping either).
+    silent_h2: TcpStream,
+}
+
+async fn hostile_clients(http: SocketAddr, grpc: SocketAddr) -> Hostile {
+    let mut partial_head = connect(http).await;
+    partial_head.write_all(PARTIAL_HEAD).await.unwrap();
+    let mut stalled_body = connect(http).await;
+    stalled_body
+        .write_all(b"POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-length: 100\r\n\r\n{")
+        .await
+        .unwrap();
+    let no_preface = connect(grpc).await;
+    let mut silent_h2 = connect(grpc).await;
+    silent_h2.write_all(H2_HANDSHAKE).await.unwrap();
+    Hostile {
+        partial_head,
+        stalled_body,
+        no_preface,
+        silent_h2,
+    }
+}
+
+impl Hostile {
+    /// Every one of them has been disconnected by the server, the stalled body with a 503
+    /// `shutting_down`.
+    async fn all_closed(mut self) {
+        read_until_closed(&mut self.partial_head, "closing the partial head").await;
+        let answer = read_until_closed(&mut self.stalled_body, "closing the stalled body").await;
+        let answer = String::from_utf8_lossy(&answer);
+        assert!(
+            answer.starts_with("HTTP/1.1 503") && answer.contains("shutting_down"),
+            "{answer}"
+        );
+        read_until_closed(&mut self.no_preface, "closing the missing preface").await;
+        read_until_closed(&mut self.silent_h2, "closing the silent HTTP/2 client").await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_drain_ends_while_hostile_clients_hold_on_and_the_job_in_flight_gets_its_200() {
+    // Every client timeout is 60 s: only the drain can free these connections in time.
+    let mut s: Server = start(ServeConfig {
+        drain_timeout_s: 3,
+        ..patient(1)
+    })
+    .await;
+    let gate = hold_workers(&s.state, 1).await;
+    let in_flight = tokio::spawn(post_owned(s.http, "/v1/optimize", optimize_body()));
+    until(|| s.state.pool().queued() == 1).await;
+    // The in-flight request holds its body's bytes until it is answered; the stalled body's
+    // first byte comes on top once its request is under way.
+    let in_flight_bytes = s.state.buffered_bytes();
+    let hostile = hostile_clients(s.http, s.grpc).await;
+    until(|| s.state.buffered_bytes() > in_flight_bytes).await;
+
+    let _ = s.stop.take().unwrap().send(());
+    until(|| s.state.is_draining()).await;
+    gate.release().await;
+    let reply = bounded("the in-flight job's answer", in_flight)
+        .await
+        .unwrap();
+    assert_eq!(reply.status, StatusCode::OK, "{:?}", reply.body);
+    bounded("the drain", s.task).await.unwrap().unwrap();
+    hostile.all_closed().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_the_drain_timeout_requests_whose_jobs_are_stuck_are_cut_and_serve_returns() {
+    let mut s: Server = start(ServeConfig {
+        drain_timeout_s: 2,
+        ..patient(1)
+    })
+    .await;
+    // The only worker never finishes during the drain; a REST and a gRPC request wait on it.
+    let gate = hold_workers(&s.state, 1).await;
+    let rest = tokio::spawn(async move {
+        let mut stream = connect(s.http).await;
+        let body = serde_json::to_vec(&optimize_body()).unwrap();
+        let head = format!("POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n", body.len());
+        stream.write_all(head.as_bytes()).await.unwrap();
+        stream.write_all(&body).await.unwrap();
+        read_until_closed(&mut stream, "cutting the stuck REST request").await
+    });
+    let mut client = s.grpc_client().await;
+    let grpc = tokio::spawn(async move {
+        use raceline::server::proto;
+        // Default options: not the REST request's problem, so a job of its own.
+        let points = track_points()
+            .iter()
+            .map(|&[x_m, y_m, w_tr_right_m, w_tr_left_m]| proto::TrackPoint {
+                x_m,
+                y_m,
+                w_tr_right_m,
+                w_tr_left_m,
+            })
+            .collect();
+        let track = proto::Track {
+            points,
+            closed: None,
+        };
+        let request = proto::OptimizeRequest {
+            track: Some(track),
+            ..Default::default()
+        };
+        client.optimize(request).await
+    });
+    until(|| s.state.pool().queued() == 2).await;
+    let _ = s.stop.take().unwrap().send(());
+    bounded("the drain", s.task).await.unwrap().unwrap();
+    assert!(rest.await.unwrap().is_empty(), "cut without an answer");
+    let cut = bounded("the stuck gRPC call", grpc).await.unwrap();
+    assert!(
+        cut.is_err(),
+        "cut with a transport error, not answered: {cut:?}"
+    );
+    gate.release().await;
+}
+
+/// A `raceline serve` child process and the addresses it logged.
+struct Child {
+    process: std::process::Child,
+    http: SocketAddr,
+    grpc: SocketAddr,
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.process.kill();
+        let _ = self.process.wait();
+    }
+}
+
+/// Start the real binary on 127.0.0.1:0 with `args`; its listen addresses come from its
+/// JSON startup log line (the service logs to stdout).
+async fn spawn_serve(args: &[&str]) -> Child {
+    use std::io::BufRead;
+    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
+        .args([
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--log-json",
+        ])
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = process.stdout.take().unwrap();
+    let read_addresses = tokio::task::spawn_blocking(move || {
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        let fields = loop {
+            let line = lines
+                .next()
+                .expect("raceline serve exited before logging its addresses")
+                .unwrap();
+            let Ok(log) = serde_json::from_str::<Value>(&line) else {
+                continue;
+            };
+            if log["fields"]["message"] == "raceline serving" {
+                break log["fields"].clone();
+            }
+        };
+        // Keep draining its log so that it never blocks on a full pipe.
+        std::thread::spawn(move || lines.for_each(drop));
+        fields
+    });
+    let fields = bounded("the startup log line", read_addresses)
+        .await
+        .unwrap();
+    let addr = |name: &str| fields[name].as_str().unwrap().parse().unwrap();
+    Child {
+        http: addr("http"),
+        grpc: addr("grpc"),
+        process,
+    }
+}
+
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do() {
+    let mut child = spawn_serve(&[
+        "--workers",
+        "1",
+        "--drain-timeout-s",
+        "2",
+        "--job-timeout-ms",
+        "1000",
+        "--header-timeout-s",
+        "60",
+        "--body-timeout-s",
+        "60",
+        "--idle-timeout-s",
+        "60",
+        "--grpc-handshake-timeout-s",
+        "60",
+    ])
+    .await;
+    assert_eq!(get(child.http, "/healthz").await.status, StatusCode::OK);
+    let hostile = hostile_clients(child.http, child.grpc).await;
+    // The stalled body is being received (so its request is under way, not a head).
+    bounded("the stalled body to be buffered", async {
+        loop {
+            let metrics = get(child.http, "/metrics").await;
+            let text = String::from_utf8_lossy(&metrics.body).to_string();
+            if text
+                .lines()
+                .any(|l| l == "raceline_request_bytes_buffered 1")
+            {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &child.process.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let status = bounded("the process to exit", async {
+        loop {
+            if let Some(status) = child.process.try_wait().unwrap() {
+                return status;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert!(status.success(), "{status}");
+    hostile.all_closed().await;
+}
