@@ -12,8 +12,13 @@
 //!   duplicate keys, deadlines in every stage, edge distances on small circles.
 //! - `fuzz`: property tests over hostile input: bytes and structured requests through the
 //!   parsers, the REST conversion and the core (fixed seed and case counts).
+//! - `harness`: a `raceline serve` under test on 127.0.0.1:0 and its small clients (shared by
+//!   `service`, `bounds` and `hostile`).
 //! - `service`: `raceline serve` on real listeners: REST = gRPC = CLI, cache bytes, single
 //!   flight, a full queue, the drain, every error class, health and reflection.
+//! - `hostile`: careless or hostile clients: partial heads, stalled bodies, idle and
+//!   half-open connections, the connection cap, the buffered-bytes budget, a missing HTTP/2
+//!   preface, and a drain that ends while they hold on.
 
 mod it {
     pub mod bounds;
@@ -21,6 +26,8 @@ mod it {
     pub mod features;
     pub mod fixtures;
     pub mod fuzz;
+    pub mod harness;
+    pub mod hostile;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;

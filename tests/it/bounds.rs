@@ -19,7 +19,7 @@ use raceline::{
 use serde_json::{json, Value};
 
 use super::fixtures::track_from_rows;
-use super::service::{
+use super::harness::{
     config, expect_error, get, optimize_body, oval, post_json, request, start, track_csv,
     track_json, track_points,
 };
