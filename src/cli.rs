@@ -84,9 +84,10 @@ pub struct ServeArgs {
     #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BODY_MB)]
     pub max_body_mb: Option<usize>,
     /// the most stations (line length / step) of one job; beyond it a request is a 400
-    /// [default: 200000].
-    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_STATIONS)]
-    pub max_stations: Option<usize>,
+    /// naming options.step_m.
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_STATIONS,
+          default_value_t = raceline::pipeline::DEFAULT_MAX_STATIONS)]
+    pub max_stations: usize,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -148,7 +149,6 @@ impl ServeArgs {
         overlay(&mut c.queue, self.queue);
         overlay(&mut c.cache_mb, self.cache_mb);
         overlay(&mut c.max_body_mb, self.max_body_mb);
-        overlay(&mut c.max_stations, self.max_stations);
         c.json_logs = self.log_json;
         ServeConfig {
             job_timeout_ms: self.job_timeout_ms,
@@ -162,6 +162,7 @@ impl ServeArgs {
             grpc_keepalive_interval_s: self.grpc_keepalive_interval_s,
             grpc_keepalive_timeout_s: self.grpc_keepalive_timeout_s,
             drain_timeout_s: self.drain_timeout_s,
+            max_stations: self.max_stations,
             ..c
         }
     }
