@@ -168,10 +168,19 @@ pub fn optimize(problem: &Problem) -> Result<Solution> {
 }
 
 /// Optimize, abandoning the job with [`Error::DeadlineExceeded`] past `deadline` (enforced
-/// through the QP solver's time limit and between stages).
+/// through the QP solver's time limit and between stages), within the default [`Budget`].
 pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<Solution> {
+    optimize_within(problem, deadline, &Budget::default())
+}
+
+/// [`optimize_until`] within `budget` (the service's `--max-stations`).
+pub fn optimize_within(
+    problem: &Problem,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<Solution> {
     let clock = Clock::new(deadline);
-    problem.check(&Budget::default())?;
+    problem.check(budget)?;
     let line = optimize_line(problem, &clock)?;
     let opts = problem.options.params();
     let step_m = problem.step_m();
@@ -482,8 +491,20 @@ pub fn evaluate_until(
     step_m: f64,
     deadline: Option<Instant>,
 ) -> Result<Evaluation> {
+    evaluate_within(what, track, vehicle, step_m, deadline, &Budget::default())
+}
+
+/// [`evaluate_until`] within `budget` (the service's `--max-stations`).
+pub fn evaluate_within(
+    what: &Evaluand,
+    track: Option<&Track>,
+    vehicle: &Vehicle,
+    step_m: f64,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<Evaluation> {
     let clock = Clock::new(deadline);
-    check_evaluation(what, step_m, &Budget::default())?;
+    check_evaluation(what, step_m, budget)?;
     let evaluation = match what {
         Evaluand::Points(line) => evaluate_line(line, track, vehicle, step_m, &clock),
         Evaluand::Spline(doc) => evaluate_doc(doc, track, vehicle, step_m, &clock),

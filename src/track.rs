@@ -65,6 +65,8 @@ pub struct Track {
     points: Vec<TrackPoint>,
     closed: bool,
     scale: f64,
+    /// Length of the centre polyline, m (derived from the points once).
+    length_m: f64,
 }
 
 fn closed_default() -> bool {
@@ -136,7 +138,7 @@ impl Track {
         points.truncate(kept);
         xy.truncate(kept);
         // the length first: a track in millimetres is named as such, not by its widths
-        check_length("track", &xy, closed)?;
+        let length_m = check_length("track", &xy, closed)?;
         for (i, p) in points.iter().enumerate() {
             for (name, value) in [
                 ("w_tr_right_m", p.w_tr_right_m),
@@ -159,6 +161,7 @@ impl Track {
             points,
             closed,
             scale,
+            length_m,
         })
     }
 
@@ -175,8 +178,7 @@ impl Track {
     /// The length of the centre polyline through the points (closing segment included when
     /// closed), m.
     pub fn centre_length_m(&self) -> f64 {
-        let xy: Vec<[f64; 2]> = self.points.iter().map(|p| [p.x_m, p.y_m]).collect();
-        polyline_length(&xy, self.closed)
+        self.length_m
     }
 
     /// Whether the track is a closed circuit.
@@ -392,8 +394,9 @@ pub(crate) fn check_coordinate(field: &str, value: f64) -> Result<()> {
 }
 
 /// The polyline through `xy` (closed or open) is at most [`MAX_LENGTH_M`] long; the message
-/// says how far apart the points are, so that a track in millimetres is recognized.
-fn check_length(what: &str, xy: &[[f64; 2]], closed: bool) -> Result<()> {
+/// says how far apart the points are, so that a track in millimetres is recognized. Returns
+/// the length.
+fn check_length(what: &str, xy: &[[f64; 2]], closed: bool) -> Result<f64> {
     let n = xy.len();
     let segs = if closed { n } else { n - 1 };
     let length = polyline_length(xy, closed);
@@ -409,7 +412,7 @@ fn check_length(what: &str, xy: &[[f64; 2]], closed: bool) -> Result<()> {
             ),
         ));
     }
-    Ok(())
+    Ok(length)
 }
 
 /// The number of points to keep of a closed point sequence (`what` is `track` or `line`):

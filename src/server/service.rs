@@ -20,7 +20,7 @@ use crate::cache::{self, Cache, Digest, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, evaluate_until, optimize_until, Budget, Evaluand, Problem,
+    check_evaluation, evaluate_within, optimize_within, Budget, Evaluand, Problem,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -379,8 +379,9 @@ impl AppState {
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
         let key = cache::optimize_key(&problem.track, &problem.vehicle, &problem.options);
         let track_hash = cache::track_hash(&problem.track).to_hex();
+        let budget = self.inner.budget;
         self.compute(key, move |deadline| {
-            let solution = optimize_until(&problem, Some(deadline))?;
+            let solution = optimize_within(&problem, Some(deadline), &budget)?;
             Ok(Computed::new(
                 track_hash,
                 Output::Optimize(Box::new(solution)),
@@ -405,9 +406,16 @@ impl AppState {
             None => cache::evaluand_hash(&what),
         }
         .to_hex();
+        let budget = self.inner.budget;
         self.compute(key, move |deadline| {
-            let evaluation =
-                evaluate_until(&what, track.as_ref(), &vehicle, step_m, Some(deadline))?;
+            let evaluation = evaluate_within(
+                &what,
+                track.as_ref(),
+                &vehicle,
+                step_m,
+                Some(deadline),
+                &budget,
+            )?;
             Ok(Computed::new(
                 track_hash,
                 Output::Evaluate(Box::new(evaluation)),

@@ -444,3 +444,24 @@ fn the_work_budget_names_the_step() {
     assert!(e.to_string().contains("limit of 1000"), "{e}");
     Problem::new(track, Vehicle::default(), fine).unwrap();
 }
+
+#[test]
+fn a_budget_above_the_default_is_honoured_by_the_job_itself() {
+    // 88 km at 0.4 m: 220 000 stations, over the default 200 000
+    let line = Evaluand::Points(
+        Line::new(
+            circle(5000, 14_000.0, 1.0)
+                .iter()
+                .map(|p| [p[0], p[1]])
+                .collect(),
+        )
+        .unwrap(),
+    );
+    let vehicle = Vehicle::default();
+    let e = raceline::pipeline::evaluate_until(&line, None, &vehicle, 0.4, None).unwrap_err();
+    assert_eq!(e.field(), Some("options.step_m"), "{e}");
+    let larger = raceline::pipeline::Budget {
+        max_stations: 300_000,
+    };
+    raceline::pipeline::evaluate_within(&line, None, &vehicle, 0.4, None, &larger).unwrap();
+}
