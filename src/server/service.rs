@@ -1,6 +1,6 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`optimize_until`] / [`evaluate_until`] → [`Computed`], the result encoded once for both wires.
+//! [`optimize_within`] / [`evaluate_within`] (with the configured budget) → [`Computed`], the result encoded once for both wires.
 //!
 //! Adapters only convert their wire types into checked core types, call [`AppState::optimize`]
 //! or [`AppState::evaluate`], and convert the [`Computed`] (or [`ServiceError`]) back.
