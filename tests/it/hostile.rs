@@ -289,7 +289,11 @@ async fn the_buffered_bytes_budget_refuses_new_uploads_with_retry_after_while_on
     let head = format!("POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\ncontent-length: {budget}\r\n\r\n");
     holder.write_all(head.as_bytes()).await.unwrap();
     holder.write_all(&vec![b' '; budget - 1]).await.unwrap();
-    until(|| s.state.buffered_bytes() == budget - 1).await;
+    bounded(
+        "the holder's bytes buffered",
+        until(|| s.state.buffered_bytes() == budget - 1),
+    )
+    .await;
 
     let refused = post_json(s.http, "/v1/optimize", &optimize_body()).await;
     assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
@@ -308,7 +312,11 @@ async fn the_buffered_bytes_budget_refuses_new_uploads_with_retry_after_while_on
     holder.write_all(b" ").await.unwrap();
     let (head, _) = read_response(&mut holder).await;
     assert!(head.starts_with("http/1.1 400"), "{head}");
-    until(|| s.state.buffered_bytes() == 0).await;
+    bounded(
+        "the budget given back",
+        until(|| s.state.buffered_bytes() == 0),
+    )
+    .await;
     let served = post_json(s.http, "/v1/optimize", &optimize_body()).await;
     assert_eq!(served.status, StatusCode::OK);
     s.stop().await;
@@ -385,15 +393,19 @@ async fn the_drain_ends_while_hostile_clients_hold_on_and_the_job_in_flight_gets
     .await;
     let gate = hold_workers(&s.state, 1).await;
     let in_flight = tokio::spawn(post_owned(s.http, "/v1/optimize", optimize_body()));
-    until(|| s.state.pool().queued() == 1).await;
+    bounded("the request queued", until(|| s.state.pool().queued() == 1)).await;
     // The in-flight request holds its body's bytes until it is answered; the stalled body's
     // first byte comes on top once its request is under way.
     let in_flight_bytes = s.state.buffered_bytes();
     let hostile = hostile_clients(s.http, s.grpc).await;
-    until(|| s.state.buffered_bytes() > in_flight_bytes).await;
+    bounded(
+        "the stalled body under way",
+        until(|| s.state.buffered_bytes() > in_flight_bytes),
+    )
+    .await;
 
     let _ = s.stop.take().unwrap().send(());
-    until(|| s.state.is_draining()).await;
+    bounded("the drain to start", until(|| s.state.is_draining())).await;
     gate.release().await;
     let reply = bounded("the in-flight job's answer", in_flight)
         .await
@@ -443,7 +455,11 @@ async fn at_the_drain_timeout_requests_whose_jobs_are_stuck_are_cut_and_serve_re
         };
         client.optimize(request).await
     });
-    until(|| s.state.pool().queued() == 2).await;
+    bounded(
+        "both requests queued",
+        until(|| s.state.pool().queued() == 2),
+    )
+    .await;
     let _ = s.stop.take().unwrap().send(());
     bounded("the drain", s.task).await.unwrap().unwrap();
     assert!(rest.await.unwrap().is_empty(), "cut without an answer");
