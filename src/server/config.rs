@@ -68,7 +68,8 @@ pub struct ServeConfig {
     /// `RACELINE_GRPC_MAX_STREAMS` (default [`Self::DEFAULT_GRPC_MAX_STREAMS`]).
     pub grpc_max_streams: u32,
     /// gRPC: seconds between HTTP/2 keep-alive pings, `--grpc-keepalive-interval-s` /
-    /// `RACELINE_GRPC_KEEPALIVE_INTERVAL_S` (default [`Self::DEFAULT_GRPC_KEEPALIVE_INTERVAL_S`]).
+    /// `RACELINE_GRPC_KEEPALIVE_INTERVAL_S` (default [`Self::DEFAULT_GRPC_KEEPALIVE_INTERVAL_S`]);
+    /// below `idle_timeout_s`, so that a quiet but live client's answers keep it open.
     pub grpc_keepalive_interval_s: u64,
     /// gRPC: a ping not acknowledged within this many seconds closes the connection,
     /// `--grpc-keepalive-timeout-s` / `RACELINE_GRPC_KEEPALIVE_TIMEOUT_S` (default
@@ -197,7 +198,8 @@ impl ServeConfig {
     }
 
     /// Refuse a configuration that cannot work: a zero timeout or cap, a job deadline that
-    /// outlasts the drain, or a buffer budget smaller than one largest body.
+    /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
+    /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
         let positive = [
             ("--header-timeout-s", self.header_timeout_s),
@@ -222,6 +224,13 @@ impl ServeConfig {
                  started just before SIGTERM can finish; lower the job timeout or raise the \
                  drain timeout (and the pod's terminationGracePeriodSeconds with it)",
                 self.job_timeout_ms, self.drain_timeout_s
+            )));
+        }
+        if self.grpc_keepalive_interval_s >= self.idle_timeout_s {
+            return Err(ConfigError(format!(
+                "--grpc-keepalive-interval-s ({}) must be below --idle-timeout-s ({}): the \
+                 answers to the pings are what keeps a live but quiet gRPC connection open",
+                self.grpc_keepalive_interval_s, self.idle_timeout_s
             )));
         }
         if self.max_buffered_mb < self.max_body_mb {
@@ -285,7 +294,7 @@ mod tests {
     }
 
     #[test]
-    fn zero_limits_and_a_budget_below_one_body_are_refused() {
+    fn zero_limits_rare_pings_and_a_budget_below_one_body_are_refused() {
         let zero = ServeConfig {
             header_timeout_s: 0,
             ..ServeConfig::default()
@@ -304,5 +313,11 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("at least 8"));
+        let rare_pings = ServeConfig {
+            grpc_keepalive_interval_s: 60,
+            ..ServeConfig::default()
+        };
+        let message = rare_pings.check().unwrap_err().to_string();
+        assert!(message.contains("below --idle-timeout-s (60)"), "{message}");
     }
 }
