@@ -604,8 +604,7 @@ pub fn run(cli: Cli) -> ExitCode {
     let outcome = match &cli.command {
         Command::Optimize(args) => optimize(args),
         Command::Evaluate(args) => evaluate(args),
-        Command::Serve(args) => raceline::server::serve_main(args.config())
-            .map_err(|e| Failure::Output(format!("cannot serve: {e}"))),
+        Command::Serve(args) => serve(args),
     };
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
@@ -615,6 +614,15 @@ pub fn run(cli: Cli) -> ExitCode {
             ExitCode::from(failure.exit_code())
         }
     }
+}
+
+/// `raceline serve`: a configuration that cannot work is invalid input (exit code 2).
+fn serve(args: &ServeArgs) -> Result<(), Failure> {
+    let config = args.config();
+    config
+        .check()
+        .map_err(|e| Failure::from(Error::invalid(e.flag, e.message)))?;
+    raceline::server::serve_main(config).map_err(|e| Failure::Output(format!("cannot serve: {e}")))
 }
 
 fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
@@ -1058,6 +1066,18 @@ mod tests {
                 config.max_connections
             ),
             (3, 9, 7)
+        );
+    }
+
+    #[test]
+    fn a_serve_config_that_cannot_work_is_invalid_input_with_exit_code_2() {
+        let failure = serve(&serve_args(&["--job-timeout-ms", "30000"])).unwrap_err();
+        assert_eq!(failure.exit_code(), 2);
+        assert!(
+            failure
+                .to_string()
+                .starts_with("invalid --job-timeout-ms: 30000 must be below --drain-timeout-s"),
+            "{failure}"
         );
     }
 

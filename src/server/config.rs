@@ -82,10 +82,16 @@ pub struct ServeConfig {
     pub drain_timeout_s: u64,
 }
 
-/// A configuration that cannot work, found by [`ServeConfig::check`].
+/// A configuration that cannot work, found by [`ServeConfig::check`]: the flag at fault and
+/// what is wrong with its value.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("invalid service configuration: {0}")]
-pub struct ConfigError(String);
+#[error("invalid {flag}: {message}")]
+pub struct ConfigError {
+    /// The CLI flag of the field at fault, e.g. `--job-timeout-ms`.
+    pub flag: &'static str,
+    /// What is wrong, with the value and the fix.
+    pub message: String,
+}
 
 impl ServeConfig {
     /// Env var of [`ServeConfig::http`].
@@ -201,7 +207,7 @@ impl ServeConfig {
     /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
     /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
-        let positive = [
+        let positive: [(&'static str, u64); 9] = [
             ("--header-timeout-s", self.header_timeout_s),
             ("--body-timeout-s", self.body_timeout_s),
             ("--idle-timeout-s", self.idle_timeout_s),
@@ -215,30 +221,40 @@ impl ServeConfig {
             ("--max-connections", self.max_connections as u64),
             ("--grpc-max-streams", u64::from(self.grpc_max_streams)),
         ];
+        let refuse = |flag, message| Err(ConfigError { flag, message });
         if let Some((flag, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return Err(ConfigError(format!("{flag} must be at least 1, got 0")));
+            return refuse(flag, "must be at least 1, got 0".into());
         }
         if self.job_timeout_ms >= self.drain_timeout_s.saturating_mul(1000) {
-            return Err(ConfigError(format!(
-                "--job-timeout-ms ({}) must be below --drain-timeout-s ({} s) so that a job \
-                 started just before SIGTERM can finish; lower the job timeout or raise the \
-                 drain timeout (and the pod's terminationGracePeriodSeconds with it)",
-                self.job_timeout_ms, self.drain_timeout_s
-            )));
+            return refuse(
+                "--job-timeout-ms",
+                format!(
+                    "{} must be below --drain-timeout-s ({} s) so that a job started just \
+                     before SIGTERM can finish; lower it, or raise the drain timeout (and the \
+                     pod's terminationGracePeriodSeconds with it)",
+                    self.job_timeout_ms, self.drain_timeout_s
+                ),
+            );
         }
         if self.grpc_keepalive_interval_s >= self.idle_timeout_s {
-            return Err(ConfigError(format!(
-                "--grpc-keepalive-interval-s ({}) must be below --idle-timeout-s ({}): the \
-                 answers to the pings are what keeps a live but quiet gRPC connection open",
-                self.grpc_keepalive_interval_s, self.idle_timeout_s
-            )));
+            return refuse(
+                "--grpc-keepalive-interval-s",
+                format!(
+                    "{} must be below --idle-timeout-s ({}): the answers to the pings are what \
+                     keeps a quiet but live gRPC connection open",
+                    self.grpc_keepalive_interval_s, self.idle_timeout_s
+                ),
+            );
         }
         if self.max_buffered_mb < self.max_body_mb {
-            return Err(ConfigError(format!(
-                "--max-buffered-mb ({}) is below --max-body-mb ({}): a body of the largest \
-                 size could never be received; raise it to at least {}",
-                self.max_buffered_mb, self.max_body_mb, self.max_body_mb
-            )));
+            return refuse(
+                "--max-buffered-mb",
+                format!(
+                    "{} is below --max-body-mb ({}): a body of the largest size could never be \
+                     received; raise it to at least {}",
+                    self.max_buffered_mb, self.max_body_mb, self.max_body_mb
+                ),
+            );
         }
         Ok(())
     }
@@ -288,7 +304,9 @@ mod tests {
         };
         let message = config.check().unwrap_err().to_string();
         assert!(
-            message.contains("--job-timeout-ms (30000) must be below --drain-timeout-s (25 s)"),
+            message.starts_with(
+                "invalid --job-timeout-ms: 30000 must be below --drain-timeout-s (25 s)"
+            ),
             "{message}"
         );
     }
