@@ -171,7 +171,7 @@ pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
         );
         run(http, grpc, config, shutdown::terminate_signal()).await
     });
-    // The drain is over (or its deadline passed): wait for no task left behind.
+    // The drain is over or its deadline has passed: do not wait for any task left behind.
     runtime.shutdown_background();
     served
 }
