@@ -23,11 +23,11 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::watch;
 
-use crate::options::{LimitOverride, Options, OptionsParams, Section};
+use crate::options::{Options, OptionsParams};
 use crate::pipeline::Evaluand;
 use crate::solution::SplineDoc;
 use crate::track::{Line, Track, TrackPoint};
-use crate::vehicle::{Vehicle, VehicleParams};
+use crate::vehicle::Vehicle;
 
 /// Version of the numerical algorithm, part of every key: bump it when the same input would
 /// give a different result.
@@ -65,31 +65,8 @@ impl Canonical {
         self.u64(s.len() as u64);
         self.0.update(s.as_bytes());
     }
-    fn opt_f64(&mut self, v: Option<f64>) {
-        match v {
-            None => self.u64(0),
-            Some(v) => {
-                self.u64(1);
-                self.f64(v);
-            }
-        }
-    }
-    fn opt_u64(&mut self, v: Option<u64>) {
-        match v {
-            None => self.u64(0),
-            Some(v) => {
-                self.u64(1);
-                self.u64(v);
-            }
-        }
-    }
-    /// An enum by its serde name, so the encoding does not depend on declaration order.
-    fn name<T: serde::Serialize>(&mut self, v: &T) {
-        let name = serde_json::to_string(v).unwrap_or_default();
-        self.str(&name);
-    }
-    // The encoders below destructure every input struct without `..`: a field added to the
-    // core's inputs does not compile until it is part of the key, so no input can be missed.
+    // The encoders below destructure every input struct without `..` or hash its whole serde
+    // form: a field added to the core's inputs is part of the key without an edit here.
     fn track(&mut self, track: &Track) {
         // `Track`'s fields are private: its accessors are the whole of its state.
         self.u64(u64::from(track.is_closed()));
@@ -107,34 +84,20 @@ impl Canonical {
             }
         }
     }
-    fn vehicle(&mut self, vehicle: &Vehicle) {
-        let VehicleParams {
-            accel_mps2,
-            brake_mps2,
-            lat_left_mps2,
-            lat_right_mps2,
-            v_max_mps,
-            vehicle_width_m,
-            margin_m,
-            traction,
-        } = vehicle.params();
-        for v in [
-            accel_mps2,
-            brake_mps2,
-            lat_left_mps2,
-            lat_right_mps2,
-            v_max_mps,
-            vehicle_width_m,
-            margin_m,
-        ] {
-            self.f64(*v);
+    /// A request section by its serde form: every field the struct has is in it, so the key
+    /// cannot forget one (serde_json prints each f64 exactly, in the declaration order).
+    fn serialized<T: serde::Serialize>(&mut self, value: &T) {
+        match serde_json::to_vec(value) {
+            Ok(bytes) => {
+                self.u64(bytes.len() as u64);
+                self.0.update(&bytes);
+            }
+            // unreachable for plain data; a key that cannot be made must not collide
+            Err(e) => self.str(&format!("unserializable: {e}")),
         }
-        self.name(traction);
     }
-    fn section(&mut self, section: &Section) {
-        let Section { s_start_m, s_end_m } = section;
-        self.f64(*s_start_m);
-        self.f64(*s_end_m);
+    fn vehicle(&mut self, vehicle: &Vehicle) {
+        self.serialized(vehicle.params());
     }
     fn spline(&mut self, spline: &SplineDoc) {
         let SplineDoc {
@@ -155,63 +118,14 @@ impl Canonical {
             self.f64(*y);
         }
     }
-    /// The options as resolved on a track of length scale `scale` (a default step and the
-    /// same step given explicitly are one key).
+    /// The options as resolved on `track`: a default step and the same step given explicitly
+    /// are one key.
     fn options(&mut self, options: &Options, track: &Track) {
-        let OptionsParams {
-            // hashed resolved (below): a default and the same value given are one problem
-            step_m: _,
-            control_points,
-            control_spacing_m,
-            knots,
-            parameterization,
-            linearization,
-            iterations,
-            tolerance,
-            trust_region_m,
-            section,
-            limits,
-            initial_spline,
-            start_speed_mps,
-            end_speed_mps,
-        } = options.params();
-        self.f64(options.step_m(track));
-        self.opt_u64(control_points.map(|n| n as u64));
-        self.opt_f64(*control_spacing_m);
-        self.name(knots);
-        self.name(parameterization);
-        self.name(linearization);
-        self.u64(*iterations as u64);
-        self.f64(*tolerance);
-        self.f64(*trust_region_m);
-        match section {
-            None => self.u64(0),
-            Some(section) => {
-                self.u64(1);
-                self.section(section);
-            }
-        }
-        self.u64(limits.len() as u64);
-        for LimitOverride {
-            s_start_m,
-            s_end_m,
-            left_m,
-            right_m,
-        } in limits
-        {
-            for v in [s_start_m, s_end_m, left_m, right_m] {
-                self.f64(*v);
-            }
-        }
-        match initial_spline {
-            None => self.u64(0),
-            Some(spline) => {
-                self.u64(1);
-                self.spline(spline);
-            }
-        }
-        self.opt_f64(*start_speed_mps);
-        self.opt_f64(*end_speed_mps);
+        let resolved = OptionsParams {
+            step_m: Some(options.step_m(track)),
+            ..options.params().clone()
+        };
+        self.serialized(&resolved);
     }
     fn finish(self) -> Digest {
         Digest(*self.0.finalize().as_bytes())
@@ -527,8 +441,42 @@ mod tests {
         Digest([i; 32])
     }
 
+    /// A valid value of `field` other than its default, by its kind.
+    fn other_value(field: &crate::schema::Field, default: &serde_json::Value) -> serde_json::Value {
+        use crate::schema::Kind;
+        use serde_json::json;
+        match &field.kind {
+            Kind::Number { range, .. } => {
+                let r = range.clone().unwrap_or(0.0..=100.0);
+                json!(r.start() + 0.37 * (r.end() - r.start()))
+            }
+            Kind::Count { range } => json!((range.start() + range.end()) / 2),
+            Kind::Choice(names) => {
+                let other = names.iter().find(|n| Some(**n) != default.as_str());
+                json!(other.copied().unwrap_or_default())
+            }
+            Kind::Section => json!({"s_start_m": 10.0, "s_end_m": 200.0}),
+            Kind::Limits => {
+                json!([{"s_start_m": 10.0, "s_end_m": 200.0, "left_m": 1.0, "right_m": -1.0}])
+            }
+            Kind::Spline => {
+                let n = 12;
+                let cps: Vec<[f64; 2]> = (0..n)
+                    .map(|i| {
+                        let a = i as f64 * std::f64::consts::TAU / n as f64;
+                        [100.0 * a.cos(), 100.0 * a.sin()]
+                    })
+                    .collect();
+                let knots: Vec<f64> = (0..=n).map(|i| i as f64 * 52.0).collect();
+                json!({"degree": 3, "periodic": true, "knots": knots, "control_points": cps})
+            }
+        }
+    }
+
     #[test]
-    fn every_option_changes_the_key() {
+    fn every_field_of_the_vehicle_and_the_options_changes_the_key() {
+        use crate::schema::{decode_section, Params};
+        use crate::vehicle::VehicleParams;
         let track = Track::new(
             (0..40)
                 .map(|i| {
@@ -543,49 +491,45 @@ mod tests {
                 .collect(),
         )
         .unwrap();
-        let vehicle = Vehicle::default();
-        let key = |p: OptionsParams| optimize_key(&track, &vehicle, &Options::new(p).unwrap());
-        let base = key(OptionsParams::default());
-        assert_eq!(base, key(OptionsParams::default()));
-        let variants = [
-            OptionsParams {
-                step_m: Some(2.0),
-                ..Default::default()
-            },
-            OptionsParams {
-                control_points: Some(30),
-                ..Default::default()
-            },
-            OptionsParams {
-                tolerance: 1e-5,
-                ..Default::default()
-            },
-            OptionsParams {
-                section: Some(Section {
-                    s_start_m: 10.0,
-                    s_end_m: 200.0,
-                }),
-                ..Default::default()
-            },
-            OptionsParams {
-                limits: vec![LimitOverride {
-                    s_start_m: 10.0,
-                    s_end_m: 200.0,
-                    left_m: 1.0,
-                    right_m: -1.0,
-                }],
-                ..Default::default()
-            },
-        ];
-        for p in variants {
-            assert_ne!(key(p.clone()), base, "{p:?}");
+        let key = |v: VehicleParams, p: OptionsParams| {
+            optimize_key(&track, &Vehicle::new(v).unwrap(), &Options::new(p).unwrap())
+        };
+        let base = key(VehicleParams::default(), OptionsParams::default());
+        assert_eq!(
+            base,
+            key(VehicleParams::default(), OptionsParams::default())
+        );
+        // driven by the schema's tables: a field added to either is covered here unedited
+        let defaults = OptionsParams::defaults();
+        for field in OptionsParams::FIELDS {
+            let value = other_value(field, &defaults[field.name]);
+            let p: OptionsParams =
+                decode_section(Some(serde_json::json!({ field.name: value }))).unwrap();
+            assert_ne!(
+                key(VehicleParams::default(), p),
+                base,
+                "options.{}",
+                field.name
+            );
         }
-        let wide = VehicleParams {
-            vehicle_width_m: 1.5,
+        let defaults = VehicleParams::defaults();
+        for field in VehicleParams::FIELDS {
+            let value = other_value(field, &defaults[field.name]);
+            let v: VehicleParams =
+                decode_section(Some(serde_json::json!({ field.name: value }))).unwrap();
+            assert_ne!(
+                key(v, OptionsParams::default()),
+                base,
+                "vehicle.{}",
+                field.name
+            );
+        }
+        // a default step and the same step given are one key
+        let given = OptionsParams {
+            step_m: Some(Options::default().step_m(&track)),
             ..Default::default()
         };
-        let other = optimize_key(&track, &Vehicle::new(wide).unwrap(), &Options::default());
-        assert_ne!(other, base);
+        assert_eq!(key(VehicleParams::default(), given), base);
     }
 
     #[tokio::test]

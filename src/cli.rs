@@ -12,21 +12,21 @@ use std::io::Write as _;
 use std::path::{Path as FsPath, PathBuf};
 use std::process::ExitCode;
 
-use clap::{ArgAction, Args, Parser, Subcommand};
+use std::marker::PhantomData;
+
+use clap::{Arg, ArgAction, Args, Parser, Subcommand};
 use raceline::metrics::Metrics;
-use raceline::options::{
-    KnotPlacement, LimitOverride, Linearization, Parameterization, Section,
-    DEFAULT_CONTROL_SPACING_M,
-};
+use raceline::options::EvaluateParams;
 use raceline::render::{self, MapOptions, ProfileOptions};
+use raceline::schema::{Field, Kind, Params};
 use raceline::server::ServeConfig;
 use raceline::solution::{Path, SplineDoc, Timings};
-use raceline::vehicle::Traction;
 use raceline::{
     Error, Evaluand, Evaluation, Line, Options, OptionsParams, Problem, Solution, Track, Vehicle,
     VehicleParams,
 };
 use serde::Serialize;
+use serde_json::{Map, Value};
 use tracing::info;
 
 use raceline::demo::demo_track;
@@ -212,13 +212,8 @@ pub struct EvaluateArgs {
     #[command(flatten)]
     pub vehicle: VehicleArgs,
     /// Resampling step along the line.
-    #[arg(
-        long,
-        value_name = "M",
-        allow_negative_numbers = true,
-        help = "station spacing along the line, m [default: 3 on a full-size track, times the track's (or line's) length scale on a scaled-down one]"
-    )]
-    pub step_m: Option<f64>,
+    #[command(flatten)]
+    pub options: EvaluateOptionArgs,
     /// Output format.
     #[command(flatten)]
     pub output: OutputArgs,
@@ -231,142 +226,128 @@ pub struct EvaluateArgs {
     pub compare: Option<PathBuf>,
 }
 
-/// Vehicle flags; every one unset keeps [`VehicleParams::default`].
-#[derive(Debug, Clone, Default, PartialEq, Args)]
-pub struct VehicleArgs {
-    /// Longitudinal acceleration limit.
-    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
-          help = with_default("longitudinal acceleration limit, m/s²", vehicle_default().accel_mps2))]
-    pub accel_mps2: Option<f64>,
-    /// Braking limit (a magnitude).
-    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
-          help = with_default("braking limit as a positive magnitude, m/s²", vehicle_default().brake_mps2))]
-    pub brake_mps2: Option<f64>,
-    /// Lateral limit in left turns.
-    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
-          help = with_default("lateral limit in left turns, m/s²", vehicle_default().lat_left_mps2))]
-    pub lat_left_mps2: Option<f64>,
-    /// Lateral limit in right turns.
-    #[arg(long, value_name = "M/S²", allow_negative_numbers = true,
-          help = with_default("lateral limit in right turns, m/s²", vehicle_default().lat_right_mps2))]
-    pub lat_right_mps2: Option<f64>,
-    /// Top speed.
-    #[arg(long, value_name = "M/S", allow_negative_numbers = true,
-          help = with_default("top speed, m/s", vehicle_default().v_max_mps))]
-    pub v_max_mps: Option<f64>,
-    /// Vehicle width.
-    #[arg(long, value_name = "M", allow_negative_numbers = true,
-          help = with_default("vehicle width, m", vehicle_default().vehicle_width_m))]
-    pub vehicle_width_m: Option<f64>,
-    /// Extra clearance to each edge.
-    #[arg(long, value_name = "M", allow_negative_numbers = true,
-          help = with_default("extra clearance to each edge on top of half the width, m", vehicle_default().margin_m))]
-    pub margin_m: Option<f64>,
-    /// Traction model.
-    #[arg(long, value_name = "ellipse|diamond",
-          help = with_default("combined traction limit shape", wire_name(vehicle_default().traction)))]
-    pub traction: Option<Traction>,
+/// The flags of one request section (`vehicle`, `options`), generated from its schema table
+/// ([`Params::FIELDS`]): one `--name` per field (`--limit`, repeatable, for `limits`), with
+/// its unit, bound and default in the help, each value parsed as the field's kind says
+/// ([`Field::parse_text`]) and the set ones decoded into `P` by the same serde path as a REST
+/// body. Every flag unset keeps `P::default()`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flags<P> {
+    values: Map<String, Value>,
+    section: PhantomData<P>,
 }
 
-/// Optimizer flags; every one unset keeps [`OptionsParams::default`].
-#[derive(Debug, Clone, Default, PartialEq, Args)]
-pub struct OptionsArgs {
-    /// Station spacing.
-    #[arg(
-        long,
-        value_name = "M",
-        allow_negative_numbers = true,
-        help = "station spacing along the line, m [default: 3 on a full-size track, times its length scale on a scaled-down one]"
-    )]
-    pub step_m: Option<f64>,
-    /// Control-point count.
-    #[arg(long, value_name = "N", conflicts_with = "control_spacing_m",
-          help = format!("number of spline control points [default: one per {DEFAULT_CONTROL_SPACING_M:.1} m of centre line, times the length scale on a scaled-down track]"))]
-    pub control_points: Option<usize>,
-    /// Control-point spacing.
-    #[arg(
-        long,
-        value_name = "M",
-        allow_negative_numbers = true,
-        help = "mean control-point spacing instead of a count, m"
-    )]
-    pub control_spacing_m: Option<f64>,
-    /// Knot placement.
-    #[arg(long, value_name = "adaptive|uniform",
-          help = with_default("knot placement of the reference spline", wire_name(options_default().knots)))]
-    pub knots: Option<KnotPlacement>,
-    /// QP degrees of freedom.
-    #[arg(long, value_name = "normal|free_xy",
-          help = with_default("QP degrees of freedom", wire_name(options_default().parameterization)))]
-    pub parameterization: Option<Parameterization>,
-    /// Curvature linearization.
-    #[arg(long, value_name = "full|frozen",
-          help = with_default("curvature linearization", wire_name(options_default().linearization)))]
-    pub linearization: Option<Linearization>,
-    /// Iteration cap.
-    #[arg(long, value_name = "N",
-          help = with_default("maximum Gauss-Newton iterations", options_default().iterations))]
-    pub iterations: Option<usize>,
-    /// Stopping tolerance.
-    #[arg(long, value_name = "FRACTION", allow_negative_numbers = true,
-          help = with_default("stop when ∫κ² ds falls by less than this fraction", options_default().tolerance))]
-    pub tolerance: Option<f64>,
-    /// Trust region.
-    #[arg(long, value_name = "M", allow_negative_numbers = true,
-          help = with_default("tangential trust region for free_xy, m", options_default().trust_region_m))]
-    pub trust_region_m: Option<f64>,
-    /// optimize only the section between two stations along the base line, m (`START:END`;
-    /// START > END wraps past the start line); control points outside it stay put.
-    #[arg(long, value_name = "START:END", value_parser = parse_section)]
-    pub section: Option<Section>,
-    /// narrow the admissible lateral range over a section: offsets from the centre line,
-    /// positive left (`START:END:LEFT:RIGHT`, e.g. `1200:1500:2.0:-3.5`); repeatable.
-    #[arg(long = "limit", value_name = "START:END:LEFT:RIGHT", value_parser = parse_limit, allow_hyphen_values = true)]
-    pub limits: Vec<LimitOverride>,
-    /// open tracks: the speed at the start, m/s [default: flying start at the top speed].
-    #[arg(long, value_name = "M/S")]
-    pub start_speed_mps: Option<f64>,
-    /// open tracks: the speed to reach at the end, m/s [default: free].
-    #[arg(long, value_name = "M/S")]
-    pub end_speed_mps: Option<f64>,
-    /// start from this spline instead of the centre-line fit: a result document of
-    /// `optimize --json` (its `spline`) or a bare spline, e.g. to re-optimize one section.
-    #[arg(long, value_name = "RESULT.json")]
-    pub initial_spline: Option<PathBuf>,
-}
-
-fn numbers(text: &str, count: usize, form: &str) -> Result<Vec<f64>, String> {
-    let parts: Vec<&str> = text.split(':').collect();
-    if parts.len() != count {
-        return Err(format!("expected {form}, got {text:?}"));
+impl<P> Default for Flags<P> {
+    fn default() -> Self {
+        Flags {
+            values: Map::new(),
+            section: PhantomData,
+        }
     }
-    parts
-        .iter()
-        .map(|p| {
-            p.trim()
-                .parse::<f64>()
-                .map_err(|_| format!("expected {form}, {p:?} is not a number"))
+}
+
+/// The CLI's name of a field: kebab-case, `limit` for `limits`.
+fn flag_name(field: &Field) -> String {
+    raceline::schema::text_name(field).replace('_', "-")
+}
+
+fn value_name(kind: &Kind) -> String {
+    match kind {
+        Kind::Number { unit, .. } if *unit == "fraction" => "FRACTION".into(),
+        Kind::Number { unit, .. } => unit.to_uppercase(),
+        Kind::Count { .. } => "N".into(),
+        Kind::Choice(names) => names.join("|"),
+        Kind::Section => "START:END".into(),
+        Kind::Limits => "START:END:LEFT:RIGHT".into(),
+        Kind::Spline => "RESULT.json".into(),
+    }
+}
+
+fn flag(field: &'static Field, default: Option<&Value>) -> Arg {
+    let mut notes = String::new();
+    if let Some(bound) = field.bound() {
+        notes.push_str(&format!(" [{bound}]"));
+    }
+    match default {
+        Some(Value::String(name)) => notes.push_str(&format!(" [default: {name}]")),
+        Some(v @ Value::Number(_)) => notes.push_str(&format!(" [default: {v}]")),
+        _ => {}
+    }
+    let arg = Arg::new(field.name)
+        .long(flag_name(field))
+        .value_name(value_name(&field.kind))
+        .help(format!("{}{notes}", field.summary()))
+        .long_help(format!("{}{notes}", field.text()))
+        .allow_hyphen_values(true)
+        .value_parser(move |text: &str| field.parse_text(text));
+    if field.kind == Kind::Limits {
+        arg.action(ArgAction::Append)
+    } else {
+        arg.action(ArgAction::Set)
+    }
+}
+
+impl<P: Params> clap::Args for Flags<P> {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        let defaults = P::defaults();
+        P::FIELDS
+            .iter()
+            .fold(cmd, |cmd, f| cmd.arg(flag(f, defaults.get(f.name))))
+    }
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_args(cmd)
+    }
+}
+
+impl<P: Params> clap::FromArgMatches for Flags<P> {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let mut values = Map::new();
+        for field in P::FIELDS {
+            let Ok(Some(given)) = matches.try_get_many::<Value>(field.name) else {
+                continue;
+            };
+            let given: Vec<Value> = given.cloned().collect();
+            let value = match field.kind {
+                Kind::Limits => Value::Array(given),
+                _ => given.into_iter().next_back().unwrap_or(Value::Null),
+            };
+            values.insert(field.name.to_string(), value);
+        }
+        Ok(Flags {
+            values,
+            section: PhantomData,
         })
-        .collect()
+    }
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        *self = Self::from_arg_matches(matches)?;
+        Ok(())
+    }
 }
 
-fn parse_section(text: &str) -> Result<Section, String> {
-    let v = numbers(text, 2, "START:END in metres")?;
-    Ok(Section {
-        s_start_m: v[0],
-        s_end_m: v[1],
-    })
+impl<P: Params> Flags<P> {
+    /// The flags overlaid on `P::default()`, decoded but unchecked; a spline flag's file is
+    /// read.
+    pub fn params(&self) -> Result<P, Failure> {
+        let mut values = self.values.clone();
+        for field in P::FIELDS.iter().filter(|f| f.kind == Kind::Spline) {
+            if let Some(Value::String(path)) = values.get(field.name) {
+                let path = PathBuf::from(path);
+                let doc = serde_json::to_value(load_spline(&path)?).map_err(|e| {
+                    Failure::in_file(&path, Error::invalid("spline", e.to_string()))
+                })?;
+                values.insert(field.name.to_string(), doc);
+            }
+        }
+        raceline::schema::decode_section::<P>(Some(Value::Object(values))).map_err(Failure::from)
+    }
 }
 
-fn parse_limit(text: &str) -> Result<LimitOverride, String> {
-    let v = numbers(text, 4, "START:END:LEFT:RIGHT in metres")?;
-    Ok(LimitOverride {
-        s_start_m: v[0],
-        s_end_m: v[1],
-        left_m: v[2],
-        right_m: v[3],
-    })
-}
+/// Vehicle flags ([`VehicleParams::FIELDS`]).
+pub type VehicleArgs = Flags<VehicleParams>;
+/// Optimizer flags ([`OptionsParams::FIELDS`]).
+pub type OptionsArgs = Flags<OptionsParams>;
+/// `evaluate`'s option flags ([`EvaluateParams::FIELDS`]).
+pub type EvaluateOptionArgs = Flags<EvaluateParams>;
 
 /// Output flags shared by both subcommands.
 #[derive(Debug, Clone, Default, PartialEq, Args)]
@@ -379,79 +360,17 @@ pub struct OutputArgs {
     pub out: Option<PathBuf>,
 }
 
-fn vehicle_default() -> VehicleParams {
-    VehicleParams::default()
-}
-
-fn options_default() -> OptionsParams {
-    OptionsParams::default()
-}
-
-/// Help text with the core's default appended, so that defaults live in one place.
-fn with_default(text: &str, default: impl Display) -> String {
-    format!("{text} [default: {default}]")
-}
-
-/// The serde (wire) name of an enum value such as [`Traction::Ellipse`] → `ellipse`.
-fn wire_name(value: impl Serialize) -> String {
-    match serde_json::to_value(value) {
-        Ok(serde_json::Value::String(name)) => name,
-        other => format!("{other:?}"),
-    }
-}
-
 fn overlay<T>(slot: &mut T, value: Option<T>) {
     if let Some(value) = value {
         *slot = value;
     }
 }
 
-impl VehicleArgs {
-    /// The flags overlaid on [`VehicleParams::default`], unchecked.
-    pub fn params(&self) -> VehicleParams {
-        let mut p = VehicleParams::default();
-        overlay(&mut p.accel_mps2, self.accel_mps2);
-        overlay(&mut p.brake_mps2, self.brake_mps2);
-        overlay(&mut p.lat_left_mps2, self.lat_left_mps2);
-        overlay(&mut p.lat_right_mps2, self.lat_right_mps2);
-        overlay(&mut p.v_max_mps, self.v_max_mps);
-        overlay(&mut p.vehicle_width_m, self.vehicle_width_m);
-        overlay(&mut p.margin_m, self.margin_m);
-        overlay(&mut p.traction, self.traction);
-        p
-    }
-}
-
-impl OptionsArgs {
-    /// The flags overlaid on [`OptionsParams::default`], unchecked.
-    pub fn params(&self) -> OptionsParams {
-        let mut p = OptionsParams::default();
-        p.step_m = self.step_m.or(p.step_m);
-        p.control_points = self.control_points.or(p.control_points);
-        p.control_spacing_m = self.control_spacing_m.or(p.control_spacing_m);
-        overlay(&mut p.knots, self.knots);
-        overlay(&mut p.parameterization, self.parameterization);
-        overlay(&mut p.linearization, self.linearization);
-        overlay(&mut p.iterations, self.iterations);
-        overlay(&mut p.tolerance, self.tolerance);
-        overlay(&mut p.trust_region_m, self.trust_region_m);
-        p.section = self.section.or(p.section);
-        p.start_speed_mps = self.start_speed_mps.or(p.start_speed_mps);
-        p.end_speed_mps = self.end_speed_mps.or(p.end_speed_mps);
-        p.limits = self.limits.clone();
-        p
-    }
-}
-
 impl OptimizeArgs {
     /// The checked problem: the track file (or the demo circuit), vehicle and options.
     pub fn problem(&self) -> Result<Problem, Failure> {
-        let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
-        let mut params = self.options.params();
-        if let Some(path) = &self.options.initial_spline {
-            params.initial_spline = Some(load_spline(path)?);
-        }
-        let options = Options::new(params).map_err(Failure::from)?;
+        let vehicle = Vehicle::new(self.vehicle.params()?).map_err(Failure::from)?;
+        let options = Options::new(self.options.params()?).map_err(Failure::from)?;
         let track = match &self.track {
             Some(path) => load_track(path)?,
             None => {
@@ -506,17 +425,16 @@ impl EvaluateArgs {
     /// Read and check the line, the optional track, the vehicle and the step (checked by
     /// [`Options::new`] like `optimize`'s, so both accept the same range).
     pub fn inputs(&self) -> Result<EvaluateInputs, Failure> {
-        let vehicle = Vehicle::new(self.vehicle.params()).map_err(Failure::from)?;
-        if let Some(step) = self.step_m {
-            raceline::options::check_step(step).map_err(Failure::from)?;
-        }
+        let vehicle = Vehicle::new(self.vehicle.params()?).map_err(Failure::from)?;
+        let options = self.options.params()?;
+        options.check_bounds().map_err(Failure::from)?;
         let line = if is_json(&self.line) {
             Evaluand::Spline(load_spline(&self.line)?)
         } else {
             Evaluand::Points(load_line(&self.line)?)
         };
         let track = self.track.as_deref().map(load_track).transpose()?;
-        let step_m = raceline::pipeline::evaluate_step_m(self.step_m, &line, track.as_ref());
+        let step_m = raceline::pipeline::evaluate_step_m(options.step_m, &line, track.as_ref());
         let compare = self.compare.as_deref().map(load_line).transpose()?;
         Ok(EvaluateInputs {
             line,
@@ -996,7 +914,9 @@ pub fn evaluation_report(evaluation: &Evaluation, written: Option<&FsPath>) -> S
 #[cfg(test)]
 mod tests {
     use clap::CommandFactory;
+    use raceline::options::{KnotPlacement, Linearization, Parameterization};
     use raceline::solution::{Reference, SolverReport, SplineDoc};
+    use raceline::vehicle::Traction;
 
     use super::*;
 
@@ -1180,7 +1100,8 @@ mod tests {
         assert_eq!(o, &expected);
         let spacing = optimize_args(&["--control-spacing-m", "40"])
             .options
-            .params();
+            .params()
+            .unwrap();
         assert_eq!(
             (spacing.control_points, spacing.control_spacing_m),
             (None, Some(40.0))
@@ -1202,13 +1123,94 @@ mod tests {
     }
 
     #[test]
-    fn clap_rejects_unknown_enum_values_and_both_control_flags() {
+    fn unknown_enum_values_and_both_control_flags_are_refused_with_exit_code_2() {
         let parse = |args: &[&str]| Cli::try_parse_from([&["raceline", "optimize"], args].concat());
-        let e = parse(&["--traction", "circle"]).unwrap_err().to_string();
-        assert!(e.contains("unknown traction model \"circle\""), "{e}");
+        let e = parse(&["--traction", "circle"]).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(
+            e.to_string()
+                .contains("unknown value \"circle\"; use one of ellipse, diamond"),
+            "{e}"
+        );
         assert!(parse(&["--knots", "random"]).is_err());
-        assert!(parse(&["--control-points", "100", "--control-spacing-m", "50"]).is_err());
+        // the exclusion is the core's (Options::new), as on the wires
+        let failure = optimize_args(&["--control-points", "100", "--control-spacing-m", "50"])
+            .problem()
+            .unwrap_err();
+        assert_eq!(failure.exit_code(), 2);
+        assert!(failure.to_string().contains("not both"), "{failure}");
         assert_eq!(parse(&["--bogus"]).unwrap_err().exit_code(), 2);
+    }
+
+    /// A value of `field` other than its default, as a flag's text and as JSON.
+    fn other_text(field: &Field, default: &Value) -> (String, Value) {
+        match &field.kind {
+            Kind::Number { range, .. } => {
+                let r = range.clone().unwrap_or(0.0..=100.0);
+                let v = r.start() + 0.37 * (r.end() - r.start());
+                (v.to_string(), serde_json::json!(v))
+            }
+            Kind::Count { range } => {
+                let n = (range.start() + range.end()) / 2;
+                (n.to_string(), serde_json::json!(n))
+            }
+            Kind::Choice(names) => {
+                let other = names
+                    .iter()
+                    .find(|n| Some(**n) != default.as_str())
+                    .unwrap();
+                (other.to_string(), serde_json::json!(other))
+            }
+            Kind::Section => (
+                "10:200".into(),
+                serde_json::json!({"s_start_m": 10.0, "s_end_m": 200.0}),
+            ),
+            Kind::Limits => (
+                "10:200:1:-2".into(),
+                serde_json::json!([{"s_start_m": 10.0, "s_end_m": 200.0, "left_m": 1.0, "right_m": -2.0}]),
+            ),
+            Kind::Spline => unreachable!("tested with a file below"),
+        }
+    }
+
+    #[test]
+    fn every_field_of_the_schema_is_a_flag_that_reaches_its_params() {
+        // driven by the tables: a field added to the schema is a flag, and tested, unedited
+        fn check<P: Params>(parse: impl Fn(&[&str]) -> P) {
+            let defaults = P::defaults();
+            for field in P::FIELDS {
+                if field.kind == Kind::Spline {
+                    continue;
+                }
+                let (text, value) = other_text(field, &defaults[field.name]);
+                let flag = format!("--{}", flag_name(field));
+                let params = serde_json::to_value(parse(&[flag.as_str(), text.as_str()])).unwrap();
+                assert_eq!(params[field.name], value, "{flag} {text}");
+            }
+        }
+        check::<VehicleParams>(|a| optimize_args(a).vehicle.params().unwrap());
+        check::<OptionsParams>(|a| optimize_args(a).options.params().unwrap());
+        check::<EvaluateParams>(|a| {
+            let Command::Evaluate(e) =
+                Cli::try_parse_from([&["raceline", "evaluate", "line.csv"], a].concat())
+                    .unwrap()
+                    .command
+            else {
+                panic!("not evaluate")
+            };
+            e.options.params().unwrap()
+        });
+        // the spline flag reads its file
+        let doc = serde_json::json!({"degree": 3, "periodic": true,
+            "knots": [0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0],
+            "control_points": [[0,0],[10,0],[20,5],[20,15],[10,20],[0,20],[-10,15],[-10,5]]});
+        let file = TempFile::new("spline.json", &doc.to_string());
+        let path = file.0.to_str().unwrap();
+        let params = optimize_args(&["--initial-spline", path])
+            .options
+            .params()
+            .unwrap();
+        assert_eq!(params.initial_spline.unwrap().knots.len(), 9);
     }
 
     #[test]

@@ -64,6 +64,7 @@ pub mod pool;
 pub mod qp;
 pub mod reference;
 pub mod render;
+pub mod schema;
 pub mod server;
 pub mod solution;
 pub mod spline;

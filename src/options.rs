@@ -1,106 +1,105 @@
 //! Optimizer options: discretization, control points, parameterization, iterations.
 //! [`OptionsParams`] is the raw, defaulted input; [`Options`] is the checked type.
 
+use std::ops::RangeInclusive;
+
 use serde::{Deserialize, Serialize};
 
-use crate::error::{in_range, Error, Result};
+use crate::error::{Error, Result};
+use crate::schema::{params, unbounded, wire_enum, Kind, Params};
 use crate::solution::SplineDoc;
 use crate::spline::Knots;
 use crate::track::MAX_LENGTH_M;
 
-/// How the knots of the reference spline are placed (FORMULATION.md §2).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum KnotPlacement {
-    /// Dense where the centre line curves, sparse on straights (the default).
-    #[default]
-    Adaptive,
-    /// Equal spacing in chord length (leaves metres of fit error at ~100 control points).
-    Uniform,
+wire_enum! {
+    /// How the knots of the reference spline are placed (FORMULATION.md §2).
+    pub enum KnotPlacement {
+        /// Dense where the centre line curves, sparse on straights (the default).
+        Adaptive = "adaptive",
+        /// Equal spacing in chord length (leaves metres of fit error at ~100 control points).
+        Uniform = "uniform",
+    } default Adaptive
 }
 
-/// Which degrees of freedom the QP has (FORMULATION.md §4).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Parameterization {
-    /// Each control point moves only along the reference normal at its Greville abscissa:
-    /// S variables, no tangential sliding (the default).
-    #[default]
-    Normal,
-    /// The paper's free x/y control points (2S variables) with a tangential trust region.
-    FreeXy,
+wire_enum! {
+    /// Which degrees of freedom the QP has (FORMULATION.md §4).
+    pub enum Parameterization {
+        /// Each control point moves only along the reference normal at its Greville abscissa:
+        /// S variables, no tangential sliding (the default).
+        Normal = "normal",
+        /// The paper's free x/y control points (2S variables) with a tangential trust region.
+        FreeXy = "free_xy",
+    } default Normal
 }
 
-/// How curvature is linearized at each iterate (FORMULATION.md §4).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Linearization {
-    /// Gauss–Newton on the full Jacobian of `sqrt(w) κ`, first derivatives and arc-length
-    /// weights included (the default).
-    #[default]
-    Full,
-    /// The paper's: first derivatives and weights frozen at the iterate.
-    Frozen,
+wire_enum! {
+    /// How curvature is linearized at each iterate (FORMULATION.md §4).
+    pub enum Linearization {
+        /// Gauss–Newton on the full Jacobian of `sqrt(w) κ`, first derivatives and arc-length
+        /// weights included (the default).
+        Full = "full",
+        /// The paper's: first derivatives and weights frozen at the iterate.
+        Frozen = "frozen",
+    } default Full
 }
 
-macro_rules! from_str_enum {
-    ($ty:ty, $field:literal, $($name:literal => $variant:expr),+) => {
-        impl std::str::FromStr for $ty {
-            type Err = Error;
-            fn from_str(s: &str) -> Result<$ty> {
-                match s {
-                    $($name => Ok($variant),)+
-                    other => Err(Error::invalid(
-                        $field,
-                        format!("unknown value {other:?}; use one of {}", [$($name),+].join(", ")),
-                    )),
-                }
-            }
-        }
-    };
-}
-from_str_enum!(KnotPlacement, "options.knots", "adaptive" => KnotPlacement::Adaptive, "uniform" => KnotPlacement::Uniform);
-from_str_enum!(Parameterization, "options.parameterization", "normal" => Parameterization::Normal, "free_xy" => Parameterization::FreeXy);
-from_str_enum!(Linearization, "options.linearization", "full" => Linearization::Full, "frozen" => Linearization::Frozen);
+unbounded!(Section, Vec<LimitOverride>, SplineDoc);
 
-/// Raw optimizer options with their defaults; every field is optional on input.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OptionsParams {
-    /// Station spacing along the line, m. Default 3 m times the track's length scale
-    /// ([`Track::length_scale`](crate::Track::length_scale): 3 m on a full-size circuit).
-    pub step_m: Option<f64>,
-    /// Number of control points S. Default: one per [`DEFAULT_CONTROL_SPACING_M`] of centre
-    /// line times the track's length scale. Exclusive with `control_spacing_m`.
-    pub control_points: Option<usize>,
-    /// Mean control-point spacing, m, instead of a count.
-    pub control_spacing_m: Option<f64>,
-    /// Knot placement (default adaptive).
-    pub knots: KnotPlacement,
-    /// QP degrees of freedom (default normal).
-    pub parameterization: Parameterization,
-    /// Curvature linearization (default full).
-    pub linearization: Linearization,
-    /// Maximum Gauss–Newton iterations (QP re-linearizations), default 6.
-    pub iterations: usize,
-    /// Stop when `∫κ² ds` falls by less than this fraction in an iteration (default 1e-4).
-    pub tolerance: f64,
-    /// Tangential trust region for `free_xy`, m (default 0.5).
-    pub trust_region_m: f64,
-    /// Optimize only this section of the lap; every control point whose support misses it
-    /// stays exactly where it was (FORMULATION.md §6).
-    pub section: Option<Section>,
-    /// Per-section overrides of the admissible lateral range; they narrow the track limits,
-    /// never widen them.
-    pub limits: Vec<LimitOverride>,
-    /// Start from this spline (e.g. a previous result's `spline`) instead of the centre-line
-    /// fit: its knots, control points and normals become the base of the optimization.
-    pub initial_spline: Option<SplineDoc>,
-    /// Open tracks: the speed at the start, m/s (default: a flying start at the top speed,
-    /// capped by the first corner's limit).
-    pub start_speed_mps: Option<f64>,
-    /// Open tracks: the speed to reach at the end, m/s (default: free).
-    pub end_speed_mps: Option<f64>,
+const fn metres(range: RangeInclusive<f64>) -> Kind {
+    Kind::Number {
+        unit: "m",
+        range: Some(range),
+    }
+}
+
+params! {
+    /// Raw optimizer options with their defaults; every field is optional on input.
+    pub struct OptionsParams in "options" {
+        /// Station spacing along the line, m. Default: 3 m on a full-size circuit, times the
+        /// track's length scale on a scaled-down one, and fine enough for 3 stations per control
+        /// point on a very small one.
+        step_m: Option<f64> = None, metres(STEP_RANGE_M);
+        /// Number of spline control points. Default: one per 30 m of centre line, times the
+        /// track's length scale. Exclusive with control_spacing_m.
+        control_points: Option<usize> = None, Kind::Count { range: CONTROL_POINT_RANGE };
+        /// Mean control-point spacing instead of a count, m.
+        control_spacing_m: Option<f64> = None, metres(CONTROL_SPACING_RANGE_M);
+        /// Knot placement of the reference spline.
+        knots: KnotPlacement = KnotPlacement::Adaptive, Kind::Choice(KnotPlacement::NAMES);
+        /// QP degrees of freedom.
+        parameterization: Parameterization = Parameterization::Normal, Kind::Choice(Parameterization::NAMES);
+        /// Curvature linearization.
+        linearization: Linearization = Linearization::Full, Kind::Choice(Linearization::NAMES);
+        /// Maximum Gauss-Newton iterations (QP re-linearizations).
+        iterations: usize = 6, Kind::Count { range: ITERATION_RANGE };
+        /// Stop when the curvature integral falls by less than this fraction in an iteration.
+        tolerance: f64 = 1e-4, Kind::Number { unit: "fraction", range: Some(TOLERANCE_RANGE) };
+        /// Tangential trust region for free_xy, m.
+        trust_region_m: f64 = 0.5, metres(TRUST_REGION_RANGE_M);
+        /// Optimize only this section of the lap: every control point whose support misses it
+        /// stays exactly where it was (FORMULATION.md §6).
+        section: Option<Section> = None, Kind::Section;
+        /// Per-section overrides of the admissible lateral range; they narrow the track limits,
+        /// never widen them.
+        limits: Vec<LimitOverride> = Vec::new(), Kind::Limits;
+        /// Start from this spline (e.g. a previous result's spline) instead of the centre-line
+        /// fit: its knots, control points and normals become the base of the optimization.
+        initial_spline: Option<SplineDoc> = None, Kind::Spline;
+        /// Open tracks: the speed at the start, m/s. Default: a flying start at the top speed,
+        /// capped by the first corner's limit.
+        start_speed_mps: Option<f64> = None, Kind::Number { unit: "m/s", range: Some(END_SPEED_RANGE_MPS) };
+        /// Open tracks: the speed to reach at the end, m/s. Default: free.
+        end_speed_mps: Option<f64> = None, Kind::Number { unit: "m/s", range: Some(END_SPEED_RANGE_MPS) };
+    }
+}
+
+params! {
+    /// Options of `evaluate`: how finely to sample the line.
+    pub struct EvaluateParams in "options" {
+        /// Station spacing along the line, m. Default: 3 m on a full-size line, times its length
+        /// scale on a scaled-down one.
+        step_m: Option<f64> = None, metres(STEP_RANGE_M);
+    }
 }
 
 /// A stretch of the lap between two stations along the base line (the centre-line fit, or
@@ -285,28 +284,16 @@ pub fn control_polygon_length(doc: &SplineDoc) -> f64 {
 pub const MIN_KNOT_SPACING_M: f64 = 1e-4;
 
 /// The accepted range of `options.control_points`.
-pub const CONTROL_POINT_RANGE: std::ops::RangeInclusive<usize> = 8..=5000;
+pub const CONTROL_POINT_RANGE: RangeInclusive<usize> = 8..=5000;
 
-impl Default for OptionsParams {
-    fn default() -> Self {
-        OptionsParams {
-            step_m: None,
-            control_points: None,
-            control_spacing_m: None,
-            knots: KnotPlacement::Adaptive,
-            parameterization: Parameterization::Normal,
-            linearization: Linearization::Full,
-            iterations: 6,
-            tolerance: 1e-4,
-            trust_region_m: 0.5,
-            section: None,
-            limits: Vec::new(),
-            initial_spline: None,
-            start_speed_mps: None,
-            end_speed_mps: None,
-        }
-    }
-}
+/// The accepted range of `options.control_spacing_m`, m.
+pub const CONTROL_SPACING_RANGE_M: RangeInclusive<f64> = 1.0..=1000.0;
+
+/// The accepted range of `options.iterations`.
+pub const ITERATION_RANGE: RangeInclusive<usize> = 1..=100;
+
+/// The accepted range of `options.tolerance` (a fraction; 0 runs every iteration).
+pub const TOLERANCE_RANGE: RangeInclusive<f64> = 0.0..=0.999;
 
 /// Mean centre-line length per control point of the default count on a full-size track
 /// (193 on Monza; the paper's 102 is one per 56.8 m and misses the 1% bar against TUM on 11
@@ -317,13 +304,13 @@ pub const DEFAULT_CONTROL_SPACING_M: f64 = 30.0;
 pub const DEFAULT_STEP_M: f64 = 3.0;
 
 /// The range of a station step, m.
-pub const STEP_RANGE_M: std::ops::RangeInclusive<f64> = 0.1..=50.0;
+pub const STEP_RANGE_M: RangeInclusive<f64> = 0.1..=50.0;
 
 /// The range of the open-track start and end speeds, m/s (0: a standing start or stop).
-pub const END_SPEED_RANGE_MPS: std::ops::RangeInclusive<f64> = 0.0..=1000.0;
+pub const END_SPEED_RANGE_MPS: RangeInclusive<f64> = 0.0..=1000.0;
 
 /// The range of the tangential trust region of `free_xy`, m.
-pub const TRUST_REGION_RANGE_M: std::ops::RangeInclusive<f64> = 0.001..=100.0;
+pub const TRUST_REGION_RANGE_M: RangeInclusive<f64> = 0.001..=100.0;
 
 /// Check a station step given as `options.step_m`.
 pub fn check_step(step_m: f64) -> Result<()> {
@@ -361,45 +348,11 @@ impl Options {
     /// Check `params`; the only way to get [`Options`].
     pub fn new(params: OptionsParams) -> Result<Options> {
         let p = &params;
-        if let Some(step) = p.step_m {
-            check_step(step)?;
-        }
+        p.check_bounds()?;
         if p.control_points.is_some() && p.control_spacing_m.is_some() {
             return Err(Error::invalid(
                 "options.control_points",
                 "give either control_points or control_spacing_m, not both",
-            ));
-        }
-        if let Some(n) = p.control_points {
-            if !CONTROL_POINT_RANGE.contains(&n) {
-                return Err(Error::invalid(
-                    "options.control_points",
-                    format!(
-                        "must be between {} and {}, got {n}",
-                        CONTROL_POINT_RANGE.start(),
-                        CONTROL_POINT_RANGE.end()
-                    ),
-                ));
-            }
-        }
-        if let Some(h) = p.control_spacing_m {
-            if !(h.is_finite() && (1.0..=1000.0).contains(&h)) {
-                return Err(Error::invalid(
-                    "options.control_spacing_m",
-                    format!("must be between 1 and 1000 m, got {h}"),
-                ));
-            }
-        }
-        if !(1..=100).contains(&p.iterations) {
-            return Err(Error::invalid(
-                "options.iterations",
-                format!("must be between 1 and 100, got {}", p.iterations),
-            ));
-        }
-        if !(p.tolerance.is_finite() && p.tolerance >= 0.0 && p.tolerance < 1.0) {
-            return Err(Error::invalid(
-                "options.tolerance",
-                format!("must be in [0, 1), got {}", p.tolerance),
             ));
         }
         if let Some(sec) = &p.section {
@@ -424,23 +377,9 @@ impl Options {
                 ));
             }
         }
-        for (name, v) in [
-            ("start_speed_mps", p.start_speed_mps),
-            ("end_speed_mps", p.end_speed_mps),
-        ] {
-            if let Some(v) = v {
-                in_range(&format!("options.{name}"), v, &END_SPEED_RANGE_MPS, "m/s")?;
-            }
-        }
         if let Some(doc) = &p.initial_spline {
             check_spline(doc, "options.initial_spline")?;
         }
-        in_range(
-            "options.trust_region_m",
-            p.trust_region_m,
-            &TRUST_REGION_RANGE_M,
-            "m",
-        )?;
         Ok(Options { params })
     }
 

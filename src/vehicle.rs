@@ -2,81 +2,59 @@
 //! width. [`VehicleParams`] is the raw, defaulted input; [`Vehicle`] is the checked type that
 //! the rest of the core takes.
 
-use serde::{Deserialize, Serialize};
+use std::ops::RangeInclusive;
 
-use crate::error::{in_range, Error, Result};
+use crate::error::Result;
+use crate::schema::{params, wire_enum, Kind, Params};
 
-/// Shape of the combined longitudinal/lateral limit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Traction {
-    /// `a_x,avail = a_x,lim · sqrt(1 − (a_y / a_y,lim)²)`.
-    #[default]
-    Ellipse,
-    /// `a_x,avail = a_x,lim · (1 − |a_y| / a_y,lim)`.
-    Diamond,
-}
-
-impl std::str::FromStr for Traction {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Traction> {
-        match s {
-            "ellipse" => Ok(Traction::Ellipse),
-            "diamond" => Ok(Traction::Diamond),
-            other => Err(Error::invalid(
-                "vehicle.traction",
-                format!("unknown traction model {other:?}; use \"ellipse\" or \"diamond\""),
-            )),
-        }
-    }
-}
-
-/// Raw vehicle parameters with the paper's defaults. Every field is optional on input.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct VehicleParams {
-    /// Longitudinal acceleration limit, m/s² (default 10).
-    pub accel_mps2: f64,
-    /// Braking limit as a positive magnitude, m/s² (default 20).
-    pub brake_mps2: f64,
-    /// Lateral limit in left turns (κ > 0), m/s² (default 15).
-    pub lat_left_mps2: f64,
-    /// Lateral limit in right turns (κ < 0), m/s² (default 15).
-    pub lat_right_mps2: f64,
-    /// Top speed, m/s (default 100).
-    pub v_max_mps: f64,
-    /// Vehicle width, m (default 2.0); the car's centre keeps half of it from each edge.
-    pub vehicle_width_m: f64,
-    /// Extra clearance to each edge on top of half the width, m (default 0).
-    pub margin_m: f64,
-    /// Traction model (default ellipse).
-    pub traction: Traction,
-}
-
-impl Default for VehicleParams {
-    fn default() -> Self {
-        VehicleParams {
-            accel_mps2: 10.0,
-            brake_mps2: 20.0,
-            lat_left_mps2: 15.0,
-            lat_right_mps2: 15.0,
-            v_max_mps: 100.0,
-            vehicle_width_m: 2.0,
-            margin_m: 0.0,
-            traction: Traction::Ellipse,
-        }
-    }
+wire_enum! {
+    /// Shape of the combined longitudinal/lateral limit.
+    pub enum Traction {
+        /// `a_x,avail = a_x,lim · sqrt(1 − (a_y / a_y,lim)²)`.
+        Ellipse = "ellipse",
+        /// `a_x,avail = a_x,lim · (1 − |a_y| / a_y,lim)`.
+        Diamond = "diamond",
+    } default Ellipse
 }
 
 /// The accepted range of every acceleration limit (`accel_mps2`, `brake_mps2`,
 /// `lat_left_mps2`, `lat_right_mps2`), m/s².
-pub const ACCEL_RANGE_MPS2: std::ops::RangeInclusive<f64> = 0.01..=1000.0;
+pub const ACCEL_RANGE_MPS2: RangeInclusive<f64> = 0.01..=1000.0;
 /// The accepted range of the top speed, m/s.
-pub const SPEED_RANGE_MPS: std::ops::RangeInclusive<f64> = 0.1..=1000.0;
+pub const SPEED_RANGE_MPS: RangeInclusive<f64> = 0.1..=1000.0;
 /// The accepted range of the vehicle width, m.
-pub const WIDTH_RANGE_M: std::ops::RangeInclusive<f64> = 0.01..=100.0;
+pub const WIDTH_RANGE_M: RangeInclusive<f64> = 0.01..=100.0;
 /// The accepted range of the margin, m.
-pub const MARGIN_RANGE_M: std::ops::RangeInclusive<f64> = 0.0..=100.0;
+pub const MARGIN_RANGE_M: RangeInclusive<f64> = 0.0..=100.0;
+
+const fn accel() -> Kind {
+    Kind::Number {
+        unit: "m/s²",
+        range: Some(ACCEL_RANGE_MPS2),
+    }
+}
+
+params! {
+    /// Raw vehicle parameters with the paper's defaults. Every field is optional on input.
+    pub struct VehicleParams in "vehicle" {
+        /// Longitudinal acceleration limit, m/s².
+        accel_mps2: f64 = 10.0, accel();
+        /// Braking limit as a positive magnitude, m/s².
+        brake_mps2: f64 = 20.0, accel();
+        /// Lateral limit in left turns (κ > 0), m/s².
+        lat_left_mps2: f64 = 15.0, accel();
+        /// Lateral limit in right turns (κ < 0), m/s².
+        lat_right_mps2: f64 = 15.0, accel();
+        /// Top speed, m/s.
+        v_max_mps: f64 = 100.0, Kind::Number { unit: "m/s", range: Some(SPEED_RANGE_MPS) };
+        /// Vehicle width, m; the car's centre keeps half of it from each edge.
+        vehicle_width_m: f64 = 2.0, Kind::Number { unit: "m", range: Some(WIDTH_RANGE_M) };
+        /// Extra clearance to each edge on top of half the width, m.
+        margin_m: f64 = 0.0, Kind::Number { unit: "m", range: Some(MARGIN_RANGE_M) };
+        /// Traction model: the shape of the combined longitudinal/lateral limit.
+        traction: Traction = Traction::Ellipse, Kind::Choice(Traction::NAMES);
+    }
+}
 
 /// A checked vehicle: every limit, the top speed and the width in their ranges
 /// ([`ACCEL_RANGE_MPS2`], [`SPEED_RANGE_MPS`], [`WIDTH_RANGE_M`], [`MARGIN_RANGE_M`]), so
@@ -89,23 +67,7 @@ pub struct Vehicle {
 impl Vehicle {
     /// Check `params`; the only way to get a [`Vehicle`].
     pub fn new(params: VehicleParams) -> Result<Vehicle> {
-        let p = &params;
-        for (name, value) in [
-            ("accel_mps2", p.accel_mps2),
-            ("brake_mps2", p.brake_mps2),
-            ("lat_left_mps2", p.lat_left_mps2),
-            ("lat_right_mps2", p.lat_right_mps2),
-        ] {
-            in_range(&format!("vehicle.{name}"), value, &ACCEL_RANGE_MPS2, "m/s²")?;
-        }
-        in_range("vehicle.v_max_mps", p.v_max_mps, &SPEED_RANGE_MPS, "m/s")?;
-        in_range(
-            "vehicle.vehicle_width_m",
-            p.vehicle_width_m,
-            &WIDTH_RANGE_M,
-            "m",
-        )?;
-        in_range("vehicle.margin_m", p.margin_m, &MARGIN_RANGE_M, "m")?;
+        params.check_bounds()?;
         Ok(Vehicle { params })
     }
 

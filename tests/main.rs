@@ -23,6 +23,7 @@
 mod it {
     pub mod bounds;
     pub mod cli;
+    pub mod contract;
     pub mod features;
     pub mod fixtures;
     pub mod fuzz;

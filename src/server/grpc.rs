@@ -1,8 +1,9 @@
 //! The gRPC adapter (tonic): `raceline.v1.Raceline` next to the standard health service
 //! (`grpc.health.v1`) and server reflection (v1 and v1alpha) from the compiled descriptor set.
 //!
-//! Like the REST adapter it only converts: proto → checked core types, [`AppState`], then the
-//! [`Computed`](super::service::Computed) → proto. [`status_of`] is its one error mapping. The
+//! Like the REST adapter it only converts: the request as proto3 JSON into the one input path
+//! ([`super::input`]), [`AppState`], then the [`Computed`](super::convert::Computed)'s proto
+//! message ([`super::convert`] both ways). [`status_of`] is its one error mapping. The
 //! response metadata `x-raceline-cache` says `hit` or `miss`.
 
 use std::time::{Duration, Instant};
@@ -16,16 +17,12 @@ use super::conn;
 use super::errors::ServiceError;
 use super::proto::raceline_server::{Raceline, RacelineServer};
 use super::proto::{self};
-use super::service::{AppState, Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::service::AppState;
 use super::shutdown::Drain;
+use super::{convert, input};
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
-use crate::options::{LimitOverride, Options, OptionsParams, Section};
-use crate::pipeline::{evaluate_step_m, Evaluand};
-use crate::solution::{Evaluation, Path, Solution, SplineDoc, Timings};
-use crate::track::{Track, TrackPoint};
-use crate::vehicle::{Vehicle, VehicleParams};
 
 /// The adapter's one mapping from errors to gRPC statuses.
 pub fn status_of(error: &ServiceError) -> Status {
@@ -111,7 +108,9 @@ impl Raceline for RacelineService {
     ) -> Result<Response<proto::OptimizeResponse>, Status> {
         let start = Instant::now();
         let result = async {
-            let (track, vehicle, options, include) = optimize_input(request.into_inner())?;
+            let request =
+                convert::request_json(&request.into_inner(), "raceline.v1.OptimizeRequest")?;
+            let (track, vehicle, options, include) = input::optimize_request(request, None)?;
             let (computed, lookup) = self.state.optimize(track, vehicle, options).await?;
             let message = computed
                 .optimize_proto(&include)
@@ -130,7 +129,9 @@ impl Raceline for RacelineService {
     ) -> Result<Response<proto::EvaluateResponse>, Status> {
         let start = Instant::now();
         let result = async {
-            let (line, track, vehicle, step_m, include) = evaluate_input(request.into_inner())?;
+            let request =
+                convert::request_json(&request.into_inner(), "raceline.v1.EvaluateRequest")?;
+            let (line, track, vehicle, step_m, include) = input::evaluate_request(request, None)?;
             let (computed, lookup) = self.state.evaluate(line, track, vehicle, step_m).await?;
             let message = computed
                 .evaluate_proto(&include)
@@ -196,255 +197,6 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .serve_with_incoming_shutdown(incoming, signal)
         .await
         .map_err(|e| failed(e.to_string()))
-}
-
-// ---- proto → core -------------------------------------------------------------------------
-
-fn track_points(track: proto::Track) -> Vec<TrackPoint> {
-    track
-        .points
-        .into_iter()
-        .map(|p| TrackPoint {
-            x_m: p.x_m,
-            y_m: p.y_m,
-            w_tr_right_m: p.w_tr_right_m,
-            w_tr_left_m: p.w_tr_left_m,
-        })
-        .collect()
-}
-
-fn checked_track(track: proto::Track) -> Result<Track, Error> {
-    let closed = track.closed.unwrap_or(true);
-    Track::with_closed(track_points(track), closed)
-}
-
-fn vehicle_params(v: Option<proto::Vehicle>) -> Result<VehicleParams, Error> {
-    let mut p = VehicleParams::default();
-    let Some(v) = v else { return Ok(p) };
-    let set = |dst: &mut f64, src: Option<f64>| {
-        if let Some(x) = src {
-            *dst = x;
-        }
-    };
-    set(&mut p.accel_mps2, v.accel_mps2);
-    set(&mut p.brake_mps2, v.brake_mps2);
-    set(&mut p.lat_left_mps2, v.lat_left_mps2);
-    set(&mut p.lat_right_mps2, v.lat_right_mps2);
-    set(&mut p.v_max_mps, v.v_max_mps);
-    set(&mut p.vehicle_width_m, v.vehicle_width_m);
-    set(&mut p.margin_m, v.margin_m);
-    if let Some(t) = v.traction {
-        p.traction = t.parse()?;
-    }
-    Ok(p)
-}
-
-fn options_params(o: &proto::Options) -> Result<OptionsParams, Error> {
-    let mut p = OptionsParams {
-        step_m: o.step_m,
-        control_points: o.control_points.map(|n| n as usize),
-        control_spacing_m: o.control_spacing_m,
-        ..Default::default()
-    };
-    if let Some(k) = &o.knots {
-        p.knots = k.parse()?;
-    }
-    if let Some(k) = &o.parameterization {
-        p.parameterization = k.parse()?;
-    }
-    if let Some(k) = &o.linearization {
-        p.linearization = k.parse()?;
-    }
-    if let Some(n) = o.iterations {
-        p.iterations = n as usize;
-    }
-    if let Some(x) = o.tolerance {
-        p.tolerance = x;
-    }
-    if let Some(x) = o.trust_region_m {
-        p.trust_region_m = x;
-    }
-    p.section = o.section.map(|s| Section {
-        s_start_m: s.s_start_m,
-        s_end_m: s.s_end_m,
-    });
-    p.limits = o
-        .limits
-        .iter()
-        .map(|l| LimitOverride {
-            s_start_m: l.s_start_m,
-            s_end_m: l.s_end_m,
-            left_m: l.left_m,
-            right_m: l.right_m,
-        })
-        .collect();
-    p.initial_spline = o.initial_spline.as_ref().map(spline_doc).transpose()?;
-    p.start_speed_mps = o.start_speed_mps;
-    p.end_speed_mps = o.end_speed_mps;
-    Ok(p)
-}
-
-/// A proto spline as the core's document; each control point must be two numbers.
-fn spline_doc(s: &proto::Spline) -> Result<SplineDoc, Error> {
-    let control_points = s
-        .control_points
-        .iter()
-        .enumerate()
-        .map(|(i, list)| {
-            let xy: Vec<f64> = list
-                .values
-                .iter()
-                .filter_map(|v| match v.kind {
-                    Some(prost_types::value::Kind::NumberValue(x)) => Some(x),
-                    _ => None,
-                })
-                .collect();
-            match xy[..] {
-                [x, y] if list.values.len() == 2 => Ok([x, y]),
-                _ => Err(Error::invalid(
-                    format!("options.initial_spline.control_points[{i}]"),
-                    format!(
-                        "must be two numbers [x_m, y_m], got {} values",
-                        list.values.len()
-                    ),
-                )),
-            }
-        })
-        .collect::<Result<Vec<_>, Error>>()?;
-    Ok(SplineDoc {
-        degree: s.degree as usize,
-        periodic: s.periodic,
-        knots: s.knots.clone(),
-        control_points,
-    })
-}
-
-fn optimize_input(request: proto::OptimizeRequest) -> Result<OptimizeInput, Error> {
-    let track = request
-        .track
-        .ok_or_else(|| Error::invalid("track", "missing; send track.points"))?;
-    // The cheap checks first, the track last (the same order as REST).
-    let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
-    let options = request.options.unwrap_or_default();
-    let include = Include::parse(&options.include, OPTIMIZE_PARTS)?;
-    let options = Options::new(options_params(&options)?)?;
-    Ok((checked_track(track)?, vehicle, options, include))
-}
-
-type OptimizeInput = (Track, Vehicle, Options, Include);
-
-type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
-
-fn evaluate_input(request: proto::EvaluateRequest) -> Result<EvaluateInput, Error> {
-    let spline = request.spline.as_ref().map(spline_doc).transpose()?;
-    let line = Evaluand::one_of(
-        request
-            .line
-            .map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
-        spline,
-    )?;
-    let vehicle = Vehicle::new(vehicle_params(request.vehicle)?)?;
-    let options = request.options.unwrap_or_default();
-    let include = Include::parse(&options.include, EVALUATE_PARTS)?;
-    let track = request.track.map(checked_track).transpose()?;
-    let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
-    Ok((line, track, vehicle, step_m, include))
-}
-
-// ---- core → proto -------------------------------------------------------------------------
-
-fn path(p: &Path) -> proto::Path {
-    proto::Path {
-        s_m: p.s_m.clone(),
-        x_m: p.x_m.clone(),
-        y_m: p.y_m.clone(),
-        psi_rad: p.psi_rad.clone(),
-        kappa_radpm: p.kappa_radpm.clone(),
-        vx_mps: p.vx_mps.clone(),
-        ax_mps2: p.ax_mps2.clone(),
-        n_m: p.n_m.clone(),
-    }
-}
-
-fn metrics(m: &crate::metrics::Metrics) -> proto::Metrics {
-    proto::Metrics {
-        lap_time_s: m.lap_time_s,
-        length_m: m.length_m,
-        avg_speed_mps: m.avg_speed_mps,
-        max_speed_mps: m.max_speed_mps,
-        min_speed_mps: m.min_speed_mps,
-        max_lat_accel_mps2: m.max_lat_accel_mps2,
-        max_accel_mps2: m.max_accel_mps2,
-        max_brake_mps2: m.max_brake_mps2,
-        kappa_sq_integral: m.kappa_sq_integral,
-        max_abs_kappa_radpm: m.max_abs_kappa_radpm,
-    }
-}
-
-fn timings(t: &Timings) -> proto::Timings {
-    proto::Timings {
-        fit: t.fit,
-        qp: t.qp,
-        qss: t.qss,
-        total: t.total,
-    }
-}
-
-fn number(x: f64) -> prost_types::Value {
-    prost_types::Value {
-        kind: Some(prost_types::value::Kind::NumberValue(x)),
-    }
-}
-
-/// The full `OptimizeResponse` of a solution.
-pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeResponse {
-    proto::OptimizeResponse {
-        track_hash: track_hash.to_string(),
-        spline: Some(proto::Spline {
-            degree: s.spline.degree as u32,
-            periodic: s.spline.periodic,
-            knots: s.spline.knots.clone(),
-            control_points: s
-                .spline
-                .control_points
-                .iter()
-                .map(|[x, y]| prost_types::ListValue {
-                    values: vec![number(*x), number(*y)],
-                })
-                .collect(),
-        }),
-        path: Some(path(&s.path)),
-        metrics: Some(metrics(&s.metrics)),
-        reference: Some(proto::Reference {
-            metrics: Some(metrics(&s.reference.metrics)),
-        }),
-        solver: Some(proto::SolverReport {
-            status: s.solver.status.clone(),
-            qp_count: s.solver.qp_count as u32,
-            iterations: s.solver.iterations as u32,
-            variables: s.solver.variables as u32,
-            constraints: s.solver.constraints as u32,
-            candidate_constraints: s.solver.candidate_constraints as u32,
-            objective_history: s.solver.objective_history.clone(),
-            qp_solve_ms: s.solver.qp_solve_ms.clone(),
-        }),
-        timings_ms: Some(timings(&s.timings_ms)),
-        max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
-        min_edge_distance_m: Some(s.min_edge_distance_m),
-        max_custom_limit_violation_m: s.max_custom_limit_violation_m,
-    }
-}
-
-/// The full `EvaluateResponse` of an evaluation.
-pub fn evaluate_response(e: &Evaluation, track_hash: &str) -> proto::EvaluateResponse {
-    proto::EvaluateResponse {
-        track_hash: track_hash.to_string(),
-        path: Some(path(&e.path)),
-        metrics: Some(metrics(&e.metrics)),
-        timings_ms: Some(timings(&e.timings_ms)),
-        max_track_limit_violation_m: e.max_track_limit_violation_m,
-        min_edge_distance_m: e.min_edge_distance_m,
-    }
 }
 
 #[cfg(test)]

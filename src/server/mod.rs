@@ -21,8 +21,10 @@
 pub mod body;
 pub mod config;
 pub mod conn;
+pub mod convert;
 pub mod errors;
 pub mod grpc;
+pub mod input;
 pub mod rest;
 pub mod service;
 pub mod shutdown;

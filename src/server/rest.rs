@@ -26,49 +26,22 @@ use tokio::net::TcpListener;
 use super::body::BodyError;
 use super::conn;
 use super::errors::ServiceError;
-use super::service::{AppState, Include, Output, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::input::{self, EvaluateInput, OptimizeInput};
+use super::service::{AppState, Output};
 use super::shutdown::Drain;
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
-use crate::options::{Options, OptionsParams};
-use crate::pipeline::{evaluate_step_m, reference_path, Evaluand, Problem};
+use crate::pipeline::{reference_path, Problem};
 use crate::render;
+use crate::schema::decode_with;
 use crate::solution::Solution;
-use crate::solution::SplineDoc;
-use crate::track::{Track, TrackPoint};
-use crate::vehicle::{Vehicle, VehicleParams};
+use crate::track::Track;
 
 /// The header that says whether the answer came from the cache.
 pub const CACHE_HEADER: &str = "x-raceline-cache";
 /// The header that repeats the document's `track_hash`, for a proxy that routes on it.
 pub const TRACK_HASH_HEADER: &str = "x-raceline-track-hash";
-
-/// Vehicle parameters accepted as query parameters with a CSV body.
-const VEHICLE_FIELDS: &[&str] = &[
-    "accel_mps2",
-    "brake_mps2",
-    "lat_left_mps2",
-    "lat_right_mps2",
-    "v_max_mps",
-    "vehicle_width_m",
-    "margin_m",
-    "traction",
-];
-/// Option parameters accepted as query parameters with a CSV body.
-const OPTION_FIELDS: &[&str] = &[
-    "step_m",
-    "control_points",
-    "control_spacing_m",
-    "knots",
-    "parameterization",
-    "linearization",
-    "iterations",
-    "tolerance",
-    "trust_region_m",
-    "start_speed_mps",
-    "end_speed_mps",
-];
 
 /// The REST router over `state`.
 pub fn router(state: AppState) -> Router {
@@ -542,7 +515,7 @@ fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceErro
         ))
     })?;
     for (i, (k, _)) in pairs.iter().enumerate() {
-        if k != "include" && pairs[..i].iter().any(|(seen, _)| seen == k) {
+        if k != "include" && k != "limit" && pairs[..i].iter().any(|(seen, _)| seen == k) {
             return Err(Error::invalid(
                 format!("query.{k}"),
                 format!("duplicate query parameter {k}: give it once"),
@@ -553,113 +526,16 @@ fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceErro
     Ok(pairs)
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct TrackBody {
-    points: Vec<TrackPoint>,
-    #[serde(default)]
-    closed: Option<bool>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct OptimizeBody {
-    track: TrackBody,
-    #[serde(default)]
-    vehicle: Option<VehicleParams>,
-    #[serde(default)]
-    options: Option<Map<String, Value>>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct LinePoint {
-    x_m: f64,
-    y_m: f64,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct LineBody {
-    points: Vec<LinePoint>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct EvaluateBody {
-    #[serde(default)]
-    line: Option<LineBody>,
-    /// A spline as `optimize` returns it, instead of `line`.
-    #[serde(default)]
-    spline: Option<SplineDoc>,
-    #[serde(default)]
-    track: Option<TrackBody>,
-    #[serde(default)]
-    vehicle: Option<VehicleParams>,
-    #[serde(default)]
-    options: Option<Map<String, Value>>,
-}
-
-#[derive(Deserialize, Default)]
-#[serde(default, deny_unknown_fields)]
-struct EvaluateOptions {
-    step_m: Option<f64>,
-}
-
-type OptimizeInput = (Track, Vehicle, Options, Include);
-
-/// Decode `T` from JSON, naming the offending field (`prefix` + path) on error.
-fn decode<'de, T: Deserialize<'de>, D: serde::Deserializer<'de, Error = serde_json::Error>>(
-    prefix: &str,
-    de: D,
-) -> Result<T, Error> {
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner();
-        if inner.is_syntax() || inner.is_eof() {
-            return Error::invalid("body", format!("malformed JSON: {inner}"));
-        }
-        let message = inner.to_string();
-        let mut field: Vec<String> = Vec::new();
-        if !prefix.is_empty() {
-            field.push(prefix.to_string());
-        }
-        if path != "." && !path.is_empty() {
-            field.push(path.clone());
-        }
-        // serde names the unknown, missing or repeated key only in its message: add it to
-        // the path.
-        for marker in ["unknown field `", "missing field `", "duplicate field `"] {
-            if let Some(rest) = message.split(marker).nth(1) {
-                let name = rest.split('`').next().unwrap_or("");
-                if !name.is_empty() && !path.ends_with(name) {
-                    field.push(name.to_string());
-                }
-            }
-        }
-        let field = if field.is_empty() {
-            "body".to_string()
-        } else {
-            field.join(".")
-        };
-        let message = match message.rfind(" at line ") {
-            Some(i) => message[..i].to_string(),
-            None => message,
-        };
-        Error::invalid(field, message)
-    })
-}
-
 /// Decode a JSON body in two steps: the text into a [`Strict`] value (only malformed text
 /// is "malformed JSON"; a key given twice in any object is refused with its path), then that
 /// value into `T` (type errors name their field). A leading byte-order mark is skipped.
-fn decode_json<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, Error> {
+fn decode_json(bytes: &[u8]) -> Result<Value, Error> {
     let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let Strict(value) = decode("", &mut de)?;
+    let Strict(value) = decode_with("", &mut de)?;
     de.end()
         .map_err(|e| Error::invalid("body", format!("malformed JSON: {e}")))?;
-    decode_value("", value)
+    Ok(value)
 }
 
 /// A JSON value read with two rules of our own, the same at every depth: a key given twice in
@@ -733,33 +609,6 @@ impl<'de> serde::de::Visitor<'de> for StrictVisitor {
     }
 }
 
-fn decode_value<T: for<'de> Deserialize<'de>>(prefix: &str, value: Value) -> Result<T, Error> {
-    decode(prefix, value)
-}
-
-/// Take `include` out of an options object: a list of names or a comma-separated string.
-fn take_include(options: &mut Map<String, Value>) -> Result<Vec<String>, Error> {
-    match options.remove("include") {
-        None | Some(Value::Null) => Ok(Vec::new()),
-        Some(Value::String(s)) => Ok(vec![s]),
-        Some(Value::Array(items)) => items
-            .into_iter()
-            .enumerate()
-            .map(|(i, v)| match v {
-                Value::String(s) => Ok(s),
-                other => Err(Error::invalid(
-                    format!("options.include[{i}]"),
-                    format!("must be a part name, got {other}"),
-                )),
-            })
-            .collect(),
-        Some(other) => Err(Error::invalid(
-            "options.include",
-            format!("must be a list of part names, got {other}"),
-        )),
-    }
-}
-
 /// `include` from the query string, which overrides the body's.
 fn query_include(query: &[(String, String)]) -> Option<Vec<String>> {
     let names: Vec<String> = query
@@ -784,42 +633,9 @@ fn only_include_in_query(query: &[(String, String)]) -> Result<(), Error> {
     }
 }
 
-fn track_from(body: TrackBody) -> Result<Track, Error> {
-    Track::with_closed(body.points, body.closed.unwrap_or(true))
-}
-
-/// The parts a JSON body asks for: `options.include`, overridden by an `include` query
-/// parameter; taken out of `options`.
-fn body_include(
-    options: &mut Map<String, Value>,
-    query: &[(String, String)],
-) -> Result<Vec<String>, Error> {
-    let include = take_include(options)?;
-    Ok(query_include(query).unwrap_or(include))
-}
-
 fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
     only_include_in_query(query)?;
-    let body: OptimizeBody = decode_json(bytes)?;
-    let mut options = body.options.unwrap_or_default();
-    let include = body_include(&mut options, query)?;
-    let params: OptionsParams = decode_value("options", Value::Object(options))?;
-    // The cheap checks first, the track last (the same order as gRPC).
-    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
-    let options = Options::new(params)?;
-    let include = Include::parse(include, OPTIMIZE_PARTS)?;
-    Ok((track_from(body.track)?, vehicle, options, include))
-}
-
-/// A query value as JSON: an integer or a number where it parses as one, else a string.
-fn query_value(v: &str) -> Value {
-    if let Ok(n) = v.parse::<u64>() {
-        return Value::from(n);
-    }
-    match v.parse::<f64>() {
-        Ok(x) if x.is_finite() => Value::from(x),
-        _ => Value::from(v),
-    }
+    input::optimize_request(decode_json(bytes)?, query_include(query))
 }
 
 fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
@@ -829,68 +645,36 @@ fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<Optimiz
 }
 
 /// The vehicle, options, `include` and `closed` of a query string (the CSV body's and the
-/// GET form's), checked before the track that `track` makes.
+/// GET form's) through the one input path, the track that `track` makes last.
 fn query_problem(
     query: &[(String, String)],
     track: impl FnOnce() -> Result<Track, Error>,
 ) -> Result<OptimizeInput, Error> {
-    let mut vehicle = Map::new();
-    let mut options = Map::new();
-    let mut include = Vec::new();
-    let mut closed = true;
-    for (k, v) in query {
-        if k == "include" {
-            include.push(v.clone());
-        } else if k == "closed" {
-            closed = v.parse().map_err(|_| {
-                Error::invalid("query.closed", format!("must be true or false, got {v:?}"))
-            })?;
-        } else if VEHICLE_FIELDS.contains(&k.as_str()) {
-            vehicle.insert(k.clone(), query_value(v));
-        } else if OPTION_FIELDS.contains(&k.as_str()) {
-            options.insert(k.clone(), query_value(v));
-        } else {
-            return Err(Error::invalid(
-                format!("query.{k}"),
-                format!(
-                    "unknown query parameter {k}={v:?}; use include, closed, {}, {}",
-                    VEHICLE_FIELDS.join(", "),
-                    OPTION_FIELDS.join(", ")
-                ),
-            ));
-        }
-    }
-    let vehicle: VehicleParams = decode_value("vehicle", Value::Object(vehicle))?;
-    let options: OptionsParams = decode_value("options", Value::Object(options))?;
-    let (vehicle, options) = (Vehicle::new(vehicle)?, Options::new(options)?);
-    let include = Include::parse(include, OPTIMIZE_PARTS)?;
-    let track = track()?;
-    let track = if closed {
-        track
-    } else {
-        track.into_closed(false)?
+    let mut sections = input::query_members(query, &["include", "closed"])?;
+    let closed = match query.iter().find(|(k, _)| k == "closed") {
+        None => true,
+        Some((_, v)) => v.parse().map_err(|_| {
+            Error::invalid("query.closed", format!("must be true or false, got {v:?}"))
+        })?,
     };
-    Ok((track, vehicle, options, include))
+    input::optimize_parts(
+        sections.remove("vehicle"),
+        sections.remove("options"),
+        query_include(query),
+        || {
+            let track = track()?;
+            if closed {
+                Ok(track)
+            } else {
+                track.into_closed(false)
+            }
+        },
+    )
 }
-
-type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
 
 fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<EvaluateInput, Error> {
     only_include_in_query(query)?;
-    let body: EvaluateBody = decode_json(bytes)?;
-    let mut options = body.options.unwrap_or_default();
-    let include = body_include(&mut options, query)?;
-    let eval_options: EvaluateOptions = decode_value("options", Value::Object(options))?;
-    let vehicle = Vehicle::new(body.vehicle.unwrap_or_default())?;
-    let include = Include::parse(include, EVALUATE_PARTS)?;
-    let line = Evaluand::one_of(
-        body.line
-            .map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
-        body.spline,
-    )?;
-    let track = body.track.map(track_from).transpose()?;
-    let step_m = evaluate_step_m(eval_options.step_m, &line, track.as_ref());
-    Ok((line, track, vehicle, step_m, include))
+    input::evaluate_request(decode_json(bytes)?, query_include(query))
 }
 
 #[cfg(test)]
@@ -899,27 +683,31 @@ mod tests {
 
     #[test]
     fn unknown_field_is_named_with_its_path() {
-        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": []}, "vehicel": {}}"#)
-            .err()
-            .unwrap();
-        assert_eq!(e.field(), Some("vehicel"), "{e}");
-        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": [{"x_m": 1, "y_m": 2, "w_tr_right_m": 1, "w_tr_left_m": 1, "z_m": 0}]}}"#)
-            .err()
-            .unwrap();
-        assert_eq!(e.field(), Some("track.points[0].z_m"), "{e}");
-        let e =
-            decode_value::<OptionsParams>("options", serde_json::json!({"stepm": 3})).unwrap_err();
-        assert_eq!(e.field(), Some("options.stepm"), "{e}");
-        let e = decode_json::<OptimizeBody>(br#"{"vehicle": {}}"#)
-            .err()
-            .unwrap();
-        assert_eq!(e.field(), Some("track"), "{e}");
-        let e = decode_json::<OptimizeBody>(br#"{"track": "#).err().unwrap();
-        assert_eq!(e.field(), Some("body"), "{e}");
-        let e = decode_json::<OptimizeBody>(br#"{"track": {"points": [{"x_m": "a"}]}}"#)
-            .err()
-            .unwrap();
-        assert_eq!(e.field(), Some("track.points[0].x_m"), "{e}");
+        let field = |body: &[u8]| {
+            let e = decode_json(body)
+                .and_then(|v| input::optimize_request(v, None))
+                .err()
+                .unwrap();
+            e.field().map(str::to_string)
+        };
+        assert_eq!(
+            field(br#"{"track": {"points": []}, "vehicel": {}}"#).as_deref(),
+            Some("vehicel")
+        );
+        assert_eq!(
+            field(br#"{"track": {"points": [{"x_m": 1, "y_m": 2, "w_tr_right_m": 1, "w_tr_left_m": 1, "z_m": 0}]}}"#).as_deref(),
+            Some("track.points[0].z_m")
+        );
+        assert_eq!(
+            field(br#"{"track": {"points": []}, "options": {"stepm": 3}}"#).as_deref(),
+            Some("options.stepm")
+        );
+        assert_eq!(field(br#"{"vehicle": {}}"#).as_deref(), Some("track"));
+        assert_eq!(field(br#"{"track": "#).as_deref(), Some("body"));
+        assert_eq!(
+            field(br#"{"track": {"points": [{"x_m": "a"}]}}"#).as_deref(),
+            Some("track.points[0].x_m")
+        );
     }
 
     #[test]

@@ -1,22 +1,22 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`optimize_within`] / [`evaluate_within`] (with the configured budget) → [`Computed`], the result encoded once for both wires.
+//! [`optimize_within`] / [`evaluate_within`] (with the configured budget) → a [`Computed`],
+//! the result encoded once for both wires by [`super::convert`]. This layer knows no wire type.
 //!
-//! Adapters only convert their wire types into checked core types, call [`AppState::optimize`]
-//! or [`AppState::evaluate`], and convert the [`Computed`] (or [`ServiceError`]) back.
+//! Adapters turn their requests into checked core types through [`super::input`], call
+//! [`AppState::optimize`] or [`AppState::evaluate`], and answer with the [`Computed`]'s
+//! encoding (or the [`ServiceError`]).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use bytes::Bytes;
-use prost::Message;
 use tokio::sync::Semaphore;
 
 use super::config::ServeConfig;
+use super::convert::Computed;
 use super::errors::ServiceError;
-use super::proto;
-use crate::cache::{self, Cache, Digest, Lookup, Weighted};
+use crate::cache::{self, Cache, Digest, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
@@ -107,165 +107,6 @@ pub enum Output {
     Optimize(Box<Solution>),
     /// The result of `evaluate`.
     Evaluate(Box<Evaluation>),
-}
-
-/// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
-/// the JSON document is assembled from the stored per-part bytes, so a hit returns exactly
-/// the bytes of the miss for the same `include`.
-#[derive(Debug)]
-pub struct Computed {
-    track_hash: String,
-    output: Output,
-    json_parts: Vec<(String, Bytes)>,
-    proto: ProtoDoc,
-    weight: usize,
-}
-
-#[derive(Debug)]
-enum ProtoDoc {
-    Optimize(Box<proto::OptimizeResponse>),
-    Evaluate(Box<proto::EvaluateResponse>),
-}
-
-impl Computed {
-    fn new(track_hash: String, output: Output) -> Computed {
-        let value = match &output {
-            Output::Optimize(s) => serde_json::to_value(s),
-            Output::Evaluate(e) => serde_json::to_value(e),
-        };
-        let json_parts: Vec<(String, Bytes)> = match value {
-            Ok(serde_json::Value::Object(map)) => map
-                .into_iter()
-                .map(|(k, v)| {
-                    (
-                        k,
-                        Bytes::from(serde_json::to_vec(&v).unwrap_or_else(|_| b"null".to_vec())),
-                    )
-                })
-                .collect(),
-            _ => Vec::new(),
-        };
-        let proto = match &output {
-            Output::Optimize(s) => {
-                ProtoDoc::Optimize(Box::new(super::grpc::optimize_response(s, &track_hash)))
-            }
-            Output::Evaluate(e) => {
-                ProtoDoc::Evaluate(Box::new(super::grpc::evaluate_response(e, &track_hash)))
-            }
-        };
-        let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
-        let proto_bytes = match &proto {
-            ProtoDoc::Optimize(m) => m.encoded_len(),
-            ProtoDoc::Evaluate(m) => m.encoded_len(),
-        };
-        // The core value and the prost message hold roughly the proto's payload each.
-        let weight = json_bytes + 3 * proto_bytes + 512;
-        Computed {
-            track_hash,
-            output,
-            json_parts,
-            proto,
-            weight,
-        }
-    }
-
-    /// blake3 of the checked track (or, for an evaluation without a track, of the line), hex.
-    pub fn track_hash(&self) -> &str {
-        &self.track_hash
-    }
-
-    /// The core result.
-    pub fn output(&self) -> &Output {
-        &self.output
-    }
-
-    /// The JSON result document: `track_hash` and the included parts, compact.
-    pub fn json(&self, include: &Include) -> Bytes {
-        let mut out = Vec::with_capacity(self.weight);
-        out.extend_from_slice(b"{\"track_hash\":");
-        out.extend_from_slice(
-            serde_json::to_string(&self.track_hash)
-                .unwrap_or_default()
-                .as_bytes(),
-        );
-        for (name, bytes) in &self.json_parts {
-            if include.wants(name) {
-                out.push(b',');
-                out.extend_from_slice(serde_json::to_string(name).unwrap_or_default().as_bytes());
-                out.push(b':');
-                out.extend_from_slice(bytes);
-            }
-        }
-        out.push(b'}');
-        Bytes::from(out)
-    }
-
-    /// The gRPC `OptimizeResponse` with only the included parts set.
-    pub fn optimize_proto(&self, include: &Include) -> Option<proto::OptimizeResponse> {
-        let ProtoDoc::Optimize(full) = &self.proto else {
-            return None;
-        };
-        let mut m = (**full).clone();
-        let keep = |name: &str| include.wants(name);
-        if !keep("spline") {
-            m.spline = None;
-        }
-        if !keep("path") {
-            m.path = None;
-        }
-        if !keep("metrics") {
-            m.metrics = None;
-        }
-        if !keep("reference") {
-            m.reference = None;
-        }
-        if !keep("solver") {
-            m.solver = None;
-        }
-        if !keep("timings_ms") {
-            m.timings_ms = None;
-        }
-        if !keep("max_track_limit_violation_m") {
-            m.max_track_limit_violation_m = None;
-        }
-        if !keep("min_edge_distance_m") {
-            m.min_edge_distance_m = None;
-        }
-        if !keep("max_custom_limit_violation_m") {
-            m.max_custom_limit_violation_m = None;
-        }
-        Some(m)
-    }
-
-    /// The gRPC `EvaluateResponse` with only the included parts set.
-    pub fn evaluate_proto(&self, include: &Include) -> Option<proto::EvaluateResponse> {
-        let ProtoDoc::Evaluate(full) = &self.proto else {
-            return None;
-        };
-        let mut m = (**full).clone();
-        if !include.wants("path") {
-            m.path = None;
-        }
-        if !include.wants("metrics") {
-            m.metrics = None;
-        }
-        if !include.wants("timings_ms") {
-            m.timings_ms = None;
-        }
-        if !include.wants("max_track_limit_violation_m") {
-            m.max_track_limit_violation_m = None;
-        }
-        if !include.wants("min_edge_distance_m") {
-            m.min_edge_distance_m = None;
-        }
-        Some(m)
-    }
-}
-
-impl Weighted for Computed {
-    fn weight_bytes(&self) -> usize {
-        self.weight
-    }
 }
 
 /// The state shared by both servers: pool, cache, limits and counters. Cheap to clone.

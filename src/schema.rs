@@ -1,0 +1,407 @@
+//! The request schema, defined once: every field of [`VehicleParams`](crate::VehicleParams),
+//! [`OptionsParams`](crate::OptionsParams) and [`EvaluateParams`](crate::options::EvaluateParams)
+//! is declared in one [`params!`] block with its type, default, documentation, kind and bound.
+//! From that one declaration come the struct (with serde), its `Default`, its range checks and
+//! its [`Field`] table; the CLI flags, the query string, the OpenAPI document and the
+//! documentation tests are built from the table, and every wire decodes into the struct with
+//! serde ([`decode`]), so a field, a default or a bound lives in one place.
+//!
+//! Adding an option: one line in the `params!` block of `options.rs` (plus its use in the
+//! core, and its line in `proto/raceline/v1/raceline.proto`, which a test compares with the
+//! table).
+
+use std::ops::RangeInclusive;
+
+use serde::de::DeserializeOwned;
+use serde_json::{Map, Value};
+
+use crate::error::{in_range, Error, Result};
+
+/// How a field is written, checked and parsed from text (a CLI flag, a query parameter).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Kind {
+    /// A real number in `unit`, inside `range` when it has one.
+    Number {
+        /// The unit (`m`, `m/s`, `m/s²`, `fraction`).
+        unit: &'static str,
+        /// The accepted values; `None` when the bound depends on other fields (documented).
+        range: Option<RangeInclusive<f64>>,
+    },
+    /// A non-negative count inside `range`.
+    Count {
+        /// The accepted values.
+        range: RangeInclusive<usize>,
+    },
+    /// One of a fixed set of names (a snake_case enum).
+    Choice(&'static [&'static str]),
+    /// A stretch of the lap, `{s_start_m, s_end_m}`; as text `START:END` (metres).
+    Section,
+    /// A list of limit overrides `{s_start_m, s_end_m, left_m, right_m}`; as text one
+    /// `START:END:LEFT:RIGHT` per occurrence (the CLI's repeatable `--limit`).
+    Limits,
+    /// A spline document (`{degree, periodic, knots, control_points}`); as text the path of
+    /// a file holding one (CLI only).
+    Spline,
+}
+
+/// One field of a request section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Field {
+    /// The name on every wire (JSON member, query parameter, CLI flag with `-` for `_`).
+    pub name: &'static str,
+    /// Its documentation (the doc comment of the struct field).
+    pub doc: &'static str,
+    /// How it is written and checked.
+    pub kind: Kind,
+}
+
+impl Field {
+    /// The documentation as one line of text.
+    pub fn text(&self) -> String {
+        let lines: Vec<&str> = self.doc.lines().map(str::trim).collect();
+        lines.join(" ").trim().to_string()
+    }
+
+    /// The first sentence of the documentation, for a one-line help.
+    pub fn summary(&self) -> String {
+        let text = self.text();
+        match text.find(". ") {
+            Some(i) => text[..i].to_string(),
+            None => text.trim_end_matches('.').to_string(),
+        }
+    }
+
+    /// The accepted values in words (`between 0.01 and 1000 m/s²`), if the kind has a bound.
+    pub fn bound(&self) -> Option<String> {
+        match &self.kind {
+            Kind::Number {
+                unit,
+                range: Some(r),
+            } => Some(format!("{} to {} {unit}", r.start(), r.end())),
+            Kind::Count { range } => Some(format!("{} to {}", range.start(), range.end())),
+            Kind::Choice(names) => Some(names.join(" | ")),
+            _ => None,
+        }
+    }
+
+    /// The field's value from `text` (a CLI flag or a query parameter): a number, a count, a
+    /// name, `START:END` or `START:END:LEFT:RIGHT`; a spline is the path of its file.
+    pub fn parse_text(&self, text: &str) -> std::result::Result<Value, String> {
+        let number = |p: &str, form: &str| {
+            p.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| format!("expected {form}, {p:?} is not a number"))
+        };
+        let numbers = |count: usize, form: &str| -> std::result::Result<Vec<f64>, String> {
+            let parts: Vec<&str> = text.split(':').collect();
+            if parts.len() != count {
+                return Err(format!("expected {form}, got {text:?}"));
+            }
+            parts.iter().map(|p| number(p, form)).collect()
+        };
+        match &self.kind {
+            Kind::Number { .. } => number(text, "a number").map(Value::from),
+            Kind::Count { .. } => text
+                .trim()
+                .parse::<u64>()
+                .map(Value::from)
+                .map_err(|_| format!("expected a whole number, got {text:?}")),
+            Kind::Choice(names) => {
+                if names.contains(&text) {
+                    Ok(Value::from(text))
+                } else {
+                    Err(format!(
+                        "unknown value {text:?}; use one of {}",
+                        names.join(", ")
+                    ))
+                }
+            }
+            Kind::Section => {
+                let v = numbers(2, "START:END in metres")?;
+                Ok(serde_json::json!({ "s_start_m": v[0], "s_end_m": v[1] }))
+            }
+            Kind::Limits => {
+                let v = numbers(4, "START:END:LEFT:RIGHT in metres")?;
+                Ok(serde_json::json!({
+                    "s_start_m": v[0], "s_end_m": v[1], "left_m": v[2], "right_m": v[3]
+                }))
+            }
+            Kind::Spline => Ok(Value::from(text)),
+        }
+    }
+}
+
+/// A request section declared with [`params!`]: its wire name and its field table.
+pub trait Params: Default + serde::Serialize + DeserializeOwned {
+    /// The section's name in a request (`vehicle`, `options`), the prefix of its error fields.
+    const SECTION: &'static str;
+    /// Every field, in declaration order.
+    const FIELDS: &'static [Field];
+
+    /// Check every field against its declared bound (the cross-field checks are the checked
+    /// type's own).
+    fn check_bounds(&self) -> Result<()>;
+
+    /// The field called `name`, if there is one.
+    fn field(name: &str) -> Option<&'static Field> {
+        Self::FIELDS.iter().find(|f| f.name == name)
+    }
+
+    /// The default of every field as JSON (`null` where the default depends on the track).
+    fn defaults() -> Map<String, Value> {
+        match serde_json::to_value(Self::default()) {
+            Ok(Value::Object(map)) => map,
+            _ => Map::new(),
+        }
+    }
+}
+
+/// A field value that [`params!`] checks against its [`Kind`]'s bound.
+pub trait Bounded {
+    /// Check `self` against `kind`'s bound; `field` names it in the error.
+    fn check_bound(&self, field: &str, kind: &Kind) -> Result<()>;
+}
+
+impl Bounded for f64 {
+    fn check_bound(&self, field: &str, kind: &Kind) -> Result<()> {
+        match kind {
+            Kind::Number {
+                unit,
+                range: Some(r),
+            } => in_range(field, *self, r, unit),
+            _ if !self.is_finite() => Err(Error::invalid(
+                field,
+                format!("must be a finite number, got {self}"),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl Bounded for usize {
+    fn check_bound(&self, field: &str, kind: &Kind) -> Result<()> {
+        match kind {
+            Kind::Count { range } if !range.contains(self) => Err(Error::invalid(
+                field,
+                format!(
+                    "must be between {} and {}, got {self}",
+                    range.start(),
+                    range.end()
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl<T: Bounded> Bounded for Option<T> {
+    fn check_bound(&self, field: &str, kind: &Kind) -> Result<()> {
+        match self {
+            Some(v) => v.check_bound(field, kind),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Values whose checks are not a range (enums, sections, lists, splines): checked by their
+/// own types.
+macro_rules! unbounded {
+    ($($t:ty),*) => { $(impl $crate::schema::Bounded for $t {
+        fn check_bound(&self, _: &str, _: &$crate::schema::Kind) -> $crate::error::Result<()> {
+            Ok(())
+        }
+    })* };
+}
+pub(crate) use unbounded;
+
+/// Declare a request section once: the struct (serde, `default`, unknown fields refused), its
+/// `Default`, its [`Field`] table and its bound checks ([`Params`]).
+///
+/// ```text
+/// params! {
+///     /// docs of the struct
+///     pub struct VehicleParams in "vehicle" {
+///         /// docs of the field (its help and OpenAPI description)
+///         accel_mps2: f64 = 10.0, Kind::Number { unit: "m/s²", range: Some(ACCEL_RANGE_MPS2) };
+///     }
+/// }
+/// ```
+macro_rules! params {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident in $section:literal {
+            $(
+                $(#[doc = $doc:literal])*
+                $field:ident : $ty:ty = $default:expr, $kind:expr;
+            )*
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+        #[serde(default, deny_unknown_fields)]
+        pub struct $name {
+            $(
+                $(#[doc = $doc])*
+                pub $field: $ty,
+            )*
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                $name { $($field: $default,)* }
+            }
+        }
+
+        impl $crate::schema::Params for $name {
+            const SECTION: &'static str = $section;
+            const FIELDS: &'static [$crate::schema::Field] = &[
+                $($crate::schema::Field {
+                    name: stringify!($field),
+                    doc: concat!($($doc, "\n",)*),
+                    kind: $kind,
+                },)*
+            ];
+
+            fn check_bounds(&self) -> $crate::error::Result<()> {
+                use $crate::schema::Bounded;
+                $(
+                    self.$field.check_bound(
+                        concat!($section, ".", stringify!($field)),
+                        &$kind,
+                    )?;
+                )*
+                Ok(())
+            }
+        }
+    };
+}
+pub(crate) use params;
+
+/// Declare a wire enum once: its variants with their snake_case names, its default, serde,
+/// `Display` (the name) and the list of names for the [`Field`] table.
+macro_rules! wire_enum {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident {
+            $(
+                $(#[doc = $doc:literal])*
+                $variant:ident = $wire:literal,
+            )*
+        } default $default:ident
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+        pub enum $name {
+            $(
+                $(#[doc = $doc])*
+                #[serde(rename = $wire)]
+                $variant,
+            )*
+        }
+
+        impl $name {
+            /// Every value's wire name.
+            pub const NAMES: &'static [&'static str] = &[$($wire),*];
+
+            /// The wire name.
+            pub fn as_str(&self) -> &'static str {
+                match self { $($name::$variant => $wire,)* }
+            }
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                $name::$default
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        $crate::schema::unbounded!($name);
+    };
+}
+pub(crate) use wire_enum;
+
+/// Decode `T` from a JSON value, naming the offending field (`prefix` + path) on error; the
+/// one decoder of every wire (REST body and query, gRPC via proto3 JSON, CLI flags).
+pub fn decode<T: DeserializeOwned>(prefix: &str, value: Value) -> Result<T> {
+    decode_with(prefix, value)
+}
+
+/// [`decode`] over any serde_json deserializer (a byte slice or a value).
+pub fn decode_with<'de, T, D>(prefix: &str, de: D) -> Result<T>
+where
+    T: serde::Deserialize<'de>,
+    D: serde::Deserializer<'de, Error = serde_json::Error>,
+{
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if inner.is_syntax() || inner.is_eof() {
+            return Error::invalid("body", format!("malformed JSON: {inner}"));
+        }
+        let message = inner.to_string();
+        let mut field: Vec<String> = Vec::new();
+        if !prefix.is_empty() {
+            field.push(prefix.to_string());
+        }
+        if path != "." && !path.is_empty() {
+            field.push(path.clone());
+        }
+        // serde names the unknown, missing or repeated key only in its message: add it to
+        // the path.
+        for marker in ["unknown field `", "missing field `", "duplicate field `"] {
+            if let Some(rest) = message.split(marker).nth(1) {
+                let name = rest.split('`').next().unwrap_or("");
+                if !name.is_empty() && !path.ends_with(name) {
+                    field.push(name.to_string());
+                }
+            }
+        }
+        let field = if field.is_empty() {
+            "body".to_string()
+        } else {
+            field.join(".")
+        };
+        let message = match message.rfind(" at line ") {
+            Some(i) => message[..i].to_string(),
+            None => message,
+        };
+        Error::invalid(field, message)
+    })
+}
+
+/// Decode a request section declared with [`params!`]: an unknown field is refused by the
+/// table (naming every field it has), then serde decodes the types; the bounds are the
+/// checked type's to check ([`Params::check_bounds`]). `None` is the defaults.
+pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {
+    let Some(value) = value else {
+        return Ok(P::default());
+    };
+    if let Value::Object(map) = &value {
+        if let Some(k) = map.keys().find(|k| P::field(k).is_none()) {
+            let names: Vec<&str> = P::FIELDS.iter().map(|f| f.name).collect();
+            return Err(Error::invalid(
+                format!("{}.{k}", P::SECTION),
+                format!("unknown field `{k}`, expected one of {}", names.join(", ")),
+            ));
+        }
+    }
+    decode(P::SECTION, value)
+}
+
+/// A field's name in a query string and on the command line: `limit` (repeatable) for
+/// `limits`, else the field's name.
+pub fn text_name(field: &Field) -> &'static str {
+    if field.kind == Kind::Limits {
+        "limit"
+    } else {
+        field.name
+    }
+}

@@ -1,0 +1,301 @@
+//! Wire conversions, both ways, in one module: a gRPC request → proto3 JSON for the one input
+//! path ([`request_json`]; the proto's field names are the REST names), and a computed result
+//! → its JSON document parts and its proto message ([`Computed`]), made once per result and
+//! shared by every cache hit.
+
+use std::sync::OnceLock;
+
+use bytes::Bytes;
+use prost::Message;
+use prost_reflect::{DescriptorPool, DynamicMessage, SerializeOptions};
+use serde_json::Value;
+
+use super::errors::ServiceError;
+use super::proto;
+use super::service::{Include, Output};
+use crate::cache::Weighted;
+use crate::solution::{Evaluation, Path, Solution, Timings};
+
+// ---- proto → the input path ---------------------------------------------------------------
+
+fn descriptors() -> Option<&'static DescriptorPool> {
+    static POOL: OnceLock<Option<DescriptorPool>> = OnceLock::new();
+    POOL.get_or_init(|| DescriptorPool::decode(proto::FILE_DESCRIPTOR_SET).ok())
+        .as_ref()
+}
+
+/// `message` (of the proto type `full_name`) as its proto3 JSON value: the REST request of
+/// the same content, for [`super::input`]. Fields without presence are printed even when zero
+/// (a track point at x = 0 is still a point); unset optional fields and messages are absent.
+pub fn request_json<M: Message>(message: &M, full_name: &str) -> Result<Value, ServiceError> {
+    let internal = |why: String| {
+        tracing::error!(
+            message = full_name,
+            why,
+            "cannot print a gRPC request as JSON"
+        );
+        ServiceError::Internal
+    };
+    let descriptor = descriptors()
+        .and_then(|pool| pool.get_message_by_name(full_name))
+        .ok_or_else(|| internal("no descriptor".into()))?;
+    let dynamic = DynamicMessage::decode(descriptor, message.encode_to_vec().as_slice())
+        .map_err(|e| internal(e.to_string()))?;
+    dynamic
+        .serialize_with_options(
+            serde_json::value::Serializer,
+            &SerializeOptions::new().skip_default_fields(false),
+        )
+        .map_err(|e| internal(e.to_string()))
+}
+
+// ---- a result → both encodings ------------------------------------------------------------
+
+/// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
+/// the JSON document is assembled from the stored per-part bytes, so a hit returns exactly
+/// the bytes of the miss for the same `include`.
+#[derive(Debug)]
+pub struct Computed {
+    track_hash: String,
+    output: Output,
+    json_parts: Vec<(String, Bytes)>,
+    proto: ProtoDoc,
+    weight: usize,
+}
+
+#[derive(Debug)]
+enum ProtoDoc {
+    Optimize(Box<proto::OptimizeResponse>),
+    Evaluate(Box<proto::EvaluateResponse>),
+}
+
+impl Computed {
+    pub(crate) fn new(track_hash: String, output: Output) -> Computed {
+        let value = match &output {
+            Output::Optimize(s) => serde_json::to_value(s),
+            Output::Evaluate(e) => serde_json::to_value(e),
+        };
+        let json_parts: Vec<(String, Bytes)> = match value {
+            Ok(serde_json::Value::Object(map)) => map
+                .into_iter()
+                .map(|(k, v)| {
+                    (
+                        k,
+                        Bytes::from(serde_json::to_vec(&v).unwrap_or_else(|_| b"null".to_vec())),
+                    )
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        let proto = match &output {
+            Output::Optimize(s) => ProtoDoc::Optimize(Box::new(optimize_response(s, &track_hash))),
+            Output::Evaluate(e) => ProtoDoc::Evaluate(Box::new(evaluate_response(e, &track_hash))),
+        };
+        let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
+        let proto_bytes = match &proto {
+            ProtoDoc::Optimize(m) => m.encoded_len(),
+            ProtoDoc::Evaluate(m) => m.encoded_len(),
+        };
+        // The core value and the prost message hold roughly the proto's payload each.
+        let weight = json_bytes + 3 * proto_bytes + 512;
+        Computed {
+            track_hash,
+            output,
+            json_parts,
+            proto,
+            weight,
+        }
+    }
+
+    /// blake3 of the checked track (or, for an evaluation without a track, of the line), hex.
+    pub fn track_hash(&self) -> &str {
+        &self.track_hash
+    }
+
+    /// The core result.
+    pub fn output(&self) -> &Output {
+        &self.output
+    }
+
+    /// The JSON result document: `track_hash` and the included parts, compact.
+    pub fn json(&self, include: &Include) -> Bytes {
+        let mut out = Vec::with_capacity(self.weight);
+        out.extend_from_slice(b"{\"track_hash\":");
+        out.extend_from_slice(
+            serde_json::to_string(&self.track_hash)
+                .unwrap_or_default()
+                .as_bytes(),
+        );
+        for (name, bytes) in &self.json_parts {
+            if include.wants(name) {
+                out.push(b',');
+                out.extend_from_slice(serde_json::to_string(name).unwrap_or_default().as_bytes());
+                out.push(b':');
+                out.extend_from_slice(bytes);
+            }
+        }
+        out.push(b'}');
+        Bytes::from(out)
+    }
+
+    /// The gRPC `OptimizeResponse` with only the included parts set.
+    pub fn optimize_proto(&self, include: &Include) -> Option<proto::OptimizeResponse> {
+        let ProtoDoc::Optimize(full) = &self.proto else {
+            return None;
+        };
+        let mut m = (**full).clone();
+        let keep = |name: &str| include.wants(name);
+        if !keep("spline") {
+            m.spline = None;
+        }
+        if !keep("path") {
+            m.path = None;
+        }
+        if !keep("metrics") {
+            m.metrics = None;
+        }
+        if !keep("reference") {
+            m.reference = None;
+        }
+        if !keep("solver") {
+            m.solver = None;
+        }
+        if !keep("timings_ms") {
+            m.timings_ms = None;
+        }
+        if !keep("max_track_limit_violation_m") {
+            m.max_track_limit_violation_m = None;
+        }
+        if !keep("min_edge_distance_m") {
+            m.min_edge_distance_m = None;
+        }
+        if !keep("max_custom_limit_violation_m") {
+            m.max_custom_limit_violation_m = None;
+        }
+        Some(m)
+    }
+
+    /// The gRPC `EvaluateResponse` with only the included parts set.
+    pub fn evaluate_proto(&self, include: &Include) -> Option<proto::EvaluateResponse> {
+        let ProtoDoc::Evaluate(full) = &self.proto else {
+            return None;
+        };
+        let mut m = (**full).clone();
+        if !include.wants("path") {
+            m.path = None;
+        }
+        if !include.wants("metrics") {
+            m.metrics = None;
+        }
+        if !include.wants("timings_ms") {
+            m.timings_ms = None;
+        }
+        if !include.wants("max_track_limit_violation_m") {
+            m.max_track_limit_violation_m = None;
+        }
+        if !include.wants("min_edge_distance_m") {
+            m.min_edge_distance_m = None;
+        }
+        Some(m)
+    }
+}
+
+impl Weighted for Computed {
+    fn weight_bytes(&self) -> usize {
+        self.weight
+    }
+}
+
+fn path(p: &Path) -> proto::Path {
+    proto::Path {
+        s_m: p.s_m.clone(),
+        x_m: p.x_m.clone(),
+        y_m: p.y_m.clone(),
+        psi_rad: p.psi_rad.clone(),
+        kappa_radpm: p.kappa_radpm.clone(),
+        vx_mps: p.vx_mps.clone(),
+        ax_mps2: p.ax_mps2.clone(),
+        n_m: p.n_m.clone(),
+    }
+}
+
+fn metrics(m: &crate::metrics::Metrics) -> proto::Metrics {
+    proto::Metrics {
+        lap_time_s: m.lap_time_s,
+        length_m: m.length_m,
+        avg_speed_mps: m.avg_speed_mps,
+        max_speed_mps: m.max_speed_mps,
+        min_speed_mps: m.min_speed_mps,
+        max_lat_accel_mps2: m.max_lat_accel_mps2,
+        max_accel_mps2: m.max_accel_mps2,
+        max_brake_mps2: m.max_brake_mps2,
+        kappa_sq_integral: m.kappa_sq_integral,
+        max_abs_kappa_radpm: m.max_abs_kappa_radpm,
+    }
+}
+
+fn timings(t: &Timings) -> proto::Timings {
+    proto::Timings {
+        fit: t.fit,
+        qp: t.qp,
+        qss: t.qss,
+        total: t.total,
+    }
+}
+
+fn number(x: f64) -> prost_types::Value {
+    prost_types::Value {
+        kind: Some(prost_types::value::Kind::NumberValue(x)),
+    }
+}
+
+/// The full `OptimizeResponse` of a solution.
+pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeResponse {
+    proto::OptimizeResponse {
+        track_hash: track_hash.to_string(),
+        spline: Some(proto::Spline {
+            degree: s.spline.degree as u32,
+            periodic: s.spline.periodic,
+            knots: s.spline.knots.clone(),
+            control_points: s
+                .spline
+                .control_points
+                .iter()
+                .map(|[x, y]| prost_types::ListValue {
+                    values: vec![number(*x), number(*y)],
+                })
+                .collect(),
+        }),
+        path: Some(path(&s.path)),
+        metrics: Some(metrics(&s.metrics)),
+        reference: Some(proto::Reference {
+            metrics: Some(metrics(&s.reference.metrics)),
+        }),
+        solver: Some(proto::SolverReport {
+            status: s.solver.status.clone(),
+            qp_count: s.solver.qp_count as u32,
+            iterations: s.solver.iterations as u32,
+            variables: s.solver.variables as u32,
+            constraints: s.solver.constraints as u32,
+            candidate_constraints: s.solver.candidate_constraints as u32,
+            objective_history: s.solver.objective_history.clone(),
+            qp_solve_ms: s.solver.qp_solve_ms.clone(),
+        }),
+        timings_ms: Some(timings(&s.timings_ms)),
+        max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
+        min_edge_distance_m: Some(s.min_edge_distance_m),
+        max_custom_limit_violation_m: s.max_custom_limit_violation_m,
+    }
+}
+
+/// The full `EvaluateResponse` of an evaluation.
+pub fn evaluate_response(e: &Evaluation, track_hash: &str) -> proto::EvaluateResponse {
+    proto::EvaluateResponse {
+        track_hash: track_hash.to_string(),
+        path: Some(path(&e.path)),
+        metrics: Some(metrics(&e.metrics)),
+        timings_ms: Some(timings(&e.timings_ms)),
+        max_track_limit_violation_m: e.max_track_limit_violation_m,
+        min_edge_distance_m: e.min_edge_distance_m,
+    }
+}

@@ -1,0 +1,230 @@
+//! The one input path of both wires. A request arrives as a JSON value — REST's body, REST's
+//! query string mapped through the schema's [`Field`] table, gRPC's message printed as proto3
+//! JSON (whose field names are the REST names, see the proto) — and [`optimize_request`] or
+//! [`evaluate_request`] turns it into checked core types, in one defined order:
+//!
+//! 1. the request's own keys (an unknown one is refused);
+//! 2. `vehicle` (unknown fields, types, bounds);
+//! 3. `options` (unknown fields, types, bounds, cross-field checks), then `include`;
+//! 4. evaluate only: `line` / `spline`;
+//! 5. `track` (types, then the track's own checks).
+//!
+//! So a request with several errors gets the same first error on every wire.
+
+use serde::Deserialize;
+use serde_json::{Map, Value};
+
+use super::service::{Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use crate::error::{Error, Result};
+use crate::options::{EvaluateParams, Options, OptionsParams};
+use crate::pipeline::{evaluate_step_m, Evaluand};
+use crate::schema::{decode, decode_section, text_name, Field, Kind, Params};
+use crate::solution::SplineDoc;
+use crate::track::{Track, TrackPoint};
+use crate::vehicle::{Vehicle, VehicleParams};
+
+/// A checked optimize request.
+pub type OptimizeInput = (Track, Vehicle, Options, Include);
+
+/// A checked evaluate request: the line, its track (if given), the vehicle, the station step.
+pub type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
+
+/// The keys of an optimize request.
+const OPTIMIZE_KEYS: &[&str] = &["track", "vehicle", "options"];
+/// The keys of an evaluate request.
+const EVALUATE_KEYS: &[&str] = &["line", "spline", "track", "vehicle", "options"];
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrackBody {
+    points: Vec<TrackPoint>,
+    #[serde(default)]
+    closed: Option<bool>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LinePoint {
+    x_m: f64,
+    y_m: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LineBody {
+    points: Vec<LinePoint>,
+}
+
+/// The request's members by name; a key outside `keys` is refused.
+fn members(request: Value, keys: &[&str]) -> Result<Map<String, Value>> {
+    let Value::Object(map) = request else {
+        return Err(Error::invalid(
+            "body",
+            format!("must be a JSON object with members {}", keys.join(", ")),
+        ));
+    };
+    if let Some(k) = map.keys().find(|k| !keys.contains(&k.as_str())) {
+        return Err(Error::invalid(
+            k.as_str(),
+            format!("unknown field `{k}`, expected one of {}", keys.join(", ")),
+        ));
+    }
+    Ok(map)
+}
+
+/// Take `include` out of an options object: a list of names or a comma-separated string.
+fn take_include(options: &mut Option<Value>) -> Result<Vec<String>> {
+    let Some(Value::Object(map)) = options else {
+        return Ok(Vec::new());
+    };
+    match map.remove("include") {
+        None | Some(Value::Null) => Ok(Vec::new()),
+        Some(Value::String(s)) => Ok(vec![s]),
+        Some(Value::Array(items)) => items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| match v {
+                Value::String(s) => Ok(s),
+                other => Err(Error::invalid(
+                    format!("options.include[{i}]"),
+                    format!("must be a part name, got {other}"),
+                )),
+            })
+            .collect(),
+        Some(other) => Err(Error::invalid(
+            "options.include",
+            format!("must be a list of part names, got {other}"),
+        )),
+    }
+}
+
+fn track(value: Value) -> Result<Track> {
+    let body: TrackBody = decode("track", value)?;
+    Track::with_closed(body.points, body.closed.unwrap_or(true))
+}
+
+/// An optimize request → checked track, vehicle, options and parts, in the module's order.
+/// `include` (from a query string) overrides the body's `options.include`.
+pub fn optimize_request(request: Value, include: Option<Vec<String>>) -> Result<OptimizeInput> {
+    let mut m = members(request, OPTIMIZE_KEYS)?;
+    let vehicle = m.remove("vehicle");
+    let options = m.remove("options");
+    let body = m.remove("track");
+    optimize_parts(vehicle, options, include, || match body {
+        Some(body) => track(body),
+        None => Err(Error::invalid(
+            "track",
+            "missing field `track`; send track.points",
+        )),
+    })
+}
+
+/// The checks of an optimize request in the module's order, for a track that comes from
+/// elsewhere than the JSON body (a CSV body, the demo circuit): `make_track` runs last.
+pub fn optimize_parts(
+    vehicle: Option<Value>,
+    mut options: Option<Value>,
+    include: Option<Vec<String>>,
+    make_track: impl FnOnce() -> Result<Track>,
+) -> Result<OptimizeInput> {
+    let vehicle = Vehicle::new(decode_section::<VehicleParams>(vehicle)?)?;
+    let body_include = take_include(&mut options)?;
+    let options = Options::new(decode_section::<OptionsParams>(options)?)?;
+    let include = Include::parse(include.unwrap_or(body_include), OPTIMIZE_PARTS)?;
+    Ok((make_track()?, vehicle, options, include))
+}
+
+/// An evaluate request → checked line, track, vehicle, step and parts, in the module's order.
+pub fn evaluate_request(request: Value, include: Option<Vec<String>>) -> Result<EvaluateInput> {
+    let mut m = members(request, EVALUATE_KEYS)?;
+    let vehicle = Vehicle::new(decode_section::<VehicleParams>(m.remove("vehicle"))?)?;
+    let mut options = m.remove("options");
+    let body_include = take_include(&mut options)?;
+    let options = decode_section::<EvaluateParams>(options)?;
+    options.check_bounds()?;
+    let include = Include::parse(include.unwrap_or(body_include), EVALUATE_PARTS)?;
+    let line = m
+        .remove("line")
+        .map(|v| decode::<LineBody>("line", v))
+        .transpose()?;
+    let spline = m
+        .remove("spline")
+        .map(|v| decode::<SplineDoc>("spline", v))
+        .transpose()?;
+    let line = Evaluand::one_of(
+        line.map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
+        spline,
+    )?;
+    let track = m.remove("track").map(track).transpose()?;
+    let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
+    Ok((line, track, vehicle, step_m, include))
+}
+
+/// A field of `vehicle` or `options` by its query / flag name, with its section.
+pub fn flat_field(name: &str) -> Option<(&'static str, &'static Field)> {
+    VehicleParams::field(name)
+        .map(|f| (VehicleParams::SECTION, f))
+        .or_else(|| OptionsParams::field(name).map(|f| (OptionsParams::SECTION, f)))
+}
+
+/// The parameters a query string can set (every vehicle and option field a text can hold).
+pub fn query_fields() -> impl Iterator<Item = &'static Field> {
+    VehicleParams::FIELDS
+        .iter()
+        .chain(OptionsParams::FIELDS)
+        .filter(|f| !matches!(f.kind, Kind::Spline))
+}
+
+/// A query string's vehicle and option parameters as a request's `vehicle` and `options`
+/// members, each value parsed as its field's kind says (`section=START:END`, `limit=...`
+/// repeatable); `extra` are the other parameters the caller takes itself.
+pub fn query_members(
+    pairs: &[(String, String)],
+    extra: &[&'static str],
+) -> Result<Map<String, Value>> {
+    let mut sections: Map<String, Value> = Map::new();
+    for (k, v) in pairs {
+        if extra.contains(&k.as_str()) {
+            continue;
+        }
+        let found = match k.as_str() {
+            "limit" => OptionsParams::field("limits").map(|f| (OptionsParams::SECTION, f)),
+            name => {
+                flat_field(name).filter(|(_, f)| !matches!(f.kind, Kind::Spline | Kind::Limits))
+            }
+        };
+        let Some((section, field)) = found else {
+            let names: Vec<&str> = extra
+                .iter()
+                .copied()
+                .chain(query_fields().map(text_name))
+                .collect();
+            return Err(Error::invalid(
+                format!("query.{k}"),
+                format!(
+                    "unknown query parameter {k}={v:?}; use {}",
+                    names.join(", ")
+                ),
+            ));
+        };
+        let value = field
+            .parse_text(v)
+            .map_err(|m| Error::invalid(format!("query.{k}"), m))?;
+        let object = sections
+            .entry(section)
+            .or_insert_with(|| Value::Object(Map::new()));
+        if let Value::Object(object) = object {
+            if field.kind == Kind::Limits {
+                let list = object
+                    .entry(field.name)
+                    .or_insert_with(|| Value::Array(Vec::new()));
+                if let Value::Array(list) = list {
+                    list.push(value);
+                }
+            } else {
+                object.insert(field.name.to_string(), value);
+            }
+        }
+    }
+    Ok(sections)
+}
