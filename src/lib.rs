@@ -45,11 +45,20 @@
 //!
 //! ## The dependency rule
 //! The numerical modules never use tokio, axum, tonic or wire types; adapters (the CLI, and
-//! the service) convert, call the core, and convert back.
+//! the service) convert, call the core, and convert back. The build enforces it: those crates
+//! are optional dependencies of the `cli` and `service` features, so a core module that used
+//! one would not compile without them (`cargo test --no-default-features --lib`).
 #![warn(missing_docs)]
+// The module map links `render`, `server`, `pool` and `cache`, which a build without their
+// features lacks.
+#![cfg_attr(
+    not(all(feature = "render", feature = "service")),
+    allow(rustdoc::broken_intra_doc_links)
+)]
 // Index loops mirror the formulas (basis index r, station j, control point i) they implement.
 #![allow(clippy::needless_range_loop)]
 
+#[cfg(feature = "service")]
 pub mod cache;
 pub mod clock;
 pub mod demo;
@@ -60,10 +69,13 @@ pub mod limits;
 pub mod metrics;
 pub mod options;
 pub mod pipeline;
+#[cfg(feature = "service")]
 pub mod pool;
 pub mod qp;
 pub mod reference;
+#[cfg(feature = "render")]
 pub mod render;
+#[cfg(feature = "service")]
 pub mod server;
 pub mod solution;
 pub mod spline;

@@ -20,16 +20,25 @@
 //!   half-open connections, the connection cap, the buffered-bytes budget, a missing HTTP/2
 //!   preface, and a drain that ends while they hold on.
 
+// The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
+// the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
+// the numerical core alone.
 mod it {
+    #[cfg(feature = "service")]
     pub mod bounds;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod cli;
     pub mod features;
     pub mod fixtures;
+    #[cfg(feature = "service")]
     pub mod fuzz;
+    #[cfg(feature = "service")]
     pub mod harness;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod hostile;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod service;
 }

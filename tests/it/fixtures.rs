@@ -78,7 +78,9 @@ fn shared(var: &str, sub: &str) -> Option<PathBuf> {
     }
 }
 
-/// A track from rows `[x_m, y_m, w_tr_right_m, w_tr_left_m]`, checked.
+/// A track from rows `[x_m, y_m, w_tr_right_m, w_tr_left_m]`, checked (for `bounds` and
+/// `fuzz`, which need the service).
+#[cfg(feature = "service")]
 pub fn track_from_rows(rows: &[[f64; 4]]) -> Result<Track, raceline::Error> {
     Track::new(
         rows.iter()
