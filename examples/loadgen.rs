@@ -16,7 +16,8 @@
 //! (transport error, no answer) or unexpected status (anything but 200, or 503 / resource
 //! exhausted in the overload phase). `--quick` runs a short version for CI (well under 60 s).
 //!
-//! Usage: `loadgen [--quick] [--seconds S] [--workers N] [--queue N] [--max-requests N]`.
+//! Usage: `cargo run --release --example loadgen -- [--quick] [--seconds S] [--workers N]
+//! [--queue N] [--max-requests N]`.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
