@@ -39,7 +39,7 @@ pub struct Digest(pub [u8; 32]);
 
 impl Digest {
     /// Lower-case hex, 64 characters.
-    pub fn to_hex(&self) -> String {
+    pub fn to_hex(self) -> String {
         self.0.iter().map(|b| format!("{b:02x}")).collect()
     }
 }

@@ -22,20 +22,37 @@
 //! | module | concept |
 //! |---|---|
 //! | [`track`], [`vehicle`], [`options`] | raw input validated once into checked types |
-//! | [`error`] | the one error enum; adapters map it exhaustively |
+//! | `error` | [`Error`], the one error enum; adapters map it exhaustively |
 //! | [`spline`] | periodic cubic B-spline: basis, evaluation, power form, fit, arc length |
 //! | [`reference`](mod@reference) | the fitted centre line and its stations |
 //! | [`geometry`] | raw track edges, nearest points, ray casts |
 //! | [`limits`] | limit rows and the dense check |
 //! | [`qp`] | the QP: formulate / solve |
-//! | [`iterate`] | the Gauss–Newton loop: screening, step acceptance, dense-check cuts |
+//! | `iterate` | the Gauss–Newton loop: screening, step acceptance, dense-check cuts |
 //! | [`pipeline`] | `optimize`, `evaluate`: the core entry points |
 //! | [`velocity`], [`metrics`] | QSS profile, lap metrics |
 //! | [`solution`] | the result document (CLI `--json`, REST, gRPC) |
-//! | [`render`] | SVG pictures: track map coloured by speed, speed/curvature profiles |
+//! | [`clock`] | the deadline every stage checks |
 //! | [`demo`] | the built-in demo circuit |
-//! | [`server`] | `raceline serve`: REST and gRPC adapters, shutdown, telemetry |
-//! | [`pool`], [`cache`] | the service's bounded worker pool and single-flight result cache |
+//! | [`render`] (feature `render`) | SVG pictures: track map coloured by speed, speed/curvature profiles |
+//! | [`server`] (feature `service`) | `raceline serve`: REST and gRPC adapters, shutdown, telemetry |
+//! | `pool`, `cache` (feature `service`) | the service's bounded worker pool and single-flight result cache |
+//!
+//! `error`, `iterate`, `pool` and `cache` are private: [`Error`] and [`Result`] are
+//! re-exported here, and the rest is the crate's own machinery. The other modules are public
+//! because the CLI, the integration tests, the examples and the benchmarks reach into them
+//! (the stages one by one, the input bounds, the option enums).
+//!
+//! ## Features
+//! | feature | adds | needs |
+//! |---|---|---|
+//! | (none) | the numerical core above: `cargo test --no-default-features --lib` | serde, serde_json, thiserror, nalgebra, clarabel, tracing |
+//! | `render` | [`render`] | plotters (SVG backend only) |
+//! | `cli` (default) | the `raceline` binary's parser, with `render` | clap, tracing-subscriber |
+//! | `service` (default) | [`server`], `pool`, `cache`, the proto codegen in `build.rs` | tokio, axum, tonic, hyper, prost, tower, blake3, metrics, … |
+//!
+//! The `raceline` binary needs `cli` and `service`; the load generator is an example
+//! (`cargo run --release --example loadgen -- --quick`).
 //!
 //! ## Conventions
 //! Metres, seconds, radians; TUM's unit-suffixed names (`kappa_radpm`, `vx_mps`). Left and
@@ -49,8 +66,7 @@
 //! are optional dependencies of the `cli` and `service` features, so a core module that used
 //! one would not compile without them (`cargo test --no-default-features --lib`).
 #![warn(missing_docs)]
-// The module map links `render`, `server`, `pool` and `cache`, which a build without their
-// features lacks.
+// The module map links `render` and `server`, which a build without their features lacks.
 #![cfg_attr(
     not(all(feature = "render", feature = "service")),
     allow(rustdoc::broken_intra_doc_links)
@@ -59,18 +75,18 @@
 #![allow(clippy::needless_range_loop)]
 
 #[cfg(feature = "service")]
-pub mod cache;
+mod cache;
 pub mod clock;
 pub mod demo;
-pub mod error;
+mod error;
 pub mod geometry;
-pub mod iterate;
+mod iterate;
 pub mod limits;
 pub mod metrics;
 pub mod options;
 pub mod pipeline;
 #[cfg(feature = "service")]
-pub mod pool;
+mod pool;
 pub mod qp;
 pub mod reference;
 #[cfg(feature = "render")]

@@ -3,15 +3,15 @@
 //!
 //! | file | concept |
 //! | --- | --- |
-//! | [`config`] | [`ServeConfig`]: addresses, pool, cache, body and connection limits, timeouts, with their env vars |
+//! | `config` | [`ServeConfig`]: addresses, pool, cache, body and connection limits, timeouts, with their env vars |
 //! | [`service`] | [`AppState`]: the shared core-facing logic both adapters call (cache → pool → core) |
-//! | [`errors`] | [`ServiceError`]: what can go wrong around the core (queue full, panic, …) |
+//! | `errors` | [`ServiceError`]: what can go wrong around the core (queue full, panic, …) |
 //! | [`rest`] | the REST adapter: JSON/CSV in, result document out, one error mapping |
 //! | [`grpc`] | the gRPC adapter: `raceline.v1.Raceline`, health and reflection, one error mapping |
 //! | [`conn`] | connections under a cap and timeouts: REST's accept loop and watchdog, gRPC's IO |
 //! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
 //! | [`shutdown`] | SIGTERM/Ctrl-C and the drain, bounded by `--drain-timeout-s` |
-//! | [`telemetry`] | tracing (one line per request) and the Prometheus recorder |
+//! | `telemetry` | tracing (one line per request) and the Prometheus recorder |
 //! | [`proto`] | the generated `raceline.v1` messages, client and server |
 //!
 //! [`run`] takes already-bound listeners and a shutdown future (mini-redis's
@@ -19,14 +19,14 @@
 //! blocking entry point of the CLI's `serve` subcommand.
 
 pub mod body;
-pub mod config;
+mod config;
 pub mod conn;
-pub mod errors;
+mod errors;
 pub mod grpc;
 pub mod rest;
 pub mod service;
 pub mod shutdown;
-pub mod telemetry;
+mod telemetry;
 
 /// The generated `raceline.v1` protobuf types, client and server (`proto/raceline/v1`).
 #[allow(missing_docs, clippy::all, clippy::pedantic)]
