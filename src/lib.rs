@@ -64,7 +64,9 @@
 //! The numerical modules never use tokio, axum, tonic or wire types; adapters (the CLI, and
 //! the service) convert, call the core, and convert back. The build enforces it: those crates
 //! are optional dependencies of the `cli` and `service` features, so a core module that used
-//! one would not compile without them (`cargo test --no-default-features --lib`).
+//! one would not compile without them, and CI (`.ci/run`) builds, lints and tests the core
+//! with `--no-default-features` and fails if `cargo tree` shows any of them among its
+//! dependencies.
 #![warn(missing_docs)]
 // The module map links `render` and `server`, which a build without their features lacks.
 #![cfg_attr(
