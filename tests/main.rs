@@ -19,18 +19,30 @@
 //! - `hostile`: careless or hostile clients: partial heads, stalled bodies, idle and
 //!   half-open connections, the connection cap, the buffered-bytes budget, a missing HTTP/2
 //!   preface, and a drain that ends while they hold on.
+//! - `contract`: one schema on every wire: the same first error over REST and gRPC, the
+//!   proto messages have the schema's fields, every field is a query parameter.
 
+// The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
+// the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
+// the numerical core alone.
 mod it {
+    #[cfg(feature = "service")]
     pub mod bounds;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod cli;
+    #[cfg(feature = "service")]
     pub mod contract;
     pub mod features;
     pub mod fixtures;
+    #[cfg(feature = "service")]
     pub mod fuzz;
+    #[cfg(feature = "service")]
     pub mod harness;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod hostile;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;
+    #[cfg(all(feature = "cli", feature = "service"))]
     pub mod service;
 }
