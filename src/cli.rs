@@ -469,6 +469,15 @@ pub enum Failure {
     Output(String),
 }
 
+impl From<render::RenderError> for Failure {
+    fn from(error: render::RenderError) -> Failure {
+        match error {
+            render::RenderError::Input(error) => Failure::from(error),
+            drawing @ render::RenderError::Drawing { .. } => Failure::Output(drawing.to_string()),
+        }
+    }
+}
+
 impl From<Error> for Failure {
     fn from(error: Error) -> Failure {
         Failure::Core { file: None, error }

@@ -12,10 +12,10 @@
 //! labels out). The map drops polyline vertices closer than one pixel to the previous one
 //! kept, so its size follows the picture, not the track's resolution.
 //!
-//! Inputs are checked first ([`Error::InvalidInput`] naming the field); a failure inside the
-//! drawing library (not expected with an in-memory SVG) is an [`Error::Solver`] whose message
-//! says which picture could not be drawn. An extra error variant would have to be mapped by
-//! every adapter, for an error that cannot happen in practice.
+//! Inputs are checked first ([`RenderError::Input`]: an [`Error::InvalidInput`] naming the
+//! field); a failure inside the drawing library (not expected with an in-memory SVG) is a
+//! [`RenderError::Drawing`] naming the picture: a picture that fails to draw is not a solver
+//! failure.
 
 use std::error::Error as StdError;
 
@@ -165,9 +165,26 @@ fn check_path(what: &str, path: &Path, columns: &[(&str, &[f64])]) -> Result<()>
     Ok(())
 }
 
-fn drawing_failed(picture: &str) -> impl FnOnce(Box<dyn StdError>) -> Error + '_ {
-    move |e| Error::Solver {
-        message: format!("cannot draw the {picture} SVG: {e}"),
+/// Why a picture was not drawn.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RenderError {
+    /// Its input is not drawable (a size out of range, a path with a non-finite value).
+    #[error(transparent)]
+    Input(#[from] Error),
+    /// The drawing library failed.
+    #[error("cannot draw the {picture} SVG: {message}")]
+    Drawing {
+        /// Which picture.
+        picture: &'static str,
+        /// The library's message.
+        message: String,
+    },
+}
+
+fn drawing_failed(picture: &'static str) -> impl FnOnce(Box<dyn StdError>) -> RenderError {
+    move |e| RenderError::Drawing {
+        picture,
+        message: e.to_string(),
     }
 }
 
@@ -289,7 +306,7 @@ pub fn track_map_svg(
     line: &Path,
     control_points: Option<&[[f64; 2]]>,
     opts: &MapOptions,
-) -> Result<String, Error> {
+) -> Result<String, RenderError> {
     check_size("map", opts.width_px, opts.height_px)?;
     check_path(
         "reference",
@@ -313,7 +330,8 @@ pub fn track_map_svg(
         return Err(Error::invalid(
             format!("control_points[{i}]"),
             format!("is not finite ({:?})", control_points[i]),
-        ));
+        )
+        .into());
     }
     let geo = TrackGeometry::new(track);
     let as_tuples = |pts: &[[f64; 2]]| pts.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>();
@@ -543,7 +561,7 @@ pub fn profile_svg(
     a: (&str, &Path),
     b: Option<(&str, &Path)>,
     opts: &ProfileOptions,
-) -> Result<String, Error> {
+) -> Result<String, RenderError> {
     check_size("profile", opts.width_px, opts.height_px)?;
     let lines: Vec<(&str, &Path)> = std::iter::once(a).chain(b).collect();
     for (k, (_, p)) in lines.iter().enumerate() {
@@ -907,7 +925,10 @@ mod tests {
     fn bad_inputs_are_invalid_input_naming_the_field() {
         let track = oval_track();
         let (r, l) = (oval_path(50, 0.0), oval_path(50, 1.0));
-        let field = |e: Error| e.field().map(str::to_string);
+        let field = |e: RenderError| match e {
+            RenderError::Input(e) => e.field().map(str::to_string),
+            other => panic!("{other}"),
+        };
         let mut ragged = l.clone();
         ragged.vx_mps.pop();
         let e = track_map_svg(&track, &r, &ragged, None, &MapOptions::default()).unwrap_err();

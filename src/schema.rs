@@ -15,7 +15,7 @@ use std::ops::RangeInclusive;
 use serde::de::DeserializeOwned;
 use serde_json::{Map, Value};
 
-use crate::error::{in_range, Error, Result};
+use crate::error::{in_range, Error, FieldPath, Invalid, Result};
 
 /// How a field is written, checked and parsed from text (a CLI flag, a query parameter).
 #[derive(Debug, Clone, PartialEq)]
@@ -183,14 +183,15 @@ impl Bounded for f64 {
 impl Bounded for usize {
     fn check_bound(&self, field: &str, kind: &Kind) -> Result<()> {
         match kind {
-            Kind::Count { range } if !range.contains(self) => Err(Error::invalid(
-                field,
-                format!(
-                    "must be between {} and {}, got {self}",
-                    range.start(),
-                    range.end()
-                ),
-            )),
+            Kind::Count { range } if !range.contains(self) => Err(Error::InvalidInput {
+                field: field.into(),
+                reason: Invalid::OutOfRange {
+                    value: *self as f64,
+                    min: *range.start() as f64,
+                    max: *range.end() as f64,
+                    unit: "",
+                },
+            }),
             _ => Ok(()),
         }
     }
@@ -341,34 +342,38 @@ where
     D: serde::Deserializer<'de, Error = serde_json::Error>,
 {
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
+        let mut field = if prefix.is_empty() {
+            FieldPath::default()
+        } else {
+            FieldPath::from(prefix)
+        };
+        for segment in e.path().iter() {
+            field = match segment {
+                serde_path_to_error::Segment::Seq { index } => field.index(*index),
+                serde_path_to_error::Segment::Map { key } => field.key(key),
+                serde_path_to_error::Segment::Enum { variant } => field.key(variant),
+                serde_path_to_error::Segment::Unknown => field,
+            };
+        }
         let inner = e.into_inner();
         if inner.is_syntax() || inner.is_eof() {
             return Error::invalid("body", format!("malformed JSON: {inner}"));
         }
         let message = inner.to_string();
-        let mut field: Vec<String> = Vec::new();
-        if !prefix.is_empty() {
-            field.push(prefix.to_string());
-        }
-        if path != "." && !path.is_empty() {
-            field.push(path.clone());
-        }
-        // serde names the unknown, missing or repeated key only in its message: add it to
-        // the path.
+        // serde_json names a missing or repeated key only in its message (our own tables refuse
+        // unknown ones before serde sees them): add it to the path.
         for marker in ["unknown field `", "missing field `", "duplicate field `"] {
             if let Some(rest) = message.split(marker).nth(1) {
                 let name = rest.split('`').next().unwrap_or("");
-                if !name.is_empty() && !path.ends_with(name) {
-                    field.push(name.to_string());
+                let last = field.segments().last();
+                if !name.is_empty() && last != Some(&crate::error::Segment::Key(name.into())) {
+                    field = field.key(name);
                 }
             }
         }
-        let field = if field.is_empty() {
-            "body".to_string()
-        } else {
-            field.join(".")
-        };
+        if field.is_empty() {
+            field = FieldPath::root("body");
+        }
         let message = match message.rfind(" at line ") {
             Some(i) => message[..i].to_string(),
             None => message,
@@ -386,11 +391,13 @@ pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {
     };
     if let Value::Object(map) = &value {
         if let Some(k) = map.keys().find(|k| P::field(k).is_none()) {
-            let names: Vec<&str> = P::FIELDS.iter().map(|f| f.name).collect();
-            return Err(Error::invalid(
-                format!("{}.{k}", P::SECTION),
-                format!("unknown field `{k}`, expected one of {}", names.join(", ")),
-            ));
+            return Err(Error::InvalidInput {
+                field: FieldPath::root(P::SECTION).key(k),
+                reason: Invalid::UnknownField {
+                    name: k.clone(),
+                    expected: P::FIELDS.iter().map(|f| f.name).collect(),
+                },
+            });
         }
     }
     decode(P::SECTION, value)

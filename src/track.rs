@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{num, Error, Result};
+use crate::error::{num, Error, FieldPath, Result};
 
 /// Two points closer than this, m, count as the same point: a closing point this close to the
 /// first is dropped, and consecutive points this close are an error.
@@ -112,7 +112,7 @@ impl Track {
             for (name, value) in fields {
                 if !value.is_finite() {
                     return Err(Error::invalid(
-                        format!("track.points[{i}].{name}"),
+                        FieldPath::root("track").key("points").index(i).key(name),
                         format!("must be finite, got {value}"),
                     ));
                 }
@@ -123,7 +123,7 @@ impl Track {
             for (name, value) in &fields[2..] {
                 if *value <= 0.0 {
                     return Err(Error::invalid(
-                        format!("track.points[{i}].{name}"),
+                        FieldPath::root("track").key("points").index(i).key(name),
                         format!("must be > 0 m, got {value}"),
                     ));
                 }
@@ -146,7 +146,7 @@ impl Track {
             ] {
                 if value > MAX_HALF_WIDTH_M {
                     return Err(Error::invalid(
-                        format!("track.points[{i}].{name}"),
+                        FieldPath::root("track").key("points").index(i).key(name),
                         format!(
                             "must be at most {MAX_HALF_WIDTH_M} m (a track is at most 1 km wide; \
                              widths are metres), got {}",
@@ -246,7 +246,7 @@ impl Track {
             });
             line_of_point.push(line_no);
         }
-        Track::new(points).map_err(|e| with_csv_line(e, "track.points[", &line_of_point))
+        Track::new(points).map_err(|e| with_csv_line(e, &line_of_point))
     }
 
     /// Parse JSON `{"points": [{x_m, y_m, w_tr_right_m, w_tr_left_m}, ...]}`.
@@ -282,7 +282,7 @@ impl Line {
             for (name, value) in [("x_m", p[0]), ("y_m", p[1])] {
                 if !value.is_finite() {
                     return Err(Error::invalid(
-                        format!("line.points[{i}]"),
+                        FieldPath::root("line").key("points").index(i),
                         format!("{name} must be finite, got {value}"),
                     ));
                 }
@@ -344,7 +344,7 @@ impl Line {
             points.push([x, y]);
             line_of_point.push(line_no);
         }
-        Line::new(points).map_err(|e| with_csv_line(e, "line.points[", &line_of_point))
+        Line::new(points).map_err(|e| with_csv_line(e, &line_of_point))
     }
 
     /// The points.
@@ -582,19 +582,15 @@ fn parse_number(field: &str, line_no: usize, text: &str, raw: &str, first: bool)
     })
 }
 
-/// Add "(csv line N)" to a point-validation error whose field starts with `prefix` followed by
-/// a point index, so that a CSV user can find the row.
-fn with_csv_line(error: Error, prefix: &str, line_of_point: &[usize]) -> Error {
-    let Error::InvalidInput { field, message } = error else {
+/// Add "(csv line N)" to a point-validation error whose field is in a point
+/// ([`FieldPath::point`]), so that a CSV user can find the row.
+fn with_csv_line(error: Error, line_of_point: &[usize]) -> Error {
+    let Error::InvalidInput { field, reason } = error else {
         return error;
     };
-    let index = field
-        .strip_prefix(prefix)
-        .and_then(|rest| rest.split(']').next())
-        .and_then(|i| i.parse::<usize>().ok());
-    match index.and_then(|i| line_of_point.get(i)) {
-        Some(line_no) => Error::invalid(field, format!("{message} (csv line {line_no})")),
-        None => Error::invalid(field, message),
+    match field.point().and_then(|i| line_of_point.get(i)) {
+        Some(line_no) => Error::invalid(field, format!("{reason} (csv line {line_no})")),
+        None => Error::InvalidInput { field, reason },
     }
 }
 

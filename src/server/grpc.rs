@@ -204,7 +204,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_error_has_a_code() {
+    fn every_error_variant_has_a_grpc_code() {
         let cases = [
             (
                 ServiceError::Core(Error::invalid("a", "b")),
@@ -247,6 +247,24 @@ mod tests {
                     retry_after_s: 1,
                 },
                 Code::ResourceExhausted,
+            ),
+            (
+                ServiceError::PayloadTooLarge { limit_bytes: 1 },
+                Code::ResourceExhausted,
+            ),
+            (
+                ServiceError::TooManyConnections {
+                    limit: 1,
+                    retry_after_s: 1,
+                },
+                Code::ResourceExhausted,
+            ),
+            (ServiceError::ShuttingDown, Code::Unavailable),
+            (
+                ServiceError::UnsupportedMediaType {
+                    content_type: "text/xml".into(),
+                },
+                Code::InvalidArgument,
             ),
             (ServiceError::Internal, Code::Internal),
         ];

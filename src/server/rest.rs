@@ -478,9 +478,9 @@ fn picture_request(
 }
 
 /// Draw the picture of a solution (on a worker: it refits the reference line).
-fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<String, Error> {
+fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<String, ServiceError> {
     let reference = reference_path(problem)?;
-    match view {
+    let drawn = match view {
         View::Map => render::track_map_svg(
             &problem.track,
             &reference,
@@ -499,7 +499,14 @@ fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<Str
             Some(("optimized", &solution.path)),
             &render::ProfileOptions::default(),
         ),
-    }
+    };
+    drawn.map_err(|e| match e {
+        render::RenderError::Input(e) => ServiceError::Core(e),
+        drawing @ render::RenderError::Drawing { .. } => {
+            tracing::error!(error = %drawing, "a picture of a solution failed to draw");
+            ServiceError::Internal
+        }
+    })
 }
 
 /// The query's key–value pairs; a key given twice is refused (as in a JSON body), except
@@ -711,7 +718,7 @@ mod tests {
     }
 
     #[test]
-    fn every_error_has_a_status() {
+    fn every_error_variant_has_an_http_status() {
         let cases = [
             (ServiceError::Core(Error::invalid("a", "b")), 400),
             (
@@ -756,6 +763,13 @@ mod tests {
                     retry_after_s: 1,
                 },
                 503,
+            ),
+            (ServiceError::ShuttingDown, 503),
+            (
+                ServiceError::UnsupportedMediaType {
+                    content_type: "text/xml".into(),
+                },
+                415,
             ),
             (ServiceError::Internal, 500),
         ];

@@ -163,8 +163,9 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
         ..Default::default()
     };
     match Options::new(empty) {
-        Err(Error::InvalidInput { field, message }) => {
-            assert_eq!(field, "options.limits[0]");
+        Err(Error::InvalidInput { field, reason }) => {
+            let message = reason.to_string();
+            assert_eq!(field.as_str(), "options.limits[0]");
             assert!(message.contains("empty range"), "{message}");
         }
         other => panic!("{other:?}"),
@@ -178,8 +179,9 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
         ..Default::default()
     });
     match optimize(&outside) {
-        Err(Error::InvalidInput { field, message }) => {
-            assert_eq!(field, "options.limits[0]");
+        Err(Error::InvalidInput { field, reason }) => {
+            let message = reason.to_string();
+            assert_eq!(field.as_str(), "options.limits[0]");
             assert!(
                 message.contains("conflicts with the track edges"),
                 "{message}"
