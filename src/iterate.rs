@@ -19,7 +19,6 @@ use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
 use crate::options::{LimitOverride, OptionsParams, Parameterization};
-use crate::pipeline::Problem;
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
@@ -87,11 +86,6 @@ pub struct OptimizedLine {
     pub qp_ms: f64,
 }
 
-/// Run the fit and the QP iterations of [`crate::optimize`] without discretizing the result.
-pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
-    optimize_line(problem, &Clock::new(deadline))
-}
-
 /// What stays fixed over the iterations.
 struct Setup<'a> {
     opts: &'a OptionsParams,
@@ -143,34 +137,38 @@ struct State {
     last_rows: usize,
 }
 
-/// Check the options against the track, fit the base line, build the limit rows and the
-/// degrees of freedom.
-fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitRow>)> {
-    let opts = problem.options.params();
-    let m = problem.vehicle.clearance_m();
-    let closed = problem.track.is_closed();
-    let geo = TrackGeometry::new(&problem.track);
-    let refl = reference::build(&problem.track, &problem.options, clock)?;
+/// What the iterations need of a problem: its options, the base line with its stations and
+/// the track's edges, every cross-field check already made by [`crate::pipeline`] (the base
+/// line is periodic exactly when the track is closed, the section and the custom limits lie
+/// on it and fit between the edges).
+pub(crate) struct Input<'a> {
+    /// The checked options.
+    pub options: &'a OptionsParams,
+    /// The base line (the centre-line fit, or the initial spline) and its cost stations.
+    pub base: Reference,
+    /// The track's raw edges.
+    pub geometry: TrackGeometry,
+    /// Half the vehicle width plus the margin, m.
+    pub clearance_m: f64,
+    /// The track's length scale (1 on a full-size circuit).
+    pub length_scale: f64,
+    /// The station step, m.
+    pub step_m: f64,
+}
+
+/// Build the limit rows and the degrees of freedom on the base line of `input`.
+fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitRow>)> {
+    let Input {
+        options: opts,
+        base: refl,
+        geometry: geo,
+        clearance_m: m,
+        length_scale: scale,
+        step_m,
+    } = input;
     let knots = refl.spline.knots.clone();
-    let length = refl.arc.length();
-    if let Some(sec) = &opts.section {
-        sec.check("options.section", length)?;
-        if !closed && sec.s_start_m > sec.s_end_m {
-            return Err(Error::invalid(
-                "options.section",
-                "an open track's section cannot wrap: s_start_m must be below s_end_m",
-            ));
-        }
-    }
-    if let Some(doc) = &opts.initial_spline {
-        if doc.periodic != closed {
-            let kind = if closed { "a closed" } else { "an open" };
-            return Err(Error::invalid(
-                "options.initial_spline.periodic",
-                format!("must be {closed} for {kind} track"),
-            ));
-        }
-    }
+    // the base line is periodic exactly when the track is closed (a checked problem's)
+    let closed = knots.is_periodic();
     let s = refl.spline.ctrl.len();
     let mut free = match &opts.section {
         Some(sec) => refl.free_in(sec),
@@ -206,8 +204,7 @@ fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<Li
         .collect();
     let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
     // a row pair every ~6 m (times the length scale) of the stations
-    let scale = problem.track.length_scale();
-    let stride = ((6.0 * scale / problem.step_m()).round() as usize).max(1);
+    let stride = ((6.0 * scale / step_m).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
         .stations
         .iter()
@@ -224,7 +221,7 @@ fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<Li
         clock,
     )?;
     let n_station_rows = rows.len();
-    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
+    let overrides = custom_rows(&refl, &opts.limits, &geo);
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
 
     let dof = match opts.parameterization {
@@ -498,8 +495,8 @@ impl Setup<'_> {
     }
 }
 
-pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
-    let (setup, rows) = prepare(problem, clock)?;
+pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<OptimizedLine> {
+    let (setup, rows) = prepare(input, clock)?;
     let t_fit = clock.ms();
     clock.remaining_s()?;
     let opts = setup.opts;
@@ -632,42 +629,29 @@ fn offset_rows(
     ]
 }
 
-/// The custom limits' rows at every cost station of their sections; a range that misses the
-/// track's own admissible range somewhere is an error naming the override.
+/// The custom limits' rows at every cost station of their sections (each range checked
+/// against the base line's length and the track's edges with the problem).
 fn custom_rows(
     refl: &reference::Reference,
     limits: &[LimitOverride],
     geo: &TrackGeometry,
-    m: f64,
-) -> Result<Vec<Override>> {
-    let length = refl.arc.length();
+) -> Vec<Override> {
     limits
         .iter()
-        .enumerate()
-        .map(|(k, l)| {
-            let field = format!("options.limits[{k}]");
-            l.section().check(&field, length)?;
+        .map(|l| {
             let mut rows = Vec::new();
             for st in &refl.stations {
-                let s = refl.arc.s_at(st.u);
-                if !l.section().contains(s) {
+                if !l.section().contains(refl.arc.s_at(st.u)) {
                     continue;
                 }
                 let q = refl.spline.eval_basis(st.span, &st.b).p;
-                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
-                let (lo, hi) = (-(wr - m), wl - m);
-                if l.left_m < lo || l.right_m > hi {
-                    return Err(Error::invalid(
-                        field,
-                        format!(
-                            "the range [{}, {}] m conflicts with the track edges at s = {s:.0} m, where the car's centre can only be in [{lo:.2}, {hi:.2}] m (offsets positive left)",
-                            l.right_m, l.left_m
-                        ),
-                    ));
-                }
                 rows.extend(offset_rows(&refl.spline, geo, st.u, q, l));
             }
-            Ok(Override { limit: *l, u_range: refl.u_range(&l.section()), rows })
+            Override {
+                limit: *l,
+                u_range: refl.u_range(&l.section()),
+                rows,
+            }
         })
         .collect()
 }

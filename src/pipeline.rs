@@ -12,12 +12,11 @@ use std::time::Instant;
 use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
-use crate::iterate::optimize_line;
-pub use crate::iterate::{optimize_line_until, OptimizedLine};
+use crate::iterate::{self, optimize_line};
 use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
 use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
-use crate::reference;
+use crate::reference::{self, Reference};
 use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SplineDoc, Timings};
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::{chord_params, fit_spline};
@@ -101,13 +100,26 @@ impl Problem {
         Ok(problem)
     }
 
-    /// The cross-field checks: the stations within `budget`, an initial spline that is
-    /// periodic exactly when the track is closed and no longer than the budget allows.
+    /// The cross-field checks that need no fit, made before a job is queued: the stations
+    /// within `budget`, an initial spline that is periodic exactly when the track is closed
+    /// and no longer than the budget allows, enough stations per control point, and a
+    /// section that does not wrap on an open track. What needs the base line (the section
+    /// and the custom limits against its length and the track's edges) is checked as soon
+    /// as the job has fitted it, with the same messages.
     pub fn check(&self, budget: &Budget) -> Result<()> {
         let step = self.step_m();
         let length = self.track.centre_length_m();
         budget.check_stations("the centre line", length, step)?;
-        if self.options.params().initial_spline.is_none() {
+        let params = self.options.params();
+        if let Some(sec) = &params.section {
+            if !self.track.is_closed() && sec.s_start_m > sec.s_end_m {
+                return Err(Error::invalid(
+                    "options.section",
+                    "an open track's section cannot wrap: s_start_m must be below s_end_m",
+                ));
+            }
+        }
+        if params.initial_spline.is_none() {
             // the QP sees curvature only at the stations: with fewer than a few per control
             // point the spline wiggles between them (Monza's 193 control points at a 15 m
             // step: a line 35% slower than the centre line), or no step keeps it inside
@@ -127,7 +139,7 @@ impl Problem {
                 ));
             }
         }
-        if let Some(doc) = &self.options.params().initial_spline {
+        if let Some(doc) = &params.initial_spline {
             let closed = self.track.is_closed();
             if doc.periodic != closed {
                 let kind = if closed { "a closed" } else { "an open" };
@@ -140,6 +152,60 @@ impl Problem {
             budget.check_stations("the initial spline", polygon, step)?;
         }
         Ok(())
+    }
+
+    /// The cross-field checks against the base line (the centre-line fit, or the initial
+    /// spline), which a job makes once it has fitted it: the section and each custom limit
+    /// lie on the base line, and each custom range leaves the car room between the track's
+    /// edges at every station of its section.
+    fn check_base(&self, base: &Reference, geo: &TrackGeometry) -> Result<()> {
+        let params = self.options.params();
+        let length = base.arc.length();
+        if let Some(sec) = &params.section {
+            sec.check("options.section", length)?;
+        }
+        let m = self.vehicle.clearance_m();
+        for (k, l) in params.limits.iter().enumerate() {
+            let field = format!("options.limits[{k}]");
+            l.section().check(&field, length)?;
+            for st in &base.stations {
+                let s = base.arc.s_at(st.u);
+                if !l.section().contains(s) {
+                    continue;
+                }
+                let q = base.spline.eval_basis(st.span, &st.b).p;
+                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
+                let (lo, hi) = (-(wr - m), wl - m);
+                if l.left_m < lo || l.right_m > hi {
+                    return Err(Error::invalid(
+                        field,
+                        format!(
+                            "the range [{}, {}] m conflicts with the track edges at s = {s:.0} m, \
+                             where the car's centre can only be in [{lo:.2}, {hi:.2}] m (offsets \
+                             positive left)",
+                            l.right_m, l.left_m
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The base line and the edges of a checked problem, checked against each other
+    /// (`check_base`): what the iterations start from.
+    fn loop_input(&self, clock: &Clock) -> Result<iterate::Input<'_>> {
+        let geometry = TrackGeometry::new(&self.track);
+        let base = reference::build(&self.track, &self.options, clock)?;
+        self.check_base(&base, &geometry)?;
+        Ok(iterate::Input {
+            options: self.options.params(),
+            base,
+            geometry,
+            clearance_m: self.vehicle.clearance_m(),
+            length_scale: self.track.length_scale(),
+            step_m: self.step_m(),
+        })
     }
 
     /// The station step: the given one, or the default for this track's length scale.
@@ -181,7 +247,7 @@ pub fn optimize_within(
 ) -> Result<Solution> {
     let clock = Clock::new(deadline);
     problem.check(budget)?;
-    let line = optimize_line(problem, &clock)?;
+    let line = optimize_line(problem.loop_input(&clock)?, &clock)?;
     let opts = problem.options.params();
     let step_m = problem.step_m();
     let m = problem.vehicle.clearance_m();
