@@ -1428,7 +1428,7 @@ mod tests {
                 metrics: sample_metrics(100.0),
             },
             solver: SolverReport {
-                status: "solved".into(),
+                status: raceline::solution::SolverStatus::Converged,
                 qp_count: 7,
                 iterations: 3,
                 variables: 70,
@@ -1455,7 +1455,9 @@ mod tests {
             .unwrap();
         assert!(lap.ends_with("80.000     100.000      -20.0%"), "{lap}");
         assert!(
-            text.contains("solved after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows")
+            text.contains(
+                "converged after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows"
+            )
         );
         assert!(text.contains("0.50000 → 0.30000 → 0.25000"));
         assert!(text.contains("max violation 0.000 m, min edge distance 1.000 m"));

@@ -22,7 +22,7 @@ use crate::options::{LimitOverride, OptionsParams, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
-use crate::solution::SolverReport;
+use crate::solution::{SolverReport, SolverStatus};
 use crate::spline::arclength::ArcTable;
 use crate::spline::{Knots, Spline};
 
@@ -135,6 +135,102 @@ struct State {
     qp_count: usize,
     qp_ms: Vec<f64>,
     last_rows: usize,
+}
+
+/// Why the objective counts as settled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Settled {
+    /// An accepted step changed it by less than the tolerance.
+    Converged,
+    /// No step length was admissible.
+    NoDescent,
+}
+
+/// What an iteration's dense check found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Check {
+    /// The line leaves the limits by more than [`DENSE_TOL_M`].
+    violated: bool,
+    /// Cut rows the check added.
+    new_cuts: usize,
+    /// The excursion beyond the clearance or a custom range, m (negative: inside).
+    excess_m: f64,
+}
+
+impl Check {
+    /// Whether the next iteration repairs: the line is outside and the check added rows
+    /// where (its step may then raise `∫κ² ds` by [`REPAIR_COST_SLACK`]).
+    fn repairing(&self) -> bool {
+        self.violated && self.new_cuts > 0
+    }
+}
+
+/// The loop's stopping rule: the objective settles (converged, or no admissible step), then
+/// the loop ends once the dense check is clean, or once repair steps stop shrinking the
+/// excursion (the stall rule); else at the iteration cap, which repairs under way may
+/// exceed by [`REPAIR_ITERATIONS`].
+#[derive(Debug, Clone)]
+struct Stopping {
+    /// `options.iterations`.
+    cap: usize,
+    /// `options.tolerance`.
+    tolerance: f64,
+    /// Why the objective settled, once it has (an excursion after it keeps it settled).
+    settled: Option<Settled>,
+    /// The previous check's excursion when it was violated, else infinite.
+    prev_excess_m: f64,
+}
+
+impl Stopping {
+    fn new(cap: usize, tolerance: f64) -> Stopping {
+        Stopping {
+            cap,
+            tolerance,
+            settled: None,
+            prev_excess_m: f64::INFINITY,
+        }
+    }
+
+    /// Record an iteration's acceptance: its relative decrease, or `None` when no step
+    /// length was admissible.
+    fn settle(&mut self, accepted: Option<f64>) {
+        match accepted {
+            Some(rel) if rel.abs() < self.tolerance => self.settled = Some(Settled::Converged),
+            Some(_) => {}
+            None => self.settled = Some(Settled::NoDescent),
+        }
+    }
+
+    /// After iteration `iterations` (from 1) and its dense `check`: the outcome when the
+    /// loop ends here, `None` to go on.
+    fn after(&mut self, iterations: usize, check: &Check) -> Option<SolverStatus> {
+        // a settled line whose repair steps stopped shrinking the excursion: more cuts only
+        // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
+        // more iterations at 1.1 cm); only against a previous excursion: a fresh one after
+        // a clean check is repaired
+        let stalled =
+            self.settled.is_some() && check.excess_m > STALL_RATIO * self.prev_excess_m;
+        self.prev_excess_m = if check.violated {
+            check.excess_m
+        } else {
+            f64::INFINITY
+        };
+        let excess_m = check.excess_m;
+        match self.settled {
+            Some(Settled::Converged) if !check.violated => return Some(SolverStatus::Converged),
+            Some(Settled::NoDescent) if !check.violated => return Some(SolverStatus::NoDescent),
+            Some(_) if stalled => return Some(SolverStatus::StalledRepair { excess_m }),
+            _ => {}
+        }
+        if iterations >= self.cap + REPAIR_ITERATIONS || (iterations >= self.cap && !check.repairing()) {
+            return Some(match self.settled {
+                // settled and still violated (a clean settled line ended above)
+                Some(_) => SolverStatus::RepairUnfinished { excess_m },
+                None => SolverStatus::MaxIterations,
+            });
+        }
+        None
+    }
 }
 
 /// What the iterations need of a problem: its options, the base line with its stations and
@@ -514,37 +610,22 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         qp_ms: Vec::new(),
         last_rows: 0,
     };
-    let (mut iterations, mut repairing, mut status) = (0, false, "max_iterations");
-    let mut prev_excess = f64::INFINITY;
-    let (min_clearance, max_custom) = loop {
+    let mut stop = Stopping::new(opts.iterations, opts.tolerance);
+    let (mut iterations, mut repairing) = (0, false);
+    let (status, min_clearance, max_custom) = loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
-        match setup.accept(&mut st, &step, repairing) {
-            // converged: the objective barely moves (a repair step that barely moves it is
-            // converged too, once the dense check below finds the line clean)
-            Some(rel) if rel.abs() < opts.tolerance => status = "solved",
-            Some(_) => {}
-            None => status = "solved",
-        }
+        stop.settle(setup.accept(&mut st, &step, repairing));
         clock.remaining_s()?;
         let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st, clock)?;
-        let violated = min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
-        repairing = violated && new_cuts > 0;
-        // a converged line whose repair steps stopped shrinking the excursion: more cuts
-        // only zig-zag around an edge vertex (measured: 200 control points on Monza spent
-        // six more iterations at 1.1 cm)
-        let excess = (setup.m - min_clearance).max(custom_violation);
-        // (only against a previous excursion: a fresh one after a clean check is repaired)
-        let stalled = status == "solved" && excess > STALL_RATIO * prev_excess;
-        prev_excess = if violated { excess } else { f64::INFINITY };
-        if (status == "solved" && (!violated || stalled))
-            || (iterations >= opts.iterations && !repairing)
-            || iterations >= opts.iterations + REPAIR_ITERATIONS
-        {
-            break (min_clearance, custom_violation);
-        }
-        if !violated {
-            status = "max_iterations";
+        let check = Check {
+            violated: min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M,
+            new_cuts,
+            excess_m: (setup.m - min_clearance).max(custom_violation),
+        };
+        repairing = check.repairing();
+        if let Some(status) = stop.after(iterations, &check) {
+            break (status, min_clearance, custom_violation);
         }
     };
     // a section run checked only the spans it can move; the report covers the whole line
@@ -558,7 +639,7 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
     Ok(OptimizedLine {
         spline: Spline::new(setup.knots.clone(), st.ctrl),
         report: SolverReport {
-            status: status.to_string(),
+            status,
             qp_count: st.qp_count,
             iterations,
             variables: setup.dof.n_vars(),

@@ -341,6 +341,8 @@ fn check_solution(s: &Solution) -> Result<()> {
     ]);
     let custom: Vec<f64> = s.max_custom_limit_violation_m.into_iter().collect();
     columns.push(("max_custom_limit_violation_m", &custom));
+    let excess: Vec<f64> = s.solver.status.excess_m().into_iter().collect();
+    columns.push(("solver.excess_m", &excess));
     finite(
         "the optimized line",
         &columns,

@@ -67,11 +67,83 @@ pub struct Reference {
     pub metrics: Metrics,
 }
 
+/// How the Gauss–Newton loop ended ([`crate::iterate`]): whether the line is converged or
+/// the loop stopped early, and whether it holds the track limits.
+///
+/// In JSON the variant is `solver.status`, a snake_case string (`converged`, `no_descent`,
+/// `stalled_repair`, `repair_unfinished`, `max_iterations`), and a variant's data sits next
+/// to it in `solver` (`excess_m`), so the status stays a plain string.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum SolverStatus {
+    /// An accepted step changed the true `∫κ² ds` by less than `options.tolerance`
+    /// (relative), and the line holds the limits on the dense check (within 1 cm), after any
+    /// repair steps that followed: a finished line.
+    Converged,
+    /// No step length (1, ½, ¼ or ⅛ of the Gauss–Newton step) was admissible: none lowered
+    /// the true `∫κ² ds` (or, while repairing an excursion, raised it by less than 5%); and
+    /// the line holds the limits on the dense check (within 1 cm). A finished line, where
+    /// the linearized model no longer finds a descent.
+    NoDescent,
+    /// The objective settled (as for [`SolverStatus::Converged`] or
+    /// [`SolverStatus::NoDescent`]), but the line still leaves the limits, and the repair
+    /// steps that add rows where it does stopped shrinking the excursion (each must bring it
+    /// below ¾ of the previous one): more iterations would not help. Use more control points,
+    /// a smaller margin, or accept the excursion.
+    StalledRepair {
+        /// The excursion at the end, m: beyond the clearance to an edge, or beyond a custom
+        /// range, whichever is larger.
+        excess_m: f64,
+    },
+    /// The objective settled, but the line still leaves the limits when the iteration cap
+    /// (`options.iterations`, plus up to 4 repair iterations) ended the repair, which was
+    /// still shrinking the excursion or had no new row to add: more iterations may clean it.
+    RepairUnfinished {
+        /// The excursion at the end, m, as for [`SolverStatus::StalledRepair`].
+        excess_m: f64,
+    },
+    /// `options.iterations` stopped the loop while the objective was still falling by more
+    /// than the tolerance: a usable line, not yet the optimum (see
+    /// `max_track_limit_violation_m` for the limits).
+    MaxIterations,
+}
+
+impl SolverStatus {
+    /// The snake_case name, as in JSON.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SolverStatus::Converged => "converged",
+            SolverStatus::NoDescent => "no_descent",
+            SolverStatus::StalledRepair { .. } => "stalled_repair",
+            SolverStatus::RepairUnfinished { .. } => "repair_unfinished",
+            SolverStatus::MaxIterations => "max_iterations",
+        }
+    }
+
+    /// The excursion beyond the limits of an outcome that ended with one, m.
+    pub fn excess_m(&self) -> Option<f64> {
+        match self {
+            SolverStatus::StalledRepair { excess_m } | SolverStatus::RepairUnfinished { excess_m } => {
+                Some(*excess_m)
+            }
+            SolverStatus::Converged | SolverStatus::NoDescent | SolverStatus::MaxIterations => None,
+        }
+    }
+}
+
+impl std::fmt::Display for SolverStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// What the solver did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SolverReport {
-    /// `solved`, or `max_iterations` when the iteration cap stopped it.
-    pub status: String,
+    /// How the loop ended: `status` in JSON, with `excess_m` beside it when the outcome has
+    /// one.
+    #[serde(flatten)]
+    pub status: SolverStatus,
     /// QP solves, screening rounds included.
     pub qp_count: usize,
     /// Gauss–Newton iterations (re-linearizations).
@@ -140,4 +212,57 @@ pub struct Evaluation {
     pub max_track_limit_violation_m: Option<f64>,
     /// As in [`Solution`], when a track was given.
     pub min_edge_distance_m: Option<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(status: SolverStatus) -> SolverReport {
+        SolverReport {
+            status,
+            qp_count: 4,
+            iterations: 3,
+            variables: 193,
+            constraints: 131,
+            candidate_constraints: 2027,
+            objective_history: vec![0.5, 0.25],
+            qp_solve_ms: vec![0.7],
+        }
+    }
+
+    #[test]
+    fn the_status_is_a_plain_snake_case_string_with_its_excess_beside_it() {
+        let all = [
+            (SolverStatus::Converged, "converged", None),
+            (SolverStatus::NoDescent, "no_descent", None),
+            (
+                SolverStatus::StalledRepair { excess_m: 0.011 },
+                "stalled_repair",
+                Some(0.011),
+            ),
+            (
+                SolverStatus::RepairUnfinished { excess_m: 0.02 },
+                "repair_unfinished",
+                Some(0.02),
+            ),
+            (SolverStatus::MaxIterations, "max_iterations", None),
+        ];
+        for (status, name, excess) in all {
+            assert_eq!(status.to_string(), name);
+            assert_eq!(status.excess_m(), excess);
+            let json = serde_json::to_value(report(status)).unwrap();
+            assert_eq!(json["status"], serde_json::json!(name));
+            assert_eq!(json.get("excess_m").and_then(|v| v.as_f64()), excess);
+            assert_eq!(json["qp_count"], 4);
+            let back: SolverReport = serde_json::from_value(json).unwrap();
+            assert_eq!(back, report(status));
+        }
+        let old: Result<SolverReport, _> = serde_json::from_value(serde_json::json!({
+            "status": "solved", "qp_count": 1, "iterations": 1, "variables": 1,
+            "constraints": 1, "candidate_constraints": 1, "objective_history": [],
+            "qp_solve_ms": []
+        }));
+        assert!(old.is_err(), "the untyped `solved` is gone");
+    }
 }

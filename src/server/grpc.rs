@@ -396,6 +396,30 @@ fn number(x: f64) -> prost_types::Value {
     }
 }
 
+/// The solver report, its status as the proto enum (the one conversion of
+/// [`SolverStatus`](crate::solution::SolverStatus): exhaustive, no `_` arm).
+fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
+    use crate::solution::SolverStatus;
+    let status = match r.status {
+        SolverStatus::Converged => proto::SolverStatus::Converged,
+        SolverStatus::NoDescent => proto::SolverStatus::NoDescent,
+        SolverStatus::StalledRepair { .. } => proto::SolverStatus::StalledRepair,
+        SolverStatus::RepairUnfinished { .. } => proto::SolverStatus::RepairUnfinished,
+        SolverStatus::MaxIterations => proto::SolverStatus::MaxIterations,
+    };
+    proto::SolverReport {
+        status: status as i32,
+        excess_m: r.status.excess_m(),
+        qp_count: r.qp_count as u32,
+        iterations: r.iterations as u32,
+        variables: r.variables as u32,
+        constraints: r.constraints as u32,
+        candidate_constraints: r.candidate_constraints as u32,
+        objective_history: r.objective_history.clone(),
+        qp_solve_ms: r.qp_solve_ms.clone(),
+    }
+}
+
 /// The full `OptimizeResponse` of a solution.
 pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeResponse {
     proto::OptimizeResponse {
@@ -418,16 +442,7 @@ pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeRespo
         reference: Some(proto::Reference {
             metrics: Some(metrics(&s.reference.metrics)),
         }),
-        solver: Some(proto::SolverReport {
-            status: s.solver.status.clone(),
-            qp_count: s.solver.qp_count as u32,
-            iterations: s.solver.iterations as u32,
-            variables: s.solver.variables as u32,
-            constraints: s.solver.constraints as u32,
-            candidate_constraints: s.solver.candidate_constraints as u32,
-            objective_history: s.solver.objective_history.clone(),
-            qp_solve_ms: s.solver.qp_solve_ms.clone(),
-        }),
+        solver: Some(solver_report(&s.solver)),
         timings_ms: Some(timings(&s.timings_ms)),
         max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
         min_edge_distance_m: Some(s.min_edge_distance_m),

@@ -49,7 +49,13 @@ fn stalled_repairs_stop_with_the_excursion_reported() {
         .unwrap(),
     })
     .unwrap();
-    assert_eq!(sol.solver.status, "solved");
+    // the excursion is reported twice: in the status, and as the dense check's violation
+    assert_eq!(
+        sol.solver.status,
+        raceline::solution::SolverStatus::StalledRepair {
+            excess_m: sol.max_track_limit_violation_m
+        }
+    );
     assert!(
         sol.solver.iterations <= 5,
         "{} iterations, history {:?}",

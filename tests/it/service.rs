@@ -106,7 +106,8 @@ async fn rest_grpc_and_library_give_the_same_numbers() {
         rest["max_track_limit_violation_m"].as_f64(),
         grpc.max_track_limit_violation_m
     );
-    assert_eq!(rest["solver"]["status"], json!(grpc.solver.unwrap().status));
+    let status = proto::SolverStatus::try_from(grpc.solver.unwrap().status).unwrap();
+    assert_eq!(rest["solver"]["status"], json!(snake_status(status.as_str_name())));
     let points = grpc.spline.unwrap().control_points;
     let first: Vec<f64> = points[0]
         .values
@@ -178,6 +179,15 @@ async fn rest_and_the_cli_give_the_same_document() {
     s.stop().await;
 }
 
+/// The REST document's `solver.status` for a proto enum name: `SOLVER_STATUS_NO_DESCENT` is
+/// `no_descent`.
+fn snake_status(proto_name: &str) -> String {
+    proto_name
+        .strip_prefix("SOLVER_STATUS_")
+        .unwrap_or(proto_name)
+        .to_lowercase()
+}
+
 /// Every JSON number as an f64 (serde_json keeps 3 and 3.0 apart; proto3 JSON writes 3).
 fn numbers_as_f64(v: Value) -> Value {
     match v {
@@ -221,9 +231,13 @@ async fn proto3_json_of_the_grpc_messages_is_the_rest_json() {
         .unwrap();
     let dynamic = DynamicMessage::decode(response_desc, grpc.encode_to_vec().as_slice()).unwrap();
     let options = SerializeOptions::new().skip_default_fields(false);
-    let printed = dynamic
+    let mut printed = dynamic
         .serialize_with_options(serde_json::value::Serializer, &options)
         .unwrap();
+    // proto3 JSON names the enum value; the REST document has its snake_case name
+    let name = printed["solver"]["status"].as_str().unwrap().to_string();
+    assert!(name.starts_with("SOLVER_STATUS_"), "{name}");
+    printed["solver"]["status"] = json!(snake_status(&name));
     assert_eq!(numbers_as_f64(printed), numbers_as_f64(rest));
     s.stop().await;
 }
