@@ -379,11 +379,6 @@ impl<V, E> Cache<V, E> {
             .count();
         (entries, inner.bytes)
     }
-
-    /// The byte budget.
-    pub fn capacity_bytes(&self) -> usize {
-        self.capacity_bytes
-    }
 }
 
 impl<V: Weighted, E: Clone> Cache<V, E> {

@@ -253,26 +253,13 @@ impl Polyline {
 /// Clearance of a point to both raw edges.
 #[derive(Debug, Clone, Copy)]
 pub struct Clearance {
-    /// Whether the nearest left-edge point is a vertex (where clearance can have a kink).
-    pub left_at_vertex: bool,
-    /// Whether the nearest right-edge point is a vertex.
-    pub right_at_vertex: bool,
     /// Distance to the left edge, positive inside the track.
     pub left: f64,
-    /// Nearest left-edge point.
-    pub left_point: V2,
     /// Distance to the right edge, positive inside the track.
     pub right: f64,
-    /// Nearest right-edge point.
-    pub right_point: V2,
 }
 
 impl Clearance {
-    /// Whether either nearest point is a vertex.
-    pub fn at_vertex(&self) -> bool {
-        self.left_at_vertex || self.right_at_vertex
-    }
-
     /// The smaller of the two.
     pub fn min(&self) -> f64 {
         self.left.min(self.right)
@@ -486,30 +473,10 @@ impl TrackGeometry {
 
     /// Clearance of `q` to both edges near `hint`.
     pub fn clearance(&self, q: V2, hint: usize) -> Clearance {
-        self.clearance_near(q, [hint, hint], self.window).0
-    }
-
-    /// Clearance with a separate hint per edge (left, right) and a given window; also returns
-    /// the nearest segment of each edge, to hint the next query of a point moving along.
-    pub fn clearance_near(
-        &self,
-        q: V2,
-        hints: [usize; 2],
-        window: usize,
-    ) -> (Clearance, [usize; 2]) {
-        let l = self.left.nearest(q, hints[0], window);
-        let r = self.right.nearest(q, hints[1], window);
-        (
-            Clearance {
-                left_at_vertex: l.t <= 0.0 || l.t >= 1.0,
-                right_at_vertex: r.t <= 0.0 || r.t >= 1.0,
-                left: -l.signed_left,
-                left_point: l.point,
-                right: r.signed_left,
-                right_point: r.point,
-            },
-            [l.seg, r.seg],
-        )
+        Clearance {
+            left: -self.left.nearest(q, hint, self.window).signed_left,
+            right: self.right.nearest(q, hint, self.window).signed_left,
+        }
     }
 
     /// Signed offset of `q` from the centre polyline (positive left) and the interpolated

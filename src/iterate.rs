@@ -63,7 +63,7 @@ const DAMPING_FREE_XY: f64 = 1e-4;
 
 /// The optimized spline before discretization, with what the solver did.
 #[derive(Debug, Clone)]
-pub struct OptimizedLine {
+pub(crate) struct OptimizedLine {
     /// The optimized spline.
     pub spline: Spline,
     /// The fitted reference spline.
@@ -78,8 +78,6 @@ pub struct OptimizedLine {
     pub min_clearance_m: f64,
     /// Largest excursion beyond the custom limits, m (when there are any).
     pub max_custom_limit_violation_m: Option<f64>,
-    /// Largest distance from an input point to the reference fit, m.
-    pub fit_residual_max_m: f64,
     /// ms spent fitting and in the QP loop.
     pub fit_ms: f64,
     /// ms spent in the QP loop.
@@ -650,7 +648,6 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         },
         min_clearance_m: min_clearance,
         max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
-        fit_residual_max_m: setup.refl.fit_residual_max_m,
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
         reference: setup.refl.spline,
