@@ -10,8 +10,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use raceline::geometry::TrackGeometry;
 use raceline::limits::{dense_check, station_rows, Hints};
 use raceline::options::OptionsParams;
-use raceline::qp::formulate::{linearize, row_value};
-use raceline::qp::{solve, Dof, Qp};
+use raceline::qp::solve_to;
 use raceline::{demo, optimize, reference, velocity, Options, Problem, Track, Vehicle};
 
 fn track(name: &str) -> (String, Track) {
@@ -92,8 +91,9 @@ fn section(c: &mut Criterion) {
 }
 
 /// Each stage on Monza: reference fit with adaptive knots and stations, the edge-matched
-/// limit rows, one QP (the first iteration's first screened QP), the dense check, and the
-/// velocity profile.
+/// limit rows, one QP (the pipeline's first: the first iteration's first screened QP, built
+/// by the pipeline's code and solved to its accuracy), the dense check, and the velocity
+/// profile.
 fn stages(c: &mut Criterion) {
     let (name, t) = track("Monza");
     let p = problem(t, OptionsParams::default());
@@ -108,29 +108,10 @@ fn stages(c: &mut Criterion) {
     c.bench_function(&format!("stage/{name}/limit_rows"), |b| {
         b.iter(|| station_rows(&refl.spline, &us, &geo, m, |u| u, &clock).unwrap())
     });
-    let rows = station_rows(&refl.spline, &us, &geo, m, |u| u, &clock).unwrap();
-    let knots = &refl.spline.knots;
-    let dof = Dof::normal(
-        (0..knots.len())
-            .map(|i| refl.spline.eval(knots.greville(i)).normal())
-            .collect(),
-    );
-    let lin = linearize(
-        &refl.stations,
-        knots,
-        &refl.spline.ctrl,
-        &dof,
-        Default::default(),
-        &[],
-    );
-    let mut qp = Qp::objective(&lin, dof.n_vars(), 1e-7);
-    for (i, r) in rows.iter().enumerate() {
-        if (i / 2) % 8 == 0 {
-            qp.push_limit(r, knots, &dof, row_value(r, knots, &refl.spline.ctrl));
-        }
-    }
+    // the pipeline's own first QP, solved to the accuracy the pipeline solves it to
+    let (qp, accuracy) = raceline::pipeline::first_qp(&p).unwrap();
     c.bench_function(&format!("stage/{name}/qp_solve_{}_rows", qp.a.len()), |b| {
-        b.iter(|| solve(&qp, None))
+        b.iter(|| solve_to(&qp, None, accuracy))
     });
     let sol = optimize(&p).unwrap();
     let spline = raceline::spline::Spline::new(

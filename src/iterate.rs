@@ -135,6 +135,26 @@ struct State {
     last_rows: usize,
 }
 
+impl State {
+    /// At the base line (`z = 0`) with the candidate `rows`, none of them active yet.
+    fn start(setup: &Setup<'_>, rows: Vec<LimitRow>) -> State {
+        let ctrl = setup.c0.clone();
+        let cost = setup.cost(&ctrl);
+        State {
+            z: vec![0.0; setup.dof.n_vars()],
+            ctrl,
+            cost,
+            history: vec![cost],
+            active: vec![false; rows.len()],
+            rows,
+            tight: Vec::new(),
+            qp_count: 0,
+            qp_ms: Vec::new(),
+            last_rows: 0,
+        }
+    }
+}
+
 /// Why the objective counts as settled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Settled {
@@ -435,62 +455,57 @@ impl Setup<'_> {
     }
 
     /// Activate every inactive row that `trial_ctrl` violates, with its neighbouring station
-    /// rows on the same edge; returns how many rows joined.
-    fn activate_violated(&self, st: &mut State, trial_ctrl: &[[f64; 2]]) -> usize {
-        let mut added = 0;
-        for i in 0..st.rows.len() {
-            let r = &st.rows[i];
-            if st.active[i]
-                || !touches_free(r, &self.knots, &self.dof)
-                || row_value(r, &self.knots, trial_ctrl) - r.bound >= -ROW_TOL_M
-            {
-                continue;
-            }
-            let lo = if i >= 2 * SCREEN_NEIGHBOURS {
-                i - 2 * SCREEN_NEIGHBOURS
-            } else {
-                i % 2
-            };
-            for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
-                if k < self.n_station_rows && !st.active[k] {
-                    st.active[k] = true;
-                    added += 1;
-                }
-            }
-            if !st.active[i] {
-                st.active[i] = true;
-                added += 1;
-            }
+    /// rows on the same edge ([`activate_violated`]); returns how many rows joined.
+    fn activate_violated_by(&self, st: &mut State, trial_ctrl: &[[f64; 2]]) -> usize {
+        let (rows, knots, dof) = (&st.rows, &self.knots, &self.dof);
+        activate_violated(&mut st.active, self.n_station_rows, |i| {
+            let r = &rows[i];
+            touches_free(r, knots, dof) && row_value(r, knots, trial_ctrl) - r.bound < -ROW_TOL_M
+        })
+    }
+
+    /// The linearization of `√w κ` at the current control points.
+    fn linearize(&self, st: &State) -> Linearized {
+        linearize(
+            &self.live_stations,
+            &self.knots,
+            &st.ctrl,
+            &self.dof,
+            self.opts.linearization,
+            &self.frozen_w,
+        )
+    }
+
+    /// Every candidate row's value `g · T(u)` at the current control points.
+    fn row_values(&self, st: &State) -> Vec<f64> {
+        st.rows
+            .iter()
+            .map(|r| row_value(r, &self.knots, &st.ctrl))
+            .collect()
+    }
+
+    /// The rows an iteration's QP starts with (the screen): the rows the previous step
+    /// leaned on, the rows within [`SCREEN_SLACK_M`] of their bound at the current control
+    /// points (`values`), and on the first iteration every [`FIRST_STRIDE`]-th station.
+    fn screen(&self, st: &mut State, values: &[f64], first: bool) {
+        // only the first QP, from the centre line, needs a sparse subset of station rows to
+        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
+        // and by the rows they lean on
+        for (i, r) in st.rows.iter().enumerate() {
+            st.active[i] = st.tight.get(i).copied().unwrap_or(false)
+                || values[i] - r.bound < SCREEN_SLACK_M
+                || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
         }
-        added
     }
 
     /// One Gauss–Newton step: the screened QP at the current control points, solved until no
     /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
         let (knots, dof) = (&self.knots, &self.dof);
-        let lin = linearize(
-            &self.live_stations,
-            knots,
-            &st.ctrl,
-            dof,
-            self.opts.linearization,
-            &self.frozen_w,
-        );
-        let values: Vec<f64> = st
-            .rows
-            .iter()
-            .map(|r| row_value(r, knots, &st.ctrl))
-            .collect();
-        // only the first QP, from the centre line, needs a sparse subset of station rows to
-        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
-        // and by the rows they lean on
+        let lin = self.linearize(st);
+        let values = self.row_values(st);
         let first = iteration == 1;
-        for (i, r) in st.rows.iter().enumerate() {
-            st.active[i] = st.tight.get(i).copied().unwrap_or(false)
-                || values[i] - r.bound < SCREEN_SLACK_M
-                || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
-        }
+        self.screen(st, &values, first);
         let objective = self.objective(&lin, first);
         let mut rounds = 0;
         loop {
@@ -498,20 +513,14 @@ impl Setup<'_> {
             let tq = Instant::now();
             let (qp, qp_rows) = self.qp(&objective, st, &values);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
-            // the first iteration's step is only a start (it stops with violations left):
-            // a coarse solve is enough
-            let accuracy = if first {
-                Accuracy::Coarse
-            } else {
-                Accuracy::Full
-            };
+            let accuracy = accuracy(first);
             let out = solve_to(&qp, clock.remaining_s()?, accuracy);
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
             self.check(&out, st.qp_count, iteration, clock)?;
             let trial: Vec<f64> = st.z.iter().zip(&out.x).map(|(a, b)| a + b).collect();
             let trial_ctrl = dof.apply(&self.c0, &trial);
-            let added = self.activate_violated(st, &trial_ctrl);
+            let added = self.activate_violated_by(st, &trial_ctrl);
             // the first iteration's step is only a start: its few remaining violations are
             // taken up by the next iteration (they are screened in, being violated)
             if added == 0 || (first && rounds >= FIRST_ITERATION_ROUNDS) {
@@ -532,27 +541,19 @@ impl Setup<'_> {
         }
     }
 
-    /// Accept `step` (backtracking) on the true objective, or with up to
-    /// [`REPAIR_COST_SLACK`] more while repairing; returns the relative decrease, or `None`
-    /// when no step length was admissible.
+    /// Accept `step` on the true objective ([`backtrack`]) and move the state there; returns
+    /// the relative decrease, or `None` when no step length was admissible.
     fn accept(&self, st: &mut State, step: &[f64], repairing: bool) -> Option<f64> {
-        for alpha in [1.0, 0.5, 0.25, 0.125] {
-            let trial: Vec<f64> = st.z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
-            let trial_ctrl = self.dof.apply(&self.c0, &trial);
-            let trial_cost = self.cost(&trial_ctrl);
-            let admissible = trial_cost.is_finite()
-                && (trial_cost < st.cost
-                    || (repairing && trial_cost < st.cost * (1.0 + REPAIR_COST_SLACK)));
-            if admissible {
-                let rel = (st.cost - trial_cost) / st.cost;
-                st.z = trial;
-                st.ctrl = trial_ctrl;
-                st.cost = trial_cost;
-                st.history.push(trial_cost);
-                return Some(rel);
-            }
-        }
-        None
+        let (z, cost, ctrl) = backtrack(&st.z, step, st.cost, repairing, |trial| {
+            let ctrl = self.dof.apply(&self.c0, trial);
+            (self.cost(&ctrl), ctrl)
+        })?;
+        let rel = (st.cost - cost) / st.cost;
+        st.z = z;
+        st.ctrl = ctrl;
+        st.cost = cost;
+        st.history.push(cost);
+        Some(rel)
     }
 
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
@@ -594,20 +595,7 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
     let t_fit = clock.ms();
     clock.remaining_s()?;
     let opts = setup.opts;
-    let ctrl = setup.c0.clone();
-    let cost = setup.cost(&ctrl);
-    let mut st = State {
-        z: vec![0.0; setup.dof.n_vars()],
-        ctrl,
-        cost,
-        history: vec![cost],
-        active: vec![false; rows.len()],
-        rows,
-        tight: Vec::new(),
-        qp_count: 0,
-        qp_ms: Vec::new(),
-        last_rows: 0,
-    };
+    let mut st = State::start(&setup, rows);
     let mut stop = Stopping::new(opts.iterations, opts.tolerance);
     let (mut iterations, mut repairing) = (0, false);
     let (status, min_clearance, max_custom) = loop {
@@ -654,6 +642,89 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         reference_arc: setup.refl.arc,
         geometry: setup.geo,
     })
+}
+
+/// The accuracy of an iteration's QPs: the first iteration's step is only a start (it
+/// stops with violations left), so a coarse solve is enough.
+fn accuracy(first: bool) -> Accuracy {
+    if first {
+        Accuracy::Coarse
+    } else {
+        Accuracy::Full
+    }
+}
+
+/// The screening rule: every inactive row that `violated(i)` says a trial step violates
+/// joins the QP, with the station rows on the same edge within [`SCREEN_NEIGHBOURS`]
+/// stations of it (station rows come first, left and right alternating, so a row's
+/// same-edge neighbours are two indices apart). Rows are visited in order, and `violated` is
+/// asked only of rows still inactive. Returns how many rows joined.
+fn activate_violated(
+    active: &mut [bool],
+    n_station_rows: usize,
+    mut violated: impl FnMut(usize) -> bool,
+) -> usize {
+    let mut added = 0;
+    for i in 0..active.len() {
+        if active[i] || !violated(i) {
+            continue;
+        }
+        let lo = if i >= 2 * SCREEN_NEIGHBOURS {
+            i - 2 * SCREEN_NEIGHBOURS
+        } else {
+            i % 2
+        };
+        for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
+            if k < n_station_rows && !active[k] {
+                active[k] = true;
+                added += 1;
+            }
+        }
+        if !active[i] {
+            active[i] = true;
+            added += 1;
+        }
+    }
+    added
+}
+
+/// The step lengths [`backtrack`] tries, longest first.
+const STEP_LENGTHS: [f64; 4] = [1.0, 0.5, 0.25, 0.125];
+
+/// Acceptance on the true objective: the first trial point `z + α·step` (α in
+/// [`STEP_LENGTHS`]) whose cost, from `cost_of`, is finite and below `cost`, or while
+/// `repairing` below `cost · (1 + REPAIR_COST_SLACK)`; returns it with its cost and what else
+/// `cost_of` computed, or `None` when no step length is admissible.
+fn backtrack<T>(
+    z: &[f64],
+    step: &[f64],
+    cost: f64,
+    repairing: bool,
+    mut cost_of: impl FnMut(&[f64]) -> (f64, T),
+) -> Option<(Vec<f64>, f64, T)> {
+    for alpha in STEP_LENGTHS {
+        let trial: Vec<f64> = z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
+        let (trial_cost, extra) = cost_of(&trial);
+        let admissible = trial_cost.is_finite()
+            && (trial_cost < cost || (repairing && trial_cost < cost * (1.0 + REPAIR_COST_SLACK)));
+        if admissible {
+            return Some((trial, trial_cost, extra));
+        }
+    }
+    None
+}
+
+/// The first QP [`optimize_line`] solves on `input` (the first screening round of the first
+/// iteration, built by the same code) and the accuracy it is solved to: what the benchmark
+/// of one QP measures.
+pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)> {
+    let (setup, rows) = prepare(input, clock)?;
+    let mut st = State::start(&setup, rows);
+    let lin = setup.linearize(&st);
+    let values = setup.row_values(&st);
+    setup.screen(&mut st, &values, true);
+    let objective = setup.objective(&lin, true);
+    Ok((setup.qp(&objective, &st, &values).0, accuracy(true)))
 }
 
 /// Whether a row involves any control point that may move.

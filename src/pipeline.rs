@@ -228,6 +228,16 @@ pub fn check_evaluation(what: &Evaluand, step_m: f64, budget: &Budget) -> Result
     budget.check_stations("the line", length, step_m)
 }
 
+/// The first QP [`optimize`] solves on `problem` (the first iteration's first screening
+/// round) and the accuracy it solves it to, built by the pipeline's own code: for the
+/// benchmark of one QP (`benches/pipeline.rs`), not a stable API.
+#[doc(hidden)]
+pub fn first_qp(problem: &Problem) -> Result<(crate::qp::Qp, crate::qp::Accuracy)> {
+    let clock = Clock::new(None);
+    problem.check(&Budget::default())?;
+    iterate::first_qp(problem.loop_input(&clock)?, &clock)
+}
+
 /// Optimize with no deadline.
 pub fn optimize(problem: &Problem) -> Result<Solution> {
     optimize_until(problem, None)
