@@ -2,9 +2,11 @@
 //!
 //! The input centre polyline `p_i` with left normals `ν_i` (from the central difference
 //! `p_{i+1} − p_{i−1}`) gives the left edge `p_i + w_left,i ν_i` and the right edge
-//! `p_i − w_right,i ν_i`. All queries are *local*: they look only at segments within a window
-//! of the index a caller hints at (from the reference parameter, which is the centre line's
-//! chord length), so a self-crossing track (Suzuka's bridge) never sees the other branch.
+//! `p_i − w_right,i ν_i` (an edge's loops inside corners tighter than the width are cut off,
+//! [`trim_loops`]). The queries are *local*: they look only at segments within a window of
+//! the index a caller hints at (from the reference parameter, which is the centre line's
+//! chord length), so a self-crossing track (Suzuka's bridge) never sees the other branch;
+//! only [`TrackGeometry::locate`] without a previous index searches the whole track.
 
 use crate::track::Track;
 

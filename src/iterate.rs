@@ -1,16 +1,22 @@
 //! The Gauss–Newton iterations of FORMULATION.md §4–5 over the QP of [`crate::qp`], with
-//! constraint screening and the dense limit check.
+//! constraint screening and the dense limit check. The pieces it starts from (the base line,
+//! the edges, the checked options) come from [`crate::pipeline`], which checks them against
+//! each other first.
 //!
 //! Each iteration linearizes `√w κ` at the current control points; solves the QP with only
-//! the rows near the line (screening: rows within 2 cm, the rows the previous step leaned on,
-//! the cuts, and on the first QP a sparse subset of stations), adding any rows the step
-//! violates together with their neighbours and solving again; accepts the step on the true
-//! `∫κ² ds` with backtracking (or, while repairing a dense-check violation, with up to 5% more);
-//! and then checks the spline densely, adding cut rows where it comes within the clearance.
-//! The first iteration, from the centre line, is only a start: two screening rounds solved
-//! to a 1e-3 gap, its remaining violations left to the next. The loop ends when the
-//! objective settles with the dense check clean, or when repair steps stop shrinking the
-//! excursion.
+//! the rows near the line (screening: rows within 2 cm of their bound, which takes in the
+//! last check's cuts, the rows the previous step leaned on, and on the first QP every 8th
+//! station), adding any rows the step violates together with their neighbours and solving
+//! again; accepts the step on the true `∫κ² ds` with backtracking (or, while repairing a
+//! dense-check violation, with up to 5% more); and then checks the spline densely, adding
+//! cut rows where it comes within the clearance. The first iteration, from the centre line,
+//! is only a start: two screening rounds solved to a 1e-3 gap, its remaining violations left
+//! to the next.
+//!
+//! The loop ends with a [`SolverStatus`]: once the objective settles (an accepted step
+//! changes it by less than the tolerance, or no step length is admissible) and the dense
+//! check is clean, or once repair steps stop shrinking the excursion; else at the iteration
+//! cap, which a repair under way may exceed by four iterations.
 
 use std::time::Instant;
 
@@ -78,9 +84,11 @@ pub(crate) struct OptimizedLine {
     pub min_clearance_m: f64,
     /// Largest excursion beyond the custom limits, m (when there are any).
     pub max_custom_limit_violation_m: Option<f64>,
-    /// ms spent fitting and in the QP loop.
+    /// ms from the start of the job to the end of the setup: the fit, the stations, the limit
+    /// and custom rows (not the loop).
     pub fit_ms: f64,
-    /// ms spent in the QP loop.
+    /// ms in the loop (QPs, acceptance, dense checks and cuts), and for a section the final
+    /// full-lap dense check.
     pub qp_ms: f64,
 }
 

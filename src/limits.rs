@@ -8,12 +8,17 @@
 //! nearest edge point and `g = (q* − e)/m` pointing into the track: the same sparsity as a
 //! normal-offset row, but it follows the edge's direction instead of the interpolated widths.
 //!
-//! **Dense check.** The spline is sampled every [`COARSE_M`] of parameter; since clearance
-//! is 1-Lipschitz in position and `|T'| ≈ 1`, only where a coarse sample is within
-//! `m + 1.5·COARSE_M` of an edge can the line come closer than `m` in between, and only
-//! there is it resampled every [`FINE_M`]. Each local minimum of clearance below
-//! `m + CUT_BAND_M` becomes a cut: a linearized row at that parameter (this is also the
-//! constraint screening: rows exist only where the line is close to an edge).
+//! **Dense check** ([`dense_check`]). The spline is sampled every [`COARSE_M`] of parameter,
+//! each edge on its own. A coarse interval is resampled only where a bound on the clearance
+//! between its two samples (second order where both see the inside of one edge segment,
+//! else from the Lipschitz bound and the curvature of the distance to a point) falls below
+//! `m + CUT_BAND_M`: then every [`MID_M`], and every [`FINE_M`] where the nearest edge
+//! point is a polyline vertex (clearance kinks there). Where an edge is far, its coarse
+//! samples are skipped (up to [`MAX_SKIP`]) while the Lipschitz bound from the last one
+//! keeps them clear. Each local minimum of clearance below `m + CUT_BAND_M` on the resampled
+//! runs becomes a cut: the half-plane row at that parameter through the nearest edge point
+//! (the loop adds the cuts to its candidate rows: rows beyond the stations exist only where
+//! the line comes close to an edge).
 
 use crate::clock::Clock;
 use crate::error::{Error, Result};

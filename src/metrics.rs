@@ -34,7 +34,9 @@ pub struct Metrics {
 
 /// Compute metrics from stations, curvature and a profile on them.
 ///
-/// `s_m`, `kappa_radpm` and `profile.vx_mps` are per station of a closed line of `length_m`.
+/// `s_m`, `kappa_radpm` and `profile.vx_mps` are per station of a line of `length_m`: closed
+/// (the last station's segment runs to `length_m`), or open with its last station at
+/// `length_m`.
 /// Maxima over no entries are 0 (as is the minimum speed of an empty line), the average speed
 /// is 0 for a zero lap time, and `max_accel_mps2` / `max_brake_mps2` are never negative.
 ///

@@ -1,11 +1,13 @@
 //! The one core entry point: [`optimize`] (and [`evaluate`] for a given line). Sync, pure,
 //! no I/O: adapters convert, call, convert back.
 //!
-//! `optimize` runs: reference fit with adaptive knots → stations → edge-matched limit rows →
-//! Gauss–Newton iterations, each a sparse QP over the control points solved with constraint
-//! screening, a step accepted on the true `∫κ² ds`, and a dense limit check whose cuts join
-//! the rows → the final spline resampled at the step → QSS → metrics, for the optimized line
-//! and the reference line.
+//! `optimize` runs: the cross-field checks of [`Problem::check`] (which adapters also run
+//! before queueing a job) → reference fit with adaptive knots and stations → the checks
+//! against that base line (section, custom limits) → edge-matched limit rows →
+//! Gauss–Newton iterations ([`crate::iterate`]), each a sparse QP over the control points
+//! solved with constraint screening, a step accepted on the true `∫κ² ds`, and a dense limit
+//! check whose cuts join the rows → the final spline resampled at the step → QSS → metrics,
+//! for the optimized line and the reference line.
 
 use std::time::Instant;
 

@@ -163,7 +163,8 @@ pub struct SolverReport {
 /// Wall-clock per stage, ms.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Timings {
-    /// Reference fit, knot placement and stations.
+    /// Reference fit, knot placement, stations and the limit rows (from the start of the
+    /// job).
     pub fit: f64,
     /// All QP formulation, solves and dense checks.
     pub qp: f64,
@@ -189,7 +190,9 @@ pub struct Solution {
     /// Stage timings.
     pub timings_ms: Timings,
     /// Largest amount by which the final spline enters the band of half the vehicle width
-    /// plus the margin along the input edges, on a dense (0.1 m) check; 0 when it holds.
+    /// plus the margin along the input edges, on the dense check (1 m samples, 0.25 m where
+    /// a bound lets the line come closer, 0.05 m where an edge vertex is nearest); 0 when it
+    /// holds.
     pub max_track_limit_violation_m: f64,
     /// Smallest distance from the line to an input edge on the same check, m.
     pub min_edge_distance_m: f64,

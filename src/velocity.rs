@@ -20,7 +20,7 @@
 
 use crate::vehicle::{Traction, Vehicle};
 
-/// A velocity profile on the stations of a closed line.
+/// A velocity profile on the stations of a line ([`closed_profile`], [`open_profile`]).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Profile {
     /// Speed at each station, m/s.

@@ -1,4 +1,4 @@
-//! Arc length of a periodic spline, `L(a, b) = ∫_a^b |T'(u)| du` (FORMULATION.md §3; the
+//! Arc length of a spline (periodic or clamped), `L(a, b) = ∫_a^b |T'(u)| du` (FORMULATION.md §3; the
 //! paper forgot the square root), by 3-point Gauss–Legendre on pieces of at most
 //! [`PIECE_M`] of parameter, and its inversion for sampling at constant arc length.
 

@@ -1,10 +1,11 @@
-//! Least-squares fit of a periodic cubic B-spline (FORMULATION.md §2) and curvature-adaptive
-//! knot placement.
+//! Least-squares fit of a cubic B-spline, periodic or clamped (FORMULATION.md §2), and
+//! curvature-adaptive knot placement.
 //!
 //! The fit minimizes `Σ_j |T(u_j) − p_j|² + λ Σ_i |c_{i−1} − 2c_i + c_{i+1}|²` over the control
-//! points. Its normal equations `(AᵀA + λDᵀD) c = Aᵀp` are symmetric positive definite and
-//! *cyclically* banded (half-bandwidth 3: the wrap couples the first and last rows); they are
-//! solved by an envelope (skyline) Cholesky factorization in `O(S)`, not a dense `O(S³)` one.
+//! points (the second differences wrap on a periodic spline). Its normal equations
+//! `(AᵀA + λDᵀD) c = Aᵀp` are symmetric positive definite and banded, *cyclically* so when
+//! periodic (half-bandwidth 3: the wrap couples the first and last rows); they are solved by
+//! an envelope (skyline) Cholesky factorization in `O(S)`, not a dense `O(S³)` one.
 
 use super::{Knots, Spline};
 

@@ -1,6 +1,7 @@
-//! Cubic B-splines on non-uniform knots: periodic (closed lines) with evaluation of the
-//! position and its first two derivatives, the least-squares fit of §2 of FORMULATION.md, the
-//! curvature-adaptive knot placement, and arc length (§3).
+//! Cubic B-splines on non-uniform knots, periodic (closed lines) or clamped (open lines):
+//! evaluation of the position and its first two derivatives, a piecewise power form for
+//! dense sampling, the least-squares fit of §2 of FORMULATION.md, the curvature-adaptive knot
+//! placement, and arc length (§3).
 //!
 //! A periodic cubic B-spline with S control points `c_i` on knots `t_0 < … < t_S`
 //! (`t_S = t_0 + P`, P the period) is `T(u) = Σ_i c_i B_i(u)`, where `B_i` is the cubic
@@ -426,17 +427,18 @@ impl CurvePoint {
     }
 }
 
-/// A periodic cubic B-spline curve in the plane.
+/// A cubic B-spline curve in the plane, periodic or clamped as its [`Knots`] are.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Spline {
     /// The knots.
     pub knots: Knots,
-    /// Control points, one per span.
+    /// Control points, [`Knots::len`] of them (one per span of a periodic spline; S = spans
+    /// + 3 for a clamped one).
     pub ctrl: Vec<[f64; 2]>,
 }
 
 impl Spline {
-    /// A spline from knots and as many control points as spans.
+    /// A spline from knots and their [`Knots::len`] control points.
     pub fn new(knots: Knots, ctrl: Vec<[f64; 2]>) -> Spline {
         assert_eq!(knots.len(), ctrl.len(), "one control point per span");
         Spline { knots, ctrl }
@@ -490,7 +492,8 @@ fn far_wrap(u: f64, t0: f64, p: f64) -> f64 {
 /// Intervals per span at which [`PolySpline::derivative_bounds`] samples `|T'|`.
 pub const BOUND_SAMPLES: usize = 8;
 
-/// A periodic spline in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k` per span:
+/// A spline (periodic or clamped) in piecewise power form, `T(u) = Σ_k a_k (u − t_span)^k`
+/// per span:
 /// the same curve as a [`Spline`], evaluated by Horner's rule (for dense sampling).
 #[derive(Debug, Clone)]
 pub struct PolySpline {
