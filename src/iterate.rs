@@ -1,16 +1,22 @@
 //! The Gauss–Newton iterations of FORMULATION.md §4–5 over the QP of [`crate::qp`], with
-//! constraint screening and the dense limit check.
+//! constraint screening and the dense limit check. The pieces it starts from (the base line,
+//! the edges, the checked options) come from [`crate::pipeline`], which checks them against
+//! each other first.
 //!
 //! Each iteration linearizes `√w κ` at the current control points; solves the QP with only
-//! the rows near the line (screening: rows within 2 cm, the rows the previous step leaned on,
-//! the cuts, and on the first QP a sparse subset of stations), adding any rows the step
-//! violates together with their neighbours and solving again; accepts the step on the true
-//! `∫κ² ds` with backtracking (or, while repairing a dense-check violation, with up to 5% more);
-//! and then checks the spline densely, adding cut rows where it comes within the clearance.
-//! The first iteration, from the centre line, is only a start: two screening rounds solved
-//! to a 1e-3 gap, its remaining violations left to the next. The loop ends when the
-//! objective settles with the dense check clean, or when repair steps stop shrinking the
-//! excursion.
+//! the rows near the line (screening: rows within 2 cm of their bound, which takes in the
+//! last check's cuts, the rows the previous step leaned on, and on the first QP every 8th
+//! station), adding any rows the step violates together with their neighbours and solving
+//! again; accepts the step on the true `∫κ² ds` with backtracking (or, while repairing a
+//! dense-check violation, with up to 5% more); and then checks the spline densely, adding
+//! cut rows where it comes within the clearance. The first iteration, from the centre line,
+//! is only a start: two screening rounds solved to a 1e-3 gap, its remaining violations left
+//! to the next.
+//!
+//! The loop ends with a [`SolverStatus`]: once the objective settles (an accepted step
+//! changes it by less than the tolerance, or no step length is admissible) and the dense
+//! check is clean, or once repair steps stop shrinking the excursion; else at the iteration
+//! cap, which a repair under way may exceed by four iterations.
 
 use std::time::Instant;
 
@@ -19,11 +25,10 @@ use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
 use crate::options::{LimitOverride, OptionsParams, Parameterization};
-use crate::pipeline::Problem;
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
-use crate::solution::SolverReport;
+use crate::solution::{SolverReport, SolverStatus};
 use crate::spline::arclength::ArcTable;
 use crate::spline::{Knots, Spline};
 
@@ -64,7 +69,7 @@ const DAMPING_FREE_XY: f64 = 1e-4;
 
 /// The optimized spline before discretization, with what the solver did.
 #[derive(Debug, Clone)]
-pub struct OptimizedLine {
+pub(crate) struct OptimizedLine {
     /// The optimized spline.
     pub spline: Spline,
     /// The fitted reference spline.
@@ -79,17 +84,12 @@ pub struct OptimizedLine {
     pub min_clearance_m: f64,
     /// Largest excursion beyond the custom limits, m (when there are any).
     pub max_custom_limit_violation_m: Option<f64>,
-    /// Largest distance from an input point to the reference fit, m.
-    pub fit_residual_max_m: f64,
-    /// ms spent fitting and in the QP loop.
+    /// ms from the start of the job to the end of the setup: the fit, the stations, the limit
+    /// and custom rows (not the loop).
     pub fit_ms: f64,
-    /// ms spent in the QP loop.
+    /// ms in the loop (QPs, acceptance, dense checks and cuts), and for a section the final
+    /// full-lap dense check.
     pub qp_ms: f64,
-}
-
-/// Run the fit and the QP iterations of [`crate::optimize`] without discretizing the result.
-pub fn optimize_line_until(problem: &Problem, deadline: Option<Instant>) -> Result<OptimizedLine> {
-    optimize_line(problem, &Clock::new(deadline))
 }
 
 /// What stays fixed over the iterations.
@@ -143,34 +143,155 @@ struct State {
     last_rows: usize,
 }
 
-/// Check the options against the track, fit the base line, build the limit rows and the
-/// degrees of freedom.
-fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitRow>)> {
-    let opts = problem.options.params();
-    let m = problem.vehicle.clearance_m();
-    let closed = problem.track.is_closed();
-    let geo = TrackGeometry::new(&problem.track);
-    let refl = reference::build(&problem.track, &problem.options, clock)?;
+impl State {
+    /// At the base line (`z = 0`) with the candidate `rows`, none of them active yet.
+    fn start(setup: &Setup<'_>, rows: Vec<LimitRow>) -> State {
+        let ctrl = setup.c0.clone();
+        let cost = setup.cost(&ctrl);
+        State {
+            z: vec![0.0; setup.dof.n_vars()],
+            ctrl,
+            cost,
+            history: vec![cost],
+            active: vec![false; rows.len()],
+            rows,
+            tight: Vec::new(),
+            qp_count: 0,
+            qp_ms: Vec::new(),
+            last_rows: 0,
+        }
+    }
+}
+
+/// Why the objective counts as settled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Settled {
+    /// An accepted step changed it by less than the tolerance.
+    Converged,
+    /// No step length was admissible.
+    NoDescent,
+}
+
+/// What an iteration's dense check found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Check {
+    /// The line leaves the limits by more than [`DENSE_TOL_M`].
+    violated: bool,
+    /// Cut rows the check added.
+    new_cuts: usize,
+    /// The excursion beyond the clearance or a custom range, m (negative: inside).
+    excess_m: f64,
+}
+
+impl Check {
+    /// Whether the next iteration repairs: the line is outside and the check added rows
+    /// where (its step may then raise `∫κ² ds` by [`REPAIR_COST_SLACK`]).
+    fn repairing(&self) -> bool {
+        self.violated && self.new_cuts > 0
+    }
+}
+
+/// The loop's stopping rule: the objective settles (converged, or no admissible step), then
+/// the loop ends once the dense check is clean, or once repair steps stop shrinking the
+/// excursion (the stall rule); else at the iteration cap, which repairs under way may
+/// exceed by [`REPAIR_ITERATIONS`].
+#[derive(Debug, Clone)]
+struct Stopping {
+    /// `options.iterations`.
+    cap: usize,
+    /// `options.tolerance`.
+    tolerance: f64,
+    /// Why the objective settled, once it has (an excursion after it keeps it settled).
+    settled: Option<Settled>,
+    /// The previous check's excursion when it was violated, else infinite.
+    prev_excess_m: f64,
+}
+
+impl Stopping {
+    fn new(cap: usize, tolerance: f64) -> Stopping {
+        Stopping {
+            cap,
+            tolerance,
+            settled: None,
+            prev_excess_m: f64::INFINITY,
+        }
+    }
+
+    /// Record an iteration's acceptance: its relative decrease, or `None` when no step
+    /// length was admissible.
+    fn settle(&mut self, accepted: Option<f64>) {
+        match accepted {
+            Some(rel) if rel.abs() < self.tolerance => self.settled = Some(Settled::Converged),
+            Some(_) => {}
+            None => self.settled = Some(Settled::NoDescent),
+        }
+    }
+
+    /// After iteration `iterations` (from 1) and its dense `check`: the outcome when the
+    /// loop ends here, `None` to go on.
+    fn after(&mut self, iterations: usize, check: &Check) -> Option<SolverStatus> {
+        // a settled line whose repair steps stopped shrinking the excursion: more cuts only
+        // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
+        // more iterations at 1.1 cm); only against a previous excursion: a fresh one after
+        // a clean check is repaired
+        let stalled = self.settled.is_some() && check.excess_m > STALL_RATIO * self.prev_excess_m;
+        self.prev_excess_m = if check.violated {
+            check.excess_m
+        } else {
+            f64::INFINITY
+        };
+        let excess_m = check.excess_m;
+        match self.settled {
+            Some(Settled::Converged) if !check.violated => return Some(SolverStatus::Converged),
+            Some(Settled::NoDescent) if !check.violated => return Some(SolverStatus::NoDescent),
+            Some(_) if stalled => return Some(SolverStatus::StalledRepair { excess_m }),
+            _ => {}
+        }
+        if iterations >= self.cap + REPAIR_ITERATIONS
+            || (iterations >= self.cap && !check.repairing())
+        {
+            return Some(match self.settled {
+                // settled and still violated (a clean settled line ended above)
+                Some(_) => SolverStatus::RepairUnfinished { excess_m },
+                None => SolverStatus::MaxIterations,
+            });
+        }
+        None
+    }
+}
+
+/// What the iterations need of a problem: its options, the base line with its stations and
+/// the track's edges, every cross-field check already made by [`crate::pipeline`] (the base
+/// line is periodic exactly when the track is closed, the section and the custom limits lie
+/// on it and fit between the edges).
+pub(crate) struct Input<'a> {
+    /// The checked options.
+    pub options: &'a OptionsParams,
+    /// The base line (the centre-line fit, or the initial spline) and its cost stations.
+    pub base: Reference,
+    /// The track's raw edges.
+    pub geometry: TrackGeometry,
+    /// Half the vehicle width plus the margin, m.
+    pub clearance_m: f64,
+    /// The track's length scale (1 on a full-size circuit).
+    pub length_scale: f64,
+    /// The station step, m.
+    pub step_m: f64,
+}
+
+/// Build the limit rows and the degrees of freedom on the base line of `input`.
+fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitRow>)> {
+    let Input {
+        options: opts,
+        base: refl,
+        geometry: geo,
+        clearance_m: m,
+        length_scale: scale,
+        step_m,
+    } = input;
     let knots = refl.spline.knots.clone();
-    let length = refl.arc.length();
-    if let Some(sec) = &opts.section {
-        sec.check("options.section", length)?;
-        if !closed && sec.s_start_m > sec.s_end_m {
-            return Err(Error::invalid(
-                "options.section",
-                "an open track's section cannot wrap: s_start_m must be below s_end_m",
-            ));
-        }
-    }
-    if let Some(doc) = &opts.initial_spline {
-        if doc.periodic != closed {
-            let kind = if closed { "a closed" } else { "an open" };
-            return Err(Error::invalid(
-                "options.initial_spline.periodic",
-                format!("must be {closed} for {kind} track"),
-            ));
-        }
-    }
+    // the base line is periodic exactly when the track is closed (a checked problem's)
+    let closed = knots.is_periodic();
     let s = refl.spline.ctrl.len();
     let mut free = match &opts.section {
         Some(sec) => refl.free_in(sec),
@@ -206,8 +327,7 @@ fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<Li
         .collect();
     let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
     // a row pair every ~6 m (times the length scale) of the stations
-    let scale = problem.track.length_scale();
-    let stride = ((6.0 * scale / problem.step_m()).round() as usize).max(1);
+    let stride = ((6.0 * scale / step_m).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
         .stations
         .iter()
@@ -224,7 +344,7 @@ fn prepare<'a>(problem: &'a Problem, clock: &Clock) -> Result<(Setup<'a>, Vec<Li
         clock,
     )?;
     let n_station_rows = rows.len();
-    let overrides = custom_rows(&refl, &opts.limits, &geo, m)?;
+    let overrides = custom_rows(&refl, &opts.limits, &geo);
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
 
     let dof = match opts.parameterization {
@@ -344,62 +464,57 @@ impl Setup<'_> {
     }
 
     /// Activate every inactive row that `trial_ctrl` violates, with its neighbouring station
-    /// rows on the same edge; returns how many rows joined.
-    fn activate_violated(&self, st: &mut State, trial_ctrl: &[[f64; 2]]) -> usize {
-        let mut added = 0;
-        for i in 0..st.rows.len() {
-            let r = &st.rows[i];
-            if st.active[i]
-                || !touches_free(r, &self.knots, &self.dof)
-                || row_value(r, &self.knots, trial_ctrl) - r.bound >= -ROW_TOL_M
-            {
-                continue;
-            }
-            let lo = if i >= 2 * SCREEN_NEIGHBOURS {
-                i - 2 * SCREEN_NEIGHBOURS
-            } else {
-                i % 2
-            };
-            for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
-                if k < self.n_station_rows && !st.active[k] {
-                    st.active[k] = true;
-                    added += 1;
-                }
-            }
-            if !st.active[i] {
-                st.active[i] = true;
-                added += 1;
-            }
+    /// rows on the same edge ([`activate_violated`]); returns how many rows joined.
+    fn activate_violated_by(&self, st: &mut State, trial_ctrl: &[[f64; 2]]) -> usize {
+        let (rows, knots, dof) = (&st.rows, &self.knots, &self.dof);
+        activate_violated(&mut st.active, self.n_station_rows, |i| {
+            let r = &rows[i];
+            touches_free(r, knots, dof) && row_value(r, knots, trial_ctrl) - r.bound < -ROW_TOL_M
+        })
+    }
+
+    /// The linearization of `√w κ` at the current control points.
+    fn linearize(&self, st: &State) -> Linearized {
+        linearize(
+            &self.live_stations,
+            &self.knots,
+            &st.ctrl,
+            &self.dof,
+            self.opts.linearization,
+            &self.frozen_w,
+        )
+    }
+
+    /// Every candidate row's value `g · T(u)` at the current control points.
+    fn row_values(&self, st: &State) -> Vec<f64> {
+        st.rows
+            .iter()
+            .map(|r| row_value(r, &self.knots, &st.ctrl))
+            .collect()
+    }
+
+    /// The rows an iteration's QP starts with (the screen): the rows the previous step
+    /// leaned on, the rows within [`SCREEN_SLACK_M`] of their bound at the current control
+    /// points (`values`), and on the first iteration every [`FIRST_STRIDE`]-th station.
+    fn screen(&self, st: &mut State, values: &[f64], first: bool) {
+        // only the first QP, from the centre line, needs a sparse subset of station rows to
+        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
+        // and by the rows they lean on
+        for (i, r) in st.rows.iter().enumerate() {
+            st.active[i] = st.tight.get(i).copied().unwrap_or(false)
+                || values[i] - r.bound < SCREEN_SLACK_M
+                || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
         }
-        added
     }
 
     /// One Gauss–Newton step: the screened QP at the current control points, solved until no
     /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
         let (knots, dof) = (&self.knots, &self.dof);
-        let lin = linearize(
-            &self.live_stations,
-            knots,
-            &st.ctrl,
-            dof,
-            self.opts.linearization,
-            &self.frozen_w,
-        );
-        let values: Vec<f64> = st
-            .rows
-            .iter()
-            .map(|r| row_value(r, knots, &st.ctrl))
-            .collect();
-        // only the first QP, from the centre line, needs a sparse subset of station rows to
-        // keep its step bounded; later steps are bounded by the Levenberg–Marquardt damping
-        // and by the rows they lean on
+        let lin = self.linearize(st);
+        let values = self.row_values(st);
         let first = iteration == 1;
-        for (i, r) in st.rows.iter().enumerate() {
-            st.active[i] = st.tight.get(i).copied().unwrap_or(false)
-                || values[i] - r.bound < SCREEN_SLACK_M
-                || (first && i < self.n_station_rows && (i / 2) % FIRST_STRIDE == 0);
-        }
+        self.screen(st, &values, first);
         let objective = self.objective(&lin, first);
         let mut rounds = 0;
         loop {
@@ -407,20 +522,14 @@ impl Setup<'_> {
             let tq = Instant::now();
             let (qp, qp_rows) = self.qp(&objective, st, &values);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
-            // the first iteration's step is only a start (it stops with violations left):
-            // a coarse solve is enough
-            let accuracy = if first {
-                Accuracy::Coarse
-            } else {
-                Accuracy::Full
-            };
+            let accuracy = accuracy(first);
             let out = solve_to(&qp, clock.remaining_s()?, accuracy);
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
             self.check(&out, st.qp_count, iteration, clock)?;
             let trial: Vec<f64> = st.z.iter().zip(&out.x).map(|(a, b)| a + b).collect();
             let trial_ctrl = dof.apply(&self.c0, &trial);
-            let added = self.activate_violated(st, &trial_ctrl);
+            let added = self.activate_violated_by(st, &trial_ctrl);
             // the first iteration's step is only a start: its few remaining violations are
             // taken up by the next iteration (they are screened in, being violated)
             if added == 0 || (first && rounds >= FIRST_ITERATION_ROUNDS) {
@@ -441,27 +550,19 @@ impl Setup<'_> {
         }
     }
 
-    /// Accept `step` (backtracking) on the true objective, or with up to
-    /// [`REPAIR_COST_SLACK`] more while repairing; returns the relative decrease, or `None`
-    /// when no step length was admissible.
+    /// Accept `step` on the true objective ([`backtrack`]) and move the state there; returns
+    /// the relative decrease, or `None` when no step length was admissible.
     fn accept(&self, st: &mut State, step: &[f64], repairing: bool) -> Option<f64> {
-        for alpha in [1.0, 0.5, 0.25, 0.125] {
-            let trial: Vec<f64> = st.z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
-            let trial_ctrl = self.dof.apply(&self.c0, &trial);
-            let trial_cost = self.cost(&trial_ctrl);
-            let admissible = trial_cost.is_finite()
-                && (trial_cost < st.cost
-                    || (repairing && trial_cost < st.cost * (1.0 + REPAIR_COST_SLACK)));
-            if admissible {
-                let rel = (st.cost - trial_cost) / st.cost;
-                st.z = trial;
-                st.ctrl = trial_ctrl;
-                st.cost = trial_cost;
-                st.history.push(trial_cost);
-                return Some(rel);
-            }
-        }
-        None
+        let (z, cost, ctrl) = backtrack(&st.z, step, st.cost, repairing, |trial| {
+            let ctrl = self.dof.apply(&self.c0, trial);
+            (self.cost(&ctrl), ctrl)
+        })?;
+        let rel = (st.cost - cost) / st.cost;
+        st.z = z;
+        st.ctrl = ctrl;
+        st.cost = cost;
+        st.history.push(cost);
+        Some(rel)
     }
 
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
@@ -498,56 +599,28 @@ impl Setup<'_> {
     }
 }
 
-pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<OptimizedLine> {
-    let (setup, rows) = prepare(problem, clock)?;
+pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<OptimizedLine> {
+    let (setup, rows) = prepare(input, clock)?;
     let t_fit = clock.ms();
     clock.remaining_s()?;
     let opts = setup.opts;
-    let ctrl = setup.c0.clone();
-    let cost = setup.cost(&ctrl);
-    let mut st = State {
-        z: vec![0.0; setup.dof.n_vars()],
-        ctrl,
-        cost,
-        history: vec![cost],
-        active: vec![false; rows.len()],
-        rows,
-        tight: Vec::new(),
-        qp_count: 0,
-        qp_ms: Vec::new(),
-        last_rows: 0,
-    };
-    let (mut iterations, mut repairing, mut status) = (0, false, "max_iterations");
-    let mut prev_excess = f64::INFINITY;
-    let (min_clearance, max_custom) = loop {
+    let mut st = State::start(&setup, rows);
+    let mut stop = Stopping::new(opts.iterations, opts.tolerance);
+    let (mut iterations, mut repairing) = (0, false);
+    let (status, min_clearance, max_custom) = loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
-        match setup.accept(&mut st, &step, repairing) {
-            // converged: the objective barely moves (a repair step that barely moves it is
-            // converged too, once the dense check below finds the line clean)
-            Some(rel) if rel.abs() < opts.tolerance => status = "solved",
-            Some(_) => {}
-            None => status = "solved",
-        }
+        stop.settle(setup.accept(&mut st, &step, repairing));
         clock.remaining_s()?;
         let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st, clock)?;
-        let violated = min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M;
-        repairing = violated && new_cuts > 0;
-        // a converged line whose repair steps stopped shrinking the excursion: more cuts
-        // only zig-zag around an edge vertex (measured: 200 control points on Monza spent
-        // six more iterations at 1.1 cm)
-        let excess = (setup.m - min_clearance).max(custom_violation);
-        // (only against a previous excursion: a fresh one after a clean check is repaired)
-        let stalled = status == "solved" && excess > STALL_RATIO * prev_excess;
-        prev_excess = if violated { excess } else { f64::INFINITY };
-        if (status == "solved" && (!violated || stalled))
-            || (iterations >= opts.iterations && !repairing)
-            || iterations >= opts.iterations + REPAIR_ITERATIONS
-        {
-            break (min_clearance, custom_violation);
-        }
-        if !violated {
-            status = "max_iterations";
+        let check = Check {
+            violated: min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M,
+            new_cuts,
+            excess_m: (setup.m - min_clearance).max(custom_violation),
+        };
+        repairing = check.repairing();
+        if let Some(status) = stop.after(iterations, &check) {
+            break (status, min_clearance, custom_violation);
         }
     };
     // a section run checked only the spans it can move; the report covers the whole line
@@ -561,7 +634,7 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
     Ok(OptimizedLine {
         spline: Spline::new(setup.knots.clone(), st.ctrl),
         report: SolverReport {
-            status: status.to_string(),
+            status,
             qp_count: st.qp_count,
             iterations,
             variables: setup.dof.n_vars(),
@@ -572,13 +645,95 @@ pub(crate) fn optimize_line(problem: &Problem, clock: &Clock) -> Result<Optimize
         },
         min_clearance_m: min_clearance,
         max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
-        fit_residual_max_m: setup.refl.fit_residual_max_m,
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
         reference: setup.refl.spline,
         reference_arc: setup.refl.arc,
         geometry: setup.geo,
     })
+}
+
+/// The accuracy of an iteration's QPs: the first iteration's step is only a start (it
+/// stops with violations left), so a coarse solve is enough.
+fn accuracy(first: bool) -> Accuracy {
+    if first {
+        Accuracy::Coarse
+    } else {
+        Accuracy::Full
+    }
+}
+
+/// The screening rule: every inactive row that `violated(i)` says a trial step violates
+/// joins the QP, with the station rows on the same edge within [`SCREEN_NEIGHBOURS`]
+/// stations of it (station rows come first, left and right alternating, so a row's
+/// same-edge neighbours are two indices apart). Rows are visited in order, and `violated` is
+/// asked only of rows still inactive. Returns how many rows joined.
+fn activate_violated(
+    active: &mut [bool],
+    n_station_rows: usize,
+    mut violated: impl FnMut(usize) -> bool,
+) -> usize {
+    let mut added = 0;
+    for i in 0..active.len() {
+        if active[i] || !violated(i) {
+            continue;
+        }
+        let lo = if i >= 2 * SCREEN_NEIGHBOURS {
+            i - 2 * SCREEN_NEIGHBOURS
+        } else {
+            i % 2
+        };
+        for k in (lo..=i + 2 * SCREEN_NEIGHBOURS).step_by(2) {
+            if k < n_station_rows && !active[k] {
+                active[k] = true;
+                added += 1;
+            }
+        }
+        if !active[i] {
+            active[i] = true;
+            added += 1;
+        }
+    }
+    added
+}
+
+/// The step lengths [`backtrack`] tries, longest first.
+const STEP_LENGTHS: [f64; 4] = [1.0, 0.5, 0.25, 0.125];
+
+/// Acceptance on the true objective: the first trial point `z + α·step` (α in
+/// [`STEP_LENGTHS`]) whose cost, from `cost_of`, is finite and below `cost`, or while
+/// `repairing` below `cost · (1 + REPAIR_COST_SLACK)`; returns it with its cost and what else
+/// `cost_of` computed, or `None` when no step length is admissible.
+fn backtrack<T>(
+    z: &[f64],
+    step: &[f64],
+    cost: f64,
+    repairing: bool,
+    mut cost_of: impl FnMut(&[f64]) -> (f64, T),
+) -> Option<(Vec<f64>, f64, T)> {
+    for alpha in STEP_LENGTHS {
+        let trial: Vec<f64> = z.iter().zip(step).map(|(a, b)| a + alpha * b).collect();
+        let (trial_cost, extra) = cost_of(&trial);
+        let admissible = trial_cost.is_finite()
+            && (trial_cost < cost || (repairing && trial_cost < cost * (1.0 + REPAIR_COST_SLACK)));
+        if admissible {
+            return Some((trial, trial_cost, extra));
+        }
+    }
+    None
+}
+
+/// The first QP [`optimize_line`] solves on `input` (the first screening round of the first
+/// iteration, built by the same code) and the accuracy it is solved to: what the benchmark
+/// of one QP measures.
+pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)> {
+    let (setup, rows) = prepare(input, clock)?;
+    let mut st = State::start(&setup, rows);
+    let lin = setup.linearize(&st);
+    let values = setup.row_values(&st);
+    setup.screen(&mut st, &values, true);
+    let objective = setup.objective(&lin, true);
+    Ok((setup.qp(&objective, &st, &values).0, accuracy(true)))
 }
 
 /// Whether a row involves any control point that may move.
@@ -632,42 +787,29 @@ fn offset_rows(
     ]
 }
 
-/// The custom limits' rows at every cost station of their sections; a range that misses the
-/// track's own admissible range somewhere is an error naming the override.
+/// The custom limits' rows at every cost station of their sections (each range checked
+/// against the base line's length and the track's edges with the problem).
 fn custom_rows(
     refl: &reference::Reference,
     limits: &[LimitOverride],
     geo: &TrackGeometry,
-    m: f64,
-) -> Result<Vec<Override>> {
-    let length = refl.arc.length();
+) -> Vec<Override> {
     limits
         .iter()
-        .enumerate()
-        .map(|(k, l)| {
-            let field = format!("options.limits[{k}]");
-            l.section().check(&field, length)?;
+        .map(|l| {
             let mut rows = Vec::new();
             for st in &refl.stations {
-                let s = refl.arc.s_at(st.u);
-                if !l.section().contains(s) {
+                if !l.section().contains(refl.arc.s_at(st.u)) {
                     continue;
                 }
                 let q = refl.spline.eval_basis(st.span, &st.b).p;
-                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
-                let (lo, hi) = (-(wr - m), wl - m);
-                if l.left_m < lo || l.right_m > hi {
-                    return Err(Error::invalid(
-                        field,
-                        format!(
-                            "the range [{}, {}] m conflicts with the track edges at s = {s:.0} m, where the car's centre can only be in [{lo:.2}, {hi:.2}] m (offsets positive left)",
-                            l.right_m, l.left_m
-                        ),
-                    ));
-                }
                 rows.extend(offset_rows(&refl.spline, geo, st.u, q, l));
             }
-            Ok(Override { limit: *l, u_range: refl.u_range(&l.section()), rows })
+            Override {
+                limit: *l,
+                u_range: refl.u_range(&l.section()),
+                rows,
+            }
         })
         .collect()
 }
