@@ -4,7 +4,7 @@
 //! `optimize` runs: the cross-field checks of [`Problem::check`] (which adapters also run
 //! before queueing a job) → reference fit with adaptive knots and stations → the checks
 //! against that base line (section, custom limits) → edge-matched limit rows →
-//! Gauss–Newton iterations ([`crate::iterate`]), each a sparse QP over the control points
+//! Gauss–Newton iterations (`iterate`), each a sparse QP over the control points
 //! solved with constraint screening, a step accepted on the true `∫κ² ds`, and a dense limit
 //! check whose cuts join the rows → the final spline resampled at the step → QSS → metrics,
 //! for the optimized line and the reference line.

@@ -67,7 +67,7 @@ pub struct Reference {
     pub metrics: Metrics,
 }
 
-/// How the Gauss–Newton loop ended ([`crate::iterate`]): whether the line is converged or
+/// How the Gauss–Newton loop ended (`iterate`): whether the line is converged or
 /// the loop stopped early, and whether it holds the track limits.
 ///
 /// In JSON the variant is `solver.status`, a snake_case string (`converged`, `no_descent`,
