@@ -234,8 +234,7 @@ impl Stopping {
         // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
         // more iterations at 1.1 cm); only against a previous excursion: a fresh one after
         // a clean check is repaired
-        let stalled =
-            self.settled.is_some() && check.excess_m > STALL_RATIO * self.prev_excess_m;
+        let stalled = self.settled.is_some() && check.excess_m > STALL_RATIO * self.prev_excess_m;
         self.prev_excess_m = if check.violated {
             check.excess_m
         } else {
@@ -248,7 +247,9 @@ impl Stopping {
             Some(_) if stalled => return Some(SolverStatus::StalledRepair { excess_m }),
             _ => {}
         }
-        if iterations >= self.cap + REPAIR_ITERATIONS || (iterations >= self.cap && !check.repairing()) {
+        if iterations >= self.cap + REPAIR_ITERATIONS
+            || (iterations >= self.cap && !check.repairing())
+        {
             return Some(match self.settled {
                 // settled and still violated (a clean settled line ended above)
                 Some(_) => SolverStatus::RepairUnfinished { excess_m },
@@ -846,4 +847,303 @@ fn custom_check(
         }
     }
     (worst, cuts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::options::Options;
+    use crate::track::Track;
+
+    /// A dense check's finding: outside by `excess_m` (with `new_cuts` cuts), or clean.
+    fn outside(excess_m: f64, new_cuts: usize) -> Check {
+        Check {
+            violated: true,
+            new_cuts,
+            excess_m,
+        }
+    }
+
+    fn clean() -> Check {
+        Check {
+            violated: false,
+            new_cuts: 0,
+            excess_m: -0.5,
+        }
+    }
+
+    /// Runs the stopping rule over `iterations`, each the acceptance's relative decrease (or
+    /// `None`) and the check; returns the outcome and the iteration it came at.
+    fn run(cap: usize, iterations: &[(Option<f64>, Check)]) -> Option<(usize, SolverStatus)> {
+        let mut stop = Stopping::new(cap, 1e-4);
+        for (k, (accepted, check)) in iterations.iter().enumerate() {
+            stop.settle(*accepted);
+            if let Some(status) = stop.after(k + 1, check) {
+                return Some((k + 1, status));
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn a_small_decrease_with_a_clean_check_is_converged() {
+        assert_eq!(
+            run(6, &[(Some(0.5), clean()), (Some(5e-5), clean())]),
+            Some((2, SolverStatus::Converged))
+        );
+        // a small increase (a repair step's) settles it too: the change is what counts
+        assert_eq!(
+            run(6, &[(Some(-5e-5), clean())]),
+            Some((1, SolverStatus::Converged))
+        );
+        // a large decrease does not, however clean the check
+        assert_eq!(run(6, &[(Some(0.5), clean()), (Some(1e-3), clean())]), None);
+    }
+
+    #[test]
+    fn no_admissible_step_with_a_clean_check_is_no_descent() {
+        assert_eq!(
+            run(6, &[(Some(0.5), clean()), (None, clean())]),
+            Some((2, SolverStatus::NoDescent))
+        );
+    }
+
+    #[test]
+    fn a_settled_line_whose_repairs_stop_shrinking_the_excursion_is_a_stalled_repair() {
+        // settled with a fresh excursion: repaired, not stalled (nothing to compare with)
+        assert_eq!(run(6, &[(Some(1e-5), outside(0.020, 3))]), None);
+        // each repair step must bring the excursion below ¾ of the previous one
+        let shrinking = [
+            (Some(1e-5), outside(0.020, 3)),
+            (Some(-0.01), outside(0.0149, 2)),
+        ];
+        assert_eq!(run(6, &shrinking), None);
+        let stalling = [
+            (Some(1e-5), outside(0.020, 3)),
+            (Some(-0.01), outside(0.0149, 2)),
+            (Some(-0.01), outside(0.0112, 2)),
+        ];
+        assert_eq!(
+            run(6, &stalling),
+            Some((3, SolverStatus::StalledRepair { excess_m: 0.0112 }))
+        );
+        // a clean check in between makes the next excursion fresh again
+        let fresh = [
+            (Some(0.5), outside(0.020, 3)),
+            (Some(0.1), clean()),
+            (Some(1e-5), outside(0.030, 3)),
+        ];
+        assert_eq!(run(6, &fresh), None);
+        // an unsettled line is not stalled, however its excursion goes
+        let unsettled = [
+            (Some(0.5), outside(0.020, 3)),
+            (Some(0.1), outside(0.030, 3)),
+        ];
+        assert_eq!(run(6, &unsettled), None);
+    }
+
+    #[test]
+    fn the_cap_ends_an_unsettled_loop_with_max_iterations() {
+        let falling = [(Some(0.5), clean()), (Some(0.1), clean())];
+        assert_eq!(run(2, &falling), Some((2, SolverStatus::MaxIterations)));
+        // a repair under way (outside, new cuts) may go on for REPAIR_ITERATIONS more
+        let repairing = vec![(Some(0.1), outside(0.05, 2)); 1 + REPAIR_ITERATIONS];
+        assert_eq!(
+            run(1, &repairing),
+            Some((1 + REPAIR_ITERATIONS, SolverStatus::MaxIterations))
+        );
+        // outside with nothing new to add: no repair, the cap holds
+        assert_eq!(
+            run(1, &[(Some(0.1), outside(0.05, 0))]),
+            Some((1, SolverStatus::MaxIterations))
+        );
+    }
+
+    #[test]
+    fn the_cap_ends_a_settled_repair_that_still_shrinks_with_repair_unfinished() {
+        let mut shrinking = vec![(Some(1e-5), outside(0.08, 3))];
+        let mut e = 0.08;
+        for _ in 0..REPAIR_ITERATIONS {
+            e *= 0.5;
+            shrinking.push((Some(-0.01), outside(e, 2)));
+        }
+        assert_eq!(
+            run(1, &shrinking),
+            Some((
+                1 + REPAIR_ITERATIONS,
+                SolverStatus::RepairUnfinished { excess_m: e }
+            ))
+        );
+        // settled and outside with no new cut at the cap: the repair cannot go on
+        assert_eq!(
+            run(2, &[(Some(0.5), clean()), (None, outside(0.05, 0))]),
+            Some((2, SolverStatus::RepairUnfinished { excess_m: 0.05 }))
+        );
+    }
+
+    /// Station rows of `stations` stations (left, right alternating), then `cuts` more.
+    fn screening(stations: usize, cuts: usize, violated: &[usize]) -> (Vec<bool>, usize) {
+        let mut active = vec![false; 2 * stations + cuts];
+        let added = activate_violated(&mut active, 2 * stations, |i| violated.contains(&i));
+        (active, added)
+    }
+
+    fn on(active: &[bool]) -> Vec<usize> {
+        (0..active.len()).filter(|&i| active[i]).collect()
+    }
+
+    #[test]
+    fn a_violated_row_joins_with_three_station_rows_each_side_on_its_edge() {
+        // station 10's left row is 20: its left neighbours are 14, 16, 18 and 22, 24, 26
+        let (active, added) = screening(20, 0, &[20]);
+        assert_eq!(on(&active), vec![14, 16, 18, 20, 22, 24, 26]);
+        assert_eq!(added, 7);
+        // a right row takes right rows
+        let (active, _) = screening(20, 0, &[21]);
+        assert_eq!(on(&active), vec![15, 17, 19, 21, 23, 25, 27]);
+        // at the start of the list, only the neighbours that exist
+        let (active, _) = screening(20, 0, &[2]);
+        assert_eq!(on(&active), vec![0, 2, 4, 6, 8]);
+        let (active, _) = screening(20, 0, &[39]);
+        assert_eq!(on(&active), vec![33, 35, 37, 39]);
+        // a violated cut joins itself (its neighbours by index are station rows, not cuts)
+        let (active, _) = screening(20, 4, &[42]);
+        assert!(active[42] && !active[41] && !active[43]);
+    }
+
+    #[test]
+    fn screening_counts_only_rows_that_join_and_asks_only_about_inactive_ones() {
+        let mut active = vec![false; 40];
+        active[16] = true;
+        let mut asked = Vec::new();
+        let added = activate_violated(&mut active, 40, |i| {
+            asked.push(i);
+            i == 20
+        });
+        assert_eq!(added, 6, "row 16 was active already");
+        assert!(!asked.contains(&16));
+        assert!(
+            !asked.contains(&22),
+            "row 22 joined as a neighbour before its turn"
+        );
+        // nothing violated: nothing joins
+        let (active, added) = screening(20, 2, &[]);
+        assert_eq!((on(&active), added), (vec![], 0));
+    }
+
+    /// `(z − 1)²` in one variable.
+    fn bowl(z: &[f64]) -> (f64, ()) {
+        ((z[0] - 1.0).powi(2), ())
+    }
+
+    #[test]
+    fn a_step_that_raises_the_true_objective_is_shrunk_until_it_lowers_it() {
+        // from z = 0 (cost 1), a step of 4 lands at cost 9, 2 at cost 1 (not lower), 1 at 0
+        let (z, cost, ()) = backtrack(&[0.0], &[4.0], 1.0, false, bowl).unwrap();
+        assert_eq!((z, cost), (vec![1.0], 0.0));
+        // a step that lowers it is taken whole
+        let (z, _, ()) = backtrack(&[0.0], &[1.5], 1.0, false, bowl).unwrap();
+        assert_eq!(z, vec![1.5]);
+        // uphill at every length: refused
+        assert!(backtrack(&[0.0], &[-1.0], 1.0, false, bowl).is_none());
+        // so is a step whose every length only keeps the cost (strict decrease)
+        assert!(backtrack(&[0.0], &[16.0], 1.0, false, |z| (1.0 + 0.0 * z[0], ())).is_none());
+        // a non-finite cost is never admissible
+        assert!(backtrack(&[0.0], &[1.0], 1.0, true, |_| (f64::NAN, ())).is_none());
+    }
+
+    #[test]
+    fn while_repairing_a_step_may_raise_the_true_objective_by_less_than_five_per_cent() {
+        let raise = |f: f64| move |_: &[f64]| (f, ());
+        assert!(backtrack(&[0.0], &[1.0], 1.0, true, raise(1.04)).is_some());
+        assert!(backtrack(&[0.0], &[1.0], 1.0, false, raise(1.04)).is_none());
+        assert!(backtrack(&[0.0], &[1.0], 1.0, true, raise(1.06)).is_none());
+    }
+
+    /// The loop's setup on the demo circuit, with the default options.
+    fn demo_setup(options: &Options) -> (Setup<'_>, Vec<LimitRow>) {
+        let track: Track = crate::demo::demo_track();
+        let clock = Clock::new(None);
+        let input = Input {
+            options: options.params(),
+            base: reference::build(&track, options, &clock).unwrap(),
+            geometry: TrackGeometry::new(&track),
+            clearance_m: crate::vehicle::Vehicle::default().clearance_m(),
+            length_scale: track.length_scale(),
+            step_m: options.step_m(&track),
+        };
+        prepare(input, &clock).unwrap()
+    }
+
+    #[test]
+    fn acceptance_never_raises_the_true_objective_whatever_the_step() {
+        let options = Options::default();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let mut st = State::start(&setup, rows);
+        let gn = setup.screened_step(&mut st, 1, &clock).unwrap();
+        let cost0 = st.cost;
+        // the Gauss–Newton step and multiples of it, some far too long, one uphill
+        for k in [1.0, 2.5, 4.0, 10.0, -1.0] {
+            let step: Vec<f64> = gn.iter().map(|x| k * x).collect();
+            let mut trial = State::start(&setup, st.rows.clone());
+            let full = setup.cost(&setup.dof.apply(&setup.c0, &step));
+            match setup.accept(&mut trial, &step, false) {
+                Some(rel) => {
+                    assert!(trial.cost < cost0, "k = {k}: {} ≥ {cost0}", trial.cost);
+                    assert_eq!(
+                        trial.cost,
+                        setup.cost(&trial.ctrl),
+                        "k = {k}: the exact cost"
+                    );
+                    assert_eq!(rel, (cost0 - trial.cost) / cost0);
+                    assert_eq!(trial.history, vec![cost0, trial.cost]);
+                    if full >= cost0 {
+                        assert_ne!(trial.z, step, "k = {k}: a step that raises ∫κ² is shrunk");
+                    }
+                }
+                None => {
+                    assert!(full >= cost0, "k = {k}");
+                    assert_eq!(
+                        (trial.cost, trial.z.iter().all(|&z| z == 0.0)),
+                        (cost0, true)
+                    );
+                }
+            }
+        }
+        let mut trial = State::start(&setup, st.rows.clone());
+        let uphill: Vec<f64> = gn.iter().map(|x| -x).collect();
+        assert!(
+            setup.accept(&mut trial, &uphill, false).is_none(),
+            "the reverse of a descent step lowers nothing"
+        );
+    }
+
+    #[test]
+    fn a_later_iterations_step_violates_no_candidate_row() {
+        let options = Options::default();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let mut st = State::start(&setup, rows);
+        let mut rounds_with_additions = 0;
+        for iteration in 1..=3 {
+            let qps = st.qp_count;
+            let step = setup.screened_step(&mut st, iteration, &clock).unwrap();
+            rounds_with_additions += st.qp_count - qps - 1;
+            if iteration > 1 {
+                let trial: Vec<f64> = st.z.iter().zip(&step).map(|(a, b)| a + b).collect();
+                let ctrl = setup.dof.apply(&setup.c0, &trial);
+                for r in &st.rows {
+                    let slack = row_value(r, &setup.knots, &ctrl) - r.bound;
+                    assert!(slack >= -ROW_TOL_M, "iteration {iteration}: slack {slack}");
+                }
+            }
+            setup.accept(&mut st, &step, false);
+            setup.cut(&mut st, &clock).unwrap();
+        }
+        assert!(
+            rounds_with_additions > 0,
+            "some step must have violated a row outside the screen for this to mean anything"
+        );
+    }
 }
