@@ -263,7 +263,13 @@ pub fn optimize_within(
     let opts = problem.options.params();
     let step_m = problem.step_m();
     let m = problem.vehicle.clearance_m();
-    let (mut path, length) = discretize(&line.spline, step_m, Some(&line.geometry), None, &clock)?;
+    let (mut path, length) = discretize(
+        &line.spline,
+        step_m,
+        Some(&line.geometry),
+        Hints::Parameter,
+        &clock,
+    )?;
     let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
     let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
     let (mut ref_path, ref_len) = discretize_with(
@@ -271,7 +277,7 @@ pub fn optimize_within(
         &line.reference_arc,
         step_m,
         None,
-        None,
+        Hints::Parameter,
         &clock,
     )?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
@@ -408,16 +414,17 @@ fn psi_tum(tangent: [f64; 2]) -> f64 {
     psi
 }
 
-/// Resample `spline` at ~`step_m` of arc length; with a track, the lateral offsets `n_m`
-/// (hinted by parameter when `follow` is `None`, else by following the line along the track).
+/// Resample `spline` at ~`step_m` of arc length (at least 8 stations); with a track, the
+/// lateral offsets `n_m`, found along the track as `hints` says. Fails only past the
+/// deadline.
 fn discretize(
     spline: &Spline,
     step_m: f64,
     geo: Option<&TrackGeometry>,
-    follow: Option<()>,
+    hints: Hints,
     clock: &Clock,
 ) -> Result<(Path, f64)> {
-    discretize_with(spline, &ArcTable::new(spline), step_m, geo, follow, clock)
+    discretize_with(spline, &ArcTable::new(spline), step_m, geo, hints, clock)
 }
 
 /// [`discretize`] with the spline's arc-length table at hand.
@@ -426,7 +433,7 @@ fn discretize_with(
     arc: &ArcTable,
     step_m: f64,
     geo: Option<&TrackGeometry>,
-    follow: Option<()>,
+    hints: Hints,
     clock: &Clock,
 ) -> Result<(Path, f64)> {
     let length = arc.length();
@@ -451,9 +458,9 @@ fn discretize_with(
         path.psi_rad.push(psi_tum(c.tangent()));
         path.kappa_radpm.push(c.curvature());
         if let Some(g) = geo {
-            let hint = match follow {
-                None => g.hint(u),
-                Some(()) => {
+            let hint = match hints {
+                Hints::Parameter => g.hint(u),
+                Hints::Follow => {
                     let h = g.locate(c.p, prev);
                     prev = Some(h);
                     h
@@ -513,7 +520,13 @@ pub fn reference_path(problem: &Problem) -> Result<Path> {
     let clock = Clock::new(None);
     let refl = reference::build(&problem.track, &problem.options, &clock)?;
     let geo = TrackGeometry::new(&problem.track);
-    let (mut path, length) = discretize(&refl.spline, problem.step_m(), Some(&geo), None, &clock)?;
+    let (mut path, length) = discretize(
+        &refl.spline,
+        problem.step_m(),
+        Some(&geo),
+        Hints::Parameter,
+        &clock,
+    )?;
     let ends = Ends::of(
         problem.track.is_closed(),
         problem.options.params(),
@@ -674,7 +687,7 @@ fn evaluate_built(
     clock.check()?;
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Some(()), clock)?;
+    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Hints::Follow, clock)?;
     let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
     let metrics = path_metrics(&mut path, length, vehicle, ends);
     let (viol, min_edge) = match &geo {
@@ -701,4 +714,275 @@ fn evaluate_built(
         max_track_limit_violation_m: viol,
         min_edge_distance_m: min_edge,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::options::{LimitOverride, OptionsParams, Section};
+    use crate::track::TrackPoint;
+
+    fn options(params: OptionsParams) -> Options {
+        Options::new(params).unwrap()
+    }
+
+    fn demo(params: OptionsParams) -> Problem {
+        Problem {
+            track: crate::demo::demo_track(),
+            vehicle: Vehicle::default(),
+            options: options(params),
+        }
+    }
+
+    /// The demo circuit's first 200 points as an open segment.
+    fn open_demo(params: OptionsParams) -> Problem {
+        let points: Vec<TrackPoint> = crate::demo::demo_track().points()[..200].to_vec();
+        Problem {
+            track: Track::new_open(points).unwrap(),
+            ..demo(params)
+        }
+    }
+
+    fn invalid(result: Result<()>) -> (String, String) {
+        match result {
+            Err(Error::InvalidInput { field, message }) => (field, message),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    /// A periodic spline document: 12 control points on a circle of radius 100 m.
+    fn circle_doc() -> SplineDoc {
+        let s = 12;
+        let period = std::f64::consts::TAU * 100.0;
+        SplineDoc {
+            degree: 3,
+            periodic: true,
+            knots: (0..=s).map(|i| period * i as f64 / s as f64).collect(),
+            control_points: (0..s)
+                .map(|i| {
+                    let a = std::f64::consts::TAU * i as f64 / s as f64;
+                    [100.0 * a.cos(), 100.0 * a.sin()]
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn an_open_tracks_section_that_wraps_is_refused_before_a_job_is_queued() {
+        let wrapping = OptionsParams {
+            section: Some(Section {
+                s_start_m: 600.0,
+                s_end_m: 100.0,
+            }),
+            ..Default::default()
+        };
+        let (field, message) = invalid(open_demo(wrapping.clone()).check(&Budget::default()));
+        assert_eq!(field, "options.section");
+        assert!(message.contains("cannot wrap"), "{message}");
+        // on a closed track a wrapping section is a stretch across the start line
+        demo(wrapping).check(&Budget::default()).unwrap();
+    }
+
+    #[test]
+    fn an_initial_spline_must_be_periodic_exactly_when_the_track_is_closed() {
+        let given = OptionsParams {
+            initial_spline: Some(circle_doc()),
+            ..Default::default()
+        };
+        let (field, message) = invalid(open_demo(given.clone()).check(&Budget::default()));
+        assert_eq!(field, "options.initial_spline.periodic");
+        assert_eq!(message, "must be false for an open track");
+        demo(given).check(&Budget::default()).unwrap();
+    }
+
+    #[test]
+    fn fewer_than_three_stations_per_control_point_are_refused_naming_the_step() {
+        let coarse = demo(OptionsParams {
+            step_m: Some(12.0),
+            ..Default::default()
+        });
+        let (field, message) = invalid(coarse.check(&Budget::default()));
+        assert_eq!(field, "options.step_m");
+        assert!(message.contains("stations per control point"), "{message}");
+        demo(OptionsParams::default())
+            .check(&Budget::default())
+            .unwrap();
+    }
+
+    #[test]
+    fn the_budget_names_the_smallest_step_it_would_accept() {
+        let budget = Budget { max_stations: 100 };
+        budget.check_stations("the line", 1000.0, 10.0).unwrap();
+        let (field, message) = invalid(budget.check_stations("the line", 1000.0, 5.0));
+        assert_eq!(field, "options.step_m");
+        assert!(
+            message.contains("needs 200 stations") && message.contains("at least 10.000 m"),
+            "{message}"
+        );
+    }
+
+    /// The demo's base line and edges, and `check_base` of `params` against them.
+    fn check_base(params: OptionsParams) -> (Result<()>, f64) {
+        let problem = demo(params);
+        let clock = Clock::new(None);
+        let base = reference::build(&problem.track, &problem.options, &clock).unwrap();
+        let geo = TrackGeometry::new(&problem.track);
+        (problem.check_base(&base, &geo), base.arc.length())
+    }
+
+    #[test]
+    fn a_section_or_a_limit_beyond_the_base_line_is_refused_with_its_length() {
+        let (result, length) = check_base(OptionsParams {
+            section: Some(Section {
+                s_start_m: 100.0,
+                s_end_m: 1e5,
+            }),
+            ..Default::default()
+        });
+        let (field, message) = invalid(result);
+        assert_eq!(field, "options.section.s_end_m");
+        assert!(
+            message.contains(&format!("the lap length {length:.1} m")),
+            "{message}"
+        );
+        let inside = LimitOverride {
+            s_start_m: 100.0,
+            s_end_m: 300.0,
+            left_m: 1.0,
+            right_m: -1.0,
+        };
+        let (result, _) = check_base(OptionsParams {
+            limits: vec![
+                inside,
+                LimitOverride {
+                    s_start_m: length + 1.0,
+                    ..inside
+                },
+            ],
+            ..Default::default()
+        });
+        assert_eq!(invalid(result).0, "options.limits[1].s_start_m");
+        let (result, _) = check_base(OptionsParams {
+            limits: vec![inside],
+            ..Default::default()
+        });
+        result.unwrap();
+    }
+
+    #[test]
+    fn a_custom_range_the_car_cannot_keep_between_the_edges_is_refused() {
+        let (result, _) = check_base(OptionsParams {
+            limits: vec![LimitOverride {
+                s_start_m: 100.0,
+                s_end_m: 300.0,
+                left_m: 40.0,
+                right_m: 30.0,
+            }],
+            ..Default::default()
+        });
+        let (field, message) = invalid(result);
+        assert_eq!(field, "options.limits[0]");
+        assert!(
+            message.starts_with("the range [30, 40] m conflicts with the track edges at s = ")
+                && message.contains("where the car's centre can only be in ["),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn optimize_makes_the_checks_against_the_base_line() {
+        let problem = demo(OptionsParams {
+            section: Some(Section {
+                s_start_m: 0.0,
+                s_end_m: 1e5,
+            }),
+            ..Default::default()
+        });
+        problem.check(&Budget::default()).unwrap();
+        assert_eq!(
+            optimize(&problem).unwrap_err().field(),
+            Some("options.section.s_end_m")
+        );
+    }
+
+    #[test]
+    fn the_benchmarks_first_qp_is_the_pipelines() {
+        let problem = demo(OptionsParams::default());
+        let (qp, accuracy) = first_qp(&problem).unwrap();
+        let solution = optimize(&problem).unwrap();
+        assert_eq!(qp.n, solution.solver.variables);
+        assert_eq!(accuracy, crate::qp::Accuracy::Coarse);
+        assert!(!qp.a.is_empty());
+        let out = crate::qp::solve_to(&qp, None, accuracy);
+        assert_eq!(out.status, crate::qp::QpStatus::Solved);
+    }
+
+    #[test]
+    fn psi_is_tums_heading_north_zero_counter_clockwise() {
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(psi_tum([0.0, 1.0]), 0.0));
+        assert!(close(psi_tum([-1.0, 0.0]), std::f64::consts::FRAC_PI_2));
+        assert!(close(psi_tum([1.0, 0.0]), -std::f64::consts::FRAC_PI_2));
+        // south is +π, not −π: the range is (−π, π]
+        assert!(close(psi_tum([0.0, -1.0]), std::f64::consts::PI));
+    }
+
+    #[test]
+    fn discretize_samples_at_the_step_and_never_fewer_than_eight_stations() {
+        let doc = circle_doc();
+        let spline = Spline::from_parts(doc.knots, true, doc.control_points);
+        let clock = Clock::new(None);
+        let (path, length) = discretize(&spline, 3.0, None, Hints::Parameter, &clock).unwrap();
+        assert_eq!(path.s_m.len(), (length / 3.0).round() as usize);
+        assert!(path
+            .s_m
+            .windows(2)
+            .all(|w| (w[1] - w[0] - length / path.s_m.len() as f64).abs() < 1e-6));
+        assert!(path.n_m.is_empty(), "no track, no offsets");
+        let (few, _) = discretize(&spline, 200.0, None, Hints::Parameter, &clock).unwrap();
+        assert_eq!(few.s_m.len(), 8);
+    }
+
+    #[test]
+    fn a_non_finite_number_is_a_solver_error_naming_where() {
+        finite(
+            "x",
+            &[("a", &[1.0, 2.0])],
+            &[("r", serde_json::json!({"v": 1.0}))],
+        )
+        .unwrap();
+        let bad = finite("the line", &[("a", &[1.0]), ("b", &[f64::NAN])], &[]);
+        assert_eq!(
+            bad.unwrap_err(),
+            Error::Solver {
+                message: "the line has a non-finite number in `b`".into()
+            }
+        );
+        let null = finite("x", &[], &[("metrics", serde_json::json!({"v": null}))]);
+        assert!(null.unwrap_err().to_string().contains("`metrics`"));
+    }
+
+    #[test]
+    fn an_evaluand_is_exactly_one_of_a_line_and_a_spline() {
+        let pts: Vec<[f64; 2]> = (0..60)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / 60.0;
+                [100.0 * a.cos(), 100.0 * a.sin()]
+            })
+            .collect();
+        assert!(matches!(
+            Evaluand::one_of(Some(pts.clone()), None),
+            Ok(Evaluand::Points(_))
+        ));
+        assert!(matches!(
+            Evaluand::one_of(None, Some(circle_doc())),
+            Ok(Evaluand::Spline(_))
+        ));
+        let both = Evaluand::one_of(Some(pts), Some(circle_doc())).unwrap_err();
+        assert_eq!(both.field(), Some("spline"));
+        assert_eq!(
+            Evaluand::one_of(None, None).unwrap_err().field(),
+            Some("line")
+        );
+    }
 }

@@ -273,3 +273,207 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
         fit_residual_max_m,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::options::OptionsParams;
+    use crate::track::TrackPoint;
+
+    fn circle_track(r: f64, n: usize) -> Track {
+        Track::new(
+            (0..n)
+                .map(|i| {
+                    let a = std::f64::consts::TAU * i as f64 / n as f64;
+                    TrackPoint {
+                        x_m: r * a.cos(),
+                        y_m: r * a.sin(),
+                        w_tr_right_m: 5.0,
+                        w_tr_left_m: 5.0,
+                    }
+                })
+                .collect(),
+        )
+        .unwrap()
+    }
+
+    fn demo_reference() -> Reference {
+        build(
+            &crate::demo::demo_track(),
+            &Options::default(),
+            &Clock::new(None),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn the_stations_of_a_closed_line_are_evenly_spaced_and_their_weights_sum_to_the_period() {
+        let refl = demo_reference();
+        let (length, period) = (refl.arc.length(), refl.spline.knots.period());
+        assert_eq!(refl.stations.len(), (length / 3.0).round() as usize);
+        let total: f64 = refl.stations.iter().map(|s| s.du).sum();
+        assert!(
+            (total - period).abs() < 1e-9 * period,
+            "{total} vs {period}"
+        );
+        let s: Vec<f64> = refl.stations.iter().map(|st| refl.arc.s_at(st.u)).collect();
+        let ds = length / s.len() as f64;
+        assert!(
+            s.windows(2).all(|w| (w[1] - w[0] - ds).abs() < 1e-6),
+            "{ds}"
+        );
+        for st in &refl.stations {
+            assert_eq!((st.span, st.b), refl.spline.knots.basis(st.u));
+        }
+    }
+
+    #[test]
+    fn the_stations_of_an_open_line_run_from_its_start_to_its_end() {
+        let points = crate::demo::demo_track().points()[..200].to_vec();
+        let track = Track::new_open(points).unwrap();
+        let refl = build(&track, &Options::default(), &Clock::new(None)).unwrap();
+        let k = &refl.spline.knots;
+        let (first, last) = (&refl.stations[0], refl.stations.last().unwrap());
+        assert_eq!(first.u, k.start());
+        assert!((last.u - (k.start() + k.period())).abs() < 1e-9);
+        // trapezoid weights: half a step at each end
+        let total: f64 = refl.stations.iter().map(|s| s.du).sum();
+        assert!((total - k.period()).abs() < 1e-9 * k.period());
+        // a clamped fit is pinned to the track's ends
+        let p = track.points();
+        assert_eq!(refl.spline.ctrl[0], [p[0].x_m, p[0].y_m]);
+        let end = p.last().unwrap();
+        assert_eq!(*refl.spline.ctrl.last().unwrap(), [end.x_m, end.y_m]);
+    }
+
+    #[test]
+    fn a_sections_free_control_points_are_those_whose_support_meets_it() {
+        let refl = demo_reference();
+        let k = &refl.spline.knots;
+        let length = refl.arc.length();
+        for section in [
+            Section {
+                s_start_m: 800.0,
+                s_end_m: 1300.0,
+            },
+            // across the start line
+            Section {
+                s_start_m: length - 200.0,
+                s_end_m: 150.0,
+            },
+        ] {
+            let free = refl.free_in(&section);
+            let (ua, ub) = refl.u_range(&section);
+            assert!(ub > ua && ub - ua < k.period());
+            // the control points a point of the section depends on (non-zero basis)
+            let mut touched = vec![false; k.len()];
+            let n = ((ub - ua) / 0.01) as usize;
+            for j in 0..=n {
+                let (span, b) = k.basis(ua + (ub - ua) * j as f64 / n as f64);
+                for r in 0..4 {
+                    if b[0][r] > 0.0 {
+                        touched[k.ctrl_index(span, r)] = true;
+                    }
+                }
+            }
+            assert_eq!(free, touched, "{section:?}");
+            assert!(
+                free.iter().any(|&f| !f),
+                "a section leaves some points fixed"
+            );
+        }
+    }
+
+    #[test]
+    fn a_polyline_with_too_few_points_is_split_evenly_keeping_its_vertices() {
+        let pts = [[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]];
+        let u = [0.0, 10.0, 20.0, 30.0];
+        let (du, dp) = densify(&u, &pts, 40.0, true, 10);
+        assert_eq!(dp.len(), 12, "three per segment");
+        for i in 0..4 {
+            assert_eq!((du[3 * i], dp[3 * i]), (u[i], pts[i]));
+        }
+        assert!((dp[1][0] - 10.0 / 3.0).abs() < 1e-12 && dp[1][1] == 0.0);
+        assert!(du.windows(2).all(|w| w[1] > w[0]));
+        // open: the last vertex closes the list, no segment back to the first
+        let (du, dp) = densify(&u, &pts, 30.0, false, 10);
+        assert_eq!((dp.len(), *du.last().unwrap()), (13, 30.0));
+        // enough points: unchanged
+        assert_eq!(densify(&u, &pts, 40.0, true, 4), (u.to_vec(), pts.to_vec()));
+    }
+
+    #[test]
+    fn a_fit_that_leaves_the_track_is_refused_naming_the_option_to_change() {
+        let track = circle_track(100.0, 60);
+        let mut resid = vec![0.1; 60];
+        check_fit(&track, &resid, 8, &Options::default()).unwrap();
+        resid[17] = 10.5;
+        let cases = [
+            (
+                OptionsParams::default(),
+                "options.control_points",
+                "the default 8",
+            ),
+            (
+                OptionsParams {
+                    control_points: Some(8),
+                    ..Default::default()
+                },
+                "options.control_points",
+                "with 8 control points",
+            ),
+            (
+                OptionsParams {
+                    control_spacing_m: Some(80.0),
+                    ..Default::default()
+                },
+                "options.control_spacing_m",
+                "a spacing of 80 m",
+            ),
+        ];
+        for (params, want_field, want_text) in cases {
+            let options = Options::new(params).unwrap();
+            match check_fit(&track, &resid, 8, &options) {
+                Err(Error::InvalidInput { field, message }) => {
+                    assert_eq!(field, want_field);
+                    assert!(message.contains(want_text), "{message}");
+                    assert!(message.contains("track.points[17]"), "{message}");
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn the_centre_line_fit_of_a_circle_follows_it() {
+        let track = circle_track(100.0, 126);
+        let (spline, resid) =
+            fit_centre_line(&track, 24, KnotPlacement::Uniform, &Clock::new(None)).unwrap();
+        assert_eq!(spline.ctrl.len(), 24);
+        assert!(resid.iter().all(|&r| r < 0.05), "{resid:?}");
+        for i in 0..100 {
+            let c = spline.eval(spline.knots.period() * i as f64 / 100.0);
+            assert!((c.curvature() - 0.01).abs() < 2e-4, "{}", c.curvature());
+        }
+    }
+
+    #[test]
+    fn an_initial_spline_is_the_base_line_as_given() {
+        let fitted = demo_reference();
+        let doc = crate::solution::SplineDoc {
+            degree: 3,
+            periodic: true,
+            knots: fitted.spline.knots.as_slice().to_vec(),
+            control_points: fitted.spline.ctrl.clone(),
+        };
+        let options = Options::new(OptionsParams {
+            initial_spline: Some(doc),
+            ..Default::default()
+        })
+        .unwrap();
+        let given = build(&crate::demo::demo_track(), &options, &Clock::new(None)).unwrap();
+        assert_eq!(given.spline, fitted.spline);
+        assert_eq!(given.fit_residual_max_m, 0.0);
+        assert_eq!(given.stations.len(), fitted.stations.len());
+    }
+}
