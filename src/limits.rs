@@ -219,7 +219,12 @@ fn side_sample(
 /// distance queries on a racing line. Only intervals whose bound is below `m + CUT_BAND_M`
 /// are resampled, every [`MID_M`], and where a vertex is nearest, every [`FINE_M`]; the
 /// same second-order argument bounds the error of the resampled minimum by
-/// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹).
+/// `max|T''| MID_M²/8` (< 1 mm for |T''| < 0.1 m⁻¹) where an edge segment is nearest, and by
+/// `(max|T'|²/d + max|T''|) MID_M²/8` near a vertex at distance d (a resample can step over
+/// the few centimetres where the vertex is nearest). Outside the track the clearance (minus
+/// the distance) has kinks where the nearest segment switches, minima that the resampling
+/// only brackets, to within `max|T'| MID_M/2`. `tests/it/loop_dense_check.rs` holds it to
+/// these bounds against every 1 cm sample.
 pub fn dense_check(
     spline: &Spline,
     geo: &TrackGeometry,

@@ -7,6 +7,8 @@
 //!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
 //! - `features`: section optimization, custom limits, the spline round trip (issue 4).
 //! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
+//! - `loop_dense_check`: the dense check against a naive reference that evaluates every
+//!   sample, on random splines around an annulus and real tracks.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 //! - `bounds`: hostile and careless requests (issue 8): unbounded work, out-of-range numbers,
 //!   duplicate keys, deadlines in every stage, edge distances on small circles.
@@ -28,6 +30,7 @@ mod it {
     pub mod fuzz;
     pub mod harness;
     pub mod hostile;
+    pub mod loop_dense_check;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;
