@@ -1454,11 +1454,8 @@ mod tests {
             .find(|l| l.starts_with("lap time (s)"))
             .unwrap();
         assert!(lap.ends_with("80.000     100.000      -20.0%"), "{lap}");
-        assert!(
-            text.contains(
-                "converged after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows"
-            )
-        );
+        assert!(text
+            .contains("converged after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows"));
         assert!(text.contains("0.50000 → 0.30000 → 0.25000"));
         assert!(text.contains("max violation 0.000 m, min edge distance 1.000 m"));
         assert!(text.contains("fit 1.0, qp 20.0, qss 2.0, total 23.5"));

@@ -102,9 +102,9 @@ pub enum SolverStatus {
         /// The excursion at the end, m, as for [`SolverStatus::StalledRepair`].
         excess_m: f64,
     },
-    /// `options.iterations` stopped the loop while the objective was still falling by more
-    /// than the tolerance: a usable line, not yet the optimum (see
-    /// `max_track_limit_violation_m` for the limits).
+    /// `options.iterations` (plus up to 4 iterations of a repair under way) stopped the loop
+    /// while every accepted step still changed the objective by more than the tolerance: a
+    /// usable line, not yet settled (see `max_track_limit_violation_m` for the limits).
     MaxIterations,
 }
 
@@ -123,9 +123,8 @@ impl SolverStatus {
     /// The excursion beyond the limits of an outcome that ended with one, m.
     pub fn excess_m(&self) -> Option<f64> {
         match self {
-            SolverStatus::StalledRepair { excess_m } | SolverStatus::RepairUnfinished { excess_m } => {
-                Some(*excess_m)
-            }
+            SolverStatus::StalledRepair { excess_m }
+            | SolverStatus::RepairUnfinished { excess_m } => Some(*excess_m),
             SolverStatus::Converged | SolverStatus::NoDescent | SolverStatus::MaxIterations => None,
         }
     }

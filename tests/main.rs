@@ -9,6 +9,7 @@
 //! - `scale`: scaled-down tracks (a 1:10 demo, the F1TENTH copies) and inside edges that fold.
 //! - `loop_dense_check`: the dense check against a naive reference that evaluates every
 //!   sample, on random splines around an annulus and real tracks.
+//! - `loop_outcomes`: each solver outcome reached by a constructed case, and what it means.
 //! - `cli`: the command line end to end (demo circuit, JSON, CSV output, errors).
 //! - `bounds`: hostile and careless requests (issue 8): unbounded work, out-of-range numbers,
 //!   duplicate keys, deadlines in every stage, edge distances on small circles.
@@ -31,6 +32,7 @@ mod it {
     pub mod harness;
     pub mod hostile;
     pub mod loop_dense_check;
+    pub mod loop_outcomes;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;

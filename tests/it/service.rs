@@ -107,7 +107,10 @@ async fn rest_grpc_and_library_give_the_same_numbers() {
         grpc.max_track_limit_violation_m
     );
     let status = proto::SolverStatus::try_from(grpc.solver.unwrap().status).unwrap();
-    assert_eq!(rest["solver"]["status"], json!(snake_status(status.as_str_name())));
+    assert_eq!(
+        rest["solver"]["status"],
+        json!(snake_status(status.as_str_name()))
+    );
     let points = grpc.spline.unwrap().control_points;
     let first: Vec<f64> = points[0]
         .values
