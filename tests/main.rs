@@ -21,6 +21,8 @@
 //!   preface, and a drain that ends while they hold on.
 //! - `contract`: one schema on every wire: the same first error over REST and gRPC, the
 //!   proto messages have the schema's fields, every field is a query parameter.
+//! - `openapi`: the served OpenAPI document against the router and the schema's tables, real
+//!   answers against its response schemas, the offline `/docs` page.
 
 // The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
 // the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
@@ -40,6 +42,8 @@ mod it {
     pub mod harness;
     #[cfg(all(feature = "cli", feature = "service"))]
     pub mod hostile;
+    #[cfg(feature = "service")]
+    pub mod openapi;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;

@@ -7,6 +7,7 @@
 //! | [`service`] | [`AppState`]: the shared core-facing logic both adapters call (cache → pool → core) |
 //! | `errors` | [`ServiceError`]: what can go wrong around the core (queue full, panic, …) |
 //! | [`rest`] | the REST adapter: JSON/CSV in, result document out, one error mapping |
+//! | [`openapi`] | the OpenAPI 3.1 document (`/openapi.json`) from the schema's tables, and `/docs` |
 //! | [`grpc`] | the gRPC adapter: `raceline.v1.Raceline`, health and reflection, one error mapping |
 //! | [`conn`] | connections under a cap and timeouts: REST's accept loop and watchdog, gRPC's IO |
 //! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
@@ -25,6 +26,7 @@ pub mod convert;
 mod errors;
 pub mod grpc;
 pub mod input;
+pub mod openapi;
 pub mod rest;
 pub mod service;
 pub mod shutdown;

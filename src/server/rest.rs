@@ -1,5 +1,6 @@
-//! The REST adapter (axum): `POST /v1/optimize`, `POST /v1/evaluate`, `GET /healthz`,
-//! `GET /readyz`, `GET /metrics`.
+//! The REST adapter (axum): `POST /v1/optimize`, `GET /v1/optimize` (the demo circuit),
+//! `POST /v1/evaluate`, `GET /healthz`, `GET /readyz`, `GET /metrics`, and the API's own
+//! description, `GET /openapi.json` and `GET /docs` (see [`ROUTES`]).
 //!
 //! Bodies are JSON — `{track: {points: [...]}, vehicle: {...}, options: {...}}`, unknown
 //! fields refused with a 400 that names them — or, for optimize, a raw TUM CSV
@@ -15,7 +16,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, RawQuery, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, MethodRouter};
 use axum::Router;
 use bytes::Bytes;
 use http_body_util::BodyExt;
@@ -27,6 +28,7 @@ use super::body::BodyError;
 use super::conn;
 use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
+use super::openapi;
 use super::service::{AppState, Output};
 use super::shutdown::Drain;
 use super::{telemetry, ServeError};
@@ -43,22 +45,63 @@ pub const CACHE_HEADER: &str = "x-raceline-cache";
 /// The header that repeats the document's `track_hash`, for a proxy that routes on it.
 pub const TRACK_HASH_HEADER: &str = "x-raceline-track-hash";
 
+/// A route the router serves: its path, its methods (upper case) and their handlers. The
+/// router is built from [`ROUTES`] and the OpenAPI document ([`super::openapi`]) lists the
+/// same table, so a route cannot be served without being documented.
+pub struct Route {
+    /// The path.
+    pub path: &'static str,
+    /// The methods served on it; any other answers 405 with the error document.
+    pub methods: &'static [&'static str],
+    handlers: fn() -> MethodRouter<AppState>,
+}
+
+/// Every route of the REST router.
+pub const ROUTES: &[Route] = &[
+    Route {
+        path: "/v1/optimize",
+        methods: &["GET", "POST"],
+        handlers: || post(optimize).get(optimize_demo),
+    },
+    Route {
+        path: "/v1/evaluate",
+        methods: &["POST"],
+        handlers: || post(evaluate_line),
+    },
+    Route {
+        path: "/healthz",
+        methods: &["GET"],
+        handlers: || get(healthz),
+    },
+    Route {
+        path: "/readyz",
+        methods: &["GET"],
+        handlers: || get(readyz),
+    },
+    Route {
+        path: "/metrics",
+        methods: &["GET"],
+        handlers: || get(metrics),
+    },
+    Route {
+        path: "/openapi.json",
+        methods: &["GET"],
+        handlers: || get(openapi_document),
+    },
+    Route {
+        path: "/docs",
+        methods: &["GET"],
+        handlers: || get(api_reference_page),
+    },
+];
+
 /// The REST router over `state`.
 pub fn router(state: AppState) -> Router {
-    Router::new()
-        .route(
-            "/v1/optimize",
-            post(optimize)
-                .get(optimize_demo)
-                .fallback(method_not_allowed),
-        )
-        .route(
-            "/v1/evaluate",
-            post(evaluate_line).fallback(method_not_allowed),
-        )
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
+    let mut router = Router::new();
+    for route in ROUTES {
+        router = router.route(route.path, (route.handlers)().fallback(method_not_allowed));
+    }
+    router
         .fallback(not_found)
         .layer(middleware::from_fn(log_request))
         // Bodies are read with our own limit so the 413 has the JSON error body.
@@ -274,6 +317,22 @@ async fn readyz(State(state): State<AppState>) -> Response {
     (status, axum::Json(serde_json::json!({ "status": word }))).into_response()
 }
 
+/// `GET /openapi.json`: the OpenAPI 3.1 document, built once.
+async fn openapi_document() -> Response {
+    static DOCUMENT: std::sync::OnceLock<Bytes> = std::sync::OnceLock::new();
+    let body = DOCUMENT.get_or_init(|| Bytes::from(openapi::document().to_string()));
+    ([(header::CONTENT_TYPE, "application/json")], body.clone()).into_response()
+}
+
+/// `GET /docs`: the API reference, a self-contained page that renders `/openapi.json`.
+async fn api_reference_page() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        openapi::REFERENCE_PAGE,
+    )
+        .into_response()
+}
+
 async fn metrics(State(state): State<AppState>) -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
@@ -289,19 +348,28 @@ fn routing_error(status: StatusCode, code: &str, message: String) -> Response {
 }
 
 async fn method_not_allowed(request: Request) -> Response {
+    let path = request.uri().path();
+    let allowed = ROUTES
+        .iter()
+        .find(|r| r.path == path)
+        .map_or(String::new(), |r| r.methods.join(", "));
     let message = format!(
-        "{} {} is not served; use POST",
+        "{} {path} is not served; use {}",
         request.method(),
-        request.uri().path()
+        if allowed.is_empty() {
+            "another method"
+        } else {
+            &allowed
+        }
     );
     let mut response = routing_error(
         StatusCode::METHOD_NOT_ALLOWED,
         "method_not_allowed",
         message,
     );
-    response
-        .headers_mut()
-        .insert(header::ALLOW, HeaderValue::from_static("POST"));
+    if let Ok(v) = HeaderValue::from_str(&allowed) {
+        response.headers_mut().insert(header::ALLOW, v);
+    }
     response
 }
 

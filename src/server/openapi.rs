@@ -1,0 +1,696 @@
+//! The OpenAPI 3.1 document of the REST adapter (`GET /openapi.json`) and its offline
+//! reference page (`GET /docs`).
+//!
+//! The document is built with `serde_json` from the code's own tables, not written by hand:
+//! the paths from the router's [`ROUTES`], the `vehicle`, `options` and evaluate `options`
+//! schemas and every query parameter from the [`Params::FIELDS`] tables (type, description,
+//! bounds from the [`Kind`], `enum` from a choice's names, defaults from
+//! [`Params::defaults`]), the `include` names from [`OPTIMIZE_PARTS`] / [`EVALUATE_PARTS`],
+//! the error statuses from [`status_of`]'s cases and the bounds of a track point from
+//! [`crate::track`]'s constants. The result documents (`Solution`, `Evaluation` and their
+//! parts) are spelled out here; `tests/it/openapi.rs` checks real answers against them field
+//! by field, and CI's schemathesis run (`.ci/schemathesis.sh`) checks every operation.
+
+use serde_json::{json, Map, Value};
+
+use super::input::query_fields;
+use super::rest::{status_of, ROUTES};
+use super::service::{EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::ServiceError;
+use crate::error::Error;
+use crate::options::{EvaluateParams, OptionsParams};
+use crate::schema::{text_name, Field, Kind, Params};
+use crate::track::{MAX_COORDINATE_M, MAX_HALF_WIDTH_M, MAX_POINTS, MIN_POINTS};
+use crate::vehicle::VehicleParams;
+
+/// The API reference page: one self-contained HTML file (no external script, style or font)
+/// that fetches `/openapi.json` and renders its operations and schemas.
+pub const REFERENCE_PAGE: &str = include_str!("docs.html");
+
+/// `#/components/schemas/{name}`.
+fn schema_ref(name: &str) -> Value {
+    json!({ "$ref": format!("#/components/schemas/{name}") })
+}
+
+/// The JSON schema of a field's value, with its bound, choices and default.
+fn field_schema(field: &Field, default: Option<&Value>) -> Value {
+    let mut schema = match &field.kind {
+        Kind::Number { range, .. } => {
+            let mut s = json!({ "type": "number" });
+            if let Some(r) = range {
+                s["minimum"] = json!(r.start());
+                s["maximum"] = json!(r.end());
+            }
+            s
+        }
+        Kind::Count { range } => {
+            json!({ "type": "integer", "minimum": range.start(), "maximum": range.end() })
+        }
+        Kind::Choice(names) => json!({ "type": "string", "enum": names }),
+        Kind::Section => schema_ref("Section"),
+        Kind::Limits => json!({ "type": "array", "items": schema_ref("LimitOverride") }),
+        Kind::Spline => schema_ref("SplineDoc"),
+    };
+    let mut description = field.text();
+    if let Kind::Number { unit, .. } = &field.kind {
+        description.push_str(&format!(" Unit: {unit}."));
+    }
+    if let Some(object) = schema.as_object_mut() {
+        if object.contains_key("$ref") {
+            // 3.1 allows siblings of $ref; keep them to the description
+            object.insert("description".into(), Value::from(description));
+            return schema;
+        }
+        object.insert("description".into(), Value::from(description));
+        if let Some(d) = default.filter(|d| !d.is_null()) {
+            object.insert("default".into(), d.clone());
+        }
+    }
+    schema
+}
+
+/// A request section's object schema from its field table; `include` adds the parts list.
+fn params_schema<P: Params>(description: &str, include: Option<&[&str]>) -> Value {
+    let defaults = P::defaults();
+    let mut properties = Map::new();
+    for field in P::FIELDS {
+        properties.insert(
+            field.name.to_string(),
+            field_schema(field, defaults.get(field.name)),
+        );
+    }
+    if let Some(parts) = include {
+        properties.insert("include".into(), include_schema(parts));
+    }
+    json!({
+        "type": "object",
+        "description": description,
+        "additionalProperties": false,
+        "properties": properties,
+    })
+}
+
+/// `include`: which top-level parts of the document to return (default: all).
+fn include_schema(parts: &[&str]) -> Value {
+    json!({
+        "description": "Top-level parts of the result document to return (besides track_hash); \
+                        a list of names, or one string of comma-separated names. Default: every part.",
+        "oneOf": [
+            { "type": "array", "items": { "type": "string", "enum": parts } },
+            { "type": "string", "enum": parts },
+        ],
+    })
+}
+
+/// A number with a description.
+fn number(description: &str) -> Value {
+    json!({ "type": "number", "description": description })
+}
+
+/// An array of numbers with a description.
+fn numbers(description: &str) -> Value {
+    json!({ "type": "array", "items": { "type": "number" }, "description": description })
+}
+
+/// An integer count with a description.
+fn count(description: &str) -> Value {
+    json!({ "type": "integer", "minimum": 0, "description": description })
+}
+
+/// An object whose every listed property is required (more may be added in later versions).
+fn object(description: &str, properties: Value) -> Value {
+    let required: Vec<String> = properties
+        .as_object()
+        .map(|p| p.keys().cloned().collect())
+        .unwrap_or_default();
+    json!({
+        "type": "object",
+        "description": description,
+        "properties": properties,
+        "required": required,
+    })
+}
+
+/// An input object: every listed property required but those in `optional`, no other.
+fn input_object(description: &str, properties: Value, optional: &[&str]) -> Value {
+    let mut schema = object(description, properties);
+    if let Some(required) = schema["required"].as_array_mut() {
+        required.retain(|name| !optional.contains(&name.as_str().unwrap_or("")));
+    }
+    schema["additionalProperties"] = Value::Bool(false);
+    schema
+}
+
+fn coordinate(description: &str) -> Value {
+    json!({
+        "type": "number",
+        "minimum": -MAX_COORDINATE_M,
+        "maximum": MAX_COORDINATE_M,
+        "description": description,
+    })
+}
+
+fn half_width(description: &str) -> Value {
+    json!({
+        "type": "number",
+        "exclusiveMinimum": 0,
+        "maximum": MAX_HALF_WIDTH_M,
+        "description": description,
+    })
+}
+
+/// Every component schema.
+fn schemas() -> Value {
+    let metrics = object(
+        "Metrics of one line under one vehicle.",
+        json!({
+            "lap_time_s": number("Lap time, s."),
+            "length_m": number("Line length, m."),
+            "avg_speed_mps": number("length / lap time, m/s."),
+            "max_speed_mps": number("Highest station speed, m/s."),
+            "min_speed_mps": number("Lowest station speed, m/s."),
+            "max_lat_accel_mps2": number("max |v² κ|, m/s²."),
+            "max_accel_mps2": number("Largest longitudinal acceleration, m/s²."),
+            "max_brake_mps2": number("Largest deceleration as a positive magnitude, m/s²."),
+            "kappa_sq_integral": number("Σ κ_j² Δs_j over the stations, rad²/m."),
+            "max_abs_kappa_radpm": number("max |κ|, rad/m."),
+        }),
+    );
+    let path = object(
+        "A discretized line, one entry per station, in TUM's names and conventions.",
+        json!({
+            "s_m": numbers("Arc length from the start, m."),
+            "x_m": numbers("x, m."),
+            "y_m": numbers("y, m."),
+            "psi_rad": numbers("Heading, 0 = north (+y), positive counter-clockwise, in (−π, π]."),
+            "kappa_radpm": numbers("Curvature, positive in left turns, rad/m."),
+            "vx_mps": numbers("Speed, m/s."),
+            "ax_mps2": numbers("Longitudinal acceleration towards the next station, m/s²."),
+            "n_m": numbers("Signed lateral offset from the track's centre line, positive left, m."),
+        }),
+    );
+    let timings = object(
+        "Wall-clock per stage, ms.",
+        json!({
+            "fit": number("Reference fit, knot placement and stations, ms."),
+            "qp": number("All QP formulation, solves and dense checks, ms."),
+            "qss": number("Resampling, velocity profiles and metrics, ms."),
+            "total": number("Everything, ms."),
+        }),
+    );
+    let solver = object(
+        "What the solver did.",
+        json!({
+            "status": { "type": "string", "description": "How the iterations ended (a snake_case name, e.g. converged or max_iterations)." },
+            "qp_count": count("QP solves, screening rounds included."),
+            "iterations": count("Gauss–Newton iterations (re-linearizations)."),
+            "variables": count("QP decision variables."),
+            "constraints": count("Track-limit rows in the last QP."),
+            "candidate_constraints": count("Candidate track-limit rows."),
+            "objective_history": numbers("True ∫κ² ds after each accepted iteration, the reference first."),
+            "qp_solve_ms": numbers("Wall-clock of each QP, ms."),
+        }),
+    );
+    let spline = input_object(
+        "A cubic B-spline: periodic (closed tracks, S+1 knots) or clamped (open tracks, S+4 \
+         knots with the first and last repeated four times); the parameter is metres of chord \
+         length.",
+        json!({
+            "degree": { "type": "integer", "const": 3, "description": "Always 3." },
+            "periodic": { "type": "boolean", "description": "Whether the spline is periodic (closed track)." },
+            "knots": numbers("Knot vector, m."),
+            "control_points": {
+                "type": "array",
+                "description": "Control points [x_m, y_m].",
+                "items": { "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 },
+            },
+        }),
+        &[],
+    );
+    let mut optimize_document = object(
+        "The result of optimize: `raceline optimize --json` plus track_hash. With `include`, \
+         only the chosen parts are present.",
+        json!({
+            "track_hash": { "type": "string", "description": "blake3 of the checked track points, hex." },
+            "spline": schema_ref("SplineDoc"),
+            "path": schema_ref("Path"),
+            "metrics": schema_ref("Metrics"),
+            "reference": object("The reference (centre) line's result.", json!({ "metrics": schema_ref("Metrics") })),
+            "solver": schema_ref("SolverReport"),
+            "timings_ms": schema_ref("Timings"),
+            "max_track_limit_violation_m": number("Largest intrusion of the final spline into the band of half the width plus the margin along the input edges (dense 0.1 m check), m; 0 when it holds."),
+            "min_edge_distance_m": number("Smallest distance from the line to an input edge on the same check, m."),
+            "max_custom_limit_violation_m": number("With options.limits: the largest excursion beyond the custom ranges, m."),
+        }),
+    );
+    optimize_document["required"] = json!(["track_hash"]);
+    let mut evaluate_document = object(
+        "The result of evaluate, plus track_hash. With `include`, only the chosen parts are present.",
+        json!({
+            "track_hash": { "type": "string", "description": "blake3 of the checked track (or, without a track, of the line), hex." },
+            "path": schema_ref("Path"),
+            "metrics": schema_ref("Metrics"),
+            "timings_ms": schema_ref("Timings"),
+            "max_track_limit_violation_m": { "type": ["number", "null"], "description": "As in optimize, when a track was given." },
+            "min_edge_distance_m": { "type": ["number", "null"], "description": "As in optimize, when a track was given." },
+        }),
+    );
+    evaluate_document["required"] = json!(["track_hash"]);
+    let points = |item: &str, description: &str| {
+        json!({
+            "type": "array",
+            "items": schema_ref(item),
+            "minItems": MIN_POINTS,
+            "maxItems": MAX_POINTS,
+            "description": description,
+        })
+    };
+    json!({
+        "Vehicle": params_schema::<VehicleParams>("Vehicle parameters; every field is optional.", None),
+        "Options": params_schema::<OptionsParams>("Optimizer options; every field is optional.", Some(OPTIMIZE_PARTS)),
+        "EvaluateOptions": params_schema::<EvaluateParams>("Options of evaluate; every field is optional.", Some(EVALUATE_PARTS)),
+        "TrackPoint": input_object("One raw track point.", json!({
+            "x_m": coordinate("x on the centre line, m."),
+            "y_m": coordinate("y on the centre line, m."),
+            "w_tr_right_m": half_width("Distance to the right edge along the normal, m."),
+            "w_tr_left_m": half_width("Distance to the left edge along the normal, m."),
+        }), &[]),
+        "Track": input_object("A track: closed (a circuit, the default) or open (a road segment).", json!({
+            "points": points("TrackPoint", "The centre line with its widths, in driving order."),
+            "closed": { "type": "boolean", "default": true, "description": "false: an open road segment." },
+        }), &["closed"]),
+        "LinePoint": input_object("A point of a line to evaluate.", json!({
+            "x_m": coordinate("x, m."),
+            "y_m": coordinate("y, m."),
+        }), &[]),
+        "Line": input_object("A closed line to evaluate, as points.", json!({
+            "points": points("LinePoint", "The line's points in driving order."),
+        }), &[]),
+        "SplineDoc": spline,
+        "Section": input_object("A stretch of the lap between two stations along the base line, m; s_start_m > s_end_m wraps past the start line.", json!({
+            "s_start_m": number("Where the section starts, m along the base line."),
+            "s_end_m": number("Where it ends, m along the base line."),
+        }), &[]),
+        "LimitOverride": input_object("An admissible lateral range over a section: offsets from the centre line, positive left, right_m < left_m.", json!({
+            "s_start_m": number("Where the override starts, m along the base line."),
+            "s_end_m": number("Where it ends, m along the base line (wraps when below s_start_m)."),
+            "left_m": number("Largest offset to the left of the centre line, m."),
+            "right_m": number("Smallest offset (to the right when negative), m."),
+        }), &[]),
+        "OptimizeRequest": input_object("An optimize request.", json!({
+            "track": schema_ref("Track"),
+            "vehicle": schema_ref("Vehicle"),
+            "options": schema_ref("Options"),
+        }), &["vehicle", "options"]),
+        "EvaluateRequest": {
+            "type": "object",
+            "description": "An evaluate request: exactly one of line and spline, optionally the track it runs on.",
+            "additionalProperties": false,
+            "properties": {
+                "line": schema_ref("Line"),
+                "spline": schema_ref("SplineDoc"),
+                "track": schema_ref("Track"),
+                "vehicle": schema_ref("Vehicle"),
+                "options": schema_ref("EvaluateOptions"),
+            },
+            "oneOf": [ { "required": ["line"] }, { "required": ["spline"] } ],
+        },
+        "Metrics": metrics,
+        "Path": path,
+        "Timings": timings,
+        "SolverReport": solver,
+        "OptimizeDocument": optimize_document,
+        "EvaluateDocument": evaluate_document,
+        "Error": object("Every error answer.", json!({
+            "error": object("What failed.", json!({
+                "code": { "type": "string", "description": "A stable machine-readable code (invalid_input, infeasible, deadline_exceeded, overloaded, …)." },
+                "message": { "type": "string", "description": "What failed, with the offending value, and how to fix it." },
+                "field": { "type": ["string", "null"], "description": "The offending input field (e.g. options.step_m), if any." },
+            })),
+        })),
+        "Status": object("A probe's answer.", json!({
+            "status": { "type": "string", "enum": ["alive", "ready", "busy", "draining"] },
+        })),
+    })
+}
+
+/// What each error status means, from one representative [`ServiceError`] per status (so a
+/// status here is one [`status_of`] gives).
+fn error_statuses() -> Vec<(u16, &'static str)> {
+    let invalid = || Error::invalid("body", "");
+    let cases: [(ServiceError, &str); 9] = [
+        (
+            ServiceError::Core(invalid()),
+            "Malformed or out-of-range input; `field` names it.",
+        ),
+        (
+            ServiceError::BodyTimeout { timeout_s: 0 },
+            "The request body did not arrive within --body-timeout-s (the connection is then closed).",
+        ),
+        (
+            ServiceError::PayloadTooLarge { limit_bytes: 0 },
+            "The request body is larger than --max-body-mb.",
+        ),
+        (
+            ServiceError::UnsupportedMediaType {
+                content_type: String::new(),
+            },
+            "A content type other than application/json or text/csv.",
+        ),
+        (
+            ServiceError::Core(Error::Infeasible {
+                message: String::new(),
+            }),
+            "A well-formed problem without a solution (e.g. a track too narrow for the vehicle).",
+        ),
+        (
+            ServiceError::Internal,
+            "The solver failed on valid input, or a bug; not worth retrying.",
+        ),
+        (
+            ServiceError::ShuttingDown,
+            "Overloaded (queue full, body budget, connection cap) or draining; retry after Retry-After seconds.",
+        ),
+        (
+            ServiceError::Core(Error::DeadlineExceeded {
+                elapsed_ms: 0.0,
+                limit_ms: 0.0,
+            }),
+            "The job ran past --job-timeout-ms.",
+        ),
+        (
+            ServiceError::TooManyConnections {
+                limit: 0,
+                retry_after_s: 0,
+            },
+            "Overloaded (queue full, body budget, connection cap) or draining; retry after Retry-After seconds.",
+        ),
+    ];
+    let mut statuses: Vec<(u16, &str)> = cases
+        .iter()
+        .map(|(e, what)| (status_of(e).as_u16(), *what))
+        .collect();
+    statuses.sort();
+    statuses.dedup_by_key(|(status, _)| *status);
+    statuses
+}
+
+/// The error responses of an operation, for the `statuses` that apply to it.
+fn error_responses(responses: &mut Map<String, Value>, statuses: &[u16]) {
+    for (status, what) in error_statuses() {
+        if !statuses.contains(&status) {
+            continue;
+        }
+        let mut response = json!({
+            "description": what,
+            "content": { "application/json": { "schema": schema_ref("Error") } },
+        });
+        if status == 503 {
+            response["headers"] = json!({ "Retry-After": {
+                "description": "Seconds to wait before retrying.",
+                "schema": { "type": "integer" },
+            }});
+        }
+        responses.insert(status.to_string(), response);
+    }
+}
+
+/// The query parameters of a CSV body or the GET form: every vehicle and option field a text
+/// can hold, from the field tables; `limit` repeats.
+fn query_parameters(csv_only: bool) -> Vec<Value> {
+    let number = r"-?[0-9]+(\.[0-9]+)?";
+    let mut parameters: Vec<Value> = query_fields()
+        .map(|field| {
+            let section = if VehicleParams::field(field.name).is_some_and(|f| f == field) {
+                VehicleParams::defaults()
+            } else {
+                OptionsParams::defaults()
+            };
+            let schema = match field.kind {
+                Kind::Section => json!({
+                    "type": "string",
+                    "pattern": format!("^{number}:{number}$"),
+                    "description": "START:END, metres along the base line.",
+                }),
+                Kind::Limits => json!({
+                    "type": "array",
+                    "items": { "type": "string", "pattern": format!("^{number}:{number}:{number}:{number}$") },
+                    "description": "START:END:LEFT:RIGHT in metres, once per override.",
+                }),
+                _ => field_schema(field, section.get(field.name)),
+            };
+            let mut description = field.text();
+            if csv_only {
+                description.push_str(" Only with a text/csv body.");
+            }
+            json!({
+                "name": text_name(field),
+                "in": "query",
+                "required": false,
+                "description": description,
+                "schema": schema,
+                "style": "form",
+                "explode": true,
+            })
+        })
+        .collect();
+    let mut closed = json!({
+        "name": "closed",
+        "in": "query",
+        "required": false,
+        "description": "false: the track is an open road segment.",
+        "schema": { "type": "boolean", "default": true },
+    });
+    if csv_only {
+        closed["description"] =
+            json!("false: the CSV track is an open road segment. Only with a text/csv body.");
+    }
+    parameters.push(closed);
+    parameters
+}
+
+/// `include`, `format` and `view`: the query parameters every optimize form takes.
+fn picture_parameters(parts: &[&str]) -> Vec<Value> {
+    vec![
+        include_parameter(parts),
+        json!({
+            "name": "format",
+            "in": "query",
+            "required": false,
+            "description": "svg: answer with a picture (image/svg+xml) instead of the document; also chosen by Accept: image/svg+xml.",
+            "schema": { "type": "string", "enum": ["json", "svg"], "default": "json" },
+        }),
+        json!({
+            "name": "view",
+            "in": "query",
+            "required": false,
+            "description": "With format=svg: map (the track map coloured by speed) or profile (speed and curvature against distance).",
+            "schema": { "type": "string", "enum": ["map", "profile"], "default": "map" },
+        }),
+    ]
+}
+
+fn include_parameter(parts: &[&str]) -> Value {
+    json!({
+        "name": "include",
+        "in": "query",
+        "required": false,
+        "description": "Top-level parts of the document to return (repeatable, or comma-separated); overrides options.include. Default: every part.",
+        "schema": { "type": "array", "items": { "type": "string", "enum": parts } },
+        "style": "form",
+        "explode": true,
+    })
+}
+
+/// The 200 of an optimize form: the document, or with `format=svg` the picture.
+fn optimize_ok() -> Value {
+    json!({
+        "description": "The result document (or with format=svg the picture). x-raceline-cache says hit or miss.",
+        "headers": {
+            "x-raceline-cache": { "description": "hit or miss", "schema": { "type": "string", "enum": ["hit", "miss"] } },
+            "x-raceline-track-hash": { "description": "The document's track_hash.", "schema": { "type": "string" } },
+        },
+        "content": {
+            "application/json": { "schema": schema_ref("OptimizeDocument") },
+            "image/svg+xml": { "schema": { "type": "string" } },
+        },
+    })
+}
+
+/// The operation `method` on `path` (lower-case method), or `None` if it is not described.
+fn operation(path: &str, method: &str) -> Option<Value> {
+    let mut responses = Map::new();
+    let op = match (path, method) {
+        ("/v1/optimize", "post") => {
+            responses.insert("200".into(), optimize_ok());
+            error_responses(&mut responses, &[400, 408, 413, 415, 422, 500, 503, 504]);
+            let mut parameters = picture_parameters(OPTIMIZE_PARTS);
+            parameters.extend(query_parameters(true));
+            json!({
+                "operationId": "optimize",
+                "summary": "Optimize the racing line of a track",
+                "description": "A JSON body (track, vehicle, options), or a TUM CSV body \
+                    (x_m,y_m,w_tr_right_m,w_tr_left_m; Content-Type: text/csv) with the vehicle \
+                    and options as query parameters. With a JSON body the query may hold only \
+                    include, format and view.",
+                "parameters": parameters,
+                "requestBody": {
+                    "required": true,
+                    "content": {
+                        "application/json": { "schema": schema_ref("OptimizeRequest") },
+                        "text/csv": { "schema": { "type": "string", "description": "TUM CSV: x_m,y_m,w_tr_right_m,w_tr_left_m, one point a line; a # header line is skipped." } },
+                    },
+                },
+            })
+        }
+        ("/v1/optimize", "get") => {
+            responses.insert("200".into(), optimize_ok());
+            error_responses(&mut responses, &[400, 422, 500, 503, 504]);
+            let mut parameters = picture_parameters(OPTIMIZE_PARTS);
+            parameters.extend(query_parameters(false));
+            json!({
+                "operationId": "optimizeDemo",
+                "summary": "Optimize the built-in demo circuit",
+                "description": "The query's vehicle and options as for a CSV body; ?format=svg opens in a browser.",
+                "parameters": parameters,
+            })
+        }
+        ("/v1/evaluate", "post") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "The evaluation document.",
+                    "headers": { "x-raceline-cache": { "description": "hit or miss", "schema": { "type": "string", "enum": ["hit", "miss"] } } },
+                    "content": { "application/json": { "schema": schema_ref("EvaluateDocument") } },
+                }),
+            );
+            error_responses(&mut responses, &[400, 408, 413, 415, 422, 500, 503, 504]);
+            json!({
+                "operationId": "evaluate",
+                "summary": "Evaluate a given line (points or a spline) under a vehicle",
+                "parameters": [include_parameter(EVALUATE_PARTS)],
+                "requestBody": {
+                    "required": true,
+                    "content": { "application/json": { "schema": schema_ref("EvaluateRequest") } },
+                },
+            })
+        }
+        ("/healthz", "get") => {
+            responses.insert(
+                "200".into(),
+                json_response("The process is alive.", schema_ref("Status")),
+            );
+            json!({ "operationId": "healthz", "summary": "Liveness" })
+        }
+        ("/readyz", "get") => {
+            responses.insert(
+                "200".into(),
+                json_response("Ready for work.", schema_ref("Status")),
+            );
+            responses.insert(
+                "503".into(),
+                json_response(
+                    "Draining, or every worker busy and the queue full.",
+                    schema_ref("Status"),
+                ),
+            );
+            json!({ "operationId": "readyz", "summary": "Readiness" })
+        }
+        ("/metrics", "get") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "Prometheus text exposition.",
+                    "content": { "text/plain": { "schema": { "type": "string" } } },
+                }),
+            );
+            json!({ "operationId": "metrics", "summary": "Prometheus metrics" })
+        }
+        ("/openapi.json", "get") => {
+            responses.insert(
+                "200".into(),
+                json_response("This document.", json!({ "type": "object" })),
+            );
+            json!({ "operationId": "openapi", "summary": "This OpenAPI 3.1 document" })
+        }
+        ("/docs", "get") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "A self-contained HTML page rendering this document.",
+                    "content": { "text/html": { "schema": { "type": "string" } } },
+                }),
+            );
+            json!({ "operationId": "docs", "summary": "The API reference page" })
+        }
+        _ => return None,
+    };
+    let mut op = op;
+    op["responses"] = Value::Object(responses);
+    Some(op)
+}
+
+fn json_response(description: &str, schema: Value) -> Value {
+    json!({ "description": description, "content": { "application/json": { "schema": schema } } })
+}
+
+/// The OpenAPI 3.1 document of every route of the REST router.
+pub fn document() -> Value {
+    let mut paths = Map::new();
+    for route in ROUTES {
+        let mut item = Map::new();
+        for method in route.methods {
+            let method = method.to_ascii_lowercase();
+            if let Some(op) = operation(route.path, &method) {
+                item.insert(method, op);
+            }
+        }
+        paths.insert(route.path.to_string(), Value::Object(item));
+    }
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "raceline",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Minimum-curvature racing lines. Errors are {error: {code, message, field}}; \
+                an unknown path answers 404 and a method a path does not serve 405, both with that \
+                document. The same service speaks gRPC (raceline.v1.Raceline) on its own port.",
+            "license": { "name": "Apache-2.0", "identifier": "Apache-2.0" },
+        },
+        "paths": paths,
+        "components": { "schemas": schemas() },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_route_method_has_an_operation() {
+        for route in ROUTES {
+            for method in route.methods {
+                assert!(
+                    operation(route.path, &method.to_ascii_lowercase()).is_some(),
+                    "{method} {} has no operation",
+                    route.path
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn error_statuses_are_the_ones_status_of_gives() {
+        let statuses: Vec<u16> = error_statuses().iter().map(|(s, _)| *s).collect();
+        assert_eq!(statuses, [400, 408, 413, 415, 422, 500, 503, 504]);
+    }
+
+    #[test]
+    fn counts_are_integers_and_numbers_are_numbers() {
+        let doc = document();
+        let options = &doc["components"]["schemas"]["Options"]["properties"];
+        assert_eq!(options["iterations"]["type"], "integer");
+        assert_eq!(options["tolerance"]["type"], "number");
+        assert_eq!(options["iterations"]["default"], 6);
+    }
+}
