@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PIP_ROOT_USER_ACTION=ignore python3 -m pip install --quiet --disable-pip-version-check \
-    'schemathesis>=4,<5' openapi-spec-validator
+    schemathesis==4.32.5 openapi-spec-validator==0.9.0
 
 cargo build --release --bin raceline
 bin="${CARGO_TARGET_DIR:-target}/release/raceline"
@@ -25,7 +25,7 @@ PY
 )
 base="http://127.0.0.1:${http_port}"
 work="$(mktemp -d)"
-"$bin" serve --http "127.0.0.1:${http_port}" --grpc "127.0.0.1:${grpc_port}" \
+RUST_LOG=warn "$bin" serve --http "127.0.0.1:${http_port}" --grpc "127.0.0.1:${grpc_port}" \
     >"$work/server.log" 2>&1 &
 server=$!
 stop_server() {
@@ -68,7 +68,7 @@ timeout 900 schemathesis run "$base/openapi.json" \
     --suppress-health-check all || status=$?
 echo "openapi: schemathesis took $(( $(date +%s) - started )) s"
 if [ "$status" -ne 0 ]; then
-    echo "schemathesis found problems (exit $status); the server's log:"
+    echo "schemathesis found problems (exit $status); the server's warnings and errors:"
     tail -n 50 "$work/server.log"
     exit "$status"
 fi

@@ -1,6 +1,6 @@
 //! The request schema, defined once: every field of [`VehicleParams`](crate::VehicleParams),
 //! [`OptionsParams`](crate::OptionsParams) and [`EvaluateParams`](crate::options::EvaluateParams)
-//! is declared in one [`params!`] block with its type, default, documentation, kind and bound.
+//! is declared in one `params!` block with its type, default, documentation, kind and bound.
 //! From that one declaration come the struct (with serde), its `Default`, its range checks and
 //! its [`Field`] table; the CLI flags, the query string, the OpenAPI document and the
 //! documentation tests are built from the table, and every wire decodes into the struct with
@@ -133,7 +133,7 @@ impl Field {
     }
 }
 
-/// A request section declared with [`params!`]: its wire name and its field table.
+/// A request section declared with `params!`: its wire name and its field table.
 pub trait Params: Default + serde::Serialize + DeserializeOwned {
     /// The section's name in a request (`vehicle`, `options`), the prefix of its error fields.
     const SECTION: &'static str;
@@ -158,7 +158,7 @@ pub trait Params: Default + serde::Serialize + DeserializeOwned {
     }
 }
 
-/// A field value that [`params!`] checks against its [`Kind`]'s bound.
+/// A field value that `params!` checks against its [`Kind`]'s bound.
 pub trait Bounded {
     /// Check `self` against `kind`'s bound; `field` names it in the error.
     fn check_bound(&self, field: &str, kind: &Kind) -> Result<()>;
@@ -377,7 +377,7 @@ where
     })
 }
 
-/// Decode a request section declared with [`params!`]: an unknown field is refused by the
+/// Decode a request section declared with `params!`: an unknown field is refused by the
 /// table (naming every field it has), then serde decodes the types; the bounds are the
 /// checked type's to check ([`Params::check_bounds`]). `None` is the defaults.
 pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {

@@ -90,15 +90,15 @@ fn params_schema<P: Params>(description: &str, include: Option<&[&str]>) -> Valu
     })
 }
 
-/// `include`: which top-level parts of the document to return (default: all).
+/// `include`: which top-level parts of the document to return (default: all). The service
+/// also takes one comma-separated string; documented as the list only, since schemathesis 4's
+/// coverage phase fails on a `oneOf` here.
 fn include_schema(parts: &[&str]) -> Value {
     json!({
         "description": "Top-level parts of the result document to return (besides track_hash); \
-                        a list of names, or one string of comma-separated names. Default: every part.",
-        "oneOf": [
-            { "type": "array", "items": { "type": "string", "enum": parts } },
-            { "type": "string", "enum": parts },
-        ],
+                        one string of comma-separated names is also accepted. Default: every part.",
+        "type": "array",
+        "items": { "type": "string", "enum": parts },
     })
 }
 
@@ -304,7 +304,9 @@ fn schemas() -> Value {
         }), &["vehicle", "options"]),
         "EvaluateRequest": {
             "type": "object",
-            "description": "An evaluate request: exactly one of line and spline, optionally the track it runs on.",
+            // "exactly one of line and spline" is the service's check (a 400 naming them), not a
+            // oneOf here: schemathesis 4's coverage phase fails on a oneOf of `required`s
+            "description": "An evaluate request: exactly one of line and spline (else a 400), optionally the track it runs on.",
             "additionalProperties": false,
             "properties": {
                 "line": schema_ref("Line"),
@@ -313,7 +315,6 @@ fn schemas() -> Value {
                 "vehicle": schema_ref("Vehicle"),
                 "options": schema_ref("EvaluateOptions"),
             },
-            "oneOf": [ { "required": ["line"] }, { "required": ["spline"] } ],
         },
         "Metrics": metrics,
         "Path": path,
@@ -538,7 +539,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                     "required": true,
                     "content": {
                         "application/json": { "schema": schema_ref("OptimizeRequest") },
-                        "text/csv": { "schema": { "type": "string", "description": "TUM CSV: x_m,y_m,w_tr_right_m,w_tr_left_m, one point a line; a # header line is skipped." } },
+                        "text/csv": { "schema": { "type": "string", "description": "TUM CSV: x_m,y_m,w_tr_right_m,w_tr_left_m, one point a line; a # header line is skipped." }, "example": csv_example() },
                     },
                 },
             })
@@ -571,7 +572,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 "parameters": [include_parameter(EVALUATE_PARTS)],
                 "requestBody": {
                     "required": true,
-                    "content": { "application/json": { "schema": schema_ref("EvaluateRequest") } },
+                    "content": { "application/json": { "schema": schema_ref("EvaluateRequest"), "example": evaluate_example() } },
                 },
             })
         }
@@ -628,6 +629,39 @@ fn operation(path: &str, method: &str) -> Option<Value> {
     let mut op = op;
     op["responses"] = Value::Object(responses);
     Some(op)
+}
+
+/// The example track: a circle of radius 50 m, 10 m wide, 16 points (small enough to solve in
+/// milliseconds, so schemathesis's examples phase checks real answers). Given for the CSV body
+/// and evaluate; an example on the optimize JSON body trips schemathesis 4's coverage phase
+/// (an internal error), and the Rust tests send that body themselves.
+fn example_points() -> Vec<[f64; 4]> {
+    (0..16)
+        .map(|i| {
+            let a = f64::from(i) / 16.0 * std::f64::consts::TAU;
+            let round = |v: f64| (v * 1e3).round() / 1e3;
+            [round(50.0 * a.cos()), round(50.0 * a.sin()), 5.0, 5.0]
+        })
+        .collect()
+}
+
+fn csv_example() -> Value {
+    let lines: Vec<String> = example_points()
+        .iter()
+        .map(|[x, y, r, l]| format!("{x},{y},{r},{l}"))
+        .collect();
+    Value::from(format!(
+        "# x_m,y_m,w_tr_right_m,w_tr_left_m\n{}\n",
+        lines.join("\n")
+    ))
+}
+
+fn evaluate_example() -> Value {
+    let line: Vec<Value> = example_points()
+        .iter()
+        .map(|[x, y, _, _]| json!({ "x_m": x, "y_m": y }))
+        .collect();
+    json!({ "line": { "points": line }, "options": { "step_m": 5.0 } })
 }
 
 fn json_response(description: &str, schema: Value) -> Value {

@@ -297,3 +297,26 @@ async fn docs_page_renders_the_served_document_without_external_assets() {
     }
     server.stop().await;
 }
+
+#[tokio::test]
+async fn the_documents_request_examples_are_answered_with_conforming_documents() {
+    let server = start(config(1, 2)).await;
+    let doc = served_document(server.http).await;
+    for (path, content_type, status_schema) in [
+        ("/v1/optimize", "text/csv", "OptimizeDocument"),
+        ("/v1/evaluate", "application/json", "EvaluateDocument"),
+    ] {
+        let example =
+            &doc["paths"][path]["post"]["requestBody"]["content"][content_type]["example"];
+        let body = match example {
+            Value::String(text) => text.clone().into_bytes(),
+            other => serde_json::to_vec(other).unwrap(),
+        };
+        let reply = request(server.http, "POST", path, content_type, body).await;
+        assert_eq!(reply.status, 200, "{path} {content_type}: {:?}", reply.body);
+        let schema = json!({ "$ref": format!("#/components/schemas/{status_schema}") });
+        conforms(&doc, &schema, &reply.json(), "$")
+            .unwrap_or_else(|e| panic!("{path} {content_type}: {e}"));
+    }
+    server.stop().await;
+}
