@@ -745,7 +745,7 @@ mod tests {
 
     fn invalid(result: Result<()>) -> (String, String) {
         match result {
-            Err(Error::InvalidInput { field, message }) => (field, message),
+            Err(Error::InvalidInput { field, reason }) => (field.to_string(), reason.to_string()),
             other => panic!("{other:?}"),
         }
     }

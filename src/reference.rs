@@ -434,8 +434,9 @@ mod tests {
         for (params, want_field, want_text) in cases {
             let options = Options::new(params).unwrap();
             match check_fit(&track, &resid, 8, &options) {
-                Err(Error::InvalidInput { field, message }) => {
-                    assert_eq!(field, want_field);
+                Err(Error::InvalidInput { field, reason }) => {
+                    let message = reason.to_string();
+                    assert_eq!(field.as_str(), want_field);
                     assert!(message.contains(want_text), "{message}");
                     assert!(message.contains("track.points[17]"), "{message}");
                 }

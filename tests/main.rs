@@ -24,6 +24,8 @@
 //!   preface, and a drain that ends while they hold on.
 //! - `contract`: one schema on every wire: the same first error over REST and gRPC, the
 //!   proto messages have the schema's fields, every field is a query parameter.
+//! - `openapi`: the served OpenAPI document against the router and the schema's tables, real
+//!   answers against its response schemas, the offline `/docs` page.
 
 // The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
 // the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
@@ -45,6 +47,8 @@ mod it {
     pub mod hostile;
     pub mod loop_dense_check;
     pub mod loop_outcomes;
+    #[cfg(feature = "service")]
+    pub mod openapi;
     pub mod oracles;
     pub mod real_tracks;
     pub mod scale;
