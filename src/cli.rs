@@ -279,7 +279,11 @@ fn flag(field: &'static Field, default: Option<&Value>) -> Arg {
         .help(format!("{}{notes}", field.summary()))
         .long_help(format!("{}{notes}", field.text()))
         .allow_hyphen_values(true)
-        .value_parser(move |text: &str| field.parse_text(text));
+        .value_parser(move |text: &str| match field.kind {
+            // `--objective lap-time` as well as the wire's `lap_time`
+            Kind::Choice(_) => field.parse_text(&text.replace('-', "_")),
+            _ => field.parse_text(text),
+        });
     if field.kind == Kind::Limits {
         arg.action(ArgAction::Append)
     } else {
@@ -859,9 +863,10 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
     out.push('\n');
     let _ = writeln!(
         out,
-        "{}{} after {} iterations ({} QPs), {} variables, {} of {} limit rows",
+        "{}{} ({}) after {} iterations ({} QPs), {} variables, {} of {} limit rows",
         pad("solver", LABEL_WIDTH),
         s.status,
+        s.objective,
         s.iterations,
         s.qp_count,
         s.variables,
@@ -879,6 +884,14 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             "{}{}",
             pad("∫κ² ds per iteration", LABEL_WIDTH),
             history.join(" → ")
+        );
+    }
+    if let (Some(first), Some(last)) = (s.lap_time_history_s.first(), s.lap_time_history_s.last()) {
+        let _ = writeln!(
+            out,
+            "{}{first:.3} → {last:.3} s in {} accepted steps",
+            pad("lap-time iterations", LABEL_WIDTH),
+            s.lap_time_history_s.len() - 1
         );
     }
     let _ = writeln!(
@@ -1445,7 +1458,9 @@ mod tests {
                 variables: 70,
                 constraints: 55,
                 candidate_constraints: 2600,
+                objective: raceline::options::Objective::LapTime,
                 objective_history: vec![0.5, 0.3, 0.25],
+                lap_time_history_s: vec![81.0, 80.5, 80.25],
                 qp_solve_ms: vec![1.0],
             },
             timings_ms: Timings {
@@ -1465,8 +1480,13 @@ mod tests {
             .find(|l| l.starts_with("lap time (s)"))
             .unwrap();
         assert!(lap.ends_with("80.000     100.000      -20.0%"), "{lap}");
-        assert!(text
-            .contains("converged after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows"));
+        assert!(text.contains(
+            "converged (lap_time) after 3 iterations (7 QPs), 70 variables, 55 of 2600 limit rows"
+        ));
+        assert!(
+            text.contains("81.000 → 80.250 s in 2 accepted steps"),
+            "{text}"
+        );
         assert!(text.contains("0.50000 → 0.30000 → 0.25000"));
         assert!(text.contains("max violation 0.000 m, min edge distance 1.000 m"));
         assert!(text.contains("fit 1.0, qp 20.0, qss 2.0, total 23.5"));

@@ -23,14 +23,16 @@ use std::time::Instant;
 use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
+use crate::laptime::{self, Ends};
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
-use crate::options::{LimitOverride, OptionsParams, Parameterization};
+use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::{SolverReport, SolverStatus};
 use crate::spline::arclength::ArcTable;
 use crate::spline::{Knots, Spline};
+use crate::vehicle::Vehicle;
 
 /// Rows whose slack at the current iterate is below this join the QP up front, m (2 cm:
 /// on the 20 circuits, 152 QPs in all against 158 at 5 mm, for the same lines; one QP
@@ -67,6 +69,33 @@ const DAMPING_LM: f64 = 1e-3;
 const DAMPING_NORMAL: f64 = 1e-7;
 const DAMPING_FREE_XY: f64 = 1e-4;
 
+/// The lap-time iterations stop when an accepted step lowers the lap time by less than this
+/// fraction (FORMULATION.md §9).
+const LT_TOLERANCE: f64 = 1e-5;
+/// The lap-time step's metric is `λ P_κ` (P_κ the curvature Gauss–Newton matrix scaled to a
+/// unit mean diagonal, the gradient scaled to a unit largest entry): λ starts here and adapts
+/// by the ratio of the actual to the predicted decrease, within these bounds.
+const LT_LAMBDA_START: f64 = 1.0;
+const LT_LAMBDA_MIN: f64 = 1e-3;
+const LT_LAMBDA_MAX: f64 = 1e6;
+/// The lap-time step's trust region `|Δ_i| ≤ ρ` (m along a control point's normal) starts
+/// at this, and stays within these bounds.
+const LT_BOX_START_M: f64 = 1.0;
+const LT_BOX_MIN_M: f64 = 0.05;
+const LT_BOX_MAX_M: f64 = 4.0;
+/// Steps tried per lap-time iteration (λ ×4 and ρ ×½ after each rejected one) before the
+/// iteration counts as finding no descent.
+const LT_TRIES: usize = 4;
+/// The step lengths tried along each lap-time step before a new QP with a stiffer metric
+/// (the rows are linear, so every shorter step holds them too).
+const LT_STEP_LENGTHS: [f64; 3] = [1.0, 0.5, 0.25];
+/// The weighted-curvature metric's weight where the lap time does not see curvature
+/// (straights at top speed), as a fraction of the largest weight.
+const LT_WEIGHT_FLOOR: f64 = 1e-2;
+/// While repairing a dense-check violation, a lap-time step may lengthen the lap by this
+/// fraction.
+const LT_REPAIR_SLACK: f64 = 1e-3;
+
 /// The optimized spline before discretization, with what the solver did.
 #[derive(Debug, Clone)]
 pub(crate) struct OptimizedLine {
@@ -95,6 +124,8 @@ pub(crate) struct OptimizedLine {
 /// What stays fixed over the iterations.
 struct Setup<'a> {
     opts: &'a OptionsParams,
+    vehicle: &'a Vehicle,
+    ends: Ends,
     refl: Reference,
     geo: TrackGeometry,
     knots: Knots,
@@ -118,6 +149,8 @@ struct Setup<'a> {
     /// The cost stations on live spans (all of them without a section): the others have a
     /// zero Jacobian row and add only a constant to the cost.
     live_stations: Vec<crate::qp::Station>,
+    /// The index of each live station among all of them.
+    live_index: Vec<usize>,
     /// `∫κ² ds` of the stations on spans no free control point reaches (constant).
     dead_cost: f64,
     damping: f64,
@@ -277,6 +310,10 @@ pub(crate) struct Input<'a> {
     pub length_scale: f64,
     /// The station step, m.
     pub step_m: f64,
+    /// The vehicle (the lap-time objective's QSS).
+    pub vehicle: &'a Vehicle,
+    /// How the QSS treats the line's ends.
+    pub ends: Ends,
 }
 
 /// Build the limit rows and the degrees of freedom on the base line of `input`.
@@ -288,6 +325,8 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         clearance_m: m,
         length_scale: scale,
         step_m,
+        vehicle,
+        ends,
     } = input;
     let knots = refl.spline.knots.clone();
     // the base line is periodic exactly when the track is closed (a checked problem's)
@@ -318,6 +357,9 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         .iter()
         .filter(|st| is_live(st.u))
         .cloned()
+        .collect();
+    let live_index: Vec<usize> = (0..refl.stations.len())
+        .filter(|&j| is_live(refl.stations[j].u))
         .collect();
     let dead: Vec<crate::qp::Station> = refl
         .stations
@@ -372,6 +414,8 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
     let c0 = refl.spline.ctrl.clone();
     let setup = Setup {
         opts,
+        vehicle,
+        ends,
         dof: dof.with_free(free),
         c0,
         knots,
@@ -384,6 +428,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         stride,
         live,
         live_stations,
+        live_index,
         dead_cost,
         damping,
         refl,
@@ -409,7 +454,13 @@ impl Setup<'_> {
     }
 
     /// The QP of one screening round: the iteration's objective and the active rows.
-    fn qp(&self, objective: &Qp, st: &State, values: &[f64]) -> (Qp, Vec<usize>) {
+    fn qp(
+        &self,
+        objective: &Qp,
+        st: &State,
+        values: &[f64],
+        box_m: Option<f64>,
+    ) -> (Qp, Vec<usize>) {
         let mut qp = objective.clone();
         let mut qp_rows = Vec::new();
         for (i, r) in st.rows.iter().enumerate() {
@@ -433,6 +484,9 @@ impl Setup<'_> {
                     &self.dof,
                 );
             }
+        }
+        if let Some(half_width) = box_m {
+            qp.push_box(half_width);
         }
         (qp, qp_rows)
     }
@@ -510,17 +564,32 @@ impl Setup<'_> {
     /// One Gauss–Newton step: the screened QP at the current control points, solved until no
     /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
-        let (knots, dof) = (&self.knots, &self.dof);
         let lin = self.linearize(st);
-        let values = self.row_values(st);
         let first = iteration == 1;
-        self.screen(st, &values, first);
         let objective = self.objective(&lin, first);
+        self.screened_solve(st, &objective, None, first, iteration, clock)
+    }
+
+    /// Solve `objective` with the screened rows (and, with `box_m`, the trust region
+    /// `|Δ_i| ≤ box_m`) until no further row is violated (the first iteration stops after
+    /// [`FIRST_ITERATION_ROUNDS`]); returns the step.
+    fn screened_solve(
+        &self,
+        st: &mut State,
+        objective: &Qp,
+        box_m: Option<f64>,
+        first: bool,
+        iteration: usize,
+        clock: &Clock,
+    ) -> Result<Vec<f64>> {
+        let (knots, dof) = (&self.knots, &self.dof);
+        let values = self.row_values(st);
+        self.screen(st, &values, first);
         let mut rounds = 0;
         loop {
             rounds += 1;
             let tq = Instant::now();
-            let (qp, qp_rows) = self.qp(&objective, st, &values);
+            let (qp, qp_rows) = self.qp(objective, st, &values, box_m);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
             let accuracy = accuracy(first);
             let out = solve_to(&qp, clock.remaining_s()?, accuracy);
@@ -597,6 +666,165 @@ impl Setup<'_> {
         }
         Ok((check.min_clearance_m, custom_violation, new_cuts))
     }
+
+    /// The dense check of the current line as a [`Check`], cutting where it comes within the
+    /// clearance; also returns the smallest clearance and the largest custom excursion.
+    fn check_line(&self, st: &mut State, clock: &Clock) -> Result<(Check, f64, f64)> {
+        let (min_clearance, custom_violation, new_cuts) = self.cut(st, clock)?;
+        let check = Check {
+            violated: min_clearance < self.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M,
+            new_cuts,
+            excess_m: (self.m - min_clearance).max(custom_violation),
+        };
+        Ok((check, min_clearance, custom_violation))
+    }
+
+    /// The QSS lap time at `ctrl` on the cost stations (the whole lap: a section's fixed
+    /// rest still takes time).
+    fn lap_time(&self, ctrl: &[[f64; 2]]) -> f64 {
+        laptime::lap_time(
+            &self.refl.stations,
+            &self.knots,
+            ctrl,
+            self.ends,
+            self.vehicle,
+        )
+    }
+
+    /// One lap-time QP (FORMULATION.md §9): `min qᵀΔ + ½ Δᵀ λP Δ` with `q` the lap time's
+    /// gradient `g` scaled to a unit largest entry, `P` the curvature Gauss–Newton matrix at
+    /// the current line (unit mean diagonal), the screened limit rows and `|Δ_i| ≤ box_m`.
+    /// Returns the step and the decrease of the lap time the model predicts, s.
+    fn lap_time_step(
+        &self,
+        st: &mut State,
+        grad: &laptime::LapGradient,
+        lambda: f64,
+        box_m: f64,
+        iteration: usize,
+        clock: &Clock,
+    ) -> Result<(Vec<f64>, f64, f64)> {
+        let g = &grad.g;
+        let mut lin = self.linearize(st);
+        let w = grad.curvature_weights(LT_WEIGHT_FLOOR);
+        for (row, &j) in lin.g.iter_mut().zip(&self.live_index) {
+            let f = w[j].sqrt();
+            row.0[..row.1].iter_mut().for_each(|e| e.1 *= f);
+        }
+        let mut qp = Qp::objective(&lin, self.dof.n_vars(), self.damping.max(DAMPING_LM));
+        let scale = g.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        if scale == 0.0 {
+            return Ok((vec![0.0; g.len()], 0.0, 0.0));
+        }
+        qp.p.nzval.iter_mut().for_each(|v| *v *= lambda);
+        qp.q = g.iter().map(|x| x / scale).collect();
+        let step = match self.screened_solve(st, &qp, Some(box_m), false, iteration, clock) {
+            // a line outside its limits by more than the box can reach: let the metric alone
+            // bound the step
+            Err(Error::Infeasible { .. }) => {
+                self.screened_solve(st, &qp, None, false, iteration, clock)?
+            }
+            other => other?,
+        };
+        let linear: f64 = qp.q.iter().zip(&step).map(|(a, b)| a * b).sum();
+        let quad = qp.model(&step) - linear;
+        Ok((step, scale * linear, scale * quad))
+    }
+
+    /// The lap-time iterations from the current (minimum-curvature) line, with `check` its
+    /// last dense check: each iteration solves [`Setup::lap_time_step`] at the gradient of
+    /// the lap time, accepts on the true QSS lap time (adapting λ and the box by the ratio
+    /// of actual to predicted decrease, up to [`LT_TRIES`] steps), and checks the line
+    /// densely, cutting where it leaves the limits. Ends by the same [`Stopping`] rule as
+    /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`].
+    fn lap_time_loop(&self, st: &mut State, mut check: Check, clock: &Clock) -> Result<LapTimeRun> {
+        let mut stop = Stopping::new(self.opts.lap_time_iterations, LT_TOLERANCE);
+        let mut g = laptime::gradient(
+            &self.refl.stations,
+            &self.knots,
+            &st.ctrl,
+            &self.dof,
+            self.ends,
+            self.vehicle,
+        );
+        let mut t = g.lap_time_s;
+        let mut history = vec![t];
+        let (mut lambda, mut box_m) = (LT_LAMBDA_START, LT_BOX_START_M);
+        let mut iterations = 0;
+        loop {
+            iterations += 1;
+            let repairing = check.repairing();
+            let mut accepted = None;
+            'tries: for _ in 0..LT_TRIES {
+                let (step, linear, quad) =
+                    self.lap_time_step(st, &g, lambda, box_m, iterations, clock)?;
+                for alpha in LT_STEP_LENGTHS {
+                    let trial: Vec<f64> =
+                        st.z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
+                    let ctrl = self.dof.apply(&self.c0, &trial);
+                    let t_new = self.lap_time(&ctrl);
+                    let predicted = -(alpha * linear + alpha * alpha * quad);
+                    let admissible = t_new.is_finite()
+                        && (t_new < t || (repairing && t_new < t * (1.0 + LT_REPAIR_SLACK)));
+                    if !admissible {
+                        continue;
+                    }
+                    let ratio = (t - t_new) / predicted.max(f64::MIN_POSITIVE);
+                    if alpha < 1.0 || ratio < 0.25 {
+                        lambda = (2.0 * lambda).min(LT_LAMBDA_MAX);
+                    } else if ratio > 0.75 {
+                        lambda = (0.5 * lambda).max(LT_LAMBDA_MIN);
+                        box_m = (2.0 * box_m).min(LT_BOX_MAX_M);
+                    }
+                    accepted = Some((t - t_new) / t);
+                    st.cost = self.cost(&ctrl);
+                    st.history.push(st.cost);
+                    st.z = trial;
+                    st.ctrl = ctrl;
+                    t = t_new;
+                    history.push(t);
+                    break 'tries;
+                }
+                lambda = (4.0 * lambda).min(LT_LAMBDA_MAX);
+                box_m = (0.5 * box_m).max(LT_BOX_MIN_M);
+                clock.remaining_s()?;
+            }
+            stop.settle(accepted);
+            clock.remaining_s()?;
+            let (next, min_clearance, custom_violation) = self.check_line(st, clock)?;
+            check = next;
+            if let Some(status) = stop.after(iterations, &check) {
+                return Ok(LapTimeRun {
+                    status,
+                    iterations,
+                    history,
+                    min_clearance,
+                    custom_violation,
+                });
+            }
+            if accepted.is_some() {
+                g = laptime::gradient(
+                    &self.refl.stations,
+                    &self.knots,
+                    &st.ctrl,
+                    &self.dof,
+                    self.ends,
+                    self.vehicle,
+                );
+            }
+        }
+    }
+}
+
+/// How the lap-time iterations ended.
+struct LapTimeRun {
+    status: SolverStatus,
+    iterations: usize,
+    /// The QSS lap time on the cost stations: the curvature line's, then each accepted
+    /// iteration's, s.
+    history: Vec<f64>,
+    min_clearance: f64,
+    custom_violation: f64,
 }
 
 pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<OptimizedLine> {
@@ -607,22 +835,26 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
     let mut st = State::start(&setup, rows);
     let mut stop = Stopping::new(opts.iterations, opts.tolerance);
     let (mut iterations, mut repairing) = (0, false);
-    let (status, min_clearance, max_custom) = loop {
+    let (mut status, mut min_clearance, mut max_custom, last_check) = loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
         stop.settle(setup.accept(&mut st, &step, repairing));
         clock.remaining_s()?;
-        let (min_clearance, custom_violation, new_cuts) = setup.cut(&mut st, clock)?;
-        let check = Check {
-            violated: min_clearance < setup.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M,
-            new_cuts,
-            excess_m: (setup.m - min_clearance).max(custom_violation),
-        };
+        let (check, min_clearance, custom_violation) = setup.check_line(&mut st, clock)?;
         repairing = check.repairing();
         if let Some(status) = stop.after(iterations, &check) {
-            break (status, min_clearance, custom_violation);
+            break (status, min_clearance, custom_violation, check);
         }
     };
+    let mut lap_time_history = Vec::new();
+    if opts.objective == Objective::LapTime {
+        let run = setup.lap_time_loop(&mut st, last_check, clock)?;
+        iterations += run.iterations;
+        status = run.status;
+        min_clearance = run.min_clearance;
+        max_custom = run.custom_violation;
+        lap_time_history = run.history;
+    }
     // a section run checked only the spans it can move; the report covers the whole line
     let min_clearance = if setup.live.is_some() {
         let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
@@ -640,7 +872,9 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
             variables: setup.dof.n_vars(),
             constraints: st.last_rows,
             candidate_constraints: st.rows.len(),
+            objective: opts.objective,
             objective_history: st.history,
+            lap_time_history_s: lap_time_history,
             qp_solve_ms: st.qp_ms,
         },
         min_clearance_m: min_clearance,
@@ -733,7 +967,7 @@ pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)
     let values = setup.row_values(&st);
     setup.screen(&mut st, &values, true);
     let objective = setup.objective(&lin, true);
-    Ok((setup.qp(&objective, &st, &values).0, accuracy(true)))
+    Ok((setup.qp(&objective, &st, &values, None).0, accuracy(true)))
 }
 
 /// Whether a row involves any control point that may move.
@@ -1071,6 +1305,8 @@ mod tests {
             clearance_m: crate::vehicle::Vehicle::default().clearance_m(),
             length_scale: track.length_scale(),
             step_m: options.step_m(&track),
+            vehicle: Box::leak(Box::default()),
+            ends: Ends::Closed,
         };
         prepare(input, &clock).unwrap()
     }

@@ -83,6 +83,7 @@ pub mod demo;
 mod error;
 pub mod geometry;
 mod iterate;
+pub mod laptime;
 pub mod limits;
 pub mod metrics;
 pub mod options;

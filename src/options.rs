@@ -43,6 +43,17 @@ wire_enum! {
     } default Full
 }
 
+wire_enum! {
+    /// What the optimizer minimizes (FORMULATION.md §4 and §9).
+    pub enum Objective {
+        /// `∫κ² ds`, the paper's minimum-curvature line (the default).
+        Curvature = "curvature",
+        /// The QSS lap time under the vehicle's limits: the minimum-curvature line first, then
+        /// a sequence of QPs over the same control points along the lap time's gradient.
+        LapTime = "lap_time",
+    } default Curvature
+}
+
 unbounded!(Section, Vec<LimitOverride>, SplineDoc);
 
 const fn metres(range: RangeInclusive<f64>) -> Kind {
@@ -70,8 +81,13 @@ params! {
         parameterization: Parameterization = Parameterization::Normal, Kind::Choice(Parameterization::NAMES);
         /// Curvature linearization.
         linearization: Linearization = Linearization::Full, Kind::Choice(Linearization::NAMES);
+        /// What to minimize: curvature, or the lap time (starting from the curvature line).
+        objective: Objective = Objective::Curvature, Kind::Choice(Objective::NAMES);
         /// Maximum Gauss-Newton iterations (QP re-linearizations).
         iterations: usize = 6, Kind::Count { range: ITERATION_RANGE };
+        /// With the lap-time objective: maximum lap-time iterations after the curvature line
+        /// (each one or more QPs).
+        lap_time_iterations: usize = 30, Kind::Count { range: ITERATION_RANGE };
         /// Stop when the curvature integral falls by less than this fraction in an iteration.
         tolerance: f64 = 1e-4, Kind::Number { unit: "fraction", range: Some(TOLERANCE_RANGE) };
         /// Tangential trust region for free_xy, m.

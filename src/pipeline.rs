@@ -15,6 +15,7 @@ use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::iterate::{self, optimize_line};
+use crate::laptime::Ends;
 use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
 use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
@@ -207,6 +208,8 @@ impl Problem {
             clearance_m: self.vehicle.clearance_m(),
             length_scale: self.track.length_scale(),
             step_m: self.step_m(),
+            vehicle: &self.vehicle,
+            ends: Ends::of(self.track.is_closed(), self.options.params(), &self.vehicle),
         })
     }
 
@@ -470,33 +473,6 @@ fn discretize_with(
         }
     }
     Ok((path, length))
-}
-
-/// How the velocity profile treats the ends of a line.
-#[derive(Debug, Clone, Copy)]
-enum Ends {
-    /// A lap: the end meets the start.
-    Closed,
-    /// A segment from a given start speed, optionally to a given end speed.
-    Open {
-        start_mps: f64,
-        end_mps: Option<f64>,
-    },
-}
-
-impl Ends {
-    fn of(closed: bool, options: &crate::options::OptionsParams, vehicle: &Vehicle) -> Ends {
-        if closed {
-            Ends::Closed
-        } else {
-            Ends::Open {
-                start_mps: options
-                    .start_speed_mps
-                    .unwrap_or(vehicle.params().v_max_mps),
-                end_mps: options.end_speed_mps,
-            }
-        }
-    }
 }
 
 /// Fill the profile into `path` and compute its metrics.

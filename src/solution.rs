@@ -153,8 +153,15 @@ pub struct SolverReport {
     pub constraints: usize,
     /// Candidate track-limit rows (stations × 2 sides + dense-check cuts).
     pub candidate_constraints: usize,
-    /// True `∫κ² ds` after each accepted iteration, the reference first.
+    /// What the loop minimized (`options.objective`).
+    pub objective: crate::options::Objective,
+    /// True `∫κ² ds` after each accepted iteration, the reference first (with the lap-time
+    /// objective it goes on through the lap-time iterations).
     pub objective_history: Vec<f64>,
+    /// With the lap-time objective: the QSS lap time on the cost stations of the
+    /// minimum-curvature line, then after each accepted lap-time iteration, s (empty for the
+    /// curvature objective).
+    pub lap_time_history_s: Vec<f64>,
     /// Wall-clock of each QP (assembly, solver setup and solve), ms.
     pub qp_solve_ms: Vec<f64>,
 }
@@ -228,7 +235,9 @@ mod tests {
             variables: 193,
             constraints: 131,
             candidate_constraints: 2027,
+            objective: crate::options::Objective::Curvature,
             objective_history: vec![0.5, 0.25],
+            lap_time_history_s: Vec::new(),
             qp_solve_ms: vec![0.7],
         }
     }

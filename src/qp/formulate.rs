@@ -371,6 +371,32 @@ impl Qp {
         true
     }
 
+    /// Add the trust region `|Δz_i| ≤ half_width` on every variable.
+    pub fn push_box(&mut self, half_width: f64) {
+        for i in 0..self.n {
+            self.a.push(vec![(i, 1.0)]);
+            self.b.push(half_width);
+            self.a.push(vec![(i, -1.0)]);
+            self.b.push(half_width);
+        }
+    }
+
+    /// The objective's value `½ xᵀPx + qᵀx` at `x`.
+    pub fn model(&self, x: &[f64]) -> f64 {
+        let quad: f64 = self
+            .p
+            .triplets()
+            .map(|(i, j, v)| {
+                if i == j {
+                    0.5 * v * x[i] * x[i]
+                } else {
+                    v * x[i] * x[j]
+                }
+            })
+            .sum();
+        quad + self.q.iter().zip(x).map(|(a, b)| a * b).sum::<f64>()
+    }
+
     /// Add `|Σ B_r (t·dir) Δz| ≤ half_width` at a station for a direction t: the tangential
     /// trust region `|τ_j · (T(u_j) − T^k(u_j))| ≤ δ` of the free x/y form.
     pub fn push_band(

@@ -39,14 +39,64 @@ pub fn request_json<M: Message>(message: &M, full_name: &str) -> Result<Value, S
     let descriptor = descriptors()
         .and_then(|pool| pool.get_message_by_name(full_name))
         .ok_or_else(|| internal("no descriptor".into()))?;
-    let dynamic = DynamicMessage::decode(descriptor, message.encode_to_vec().as_slice())
+    let dynamic = DynamicMessage::decode(descriptor.clone(), message.encode_to_vec().as_slice())
         .map_err(|e| internal(e.to_string()))?;
-    dynamic
+    let mut json = dynamic
         .serialize_with_options(
             serde_json::value::Serializer,
             &SerializeOptions::new().skip_default_fields(false),
         )
-        .map_err(|e| internal(e.to_string()))
+        .map_err(|e| internal(e.to_string()))?;
+    wire_enums(&descriptor, &mut json);
+    Ok(json)
+}
+
+/// Proto enum values as the REST document spells them: `OBJECTIVE_LAP_TIME` of enum
+/// `Objective` is `"lap_time"`; the zero value (`…_UNSPECIFIED`) is the field left out, so
+/// the default applies. Recurses into messages and lists.
+fn wire_enums(descriptor: &prost_reflect::MessageDescriptor, json: &mut Value) {
+    use prost_reflect::Kind;
+    let Value::Object(map) = json else { return };
+    for field in descriptor.fields() {
+        let Some(value) = map.get_mut(field.json_name()) else {
+            continue;
+        };
+        match field.kind() {
+            Kind::Enum(e) => {
+                let prefix = format!("{}_", screaming(e.name()));
+                let wire = |v: &Value| match v.as_str() {
+                    Some(name) if name.strip_prefix(&prefix) == Some("UNSPECIFIED") => None,
+                    Some(name) => Some(Value::String(
+                        name.strip_prefix(&prefix).unwrap_or(name).to_lowercase(),
+                    )),
+                    None => Some(v.clone()),
+                };
+                match wire(value) {
+                    Some(v) => *value = v,
+                    None => {
+                        map.remove(field.json_name());
+                    }
+                }
+            }
+            Kind::Message(m) => match value {
+                Value::Array(items) => items.iter_mut().for_each(|i| wire_enums(&m, i)),
+                other => wire_enums(&m, other),
+            },
+            _ => {}
+        }
+    }
+}
+
+/// `LapTime` → `LAP_TIME`.
+fn screaming(name: &str) -> String {
+    let mut out = String::new();
+    for (i, c) in name.chars().enumerate() {
+        if c.is_uppercase() && i > 0 {
+            out.push('_');
+        }
+        out.push(c.to_ascii_uppercase());
+    }
+    out
 }
 
 // ---- a result → both encodings ------------------------------------------------------------
@@ -270,6 +320,17 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         candidate_constraints: r.candidate_constraints as u32,
         objective_history: r.objective_history.clone(),
         qp_solve_ms: r.qp_solve_ms.clone(),
+        objective: objective(r.objective) as i32,
+        lap_time_history_s: r.lap_time_history_s.clone(),
+    }
+}
+
+/// The proto enum of an objective (exhaustive: a new one fails to compile here).
+fn objective(o: crate::options::Objective) -> proto::Objective {
+    use crate::options::Objective;
+    match o {
+        Objective::Curvature => proto::Objective::Curvature,
+        Objective::LapTime => proto::Objective::LapTime,
     }
 }
 

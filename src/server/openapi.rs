@@ -203,12 +203,14 @@ fn schemas() -> Value {
         json!({
             "status": { "type": "string", "description": "How the iterations ended (a snake_case name, e.g. converged or max_iterations)." },
             "qp_count": count("QP solves, screening rounds included."),
-            "iterations": count("Gauss–Newton iterations (re-linearizations)."),
+            "iterations": count("Iterations: Gauss–Newton (re-linearizations), then lap-time ones."),
+            "objective": { "type": "string", "enum": crate::options::Objective::NAMES, "description": "What the loop minimized (options.objective)." },
             "variables": count("QP decision variables."),
             "constraints": count("Track-limit rows in the last QP."),
             "candidate_constraints": count("Candidate track-limit rows."),
             "objective_history": numbers("True ∫κ² ds after each accepted iteration, the reference first."),
             "qp_solve_ms": numbers("Wall-clock of each QP, ms."),
+            "lap_time_history_s": numbers("With the lap_time objective: the QSS lap time on the cost stations of the minimum-curvature line, then after each accepted lap-time iteration, s (empty otherwise)."),
         }),
     );
     let spline = input_object(

@@ -1,0 +1,706 @@
+//! The quasi-steady-state lap time of a spline as a function of its control points, and its
+//! gradient by one reverse (adjoint) sweep through the QSS passes (FORMULATION.md §9).
+//!
+//! On the cost stations (parameters `u_j` fixed, as for `∫κ² ds`) the line has curvature
+//! `κ_j = (x'y'' − y'x'') / |T'|³` and speed `σ_j = |T'(u_j)|`; segment j, from station j to
+//! the next, is `Δs_j = ½ (σ_j + σ_{j+1}) (u_{j+1} − u_j)` long (trapezoid). The lap time is
+//! [`crate::velocity`]'s profile on those: speed limits, a forward pass under the
+//! acceleration limit and a backward one under the braking limit, each starting at the
+//! bottleneck on a closed line, and `T = Σ 2 Δs_j / (v_j + v_{j+1})`.
+//!
+//! Every speed is the active branch of a `min`: its own limit `v_lim(κ_j)`, or the pass's
+//! recursion `f_{j+1} = sqrt(f_j² + 2 a(f_j, κ_j) Δs_j)`. [`Qss`] records which branch each
+//! station took; [`Qss::adjoint`] holds those choices (and the bottleneck) and accumulates
+//! `∂T/∂κ_j` and `∂T/∂Δs_j` backwards through both passes in O(M). [`gradient`] chains them
+//! through the spline derivatives to the decision variables. The result is the exact
+//! derivative of the lap time wherever no branch switches (checked against finite
+//! differences in the tests).
+
+use crate::qp::{Dof, Station};
+use crate::spline::Knots;
+use crate::vehicle::{Traction, Vehicle};
+use crate::velocity::speed_limit_mps;
+
+/// How the velocity profile treats the ends of a line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Ends {
+    /// A lap: the end meets the start.
+    Closed,
+    /// A segment from a given start speed, optionally to a given end speed.
+    Open {
+        /// Speed at the first station (capped by its limit), m/s.
+        start_mps: f64,
+        /// Speed to reach at the last station (at most), m/s.
+        end_mps: Option<f64>,
+    },
+}
+
+impl Ends {
+    /// A closed line's, or an open one's from the options' start and end speeds (a flying
+    /// start at the top speed by default).
+    pub fn of(closed: bool, options: &crate::options::OptionsParams, vehicle: &Vehicle) -> Ends {
+        if closed {
+            Ends::Closed
+        } else {
+            Ends::Open {
+                start_mps: options
+                    .start_speed_mps
+                    .unwrap_or(vehicle.params().v_max_mps),
+                end_mps: options.end_speed_mps,
+            }
+        }
+    }
+}
+
+/// `1 − r²` below which the ellipse's derivative in `r` is taken at this floor: the
+/// derivative grows without bound as a speed reaches its own limit (where `a_x,avail`
+/// vanishes), and a step against it is bounded by the trust region anyway.
+const ELLIPSE_FLOOR: f64 = 1e-8;
+
+/// One pass's step: `v[to] = min(v_lim[to], reach(v[from], κ[from], Δs[seg]))`.
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    from: usize,
+    to: usize,
+    seg: usize,
+}
+
+/// A QSS profile with the branch each speed took, for the adjoint.
+#[derive(Debug, Clone)]
+pub struct Qss {
+    /// Lap time, s.
+    pub lap_time_s: f64,
+    /// Speed at each station, m/s.
+    pub v_mps: Vec<f64>,
+    v_lim: Vec<f64>,
+    fwd: Pass,
+    bwd: Pass,
+    /// Segments `(a, b, seg)` of the time sum.
+    segments: Vec<Step>,
+}
+
+#[derive(Debug, Clone)]
+struct Pass {
+    v: Vec<f64>,
+    /// Whether station j's speed is its own limit (else the recursion from its predecessor).
+    at_limit: Vec<bool>,
+    steps: Vec<Step>,
+    /// The station the pass starts from.
+    start: usize,
+    /// The longitudinal limit of the pass, m/s².
+    a_lim: f64,
+}
+
+/// The longitudinal acceleration left at speed `f` on curvature `k` and its partials in `f`
+/// and `k`; `own_limit` marks a speed that is its station's own (sub-`v_max`) limit, where the
+/// ratio `r` stays 1 whatever `κ` does, so `a` stays 0 and so do its partials.
+fn avail(a_lim: f64, f: f64, k: f64, own_limit: bool, vehicle: &Vehicle) -> (f64, f64, f64) {
+    let ay = vehicle.lat_limit_mps2(k);
+    let r = f * f * k.abs() / ay;
+    let (a, da_dr) = match vehicle.params().traction {
+        Traction::Ellipse => {
+            let q = 1.0 - r * r;
+            if q <= 0.0 {
+                (0.0, 0.0)
+            } else {
+                (a_lim * q.sqrt(), -a_lim * r / q.max(ELLIPSE_FLOOR).sqrt())
+            }
+        }
+        Traction::Diamond => {
+            if r >= 1.0 {
+                (0.0, 0.0)
+            } else {
+                (a_lim * (1.0 - r), -a_lim)
+            }
+        }
+    };
+    if own_limit {
+        return (a, 0.0, 0.0);
+    }
+    let dr_df = 2.0 * f * k.abs() / ay;
+    let dr_dk = f * f * k.signum() / ay;
+    (a, da_dr * dr_df, da_dr * dr_dk)
+}
+
+/// `dv_lim/dκ`: `−v_lim / (2κ)` below `v_max`, 0 at it.
+fn dlimit(k: f64, v_lim: f64, vehicle: &Vehicle) -> f64 {
+    if k != 0.0 && v_lim < vehicle.params().v_max_mps {
+        -v_lim / (2.0 * k)
+    } else {
+        0.0
+    }
+}
+
+/// Whether station j's own limit is below `v_max` (its speed there is lateral-limited).
+fn lateral_limited(v_lim: f64, vehicle: &Vehicle) -> bool {
+    v_lim < vehicle.params().v_max_mps
+}
+
+impl Pass {
+    fn run(
+        v_lim: &[f64],
+        kappa: &[f64],
+        ds: &[f64],
+        steps: Vec<Step>,
+        start: (usize, f64),
+        a_lim: f64,
+        vehicle: &Vehicle,
+    ) -> Pass {
+        let mut v = v_lim.to_vec();
+        let mut at_limit = vec![true; v.len()];
+        let (s, v0) = start;
+        if v0 < v[s] {
+            v[s] = v0;
+            at_limit[s] = false;
+        }
+        for st in &steps {
+            let f = v[st.from];
+            let own = at_limit[st.from] && lateral_limited(v_lim[st.from], vehicle);
+            let (a, _, _) = avail(a_lim, f, kappa[st.from], own, vehicle);
+            let reach = (f * f + 2.0 * a * ds[st.seg].max(0.0)).sqrt();
+            if reach < v[st.to] {
+                v[st.to] = reach;
+                at_limit[st.to] = false;
+            }
+        }
+        Pass {
+            v,
+            at_limit,
+            steps,
+            start: s,
+            a_lim,
+        }
+    }
+
+    /// Propagate `vbar` (∂T/∂v of this pass's speeds, consumed) back to `kbar`, `dsbar`.
+    fn adjoint(
+        &self,
+        mut vbar: Vec<f64>,
+        v_lim: &[f64],
+        kappa: &[f64],
+        ds: &[f64],
+        vehicle: &Vehicle,
+        kbar: &mut [f64],
+        dsbar: &mut [f64],
+    ) {
+        for st in self.steps.iter().rev() {
+            let g = vbar[st.to];
+            if g == 0.0 {
+                continue;
+            }
+            if self.at_limit[st.to] {
+                kbar[st.to] += g * dlimit(kappa[st.to], v_lim[st.to], vehicle);
+                continue;
+            }
+            let f = self.v[st.from];
+            let own = self.at_limit[st.from] && lateral_limited(v_lim[st.from], vehicle);
+            let (a, da_df, da_dk) = avail(self.a_lim, f, kappa[st.from], own, vehicle);
+            let d = ds[st.seg].max(0.0);
+            let r = self.v[st.to];
+            if r <= 0.0 {
+                continue;
+            }
+            vbar[st.from] += g * (f + d * da_df) / r;
+            kbar[st.from] += g * d * da_dk / r;
+            if ds[st.seg] > 0.0 {
+                dsbar[st.seg] += g * a / r;
+            }
+        }
+        let s = self.start;
+        if self.at_limit[s] {
+            kbar[s] += vbar[s] * dlimit(kappa[s], v_lim[s], vehicle);
+        }
+    }
+}
+
+impl Qss {
+    /// The profile on stations with curvature `kappa` and segment lengths `ds` (closed: one
+    /// per station, the last back to the first; open: one fewer).
+    pub fn new(kappa: &[f64], ds: &[f64], ends: Ends, vehicle: &Vehicle) -> Qss {
+        let n = kappa.len();
+        let v_lim: Vec<f64> = kappa.iter().map(|&k| speed_limit_mps(k, vehicle)).collect();
+        let p = vehicle.params();
+        let (fwd_steps, bwd_steps, fwd_start, bwd_start, segments): (
+            Vec<Step>,
+            Vec<Step>,
+            _,
+            _,
+            Vec<Step>,
+        );
+        match ends {
+            Ends::Closed => {
+                let b = (0..n)
+                    .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
+                    .unwrap_or(0);
+                fwd_steps = (0..n.saturating_sub(1))
+                    .map(|k| {
+                        let j = (b + k) % n;
+                        Step {
+                            from: j,
+                            to: (j + 1) % n,
+                            seg: j,
+                        }
+                    })
+                    .collect();
+                bwd_steps = (0..n.saturating_sub(1))
+                    .map(|k| {
+                        let j = (b + n - k) % n;
+                        let prev = (j + n - 1) % n;
+                        Step {
+                            from: j,
+                            to: prev,
+                            seg: prev,
+                        }
+                    })
+                    .collect();
+                fwd_start = (b, f64::INFINITY);
+                bwd_start = (b, f64::INFINITY);
+                segments = (0..n)
+                    .map(|j| Step {
+                        from: j,
+                        to: (j + 1) % n,
+                        seg: j,
+                    })
+                    .collect::<Vec<_>>();
+            }
+            Ends::Open { start_mps, end_mps } => {
+                fwd_steps = (0..n.saturating_sub(1))
+                    .map(|j| Step {
+                        from: j,
+                        to: j + 1,
+                        seg: j,
+                    })
+                    .collect();
+                bwd_steps = (1..n)
+                    .rev()
+                    .map(|j| Step {
+                        from: j,
+                        to: j - 1,
+                        seg: j - 1,
+                    })
+                    .collect();
+                fwd_start = (0, start_mps.max(0.0));
+                bwd_start = (
+                    n.saturating_sub(1),
+                    end_mps.map_or(f64::INFINITY, |v| v.max(0.0)),
+                );
+                segments = fwd_steps.clone();
+            }
+        }
+        if n == 0 {
+            return Qss {
+                lap_time_s: 0.0,
+                v_mps: Vec::new(),
+                v_lim,
+                fwd: Pass::empty(p.accel_mps2),
+                bwd: Pass::empty(p.brake_mps2),
+                segments: Vec::new(),
+            };
+        }
+        let fwd = Pass::run(
+            &v_lim,
+            kappa,
+            ds,
+            fwd_steps,
+            fwd_start,
+            p.accel_mps2,
+            vehicle,
+        );
+        let bwd = Pass::run(
+            &v_lim,
+            kappa,
+            ds,
+            bwd_steps,
+            bwd_start,
+            p.brake_mps2,
+            vehicle,
+        );
+        let v: Vec<f64> = fwd.v.iter().zip(&bwd.v).map(|(f, b)| f.min(*b)).collect();
+        let lap_time_s = segments
+            .iter()
+            .map(|s| {
+                let (sum, d) = (v[s.from] + v[s.to], ds[s.seg]);
+                if d > 0.0 && sum > 0.0 {
+                    2.0 * d / sum
+                } else {
+                    0.0
+                }
+            })
+            .sum();
+        Qss {
+            lap_time_s,
+            v_mps: v,
+            v_lim,
+            fwd,
+            bwd,
+            segments,
+        }
+    }
+
+    /// `(∂T/∂κ_j, ∂T/∂Δs_j)` with every branch choice held: one reverse sweep.
+    pub fn adjoint(&self, kappa: &[f64], ds: &[f64], vehicle: &Vehicle) -> (Vec<f64>, Vec<f64>) {
+        let n = self.v_mps.len();
+        let v = &self.v_mps;
+        let mut vbar = vec![0.0; n];
+        let mut dsbar = vec![0.0; ds.len()];
+        for s in &self.segments {
+            let (sum, d) = (v[s.from] + v[s.to], ds[s.seg]);
+            if d > 0.0 && sum > 0.0 {
+                dsbar[s.seg] += 2.0 / sum;
+                let t = -2.0 * d / (sum * sum);
+                vbar[s.from] += t;
+                vbar[s.to] += t;
+            }
+        }
+        // the profile is the smaller of the passes (the forward one on a tie)
+        let (mut fbar, mut bbar) = (vec![0.0; n], vec![0.0; n]);
+        for j in 0..n {
+            if self.fwd.v[j] <= self.bwd.v[j] {
+                fbar[j] = vbar[j];
+            } else {
+                bbar[j] = vbar[j];
+            }
+        }
+        let mut kbar = vec![0.0; n];
+        self.fwd
+            .adjoint(fbar, &self.v_lim, kappa, ds, vehicle, &mut kbar, &mut dsbar);
+        self.bwd
+            .adjoint(bbar, &self.v_lim, kappa, ds, vehicle, &mut kbar, &mut dsbar);
+        (kbar, dsbar)
+    }
+}
+
+impl Pass {
+    fn empty(a_lim: f64) -> Pass {
+        Pass {
+            v: Vec::new(),
+            at_limit: Vec::new(),
+            steps: Vec::new(),
+            start: 0,
+            a_lim,
+        }
+    }
+}
+
+/// The line at the cost stations: curvature, speed `|T'|`, first and second derivatives.
+struct Sampled {
+    kappa: Vec<f64>,
+    speed: Vec<f64>,
+    d1: Vec<[f64; 2]>,
+    d2: Vec<[f64; 2]>,
+    /// `u_{j+1} − u_j` per segment (closed: the last wraps by the period).
+    du: Vec<f64>,
+    ds: Vec<f64>,
+}
+
+fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) -> Sampled {
+    let n = stations.len();
+    let mut out = Sampled {
+        kappa: Vec::with_capacity(n),
+        speed: Vec::with_capacity(n),
+        d1: Vec::with_capacity(n),
+        d2: Vec::with_capacity(n),
+        du: Vec::with_capacity(n),
+        ds: Vec::with_capacity(n),
+    };
+    for st in stations {
+        let (mut d1, mut d2) = ([0.0; 2], [0.0; 2]);
+        for r in 0..4 {
+            let c = ctrl[knots.ctrl_index(st.span, r)];
+            for k in 0..2 {
+                d1[k] += st.b[1][r] * c[k];
+                d2[k] += st.b[2][r] * c[k];
+            }
+        }
+        let sp = d1[0].hypot(d1[1]);
+        out.kappa
+            .push((d1[0] * d2[1] - d1[1] * d2[0]) / (sp * sp * sp));
+        out.speed.push(sp);
+        out.d1.push(d1);
+        out.d2.push(d2);
+    }
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    for j in 0..segs {
+        let next = (j + 1) % n;
+        let mut du = stations[next].u - stations[j].u;
+        if next == 0 {
+            du += knots.period();
+        }
+        out.du.push(du);
+        out.ds.push(0.5 * (out.speed[j] + out.speed[next]) * du);
+    }
+    out
+}
+
+/// The QSS lap time of the spline `(knots, ctrl)` on `stations`.
+pub fn lap_time(
+    stations: &[Station],
+    knots: &Knots,
+    ctrl: &[[f64; 2]],
+    ends: Ends,
+    vehicle: &Vehicle,
+) -> f64 {
+    let s = sample(stations, knots, ctrl, ends == Ends::Closed);
+    Qss::new(&s.kappa, &s.ds, ends, vehicle).lap_time_s
+}
+
+/// The lap time at a line and its gradient ([`gradient`]).
+#[derive(Debug, Clone)]
+pub struct LapGradient {
+    /// Lap time, s.
+    pub lap_time_s: f64,
+    /// `∂T/∂z` in the decision variables.
+    pub g: Vec<f64>,
+    /// Per station: `∂T/∂κ_j`, `κ_j` and the station's share of the length (half of each
+    /// adjacent segment), m.
+    pub dt_dkappa: Vec<f64>,
+    /// Curvature at each station, rad/m.
+    pub kappa: Vec<f64>,
+    /// Length per station, m.
+    pub ds_m: Vec<f64>,
+}
+
+impl LapGradient {
+    /// The weights of the weighted-curvature model of the lap time (FORMULATION.md §9):
+    /// `w_j κ_j² Δs_j` has the lap time's derivative in κ_j where `w_j = (∂T/∂κ_j) / (2 κ_j
+    /// Δs_j)` is positive; elsewhere (straights, and the few stations where tightening speeds
+    /// the lap) `w_j` is `floor` times the largest weight.
+    pub fn curvature_weights(&self, floor: f64) -> Vec<f64> {
+        let raw: Vec<f64> = (0..self.kappa.len())
+            .map(|j| {
+                let (k, d) = (self.kappa[j], self.ds_m[j]);
+                if k != 0.0 && d > 0.0 {
+                    self.dt_dkappa[j] / (2.0 * k * d)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let top = raw
+            .iter()
+            .copied()
+            .filter(|w| w.is_finite())
+            .fold(0.0f64, f64::max);
+        let min = floor * top;
+        raw.into_iter()
+            .map(|w| if w.is_finite() { w.max(min) } else { min })
+            .collect()
+    }
+}
+
+/// The QSS lap time and its gradient in the decision variables of `dof` (fixed control
+/// points have none).
+pub fn gradient(
+    stations: &[Station],
+    knots: &Knots,
+    ctrl: &[[f64; 2]],
+    dof: &Dof,
+    ends: Ends,
+    vehicle: &Vehicle,
+) -> LapGradient {
+    let s = sample(stations, knots, ctrl, ends == Ends::Closed);
+    let qss = Qss::new(&s.kappa, &s.ds, ends, vehicle);
+    let (kbar, dsbar) = qss.adjoint(&s.kappa, &s.ds, vehicle);
+    let n = stations.len();
+    let mut g = vec![0.0; dof.n_vars()];
+    for (j, st) in stations.iter().enumerate() {
+        // ∂T/∂σ_j through the two segments that share station j
+        let mut sbar = 0.0;
+        if let Some(&d) = dsbar.get(j) {
+            sbar += 0.5 * d * s.du[j];
+        }
+        let prev = if j == 0 { n.wrapping_sub(1) } else { j - 1 };
+        if (j > 0 || ends == Ends::Closed) && prev < dsbar.len() {
+            sbar += 0.5 * dsbar[prev] * s.du[prev];
+        }
+        let ([x1, y1], [x2, y2]) = (s.d1[j], s.d2[j]);
+        let (sp, k) = (s.speed[j], s.kappa[j]);
+        let d = sp * sp;
+        let d32 = 1.0 / (d * sp);
+        // ∂κ/∂(x', y', x'', y'') and ∂σ/∂(x', y')
+        let kx1 = y2 * d32 - 3.0 * k * x1 / d;
+        let ky1 = -x2 * d32 - 3.0 * k * y1 / d;
+        let kx2 = -y1 * d32;
+        let ky2 = x1 * d32;
+        let t1 = [
+            kbar[j] * kx1 + sbar * x1 / sp,
+            kbar[j] * ky1 + sbar * y1 / sp,
+        ];
+        let t2 = [kbar[j] * kx2, kbar[j] * ky2];
+        for r in 0..4 {
+            let i = knots.ctrl_index(st.span, r);
+            if !dof.is_free(i) {
+                continue;
+            }
+            let (cols, nc) = dof.cols(i);
+            for &(col, dir) in &cols[..nc] {
+                g[col] += (t1[0] * dir[0] + t1[1] * dir[1]) * st.b[1][r]
+                    + (t2[0] * dir[0] + t2[1] * dir[1]) * st.b[2][r];
+            }
+        }
+    }
+    let ds_m = (0..n)
+        .map(|j| {
+            let prev = if j == 0 { n.wrapping_sub(1) } else { j - 1 };
+            let mut d = 0.5 * s.ds.get(j).copied().unwrap_or(0.0);
+            if (j > 0 || ends == Ends::Closed) && prev < s.ds.len() {
+                d += 0.5 * s.ds[prev];
+            }
+            d
+        })
+        .collect();
+    LapGradient {
+        lap_time_s: qss.lap_time_s,
+        g,
+        dt_dkappa: kbar,
+        kappa: s.kappa,
+        ds_m,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::f64::consts::TAU;
+
+    use super::*;
+    use crate::vehicle::VehicleParams;
+    use crate::velocity::{closed_profile, open_profile};
+
+    fn vehicle(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
+        let mut p = VehicleParams::default();
+        f(&mut p);
+        Vehicle::new(p).unwrap()
+    }
+
+    /// Smoothly varying curvature with straights at `v_max`, corners of both signs and
+    /// combined braking and turning: every branch of the QSS occurs.
+    fn wavy(n: usize) -> (Vec<f64>, Vec<f64>) {
+        let kappa = (0..n)
+            .map(|j| {
+                let x = TAU * j as f64 / n as f64;
+                0.03 * (3.0 * x).sin().powi(5) + 0.004 * (7.0 * x).cos()
+            })
+            .collect();
+        let ds = (0..n)
+            .map(|j| 3.0 + 0.5 * (TAU * j as f64 / n as f64).sin())
+            .collect();
+        (kappa, ds)
+    }
+
+    fn stations_of(ds: &[f64], closed: bool) -> (Vec<f64>, f64) {
+        let n = if closed { ds.len() } else { ds.len() + 1 };
+        let mut s = Vec::with_capacity(n);
+        let mut acc = 0.0;
+        for j in 0..n {
+            s.push(acc);
+            if j < ds.len() {
+                acc += ds[j];
+            }
+        }
+        (s, acc)
+    }
+
+    #[test]
+    fn the_taped_profile_is_the_velocity_modules_profile() {
+        for car in [
+            Vehicle::default(),
+            vehicle(|p| p.traction = Traction::Diamond),
+            vehicle(|p| {
+                p.lat_left_mps2 = 20.0;
+                p.lat_right_mps2 = 9.0;
+            }),
+        ] {
+            let (kappa, ds) = wavy(900);
+            let (s, length) = stations_of(&ds, true);
+            let want = closed_profile(&s, &kappa, length, &car);
+            let got = Qss::new(&kappa, &ds, Ends::Closed, &car);
+            assert!((got.lap_time_s - want.lap_time_s).abs() < 1e-9 * want.lap_time_s);
+            for (a, b) in got.v_mps.iter().zip(&want.vx_mps) {
+                assert!((a - b).abs() < 1e-9);
+            }
+            let open_ds = &ds[..ds.len() - 1];
+            let (s, _) = stations_of(open_ds, false);
+            let want = open_profile(&s, &kappa, 30.0, Some(20.0), &car);
+            let ends = Ends::Open {
+                start_mps: 30.0,
+                end_mps: Some(20.0),
+            };
+            let got = Qss::new(&kappa, open_ds, ends, &car);
+            assert!((got.lap_time_s - want.lap_time_s).abs() < 1e-9 * want.lap_time_s);
+        }
+    }
+
+    /// Central differences of the lap time in each κ_j and Δs_j (every 7th), skipping the
+    /// few where a branch switches inside the difference: there the central differences at
+    /// `h` and `h/2` disagree. Returns how many partials were compared.
+    fn check_adjoint(kappa: &[f64], ds: &[f64], ends: Ends, car: &Vehicle) -> usize {
+        let qss = Qss::new(kappa, ds, ends, car);
+        let (kbar, dsbar) = qss.adjoint(kappa, ds, car);
+        let mut checked = 0;
+        let mut compare = |an: f64, t: &dyn Fn(f64) -> f64, h: f64, what: String| {
+            let central = |h: f64| (t(h) - t(-h)) / (2.0 * h);
+            let (fd, fd_half) = (central(h), central(0.5 * h));
+            if (fd - fd_half).abs() > 1e-4 * fd.abs() + 1e-9 {
+                return; // a branch switch within ±h
+            }
+            assert!(
+                (an - fd).abs() <= 1e-3 * fd.abs() + 1e-7,
+                "{what}: adjoint {an}, finite difference {fd}"
+            );
+            checked += 1;
+        };
+        for j in (0..kappa.len()).step_by(7) {
+            let t = |h: f64| {
+                let mut k = kappa.to_vec();
+                k[j] += h;
+                Qss::new(&k, ds, ends, car).lap_time_s
+            };
+            compare(kbar[j], &t, 1e-7, format!("κ_{j}"));
+        }
+        for j in (0..ds.len()).step_by(7) {
+            let t = |h: f64| {
+                let mut d = ds.to_vec();
+                d[j] += h;
+                Qss::new(kappa, &d, ends, car).lap_time_s
+            };
+            compare(dsbar[j], &t, 1e-5, format!("Δs_{j}"));
+        }
+        checked
+    }
+
+    #[test]
+    fn the_adjoint_matches_finite_differences_of_the_lap_time() {
+        let (kappa, ds) = wavy(900);
+        for car in [
+            Vehicle::default(),
+            vehicle(|p| p.traction = Traction::Diamond),
+            vehicle(|p| {
+                p.lat_left_mps2 = 20.0;
+                p.lat_right_mps2 = 9.0;
+            }),
+        ] {
+            let checked = check_adjoint(&kappa, &ds, Ends::Closed, &car);
+            assert!(checked > 180, "only {checked} partials away from switches");
+            let ends = Ends::Open {
+                start_mps: 25.0,
+                end_mps: Some(15.0),
+            };
+            let checked = check_adjoint(&kappa, &ds[..ds.len() - 1], ends, &car);
+            assert!(checked > 180, "only {checked} partials away from switches");
+        }
+    }
+
+    #[test]
+    fn the_adjoint_sees_both_speed_limited_and_acceleration_limited_stations() {
+        // the sign at the bottleneck: tightening the slowest apex slows the lap
+        let (kappa, ds) = wavy(900);
+        let car = Vehicle::default();
+        let qss = Qss::new(&kappa, &ds, Ends::Closed, &car);
+        let (kbar, dsbar) = qss.adjoint(&kappa, &ds, &car);
+        assert!(dsbar.iter().sum::<f64>() > 0.0);
+        let apex = (0..kappa.len())
+            .min_by(|&a, &b| qss.v_lim[a].total_cmp(&qss.v_lim[b]))
+            .unwrap();
+        assert!(kbar[apex] * kappa[apex].signum() > 0.0);
+    }
+}
