@@ -3,6 +3,10 @@
 //! curvature method), the 2.0 m car, our dense-check violation and TUM's closest approach to
 //! an edge. `cargo run --release --example peer_table [-- --control-points N | --control-spacing-m M]`
 //!
+//! With `--lap-time`, the lap-time objective's table instead: our curvature line, our
+//! lap-time line and TUM's line through the same evaluation, the gains, the lap-time run's
+//! QPs and milliseconds (the median of `--repeat N` runs, default 1).
+//!
 //! Reads `RACELINE_TRACKS` (default `../shared/tracks`) and `RACELINE_PEER` (default
 //! `../shared/peer`).
 
@@ -21,9 +25,16 @@ fn dir(var: &str, sub: &str) -> PathBuf {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut options = OptionsParams::default();
+    let (mut lap_time, mut repeat) = (false, 1usize);
     let mut i = 0;
     while i < args.len() {
         match args[i].as_str() {
+            "--lap-time" => {
+                lap_time = true;
+                i += 1;
+                continue;
+            }
+            "--repeat" => repeat = args[i + 1].parse().expect("a count"),
             "--control-points" => {
                 options.control_points = Some(args[i + 1].parse().expect("a count"))
             }
@@ -49,6 +60,10 @@ fn main() {
         })
         .collect();
     names.sort();
+    if lap_time {
+        lap_time_table(&names, &tracks, &peer, &options, repeat);
+        return;
+    }
     println!("| track | S | lap ours (s) | lap TUM (s) | Δ lap | ∫κ² ours | ∫κ² TUM | Δ ∫κ² | our max violation (m) | TUM min edge distance (m) |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut worst_lap, mut worst_k2) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
@@ -93,5 +108,68 @@ fn main() {
         "\nworst: lap {:+.2}%, ∫κ² {:+.2}%",
         worst_lap * 100.0,
         worst_k2 * 100.0
+    );
+}
+
+/// The lap-time objective against our curvature line and TUM's, per track.
+fn lap_time_table(
+    names: &[String],
+    tracks: &std::path::Path,
+    peer: &std::path::Path,
+    options: &Options,
+    repeat: usize,
+) {
+    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | QPs | lap_time ms | curvature ms | max violation (m) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let (mut gains, mut worst) = (Vec::new(), f64::INFINITY);
+    let mut lap_params = options.params().clone();
+    lap_params.objective = raceline::options::Objective::LapTime;
+    let lap_options = Options::new(lap_params).expect("valid options");
+    for name in names {
+        let track =
+            Track::from_csv(&std::fs::read_to_string(tracks.join(format!("{name}.csv"))).unwrap())
+                .unwrap();
+        let run = |options: &Options| {
+            let p = Problem {
+                track: track.clone(),
+                vehicle: Vehicle::default(),
+                options: options.clone(),
+            };
+            let mut ms = Vec::new();
+            let mut last = None;
+            for _ in 0..repeat.max(1) {
+                let sol = optimize(&p).expect("an optimized line");
+                ms.push(sol.timings_ms.total);
+                last = Some(sol);
+            }
+            ms.sort_by(f64::total_cmp);
+            (last.unwrap(), ms[ms.len() / 2])
+        };
+        let (curv, curv_ms) = run(options);
+        let (lap, lap_ms) = run(&lap_options);
+        let line =
+            Line::from_csv(&std::fs::read_to_string(peer.join(name).join("iqp.csv")).unwrap())
+                .unwrap();
+        let tum = evaluate(&line, Some(&track), &Vehicle::default(), 3.0)
+            .unwrap()
+            .metrics
+            .lap_time_s;
+        let (t_c, t_l) = (curv.metrics.lap_time_s, lap.metrics.lap_time_s);
+        let (g_c, g_t) = (1.0 - t_l / t_c, 1.0 - t_l / tum);
+        gains.push(g_t);
+        worst = worst.min(g_t.min(g_c));
+        println!(
+            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
+            g_c * 100.0,
+            g_t * 100.0,
+            lap.solver.qp_count,
+            lap.max_track_limit_violation_m,
+        );
+    }
+    let mean = gains.iter().sum::<f64>() / gains.len().max(1) as f64;
+    println!(
+        "\nmean gain vs TUM {:.2}%, worst gain (vs either) {:.2}%",
+        mean * 100.0,
+        worst * 100.0
     );
 }

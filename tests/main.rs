@@ -43,6 +43,7 @@ mod it {
     pub mod fuzz;
     #[cfg(feature = "service")]
     pub mod harness;
+    pub mod lap_time;
     #[cfg(all(feature = "cli", feature = "service"))]
     pub mod hostile;
     pub mod loop_dense_check;

@@ -1,0 +1,259 @@
+//! The lap-time objective (issue 10): its gradient against finite differences of the true
+//! QSS lap time, and every feature of the curvature objective under it (sections, custom
+//! limits, an initial spline, open tracks, both traction models, asymmetric lateral limits).
+
+use raceline::clock::Clock;
+use raceline::demo::demo_track;
+use raceline::laptime::{self, Ends};
+use raceline::options::{LimitOverride, Objective, Section};
+use raceline::qp::Dof;
+use raceline::reference;
+use raceline::solution::{Solution, SolverStatus};
+use raceline::vehicle::{Traction, VehicleParams};
+use raceline::{optimize, Options, OptionsParams, Problem, Track, Vehicle};
+
+fn lap_time_options(f: impl FnOnce(&mut OptionsParams)) -> OptionsParams {
+    let mut o = OptionsParams {
+        objective: Objective::LapTime,
+        ..Default::default()
+    };
+    f(&mut o);
+    o
+}
+
+fn solve(track: &Track, vehicle: &Vehicle, options: OptionsParams) -> Solution {
+    optimize(&Problem {
+        track: track.clone(),
+        vehicle: vehicle.clone(),
+        options: Options::new(options).unwrap(),
+    })
+    .unwrap()
+}
+
+/// Both objectives on `track`: (curvature, lap time).
+fn both(
+    track: &Track,
+    vehicle: &Vehicle,
+    f: impl Fn(&mut OptionsParams),
+) -> (Solution, Solution) {
+    let mut curvature = OptionsParams::default();
+    f(&mut curvature);
+    (
+        solve(track, vehicle, curvature),
+        solve(track, vehicle, lap_time_options(f)),
+    )
+}
+
+/// A finished lap-time line: faster than the curvature line, inside the limits on the dense
+/// check (1 cm), its report naming the objective with a lap-time history that ends below its
+/// start (a repair step may lengthen the lap on the way).
+fn assert_faster_and_inside(label: &str, curvature: &Solution, lap: &Solution) {
+    assert!(
+        lap.metrics.lap_time_s < curvature.metrics.lap_time_s,
+        "{label}: lap time {} s against the curvature line's {} s",
+        lap.metrics.lap_time_s,
+        curvature.metrics.lap_time_s
+    );
+    assert!(
+        lap.max_track_limit_violation_m <= 0.01,
+        "{label}: {} m outside",
+        lap.max_track_limit_violation_m
+    );
+    assert_eq!(lap.solver.objective, Objective::LapTime);
+    assert_eq!(curvature.solver.objective, Objective::Curvature);
+    assert!(curvature.solver.lap_time_history_s.is_empty());
+    let h = &lap.solver.lap_time_history_s;
+    assert!(h.len() >= 2 && h.last() < h.first(), "{label}: history {h:?}");
+    assert!(
+        lap.solver.qp_count > curvature.solver.qp_count,
+        "{label}: the lap-time QPs come after the curvature ones"
+    );
+}
+
+fn vehicle(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
+    let mut p = VehicleParams::default();
+    f(&mut p);
+    Vehicle::new(p).unwrap()
+}
+
+/// Central differences of the true QSS lap time in every `stride`-th decision variable (a
+/// control point moved along its normal) against the adjoint gradient; a variable whose
+/// central differences at `h` and `h/2` disagree has a branch switch within ±h and is
+/// skipped. Returns how many were compared.
+fn check_gradient(track: &Track, vehicle: &Vehicle, stride: usize) -> usize {
+    let options = Options::default();
+    let base = reference::build(track, &options, &Clock::new(None)).unwrap();
+    let (knots, c0) = (&base.spline.knots, &base.spline.ctrl);
+    let dof = Dof::normal(
+        (0..c0.len())
+            .map(|i| base.spline.eval(knots.greville(i)).normal())
+            .collect(),
+    );
+    let grad = laptime::gradient(&base.stations, knots, c0, &dof, Ends::Closed, vehicle);
+    let t_at = |i: usize, h: f64| {
+        let mut z = vec![0.0; dof.n_vars()];
+        z[i] = h;
+        laptime::lap_time(&base.stations, knots, &dof.apply(c0, &z), Ends::Closed, vehicle)
+    };
+    let mut compared = 0;
+    for i in (0..dof.n_vars()).step_by(stride) {
+        let central = |h: f64| (t_at(i, h) - t_at(i, -h)) / (2.0 * h);
+        let (fd, fd_half) = (central(1e-4), central(5e-5));
+        if (fd - fd_half).abs() > 1e-3 * fd.abs() + 1e-7 {
+            continue;
+        }
+        assert!(
+            (grad.g[i] - fd).abs() <= 2e-3 * fd.abs() + 1e-6,
+            "variable {i}: adjoint {}, finite difference {fd}",
+            grad.g[i]
+        );
+        compared += 1;
+    }
+    assert!(
+        (grad.lap_time_s - t_at(0, 0.0)).abs() < 1e-12,
+        "the gradient's lap time is the lap time"
+    );
+    compared
+}
+
+#[test]
+fn the_lap_time_gradient_matches_finite_differences_on_a_constructed_track() {
+    let track = super::fixtures::rounded_square(400.0, 40.0, 6.0, 6.0, 5.0);
+    let n = check_gradient(&track, &Vehicle::default(), 1);
+    assert!(n >= 20, "only {n} variables away from branch switches");
+    let n = check_gradient(&demo_track(), &Vehicle::default(), 3);
+    assert!(n >= 20, "only {n} variables away from branch switches");
+}
+
+#[test]
+fn the_lap_time_gradient_matches_finite_differences_on_a_real_circuit() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let monza = super::fixtures::load(&dir.join("Monza.csv"));
+    let n = check_gradient(&monza, &Vehicle::default(), 5);
+    assert!(n >= 20, "only {n} variables away from branch switches");
+    let diamond = vehicle(|p| p.traction = Traction::Diamond);
+    let n = check_gradient(&monza, &diamond, 7);
+    assert!(n >= 15, "only {n} variables away from branch switches");
+}
+
+#[test]
+fn the_lap_time_line_is_faster_than_the_curvature_line_and_inside() {
+    let (curvature, lap) = both(&demo_track(), &Vehicle::default(), |_| {});
+    assert_faster_and_inside("demo", &curvature, &lap);
+    assert!(matches!(
+        lap.solver.status,
+        SolverStatus::Converged | SolverStatus::NoDescent | SolverStatus::MaxIterations
+    ));
+    // it gives up curvature for lap time
+    assert!(lap.metrics.kappa_sq_integral > curvature.metrics.kappa_sq_integral);
+}
+
+#[test]
+fn the_lap_time_line_is_faster_under_both_traction_models_and_asymmetric_limits() {
+    for (label, car) in [
+        ("diamond", vehicle(|p| p.traction = Traction::Diamond)),
+        (
+            "asymmetric",
+            vehicle(|p| {
+                p.lat_left_mps2 = 18.0;
+                p.lat_right_mps2 = 11.0;
+            }),
+        ),
+    ] {
+        let (curvature, lap) = both(&demo_track(), &car, |_| {});
+        assert_faster_and_inside(label, &curvature, &lap);
+    }
+}
+
+const SECTION: Section = Section {
+    s_start_m: 2300.0,
+    s_end_m: 2800.0,
+};
+
+#[test]
+fn a_lap_time_section_run_moves_only_its_control_points() {
+    let track = demo_track();
+    let options = lap_time_options(|o| o.section = Some(SECTION));
+    let base = reference::build(
+        &track,
+        &Options::new(options.clone()).unwrap(),
+        &Clock::new(None),
+    )
+    .unwrap();
+    let free = base.free_in(&SECTION);
+    let (curvature, lap) = both(&track, &Vehicle::default(), |o| o.section = Some(SECTION));
+    assert_faster_and_inside("section", &curvature, &lap);
+    for (i, (c, c0)) in lap
+        .spline
+        .control_points
+        .iter()
+        .zip(&base.spline.ctrl)
+        .enumerate()
+    {
+        if !free[i] {
+            assert_eq!(
+                (c[0].to_bits(), c[1].to_bits()),
+                (c0[0].to_bits(), c0[1].to_bits()),
+                "control point {i} moved"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_lap_time_line_keeps_custom_limits_and_starts_from_an_initial_spline() {
+    let track = demo_track();
+    let limit = LimitOverride {
+        s_start_m: 2300.0,
+        s_end_m: 2800.0,
+        left_m: 1.0,
+        right_m: -1.0,
+    };
+    let (curvature, lap) = both(&track, &Vehicle::default(), |o| o.limits = vec![limit]);
+    assert_faster_and_inside("limits", &curvature, &lap);
+    assert!(lap.max_custom_limit_violation_m.unwrap() <= 0.01);
+
+    // from yesterday's curvature line, as the initial spline
+    let (_, again) = both(&track, &Vehicle::default(), |o| {
+        o.initial_spline = Some(curvature.spline.clone())
+    });
+    assert!(again.metrics.lap_time_s < curvature.metrics.lap_time_s);
+    assert!(again.max_track_limit_violation_m <= 0.01);
+}
+
+#[test]
+fn an_open_segment_under_lap_time_keeps_its_ends_and_speeds() {
+    let demo = demo_track();
+    let cut = Track::new_open(demo.points()[150..450].to_vec()).unwrap();
+    let (curvature, lap) = both(&cut, &Vehicle::default(), |o| {
+        o.start_speed_mps = Some(40.0);
+        o.end_speed_mps = Some(30.0);
+    });
+    assert_faster_and_inside("open", &curvature, &lap);
+    let n = lap.path.x_m.len() - 1;
+    let (first, last) = (cut.points()[0], *cut.points().last().unwrap());
+    assert!((lap.path.x_m[0] - first.x_m).abs() < 1e-9 && (lap.path.y_m[0] - first.y_m).abs() < 1e-9);
+    assert!((lap.path.x_m[n] - last.x_m).abs() < 1e-9 && (lap.path.y_m[n] - last.y_m).abs() < 1e-9);
+    assert!((lap.path.vx_mps[0] - 40.0).abs() < 1e-9 && lap.path.vx_mps[n] <= 30.0 + 1e-9);
+}
+
+#[test]
+fn on_real_circuits_the_lap_time_line_beats_the_curvature_line() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    for name in ["Norisring", "Spielberg"] {
+        let track = super::fixtures::load(&dir.join(format!("{name}.csv")));
+        let (curvature, lap) = both(&track, &Vehicle::default(), |_| {});
+        assert_faster_and_inside(name, &curvature, &lap);
+        // by a margin a racer sees: at least 0.3% of the lap
+        assert!(
+            lap.metrics.lap_time_s < curvature.metrics.lap_time_s * (1.0 - 3e-3),
+            "{name}: {} → {}",
+            curvature.metrics.lap_time_s,
+            lap.metrics.lap_time_s
+        );
+    }
+}
