@@ -7,9 +7,12 @@
 //! - longitudinal acceleration left over by the lateral load, for a limit `a_x,lim`:
 //!   ellipse `a_x,avail = a_x,lim · sqrt(max(0, 1 − (v² |κ| / a_y,lim)²))`, diamond
 //!   `a_x,avail = a_x,lim · max(0, 1 − v² |κ| / a_y,lim)`;
-//! - forward pass `v_{j+1} = min(v_lim,{j+1}, sqrt(v_j² + 2 a_acc,avail(v_j, κ_j) Δs_j))`,
-//!   backward pass `v_{j−1} = min(v_lim,{j−1}, sqrt(v_j² + 2 a_brake,avail(v_j, κ_j) Δs_{j−1}))`,
-//!   and the profile is the pointwise minimum of both;
+//! - forward pass `v_{j+1} = min(v_lim,{j+1}, sqrt(w))` with `w` from the trapezoidal rule
+//!   on `v²`: `w = v_j² + Δs_j (a_acc,avail(v_j, κ_j) + a_acc,avail(sqrt(w), κ_{j+1}))`,
+//!   solved in closed form; backward pass the same from `j` to `j − 1` over `Δs_{j−1}` with
+//!   `a_brake`; the profile is the pointwise minimum of both. (FORMULATION.md §7 writes the
+//!   explicit rule `v_j² + 2 a_avail(v_j, κ_j) Δs_j`, which is first order in the station
+//!   spacing and ~0.5% slow at 3 m; see [`reachable_mps`].)
 //! - `a_x,j = (v_{j+1}² − v_j²) / (2 Δs_j)`, segment time `Δt_j = 2 Δs_j / (v_j + v_{j+1})`
 //!   (exact for constant acceleration), lap time `Σ Δt_j`.
 //!
@@ -183,8 +186,8 @@ pub fn open_profile(
 }
 
 /// One pass of the QSS recurrence over `steps` = (from, to, Δs):
-/// `v[to] = min(v[to], sqrt(v[from]² + 2 a_avail(v[from], κ_from) Δs))`, where `v` holds the
-/// speed limits on entry (and the start speed at the first `from`).
+/// `v[to] = min(v[to], step_speed(...))`, where `v` holds the speed limits on entry (and the
+/// start speed at the first `from`).
 fn sweep(
     v: &mut [f64],
     kappa_radpm: &[f64],
@@ -193,10 +196,56 @@ fn sweep(
     vehicle: &Vehicle,
 ) {
     for (from, to, ds) in steps {
-        let a = available_long_accel_mps2(a_x_lim_mps2, v[from], kappa_radpm[from], vehicle);
-        let reachable = (v[from] * v[from] + 2.0 * a * ds.max(0.0)).sqrt();
+        let reachable = reachable_mps(
+            v[from],
+            kappa_radpm[from],
+            kappa_radpm[to],
+            ds.max(0.0),
+            a_x_lim_mps2,
+            vehicle,
+        );
         v[to] = v[to].min(reachable);
     }
+}
+
+/// The speed reachable over `ds` from `v_from` at curvature `k_from` to a station of curvature
+/// `k_to`, by the trapezoidal rule on `w = v²`, `dw/ds = 2 a_avail(w, κ)`:
+/// `w_to = w_from + Δs (a_avail(w_from, κ_from) + a_avail(w_to, κ_to))`, solved in closed form
+/// (a quadratic for the ellipse, linear for the diamond). The explicit rule
+/// `w_to = w_from + 2 Δs a_avail(w_from, κ_from)` is first order: leaving an apex at its
+/// lateral limit it has no acceleration for a whole step, and on a circuit at 3 m stations it
+/// scored laps ~0.5% slower than the converged profile (docs/evaluate-fidelity.md).
+fn reachable_mps(
+    v_from: f64,
+    k_from: f64,
+    k_to: f64,
+    ds: f64,
+    a_x_lim_mps2: f64,
+    vehicle: &Vehicle,
+) -> f64 {
+    let c = v_from * v_from + ds * available_long_accel_mps2(a_x_lim_mps2, v_from, k_from, vehicle);
+    let d = ds * a_x_lim_mps2;
+    // the lateral load at `to` is w k: k = |κ_to| / a_y,lim(κ_to)
+    let k = k_to.abs() / vehicle.lat_limit_mps2(k_to);
+    let w = if k == 0.0 {
+        c + d
+    } else if c * k >= 1.0 {
+        // at or past the lateral limit of `to` on `from`'s share alone: `to` adds nothing
+        // (a_avail = 0 there) and its speed limit caps the result
+        c
+    } else {
+        match vehicle.params().traction {
+            // w − c = d sqrt(1 − k²w²), w ≥ c: the larger root of
+            // (1 + d²k²) w² − 2cw + c² − d² = 0
+            Traction::Ellipse => {
+                let dk2 = d * d * k * k;
+                (c + d * (1.0 + dk2 - k * k * c * c).max(0.0).sqrt()) / (1.0 + dk2)
+            }
+            // w − c = d (1 − kw)
+            Traction::Diamond => (c + d) / (1.0 + d * k),
+        }
+    };
+    w.max(0.0).sqrt()
 }
 
 /// `a_x` and the summed time over `segments` = (from, to) with `Δs = ds[from]`:
@@ -418,6 +467,35 @@ mod tests {
             "cannot brake from 100 m/s in 80 m at 20 m/s²"
         );
         assert!(profile.ax_mps2.iter().all(|&a| a >= -20.0 - 1e-9));
+    }
+
+    /// The closed form solves the trapezoidal rule it stands for, `w − c = Δs a_avail(w, κ_to)`
+    /// with `c = v² + Δs a_avail(v, κ_from)`, for both traction models, and is capped by
+    /// nothing but that equation (the passes cap it by the speed limit).
+    #[test]
+    fn a_step_solves_the_trapezoidal_rule_for_both_traction_models() {
+        for car in [
+            Vehicle::default(),
+            vehicle(|p| p.traction = Traction::Diamond),
+        ] {
+            for (v, k_from, k_to, ds) in [
+                (20.0, 1.0 / 30.0, 1.0 / 40.0, 3.0),
+                (15.0, 1.0 / 15.0, -1.0 / 60.0, 1.5),
+                (40.0, 0.0, 0.004, 3.0),
+                (60.0, 0.001, 0.0, 5.0),
+            ] {
+                let a = 10.0;
+                let w = reachable_mps(v, k_from, k_to, ds, a, &car).powi(2);
+                let c = v * v + ds * available_long_accel_mps2(a, v, k_from, &car);
+                let rhs = ds * available_long_accel_mps2(a, w.sqrt(), k_to, &car);
+                assert!(
+                    close(w - c, rhs, 1e-9),
+                    "{v} {k_from} {k_to}: {} vs {rhs}",
+                    w - c
+                );
+                assert!(w > c);
+            }
+        }
     }
 
     #[test]
