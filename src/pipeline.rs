@@ -21,8 +21,8 @@ use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
 use crate::reference::{self, Reference};
 use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SplineDoc, Timings};
 use crate::spline::arclength::ArcTable;
-use crate::spline::fit::{chord_params, fit_spline};
-use crate::spline::{Knots, PolySpline, Spline};
+use crate::spline::fit::interpolating_spline;
+use crate::spline::{PolySpline, Spline};
 use crate::track::{Line, Track};
 use crate::vehicle::Vehicle;
 use crate::velocity;
@@ -668,12 +668,7 @@ fn evaluate_line(
     step_m: f64,
     clock: &Clock,
 ) -> Result<Evaluation> {
-    let pts = line.points();
-    let (u, period) = chord_params(pts);
-    let mut knots = u.clone();
-    knots.push(period);
-    let spline =
-        fit_spline(Knots::new(knots), &u, pts, 0.0).map_err(|e| Error::invalid("line", e.0))?;
+    let spline = interpolating_spline(line.points()).map_err(|e| Error::invalid("line", e.0))?;
     evaluate_built(&spline, track, vehicle, step_m, clock)
 }
 

@@ -38,6 +38,7 @@ mod it {
     #[cfg(feature = "service")]
     pub mod contract;
     pub mod features;
+    pub mod fidelity;
     pub mod fixtures;
     #[cfg(feature = "service")]
     pub mod fuzz;

@@ -156,6 +156,56 @@ pub fn chord_params(points: &[[f64; 2]]) -> (Vec<f64>, f64) {
     (u, acc)
 }
 
+/// The periodic interpolating cubic spline of a closed line's points, as `evaluate` scores a
+/// foreign line: knots at the chord-length parameters of the points *and* of a midpoint
+/// between each pair, placed by the degree-5 Lagrange interpolant through the six nearest
+/// points (in the same parameter).
+///
+/// A cubic spline with knots at its data has second derivatives `f″ − h²/12 f⁗` at the
+/// knots (and `+ h²/24 f⁗` mid-span), so through points every 3 m it overshoots the peak
+/// curvature of a hairpin by ~1–2%, and stations that fall on the points (a 3 m step on a
+/// 3 m line) see all of it. The midpoints halve `h`, quartering that error; their own
+/// error, `O(h⁶)`, is far below it.
+pub fn interpolating_spline(points: &[[f64; 2]]) -> Result<Spline, FitError> {
+    let n = points.len();
+    let (u, period) = chord_params(points);
+    let (mut params, mut pts) = (Vec::with_capacity(2 * n), Vec::with_capacity(2 * n));
+    for i in 0..n {
+        params.push(u[i]);
+        pts.push(points[i]);
+        if n < 6 {
+            continue;
+        }
+        let next = if i + 1 < n { u[i + 1] } else { period };
+        let at = 0.5 * (u[i] + next);
+        // nodes i−2 ..= i+3, their parameters unwrapped around `at`
+        let nodes: Vec<(f64, [f64; 2])> = (0..6)
+            .map(|k| {
+                let j = (i + n + k) as isize - 2;
+                let wraps = j.div_euclid(n as isize) - 1;
+                let j = j.rem_euclid(n as isize) as usize;
+                (u[j] + wraps as f64 * period, points[j])
+            })
+            .collect();
+        let mut p = [0.0; 2];
+        for (a, &(ua, pa)) in nodes.iter().enumerate() {
+            let w: f64 = nodes
+                .iter()
+                .enumerate()
+                .filter(|&(b, _)| b != a)
+                .map(|(_, &(ub, _))| (at - ub) / (ua - ub))
+                .product();
+            p[0] += w * pa[0];
+            p[1] += w * pa[1];
+        }
+        params.push(at);
+        pts.push(p);
+    }
+    let mut knots = params.clone();
+    knots.push(period);
+    fit_spline(Knots::new(knots), &params, &pts, 0.0)
+}
+
 /// `count` uniform knots over `[0, period]`.
 pub fn uniform_knots(count: usize, period: f64) -> Knots {
     Knots::new(

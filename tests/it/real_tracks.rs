@@ -74,25 +74,46 @@ fn peer_json(dir: &Path, name: &str) -> serde_json::Value {
         .unwrap()
 }
 
-/// Our QSS reproduces TUM's lap time on TUM's own line (the peer README's 0.5%): the
-/// comparison below is fair.
+/// Our evaluation of TUM's own line against TUM's QSS of it (`peer.json`), on every circuit:
+/// faster on each, since TUM's recursion is the explicit rule that our trapezoidal one
+/// replaced (0.5% slow at 3 m stations), by at most 0.65%; Norisring by at most 1.0%, where
+/// TUM's own spline puts 0.080 rad/m on a hairpin whose points bend at 0.070
+/// (docs/evaluate-fidelity.md).
 #[test]
-fn our_qss_reproduces_tums_lap_time_on_tums_line() {
+fn our_qss_of_tums_line_is_a_little_faster_than_tums_own_on_every_circuit() {
     let (Some(peer), Some(_)) = (peer_dir(), tracks_dir()) else {
         return;
     };
-    for name in ["Monza", "Spa", "Budapest", "Suzuka"] {
+    let mut names: Vec<String> = std::fs::read_dir(&peer)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            p.join("iqp.csv")
+                .is_file()
+                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
+        })
+        .collect();
+    names.sort();
+    assert!(
+        names.len() >= 20,
+        "expected the 20 circuits, found {}",
+        names.len()
+    );
+    for name in names {
         let line =
-            Line::from_csv(&std::fs::read_to_string(peer.join(name).join("iqp.csv")).unwrap())
+            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
                 .unwrap();
         let ev = evaluate(&line, None, &Vehicle::default(), 3.0).unwrap();
-        let theirs = peer_json(&peer, name)["standard"]["iqp"]["lap_time_s"]
+        let theirs = peer_json(&peer, &name)["standard"]["iqp"]["lap_time_s"]
             .as_f64()
             .unwrap();
+        let bound = if name == "Norisring" { 1.0e-2 } else { 6.5e-3 };
+        let r = rel(ev.metrics.lap_time_s, theirs);
         assert!(
-            rel(ev.metrics.lap_time_s, theirs).abs() < 5e-3,
-            "{name}: {} vs TUM's {theirs}",
-            ev.metrics.lap_time_s
+            r < 0.0 && r > -bound,
+            "{name}: {} vs TUM's {theirs} ({:+.3}%)",
+            ev.metrics.lap_time_s,
+            100.0 * r
         );
     }
 }
