@@ -9,7 +9,9 @@
 //! bottleneck on a closed line, and `T = Σ 2 Δs_j / (v_j + v_{j+1})`.
 //!
 //! Every speed is the active branch of a `min`: its own limit `v_lim(κ_j)`, or the pass's
-//! recursion `f_{j+1} = sqrt(f_j² + 2 a(f_j, κ_j) Δs_j)`. [`Qss`] records which branch each
+//! recursion, the trapezoidal rule on `w = v²` of [`crate::velocity`]:
+//! `w_{j+1} = w_j + Δs_j (a(f_j, κ_j) + a(f_{j+1}, κ_{j+1}))`, whose partials come from the
+//! implicit function theorem on that equation. [`Qss`] records which branch each
 //! station took; [`Qss::adjoint`] holds those choices (and the bottleneck) and accumulates
 //! `∂T/∂κ_j` and `∂T/∂Δs_j` backwards through both passes in O(M). [`gradient`] chains them
 //! through the spline derivatives to the decision variables. The result is the exact
@@ -19,7 +21,7 @@
 use crate::qp::{Dof, Station};
 use crate::spline::Knots;
 use crate::vehicle::{Traction, Vehicle};
-use crate::velocity::speed_limit_mps;
+use crate::velocity::{reachable_mps, speed_limit_mps};
 
 /// How the velocity profile treats the ends of a line.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -122,6 +124,72 @@ fn avail(a_lim: f64, f: f64, k: f64, own_limit: bool, vehicle: &Vehicle) -> (f64
     (a, da_dr * dr_df, da_dr * dr_dk)
 }
 
+/// Partials of one pass step's speed `r = sqrt(w)` (see [`step_partials`]).
+struct StepPartials {
+    from: f64,
+    k_from: f64,
+    k_to: f64,
+    ds: f64,
+}
+
+/// The partials of the step from speed `f` to `r` (the speed the step reached, the
+/// trapezoidal rule's `sqrt(w)` with `w − c = d·g(k w)`, `c = f² + Δs a(f, κ_from)`,
+/// `d = Δs a_lim`, `k = |κ_to| / a_y,lim(κ_to)`, and `g(x) = sqrt(1 − x²)` (ellipse) or
+/// `1 − x` (diamond)) in `f`, both curvatures and `Δs`, by the implicit function theorem;
+/// `own` as in [`avail`].
+fn step_partials(
+    f: f64,
+    r: f64,
+    (k_from, k_to): (f64, f64),
+    ds: f64,
+    a_lim: f64,
+    own: bool,
+    vehicle: &Vehicle,
+) -> StepPartials {
+    let zero = StepPartials {
+        from: 0.0,
+        k_from: 0.0,
+        k_to: 0.0,
+        ds: 0.0,
+    };
+    if r <= 0.0 {
+        return zero;
+    }
+    let (a_f, da_df, da_dkf) = avail(a_lim, f, k_from, own, vehicle);
+    let c = f * f + ds * a_f;
+    let d = ds * a_lim;
+    let ay = vehicle.lat_limit_mps2(k_to);
+    let k = k_to.abs() / ay;
+    let dk_dkt = k_to.signum() / ay;
+    let w = r * r;
+    // dw/dc, dw/dd, dw/dk
+    let (wc, wd, wk) = if k == 0.0 {
+        (1.0, 1.0, 0.0)
+    } else if c * k >= 1.0 {
+        (1.0, 0.0, 0.0)
+    } else {
+        match vehicle.params().traction {
+            Traction::Ellipse => {
+                let q = 1.0 - k * k * w * w;
+                let sq = q.max(ELLIPSE_FLOOR).sqrt();
+                let fw = 1.0 + d * k * k * w / sq;
+                (1.0 / fw, q.max(0.0).sqrt() / fw, -(d * k * w * w / sq) / fw)
+            }
+            Traction::Diamond => {
+                let fw = 1.0 + d * k;
+                (1.0 / fw, (1.0 - k * w) / fw, -d * w / fw)
+            }
+        }
+    };
+    let half = 0.5 / r;
+    StepPartials {
+        from: half * wc * (2.0 * f + ds * da_df),
+        k_from: half * wc * ds * da_dkf,
+        k_to: half * wk * dk_dkt,
+        ds: half * (wc * a_f + wd * a_lim),
+    }
+}
+
 /// `dv_lim/dκ`: `−v_lim / (2κ)` below `v_max`, 0 at it.
 fn dlimit(k: f64, v_lim: f64, vehicle: &Vehicle) -> f64 {
     if k != 0.0 && v_lim < vehicle.params().v_max_mps {
@@ -154,10 +222,14 @@ impl Pass {
             at_limit[s] = false;
         }
         for st in &steps {
-            let f = v[st.from];
-            let own = at_limit[st.from] && lateral_limited(v_lim[st.from], vehicle);
-            let (a, _, _) = avail(a_lim, f, kappa[st.from], own, vehicle);
-            let reach = (f * f + 2.0 * a * ds[st.seg].max(0.0)).sqrt();
+            let reach = reachable_mps(
+                v[st.from],
+                kappa[st.from],
+                kappa[st.to],
+                ds[st.seg].max(0.0),
+                a_lim,
+                vehicle,
+            );
             if reach < v[st.to] {
                 v[st.to] = reach;
                 at_limit[st.to] = false;
@@ -180,8 +252,7 @@ impl Pass {
         kappa: &[f64],
         ds: &[f64],
         vehicle: &Vehicle,
-        kbar: &mut [f64],
-        dsbar: &mut [f64],
+        (kbar, dsbar): (&mut [f64], &mut [f64]),
     ) {
         for st in self.steps.iter().rev() {
             let g = vbar[st.to];
@@ -192,18 +263,21 @@ impl Pass {
                 kbar[st.to] += g * dlimit(kappa[st.to], v_lim[st.to], vehicle);
                 continue;
             }
-            let f = self.v[st.from];
             let own = self.at_limit[st.from] && lateral_limited(v_lim[st.from], vehicle);
-            let (a, da_df, da_dk) = avail(self.a_lim, f, kappa[st.from], own, vehicle);
-            let d = ds[st.seg].max(0.0);
-            let r = self.v[st.to];
-            if r <= 0.0 {
-                continue;
-            }
-            vbar[st.from] += g * (f + d * da_df) / r;
-            kbar[st.from] += g * d * da_dk / r;
+            let p = step_partials(
+                self.v[st.from],
+                self.v[st.to],
+                (kappa[st.from], kappa[st.to]),
+                ds[st.seg].max(0.0),
+                self.a_lim,
+                own,
+                vehicle,
+            );
+            vbar[st.from] += g * p.from;
+            kbar[st.from] += g * p.k_from;
+            kbar[st.to] += g * p.k_to;
             if ds[st.seg] > 0.0 {
-                dsbar[st.seg] += g * a / r;
+                dsbar[st.seg] += g * p.ds;
             }
         }
         let s = self.start;
@@ -362,10 +436,22 @@ impl Qss {
             }
         }
         let mut kbar = vec![0.0; n];
-        self.fwd
-            .adjoint(fbar, &self.v_lim, kappa, ds, vehicle, &mut kbar, &mut dsbar);
-        self.bwd
-            .adjoint(bbar, &self.v_lim, kappa, ds, vehicle, &mut kbar, &mut dsbar);
+        self.fwd.adjoint(
+            fbar,
+            &self.v_lim,
+            kappa,
+            ds,
+            vehicle,
+            (&mut kbar, &mut dsbar),
+        );
+        self.bwd.adjoint(
+            bbar,
+            &self.v_lim,
+            kappa,
+            ds,
+            vehicle,
+            (&mut kbar, &mut dsbar),
+        );
         (kbar, dsbar)
     }
 }

@@ -44,9 +44,9 @@ mod it {
     pub mod fuzz;
     #[cfg(feature = "service")]
     pub mod harness;
-    pub mod lap_time;
     #[cfg(all(feature = "cli", feature = "service"))]
     pub mod hostile;
+    pub mod lap_time;
     pub mod loop_dense_check;
     pub mod loop_outcomes;
     #[cfg(feature = "service")]

@@ -31,11 +31,7 @@ fn solve(track: &Track, vehicle: &Vehicle, options: OptionsParams) -> Solution {
 }
 
 /// Both objectives on `track`: (curvature, lap time).
-fn both(
-    track: &Track,
-    vehicle: &Vehicle,
-    f: impl Fn(&mut OptionsParams),
-) -> (Solution, Solution) {
+fn both(track: &Track, vehicle: &Vehicle, f: impl Fn(&mut OptionsParams)) -> (Solution, Solution) {
     let mut curvature = OptionsParams::default();
     f(&mut curvature);
     (
@@ -63,7 +59,10 @@ fn assert_faster_and_inside(label: &str, curvature: &Solution, lap: &Solution) {
     assert_eq!(curvature.solver.objective, Objective::Curvature);
     assert!(curvature.solver.lap_time_history_s.is_empty());
     let h = &lap.solver.lap_time_history_s;
-    assert!(h.len() >= 2 && h.last() < h.first(), "{label}: history {h:?}");
+    assert!(
+        h.len() >= 2 && h.last() < h.first(),
+        "{label}: history {h:?}"
+    );
     assert!(
         lap.solver.qp_count > curvature.solver.qp_count,
         "{label}: the lap-time QPs come after the curvature ones"
@@ -93,7 +92,13 @@ fn check_gradient(track: &Track, vehicle: &Vehicle, stride: usize) -> usize {
     let t_at = |i: usize, h: f64| {
         let mut z = vec![0.0; dof.n_vars()];
         z[i] = h;
-        laptime::lap_time(&base.stations, knots, &dof.apply(c0, &z), Ends::Closed, vehicle)
+        laptime::lap_time(
+            &base.stations,
+            knots,
+            &dof.apply(c0, &z),
+            Ends::Closed,
+            vehicle,
+        )
     };
     let mut compared = 0;
     for i in (0..dof.n_vars()).step_by(stride) {
@@ -234,7 +239,9 @@ fn an_open_segment_under_lap_time_keeps_its_ends_and_speeds() {
     assert_faster_and_inside("open", &curvature, &lap);
     let n = lap.path.x_m.len() - 1;
     let (first, last) = (cut.points()[0], *cut.points().last().unwrap());
-    assert!((lap.path.x_m[0] - first.x_m).abs() < 1e-9 && (lap.path.y_m[0] - first.y_m).abs() < 1e-9);
+    assert!(
+        (lap.path.x_m[0] - first.x_m).abs() < 1e-9 && (lap.path.y_m[0] - first.y_m).abs() < 1e-9
+    );
     assert!((lap.path.x_m[n] - last.x_m).abs() < 1e-9 && (lap.path.y_m[n] - last.y_m).abs() < 1e-9);
     assert!((lap.path.vx_mps[0] - 40.0).abs() < 1e-9 && lap.path.vx_mps[n] <= 30.0 + 1e-9);
 }
