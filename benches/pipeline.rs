@@ -57,6 +57,16 @@ fn pipeline(c: &mut Criterion) {
     c.bench_function(&format!("pipeline/{name}/paper_102_control_points"), |b| {
         b.iter(|| optimize(&p102).unwrap())
     });
+    let lap = problem(
+        p.track.clone(),
+        OptionsParams {
+            objective: raceline::options::Objective::LapTime,
+            ..Default::default()
+        },
+    );
+    c.bench_function(&format!("pipeline/{name}/lap_time"), |b| {
+        b.iter(|| optimize(&lap).unwrap())
+    });
 }
 
 /// Re-optimizing one corner of a previous result (Monza's first chicane, stations

@@ -121,3 +121,31 @@ fn bad_input_is_an_error_message_and_exit_code_not_a_panic() {
     assert_ne!(out.status.code(), Some(0));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn objective_lap_time_is_a_flag_in_either_spelling_and_reaches_the_core() {
+    let run = |spelling: &str| -> serde_json::Value {
+        let stdout = run_ok(&[
+            "optimize".as_ref(),
+            "--json".as_ref(),
+            "--objective".as_ref(),
+            spelling.as_ref(),
+            "--control-points".as_ref(),
+            "60".as_ref(),
+        ]);
+        serde_json::from_slice(&stdout).unwrap()
+    };
+    let (hyphen, wire) = (run("lap-time"), run("lap_time"));
+    assert_eq!(hyphen["solver"]["objective"], "lap_time");
+    assert_eq!(hyphen["metrics"], wire["metrics"]);
+    let out = raceline()
+        .args(["optimize", "--objective", "fastest"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("curvature") && err.contains("lap_time"),
+        "{err}"
+    );
+}

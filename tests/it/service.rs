@@ -241,6 +241,10 @@ async fn proto3_json_of_the_grpc_messages_is_the_rest_json() {
     let name = printed["solver"]["status"].as_str().unwrap().to_string();
     assert!(name.starts_with("SOLVER_STATUS_"), "{name}");
     printed["solver"]["status"] = json!(snake_status(&name));
+    // likewise the objective: OBJECTIVE_CURVATURE is "curvature"
+    let name = printed["solver"]["objective"].as_str().unwrap().to_string();
+    let wire = name.strip_prefix("OBJECTIVE_").unwrap().to_lowercase();
+    printed["solver"]["objective"] = json!(wire);
     assert_eq!(numbers_as_f64(printed), numbers_as_f64(rest));
     s.stop().await;
 }
@@ -571,6 +575,83 @@ async fn section_and_limits_reach_the_core_over_both_wires() {
         rest["max_custom_limit_violation_m"].as_f64(),
         grpc.max_custom_limit_violation_m
     );
+    assert_eq!(s.state.pipeline_runs(), 2);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_key() {
+    let s = start(config(1, 4)).await;
+    let plain = post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .json();
+    let mut body = optimize_body();
+    body["options"]["objective"] = json!("lap_time");
+    let rest = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(
+        rest.status,
+        StatusCode::OK,
+        "{}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    assert_eq!(rest.cache(), "miss", "the objective is part of the key");
+    let rest = rest.json();
+    assert_eq!(rest["solver"]["objective"], json!("lap_time"));
+    assert_eq!(plain["solver"]["objective"], json!("curvature"));
+    assert!(
+        rest["metrics"]["lap_time_s"].as_f64() < plain["metrics"]["lap_time_s"].as_f64(),
+        "{} vs {}",
+        rest["metrics"]["lap_time_s"],
+        plain["metrics"]["lap_time_s"]
+    );
+    assert!(!rest["solver"]["lap_time_history_s"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+
+    // the proto enum: the same problem (a cache hit on REST's entry), the same numbers
+    let options = proto::Options {
+        objective: Some(proto::Objective::LapTime as i32),
+        ..quick_options_proto()
+    };
+    let response = s
+        .grpc_client()
+        .await
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(options),
+        })
+        .await
+        .unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    let grpc = response.into_inner();
+    let solver = grpc.solver.unwrap();
+    assert_eq!(solver.objective, proto::Objective::LapTime as i32);
+    assert_eq!(
+        serde_json::from_value::<Vec<f64>>(rest["solver"]["lap_time_history_s"].clone()).unwrap(),
+        solver.lap_time_history_s
+    );
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64().unwrap(),
+        grpc.metrics.unwrap().lap_time_s
+    );
+    // OBJECTIVE_UNSPECIFIED is the default: the curvature problem (a hit on the first entry)
+    let options = proto::Options {
+        objective: Some(proto::Objective::Unspecified as i32),
+        ..quick_options_proto()
+    };
+    let response = s
+        .grpc_client()
+        .await
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(options),
+        })
+        .await
+        .unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
     assert_eq!(s.state.pipeline_runs(), 2);
     s.stop().await;
 }
