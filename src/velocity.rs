@@ -215,7 +215,7 @@ fn sweep(
 /// `w_to = w_from + 2 Δs a_avail(w_from, κ_from)` is first order: leaving an apex at its
 /// lateral limit it has no acceleration for a whole step, and on a circuit at 3 m stations it
 /// scored laps ~0.5% slower than the converged profile (docs/evaluate-fidelity.md).
-pub(crate) fn reachable_mps(
+pub fn reachable_mps(
     v_from: f64,
     k_from: f64,
     k_to: f64,
