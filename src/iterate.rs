@@ -691,6 +691,18 @@ impl Setup<'_> {
         )
     }
 
+    /// The lap time at `ctrl` and its gradient in the decision variables.
+    fn lap_gradient(&self, ctrl: &[[f64; 2]]) -> laptime::LapGradient {
+        laptime::gradient(
+            &self.refl.stations,
+            &self.knots,
+            ctrl,
+            &self.dof,
+            self.ends,
+            self.vehicle,
+        )
+    }
+
     /// One lap-time QP (FORMULATION.md §9): `min qᵀΔ + ½ Δᵀ λP Δ` with `q` the lap time's
     /// gradient `g` scaled to a unit largest entry, `P` the curvature Gauss–Newton matrix at
     /// the current line (unit mean diagonal), the screened limit rows and `|Δ_i| ≤ box_m`.
@@ -739,14 +751,7 @@ impl Setup<'_> {
     /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`].
     fn lap_time_loop(&self, st: &mut State, mut check: Check, clock: &Clock) -> Result<LapTimeRun> {
         let mut stop = Stopping::new(self.opts.lap_time_iterations, LT_TOLERANCE);
-        let mut g = laptime::gradient(
-            &self.refl.stations,
-            &self.knots,
-            &st.ctrl,
-            &self.dof,
-            self.ends,
-            self.vehicle,
-        );
+        let mut g = self.lap_gradient(&st.ctrl);
         let mut t = g.lap_time_s;
         let mut history = vec![t];
         let (mut lambda, mut box_m) = (LT_LAMBDA_START, LT_BOX_START_M);
@@ -803,14 +808,7 @@ impl Setup<'_> {
                 });
             }
             if accepted.is_some() {
-                g = laptime::gradient(
-                    &self.refl.stations,
-                    &self.knots,
-                    &st.ctrl,
-                    &self.dof,
-                    self.ends,
-                    self.vehicle,
-                );
+                g = self.lap_gradient(&st.ctrl);
             }
         }
     }

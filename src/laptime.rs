@@ -18,6 +18,7 @@
 //! derivative of the lap time wherever no branch switches (checked against finite
 //! differences in the tests).
 
+use crate::qp::formulate::derivs;
 use crate::qp::{Dof, Station};
 use crate::spline::Knots;
 use crate::vehicle::{Traction, Vehicle};
@@ -205,6 +206,16 @@ fn lateral_limited(v_lim: f64, vehicle: &Vehicle) -> bool {
 }
 
 impl Pass {
+    fn empty(a_lim: f64) -> Pass {
+        Pass {
+            v: Vec::new(),
+            at_limit: Vec::new(),
+            steps: Vec::new(),
+            start: 0,
+            a_lim,
+        }
+    }
+
     fn run(
         v_lim: &[f64],
         kappa: &[f64],
@@ -456,18 +467,6 @@ impl Qss {
     }
 }
 
-impl Pass {
-    fn empty(a_lim: f64) -> Pass {
-        Pass {
-            v: Vec::new(),
-            at_limit: Vec::new(),
-            steps: Vec::new(),
-            start: 0,
-            a_lim,
-        }
-    }
-}
-
 /// The line at the cost stations: curvature, speed `|T'|`, first and second derivatives.
 struct Sampled {
     kappa: Vec<f64>,
@@ -477,6 +476,20 @@ struct Sampled {
     /// `u_{j+1} − u_j` per segment (closed: the last wraps by the period).
     du: Vec<f64>,
     ds: Vec<f64>,
+}
+
+impl Sampled {
+    /// The segments that share station j: the one after it and the one before it (an open
+    /// line's end stations have only one).
+    fn around(&self, j: usize) -> impl Iterator<Item = usize> {
+        let (n, segs) = (self.kappa.len(), self.ds.len());
+        let before = if j > 0 {
+            Some(j - 1)
+        } else {
+            (segs == n && n > 0).then(|| n - 1)
+        };
+        (j < segs).then_some(j).into_iter().chain(before)
+    }
 }
 
 fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) -> Sampled {
@@ -490,14 +503,7 @@ fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) 
         ds: Vec::with_capacity(n),
     };
     for st in stations {
-        let (mut d1, mut d2) = ([0.0; 2], [0.0; 2]);
-        for r in 0..4 {
-            let c = ctrl[knots.ctrl_index(st.span, r)];
-            for k in 0..2 {
-                d1[k] += st.b[1][r] * c[k];
-                d2[k] += st.b[2][r] * c[k];
-            }
-        }
+        let (d1, d2) = derivs(knots, ctrl, st);
         let sp = d1[0].hypot(d1[1]);
         out.kappa
             .push((d1[0] * d2[1] - d1[1] * d2[0]) / (sp * sp * sp));
@@ -537,12 +543,11 @@ pub struct LapGradient {
     pub lap_time_s: f64,
     /// `∂T/∂z` in the decision variables.
     pub g: Vec<f64>,
-    /// Per station: `∂T/∂κ_j`, `κ_j` and the station's share of the length (half of each
-    /// adjacent segment), m.
+    /// `∂T/∂κ_j` per station, s·m/rad.
     pub dt_dkappa: Vec<f64>,
     /// Curvature at each station, rad/m.
     pub kappa: Vec<f64>,
-    /// Length per station, m.
+    /// Each station's share of the length (half of each segment beside it), m.
     pub ds_m: Vec<f64>,
 }
 
@@ -590,15 +595,8 @@ pub fn gradient(
     let n = stations.len();
     let mut g = vec![0.0; dof.n_vars()];
     for (j, st) in stations.iter().enumerate() {
-        // ∂T/∂σ_j through the two segments that share station j
-        let mut sbar = 0.0;
-        if let Some(&d) = dsbar.get(j) {
-            sbar += 0.5 * d * s.du[j];
-        }
-        let prev = if j == 0 { n.wrapping_sub(1) } else { j - 1 };
-        if (j > 0 || ends == Ends::Closed) && prev < dsbar.len() {
-            sbar += 0.5 * dsbar[prev] * s.du[prev];
-        }
+        // ∂T/∂σ_j through the segments that share station j
+        let sbar: f64 = s.around(j).map(|k| 0.5 * dsbar[k] * s.du[k]).sum();
         let ([x1, y1], [x2, y2]) = (s.d1[j], s.d2[j]);
         let (sp, k) = (s.speed[j], s.kappa[j]);
         let d = sp * sp;
@@ -626,14 +624,7 @@ pub fn gradient(
         }
     }
     let ds_m = (0..n)
-        .map(|j| {
-            let prev = if j == 0 { n.wrapping_sub(1) } else { j - 1 };
-            let mut d = 0.5 * s.ds.get(j).copied().unwrap_or(0.0);
-            if (j > 0 || ends == Ends::Closed) && prev < s.ds.len() {
-                d += 0.5 * s.ds[prev];
-            }
-            d
-        })
+        .map(|j| s.around(j).map(|k| 0.5 * s.ds[k]).sum())
         .collect();
     LapGradient {
         lap_time_s: qss.lap_time_s,
@@ -777,7 +768,7 @@ mod tests {
     }
 
     #[test]
-    fn the_adjoint_sees_both_speed_limited_and_acceleration_limited_stations() {
+    fn tightening_the_slowest_apex_slows_the_lap() {
         // the sign at the bottleneck: tightening the slowest apex slows the lap
         let (kappa, ds) = wavy(900);
         let car = Vehicle::default();

@@ -172,8 +172,9 @@ pub fn exact_cost(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]]) -> f64
         .sum()
 }
 
+/// `(T'(u), T''(u))` at a station.
 #[inline]
-fn derivs(knots: &Knots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], [f64; 2]) {
+pub(crate) fn derivs(knots: &Knots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2], [f64; 2]) {
     let (mut d1, mut d2) = ([0.0; 2], [0.0; 2]);
     for r in 0..4 {
         let c = ctrl[knots.ctrl_index(st.span, r)];

@@ -50,18 +50,7 @@ fn a_section_run_moves_only_its_control_points_and_lowers_curvature_inside() {
     let free = base.free_in(&SECTION);
     assert!(free.iter().any(|&f| f) && free.iter().any(|&f| !f));
     let sol = optimize(&p).unwrap();
-    for (i, (c, c0)) in sol
-        .spline
-        .control_points
-        .iter()
-        .zip(&base.spline.ctrl)
-        .enumerate()
-    {
-        if !free[i] {
-            assert_eq!(c[0].to_bits(), c0[0].to_bits(), "control point {i} moved");
-            assert_eq!(c[1].to_bits(), c0[1].to_bits(), "control point {i} moved");
-        }
-    }
+    super::fixtures::assert_fixed_points_stay(&sol.spline.control_points, &base.spline.ctrl, &free);
     let range = base.u_range(&SECTION);
     let (before, after) = (
         k2_between(&base.spline, range),
@@ -86,21 +75,11 @@ fn a_section_of_yesterdays_line_rejoins_it_with_c2_continuity() {
     let base = reference::build(&p.track, &p.options, &raceline::clock::Clock::new(None)).unwrap();
     let free = base.free_in(&SECTION);
     let sol = optimize(&p).unwrap();
-    for (i, (c, c0)) in sol
-        .spline
-        .control_points
-        .iter()
-        .zip(&full.spline.control_points)
-        .enumerate()
-    {
-        if !free[i] {
-            assert_eq!(
-                (c[0].to_bits(), c[1].to_bits()),
-                (c0[0].to_bits(), c0[1].to_bits()),
-                "control point {i}"
-            );
-        }
-    }
+    super::fixtures::assert_fixed_points_stay(
+        &sol.spline.control_points,
+        &full.spline.control_points,
+        &free,
+    );
     let range = base.u_range(&SECTION);
     let (before, after) = (
         k2_between(&spline(&full.spline), range),

@@ -197,3 +197,16 @@ pub fn assert_inside_and_faster(label: &str, sol: &Solution, max_violation_m: f6
         "{label}: no faster than the centre line"
     );
 }
+
+/// Every control point that `free` marks fixed is bit for bit where it was in `base`.
+pub fn assert_fixed_points_stay(got: &[[f64; 2]], base: &[[f64; 2]], free: &[bool]) {
+    for (i, (c, c0)) in got.iter().zip(base).enumerate() {
+        if !free[i] {
+            assert_eq!(
+                (c[0].to_bits(), c[1].to_bits()),
+                (c0[0].to_bits(), c0[1].to_bits()),
+                "control point {i} moved"
+            );
+        }
+    }
+}

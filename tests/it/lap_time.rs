@@ -190,21 +190,7 @@ fn a_lap_time_section_run_moves_only_its_control_points() {
     let free = base.free_in(&SECTION);
     let (curvature, lap) = both(&track, &Vehicle::default(), |o| o.section = Some(SECTION));
     assert_faster_and_inside("section", &curvature, &lap);
-    for (i, (c, c0)) in lap
-        .spline
-        .control_points
-        .iter()
-        .zip(&base.spline.ctrl)
-        .enumerate()
-    {
-        if !free[i] {
-            assert_eq!(
-                (c[0].to_bits(), c[1].to_bits()),
-                (c0[0].to_bits(), c0[1].to_bits()),
-                "control point {i} moved"
-            );
-        }
-    }
+    super::fixtures::assert_fixed_points_stay(&lap.spline.control_points, &base.spline.ctrl, &free);
 }
 
 #[test]

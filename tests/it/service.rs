@@ -610,18 +610,17 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         .is_empty());
 
     // the proto enum: the same problem (a cache hit on REST's entry), the same numbers
-    let options = proto::Options {
-        objective: Some(proto::Objective::LapTime as i32),
-        ..quick_options_proto()
+    let with_objective = |objective: proto::Objective| proto::OptimizeRequest {
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(proto::Options {
+            objective: Some(objective as i32),
+            ..quick_options_proto()
+        }),
     };
-    let response = s
-        .grpc_client()
-        .await
-        .optimize(proto::OptimizeRequest {
-            track: Some(track_proto(&track_points())),
-            vehicle: None,
-            options: Some(options),
-        })
+    let mut client = s.grpc_client().await;
+    let response = client
+        .optimize(with_objective(proto::Objective::LapTime))
         .await
         .unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
@@ -637,18 +636,8 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         grpc.metrics.unwrap().lap_time_s
     );
     // OBJECTIVE_UNSPECIFIED is the default: the curvature problem (a hit on the first entry)
-    let options = proto::Options {
-        objective: Some(proto::Objective::Unspecified as i32),
-        ..quick_options_proto()
-    };
-    let response = s
-        .grpc_client()
-        .await
-        .optimize(proto::OptimizeRequest {
-            track: Some(track_proto(&track_points())),
-            vehicle: None,
-            options: Some(options),
-        })
+    let response = client
+        .optimize(with_objective(proto::Objective::Unspecified))
         .await
         .unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
