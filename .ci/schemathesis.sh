@@ -53,19 +53,33 @@ openapi-spec-validator "$work/openapi.json"
 
 echo "openapi: schemathesis against $base (bounded examples per operation)"
 started=$(date +%s)
-status=0
 # --request-timeout above the job deadline (20 s by default): a slow random track must come
 # back as the documented 504, not as a client-side timeout.
-timeout 900 schemathesis run "$base/openapi.json" \
-    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
-    --phases examples,coverage,fuzzing \
-    --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-40}" \
-    --seed 9 \
-    --generation-database none \
-    --workers 2 \
-    --request-timeout 30 \
-    --no-color \
-    --suppress-health-check all || status=$?
+run_schemathesis() {
+    timeout 900 schemathesis run "$base/openapi.json" \
+        --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+        --phases examples,coverage,fuzzing \
+        --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-40}" \
+        --seed 9 \
+        --generation-database none \
+        --workers 2 \
+        --request-timeout 30 \
+        --no-color \
+        --suppress-health-check all 2>&1 | tee "$work/schemathesis.log"
+    return "${PIPESTATUS[0]}"
+}
+status=0
+run_schemathesis || status=$?
+# CPython 3.11 before 3.11.8 can crash inside hypothesis's lambda-source parsing ("AST
+# constructor recursion depth mismatch", gh-106905): a runtime error of the interpreter, not
+# a finding. Only that error, with no check failing, earns one more run.
+if [ "$status" -ne 0 ] \
+    && grep -q "AST constructor recursion depth mismatch" "$work/schemathesis.log" \
+    && ! grep -q "FAILURES" "$work/schemathesis.log"; then
+    echo "openapi: schemathesis hit the CPython AST bug (no check failed); running it once more"
+    status=0
+    run_schemathesis || status=$?
+fi
 echo "openapi: schemathesis took $(( $(date +%s) - started )) s"
 if [ "$status" -ne 0 ]; then
     echo "schemathesis found problems (exit $status); the server's warnings and errors:"
