@@ -62,7 +62,7 @@ run_schemathesis() {
         --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-40}" \
         --seed 9 \
         --generation-database none \
-        --workers 2 \
+        --workers 1 \
         --request-timeout 30 \
         --no-color \
         --suppress-health-check all 2>&1 | tee "$work/schemathesis.log"
@@ -70,9 +70,11 @@ run_schemathesis() {
 }
 status=0
 run_schemathesis || status=$?
-# CPython 3.11 before 3.11.8 can crash inside hypothesis's lambda-source parsing ("AST
-# constructor recursion depth mismatch", gh-106905): a runtime error of the interpreter, not
-# a finding. Only that error, with no check failing, earns one more run.
+# One worker: CPython 3.11's AST constructor keeps its recursion depth in per-interpreter
+# state, so two hypothesis threads parsing lambda sources at once can trip its consistency
+# check ("AST constructor recursion depth mismatch", seen twice in CI with --workers 2): an
+# interpreter error, not a finding. Should it still happen, only that error, with no check
+# failing, earns one more run.
 if [ "$status" -ne 0 ] \
     && grep -q "AST constructor recursion depth mismatch" "$work/schemathesis.log" \
     && ! grep -q "FAILURES" "$work/schemathesis.log"; then
