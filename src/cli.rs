@@ -723,33 +723,9 @@ fn write_out(out: Option<&FsPath>, path: &Path) -> Result<Option<PathBuf>, Failu
     Ok(Some(file.to_path_buf()))
 }
 
-/// The path in TUM's raceline CSV convention: header
-/// `# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2` and one row per station.
+/// The path in TUM's raceline CSV convention ([`Path::tum_csv`]).
 pub fn path_csv(path: &Path) -> Result<String, Failure> {
-    let columns = [
-        ("x_m", &path.x_m),
-        ("y_m", &path.y_m),
-        ("psi_rad", &path.psi_rad),
-        ("kappa_radpm", &path.kappa_radpm),
-        ("vx_mps", &path.vx_mps),
-        ("ax_mps2", &path.ax_mps2),
-    ];
-    let n = path.s_m.len();
-    if let Some((name, values)) = columns.iter().find(|(_, v)| v.len() != n) {
-        return Err(Failure::Output(format!(
-            "cannot write the path: it has {n} s_m values but {} {name} values",
-            values.len()
-        )));
-    }
-    let mut csv = String::from("# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2\n");
-    for j in 0..n {
-        let _ = write!(csv, "{:.7}", path.s_m[j]);
-        for (_, values) in &columns {
-            let _ = write!(csv, ",{:.7}", values[j]);
-        }
-        csv.push('\n');
-    }
-    Ok(csv)
+    path.tum_csv().map_err(Failure::Output)
 }
 
 fn to_json(value: &impl Serialize) -> Result<String, Failure> {
@@ -1472,6 +1448,8 @@ mod tests {
             max_track_limit_violation_m: 0.0,
             min_edge_distance_m: 1.0,
             max_custom_limit_violation_m: None,
+            track_limit_excursions: Vec::new(),
+            reference_path: Path::default(),
         };
         let text = solution_report(&solution, Some(FsPath::new("out.csv")));
         assert!(text.contains("optimized   reference"), "{text}");
@@ -1503,6 +1481,7 @@ mod tests {
             timings_ms: Timings::default(),
             max_track_limit_violation_m: Some(0.125),
             min_edge_distance_m: Some(0.875),
+            track_limit_excursions: Vec::new(),
         };
         let text = evaluation_report(&evaluation, None);
         assert!(

@@ -20,7 +20,10 @@ use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
 use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
 use crate::reference::{self, Reference};
-use crate::solution::{Evaluation, Path, Reference as RefDoc, Solution, SplineDoc, Timings};
+use crate::solution::{
+    Evaluation, Excursion, Path, Reference as RefDoc, Solution, SplineDoc, Timings, TrackView,
+    EXCURSION_REPORT_M,
+};
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::interpolating_spline;
 use crate::spline::{PolySpline, Spline};
@@ -273,17 +276,20 @@ pub fn optimize_within(
         Hints::Parameter,
         &clock,
     )?;
-    let ends = Ends::of(problem.track.is_closed(), opts, &problem.vehicle);
+    let closed = problem.track.is_closed();
+    let ends = Ends::of(closed, opts, &problem.vehicle);
     let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
+    // with the edges, so the reference path (`include=reference_path`) has its offsets too
     let (mut ref_path, ref_len) = discretize_with(
         &line.reference,
         &line.reference_arc,
         step_m,
-        None,
+        Some(&line.geometry),
         Hints::Parameter,
         &clock,
     )?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
+    let track_limit_excursions = excursions(&path, &line.geometry, m, closed);
     let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
     let solution = Solution {
@@ -303,6 +309,8 @@ pub fn optimize_within(
         max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
         max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
+        track_limit_excursions,
+        reference_path: ref_path,
     };
     check_solution(&solution)?;
     Ok(solution)
@@ -661,16 +669,17 @@ fn evaluate_built(
     let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Hints::Follow, clock)?;
     let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
     let metrics = path_metrics(&mut path, length, vehicle, ends);
-    let (viol, min_edge) = match &geo {
+    let (viol, min_edge, outside) = match &geo {
         Some(g) => {
             let m = vehicle.clearance_m();
             let c = dense_check(spline, g, m, Hints::Follow, clock)?;
             (
                 Some((m - c.min_clearance_m).max(0.0)),
                 Some(c.min_clearance_m),
+                excursions(&path, g, m, spline.knots.is_periodic()),
             )
         }
-        None => (None, None),
+        None => (None, None, Vec::new()),
     };
     let total = clock.ms();
     Ok(Evaluation {
@@ -684,7 +693,61 @@ fn evaluate_built(
         },
         max_track_limit_violation_m: viol,
         min_edge_distance_m: min_edge,
+        track_limit_excursions: outside,
     })
+}
+
+/// The stretches of `path` (its stations) whose clearance to the edges of `geo` falls short
+/// of `m` by more than [`EXCURSION_REPORT_M`], in order; on a `closed` line a stretch over
+/// the start line is one, listed first, ending below where it starts.
+fn excursions(path: &Path, geo: &TrackGeometry, m: f64, closed: bool) -> Vec<Excursion> {
+    let mut runs: Vec<(usize, usize, f64)> = Vec::new();
+    let mut prev = None;
+    let mut open: Option<(usize, f64)> = None;
+    let n = path.s_m.len();
+    for j in 0..n {
+        let q = [path.x_m[j], path.y_m[j]];
+        let hint = geo.locate(q, prev);
+        prev = Some(hint);
+        let excess = m - geo.clearance(q, hint).min();
+        match (&mut open, excess > EXCURSION_REPORT_M) {
+            (Some((_, worst)), true) => *worst = worst.max(excess),
+            (None, true) => open = Some((j, excess)),
+            (Some((start, worst)), false) => {
+                runs.push((*start, j - 1, *worst));
+                open = None;
+            }
+            (None, false) => {}
+        }
+    }
+    if let Some((start, worst)) = open {
+        match runs.first_mut() {
+            // the run at the end joins the one at the start across the start line
+            Some(first) if closed && first.0 == 0 => {
+                first.0 = start;
+                first.2 = first.2.max(worst);
+            }
+            _ => runs.push((start, n - 1, worst)),
+        }
+    }
+    runs.into_iter()
+        .map(|(a, b, worst)| Excursion {
+            s_start_m: path.s_m[a],
+            s_end_m: path.s_m[b],
+            max_excess_m: worst,
+        })
+        .collect()
+}
+
+/// The track as drawn: its points and the edges the limits are measured against.
+pub fn track_view(track: &Track) -> TrackView {
+    let geo = TrackGeometry::new(track);
+    TrackView {
+        closed: track.is_closed(),
+        points: track.points().to_vec(),
+        left_edge: geo.left.pts.clone(),
+        right_edge: geo.right.pts.clone(),
+    }
 }
 
 #[cfg(test)]

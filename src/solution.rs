@@ -45,6 +45,42 @@ pub struct Path {
 }
 
 impl Path {
+    /// The header of [`Path::tum_csv`]: TUM's raceline columns.
+    pub const TUM_CSV_HEADER: &'static str = "# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2";
+
+    /// The path in TUM's raceline CSV convention: [`Path::TUM_CSV_HEADER`] and one row per
+    /// station, 7 decimals (what `raceline optimize --out` writes and the service's
+    /// `format=csv` answers). Columns of different lengths are an error naming them.
+    pub fn tum_csv(&self) -> Result<String, String> {
+        use std::fmt::Write as _;
+        let columns = [
+            ("x_m", &self.x_m),
+            ("y_m", &self.y_m),
+            ("psi_rad", &self.psi_rad),
+            ("kappa_radpm", &self.kappa_radpm),
+            ("vx_mps", &self.vx_mps),
+            ("ax_mps2", &self.ax_mps2),
+        ];
+        let n = self.s_m.len();
+        if let Some((name, values)) = columns.iter().find(|(_, v)| v.len() != n) {
+            return Err(format!(
+                "cannot write the path: it has {n} s_m values but {} {name} values",
+                values.len()
+            ));
+        }
+        let mut csv = String::with_capacity(80 * (n + 1));
+        csv.push_str(Self::TUM_CSV_HEADER);
+        csv.push('\n');
+        for j in 0..n {
+            let _ = write!(csv, "{:.7}", self.s_m[j]);
+            for (_, values) in &columns {
+                let _ = write!(csv, ",{:.7}", values[j]);
+            }
+            csv.push('\n');
+        }
+        Ok(csv)
+    }
+
     /// Every column with its name, in the order of the fields.
     pub fn columns(&self) -> [(&'static str, &[f64]); 8] {
         [
@@ -206,6 +242,51 @@ pub struct Solution {
     /// check of the final spline over their sections (0 when they hold).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_custom_limit_violation_m: Option<f64>,
+    /// Where the line leaves the track limits by more than [`EXCURSION_REPORT_M`], at its
+    /// stations (`path`), in order along the line; empty when it holds them.
+    #[serde(default)]
+    pub track_limit_excursions: Vec<Excursion>,
+    /// The reference line discretized like `path`, with its profile and offsets: the line
+    /// `reference.metrics` measures. Not in the CLI's document; the service returns it when
+    /// asked (`include=reference_path`).
+    #[serde(skip)]
+    pub reference_path: Path,
+}
+
+/// Excursions smaller than this are not listed in `track_limit_excursions`, m: the
+/// tolerance within which the solver counts a line as holding the limits (1 cm).
+pub const EXCURSION_REPORT_M: f64 = 0.01;
+
+/// A stretch of a line outside the track limits: consecutive stations where the car's
+/// centre is closer to an edge than half the vehicle width plus the margin (or beyond it) by
+/// more than [`EXCURSION_REPORT_M`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Excursion {
+    /// The first station outside, m along the line.
+    pub s_start_m: f64,
+    /// The last station outside, m along the line (below `s_start_m` when the stretch wraps
+    /// past the start line).
+    pub s_end_m: f64,
+    /// The largest excess over the stretch, m.
+    pub max_excess_m: f64,
+}
+
+/// The track as the service checked it, for drawing: its points (as given, or as the demo
+/// defines them) and both edges as the limits are measured against (loops where an edge
+/// crosses itself in a tight corner cut out). The service returns it on request
+/// (`include=track`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackView {
+    /// Whether the track is a closed circuit.
+    pub closed: bool,
+    /// The centre-line points with their widths; send them back as `track.points`.
+    pub points: Vec<crate::track::TrackPoint>,
+    /// The left edge `[x_m, y_m]`.
+    pub left_edge: Vec<[f64; 2]>,
+    /// The right edge `[x_m, y_m]`.
+    pub right_edge: Vec<[f64; 2]>,
 }
 
 /// The result of `evaluate`.
@@ -221,6 +302,9 @@ pub struct Evaluation {
     pub max_track_limit_violation_m: Option<f64>,
     /// As in [`Solution`], when a track was given.
     pub min_edge_distance_m: Option<f64>,
+    /// As in [`Solution`]; empty without a track.
+    #[serde(default)]
+    pub track_limit_excursions: Vec<Excursion>,
 }
 
 #[cfg(test)]

@@ -26,6 +26,9 @@
 //!   proto messages have the schema's fields, every field is a query parameter.
 //! - `openapi`: the served OpenAPI document against the router and the schema's tables, real
 //!   answers against its response schemas, the offline `/docs` page.
+//! - `workbench`: what the browser workbench needs from the service: the page under its
+//!   policy, the parts sent on request, excursions, CSV text in JSON, `format=csv` (the page
+//!   itself is tested in Chromium by `tests/browser/workbench.py`).
 
 // The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
 // the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
@@ -56,4 +59,6 @@ mod it {
     pub mod scale;
     #[cfg(all(feature = "cli", feature = "service"))]
     pub mod service;
+    #[cfg(feature = "service")]
+    pub mod workbench;
 }

@@ -14,7 +14,7 @@ use super::errors::ServiceError;
 use super::proto;
 use super::service::{Include, Output};
 use crate::cache::Weighted;
-use crate::solution::{Evaluation, Path, Solution, Timings};
+use crate::solution::{Evaluation, Excursion, Path, Solution, Timings, TrackView};
 
 // ---- proto → the input path ---------------------------------------------------------------
 
@@ -101,6 +101,10 @@ fn screaming(name: &str) -> String {
 
 // ---- a result → both encodings ------------------------------------------------------------
 
+fn encode<T: serde::Serialize>(value: &T) -> Bytes {
+    Bytes::from(serde_json::to_vec(value).unwrap_or_else(|_| b"null".to_vec()))
+}
+
 /// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
 /// the JSON document is assembled from the stored per-part bytes, so a hit returns exactly
 /// the bytes of the miss for the same `include`.
@@ -120,25 +124,30 @@ enum ProtoDoc {
 }
 
 impl Computed {
-    pub(crate) fn new(track_hash: String, output: Output) -> Computed {
+    /// `track` (an optimization's checked track) is the `track` part.
+    pub(crate) fn new(track_hash: String, output: Output, track: Option<TrackView>) -> Computed {
         let value = match &output {
             Output::Optimize(s) => serde_json::to_value(s),
             Output::Evaluate(e) => serde_json::to_value(e),
         };
-        let json_parts: Vec<(String, Bytes)> = match value {
-            Ok(serde_json::Value::Object(map)) => map
-                .into_iter()
-                .map(|(k, v)| {
-                    (
-                        k,
-                        Bytes::from(serde_json::to_vec(&v).unwrap_or_else(|_| b"null".to_vec())),
-                    )
-                })
-                .collect(),
+        let mut json_parts: Vec<(String, Bytes)> = match value {
+            Ok(serde_json::Value::Object(map)) => {
+                map.into_iter().map(|(k, v)| (k, encode(&v))).collect()
+            }
             _ => Vec::new(),
         };
+        // the parts only sent on request (not in the CLI's document)
+        if let Output::Optimize(s) = &output {
+            json_parts.push(("reference_path".into(), encode(&s.reference_path)));
+        }
+        if let Some(t) = &track {
+            json_parts.push(("track".into(), encode(t)));
+        }
+        json_parts.sort_by(|a, b| a.0.cmp(&b.0));
         let proto = match &output {
-            Output::Optimize(s) => ProtoDoc::Optimize(Box::new(optimize_response(s, &track_hash))),
+            Output::Optimize(s) => {
+                ProtoDoc::Optimize(Box::new(optimize_response(s, track.as_ref(), &track_hash)))
+            }
             Output::Evaluate(e) => ProtoDoc::Evaluate(Box::new(evaluate_response(e, &track_hash))),
         };
         let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
@@ -222,6 +231,15 @@ impl Computed {
         if !keep("max_custom_limit_violation_m") {
             m.max_custom_limit_violation_m = None;
         }
+        if !keep("reference_path") {
+            m.reference_path = None;
+        }
+        if !keep("track") {
+            m.track = None;
+        }
+        if !keep("track_limit_excursions") {
+            m.track_limit_excursions.clear();
+        }
         Some(m)
     }
 
@@ -245,6 +263,9 @@ impl Computed {
         }
         if !include.wants("min_edge_distance_m") {
             m.min_edge_distance_m = None;
+        }
+        if !include.wants("track_limit_excursions") {
+            m.track_limit_excursions.clear();
         }
         Some(m)
     }
@@ -334,22 +355,55 @@ fn objective(o: crate::options::Objective) -> proto::Objective {
     }
 }
 
-/// The full `OptimizeResponse` of a solution.
-pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeResponse {
+fn points(xy: &[[f64; 2]]) -> Vec<prost_types::ListValue> {
+    xy.iter()
+        .map(|[x, y]| prost_types::ListValue {
+            values: vec![number(*x), number(*y)],
+        })
+        .collect()
+}
+
+fn excursions(list: &[Excursion]) -> Vec<proto::Excursion> {
+    list.iter()
+        .map(|e| proto::Excursion {
+            s_start_m: e.s_start_m,
+            s_end_m: e.s_end_m,
+            max_excess_m: e.max_excess_m,
+        })
+        .collect()
+}
+
+fn track_view(t: &TrackView) -> proto::TrackView {
+    proto::TrackView {
+        closed: t.closed,
+        points: t
+            .points
+            .iter()
+            .map(|p| proto::TrackPoint {
+                x_m: p.x_m,
+                y_m: p.y_m,
+                w_tr_right_m: p.w_tr_right_m,
+                w_tr_left_m: p.w_tr_left_m,
+            })
+            .collect(),
+        left_edge: points(&t.left_edge),
+        right_edge: points(&t.right_edge),
+    }
+}
+
+/// The full `OptimizeResponse` of a solution (`track`: the checked track's view).
+pub fn optimize_response(
+    s: &Solution,
+    track: Option<&TrackView>,
+    track_hash: &str,
+) -> proto::OptimizeResponse {
     proto::OptimizeResponse {
         track_hash: track_hash.to_string(),
         spline: Some(proto::Spline {
             degree: s.spline.degree as u32,
             periodic: s.spline.periodic,
             knots: s.spline.knots.clone(),
-            control_points: s
-                .spline
-                .control_points
-                .iter()
-                .map(|[x, y]| prost_types::ListValue {
-                    values: vec![number(*x), number(*y)],
-                })
-                .collect(),
+            control_points: points(&s.spline.control_points),
         }),
         path: Some(path(&s.path)),
         metrics: Some(metrics(&s.metrics)),
@@ -361,6 +415,9 @@ pub fn optimize_response(s: &Solution, track_hash: &str) -> proto::OptimizeRespo
         max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
         min_edge_distance_m: Some(s.min_edge_distance_m),
         max_custom_limit_violation_m: s.max_custom_limit_violation_m,
+        reference_path: Some(path(&s.reference_path)),
+        track: track.map(track_view),
+        track_limit_excursions: excursions(&s.track_limit_excursions),
     }
 }
 
@@ -373,5 +430,6 @@ pub fn evaluate_response(e: &Evaluation, track_hash: &str) -> proto::EvaluateRes
         timings_ms: Some(timings(&e.timings_ms)),
         max_track_limit_violation_m: e.max_track_limit_violation_m,
         min_edge_distance_m: e.min_edge_distance_m,
+        track_limit_excursions: excursions(&e.track_limit_excursions),
     }
 }

@@ -37,7 +37,11 @@ const EVALUATE_KEYS: &[&str] = &["line", "spline", "track", "vehicle", "options"
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TrackBody {
+    #[serde(default)]
     points: Vec<TrackPoint>,
+    /// The points as TUM CSV text, parsed by the CLI's parser (for a browser's upload).
+    #[serde(default)]
+    csv: Option<String>,
     #[serde(default)]
     closed: Option<bool>,
 }
@@ -52,7 +56,29 @@ struct LinePoint {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct LineBody {
+    #[serde(default)]
     points: Vec<LinePoint>,
+    /// The points as CSV text (a raceline file), parsed by the CLI's parser.
+    #[serde(default)]
+    csv: Option<String>,
+}
+
+/// `points` or `csv` of `what` (`track` or `line`), exactly one; an empty `points` is absent
+/// (proto3 cannot tell the two apart).
+fn points_or_csv<P>(what: &str, points: Vec<P>, csv: Option<String>) -> Result<PointsOrCsv<P>> {
+    match (points.is_empty(), csv) {
+        (false, Some(_)) => Err(Error::invalid(
+            format!("{what}.csv"),
+            format!("give either {what}.points or {what}.csv, not both"),
+        )),
+        (_, Some(text)) => Ok(PointsOrCsv::Csv(text)),
+        (_, None) => Ok(PointsOrCsv::Points(points)),
+    }
+}
+
+enum PointsOrCsv<P> {
+    Points(Vec<P>),
+    Csv(String),
 }
 
 /// The request's members by name; a key outside `keys` is refused.
@@ -100,7 +126,12 @@ fn take_include(options: &mut Option<Value>) -> Result<Vec<String>> {
 
 fn track(value: Value) -> Result<Track> {
     let body: TrackBody = decode("track", value)?;
-    Track::with_closed(body.points, body.closed.unwrap_or(true))
+    let closed = body.closed.unwrap_or(true);
+    match points_or_csv("track", body.points, body.csv)? {
+        PointsOrCsv::Points(points) => Track::with_closed(points, closed),
+        PointsOrCsv::Csv(text) if closed => Track::from_csv(&text),
+        PointsOrCsv::Csv(text) => Track::from_csv(&text)?.into_closed(false),
+    }
 }
 
 /// An optimize request → checked track, vehicle, options and parts, in the module's order.
@@ -145,16 +176,19 @@ pub fn evaluate_request(request: Value, include: Option<Vec<String>>) -> Result<
     let include = Include::parse(include.unwrap_or(body_include), EVALUATE_PARTS)?;
     let line = m
         .remove("line")
-        .map(|v| decode::<LineBody>("line", v))
+        .map(|v| {
+            let body = decode::<LineBody>("line", v)?;
+            Ok::<_, Error>(match points_or_csv("line", body.points, body.csv)? {
+                PointsOrCsv::Points(points) => points.into_iter().map(|p| [p.x_m, p.y_m]).collect(),
+                PointsOrCsv::Csv(text) => crate::track::Line::from_csv(&text)?.points().to_vec(),
+            })
+        })
         .transpose()?;
     let spline = m
         .remove("spline")
         .map(|v| decode::<SplineDoc>("spline", v))
         .transpose()?;
-    let line = Evaluand::one_of(
-        line.map(|l| l.points.into_iter().map(|p| [p.x_m, p.y_m]).collect()),
-        spline,
-    )?;
+    let line = Evaluand::one_of(line, spline)?;
     let track = m.remove("track").map(track).transpose()?;
     let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
     Ok((line, track, vehicle, step_m, include))

@@ -8,6 +8,7 @@
 //! | `errors` | [`ServiceError`]: what can go wrong around the core (queue full, panic, …) |
 //! | [`rest`] | the REST adapter: JSON/CSV in, result document out, one error mapping |
 //! | [`openapi`] | the OpenAPI 3.1 document (`/openapi.json`) from the schema's tables, and `/docs` |
+//! | [`workbench`] | the browser workbench at `/`: embedded page and ES modules |
 //! | [`grpc`] | the gRPC adapter: `raceline.v1.Raceline`, health and reflection, one error mapping |
 //! | [`conn`] | connections under a cap and timeouts: REST's accept loop and watchdog, gRPC's IO |
 //! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
@@ -31,6 +32,7 @@ pub mod rest;
 pub mod service;
 pub mod shutdown;
 mod telemetry;
+pub mod workbench;
 
 /// The generated `raceline.v1` protobuf types, client and server (`proto/raceline/v1`).
 #[allow(missing_docs, clippy::all, clippy::pedantic)]

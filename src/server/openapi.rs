@@ -15,7 +15,7 @@ use serde_json::{json, Map, Value};
 
 use super::input::query_fields;
 use super::rest::{status_of, ROUTES};
-use super::service::{EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::service::{EVALUATE_PARTS, ON_REQUEST_PARTS, OPTIMIZE_PARTS};
 use super::ServiceError;
 use crate::error::Error;
 use crate::options::{EvaluateParams, OptionsParams};
@@ -35,8 +35,9 @@ fn schema_ref(name: &str) -> Value {
 /// The JSON schema of a field's value, with its bound, choices and default.
 fn field_schema(field: &Field, default: Option<&Value>) -> Value {
     let mut schema = match &field.kind {
-        Kind::Number { range, .. } => {
-            let mut s = json!({ "type": "number" });
+        Kind::Number { range, unit } => {
+            // the unit also as data, for forms built from this document (the workbench's)
+            let mut s = json!({ "type": "number", "x-unit": unit });
             if let Some(r) = range {
                 s["minimum"] = json!(r.start());
                 s["maximum"] = json!(r.end());
@@ -90,13 +91,19 @@ fn params_schema<P: Params>(description: &str, include: Option<&[&str]>) -> Valu
     })
 }
 
+/// What `include` defaults to, in words.
+fn default_parts() -> String {
+    format!("every part but {}", ON_REQUEST_PARTS.join(" and "))
+}
+
 /// `include`: which top-level parts of the document to return (default: all). The service
 /// also takes one comma-separated string; documented as the list only, since schemathesis 4's
 /// coverage phase fails on a `oneOf` here.
 fn include_schema(parts: &[&str]) -> Value {
     json!({
-        "description": "Top-level parts of the result document to return (besides track_hash); \
-                        one string of comma-separated names is also accepted. Default: every part.",
+        "description": format!("Top-level parts of the result document to return (besides \
+                        track_hash); one string of comma-separated names is also accepted. \
+                        Default: {}.", default_parts()),
         "type": "array",
         "items": { "type": "string", "enum": parts },
     })
@@ -229,6 +236,22 @@ fn schemas() -> Value {
         }),
         &[],
     );
+    let xy_list = |description: &str| {
+        json!({
+            "type": "array",
+            "description": description,
+            "items": { "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 },
+        })
+    };
+    let excursions = json!({
+        "type": "array",
+        "description": "Where the line leaves the track limits by more than 1 cm, at its stations, in order (one over the start line first); empty when it holds them (and without a track).",
+        "items": object("A stretch of consecutive stations outside the limits.", json!({
+            "s_start_m": number("The first station outside, m along the line."),
+            "s_end_m": number("The last station outside, m along the line (below s_start_m when it wraps)."),
+            "max_excess_m": number("The largest excess over the stretch, m."),
+        })),
+    });
     let mut optimize_document = object(
         "The result of optimize: `raceline optimize --json` plus track_hash. With `include`, \
          only the chosen parts are present.",
@@ -243,6 +266,14 @@ fn schemas() -> Value {
             "max_track_limit_violation_m": number("Largest intrusion of the final spline into the band of half the width plus the margin along the input edges (dense 0.1 m check), m; 0 when it holds."),
             "min_edge_distance_m": number("Smallest distance from the line to an input edge on the same check, m."),
             "max_custom_limit_violation_m": number("With options.limits: the largest excursion beyond the custom ranges, m."),
+            "track_limit_excursions": excursions.clone(),
+            "reference_path": { "$ref": "#/components/schemas/Path", "description": "Only when include names it: the reference line discretized like path." },
+            "track": object("Only when include names it: the checked track, for drawing.", json!({
+                "closed": { "type": "boolean", "description": "Whether the track is a closed circuit." },
+                "points": { "type": "array", "items": schema_ref("TrackPoint"), "description": "The centre-line points with their widths (send them back as track.points)." },
+                "left_edge": xy_list("The left edge [x_m, y_m]."),
+                "right_edge": xy_list("The right edge [x_m, y_m]."),
+            })),
         }),
     );
     optimize_document["required"] = json!(["track_hash"]);
@@ -255,6 +286,7 @@ fn schemas() -> Value {
             "timings_ms": schema_ref("Timings"),
             "max_track_limit_violation_m": { "type": ["number", "null"], "description": "As in optimize, when a track was given." },
             "min_edge_distance_m": { "type": ["number", "null"], "description": "As in optimize, when a track was given." },
+            "track_limit_excursions": excursions,
         }),
     );
     evaluate_document["required"] = json!(["track_hash"]);
@@ -277,17 +309,19 @@ fn schemas() -> Value {
             "w_tr_right_m": half_width("Distance to the right edge along the normal, m."),
             "w_tr_left_m": half_width("Distance to the left edge along the normal, m."),
         }), &[]),
-        "Track": input_object("A track: closed (a circuit, the default) or open (a road segment).", json!({
+        "Track": input_object("A track: closed (a circuit, the default) or open (a road segment); its points, or the same as TUM CSV text in csv.", json!({
             "points": points("TrackPoint", "The centre line with its widths, in driving order."),
+            "csv": { "type": "string", "description": "Instead of points: TUM CSV text (x_m,y_m,w_tr_right_m,w_tr_left_m, or x, y, total width), parsed as the CLI parses a file." },
             "closed": { "type": "boolean", "default": true, "description": "false: an open road segment." },
-        }), &["closed"]),
+        }), &["closed", "csv"]),
         "LinePoint": input_object("A point of a line to evaluate.", json!({
             "x_m": coordinate("x, m."),
             "y_m": coordinate("y, m."),
         }), &[]),
-        "Line": input_object("A closed line to evaluate, as points.", json!({
+        "Line": input_object("A closed line to evaluate: its points, or the same as CSV text in csv.", json!({
             "points": points("LinePoint", "The line's points in driving order."),
-        }), &[]),
+            "csv": { "type": "string", "description": "Instead of points: CSV text whose # header names x_m and y_m (a TUM raceline file), else x and y in the first two columns." },
+        }), &["csv"]),
         "SplineDoc": spline,
         "Section": input_object("A stretch of the lap between two stations along the base line, m; s_start_m > s_end_m wraps past the start line.", json!({
             "s_start_m": number("Where the section starts, m along the base line."),
@@ -498,7 +532,7 @@ fn include_parameter(parts: &[&str]) -> Value {
         "name": "include",
         "in": "query",
         "required": false,
-        "description": "Top-level parts of the document to return (repeatable, or comma-separated); overrides options.include. Default: every part.",
+        "description": format!("Top-level parts of the document to return (repeatable, or comma-separated); overrides options.include. Default: {}.", default_parts()),
         "schema": { "type": "array", "items": { "type": "string", "enum": parts } },
         "style": "form",
         "explode": true,
@@ -625,6 +659,42 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 }),
             );
             json!({ "operationId": "docs", "summary": "The API reference page" })
+        }
+        ("/", "get") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "The racing-line workbench: a single page that loads only /workbench/* and this API.",
+                    "content": { "text/html": { "schema": { "type": "string" } } },
+                }),
+            );
+            json!({ "operationId": "workbench", "summary": "The browser workbench" })
+        }
+        ("/workbench/{asset}", "get") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "One of the workbench's embedded files.",
+                    "content": {
+                        "text/javascript": { "schema": { "type": "string" } },
+                        "text/css": { "schema": { "type": "string" } },
+                    },
+                }),
+            );
+            responses.insert(
+                "404".into(),
+                json_response("No such file.", schema_ref("Error")),
+            );
+            json!({
+                "operationId": "workbenchAsset",
+                "summary": "A file of the workbench",
+                "parameters": [{
+                    "name": "asset",
+                    "in": "path",
+                    "required": true,
+                    "schema": { "type": "string", "enum": super::workbench::names() },
+                }],
+            })
         }
         _ => return None,
     };

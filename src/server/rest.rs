@@ -12,7 +12,7 @@
 use std::time::Instant;
 
 use axum::body::Body;
-use axum::extract::{DefaultBodyLimit, MatchedPath, RawQuery, Request, State};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Path as AxumPath, RawQuery, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -31,10 +31,11 @@ use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
 use super::service::{AppState, Output};
 use super::shutdown::Drain;
+use super::workbench;
 use super::{telemetry, ServeError};
 use crate::cache::Lookup;
 use crate::error::Error;
-use crate::pipeline::{reference_path, Problem};
+use crate::pipeline::Problem;
 use crate::render;
 use crate::schema::decode_with;
 use crate::solution::Solution;
@@ -92,6 +93,16 @@ pub const ROUTES: &[Route] = &[
         path: "/docs",
         methods: &["GET"],
         handlers: || get(api_reference_page),
+    },
+    Route {
+        path: "/",
+        methods: &["GET"],
+        handlers: || get(workbench_page),
+    },
+    Route {
+        path: "/workbench/{asset}",
+        methods: &["GET"],
+        handlers: || get(workbench_asset),
     },
 ];
 
@@ -211,12 +222,12 @@ async fn optimize(
     let result = async {
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let mut query = parse_query(query.as_deref())?;
-        let picture = picture_request(&headers, &mut query)?;
+        let format = answer_format(&headers, &mut query, true)?;
         let input = match body_kind(&headers)? {
             BodyKind::Json => optimize_from_json(&bytes, &query)?,
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
-        answer_optimize(&state, input, picture).await
+        answer_optimize(&state, input, format).await
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
@@ -230,29 +241,21 @@ async fn optimize_demo(
 ) -> Response {
     let result = async {
         let mut query = parse_query(query.as_deref())?;
-        let picture = picture_request(&headers, &mut query)?;
+        let format = answer_format(&headers, &mut query, true)?;
         let input = query_problem(&query, || Ok(crate::demo::demo_track()))?;
-        answer_optimize(&state, input, picture).await
+        answer_optimize(&state, input, format).await
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
 
-/// The document of an optimization, or with `picture` its SVG (drawn on a worker from the
-/// cached solution).
+/// The document of an optimization, its line as CSV, or its SVG (drawn on a worker from the
+/// cached solution), as `format` says.
 async fn answer_optimize(
     state: &AppState,
     input: OptimizeInput,
-    picture: Option<View>,
+    format: Format,
 ) -> Result<Response, ServiceError> {
     let (track, vehicle, options, include) = input;
-    let Some(view) = picture else {
-        let (computed, lookup) = state.optimize(track, vehicle, options).await?;
-        return Ok(document_response(
-            computed.json(&include),
-            lookup,
-            computed.track_hash(),
-        ));
-    };
     let problem = Problem {
         track: track.clone(),
         vehicle: vehicle.clone(),
@@ -262,6 +265,17 @@ async fn answer_optimize(
     let Output::Optimize(solution) = computed.output() else {
         tracing::error!("an optimize cache key held an evaluate result");
         return Err(ServiceError::Internal);
+    };
+    let view = match format {
+        Format::Json => {
+            return Ok(document_response(
+                computed.json(&include),
+                lookup,
+                computed.track_hash(),
+            ))
+        }
+        Format::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
+        Format::Svg(view) => view,
     };
     let solution = solution.clone();
     let svg = state
@@ -283,7 +297,8 @@ async fn evaluate_line(
 ) -> Response {
     let result = async {
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
-        let query = parse_query(query.as_deref())?;
+        let mut query = parse_query(query.as_deref())?;
+        let format = answer_format(&headers, &mut query, false)?;
         let (line, track, vehicle, step_m, include) = match body_kind(&headers)? {
             BodyKind::Json => evaluate_from_json(&bytes, &query)?,
             BodyKind::Csv => {
@@ -293,11 +308,16 @@ async fn evaluate_line(
             }
         };
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
-        Ok::<_, ServiceError>(document_response(
-            computed.json(&include),
-            lookup,
-            computed.track_hash(),
-        ))
+        match (format, computed.output()) {
+            (Format::Csv, Output::Evaluate(e)) => {
+                csv_response(&e.path, lookup, computed.track_hash())
+            }
+            _ => Ok::<_, ServiceError>(document_response(
+                computed.json(&include),
+                lookup,
+                computed.track_hash(),
+            )),
+        }
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
@@ -333,6 +353,44 @@ async fn api_reference_page() -> Response {
         .into_response()
 }
 
+/// `GET /`: the workbench page (embedded; loads only `/workbench/*` and the API).
+async fn workbench_page() -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (
+                header::CONTENT_SECURITY_POLICY,
+                workbench::CONTENT_SECURITY_POLICY,
+            ),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        workbench::PAGE,
+    )
+        .into_response()
+}
+
+/// `GET /workbench/{asset}`: one of the page's embedded files, else 404.
+async fn workbench_asset(AxumPath(name): AxumPath<String>) -> Response {
+    match workbench::asset(&name) {
+        Some(asset) => (
+            [
+                (header::CONTENT_TYPE, asset.content_type),
+                (header::CACHE_CONTROL, "no-cache"),
+            ],
+            asset.body,
+        )
+            .into_response(),
+        None => routing_error(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            format!(
+                "no workbench file {name:?}; there are {}",
+                workbench::names().join(", ")
+            ),
+        ),
+    }
+}
+
 async fn metrics(State(state): State<AppState>) -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
@@ -349,9 +407,14 @@ fn routing_error(status: StatusCode, code: &str, message: String) -> Response {
 
 async fn method_not_allowed(request: Request) -> Response {
     let path = request.uri().path();
+    // the route's pattern (`/workbench/{asset}`), which names it in the table
+    let pattern = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or(path, |m| m.as_str());
     let allowed = ROUTES
         .iter()
-        .find(|r| r.path == path)
+        .find(|r| r.path == pattern)
         .map_or(String::new(), |r| r.methods.join(", "));
     let message = format!(
         "{} {path} is not served; use {}",
@@ -493,12 +556,25 @@ enum View {
     Profile,
 }
 
-/// `format=svg` (or `Accept: image/svg+xml`) asks for a picture, `view=map|profile` which one;
-/// both are taken out of the query so the rest of it is options.
-fn picture_request(
+/// What to answer with instead of the JSON document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    /// The result document (the default).
+    Json,
+    /// A picture (`POST /v1/optimize` only).
+    Svg(View),
+    /// The line as TUM raceline CSV ([`crate::solution::Path::tum_csv`]).
+    Csv,
+}
+
+/// `format=json|svg|csv` (or `Accept: image/svg+xml`) says what to answer with, `view=map|profile`
+/// which picture; both are taken out of the query so the rest of it is options. `pictures`:
+/// whether the route draws (evaluate does not).
+fn answer_format(
     headers: &HeaderMap,
     query: &mut Vec<(String, String)>,
-) -> Result<Option<View>, ServiceError> {
+    pictures: bool,
+) -> Result<Format, ServiceError> {
     let take = |query: &mut Vec<(String, String)>, key: &str| {
         let found = query
             .iter()
@@ -508,35 +584,43 @@ fn picture_request(
     };
     let format = take(query, "format");
     let view = take(query, "view");
-    let accepts_svg = headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.contains("image/svg+xml"));
-    let svg = match format.as_deref() {
-        Some("svg") => true,
-        Some("json") => false,
+    let accepts_svg = pictures
+        && headers
+            .get(header::ACCEPT)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.contains("image/svg+xml"));
+    let formats = if pictures {
+        "json, svg or csv"
+    } else {
+        "json or csv"
+    };
+    let format = match format.as_deref() {
+        Some("svg") if pictures => "svg",
+        Some(f @ ("json" | "csv")) => f,
         Some(other) => {
             return Err(Error::invalid(
                 "format",
-                format!("unknown format {other:?}; use svg or json"),
+                format!("unknown format {other:?}; use {formats}"),
             )
             .into())
         }
-        None => accepts_svg,
+        None if accepts_svg => "svg",
+        None => "json",
     };
-    if !svg {
+    if format != "svg" {
         return match view {
             Some(_) => Err(Error::invalid(
                 "view",
                 "view needs format=svg (or Accept: image/svg+xml)",
             )
             .into()),
-            None => Ok(None),
+            None if format == "csv" => Ok(Format::Csv),
+            None => Ok(Format::Json),
         };
     }
     match view.as_deref() {
-        None | Some("map") => Ok(Some(View::Map)),
-        Some("profile") => Ok(Some(View::Profile)),
+        None | Some("map") => Ok(Format::Svg(View::Map)),
+        Some("profile") => Ok(Format::Svg(View::Profile)),
         Some(other) => Err(Error::invalid(
             "view",
             format!("unknown view {other:?}; use map or profile"),
@@ -545,13 +629,31 @@ fn picture_request(
     }
 }
 
+/// The line of a result as TUM raceline CSV, with the document's headers.
+fn csv_response(
+    path: &crate::solution::Path,
+    lookup: Lookup,
+    track_hash: &str,
+) -> Result<Response, ServiceError> {
+    let csv = path.tum_csv().map_err(|why| {
+        tracing::error!(why, "cannot write a result's path as CSV");
+        ServiceError::Internal
+    })?;
+    let mut response = document_response(Bytes::from(csv), lookup, track_hash);
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/csv; charset=utf-8"),
+    );
+    Ok(response)
+}
+
 /// Draw the picture of a solution (on a worker: it refits the reference line).
 fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<String, ServiceError> {
-    let reference = reference_path(problem)?;
+    let reference = &solution.reference_path;
     let drawn = match view {
         View::Map => render::track_map_svg(
             &problem.track,
-            &reference,
+            reference,
             &solution.path,
             Some(&solution.spline.control_points),
             &render::MapOptions {
@@ -563,7 +665,7 @@ fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<Str
             },
         ),
         View::Profile => render::profile_svg(
-            ("reference (centre line)", &reference),
+            ("reference (centre line)", reference),
             Some(("optimized", &solution.path)),
             &render::ProfileOptions::default(),
         ),

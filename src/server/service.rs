@@ -35,9 +35,12 @@ pub const OPTIMIZE_PARTS: &[&str] = &[
     "min_edge_distance_m",
     "path",
     "reference",
+    "reference_path",
     "solver",
     "spline",
     "timings_ms",
+    "track",
+    "track_limit_excursions",
 ];
 
 /// Top-level parts of an evaluate result document (besides `track_hash`).
@@ -47,21 +50,26 @@ pub const EVALUATE_PARTS: &[&str] = &[
     "min_edge_distance_m",
     "path",
     "timings_ms",
+    "track_limit_excursions",
 ];
 
-/// Which top-level parts of the document to return: all, or a chosen set. Not part of the
-/// cache key.
+/// Parts returned only when `include` names them (they double a document's size): the
+/// reference line's path and the checked track (points and edges), for drawing both lines.
+pub const ON_REQUEST_PARTS: &[&str] = &["reference_path", "track"];
+
+/// Which top-level parts of the document to return: every part but [`ON_REQUEST_PARTS`],
+/// or a chosen set. Not part of the cache key.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Include(Option<Vec<String>>);
 
 impl Include {
-    /// Every part.
+    /// Every part but [`ON_REQUEST_PARTS`].
     pub fn all() -> Include {
         Include(None)
     }
 
     /// Check `names` (each may itself be a comma-separated list) against `allowed`; no names
-    /// means every part.
+    /// means every part but [`ON_REQUEST_PARTS`].
     pub fn parse<S: AsRef<str>>(
         names: impl IntoIterator<Item = S>,
         allowed: &[&str],
@@ -94,9 +102,10 @@ impl Include {
 
     /// Whether `part` is returned.
     pub fn wants(&self, part: &str) -> bool {
-        self.0
-            .as_ref()
-            .is_none_or(|chosen| chosen.iter().any(|c| c == part))
+        match &self.0 {
+            None => !ON_REQUEST_PARTS.contains(&part),
+            Some(chosen) => chosen.iter().any(|c| c == part),
+        }
     }
 }
 
@@ -223,9 +232,11 @@ impl AppState {
         let budget = self.inner.budget;
         self.compute(key, move |deadline| {
             let solution = optimize_within(&problem, Some(deadline), &budget)?;
+            let track = crate::pipeline::track_view(&problem.track);
             Ok(Computed::new(
                 track_hash,
                 Output::Optimize(Box::new(solution)),
+                Some(track),
             ))
         })
         .await
@@ -260,6 +271,7 @@ impl AppState {
             Ok(Computed::new(
                 track_hash,
                 Output::Evaluate(Box::new(evaluation)),
+                None,
             ))
         })
         .await

@@ -447,7 +447,7 @@ async fn at_the_drain_timeout_requests_whose_jobs_are_stuck_are_cut_and_serve_re
             .collect();
         let track = proto::Track {
             points,
-            closed: None,
+            ..Default::default()
         };
         let request = proto::OptimizeRequest {
             track: Some(track),

@@ -38,12 +38,14 @@ async fn every_route_and_method_the_router_serves_is_in_the_document() {
         served.sort();
         assert_eq!(documented, served, "{}", route.path);
         // the table is what the router serves: each listed method reaches a handler, and
-        // another one is a 405 naming the listed ones
+        // another one is a 405 naming the listed ones (a path parameter takes the first value
+        // the document lists for it)
+        let path = concrete_path(route.path, item);
         for method in route.methods {
             let reply = request(
                 server.http,
                 method,
-                route.path,
+                &path,
                 "application/json",
                 b"{}".to_vec(),
             )
@@ -55,19 +57,28 @@ async fn every_route_and_method_the_router_serves_is_in_the_document() {
                 reply.status
             );
         }
-        let reply = request(
-            server.http,
-            "DELETE",
-            route.path,
-            "application/json",
-            Vec::new(),
-        )
-        .await;
+        let reply = request(server.http, "DELETE", &path, "application/json", Vec::new()).await;
         assert_eq!(reply.status, 405, "DELETE {}", route.path);
         assert_eq!(reply.headers["allow"], route.methods.join(", "));
         assert_eq!(reply.json()["error"]["code"], "method_not_allowed");
     }
     server.stop().await;
+}
+
+/// `path` with each `{name}` replaced by the first value the document's operations list for
+/// that path parameter.
+fn concrete_path(path: &str, item: &Value) -> String {
+    let mut out = path.to_string();
+    for op in item.as_object().unwrap().values() {
+        for p in op["parameters"].as_array().into_iter().flatten() {
+            if p["in"] == "path" {
+                let name = p["name"].as_str().unwrap();
+                let value = p["schema"]["enum"][0].as_str().unwrap();
+                out = out.replace(&format!("{{{name}}}"), value);
+            }
+        }
+    }
+    out
 }
 
 /// Check every field of `P` in component `name`: type, bound, choices, default, doc.

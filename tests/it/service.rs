@@ -39,6 +39,7 @@ fn track_proto(points: &[[f64; 4]]) -> proto::Track {
             })
             .collect(),
         closed: None,
+        csv: None,
     }
 }
 
@@ -366,6 +367,7 @@ async fn evaluate_over_rest_and_grpc_agree_and_cache() {
                     y_m: p[1],
                 })
                 .collect(),
+            csv: None,
         }),
         track: Some(track_proto(&track_points())),
         vehicle: None,
