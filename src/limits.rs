@@ -253,7 +253,13 @@ pub fn dense_check_spans(
     let h = period / n as f64;
     let closed = spline.knots.is_periodic();
     // n intervals: between n samples around a closed line, n + 1 along an open one
-    let next = |k: usize| if closed { (k + 1) % n } else { k + 1 };
+    let next = |k: usize| {
+        if k + 1 < n || !closed {
+            k + 1
+        } else {
+            0
+        }
+    };
     let mut min_cl = f64::INFINITY;
     let mut coarse: Vec<Sample> = Vec::with_capacity(n + 1);
     let mut prev = None;
