@@ -121,7 +121,7 @@ fn load_tracks(dir: &PathBuf, limit: usize) -> Result<Vec<Fixture>, String> {
                     })
                     .collect(),
                 closed: Some(track.is_closed()),
-                csv: None,
+                ..Default::default()
             },
         });
     }

@@ -38,6 +38,20 @@ pub const ALGORITHM_VERSION: &str = concat!("raceline/", env!("CARGO_PKG_VERSION
 pub struct Digest(pub [u8; 32]);
 
 impl Digest {
+    /// The digest written by [`Digest::to_hex`], if `hex` is one.
+    pub fn from_hex(hex: &str) -> Option<Digest> {
+        let bytes = hex.as_bytes();
+        if bytes.len() != 64 {
+            return None;
+        }
+        let mut out = [0u8; 32];
+        for (i, pair) in bytes.chunks(2).enumerate() {
+            let text = std::str::from_utf8(pair).ok()?;
+            out[i] = u8::from_str_radix(text, 16).ok()?;
+        }
+        Some(Digest(out))
+    }
+
     /// Lower-case hex, 64 characters.
     pub fn to_hex(self) -> String {
         self.0.iter().map(|b| format!("{b:02x}")).collect()
@@ -292,6 +306,31 @@ impl<V, E> Cache<V, E> {
             .filter(|s| matches!(s, Slot::Ready { .. }))
             .count();
         (entries, inner.bytes)
+    }
+}
+
+impl<V, E> Cache<V, E> {
+    /// The stored value for `key`, if there is one (not one being computed).
+    pub fn get(&self, key: &Digest) -> Option<Arc<V>> {
+        let mut inner = self.lock();
+        inner.clock += 1;
+        let now = inner.clock;
+        match inner.slots.get_mut(key) {
+            Some(Slot::Ready {
+                value, last_used, ..
+            }) => {
+                *last_used = now;
+                Some(Arc::clone(value))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// A checked track as stored by hash: its points and flag.
+impl Weighted for Track {
+    fn weight_bytes(&self) -> usize {
+        std::mem::size_of_val(self.points()) + 64
     }
 }
 

@@ -57,6 +57,12 @@ pub enum ServiceError {
         /// What was sent.
         content_type: String,
     },
+    /// `track.hash` names no track this server holds (never sent here, or evicted).
+    #[error("no track with hash {hash} on this server (never sent here, or evicted); send track.points (or track.csv) again")]
+    UnknownTrack {
+        /// The hash asked for.
+        hash: String,
+    },
     /// A bug (a job panicked). Deliberately without details: they stay in the server's log.
     #[error("internal error; the request was not completed")]
     Internal,
@@ -75,6 +81,7 @@ impl ServiceError {
             | ServiceError::PayloadTooLarge { .. }
             | ServiceError::BodyTimeout { .. }
             | ServiceError::UnsupportedMediaType { .. }
+            | ServiceError::UnknownTrack { .. }
             | ServiceError::Internal => None,
         }
     }
@@ -101,6 +108,7 @@ impl ServiceError {
             ServiceError::BufferFull { .. } => "buffer_full",
             ServiceError::TooManyConnections { .. } => "too_many_connections",
             ServiceError::UnsupportedMediaType { .. } => "unsupported_media_type",
+            ServiceError::UnknownTrack { .. } => "unknown_track",
             ServiceError::Internal => "internal",
         }
     }
@@ -117,6 +125,7 @@ impl ServiceError {
             | ServiceError::TooManyConnections { .. }
             | ServiceError::UnsupportedMediaType { .. }
             | ServiceError::Internal => None,
+            ServiceError::UnknownTrack { .. } => Some("track.hash"),
         }
     }
 }

@@ -40,6 +40,7 @@ pub fn status_of(error: &ServiceError) -> Status {
         ServiceError::ShuttingDown => Code::Unavailable,
         ServiceError::BodyTimeout { .. } => Code::DeadlineExceeded,
         ServiceError::UnsupportedMediaType { .. } => Code::InvalidArgument,
+        ServiceError::UnknownTrack { .. } => Code::NotFound,
         ServiceError::Internal => Code::Internal,
     };
     let mut status = Status::new(code, error.to_string());
@@ -110,7 +111,8 @@ impl Raceline for RacelineService {
         let result = async {
             let request =
                 convert::request_json(&request.into_inner(), "raceline.v1.OptimizeRequest")?;
-            let (track, vehicle, options, include) = input::optimize_request(request, None)?;
+            let (track, vehicle, options, include) =
+                input::optimize_request(request, None, &self.state)?;
             let (computed, lookup) = self.state.optimize(track, vehicle, options).await?;
             let message = computed
                 .optimize_proto(&include)
@@ -131,7 +133,8 @@ impl Raceline for RacelineService {
         let result = async {
             let request =
                 convert::request_json(&request.into_inner(), "raceline.v1.EvaluateRequest")?;
-            let (line, track, vehicle, step_m, include) = input::evaluate_request(request, None)?;
+            let (line, track, vehicle, step_m, include) =
+                input::evaluate_request(request, None, &self.state)?;
             let (computed, lookup) = self.state.evaluate(line, track, vehicle, step_m).await?;
             let message = computed
                 .evaluate_proto(&include)

@@ -7,14 +7,15 @@
 //! 2. `vehicle` (unknown fields, types, bounds);
 //! 3. `options` (unknown fields, types, bounds, cross-field checks), then `include`;
 //! 4. evaluate only: `line` / `spline`;
-//! 5. `track` (types, then the track's own checks).
+//! 5. `track` (types, then the track's own checks; a `track.hash` is looked up last).
 //!
 //! So a request with several errors gets the same first error on every wire.
 
 use serde::Deserialize;
 use serde_json::{Map, Value};
 
-use super::service::{Include, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::errors::ServiceError;
+use super::service::{AppState, Include, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS};
 use crate::error::{Error, Result};
 use crate::options::{EvaluateParams, Options, OptionsParams};
 use crate::pipeline::{evaluate_step_m, Evaluand};
@@ -39,6 +40,10 @@ const EVALUATE_KEYS: &[&str] = &["line", "spline", "track", "vehicle", "options"
 struct TrackBody {
     #[serde(default)]
     points: Vec<TrackPoint>,
+    /// Instead of the points: a previous answer's `track_hash`, served from this server's
+    /// track store.
+    #[serde(default)]
+    hash: Option<String>,
     /// The points as TUM CSV text, parsed by the CLI's parser (for a browser's upload).
     #[serde(default)]
     csv: Option<String>,
@@ -124,40 +129,58 @@ fn take_include(options: &mut Option<Value>) -> Result<Vec<String>> {
     }
 }
 
-fn track(value: Value) -> Result<Track> {
+fn track(value: Value) -> Result<TrackInput> {
     let body: TrackBody = decode("track", value)?;
+    if let Some(hash) = body.hash {
+        // the hash names a checked track, its flag included: nothing else may come with it
+        if !body.points.is_empty() || body.csv.is_some() || body.closed.is_some() {
+            return Err(Error::invalid(
+                "track.hash",
+                "give either track.hash or the track itself (points or csv, and closed), not both",
+            ));
+        }
+        return Ok(TrackInput::Hash(hash));
+    }
     let closed = body.closed.unwrap_or(true);
     match points_or_csv("track", body.points, body.csv)? {
         PointsOrCsv::Points(points) => Track::with_closed(points, closed),
         PointsOrCsv::Csv(text) if closed => Track::from_csv(&text),
         PointsOrCsv::Csv(text) => Track::from_csv(&text)?.into_closed(false),
     }
+    .map(TrackInput::Given)
 }
 
 /// An optimize request → checked track, vehicle, options and parts, in the module's order.
-/// `include` (from a query string) overrides the body's `options.include`.
-pub fn optimize_request(request: Value, include: Option<Vec<String>>) -> Result<OptimizeInput> {
+/// `include` (from a query string) overrides the body's `options.include`; `state` holds the
+/// tracks a `track.hash` may name.
+pub fn optimize_request(
+    request: Value,
+    include: Option<Vec<String>>,
+    state: &AppState,
+) -> std::result::Result<OptimizeInput, ServiceError> {
     let mut m = members(request, OPTIMIZE_KEYS)?;
     let vehicle = m.remove("vehicle");
     let options = m.remove("options");
     let body = m.remove("track");
-    optimize_parts(vehicle, options, include, || match body {
-        Some(body) => track(body),
-        None => Err(Error::invalid(
-            "track",
-            "missing field `track`; send track.points",
-        )),
-    })
+    let (track, vehicle, options, include) =
+        optimize_parts(vehicle, options, include, || match body {
+            Some(body) => track(body),
+            None => Err(Error::invalid(
+                "track",
+                "missing field `track`; send track.points",
+            )),
+        })?;
+    Ok((state.resolve(track)?, vehicle, options, include))
 }
 
 /// The checks of an optimize request in the module's order, for a track that comes from
 /// elsewhere than the JSON body (a CSV body, the demo circuit): `make_track` runs last.
-pub fn optimize_parts(
+pub fn optimize_parts<T>(
     vehicle: Option<Value>,
     mut options: Option<Value>,
     include: Option<Vec<String>>,
-    make_track: impl FnOnce() -> Result<Track>,
-) -> Result<OptimizeInput> {
+    make_track: impl FnOnce() -> Result<T>,
+) -> Result<(T, Vehicle, Options, Include)> {
     let vehicle = Vehicle::new(decode_section::<VehicleParams>(vehicle)?)?;
     let body_include = take_include(&mut options)?;
     let options = Options::new(decode_section::<OptionsParams>(options)?)?;
@@ -165,8 +188,13 @@ pub fn optimize_parts(
     Ok((make_track()?, vehicle, options, include))
 }
 
-/// An evaluate request → checked line, track, vehicle, step and parts, in the module's order.
-pub fn evaluate_request(request: Value, include: Option<Vec<String>>) -> Result<EvaluateInput> {
+/// An evaluate request → checked line, track, vehicle, step and parts, in the module's order
+/// (`state`: as for [`optimize_request`]).
+pub fn evaluate_request(
+    request: Value,
+    include: Option<Vec<String>>,
+    state: &AppState,
+) -> std::result::Result<EvaluateInput, ServiceError> {
     let mut m = members(request, EVALUATE_KEYS)?;
     let vehicle = Vehicle::new(decode_section::<VehicleParams>(m.remove("vehicle"))?)?;
     let mut options = m.remove("options");
@@ -190,6 +218,7 @@ pub fn evaluate_request(request: Value, include: Option<Vec<String>>) -> Result<
         .transpose()?;
     let line = Evaluand::one_of(line, spline)?;
     let track = m.remove("track").map(track).transpose()?;
+    let track = track.map(|t| state.resolve(t)).transpose()?;
     let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
     Ok((line, track, vehicle, step_m, include))
 }

@@ -312,8 +312,9 @@ fn schemas() -> Value {
         "Track": input_object("A track: closed (a circuit, the default) or open (a road segment); its points, or the same as TUM CSV text in csv.", json!({
             "points": points("TrackPoint", "The centre line with its widths, in driving order."),
             "csv": { "type": "string", "description": "Instead of points: TUM CSV text (x_m,y_m,w_tr_right_m,w_tr_left_m, or x, y, total width), parsed as the CLI parses a file." },
+            "hash": { "type": "string", "pattern": "^[0-9a-f]{64}$", "description": "Instead of points or csv (and closed): a previous answer's track_hash, served from this server's track store; a 404 unknown_track when it does not hold it (never sent here, or evicted): send the points again." },
             "closed": { "type": "boolean", "default": true, "description": "false: an open road segment." },
-        }), &["closed", "csv"]),
+        }), &["closed", "csv", "hash"]),
         "LinePoint": input_object("A point of a line to evaluate.", json!({
             "x_m": coordinate("x, m."),
             "y_m": coordinate("y, m."),
@@ -375,7 +376,13 @@ fn schemas() -> Value {
 /// status here is one [`status_of`] gives).
 fn error_statuses() -> Vec<(u16, &'static str)> {
     let invalid = || Error::invalid("body", "");
-    let cases: [(ServiceError, &str); 9] = [
+    let cases: [(ServiceError, &str); 10] = [
+        (
+            ServiceError::UnknownTrack {
+                hash: String::new(),
+            },
+            "track.hash names no track this server holds (never sent here, or evicted); send the points again.",
+        ),
         (
             ServiceError::Core(invalid()),
             "Malformed or out-of-range input; `field` names it.",
@@ -560,7 +567,10 @@ fn operation(path: &str, method: &str) -> Option<Value> {
     let op = match (path, method) {
         ("/v1/optimize", "post") => {
             responses.insert("200".into(), optimize_ok());
-            error_responses(&mut responses, &[400, 408, 413, 415, 422, 500, 503, 504]);
+            error_responses(
+                &mut responses,
+                &[400, 404, 408, 413, 415, 422, 500, 503, 504],
+            );
             let mut parameters = picture_parameters(OPTIMIZE_PARTS);
             parameters.extend(query_parameters(true));
             json!({
@@ -601,7 +611,10 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                     "content": { "application/json": { "schema": schema_ref("EvaluateDocument") } },
                 }),
             );
-            error_responses(&mut responses, &[400, 408, 413, 415, 422, 500, 503, 504]);
+            error_responses(
+                &mut responses,
+                &[400, 404, 408, 413, 415, 422, 500, 503, 504],
+            );
             json!({
                 "operationId": "evaluate",
                 "summary": "Evaluate a given line (points or a spline) under a vehicle",
@@ -788,7 +801,7 @@ mod tests {
     #[test]
     fn error_statuses_are_the_ones_status_of_gives() {
         let statuses: Vec<u16> = error_statuses().iter().map(|(s, _)| *s).collect();
-        assert_eq!(statuses, [400, 408, 413, 415, 422, 500, 503, 504]);
+        assert_eq!(statuses, [400, 404, 408, 413, 415, 422, 500, 503, 504]);
     }
 
     #[test]

@@ -168,6 +168,7 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
         ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
         ServiceError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
         ServiceError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        ServiceError::UnknownTrack { .. } => StatusCode::NOT_FOUND,
         ServiceError::Internal => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
@@ -224,7 +225,7 @@ async fn optimize(
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, true)?;
         let input = match body_kind(&headers)? {
-            BodyKind::Json => optimize_from_json(&bytes, &query)?,
+            BodyKind::Json => optimize_from_json(&bytes, &query, &state)?,
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
         answer_optimize(&state, input, format).await
@@ -300,7 +301,7 @@ async fn evaluate_line(
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, false)?;
         let (line, track, vehicle, step_m, include) = match body_kind(&headers)? {
-            BodyKind::Json => evaluate_from_json(&bytes, &query)?,
+            BodyKind::Json => evaluate_from_json(&bytes, &query, &state)?,
             BodyKind::Csv => {
                 return Err(ServiceError::UnsupportedMediaType {
                     content_type: "text/csv (evaluate takes JSON)".into(),
@@ -810,9 +811,13 @@ fn only_include_in_query(query: &[(String, String)]) -> Result<(), Error> {
     }
 }
 
-fn optimize_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
+fn optimize_from_json(
+    bytes: &[u8],
+    query: &[(String, String)],
+    state: &AppState,
+) -> Result<OptimizeInput, ServiceError> {
     only_include_in_query(query)?;
-    input::optimize_request(decode_json(bytes)?, query_include(query))
+    input::optimize_request(decode_json(bytes)?, query_include(query), state)
 }
 
 fn optimize_from_csv(bytes: &[u8], query: &[(String, String)]) -> Result<OptimizeInput, Error> {
@@ -849,9 +854,13 @@ fn query_problem(
     )
 }
 
-fn evaluate_from_json(bytes: &[u8], query: &[(String, String)]) -> Result<EvaluateInput, Error> {
+fn evaluate_from_json(
+    bytes: &[u8],
+    query: &[(String, String)],
+    state: &AppState,
+) -> Result<EvaluateInput, ServiceError> {
     only_include_in_query(query)?;
-    input::evaluate_request(decode_json(bytes)?, query_include(query))
+    input::evaluate_request(decode_json(bytes)?, query_include(query), state)
 }
 
 #[cfg(test)]
@@ -861,8 +870,10 @@ mod tests {
     #[test]
     fn unknown_field_is_named_with_its_path() {
         let field = |body: &[u8]| {
+            let state = AppState::new(&super::super::ServeConfig::default());
             let e = decode_json(body)
-                .and_then(|v| input::optimize_request(v, None))
+                .map_err(ServiceError::from)
+                .and_then(|v| input::optimize_request(v, None, &state))
                 .err()
                 .unwrap();
             e.field().map(str::to_string)

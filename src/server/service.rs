@@ -57,6 +57,19 @@ pub const EVALUATE_PARTS: &[&str] = &[
 /// reference line's path and the checked track (points and edges), for drawing both lines.
 pub const ON_REQUEST_PARTS: &[&str] = &["reference_path", "track"];
 
+/// The track store's budget is the result cache's divided by this.
+pub const TRACK_STORE_SHARE: usize = 8;
+
+/// Where a request's track comes from: its points (or CSV), or the hash of one the server
+/// holds.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrackInput {
+    /// The checked track.
+    Given(Track),
+    /// `track.hash`: a track this server checked before ([`AppState::track`]).
+    Hash(String),
+}
+
 /// Which top-level parts of the document to return: every part but [`ON_REQUEST_PARTS`],
 /// or a chosen set. Not part of the cache key.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -128,6 +141,9 @@ pub struct AppState {
 struct Inner {
     pool: WorkerPool,
     cache: Cache<Computed, ServiceError>,
+    /// Checked tracks by hash, so a request may name one (`track.hash`) instead of resending
+    /// its points: an eighth of the result cache's budget.
+    tracks: Cache<Track, ServiceError>,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -147,6 +163,7 @@ impl AppState {
             inner: Arc::new(Inner {
                 pool: WorkerPool::new(config.workers, config.queue),
                 cache: Cache::new(config.cache_bytes()),
+                tracks: Cache::new(config.cache_bytes() / TRACK_STORE_SHARE),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -218,6 +235,37 @@ impl AppState {
         !self.is_draining() && self.inner.pool.has_room()
     }
 
+    /// The track named by `hash` (a previous answer's `track_hash`), if this server holds it.
+    pub fn track(&self, hash: &str) -> Result<Track, ServiceError> {
+        let unknown = || ServiceError::UnknownTrack {
+            hash: hash.chars().take(80).collect(),
+        };
+        let digest = Digest::from_hex(hash).ok_or_else(unknown)?;
+        self.inner
+            .tracks
+            .get(&digest)
+            .map(|t| (*t).clone())
+            .ok_or_else(unknown)
+    }
+
+    /// `input` as a checked track: given, or looked up by hash.
+    pub fn resolve(&self, input: TrackInput) -> Result<Track, ServiceError> {
+        match input {
+            TrackInput::Given(track) => Ok(track),
+            TrackInput::Hash(hash) => self.track(&hash),
+        }
+    }
+
+    /// Keep `track` under `hash` for requests that name it.
+    async fn remember(&self, hash: Digest, track: &Track) {
+        let track = track.clone();
+        let _ = self
+            .inner
+            .tracks
+            .get_or_compute(hash, || async move { Ok::<_, ServiceError>(track) })
+            .await;
+    }
+
     /// Optimize `track` for `vehicle` under `options`, from the cache when possible.
     pub async fn optimize(
         &self,
@@ -228,7 +276,9 @@ impl AppState {
         // every cross-field check and the work bound, before the job is queued
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
         let key = cache::optimize_key(&problem.track, &problem.vehicle, &problem.options);
-        let track_hash = cache::track_hash(&problem.track).to_hex();
+        let digest = cache::track_hash(&problem.track);
+        self.remember(digest, &problem.track).await;
+        let track_hash = digest.to_hex();
         let budget = self.inner.budget;
         self.compute(key, move |deadline| {
             let solution = optimize_within(&problem, Some(deadline), &budget)?;
@@ -254,7 +304,11 @@ impl AppState {
         check_evaluation(&what, step_m, &self.inner.budget)?;
         let key = cache::evaluate_key(&what, track.as_ref(), &vehicle, step_m);
         let track_hash = match &track {
-            Some(t) => cache::track_hash(t),
+            Some(t) => {
+                let digest = cache::track_hash(t);
+                self.remember(digest, t).await;
+                digest
+            }
             None => cache::evaluand_hash(&what),
         }
         .to_hex();

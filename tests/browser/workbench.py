@@ -153,10 +153,11 @@ def run(args):
     os.makedirs(args.out, exist_ok=True)
     http_port, grpc_port = free_ports(2)
     base = f"http://127.0.0.1:{http_port}"
-    # no result cache: every upload and drag is computed, so the timings are of real work
+    # the default cache: every upload and drag of the test is a new request, so a miss; the
+    # page's edits name the track by its hash (the track store is part of the cache's budget)
     server = subprocess.Popen(
         [args.bin, "serve", "--http", f"127.0.0.1:{http_port}", "--grpc", f"127.0.0.1:{grpc_port}",
-         "--cache-mb", "0"],
+         "--cache-mb", str(args.cache_mb)],
         stdout=subprocess.DEVNULL, stderr=open(os.path.join(tempfile.gettempdir(), "workbench-server.log"), "w"),
         env={**os.environ, "RUST_LOG": "warn"})
     driver = None
@@ -279,7 +280,9 @@ def run(args):
         delta = edited["metrics"]["lap_time_s"] - rest["metrics"]["lap_time_s"]
         check(driver.find_element(By.ID, "edit-delta").text == f"{'+' if delta >= 0 else ''}{delta:.3f} s",
               "the delta against the optimized line is shown")
-        console.drain("drag")
+        # without a track store (--cache-mb 0) each edit's hash is unknown and the page resends
+        # the points: that 404 is expected then
+        console.drain("drag", expected=() if args.cache_mb else ("/v1/evaluate - Failed to load resource: the server responded with a status of 404",))
 
         print("re-optimize a section around the edit")
         s_apex = driver.execute_script(f"return window.workbench.edit.path.s_m[{apex}]")
@@ -303,7 +306,7 @@ def run(args):
         check(not any(moved[i] for i in untouched), "no control point acting away from the section moved "
               f"({[i for i in untouched if moved[i]][:10]})")
         check(any(moved), f"control points acting on the section moved ({sum(moved)})")
-        console.drain("section")
+        console.drain("section", expected=() if args.cache_mb else ("/v1/evaluate - Failed to load resource: the server responded with a status of 404",))
 
         print("push a control point off the track")
         # a long drag across the track: the line leaves the limits, and the map says where
@@ -318,7 +321,7 @@ def run(args):
         marked = driver.execute_script("return document.querySelectorAll('#map .excursion').length")
         check(marked == len(off["track_limit_excursions"]), f"each excursion is highlighted on the map ({marked})")
         check("outside" in driver.find_element(By.ID, "edit-limits").text, "the edit summary says the line is outside")
-        console.drain("off-track drag")
+        console.drain("off-track drag", expected=() if args.cache_mb else ("/v1/evaluate - Failed to load resource: the server responded with a status of 404",))
         shot(driver, args.out, "edit", "map-wrap")
 
         print("compare TUM's line (its iterative minimum-curvature method)")
@@ -426,6 +429,8 @@ def main():
                          "(the knots are metres of the centre line, the section metres of the line)")
     ap.add_argument("--machine", default=os.environ.get("RACELINE_MACHINE", "unnamed machine"))
     ap.add_argument("--timeout-s", type=int, default=240)
+    ap.add_argument("--cache-mb", type=int, default=256,
+                    help="the server's result cache (0: no track store, so edits send the points)")
     args = ap.parse_args()
     signal.signal(signal.SIGALRM, lambda *_: (_ for _ in ()).throw(Failed(f"the whole run took over {args.timeout_s} s")))
     signal.alarm(args.timeout_s)

@@ -40,6 +40,7 @@ fn track_proto(points: &[[f64; 4]]) -> proto::Track {
             .collect(),
         closed: None,
         csv: None,
+        hash: None,
     }
 }
 

@@ -340,3 +340,107 @@ async fn format_csv_answers_the_line_as_a_tum_raceline_file() {
         .contains("use json or csv"));
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_named_by_its_hash_is_served_from_the_store_on_both_wires() {
+    let s = start(config(1, 4)).await;
+    let first = post_json(s.http, "/v1/optimize?include=metrics", &optimize_body()).await;
+    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    // another vehicle on the same track, named by its hash: a few hundred bytes
+    let by_hash = json!({
+        "track": { "hash": hash },
+        "vehicle": { "accel_mps2": 6.0 },
+        "options": quick_options(),
+    });
+    assert!(by_hash.to_string().len() < 300);
+    let r = post_json(s.http, "/v1/optimize?include=metrics", &by_hash).await;
+    assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
+    assert_eq!(r.cache(), "miss", "another vehicle is another result");
+    assert_eq!(r.json()["track_hash"], json!(hash));
+    let mut with_points = optimize_body();
+    with_points["vehicle"] = json!({ "accel_mps2": 6.0 });
+    let same = post_json(s.http, "/v1/optimize?include=metrics", &with_points).await;
+    assert_eq!(same.cache(), "hit", "the hash names exactly the track");
+    assert_eq!(same.body, r.body);
+    // evaluate takes it too
+    let doc = post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .json();
+    let evaluated = post_json(
+        s.http,
+        "/v1/evaluate?include=max_track_limit_violation_m",
+        &json!({ "spline": doc["spline"], "track": { "hash": hash }, "options": { "step_m": 5.0 } }),
+    )
+    .await;
+    assert_eq!(evaluated.status, StatusCode::OK, "{:?}", evaluated.body);
+    assert!(evaluated.json()["max_track_limit_violation_m"].is_number());
+
+    // an unknown (or evicted) hash, and a hash with points
+    let unknown = json!({ "track": { "hash": "ab".repeat(32) } });
+    let r = post_json(s.http, "/v1/optimize", &unknown).await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    let error = &r.json()["error"];
+    assert_eq!(error["code"], "unknown_track");
+    assert_eq!(error["field"], "track.hash");
+    assert!(error["message"]
+        .as_str()
+        .unwrap()
+        .contains("send track.points"));
+    let both =
+        json!({ "track": { "hash": hash, "points": track_json(&track_points())["points"] } });
+    let r = post_json(s.http, "/v1/optimize", &both).await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+    assert_eq!(r.json()["error"]["field"], "track.hash");
+
+    // gRPC: the same store
+    let mut client = s.grpc_client().await;
+    let request = |hash: &str| proto::OptimizeRequest {
+        track: Some(proto::Track {
+            hash: Some(hash.to_string()),
+            ..Default::default()
+        }),
+        vehicle: Some(proto::Vehicle {
+            accel_mps2: Some(6.0),
+            ..Default::default()
+        }),
+        options: Some(proto::Options {
+            step_m: Some(5.0),
+            control_points: Some(24),
+            iterations: Some(3),
+            ..Default::default()
+        }),
+    };
+    let response = client.optimize(request(&hash)).await.unwrap();
+    assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
+    assert_eq!(response.into_inner().track_hash, hash);
+    let status = client
+        .optimize(request(&"cd".repeat(32)))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::NotFound);
+    assert_eq!(
+        status.metadata().get("x-raceline-error-code").unwrap(),
+        "unknown_track"
+    );
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_store_every_hash_is_unknown() {
+    let s = start(raceline::server::ServeConfig {
+        cache_mb: 0,
+        ..config(1, 4)
+    })
+    .await;
+    let first = post_json(s.http, "/v1/optimize?include=metrics", &optimize_body()).await;
+    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let r = post_json(
+        s.http,
+        "/v1/optimize",
+        &json!({ "track": { "hash": hash } }),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    assert_eq!(r.json()["error"]["code"], "unknown_track");
+    s.stop().await;
+}

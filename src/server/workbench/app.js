@@ -309,17 +309,26 @@ async function evaluateEdit(dragEnded) {
   evalAbort = abort;
   const seq = ++evalSeq;
   const { vehicle, options } = formValues();
+  // the track by its hash (a few hundred bytes instead of the points); if the server no
+  // longer holds it (unknown_track), once more with the points
   const body = {
     spline: state.spline,
-    track: { points: state.track.points, closed: state.track.closed },
+    track: { hash: state.result.track_hash },
     vehicle,
     options: { include: EVALUATE_INCLUDE },
   };
   if (options.step_m !== undefined) body.options.step_m = options.step_m;
-  state.lastEvaluateRequest = body;
   setStatus("evaluating the edit…");
   try {
-    const doc = await call("/v1/evaluate", body, { signal: abort.signal });
+    let doc;
+    try {
+      doc = await call("/v1/evaluate", body, { signal: abort.signal });
+    } catch (e) {
+      if (!(e instanceof ServiceError && e.code === "unknown_track")) throw e;
+      body.track = { points: state.track.points, closed: state.track.closed };
+      doc = await call("/v1/evaluate", body, { signal: abort.signal });
+    }
+    state.lastEvaluateRequest = body;
     if (seq !== evalSeq) return;
     state.edit = doc;
     drawAll({});
