@@ -146,6 +146,20 @@ impl Canonical {
     }
 }
 
+/// Cache key of an optimization's line stage ([`crate::pipeline::LineStage`]): the track, the
+/// vehicle's clearance (half its width plus the margin) and the options; the whole vehicle
+/// only under the lap-time objective, whose line depends on its limits.
+pub fn line_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
+    let mut c = Canonical::new("line stage");
+    c.track(track);
+    c.f64(vehicle.clearance_m());
+    if options.params().objective == crate::options::Objective::LapTime {
+        c.vehicle(vehicle);
+    }
+    c.options(options, track);
+    c.finish()
+}
+
 /// Hash of a checked track's points alone: what a load balancer routes on for cache affinity.
 pub fn track_hash(track: &Track) -> Digest {
     let mut c = Canonical::new("track");
@@ -324,6 +338,12 @@ impl<V, E> Cache<V, E> {
             }
             _ => None,
         }
+    }
+}
+
+impl Weighted for crate::pipeline::LineStage {
+    fn weight_bytes(&self) -> usize {
+        crate::pipeline::LineStage::weight_bytes(self)
     }
 }
 

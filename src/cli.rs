@@ -1438,6 +1438,7 @@ mod tests {
                 objective_history: vec![0.5, 0.3, 0.25],
                 lap_time_history_s: vec![81.0, 80.5, 80.25],
                 qp_solve_ms: vec![1.0],
+                reused: Vec::new(),
             },
             timings_ms: Timings {
                 fit: 1.0,

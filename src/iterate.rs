@@ -874,6 +874,7 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
             objective_history: st.history,
             lap_time_history_s: lap_time_history,
             qp_solve_ms: st.qp_ms,
+            reused: Vec::new(),
         },
         min_clearance_m: min_clearance,
         max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),

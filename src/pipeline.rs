@@ -257,15 +257,70 @@ pub fn optimize_until(problem: &Problem, deadline: Option<Instant>) -> Result<So
     optimize_within(problem, deadline, &Budget::default())
 }
 
-/// [`optimize_until`] within `budget` (the service's `--max-stations`).
+/// [`optimize_until`] within `budget` (the service's `--max-stations`): [`line_stage`], then
+/// [`speed_stage`].
 pub fn optimize_within(
     problem: &Problem,
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<Solution> {
+    let line = line_stage(problem, deadline, budget)?;
+    speed_stage(problem, &line, deadline)
+}
+
+/// The line stage of an optimization: the checks, the reference fit, the knots, stations and
+/// limit rows, and the QP loop, up to the optimized spline. Under the curvature objective it
+/// reads of the vehicle only its clearance (half the width plus the margin), so variants of
+/// one line in acceleration limits or top speed share it ([`speed_stage`] each).
+#[derive(Debug, Clone)]
+pub struct LineStage {
+    line: iterate::OptimizedLine,
+}
+
+impl LineStage {
+    /// Approximate heap size, bytes (for a byte-bounded cache): the splines, the arc table
+    /// and the track's three polylines.
+    pub fn weight_bytes(&self) -> usize {
+        let l = &self.line;
+        let spline = |s: &crate::spline::Spline| 24 * (s.ctrl.len() + s.knots.len() + 4);
+        let g = &l.geometry;
+        // the arc table: three columns per piece and the reference's power form (8 numbers
+        // per span and axis)
+        spline(&l.spline)
+            + spline(&l.reference)
+            + 24 * l.reference_arc.u.len()
+            + 128 * l.reference.ctrl.len()
+            + 80 * (g.centre.pts.len() + g.left.pts.len() + g.right.pts.len())
+            + 8 * (l.report.objective_history.len() + l.report.qp_solve_ms.len())
+            + 512
+    }
+}
+
+/// [`LineStage`] of `problem`, abandoned past `deadline`.
+pub fn line_stage(
+    problem: &Problem,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<LineStage> {
     let clock = Clock::new(deadline);
     problem.check(budget)?;
-    let line = optimize_line(problem.loop_input(&clock)?, &clock)?;
+    Ok(LineStage {
+        line: optimize_line(problem.loop_input(&clock)?, &clock)?,
+    })
+}
+
+/// The speed stage: both lines discretized, their QSS profiles and metrics, the excursions,
+/// from a [`LineStage`] of the same track, clearance and options (and, under the lap-time
+/// objective, vehicle), abandoned past `deadline`. `timings_ms.fit` and `qp` are the line
+/// stage's; `qss` and `total` add this stage's own time.
+pub fn speed_stage(
+    problem: &Problem,
+    stage: &LineStage,
+    deadline: Option<Instant>,
+) -> Result<Solution> {
+    let clock = Clock::new(deadline);
+    clock.check()?;
+    let line = &stage.line;
     let opts = problem.options.params();
     let step_m = problem.step_m();
     let m = problem.vehicle.clearance_m();
@@ -290,8 +345,8 @@ pub fn optimize_within(
     )?;
     let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
     let track_limit_excursions = excursions(&path, &line.geometry, m, closed);
-    let total = clock.ms();
     let t_qp = line.fit_ms + line.qp_ms;
+    let total = t_qp + clock.ms();
     let solution = Solution {
         spline: spline_doc(&line.spline),
         path,
@@ -299,7 +354,7 @@ pub fn optimize_within(
         reference: RefDoc {
             metrics: metrics_ref,
         },
-        solver: line.report,
+        solver: line.report.clone(),
         timings_ms: Timings {
             fit: line.fit_ms,
             qp: line.qp_ms,

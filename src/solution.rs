@@ -200,6 +200,11 @@ pub struct SolverReport {
     pub lap_time_history_s: Vec<f64>,
     /// Wall-clock of each QP (assembly, solver setup and solve), ms.
     pub qp_solve_ms: Vec<f64>,
+    /// Stages of the computation taken from the service's stage cache instead of computed
+    /// (`line`: the optimized spline of an earlier request that differed only in what the
+    /// line does not depend on); empty when everything was computed, and on the CLI.
+    #[serde(default)]
+    pub reused: Vec<String>,
 }
 
 /// Wall-clock per stage, ms.
@@ -323,6 +328,7 @@ mod tests {
             objective_history: vec![0.5, 0.25],
             lap_time_history_s: Vec::new(),
             qp_solve_ms: vec![0.7],
+            reused: Vec::new(),
         }
     }
 

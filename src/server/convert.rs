@@ -343,6 +343,7 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         qp_solve_ms: r.qp_solve_ms.clone(),
         objective: objective(r.objective) as i32,
         lap_time_history_s: r.lap_time_history_s.clone(),
+        reused: r.reused.clone(),
     }
 }
 

@@ -1,7 +1,8 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`optimize_within`] / [`evaluate_within`] (with the configured budget) → a [`Computed`],
-//! the result encoded once for both wires by [`super::convert`]. This layer knows no wire type.
+//! [`line_stage`] (itself from a stage cache) and [`speed_stage`], or [`evaluate_within`]
+//! (with the configured budget) → a [`Computed`], the result encoded once for both wires by
+//! [`super::convert`]. This layer knows no wire type.
 //!
 //! Adapters turn their requests into checked core types through [`super::input`], call
 //! [`AppState::optimize`] or [`AppState::evaluate`], and answer with the [`Computed`]'s
@@ -20,7 +21,8 @@ use crate::cache::{self, Cache, Digest, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, evaluate_within, optimize_within, Budget, Evaluand, Problem,
+    check_evaluation, evaluate_within, line_stage, speed_stage, Budget, Evaluand, LineStage,
+    Problem,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -59,6 +61,9 @@ pub const ON_REQUEST_PARTS: &[&str] = &["reference_path", "track"];
 
 /// The track store's budget is the result cache's divided by this.
 pub const TRACK_STORE_SHARE: usize = 8;
+
+/// The line-stage cache's budget is the result cache's divided by this.
+pub const LINE_STAGE_SHARE: usize = 4;
 
 /// Where a request's track comes from: its points (or CSV), or the hash of one the server
 /// holds.
@@ -144,6 +149,12 @@ struct Inner {
     /// Checked tracks by hash, so a request may name one (`track.hash`) instead of resending
     /// its points: an eighth of the result cache's budget.
     tracks: Cache<Track, ServiceError>,
+    /// The line stage of optimizations ([`LineStage`]), keyed by [`cache::line_key`]: a
+    /// request that differs from an earlier one only in what the line does not depend on
+    /// (acceleration limits, top speed, traction model under the curvature objective) runs
+    /// only the speed stage. A quarter of the result cache's budget.
+    lines: Cache<LineStage, ServiceError>,
+    line_runs: AtomicU64,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -164,6 +175,8 @@ impl AppState {
                 pool: WorkerPool::new(config.workers, config.queue),
                 cache: Cache::new(config.cache_bytes()),
                 tracks: Cache::new(config.cache_bytes() / TRACK_STORE_SHARE),
+                lines: Cache::new(config.cache_bytes() / LINE_STAGE_SHARE),
+                line_runs: AtomicU64::new(0),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -213,6 +226,12 @@ impl AppState {
     /// How many core computations (optimize or evaluate) have started.
     pub fn pipeline_runs(&self) -> u64 {
         self.inner.pipeline_runs.load(Ordering::SeqCst)
+    }
+
+    /// How many optimizations computed their line stage (the others took it from the stage
+    /// cache).
+    pub fn line_runs(&self) -> u64 {
+        self.inner.line_runs.load(Ordering::SeqCst)
     }
 
     /// Largest accepted request body, bytes.
@@ -279,15 +298,50 @@ impl AppState {
         let digest = cache::track_hash(&problem.track);
         self.remember(digest, &problem.track).await;
         let track_hash = digest.to_hex();
+        let line_key = cache::line_key(&problem.track, &problem.vehicle, &problem.options);
         let budget = self.inner.budget;
-        self.compute(key, move |deadline| {
-            let solution = optimize_within(&problem, Some(deadline), &budget)?;
-            let track = crate::pipeline::track_view(&problem.track);
-            Ok(Computed::new(
-                track_hash,
-                Output::Optimize(Box::new(solution)),
-                Some(track),
-            ))
+        let problem = Arc::new(problem);
+        self.compute_with(key, || async move {
+            // the line stage from its cache (single flight), each stage a job of its own; an
+            // optimization counts as a run once its first job starts
+            let for_line = Arc::clone(&problem);
+            let (line, lookup) = self
+                .inner
+                .lines
+                .get_or_compute(line_key, || async move {
+                    let runs = self.clone();
+                    self.run_job(move |deadline| {
+                        runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                        runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
+                        drop(runs);
+                        line_stage(&for_line, Some(deadline), &budget)
+                    })
+                    .await?
+                    .map_err(ServiceError::Core)
+                })
+                .await;
+            let line = line?;
+            let reused = lookup != Lookup::Miss;
+            metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
+            let runs = self.clone();
+            self.run_job(move |deadline| {
+                if reused {
+                    runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                }
+                drop(runs);
+                let mut solution = speed_stage(&problem, &line, Some(deadline))?;
+                if reused {
+                    solution.solver.reused = vec!["line".to_string()];
+                }
+                let track = crate::pipeline::track_view(&problem.track);
+                Ok(Computed::new(
+                    track_hash,
+                    Output::Optimize(Box::new(solution)),
+                    Some(track),
+                ))
+            })
+            .await?
+            .map_err(ServiceError::Core)
         })
         .await
     }
@@ -335,23 +389,33 @@ impl AppState {
     where
         F: FnOnce(Instant) -> Result<Computed> + Send + 'static,
     {
+        self.compute_with(key, || async move {
+            let runs = self.clone();
+            self.run_job(move |deadline| {
+                runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                drop(runs);
+                job(deadline)
+            })
+            .await?
+            .map_err(ServiceError::Core)
+        })
+        .await
+    }
+
+    /// The result for `key` from the cache (single flight), else `compute()`'s.
+    async fn compute_with<F, Fut>(
+        &self,
+        key: Digest,
+        compute: F,
+    ) -> Result<(Arc<Computed>, Lookup), ServiceError>
+    where
+        F: FnOnce() -> Fut,
+        Fut: std::future::Future<Output = Result<Computed, ServiceError>>,
+    {
         if self.is_draining() {
             return Err(ServiceError::ShuttingDown);
         }
-        let (result, lookup) = self
-            .inner
-            .cache
-            .get_or_compute(key, || async move {
-                let runs = self.clone();
-                self.run_job(move |deadline| {
-                    runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
-                    drop(runs);
-                    job(deadline)
-                })
-                .await?
-                .map_err(ServiceError::Core)
-            })
-            .await;
+        let (result, lookup) = self.inner.cache.get_or_compute(key, compute).await;
         metrics::counter!("raceline_cache_lookups_total", "result" => lookup.as_str()).increment(1);
         result.map(|c| (c, lookup))
     }

@@ -1078,3 +1078,57 @@ async fn reflection_lists_the_service() {
     );
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_stage() {
+    let s = start(config(1, 4)).await;
+    let a = post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .json();
+    assert_eq!(a["solver"]["reused"], json!([]));
+    assert_eq!((s.state.pipeline_runs(), s.state.line_runs()), (1, 1));
+    // other acceleration limits, top speed and traction model: the same line, another profile
+    let mut variant = optimize_body();
+    variant["vehicle"] =
+        json!({ "accel_mps2": 6.0, "brake_mps2": 12.0, "v_max_mps": 40.0, "traction": "diamond" });
+    let b = post_json(s.http, "/v1/optimize", &variant).await;
+    assert_eq!(b.cache(), "miss", "another result");
+    let b = b.json();
+    assert_eq!((s.state.pipeline_runs(), s.state.line_runs()), (2, 1));
+    assert_eq!(b["solver"]["reused"], json!(["line"]));
+    assert_eq!(b["spline"], a["spline"]);
+    assert_ne!(b["metrics"]["lap_time_s"], a["metrics"]["lap_time_s"]);
+    // the same variant computed from nothing elsewhere: the same document, but for what says
+    // how it was computed
+    let fresh_server = start(config(1, 4)).await;
+    let fresh = post_json(fresh_server.http, "/v1/optimize", &variant)
+        .await
+        .json();
+    assert_eq!(fresh["solver"]["reused"], json!([]));
+    let strip = |v: Value| {
+        let mut v = without_timings(v);
+        v["solver"].as_object_mut().unwrap().remove("reused");
+        v
+    };
+    assert_eq!(strip(b), strip(fresh));
+    // the width shapes the line: a new line stage
+    variant["vehicle"]["vehicle_width_m"] = json!(1.5);
+    let c = post_json(s.http, "/v1/optimize", &variant).await.json();
+    assert_eq!(c["solver"]["reused"], json!([]));
+    assert_eq!(s.state.line_runs(), 2);
+    // under the lap-time objective the limits shape the line too
+    let lap = |accel: f64| {
+        let mut body = optimize_body();
+        body["options"]["objective"] = json!("lap_time");
+        body["options"]["lap_time_iterations"] = json!(3);
+        body["vehicle"] = json!({ "accel_mps2": accel });
+        body
+    };
+    post_json(s.http, "/v1/optimize", &lap(8.0)).await;
+    let runs = s.state.line_runs();
+    let other = post_json(s.http, "/v1/optimize", &lap(6.0)).await.json();
+    assert_eq!(s.state.line_runs(), runs + 1);
+    assert_eq!(other["solver"]["reused"], json!([]));
+    fresh_server.stop().await;
+    s.stop().await;
+}
