@@ -278,6 +278,12 @@ pub struct LineStage {
 }
 
 impl LineStage {
+    /// The track as drawn (its points and the edges the limits are measured against) for
+    /// `track`, the track of this stage's problem, from the edges the stage already built.
+    pub fn track_view(&self, track: &Track) -> TrackView {
+        view_of(track, &self.line.geometry)
+    }
+
     /// Approximate heap size, bytes (for a byte-bounded cache): the splines, the arc table
     /// and the track's three polylines.
     pub fn weight_bytes(&self) -> usize {
@@ -795,8 +801,7 @@ fn excursions(path: &Path, geo: &TrackGeometry, m: f64, closed: bool) -> Vec<Exc
 }
 
 /// The track as drawn: its points and the edges the limits are measured against.
-pub fn track_view(track: &Track) -> TrackView {
-    let geo = TrackGeometry::new(track);
+fn view_of(track: &Track, geo: &TrackGeometry) -> TrackView {
     TrackView {
         closed: track.is_closed(),
         points: track.points().to_vec(),

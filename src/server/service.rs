@@ -333,7 +333,7 @@ impl AppState {
                 if reused {
                     solution.solver.reused = vec!["line".to_string()];
                 }
-                let track = crate::pipeline::track_view(&problem.track);
+                let track = line.track_view(&problem.track);
                 Ok(Computed::new(
                     track_hash,
                     Output::Optimize(Box::new(solution)),

@@ -49,6 +49,22 @@ pub fn track_points() -> Vec<[f64; 4]> {
     oval(200.0, 60.0, 5.0)
 }
 
+/// The points as a gRPC track message.
+pub fn track_proto(points: &[[f64; 4]]) -> raceline::server::proto::Track {
+    raceline::server::proto::Track {
+        points: points
+            .iter()
+            .map(|[x, y, r, l]| raceline::server::proto::TrackPoint {
+                x_m: *x,
+                y_m: *y,
+                w_tr_right_m: *r,
+                w_tr_left_m: *l,
+            })
+            .collect(),
+        ..Default::default()
+    }
+}
+
 pub fn track_json(points: &[[f64; 4]]) -> Value {
     let points: Vec<Value> = points
         .iter()

@@ -22,27 +22,10 @@ use tokio::net::TcpListener;
 
 use super::harness::{
     config, expect_error, get, hold_workers, optimize_body, oval, post_json, post_owned,
-    quick_options, request, start, track_csv, track_json, track_points, until,
+    quick_options, request, start, track_csv, track_json, track_points, track_proto, until,
 };
 
 // ---- fixtures (the shared ones are in `harness`) ------------------------------------
-
-fn track_proto(points: &[[f64; 4]]) -> proto::Track {
-    proto::Track {
-        points: points
-            .iter()
-            .map(|[x, y, r, l]| proto::TrackPoint {
-                x_m: *x,
-                y_m: *y,
-                w_tr_right_m: *r,
-                w_tr_left_m: *l,
-            })
-            .collect(),
-        closed: None,
-        csv: None,
-        hash: None,
-    }
-}
 
 fn quick_options_proto() -> proto::Options {
     proto::Options {

@@ -11,7 +11,7 @@ use serde_json::{json, Value};
 
 use super::harness::{
     config, get, optimize_body, post_json, quick_options, start, track_csv, track_json,
-    track_points,
+    track_points, track_proto,
 };
 
 fn numbers(v: &Value) -> Vec<f64> {
@@ -104,18 +104,7 @@ async fn the_track_and_the_reference_path_come_only_when_asked_for_on_both_wires
     // gRPC: the same parts, set only when named
     let mut client = s.grpc_client().await;
     let request = |include: &str| proto::OptimizeRequest {
-        track: Some(proto::Track {
-            points: track_points()
-                .iter()
-                .map(|[x, y, r, l]| proto::TrackPoint {
-                    x_m: *x,
-                    y_m: *y,
-                    w_tr_right_m: *r,
-                    w_tr_left_m: *l,
-                })
-                .collect(),
-            ..Default::default()
-        }),
+        track: Some(track_proto(&track_points())),
         vehicle: None,
         options: Some(proto::Options {
             step_m: Some(5.0),
@@ -206,18 +195,7 @@ async fn a_line_pushed_off_the_track_is_listed_where_it_leaves_on_both_wires() {
                     })
                     .collect(),
             }),
-            track: Some(proto::Track {
-                points: track_points()
-                    .iter()
-                    .map(|[x, y, r, l]| proto::TrackPoint {
-                        x_m: *x,
-                        y_m: *y,
-                        w_tr_right_m: *r,
-                        w_tr_left_m: *l,
-                    })
-                    .collect(),
-                ..Default::default()
-            }),
+            track: Some(track_proto(&track_points())),
             options: Some(proto::EvaluateOptions {
                 step_m: Some(5.0),
                 ..Default::default()
