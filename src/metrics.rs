@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::velocity::Profile;
 
 /// Metrics of one line under one vehicle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Metrics {
     /// Lap time, s.
     pub lap_time_s: f64,

@@ -269,12 +269,29 @@ pub fn optimize_within(
 }
 
 /// The line stage of an optimization: the checks, the reference fit, the knots, stations and
-/// limit rows, and the QP loop, up to the optimized spline. Under the curvature objective it
+/// limit rows, the QP loop, up to the optimized spline, and both lines resampled at the
+/// stations with the optimized line's excursions. Under the curvature objective it
 /// reads of the vehicle only its clearance (half the width plus the margin), so variants of
 /// one line in acceleration limits or top speed share it ([`speed_stage`] each).
 #[derive(Debug, Clone)]
 pub struct LineStage {
     line: iterate::OptimizedLine,
+    /// Both lines at the stations, without their speed profiles (which the vehicle's
+    /// acceleration limits shape): what the speed stage starts from.
+    stations: Stations,
+}
+
+/// The optimized and the reference line resampled at the stations (their speed columns
+/// empty) and the optimized line's excursions: everything of the speed stage that depends
+/// only on the line, the track, the clearance and the step, all in a [`LineStage`]'s key.
+#[derive(Debug, Clone)]
+struct Stations {
+    path: Path,
+    length: f64,
+    reference: Path,
+    reference_length: f64,
+    excursions: Vec<Excursion>,
+    ms: f64,
 }
 
 impl LineStage {
@@ -298,7 +315,28 @@ impl LineStage {
             + 128 * l.reference.ctrl.len()
             + 80 * (g.centre.pts.len() + g.left.pts.len() + g.right.pts.len())
             + 8 * (l.report.objective_history.len() + l.report.qp_solve_ms.len())
+            + 64 * (self.stations.path.s_m.len() + self.stations.reference.s_m.len())
+            + 48 * self.stations.excursions.len()
             + 512
+    }
+}
+
+/// What an optimization's line reads of its vehicle ([`line_reads`]): variants equal in it
+/// share one [`LineStage`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LineReads<'a> {
+    /// Under the curvature objective: the clearance (half the width plus the margin), m.
+    Clearance(f64),
+    /// Under the lap-time objective: the whole vehicle, whose limits shape the line.
+    Vehicle(&'a Vehicle),
+}
+
+/// What the line stage of `vehicle` under `options` reads of the vehicle: the one statement
+/// of it, for the stage cache's key and the sweeps' grouping.
+pub fn line_reads<'a>(vehicle: &'a Vehicle, options: &Options) -> LineReads<'a> {
+    match options.params().objective {
+        crate::options::Objective::Curvature => LineReads::Clearance(vehicle.clearance_m()),
+        crate::options::Objective::LapTime => LineReads::Vehicle(vehicle),
     }
 }
 
@@ -310,38 +348,18 @@ pub fn line_stage(
 ) -> Result<LineStage> {
     let clock = Clock::new(deadline);
     problem.check(budget)?;
-    Ok(LineStage {
-        line: optimize_line(problem.loop_input(&clock)?, &clock)?,
-    })
-}
-
-/// The speed stage: both lines discretized, their QSS profiles and metrics, the excursions,
-/// from a [`LineStage`] of the same track, clearance and options (and, under the lap-time
-/// objective, vehicle), abandoned past `deadline`. `timings_ms.fit` and `qp` are the line
-/// stage's; `qss` and `total` add this stage's own time.
-pub fn speed_stage(
-    problem: &Problem,
-    stage: &LineStage,
-    deadline: Option<Instant>,
-) -> Result<Solution> {
-    let clock = Clock::new(deadline);
-    clock.check()?;
-    let line = &stage.line;
-    let opts = problem.options.params();
+    let line = optimize_line(problem.loop_input(&clock)?, &clock)?;
+    let t0 = clock.ms();
     let step_m = problem.step_m();
-    let m = problem.vehicle.clearance_m();
-    let (mut path, length) = discretize(
+    let (path, length) = discretize(
         &line.spline,
         step_m,
         Some(&line.geometry),
         Hints::Parameter,
         &clock,
     )?;
-    let closed = problem.track.is_closed();
-    let ends = Ends::of(closed, opts, &problem.vehicle);
-    let metrics_opt = path_metrics(&mut path, length, &problem.vehicle, ends);
     // with the edges, so the reference path (`include=reference_path`) has its offsets too
-    let (mut ref_path, ref_len) = discretize_with(
+    let (reference, reference_length) = discretize_with(
         &line.reference,
         &line.reference_arc,
         step_m,
@@ -349,12 +367,104 @@ pub fn speed_stage(
         Hints::Parameter,
         &clock,
     )?;
-    let metrics_ref = path_metrics(&mut ref_path, ref_len, &problem.vehicle, ends);
-    let track_limit_excursions = excursions(&path, &line.geometry, m, closed);
+    let excursions = excursions(
+        &path,
+        &line.geometry,
+        problem.vehicle.clearance_m(),
+        problem.track.is_closed(),
+    );
+    let ms = clock.ms() - t0;
+    Ok(LineStage {
+        line,
+        stations: Stations {
+            path,
+            length,
+            reference,
+            reference_length,
+            excursions,
+            ms,
+        },
+    })
+}
+
+/// The speed stage: both lines' QSS profiles and metrics, on the stations the [`LineStage`]
+/// resampled (a stage of the same track, clearance and options and, under the lap-time
+/// objective, vehicle), abandoned past `deadline`. `timings_ms.fit` and `qp` are the line
+/// stage's; `qss` is its resampling plus this stage's own time, and `total` their sum.
+pub fn speed_stage(
+    problem: &Problem,
+    stage: &LineStage,
+    deadline: Option<Instant>,
+) -> Result<Solution> {
+    speed_stage_of(problem, &problem.vehicle, stage, deadline, Detail::ALL)
+}
+
+/// Which of a [`Solution`]'s larger members [`speed_stage_of`] fills: a sweep's variant
+/// builds only those it answers with. A member left out is empty (`path`, `reference_path`,
+/// the spline's lists) or zero (`reference.metrics`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Detail {
+    /// `path`: the optimized line's stations with their profile.
+    pub path: bool,
+    /// `reference.metrics`: the reference line's own QSS profile (half the stage's cost).
+    pub reference: bool,
+    /// `reference_path`: the reference line's stations with their profile.
+    pub reference_path: bool,
+    /// `spline`: the optimized spline's knots and control points.
+    pub spline: bool,
+}
+
+impl Detail {
+    /// Every member.
+    pub const ALL: Detail = Detail {
+        path: true,
+        reference: true,
+        reference_path: true,
+        spline: true,
+    };
+}
+
+/// [`speed_stage`] of `vehicle` (which must read as `problem`'s does to the line stage:
+/// [`line_reads`]), filling only the members `detail` names.
+pub fn speed_stage_of(
+    problem: &Problem,
+    vehicle: &Vehicle,
+    stage: &LineStage,
+    deadline: Option<Instant>,
+    detail: Detail,
+) -> Result<Solution> {
+    let clock = Clock::new(deadline);
+    clock.check()?;
+    let line = &stage.line;
+    let st = &stage.stations;
+    let opts = problem.options.params();
+    let m = vehicle.clearance_m();
+    let ends = Ends::of(problem.track.is_closed(), opts, vehicle);
+    let (path, metrics_opt) = profiled(&st.path, st.length, vehicle, ends, detail.path);
+    let (ref_path, metrics_ref) = if detail.reference || detail.reference_path {
+        profiled(
+            &st.reference,
+            st.reference_length,
+            vehicle,
+            ends,
+            detail.reference_path,
+        )
+    } else {
+        (Path::default(), Metrics::default())
+    };
     let t_qp = line.fit_ms + line.qp_ms;
-    let total = t_qp + clock.ms();
+    let total = t_qp + st.ms + clock.ms();
     let solution = Solution {
-        spline: spline_doc(&line.spline),
+        spline: if detail.spline {
+            spline_doc(&line.spline)
+        } else {
+            SplineDoc {
+                degree: 3,
+                periodic: line.spline.knots.is_periodic(),
+                knots: Vec::new(),
+                control_points: Vec::new(),
+            }
+        },
         path,
         metrics: metrics_opt,
         reference: RefDoc {
@@ -370,7 +480,7 @@ pub fn speed_stage(
         max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
         max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
-        track_limit_excursions,
+        track_limit_excursions: st.excursions.clone(),
         reference_path: ref_path,
     };
     check_solution(&solution)?;
@@ -544,14 +654,38 @@ fn discretize_with(
     Ok((path, length))
 }
 
-/// Fill the profile into `path` and compute its metrics.
-fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> Metrics {
-    let profile = match ends {
+/// The metrics of `stations` (a line without its profile) for `vehicle`, and, when `keep`,
+/// the stations with their profile (else an empty path: no copy of the columns).
+fn profiled(
+    stations: &Path,
+    length: f64,
+    vehicle: &Vehicle,
+    ends: Ends,
+    keep: bool,
+) -> (Path, Metrics) {
+    if keep {
+        let mut path = stations.clone();
+        let metrics = path_metrics(&mut path, length, vehicle, ends);
+        (path, metrics)
+    } else {
+        let profile = profile(stations, length, vehicle, ends);
+        let metrics = metrics::compute(&stations.s_m, &stations.kappa_radpm, length, &profile);
+        (Path::default(), metrics)
+    }
+}
+
+fn profile(path: &Path, length: f64, vehicle: &Vehicle, ends: Ends) -> velocity::Profile {
+    match ends {
         Ends::Closed => velocity::closed_profile(&path.s_m, &path.kappa_radpm, length, vehicle),
         Ends::Open { start_mps, end_mps } => {
             velocity::open_profile(&path.s_m, &path.kappa_radpm, start_mps, end_mps, vehicle)
         }
-    };
+    }
+}
+
+/// Fill the profile into `path` and compute its metrics.
+fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> Metrics {
+    let profile = profile(path, length, vehicle, ends);
     let metrics = metrics::compute(&path.s_m, &path.kappa_radpm, length, &profile);
     path.vx_mps = profile.vx_mps;
     path.ax_mps2 = profile.ax_mps2;

@@ -101,18 +101,226 @@ fn screaming(name: &str) -> String {
 
 // ---- a result → both encodings ------------------------------------------------------------
 
-fn encode<T: serde::Serialize>(value: &T) -> Bytes {
+fn encode<T: serde::Serialize + ?Sized>(value: &T) -> Bytes {
     Bytes::from(serde_json::to_vec(value).unwrap_or_else(|_| b"null".to_vec()))
 }
 
-/// A computed result, encoded once for both wires and shared (in an `Arc`) by every hit:
-/// the JSON document is assembled from the stored per-part bytes, so a hit returns exactly
-/// the bytes of the miss for the same `include`.
+/// The top-level members of `value`'s serde form, a struct, in its order: each name (serde's
+/// own, so no list of them is kept here) with its compact JSON bytes when `want` accepts it.
+/// Members serde skips (`skip`, `skip_serializing_if`) are absent; a value that is not a
+/// struct has none.
+fn members<T: serde::Serialize>(
+    value: &T,
+    want: &dyn Fn(&str) -> bool,
+) -> Vec<(&'static str, Option<Bytes>)> {
+    value
+        .serialize(Members {
+            want,
+            out: Vec::new(),
+        })
+        .unwrap_or_default()
+}
+
+/// The serializer behind [`members`]: a struct's fields, nothing else.
+struct Members<'w> {
+    want: &'w dyn Fn(&str) -> bool,
+    out: Vec<(&'static str, Option<Bytes>)>,
+}
+
+#[derive(Debug)]
+struct NotAStruct;
+
+impl std::fmt::Display for NotAStruct {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("not a struct")
+    }
+}
+
+impl std::error::Error for NotAStruct {}
+
+impl serde::ser::Error for NotAStruct {
+    fn custom<T: std::fmt::Display>(_: T) -> Self {
+        NotAStruct
+    }
+}
+
+macro_rules! not_a_struct {
+    ($($name:ident($($arg:ty),*)),* $(,)?) => {
+        $(fn $name(self, $(_: $arg),*) -> std::result::Result<Self::Ok, NotAStruct> {
+            Err(NotAStruct)
+        })*
+    };
+}
+
+impl<'w> serde::Serializer for Members<'w> {
+    type Ok = Vec<(&'static str, Option<Bytes>)>;
+    type Error = NotAStruct;
+    type SerializeSeq = serde::ser::Impossible<Self::Ok, NotAStruct>;
+    type SerializeTuple = serde::ser::Impossible<Self::Ok, NotAStruct>;
+    type SerializeTupleStruct = serde::ser::Impossible<Self::Ok, NotAStruct>;
+    type SerializeTupleVariant = serde::ser::Impossible<Self::Ok, NotAStruct>;
+    type SerializeMap = serde::ser::Impossible<Self::Ok, NotAStruct>;
+    type SerializeStruct = Self;
+    type SerializeStructVariant = serde::ser::Impossible<Self::Ok, NotAStruct>;
+
+    not_a_struct!(
+        serialize_bool(bool),
+        serialize_i8(i8),
+        serialize_i16(i16),
+        serialize_i32(i32),
+        serialize_i64(i64),
+        serialize_u8(u8),
+        serialize_u16(u16),
+        serialize_u32(u32),
+        serialize_u64(u64),
+        serialize_f32(f32),
+        serialize_f64(f64),
+        serialize_char(char),
+        serialize_str(&str),
+        serialize_bytes(&[u8]),
+        serialize_none(),
+        serialize_unit(),
+        serialize_unit_struct(&'static str),
+        serialize_unit_variant(&'static str, u32, &'static str),
+    );
+
+    fn serialize_some<T: serde::Serialize + ?Sized>(self, _: &T) -> Result<Self::Ok, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_newtype_struct<T: serde::Serialize + ?Sized>(
+        self,
+        _: &'static str,
+        _: &T,
+    ) -> Result<Self::Ok, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_newtype_variant<T: serde::Serialize + ?Sized>(
+        self,
+        _: &'static str,
+        _: u32,
+        _: &'static str,
+        _: &T,
+    ) -> Result<Self::Ok, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_seq(self, _: Option<usize>) -> Result<Self::SerializeSeq, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_tuple(self, _: usize) -> Result<Self::SerializeTuple, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_tuple_struct(
+        self,
+        _: &'static str,
+        _: usize,
+    ) -> Result<Self::SerializeTupleStruct, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_tuple_variant(
+        self,
+        _: &'static str,
+        _: u32,
+        _: &'static str,
+        _: usize,
+    ) -> Result<Self::SerializeTupleVariant, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_map(self, _: Option<usize>) -> Result<Self::SerializeMap, NotAStruct> {
+        Err(NotAStruct)
+    }
+    fn serialize_struct(
+        self,
+        _: &'static str,
+        _: usize,
+    ) -> Result<Self::SerializeStruct, NotAStruct> {
+        Ok(self)
+    }
+    fn serialize_struct_variant(
+        self,
+        _: &'static str,
+        _: u32,
+        _: &'static str,
+        _: usize,
+    ) -> Result<Self::SerializeStructVariant, NotAStruct> {
+        Err(NotAStruct)
+    }
+}
+
+impl serde::ser::SerializeStruct for Members<'_> {
+    type Ok = Vec<(&'static str, Option<Bytes>)>;
+    type Error = NotAStruct;
+
+    fn serialize_field<T: serde::Serialize + ?Sized>(
+        &mut self,
+        key: &'static str,
+        value: &T,
+    ) -> Result<(), NotAStruct> {
+        let bytes = (self.want)(key).then(|| encode(value));
+        self.out.push((key, bytes));
+        Ok(())
+    }
+
+    fn end(self) -> Result<Self::Ok, NotAStruct> {
+        Ok(self.out)
+    }
+}
+
+/// The JSON bytes of the document parts of `output` (and `track`) that `want` accepts, in
+/// name order: what a document with those parts holds besides its `track_hash`.
+pub(crate) fn json_parts(
+    output: &Output,
+    track: Option<&TrackView>,
+    want: &dyn Fn(&str) -> bool,
+) -> Vec<(&'static str, Bytes)> {
+    let mut parts: Vec<(&'static str, Option<Bytes>)> = match output {
+        Output::Optimize(s) => {
+            let mut m = members(&**s, want);
+            // the parts only sent on request (not in the CLI's document)
+            m.push((
+                "reference_path",
+                want("reference_path").then(|| encode(&s.reference_path)),
+            ));
+            m
+        }
+        Output::Evaluate(e) => members(&**e, want),
+    };
+    if let Some(t) = track {
+        parts.push(("track", want("track").then(|| encode(t))));
+    }
+    let mut parts: Vec<(&'static str, Bytes)> = parts
+        .into_iter()
+        .filter_map(|(k, v)| v.map(|v| (k, v)))
+        .collect();
+    parts.sort_by(|a, b| a.0.cmp(b.0));
+    parts
+}
+
+/// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact.
+pub(crate) fn document(track_hash: &str, parts: &[(&str, &Bytes)]) -> Bytes {
+    let size: usize = parts.iter().map(|(k, v)| k.len() + v.len() + 4).sum();
+    let mut out = Vec::with_capacity(size + 128);
+    out.extend_from_slice(b"{\"track_hash\":");
+    out.extend_from_slice(&encode(track_hash));
+    for (name, bytes) in parts {
+        out.push(b',');
+        out.extend_from_slice(&encode(*name));
+        out.push(b':');
+        out.extend_from_slice(bytes);
+    }
+    out.push(b'}');
+    Bytes::from(out)
+}
+
+/// A computed result, shared (in an `Arc`) by every hit. Each JSON part is encoded the first
+/// time an answer includes it and kept, so a hit returns exactly the bytes of the miss for
+/// the same `include`, and an answer with a few parts never pays for the large ones. The
+/// proto message is made at once (copies of the columns, no formatting).
 #[derive(Debug)]
 pub struct Computed {
     track_hash: String,
     output: Output,
-    json_parts: Vec<(String, Bytes)>,
+    track: Option<TrackView>,
+    json_parts: Vec<(&'static str, OnceLock<Bytes>)>,
     proto: ProtoDoc,
     weight: usize,
 }
@@ -123,44 +331,45 @@ enum ProtoDoc {
     Evaluate(Box<proto::EvaluateResponse>),
 }
 
+/// JSON bytes per proto byte, about: a column's number is 8 bytes in the proto and ~18 in
+/// JSON; a cached result is weighed as if every part were encoded.
+const JSON_PER_PROTO: usize = 9;
+const JSON_PER_PROTO_DIV: usize = 4;
+
 impl Computed {
     /// `track` (an optimization's checked track) is the `track` part.
     pub(crate) fn new(track_hash: String, output: Output, track: Option<TrackView>) -> Computed {
-        let value = match &output {
-            Output::Optimize(s) => serde_json::to_value(s),
-            Output::Evaluate(e) => serde_json::to_value(e),
-        };
-        let mut json_parts: Vec<(String, Bytes)> = match value {
-            Ok(serde_json::Value::Object(map)) => {
-                map.into_iter().map(|(k, v)| (k, encode(&v))).collect()
-            }
-            _ => Vec::new(),
-        };
-        // the parts only sent on request (not in the CLI's document)
-        if let Output::Optimize(s) = &output {
-            json_parts.push(("reference_path".into(), encode(&s.reference_path)));
+        let mut names: Vec<&'static str> = match &output {
+            Output::Optimize(s) => members(&**s, &|_| false),
+            Output::Evaluate(e) => members(&**e, &|_| false),
         }
-        if let Some(t) = &track {
-            json_parts.push(("track".into(), encode(t)));
+        .into_iter()
+        .map(|(k, _)| k)
+        .collect();
+        if matches!(output, Output::Optimize(_)) {
+            names.push("reference_path");
         }
-        json_parts.sort_by(|a, b| a.0.cmp(&b.0));
+        if track.is_some() {
+            names.push("track");
+        }
+        names.sort();
         let proto = match &output {
             Output::Optimize(s) => {
                 ProtoDoc::Optimize(Box::new(optimize_response(s, track.as_ref(), &track_hash)))
             }
             Output::Evaluate(e) => ProtoDoc::Evaluate(Box::new(evaluate_response(e, &track_hash))),
         };
-        let json_bytes: usize = json_parts.iter().map(|(k, v)| k.len() + v.len()).sum();
         let proto_bytes = match &proto {
             ProtoDoc::Optimize(m) => m.encoded_len(),
             ProtoDoc::Evaluate(m) => m.encoded_len(),
         };
         // The core value and the prost message hold roughly the proto's payload each.
-        let weight = json_bytes + 3 * proto_bytes + 512;
+        let weight = proto_bytes * JSON_PER_PROTO / JSON_PER_PROTO_DIV + 3 * proto_bytes + 512;
         Computed {
             track_hash,
             output,
-            json_parts,
+            track,
+            json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
             proto,
             weight,
         }
@@ -178,23 +387,21 @@ impl Computed {
 
     /// The JSON result document: `track_hash` and the included parts, compact.
     pub fn json(&self, include: &Include) -> Bytes {
-        let mut out = Vec::with_capacity(self.weight);
-        out.extend_from_slice(b"{\"track_hash\":");
-        out.extend_from_slice(
-            serde_json::to_string(&self.track_hash)
-                .unwrap_or_default()
-                .as_bytes(),
-        );
-        for (name, bytes) in &self.json_parts {
-            if include.wants(name) {
-                out.push(b',');
-                out.extend_from_slice(serde_json::to_string(name).unwrap_or_default().as_bytes());
-                out.push(b':');
-                out.extend_from_slice(bytes);
-            }
-        }
-        out.push(b'}');
-        Bytes::from(out)
+        let parts: Vec<(&str, &Bytes)> = self
+            .json_parts
+            .iter()
+            .filter(|(name, _)| include.wants(name))
+            .map(|(name, bytes)| {
+                let bytes = bytes.get_or_init(|| {
+                    json_parts(&self.output, self.track.as_ref(), &|k| k == *name)
+                        .pop()
+                        .map(|(_, b)| b)
+                        .unwrap_or_else(|| Bytes::from_static(b"null"))
+                });
+                (*name, bytes)
+            })
+            .collect();
+        document(&self.track_hash, &parts)
     }
 
     /// The gRPC `OptimizeResponse` with only the included parts set.
@@ -203,43 +410,7 @@ impl Computed {
             return None;
         };
         let mut m = (**full).clone();
-        let keep = |name: &str| include.wants(name);
-        if !keep("spline") {
-            m.spline = None;
-        }
-        if !keep("path") {
-            m.path = None;
-        }
-        if !keep("metrics") {
-            m.metrics = None;
-        }
-        if !keep("reference") {
-            m.reference = None;
-        }
-        if !keep("solver") {
-            m.solver = None;
-        }
-        if !keep("timings_ms") {
-            m.timings_ms = None;
-        }
-        if !keep("max_track_limit_violation_m") {
-            m.max_track_limit_violation_m = None;
-        }
-        if !keep("min_edge_distance_m") {
-            m.min_edge_distance_m = None;
-        }
-        if !keep("max_custom_limit_violation_m") {
-            m.max_custom_limit_violation_m = None;
-        }
-        if !keep("reference_path") {
-            m.reference_path = None;
-        }
-        if !keep("track") {
-            m.track = None;
-        }
-        if !keep("track_limit_excursions") {
-            m.track_limit_excursions.clear();
-        }
+        keep_parts(&mut m, include);
         Some(m)
     }
 
@@ -268,6 +439,114 @@ impl Computed {
             m.track_limit_excursions.clear();
         }
         Some(m)
+    }
+}
+
+/// Clear the parts of `m` that `include` does not name.
+pub fn keep_parts(m: &mut proto::OptimizeResponse, include: &Include) {
+    let keep = |name: &str| include.wants(name);
+    if !keep("spline") {
+        m.spline = None;
+    }
+    if !keep("path") {
+        m.path = None;
+    }
+    if !keep("metrics") {
+        m.metrics = None;
+    }
+    if !keep("reference") {
+        m.reference = None;
+    }
+    if !keep("solver") {
+        m.solver = None;
+    }
+    if !keep("timings_ms") {
+        m.timings_ms = None;
+    }
+    if !keep("max_track_limit_violation_m") {
+        m.max_track_limit_violation_m = None;
+    }
+    if !keep("min_edge_distance_m") {
+        m.min_edge_distance_m = None;
+    }
+    if !keep("max_custom_limit_violation_m") {
+        m.max_custom_limit_violation_m = None;
+    }
+    if !keep("reference_path") {
+        m.reference_path = None;
+    }
+    if !keep("track") {
+        m.track = None;
+    }
+    if !keep("track_limit_excursions") {
+        m.track_limit_excursions.clear();
+    }
+}
+
+// ---- a sweep's variant → both encodings ---------------------------------------------------
+
+/// A variant's vehicle as the proto message, through its JSON form (the proto's field names
+/// are the schema's), so no field is listed here.
+pub fn vehicle_proto(params: &crate::vehicle::VehicleParams) -> Option<proto::Vehicle> {
+    let descriptor = descriptors()?.get_message_by_name("raceline.v1.Vehicle")?;
+    let json = serde_json::to_value(params).ok()?;
+    let dynamic = DynamicMessage::deserialize(descriptor, json).ok()?;
+    dynamic.transcode_to::<proto::Vehicle>().ok()
+}
+
+/// One line of a REST sweep, the proto3 JSON of a `SweepResponse`:
+/// `{"index":…,"vehicle":{…},"result":{document}}` with the included parts, or
+/// `{…,"error":<error>}` (`error`: the error document's inner object), and a newline.
+pub fn sweep_line(
+    index: usize,
+    params: &crate::vehicle::VehicleParams,
+    result: std::result::Result<Solution, Value>,
+    track_hash: &str,
+    include: &Include,
+) -> Bytes {
+    let mut out = Vec::with_capacity(512);
+    out.extend_from_slice(b"{\"index\":");
+    out.extend_from_slice(index.to_string().as_bytes());
+    out.extend_from_slice(b",\"vehicle\":");
+    out.extend_from_slice(&encode(params));
+    match result {
+        Ok(solution) => {
+            let output = Output::Optimize(Box::new(solution));
+            let parts = json_parts(&output, None, &|k| include.wants(k));
+            let parts: Vec<(&str, &Bytes)> = parts.iter().map(|(k, v)| (*k, v)).collect();
+            out.extend_from_slice(b",\"result\":");
+            out.extend_from_slice(&document(track_hash, &parts));
+        }
+        Err(error) => {
+            out.extend_from_slice(b",\"error\":");
+            out.extend_from_slice(&encode(&error));
+        }
+    }
+    out.extend_from_slice(b"}\n");
+    Bytes::from(out)
+}
+
+/// A sweep's variant as its gRPC message (`error`: code, message, field).
+pub fn sweep_message(
+    index: usize,
+    params: &crate::vehicle::VehicleParams,
+    result: std::result::Result<Solution, proto::SweepError>,
+    track_hash: &str,
+    include: &Include,
+) -> proto::SweepResponse {
+    let (result, error) = match result {
+        Ok(s) => {
+            let mut m = optimize_response(&s, None, track_hash);
+            keep_parts(&mut m, include);
+            (Some(m), None)
+        }
+        Err(e) => (None, Some(e)),
+    };
+    proto::SweepResponse {
+        index: index as u32,
+        vehicle: vehicle_proto(params),
+        result,
+        error,
     }
 }
 
