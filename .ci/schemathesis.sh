@@ -25,7 +25,8 @@ PY
 )
 base="http://127.0.0.1:${http_port}"
 work="$(mktemp -d)"
-RUST_LOG=warn "$bin" serve --http "127.0.0.1:${http_port}" --grpc "127.0.0.1:${grpc_port}" \
+# a small sweep bound keeps each generated sweep short (a grid may name 100 000 variants)
+RUST_LOG=warn "$bin" serve --http "127.0.0.1:${http_port}" --grpc "127.0.0.1:${grpc_port}" --max-sweep-variants 50 \
     >"$work/server.log" 2>&1 &
 server=$!
 stop_server() {

@@ -146,15 +146,18 @@ impl Canonical {
     }
 }
 
-/// Cache key of an optimization's line stage ([`crate::pipeline::LineStage`]): the track, the
-/// vehicle's clearance (half its width plus the margin) and the options; the whole vehicle
-/// only under the lap-time objective, whose line depends on its limits.
+/// Cache key of an optimization's line stage ([`crate::pipeline::LineStage`]): the track, what
+/// the line reads of the vehicle ([`crate::pipeline::line_reads`]) and the options.
 pub fn line_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
+    use crate::pipeline::{line_reads, LineReads};
     let mut c = Canonical::new("line stage");
     c.track(track);
-    c.f64(vehicle.clearance_m());
-    if options.params().objective == crate::options::Objective::LapTime {
-        c.vehicle(vehicle);
+    match line_reads(vehicle, options) {
+        LineReads::Clearance(m) => c.f64(m),
+        LineReads::Vehicle(v) => {
+            c.f64(v.clearance_m());
+            c.vehicle(v);
+        }
     }
     c.options(options, track);
     c.finish()

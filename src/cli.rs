@@ -88,6 +88,10 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_STATIONS,
           default_value_t = raceline::pipeline::DEFAULT_MAX_STATIONS)]
     pub max_stations: usize,
+    /// the most variants of one sweep; beyond it a sweep is a 400 naming vary or variants.
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEP_VARIANTS,
+          default_value_t = raceline::sweep::DEFAULT_MAX_VARIANTS)]
+    pub max_sweep_variants: usize,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -163,6 +167,7 @@ impl ServeArgs {
             grpc_keepalive_timeout_s: self.grpc_keepalive_timeout_s,
             drain_timeout_s: self.drain_timeout_s,
             max_stations: self.max_stations,
+            max_sweep_variants: self.max_sweep_variants,
             ..c
         }
     }

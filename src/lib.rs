@@ -99,6 +99,7 @@ pub mod schema;
 pub mod server;
 pub mod solution;
 pub mod spline;
+pub mod sweep;
 pub mod track;
 pub mod vehicle;
 pub mod velocity;

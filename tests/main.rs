@@ -29,6 +29,9 @@
 //! - `workbench`: what the browser workbench needs from the service: the page under its
 //!   policy, the parts sent on request, excursions, CSV text in JSON, `format=csv` (the page
 //!   itself is tested in Chromium by `tests/browser/workbench.py`).
+//! - `sweep`: `POST /v1/sweep` and the gRPC `Sweep` stream: order, equality with single
+//!   optimizations, the variant bound, a disconnect cancelling the rest, single requests
+//!   served during a long sweep.
 
 // The modules marked `cfg` need the service (`raceline serve` in process, its wire types) or
 // the `raceline` binary; `cargo test --no-default-features` builds and runs the rest against
@@ -59,6 +62,8 @@ mod it {
     pub mod scale;
     #[cfg(all(feature = "cli", feature = "service"))]
     pub mod service;
+    #[cfg(feature = "service")]
+    pub mod sweep;
     #[cfg(feature = "service")]
     pub mod workbench;
 }

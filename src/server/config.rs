@@ -33,6 +33,11 @@ pub struct ServeConfig {
     /// `RACELINE_MAX_STATIONS` (default [`DEFAULT_MAX_STATIONS`]); a request beyond it is a
     /// 400 naming `options.step_m`, refused before it is queued.
     pub max_stations: usize,
+    /// The most variants of one sweep, `--max-sweep-variants` / `RACELINE_MAX_SWEEP_VARIANTS`
+    /// (default [`crate::sweep::DEFAULT_MAX_VARIANTS`], within
+    /// [`crate::sweep::MAX_VARIANTS_RANGE`]); a sweep beyond it is a 400 naming `vary` or
+    /// `variants`, refused before any work.
+    pub max_sweep_variants: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
@@ -110,6 +115,8 @@ impl ServeConfig {
     pub const ENV_MAX_BODY_MB: &'static str = "RACELINE_MAX_BODY_MB";
     /// Env var of [`ServeConfig::max_stations`].
     pub const ENV_MAX_STATIONS: &'static str = "RACELINE_MAX_STATIONS";
+    /// Env var of [`ServeConfig::max_sweep_variants`].
+    pub const ENV_MAX_SWEEP_VARIANTS: &'static str = "RACELINE_MAX_SWEEP_VARIANTS";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
     /// Env var of [`ServeConfig::header_timeout_s`].
@@ -246,6 +253,18 @@ impl ServeConfig {
                 ),
             );
         }
+        let sweeps = crate::sweep::MAX_VARIANTS_RANGE;
+        if !sweeps.contains(&self.max_sweep_variants) {
+            return refuse(
+                "--max-sweep-variants",
+                format!(
+                    "must be between {} and {}, got {}",
+                    sweeps.start(),
+                    sweeps.end(),
+                    self.max_sweep_variants
+                ),
+            );
+        }
         if self.max_buffered_mb < self.max_body_mb {
             return refuse(
                 "--max-buffered-mb",
@@ -272,6 +291,7 @@ impl Default for ServeConfig {
             cache_mb: 256,
             max_body_mb: 8,
             max_stations: DEFAULT_MAX_STATIONS,
+            max_sweep_variants: crate::sweep::DEFAULT_MAX_VARIANTS,
             json_logs: false,
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,

@@ -125,6 +125,51 @@ impl Raceline for RacelineService {
         result
     }
 
+    type SweepStream = std::pin::Pin<
+        Box<dyn tokio_stream::Stream<Item = Result<proto::SweepResponse, Status>> + Send>,
+    >;
+
+    async fn sweep(
+        &self,
+        request: Request<proto::SweepRequest>,
+    ) -> Result<Response<Self::SweepStream>, Status> {
+        let start = Instant::now();
+        let result = async {
+            let request = convert::request_json(&request.into_inner(), "raceline.v1.SweepRequest")?;
+            let (track, options, variants, include) =
+                input::sweep_request(request, None, &self.state)?;
+            let detail = include.detail();
+            let (track_hash, rx) = self
+                .state
+                .sweep(
+                    track,
+                    options,
+                    variants.vehicles,
+                    detail,
+                    move |i, vehicle, hash, result| {
+                        let result = result.map_err(|e| proto::SweepError {
+                            code: e.code().to_string(),
+                            message: e.to_string(),
+                            field: e.field().map(str::to_string),
+                        });
+                        convert::sweep_message(i, vehicle.params(), result, hash, &include)
+                    },
+                )
+                .await?;
+            let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
+            let stream: Self::SweepStream = Box::pin(tokio_stream::StreamExt::map(stream, Ok));
+            let mut response = Response::new(stream);
+            if let Ok(v) = MetadataValue::try_from(track_hash.as_str()) {
+                response.metadata_mut().insert("x-raceline-track-hash", v);
+            }
+            Ok::<_, ServiceError>(response)
+        }
+        .await
+        .map_err(|e| status_of(&e));
+        log_rpc("/raceline.v1.Raceline/Sweep", start, &result);
+        result
+    }
+
     async fn evaluate(
         &self,
         request: Request<proto::EvaluateRequest>,

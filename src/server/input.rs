@@ -15,7 +15,7 @@ use serde::Deserialize;
 use serde_json::{Map, Value};
 
 use super::errors::ServiceError;
-use super::service::{AppState, Include, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::service::{sweep_parts, AppState, Include, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS};
 use crate::error::{Error, Result};
 use crate::options::{EvaluateParams, Options, OptionsParams};
 use crate::pipeline::{evaluate_step_m, Evaluand};
@@ -27,11 +27,16 @@ use crate::vehicle::{Vehicle, VehicleParams};
 /// A checked optimize request.
 pub type OptimizeInput = (Track, Vehicle, Options, Include);
 
+/// A checked sweep request: the track, the options, the variants and each answer's parts.
+pub type SweepInput = (Track, Options, crate::sweep::Variants, Include);
+
 /// A checked evaluate request: the line, its track (if given), the vehicle, the station step.
 pub type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
 
 /// The keys of an optimize request.
 const OPTIMIZE_KEYS: &[&str] = &["track", "vehicle", "options"];
+/// The keys of a sweep request.
+const SWEEP_KEYS: &[&str] = &["track", "vehicle", "options", "vary", "variants"];
 /// The keys of an evaluate request.
 const EVALUATE_KEYS: &[&str] = &["line", "spline", "track", "vehicle", "options"];
 
@@ -186,6 +191,144 @@ pub fn optimize_parts<T>(
     let options = Options::new(decode_section::<OptionsParams>(options)?)?;
     let include = Include::parse(include.unwrap_or(body_include), OPTIMIZE_PARTS)?;
     Ok((make_track()?, vehicle, options, include))
+}
+
+/// A sweep request → checked track, options, variants and parts, in the module's order
+/// (the base vehicle as check 2; `vary` or `variants`, at most `--max-sweep-variants`, after
+/// `include`). The parts default to `metrics`.
+pub fn sweep_request(
+    request: Value,
+    include: Option<Vec<String>>,
+    state: &AppState,
+) -> std::result::Result<SweepInput, ServiceError> {
+    use crate::sweep::{grid, grid_variants, list_variants};
+    let mut m = members(request, SWEEP_KEYS)?;
+    let base = decode_section::<VehicleParams>(m.remove("vehicle"))?;
+    Vehicle::new(base.clone())?;
+    let mut options = m.remove("options");
+    let body_include = take_include(&mut options)?;
+    let options = Options::new(decode_section::<OptionsParams>(options)?)?;
+    let mut names = include.unwrap_or(body_include);
+    if names.is_empty() {
+        names.push("metrics".into());
+    }
+    let include = Include::parse(names, &sweep_parts())?;
+    let max = state.config().max_sweep_variants;
+    let vary = m.remove("vary").filter(|v| !is_empty(v));
+    let list = m.remove("variants").filter(|v| !is_empty(v));
+    let variants = match (vary, list) {
+        (Some(_), Some(_)) => {
+            return Err(Error::invalid("variants", "give either vary or variants, not both").into())
+        }
+        (None, None) => {
+            return Err(Error::invalid(
+                "vary",
+                "missing field `vary`; give vary (a grid) or variants (a list)",
+            )
+            .into())
+        }
+        (Some(vary), None) => grid_variants(&base, &grid(axes(vary)?, max)?)?,
+        (None, Some(Value::Array(list))) => list_variants(&base, list, max)?,
+        (None, Some(other)) => {
+            return Err(Error::invalid(
+                "variants",
+                format!("must be a list of vehicle objects, got {other}"),
+            )
+            .into())
+        }
+    };
+    let track = match m.remove("track") {
+        Some(body) => track(body)?,
+        None => {
+            return Err(Error::invalid("track", "missing field `track`; send track.points").into())
+        }
+    };
+    Ok((state.resolve(track)?, options, variants, include))
+}
+
+/// An empty list or object: absent (proto3 prints an unset map or list so).
+fn is_empty(v: &Value) -> bool {
+    match v {
+        Value::Null => true,
+        Value::Array(a) => a.is_empty(),
+        Value::Object(o) => o.is_empty(),
+        _ => false,
+    }
+}
+
+/// `vary`: field name → a list of numbers, `{"values": [...]}` or `{"from", "to", "step"}`.
+fn axes(vary: Value) -> Result<Vec<(String, crate::sweep::Values)>> {
+    use crate::sweep::Values;
+    let Value::Object(map) = vary else {
+        return Err(Error::invalid(
+            "vary",
+            format!("must be an object of vehicle field → values, got {vary}"),
+        ));
+    };
+    let numbers = |field: &str, items: Vec<Value>| {
+        items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| {
+                v.as_f64().ok_or_else(|| {
+                    Error::invalid(
+                        format!("{field}[{i}]"),
+                        format!("must be a number, got {v}"),
+                    )
+                })
+            })
+            .collect::<Result<Vec<f64>>>()
+    };
+    map.into_iter()
+        .map(|(name, spec)| {
+            let field = format!("vary.{name}");
+            let values = match spec {
+                Value::Array(items) => Values::List(numbers(&field, items)?),
+                Value::Object(mut o) => {
+                    let list = o.remove("values").filter(|v| !is_empty(v));
+                    let mut part = |k: &str| -> Result<Option<f64>> {
+                        match o.remove(k) {
+                            None | Some(Value::Null) => Ok(None),
+                            Some(v) => v.as_f64().map(Some).ok_or_else(|| {
+                                Error::invalid(
+                                    format!("{field}.{k}"),
+                                    format!("must be a number, got {v}"),
+                                )
+                            }),
+                        }
+                    };
+                    let range = (part("from")?, part("to")?, part("step")?);
+                    if let Some(k) = o.keys().next() {
+                        return Err(Error::invalid(
+                            format!("{field}.{k}"),
+                            format!("unknown field `{k}`, expected values, or from, to and step"),
+                        ));
+                    }
+                    match (list, range) {
+                        (Some(Value::Array(items)), (None, None, None)) => {
+                            Values::List(numbers(&field, items)?)
+                        }
+                        (None, (Some(from), Some(to), Some(step))) => {
+                            Values::Range { from, to, step }
+                        }
+                        _ => {
+                            return Err(Error::invalid(
+                                field,
+                                "give values (a list), or from, to and step",
+                            ))
+                        }
+                    }
+                }
+                other => {
+                    return Err(Error::invalid(
+                        field,
+                        format!("must be a list of numbers or {{from, to, step}}, got {other}"),
+                    ))
+                }
+            };
+            Ok((name, values))
+        })
+        .collect()
 }
 
 /// An evaluate request → checked line, track, vehicle, step and parts, in the module's order

@@ -14,8 +14,8 @@
 use serde_json::{json, Map, Value};
 
 use super::input::query_fields;
-use super::rest::{status_of, ROUTES};
-use super::service::{EVALUATE_PARTS, ON_REQUEST_PARTS, OPTIMIZE_PARTS};
+use super::rest::{status_of, NDJSON, ROUTES};
+use super::service::{sweep_parts, EVALUATE_PARTS, ON_REQUEST_PARTS, OPTIMIZE_PARTS};
 use super::ServiceError;
 use crate::error::Error;
 use crate::options::{EvaluateParams, OptionsParams};
@@ -340,6 +340,50 @@ fn schemas() -> Value {
             "vehicle": schema_ref("Vehicle"),
             "options": schema_ref("Options"),
         }), &["vehicle", "options"]),
+        "Axis": {
+            "description": "The values of one grid axis: a list of numbers, {values}, or {from, to, step} (to inclusive).",
+            "type": ["array", "object"],
+            "items": { "type": "number" },
+            "properties": {
+                "values": { "type": "array", "items": { "type": "number" } },
+                "from": { "type": "number" },
+                "to": { "type": "number" },
+                "step": { "type": "number", "exclusiveMinimum": 0 },
+            },
+            "additionalProperties": false,
+        },
+        "SweepRequest": {
+            "type": "object",
+            // "exactly one of vary and variants" is the service's check (a 400), as for evaluate
+            "description": format!("A sweep: one track and options, and either vary (a grid over number fields of the vehicle: axes in the vehicle's field order, the last fastest) or variants (a list, each the vehicle fields it changes); at most --max-sweep-variants (default {}) variants. options.include picks each line's parts (default metrics).", crate::sweep::DEFAULT_MAX_VARIANTS),
+            "additionalProperties": false,
+            "required": ["track"],
+            "properties": {
+                "track": schema_ref("Track"),
+                "vehicle": schema_ref("Vehicle"),
+                "options": schema_ref("Options"),
+                "vary": {
+                    "type": "object",
+                    "description": "Vehicle field → its values.",
+                    "propertyNames": { "enum": crate::sweep::number_fields() },
+                    "additionalProperties": schema_ref("Axis"),
+                },
+                "variants": { "type": "array", "items": schema_ref("Vehicle") },
+            },
+        },
+        "SweepLine": object("One line of a sweep's answer: the variant's index and whole vehicle, and its result (an optimize document with the included parts) or its error.", json!({
+            "index": { "type": "integer", "minimum": 0 },
+            "vehicle": schema_ref("Vehicle"),
+            "result": schema_ref("OptimizeDocument"),
+            "error": {
+                "type": "object",
+                "properties": {
+                    "code": { "type": "string" },
+                    "message": { "type": "string" },
+                    "field": { "type": ["string", "null"] },
+                },
+            },
+        })),
         "EvaluateRequest": {
             "type": "object",
             // "exactly one of line and spline" is the service's check (a 400 naming them), not a
@@ -626,6 +670,32 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 },
             })
         }
+        ("/v1/sweep", "post") => {
+            responses.insert(
+                "200".into(),
+                json!({
+                    "description": "One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. x-raceline-variants says how many follow; a stream that ends early (the server shutting down or overloaded) has fewer.",
+                    "headers": {
+                        "x-raceline-variants": { "description": "The number of variants.", "schema": { "type": "integer" } },
+                        "x-raceline-track-hash": { "description": "The track's hash.", "schema": { "type": "string" } },
+                    },
+                    "content": ndjson_content(),
+                }),
+            );
+            error_responses(
+                &mut responses,
+                &[400, 404, 408, 413, 415, 422, 500, 503, 504],
+            );
+            json!({
+                "operationId": "sweep",
+                "summary": "One track under many vehicles, answered as a stream of lines",
+                "parameters": [include_parameter(&sweep_parts())],
+                "requestBody": {
+                    "required": true,
+                    "content": { "application/json": { "schema": schema_ref("SweepRequest"), "example": sweep_example() } },
+                },
+            })
+        }
         ("/healthz", "get") => {
             responses.insert(
                 "200".into(),
@@ -748,6 +818,20 @@ fn evaluate_example() -> Value {
         .map(|[x, y, _, _]| json!({ "x_m": x, "y_m": y }))
         .collect();
     json!({ "line": { "points": line }, "options": { "step_m": 5.0 } })
+}
+
+fn ndjson_content() -> Value {
+    let mut content = Map::new();
+    content.insert(NDJSON.into(), json!({ "schema": schema_ref("SweepLine") }));
+    Value::Object(content)
+}
+
+fn sweep_example() -> Value {
+    let track: Vec<Value> = example_points()
+        .iter()
+        .map(|[x, y, r, l]| json!({ "x_m": x, "y_m": y, "w_tr_right_m": r, "w_tr_left_m": l }))
+        .collect();
+    json!({ "track": { "points": track }, "vary": { "accel_mps2": [8.0, 10.0] } })
 }
 
 fn json_response(description: &str, schema: Value) -> Value {

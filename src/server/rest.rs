@@ -70,6 +70,11 @@ pub const ROUTES: &[Route] = &[
         handlers: || post(evaluate_line),
     },
     Route {
+        path: "/v1/sweep",
+        methods: &["POST"],
+        handlers: || post(sweep),
+    },
+    Route {
         path: "/healthz",
         methods: &["GET"],
         handlers: || get(healthz),
@@ -323,6 +328,60 @@ async fn evaluate_line(
     result.await.unwrap_or_else(|e| error_response(&e))
 }
 
+/// The media type of a sweep's answer: one JSON document per line.
+pub const NDJSON: &str = "application/x-ndjson";
+
+/// `POST /v1/sweep`: a JSON body (track, base vehicle, options, `vary` or `variants`),
+/// answered as a stream of one JSON line per variant, in the sweep's order
+/// ([`crate::sweep`]); errors before the first line are ordinary error documents.
+async fn sweep(
+    State(state): State<AppState>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    let result = async {
+        let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
+        let query = parse_query(query.as_deref())?;
+        if body_kind(&headers)? != BodyKind::Json {
+            return Err(ServiceError::UnsupportedMediaType {
+                content_type: "text/csv (a sweep takes JSON)".into(),
+            });
+        }
+        only_include_in_query(&query)?;
+        let (track, options, variants, include) =
+            input::sweep_request(decode_json(&bytes)?, query_include(&query), &state)?;
+        let count = variants.vehicles.len();
+        let detail = include.detail();
+        let (track_hash, rx) = state
+            .sweep(
+                track,
+                options,
+                variants.vehicles,
+                detail,
+                move |i, vehicle, hash, result| {
+                    let result = result.map_err(|e| error_body(e)["error"].clone());
+                    super::convert::sweep_line(i, vehicle.params(), result, hash, &include)
+                },
+            )
+            .await?;
+        let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
+        let stream = tokio_stream::StreamExt::map(stream, Ok::<Bytes, std::convert::Infallible>);
+        let mut response = Response::new(Body::from_stream(stream));
+        let h = response.headers_mut();
+        h.insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));
+        if let Ok(v) = HeaderValue::from_str(&track_hash) {
+            h.insert(TRACK_HASH_HEADER, v);
+        }
+        h.insert(SWEEP_VARIANTS_HEADER, HeaderValue::from(count));
+        Ok::<_, ServiceError>(response)
+    };
+    result.await.unwrap_or_else(|e| error_response(&e))
+}
+
+/// The header of a sweep's answer that says how many lines follow.
+pub const SWEEP_VARIANTS_HEADER: &str = "x-raceline-variants";
+
 async fn healthz() -> Response {
     axum::Json(serde_json::json!({ "status": "alive" })).into_response()
 }
@@ -469,6 +528,7 @@ async fn log_request(request: Request, next: Next) -> Response {
     response
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum BodyKind {
     Json,
     Csv,

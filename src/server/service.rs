@@ -21,8 +21,8 @@ use crate::cache::{self, Cache, Digest, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, evaluate_within, line_stage, speed_stage, Budget, Evaluand, LineStage,
-    Problem,
+    check_evaluation, evaluate_within, line_stage, speed_stage, speed_stage_of, Budget, Detail,
+    Evaluand, LineStage, Problem,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -64,6 +64,21 @@ pub const TRACK_STORE_SHARE: usize = 8;
 
 /// The line-stage cache's budget is the result cache's divided by this.
 pub const LINE_STAGE_SHARE: usize = 4;
+
+/// Variants per pool job of a sweep: small enough that a single request queued behind a
+/// sweep waits for at most a few of them (each a speed stage, ~0.2 ms on Monza), large
+/// enough that the job's overhead is amortized.
+pub const SWEEP_CHUNK: usize = 32;
+
+/// The parts a sweep's answers may include: an optimization's, but the track (the same for
+/// every variant). The default is `metrics` alone.
+pub fn sweep_parts() -> Vec<&'static str> {
+    OPTIMIZE_PARTS
+        .iter()
+        .copied()
+        .filter(|p| *p != "track")
+        .collect()
+}
 
 /// Where a request's track comes from: its points (or CSV), or the hash of one the server
 /// holds.
@@ -125,6 +140,16 @@ impl Include {
             Some(chosen) => chosen.iter().any(|c| c == part),
         }
     }
+
+    /// Which of a solution's larger members a speed stage must fill for these parts.
+    pub fn detail(&self) -> Detail {
+        Detail {
+            path: self.wants("path"),
+            reference: self.wants("reference"),
+            reference_path: self.wants("reference_path"),
+            spline: self.wants("spline"),
+        }
+    }
 }
 
 /// What was computed, as a core value.
@@ -155,6 +180,8 @@ struct Inner {
     /// only the speed stage. A quarter of the result cache's budget.
     lines: Cache<LineStage, ServiceError>,
     line_runs: AtomicU64,
+    /// Variants of sweeps computed (each a speed stage).
+    sweep_variants: AtomicU64,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -177,6 +204,7 @@ impl AppState {
                 tracks: Cache::new(config.cache_bytes() / TRACK_STORE_SHARE),
                 lines: Cache::new(config.cache_bytes() / LINE_STAGE_SHARE),
                 line_runs: AtomicU64::new(0),
+                sweep_variants: AtomicU64::new(0),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -232,6 +260,11 @@ impl AppState {
     /// cache).
     pub fn line_runs(&self) -> u64 {
         self.inner.line_runs.load(Ordering::SeqCst)
+    }
+
+    /// How many sweep variants have been computed.
+    pub fn sweep_variants(&self) -> u64 {
+        self.inner.sweep_variants.load(Ordering::SeqCst)
     }
 
     /// Largest accepted request body, bytes.
@@ -299,30 +332,11 @@ impl AppState {
         self.remember(digest, &problem.track).await;
         let track_hash = digest.to_hex();
         let line_key = cache::line_key(&problem.track, &problem.vehicle, &problem.options);
-        let budget = self.inner.budget;
         let problem = Arc::new(problem);
         self.compute_with(key, || async move {
             // the line stage from its cache (single flight), each stage a job of its own; an
             // optimization counts as a run once its first job starts
-            let for_line = Arc::clone(&problem);
-            let (line, lookup) = self
-                .inner
-                .lines
-                .get_or_compute(line_key, || async move {
-                    let runs = self.clone();
-                    self.run_job(move |deadline| {
-                        runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
-                        runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
-                        drop(runs);
-                        line_stage(&for_line, Some(deadline), &budget)
-                    })
-                    .await?
-                    .map_err(ServiceError::Core)
-                })
-                .await;
-            let line = line?;
-            let reused = lookup != Lookup::Miss;
-            metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
+            let (line, reused) = self.line(line_key, Arc::clone(&problem)).await?;
             let runs = self.clone();
             self.run_job(move |deadline| {
                 if reused {
@@ -344,6 +358,219 @@ impl AppState {
             .map_err(ServiceError::Core)
         })
         .await
+    }
+
+    /// The line stage of `problem` (whose [`cache::line_key`] is `key`) from its cache
+    /// (single flight), else computed as a job of its own (counted as a pipeline run), and
+    /// whether it was reused.
+    async fn line(
+        &self,
+        key: Digest,
+        problem: Arc<Problem>,
+    ) -> Result<(Arc<LineStage>, bool), ServiceError> {
+        let budget = self.inner.budget;
+        let (line, lookup) = self
+            .inner
+            .lines
+            .get_or_compute(key, || async move {
+                let runs = self.clone();
+                self.run_job(move |deadline| {
+                    runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+                    runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
+                    drop(runs);
+                    line_stage(&problem, Some(deadline), &budget)
+                })
+                .await?
+                .map_err(ServiceError::Core)
+            })
+            .await;
+        metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
+        Ok((line?, lookup != Lookup::Miss))
+    }
+
+    /// Sweep `vehicles` on `track` under `options`: every variant's speed stage (filling what
+    /// `detail` names) on its line stage (one per [`crate::pipeline::line_reads`] group, from
+    /// the stage cache), `encode`d on the worker with the track's hash, in order on the
+    /// returned channel, which comes with that hash.
+    ///
+    /// The checks of the problem and the first variant's line stage come first, so their
+    /// errors are this call's; a later variant's failure is its own answer
+    /// (`encode(…, Err)`), and the sweep goes on. Variants run [`SWEEP_CHUNK`] to a pool job
+    /// and at most one job per worker at a time, so single requests queue behind a few
+    /// chunks at most. Dropping the receiver (a client gone) cancels the rest, as does a
+    /// receiver that takes nothing for a job timeout (a client that stopped reading).
+    pub async fn sweep<T, E>(
+        &self,
+        track: Track,
+        options: Options,
+        vehicles: Vec<Vehicle>,
+        detail: Detail,
+        encode: E,
+    ) -> Result<(String, tokio::sync::mpsc::Receiver<T>), ServiceError>
+    where
+        T: Send + 'static,
+        E: Fn(
+                usize,
+                &Vehicle,
+                &str,
+                std::result::Result<crate::solution::Solution, &ServiceError>,
+            ) -> T
+            + Send
+            + Sync
+            + 'static,
+    {
+        if self.is_draining() {
+            return Err(ServiceError::ShuttingDown);
+        }
+        let Some(first) = vehicles.first().cloned() else {
+            return Err(ServiceError::Core(Error::invalid(
+                "vary",
+                "a sweep needs at least one variant",
+            )));
+        };
+        let base = Problem::with_budget(track, first, options, &self.inner.budget)?;
+        let digest = cache::track_hash(&base.track);
+        self.remember(digest, &base.track).await;
+        let base = Arc::new(base);
+        // the first variant's line: its errors are the whole sweep's
+        let first_key = cache::line_key(&base.track, &base.vehicle, &base.options);
+        let first_line = self.line(first_key, Arc::clone(&base)).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel(2 * SWEEP_CHUNK);
+        let state = self.clone();
+        let hash: Arc<str> = digest.to_hex().into();
+        let encode = Arc::new(encode);
+        let line_hash = Arc::clone(&hash);
+        tokio::spawn(async move {
+            let first = (first_key, first_line);
+            state
+                .run_sweep(base, vehicles, first, detail, (encode, line_hash), tx)
+                .await;
+        });
+        Ok((hash.to_string(), rx))
+    }
+
+    async fn run_sweep<T, E>(
+        &self,
+        base: Arc<Problem>,
+        vehicles: Vec<Vehicle>,
+        first: (Digest, (Arc<LineStage>, bool)),
+        detail: Detail,
+        (encode, hash): (Arc<E>, Arc<str>),
+        tx: tokio::sync::mpsc::Sender<T>,
+    ) where
+        T: Send + 'static,
+        E: Fn(
+                usize,
+                &Vehicle,
+                &str,
+                std::result::Result<crate::solution::Solution, &ServiceError>,
+            ) -> T
+            + Send
+            + Sync
+            + 'static,
+    {
+        type Line = Result<(Arc<LineStage>, bool), ServiceError>;
+        let cancelled = Arc::new(AtomicBool::new(false));
+        let vehicles = Arc::new(vehicles);
+        // line stages by key, for this sweep (the stage cache may evict)
+        // (key, problem, line, whether a variant of this sweep used it already)
+        let mut lines: Vec<(Digest, Arc<Problem>, Line, bool)> =
+            vec![(first.0, Arc::clone(&base), Ok(first.1), false)];
+        let mut in_flight = std::collections::VecDeque::new();
+        let workers = self.inner.pool.workers().max(1);
+        let send_timeout = self.inner.job_timeout;
+        let mut start = 0;
+        let mut stop = false;
+        while !stop && (start < vehicles.len() || !in_flight.is_empty()) {
+            if start < vehicles.len() && in_flight.len() < workers && !tx.is_closed() {
+                let end = (start + SWEEP_CHUNK).min(vehicles.len());
+                let mut jobs = Vec::with_capacity(end - start);
+                for i in start..end {
+                    let v = &vehicles[i];
+                    let key = cache::line_key(&base.track, v, &base.options);
+                    let at = match lines.iter().position(|(k, ..)| *k == key) {
+                        Some(at) => at,
+                        None => {
+                            let problem = Arc::new(Problem {
+                                track: base.track.clone(),
+                                vehicle: v.clone(),
+                                options: base.options.clone(),
+                            });
+                            let line = self.line(key, Arc::clone(&problem)).await;
+                            lines.push((key, problem, line, false));
+                            lines.len() - 1
+                        }
+                    };
+                    let (_, problem, line, used) = &mut lines[at];
+                    let line = line.clone().map(|(l, reused)| (l, reused || *used));
+                    *used = true;
+                    jobs.push((i, Arc::clone(problem), line));
+                }
+                start = end;
+                let (state, vehicles, encode, hash, cancelled) = (
+                    self.clone(),
+                    Arc::clone(&vehicles),
+                    Arc::clone(&encode),
+                    Arc::clone(&hash),
+                    Arc::clone(&cancelled),
+                );
+                in_flight.push_back(tokio::spawn(async move {
+                    let runs = state.clone();
+                    let chunk = state
+                        .run_job(move |deadline| {
+                            let mut out = Vec::with_capacity(jobs.len());
+                            for (i, problem, line) in jobs {
+                                if cancelled.load(Ordering::Relaxed) {
+                                    break;
+                                }
+                                let v = &vehicles[i];
+                                let result = line.and_then(|(line, reused)| {
+                                    let mut s =
+                                        speed_stage_of(&problem, v, &line, Some(deadline), detail)
+                                            .map_err(ServiceError::Core)?;
+                                    if reused {
+                                        s.solver.reused = vec!["line".to_string()];
+                                    }
+                                    Ok(s)
+                                });
+                                runs.inner.sweep_variants.fetch_add(1, Ordering::SeqCst);
+                                metrics::counter!("raceline_sweep_variants_total").increment(1);
+                                out.push(match result {
+                                    Ok(s) => encode(i, v, &hash, Ok(s)),
+                                    Err(e) => encode(i, v, &hash, Err(&e)),
+                                });
+                            }
+                            out
+                        })
+                        .await;
+                    chunk
+                }));
+                continue;
+            }
+            let Some(next) = in_flight.pop_front() else {
+                break;
+            };
+            let items = match next.await {
+                Ok(Ok(items)) => items,
+                // the pool refused the chunk (full, or shutting down) or a job panicked: the
+                // stream ends early, which the client sees as fewer lines than variants
+                Ok(Err(e)) => {
+                    tracing::warn!(error = %e, "a sweep stopped early");
+                    break;
+                }
+                Err(_) => break,
+            };
+            for item in items {
+                match tokio::time::timeout(send_timeout, tx.send(item)).await {
+                    Ok(Ok(())) => {}
+                    _ => {
+                        stop = true;
+                        break;
+                    }
+                }
+            }
+        }
+        cancelled.store(true, Ordering::Relaxed);
     }
 
     /// Evaluate a line or a spline (optionally against `track`) for `vehicle` at `step_m`,

@@ -1,0 +1,279 @@
+//! `POST /v1/sweep` and the gRPC `Sweep` stream on real listeners (issue 12 item 3).
+
+use std::time::Duration;
+
+use hyper::StatusCode;
+use raceline::server::proto;
+use serde_json::{json, Value};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+use super::harness::{
+    config, expect_error, post_json, quick_options, start, track_json, track_points, track_proto,
+};
+
+fn lines(body: &[u8]) -> Vec<Value> {
+    String::from_utf8_lossy(body)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect()
+}
+
+fn sweep_body(vary: Value) -> Value {
+    json!({ "track": track_json(&track_points()), "options": quick_options(), "vary": vary })
+}
+
+#[tokio::test]
+async fn a_sweep_answers_each_variant_in_order_as_a_single_optimize_would() {
+    let s = start(config(2, 8)).await;
+    // named out of schema order: the axes still run accel (slowest), then lat_left
+    let vary = json!({ "lat_left_mps2": { "from": 12.0, "to": 15.0, "step": 3.0 }, "accel_mps2": [8.0, 10.0] });
+    let reply = post_json(s.http, "/v1/sweep", &sweep_body(vary)).await;
+    assert_eq!(reply.status, StatusCode::OK, "{:?}", reply.body);
+    assert_eq!(reply.headers["content-type"], "application/x-ndjson");
+    assert_eq!(reply.headers["x-raceline-variants"], "4");
+    let got = lines(&reply.body);
+    let order: Vec<(u64, f64, f64)> = got
+        .iter()
+        .map(|l| {
+            (
+                l["index"].as_u64().unwrap(),
+                l["vehicle"]["accel_mps2"].as_f64().unwrap(),
+                l["vehicle"]["lat_left_mps2"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        order,
+        [(0, 8., 12.), (1, 8., 15.), (2, 10., 12.), (3, 10., 15.)]
+    );
+    // one line stage for the four (they differ only in what the line does not read)
+    assert_eq!(s.state.line_runs(), 1);
+    for line in &got {
+        // metrics only by default
+        let result = line["result"].as_object().unwrap();
+        let keys: Vec<&str> = result.keys().map(String::as_str).collect();
+        assert_eq!(keys, ["metrics", "track_hash"]);
+        let single = post_json(
+            s.http,
+            "/v1/optimize?include=metrics",
+            &json!({
+                "track": track_json(&track_points()),
+                "options": quick_options(),
+                "vehicle": line["vehicle"],
+            }),
+        )
+        .await
+        .json();
+        assert_eq!(line["result"], single, "variant {}", line["index"]);
+    }
+    // with more parts: a path whose speeds are the variant's
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": ["path", "solver"] },
+        "variants": [{ "v_max_mps": 20.0 }, { "v_max_mps": 30.0 }],
+    });
+    let got = lines(&post_json(s.http, "/v1/sweep", &body).await.body);
+    let top = |l: &Value| {
+        l["result"]["path"]["vx_mps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .fold(0.0, f64::max)
+    };
+    assert!(top(&got[0]) <= 20.0 + 1e-9 && top(&got[1]) > 20.0);
+    assert_eq!(got[1]["result"]["solver"]["reused"], json!(["line"]));
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn the_grpc_sweep_gives_the_rest_sweep_s_answers() {
+    let s = start(config(2, 8)).await;
+    let vary = json!({ "brake_mps2": [15.0, 25.0], "v_max_mps": { "values": [40.0, 60.0] } });
+    let rest = lines(&post_json(s.http, "/v1/sweep", &sweep_body(vary)).await.body);
+    let mut client = s.grpc_client().await;
+    let options = proto::Options {
+        step_m: Some(5.0),
+        control_points: Some(24),
+        iterations: Some(3),
+        ..Default::default()
+    };
+    let axis = |values: Vec<f64>| proto::Axis {
+        values,
+        ..Default::default()
+    };
+    let request = proto::SweepRequest {
+        track: Some(track_proto(&track_points())),
+        options: Some(options),
+        vary: [
+            ("brake_mps2".to_string(), axis(vec![15.0, 25.0])),
+            ("v_max_mps".to_string(), axis(vec![40.0, 60.0])),
+        ]
+        .into_iter()
+        .collect(),
+        ..Default::default()
+    };
+    let mut stream = client.sweep(request).await.unwrap().into_inner();
+    let mut grpc = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        grpc.push(m);
+    }
+    assert_eq!(grpc.len(), rest.len());
+    for (g, r) in grpc.iter().zip(&rest) {
+        assert_eq!(g.index as u64, r["index"].as_u64().unwrap());
+        let v = g.vehicle.as_ref().unwrap();
+        assert_eq!(v.brake_mps2, r["vehicle"]["brake_mps2"].as_f64());
+        assert_eq!(v.v_max_mps, r["vehicle"]["v_max_mps"].as_f64());
+        let m = g.result.as_ref().unwrap().metrics.as_ref().unwrap();
+        assert_eq!(
+            m.lap_time_s,
+            r["result"]["metrics"]["lap_time_s"].as_f64().unwrap()
+        );
+        assert!(g.result.as_ref().unwrap().path.is_none());
+    }
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn a_sweep_over_its_bound_or_with_a_bad_variant_is_a_400_before_any_work() {
+    let mut c = config(2, 8);
+    c.max_sweep_variants = 10;
+    let s = start(c).await;
+    let over = sweep_body(json!({ "accel_mps2": { "from": 1.0, "to": 11.0, "step": 1.0 } }));
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &over,
+        StatusCode::BAD_REQUEST,
+        "invalid_input",
+        Some("vary.accel_mps2"),
+        "11 variants; at most 10",
+    )
+    .await;
+    let grid = sweep_body(
+        json!({ "accel_mps2": [5.0, 6.0], "brake_mps2": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] }),
+    );
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &grid,
+        StatusCode::BAD_REQUEST,
+        "invalid_input",
+        Some("vary"),
+        "12 variants",
+    )
+    .await;
+    let bad = sweep_body(json!({ "accel_mps2": [5.0, 0.0] }));
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &bad,
+        StatusCode::BAD_REQUEST,
+        "invalid_input",
+        Some("vary.accel_mps2"),
+        "variant 1",
+    )
+    .await;
+    let mut both = sweep_body(json!({ "accel_mps2": [5.0] }));
+    both["variants"] = json!([{ "accel_mps2": 6.0 }]);
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &both,
+        StatusCode::BAD_REQUEST,
+        "invalid_input",
+        Some("variants"),
+        "not both",
+    )
+    .await;
+    let traction = sweep_body(json!({ "traction": [1.0] }));
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &traction,
+        StatusCode::BAD_REQUEST,
+        "invalid_input",
+        Some("vary.traction"),
+        "not a number",
+    )
+    .await;
+    assert_eq!(
+        s.state.pipeline_runs(),
+        0,
+        "nothing may run for a refused sweep"
+    );
+    s.stop().await;
+}
+
+/// A 10 000-variant sweep with large lines (`include=path`), whose client reads a few and
+/// hangs up: the variants not yet computed are not computed.
+#[tokio::test]
+async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
+    let s = start(config(2, 8)).await;
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": "path" },
+        "vary": { "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } },
+    });
+    let body = serde_json::to_vec(&body).unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    let head = format!(
+        "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        body.len()
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    tcp.write_all(&body).await.unwrap();
+    let mut buf = vec![0u8; 1 << 16];
+    let mut seen = 0;
+    while seen < 200_000 {
+        let n = tokio::time::timeout(Duration::from_secs(60), tcp.read(&mut buf))
+            .await
+            .expect("the sweep answers")
+            .unwrap();
+        assert!(n > 0, "the sweep ended early");
+        seen += n;
+    }
+    drop(tcp);
+    // wait until the count of computed variants stops moving (bounded)
+    let mut last = s.state.sweep_variants();
+    for _ in 0..400 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let now = s.state.sweep_variants();
+        if now == last && now > 0 {
+            break;
+        }
+        last = now;
+    }
+    let done = s.state.sweep_variants();
+    assert!(
+        done < 10_000,
+        "{done} of 10 000 variants computed after the client left"
+    );
+    s.stop().await;
+}
+
+/// A single optimization (a miss: another track) sent while a 10 000-variant sweep runs on
+/// one worker is answered before the sweep ends: the sweep holds the worker one chunk at a
+/// time, so the single job queues behind one chunk, not behind the sweep.
+#[tokio::test]
+async fn a_single_optimize_during_a_long_sweep_is_answered_before_the_sweep_ends() {
+    let s = start(config(1, 4)).await;
+    let body = sweep_body(json!({ "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } }));
+    let addr = s.http;
+    let sweep = tokio::spawn(async move { post_json(addr, "/v1/sweep", &body).await });
+    super::harness::until(|| s.state.sweep_variants() >= 200).await;
+    let other = json!({
+        "track": track_json(&super::harness::oval(150.0, 40.0, 6.0)),
+        "options": quick_options(),
+    });
+    let single = post_json(s.http, "/v1/optimize?include=metrics", &other).await;
+    let done = s.state.sweep_variants();
+    assert_eq!(single.status, StatusCode::OK);
+    assert!(
+        done < 10_000,
+        "the single request waited for the whole sweep ({done} variants)"
+    );
+    let reply = sweep.await.unwrap();
+    assert_eq!(lines(&reply.body).len(), 10_000);
+    s.stop().await;
+}
