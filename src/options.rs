@@ -202,7 +202,7 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
     } else {
         (Knots::check_clamped(&doc.knots), 4, "clamped")
     };
-    check.map_err(|m| Error::invalid(format!("{f}.knots"), m))?;
+    check.map_err(|e| Error::invalid(format!("{f}.knots"), e.to_string()))?;
     if doc.control_points.len() + extra != doc.knots.len() {
         return Err(Error::invalid(
             format!("{f}.control_points"),

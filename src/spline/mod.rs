@@ -19,6 +19,58 @@ pub const DEGREE: usize = 3;
 /// `d[order][r]` is `d^order B_{span−3+r} / du^order`.
 pub type BasisDerivs = [[f64; 4]; 3];
 
+/// Why a knot vector is not valid ([`Knots::check`], [`Knots::check_clamped`]): the data, for
+/// a caller to read; `Display` gives the message an adapter puts in front of the user.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum KnotError {
+    /// A periodic vector with fewer than 5 knots (4 control points).
+    #[error("needs at least 5 knots (4 control points), got {got}")]
+    TooFewPeriodic {
+        /// How many knots were given.
+        got: usize,
+    },
+    /// Of periodic knots `index` (`knot`) and `index + 1` (`next`), one is not finite or
+    /// `next` does not exceed `knot`.
+    #[error(
+        "knots must be finite and strictly increasing, but knot {index} = {knot} and knot {} = {next}",
+        .index + 1
+    )]
+    NotIncreasing {
+        /// The first knot of the offending pair.
+        index: usize,
+        /// Its value.
+        knot: f64,
+        /// The value of knot `index + 1`.
+        next: f64,
+    },
+    /// A clamped vector with fewer than 8 knots (4 control points).
+    #[error("a clamped cubic needs at least 8 knots (4 control points), got {got}")]
+    TooFewClamped {
+        /// How many knots were given.
+        got: usize,
+    },
+    /// A clamped vector with a knot that is not finite.
+    #[error("knots must be finite")]
+    NotFinite,
+    /// A clamped vector whose first four or last four knots are not all equal.
+    #[error("a clamped knot vector repeats its first and last knot four times")]
+    EndsNotRepeated,
+    /// Clamped knot `index + 1` (`next`) does not exceed knot `index` (`knot`), for `index`
+    /// from 3 (the start) to S − 1 (the last interior knot).
+    #[error(
+        "interior knots must increase strictly, but knot {index} = {knot} and knot {} = {next}",
+        .index + 1
+    )]
+    InteriorNotIncreasing {
+        /// The first knot of the offending pair.
+        index: usize,
+        /// Its value.
+        knot: f64,
+        /// The value of knot `index + 1`.
+        next: f64,
+    },
+}
+
 /// A knot vector for cubic B-splines with S control points, either
 /// - **periodic** (closed lines): S+1 increasing knots `t_0..t_S`, the last one period past the
 ///   first, extended periodically (`t_{k+S} = t_k + P`); spans 0..S; or
@@ -65,54 +117,43 @@ impl Knots {
     }
 
     /// Why `knots` is not a valid periodic knot vector, if it is not.
-    pub fn check(knots: &[f64]) -> Result<(), String> {
+    pub fn check(knots: &[f64]) -> Result<(), KnotError> {
         if knots.len() < 5 {
-            return Err(format!(
-                "needs at least 5 knots (4 control points), got {}",
-                knots.len()
-            ));
+            return Err(KnotError::TooFewPeriodic { got: knots.len() });
         }
         for (i, w) in knots.windows(2).enumerate() {
             if !(w[0].is_finite() && w[1].is_finite() && w[1] > w[0]) {
-                return Err(format!(
-                    "knots must be finite and strictly increasing, but knot {} = {} and knot {} = {}",
-                    i,
-                    w[0],
-                    i + 1,
-                    w[1]
-                ));
+                return Err(KnotError::NotIncreasing {
+                    index: i,
+                    knot: w[0],
+                    next: w[1],
+                });
             }
         }
         Ok(())
     }
 
     /// Why `knots` is not a valid clamped knot vector, if it is not.
-    pub fn check_clamped(knots: &[f64]) -> Result<(), String> {
+    pub fn check_clamped(knots: &[f64]) -> Result<(), KnotError> {
         let n = knots.len();
         if n < 8 {
-            return Err(format!(
-                "a clamped cubic needs at least 8 knots (4 control points), got {n}"
-            ));
+            return Err(KnotError::TooFewClamped { got: n });
         }
         if knots.iter().any(|k| !k.is_finite()) {
-            return Err("knots must be finite".to_string());
+            return Err(KnotError::NotFinite);
         }
         if knots[..4].iter().any(|&k| k != knots[0])
             || knots[n - 4..].iter().any(|&k| k != knots[n - 1])
         {
-            return Err(
-                "a clamped knot vector repeats its first and last knot four times".to_string(),
-            );
+            return Err(KnotError::EndsNotRepeated);
         }
         for i in 3..n - 4 {
             if knots[i + 1] <= knots[i] {
-                return Err(format!(
-                    "interior knots must increase strictly, but knot {} = {} and knot {} = {}",
-                    i,
-                    knots[i],
-                    i + 1,
-                    knots[i + 1]
-                ));
+                return Err(KnotError::InteriorNotIncreasing {
+                    index: i,
+                    knot: knots[i],
+                    next: knots[i + 1],
+                });
             }
         }
         Ok(())
@@ -616,6 +657,106 @@ impl PolySpline {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn periodic_check_reports_how_many_knots_were_too_few() {
+        match Knots::check(&[0.0, 1.0, 2.0, 3.0]) {
+            Err(KnotError::TooFewPeriodic { got }) => assert_eq!(got, 4),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn periodic_check_names_the_first_pair_that_does_not_increase() {
+        match Knots::check(&[0.0, 1.0, 2.0, 2.0, 1.5, 4.0]) {
+            Err(KnotError::NotIncreasing { index, knot, next }) => {
+                assert_eq!((index, knot, next), (2, 2.0, 2.0));
+            }
+            other => panic!("{other:?}"),
+        }
+        match Knots::check(&[0.0, 1.0, f64::NAN, 3.0, 4.0]) {
+            Err(KnotError::NotIncreasing { index, knot, next }) => {
+                assert_eq!((index, knot), (1, 1.0));
+                assert!(next.is_nan());
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn clamped_check_reports_how_many_knots_were_too_few() {
+        match Knots::check_clamped(&[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]) {
+            Err(KnotError::TooFewClamped { got }) => assert_eq!(got, 7),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn clamped_check_refuses_a_knot_that_is_not_finite() {
+        let knots = [0.0, 0.0, 0.0, 0.0, f64::INFINITY, 2.0, 2.0, 2.0, 2.0];
+        assert_eq!(Knots::check_clamped(&knots), Err(KnotError::NotFinite));
+    }
+
+    #[test]
+    fn clamped_check_requires_both_ends_repeated_four_times() {
+        let first = [0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 1.0];
+        let last = [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.5];
+        assert_eq!(
+            Knots::check_clamped(&first),
+            Err(KnotError::EndsNotRepeated)
+        );
+        assert_eq!(Knots::check_clamped(&last), Err(KnotError::EndsNotRepeated));
+    }
+
+    #[test]
+    fn clamped_check_names_the_first_interior_pair_that_does_not_increase() {
+        let knots = [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.5, 2.0, 2.0, 2.0, 2.0];
+        match Knots::check_clamped(&knots) {
+            Err(KnotError::InteriorNotIncreasing { index, knot, next }) => {
+                assert_eq!((index, knot, next), (4, 1.0, 1.0));
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    /// The wording users and clients see is the one the string errors had (issue 9).
+    #[test]
+    fn knot_errors_keep_the_wording_of_the_string_errors() {
+        let cases = [
+            (
+                KnotError::TooFewPeriodic { got: 4 },
+                "needs at least 5 knots (4 control points), got 4",
+            ),
+            (
+                KnotError::NotIncreasing {
+                    index: 2,
+                    knot: 2.0,
+                    next: f64::NAN,
+                },
+                "knots must be finite and strictly increasing, but knot 2 = 2 and knot 3 = NaN",
+            ),
+            (
+                KnotError::TooFewClamped { got: 7 },
+                "a clamped cubic needs at least 8 knots (4 control points), got 7",
+            ),
+            (KnotError::NotFinite, "knots must be finite"),
+            (
+                KnotError::EndsNotRepeated,
+                "a clamped knot vector repeats its first and last knot four times",
+            ),
+            (
+                KnotError::InteriorNotIncreasing {
+                    index: 4,
+                    knot: 1.5,
+                    next: 1.0,
+                },
+                "interior knots must increase strictly, but knot 4 = 1.5 and knot 5 = 1",
+            ),
+        ];
+        for (error, message) in cases {
+            assert_eq!(error.to_string(), message);
+        }
+    }
 
     #[test]
     fn power_form_matches_the_b_spline() {
