@@ -713,7 +713,8 @@ fn evaluate_line(
     step_m: f64,
     clock: &Clock,
 ) -> Result<Evaluation> {
-    let spline = interpolating_spline(line.points()).map_err(|e| Error::invalid("line", e.0))?;
+    let spline =
+        interpolating_spline(line.points()).map_err(|e| Error::invalid("line", e.to_string()))?;
     evaluate_built(&spline, track, vehicle, step_m, clock)
 }
 

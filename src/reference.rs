@@ -89,7 +89,8 @@ pub fn fit_centre_line(
     let (dense_u, dense_pts) = densify(&u, &pts, period, closed, 2 * count);
     let (u_in, pts_in) = (u, pts);
     let (u, pts) = (dense_u, dense_pts);
-    let fit = |k| fit_spline(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.0));
+    let fit =
+        |k| fit_spline(k, &u, &pts, FIT_LAMBDA).map_err(|e| Error::invalid("track", e.to_string()));
     let knots = match knots {
         KnotPlacement::Uniform => uniform(count),
         KnotPlacement::Adaptive => {

@@ -89,9 +89,22 @@ impl SkylineCholesky {
     }
 }
 
-/// Why a fit failed.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FitError(pub String);
+/// Why a fit failed: the data, for a caller to read; `Display` gives the message an adapter
+/// puts in front of the user.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// The normal equations have no positive pivot at control point `row` of `of`: the
+    /// points (and the smoothing) do not pin that control point down.
+    #[error(
+        "the fit's normal equations are singular at control point {row} of {of}: too few points per knot span"
+    )]
+    Singular {
+        /// The control point (row of the normal equations) whose pivot failed.
+        row: usize,
+        /// How many control points the fit has.
+        of: usize,
+    },
+}
 
 /// Fit control points on `knots` to `points` at parameters `params` (any real values; they
 /// are wrapped into the period) with second-difference smoothing weight `lambda`.
@@ -130,11 +143,8 @@ pub fn fit_spline(
             }
         }
     }
-    m.factor().map_err(|row| {
-        FitError(format!(
-            "the fit's normal equations are singular at control point {row} of {s}: too few points per knot span"
-        ))
-    })?;
+    m.factor()
+        .map_err(|row| FitError::Singular { row, of: s })?;
     for r in rhs.iter_mut() {
         m.solve(r);
     }
@@ -452,6 +462,27 @@ pub(crate) mod tests {
         for i in 0..n {
             assert!((b[i] - x[i]).abs() < 1e-12);
         }
+    }
+
+    /// Points on span 3 only of 8 uniform periodic spans pin down control points 0..=3; the
+    /// Cholesky factor of the normal equations first fails at control point 4.
+    #[test]
+    fn a_fit_with_points_on_one_span_is_singular_at_the_first_free_control_point() {
+        let u: Vec<f64> = (0..10).map(|i| 3.05 + 0.09 * i as f64).collect();
+        let pts: Vec<[f64; 2]> = u.iter().map(|&t| [t, t * t]).collect();
+        match fit_spline(uniform_knots(8, 8.0), &u, &pts, 0.0) {
+            Err(FitError::Singular { row, of }) => assert_eq!((row, of), (4, 8)),
+            other => panic!("{:?}", other.map(|_| "a spline")),
+        }
+    }
+
+    /// The wording users and clients see is the one the string error had (issue 9).
+    #[test]
+    fn the_fit_error_keeps_the_wording_of_the_string_error() {
+        assert_eq!(
+            FitError::Singular { row: 4, of: 8 }.to_string(),
+            "the fit's normal equations are singular at control point 4 of 8: too few points per knot span"
+        );
     }
 
     #[test]
