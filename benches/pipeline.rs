@@ -135,6 +135,22 @@ fn stages(c: &mut Criterion) {
     c.bench_function(&format!("stage/{name}/qss"), |b| {
         b.iter(|| velocity::closed_profile(s, k, len, &p.vehicle))
     });
+    // the speed stage on a cached line stage, as a variant in acceleration limits runs it:
+    // metrics only (a sweep's default) and the whole solution (a single optimize)
+    use raceline::pipeline::{line_stage, speed_stage, speed_stage_of, Budget, Detail};
+    let line = line_stage(&p, None, &Budget::default()).unwrap();
+    let metrics_only = Detail {
+        path: false,
+        reference: false,
+        reference_path: false,
+        spline: false,
+    };
+    c.bench_function(&format!("stage/{name}/speed_stage_metrics_only"), |b| {
+        b.iter(|| speed_stage_of(&p, &p.vehicle, &line, None, metrics_only).unwrap())
+    });
+    c.bench_function(&format!("stage/{name}/speed_stage_full"), |b| {
+        b.iter(|| speed_stage(&p, &line, None).unwrap())
+    });
 }
 
 /// Scaling with track length (Norisring 2.3 km, Monza 5.8 km, Spa 7.0 km) and with the

@@ -54,6 +54,37 @@ pub enum Command {
     Evaluate(EvaluateArgs),
     /// Serve REST (HTTP) and gRPC until SIGTERM or Ctrl-C, draining in-flight jobs.
     Serve(ServeArgs),
+    /// Optimize one track for many vehicles (a grid of --vary axes) and write a CSV table of
+    /// their metrics; a progress bar on a terminal.
+    Sweep(SweepArgs),
+}
+
+/// `raceline sweep`.
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Track file, as for `optimize`; the built-in demo circuit when omitted.
+    #[arg(value_name = "TRACK.csv|TRACK.json")]
+    pub track: Option<PathBuf>,
+    /// the track is an open road segment, as for `optimize`.
+    #[arg(long)]
+    pub open: bool,
+    /// a grid axis, repeatable: a vehicle number field and its values, NAME=FROM:TO:STEP (to
+    /// inclusive) or NAME=V1,V2,…; the axes run in the vehicle's field order, the last
+    /// fastest.
+    #[arg(long, value_name = "NAME=FROM:TO:STEP", required = true)]
+    pub vary: Vec<String>,
+    /// the most variants the grid may have.
+    #[arg(long, value_name = "N", default_value_t = raceline::sweep::DEFAULT_MAX_VARIANTS)]
+    pub max_variants: usize,
+    /// The base vehicle.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+    /// Optimizer options.
+    #[command(flatten)]
+    pub options: OptionsArgs,
+    /// write the table here instead of to standard output.
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
 }
 
 /// `raceline serve`: every flag also reads an environment variable; unset ones keep
@@ -541,6 +572,7 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Optimize(args) => optimize(args),
         Command::Evaluate(args) => evaluate(args),
         Command::Serve(args) => serve(args),
+        Command::Sweep(args) => sweep(args),
     };
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
@@ -572,6 +604,138 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
     } else {
         print(&(solution_report(&solution, written.as_deref()) + &pictures))
     }
+}
+
+/// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
+/// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
+fn sweep(args: &SweepArgs) -> Result<(), Failure> {
+    use raceline::pipeline::{line_reads, line_stage, speed_stage_of, Budget, Detail};
+    use raceline::sweep::{axis_text, grid, grid_variants};
+    let base = OptimizeArgs {
+        track: args.track.clone(),
+        open: args.open,
+        vehicle: args.vehicle.clone(),
+        options: args.options.clone(),
+        output: OutputArgs::default(),
+        svg: None,
+        svg_profile: None,
+    }
+    .problem()?;
+    let axes = args
+        .vary
+        .iter()
+        .map(|t| axis_text(t))
+        .collect::<raceline::Result<Vec<_>>>()
+        .map_err(Failure::from)?;
+    let axes = grid(axes, args.max_variants).map_err(Failure::from)?;
+    let variants = grid_variants(base.vehicle.params(), &axes).map_err(Failure::from)?;
+    let vehicles = &variants.vehicles;
+    info!(variants = vehicles.len(), "sweeping");
+    // one line stage per group, in order of first use
+    let mut groups: Vec<(usize, raceline::pipeline::LineStage)> = Vec::new();
+    let mut group_of = Vec::with_capacity(vehicles.len());
+    for (i, v) in vehicles.iter().enumerate() {
+        let reads = line_reads(v, &base.options);
+        let found = groups
+            .iter()
+            .position(|(rep, _)| line_reads(&vehicles[*rep], &base.options) == reads);
+        let g = match found {
+            Some(g) => g,
+            None => {
+                let problem = Problem {
+                    vehicle: v.clone(),
+                    ..base.clone()
+                };
+                let stage = line_stage(&problem, None, &Budget::default())?;
+                groups.push((i, stage));
+                groups.len() - 1
+            }
+        };
+        group_of.push(g);
+    }
+    let detail = Detail {
+        path: false,
+        reference: false,
+        reference_path: false,
+        spline: false,
+    };
+    let bar = indicatif::ProgressBar::new(vehicles.len() as u64);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut results: Vec<Option<Result<raceline::metrics::Metrics, String>>> =
+        vec![None; vehicles.len()];
+    let chunk = vehicles.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        for (k, slots) in results.chunks_mut(chunk).enumerate() {
+            let (groups, group_of, base, bar) = (&groups, &group_of, &base, &bar);
+            scope.spawn(move || {
+                for (j, slot) in slots.iter_mut().enumerate() {
+                    let i = k * chunk + j;
+                    let stage = &groups[group_of[i]].1;
+                    let r = speed_stage_of(base, &vehicles[i], stage, None, detail);
+                    *slot = Some(r.map(|s| s.metrics).map_err(|e| e.to_string()));
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    let table = sweep_table(&variants, &results);
+    match &args.out {
+        Some(path) => std::fs::write(path, table).map_err(|source| Failure::Io {
+            action: "write",
+            path: path.clone(),
+            source,
+        }),
+        None => print(&table),
+    }
+}
+
+/// The sweep's CSV: `index`, the varied fields, the metrics (by name), `error`.
+fn sweep_table(
+    variants: &raceline::sweep::Variants,
+    results: &[Option<Result<raceline::metrics::Metrics, String>>],
+) -> String {
+    use std::fmt::Write as _;
+    let names: Vec<String> = match serde_json::to_value(raceline::metrics::Metrics::default()) {
+        Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
+        _ => Vec::new(),
+    };
+    let mut out = String::from("index");
+    for f in variants
+        .varied
+        .iter()
+        .map(|s| s.to_string())
+        .chain(names.clone())
+    {
+        out.push(',');
+        out.push_str(&f);
+    }
+    out.push_str(",error\n");
+    for (i, (v, r)) in variants.vehicles.iter().zip(results).enumerate() {
+        let params = serde_json::to_value(v.params()).unwrap_or_default();
+        let _ = write!(out, "{i}");
+        for f in &variants.varied {
+            let _ = write!(out, ",{}", params[*f]);
+        }
+        match r {
+            Some(Ok(m)) => {
+                let m = serde_json::to_value(m).unwrap_or_default();
+                for n in &names {
+                    let _ = write!(out, ",{}", m[n.as_str()]);
+                }
+                out.push_str(",\n");
+            }
+            Some(Err(e)) => {
+                out.push_str(&",".repeat(names.len()));
+                let _ = writeln!(out, ",\"{}\"", e.replace('"', "'"));
+            }
+            None => {
+                out.push_str(&",".repeat(names.len()));
+                out.push_str(",not computed\n");
+            }
+        }
+    }
+    out
 }
 
 /// Draw the pictures `optimize` was asked for; returns the report lines naming them.
@@ -930,7 +1094,9 @@ mod tests {
     fn optimize_args(args: &[&str]) -> OptimizeArgs {
         match parse(&[&["optimize"], args].concat()).command {
             Command::Optimize(a) => a,
-            Command::Evaluate(_) | Command::Serve(_) => unreachable!("parsed optimize"),
+            Command::Evaluate(_) | Command::Serve(_) | Command::Sweep(_) => {
+                unreachable!("parsed optimize")
+            }
         }
     }
 
@@ -966,7 +1132,9 @@ mod tests {
     fn serve_args(args: &[&str]) -> ServeArgs {
         match parse(&[&["serve"], args].concat()).command {
             Command::Serve(a) => a,
-            Command::Optimize(_) | Command::Evaluate(_) => unreachable!("parsed serve"),
+            Command::Optimize(_) | Command::Evaluate(_) | Command::Sweep(_) => {
+                unreachable!("parsed serve")
+            }
         }
     }
 

@@ -149,3 +149,58 @@ fn objective_lap_time_is_a_flag_in_either_spelling_and_reaches_the_core() {
         "{err}"
     );
 }
+
+#[test]
+fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_gives() {
+    let args = [
+        "sweep",
+        "--vary",
+        "v_max_mps=50,60",
+        "--vary",
+        "accel_mps2=8:10:1",
+    ];
+    let table = String::from_utf8(run_ok(&args.map(std::ffi::OsStr::new))).unwrap();
+    let mut rows = table.lines();
+    let header: Vec<&str> = rows.next().unwrap().split(',').collect();
+    // the axes in the vehicle's field order (accel before v_max), then the metrics
+    assert_eq!(header[..3], ["index", "accel_mps2", "v_max_mps"]);
+    assert_eq!(header.last(), Some(&"error"));
+    let lap = header.iter().position(|h| *h == "lap_time_s").unwrap();
+    let rows: Vec<Vec<String>> = rows
+        .map(|r| r.split(',').map(str::to_string).collect())
+        .collect();
+    let order: Vec<(&str, &str)> = rows.iter().map(|r| (&*r[1], &*r[2])).collect();
+    assert_eq!(
+        order,
+        [
+            ("8.0", "50.0"),
+            ("8.0", "60.0"),
+            ("9.0", "50.0"),
+            ("9.0", "60.0"),
+            ("10.0", "50.0"),
+            ("10.0", "60.0")
+        ]
+    );
+    for r in &rows {
+        let doc = run_ok(
+            &[
+                "optimize",
+                "--json",
+                "--accel-mps2",
+                &r[1],
+                "--v-max-mps",
+                &r[2],
+            ]
+            .map(std::ffi::OsStr::new),
+        );
+        let doc: serde_json::Value = serde_json::from_slice(&doc).unwrap();
+        assert_eq!(r[lap], doc["metrics"]["lap_time_s"].to_string(), "{r:?}");
+        assert_eq!(r.last().map(String::as_str), Some(""));
+    }
+    let out = raceline()
+        .args(["sweep", "--vary", "accel_mps2=1:0:1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("vary.accel_mps2"));
+}
