@@ -59,25 +59,47 @@ impl Digest {
 }
 
 /// Canonical encoder: fixed-width little-endian numbers, length-prefixed strings, explicit
-/// tags for optionals, so two different inputs never encode to the same bytes.
-struct Canonical(blake3::Hasher);
+/// tags for optionals, so two different inputs never encode to the same bytes. The bytes
+/// gather in a buffer that the hasher takes in large pieces (an update per 8-byte number
+/// cost ~0.2 ms per Monza track; the digest is the same, blake3 being a stream).
+struct Canonical {
+    hasher: blake3::Hasher,
+    buf: Vec<u8>,
+}
+
+/// [`Canonical`]'s buffer size before it is hashed.
+const CANONICAL_BUFFER: usize = 1 << 16;
 
 impl Canonical {
     fn new(domain: &str) -> Canonical {
-        let mut c = Canonical(blake3::Hasher::new());
+        let mut c = Canonical {
+            hasher: blake3::Hasher::new(),
+            buf: Vec::with_capacity(CANONICAL_BUFFER),
+        };
         c.str(ALGORITHM_VERSION);
         c.str(domain);
         c
     }
+    fn bytes(&mut self, b: &[u8]) {
+        if self.buf.len() + b.len() > CANONICAL_BUFFER {
+            self.hasher.update(&self.buf);
+            self.buf.clear();
+        }
+        if b.len() > CANONICAL_BUFFER {
+            self.hasher.update(b);
+        } else {
+            self.buf.extend_from_slice(b);
+        }
+    }
     fn u64(&mut self, v: u64) {
-        self.0.update(&v.to_le_bytes());
+        self.bytes(&v.to_le_bytes());
     }
     fn f64(&mut self, v: f64) {
         self.u64(v.to_bits());
     }
     fn str(&mut self, s: &str) {
         self.u64(s.len() as u64);
-        self.0.update(s.as_bytes());
+        self.bytes(s.as_bytes());
     }
     // The encoders below destructure every input struct without `..` or hash its whole serde
     // form: a field added to the core's inputs is part of the key without an edit here.
@@ -104,7 +126,7 @@ impl Canonical {
         match serde_json::to_vec(value) {
             Ok(bytes) => {
                 self.u64(bytes.len() as u64);
-                self.0.update(&bytes);
+                self.bytes(&bytes);
             }
             // unreachable for plain data; a key that cannot be made must not collide
             Err(e) => self.str(&format!("unserializable: {e}")),
@@ -141,8 +163,9 @@ impl Canonical {
         };
         self.serialized(&resolved);
     }
-    fn finish(self) -> Digest {
-        Digest(*self.0.finalize().as_bytes())
+    fn finish(mut self) -> Digest {
+        self.hasher.update(&self.buf);
+        Digest(*self.hasher.finalize().as_bytes())
     }
 }
 

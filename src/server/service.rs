@@ -21,8 +21,8 @@ use crate::cache::{self, Cache, Digest, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, evaluate_within, line_stage, speed_stage, speed_stage_of, Budget, Detail,
-    Evaluand, LineStage, Problem,
+    check_evaluation, evaluate_within, line_reads, line_stage, speed_stage, speed_stage_of, Budget,
+    Detail, Evaluand, LineStage, Problem,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -395,9 +395,9 @@ impl AppState {
     ///
     /// The checks of the problem and the first variant's line stage come first, so their
     /// errors are this call's; a later variant's failure is its own answer
-    /// (`encode(…, Err)`), and the sweep goes on. Variants run [`SWEEP_CHUNK`] to a pool job
-    /// and at most one job per worker at a time, so single requests queue behind a few
-    /// chunks at most. Dropping the receiver (a client gone) cancels the rest, as does a
+    /// (`encode(…, Err)`), and the sweep goes on. Variants run [`SWEEP_CHUNK`] to a pool job,
+    /// with at most one job per worker and one more at a time, so single requests queue
+    /// behind a few chunks at most. Dropping the receiver (a client gone) cancels the rest, as does a
     /// receiver that takes nothing for a job timeout (a client that stopped reading).
     pub async fn sweep<T, E>(
         &self,
@@ -473,22 +473,34 @@ impl AppState {
         let cancelled = Arc::new(AtomicBool::new(false));
         let vehicles = Arc::new(vehicles);
         // line stages by key, for this sweep (the stage cache may evict)
-        // (key, problem, line, whether a variant of this sweep used it already)
-        let mut lines: Vec<(Digest, Arc<Problem>, Line, bool)> =
-            vec![(first.0, Arc::clone(&base), Ok(first.1), false)];
+        // (a variant that reads the line so, its problem, line, whether a variant of this sweep
+        // used it already); found by what the line reads of the vehicle, hashed only when new
+        let mut lines: Vec<(usize, Arc<Problem>, Line, bool)> =
+            vec![(usize::MAX, Arc::clone(&base), Ok(first.1), false)];
+        let _ = first.0;
         let mut in_flight = std::collections::VecDeque::new();
-        let workers = self.inner.pool.workers().max(1);
+        // one chunk per worker and one waiting, so a worker that finishes a chunk finds the
+        // next in the queue while this task forwards the answers
+        let in_flight_max = self.inner.pool.workers().max(1) + 1;
         let send_timeout = self.inner.job_timeout;
         let mut start = 0;
         let mut stop = false;
         while !stop && (start < vehicles.len() || !in_flight.is_empty()) {
-            if start < vehicles.len() && in_flight.len() < workers && !tx.is_closed() {
+            if start < vehicles.len() && in_flight.len() < in_flight_max && !tx.is_closed() {
                 let end = (start + SWEEP_CHUNK).min(vehicles.len());
                 let mut jobs = Vec::with_capacity(end - start);
                 for i in start..end {
                     let v = &vehicles[i];
-                    let key = cache::line_key(&base.track, v, &base.options);
-                    let at = match lines.iter().position(|(k, ..)| *k == key) {
+                    let reads = line_reads(v, &base.options);
+                    let rep = |r: usize| {
+                        let rv = if r == usize::MAX {
+                            &base.vehicle
+                        } else {
+                            &vehicles[r]
+                        };
+                        line_reads(rv, &base.options) == reads
+                    };
+                    let at = match lines.iter().position(|(r, ..)| rep(*r)) {
                         Some(at) => at,
                         None => {
                             let problem = Arc::new(Problem {
@@ -496,8 +508,9 @@ impl AppState {
                                 vehicle: v.clone(),
                                 options: base.options.clone(),
                             });
+                            let key = cache::line_key(&base.track, v, &base.options);
                             let line = self.line(key, Arc::clone(&problem)).await;
-                            lines.push((key, problem, line, false));
+                            lines.push((i, problem, line, false));
                             lines.len() - 1
                         }
                     };
@@ -534,12 +547,13 @@ impl AppState {
                                     Ok(s)
                                 });
                                 runs.inner.sweep_variants.fetch_add(1, Ordering::SeqCst);
-                                metrics::counter!("raceline_sweep_variants_total").increment(1);
                                 out.push(match result {
                                     Ok(s) => encode(i, v, &hash, Ok(s)),
                                     Err(e) => encode(i, v, &hash, Err(&e)),
                                 });
                             }
+                            metrics::counter!("raceline_sweep_variants_total")
+                                .increment(out.len() as u64);
                             out
                         })
                         .await;
