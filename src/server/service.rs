@@ -486,6 +486,12 @@ impl AppState {
         let mut start = 0;
         let mut stop = false;
         while !stop && (start < vehicles.len() || !in_flight.is_empty()) {
+            // a drain stops a sweep at its next chunk: the stream ends short (the client sees
+            // fewer lines than `x-raceline-variants`), so a long sweep does not hold it up
+            if self.is_draining() {
+                stop = true;
+                continue;
+            }
             if start < vehicles.len() && in_flight.len() < in_flight_max && !tx.is_closed() {
                 let end = (start + SWEEP_CHUNK).min(vehicles.len());
                 let mut jobs = Vec::with_capacity(end - start);

@@ -7,6 +7,8 @@
 //! | `raceline_requests_total` | counter | `api` (rest/grpc), `route`, `status` |
 //! | `raceline_request_duration_seconds` | histogram | `api`, `route` |
 //! | `raceline_cache_lookups_total` | counter | `result` (hit/miss/joined) |
+//! | `raceline_stage_lookups_total` | counter | `stage` (line), `result` (hit/miss/joined) |
+//! | `raceline_sweep_variants_total` | counter | |
 //! | `raceline_cache_entries`, `raceline_cache_bytes` | gauge | |
 //! | `raceline_queue_depth`, `raceline_jobs_running` | gauge | |
 //! | `raceline_jobs_rejected_total` | counter | |
@@ -73,6 +75,14 @@ fn describe() {
     metrics::describe_counter!(
         "raceline_cache_lookups_total",
         "Cache lookups by result: hit, miss, joined (single flight)."
+    );
+    metrics::describe_counter!(
+        "raceline_stage_lookups_total",
+        "Stage-cache lookups by stage and result: hit, miss, joined (single flight)."
+    );
+    metrics::describe_counter!(
+        "raceline_sweep_variants_total",
+        "Variants of sweeps computed (each a speed stage)."
     );
     metrics::describe_gauge!("raceline_cache_entries", "Results stored in the cache.");
     metrics::describe_gauge!(

@@ -234,17 +234,7 @@ async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
         seen += n;
     }
     drop(tcp);
-    // wait until the count of computed variants stops moving (bounded)
-    let mut last = s.state.sweep_variants();
-    for _ in 0..400 {
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        let now = s.state.sweep_variants();
-        if now == last && now > 0 {
-            break;
-        }
-        last = now;
-    }
-    let done = s.state.sweep_variants();
+    let done = settled(&s.state).await;
     assert!(
         done < 10_000,
         "{done} of 10 000 variants computed after the client left"
@@ -275,5 +265,88 @@ async fn a_single_optimize_during_a_long_sweep_is_answered_before_the_sweep_ends
     );
     let reply = sweep.await.unwrap();
     assert_eq!(lines(&reply.body).len(), 10_000);
+    s.stop().await;
+}
+
+/// The same over gRPC: a client that drops the `Sweep` stream after a few answers.
+#[tokio::test]
+async fn a_grpc_client_that_drops_the_stream_cancels_the_rest_of_its_sweep() {
+    let s = start(config(2, 8)).await;
+    let mut client = s.grpc_client().await;
+    let request = proto::SweepRequest {
+        track: Some(track_proto(&track_points())),
+        options: Some(proto::Options {
+            step_m: Some(5.0),
+            control_points: Some(24),
+            iterations: Some(3),
+            include: vec!["path".into()],
+            ..Default::default()
+        }),
+        vary: [(
+            "accel_mps2".to_string(),
+            proto::Axis {
+                from: Some(1.0),
+                to: Some(10.999),
+                step: Some(0.001),
+                ..Default::default()
+            },
+        )]
+        .into_iter()
+        .collect(),
+        ..Default::default()
+    };
+    let mut stream = client.sweep(request).await.unwrap().into_inner();
+    for _ in 0..5 {
+        assert!(stream.message().await.unwrap().is_some());
+    }
+    drop(stream);
+    drop(client);
+    let done = settled(&s.state).await;
+    assert!(
+        done < 10_000,
+        "{done} of 10 000 variants computed after the client left"
+    );
+    s.stop().await;
+}
+
+/// The number of sweep variants computed once it stops moving (bounded wait).
+async fn settled(state: &raceline::server::AppState) -> u64 {
+    let mut last = state.sweep_variants();
+    for _ in 0..400 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let now = state.sweep_variants();
+        if now == last && now > 0 {
+            break;
+        }
+        last = now;
+    }
+    state.sweep_variants()
+}
+
+/// A drain stops a running sweep at its next chunk: the stream ends short of its count, so a
+/// long sweep does not hold the drain up.
+#[tokio::test]
+async fn a_drain_ends_a_running_sweep_early() {
+    let s = start(config(2, 8)).await;
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": "path" },
+        "vary": { "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } },
+    });
+    let addr = s.http;
+    let sweep = tokio::spawn(async move { post_json(addr, "/v1/sweep", &body).await });
+    super::harness::until(|| s.state.sweep_variants() >= 100).await;
+    s.state.set_draining();
+    let reply = tokio::time::timeout(Duration::from_secs(60), sweep)
+        .await
+        .expect("the stream ends")
+        .unwrap();
+    assert_eq!(reply.status, StatusCode::OK);
+    assert_eq!(reply.headers["x-raceline-variants"], "10000");
+    let got = lines(&reply.body).len();
+    assert!(
+        got < 10_000,
+        "the sweep ran to its end ({got} lines) during a drain"
+    );
     s.stop().await;
 }
