@@ -395,9 +395,10 @@ impl AppState {
     ///
     /// The checks of the problem and the first variant's line stage come first, so their
     /// errors are this call's; a later variant's failure is its own answer
-    /// (`encode(…, Err)`), and the sweep goes on. Variants run [`SWEEP_CHUNK`] to a pool job,
-    /// with at most one job per worker and one more at a time, so single requests queue
-    /// behind a few chunks at most. Dropping the receiver (a client gone) cancels the rest, as does a
+    /// (`encode(…, Err)`), and the sweep goes on. Variants run up to [`SWEEP_CHUNK`] to a
+    /// pool job (a chunk also ends before a variant that needs a new line stage), with at
+    /// most one chunk per worker and one more at a time, so single requests queue behind a
+    /// few jobs at most, and the line stages of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels the rest, as does a
     /// receiver that takes nothing for a job timeout (a client that stopped reading).
     pub async fn sweep<T, E>(
         &self,
@@ -470,14 +471,26 @@ impl AppState {
             + 'static,
     {
         type Line = Result<(Arc<LineStage>, bool), ServiceError>;
+        /// A group of variants that read the line alike: its problem, its key, its line stage
+        /// (made once, by the first chunk that needs it), whether a variant used it already.
+        struct Group {
+            rep: Option<usize>,
+            problem: Arc<Problem>,
+            key: Digest,
+            line: Arc<tokio::sync::OnceCell<Line>>,
+            used: bool,
+        }
         let cancelled = Arc::new(AtomicBool::new(false));
         let vehicles = Arc::new(vehicles);
-        // line stages by key, for this sweep (the stage cache may evict)
-        // (a variant that reads the line so, its problem, line, whether a variant of this sweep
-        // used it already); found by what the line reads of the vehicle, hashed only when new
-        let mut lines: Vec<(usize, Arc<Problem>, Line, bool)> =
-            vec![(usize::MAX, Arc::clone(&base), Ok(first.1), false)];
-        let _ = first.0;
+        // found by what the line reads of the vehicle, so a key is hashed only for a new group;
+        // kept for the sweep (the stage cache may evict)
+        let mut groups = vec![Group {
+            rep: None,
+            problem: Arc::clone(&base),
+            key: first.0,
+            line: Arc::new(tokio::sync::OnceCell::new_with(Some(Ok(first.1)))),
+            used: false,
+        }];
         let mut in_flight = std::collections::VecDeque::new();
         // one chunk per worker and one waiting, so a worker that finishes a chunk finds the
         // next in the queue while this task forwards the answers
@@ -493,37 +506,46 @@ impl AppState {
                 continue;
             }
             if start < vehicles.len() && in_flight.len() < in_flight_max && !tx.is_closed() {
-                let end = (start + SWEEP_CHUNK).min(vehicles.len());
-                let mut jobs = Vec::with_capacity(end - start);
-                for i in start..end {
+                let last = (start + SWEEP_CHUNK).min(vehicles.len());
+                let mut jobs = Vec::with_capacity(last - start);
+                let mut end = start;
+                for i in start..last {
                     let v = &vehicles[i];
                     let reads = line_reads(v, &base.options);
-                    let rep = |r: usize| {
-                        let rv = if r == usize::MAX {
-                            &base.vehicle
-                        } else {
-                            &vehicles[r]
-                        };
+                    let alike = |g: &Group| {
+                        let rv = g.rep.map_or(&base.vehicle, |r| &vehicles[r]);
                         line_reads(rv, &base.options) == reads
                     };
-                    let at = match lines.iter().position(|(r, ..)| rep(*r)) {
+                    let at = match groups.iter().position(alike) {
                         Some(at) => at,
+                        // a new line stage starts a chunk, so that chunks in flight compute
+                        // theirs side by side (a lap-time sweep: one variant a chunk)
+                        None if i > start => break,
                         None => {
-                            let problem = Arc::new(Problem {
-                                track: base.track.clone(),
-                                vehicle: v.clone(),
-                                options: base.options.clone(),
+                            groups.push(Group {
+                                rep: Some(i),
+                                problem: Arc::new(Problem {
+                                    track: base.track.clone(),
+                                    vehicle: v.clone(),
+                                    options: base.options.clone(),
+                                }),
+                                key: cache::line_key(&base.track, v, &base.options),
+                                line: Arc::new(tokio::sync::OnceCell::new()),
+                                used: false,
                             });
-                            let key = cache::line_key(&base.track, v, &base.options);
-                            let line = self.line(key, Arc::clone(&problem)).await;
-                            lines.push((i, problem, line, false));
-                            lines.len() - 1
+                            groups.len() - 1
                         }
                     };
-                    let (_, problem, line, used) = &mut lines[at];
-                    let line = line.clone().map(|(l, reused)| (l, reused || *used));
-                    *used = true;
-                    jobs.push((i, Arc::clone(problem), line));
+                    let g = &mut groups[at];
+                    jobs.push((
+                        i,
+                        Arc::clone(&g.problem),
+                        g.key,
+                        Arc::clone(&g.line),
+                        g.used,
+                    ));
+                    g.used = true;
+                    end = i + 1;
                 }
                 start = end;
                 let (state, vehicles, encode, hash, cancelled) = (
@@ -534,11 +556,26 @@ impl AppState {
                     Arc::clone(&cancelled),
                 );
                 in_flight.push_back(tokio::spawn(async move {
+                    // the line stages this chunk needs (under the lap-time objective each
+                    // variant's own), computed as jobs of their own: chunks in flight run
+                    // them side by side
+                    let mut ready = Vec::with_capacity(jobs.len());
+                    for (i, problem, key, cell, used) in jobs {
+                        if cancelled.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        let line = cell
+                            .get_or_init(|| state.line(key, Arc::clone(&problem)))
+                            .await
+                            .clone()
+                            .map(|(l, reused)| (l, reused || used));
+                        ready.push((i, problem, line));
+                    }
                     let runs = state.clone();
                     let chunk = state
                         .run_job(move |deadline| {
-                            let mut out = Vec::with_capacity(jobs.len());
-                            for (i, problem, line) in jobs {
+                            let mut out = Vec::with_capacity(ready.len());
+                            for (i, problem, line) in ready {
                                 if cancelled.load(Ordering::Relaxed) {
                                     break;
                                 }

@@ -350,3 +350,32 @@ async fn a_drain_ends_a_running_sweep_early() {
     );
     s.stop().await;
 }
+
+/// Under the lap-time objective the line reads the whole vehicle: every variant gets its
+/// own line stage, and each answer is still that of a single optimize of its vehicle.
+#[tokio::test]
+async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
+    let s = start(config(2, 8)).await;
+    let options = json!({ "step_m": 5.0, "control_points": 24, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 });
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": options,
+        "vary": { "accel_mps2": [4.0, 7.0, 10.0] },
+    });
+    let got = lines(&post_json(s.http, "/v1/sweep", &body).await.body);
+    assert_eq!(got.len(), 3);
+    assert_eq!(s.state.line_runs(), 3, "one line stage per variant");
+    for line in &got {
+        let single = post_json(
+            s.http,
+            "/v1/optimize?include=metrics",
+            &json!({ "track": track_json(&track_points()), "options": options, "vehicle": line["vehicle"] }),
+        )
+        .await
+        .json();
+        assert_eq!(line["result"], single, "variant {}", line["index"]);
+    }
+    // the singles found the sweep's lines in the stage cache
+    assert_eq!(s.state.line_runs(), 3);
+    s.stop().await;
+}
