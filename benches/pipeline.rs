@@ -139,14 +139,8 @@ fn stages(c: &mut Criterion) {
     // metrics only (a sweep's default) and the whole solution (a single optimize)
     use raceline::pipeline::{line_stage, speed_stage, speed_stage_of, Budget, Detail};
     let line = line_stage(&p, None, &Budget::default()).unwrap();
-    let metrics_only = Detail {
-        path: false,
-        reference: false,
-        reference_path: false,
-        spline: false,
-    };
     c.bench_function(&format!("stage/{name}/speed_stage_metrics_only"), |b| {
-        b.iter(|| speed_stage_of(&p, &p.vehicle, &line, None, metrics_only).unwrap())
+        b.iter(|| speed_stage_of(&p, &p.vehicle, &line, None, Detail::METRICS).unwrap())
     });
     c.bench_function(&format!("stage/{name}/speed_stage_full"), |b| {
         b.iter(|| speed_stage(&p, &line, None).unwrap())

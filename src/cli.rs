@@ -409,26 +409,42 @@ fn overlay<T>(slot: &mut T, value: Option<T>) {
 impl OptimizeArgs {
     /// The checked problem: the track file (or the demo circuit), vehicle and options.
     pub fn problem(&self) -> Result<Problem, Failure> {
-        let vehicle = Vehicle::new(self.vehicle.params()?).map_err(Failure::from)?;
-        let options = Options::new(self.options.params()?).map_err(Failure::from)?;
-        let track = match &self.track {
-            Some(path) => load_track(path)?,
-            None => {
-                info!("no track given: using the built-in demo circuit");
-                demo_track()
-            }
-        };
-        let track = if self.open {
-            track.into_closed(false).map_err(Failure::from)?
-        } else {
-            track
-        };
-        Ok(Problem {
-            track,
-            vehicle,
-            options,
-        })
+        problem_of(
+            self.track.as_deref(),
+            self.open,
+            &self.vehicle,
+            &self.options,
+        )
     }
+}
+
+/// The checked problem of `optimize` and `sweep`: the track file (or the demo circuit), open
+/// or not, the vehicle and the options.
+fn problem_of(
+    track: Option<&std::path::Path>,
+    open: bool,
+    vehicle: &VehicleArgs,
+    options: &OptionsArgs,
+) -> Result<Problem, Failure> {
+    let vehicle = Vehicle::new(vehicle.params()?).map_err(Failure::from)?;
+    let options = Options::new(options.params()?).map_err(Failure::from)?;
+    let track = match track {
+        Some(path) => load_track(path)?,
+        None => {
+            info!("no track given: using the built-in demo circuit");
+            demo_track()
+        }
+    };
+    let track = if open {
+        track.into_closed(false).map_err(Failure::from)?
+    } else {
+        track
+    };
+    Ok(Problem {
+        track,
+        vehicle,
+        options,
+    })
 }
 
 /// What `evaluate` takes, checked.
@@ -611,16 +627,12 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     use raceline::pipeline::{line_reads, line_stage, speed_stage_of, Budget, Detail};
     use raceline::sweep::{axis_text, grid, grid_variants};
-    let base = OptimizeArgs {
-        track: args.track.clone(),
-        open: args.open,
-        vehicle: args.vehicle.clone(),
-        options: args.options.clone(),
-        output: OutputArgs::default(),
-        svg: None,
-        svg_profile: None,
-    }
-    .problem()?;
+    let base = problem_of(
+        args.track.as_deref(),
+        args.open,
+        &args.vehicle,
+        &args.options,
+    )?;
     let axes = args
         .vary
         .iter()
@@ -653,12 +665,6 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
         };
         group_of.push(g);
     }
-    let detail = Detail {
-        path: false,
-        reference: false,
-        reference_path: false,
-        spline: false,
-    };
     let bar = indicatif::ProgressBar::new(vehicles.len() as u64);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut results: Vec<Option<Result<raceline::metrics::Metrics, String>>> =
@@ -671,7 +677,7 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                 for (j, slot) in slots.iter_mut().enumerate() {
                     let i = k * chunk + j;
                     let stage = &groups[group_of[i]].1;
-                    let r = speed_stage_of(base, &vehicles[i], stage, None, detail);
+                    let r = speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS);
                     *slot = Some(r.map(|s| s.metrics).map_err(|e| e.to_string()));
                     bar.inc(1);
                 }

@@ -422,6 +422,13 @@ impl Detail {
         reference_path: true,
         spline: true,
     };
+    /// None of them: the optimized line's metrics (a sweep's default answer).
+    pub const METRICS: Detail = Detail {
+        path: false,
+        reference: false,
+        reference_path: false,
+        spline: false,
+    };
 }
 
 /// [`speed_stage`] of `vehicle` (which must read as `problem`'s does to the line stage:

@@ -265,14 +265,14 @@ impl serde::ser::SerializeStruct for Members<'_> {
     }
 }
 
-/// The JSON bytes of the document parts of `output` (and `track`) that `want` accepts, in
-/// name order: what a document with those parts holds besides its `track_hash`.
-pub(crate) fn json_parts(
+/// Every document part of `output` (and `track`), in name order, with its JSON bytes when
+/// `want` accepts it: what a document holds besides its `track_hash`.
+fn parts_of(
     output: &Output,
     track: Option<&TrackView>,
     want: &dyn Fn(&str) -> bool,
-) -> Vec<(&'static str, Bytes)> {
-    let mut parts: Vec<(&'static str, Option<Bytes>)> = match output {
+) -> Vec<(&'static str, Option<Bytes>)> {
+    let mut parts = match output {
         Output::Optimize(s) => {
             let mut m = members(&**s, want);
             // the parts only sent on request (not in the CLI's document)
@@ -287,12 +287,21 @@ pub(crate) fn json_parts(
     if let Some(t) = track {
         parts.push(("track", want("track").then(|| encode(t))));
     }
-    let mut parts: Vec<(&'static str, Bytes)> = parts
-        .into_iter()
-        .filter_map(|(k, v)| v.map(|v| (k, v)))
-        .collect();
     parts.sort_by(|a, b| a.0.cmp(b.0));
     parts
+}
+
+/// The JSON bytes of the document parts of `output` (and `track`) that `want` accepts, in
+/// name order.
+pub(crate) fn json_parts(
+    output: &Output,
+    track: Option<&TrackView>,
+    want: &dyn Fn(&str) -> bool,
+) -> Vec<(&'static str, Bytes)> {
+    parts_of(output, track, want)
+        .into_iter()
+        .filter_map(|(k, v)| v.map(|v| (k, v)))
+        .collect()
 }
 
 /// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact.
@@ -339,20 +348,10 @@ const JSON_PER_PROTO_DIV: usize = 4;
 impl Computed {
     /// `track` (an optimization's checked track) is the `track` part.
     pub(crate) fn new(track_hash: String, output: Output, track: Option<TrackView>) -> Computed {
-        let mut names: Vec<&'static str> = match &output {
-            Output::Optimize(s) => members(&**s, &|_| false),
-            Output::Evaluate(e) => members(&**e, &|_| false),
-        }
-        .into_iter()
-        .map(|(k, _)| k)
-        .collect();
-        if matches!(output, Output::Optimize(_)) {
-            names.push("reference_path");
-        }
-        if track.is_some() {
-            names.push("track");
-        }
-        names.sort();
+        let names: Vec<&'static str> = parts_of(&output, track.as_ref(), &|_| false)
+            .into_iter()
+            .map(|(k, _)| k)
+            .collect();
         let proto = match &output {
             Output::Optimize(s) => {
                 ProtoDoc::Optimize(Box::new(optimize_response(s, track.as_ref(), &track_hash)))

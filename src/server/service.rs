@@ -80,6 +80,29 @@ pub fn sweep_parts() -> Vec<&'static str> {
         .collect()
 }
 
+/// How an adapter encodes a sweep's variant for its wire, on the worker: from the variant's
+/// index, vehicle, the track's hash and its solution or error.
+pub trait SweepEncoder<T>:
+    Fn(usize, &Vehicle, &str, std::result::Result<crate::solution::Solution, &ServiceError>) -> T
+    + Send
+    + Sync
+    + 'static
+{
+}
+
+impl<T, F> SweepEncoder<T> for F where
+    F: Fn(
+            usize,
+            &Vehicle,
+            &str,
+            std::result::Result<crate::solution::Solution, &ServiceError>,
+        ) -> T
+        + Send
+        + Sync
+        + 'static
+{
+}
+
 /// Where a request's track comes from: its points (or CSV), or the hash of one the server
 /// holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -398,8 +421,9 @@ impl AppState {
     /// (`encode(…, Err)`), and the sweep goes on. Variants run up to [`SWEEP_CHUNK`] to a
     /// pool job (a chunk also ends before a variant that needs a new line stage), with at
     /// most one chunk per worker and one more at a time, so single requests queue behind a
-    /// few jobs at most, and the line stages of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels the rest, as does a
-    /// receiver that takes nothing for a job timeout (a client that stopped reading).
+    /// few jobs at most, and the line stages of a lap-time sweep run side by side. Dropping
+    /// the receiver (a client gone) cancels the rest, as do a receiver that takes nothing for
+    /// a job timeout (a client that stopped reading) and the start of a drain.
     pub async fn sweep<T, E>(
         &self,
         track: Track,
@@ -410,15 +434,7 @@ impl AppState {
     ) -> Result<(String, tokio::sync::mpsc::Receiver<T>), ServiceError>
     where
         T: Send + 'static,
-        E: Fn(
-                usize,
-                &Vehicle,
-                &str,
-                std::result::Result<crate::solution::Solution, &ServiceError>,
-            ) -> T
-            + Send
-            + Sync
-            + 'static,
+        E: SweepEncoder<T>,
     {
         if self.is_draining() {
             return Err(ServiceError::ShuttingDown);
@@ -460,15 +476,7 @@ impl AppState {
         tx: tokio::sync::mpsc::Sender<T>,
     ) where
         T: Send + 'static,
-        E: Fn(
-                usize,
-                &Vehicle,
-                &str,
-                std::result::Result<crate::solution::Solution, &ServiceError>,
-            ) -> T
-            + Send
-            + Sync
-            + 'static,
+        E: SweepEncoder<T>,
     {
         type Line = Result<(Arc<LineStage>, bool), ServiceError>;
         /// A group of variants that read the line alike: its problem, its key, its line stage
