@@ -1609,6 +1609,7 @@ mod tests {
             solver: SolverReport {
                 status: raceline::solution::SolverStatus::Converged,
                 qp_count: 7,
+                qp_fallbacks: 0,
                 iterations: 3,
                 variables: 70,
                 constraints: 55,

@@ -27,7 +27,7 @@ use crate::laptime::{self, Ends};
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
 use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
-use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpOutcome, QpStatus};
+use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpMethod, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::{SolverReport, SolverStatus};
 use crate::spline::arclength::ArcTable;
@@ -172,6 +172,8 @@ struct State {
     /// Rows the last step leaned on (active dual or zero slack).
     tight: Vec<bool>,
     qp_count: usize,
+    /// QPs the banded method handed to Clarabel.
+    qp_fallbacks: usize,
     qp_ms: Vec<f64>,
     last_rows: usize,
 }
@@ -190,6 +192,7 @@ impl State {
             rows,
             tight: Vec::new(),
             qp_count: 0,
+            qp_fallbacks: 0,
             qp_ms: Vec::new(),
             last_rows: 0,
         }
@@ -595,6 +598,7 @@ impl Setup<'_> {
             let out = solve_to(&qp, clock.remaining_s()?, accuracy);
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
+            st.qp_fallbacks += usize::from(out.method == QpMethod::Clarabel);
             self.check(&out, st.qp_count, iteration, clock)?;
             let trial: Vec<f64> = st.z.iter().zip(&out.x).map(|(a, b)| a + b).collect();
             let trial_ctrl = dof.apply(&self.c0, &trial);
@@ -866,6 +870,7 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         report: SolverReport {
             status,
             qp_count: st.qp_count,
+            qp_fallbacks: st.qp_fallbacks,
             iterations,
             variables: setup.dof.n_vars(),
             constraints: st.last_rows,

@@ -181,6 +181,10 @@ pub struct SolverReport {
     pub status: SolverStatus,
     /// QP solves, screening rounds included.
     pub qp_count: usize,
+    /// QPs the banded interior-point method handed to Clarabel (a breakdown, no convergence,
+    /// or infeasible rows, which Clarabel decides); 0 on a well-posed track.
+    #[serde(default)]
+    pub qp_fallbacks: usize,
     /// Gauss–Newton iterations (re-linearizations).
     pub iterations: usize,
     /// QP decision variables.
@@ -320,6 +324,7 @@ mod tests {
         SolverReport {
             status,
             qp_count: 4,
+            qp_fallbacks: 0,
             iterations: 3,
             variables: 193,
             constraints: 131,

@@ -1,10 +1,15 @@
-//! The only user of Clarabel. Two-sided and one-sided rows arrive as `A x ≤ b`, which is
-//! Clarabel's `A x + s = b, s ∈ R₊^m`. P goes in as its upper triangle (a lower-only P
-//! silently solves a different problem).
+//! Solving a step QP: first by the [banded](super::banded) interior-point method, which uses
+//! the QP's shape, and by Clarabel whenever that one hands a QP on (breakdown, no
+//! convergence, infeasible rows). This is the only user of Clarabel. Two-sided and one-sided
+//! rows arrive as `A x ≤ b`, which is Clarabel's `A x + s = b, s ∈ R₊^m`. P goes in as its
+//! upper triangle (a lower-only P silently solves a different problem).
+
+use std::time::{Duration, Instant};
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
+use super::banded;
 use super::formulate::Qp;
 
 /// What came of a solve, read from the solver's status every time.
@@ -33,6 +38,17 @@ pub struct QpOutcome {
     pub iterations: u32,
     /// Dual values of the rows (positive where a row is active).
     pub z: Vec<f64>,
+    /// Which method produced it.
+    pub method: QpMethod,
+}
+
+/// The method that solved a QP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum QpMethod {
+    /// The banded interior-point method ([`banded`]).
+    Banded,
+    /// Clarabel, after the banded method handed the QP on.
+    Clarabel,
 }
 
 /// The constraint matrix in CSC from its sparse rows: a counting sort by column. Rows are
@@ -78,8 +94,24 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
     solve_to(qp, time_limit_s, Accuracy::Full)
 }
 
-/// Solve `qp` to `accuracy` within `time_limit_s` seconds (infinite when `None`).
+/// Solve `qp` to `accuracy` within `time_limit_s` seconds (infinite when `None`): by the
+/// banded method, and by Clarabel in the time left when that one hands the QP on.
 pub fn solve_to(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
+    let start = Instant::now();
+    let deadline = time_limit_s
+        .and_then(|t| Duration::try_from_secs_f64(t.max(0.0)).ok())
+        .and_then(|d| start.checked_add(d));
+    match banded::solve(qp, deadline, accuracy) {
+        Ok(out) => out,
+        Err(_) => {
+            let left = time_limit_s.map(|t| t - start.elapsed().as_secs_f64());
+            clarabel(qp, left, accuracy)
+        }
+    }
+}
+
+/// Solve `qp` by Clarabel alone.
+pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
     let p = CscMatrix::new(
         n,
@@ -143,6 +175,7 @@ fn solve_with(
                 x: vec![0.0; n],
                 iterations: 0,
                 z: vec![0.0; m],
+                method: QpMethod::Clarabel,
             }
         }
     };
@@ -168,6 +201,7 @@ fn solve_with(
         x: sol.x.clone(),
         iterations: sol.iterations,
         z: sol.z.clone(),
+        method: QpMethod::Clarabel,
     }
 }
 

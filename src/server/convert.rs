@@ -613,6 +613,7 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         status: status as i32,
         excess_m: r.status.excess_m(),
         qp_count: r.qp_count as u32,
+        qp_fallbacks: r.qp_fallbacks as u32,
         iterations: r.iterations as u32,
         variables: r.variables as u32,
         constraints: r.constraints as u32,

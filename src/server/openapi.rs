@@ -210,6 +210,7 @@ fn schemas() -> Value {
         json!({
             "status": { "type": "string", "description": "How the iterations ended (a snake_case name, e.g. converged or max_iterations)." },
             "qp_count": count("QP solves, screening rounds included."),
+            "qp_fallbacks": count("QPs the banded interior-point method handed to Clarabel (breakdown, no convergence, or infeasible rows); 0 on a well-posed track."),
             "iterations": count("Iterations: Gauss–Newton (re-linearizations), then lap-time ones."),
             "objective": { "type": "string", "enum": crate::options::Objective::NAMES, "description": "What the loop minimized (options.objective)." },
             "variables": count("QP decision variables."),

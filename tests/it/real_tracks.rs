@@ -11,7 +11,7 @@ use super::fixtures::{assert_inside_and_faster, load, peer_dir, rel, tracks_dir,
 /// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
 /// faster than its centre line.
 #[test]
-fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
+fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line_with_banded_qps() {
     let Some(dir) = tracks_dir() else { return };
     let all = tracks_in(&dir, ".csv");
     assert!(
@@ -31,6 +31,9 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line() {
             sol.metrics.kappa_sq_integral < sol.reference.metrics.kappa_sq_integral,
             "{name}"
         );
+        // the banded interior-point method solves every QP of a real circuit: Clarabel is
+        // only the fallback
+        assert_eq!(sol.solver.qp_fallbacks, 0, "{name}: {:?}", sol.solver);
     }
 }
 
