@@ -34,7 +34,7 @@ const STEP_FRACTION: f64 = 0.99;
 const FULL_TOL: f64 = 1e-8;
 
 /// A pivot below this fraction of its diagonal entry counts as a breakdown.
-const PIVOT_FLOOR: f64 = 1e-14;
+pub const PIVOT_FLOOR: f64 = 1e-14;
 
 /// Iterates beyond this size mean the QP is infeasible or unbounded: Clarabel decides it.
 const RUNAWAY: f64 = 1e12;
