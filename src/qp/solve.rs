@@ -1,4 +1,4 @@
-//! Solving a step QP: first by the [banded](super::banded) interior-point method, which uses
+//! Solving a step QP: first by the [`banded`] interior-point method, which uses
 //! the QP's shape, and by Clarabel whenever that one hands a QP on (breakdown, no
 //! convergence, infeasible rows). This is the only user of Clarabel. Two-sided and one-sided
 //! rows arrive as `A x ≤ b`, which is Clarabel's `A x + s = b, s ∈ R₊^m`. P goes in as its
