@@ -123,6 +123,11 @@ fn stages(c: &mut Criterion) {
     c.bench_function(&format!("stage/{name}/qp_solve_{}_rows", qp.a.len()), |b| {
         b.iter(|| solve_to(&qp, None, accuracy))
     });
+    // the same QP by Clarabel alone (the fallback): the banded method's gain, at one load
+    c.bench_function(
+        &format!("stage/{name}/qp_solve_{}_rows_clarabel", qp.a.len()),
+        |b| b.iter(|| raceline::qp::solve::clarabel(&qp, None, accuracy)),
+    );
     let sol = optimize(&p).unwrap();
     let spline = raceline::spline::Spline::new(
         raceline::spline::Knots::new(sol.spline.knots.clone()),
