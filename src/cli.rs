@@ -625,7 +625,9 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
 /// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
 /// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
-    use raceline::pipeline::{line_reads, line_stage, speed_stage_of, Budget, Detail};
+    use raceline::pipeline::{
+        curvature_problem, line_reads, line_stage, line_stage_from, speed_stage_of, Budget, Detail,
+    };
     use raceline::sweep::{axis_text, grid, grid_variants};
     let base = problem_of(
         args.track.as_deref(),
@@ -643,8 +645,10 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     let variants = grid_variants(base.vehicle.params(), &axes).map_err(Failure::from)?;
     let vehicles = &variants.vehicles;
     info!(variants = vehicles.len(), "sweeping");
-    // one line stage per group, in order of first use
+    // one line stage per group, in order of first use; under the lap-time objective each
+    // continues from the curvature line of its clearance, computed once
     let mut groups: Vec<(usize, raceline::pipeline::LineStage)> = Vec::new();
+    let mut starts: Vec<(f64, raceline::pipeline::LineStage)> = Vec::new();
     let mut group_of = Vec::with_capacity(vehicles.len());
     for (i, v) in vehicles.iter().enumerate() {
         let reads = line_reads(v, &base.options);
@@ -658,7 +662,17 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                     vehicle: v.clone(),
                     ..base.clone()
                 };
-                let stage = line_stage(&problem, None, &Budget::default())?;
+                let start = match curvature_problem(&problem) {
+                    Some(c) => {
+                        let m = c.vehicle.clearance_m();
+                        if !starts.iter().any(|(k, _)| *k == m) {
+                            starts.push((m, line_stage(&c, None, &Budget::default())?));
+                        }
+                        starts.iter().find(|(k, _)| *k == m).map(|(_, s)| s)
+                    }
+                    None => None,
+                };
+                let stage = line_stage_from(&problem, start, None, &Budget::default())?;
                 groups.push((i, stage));
                 groups.len() - 1
             }

@@ -160,6 +160,7 @@ struct Setup<'a> {
 }
 
 /// What the iterations change.
+#[derive(Debug, Clone)]
 struct State {
     z: Vec<f64>,
     ctrl: Vec<[f64; 2]>,
@@ -829,25 +830,96 @@ struct LapTimeRun {
     custom_violation: f64,
 }
 
-pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<OptimizedLine> {
-    let (setup, rows) = prepare(input, clock)?;
-    let t_fit = clock.ms();
-    clock.remaining_s()?;
+/// Where the minimum-curvature loop ended: the line, its rows and cuts, and what the
+/// lap-time objective continues from. The loop reads the vehicle only through the clearance,
+/// so one end serves every lap-time problem with the same track, clearance and options
+/// (the objective aside).
+#[derive(Debug, Clone)]
+pub(crate) struct CurvatureEnd {
+    st: State,
+    /// The clearance the loop kept, m.
+    m: f64,
+    iterations: usize,
+    status: SolverStatus,
+    min_clearance: f64,
+    max_custom: f64,
+    last_check: Check,
+}
+
+impl CurvatureEnd {
+    /// Approximate heap size, bytes: the rows dominate.
+    pub(crate) fn weight_bytes(&self) -> usize {
+        let st = &self.st;
+        st.rows.len() * (std::mem::size_of::<LimitRow>() + 2)
+            + (st.z.len() + 2 * st.ctrl.len() + st.history.len() + st.qp_ms.len()) * 8
+    }
+}
+
+/// The minimum-curvature loop from the start of `setup`.
+fn curvature_loop(setup: &Setup<'_>, rows: Vec<LimitRow>, clock: &Clock) -> Result<CurvatureEnd> {
     let opts = setup.opts;
-    let mut st = State::start(&setup, rows);
+    let mut st = State::start(setup, rows);
     let mut stop = Stopping::new(opts.iterations, opts.tolerance);
     let (mut iterations, mut repairing) = (0, false);
-    let (mut status, mut min_clearance, mut max_custom, last_check) = loop {
+    loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
         stop.settle(setup.accept(&mut st, &step, repairing));
         clock.remaining_s()?;
-        let (check, min_clearance, custom_violation) = setup.check_line(&mut st, clock)?;
+        let (check, min_clearance, max_custom) = setup.check_line(&mut st, clock)?;
         repairing = check.repairing();
         if let Some(status) = stop.after(iterations, &check) {
-            break (status, min_clearance, custom_violation, check);
+            return Ok(CurvatureEnd {
+                st,
+                m: setup.m,
+                iterations,
+                status,
+                min_clearance,
+                max_custom,
+                last_check: check,
+            });
         }
+    }
+}
+
+/// The optimized line of `input`; for the curvature objective also the loop's end (what a
+/// lap-time problem on the same track, clearance and options starts from); and whether
+/// `start` was used. With `start`, such an end of an earlier run, the curvature loop is not
+/// run again: the lap-time loop continues from a copy of it, so the line is the one the run
+/// without `start` gives. A `start` whose clearance or shape does not match this problem's
+/// (another width, another track) is ignored, as is any `start` under the curvature
+/// objective.
+pub(crate) fn optimize_line_from(
+    input: Input<'_>,
+    start: Option<&CurvatureEnd>,
+    clock: &Clock,
+) -> Result<(OptimizedLine, Option<CurvatureEnd>, bool)> {
+    let (setup, rows) = prepare(input, clock)?;
+    let t_fit = clock.ms();
+    clock.remaining_s()?;
+    let opts = setup.opts;
+    let fits = |e: &&CurvatureEnd| {
+        e.m == setup.m
+            && e.st.z.len() == setup.dof.n_vars()
+            && e.st.ctrl.len() == setup.c0.len()
+            && e.st.rows.len() >= rows.len()
     };
+    let start = start.filter(|e| opts.objective == Objective::LapTime && fits(e));
+    let continued = start.is_some();
+    let end = match start {
+        Some(end) => end.clone(),
+        None => curvature_loop(&setup, rows, clock)?,
+    };
+    let kept = (opts.objective == Objective::Curvature).then(|| end.clone());
+    let CurvatureEnd {
+        mut st,
+        m: _,
+        mut iterations,
+        mut status,
+        mut min_clearance,
+        mut max_custom,
+        last_check,
+    } = end;
     let mut lap_time_history = Vec::new();
     if opts.objective == Objective::LapTime {
         let run = setup.lap_time_loop(&mut st, last_check, clock)?;
@@ -865,7 +937,7 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         min_clearance
     };
     let t_qp = clock.ms();
-    Ok(OptimizedLine {
+    let line = OptimizedLine {
         spline: Spline::new(setup.knots.clone(), st.ctrl),
         report: SolverReport {
             status,
@@ -888,7 +960,8 @@ pub(crate) fn optimize_line(input: Input<'_>, clock: &Clock) -> Result<Optimized
         reference: setup.refl.spline,
         reference_arc: setup.refl.arc,
         geometry: setup.geo,
-    })
+    };
+    Ok((line, kept, continued))
 }
 
 /// The accuracy of an iteration's QPs: the first iteration's step is only a start (it

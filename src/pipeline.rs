@@ -9,12 +9,13 @@
 //! check whose cuts join the rows → the final spline resampled at the step → QSS → metrics,
 //! for the optimized line and the reference line.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
-use crate::iterate::{self, optimize_line};
+use crate::iterate::{self, optimize_line_from, CurvatureEnd};
 use crate::laptime::Ends;
 use crate::limits::{dense_check, Hints};
 use crate::metrics::{self, Metrics};
@@ -276,6 +277,11 @@ pub fn optimize_within(
 #[derive(Debug, Clone)]
 pub struct LineStage {
     line: iterate::OptimizedLine,
+    /// Under the curvature objective, where its loop ended: what a lap-time problem on the
+    /// same track, clearance and options starts from ([`line_stage_from`]).
+    start: Option<Arc<CurvatureEnd>>,
+    /// Whether this (lap-time) stage continued from another stage's curvature end.
+    continued: bool,
     /// Both lines at the stations, without their speed profiles (which the vehicle's
     /// acceleration limits shape): what the speed stage starts from.
     stations: Stations,
@@ -317,8 +323,59 @@ impl LineStage {
             + 8 * (l.report.objective_history.len() + l.report.qp_solve_ms.len())
             + 64 * (self.stations.path.s_m.len() + self.stations.reference.s_m.len())
             + 48 * self.stations.excursions.len()
+            + self.start.as_ref().map_or(0, |e| e.weight_bytes())
             + 512
     }
+
+    /// Whether this stage continued from another stage's curvature end ([`line_stage_from`])
+    /// instead of running the curvature loop itself.
+    pub fn continued(&self) -> bool {
+        self.continued
+    }
+
+    /// What `solver.reused` lists for an answer on this stage, `reused` saying whether the
+    /// stage itself came from a cache: [`REUSED_LINE`]; else, for a lap-time stage that
+    /// continued from a cached curvature stage, [`REUSED_CURVATURE_LINE`]; else nothing.
+    pub fn reused(&self, reused: bool, start_reused: bool) -> Vec<String> {
+        if reused {
+            vec![REUSED_LINE.to_string()]
+        } else if self.continued && start_reused {
+            vec![REUSED_CURVATURE_LINE.to_string()]
+        } else {
+            Vec::new()
+        }
+    }
+}
+
+/// `solver.reused`: the line stage came from the stage cache (an earlier request that
+/// differed only in what the line does not depend on).
+pub const REUSED_LINE: &str = "line";
+/// `solver.reused`: the lap-time loop continued from the cached minimum-curvature line of
+/// the same track, clearance and options.
+pub const REUSED_CURVATURE_LINE: &str = "curvature_line";
+/// Every name `solver.reused` can list.
+pub const REUSED_STAGES: [&str; 2] = [REUSED_LINE, REUSED_CURVATURE_LINE];
+
+/// Under the lap-time objective, the same problem under the curvature objective (with the
+/// default of what only the lap-time loop reads, so its stage is a plain curvature
+/// request's): its line stage is where the lap-time loop starts ([`line_stage_from`]);
+/// `None` otherwise.
+pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
+    use crate::options::{Objective, OptionsParams};
+    if problem.options.params().objective != Objective::LapTime {
+        return None;
+    }
+    let options = Options::new(OptionsParams {
+        objective: Objective::Curvature,
+        lap_time_iterations: OptionsParams::default().lap_time_iterations,
+        ..problem.options.params().clone()
+    })
+    .ok()?;
+    Some(Problem {
+        track: problem.track.clone(),
+        vehicle: problem.vehicle.clone(),
+        options,
+    })
 }
 
 /// What an optimization's line reads of its vehicle ([`line_reads`]): variants equal in it
@@ -346,9 +403,24 @@ pub fn line_stage(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
+    line_stage_from(problem, None, deadline, budget)
+}
+
+/// [`line_stage`], for a lap-time `problem` continuing from `start`, the line stage of its
+/// [`curvature_problem`]: the curvature loop is not run again, and the line is the one
+/// [`line_stage`] gives (the lap-time loop continues from a copy of where the curvature
+/// loop ended). A `start` without a curvature end (another objective's stage), or of
+/// another shape (another track's), is ignored.
+pub fn line_stage_from(
+    problem: &Problem,
+    start: Option<&LineStage>,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<LineStage> {
     let clock = Clock::new(deadline);
     problem.check(budget)?;
-    let line = optimize_line(problem.loop_input(&clock)?, &clock)?;
+    let end = start.and_then(|s| s.start.as_deref());
+    let (line, kept, continued) = optimize_line_from(problem.loop_input(&clock)?, end, &clock)?;
     let t0 = clock.ms();
     let step_m = problem.step_m();
     let (path, length) = discretize(
@@ -376,6 +448,8 @@ pub fn line_stage(
     let ms = clock.ms() - t0;
     Ok(LineStage {
         line,
+        start: kept.map(Arc::new),
+        continued,
         stations: Stations {
             path,
             length,
@@ -968,6 +1042,62 @@ mod tests {
             vehicle: Vehicle::default(),
             options: options(params),
         }
+    }
+
+    /// A lap-time problem with a different vehicle from the curvature stage's (same
+    /// clearance): the lap-time loop continues from that stage's curvature end and gives, bit
+    /// for bit, the line computed from scratch.
+    #[test]
+    fn a_lap_time_line_from_a_cached_curvature_stage_is_the_line_from_scratch() {
+        let mut lap = demo(OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            ..Default::default()
+        });
+        lap.vehicle = Vehicle::new(crate::vehicle::VehicleParams {
+            accel_mps2: 8.0,
+            ..Default::default()
+        })
+        .unwrap();
+        let budget = Budget::default();
+        let cold = line_stage(&lap, None, &budget).unwrap();
+        assert!(!cold.continued());
+        let curvature = curvature_problem(&lap).unwrap();
+        assert_eq!(
+            curvature.options.params().objective,
+            crate::options::Objective::Curvature
+        );
+        let start = line_stage(&curvature, None, &budget).unwrap();
+        let warm = line_stage_from(&lap, Some(&start), None, &budget).unwrap();
+        assert!(warm.continued());
+        assert_eq!(warm.line.spline.ctrl, cold.line.spline.ctrl);
+        assert_eq!(
+            warm.line.report.lap_time_history_s,
+            cold.line.report.lap_time_history_s
+        );
+        assert_eq!(warm.line.report.qp_count, cold.line.report.qp_count);
+        assert!(warm.line.report.lap_time_history_s.len() > 1);
+        // the start is the curvature line's own loop: its line is the curvature stage's
+        assert!(start.start.is_some() && cold.start.is_none());
+        // a lap-time stage has no curvature end to give: a start from it is ignored
+        let again = line_stage_from(&lap, Some(&cold), None, &budget).unwrap();
+        assert!(!again.continued());
+        assert_eq!(again.line.spline.ctrl, cold.line.spline.ctrl);
+        // a curvature line of another clearance is not this line's start
+        let mut wider = curvature.clone();
+        wider.vehicle = Vehicle::new(crate::vehicle::VehicleParams {
+            vehicle_width_m: 2.5,
+            ..Default::default()
+        })
+        .unwrap();
+        let wide_start = line_stage(&wider, None, &budget).unwrap();
+        let ignored = line_stage_from(&lap, Some(&wide_start), None, &budget).unwrap();
+        assert!(!ignored.continued());
+        assert_eq!(ignored.line.spline.ctrl, cold.line.spline.ctrl);
+        // and a curvature problem never continues
+        assert!(!line_stage_from(&curvature, Some(&start), None, &budget)
+            .unwrap()
+            .continued());
+        assert!(curvature_problem(&curvature).is_none());
     }
 
     /// The demo circuit's first 200 points as an open segment.

@@ -206,7 +206,9 @@ pub struct SolverReport {
     pub qp_solve_ms: Vec<f64>,
     /// Stages of the computation taken from the service's stage cache instead of computed
     /// (`line`: the optimized spline of an earlier request that differed only in what the
-    /// line does not depend on); empty when everything was computed, and on the CLI.
+    /// line does not depend on; `curvature_line`: under the lap-time objective, the
+    /// minimum-curvature line of the same track, clearance and options, which the lap-time
+    /// iterations continued from); empty when everything was computed, and on the CLI.
     #[serde(default)]
     pub reused: Vec<String>,
 }

@@ -1,6 +1,6 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`line_stage`] (itself from a stage cache) and [`speed_stage`], or [`evaluate_within`]
+//! [`line_stage_from`] (itself from a stage cache) and [`speed_stage`], or [`evaluate_within`]
 //! (with the configured budget) → a [`Computed`], the result encoded once for both wires by
 //! [`super::convert`]. This layer knows no wire type.
 //!
@@ -21,8 +21,8 @@ use crate::cache::{self, Cache, Digest, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, evaluate_within, line_reads, line_stage, speed_stage, speed_stage_of, Budget,
-    Detail, Evaluand, LineStage, Problem,
+    check_evaluation, curvature_problem, evaluate_within, line_reads, line_stage_from, speed_stage,
+    speed_stage_of, Budget, Detail, Evaluand, LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -361,15 +361,14 @@ impl AppState {
             // optimization counts as a run once its first job starts
             let (line, reused) = self.line(line_key, Arc::clone(&problem)).await?;
             let runs = self.clone();
+            let line_reused = reused.iter().any(|r| r == REUSED_LINE);
             self.run_job(move |deadline| {
-                if reused {
+                if line_reused {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                 }
                 drop(runs);
                 let mut solution = speed_stage(&problem, &line, Some(deadline))?;
-                if reused {
-                    solution.solver.reused = vec!["line".to_string()];
-                }
+                solution.solver.reused = reused;
                 let track = line.track_view(&problem.track);
                 Ok(Computed::new(
                     track_hash,
@@ -385,30 +384,45 @@ impl AppState {
 
     /// The line stage of `problem` (whose [`cache::line_key`] is `key`) from its cache
     /// (single flight), else computed as a job of its own (counted as a pipeline run), and
-    /// whether it was reused.
+    /// what `solver.reused` lists for it ([`LineStage::reused`]). A lap-time stage that is
+    /// computed starts from the line stage of its [`curvature_problem`], itself from the
+    /// cache or computed (and cached) first.
     async fn line(
         &self,
         key: Digest,
         problem: Arc<Problem>,
-    ) -> Result<(Arc<LineStage>, bool), ServiceError> {
+    ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
         let budget = self.inner.budget;
+        let start_hit = Arc::new(AtomicBool::new(false));
+        let hit = Arc::clone(&start_hit);
         let (line, lookup) = self
             .inner
             .lines
             .get_or_compute(key, || async move {
+                let start = match curvature_problem(&problem) {
+                    Some(c) => {
+                        let k = cache::line_key(&c.track, &c.vehicle, &c.options);
+                        let (stage, reused) = Box::pin(self.line(k, Arc::new(c))).await?;
+                        hit.store(!reused.is_empty(), Ordering::SeqCst);
+                        Some(stage)
+                    }
+                    None => None,
+                };
                 let runs = self.clone();
                 self.run_job(move |deadline| {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                     runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
                     drop(runs);
-                    line_stage(&problem, Some(deadline), &budget)
+                    line_stage_from(&problem, start.as_deref(), Some(deadline), &budget)
                 })
                 .await?
                 .map_err(ServiceError::Core)
             })
             .await;
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
-        Ok((line?, lookup != Lookup::Miss))
+        let line = line?;
+        let reused = line.reused(lookup != Lookup::Miss, start_hit.load(Ordering::SeqCst));
+        Ok((line, reused))
     }
 
     /// Sweep `vehicles` on `track` under `options`: every variant's speed stage (filling what
@@ -470,7 +484,7 @@ impl AppState {
         &self,
         base: Arc<Problem>,
         vehicles: Vec<Vehicle>,
-        first: (Digest, (Arc<LineStage>, bool)),
+        first: (Digest, (Arc<LineStage>, Vec<String>)),
         detail: Detail,
         (encode, hash): (Arc<E>, Arc<str>),
         tx: tokio::sync::mpsc::Sender<T>,
@@ -478,7 +492,7 @@ impl AppState {
         T: Send + 'static,
         E: SweepEncoder<T>,
     {
-        type Line = Result<(Arc<LineStage>, bool), ServiceError>;
+        type Line = Result<(Arc<LineStage>, Vec<String>), ServiceError>;
         /// A group of variants that read the line alike: its problem, its key, its line stage
         /// (made once, by the first chunk that needs it), whether a variant used it already.
         struct Group {
@@ -576,7 +590,11 @@ impl AppState {
                             .get_or_init(|| state.line(key, Arc::clone(&problem)))
                             .await
                             .clone()
-                            .map(|(l, reused)| (l, reused || used));
+                            // a later variant of the group reuses the stage the first made
+                            .map(|(l, reused)| {
+                                let reused = if used { l.reused(true, false) } else { reused };
+                                (l, reused)
+                            });
                         ready.push((i, problem, line));
                     }
                     let runs = state.clone();
@@ -592,9 +610,7 @@ impl AppState {
                                     let mut s =
                                         speed_stage_of(&problem, v, &line, Some(deadline), detail)
                                             .map_err(ServiceError::Core)?;
-                                    if reused {
-                                        s.solver.reused = vec!["line".to_string()];
-                                    }
+                                    s.solver.reused = reused;
                                     Ok(s)
                                 });
                                 runs.inner.sweep_variants.fetch_add(1, Ordering::SeqCst);

@@ -1110,8 +1110,60 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     post_json(s.http, "/v1/optimize", &lap(8.0)).await;
     let runs = s.state.line_runs();
     let other = post_json(s.http, "/v1/optimize", &lap(6.0)).await.json();
+    // its own line, continued from the curvature line the first one cached
     assert_eq!(s.state.line_runs(), runs + 1);
-    assert_eq!(other["solver"]["reused"], json!([]));
+    assert_eq!(other["solver"]["reused"], json!(["curvature_line"]));
     fresh_server.stop().await;
+    s.stop().await;
+}
+
+/// The lap-time objective starts from the minimum-curvature line: a lap-time request after a
+/// curvature one on the same track continues from the cached line instead of running the
+/// curvature loop again, and answers what a server that never saw the curvature request
+/// answers; that server, in turn, caches the curvature line it computed on the way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
+    let lap = || {
+        let mut body = optimize_body();
+        body["options"]["objective"] = json!("lap_time");
+        body["options"]["lap_time_iterations"] = json!(3);
+        body["vehicle"] = json!({ "accel_mps2": 8.0 });
+        body
+    };
+    let strip = |v: Value| {
+        let mut v = without_timings(v);
+        v["solver"].as_object_mut().unwrap().remove("reused");
+        v
+    };
+    let s = start(config(1, 4)).await;
+    post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(s.state.line_runs(), 1);
+    let warm = post_json(s.http, "/v1/optimize", &lap()).await.json();
+    assert_eq!(warm["solver"]["reused"], json!(["curvature_line"]));
+    assert_eq!(
+        s.state.line_runs(),
+        2,
+        "only the lap-time line was computed"
+    );
+    // from nothing: the curvature line and then the lap-time line, the same answer
+    let fresh = start(config(1, 4)).await;
+    let cold = post_json(fresh.http, "/v1/optimize", &lap()).await.json();
+    assert_eq!(cold["solver"]["reused"], json!([]));
+    assert_eq!(fresh.state.line_runs(), 2);
+    assert!(
+        cold["solver"]["lap_time_history_s"]
+            .as_array()
+            .unwrap()
+            .len()
+            > 1
+    );
+    assert_eq!(strip(warm), strip(cold));
+    // and the curvature line it went through is in the stage cache
+    let curvature = post_json(fresh.http, "/v1/optimize", &optimize_body())
+        .await
+        .json();
+    assert_eq!(curvature["solver"]["reused"], json!(["line"]));
+    assert_eq!(fresh.state.line_runs(), 2);
+    fresh.stop().await;
     s.stop().await;
 }

@@ -352,7 +352,8 @@ async fn a_drain_ends_a_running_sweep_early() {
 }
 
 /// Under the lap-time objective the line reads the whole vehicle: every variant gets its
-/// own line stage, and each answer is still that of a single optimize of its vehicle.
+/// own line stage (each continuing from one shared curvature line), and each answer is
+/// still that of a single optimize of its vehicle.
 #[tokio::test]
 async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     let s = start(config(2, 8)).await;
@@ -364,7 +365,11 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     });
     let got = lines(&post_json(s.http, "/v1/sweep", &body).await.body);
     assert_eq!(got.len(), 3);
-    assert_eq!(s.state.line_runs(), 3, "one line stage per variant");
+    assert_eq!(
+        s.state.line_runs(),
+        4,
+        "one line stage per variant, and the curvature line all three start from"
+    );
     for line in &got {
         let single = post_json(
             s.http,
@@ -376,6 +381,6 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
         assert_eq!(line["result"], single, "variant {}", line["index"]);
     }
     // the singles found the sweep's lines in the stage cache
-    assert_eq!(s.state.line_runs(), 3);
+    assert_eq!(s.state.line_runs(), 4);
     s.stop().await;
 }
