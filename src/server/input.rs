@@ -108,6 +108,16 @@ fn members(request: Value, keys: &[&str]) -> Result<Map<String, Value>> {
     Ok(map)
 }
 
+/// The checked options of a request and the part names its `options.include` lists (taken
+/// out first: they are not an optimizer option).
+fn options_and_include(mut options: Option<Value>) -> Result<(Options, Vec<String>)> {
+    let include = take_include(&mut options)?;
+    Ok((
+        Options::new(decode_section::<OptionsParams>(options)?)?,
+        include,
+    ))
+}
+
 /// Take `include` out of an options object: a list of names or a comma-separated string.
 fn take_include(options: &mut Option<Value>) -> Result<Vec<String>> {
     let Some(Value::Object(map)) = options else {
@@ -130,6 +140,17 @@ fn take_include(options: &mut Option<Value>) -> Result<Vec<String>> {
         Some(other) => Err(Error::invalid(
             "options.include",
             format!("must be a list of part names, got {other}"),
+        )),
+    }
+}
+
+/// [`track`] of a request that must have one (optimize, sweep).
+fn required_track(value: Option<Value>) -> Result<TrackInput> {
+    match value {
+        Some(value) => track(value),
+        None => Err(Error::invalid(
+            "track",
+            "missing field `track`; send track.points",
         )),
     }
 }
@@ -168,13 +189,7 @@ pub fn optimize_request(
     let options = m.remove("options");
     let body = m.remove("track");
     let (track, vehicle, options, include) =
-        optimize_parts(vehicle, options, include, || match body {
-            Some(body) => track(body),
-            None => Err(Error::invalid(
-                "track",
-                "missing field `track`; send track.points",
-            )),
-        })?;
+        optimize_parts(vehicle, options, include, || required_track(body))?;
     Ok((state.resolve(track)?, vehicle, options, include))
 }
 
@@ -182,13 +197,12 @@ pub fn optimize_request(
 /// elsewhere than the JSON body (a CSV body, the demo circuit): `make_track` runs last.
 pub fn optimize_parts<T>(
     vehicle: Option<Value>,
-    mut options: Option<Value>,
+    options: Option<Value>,
     include: Option<Vec<String>>,
     make_track: impl FnOnce() -> Result<T>,
 ) -> Result<(T, Vehicle, Options, Include)> {
     let vehicle = Vehicle::new(decode_section::<VehicleParams>(vehicle)?)?;
-    let body_include = take_include(&mut options)?;
-    let options = Options::new(decode_section::<OptionsParams>(options)?)?;
+    let (options, body_include) = options_and_include(options)?;
     let include = Include::parse(include.unwrap_or(body_include), OPTIMIZE_PARTS)?;
     Ok((make_track()?, vehicle, options, include))
 }
@@ -205,9 +219,7 @@ pub fn sweep_request(
     let mut m = members(request, SWEEP_KEYS)?;
     let base = decode_section::<VehicleParams>(m.remove("vehicle"))?;
     Vehicle::new(base.clone())?;
-    let mut options = m.remove("options");
-    let body_include = take_include(&mut options)?;
-    let options = Options::new(decode_section::<OptionsParams>(options)?)?;
+    let (options, body_include) = options_and_include(m.remove("options"))?;
     let mut names = include.unwrap_or(body_include);
     if names.is_empty() {
         names.push("metrics".into());
@@ -237,12 +249,7 @@ pub fn sweep_request(
             .into())
         }
     };
-    let track = match m.remove("track") {
-        Some(body) => track(body)?,
-        None => {
-            return Err(Error::invalid("track", "missing field `track`; send track.points").into())
-        }
-    };
+    let track = required_track(m.remove("track"))?;
     Ok((state.resolve(track)?, options, variants, include))
 }
 
