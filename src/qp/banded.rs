@@ -673,22 +673,6 @@ mod tests {
     }
 
     #[test]
-    fn infeasible_rows_are_handed_on() {
-        let qp = Qp {
-            n: 1,
-            p: UpperCsc {
-                colptr: vec![0, 1],
-                rowval: vec![0],
-                nzval: vec![1.0],
-            },
-            q: vec![0.0],
-            a: vec![vec![(0, 1.0)], vec![(0, -1.0)]],
-            b: vec![-1.0, -1.0], // x ≤ −1 and x ≥ 1
-        };
-        assert!(solve(&qp, None, Accuracy::Full).is_err());
-    }
-
-    #[test]
     fn a_passed_deadline_ends_the_solve_as_a_time_limit() {
         let qp = cyclic_qp(40, 3);
         let out = solve(&qp, Some(Instant::now()), Accuracy::Full).unwrap();

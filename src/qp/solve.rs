@@ -259,8 +259,10 @@ mod tests {
         }
     }
 
+    /// The banded method cannot certify infeasible rows: it hands them to Clarabel, which
+    /// reports them.
     #[test]
-    fn reports_infeasible_rows() {
+    fn infeasible_rows_are_handed_on_and_reported_by_clarabel() {
         let qp = Qp {
             n: 1,
             p: UpperCsc {
@@ -272,6 +274,9 @@ mod tests {
             a: vec![vec![(0, 1.0)], vec![(0, -1.0)]],
             b: vec![-1.0, -1.0], // x ≤ −1 and x ≥ 1
         };
-        assert_eq!(solve(&qp, None).status, QpStatus::Infeasible);
+        assert!(banded::solve(&qp, None, Accuracy::Full).is_err());
+        let out = solve(&qp, None);
+        assert_eq!(out.status, QpStatus::Infeasible);
+        assert_eq!(out.method, QpMethod::Clarabel);
     }
 }
