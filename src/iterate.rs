@@ -906,61 +906,54 @@ pub(crate) fn optimize_line_from(
     };
     let start = start.filter(|e| opts.objective == Objective::LapTime && fits(e));
     let continued = start.is_some();
-    let end = match start {
+    let mut end = match start {
         Some(end) => end.clone(),
         None => curvature_loop(&setup, rows, clock)?,
     };
-    let kept = (opts.objective == Objective::Curvature).then(|| end.clone());
-    let CurvatureEnd {
-        mut st,
-        m: _,
-        mut iterations,
-        mut status,
-        mut min_clearance,
-        mut max_custom,
-        last_check,
-    } = end;
     let mut lap_time_history = Vec::new();
     if opts.objective == Objective::LapTime {
-        let run = setup.lap_time_loop(&mut st, last_check, clock)?;
-        iterations += run.iterations;
-        status = run.status;
-        min_clearance = run.min_clearance;
-        max_custom = run.custom_violation;
+        let run = setup.lap_time_loop(&mut end.st, end.last_check, clock)?;
+        end.iterations += run.iterations;
+        end.status = run.status;
+        end.min_clearance = run.min_clearance;
+        end.max_custom = run.custom_violation;
         lap_time_history = run.history;
     }
+    let st = &end.st;
     // a section run checked only the spans it can move; the report covers the whole line
     let min_clearance = if setup.live.is_some() {
         let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
         dense_check(&spline, &setup.geo, setup.m, Hints::Parameter, clock)?.min_clearance_m
     } else {
-        min_clearance
+        end.min_clearance
     };
     let t_qp = clock.ms();
     let line = OptimizedLine {
-        spline: Spline::new(setup.knots.clone(), st.ctrl),
+        spline: Spline::new(setup.knots.clone(), st.ctrl.clone()),
         report: SolverReport {
-            status,
+            status: end.status,
             qp_count: st.qp_count,
             qp_fallbacks: st.qp_fallbacks,
-            iterations,
+            iterations: end.iterations,
             variables: setup.dof.n_vars(),
             constraints: st.last_rows,
             candidate_constraints: st.rows.len(),
             objective: opts.objective,
-            objective_history: st.history,
+            objective_history: st.history.clone(),
             lap_time_history_s: lap_time_history,
-            qp_solve_ms: st.qp_ms,
+            qp_solve_ms: st.qp_ms.clone(),
             reused: Vec::new(),
         },
         min_clearance_m: min_clearance,
-        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
+        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(end.max_custom),
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
         reference: setup.refl.spline,
         reference_arc: setup.refl.arc,
         geometry: setup.geo,
     };
+    // the curvature loop's end is kept (moved, not copied) for lap-time problems to start from
+    let kept = (opts.objective == Objective::Curvature).then_some(end);
     Ok((line, kept, continued))
 }
 
