@@ -169,12 +169,42 @@ impl Canonical {
     }
 }
 
+/// A checked track with its [`track_hash`], hashed once: every key of a request reads the
+/// digest instead of hashing the points again (the digest stands for them: a blake3 of the
+/// track's canonical encoding).
+#[derive(Debug, Clone, Copy)]
+pub struct HashedTrack<'a> {
+    track: &'a Track,
+    hash: Digest,
+}
+
+impl<'a> HashedTrack<'a> {
+    /// `track` and its [`track_hash`].
+    pub fn new(track: &'a Track) -> HashedTrack<'a> {
+        HashedTrack {
+            track,
+            hash: track_hash(track),
+        }
+    }
+
+    /// The [`track_hash`].
+    pub fn hash(&self) -> Digest {
+        self.hash
+    }
+}
+
+impl Canonical {
+    fn hashed(&mut self, t: &HashedTrack<'_>) {
+        self.bytes(&t.hash.0);
+    }
+}
+
 /// Cache key of an optimization's line stage ([`crate::pipeline::LineStage`]): the track, what
 /// the line reads of the vehicle ([`crate::pipeline::line_reads`]) and the options.
-pub fn line_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
+pub fn line_key(track: &HashedTrack<'_>, vehicle: &Vehicle, options: &Options) -> Digest {
     use crate::pipeline::{line_reads, LineReads};
     let mut c = Canonical::new("line stage");
-    c.track(track);
+    c.hashed(track);
     match line_reads(vehicle, options) {
         LineReads::Clearance(m) => c.f64(m),
         LineReads::Vehicle(v) => {
@@ -182,7 +212,7 @@ pub fn line_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
             c.vehicle(v);
         }
     }
-    c.options(options, track);
+    c.options(options, track.track);
     c.finish()
 }
 
@@ -206,11 +236,11 @@ pub fn line_hash(line: &Line) -> Digest {
 }
 
 /// Cache key of an optimization.
-pub fn optimize_key(track: &Track, vehicle: &Vehicle, options: &Options) -> Digest {
+pub fn optimize_key(track: &HashedTrack<'_>, vehicle: &Vehicle, options: &Options) -> Digest {
     let mut c = Canonical::new("optimize");
-    c.track(track);
+    c.hashed(track);
     c.vehicle(vehicle);
-    c.options(options, track);
+    c.options(options, track.track);
     c.finish()
 }
 
@@ -572,7 +602,11 @@ mod tests {
         )
         .unwrap();
         let key = |v: VehicleParams, p: OptionsParams| {
-            optimize_key(&track, &Vehicle::new(v).unwrap(), &Options::new(p).unwrap())
+            optimize_key(
+                &HashedTrack::new(&track),
+                &Vehicle::new(v).unwrap(),
+                &Options::new(p).unwrap(),
+            )
         };
         let base = key(VehicleParams::default(), OptionsParams::default());
         assert_eq!(

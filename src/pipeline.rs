@@ -9,7 +9,7 @@
 //! check whose cuts join the rows → the final spline resampled at the step → QSS → metrics,
 //! for the optimized line and the reference line.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use crate::clock::Clock;
@@ -285,6 +285,9 @@ pub struct LineStage {
     /// Both lines at the stations, without their speed profiles (which the vehicle's
     /// acceleration limits shape): what the speed stage starts from.
     stations: Stations,
+    /// The track as drawn, made by the first answer that needs it and shared by every result
+    /// on this stage ([`LineStage::track_view`]).
+    view: OnceLock<Arc<TrackView>>,
 }
 
 /// The optimized and the reference line resampled at the stations (their speed columns
@@ -302,13 +305,17 @@ struct Stations {
 
 impl LineStage {
     /// The track as drawn (its points and the edges the limits are measured against) for
-    /// `track`, the track of this stage's problem, from the edges the stage already built.
-    pub fn track_view(&self, track: &Track) -> TrackView {
-        view_of(track, &self.line.geometry)
+    /// `track`, the track of this stage's problem, from the edges the stage already built;
+    /// made once per stage, so every variant on it shares one copy.
+    pub fn track_view(&self, track: &Track) -> Arc<TrackView> {
+        Arc::clone(
+            self.view
+                .get_or_init(|| Arc::new(view_of(track, &self.line.geometry))),
+        )
     }
 
-    /// Approximate heap size, bytes (for a byte-bounded cache): the splines, the arc table
-    /// and the track's three polylines.
+    /// Approximate heap size, bytes (for a byte-bounded cache): the splines, the arc table,
+    /// the track's three polylines and its view.
     pub fn weight_bytes(&self) -> usize {
         let l = &self.line;
         let spline = |s: &crate::spline::Spline| 24 * (s.ctrl.len() + s.knots.len() + 4);
@@ -320,6 +327,9 @@ impl LineStage {
             + 24 * l.reference_arc.u.len()
             + 128 * l.reference.ctrl.len()
             + 80 * (g.centre.pts.len() + g.left.pts.len() + g.right.pts.len())
+            // the track view once made: a track point per centre point, both edges
+            + 32 * g.centre.pts.len()
+            + 16 * (g.left.pts.len() + g.right.pts.len())
             + 8 * (l.report.objective_history.len() + l.report.qp_solve_ms.len())
             + 64 * (self.stations.path.s_m.len() + self.stations.reference.s_m.len())
             + 48 * self.stations.excursions.len()
@@ -458,6 +468,7 @@ pub fn line_stage_from(
             excursions,
             ms,
         },
+        view: OnceLock::new(),
     })
 }
 
@@ -1042,6 +1053,18 @@ mod tests {
             vehicle: Vehicle::default(),
             options: options(params),
         }
+    }
+
+    /// Every result on one line stage shares the stage's one track view: a sweep's or a
+    /// speed-only request's result does not copy the track's points and edges again.
+    #[test]
+    fn the_results_on_one_line_stage_share_one_track_view() {
+        let p = demo(OptionsParams::default());
+        let stage = line_stage(&p, None, &Budget::default()).unwrap();
+        let first = stage.track_view(&p.track);
+        assert!(Arc::ptr_eq(&first, &stage.track_view(&p.track)));
+        assert_eq!(first.points, p.track.points());
+        assert_eq!(first.left_edge, stage.line.geometry.left.pts);
     }
 
     /// A lap-time problem with a different vehicle from the curvature stage's (same

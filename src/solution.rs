@@ -45,6 +45,24 @@ pub struct Path {
 }
 
 impl Path {
+    /// How many numbers the columns hold (for a cache's weight).
+    pub fn numbers(&self) -> usize {
+        let Path {
+            s_m,
+            x_m,
+            y_m,
+            psi_rad,
+            kappa_radpm,
+            vx_mps,
+            ax_mps2,
+            n_m,
+        } = self;
+        [s_m, x_m, y_m, psi_rad, kappa_radpm, vx_mps, ax_mps2, n_m]
+            .iter()
+            .map(|c| c.len())
+            .sum()
+    }
+
     /// The header of [`Path::tum_csv`]: TUM's raceline columns.
     pub const TUM_CSV_HEADER: &'static str = "# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2";
 
@@ -264,6 +282,26 @@ pub struct Solution {
     pub reference_path: Path,
 }
 
+/// Numbers in a result besides its columns and lists (metrics, timings, scalars), about.
+const SCALAR_NUMBERS: usize = 64;
+
+impl Solution {
+    /// How many numbers the result holds, about (for a cache's weight): both paths, the
+    /// spline, the excursions, the solver's histories and the scalars.
+    pub fn numbers(&self) -> usize {
+        let r = &self.solver;
+        self.path.numbers()
+            + self.reference_path.numbers()
+            + self.spline.knots.len()
+            + 2 * self.spline.control_points.len()
+            + 3 * self.track_limit_excursions.len()
+            + r.objective_history.len()
+            + r.lap_time_history_s.len()
+            + r.qp_solve_ms.len()
+            + SCALAR_NUMBERS
+    }
+}
+
 /// Excursions smaller than this are not listed in `track_limit_excursions`, m: the
 /// tolerance within which the solver counts a line as holding the limits (1 cm).
 pub const EXCURSION_REPORT_M: f64 = 0.01;
@@ -300,6 +338,13 @@ pub struct TrackView {
     pub right_edge: Vec<[f64; 2]>,
 }
 
+impl TrackView {
+    /// How many numbers the view holds (for a cache's weight).
+    pub fn numbers(&self) -> usize {
+        4 * self.points.len() + 2 * (self.left_edge.len() + self.right_edge.len())
+    }
+}
+
 /// The result of `evaluate`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
@@ -316,6 +361,13 @@ pub struct Evaluation {
     /// As in [`Solution`]; empty without a track.
     #[serde(default)]
     pub track_limit_excursions: Vec<Excursion>,
+}
+
+impl Evaluation {
+    /// How many numbers the result holds, about (for a cache's weight).
+    pub fn numbers(&self) -> usize {
+        self.path.numbers() + 3 * self.track_limit_excursions.len() + SCALAR_NUMBERS
+    }
 }
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //! → its JSON document parts and its proto message ([`Computed`]), made once per result and
 //! shared by every cache hit.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use bytes::Bytes;
 use prost::Message;
@@ -322,54 +322,45 @@ pub(crate) fn document(track_hash: &str, parts: &[(&str, &Bytes)]) -> Bytes {
 
 /// A computed result, shared (in an `Arc`) by every hit. Each JSON part is encoded the first
 /// time an answer includes it and kept, so a hit returns exactly the bytes of the miss for
-/// the same `include`, and an answer with a few parts never pays for the large ones. The
-/// proto message is made at once (copies of the columns, no formatting).
+/// the same `include`, and an answer with a few parts never pays for the large ones. A proto
+/// message is made per gRPC answer from the core value, with only the included parts (a copy
+/// of their columns, no formatting), so a REST-only result never holds one.
 #[derive(Debug)]
 pub struct Computed {
     track_hash: String,
     output: Output,
-    track: Option<TrackView>,
+    track: Option<Arc<TrackView>>,
     json_parts: Vec<(&'static str, OnceLock<Bytes>)>,
-    proto: ProtoDoc,
     weight: usize,
 }
 
-#[derive(Debug)]
-enum ProtoDoc {
-    Optimize(Box<proto::OptimizeResponse>),
-    Evaluate(Box<proto::EvaluateResponse>),
-}
-
-/// JSON bytes per proto byte, about: a column's number is 8 bytes in the proto and ~18 in
-/// JSON; a cached result is weighed as if every part were encoded.
-const JSON_PER_PROTO: usize = 9;
-const JSON_PER_PROTO_DIV: usize = 4;
+/// JSON bytes per number of a result, about (a column's number is ~18 characters and a
+/// comma); a cached result is weighed as if every part were encoded.
+const JSON_BYTES_PER_NUMBER: usize = 19;
 
 impl Computed {
-    /// `track` (an optimization's checked track) is the `track` part.
-    pub(crate) fn new(track_hash: String, output: Output, track: Option<TrackView>) -> Computed {
-        let names: Vec<&'static str> = parts_of(&output, track.as_ref(), &|_| false)
+    /// `track` (an optimization's checked track, shared by the results on one line stage) is
+    /// the `track` part.
+    pub(crate) fn new(
+        track_hash: String,
+        output: Output,
+        track: Option<Arc<TrackView>>,
+    ) -> Computed {
+        let names: Vec<&'static str> = parts_of(&output, track.as_deref(), &|_| false)
             .into_iter()
             .map(|(k, _)| k)
             .collect();
-        let proto = match &output {
-            Output::Optimize(s) => {
-                ProtoDoc::Optimize(Box::new(optimize_response(s, track.as_ref(), &track_hash)))
-            }
-            Output::Evaluate(e) => ProtoDoc::Evaluate(Box::new(evaluate_response(e, &track_hash))),
-        };
-        let proto_bytes = match &proto {
-            ProtoDoc::Optimize(m) => m.encoded_len(),
-            ProtoDoc::Evaluate(m) => m.encoded_len(),
-        };
-        // The core value and the prost message hold roughly the proto's payload each.
-        let weight = proto_bytes * JSON_PER_PROTO / JSON_PER_PROTO_DIV + 3 * proto_bytes + 512;
+        let numbers = match &output {
+            Output::Optimize(s) => s.numbers(),
+            Output::Evaluate(e) => e.numbers(),
+        } + track.as_deref().map_or(0, TrackView::numbers);
+        // the core value (8 bytes a number) and every JSON part once encoded
+        let weight = numbers * (8 + JSON_BYTES_PER_NUMBER) + 512;
         Computed {
             track_hash,
             output,
             track,
             json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
-            proto,
             weight,
         }
     }
@@ -392,7 +383,7 @@ impl Computed {
             .filter(|(name, _)| include.wants(name))
             .map(|(name, bytes)| {
                 let bytes = bytes.get_or_init(|| {
-                    json_parts(&self.output, self.track.as_ref(), &|k| k == *name)
+                    json_parts(&self.output, self.track.as_deref(), &|k| k == *name)
                         .pop()
                         .map(|(_, b)| b)
                         .unwrap_or_else(|| Bytes::from_static(b"null"))
@@ -405,80 +396,23 @@ impl Computed {
 
     /// The gRPC `OptimizeResponse` with only the included parts set.
     pub fn optimize_proto(&self, include: &Include) -> Option<proto::OptimizeResponse> {
-        let ProtoDoc::Optimize(full) = &self.proto else {
+        let Output::Optimize(s) = &self.output else {
             return None;
         };
-        let mut m = (**full).clone();
-        keep_parts(&mut m, include);
-        Some(m)
+        Some(optimize_response(
+            s,
+            self.track.as_deref(),
+            &self.track_hash,
+            include,
+        ))
     }
 
     /// The gRPC `EvaluateResponse` with only the included parts set.
     pub fn evaluate_proto(&self, include: &Include) -> Option<proto::EvaluateResponse> {
-        let ProtoDoc::Evaluate(full) = &self.proto else {
+        let Output::Evaluate(e) = &self.output else {
             return None;
         };
-        let mut m = (**full).clone();
-        if !include.wants("path") {
-            m.path = None;
-        }
-        if !include.wants("metrics") {
-            m.metrics = None;
-        }
-        if !include.wants("timings_ms") {
-            m.timings_ms = None;
-        }
-        if !include.wants("max_track_limit_violation_m") {
-            m.max_track_limit_violation_m = None;
-        }
-        if !include.wants("min_edge_distance_m") {
-            m.min_edge_distance_m = None;
-        }
-        if !include.wants("track_limit_excursions") {
-            m.track_limit_excursions.clear();
-        }
-        Some(m)
-    }
-}
-
-/// Clear the parts of `m` that `include` does not name.
-pub fn keep_parts(m: &mut proto::OptimizeResponse, include: &Include) {
-    let keep = |name: &str| include.wants(name);
-    if !keep("spline") {
-        m.spline = None;
-    }
-    if !keep("path") {
-        m.path = None;
-    }
-    if !keep("metrics") {
-        m.metrics = None;
-    }
-    if !keep("reference") {
-        m.reference = None;
-    }
-    if !keep("solver") {
-        m.solver = None;
-    }
-    if !keep("timings_ms") {
-        m.timings_ms = None;
-    }
-    if !keep("max_track_limit_violation_m") {
-        m.max_track_limit_violation_m = None;
-    }
-    if !keep("min_edge_distance_m") {
-        m.min_edge_distance_m = None;
-    }
-    if !keep("max_custom_limit_violation_m") {
-        m.max_custom_limit_violation_m = None;
-    }
-    if !keep("reference_path") {
-        m.reference_path = None;
-    }
-    if !keep("track") {
-        m.track = None;
-    }
-    if !keep("track_limit_excursions") {
-        m.track_limit_excursions.clear();
+        Some(evaluate_response(e, &self.track_hash, include))
     }
 }
 
@@ -535,8 +469,7 @@ pub fn sweep_message(
 ) -> proto::SweepResponse {
     let (result, error) = match result {
         Ok(s) => {
-            let mut m = optimize_response(&s, None, track_hash);
-            keep_parts(&mut m, include);
+            let m = optimize_response(&s, None, track_hash, include);
             (Some(m), None)
         }
         Err(e) => (None, Some(e)),
@@ -671,45 +604,68 @@ fn track_view(t: &TrackView) -> proto::TrackView {
     }
 }
 
-/// The full `OptimizeResponse` of a solution (`track`: the checked track's view).
+/// The `OptimizeResponse` of a solution with the parts `include` names (`track`: the
+/// checked track's view).
 pub fn optimize_response(
     s: &Solution,
     track: Option<&TrackView>,
     track_hash: &str,
+    include: &Include,
 ) -> proto::OptimizeResponse {
+    let want = |name: &str| include.wants(name);
     proto::OptimizeResponse {
         track_hash: track_hash.to_string(),
-        spline: Some(proto::Spline {
+        spline: want("spline").then(|| proto::Spline {
             degree: s.spline.degree as u32,
             periodic: s.spline.periodic,
             knots: s.spline.knots.clone(),
             control_points: points(&s.spline.control_points),
         }),
-        path: Some(path(&s.path)),
-        metrics: Some(metrics(&s.metrics)),
-        reference: Some(proto::Reference {
+        path: want("path").then(|| path(&s.path)),
+        metrics: want("metrics").then(|| metrics(&s.metrics)),
+        reference: want("reference").then(|| proto::Reference {
             metrics: Some(metrics(&s.reference.metrics)),
         }),
-        solver: Some(solver_report(&s.solver)),
-        timings_ms: Some(timings(&s.timings_ms)),
-        max_track_limit_violation_m: Some(s.max_track_limit_violation_m),
-        min_edge_distance_m: Some(s.min_edge_distance_m),
-        max_custom_limit_violation_m: s.max_custom_limit_violation_m,
-        reference_path: Some(path(&s.reference_path)),
-        track: track.map(track_view),
-        track_limit_excursions: excursions(&s.track_limit_excursions),
+        solver: want("solver").then(|| solver_report(&s.solver)),
+        timings_ms: want("timings_ms").then(|| timings(&s.timings_ms)),
+        max_track_limit_violation_m: want("max_track_limit_violation_m")
+            .then_some(s.max_track_limit_violation_m),
+        min_edge_distance_m: want("min_edge_distance_m").then_some(s.min_edge_distance_m),
+        max_custom_limit_violation_m: s
+            .max_custom_limit_violation_m
+            .filter(|_| want("max_custom_limit_violation_m")),
+        reference_path: want("reference_path").then(|| path(&s.reference_path)),
+        track: track.filter(|_| want("track")).map(track_view),
+        track_limit_excursions: if want("track_limit_excursions") {
+            excursions(&s.track_limit_excursions)
+        } else {
+            Vec::new()
+        },
     }
 }
 
-/// The full `EvaluateResponse` of an evaluation.
-pub fn evaluate_response(e: &Evaluation, track_hash: &str) -> proto::EvaluateResponse {
+/// The `EvaluateResponse` of an evaluation with the parts `include` names.
+pub fn evaluate_response(
+    e: &Evaluation,
+    track_hash: &str,
+    include: &Include,
+) -> proto::EvaluateResponse {
+    let want = |name: &str| include.wants(name);
     proto::EvaluateResponse {
         track_hash: track_hash.to_string(),
-        path: Some(path(&e.path)),
-        metrics: Some(metrics(&e.metrics)),
-        timings_ms: Some(timings(&e.timings_ms)),
-        max_track_limit_violation_m: e.max_track_limit_violation_m,
-        min_edge_distance_m: e.min_edge_distance_m,
-        track_limit_excursions: excursions(&e.track_limit_excursions),
+        path: want("path").then(|| path(&e.path)),
+        metrics: want("metrics").then(|| metrics(&e.metrics)),
+        timings_ms: want("timings_ms").then(|| timings(&e.timings_ms)),
+        max_track_limit_violation_m: e
+            .max_track_limit_violation_m
+            .filter(|_| want("max_track_limit_violation_m")),
+        min_edge_distance_m: e
+            .min_edge_distance_m
+            .filter(|_| want("min_edge_distance_m")),
+        track_limit_excursions: if want("track_limit_excursions") {
+            excursions(&e.track_limit_excursions)
+        } else {
+            Vec::new()
+        },
     }
 }

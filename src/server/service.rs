@@ -17,7 +17,7 @@ use tokio::sync::Semaphore;
 use super::config::ServeConfig;
 use super::convert::Computed;
 use super::errors::ServiceError;
-use crate::cache::{self, Cache, Digest, Lookup};
+use crate::cache::{self, Cache, Digest, HashedTrack, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
@@ -350,11 +350,13 @@ impl AppState {
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
         // every cross-field check and the work bound, before the job is queued
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
-        let key = cache::optimize_key(&problem.track, &problem.vehicle, &problem.options);
-        let digest = cache::track_hash(&problem.track);
+        // one hash of the points for the keys and the answer's `track_hash`
+        let hashed = HashedTrack::new(&problem.track);
+        let key = cache::optimize_key(&hashed, &problem.vehicle, &problem.options);
+        let line_key = cache::line_key(&hashed, &problem.vehicle, &problem.options);
+        let digest = hashed.hash();
         self.remember(digest, &problem.track).await;
         let track_hash = digest.to_hex();
-        let line_key = cache::line_key(&problem.track, &problem.vehicle, &problem.options);
         let problem = Arc::new(problem);
         self.compute_with(key, || async move {
             // the line stage from its cache (single flight), each stage a job of its own; an
@@ -401,7 +403,8 @@ impl AppState {
             .get_or_compute(key, || async move {
                 let start = match curvature_problem(&problem) {
                     Some(c) => {
-                        let k = cache::line_key(&c.track, &c.vehicle, &c.options);
+                        let k =
+                            cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
                         let (stage, reused) = Box::pin(self.line(k, Arc::new(c))).await?;
                         hit.store(!reused.is_empty(), Ordering::SeqCst);
                         Some(stage)
@@ -460,11 +463,12 @@ impl AppState {
             )));
         };
         let base = Problem::with_budget(track, first, options, &self.inner.budget)?;
-        let digest = cache::track_hash(&base.track);
+        let hashed = HashedTrack::new(&base.track);
+        let digest = hashed.hash();
+        let first_key = cache::line_key(&hashed, &base.vehicle, &base.options);
         self.remember(digest, &base.track).await;
         let base = Arc::new(base);
         // the first variant's line: its errors are the whole sweep's
-        let first_key = cache::line_key(&base.track, &base.vehicle, &base.options);
         let first_line = self.line(first_key, Arc::clone(&base)).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(2 * SWEEP_CHUNK);
         let state = self.clone();
@@ -513,6 +517,8 @@ impl AppState {
             line: Arc::new(tokio::sync::OnceCell::new_with(Some(Ok(first.1)))),
             used: false,
         }];
+        // the track's hash for the keys of new groups, made when the first one appears
+        let mut hashed: Option<HashedTrack<'_>> = None;
         let mut in_flight = std::collections::VecDeque::new();
         // one chunk per worker and one waiting, so a worker that finishes a chunk finds the
         // next in the queue while this task forwards the answers
@@ -551,7 +557,11 @@ impl AppState {
                                     vehicle: v.clone(),
                                     options: base.options.clone(),
                                 }),
-                                key: cache::line_key(&base.track, v, &base.options),
+                                key: cache::line_key(
+                                    hashed.get_or_insert_with(|| HashedTrack::new(&base.track)),
+                                    v,
+                                    &base.options,
+                                ),
                                 line: Arc::new(tokio::sync::OnceCell::new()),
                                 used: false,
                             });
