@@ -223,6 +223,22 @@ pub fn track_hash(track: &Track) -> Digest {
     c.finish()
 }
 
+/// Key of a request's bytes: its route, its query's pairs (after the answer format was taken
+/// out) and its body, as received. The same bytes on the same route are the same request, so
+/// they name the same result ([`crate::cache`]'s answers by request, in the service).
+pub fn request_key(route: &str, query: &[(String, String)], body: &[u8]) -> Digest {
+    let mut c = Canonical::new("request");
+    c.str(route);
+    c.u64(query.len() as u64);
+    for (k, v) in query {
+        c.str(k);
+        c.str(v);
+    }
+    c.u64(body.len() as u64);
+    c.bytes(body);
+    c.finish()
+}
+
 /// Hash of a checked line's points alone.
 pub fn line_hash(line: &Line) -> Digest {
     let mut c = Canonical::new("line");

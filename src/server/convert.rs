@@ -13,7 +13,7 @@ use serde_json::Value;
 use super::errors::ServiceError;
 use super::proto;
 use super::service::{Include, Output};
-use crate::cache::Weighted;
+use crate::cache::{Digest, Weighted};
 use crate::solution::{Evaluation, Excursion, Path, Solution, Timings, TrackView};
 
 // ---- proto → the input path ---------------------------------------------------------------
@@ -327,6 +327,7 @@ pub(crate) fn document(track_hash: &str, parts: &[(&str, &Bytes)]) -> Bytes {
 /// of their columns, no formatting), so a REST-only result never holds one.
 #[derive(Debug)]
 pub struct Computed {
+    key: Digest,
     track_hash: String,
     output: Output,
     track: Option<Arc<TrackView>>,
@@ -341,7 +342,9 @@ const JSON_BYTES_PER_NUMBER: usize = 19;
 impl Computed {
     /// `track` (an optimization's checked track, shared by the results on one line stage) is
     /// the `track` part.
+    /// `key`: the result cache's key of the computation.
     pub(crate) fn new(
+        key: Digest,
         track_hash: String,
         output: Output,
         track: Option<Arc<TrackView>>,
@@ -357,12 +360,18 @@ impl Computed {
         // the core value (8 bytes a number) and every JSON part once encoded
         let weight = numbers * (8 + JSON_BYTES_PER_NUMBER) + 512;
         Computed {
+            key,
             track_hash,
             output,
             track,
             json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
             weight,
         }
+    }
+
+    /// The result cache's key of the computation.
+    pub fn key(&self) -> Digest {
+        self.key
     }
 
     /// blake3 of the checked track (or, for an evaluation without a track, of the line), hex.

@@ -33,7 +33,7 @@ use super::service::{AppState, Output};
 use super::shutdown::Drain;
 use super::workbench;
 use super::{telemetry, ServeError};
-use crate::cache::Lookup;
+use crate::cache::{self, Lookup};
 use crate::error::Error;
 use crate::pipeline::Problem;
 use crate::render;
@@ -229,11 +229,24 @@ async fn optimize(
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, true)?;
-        let input = match body_kind(&headers)? {
+        let kind = body_kind(&headers)?;
+        // A JSON request whose bytes were answered before names that answer's result: a hit
+        // without decoding or checking the body again (a full Monza body costs ~1.5 ms to
+        // decode, more than the rest of a hit).
+        let request = (kind == BodyKind::Json && format == Format::Json)
+            .then(|| cache::request_key("optimize", &query, &bytes));
+        if let Some((computed, include)) = request.as_ref().and_then(|r| state.answered(r)) {
+            return Ok(document_response(
+                computed.json(&include),
+                Lookup::Hit,
+                computed.track_hash(),
+            ));
+        }
+        let input = match kind {
             BodyKind::Json => optimize_from_json(&bytes, &query, &state)?,
             BodyKind::Csv => optimize_from_csv(&bytes, &query)?,
         };
-        answer_optimize(&state, input, format).await
+        answer_optimize(&state, input, format, request).await
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
@@ -249,17 +262,19 @@ async fn optimize_demo(
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, true)?;
         let input = query_problem(&query, || Ok(crate::demo::demo_track()))?;
-        answer_optimize(&state, input, format).await
+        answer_optimize(&state, input, format, None).await
     };
     result.await.unwrap_or_else(|e| error_response(&e))
 }
 
 /// The document of an optimization, its line as CSV, or its SVG (drawn on a worker from the
-/// cached solution), as `format` says.
+/// cached solution), as `format` says; a document answering the request whose bytes are
+/// `request` is remembered for them ([`AppState::answered`]).
 async fn answer_optimize(
     state: &AppState,
     input: OptimizeInput,
     format: Format,
+    request: Option<cache::Digest>,
 ) -> Result<Response, ServiceError> {
     let (track, vehicle, options, include) = input;
     let problem = Problem {
@@ -274,11 +289,14 @@ async fn answer_optimize(
     };
     let view = match format {
         Format::Json => {
+            if let Some(request) = request {
+                state.remember_answer(request, &computed, &include).await;
+            }
             return Ok(document_response(
                 computed.json(&include),
                 lookup,
                 computed.track_hash(),
-            ))
+            ));
         }
         Format::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
         Format::Svg(view) => view,

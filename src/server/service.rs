@@ -65,6 +65,10 @@ pub const TRACK_STORE_SHARE: usize = 8;
 /// The line-stage cache's budget is the result cache's divided by this.
 pub const LINE_STAGE_SHARE: usize = 4;
 
+/// The budget of the answers by request bytes ([`AppState::answered`]) is the result cache's
+/// divided by this (an entry is ~100 bytes: 256 MiB of results keep ~40 000 requests).
+pub const REQUEST_ALIAS_SHARE: usize = 64;
+
 /// Variants per pool job of a sweep: small enough that a single request queued behind a
 /// sweep waits for at most a few of them (each a speed stage, ~0.2 ms on Monza), large
 /// enough that the job's overhead is amortized.
@@ -175,6 +179,26 @@ impl Include {
     }
 }
 
+/// An optimize request answered before ([`AppState::answered`]): the result's cache key and
+/// the parts the answer included.
+#[derive(Debug)]
+struct Answer {
+    key: Digest,
+    include: Include,
+}
+
+impl cache::Weighted for Answer {
+    fn weight_bytes(&self) -> usize {
+        let names = self
+            .include
+            .0
+            .as_ref()
+            .map_or(0, |n| n.iter().map(|p| p.len() + 24).sum::<usize>());
+        // the key, the value and the slot's map entry
+        std::mem::size_of::<Answer>() + 32 + 64 + names
+    }
+}
+
 /// What was computed, as a core value.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Output {
@@ -202,6 +226,11 @@ struct Inner {
     /// (acceleration limits, top speed, traction model under the curvature objective) runs
     /// only the speed stage. A quarter of the result cache's budget.
     lines: Cache<LineStage, ServiceError>,
+    /// Optimize requests answered before, by [`cache::request_key`]: the result's key and
+    /// the parts it included, so the same bytes again are answered without decoding them.
+    answers: Cache<Answer, ServiceError>,
+    /// Requests answered from `answers`.
+    answered: AtomicU64,
     line_runs: AtomicU64,
     /// Variants of sweeps computed (each a speed stage).
     sweep_variants: AtomicU64,
@@ -226,6 +255,8 @@ impl AppState {
                 cache: Cache::new(config.cache_bytes()),
                 tracks: Cache::new(config.cache_bytes() / TRACK_STORE_SHARE),
                 lines: Cache::new(config.cache_bytes() / LINE_STAGE_SHARE),
+                answers: Cache::new(config.cache_bytes() / REQUEST_ALIAS_SHARE),
+                answered: AtomicU64::new(0),
                 line_runs: AtomicU64::new(0),
                 sweep_variants: AtomicU64::new(0),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
@@ -283,6 +314,43 @@ impl AppState {
     /// cache).
     pub fn line_runs(&self) -> u64 {
         self.inner.line_runs.load(Ordering::SeqCst)
+    }
+
+    /// How many optimize requests were answered by their bytes alone ([`AppState::answered`]).
+    pub fn answered_by_bytes(&self) -> u64 {
+        self.inner.answered.load(Ordering::SeqCst)
+    }
+
+    /// The result and the parts for an optimize request whose bytes (`request`:
+    /// [`cache::request_key`]) were answered before, while that result is cached and its
+    /// track is still held (the answer's `track_hash` promises that it names a track here):
+    /// a hit that decodes and checks nothing. `None` sends the request the whole way.
+    pub fn answered(&self, request: &Digest) -> Option<(Arc<Computed>, Include)> {
+        if self.is_draining() {
+            return None;
+        }
+        let answer = self.inner.answers.get(request)?;
+        let computed = self.inner.cache.get(&answer.key)?;
+        let track = Digest::from_hex(computed.track_hash())?;
+        self.inner.tracks.get(&track)?;
+        metrics::counter!("raceline_cache_lookups_total", "result" => Lookup::Hit.as_str())
+            .increment(1);
+        self.inner.answered.fetch_add(1, Ordering::SeqCst);
+        Some((computed, answer.include.clone()))
+    }
+
+    /// Keep that the request whose bytes are `request` was answered with `computed`'s
+    /// `include` parts ([`AppState::answered`]).
+    pub async fn remember_answer(&self, request: Digest, computed: &Computed, include: &Include) {
+        let answer = Answer {
+            key: computed.key(),
+            include: include.clone(),
+        };
+        let _ = self
+            .inner
+            .answers
+            .get_or_compute(request, || async move { Ok::<_, ServiceError>(answer) })
+            .await;
     }
 
     /// How many sweep variants have been computed.
@@ -373,6 +441,7 @@ impl AppState {
                 solution.solver.reused = reused;
                 let track = line.track_view(&problem.track);
                 Ok(Computed::new(
+                    key,
                     track_hash,
                     Output::Optimize(Box::new(solution)),
                     Some(track),
@@ -695,6 +764,7 @@ impl AppState {
                 &budget,
             )?;
             Ok(Computed::new(
+                key,
                 track_hash,
                 Output::Evaluate(Box::new(evaluation)),
                 None,

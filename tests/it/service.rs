@@ -234,6 +234,40 @@ async fn proto3_json_of_the_grpc_messages_is_the_rest_json() {
     s.stop().await;
 }
 
+/// The same request bytes again are a hit answered by their bytes alone (nothing decoded or
+/// checked again), with the bytes of the miss; other bytes for the same result (another
+/// `include`) go the whole way once, then are answered by theirs; a draining server answers
+/// no hit by bytes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_request_bytes_are_answered_by_their_bytes_alone() {
+    let s = start(config(1, 4)).await;
+    let miss = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(miss.status, StatusCode::OK);
+    assert_eq!(s.state.answered_by_bytes(), 0);
+    let hit = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(hit.cache(), "hit");
+    assert_eq!(miss.body, hit.body);
+    assert_eq!(s.state.answered_by_bytes(), 1);
+
+    let path = "/v1/optimize?include=metrics";
+    let metrics = post_json(s.http, path, &optimize_body()).await;
+    assert_eq!(metrics.cache(), "hit");
+    assert_eq!(s.state.answered_by_bytes(), 1, "new bytes go the whole way");
+    let again = post_json(s.http, path, &optimize_body()).await;
+    assert_eq!(s.state.answered_by_bytes(), 2);
+    assert_eq!(again.body, metrics.body);
+    let doc = again.json();
+    assert_eq!(doc.as_object().unwrap().len(), 2, "{doc}");
+    assert_eq!(doc["metrics"], miss.json()["metrics"]);
+    assert_eq!(s.state.pipeline_runs(), 1);
+
+    s.state.set_draining();
+    let refused = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(s.state.answered_by_bytes(), 2);
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cache_hit_returns_the_bytes_of_the_miss() {
     let s = start(config(1, 4)).await;
