@@ -236,13 +236,13 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
     }
     for (i, c) in doc.control_points.iter().enumerate() {
         for v in c {
-            crate::track::check_coordinate(&format!("{f}.control_points[{i}]"), *v)?;
+            crate::track::check_coordinate(|| format!("{f}.control_points[{i}]"), *v)?;
         }
     }
     // The parameter is metres of arc length (|T'| ≈ 1): the knots' span sets the work of
     // every sampling of the spline, and the control polygon bounds its length.
     let (first, last) = (doc.knots[0], doc.knots[doc.knots.len() - 1]);
-    crate::track::check_coordinate(&format!("{f}.knots[0]"), first)?;
+    crate::track::check_coordinate(|| format!("{f}.knots[0]"), first)?;
     if last - first > MAX_LENGTH_M {
         return Err(Error::invalid(
             format!("{f}.knots"),

@@ -118,7 +118,7 @@ impl Track {
                 }
             }
             for (name, value) in &fields[..2] {
-                check_coordinate(&format!("track.points[{i}].{name}"), *value)?;
+                check_coordinate(|| format!("track.points[{i}].{name}"), *value)?;
             }
             for (name, value) in &fields[2..] {
                 if *value <= 0.0 {
@@ -286,7 +286,7 @@ impl Line {
                         format!("{name} must be finite, got {value}"),
                     ));
                 }
-                check_coordinate(&format!("line.points[{i}]"), value)?;
+                check_coordinate(|| format!("line.points[{i}]"), value)?;
             }
         }
         let kept = closed_point_count("line", &points)?;
@@ -378,11 +378,11 @@ fn check_point_count(what: &str, n: usize) -> Result<()> {
     Ok(())
 }
 
-/// `|value| ≤` [`MAX_COORDINATE_M`]; `field` names the coordinate.
-pub(crate) fn check_coordinate(field: &str, value: f64) -> Result<()> {
+/// `|value| ≤` [`MAX_COORDINATE_M`]; `field` names the coordinate (made only for the error).
+pub(crate) fn check_coordinate(field: impl FnOnce() -> String, value: f64) -> Result<()> {
     if value.abs() > MAX_COORDINATE_M {
         return Err(Error::invalid(
-            field,
+            field(),
             format!(
                 "coordinate {} m is beyond ±{MAX_COORDINATE_M:e} m; coordinates are metres \
                  (shift the track near the origin, or convert it to metres)",
