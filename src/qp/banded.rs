@@ -68,6 +68,8 @@ pub struct Band {
     val: Vec<f64>,
     /// The diagonal before factorisation (the pivots' scale).
     diag: Vec<f64>,
+    /// [`Band::solve`]'s right-hand side, padded.
+    work: Vec<f64>,
 }
 
 impl Band {
@@ -79,6 +81,7 @@ impl Band {
             w,
             val: vec![0.0; (n + w) * (w + 1)],
             diag: vec![0.0; n],
+            work: Vec::with_capacity(n + w),
         })
     }
 
@@ -92,26 +95,28 @@ impl Band {
     /// is a breakdown.
     pub fn factor(&mut self) -> Result<(), Handoff> {
         match self.w {
-            3 => self.factor_w::<3>(),
-            6 => self.factor_w::<6>(),
-            8 => self.factor_w::<8>(),
-            16 => self.factor_w::<16>(),
-            _ => self.factor_w::<32>(),
+            3 => self.factor_w::<3, 4>(),
+            6 => self.factor_w::<6, 7>(),
+            8 => self.factor_w::<8, 9>(),
+            16 => self.factor_w::<16, 17>(),
+            _ => self.factor_w::<32, 33>(),
         }
     }
 
-    /// [`Band::factor`] at half-width `W`, column by column: each column is scaled by its
-    /// pivot and updates the `W` columns after it.
-    fn factor_w<const W: usize>(&mut self) -> Result<(), Handoff> {
-        debug_assert_eq!(self.w, W);
+    /// [`Band::factor`] at half-width `W` (`S = W + 1` entries a column), column by column:
+    /// each column is scaled by its pivot and updates the `W` columns after it. Every length
+    /// is a constant, so the loops unroll without bounds checks.
+    fn factor_w<const W: usize, const S: usize>(&mut self) -> Result<(), Handoff> {
+        debug_assert!(self.w == W && S == W + 1);
         let n = self.n;
-        let stride = W + 1;
         for (j, d) in self.diag.iter_mut().enumerate() {
-            *d = self.val[j * stride];
+            *d = self.val[j * S];
         }
         for j in 0..n {
-            let (left, right) = self.val.split_at_mut((j + 1) * stride);
-            let col = &mut left[j * stride..j * stride + W + 1];
+            // `val` holds `W` columns of padding after the last: never short
+            let Some((col, rest)) = self.val[j * S..].split_first_chunk_mut::<S>() else {
+                return Err(Handoff::Breakdown);
+            };
             let pivot = col[0];
             // a NaN pivot fails the comparison too
             let healthy = pivot > PIVOT_FLOOR * self.diag[j].abs() && pivot.is_finite();
@@ -124,13 +129,11 @@ impl Band {
             for v in &mut col[1..] {
                 *v *= inv;
             }
-            // column j + t loses L[j + t, j] · L[j + t ..= j + W, j]
-            let next = &mut right[..W * stride];
-            for t in 1..=W {
-                let l = col[t];
-                let c = &mut next[(t - 1) * stride..(t - 1) * stride + W + 1 - t];
-                for (a, b) in c.iter_mut().zip(&col[t..]) {
-                    *a -= l * b;
+            // column j + 1 + t loses L[j + 1 + t, j] · L[j + 1 + t ..= j + W, j]
+            for (t, c) in rest[..W * S].chunks_exact_mut(S).enumerate() {
+                let l = col[t + 1];
+                for i in 0..W - t {
+                    c[i] -= l * col[t + 1 + i];
                 }
             }
         }
@@ -138,25 +141,39 @@ impl Band {
     }
 
     /// Solve `LLᵀ x = b` in place after [`Band::factor`].
-    pub fn solve(&self, b: &mut [f64]) {
-        let (n, stride) = (self.n, self.w + 1);
-        for j in 0..n {
-            let len = self.w.min(n - 1 - j);
-            let col = &self.val[j * stride..j * stride + len + 1];
-            let (head, tail) = b.split_at_mut(j + 1);
+    pub fn solve(&mut self, b: &mut [f64]) {
+        match self.w {
+            3 => self.solve_w::<3>(b),
+            6 => self.solve_w::<6>(b),
+            8 => self.solve_w::<8>(b),
+            16 => self.solve_w::<16>(b),
+            _ => self.solve_w::<32>(b),
+        }
+    }
+
+    /// [`Band::solve`] at half-width `W`, on a copy of `b` padded with `W` zeros, so that
+    /// every column's loop has the length `W` (the factor is zero in the padding rows).
+    fn solve_w<const W: usize>(&mut self, b: &mut [f64]) {
+        debug_assert_eq!(self.w, W);
+        let (n, stride) = (self.n, W + 1);
+        let work = &mut self.work;
+        work.clear();
+        work.extend_from_slice(&b[..n]);
+        work.resize(n + W, 0.0);
+        for (j, col) in self.val.chunks_exact(stride).take(n).enumerate() {
+            let (head, tail) = work.split_at_mut(j + 1);
             let yj = head[j] / col[0];
             head[j] = yj;
-            for (v, l) in tail[..len].iter_mut().zip(&col[1..]) {
+            for (v, l) in tail[..W].iter_mut().zip(&col[1..]) {
                 *v -= l * yj;
             }
         }
-        for j in (0..n).rev() {
-            let len = self.w.min(n - 1 - j);
-            let col = &self.val[j * stride..j * stride + len + 1];
-            let (head, tail) = b.split_at_mut(j + 1);
-            let dot: f64 = tail[..len].iter().zip(&col[1..]).map(|(v, l)| v * l).sum();
+        for (j, col) in self.val.chunks_exact(stride).take(n).enumerate().rev() {
+            let (head, tail) = work.split_at_mut(j + 1);
+            let dot: f64 = tail[..W].iter().zip(&col[1..]).map(|(v, l)| v * l).sum();
             head[j] = (head[j] - dot) / col[0];
         }
+        b[..n].copy_from_slice(&work[..n]);
     }
 }
 
@@ -363,7 +380,7 @@ struct Iterate {
 impl Iterate {
     /// The Newton direction for complementarity target `rc` (`s∘z` for the predictor) into
     /// `dx, ds, dz`, after the normal matrix was factored with `w = z/s`.
-    fn direction(&mut self, shape: &Shape, rc: &[f64]) {
+    fn direction(&mut self, shape: &mut Shape, rc: &[f64]) {
         let Iterate {
             s,
             z,
@@ -480,7 +497,7 @@ pub fn solve(qp: &Qp, deadline: Option<Instant>, accuracy: Accuracy) -> Result<Q
         for k in 0..m {
             rc[k] = it.s[k] * it.z[k];
         }
-        it.direction(&shape, &rc);
+        it.direction(&mut shape, &rc);
         let alpha = step_to_boundary(&it.s, &it.ds).min(step_to_boundary(&it.z, &it.dz));
         let mu = gap / m as f64;
         let mu_aff = (0..m)
@@ -492,7 +509,7 @@ pub fn solve(qp: &Qp, deadline: Option<Instant>, accuracy: Accuracy) -> Result<Q
         for k in 0..m {
             rc[k] = it.s[k] * it.z[k] + it.ds[k] * it.dz[k] - sigma * mu;
         }
-        it.direction(&shape, &rc);
+        it.direction(&mut shape, &rc);
         let alpha = (STEP_FRACTION
             * step_to_boundary(&it.s, &it.ds).min(step_to_boundary(&it.z, &it.dz)))
         .min(1.0);
