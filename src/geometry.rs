@@ -495,21 +495,33 @@ impl TrackGeometry {
     /// The centre vertex nearest `q`: over the whole track when `prev` is `None`, else
     /// within the window around `prev` (for following a foreign line along the track).
     pub fn locate(&self, q: V2, prev: Option<usize>) -> usize {
-        let n = self.centre.pts.len();
-        let d2 = |i: usize| {
-            let d = sub(q, self.centre.pts[i]);
-            dot(d, d)
-        };
-        let candidates: Box<dyn Iterator<Item = usize>> = match prev {
-            None => Box::new(0..n),
-            Some(p) if self.centre.closed => {
-                Box::new((0..=2 * self.window).map(move |o| (p + 2 * n + o - self.window) % n))
+        let pts = &self.centre.pts;
+        let n = pts.len();
+        // the candidates as at most two contiguous runs, in the order p − window, …,
+        // p + window (around a closed centre line), without a division per vertex
+        let (first, count) = match prev {
+            None => (0, n),
+            Some(p) if self.centre.closed && n > 0 => (
+                (p % n + n - self.window % n) % n,
+                (2 * self.window + 1).min(n),
+            ),
+            Some(p) => {
+                let lo = p.saturating_sub(self.window);
+                (lo, (p + self.window + 1).min(n).saturating_sub(lo))
             }
-            Some(p) => Box::new(p.saturating_sub(self.window)..(p + self.window + 1).min(n)),
         };
-        candidates
-            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
-            .unwrap_or(0)
+        let head = count.min(n.saturating_sub(first));
+        let runs = [first..first + head, 0..count - head];
+        // the first nearest, as `min_by` gives it
+        let mut best: Option<(usize, f64)> = None;
+        for i in runs.into_iter().flatten() {
+            let d = sub(q, pts[i]);
+            let d2 = dot(d, d);
+            if best.is_none_or(|(_, b)| d2.total_cmp(&b).is_lt()) {
+                best = Some((i, d2));
+            }
+        }
+        best.map_or(0, |(i, _)| i)
     }
 }
 
