@@ -1,7 +1,7 @@
 //! Wire conversions, both ways, in one module: a gRPC request → proto3 JSON for the one input
 //! path ([`request_json`]; the proto's field names are the REST names), and a computed result
-//! → its JSON document parts and its proto message ([`Computed`]), made once per result and
-//! shared by every cache hit.
+//! → its JSON document parts (each encoded once per result and shared by every cache hit)
+//! and its proto message with the included parts, per answer ([`Computed`]).
 
 use std::sync::{Arc, OnceLock};
 
