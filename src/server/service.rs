@@ -321,8 +321,8 @@ impl AppState {
         self.inner.answered.load(Ordering::SeqCst)
     }
 
-    /// The result and the parts for an optimize request whose bytes (`request`:
-    /// [`cache::request_key`]) were answered before, while that result is cached and its
+    /// The result and the parts for an optimize request whose bytes (`request`: the blake3 of
+    /// its route, query and body) were answered before, while that result is cached and its
     /// track is still held (the answer's `track_hash` promises that it names a track here):
     /// a hit that decodes and checks nothing. `None` sends the request the whole way.
     pub fn answered(&self, request: &Digest) -> Option<(Arc<Computed>, Include)> {
