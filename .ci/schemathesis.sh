@@ -36,7 +36,7 @@ stop_server() {
 }
 trap stop_server EXIT
 
-python3 - "$base/healthz" <<'PY'
+if ! python3 - "$base/healthz" <<'PY'
 import sys, time, urllib.request
 for _ in range(300):
     try:
@@ -46,6 +46,12 @@ for _ in range(300):
         time.sleep(0.1)
 sys.exit("raceline serve did not come up within 30 s")
 PY
+then
+    # say why: the server's own log (a port taken, a bad flag) and whether it still runs
+    kill -0 "$server" 2>/dev/null && echo "the server is still running" || echo "the server exited"
+    cat "$work/server.log"
+    exit 1
+fi
 
 echo "openapi: openapi-spec-validator on $base/openapi.json"
 python3 -c 'import sys, urllib.request; sys.stdout.buffer.write(urllib.request.urlopen(sys.argv[1]).read())' \
