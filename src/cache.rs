@@ -413,6 +413,19 @@ impl<V, E> Cache<V, E> {
     }
 }
 
+impl<V, E> Cache<V, E> {
+    /// Drop the stored value for `key`, if there is one (a value being computed stays):
+    /// what eviction does to it.
+    pub fn evict(&self, key: &Digest) {
+        let mut inner = self.lock();
+        if matches!(inner.slots.get(key), Some(Slot::Ready { .. })) {
+            if let Some(Slot::Ready { weight, .. }) = inner.slots.remove(key) {
+                inner.bytes -= weight;
+            }
+        }
+    }
+}
+
 impl Weighted for crate::pipeline::LineStage {
     fn weight_bytes(&self) -> usize {
         crate::pipeline::LineStage::weight_bytes(self)

@@ -849,6 +849,39 @@ impl AppState {
 mod tests {
     use super::*;
 
+    /// A request's bytes answer it only while its track is still held (its `track_hash`
+    /// must name a track here) and its result still cached; otherwise it goes the whole way.
+    #[tokio::test]
+    async fn an_answer_by_bytes_needs_its_track_and_its_result_still_held() {
+        let state = AppState::new(&ServeConfig::default());
+        let track = crate::demo::demo_track();
+        let options = Options::new(crate::options::OptionsParams {
+            step_m: Some(5.0),
+            control_points: Some(40),
+            ..Default::default()
+        })
+        .unwrap();
+        let (computed, _) = state
+            .optimize(track.clone(), Vehicle::default(), options)
+            .await
+            .unwrap();
+        let request = cache::request_key("optimize", &[], b"the request's bytes");
+        state
+            .remember_answer(request, &computed, &Include::all())
+            .await;
+        assert!(state.answered(&request).is_some());
+
+        state.inner.tracks.evict(&cache::track_hash(&track));
+        assert!(state.answered(&request).is_none(), "its track is gone");
+        state.remember(cache::track_hash(&track), &track).await;
+        assert!(state.answered(&request).is_some());
+
+        state.cache().evict(&computed.key());
+        assert_eq!(state.cache().usage(), (0, 0), "evicted with its bytes");
+        assert!(state.answered(&request).is_none(), "its result is gone");
+        assert_eq!(state.answered_by_bytes(), 2);
+    }
+
     #[test]
     fn include_checks_names_and_splits_commas() {
         let inc = Include::parse(["metrics,solver", "metrics"], OPTIMIZE_PARTS).unwrap();
