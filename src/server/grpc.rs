@@ -8,6 +8,7 @@
 
 use std::time::{Duration, Instant};
 
+use prost::Message;
 use tokio::net::TcpListener;
 use tonic::metadata::MetadataValue;
 use tonic::{Code, Request, Response, Status};
@@ -21,7 +22,7 @@ use super::service::AppState;
 use super::shutdown::Drain;
 use super::{convert, input};
 use super::{telemetry, ServeError};
-use crate::cache::Lookup;
+use crate::cache::{self, Lookup};
 use crate::error::Error;
 
 /// The adapter's one mapping from errors to gRPC statuses.
@@ -109,11 +110,25 @@ impl Raceline for RacelineService {
     ) -> Result<Response<proto::OptimizeResponse>, Status> {
         let start = Instant::now();
         let result = async {
-            let request =
-                convert::request_json(&request.into_inner(), "raceline.v1.OptimizeRequest")?;
+            let request = request.into_inner();
+            // as on REST: a request whose bytes (its message, encoded again: prost encodes a
+            // message one way) were answered before is a hit without converting and checking it
+            let bytes = cache::request_key("grpc optimize", &[], &request.encode_to_vec());
+            if let Some((computed, include)) = self.state.answered(&bytes) {
+                let message = computed
+                    .optimize_proto(&include)
+                    .ok_or(ServiceError::Internal)?;
+                return Ok(with_cache_header(
+                    message,
+                    Lookup::Hit,
+                    computed.track_hash(),
+                ));
+            }
+            let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
             let (track, vehicle, options, include) =
                 input::optimize_request(request, None, &self.state)?;
             let (computed, lookup) = self.state.optimize(track, vehicle, options).await?;
+            self.state.remember_answer(bytes, &computed, &include).await;
             let message = computed
                 .optimize_proto(&include)
                 .ok_or(ServiceError::Internal)?;

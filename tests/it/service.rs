@@ -236,8 +236,8 @@ async fn proto3_json_of_the_grpc_messages_is_the_rest_json() {
 
 /// The same request bytes again are a hit answered by their bytes alone (nothing decoded or
 /// checked again), with the bytes of the miss; other bytes for the same result (another
-/// `include`) go the whole way once, then are answered by theirs; a draining server answers
-/// no hit by bytes.
+/// `include`) go the whole way once, then are answered by theirs; gRPC likewise, by the
+/// message's bytes; a draining server answers no hit by bytes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_same_request_bytes_are_answered_by_their_bytes_alone() {
     let s = start(config(1, 4)).await;
@@ -261,10 +261,26 @@ async fn the_same_request_bytes_are_answered_by_their_bytes_alone() {
     assert_eq!(doc["metrics"], miss.json()["metrics"]);
     assert_eq!(s.state.pipeline_runs(), 1);
 
+    // gRPC alike, by the message's bytes: once the whole way, then by them
+    let request = || proto::OptimizeRequest {
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(quick_options_proto()),
+    };
+    let mut client = s.grpc_client().await;
+    let first = client.optimize(request()).await.unwrap();
+    assert_eq!(first.metadata().get("x-raceline-cache").unwrap(), "hit");
+    assert_eq!(s.state.answered_by_bytes(), 2);
+    let second = client.optimize(request()).await.unwrap();
+    assert_eq!(second.metadata().get("x-raceline-cache").unwrap(), "hit");
+    assert_eq!(s.state.answered_by_bytes(), 3);
+    assert_eq!(first.into_inner(), second.into_inner());
+    assert_eq!(s.state.pipeline_runs(), 1);
+
     s.state.set_draining();
     let refused = post_json(s.http, "/v1/optimize", &optimize_body()).await;
     assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
-    assert_eq!(s.state.answered_by_bytes(), 2);
+    assert_eq!(s.state.answered_by_bytes(), 3);
     s.stop().await;
 }
 
