@@ -418,10 +418,9 @@ impl<V, E> Cache<V, E> {
     /// what eviction does to it.
     pub fn evict(&self, key: &Digest) {
         let mut inner = self.lock();
-        if matches!(inner.slots.get(key), Some(Slot::Ready { .. })) {
-            if let Some(Slot::Ready { weight, .. }) = inner.slots.remove(key) {
-                inner.bytes -= weight;
-            }
+        if let Some(&Slot::Ready { weight, .. }) = inner.slots.get(key) {
+            inner.slots.remove(key);
+            inner.bytes -= weight;
         }
     }
 }
