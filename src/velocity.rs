@@ -97,20 +97,29 @@ pub fn closed_profile(
         .unwrap_or(0);
     let p = vehicle.params();
 
+    // the two passes from the bottleneck, as wrapping indices (no remainder per step):
+    // forward j → j + 1 over Δs_j, backward j → j − 1 over Δs_{j−1}
+    let next = |j: usize| if j + 1 == n { 0 } else { j + 1 };
+    let prev = |j: usize| if j == 0 { n - 1 } else { j - 1 };
+    let forward_steps = (0..n - 1).scan(bottleneck, |j, _| {
+        let from = *j;
+        *j = next(from);
+        Some((from, *j, ds[from]))
+    });
+    let backward_steps = (0..n - 1).scan(bottleneck, |j, _| {
+        let from = *j;
+        *j = prev(from);
+        Some((from, *j, ds[*j]))
+    });
     let mut forward = v_lim.clone();
-    let steps = (0..n - 1).map(|k| {
-        let j = (bottleneck + k) % n;
-        (j, (j + 1) % n, ds[j])
-    });
-    sweep(&mut forward, kappa_radpm, steps, p.accel_mps2, vehicle);
-
     let mut backward = v_lim;
-    let steps = (0..n - 1).map(|k| {
-        let j = (bottleneck + n - k) % n;
-        let prev = (j + n - 1) % n;
-        (j, prev, ds[prev])
-    });
-    sweep(&mut backward, kappa_radpm, steps, p.brake_mps2, vehicle);
+    sweep_both(
+        [&mut forward, &mut backward],
+        kappa_radpm,
+        forward_steps.zip(backward_steps),
+        [p.accel_mps2, p.brake_mps2],
+        vehicle,
+    );
 
     let vx: Vec<f64> = forward
         .iter()
@@ -156,20 +165,19 @@ pub fn open_profile(
 
     let mut forward = v_lim.clone();
     forward[0] = forward[0].min(v_start_mps.max(0.0));
-    sweep(
-        &mut forward,
-        kappa_radpm,
-        (0..m - 1).map(|j| (j, j + 1, ds[j])),
-        p.accel_mps2,
-        vehicle,
-    );
-
     let mut backward = v_lim;
     if let Some(v_end) = v_end_mps {
         backward[m - 1] = backward[m - 1].min(v_end.max(0.0));
     }
-    let steps = (1..m).rev().map(|j| (j, j - 1, ds[j - 1]));
-    sweep(&mut backward, kappa_radpm, steps, p.brake_mps2, vehicle);
+    let forward_steps = (0..m - 1).map(|j| (j, j + 1, ds[j]));
+    let backward_steps = (1..m).rev().map(|j| (j, j - 1, ds[j - 1]));
+    sweep_both(
+        [&mut forward, &mut backward],
+        kappa_radpm,
+        forward_steps.zip(backward_steps),
+        [p.accel_mps2, p.brake_mps2],
+        vehicle,
+    );
 
     let vx: Vec<f64> = forward
         .iter()
@@ -185,26 +193,37 @@ pub fn open_profile(
     }
 }
 
-/// One pass of the QSS recurrence over `steps` = (from, to, Δs):
-/// `v[to] = min(v[to], step_speed(...))`, where `v` holds the speed limits on entry (and the
-/// start speed at the first `from`).
-fn sweep(
-    v: &mut [f64],
+/// The two passes of the QSS recurrence, forward (`v[0]`, with `a_x_lim_mps2[0]`) and
+/// backward (`v[1]`, with `a_x_lim_mps2[1]`), over `steps`, pairs of (from, to, Δs) of each:
+/// `v[to] = min(v[to], reachable_mps(...))`, where `v` holds the speed limits on entry (and
+/// the start speed at the first `from`). Each pass is a chain of square roots and divisions
+/// through the speed it carries; run side by side, one pass's latency hides the other's
+/// (each computes what it computes alone).
+fn sweep_both(
+    v: [&mut [f64]; 2],
     kappa_radpm: &[f64],
-    steps: impl Iterator<Item = (usize, usize, f64)>,
-    a_x_lim_mps2: f64,
+    steps: impl Iterator<Item = ((usize, usize, f64), (usize, usize, f64))>,
+    a_x_lim_mps2: [f64; 2],
     vehicle: &Vehicle,
 ) {
-    for (from, to, ds) in steps {
-        let reachable = reachable_mps(
+    let [fwd, bwd] = v;
+    let reach = |v: &[f64], (from, to, ds): (usize, usize, f64), a: f64| {
+        reachable_mps(
             v[from],
             kappa_radpm[from],
             kappa_radpm[to],
             ds.max(0.0),
-            a_x_lim_mps2,
+            a,
             vehicle,
+        )
+    };
+    for (f, b) in steps {
+        let (rf, rb) = (
+            reach(fwd, f, a_x_lim_mps2[0]),
+            reach(bwd, b, a_x_lim_mps2[1]),
         );
-        v[to] = v[to].min(reachable);
+        fwd[f.1] = fwd[f.1].min(rf);
+        bwd[b.1] = bwd[b.1].min(rb);
     }
 }
 
