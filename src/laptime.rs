@@ -216,43 +216,67 @@ impl Pass {
         }
     }
 
-    fn run(
+    /// The forward and the backward pass (`steps`, `start` and `a_lim` of each), side by
+    /// side: each is a chain of square roots and divisions through the speed it carries, so
+    /// run together one hides the other's latency (each computes what it computes alone).
+    fn run_both(
         v_lim: &[f64],
         kappa: &[f64],
         ds: &[f64],
-        steps: Vec<Step>,
-        start: (usize, f64),
-        a_lim: f64,
+        steps: [Vec<Step>; 2],
+        start: [(usize, f64); 2],
+        a_lim: [f64; 2],
         vehicle: &Vehicle,
-    ) -> Pass {
-        let mut v = v_lim.to_vec();
-        let mut at_limit = vec![true; v.len()];
-        let (s, v0) = start;
-        if v0 < v[s] {
-            v[s] = v0;
-            at_limit[s] = false;
-        }
-        for st in &steps {
-            let reach = reachable_mps(
+    ) -> [Pass; 2] {
+        let begin = |(s, v0): (usize, f64)| {
+            let mut v = v_lim.to_vec();
+            let mut at_limit = vec![true; v.len()];
+            if v0 < v[s] {
+                v[s] = v0;
+                at_limit[s] = false;
+            }
+            (v, at_limit)
+        };
+        let (mut fv, mut fl) = begin(start[0]);
+        let (mut bv, mut bl) = begin(start[1]);
+        let reach = |v: &[f64], st: &Step, a: f64| {
+            reachable_mps(
                 v[st.from],
                 kappa[st.from],
                 kappa[st.to],
                 ds[st.seg].max(0.0),
-                a_lim,
+                a,
                 vehicle,
-            );
-            if reach < v[st.to] {
-                v[st.to] = reach;
-                at_limit[st.to] = false;
+            )
+        };
+        for (f, b) in steps[0].iter().zip(&steps[1]) {
+            let (rf, rb) = (reach(&fv, f, a_lim[0]), reach(&bv, b, a_lim[1]));
+            if rf < fv[f.to] {
+                fv[f.to] = rf;
+                fl[f.to] = false;
+            }
+            if rb < bv[b.to] {
+                bv[b.to] = rb;
+                bl[b.to] = false;
             }
         }
-        Pass {
-            v,
-            at_limit,
-            steps,
-            start: s,
-            a_lim,
-        }
+        let [fs, bs] = steps;
+        [
+            Pass {
+                v: fv,
+                at_limit: fl,
+                steps: fs,
+                start: start[0].0,
+                a_lim: a_lim[0],
+            },
+            Pass {
+                v: bv,
+                at_limit: bl,
+                steps: bs,
+                start: start[1].0,
+                a_lim: a_lim[1],
+            },
+        ]
     }
 
     /// Propagate `vbar` (∂T/∂v of this pass's speeds, consumed) back to `kbar`, `dsbar`.
@@ -382,22 +406,14 @@ impl Qss {
                 segments: Vec::new(),
             };
         }
-        let fwd = Pass::run(
+        // both passes have n − 1 steps
+        let [fwd, bwd] = Pass::run_both(
             &v_lim,
             kappa,
             ds,
-            fwd_steps,
-            fwd_start,
-            p.accel_mps2,
-            vehicle,
-        );
-        let bwd = Pass::run(
-            &v_lim,
-            kappa,
-            ds,
-            bwd_steps,
-            bwd_start,
-            p.brake_mps2,
+            [fwd_steps, bwd_steps],
+            [fwd_start, bwd_start],
+            [p.accel_mps2, p.brake_mps2],
             vehicle,
         );
         let v: Vec<f64> = fwd.v.iter().zip(&bwd.v).map(|(f, b)| f.min(*b)).collect();
