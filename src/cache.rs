@@ -5,7 +5,8 @@
 //! optionals tagged), a tag for the kind of job and [`ALGORITHM_VERSION`] — so equal inputs hit,
 //! different inputs never collide (short of a blake3 collision), and a new algorithm never
 //! serves stale results. Output selection (`include`) is not part of the key: it filters an
-//! entry, it does not change the computation.
+//! entry. What an optimization's speed stage filled for it is ([`crate::pipeline::Detail`]:
+//! a result without the paths answers fewer parts, so it is another entry).
 //!
 //! **Entries.** A value is stored once behind an [`Arc`] and shared by every hit; its size
 //! ([`Weighted::weight_bytes`]) counts against the byte budget, and the least recently used
@@ -24,7 +25,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use tokio::sync::watch;
 
 use crate::options::{Options, OptionsParams};
-use crate::pipeline::Evaluand;
+use crate::pipeline::{Detail, Evaluand};
 use crate::solution::SplineDoc;
 use crate::track::{Line, Track, TrackPoint};
 use crate::vehicle::Vehicle;
@@ -251,12 +252,20 @@ pub fn line_hash(line: &Line) -> Digest {
     c.finish()
 }
 
-/// Cache key of an optimization.
-pub fn optimize_key(track: &HashedTrack<'_>, vehicle: &Vehicle, options: &Options) -> Digest {
+/// Cache key of an optimization whose speed stage filled the members `detail` names.
+pub fn optimize_key(
+    track: &HashedTrack<'_>,
+    vehicle: &Vehicle,
+    options: &Options,
+    detail: Detail,
+) -> Digest {
     let mut c = Canonical::new("optimize");
     c.hashed(track);
     c.vehicle(vehicle);
     c.options(options, track.track);
+    for member in detail.members() {
+        c.u64(u64::from(member));
+    }
     c.finish()
 }
 
@@ -634,6 +643,7 @@ mod tests {
                 &HashedTrack::new(&track),
                 &Vehicle::new(v).unwrap(),
                 &Options::new(p).unwrap(),
+                Detail::ALL,
             )
         };
         let base = key(VehicleParams::default(), OptionsParams::default());
@@ -672,6 +682,25 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(key(VehicleParams::default(), given), base);
+        // a result with other members filled is another entry
+        let members = Detail::ALL.members();
+        for i in 0..members.len() {
+            let mut m = members;
+            m[i] = false;
+            let detail = Detail {
+                path: m[0],
+                reference: m[1],
+                reference_path: m[2],
+                spline: m[3],
+            };
+            let other = optimize_key(
+                &HashedTrack::new(&track),
+                &Vehicle::default(),
+                &Options::default(),
+                detail,
+            );
+            assert_ne!(other, base, "detail member {i}");
+        }
     }
 
     #[tokio::test]

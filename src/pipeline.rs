@@ -514,6 +514,24 @@ impl Detail {
         reference_path: false,
         spline: false,
     };
+
+    /// Whether a solution with these members has every member of `other` (so answers its
+    /// parts too).
+    pub fn covers(&self, other: &Detail) -> bool {
+        let (a, b) = (self.members(), other.members());
+        a.iter().zip(&b).all(|(&mine, &theirs)| mine || !theirs)
+    }
+
+    /// The members, in the field order.
+    pub fn members(&self) -> [bool; 4] {
+        let Detail {
+            path,
+            reference,
+            reference_path,
+            spline,
+        } = *self;
+        [path, reference, reference_path, spline]
+    }
 }
 
 /// [`speed_stage`] of `vehicle` (which must read as `problem`'s does to the line stage:

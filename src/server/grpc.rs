@@ -127,7 +127,10 @@ impl Raceline for RacelineService {
             let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
             let (track, vehicle, options, include) =
                 input::optimize_request(request, None, &self.state)?;
-            let (computed, lookup) = self.state.optimize(track, vehicle, options).await?;
+            let (computed, lookup) = self
+                .state
+                .optimize(track, vehicle, options, include.detail())
+                .await?;
             self.state.remember_answer(bytes, &computed, &include).await;
             let message = computed
                 .optimize_proto(&include)

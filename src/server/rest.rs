@@ -35,6 +35,7 @@ use super::workbench;
 use super::{telemetry, ServeError};
 use crate::cache::{self, Lookup};
 use crate::error::Error;
+use crate::pipeline::Detail;
 use crate::pipeline::Problem;
 use crate::render;
 use crate::schema::decode_with;
@@ -282,7 +283,12 @@ async fn answer_optimize(
         vehicle: vehicle.clone(),
         options: options.clone(),
     };
-    let (computed, lookup) = state.optimize(track, vehicle, options).await?;
+    // a document fills only the members its parts need; a CSV or a picture draws the paths
+    let detail = match format {
+        Format::Json => include.detail(),
+        Format::Csv | Format::Svg(_) => Detail::ALL,
+    };
+    let (computed, lookup) = state.optimize(track, vehicle, options, detail).await?;
     let Output::Optimize(solution) = computed.output() else {
         tracing::error!("an optimize cache key held an evaluate result");
         return Err(ServiceError::Internal);

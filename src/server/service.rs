@@ -21,7 +21,7 @@ use crate::cache::{self, Cache, Digest, HashedTrack, Lookup};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, curvature_problem, evaluate_within, line_reads, line_stage_from, speed_stage,
+    check_evaluation, curvature_problem, evaluate_within, line_reads, line_stage_from,
     speed_stage_of, Budget, Detail, Evaluand, LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
@@ -168,13 +168,18 @@ impl Include {
         }
     }
 
-    /// Which of a solution's larger members a speed stage must fill for these parts.
+    /// Which of a solution's larger members a speed stage must fill for these parts: for a
+    /// chosen set, what it names; for the default document, every member (so the pictures,
+    /// the CSV and any later choice of parts are answered by that one result).
     pub fn detail(&self) -> Detail {
-        Detail {
-            path: self.wants("path"),
-            reference: self.wants("reference"),
-            reference_path: self.wants("reference_path"),
-            spline: self.wants("spline"),
+        match self.0 {
+            None => Detail::ALL,
+            Some(_) => Detail {
+                path: self.wants("path"),
+                reference: self.wants("reference"),
+                reference_path: self.wants("reference_path"),
+                spline: self.wants("spline"),
+            },
         }
     }
 }
@@ -415,15 +420,26 @@ impl AppState {
         track: Track,
         vehicle: Vehicle,
         options: Options,
+        detail: Detail,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
         // every cross-field check and the work bound, before the job is queued
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
         // one hash of the points for the keys and the answer's `track_hash`
         let hashed = HashedTrack::new(&problem.track);
-        let key = cache::optimize_key(&hashed, &problem.vehicle, &problem.options);
+        let key_of =
+            |d: Detail| cache::optimize_key(&hashed, &problem.vehicle, &problem.options, d);
+        let key = key_of(detail);
         let line_key = cache::line_key(&hashed, &problem.vehicle, &problem.options);
         let digest = hashed.hash();
         self.remember(digest, &problem.track).await;
+        // a result with every member (the default document's) answers these parts too
+        if detail != Detail::ALL && !self.is_draining() {
+            if let Some(held) = self.inner.cache.get(&key_of(Detail::ALL)) {
+                metrics::counter!("raceline_cache_lookups_total", "result" => Lookup::Hit.as_str())
+                    .increment(1);
+                return Ok((held, Lookup::Hit));
+            }
+        }
         let track_hash = digest.to_hex();
         let problem = Arc::new(problem);
         self.compute_with(key, || async move {
@@ -437,7 +453,8 @@ impl AppState {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                 }
                 drop(runs);
-                let mut solution = speed_stage(&problem, &line, Some(deadline))?;
+                let mut solution =
+                    speed_stage_of(&problem, &problem.vehicle, &line, Some(deadline), detail)?;
                 solution.solver.reused = reused;
                 let track = line.track_view(&problem.track);
                 Ok(Computed::new(
@@ -862,7 +879,7 @@ mod tests {
         })
         .unwrap();
         let (computed, _) = state
-            .optimize(track.clone(), Vehicle::default(), options)
+            .optimize(track.clone(), Vehicle::default(), options, Detail::ALL)
             .await
             .unwrap();
         let request = cache::request_key("optimize", &[], b"the request's bytes");

@@ -284,6 +284,65 @@ async fn the_same_request_bytes_are_answered_by_their_bytes_alone() {
     s.stop().await;
 }
 
+/// A chosen set of parts is computed with only what it needs (`include=metrics` profiles
+/// neither the reference line nor builds the paths), so that result answers no more than its
+/// parts: a later request for more is another result (the same line stage, its speed stage
+/// again) equal to a fresh server's; the default document's result, with every member,
+/// answers any set of parts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_computed_for_fewer_parts_answers_only_those() {
+    let s = start(config(1, 4)).await;
+    let fresh_server = start(config(1, 4)).await;
+    let strip = |v: &Value| {
+        let mut v = without_timings(v.clone());
+        if let Some(solver) = v.get_mut("solver") {
+            solver.as_object_mut().unwrap().remove("reused");
+        }
+        v
+    };
+    let metrics = post_json(s.http, "/v1/optimize?include=metrics", &optimize_body()).await;
+    assert_eq!(metrics.cache(), "miss");
+    assert_eq!(s.state.line_runs(), 1);
+
+    let path = "/v1/optimize?include=reference_path,solver";
+    let reference = post_json(s.http, path, &optimize_body()).await;
+    assert_eq!(
+        reference.cache(),
+        "miss",
+        "the metrics-only result has no paths"
+    );
+    let reference = reference.json();
+    assert_eq!(reference["solver"]["reused"], json!(["line"]));
+    assert!(!reference["reference_path"]["s_m"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+    let fresh = post_json(fresh_server.http, path, &optimize_body())
+        .await
+        .json();
+    assert_eq!(strip(&reference), strip(&fresh));
+
+    let whole = post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    assert_eq!(whole.cache(), "miss");
+    let whole = whole.json();
+    assert!(!whole["path"]["s_m"].as_array().unwrap().is_empty());
+    let fresh = post_json(fresh_server.http, "/v1/optimize", &optimize_body())
+        .await
+        .json();
+    assert_eq!(strip(&whole), strip(&fresh));
+    assert_eq!(metrics.json()["metrics"], whole["metrics"]);
+    assert_eq!(s.state.line_runs(), 1, "one line stage for the three");
+
+    // another set of parts, in other bytes: answered by the default document's result
+    let mut body = optimize_body();
+    body["options"]["include"] = json!(["metrics", "spline"]);
+    let narrower = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(narrower.cache(), "hit");
+    assert_eq!(narrower.json()["spline"], whole["spline"]);
+    fresh_server.stop().await;
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cache_hit_returns_the_bytes_of_the_miss() {
     let s = start(config(1, 4)).await;

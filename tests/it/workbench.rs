@@ -385,6 +385,7 @@ async fn a_track_named_by_its_hash_is_served_from_the_store_on_both_wires() {
             step_m: Some(5.0),
             control_points: Some(24),
             iterations: Some(3),
+            include: vec!["metrics".into()],
             ..Default::default()
         }),
     };
