@@ -278,11 +278,12 @@ async fn answer_optimize(
     request: Option<cache::Digest>,
 ) -> Result<Response, ServiceError> {
     let (track, vehicle, options, include) = input;
-    let problem = Problem {
+    // a picture is drawn from the problem too; a document or a CSV needs no copy of it
+    let problem = matches!(format, Format::Svg(_)).then(|| Problem {
         track: track.clone(),
         vehicle: vehicle.clone(),
         options: options.clone(),
-    };
+    });
     // a document fills only the members its parts need; a CSV or a picture draws the paths
     let detail = match format {
         Format::Json => include.detail(),
@@ -306,6 +307,10 @@ async fn answer_optimize(
         }
         Format::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
         Format::Svg(view) => view,
+    };
+    let Some(problem) = problem else {
+        tracing::error!("a picture was asked for without its problem");
+        return Err(ServiceError::Internal);
     };
     let solution = solution.clone();
     let svg = state

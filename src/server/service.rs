@@ -1,6 +1,6 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`line_stage_from`] (itself from a stage cache) and [`speed_stage`], or [`evaluate_within`]
+//! [`line_stage_from`] (itself from a stage cache) and [`speed_stage_of`], or [`evaluate_within`]
 //! (with the configured budget) → a [`Computed`], the result encoded once for both wires by
 //! [`super::convert`]. This layer knows no wire type.
 //!
@@ -404,8 +404,12 @@ impl AppState {
         }
     }
 
-    /// Keep `track` under `hash` for requests that name it.
+    /// Keep `track` under `hash` for requests that name it (a track held already is only
+    /// marked as used: no copy).
     async fn remember(&self, hash: Digest, track: &Track) {
+        if self.inner.tracks.get(&hash).is_some() {
+            return;
+        }
         let track = track.clone();
         let _ = self
             .inner
