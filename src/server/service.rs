@@ -118,7 +118,7 @@ pub enum TrackInput {
 }
 
 /// Which top-level parts of the document to return: every part but [`ON_REQUEST_PARTS`],
-/// or a chosen set. Not part of the cache key.
+/// or a chosen set. Not part of the cache key, but the [`Detail`] it needs is ([`Include::detail`]).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Include(Option<Vec<String>>);
 
