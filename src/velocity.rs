@@ -55,7 +55,9 @@ pub fn available_long_accel_mps2(
     kappa_radpm: f64,
     vehicle: &Vehicle,
 ) -> f64 {
-    let r = v_mps * v_mps * kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm);
+    // the lateral load per v², |κ| / a_y,lim, first: it does not depend on the speed, so in
+    // a QSS pass its division is off the chain through the speeds
+    let r = v_mps * v_mps * (kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm));
     match vehicle.params().traction {
         Traction::Ellipse => a_x_lim_mps2 * (1.0 - r * r).max(0.0).sqrt(),
         Traction::Diamond => a_x_lim_mps2 * (1.0 - r).max(0.0),
@@ -256,12 +258,13 @@ pub fn reachable_mps(
         match vehicle.params().traction {
             // w − c = d sqrt(1 − k²w²), w ≥ c: the larger root of
             // (1 + d²k²) w² − 2cw + c² − d² = 0
+            // (the divisor's inverse does not depend on the speed: off the chain)
             Traction::Ellipse => {
                 let dk2 = d * d * k * k;
-                (c + d * (1.0 + dk2 - k * k * c * c).max(0.0).sqrt()) / (1.0 + dk2)
+                (c + d * (1.0 + dk2 - k * k * c * c).max(0.0).sqrt()) * (1.0 / (1.0 + dk2))
             }
             // w − c = d (1 − kw)
-            Traction::Diamond => (c + d) / (1.0 + d * k),
+            Traction::Diamond => (c + d) * (1.0 / (1.0 + d * k)),
         }
     };
     w.max(0.0).sqrt()
