@@ -18,7 +18,7 @@
 //! own. Errors are handed to the waiters but never stored. If the computing request is
 //! cancelled (its client went away), a waiter takes over.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::future::Future;
 use std::sync::{Arc, Mutex, MutexGuard};
 
@@ -354,8 +354,43 @@ enum Slot<V, E> {
 
 struct Inner<V, E> {
     slots: HashMap<Digest, Slot<V, E>>,
+    /// The stored (ready) slots by their last use, oldest first: eviction takes the first
+    /// in O(log n), not by scanning every slot under the lock.
+    by_use: BTreeMap<u64, Digest>,
     bytes: usize,
     clock: u64,
+}
+
+impl<V, E> Inner<V, E> {
+    /// Mark the stored value for `key` as used now and return it, if there is one.
+    fn touch(&mut self, key: &Digest) -> Option<Arc<V>> {
+        self.clock += 1;
+        let now = self.clock;
+        match self.slots.get_mut(key) {
+            Some(Slot::Ready {
+                value, last_used, ..
+            }) => {
+                self.by_use.remove(last_used);
+                *last_used = now;
+                self.by_use.insert(now, *key);
+                Some(Arc::clone(value))
+            }
+            _ => None,
+        }
+    }
+
+    /// Remove the slot for `key`, keeping the byte count and the use order.
+    fn remove(&mut self, key: &Digest) -> Option<Slot<V, E>> {
+        let slot = self.slots.remove(key)?;
+        if let Slot::Ready {
+            weight, last_used, ..
+        } = &slot
+        {
+            self.bytes -= weight;
+            self.by_use.remove(last_used);
+        }
+        Some(slot)
+    }
 }
 
 /// A byte-bounded, least-recently-used, single-flight cache.
@@ -381,6 +416,7 @@ impl<V, E> Cache<V, E> {
         Cache {
             inner: Mutex::new(Inner {
                 slots: HashMap::new(),
+                by_use: BTreeMap::new(),
                 bytes: 0,
                 clock: 0,
             }),
@@ -395,30 +431,14 @@ impl<V, E> Cache<V, E> {
     /// (stored entries, stored bytes).
     pub fn usage(&self) -> (usize, usize) {
         let inner = self.lock();
-        let entries = inner
-            .slots
-            .values()
-            .filter(|s| matches!(s, Slot::Ready { .. }))
-            .count();
-        (entries, inner.bytes)
+        (inner.by_use.len(), inner.bytes)
     }
 }
 
 impl<V, E> Cache<V, E> {
     /// The stored value for `key`, if there is one (not one being computed).
     pub fn get(&self, key: &Digest) -> Option<Arc<V>> {
-        let mut inner = self.lock();
-        inner.clock += 1;
-        let now = inner.clock;
-        match inner.slots.get_mut(key) {
-            Some(Slot::Ready {
-                value, last_used, ..
-            }) => {
-                *last_used = now;
-                Some(Arc::clone(value))
-            }
-            _ => None,
-        }
+        self.lock().touch(key)
     }
 }
 
@@ -427,9 +447,8 @@ impl<V, E> Cache<V, E> {
     /// what eviction does to it.
     pub fn evict(&self, key: &Digest) {
         let mut inner = self.lock();
-        if let Some(&Slot::Ready { weight, .. }) = inner.slots.get(key) {
-            inner.slots.remove(key);
-            inner.bytes -= weight;
+        if matches!(inner.slots.get(key), Some(Slot::Ready { .. })) {
+            inner.remove(key);
         }
     }
 }
@@ -463,21 +482,17 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
         loop {
             let step = {
                 let mut inner = self.lock();
-                inner.clock += 1;
-                let now = inner.clock;
-                match inner.slots.get_mut(&key) {
-                    Some(Slot::Ready {
-                        value, last_used, ..
-                    }) => {
-                        *last_used = now;
-                        Step::Hit(Arc::clone(value))
-                    }
-                    Some(Slot::Pending(rx)) => Step::Wait(rx.clone()),
-                    None => {
-                        let (tx, rx) = watch::channel(None);
-                        inner.slots.insert(key, Slot::Pending(rx));
-                        Step::Lead(tx)
-                    }
+                match inner.touch(&key) {
+                    Some(value) => Step::Hit(value),
+                    // not stored: being computed, or absent
+                    None => match inner.slots.get(&key) {
+                        Some(Slot::Pending(rx)) => Step::Wait(rx.clone()),
+                        _ => {
+                            let (tx, rx) = watch::channel(None);
+                            inner.slots.insert(key, Slot::Pending(rx));
+                            Step::Lead(tx)
+                        }
+                    },
                 }
             };
             match step {
@@ -514,22 +529,17 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
 
     fn complete(&self, key: Digest, result: &Result<Arc<V>, E>) {
         let mut inner = self.lock();
-        inner.slots.remove(&key);
+        inner.remove(&key);
         let Ok(value) = result else { return };
         let weight = value.weight_bytes();
         if weight > self.capacity_bytes {
             return;
         }
+        // the least recently used first
         while inner.bytes + weight > self.capacity_bytes {
-            let oldest = inner
-                .slots
-                .iter()
-                .filter_map(|(k, s)| match s {
-                    Slot::Ready { last_used, .. } => Some((*last_used, *k)),
-                    Slot::Pending(_) => None,
-                })
-                .min();
-            let Some((_, victim)) = oldest else { break };
+            let Some((_, victim)) = inner.by_use.pop_first() else {
+                break;
+            };
             if let Some(Slot::Ready { weight, .. }) = inner.slots.remove(&victim) {
                 inner.bytes -= weight;
             }
@@ -537,6 +547,7 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
         inner.clock += 1;
         let last_used = inner.clock;
         inner.bytes += weight;
+        inner.by_use.insert(last_used, key);
         inner.slots.insert(
             key,
             Slot::Ready {
@@ -744,6 +755,42 @@ mod tests {
             .await;
         assert_eq!(big, Lookup::Miss);
         assert!(cache.usage().1 <= 25);
+    }
+
+    /// Eviction follows the last use, whichever call used an entry (`get`, a hit of
+    /// `get_or_compute`), over many entries; `evict` and the counts stay consistent with it.
+    #[tokio::test]
+    async fn eviction_takes_the_least_recently_used_of_many() {
+        let cache: Cache<Blob, ()> = Cache::new(1000);
+        for i in 0..100 {
+            let _ = cache
+                .get_or_compute(key(i), || async { Ok(Blob(10)) })
+                .await;
+        }
+        assert_eq!(cache.usage(), (100, 1000));
+        // use the even entries again, half of them each way
+        for i in (0..100).step_by(2) {
+            if i % 4 == 0 {
+                assert!(cache.get(&key(i)).is_some());
+            } else {
+                let (_, lookup) = cache
+                    .get_or_compute(key(i), || async { Ok(Blob(10)) })
+                    .await;
+                assert_eq!(lookup, Lookup::Hit);
+            }
+        }
+        cache.evict(&key(1));
+        assert_eq!(cache.usage(), (99, 990));
+        // 50 new entries: 1 fits where 1 was, 49 evict the other odd ones, oldest first
+        for i in 100..150 {
+            let _ = cache
+                .get_or_compute(key(i), || async { Ok(Blob(10)) })
+                .await;
+        }
+        assert_eq!(cache.usage(), (100, 1000));
+        for i in 0..100 {
+            assert_eq!(cache.get(&key(i)).is_some(), i % 2 == 0, "entry {i}");
+        }
     }
 
     #[tokio::test]
