@@ -188,6 +188,15 @@ impl<'a> HashedTrack<'a> {
         }
     }
 
+    /// `track` with its [`track_hash`] when known (a store keyed by it gave the track), else
+    /// hashed now.
+    pub fn known(track: &'a Track, hash: Option<Digest>) -> HashedTrack<'a> {
+        match hash {
+            Some(hash) => HashedTrack { track, hash },
+            None => HashedTrack::new(track),
+        }
+    }
+
     /// The [`track_hash`].
     pub fn hash(&self) -> Digest {
         self.hash

@@ -15,7 +15,9 @@ use serde::Deserialize;
 use serde_json::{Map, Value};
 
 use super::errors::ServiceError;
-use super::service::{sweep_parts, AppState, Include, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS};
+use super::service::{
+    sweep_parts, AppState, Include, KnownTrack, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS,
+};
 use crate::error::{Error, Result};
 use crate::options::{EvaluateParams, Options, OptionsParams};
 use crate::pipeline::{evaluate_step_m, Evaluand};
@@ -25,10 +27,10 @@ use crate::track::{Track, TrackPoint};
 use crate::vehicle::{Vehicle, VehicleParams};
 
 /// A checked optimize request.
-pub type OptimizeInput = (Track, Vehicle, Options, Include);
+pub type OptimizeInput = (KnownTrack, Vehicle, Options, Include);
 
 /// A checked sweep request: the track, the options, the variants and each answer's parts.
-pub type SweepInput = (Track, Options, crate::sweep::Variants, Include);
+pub type SweepInput = (KnownTrack, Options, crate::sweep::Variants, Include);
 
 /// A checked evaluate request: the line, its track (if given), the vehicle, the station step.
 pub type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
@@ -368,7 +370,9 @@ pub fn evaluate_request(
         .transpose()?;
     let line = Evaluand::one_of(line, spline)?;
     let track = m.remove("track").map(track).transpose()?;
-    let track = track.map(|t| state.resolve(t)).transpose()?;
+    let track = track
+        .map(|t| state.resolve(t).map(KnownTrack::into_track))
+        .transpose()?;
     let step_m = evaluate_step_m(options.step_m, &line, track.as_ref());
     Ok((line, track, vehicle, step_m, include))
 }

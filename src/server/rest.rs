@@ -280,7 +280,7 @@ async fn answer_optimize(
     let (track, vehicle, options, include) = input;
     // a picture is drawn from the problem too; a document or a CSV needs no copy of it
     let problem = matches!(format, Format::Svg(_)).then(|| Problem {
-        track: track.clone(),
+        track: track.track().clone(),
         vehicle: vehicle.clone(),
         options: options.clone(),
     });
@@ -935,9 +935,9 @@ fn query_problem(
         || {
             let track = track()?;
             if closed {
-                Ok(track)
+                Ok(track.into())
             } else {
-                track.into_closed(false)
+                track.into_closed(false).map(Into::into)
             }
         },
     )

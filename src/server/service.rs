@@ -107,6 +107,34 @@ impl<T, F> SweepEncoder<T> for F where
 {
 }
 
+/// A checked track and, when the track store gave it, the digest it is held under (its
+/// `track_hash`): a request by hash does not hash the points again (~20 µs of a Monza
+/// speed-stage-only request).
+#[derive(Debug, Clone)]
+pub struct KnownTrack {
+    track: Track,
+    hash: Option<Digest>,
+}
+
+impl KnownTrack {
+    /// The checked track.
+    pub fn track(&self) -> &Track {
+        &self.track
+    }
+
+    /// The checked track, its digest dropped.
+    pub fn into_track(self) -> Track {
+        self.track
+    }
+}
+
+impl From<Track> for KnownTrack {
+    /// A track from a request's points: hashed when its keys are made.
+    fn from(track: Track) -> KnownTrack {
+        KnownTrack { track, hash: None }
+    }
+}
+
 /// Where a request's track comes from: its points (or CSV), or the hash of one the server
 /// holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -384,22 +412,23 @@ impl AppState {
     }
 
     /// The track named by `hash` (a previous answer's `track_hash`), if this server holds it.
-    pub fn track(&self, hash: &str) -> Result<Track, ServiceError> {
+    pub fn track(&self, hash: &str) -> Result<KnownTrack, ServiceError> {
         let unknown = || ServiceError::UnknownTrack {
             hash: hash.chars().take(80).collect(),
         };
         let digest = Digest::from_hex(hash).ok_or_else(unknown)?;
-        self.inner
-            .tracks
-            .get(&digest)
-            .map(|t| (*t).clone())
-            .ok_or_else(unknown)
+        let track = self.inner.tracks.get(&digest).ok_or_else(unknown)?;
+        Ok(KnownTrack {
+            track: (*track).clone(),
+            // the store's key is the track's hash
+            hash: Some(digest),
+        })
     }
 
     /// `input` as a checked track: given, or looked up by hash.
-    pub fn resolve(&self, input: TrackInput) -> Result<Track, ServiceError> {
+    pub fn resolve(&self, input: TrackInput) -> Result<KnownTrack, ServiceError> {
         match input {
-            TrackInput::Given(track) => Ok(track),
+            TrackInput::Given(track) => Ok(track.into()),
             TrackInput::Hash(hash) => self.track(&hash),
         }
     }
@@ -421,15 +450,17 @@ impl AppState {
     /// Optimize `track` for `vehicle` under `options`, from the cache when possible.
     pub async fn optimize(
         &self,
-        track: Track,
+        track: impl Into<KnownTrack>,
         vehicle: Vehicle,
         options: Options,
         detail: Detail,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
+        let KnownTrack { track, hash } = track.into();
         // every cross-field check and the work bound, before the job is queued
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
-        // one hash of the points for the keys and the answer's `track_hash`
-        let hashed = HashedTrack::new(&problem.track);
+        // one hash of the points (none for a track from the store) for the keys and the
+        // answer's `track_hash`
+        let hashed = HashedTrack::known(&problem.track, hash);
         let key_of =
             |d: Detail| cache::optimize_key(&hashed, &problem.vehicle, &problem.options, d);
         let key = key_of(detail);
@@ -533,7 +564,7 @@ impl AppState {
     /// a job timeout (a client that stopped reading) and the start of a drain.
     pub async fn sweep<T, E>(
         &self,
-        track: Track,
+        track: impl Into<KnownTrack>,
         options: Options,
         vehicles: Vec<Vehicle>,
         detail: Detail,
@@ -552,8 +583,9 @@ impl AppState {
                 "a sweep needs at least one variant",
             )));
         };
+        let KnownTrack { track, hash } = track.into();
         let base = Problem::with_budget(track, first, options, &self.inner.budget)?;
-        let hashed = HashedTrack::new(&base.track);
+        let hashed = HashedTrack::known(&base.track, hash);
         let digest = hashed.hash();
         let first_key = cache::line_key(&hashed, &base.vehicle, &base.options);
         self.remember(digest, &base.track).await;
