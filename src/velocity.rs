@@ -19,7 +19,10 @@
 //! On a closed line both passes start at the bottleneck (the station with the smallest
 //! `v_lim`) at its limit speed and go once around the loop. Both passes only ever rise above
 //! that speed or are capped by limits that are at least as high, so the lap ends at the speed
-//! it started with: one lap from the bottleneck is already periodic.
+//! it started with: one lap from the bottleneck is already periodic. Each pass runs as two
+//! chains side by side, split at a slow station opposite the bottleneck, and corrected where
+//! the split guessed the speed there too high: the same numbers, at twice the chains
+//! (`closed_passes`).
 
 use crate::vehicle::{Traction, Vehicle};
 
@@ -55,10 +58,25 @@ pub fn available_long_accel_mps2(
     kappa_radpm: f64,
     vehicle: &Vehicle,
 ) -> f64 {
-    // the lateral load per v², |κ| / a_y,lim, first: it does not depend on the speed, so in
-    // a QSS pass its division is off the chain through the speeds
-    let r = v_mps * v_mps * (kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm));
-    match vehicle.params().traction {
+    available_at_load(
+        a_x_lim_mps2,
+        v_mps,
+        lateral_load(kappa_radpm, vehicle),
+        vehicle.params().traction,
+    )
+}
+
+/// The lateral load per v² at curvature `kappa_radpm`, `|κ| / a_y,lim(κ)` (1/m²·s²): it does
+/// not depend on the speed, so a QSS pass takes it once per station, off the chain through
+/// the speeds (and off the divider the chain's roots share).
+pub fn lateral_load(kappa_radpm: f64, vehicle: &Vehicle) -> f64 {
+    kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm)
+}
+
+/// [`available_long_accel_mps2`] at the [`lateral_load`] `load`.
+fn available_at_load(a_x_lim_mps2: f64, v_mps: f64, load: f64, traction: Traction) -> f64 {
+    let r = v_mps * v_mps * load;
+    match traction {
         Traction::Ellipse => a_x_lim_mps2 * (1.0 - r * r).max(0.0).sqrt(),
         Traction::Diamond => a_x_lim_mps2 * (1.0 - r).max(0.0),
     }
@@ -97,31 +115,8 @@ pub fn closed_profile(
     let bottleneck = (0..n)
         .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
         .unwrap_or(0);
-    let p = vehicle.params();
-
-    // the two passes from the bottleneck, as wrapping indices (no remainder per step):
-    // forward j → j + 1 over Δs_j, backward j → j − 1 over Δs_{j−1}
-    let next = |j: usize| if j + 1 == n { 0 } else { j + 1 };
-    let prev = |j: usize| if j == 0 { n - 1 } else { j - 1 };
-    let forward_steps = (0..n - 1).scan(bottleneck, |j, _| {
-        let from = *j;
-        *j = next(from);
-        Some((from, *j, ds[from]))
-    });
-    let backward_steps = (0..n - 1).scan(bottleneck, |j, _| {
-        let from = *j;
-        *j = prev(from);
-        Some((from, *j, ds[*j]))
-    });
-    let mut forward = v_lim.clone();
-    let mut backward = v_lim;
-    sweep_both(
-        [&mut forward, &mut backward],
-        kappa_radpm,
-        forward_steps.zip(backward_steps),
-        [p.accel_mps2, p.brake_mps2],
-        vehicle,
-    );
+    let split = split_station(&v_lim, bottleneck);
+    let [forward, backward] = closed_passes(&v_lim, kappa_radpm, &ds, bottleneck, split, vehicle);
 
     let vx: Vec<f64> = forward
         .iter()
@@ -195,12 +190,147 @@ pub fn open_profile(
     }
 }
 
-/// The two passes of the QSS recurrence, forward (`v[0]`, with `a_x_lim_mps2[0]`) and
-/// backward (`v[1]`, with `a_x_lim_mps2[1]`), over `steps`, pairs of (from, to, Δs) of each:
+/// Laps shorter than this run each pass as one chain.
+const SPLIT_MIN_STATIONS: usize = 64;
+
+/// Where a closed lap's passes split in two: the slowest station in the half of the lap
+/// opposite the bottleneck (a hairpin, where both passes usually arrive at the limit speed),
+/// or none on a short lap.
+fn split_station(v_lim: &[f64], bottleneck: usize) -> Option<usize> {
+    let n = v_lim.len();
+    if n < SPLIT_MIN_STATIONS {
+        return None;
+    }
+    (n / 4..n - n / 4)
+        .map(|d| (bottleneck + d) % n)
+        .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
+}
+
+/// One chain of a QSS pass: the speed it carries at station `from`, the steps it has left,
+/// and its direction (forward, with the acceleration limit, or backward, with braking).
+struct Chain {
+    v: f64,
+    from: usize,
+    left: usize,
+    forward: bool,
+}
+
+/// Both passes of a closed lap from the bottleneck `b`, each once around (the bottleneck is
+/// never rewritten), as `[forward, backward]`. With a `split` station `s`, each pass runs as
+/// two chains side by side, one from `b` up to `s` and one from `s` (at its speed limit) on
+/// to `b`: four chains of square roots hide each other's latency, where two did. The first
+/// chain then reaches `s` with the pass's true speed there; if that is below the limit (the
+/// second chain started too fast), the pass is stepped on from `s` until it meets the
+/// second chain's speeds exactly: from there on they are the same numbers. So the passes are
+/// bit for bit those of one chain each (tested).
+fn closed_passes(
+    v_lim: &[f64],
+    kappa_radpm: &[f64],
+    ds: &[f64],
+    b: usize,
+    split: Option<usize>,
+    vehicle: &Vehicle,
+) -> [Vec<f64>; 2] {
+    let n = v_lim.len();
+    let p = vehicle.params();
+    let next = |j: usize| if j + 1 == n { 0 } else { j + 1 };
+    let prev = |j: usize| if j == 0 { n - 1 } else { j - 1 };
+    let mut out = [v_lim.to_vec(), v_lim.to_vec()];
+    let load: Vec<f64> = kappa_radpm
+        .iter()
+        .map(|&k| lateral_load(k, vehicle))
+        .collect();
+    let traction = p.traction;
+    // one step of a chain: the station it wrote and the speed it wrote there
+    let step = |c: &mut Chain, out: &mut [Vec<f64>; 2]| {
+        let (to, d, a, lane) = if c.forward {
+            let to = next(c.from);
+            (to, ds[c.from], p.accel_mps2, 0)
+        } else {
+            let to = prev(c.from);
+            (to, ds[to], p.brake_mps2, 1)
+        };
+        let r = reachable_at_loads(c.v, [load[c.from], load[to]], d.max(0.0), a, traction);
+        let v = v_lim[to].min(r);
+        out[lane][to] = v;
+        c.v = v;
+        c.from = to;
+        c.left -= 1;
+    };
+    let s = split.filter(|&s| s != b && n > 2);
+    // forward: b → s (writes b+1 ..= s), s → b (writes s+1 ..= b−1); backward mirrored
+    let up = s.map_or(n - 1, |s| (s + n - b) % n);
+    let down = s.map_or(n - 1, |s| (b + n - s) % n);
+    let chain = |v: f64, from: usize, left: usize, forward: bool| Chain {
+        v,
+        from,
+        left,
+        forward,
+    };
+    let mut chains = [
+        chain(v_lim[b], b, up, true),
+        chain(v_lim[b], b, down, false),
+        chain(
+            s.map_or(0.0, |s| v_lim[s]),
+            s.unwrap_or(b),
+            n - 1 - up,
+            true,
+        ),
+        chain(
+            s.map_or(0.0, |s| v_lim[s]),
+            s.unwrap_or(b),
+            n - 1 - down,
+            false,
+        ),
+    ];
+    // the four side by side while all have steps left, without a test per chain
+    let common = chains.iter().map(|c| c.left).min().unwrap_or(0);
+    {
+        let [f1, b1, f2, b2] = &mut chains;
+        for _ in 0..common {
+            step(f1, &mut out);
+            step(b1, &mut out);
+            step(f2, &mut out);
+            step(b2, &mut out);
+        }
+    }
+    while chains.iter().any(|c| c.left > 0) {
+        for c in &mut chains {
+            if c.left > 0 {
+                step(c, &mut out);
+            }
+        }
+    }
+    if let Some(s) = s {
+        // each pass's second chain, corrected from its true speed at `s` where it differs
+        for (lane, forward) in [(0, true), (1, false)] {
+            let mut c = chain(out[lane][s], s, usize::MAX, forward);
+            if c.v == v_lim[s] {
+                continue;
+            }
+            loop {
+                let to = if forward { next(c.from) } else { prev(c.from) };
+                if to == b {
+                    break;
+                }
+                let before = out[lane][to];
+                step(&mut c, &mut out);
+                if c.v == before {
+                    break;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The two passes of the QSS recurrence on an open segment (a closed lap's are
+/// [`closed_passes`]), forward (`v[0]`, with `a_x_lim_mps2[0]`) and backward (`v[1]`, with
+/// `a_x_lim_mps2[1]`), over `steps`, pairs of (from, to, Δs) of each:
 /// `v[to] = min(v[to], reachable_mps(...))`, where `v` holds the speed limits on entry (and
-/// the start speed at the first `from`). Each pass is a chain of square roots and divisions
-/// through the speed it carries; run side by side, one pass's latency hides the other's
-/// (each computes what it computes alone).
+/// the start speed at the first `from`). Each pass is a chain of square roots through the
+/// speed it carries; run side by side, one pass's latency hides the other's (each computes
+/// what it computes alone).
 fn sweep_both(
     v: [&mut [f64]; 2],
     kappa_radpm: &[f64],
@@ -209,15 +339,13 @@ fn sweep_both(
     vehicle: &Vehicle,
 ) {
     let [fwd, bwd] = v;
+    let load: Vec<f64> = kappa_radpm
+        .iter()
+        .map(|&k| lateral_load(k, vehicle))
+        .collect();
+    let traction = vehicle.params().traction;
     let reach = |v: &[f64], (from, to, ds): (usize, usize, f64), a: f64| {
-        reachable_mps(
-            v[from],
-            kappa_radpm[from],
-            kappa_radpm[to],
-            ds.max(0.0),
-            a,
-            vehicle,
-        )
+        reachable_at_loads(v[from], [load[from], load[to]], ds.max(0.0), a, traction)
     };
     for (f, b) in steps {
         let (rf, rb) = (
@@ -244,10 +372,27 @@ pub fn reachable_mps(
     a_x_lim_mps2: f64,
     vehicle: &Vehicle,
 ) -> f64 {
-    let c = v_from * v_from + ds * available_long_accel_mps2(a_x_lim_mps2, v_from, k_from, vehicle);
+    reachable_at_loads(
+        v_from,
+        [lateral_load(k_from, vehicle), lateral_load(k_to, vehicle)],
+        ds,
+        a_x_lim_mps2,
+        vehicle.params().traction,
+    )
+}
+
+/// [`reachable_mps`] between stations of [`lateral_load`]s `[from, to]`.
+fn reachable_at_loads(
+    v_from: f64,
+    loads: [f64; 2],
+    ds: f64,
+    a_x_lim_mps2: f64,
+    traction: Traction,
+) -> f64 {
+    let c = v_from * v_from + ds * available_at_load(a_x_lim_mps2, v_from, loads[0], traction);
     let d = ds * a_x_lim_mps2;
-    // the lateral load at `to` is w k: k = |κ_to| / a_y,lim(κ_to)
-    let k = k_to.abs() / vehicle.lat_limit_mps2(k_to);
+    // the lateral load at `to` is w k
+    let k = loads[1];
     let w = if k == 0.0 {
         c + d
     } else if c * k >= 1.0 {
@@ -255,7 +400,7 @@ pub fn reachable_mps(
         // (a_avail = 0 there) and its speed limit caps the result
         c
     } else {
-        match vehicle.params().traction {
+        match traction {
             // w − c = d sqrt(1 − k²w²), w ≥ c: the larger root of
             // (1 + d²k²) w² − 2cw + c² − d² = 0
             // (the divisor's inverse does not depend on the speed: off the chain)
@@ -422,6 +567,56 @@ mod tests {
             5.0,
             1e-12
         ));
+    }
+
+    /// The passes split at any station are bit for bit the passes of one chain each: where
+    /// the second chain starts at its limit speed and where it starts too fast (mid-straight,
+    /// mid-corner), on a stadium and on a line of uneven curvature and spacing.
+    #[test]
+    fn split_passes_are_the_single_chain_passes_bit_for_bit() {
+        let (s1, k1, l1) = stadium(300.0, 40.0, 3.0);
+        // uneven: curvature of both signs and a varying station spacing
+        let n = 500;
+        let mut s2 = vec![0.0];
+        for j in 1..n {
+            s2.push(s2[j - 1] + 2.0 + (j as f64 * 0.37).sin());
+        }
+        let l2 = s2[n - 1] + 2.5;
+        let k2: Vec<f64> = (0..n)
+            .map(|j| 0.02 * (j as f64 * 0.05).sin() * (j as f64 * 0.013).cos().powi(3))
+            .collect();
+        for (s, k, length) in [(s1, k1, l1), (s2, k2, l2)] {
+            for car in [Vehicle::default(), vehicle(|p| p.brake_mps2 = 4.0)] {
+                let n = s.len();
+                let ds: Vec<f64> = (0..n)
+                    .map(|j| {
+                        if j + 1 < n {
+                            s[j + 1] - s[j]
+                        } else {
+                            length - s[j]
+                        }
+                    })
+                    .collect();
+                let v_lim: Vec<f64> = k.iter().map(|&k| speed_limit_mps(k, &car)).collect();
+                let b = (0..n)
+                    .min_by(|&a, &c| v_lim[a].total_cmp(&v_lim[c]))
+                    .unwrap();
+                let one = closed_passes(&v_lim, &k, &ds, b, None, &car);
+                let mut fixed_up = 0;
+                for split in (0..n).step_by(7) {
+                    let two = closed_passes(&v_lim, &k, &ds, b, Some(split), &car);
+                    for lane in 0..2 {
+                        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(bits(&two[lane]), bits(&one[lane]), "split {split}");
+                    }
+                    fixed_up += usize::from(one[0][split] < v_lim[split]);
+                }
+                assert!(
+                    fixed_up > 0,
+                    "some splits start their second chain too fast"
+                );
+            }
+        }
     }
 
     #[test]
