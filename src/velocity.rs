@@ -99,22 +99,12 @@ pub fn closed_profile(
     if n == 0 {
         return Profile::default();
     }
-    let ds: Vec<f64> = (0..n)
-        .map(|j| {
-            if j + 1 < n {
-                s_m[j + 1] - s_m[j]
-            } else {
-                length_m - s_m[j]
-            }
-        })
-        .collect();
+    let ds = closed_ds(s_m, length_m);
     let v_lim: Vec<f64> = kappa_radpm
         .iter()
         .map(|&k| speed_limit_mps(k, vehicle))
         .collect();
-    let bottleneck = (0..n)
-        .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
-        .unwrap_or(0);
+    let bottleneck = slowest(&v_lim);
     let split = split_station(&v_lim, bottleneck);
     let [forward, backward] = closed_passes(&v_lim, kappa_radpm, &ds, bottleneck, split, vehicle);
 
@@ -188,6 +178,27 @@ pub fn open_profile(
         ax_mps2: ax,
         lap_time_s: time_s,
     }
+}
+
+/// The segment lengths of a closed line: `Δs_j = s_{j+1} − s_j`, the last back to the start.
+fn closed_ds(s_m: &[f64], length_m: f64) -> Vec<f64> {
+    let n = s_m.len();
+    (0..n)
+        .map(|j| {
+            if j + 1 < n {
+                s_m[j + 1] - s_m[j]
+            } else {
+                length_m - s_m[j]
+            }
+        })
+        .collect()
+}
+
+/// The bottleneck: the (first) station of the smallest speed limit.
+fn slowest(v_lim: &[f64]) -> usize {
+    (0..v_lim.len())
+        .min_by(|&a, &b| v_lim[a].total_cmp(&v_lim[b]))
+        .unwrap_or(0)
 }
 
 /// Laps shorter than this run each pass as one chain.
@@ -588,19 +599,9 @@ mod tests {
         for (s, k, length) in [(s1, k1, l1), (s2, k2, l2)] {
             for car in [Vehicle::default(), vehicle(|p| p.brake_mps2 = 4.0)] {
                 let n = s.len();
-                let ds: Vec<f64> = (0..n)
-                    .map(|j| {
-                        if j + 1 < n {
-                            s[j + 1] - s[j]
-                        } else {
-                            length - s[j]
-                        }
-                    })
-                    .collect();
+                let ds = closed_ds(&s, length);
                 let v_lim: Vec<f64> = k.iter().map(|&k| speed_limit_mps(k, &car)).collect();
-                let b = (0..n)
-                    .min_by(|&a, &c| v_lim[a].total_cmp(&v_lim[c]))
-                    .unwrap();
+                let b = slowest(&v_lim);
                 let one = closed_passes(&v_lim, &k, &ds, b, None, &car);
                 let mut fixed_up = 0;
                 for split in (0..n).step_by(7) {
