@@ -108,7 +108,7 @@ impl<T, F> SweepEncoder<T> for F where
 }
 
 /// A checked track and, when the track store gave it, the digest it is held under (its
-/// `track_hash`): a request by hash does not hash the points again (~20 µs of a Monza
+/// `track_hash`): a request by hash does not hash the points again (20–30 µs of a Monza
 /// speed-stage-only request).
 #[derive(Debug, Clone)]
 pub struct KnownTrack {
