@@ -388,6 +388,22 @@ impl<V, E> Inner<V, E> {
         }
     }
 
+    /// Store `value` of `weight` bytes under `key` (no slot there), used now.
+    fn store(&mut self, key: Digest, value: Arc<V>, weight: usize) {
+        self.clock += 1;
+        let last_used = self.clock;
+        self.bytes += weight;
+        self.by_use.insert(last_used, key);
+        self.slots.insert(
+            key,
+            Slot::Ready {
+                value,
+                weight,
+                last_used,
+            },
+        );
+    }
+
     /// Remove the slot for `key`, keeping the byte count and the use order.
     fn remove(&mut self, key: &Digest) -> Option<Slot<V, E>> {
         let slot = self.slots.remove(key)?;
@@ -546,25 +562,12 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
         }
         // the least recently used first
         while inner.bytes + weight > self.capacity_bytes {
-            let Some((_, victim)) = inner.by_use.pop_first() else {
+            let Some((_, &victim)) = inner.by_use.first_key_value() else {
                 break;
             };
-            if let Some(Slot::Ready { weight, .. }) = inner.slots.remove(&victim) {
-                inner.bytes -= weight;
-            }
+            inner.remove(&victim);
         }
-        inner.clock += 1;
-        let last_used = inner.clock;
-        inner.bytes += weight;
-        inner.by_use.insert(last_used, key);
-        inner.slots.insert(
-            key,
-            Slot::Ready {
-                value: Arc::clone(value),
-                weight,
-                last_used,
-            },
-        );
+        inner.store(key, Arc::clone(value), weight);
     }
 }
 

@@ -515,13 +515,6 @@ impl Detail {
         spline: false,
     };
 
-    /// Whether a solution with these members has every member of `other` (so answers its
-    /// parts too).
-    pub fn covers(&self, other: &Detail) -> bool {
-        let (a, b) = (self.members(), other.members());
-        a.iter().zip(&b).all(|(&mine, &theirs)| mine || !theirs)
-    }
-
     /// The members, in the field order.
     pub fn members(&self) -> [bool; 4] {
         let Detail {

@@ -73,6 +73,14 @@ pub fn lateral_load(kappa_radpm: f64, vehicle: &Vehicle) -> f64 {
     kappa_radpm.abs() / vehicle.lat_limit_mps2(kappa_radpm)
 }
 
+/// The [`lateral_load`] of every station.
+fn lateral_loads(kappa_radpm: &[f64], vehicle: &Vehicle) -> Vec<f64> {
+    kappa_radpm
+        .iter()
+        .map(|&k| lateral_load(k, vehicle))
+        .collect()
+}
+
 /// [`available_long_accel_mps2`] at the [`lateral_load`] `load`.
 fn available_at_load(a_x_lim_mps2: f64, v_mps: f64, load: f64, traction: Traction) -> f64 {
     let r = v_mps * v_mps * load;
@@ -247,12 +255,9 @@ fn closed_passes(
     let next = |j: usize| if j + 1 == n { 0 } else { j + 1 };
     let prev = |j: usize| if j == 0 { n - 1 } else { j - 1 };
     let mut out = [v_lim.to_vec(), v_lim.to_vec()];
-    let load: Vec<f64> = kappa_radpm
-        .iter()
-        .map(|&k| lateral_load(k, vehicle))
-        .collect();
+    let load = lateral_loads(kappa_radpm, vehicle);
     let traction = p.traction;
-    // one step of a chain: the station it wrote and the speed it wrote there
+    // one step of a chain: the next station's speed, written to its pass and carried on
     let step = |c: &mut Chain, out: &mut [Vec<f64>; 2]| {
         let (to, d, a, lane) = if c.forward {
             let to = next(c.from);
@@ -350,10 +355,7 @@ fn sweep_both(
     vehicle: &Vehicle,
 ) {
     let [fwd, bwd] = v;
-    let load: Vec<f64> = kappa_radpm
-        .iter()
-        .map(|&k| lateral_load(k, vehicle))
-        .collect();
+    let load = lateral_loads(kappa_radpm, vehicle);
     let traction = vehicle.params().traction;
     let reach = |v: &[f64], (from, to, ds): (usize, usize, f64), a: f64| {
         reachable_at_loads(v[from], [load[from], load[to]], ds.max(0.0), a, traction)

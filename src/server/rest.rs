@@ -35,8 +35,7 @@ use super::workbench;
 use super::{telemetry, ServeError};
 use crate::cache::{self, Lookup};
 use crate::error::Error;
-use crate::pipeline::Detail;
-use crate::pipeline::Problem;
+use crate::pipeline::{Detail, Problem};
 use crate::render;
 use crate::schema::decode_with;
 use crate::solution::Solution;
@@ -279,11 +278,17 @@ async fn answer_optimize(
 ) -> Result<Response, ServiceError> {
     let (track, vehicle, options, include) = input;
     // a picture is drawn from the problem too; a document or a CSV needs no copy of it
-    let problem = matches!(format, Format::Svg(_)).then(|| Problem {
-        track: track.track().clone(),
-        vehicle: vehicle.clone(),
-        options: options.clone(),
-    });
+    let picture = match format {
+        Format::Svg(view) => Some((
+            view,
+            Problem {
+                track: track.track().clone(),
+                vehicle: vehicle.clone(),
+                options: options.clone(),
+            },
+        )),
+        Format::Json | Format::Csv => None,
+    };
     // a document fills only the members its parts need; a CSV or a picture draws the paths
     let detail = match format {
         Format::Json => include.detail(),
@@ -294,8 +299,10 @@ async fn answer_optimize(
         tracing::error!("an optimize cache key held an evaluate result");
         return Err(ServiceError::Internal);
     };
-    let view = match format {
-        Format::Json => {
+    let (view, problem) = match (format, picture) {
+        (_, Some(picture)) => picture,
+        (Format::Csv, None) => return csv_response(&solution.path, lookup, computed.track_hash()),
+        (_, None) => {
             if let Some(request) = request {
                 state.remember_answer(request, &computed, &include).await;
             }
@@ -305,12 +312,6 @@ async fn answer_optimize(
                 computed.track_hash(),
             ));
         }
-        Format::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
-        Format::Svg(view) => view,
-    };
-    let Some(problem) = problem else {
-        tracing::error!("a picture was asked for without its problem");
-        return Err(ServiceError::Internal);
     };
     let solution = solution.clone();
     let svg = state

@@ -107,6 +107,11 @@ impl<T, F> SweepEncoder<T> for F where
 {
 }
 
+/// Count a lookup of the result cache (`raceline_cache_lookups_total`).
+fn count_lookup(lookup: Lookup) {
+    metrics::counter!("raceline_cache_lookups_total", "result" => lookup.as_str()).increment(1);
+}
+
 /// A checked track and, when the track store gave it, the digest it is held under (its
 /// `track_hash`): a request by hash does not hash the points again (20–30 µs of a Monza
 /// speed-stage-only request).
@@ -366,8 +371,7 @@ impl AppState {
         let computed = self.inner.cache.get(&answer.key)?;
         let track = Digest::from_hex(computed.track_hash())?;
         self.inner.tracks.get(&track)?;
-        metrics::counter!("raceline_cache_lookups_total", "result" => Lookup::Hit.as_str())
-            .increment(1);
+        count_lookup(Lookup::Hit);
         self.inner.answered.fetch_add(1, Ordering::SeqCst);
         Some((computed, answer.include.clone()))
     }
@@ -470,8 +474,7 @@ impl AppState {
         // a result with every member (the default document's) answers these parts too
         if detail != Detail::ALL && !self.is_draining() {
             if let Some(held) = self.inner.cache.get(&key_of(Detail::ALL)) {
-                metrics::counter!("raceline_cache_lookups_total", "result" => Lookup::Hit.as_str())
-                    .increment(1);
+                count_lookup(Lookup::Hit);
                 return Ok((held, Lookup::Hit));
             }
         }
@@ -857,7 +860,7 @@ impl AppState {
             return Err(ServiceError::ShuttingDown);
         }
         let (result, lookup) = self.inner.cache.get_or_compute(key, compute).await;
-        metrics::counter!("raceline_cache_lookups_total", "result" => lookup.as_str()).increment(1);
+        count_lookup(lookup);
         result.map(|c| (c, lookup))
     }
 
