@@ -204,3 +204,37 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("vary.accel_mps2"));
 }
+
+/// The README's sample of `raceline optimize ../shared/tracks/Monza.csv` is what the command
+/// prints (timings aside): a change to the results has to update it (it had fallen two
+/// algorithm versions behind before this test).
+#[test]
+fn the_readmes_monza_table_is_what_optimize_prints() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md"))
+        .expect("README.md");
+    let start = readme
+        .find("metric                       optimized")
+        .expect("the README shows optimize's table");
+    let end = start + readme[start..].find("```").expect("the table's block ends");
+    let shown: Vec<&str> = readme[start..end].lines().collect();
+    let stdout = run_ok(&["optimize".as_ref(), dir.join("Monza.csv").as_os_str()]);
+    let text = String::from_utf8(stdout).unwrap();
+    let printed: Vec<&str> = text.lines().filter(|l| !l.starts_with("timings")).collect();
+    assert_eq!(
+        shown.iter().map(|l| l.trim_end()).collect::<Vec<_>>(),
+        printed
+            .iter()
+            .map(|l| l.trim_end())
+            .take(shown.len())
+            .collect::<Vec<_>>(),
+        "the README's Monza table (update it from `raceline optimize ../shared/tracks/Monza.csv`)"
+    );
+    assert_eq!(
+        shown.len(),
+        printed.len(),
+        "the README shows every line but the timings"
+    );
+}
