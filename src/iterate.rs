@@ -70,8 +70,16 @@ const DAMPING_NORMAL: f64 = 1e-7;
 const DAMPING_FREE_XY: f64 = 1e-4;
 
 /// The lap-time iterations stop when an accepted step lowers the lap time by less than this
-/// fraction (FORMULATION.md §9).
+/// fraction (FORMULATION.md §9), if the step was conclusive ([`LT_CONCLUSIVE_RATIO`]).
 const LT_TOLERANCE: f64 = 1e-5;
+/// A lap-time step is conclusive (its small decrease ends the iterations) when it was the
+/// iteration's first try, taken at full length, and lowered the lap time by at least this
+/// fraction of the model's prediction. Before, any small decrease ended them, also one
+/// from a step shortened by a stiffer metric after a rejected try: measured on 6 cyclic
+/// rotations of the points of each of Suzuka, Monza, Spielberg, São Paulo and Budapest,
+/// the mean laps fell by 0.02-0.10 s and their spread from 0.09-0.45 to 0.05-0.15 s, for
+/// 29% more QPs.
+const LT_CONCLUSIVE_RATIO: f64 = 0.25;
 /// The lap-time step's metric is `λ P_κ` (P_κ the curvature Gauss–Newton matrix scaled to a
 /// unit mean diagonal, the gradient scaled to a unit largest entry): λ starts here and adapts
 /// by the ratio of the actual to the predicted decrease, within these bounds.
@@ -255,10 +263,15 @@ impl Stopping {
     }
 
     /// Record an iteration's acceptance: its relative decrease, or `None` when no step
-    /// length was admissible.
-    fn settle(&mut self, accepted: Option<f64>) {
+    /// length was admissible. A decrease below the tolerance settles the objective only
+    /// from a `conclusive` step: every curvature step is; a lap-time step is when its model
+    /// predicted it (the first try, at full length, with at least a quarter of the
+    /// predicted decrease), not when it is short because the metric was just stiffened.
+    fn settle(&mut self, accepted: Option<f64>, conclusive: bool) {
         match accepted {
-            Some(rel) if rel.abs() < self.tolerance => self.settled = Some(Settled::Converged),
+            Some(rel) if conclusive && rel.abs() < self.tolerance => {
+                self.settled = Some(Settled::Converged)
+            }
             Some(_) => {}
             None => self.settled = Some(Settled::NoDescent),
         }
@@ -753,7 +766,9 @@ impl Setup<'_> {
     /// the lap time, accepts on the true QSS lap time (adapting λ and the box by the ratio
     /// of actual to predicted decrease, up to [`LT_TRIES`] steps), and checks the line
     /// densely, cutting where it leaves the limits. Ends by the same [`Stopping`] rule as
-    /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`].
+    /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`], where
+    /// only a conclusive step's small decrease settles the lap time
+    /// ([`conclusive_lap_time_step`]).
     fn lap_time_loop(&self, st: &mut State, mut check: Check, clock: &Clock) -> Result<LapTimeRun> {
         let mut stop = Stopping::new(self.opts.lap_time_iterations, LT_TOLERANCE);
         let mut g = self.lap_gradient(&st.ctrl);
@@ -765,7 +780,8 @@ impl Setup<'_> {
             iterations += 1;
             let repairing = check.repairing();
             let mut accepted = None;
-            'tries: for _ in 0..LT_TRIES {
+            let mut conclusive = false;
+            'tries: for first_try in (0..LT_TRIES).map(|k| k == 0) {
                 let (step, linear, quad) =
                     self.lap_time_step(st, &g, lambda, box_m, iterations, clock)?;
                 for alpha in LT_STEP_LENGTHS {
@@ -787,6 +803,7 @@ impl Setup<'_> {
                         box_m = (2.0 * box_m).min(LT_BOX_MAX_M);
                     }
                     accepted = Some((t - t_new) / t);
+                    conclusive = conclusive_lap_time_step(first_try, alpha, ratio);
                     st.cost = self.cost(&ctrl);
                     st.history.push(st.cost);
                     st.z = trial;
@@ -799,7 +816,7 @@ impl Setup<'_> {
                 box_m = (0.5 * box_m).max(LT_BOX_MIN_M);
                 clock.remaining_s()?;
             }
-            stop.settle(accepted);
+            stop.settle(accepted, conclusive);
             clock.remaining_s()?;
             let (next, min_clearance, custom_violation) = self.check_line(st, clock)?;
             check = next;
@@ -817,6 +834,13 @@ impl Setup<'_> {
             }
         }
     }
+}
+
+/// Whether an accepted lap-time step may end the iterations with a small decrease: the
+/// iteration's first try, at full length `alpha`, lowering the lap time by at least
+/// [`LT_CONCLUSIVE_RATIO`] of the model's prediction (`ratio`, actual over predicted).
+fn conclusive_lap_time_step(first_try: bool, alpha: f64, ratio: f64) -> bool {
+    first_try && alpha == 1.0 && ratio >= LT_CONCLUSIVE_RATIO
 }
 
 /// How the lap-time iterations ended.
@@ -864,7 +888,7 @@ fn curvature_loop(setup: &Setup<'_>, rows: Vec<LimitRow>, clock: &Clock) -> Resu
     loop {
         iterations += 1;
         let step = setup.screened_step(&mut st, iterations, clock)?;
-        stop.settle(setup.accept(&mut st, &step, repairing));
+        stop.settle(setup.accept(&mut st, &step, repairing), true);
         clock.remaining_s()?;
         let (check, min_clearance, max_custom) = setup.check_line(&mut st, clock)?;
         repairing = check.repairing();
@@ -1181,12 +1205,44 @@ mod tests {
     fn run(cap: usize, iterations: &[(Option<f64>, Check)]) -> Option<(usize, SolverStatus)> {
         let mut stop = Stopping::new(cap, 1e-4);
         for (k, (accepted, check)) in iterations.iter().enumerate() {
-            stop.settle(*accepted);
+            stop.settle(*accepted, true);
             if let Some(status) = stop.after(k + 1, check) {
                 return Some((k + 1, status));
             }
         }
         None
+    }
+
+    #[test]
+    fn a_small_decrease_from_an_inconclusive_step_does_not_settle_the_objective() {
+        let mut stop = Stopping::new(30, 1e-5);
+        stop.settle(Some(0.01), true);
+        stop.settle(Some(5e-6), false);
+        assert_eq!(
+            stop.after(2, &clean()),
+            None,
+            "a shortened step settles nothing"
+        );
+        stop.settle(Some(5e-6), true);
+        assert_eq!(stop.after(3, &clean()), Some(SolverStatus::Converged));
+    }
+
+    #[test]
+    fn only_a_first_full_and_well_predicted_lap_time_step_is_conclusive() {
+        assert!(conclusive_lap_time_step(true, 1.0, 0.9));
+        assert!(conclusive_lap_time_step(true, 1.0, LT_CONCLUSIVE_RATIO));
+        assert!(
+            !conclusive_lap_time_step(false, 1.0, 0.9),
+            "after a rejected try"
+        );
+        assert!(
+            !conclusive_lap_time_step(true, 0.5, 0.9),
+            "a shortened step"
+        );
+        assert!(
+            !conclusive_lap_time_step(true, 1.0, 0.1),
+            "a poorly predicted step"
+        );
     }
 
     #[test]
