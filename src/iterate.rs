@@ -78,7 +78,8 @@ const LT_TOLERANCE: f64 = 1e-5;
 /// from a step shortened by a stiffer metric after a rejected try: measured on 6 cyclic
 /// rotations of the points of each of Suzuka, Monza, Spielberg, São Paulo and Budapest,
 /// the mean laps fell by 0.02-0.10 s and their spread from 0.09-0.45 to 0.05-0.15 s, for
-/// 29% more QPs.
+/// 29% more QPs. Most runs on the 20 circuits now end at `options.lap_time_iterations`
+/// (`max_iterations`): their laps were still falling where the old rule stopped.
 const LT_CONCLUSIVE_RATIO: f64 = 0.25;
 /// The lap-time step's metric is `λ P_κ` (P_κ the curvature Gauss–Newton matrix scaled to a
 /// unit mean diagonal, the gradient scaled to a unit largest entry): λ starts here and adapts
