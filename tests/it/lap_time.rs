@@ -251,3 +251,29 @@ fn on_real_circuits_the_lap_time_line_beats_the_curvature_line() {
         );
     }
 }
+
+/// The lap-time line hardly depends on where the track's points start: six cyclic
+/// rotations of São Paulo (the same circuit, other rounding) end within 0.25 s of each
+/// other (measured 0.115 s). When a small decrease from any step, also one shortened after
+/// a rejected try, ended the iterations, they spread over 0.451 s: this fails then.
+#[test]
+fn rotating_the_points_moves_the_lap_time_line_little() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let track = super::fixtures::load(&dir.join("SaoPaulo.csv"));
+    let pts = track.points();
+    let laps: Vec<f64> = (0..6)
+        .map(|r| {
+            let shift = (r * 37) % pts.len();
+            let rotated = Track::new([&pts[shift..], &pts[..shift]].concat()).unwrap();
+            let options = lap_time_options(|_| {});
+            solve(&rotated, &Vehicle::default(), options)
+                .metrics
+                .lap_time_s
+        })
+        .collect();
+    let spread = laps.iter().cloned().fold(f64::MIN, f64::max)
+        - laps.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread < 0.25, "laps {laps:?}: spread {spread:.3} s");
+}
