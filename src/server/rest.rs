@@ -277,32 +277,39 @@ async fn answer_optimize(
     request: Option<cache::Digest>,
 ) -> Result<Response, ServiceError> {
     let (track, vehicle, options, include) = input;
-    // a picture is drawn from the problem too; a document or a CSV needs no copy of it
-    let picture = match format {
-        Format::Svg(view) => Some((
+    /// What the answer is made of: a picture is drawn from the problem too, a document or
+    /// a CSV needs no copy of it.
+    enum Answer {
+        Document,
+        Csv,
+        Picture(View, Box<Problem>),
+    }
+    let answer = match format {
+        Format::Json => Answer::Document,
+        Format::Csv => Answer::Csv,
+        Format::Svg(view) => Answer::Picture(
             view,
-            Problem {
+            Box::new(Problem {
                 track: track.track().clone(),
                 vehicle: vehicle.clone(),
                 options: options.clone(),
-            },
-        )),
-        Format::Json | Format::Csv => None,
+            }),
+        ),
     };
     // a document fills only the members its parts need; a CSV or a picture draws the paths
-    let detail = match format {
-        Format::Json => include.detail(),
-        Format::Csv | Format::Svg(_) => Detail::ALL,
+    let detail = match answer {
+        Answer::Document => include.detail(),
+        Answer::Csv | Answer::Picture(..) => Detail::ALL,
     };
     let (computed, lookup) = state.optimize(track, vehicle, options, detail).await?;
     let Output::Optimize(solution) = computed.output() else {
         tracing::error!("an optimize cache key held an evaluate result");
         return Err(ServiceError::Internal);
     };
-    let (view, problem) = match (format, picture) {
-        (_, Some(picture)) => picture,
-        (Format::Csv, None) => return csv_response(&solution.path, lookup, computed.track_hash()),
-        (_, None) => {
+    let (view, problem) = match answer {
+        Answer::Picture(view, problem) => (view, problem),
+        Answer::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
+        Answer::Document => {
             if let Some(request) = request {
                 state.remember_answer(request, &computed, &include).await;
             }
