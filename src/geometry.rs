@@ -209,17 +209,24 @@ impl Polyline {
         };
         for k in self.window(hint, window) {
             let (a, b) = self.seg(k);
+            let (fa, fb) = (sub(origin, a), sub(origin, b));
+            // a segment wholly on one side of the ray's line, farther than `dist` (with a
+            // margin far above rounding), has a capsule the line never enters, so neither
+            // the ray nor its origin: nothing to consider (most of a window's segments run
+            // beside the ray, not across it)
+            let (ca, cb) = (cross(dir, fa), cross(dir, fb));
+            if ca * cb > 0.0 && ca.abs().min(cb.abs()) > dist + RAY_MARGIN_M {
+                continue;
+            }
             let sg = &self.segs[k];
             let (len, inv_len) = (sg[5], sg[6]);
             let e = [sg[2] * inv_len, sg[3] * inv_len];
             let nrm = [-e[1], e[0]];
             // inside the capsule already?
-            let fa = sub(origin, a);
             let along = dot(fa, e);
             let h0 = dot(fa, nrm);
             let inside_slab = (0.0..=len).contains(&along) && h0.abs() < dist;
-            let inside_caps =
-                dot(fa, fa) < dist * dist || dot(sub(origin, b), sub(origin, b)) < dist * dist;
+            let inside_caps = dot(fa, fa) < dist * dist || dot(fb, fb) < dist * dist;
             if inside_slab || inside_caps {
                 return RayHit::StartsInside;
             }
@@ -386,6 +393,11 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
     }
     longest
 }
+
+/// How much farther than the capsule radius from a ray's line a segment must lie for
+/// [`Polyline::ray_within`] to pass over it without solving for the entry, m: far above the
+/// rounding of the distances (1e-9 m at UTM-sized coordinates), far below any clearance.
+const RAY_MARGIN_M: f64 = 1e-6;
 
 /// Half-width of the local search window, m of centre line on a full-size track (times the
 /// track's length scale).
@@ -587,5 +599,80 @@ mod tests {
             p.ray_within([5.0, 0.5], [0.0, 1.0], 1.0, 0, 1),
             RayHit::StartsInside
         ));
+    }
+
+    /// The distance from `q` to the nearest segment of open polyline `pts`.
+    fn distance_to(pts: &[V2], q: V2) -> f64 {
+        pts.windows(2)
+            .map(|w| {
+                let (a, d) = (w[0], sub(w[1], w[0]));
+                let t = (dot(sub(q, a), d) / dot(d, d)).clamp(0.0, 1.0);
+                let e = sub(q, [a[0] + t * d[0], a[1] + t * d[1]]);
+                dot(e, e).sqrt()
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Random rays at a zig-zag edge, against a reference that marches along the ray in 1 cm
+    /// steps and bisects the first step that comes within the radius: the entry is the first
+    /// one into any capsule, including those of the segments the search passes over as lying
+    /// beside the ray (too lax a test there fails this: checked with `dist − 0.3`).
+    #[test]
+    fn a_ray_enters_the_nearest_capsule_of_a_zig_zag_edge_as_marching_finds() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = |lo: f64, hi: f64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            lo + (hi - lo) * (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let r = 1.0;
+        let (mut hits, mut inside) = (0, 0);
+        for _ in 0..300 {
+            let pts: Vec<V2> = (0..13)
+                .map(|i| [5.0 * i as f64, uniform(-3.0, 3.0)])
+                .collect();
+            let edge = Polyline::with_closed(pts.clone(), false);
+            let origin = [uniform(5.0, 55.0), uniform(-1.0, 12.0)];
+            let angle = uniform(-std::f64::consts::PI, 0.3);
+            let dir = [angle.cos(), angle.sin()];
+            let at = |t: f64| [origin[0] + t * dir[0], origin[1] + t * dir[1]];
+            let got = edge.ray_within(origin, dir, r, 6, 6);
+            if distance_to(&pts, origin) < r {
+                assert!(matches!(got, RayHit::StartsInside), "{origin:?}: {got:?}");
+                inside += 1;
+                continue;
+            }
+            let first = (1..=8000)
+                .map(|k| 0.01 * k as f64)
+                .find(|&t| distance_to(&pts, at(t)) <= r);
+            match (first, got) {
+                (Some(t1), RayHit::At { t, edge: e }) => {
+                    let (mut lo, mut hi) = (t1 - 0.01, t1);
+                    for _ in 0..60 {
+                        let mid = 0.5 * (lo + hi);
+                        if distance_to(&pts, at(mid)) <= r {
+                            hi = mid;
+                        } else {
+                            lo = mid;
+                        }
+                    }
+                    assert!(
+                        (t - hi).abs() < 1e-6,
+                        "{origin:?} {dir:?}: {t} against {hi}"
+                    );
+                    let q = at(t);
+                    assert!((dot(sub(q, e), sub(q, e)).sqrt() - r).abs() < 1e-9);
+                    hits += 1;
+                }
+                // a graze between two marching steps is the one thing marching can miss
+                (None, RayHit::At { t, .. }) => {
+                    assert!(distance_to(&pts, at(t)) > r - 1e-3, "{origin:?} {dir:?}")
+                }
+                (None, RayHit::Miss) => {}
+                (first, got) => panic!("{origin:?} {dir:?}: {first:?} against {got:?}"),
+            }
+        }
+        assert!(hits > 150 && inside > 10, "{hits} hits, {inside} inside");
     }
 }
