@@ -24,7 +24,7 @@ use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::laptime::{self, Ends};
-use crate::limits::{dense_check, dense_check_spans, station_rows, Hints};
+use crate::limits::{dense_check, dense_check_spans, station_rows, Hints, NearEdges};
 use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
 use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpMethod, QpOutcome, QpStatus};
@@ -120,6 +120,8 @@ pub(crate) struct OptimizedLine {
     pub report: SolverReport,
     /// Smallest clearance on the final dense check, m.
     pub min_clearance_m: f64,
+    /// Where the final dense check (of the whole line) found it may come near an edge.
+    pub near_edges: NearEdges,
     /// Largest excursion beyond the custom limits, m (when there are any).
     pub max_custom_limit_violation_m: Option<f64>,
     /// ms from the start of the job to the end of the setup: the fit, the stations, the limit
@@ -186,6 +188,8 @@ struct State {
     qp_fallbacks: usize,
     qp_ms: Vec<f64>,
     last_rows: usize,
+    /// Where the last dense check found the line may come near an edge.
+    near: NearEdges,
 }
 
 impl State {
@@ -205,6 +209,7 @@ impl State {
             qp_fallbacks: 0,
             qp_ms: Vec::new(),
             last_rows: 0,
+            near: NearEdges::default(),
         }
     }
 }
@@ -668,6 +673,7 @@ impl Setup<'_> {
         )?;
         let (custom_violation, custom_cuts) = custom_check(&spline, &self.overrides, &self.geo);
         check.cuts.extend(custom_cuts);
+        st.near = check.near;
         let mut new_cuts = 0;
         for cut in check
             .cuts
@@ -877,6 +883,7 @@ impl CurvatureEnd {
         let st = &self.st;
         st.rows.len() * (std::mem::size_of::<LimitRow>() + 2)
             + (st.z.len() + 2 * st.ctrl.len() + st.history.len() + st.qp_ms.len()) * 8
+            + st.near.weight_bytes()
     }
 }
 
@@ -946,11 +953,12 @@ pub(crate) fn optimize_line_from(
     }
     let st = &end.st;
     // a section run checked only the spans it can move; the report covers the whole line
-    let min_clearance = if setup.live.is_some() {
+    let (min_clearance, near_edges) = if setup.live.is_some() {
         let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
-        dense_check(&spline, &setup.geo, setup.m, Hints::Parameter, clock)?.min_clearance_m
+        let check = dense_check(&spline, &setup.geo, setup.m, Hints::Parameter, clock)?;
+        (check.min_clearance_m, check.near)
     } else {
-        end.min_clearance
+        (end.min_clearance, st.near.clone())
     };
     let t_qp = clock.ms();
     let line = OptimizedLine {
@@ -970,6 +978,7 @@ pub(crate) fn optimize_line_from(
             reused: Vec::new(),
         },
         min_clearance_m: min_clearance,
+        near_edges,
         max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(end.max_custom),
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,

@@ -134,6 +134,52 @@ pub struct DenseCheck {
     pub min_clearance_m: f64,
     /// Cut rows at local clearance minima below `m + CUT_BAND_M`.
     pub cuts: Vec<LimitRow>,
+    /// Where the line may come within `m + CUT_BAND_M` of an edge.
+    pub near: NearEdges,
+}
+
+/// Where a dense check found that its line may come within `m + CUT_BAND_M` of an edge: the
+/// coarse intervals it flagged on either side. Outside them the check's bounds keep the
+/// line at least that far from both edges, so nothing there is closer than `m` (within the
+/// spans the check covered: a check of live spans says nothing of the others).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NearEdges {
+    /// The first coarse sample's parameter and the spacing.
+    t0: f64,
+    h: f64,
+    closed: bool,
+    /// Per coarse interval `[t0 + k h, t0 + (k + 1) h]`: flagged on either side.
+    flagged: Vec<bool>,
+}
+
+impl NearEdges {
+    /// Whether the line may come within `m + CUT_BAND_M` of an edge at parameter `u` (true
+    /// everywhere when nothing is known, as for the default).
+    pub fn may_be_near(&self, u: f64) -> bool {
+        let n = self.flagged.len();
+        if n == 0 {
+            return true;
+        }
+        let x = ((u - self.t0) / self.h).floor();
+        // a parameter on a coarse sample belongs to both intervals beside it
+        let on_sample = (u - self.t0) / self.h == x;
+        let at = |k: f64| {
+            let k = if self.closed {
+                k.rem_euclid(n as f64) as usize
+            } else if k < 0.0 {
+                0
+            } else {
+                (k as usize).min(n - 1)
+            };
+            self.flagged.get(k).copied().unwrap_or(true)
+        };
+        at(x) || (on_sample && at(x - 1.0))
+    }
+
+    /// Approximate heap size, bytes.
+    pub fn weight_bytes(&self) -> usize {
+        self.flagged.len()
+    }
 }
 
 /// Segments searched on each side of the previous nearest one while following the line
@@ -371,9 +417,11 @@ pub fn dense_check_spans(
         + geo.loop_segs)
         .min(geo.window);
     let mut run: Vec<SideSample> = Vec::new();
+    let mut near = vec![false; n];
     // each edge on its own: its runs of flagged intervals, resampled
     for side in 0..2 {
         let flags: Vec<bool> = (0..n).map(|k| flagged(k, side)).collect();
+        near.iter_mut().zip(&flags).for_each(|(a, &f)| *a |= f);
         let start = if closed {
             (0..n).find(|&k| !flags[k]).unwrap_or(0)
         } else {
@@ -444,5 +492,11 @@ pub fn dense_check_spans(
     Ok(DenseCheck {
         min_clearance_m: min_cl,
         cuts,
+        near: NearEdges {
+            t0,
+            h,
+            closed,
+            flagged: near,
+        },
     })
 }

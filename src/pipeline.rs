@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::iterate::{self, optimize_line_from, CurvatureEnd};
 use crate::laptime::Ends;
-use crate::limits::{dense_check, Hints};
+use crate::limits::{dense_check, Hints, NearEdges};
 use crate::metrics::{self, Metrics};
 use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
 use crate::reference::{self, Reference};
@@ -433,7 +433,7 @@ pub fn line_stage_from(
     let (line, kept, continued) = optimize_line_from(problem.loop_input(&clock)?, end, &clock)?;
     let t0 = clock.ms();
     let step_m = problem.step_m();
-    let (path, length) = discretize(
+    let (path, length, us) = discretize(
         &line.spline,
         step_m,
         Some(&line.geometry),
@@ -441,7 +441,7 @@ pub fn line_stage_from(
         &clock,
     )?;
     // with the edges, so the reference path (`include=reference_path`) has its offsets too
-    let (reference, reference_length) = discretize_with(
+    let (reference, reference_length, _) = discretize_with(
         &line.reference,
         &line.reference_arc,
         step_m,
@@ -451,6 +451,8 @@ pub fn line_stage_from(
     )?;
     let excursions = excursions(
         &path,
+        (&us, Hints::Parameter),
+        &line.near_edges,
         &line.geometry,
         problem.vehicle.clearance_m(),
         problem.track.is_closed(),
@@ -700,15 +702,15 @@ fn psi_tum(tangent: [f64; 2]) -> f64 {
 }
 
 /// Resample `spline` at ~`step_m` of arc length (at least 8 stations); with a track, the
-/// lateral offsets `n_m`, found along the track as `hints` says. Fails only past the
-/// deadline.
+/// lateral offsets `n_m`, found along the track as `hints` says. Returns the path, the
+/// line's length and the stations' parameters. Fails only past the deadline.
 fn discretize(
     spline: &Spline,
     step_m: f64,
     geo: Option<&TrackGeometry>,
     hints: Hints,
     clock: &Clock,
-) -> Result<(Path, f64)> {
+) -> Result<(Path, f64, Vec<f64>)> {
     discretize_with(spline, &ArcTable::new(spline), step_m, geo, hints, clock)
 }
 
@@ -720,7 +722,7 @@ fn discretize_with(
     geo: Option<&TrackGeometry>,
     hints: Hints,
     clock: &Clock,
-) -> Result<(Path, f64)> {
+) -> Result<(Path, f64, Vec<f64>)> {
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
     let (us, s) = if spline.knots.is_periodic() {
@@ -754,7 +756,7 @@ fn discretize_with(
             path.n_m.push(g.offset(c.p, hint).0);
         }
     }
-    Ok((path, length))
+    Ok((path, length, us))
 }
 
 /// The metrics of `stations` (a line without its profile) for `vehicle`, and, when `keep`,
@@ -802,7 +804,7 @@ pub fn reference_path(problem: &Problem) -> Result<Path> {
     let clock = Clock::new(None);
     let refl = reference::build(&problem.track, &problem.options, &clock)?;
     let geo = TrackGeometry::new(&problem.track);
-    let (mut path, length) = discretize(
+    let (mut path, length, _) = discretize(
         &refl.spline,
         problem.step_m(),
         Some(&geo),
@@ -965,7 +967,7 @@ fn evaluate_built(
     clock.check()?;
     let t_fit = clock.ms();
     let geo = track.map(TrackGeometry::new);
-    let (mut path, length) = discretize(spline, step_m, geo.as_ref(), Hints::Follow, clock)?;
+    let (mut path, length, us) = discretize(spline, step_m, geo.as_ref(), Hints::Follow, clock)?;
     let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
     let metrics = path_metrics(&mut path, length, vehicle, ends);
     let (viol, min_edge, outside) = match &geo {
@@ -975,7 +977,14 @@ fn evaluate_built(
             (
                 Some((m - c.min_clearance_m).max(0.0)),
                 Some(c.min_clearance_m),
-                excursions(&path, g, m, spline.knots.is_periodic()),
+                excursions(
+                    &path,
+                    (&us, Hints::Follow),
+                    &c.near,
+                    g,
+                    m,
+                    spline.knots.is_periodic(),
+                ),
             )
         }
         None => (None, None, Vec::new()),
@@ -996,19 +1005,43 @@ fn evaluate_built(
     })
 }
 
-/// The stretches of `path` (its stations) whose clearance to the edges of `geo` falls short
-/// of `m` by more than [`EXCURSION_REPORT_M`], in order; on a `closed` line a stretch over
-/// the start line is one, listed first, ending below where it starts.
-fn excursions(path: &Path, geo: &TrackGeometry, m: f64, closed: bool) -> Vec<Excursion> {
+/// The stretches of `path` (its stations, at the spline parameters `us`, found along the
+/// track as `hints` says) whose clearance to the edges of `geo` falls short of `m` by more
+/// than [`EXCURSION_REPORT_M`], in order, measured where the line's dense check found it
+/// `near` an edge; on a `closed` line a stretch over the start line is one, listed first,
+/// ending below where it starts.
+fn excursions(
+    path: &Path,
+    (us, hints): (&[f64], Hints),
+    near: &NearEdges,
+    geo: &TrackGeometry,
+    m: f64,
+    closed: bool,
+) -> Vec<Excursion> {
     let mut runs: Vec<(usize, usize, f64)> = Vec::new();
     let mut prev = None;
     let mut open: Option<(usize, f64)> = None;
     let n = path.s_m.len();
     for j in 0..n {
         let q = [path.x_m[j], path.y_m[j]];
-        let hint = geo.locate(q, prev);
-        prev = Some(hint);
-        let excess = m - geo.clearance(q, hint).min();
+        // a foreign line is followed at every station (a hint left behind loses it); where
+        // the line's dense check keeps it m + CUT_BAND_M from both edges, no station is
+        // closer than m: the clearance is not measured again there
+        let near_edge = near.may_be_near(us[j]);
+        let hint = match hints {
+            Hints::Follow => {
+                let hint = geo.locate(q, prev);
+                prev = Some(hint);
+                hint
+            }
+            Hints::Parameter if near_edge => geo.hint(us[j]),
+            Hints::Parameter => 0,
+        };
+        let excess = if near_edge {
+            m - geo.clearance(q, hint).min()
+        } else {
+            f64::NEG_INFINITY
+        };
         match (&mut open, excess > EXCURSION_REPORT_M) {
             (Some((_, worst)), true) => *worst = worst.max(excess),
             (None, true) => open = Some((j, excess)),
@@ -1132,6 +1165,63 @@ mod tests {
             .unwrap()
             .continued());
         assert!(curvature_problem(&curvature).is_none());
+    }
+
+    /// A section run from an initial spline that leaves the track elsewhere: the fixed rest
+    /// stays outside, and the answer lists it. Its stations are measured where the final
+    /// check of the whole line (not the section's check of its live spans) found the line
+    /// near an edge, and they give the excursions of measuring every station.
+    #[test]
+    fn a_sections_fixed_rest_off_the_track_is_listed_as_measuring_every_station_lists_it() {
+        let plain = demo(OptionsParams::default());
+        let stage = line_stage(&plain, None, &Budget::default()).unwrap();
+        assert!(
+            stage.stations.excursions.is_empty(),
+            "the optimized line holds"
+        );
+        // push one control point 12 m outwards, far from the section
+        let mut doc = spline_doc(&stage.line.spline);
+        let k = doc.control_points.len() / 2;
+        let [x, y] = doc.control_points[k];
+        let count = doc.control_points.len() as f64;
+        let (cx, cy) = doc
+            .control_points
+            .iter()
+            .fold((0.0, 0.0), |(a, b), p| (a + p[0] / count, b + p[1] / count));
+        let r = (x - cx).hypot(y - cy);
+        doc.control_points[k] = [
+            cx + (x - cx) * (r + 12.0) / r,
+            cy + (y - cy) * (r + 12.0) / r,
+        ];
+        let pushed = demo(OptionsParams {
+            initial_spline: Some(doc),
+            section: Some(Section {
+                s_start_m: 0.0,
+                s_end_m: 150.0,
+            }),
+            ..Default::default()
+        });
+        let stage = line_stage(&pushed, None, &Budget::default()).unwrap();
+        let listed = &stage.stations.excursions;
+        assert_eq!(listed.len(), 1, "{listed:?}");
+        let (_, _, us) = discretize(
+            &stage.line.spline,
+            pushed.step_m(),
+            Some(&stage.line.geometry),
+            Hints::Parameter,
+            &Clock::new(None),
+        )
+        .unwrap();
+        let everywhere = excursions(
+            &stage.stations.path,
+            (&us, Hints::Parameter),
+            &NearEdges::default(),
+            &stage.line.geometry,
+            pushed.vehicle.clearance_m(),
+            true,
+        );
+        assert_eq!(listed, &everywhere);
+        assert!(stage.line.near_edges != NearEdges::default());
     }
 
     /// The demo circuit's first 200 points as an open segment.
@@ -1332,14 +1422,14 @@ mod tests {
         let doc = circle_doc();
         let spline = Spline::from_parts(doc.knots, true, doc.control_points);
         let clock = Clock::new(None);
-        let (path, length) = discretize(&spline, 3.0, None, Hints::Parameter, &clock).unwrap();
+        let (path, length, _) = discretize(&spline, 3.0, None, Hints::Parameter, &clock).unwrap();
         assert_eq!(path.s_m.len(), (length / 3.0).round() as usize);
         assert!(path
             .s_m
             .windows(2)
             .all(|w| (w[1] - w[0] - length / path.s_m.len() as f64).abs() < 1e-6));
         assert!(path.n_m.is_empty(), "no track, no offsets");
-        let (few, _) = discretize(&spline, 200.0, None, Hints::Parameter, &clock).unwrap();
+        let (few, _, _) = discretize(&spline, 200.0, None, Hints::Parameter, &clock).unwrap();
         assert_eq!(few.s_m.len(), 8);
     }
 

@@ -8,7 +8,9 @@
 //! - wherever the line comes within `m + CUT_BAND_M` of an edge, its smallest clearance is the
 //!   naive one to within the resampling error;
 //! - every stretch where the line is closer than `m` to an edge gets a cut on that side, and
-//!   every cut is where the line is within `m + CUT_BAND_M` of that edge.
+//!   every cut is where the line is within `m + CUT_BAND_M` of that edge;
+//! - wherever it says the line is not near an edge (`DenseCheck::near`), the line is at
+//!   least `m + CUT_BAND_M` from both.
 //!
 //! Splines are random (a fixed seed, splitmix64): the reference fit with its control points
 //! moved along their normals by a few random waves and per-point noise, so they cross the
@@ -178,6 +180,17 @@ fn assert_agrees(
         check.min_clearance_m
     );
     let (d1, d2) = PolySpline::new(spline).derivative_bounds();
+    // where the check says the line is not near an edge, it is not: no sample there is
+    // within m + CUT_BAND_M of either edge (what the excursions rely on to skip a station)
+    for (k, &u) in reference.u.iter().enumerate() {
+        let lowest = reference.clearance[0][k].min(reference.clearance[1][k]);
+        assert!(
+            !counts(u) || lowest >= m + CUT_BAND_M - 1e-9 || check.near.may_be_near(u),
+            "{label}: at u = {u} the line is {lowest} from an edge, where the dense check \
+             found it clear of {}",
+            m + CUT_BAND_M
+        );
+    }
     for side in 0..2 {
         let v = &reference.clearance[side];
         let Some(k_min) = (0..v.len())
