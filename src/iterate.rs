@@ -704,10 +704,10 @@ impl Setup<'_> {
         Ok((check, min_clearance, custom_violation))
     }
 
-    /// The QSS lap time at `ctrl` on the cost stations (the whole lap: a section's fixed
-    /// rest still takes time).
-    fn lap_time(&self, ctrl: &[[f64; 2]]) -> f64 {
-        laptime::lap_time(
+    /// The QSS at `ctrl` on the cost stations (the whole lap: a section's fixed rest still
+    /// takes time): its lap time, and the gradient there without a second solve.
+    fn lap_time(&self, ctrl: &[[f64; 2]]) -> laptime::AtLine {
+        laptime::AtLine::new(
             &self.refl.stations,
             &self.knots,
             ctrl,
@@ -716,16 +716,33 @@ impl Setup<'_> {
         )
     }
 
-    /// The lap time at `ctrl` and its gradient in the decision variables.
-    fn lap_gradient(&self, ctrl: &[[f64; 2]]) -> laptime::LapGradient {
-        laptime::gradient(
+    /// The lap time at `ctrl` and its gradient in the decision variables, from `at`, the QSS
+    /// of that line.
+    fn lap_gradient(&self, at: laptime::AtLine, ctrl: &[[f64; 2]]) -> laptime::LapGradient {
+        let g = laptime::gradient_at(
+            at,
             &self.refl.stations,
             &self.knots,
-            ctrl,
             &self.dof,
-            self.ends,
             self.vehicle,
-        )
+        );
+        // the crate's own tests hold the loop to handing in the QSS of `ctrl`: the gradient
+        // computed afresh there is the same, bit for bit
+        #[cfg(test)]
+        {
+            let fresh = laptime::gradient(
+                &self.refl.stations,
+                &self.knots,
+                ctrl,
+                &self.dof,
+                self.ends,
+                self.vehicle,
+            );
+            assert_eq!(fresh.g, g.g, "a gradient from another line's QSS");
+        }
+        #[cfg(not(test))]
+        let _ = ctrl;
+        g
     }
 
     /// One lap-time QP (FORMULATION.md §9): `min qᵀΔ + ½ Δᵀ λP Δ` with `q` the lap time's
@@ -778,7 +795,7 @@ impl Setup<'_> {
     /// ([`conclusive_lap_time_step`]).
     fn lap_time_loop(&self, st: &mut State, mut check: Check, clock: &Clock) -> Result<LapTimeRun> {
         let mut stop = Stopping::new(self.opts.lap_time_iterations, LT_TOLERANCE);
-        let mut g = self.lap_gradient(&st.ctrl);
+        let mut g = self.lap_gradient(self.lap_time(&st.ctrl), &st.ctrl);
         let mut t = g.lap_time_s;
         let mut history = vec![t];
         let (mut lambda, mut box_m) = (LT_LAMBDA_START, LT_BOX_START_M);
@@ -788,6 +805,8 @@ impl Setup<'_> {
             let repairing = check.repairing();
             let mut accepted = None;
             let mut conclusive = false;
+            // the QSS of the accepted line: the next gradient is taken from it
+            let mut at_accepted = None;
             'tries: for first_try in (0..LT_TRIES).map(|k| k == 0) {
                 let (step, linear, quad) =
                     self.lap_time_step(st, &g, lambda, box_m, iterations, clock)?;
@@ -795,7 +814,8 @@ impl Setup<'_> {
                     let trial: Vec<f64> =
                         st.z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
                     let ctrl = self.dof.apply(&self.c0, &trial);
-                    let t_new = self.lap_time(&ctrl);
+                    let at = self.lap_time(&ctrl);
+                    let t_new = at.lap_time_s();
                     let predicted = -(alpha * linear + alpha * alpha * quad);
                     let admissible = t_new.is_finite()
                         && (t_new < t || (repairing && t_new < t * (1.0 + LT_REPAIR_SLACK)));
@@ -817,6 +837,7 @@ impl Setup<'_> {
                     st.ctrl = ctrl;
                     t = t_new;
                     history.push(t);
+                    at_accepted = Some(at);
                     break 'tries;
                 }
                 lambda = (4.0 * lambda).min(LT_LAMBDA_MAX);
@@ -836,8 +857,8 @@ impl Setup<'_> {
                     custom_violation,
                 });
             }
-            if accepted.is_some() {
-                g = self.lap_gradient(&st.ctrl);
+            if let Some(at) = at_accepted {
+                g = self.lap_gradient(at, &st.ctrl);
             }
         }
     }

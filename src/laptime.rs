@@ -540,6 +540,34 @@ fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) 
     out
 }
 
+/// The QSS of the spline `(knots, ctrl)` on `stations`: its samples and both passes, all
+/// that [`gradient_at`] needs besides the adjoint sweep. A loop that accepts a trial line on
+/// its lap time takes the gradient there without sampling and solving the QSS again.
+pub struct AtLine {
+    s: Sampled,
+    qss: Qss,
+}
+
+impl AtLine {
+    /// The QSS of the spline `(knots, ctrl)` on `stations`.
+    pub fn new(
+        stations: &[Station],
+        knots: &Knots,
+        ctrl: &[[f64; 2]],
+        ends: Ends,
+        vehicle: &Vehicle,
+    ) -> AtLine {
+        let s = sample(stations, knots, ctrl, ends == Ends::Closed);
+        let qss = Qss::new(&s.kappa, &s.ds, ends, vehicle);
+        AtLine { s, qss }
+    }
+
+    /// The lap time, s.
+    pub fn lap_time_s(&self) -> f64 {
+        self.qss.lap_time_s
+    }
+}
+
 /// The QSS lap time of the spline `(knots, ctrl)` on `stations`.
 pub fn lap_time(
     stations: &[Station],
@@ -548,8 +576,7 @@ pub fn lap_time(
     ends: Ends,
     vehicle: &Vehicle,
 ) -> f64 {
-    let s = sample(stations, knots, ctrl, ends == Ends::Closed);
-    Qss::new(&s.kappa, &s.ds, ends, vehicle).lap_time_s
+    AtLine::new(stations, knots, ctrl, ends, vehicle).lap_time_s()
 }
 
 /// The lap time at a line and its gradient ([`gradient`]).
@@ -605,8 +632,19 @@ pub fn gradient(
     ends: Ends,
     vehicle: &Vehicle,
 ) -> LapGradient {
-    let s = sample(stations, knots, ctrl, ends == Ends::Closed);
-    let qss = Qss::new(&s.kappa, &s.ds, ends, vehicle);
+    let at = AtLine::new(stations, knots, ctrl, ends, vehicle);
+    gradient_at(at, stations, knots, dof, vehicle)
+}
+
+/// [`gradient`] from the QSS `at` of the same line on the same `stations`.
+pub fn gradient_at(
+    at: AtLine,
+    stations: &[Station],
+    knots: &Knots,
+    dof: &Dof,
+    vehicle: &Vehicle,
+) -> LapGradient {
+    let AtLine { s, qss } = at;
     let (kbar, dsbar) = qss.adjoint(&s.kappa, &s.ds, vehicle);
     let n = stations.len();
     let mut g = vec![0.0; dof.n_vars()];
