@@ -372,19 +372,18 @@ fn schemas() -> Value {
                 "variants": { "type": "array", "items": schema_ref("Vehicle") },
             },
         },
-        "SweepLine": object("One line of a sweep's answer: the variant's index and whole vehicle, and its result (an optimize document with the included parts) or its error.", json!({
-            "index": { "type": "integer", "minimum": 0 },
-            "vehicle": schema_ref("Vehicle"),
-            "result": schema_ref("OptimizeDocument"),
-            "error": {
-                "type": "object",
-                "properties": {
-                    "code": { "type": "string" },
-                    "message": { "type": "string" },
-                    "field": { "type": ["string", "null"] },
-                },
+        "SweepLine": {
+            "type": "object",
+            "description": "One line of a sweep's answer: the variant's index and whole vehicle, and exactly one of its result (an optimize document with the included parts) and its error.",
+            "properties": {
+                "index": { "type": "integer", "minimum": 0 },
+                "vehicle": schema_ref("Vehicle"),
+                "result": schema_ref("OptimizeDocument"),
+                "error": schema_ref("ErrorDetail"),
             },
-        })),
+            "required": ["index", "vehicle"],
+            "oneOf": [{ "required": ["result"] }, { "required": ["error"] }],
+        },
         "EvaluateRequest": {
             "type": "object",
             // "exactly one of line and spline" is the service's check (a 400 naming them), not a
@@ -405,12 +404,11 @@ fn schemas() -> Value {
         "SolverReport": solver,
         "OptimizeDocument": optimize_document,
         "EvaluateDocument": evaluate_document,
-        "Error": object("Every error answer.", json!({
-            "error": object("What failed.", json!({
-                "code": { "type": "string", "description": "A stable machine-readable code (invalid_input, infeasible, deadline_exceeded, overloaded, …)." },
-                "message": { "type": "string", "description": "What failed, with the offending value, and how to fix it." },
-                "field": { "type": ["string", "null"], "description": "The offending input field (e.g. options.step_m), if any." },
-            })),
+        "Error": object("Every error answer.", json!({ "error": schema_ref("ErrorDetail") })),
+        "ErrorDetail": object("What failed: in an error answer, or a sweep's line for a variant that failed.", json!({
+            "code": { "type": "string", "description": "A stable machine-readable code (invalid_input, infeasible, deadline_exceeded, overloaded, …)." },
+            "message": { "type": "string", "description": "What failed, with the offending value, and how to fix it." },
+            "field": { "type": ["string", "null"], "description": "The offending input field (e.g. options.step_m), if any." },
         })),
         "Status": object("A probe's answer.", json!({
             "status": { "type": "string", "enum": ["alive", "ready", "busy", "draining"] },

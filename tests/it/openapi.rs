@@ -280,6 +280,32 @@ async fn real_answers_conform_to_their_documented_schemas() {
     assert_eq!(reply.status, 400);
     check("/v1/optimize", "post", 400, &reply.json());
 
+    // a sweep's lines, one with a result and one with an error (a car wider than the track)
+    let sweep = json!({
+        "track": track_json(&points),
+        "options": options,
+        "vary": { "vehicle_width_m": [2.0, 12.0] },
+    });
+    let reply = post_json(server.http, "/v1/sweep", &sweep).await;
+    assert_eq!(reply.status, 200);
+    let line_schema = &doc["paths"]["/v1/sweep"]["post"]["responses"]["200"]["content"]
+        ["application/x-ndjson"]["schema"];
+    assert!(!line_schema.is_null(), "the sweep's lines are undocumented");
+    let lines: Vec<Value> = String::from_utf8_lossy(&reply.body)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert!(lines[0].get("result").is_some() && lines[1].get("error").is_some());
+    for (i, line) in lines.iter().enumerate() {
+        conforms(&doc, line_schema, line, &format!("line {i}"))
+            .unwrap_or_else(|e| panic!("POST /v1/sweep 200: {e}"));
+    }
+    // exactly one of a result and an error
+    let mut both = lines[0].clone();
+    both["error"] = lines[1]["error"].clone();
+    assert!(conforms(&doc, line_schema, &both, "$").is_err());
+
     for path in ["/healthz", "/readyz"] {
         let reply = get(server.http, path).await;
         assert_eq!(reply.status, 200);
