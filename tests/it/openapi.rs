@@ -257,6 +257,18 @@ async fn real_answers_conform_to_their_documented_schemas() {
     let reply = post_json(server.http, "/v1/optimize", &optimize).await;
     assert_eq!(reply.status, 200);
     check("/v1/optimize", "post", 200, &reply.json());
+    // and with every part, the ones only `include` names among them
+    let every = raceline::server::service::OPTIMIZE_PARTS.join(",");
+    let reply = post_json(
+        server.http,
+        &format!("/v1/optimize?include={every}"),
+        &optimize,
+    )
+    .await;
+    assert_eq!(reply.status, 200);
+    let whole = reply.json();
+    assert!(whole["track"].is_object() && whole["reference_path"].is_object());
+    check("/v1/optimize", "post", 200, &whole);
 
     let line: Vec<Value> = points
         .iter()
