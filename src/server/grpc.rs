@@ -18,6 +18,7 @@ use super::conn;
 use super::errors::ServiceError;
 use super::proto::raceline_server::{Raceline, RacelineServer};
 use super::proto::{self};
+use super::rest::{CACHE_HEADER, TRACK_HASH_HEADER};
 use super::service::AppState;
 use super::shutdown::Drain;
 use super::{convert, input};
@@ -76,10 +77,10 @@ impl RacelineService {
 fn with_cache_header<T>(message: T, lookup: Lookup, track_hash: &str) -> Response<T> {
     let mut response = Response::new(message);
     if let Ok(v) = MetadataValue::try_from(track_hash) {
-        response.metadata_mut().insert("x-raceline-track-hash", v);
+        response.metadata_mut().insert(TRACK_HASH_HEADER, v);
     }
     response.metadata_mut().insert(
-        "x-raceline-cache",
+        CACHE_HEADER,
         MetadataValue::from_static(lookup.header_value()),
     );
     response
@@ -91,7 +92,7 @@ fn log_rpc<T>(method: &'static str, start: Instant, result: &Result<Response<T>,
         Ok(r) => (
             Code::Ok,
             r.metadata()
-                .get("x-raceline-cache")
+                .get(CACHE_HEADER)
                 .and_then(|v| v.to_str().ok())
                 .unwrap_or("-")
                 .to_string(),
@@ -178,7 +179,7 @@ impl Raceline for RacelineService {
             let stream: Self::SweepStream = Box::pin(tokio_stream::StreamExt::map(stream, Ok));
             let mut response = Response::new(stream);
             if let Ok(v) = MetadataValue::try_from(track_hash.as_str()) {
-                response.metadata_mut().insert("x-raceline-track-hash", v);
+                response.metadata_mut().insert(TRACK_HASH_HEADER, v);
             }
             Ok::<_, ServiceError>(response)
         }

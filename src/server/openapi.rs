@@ -14,7 +14,9 @@
 use serde_json::{json, Map, Value};
 
 use super::input::query_fields;
-use super::rest::{status_of, NDJSON, ROUTES};
+use super::rest::{
+    status_of, CACHE_HEADER, NDJSON, ROUTES, SWEEP_VARIANTS_HEADER, TRACK_HASH_HEADER,
+};
 use super::service::{sweep_parts, EVALUATE_PARTS, ON_REQUEST_PARTS, OPTIMIZE_PARTS};
 use super::ServiceError;
 use crate::error::Error;
@@ -590,14 +592,32 @@ fn include_parameter(parts: &[&str]) -> Value {
     })
 }
 
+/// A response header's documentation: its description and a schema of `kind`.
+fn header(description: &str, kind: &str) -> Value {
+    json!({ "description": description, "schema": { "type": kind } })
+}
+
+/// The `headers` of a response, by the names the router sends them under.
+fn headers(list: &[(&str, Value)]) -> Value {
+    Value::Object(
+        list.iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect(),
+    )
+}
+
+/// The result cache's header: hit or miss.
+fn cache_header() -> (&'static str, Value) {
+    let mut doc = header("hit or miss", "string");
+    doc["schema"]["enum"] = json!(["hit", "miss"]);
+    (CACHE_HEADER, doc)
+}
+
 /// The 200 of an optimize form: the document, or with `format=svg` the picture.
 fn optimize_ok() -> Value {
     json!({
-        "description": "The result document (or with format=svg the picture). x-raceline-cache says hit or miss.",
-        "headers": {
-            "x-raceline-cache": { "description": "hit or miss", "schema": { "type": "string", "enum": ["hit", "miss"] } },
-            "x-raceline-track-hash": { "description": "The document's track_hash.", "schema": { "type": "string" } },
-        },
+        "description": format!("The result document (or with format=svg the picture). {CACHE_HEADER} says hit or miss."),
+        "headers": headers(&[cache_header(), (TRACK_HASH_HEADER, header("The document's track_hash.", "string"))]),
         "content": {
             "application/json": { "schema": schema_ref("OptimizeDocument") },
             "image/svg+xml": { "schema": { "type": "string" } },
@@ -651,7 +671,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 "200".into(),
                 json!({
                     "description": "The evaluation document.",
-                    "headers": { "x-raceline-cache": { "description": "hit or miss", "schema": { "type": "string", "enum": ["hit", "miss"] } } },
+                    "headers": headers(&[cache_header()]),
                     "content": { "application/json": { "schema": schema_ref("EvaluateDocument") } },
                 }),
             );
@@ -673,11 +693,11 @@ fn operation(path: &str, method: &str) -> Option<Value> {
             responses.insert(
                 "200".into(),
                 json!({
-                    "description": "One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. x-raceline-variants says how many follow; a stream that ends early (the server shutting down or overloaded) has fewer.",
-                    "headers": {
-                        "x-raceline-variants": { "description": "The number of variants.", "schema": { "type": "integer" } },
-                        "x-raceline-track-hash": { "description": "The track's hash.", "schema": { "type": "string" } },
-                    },
+                    "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow; a stream that ends early (the server shutting down or overloaded) has fewer."),
+                    "headers": headers(&[
+                        (SWEEP_VARIANTS_HEADER, header("The number of variants.", "integer")),
+                        (TRACK_HASH_HEADER, header("The track's hash.", "string")),
+                    ]),
                     "content": ndjson_content(),
                 }),
             );
