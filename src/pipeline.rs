@@ -1027,17 +1027,15 @@ fn excursions(
         // a foreign line is followed at every station (a hint left behind loses it); where
         // the line's dense check keeps it m + CUT_BAND_M from both edges, no station is
         // closer than m: the clearance is not measured again there
-        let near_edge = near.may_be_near(us[j]);
-        let hint = match hints {
+        let followed = match hints {
             Hints::Follow => {
-                let hint = geo.locate(q, prev);
-                prev = Some(hint);
-                hint
+                prev = Some(geo.locate(q, prev));
+                prev
             }
-            Hints::Parameter if near_edge => geo.hint(us[j]),
-            Hints::Parameter => 0,
+            Hints::Parameter => None,
         };
-        let excess = if near_edge {
+        let excess = if near.may_be_near(us[j]) {
+            let hint = followed.unwrap_or_else(|| geo.hint(us[j]));
             m - geo.clearance(q, hint).min()
         } else {
             f64::NEG_INFINITY

@@ -598,12 +598,8 @@ fn header(description: &str, kind: &str) -> Value {
 }
 
 /// The `headers` of a response, by the names the router sends them under.
-fn headers(list: &[(&str, Value)]) -> Value {
-    Value::Object(
-        list.iter()
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect(),
-    )
+fn headers<const N: usize>(list: [(&str, Value); N]) -> Value {
+    Value::Object(list.into_iter().map(|(k, v)| (k.to_string(), v)).collect())
 }
 
 /// The result cache's header: hit or miss.
@@ -617,7 +613,7 @@ fn cache_header() -> (&'static str, Value) {
 fn optimize_ok() -> Value {
     json!({
         "description": format!("The result document (or with format=svg the picture). {CACHE_HEADER} says hit or miss."),
-        "headers": headers(&[cache_header(), (TRACK_HASH_HEADER, header("The document's track_hash.", "string"))]),
+        "headers": headers([cache_header(), (TRACK_HASH_HEADER, header("The document's track_hash.", "string"))]),
         "content": {
             "application/json": { "schema": schema_ref("OptimizeDocument") },
             "image/svg+xml": { "schema": { "type": "string" } },
@@ -671,7 +667,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 "200".into(),
                 json!({
                     "description": "The evaluation document.",
-                    "headers": headers(&[cache_header()]),
+                    "headers": headers([cache_header()]),
                     "content": { "application/json": { "schema": schema_ref("EvaluateDocument") } },
                 }),
             );
@@ -694,7 +690,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
                 "200".into(),
                 json!({
                     "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow; a stream that ends early (the server shutting down or overloaded) has fewer."),
-                    "headers": headers(&[
+                    "headers": headers([
                         (SWEEP_VARIANTS_HEADER, header("The number of variants.", "integer")),
                         (TRACK_HASH_HEADER, header("The track's hash.", "string")),
                     ]),
