@@ -343,17 +343,36 @@ fn runs_backwards(edge: &[V2], centre: &[V2], closed: bool) -> bool {
 /// vertices move onto the trimmed path, the first to the crossing point and the others evenly
 /// along the rest of the segment the crossing lies on. Repeats until no local crossing is
 /// left (at most a few passes). Returns the segment count of the longest loop cut (0: none).
+///
+/// Each segment `p → p1` looks for its farthest crossing among the `reach` after it, from
+/// the farthest down, but steps over the segments that cannot reach it: a segment whose
+/// path along the polyline to vertex `q` is shorter than `|q − p| − |p1 − p|` lies wholly
+/// farther than `|p1 − p|` from `p`. On an edge without loops that leaves a few tests a
+/// segment instead of `reach`, which grows with the point density (100 000 points on Monza
+/// made it 760, and the search 3 s long).
 pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
     let n = pts.len();
     let segs = if closed { n } else { n.saturating_sub(1) };
     let mut cuts = 0;
     let mut longest = 0;
+    // the path length from vertex 0 to each vertex, twice around a closed polyline (a cut
+    // only shortens the path, so lengths from before it still bound the path from below
+    // in the sense used: they overstate it, and overstating skips less)
+    let mut along: Vec<f64> = Vec::new();
     for _pass in 0..4 {
         let before = cuts;
+        along.clear();
+        along.push(0.0);
+        let vertices = if closed { 2 * n } else { n.saturating_sub(1) };
+        for k in 0..vertices {
+            let d = sub(pts[(k + 1) % n], pts[k % n]);
+            along.push(along[k] + dot(d, d).sqrt());
+        }
         let mut i = 0;
         while i < segs {
             let (p, p1) = (pts[i], pts[(i + 1) % n]);
             let r = sub(p1, p);
+            let len = dot(r, r).sqrt();
             // the farthest crossing within reach cuts the largest loop
             let last = if closed {
                 i + reach
@@ -361,14 +380,31 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
                 (i + reach).min(segs - 1)
             };
             let mut cut = None;
-            for j in (i + 2..=last).rev() {
+            let mut j = last;
+            while j >= i + 2 {
                 if closed && j + 1 >= i + n {
+                    j -= 1;
                     continue;
                 }
                 let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
                 if let Some(x) = crossing(p, r, q, sub(q1, q)) {
                     cut = Some((j, x));
                     break;
+                }
+                // the segments before j whose path to q is shorter than `gap` stay farther
+                // than `len` from p: the next one that may cross is the last beyond it
+                let d = sub(q, p);
+                let dist = dot(d, d).sqrt();
+                let gap = dist - len - TRIM_MARGIN_M * (1.0 + dist + len);
+                if gap > 0.0 {
+                    let limit = along[j] - gap;
+                    let k = along[i + 2..j].partition_point(|&a| a <= limit);
+                    if k == 0 {
+                        break;
+                    }
+                    j = i + 1 + k;
+                } else {
+                    j -= 1;
                 }
             }
             match cut {
@@ -393,6 +429,10 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
     }
     longest
 }
+
+/// The relative slack of [`trim_loops`]' step-over bound: far above the rounding of the
+/// distances and of [`crossing`]'s tolerances (1e-9 of a segment), far below a segment.
+const TRIM_MARGIN_M: f64 = 1e-7;
 
 /// How much farther than the capsule radius from a ray's line a segment must lie for
 /// [`Polyline::ray_within`] to pass over it without solving for the entry, m: far above the
@@ -554,6 +594,102 @@ mod tests {
         assert!((b.signed_left + 3.0).abs() < 1e-12);
         let c = p.nearest([-1.0, -1.0], 0, 1); // outside a convex corner
         assert!((c.signed_left + 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    /// [`trim_loops`] as it was before it stepped over segments: every segment within reach
+    /// is tested.
+    fn trim_loops_testing_every_segment(pts: &mut [V2], closed: bool, reach: usize) -> usize {
+        let n = pts.len();
+        let segs = if closed { n } else { n.saturating_sub(1) };
+        let (mut cuts, mut longest) = (0, 0);
+        for _pass in 0..4 {
+            let before = cuts;
+            let mut i = 0;
+            while i < segs {
+                let (p, p1) = (pts[i], pts[(i + 1) % n]);
+                let r = sub(p1, p);
+                let last = if closed {
+                    i + reach
+                } else {
+                    (i + reach).min(segs - 1)
+                };
+                let mut cut = None;
+                for j in (i + 2..=last).rev() {
+                    if closed && j + 1 >= i + n {
+                        continue;
+                    }
+                    let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
+                    if let Some(x) = crossing(p, r, q, sub(q1, q)) {
+                        cut = Some((j, x));
+                        break;
+                    }
+                }
+                match cut {
+                    Some((j, x)) => {
+                        let end = pts[(j + 1) % n];
+                        let c = j - i;
+                        for k in 0..c {
+                            let f = k as f64 / c as f64;
+                            pts[(i + 1 + k) % n] =
+                                [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
+                        }
+                        cuts += 1;
+                        longest = longest.max(c);
+                        i = j;
+                    }
+                    None => i += 1,
+                }
+            }
+            if cuts == before {
+                break;
+            }
+        }
+        longest
+    }
+
+    #[test]
+    fn stepping_over_far_segments_cuts_the_loops_testing_every_segment_cuts() {
+        // the left edge of a wavy closed track whose corners are tighter than its width
+        // (swallowtails of every size) and of an open stretch of it, at several densities
+        // and reaches, against the search that tests every segment: the same points
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rand = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut loops = 0;
+        for case in 0..24 {
+            let n = 60 + 40 * (case % 6);
+            let (a, k, w) = (3.0 + 4.0 * rand(), 3 + case % 5, 4.0 + 6.0 * rand());
+            let centre: Vec<V2> = (0..n)
+                .map(|i| {
+                    let t = std::f64::consts::TAU * i as f64 / n as f64;
+                    let rad = 40.0 + a * (k as f64 * t).sin() + 0.3 * rand();
+                    [rad * t.cos(), rad * t.sin()]
+                })
+                .collect();
+            let edge: Vec<V2> = (0..n)
+                .map(|i| {
+                    let (pa, pb) = (centre[(i + n - 1) % n], centre[(i + 1) % n]);
+                    let nrm = left_normal(sub(pb, pa));
+                    [centre[i][0] + w * nrm[0], centre[i][1] + w * nrm[1]]
+                })
+                .collect();
+            for closed in [true, false] {
+                for reach in [n / 8, n / 4] {
+                    let (mut ours, mut theirs) = (edge.clone(), edge.clone());
+                    let got = trim_loops(&mut ours, closed, reach);
+                    let want = trim_loops_testing_every_segment(&mut theirs, closed, reach);
+                    assert_eq!(got, want, "case {case} closed {closed} reach {reach}");
+                    assert_eq!(ours, theirs, "case {case} closed {closed} reach {reach}");
+                    loops += usize::from(want > 0);
+                }
+            }
+        }
+        // the cases do have loops to cut
+        assert!(loops > 20, "{loops}");
     }
 
     #[test]
