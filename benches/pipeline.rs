@@ -113,7 +113,7 @@ fn stages(c: &mut Criterion) {
         b.iter(|| reference::build(&p.track, &p.options, &clock).unwrap())
     });
     let refl = reference::build(&p.track, &p.options, &clock).unwrap();
-    let geo = TrackGeometry::new(&p.track);
+    let geo = TrackGeometry::new(&p.track, &clock).unwrap();
     let us: Vec<f64> = refl.stations.iter().step_by(2).map(|s| s.u).collect();
     c.bench_function(&format!("stage/{name}/limit_rows"), |b| {
         b.iter(|| station_rows(&refl.spline, &us, &geo, m, |u| u, &clock).unwrap())

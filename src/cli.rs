@@ -777,7 +777,7 @@ fn optimize_pictures(
         let width_px = MapOptions::default().width_px;
         let opts = MapOptions {
             width_px,
-            height_px: render::fitted_height_px(&problem.track, width_px),
+            height_px: render::fitted_height_px(&problem.track, width_px)?,
             title: format!(
                 "{name}: minimum-curvature line, lap {:.2} s (centre line {:.2} s)",
                 solution.metrics.lap_time_s, solution.reference.metrics.lap_time_s

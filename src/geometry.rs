@@ -8,6 +8,8 @@
 //! chord length), so a self-crossing track (Suzuka's bridge) never sees the other branch;
 //! only [`TrackGeometry::locate`] without a previous index searches the whole track.
 
+use crate::clock::Clock;
+use crate::error::Result;
 use crate::track::Track;
 
 type V2 = [f64; 2];
@@ -342,15 +344,16 @@ fn runs_backwards(edge: &[V2], centre: &[V2], closed: bool) -> bool {
 /// with the loop cut off at the crossing. Indices stay those of the centre line: the loop's
 /// vertices move onto the trimmed path, the first to the crossing point and the others evenly
 /// along the rest of the segment the crossing lies on. Repeats until no local crossing is
-/// left (at most a few passes). Returns the segment count of the longest loop cut (0: none).
+/// left (at most a few passes). Returns the segment count of the longest loop cut (0: none),
+/// or the deadline error once `clock`'s deadline has passed.
 ///
 /// Each segment `p → p1` looks for its farthest crossing among the `reach` after it, from
 /// the farthest down, but steps over the segments that cannot reach it: a segment whose
 /// path along the polyline to vertex `q` is shorter than `|q − p| − |p1 − p|` lies wholly
 /// farther than `|p1 − p|` from `p`. On an edge without loops that leaves a few tests a
 /// segment instead of `reach`, which grows with the point density (100 000 points on Monza
-/// made it 760, and the search 3 s long).
-pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
+/// made it 760, and the search 1.8 s long).
+pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> Result<usize> {
     let n = pts.len();
     let segs = if closed { n } else { n.saturating_sub(1) };
     let mut cuts = 0;
@@ -370,6 +373,9 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
         }
         let mut i = 0;
         while i < segs {
+            // a segment tests up to `reach` others: the deadline is checked every
+            // CHECK_EVERY segments, not only once a pass
+            clock.check_every(i)?;
             let (p, p1) = (pts[i], pts[(i + 1) % n]);
             let r = sub(p1, p);
             let len = dot(r, r).sqrt();
@@ -427,7 +433,7 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize) -> usize {
             break;
         }
     }
-    longest
+    Ok(longest)
 }
 
 /// The relative slack of [`trim_loops`]' step-over bound: far above the rounding of the
@@ -444,8 +450,9 @@ const RAY_MARGIN_M: f64 = 1e-6;
 const WINDOW_M: f64 = 20.0;
 
 impl TrackGeometry {
-    /// Build from a checked track.
-    pub fn new(track: &Track) -> TrackGeometry {
+    /// Build from a checked track, or the deadline error once `clock`'s deadline has passed
+    /// (cutting an edge's loops costs up to `n · reach` segment tests).
+    pub fn new(track: &Track, clock: &Clock) -> Result<TrackGeometry> {
         let pts: Vec<V2> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
         let n = pts.len();
         let mut left = Vec::with_capacity(n);
@@ -489,15 +496,15 @@ impl TrackGeometry {
         // spares the O(n · reach) search on the (usual) tracks without one
         let trim = |edge: &mut Vec<V2>| {
             if runs_backwards(edge, &pts, closed) {
-                trim_loops(edge, closed, reach)
+                trim_loops(edge, closed, reach, clock)
             } else {
-                0
+                Ok(0)
             }
         };
-        let loop_segs = trim(&mut left).max(trim(&mut right));
+        let loop_segs = trim(&mut left)?.max(trim(&mut right)?);
         let window = (base + loop_segs).min(n / 2 - 1).max(1);
         let segs_per_m = (1.0 / mean).ceil().max(1.0) as usize;
-        TrackGeometry {
+        Ok(TrackGeometry {
             w_left: track.points().iter().map(|p| p.w_tr_left_m).collect(),
             w_right: track.points().iter().map(|p| p.w_tr_right_m).collect(),
             centre: Polyline::with_closed(pts, closed),
@@ -508,7 +515,7 @@ impl TrackGeometry {
             window,
             segs_per_m,
             loop_segs,
-        }
+        })
     }
 
     /// The vertex index whose chord station precedes `u` (wrapped into the period).
@@ -680,7 +687,7 @@ mod tests {
             for closed in [true, false] {
                 for reach in [n / 8, n / 4] {
                     let (mut ours, mut theirs) = (edge.clone(), edge.clone());
-                    let got = trim_loops(&mut ours, closed, reach);
+                    let got = trim_loops(&mut ours, closed, reach, &Clock::new(None)).unwrap();
                     let want = trim_loops_testing_every_segment(&mut theirs, closed, reach);
                     assert_eq!(got, want, "case {case} closed {closed} reach {reach}");
                     assert_eq!(ours, theirs, "case {case} closed {closed} reach {reach}");
@@ -705,7 +712,10 @@ mod tests {
             [3.0, -1.0],
             [4.0, -1.0],
         ];
-        assert_eq!(trim_loops(&mut pts, false, 5), 3);
+        assert_eq!(
+            trim_loops(&mut pts, false, 5, &Clock::new(None)).unwrap(),
+            3
+        );
         assert_eq!(pts.len(), 8);
         let close = |a: V2, b: V2| (a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12;
         // segment 1 crosses segment 4 at (1.5, 0): vertices 2..=4 move onto (1.5, 0) → (1.5, −1)
@@ -714,10 +724,13 @@ mod tests {
         assert!(close(pts[4], [1.5, -2.0 / 3.0]));
         assert!(close(pts[5], [1.5, -1.0]) && close(pts[1], [1.0, 0.0]));
         // nothing left to cut; a simple polyline is untouched
-        assert_eq!(trim_loops(&mut pts, false, 5), 0);
+        assert_eq!(
+            trim_loops(&mut pts, false, 5, &Clock::new(None)).unwrap(),
+            0
+        );
         let mut sq = square().pts;
         let before = sq.clone();
-        assert_eq!(trim_loops(&mut sq, true, 2), 0);
+        assert_eq!(trim_loops(&mut sq, true, 2, &Clock::new(None)).unwrap(), 0);
         assert_eq!(sq, before);
     }
 

@@ -1458,7 +1458,7 @@ mod tests {
         let input = Input {
             options: options.params(),
             base: reference::build(&track, options, &clock).unwrap(),
-            geometry: TrackGeometry::new(&track),
+            geometry: TrackGeometry::new(&track, &clock).unwrap(),
             clearance_m: crate::vehicle::Vehicle::default().clearance_m(),
             length_scale: track.length_scale(),
             step_m: options.step_m(&track),

@@ -202,7 +202,7 @@ impl Problem {
     /// The base line and the edges of a checked problem, checked against each other
     /// (`check_base`): what the iterations start from.
     fn loop_input(&self, clock: &Clock) -> Result<iterate::Input<'_>> {
-        let geometry = TrackGeometry::new(&self.track);
+        let geometry = TrackGeometry::new(&self.track, clock)?;
         let base = reference::build(&self.track, &self.options, clock)?;
         self.check_base(&base, &geometry)?;
         Ok(iterate::Input {
@@ -803,7 +803,7 @@ fn path_metrics(path: &mut Path, length: f64, vehicle: &Vehicle, ends: Ends) -> 
 pub fn reference_path(problem: &Problem) -> Result<Path> {
     let clock = Clock::new(None);
     let refl = reference::build(&problem.track, &problem.options, &clock)?;
-    let geo = TrackGeometry::new(&problem.track);
+    let geo = TrackGeometry::new(&problem.track, &clock)?;
     let (mut path, length, _) = discretize(
         &refl.spline,
         problem.step_m(),
@@ -966,7 +966,7 @@ fn evaluate_built(
 ) -> Result<Evaluation> {
     clock.check()?;
     let t_fit = clock.ms();
-    let geo = track.map(TrackGeometry::new);
+    let geo = track.map(|t| TrackGeometry::new(t, clock)).transpose()?;
     let (mut path, length, us) = discretize(spline, step_m, geo.as_ref(), Hints::Follow, clock)?;
     let ends = Ends::of(spline.knots.is_periodic(), &Default::default(), vehicle);
     let metrics = path_metrics(&mut path, length, vehicle, ends);
@@ -1314,7 +1314,7 @@ mod tests {
         let problem = demo(params);
         let clock = Clock::new(None);
         let base = reference::build(&problem.track, &problem.options, &clock).unwrap();
-        let geo = TrackGeometry::new(&problem.track);
+        let geo = TrackGeometry::new(&problem.track, &clock).unwrap();
         (problem.check_base(&base, &geo), base.arc.length())
     }
 

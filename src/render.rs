@@ -22,6 +22,7 @@ use std::error::Error as StdError;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::solution::Path;
@@ -274,8 +275,9 @@ fn speed_runs(line: &Path, v_range: (f64, f64)) -> Vec<(usize, Vec<(f64, f64)>)>
 
 /// A map height for `width_px` that fits the track's shape (its bounding box at equal scales
 /// plus the title, axes and colour bar), between 400 and 1600 px: tall tracks get tall pictures.
-pub fn fitted_height_px(track: &Track, width_px: u32) -> u32 {
-    let geo = TrackGeometry::new(track);
+/// (The edges come from [`TrackGeometry::new`], without a deadline.)
+pub fn fitted_height_px(track: &Track, width_px: u32) -> Result<u32, RenderError> {
+    let geo = TrackGeometry::new(track, &Clock::new(None))?;
     let pts: Vec<(f64, f64)> = geo
         .left
         .pts
@@ -291,7 +293,7 @@ pub fn fitted_height_px(track: &Track, width_px: u32) -> u32 {
     );
     let aspect = (y1 - y0) / (x1 - x0).max(1e-9);
     let overhead = f64::from(2 * MARGIN_PX + X_LABEL_AREA_PX) + 40.0;
-    (plot_w * aspect + overhead).round().clamp(400.0, 1600.0) as u32
+    Ok((plot_w * aspect + overhead).round().clamp(400.0, 1600.0) as u32)
 }
 
 /// The track map as an SVG document: the track's left and right edges, the `reference`
@@ -333,7 +335,7 @@ pub fn track_map_svg(
         )
         .into());
     }
-    let geo = TrackGeometry::new(track);
+    let geo = TrackGeometry::new(track, &Clock::new(None))?;
     let as_tuples = |pts: &[[f64; 2]]| pts.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>();
     let map = MapData {
         left: closed(as_tuples(&geo.left.pts)),
@@ -880,11 +882,11 @@ mod tests {
     #[test]
     fn fitted_height_follows_the_track_and_ticks_have_no_negative_zero() {
         // the oval's edges span 608 m × 308 m
-        let h = f64::from(fitted_height_px(&oval_track(), 1200));
+        let h = f64::from(fitted_height_px(&oval_track(), 1200).unwrap());
         let plot_w = f64::from(1200 - LEGEND_COLUMN_PX - 2 * MARGIN_PX - Y_LABEL_AREA_PX);
         let plot_h = h - f64::from(2 * MARGIN_PX + X_LABEL_AREA_PX) - 40.0;
         assert!((plot_h - plot_w * 308.0 / 608.0).abs() < 1.0, "{h}");
-        assert_eq!(fitted_height_px(&oval_track(), 200), 400);
+        assert_eq!(fitted_height_px(&oval_track(), 200).unwrap(), 400);
         assert_eq!(tick_label(-0.0001, 3), "0.000");
         assert_eq!(tick_label(-0.05, 3), "-0.050");
         assert_eq!(tick_label(40.0, 0), "40");

@@ -4,7 +4,7 @@
 //! stays up. The core-level twins (bounds, deadlines in every stage, edge distances on small
 //! circles) are below the service cases.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use hyper::StatusCode;
 use raceline::clock::Clock;
@@ -331,6 +331,66 @@ async fn an_evaluate_past_its_deadline_is_a_504() {
     s.stop().await;
 }
 
+/// 100 000 points (the most a track may have) in hairpins 0.6 m apart, 0.2 m wide but for
+/// one point of 500 m (the widest a half width may be): the edges fold back at every
+/// hairpin, and the search for their loops reaches as far as the widest point says (a
+/// quarter of the lap here), over segments that all lie close together.
+fn folded_meander() -> Vec<[f64; 4]> {
+    let (column, height, gap) = (200, 20.0, 0.6);
+    let columns = 490;
+    let mut points = Vec::with_capacity(100_000);
+    for c in 0..columns {
+        for k in 0..column {
+            let f = k as f64 / (column - 1) as f64;
+            let y = if c % 2 == 0 { f } else { 1.0 - f } * height;
+            let x = c as f64 * gap + 0.25 * (std::f64::consts::PI * f).sin();
+            points.push([x, y, 0.2, 0.2]);
+        }
+    }
+    // back along the bottom to the start
+    let (end, back) = (points[points.len() - 1][0], 100_000 - points.len());
+    for k in 0..back {
+        let f = k as f64 / back as f64;
+        let y = -3.0 - 2.0 * (std::f64::consts::PI * f).sin();
+        points.push([end * (1.0 - f), y, 0.2, 0.2]);
+    }
+    points[5000][3] = 500.0;
+    points
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_whose_edges_fold_everywhere_is_a_504_at_its_deadline_not_after_cutting_them() {
+    let s = start(ServeConfig {
+        job_timeout_ms: 1000,
+        ..config(1, 4)
+    })
+    .await;
+    let csv = track_csv(&folded_meander());
+    let t = Instant::now();
+    // before the edges' loop cutting checked the deadline (and stepped over far segments)
+    // this answer came after 86 s on this workplace's VM; a bound 40 times the deadline
+    // tells the two apart without timing the service
+    let reply = tokio::time::timeout(
+        Duration::from_secs(40),
+        request(s.http, "POST", "/v1/optimize", "text/csv", csv.into_bytes()),
+    )
+    .await
+    .expect("a job past its 1 s deadline is answered well within 40 s");
+    assert_eq!(
+        reply.status,
+        StatusCode::GATEWAY_TIMEOUT,
+        "{:?}",
+        String::from_utf8_lossy(&reply.body)
+    );
+    assert_eq!(reply.json()["error"]["code"], "deadline_exceeded");
+    eprintln!(
+        "folded edges past a 1 s deadline answered after {:?}",
+        t.elapsed()
+    );
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_small_circle_evaluates_to_its_true_edge_distance_over_rest() {
     let s = start(config(1, 4)).await;
@@ -395,8 +455,15 @@ fn every_stage_stops_at_an_expired_deadline() {
         raceline::reference::build(&track, &options, &expired).map(|_| ()),
         "fit",
     );
+    // a circle whose half width exceeds its radius: its inner edge runs backwards all
+    // round, so building the edges cuts loops, which checks the deadline (an oval's edges
+    // need no cutting)
+    exceeded(
+        TrackGeometry::new(&track_of(&circle(400, 20.0, 30.0)), &expired).map(|_| ()),
+        "edges",
+    );
     let refl = raceline::reference::build(&track, &options, &Clock::new(None)).unwrap();
-    let geo = TrackGeometry::new(&track);
+    let geo = TrackGeometry::new(&track, &Clock::new(None)).unwrap();
     let us: Vec<f64> = refl.stations.iter().map(|s| s.u).collect();
     exceeded(
         station_rows(&refl.spline, &us, &geo, 1.0, |u| u, &expired).map(|_| ()),

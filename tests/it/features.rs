@@ -114,7 +114,7 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
     let sol = optimize(&p).unwrap();
     let base = reference::build(&p.track, &p.options, &raceline::clock::Clock::new(None)).unwrap();
     let (ua, ub) = base.u_range(&limit.section());
-    let geo = TrackGeometry::new(&p.track);
+    let geo = TrackGeometry::new(&p.track, &raceline::clock::Clock::new(None)).unwrap();
     let (s, s_free) = (spline(&sol.spline), spline(&free.spline));
     let mut worst_free = 0.0f64;
     for i in 0..=((ub - ua) / 0.25) as usize {

@@ -315,7 +315,7 @@ fn random_splines_agree(
     let base = raceline::reference::build(track, &Options::default(), &clock)
         .unwrap()
         .spline;
-    let geo = TrackGeometry::new(track);
+    let geo = TrackGeometry::new(track, &clock).unwrap();
     let half_width = track
         .points()
         .iter()
@@ -377,7 +377,7 @@ fn a_dense_check_of_live_spans_agrees_with_every_sample_on_them() {
     let base = raceline::reference::build(&track, &Options::default(), &clock)
         .unwrap()
         .spline;
-    let geo = TrackGeometry::new(&track);
+    let geo = TrackGeometry::new(&track, &clock).unwrap();
     let mut rng = Rng(21);
     let spans = base.knots.spans();
     for i in 0..4 {
