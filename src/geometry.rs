@@ -415,15 +415,9 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
             }
             match cut {
                 Some((j, x)) => {
-                    let end = pts[(j + 1) % n];
-                    let c = j - i;
-                    for k in 0..c {
-                        let f = k as f64 / c as f64;
-                        pts[(i + 1 + k) % n] =
-                            [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
-                    }
+                    cut_loop(pts, i, j, x);
                     cuts += 1;
-                    longest = longest.max(c);
+                    longest = longest.max(j - i);
                     i = j;
                 }
                 None => i += 1,
@@ -434,6 +428,19 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
         }
     }
     Ok(longest)
+}
+
+/// Cut the loop from segment `i` to segment `j > i` (indices wrap) that cross at `x`: the
+/// loop's vertices `i + 1 ..= j` move onto the trimmed path, the first to `x` and the others
+/// evenly along `x → p_{j+1}`.
+fn cut_loop(pts: &mut [V2], i: usize, j: usize, x: V2) {
+    let n = pts.len();
+    let end = pts[(j + 1) % n];
+    let c = j - i;
+    for k in 0..c {
+        let f = k as f64 / c as f64;
+        pts[(i + 1 + k) % n] = [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
+    }
 }
 
 /// The relative slack of [`trim_loops`]' step-over bound: far above the rounding of the
@@ -633,15 +640,9 @@ mod tests {
                 }
                 match cut {
                     Some((j, x)) => {
-                        let end = pts[(j + 1) % n];
-                        let c = j - i;
-                        for k in 0..c {
-                            let f = k as f64 / c as f64;
-                            pts[(i + 1 + k) % n] =
-                                [x[0] + f * (end[0] - x[0]), x[1] + f * (end[1] - x[1])];
-                        }
+                        cut_loop(pts, i, j, x);
                         cuts += 1;
-                        longest = longest.max(c);
+                        longest = longest.max(j - i);
                         i = j;
                     }
                     None => i += 1,
