@@ -359,8 +359,8 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
     let mut cuts = 0;
     let mut longest = 0;
     // the path length from vertex 0 to each vertex, twice around a closed polyline (a cut
-    // only shortens the path, so lengths from before it still bound the path from below
-    // in the sense used: they overstate it, and overstating skips less)
+    // only shortens the path, so lengths measured before it overstate the path after it,
+    // which only makes the step-over skip less)
     let mut along: Vec<f64> = Vec::new();
     for _pass in 0..4 {
         let before = cuts;
@@ -401,7 +401,7 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
                 // than `len` from p: the next one that may cross is the last beyond it
                 let d = sub(q, p);
                 let dist = dot(d, d).sqrt();
-                let gap = dist - len - TRIM_MARGIN_M * (1.0 + dist + len);
+                let gap = dist - len - TRIM_MARGIN * (1.0 + dist + len);
                 if gap > 0.0 {
                     let limit = along[j] - gap;
                     let k = along[i + 2..j].partition_point(|&a| a <= limit);
@@ -443,9 +443,10 @@ fn cut_loop(pts: &mut [V2], i: usize, j: usize, x: V2) {
     }
 }
 
-/// The relative slack of [`trim_loops`]' step-over bound: far above the rounding of the
-/// distances and of [`crossing`]'s tolerances (1e-9 of a segment), far below a segment.
-const TRIM_MARGIN_M: f64 = 1e-7;
+/// The slack of [`trim_loops`]' step-over bound, as a fraction of 1 m plus the distances it
+/// compares: far above their rounding and [`crossing`]'s tolerances (1e-9 of a segment),
+/// far below a segment.
+const TRIM_MARGIN: f64 = 1e-7;
 
 /// How much farther than the capsule radius from a ray's line a segment must lie for
 /// [`Polyline::ray_within`] to pass over it without solving for the entry, m: far above the

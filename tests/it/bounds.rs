@@ -360,22 +360,24 @@ fn folded_meander() -> Vec<[f64; 4]> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_track_whose_edges_fold_everywhere_is_a_504_at_its_deadline_not_after_cutting_them() {
+    // the edges take seconds even stepping over far segments (6.4 s for this shape on
+    // this workplace's VM), so a 100 ms deadline passes inside them with a wide margin
     let s = start(ServeConfig {
-        job_timeout_ms: 1000,
+        job_timeout_ms: 100,
         ..config(1, 4)
     })
     .await;
     let csv = track_csv(&folded_meander());
     let t = Instant::now();
     // before the edges' loop cutting checked the deadline (and stepped over far segments)
-    // this answer came after 86 s on this workplace's VM; a bound 40 times the deadline
-    // tells the two apart without timing the service
+    // this answer came after 86 s on this workplace's VM; a bound of 40 s tells the two
+    // apart without timing the service
     let reply = tokio::time::timeout(
         Duration::from_secs(40),
         request(s.http, "POST", "/v1/optimize", "text/csv", csv.into_bytes()),
     )
     .await
-    .expect("a job past its 1 s deadline is answered well within 40 s");
+    .expect("a job past its 100 ms deadline is answered well within 40 s");
     assert_eq!(
         reply.status,
         StatusCode::GATEWAY_TIMEOUT,
@@ -384,7 +386,7 @@ async fn a_track_whose_edges_fold_everywhere_is_a_504_at_its_deadline_not_after_
     );
     assert_eq!(reply.json()["error"]["code"], "deadline_exceeded");
     eprintln!(
-        "folded edges past a 1 s deadline answered after {:?}",
+        "folded edges past a 100 ms deadline answered after {:?}",
         t.elapsed()
     );
     assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
