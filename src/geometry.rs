@@ -354,13 +354,25 @@ fn runs_backwards(edge: &[V2], centre: &[V2], closed: bool) -> bool {
 /// segment instead of `reach`, which grows with the point density (100 000 points on Monza
 /// made it 760, and the search 1.8 s long).
 pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> Result<usize> {
+    trim_loops_by(pts, closed, reach, clock, farthest_crossing)
+}
+
+/// [`trim_loops`] with `search` finding segment `i`'s farthest crossing among the segments
+/// `i + 2 ..= last` (indices past the end wrap), given the path lengths `along` from vertex 0
+/// to each vertex (twice around a closed polyline).
+fn trim_loops_by(
+    pts: &mut [V2],
+    closed: bool,
+    reach: usize,
+    clock: &Clock,
+    search: impl Fn(&[V2], &[f64], bool, usize, usize) -> Option<(usize, V2)>,
+) -> Result<usize> {
     let n = pts.len();
     let segs = if closed { n } else { n.saturating_sub(1) };
     let mut cuts = 0;
     let mut longest = 0;
-    // the path length from vertex 0 to each vertex, twice around a closed polyline (a cut
-    // only shortens the path, so lengths measured before it overstate the path after it,
-    // which only makes the step-over skip less)
+    // a cut only shortens the path, so lengths measured before it overstate the path after
+    // it, which only makes the step-over skip less
     let mut along: Vec<f64> = Vec::new();
     for _pass in 0..4 {
         let before = cuts;
@@ -376,44 +388,13 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
             // a segment tests up to `reach` others: the deadline is checked every
             // CHECK_EVERY segments, not only once a pass
             clock.check_every(i)?;
-            let (p, p1) = (pts[i], pts[(i + 1) % n]);
-            let r = sub(p1, p);
-            let len = dot(r, r).sqrt();
             // the farthest crossing within reach cuts the largest loop
             let last = if closed {
                 i + reach
             } else {
                 (i + reach).min(segs - 1)
             };
-            let mut cut = None;
-            let mut j = last;
-            while j >= i + 2 {
-                if closed && j + 1 >= i + n {
-                    j -= 1;
-                    continue;
-                }
-                let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
-                if let Some(x) = crossing(p, r, q, sub(q1, q)) {
-                    cut = Some((j, x));
-                    break;
-                }
-                // the segments before j whose path to q is shorter than `gap` stay farther
-                // than `len` from p: the next one that may cross is the last beyond it
-                let d = sub(q, p);
-                let dist = dot(d, d).sqrt();
-                let gap = dist - len - TRIM_MARGIN * (1.0 + dist + len);
-                if gap > 0.0 {
-                    let limit = along[j] - gap;
-                    let k = along[i + 2..j].partition_point(|&a| a <= limit);
-                    if k == 0 {
-                        break;
-                    }
-                    j = i + 1 + k;
-                } else {
-                    j -= 1;
-                }
-            }
-            match cut {
+            match search(pts, &along, closed, i, last) {
                 Some((j, x)) => {
                     cut_loop(pts, i, j, x);
                     cuts += 1;
@@ -428,6 +409,48 @@ pub fn trim_loops(pts: &mut [V2], closed: bool, reach: usize, clock: &Clock) -> 
         }
     }
     Ok(longest)
+}
+
+/// Segment `i`'s farthest crossing among segments `i + 2 ..= last`, from the farthest down,
+/// stepping over the segments too far from it to cross (see [`trim_loops`]).
+fn farthest_crossing(
+    pts: &[V2],
+    along: &[f64],
+    closed: bool,
+    i: usize,
+    last: usize,
+) -> Option<(usize, V2)> {
+    let n = pts.len();
+    let (p, p1) = (pts[i], pts[(i + 1) % n]);
+    let r = sub(p1, p);
+    let len = dot(r, r).sqrt();
+    let mut j = last;
+    while j >= i + 2 {
+        if closed && j + 1 >= i + n {
+            j -= 1;
+            continue;
+        }
+        let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
+        if let Some(x) = crossing(p, r, q, sub(q1, q)) {
+            return Some((j, x));
+        }
+        // the segments before j whose path to q is shorter than `gap` stay farther than
+        // `len` from p: the next one that may cross is the last beyond it
+        let d = sub(q, p);
+        let dist = dot(d, d).sqrt();
+        let gap = dist - len - TRIM_MARGIN * (1.0 + dist + len);
+        if gap > 0.0 {
+            let limit = along[j] - gap;
+            let k = along[i + 2..j].partition_point(|&a| a <= limit);
+            if k == 0 {
+                return None;
+            }
+            j = i + 1 + k;
+        } else {
+            j -= 1;
+        }
+    }
+    None
 }
 
 /// Cut the loop from segment `i` to segment `j > i` (indices wrap) that cross at `x`: the
@@ -611,49 +634,25 @@ mod tests {
         assert!((c.signed_left + 2f64.sqrt()).abs() < 1e-12);
     }
 
-    /// [`trim_loops`] as it was before it stepped over segments: every segment within reach
-    /// is tested.
-    fn trim_loops_testing_every_segment(pts: &mut [V2], closed: bool, reach: usize) -> usize {
+    /// The search [`trim_loops`] made before it stepped over segments: every segment within
+    /// reach is tested, from the farthest down.
+    fn every_segment_crossing(
+        pts: &[V2],
+        _along: &[f64],
+        closed: bool,
+        i: usize,
+        last: usize,
+    ) -> Option<(usize, V2)> {
         let n = pts.len();
-        let segs = if closed { n } else { n.saturating_sub(1) };
-        let (mut cuts, mut longest) = (0, 0);
-        for _pass in 0..4 {
-            let before = cuts;
-            let mut i = 0;
-            while i < segs {
-                let (p, p1) = (pts[i], pts[(i + 1) % n]);
-                let r = sub(p1, p);
-                let last = if closed {
-                    i + reach
-                } else {
-                    (i + reach).min(segs - 1)
-                };
-                let mut cut = None;
-                for j in (i + 2..=last).rev() {
-                    if closed && j + 1 >= i + n {
-                        continue;
-                    }
-                    let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
-                    if let Some(x) = crossing(p, r, q, sub(q1, q)) {
-                        cut = Some((j, x));
-                        break;
-                    }
-                }
-                match cut {
-                    Some((j, x)) => {
-                        cut_loop(pts, i, j, x);
-                        cuts += 1;
-                        longest = longest.max(j - i);
-                        i = j;
-                    }
-                    None => i += 1,
-                }
-            }
-            if cuts == before {
-                break;
-            }
-        }
-        longest
+        let (p, p1) = (pts[i], pts[(i + 1) % n]);
+        let r = sub(p1, p);
+        (i + 2..=last)
+            .rev()
+            .filter(|&j| !(closed && j + 1 >= i + n))
+            .find_map(|j| {
+                let (q, q1) = (pts[j % n], pts[(j + 1) % n]);
+                crossing(p, r, q, sub(q1, q)).map(|x| (j, x))
+            })
     }
 
     #[test]
@@ -690,7 +689,14 @@ mod tests {
                 for reach in [n / 8, n / 4] {
                     let (mut ours, mut theirs) = (edge.clone(), edge.clone());
                     let got = trim_loops(&mut ours, closed, reach, &Clock::new(None)).unwrap();
-                    let want = trim_loops_testing_every_segment(&mut theirs, closed, reach);
+                    let want = trim_loops_by(
+                        &mut theirs,
+                        closed,
+                        reach,
+                        &Clock::new(None),
+                        every_segment_crossing,
+                    )
+                    .unwrap();
                     assert_eq!(got, want, "case {case} closed {closed} reach {reach}");
                     assert_eq!(ours, theirs, "case {case} closed {closed} reach {reach}");
                     loops += usize::from(want > 0);
