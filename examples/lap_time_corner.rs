@@ -8,6 +8,8 @@
 
 use std::path::PathBuf;
 
+use raceline::clock::Clock;
+use raceline::geometry::TrackGeometry;
 use raceline::options::Objective;
 use raceline::render::{profile_svg, track_map_svg, MapOptions, ProfileOptions};
 use raceline::solution::Path;
@@ -87,8 +89,9 @@ fn main() {
         "{name} at s = {:.0} m: lap_time (by speed) vs curvature (grey), {apart:.1} m apart",
         lap.path.s_m[far]
     );
+    let edges = TrackGeometry::new(&corner, &Clock::new(None)).expect("the corner's edges");
     let map = track_map_svg(
-        &corner,
+        &edges,
         &crop(&curv.path),
         &crop(&lap.path),
         None,

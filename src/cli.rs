@@ -15,6 +15,8 @@ use std::process::ExitCode;
 use std::marker::PhantomData;
 
 use clap::{Arg, ArgAction, Args, Parser, Subcommand};
+use raceline::clock::Clock;
+use raceline::geometry::TrackGeometry;
 use raceline::metrics::Metrics;
 use raceline::options::EvaluateParams;
 use raceline::render::{self, MapOptions, ProfileOptions};
@@ -774,17 +776,19 @@ fn optimize_pictures(
         .map_or_else(|| "demo circuit".to_string(), file_stem);
     let mut report = String::new();
     if let Some(file) = &args.svg {
+        // the command line has no job deadline
+        let geo = TrackGeometry::new(&problem.track, &Clock::new(None))?;
         let width_px = MapOptions::default().width_px;
         let opts = MapOptions {
             width_px,
-            height_px: render::fitted_height_px(&problem.track, width_px)?,
+            height_px: render::fitted_height_px(&geo, width_px),
             title: format!(
                 "{name}: minimum-curvature line, lap {:.2} s (centre line {:.2} s)",
                 solution.metrics.lap_time_s, solution.reference.metrics.lap_time_s
             ),
         };
         let svg = render::track_map_svg(
-            &problem.track,
+            &geo,
             &reference,
             &solution.path,
             Some(&solution.spline.control_points),

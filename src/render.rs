@@ -22,11 +22,9 @@ use std::error::Error as StdError;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::solution::Path;
-use crate::track::Track;
 
 /// Size and title of the track map.
 #[derive(Debug, Clone, PartialEq)]
@@ -273,11 +271,10 @@ fn speed_runs(line: &Path, v_range: (f64, f64)) -> Vec<(usize, Vec<(f64, f64)>)>
     runs
 }
 
-/// A map height for `width_px` that fits the track's shape (its bounding box at equal scales
-/// plus the title, axes and colour bar), between 400 and 1600 px: tall tracks get tall pictures.
-/// (The edges come from [`TrackGeometry::new`], without a deadline.)
-pub fn fitted_height_px(track: &Track, width_px: u32) -> Result<u32, RenderError> {
-    let geo = TrackGeometry::new(track, &Clock::new(None))?;
+/// A map height for `width_px` that fits the track's shape (the bounding box of its edges
+/// `geo` at equal scales plus the title, axes and colour bar), between 400 and 1600 px: tall
+/// tracks get tall pictures.
+pub fn fitted_height_px(geo: &TrackGeometry, width_px: u32) -> u32 {
     let pts: Vec<(f64, f64)> = geo
         .left
         .pts
@@ -293,17 +290,19 @@ pub fn fitted_height_px(track: &Track, width_px: u32) -> Result<u32, RenderError
     );
     let aspect = (y1 - y0) / (x1 - x0).max(1e-9);
     let overhead = f64::from(2 * MARGIN_PX + X_LABEL_AREA_PX) + 40.0;
-    Ok((plot_w * aspect + overhead).round().clamp(400.0, 1600.0) as u32)
+    (plot_w * aspect + overhead).round().clamp(400.0, 1600.0) as u32
 }
 
-/// The track map as an SVG document: the track's left and right edges, the `reference`
-/// (centre) line thin grey, `line` coloured by its speed `vx_mps` (blue slow → red fast) with
-/// its start marked, the `control_points` (when given) as small circles, a colour bar with the
-/// speed in m/s, axes in metres at equal scales, and `opts.title` above.
+/// The track map as an SVG document: the track's left and right edges (those of `geo`, which
+/// the caller builds under its job's deadline: cutting an edge's loops is a picture's costly
+/// part), the `reference` (centre) line thin grey, `line` coloured by its speed `vx_mps`
+/// (blue slow → red fast) with its start marked, the `control_points` (when given) as small
+/// circles, a colour bar with the speed in m/s, axes in metres at equal scales, and
+/// `opts.title` above.
 ///
 /// `reference` needs `x_m` and `y_m`, `line` also `vx_mps`, one value per `s_m` station.
 pub fn track_map_svg(
-    track: &Track,
+    geo: &TrackGeometry,
     reference: &Path,
     line: &Path,
     control_points: Option<&[[f64; 2]]>,
@@ -335,7 +334,6 @@ pub fn track_map_svg(
         )
         .into());
     }
-    let geo = TrackGeometry::new(track, &Clock::new(None))?;
     let as_tuples = |pts: &[[f64; 2]]| pts.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>();
     let map = MapData {
         left: closed(as_tuples(&geo.left.pts)),
@@ -661,9 +659,15 @@ fn draw_profile(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::track::TrackPoint;
+    use crate::clock::Clock;
+    use crate::track::{Track, TrackPoint};
 
     /// An ellipse of semi-axes 300 m × 150 m, 8 m wide, 240 points, counter-clockwise.
+    /// The edges of [`oval_track`].
+    fn oval_geo() -> TrackGeometry {
+        TrackGeometry::new(&oval_track(), &Clock::new(None)).unwrap()
+    }
+
     fn oval_track() -> Track {
         let n = 240;
         let pts = (0..n)
@@ -724,7 +728,7 @@ mod tests {
     fn map(opts: &MapOptions) -> String {
         let cps = control_points();
         track_map_svg(
-            &oval_track(),
+            &oval_geo(),
             &oval_path(360, 0.0),
             &oval_path(300, 2.0),
             Some(&cps),
@@ -826,7 +830,7 @@ mod tests {
             ..MapOptions::default()
         };
         let svg = track_map_svg(
-            &oval_track(),
+            &oval_geo(),
             &oval_path(100, 0.0),
             &oval_path(100, 1.0),
             None,
@@ -868,7 +872,7 @@ mod tests {
         let dense = map(&MapOptions::default()).len();
         let cps = control_points();
         let sparse = track_map_svg(
-            &oval_track(),
+            &oval_geo(),
             &oval_path(360, 0.0),
             &oval_path(60_000, 2.0),
             Some(&cps),
@@ -882,11 +886,11 @@ mod tests {
     #[test]
     fn fitted_height_follows_the_track_and_ticks_have_no_negative_zero() {
         // the oval's edges span 608 m × 308 m
-        let h = f64::from(fitted_height_px(&oval_track(), 1200).unwrap());
+        let h = f64::from(fitted_height_px(&oval_geo(), 1200));
         let plot_w = f64::from(1200 - LEGEND_COLUMN_PX - 2 * MARGIN_PX - Y_LABEL_AREA_PX);
         let plot_h = h - f64::from(2 * MARGIN_PX + X_LABEL_AREA_PX) - 40.0;
         assert!((plot_h - plot_w * 308.0 / 608.0).abs() < 1.0, "{h}");
-        assert_eq!(fitted_height_px(&oval_track(), 200).unwrap(), 400);
+        assert_eq!(fitted_height_px(&oval_geo(), 200), 400);
         assert_eq!(tick_label(-0.0001, 3), "0.000");
         assert_eq!(tick_label(-0.05, 3), "-0.050");
         assert_eq!(tick_label(40.0, 0), "40");
@@ -925,7 +929,7 @@ mod tests {
 
     #[test]
     fn bad_inputs_are_invalid_input_naming_the_field() {
-        let track = oval_track();
+        let geo = oval_geo();
         let (r, l) = (oval_path(50, 0.0), oval_path(50, 1.0));
         let field = |e: RenderError| match e {
             RenderError::Input(e) => e.field().map(str::to_string),
@@ -933,7 +937,7 @@ mod tests {
         };
         let mut ragged = l.clone();
         ragged.vx_mps.pop();
-        let e = track_map_svg(&track, &r, &ragged, None, &MapOptions::default()).unwrap_err();
+        let e = track_map_svg(&geo, &r, &ragged, None, &MapOptions::default()).unwrap_err();
         assert_eq!(field(e.clone()).as_deref(), Some("line.vx_mps"), "{e}");
         assert!(
             e.to_string().contains("has 49 values but s_m has 50"),
@@ -941,10 +945,10 @@ mod tests {
         );
         let mut nan = l.clone();
         nan.x_m[7] = f64::NAN;
-        let e = track_map_svg(&track, &r, &nan, None, &MapOptions::default()).unwrap_err();
+        let e = track_map_svg(&geo, &r, &nan, None, &MapOptions::default()).unwrap_err();
         assert_eq!(field(e).as_deref(), Some("line.x_m[7]"));
         let e = track_map_svg(
-            &track,
+            &geo,
             &r,
             &l,
             Some(&[[0.0, f64::INFINITY]]),
@@ -956,7 +960,7 @@ mod tests {
             width_px: 10,
             ..MapOptions::default()
         };
-        let e = track_map_svg(&track, &r, &l, None, &tiny).unwrap_err();
+        let e = track_map_svg(&geo, &r, &l, None, &tiny).unwrap_err();
         assert_eq!(field(e).as_deref(), Some("map.width_px"));
         let e = profile_svg(
             ("a", &l),
@@ -1031,8 +1035,9 @@ mod tests {
         assert_eq!(reference.vx_mps.len(), reference.s_m.len());
         assert_eq!(solution.path.vx_mps.len(), solution.path.s_m.len());
         let cps = &solution.spline.control_points;
+        let geo = TrackGeometry::new(&problem.track, &Clock::new(None)).unwrap();
         let svg = track_map_svg(
-            &problem.track,
+            &geo,
             &reference,
             &solution.path,
             Some(cps),

@@ -34,7 +34,9 @@ use super::shutdown::Drain;
 use super::workbench;
 use super::{telemetry, ServeError};
 use crate::cache::{self, Lookup};
+use crate::clock::Clock;
 use crate::error::Error;
+use crate::geometry::TrackGeometry;
 use crate::pipeline::{Detail, Problem};
 use crate::render;
 use crate::schema::decode_with;
@@ -322,7 +324,7 @@ async fn answer_optimize(
     };
     let solution = solution.clone();
     let svg = state
-        .run_job(move |_| picture_svg(view, &problem, &solution))
+        .run_job(move |deadline| picture_svg(view, &problem, &solution, deadline))
         .await??;
     let mut response = document_response(Bytes::from(svg), lookup, computed.track_hash());
     response.headers_mut().insert(
@@ -745,12 +747,18 @@ fn csv_response(
     Ok(response)
 }
 
-/// Draw the picture of a solution (on a worker: it refits the reference line).
-fn picture_svg(view: View, problem: &Problem, solution: &Solution) -> Result<String, ServiceError> {
+/// Draw the picture of a solution, on a worker: a map rebuilds the track's edges, under the
+/// job's `deadline` (a 504 past it, as for any job).
+fn picture_svg(
+    view: View,
+    problem: &Problem,
+    solution: &Solution,
+    deadline: Instant,
+) -> Result<String, ServiceError> {
     let reference = &solution.reference_path;
     let drawn = match view {
         View::Map => render::track_map_svg(
-            &problem.track,
+            &TrackGeometry::new(&problem.track, &Clock::new(Some(deadline)))?,
             reference,
             &solution.path,
             Some(&solution.spline.control_points),
@@ -1054,5 +1062,48 @@ mod tests {
         for (e, status) in cases {
             assert_eq!(status_of(&e).as_u16(), status, "{e}");
         }
+    }
+
+    /// A map rebuilds the track's edges, and cutting their loops can take longer than the
+    /// whole optimize did: the picture's job ends at its deadline like any job.
+    #[test]
+    fn a_map_picture_past_its_job_deadline_is_a_deadline_error() {
+        use crate::track::TrackPoint;
+        // a circle whose half width exceeds its radius: its inner edge runs backwards all
+        // round, so building the edges cuts loops (and checks the deadline)
+        let points = (0..400)
+            .map(|i| {
+                let t = std::f64::consts::TAU * f64::from(i) / 400.0;
+                TrackPoint {
+                    x_m: 20.0 * t.cos(),
+                    y_m: 20.0 * t.sin(),
+                    w_tr_right_m: 30.0,
+                    w_tr_left_m: 30.0,
+                }
+            })
+            .collect();
+        let demo = Problem::new(
+            crate::demo::demo_track(),
+            crate::Vehicle::default(),
+            crate::Options::default(),
+        )
+        .unwrap();
+        let solution = crate::optimize(&demo).unwrap();
+        let problem = Problem {
+            track: Track::new(points).unwrap(),
+            ..demo
+        };
+        let drawn = picture_svg(View::Map, &problem, &solution, Instant::now());
+        assert!(
+            matches!(
+                drawn,
+                Err(ServiceError::Core(Error::DeadlineExceeded { .. }))
+            ),
+            "{:?}",
+            drawn.map(|svg| svg.len())
+        );
+        // the same picture with time to spare draws
+        let later = Instant::now() + std::time::Duration::from_secs(60);
+        assert!(picture_svg(View::Map, &problem, &solution, later).is_ok());
     }
 }
