@@ -125,6 +125,11 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEP_VARIANTS,
           default_value_t = raceline::sweep::DEFAULT_MAX_VARIANTS)]
     pub max_sweep_variants: usize,
+    /// deadline of one sweep, s: past it the sweep answers its next variant with a
+    /// deadline_exceeded error and ends.
+    #[arg(long, value_name = "S", env = ServeConfig::ENV_SWEEP_TIMEOUT_S,
+          default_value_t = ServeConfig::DEFAULT_SWEEP_TIMEOUT_S)]
+    pub sweep_timeout_s: u64,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -201,6 +206,7 @@ impl ServeArgs {
             drain_timeout_s: self.drain_timeout_s,
             max_stations: self.max_stations,
             max_sweep_variants: self.max_sweep_variants,
+            sweep_timeout_s: self.sweep_timeout_s,
             ..c
         }
     }

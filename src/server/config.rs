@@ -38,6 +38,11 @@ pub struct ServeConfig {
     /// [`crate::sweep::MAX_VARIANTS_RANGE`]); a sweep beyond it is a 400 naming `vary` or
     /// `variants`, refused before any work.
     pub max_sweep_variants: usize,
+    /// Deadline of one sweep, s, from its request: past it the sweep answers its next variant
+    /// with a `deadline_exceeded` error and ends its stream (a line stage in flight finishes
+    /// first, within `job_timeout_ms`). `--sweep-timeout-s` / `RACELINE_SWEEP_TIMEOUT_S`
+    /// (default [`Self::DEFAULT_SWEEP_TIMEOUT_S`]).
+    pub sweep_timeout_s: u64,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
@@ -117,6 +122,8 @@ impl ServeConfig {
     pub const ENV_MAX_STATIONS: &'static str = "RACELINE_MAX_STATIONS";
     /// Env var of [`ServeConfig::max_sweep_variants`].
     pub const ENV_MAX_SWEEP_VARIANTS: &'static str = "RACELINE_MAX_SWEEP_VARIANTS";
+    /// Env var of [`ServeConfig::sweep_timeout_s`].
+    pub const ENV_SWEEP_TIMEOUT_S: &'static str = "RACELINE_SWEEP_TIMEOUT_S";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
     /// Env var of [`ServeConfig::header_timeout_s`].
@@ -142,6 +149,10 @@ impl ServeConfig {
 
     /// Default of [`ServeConfig::job_timeout_ms`]: 20 s, so it ends before the drain does.
     pub const DEFAULT_JOB_TIMEOUT_MS: u64 = 20_000;
+    /// Default of [`ServeConfig::sweep_timeout_s`]: 5 min, some 7 500 lap-time lines of Monza
+    /// on two workers (each variant its own line; 26 a second measured), while variants that
+    /// share a line run thousands a second.
+    pub const DEFAULT_SWEEP_TIMEOUT_S: u64 = 300;
     /// Default of [`ServeConfig::header_timeout_s`] (a reverse proxy's usual 10 s).
     pub const DEFAULT_HEADER_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::body_timeout_s`]: an 8 MiB body at ≥ 280 kB/s.
@@ -205,6 +216,11 @@ impl ServeConfig {
         Duration::from_secs(self.grpc_handshake_timeout_s)
     }
 
+    /// [`ServeConfig::sweep_timeout_s`] as a duration.
+    pub fn sweep_timeout(&self) -> Duration {
+        Duration::from_secs(self.sweep_timeout_s)
+    }
+
     /// [`ServeConfig::drain_timeout_s`] as a duration.
     pub fn drain_timeout(&self) -> Duration {
         Duration::from_secs(self.drain_timeout_s)
@@ -214,7 +230,8 @@ impl ServeConfig {
     /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
     /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
-        let positive: [(&'static str, u64); 9] = [
+        let positive: [(&'static str, u64); 10] = [
+            ("--sweep-timeout-s", self.sweep_timeout_s),
             ("--header-timeout-s", self.header_timeout_s),
             ("--body-timeout-s", self.body_timeout_s),
             ("--idle-timeout-s", self.idle_timeout_s),
@@ -292,6 +309,7 @@ impl Default for ServeConfig {
             max_body_mb: 8,
             max_stations: DEFAULT_MAX_STATIONS,
             max_sweep_variants: crate::sweep::DEFAULT_MAX_VARIANTS,
+            sweep_timeout_s: ServeConfig::DEFAULT_SWEEP_TIMEOUT_S,
             json_logs: false,
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,

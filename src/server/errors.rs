@@ -63,6 +63,13 @@ pub enum ServiceError {
         /// The hash asked for.
         hash: String,
     },
+    /// A sweep ran past `--sweep-timeout-s`: the answer for the first variant it left out,
+    /// after which its stream ends.
+    #[error("the sweep ran past its deadline of {timeout_s} s (--sweep-timeout-s): this variant and the ones after it were not computed; send them as a sweep of their own")]
+    SweepTimeout {
+        /// The sweep deadline, s.
+        timeout_s: u64,
+    },
     /// A bug (a job panicked). Deliberately without details: they stay in the server's log.
     #[error("internal error; the request was not completed")]
     Internal,
@@ -82,6 +89,7 @@ impl ServiceError {
             | ServiceError::BodyTimeout { .. }
             | ServiceError::UnsupportedMediaType { .. }
             | ServiceError::UnknownTrack { .. }
+            | ServiceError::SweepTimeout { .. }
             | ServiceError::Internal => None,
         }
     }
@@ -109,6 +117,7 @@ impl ServiceError {
             ServiceError::TooManyConnections { .. } => "too_many_connections",
             ServiceError::UnsupportedMediaType { .. } => "unsupported_media_type",
             ServiceError::UnknownTrack { .. } => "unknown_track",
+            ServiceError::SweepTimeout { .. } => "deadline_exceeded",
             ServiceError::Internal => "internal",
         }
     }
@@ -124,6 +133,7 @@ impl ServiceError {
             | ServiceError::BufferFull { .. }
             | ServiceError::TooManyConnections { .. }
             | ServiceError::UnsupportedMediaType { .. }
+            | ServiceError::SweepTimeout { .. }
             | ServiceError::Internal => None,
             ServiceError::UnknownTrack { .. } => Some("track.hash"),
         }

@@ -40,7 +40,9 @@ pub fn status_of(error: &ServiceError) -> Status {
         | ServiceError::BufferFull { .. }
         | ServiceError::TooManyConnections { .. } => Code::ResourceExhausted,
         ServiceError::ShuttingDown => Code::Unavailable,
-        ServiceError::BodyTimeout { .. } => Code::DeadlineExceeded,
+        ServiceError::BodyTimeout { .. } | ServiceError::SweepTimeout { .. } => {
+            Code::DeadlineExceeded
+        }
         ServiceError::UnsupportedMediaType { .. } => Code::InvalidArgument,
         ServiceError::UnknownTrack { .. } => Code::NotFound,
         ServiceError::Internal => Code::Internal,
@@ -306,6 +308,10 @@ mod tests {
             ),
             (
                 ServiceError::BodyTimeout { timeout_s: 1 },
+                Code::DeadlineExceeded,
+            ),
+            (
+                ServiceError::SweepTimeout { timeout_s: 1 },
                 Code::DeadlineExceeded,
             ),
             (

@@ -18,7 +18,7 @@ use super::rest::{
     status_of, CACHE_HEADER, NDJSON, ROUTES, SWEEP_VARIANTS_HEADER, TRACK_HASH_HEADER,
 };
 use super::service::{sweep_parts, EVALUATE_PARTS, ON_REQUEST_PARTS, OPTIMIZE_PARTS};
-use super::ServiceError;
+use super::{ServeConfig, ServiceError};
 use crate::error::Error;
 use crate::options::{EvaluateParams, OptionsParams};
 use crate::schema::{text_name, Field, Kind, Params};
@@ -689,7 +689,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
             responses.insert(
                 "200".into(),
                 json!({
-                    "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow; a stream that ends early (the server shutting down or overloaded) has fewer."),
+                    "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow. A sweep past --sweep-timeout-s (default {} s), or whose next chunk of variants the pool refuses (the server overloaded), ends with a line whose error (deadline_exceeded, overloaded) is that of the first variant left out; a stream that ends earlier still (the server shutting down) has fewer lines.", ServeConfig::DEFAULT_SWEEP_TIMEOUT_S),
                     "headers": headers([
                         (SWEEP_VARIANTS_HEADER, header("The number of variants.", "integer")),
                         (TRACK_HASH_HEADER, header("The track's hash.", "string")),

@@ -174,6 +174,7 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
         | ServiceError::TooManyConnections { .. } => StatusCode::SERVICE_UNAVAILABLE,
         ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
         ServiceError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+        ServiceError::SweepTimeout { .. } => StatusCode::GATEWAY_TIMEOUT,
         ServiceError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         ServiceError::UnknownTrack { .. } => StatusCode::NOT_FOUND,
         ServiceError::Internal => StatusCode::INTERNAL_SERVER_ERROR,
@@ -1036,6 +1037,7 @@ mod tests {
             ),
             (ServiceError::PayloadTooLarge { limit_bytes: 1 }, 413),
             (ServiceError::BodyTimeout { timeout_s: 1 }, 408),
+            (ServiceError::SweepTimeout { timeout_s: 1 }, 504),
             (
                 ServiceError::BufferFull {
                     budget_bytes: 1,

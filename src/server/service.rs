@@ -74,6 +74,12 @@ pub const REQUEST_ALIAS_SHARE: usize = 64;
 /// enough that the job's overhead is amortized.
 pub const SWEEP_CHUNK: usize = 32;
 
+/// Pool jobs all sweeps together may have submitted at once ([`AppState::sweep`]): one per
+/// worker and one waiting, so that a worker that finishes a chunk finds the next one queued.
+fn sweep_slots(workers: usize) -> usize {
+    workers.max(1) + 1
+}
+
 /// The parts a sweep's answers may include: an optimization's, but the track (the same for
 /// every variant). The default is `metrics` alone.
 pub fn sweep_parts() -> Vec<&'static str> {
@@ -272,6 +278,10 @@ struct Inner {
     line_runs: AtomicU64,
     /// Variants of sweeps computed (each a speed stage).
     sweep_variants: AtomicU64,
+    /// Pool jobs all sweeps together may have submitted at once (running or queued): a
+    /// sweep's chunk holds one from its first pool job to its last. One per worker and one
+    /// more, so that any number of sweeps leaves the pool's queue to single requests.
+    sweep_slots: Arc<Semaphore>,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -297,6 +307,7 @@ impl AppState {
                 answered: AtomicU64::new(0),
                 line_runs: AtomicU64::new(0),
                 sweep_variants: AtomicU64::new(0),
+                sweep_slots: Arc::new(Semaphore::new(sweep_slots(config.workers))),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -561,10 +572,13 @@ impl AppState {
     /// errors are this call's; a later variant's failure is its own answer
     /// (`encode(…, Err)`), and the sweep goes on. Variants run up to [`SWEEP_CHUNK`] to a
     /// pool job (a chunk also ends before a variant that needs a new line stage), with at
-    /// most one chunk per worker and one more at a time, so single requests queue behind a
-    /// few jobs at most, and the line stages of a lap-time sweep run side by side. Dropping
-    /// the receiver (a client gone) cancels the rest, as do a receiver that takes nothing for
-    /// a job timeout (a client that stopped reading) and the start of a drain.
+    /// most one chunk per worker and one more at a time, over all sweeps together, so single
+    /// requests queue behind a few jobs at most however many sweeps run, and the line stages
+    /// of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels
+    /// the rest, as do a receiver that takes nothing for a job timeout (a client that stopped
+    /// reading) and the start of a drain. Past `--sweep-timeout-s`, or when the pool refuses
+    /// a chunk, the sweep's last answer is that error ([`ServiceError::SweepTimeout`],
+    /// [`ServiceError::Overloaded`]) on the first variant left out.
     pub async fn sweep<T, E>(
         &self,
         track: impl Into<KnownTrack>,
@@ -580,6 +594,7 @@ impl AppState {
         if self.is_draining() {
             return Err(ServiceError::ShuttingDown);
         }
+        let deadline = Instant::now() + self.inner.config.sweep_timeout();
         let Some(first) = vehicles.first().cloned() else {
             return Err(ServiceError::Core(Error::invalid(
                 "vary",
@@ -603,7 +618,14 @@ impl AppState {
         tokio::spawn(async move {
             let first = (first_key, first_line);
             state
-                .run_sweep(base, vehicles, first, detail, (encode, line_hash), tx)
+                .run_sweep(
+                    base,
+                    vehicles,
+                    first,
+                    detail,
+                    (encode, line_hash),
+                    (tx, deadline),
+                )
                 .await;
         });
         Ok((hash.to_string(), rx))
@@ -616,7 +638,8 @@ impl AppState {
         first: (Digest, (Arc<LineStage>, Vec<String>)),
         detail: Detail,
         (encode, hash): (Arc<E>, Arc<str>),
-        tx: tokio::sync::mpsc::Sender<T>,
+        // where the answers go, and until when
+        (tx, deadline): (tokio::sync::mpsc::Sender<T>, Instant),
     ) where
         T: Send + 'static,
         E: SweepEncoder<T>,
@@ -647,7 +670,8 @@ impl AppState {
         let mut in_flight = std::collections::VecDeque::new();
         // one chunk per worker and one waiting, so a worker that finishes a chunk finds the
         // next in the queue while this task forwards the answers
-        let in_flight_max = self.inner.pool.workers().max(1) + 1;
+        let in_flight_max = sweep_slots(self.inner.pool.workers());
+        let timeout_s = self.inner.config.sweep_timeout_s;
         let send_timeout = self.inner.job_timeout;
         let mut start = 0;
         let mut stop = false;
@@ -713,12 +737,22 @@ impl AppState {
                     Arc::clone(&cancelled),
                 );
                 in_flight.push_back(tokio::spawn(async move {
+                    // a slot from the chunk's first pool job to its last: all sweeps together
+                    // leave the pool's queue to single requests (the semaphore is never closed)
+                    let _slot = Arc::clone(&state.inner.sweep_slots).acquire_owned().await;
                     // the line stages this chunk needs (under the lap-time objective each
                     // variant's own), computed as jobs of their own: chunks in flight run
                     // them side by side
+                    let first = jobs.first().map_or(0, |job| job.0);
                     let mut ready = Vec::with_capacity(jobs.len());
+                    // the first variant the sweep's deadline left out
+                    let mut late = None;
                     for (i, problem, key, cell, used) in jobs {
                         if cancelled.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        if Instant::now() >= deadline {
+                            late = Some(i);
                             break;
                         }
                         let line = cell
@@ -733,33 +767,63 @@ impl AppState {
                         ready.push((i, problem, line));
                     }
                     let runs = state.clone();
-                    let chunk = state
-                        .run_job(move |deadline| {
-                            let mut out = Vec::with_capacity(ready.len());
-                            for (i, problem, line) in ready {
-                                if cancelled.load(Ordering::Relaxed) {
-                                    break;
+                    let job_encode = Arc::clone(&encode);
+                    let job_hash = Arc::clone(&hash);
+                    let job_vehicles = Arc::clone(&vehicles);
+                    let chunk = if ready.is_empty() {
+                        Ok((Vec::new(), late))
+                    } else {
+                        state
+                            .run_job(move |job_deadline| {
+                                let mut out = Vec::with_capacity(ready.len());
+                                let mut late = late;
+                                for (i, problem, line) in ready {
+                                    if cancelled.load(Ordering::Relaxed) {
+                                        break;
+                                    }
+                                    if Instant::now() >= deadline {
+                                        late = Some(i);
+                                        break;
+                                    }
+                                    let v = &job_vehicles[i];
+                                    let result = line.and_then(|(line, reused)| {
+                                        let mut s = speed_stage_of(
+                                            &problem,
+                                            v,
+                                            &line,
+                                            Some(job_deadline),
+                                            detail,
+                                        )
+                                        .map_err(ServiceError::Core)?;
+                                        s.solver.reused = reused;
+                                        Ok(s)
+                                    });
+                                    runs.inner.sweep_variants.fetch_add(1, Ordering::SeqCst);
+                                    out.push(match result {
+                                        Ok(s) => job_encode(i, v, &job_hash, Ok(s)),
+                                        Err(e) => job_encode(i, v, &job_hash, Err(&e)),
+                                    });
                                 }
-                                let v = &vehicles[i];
-                                let result = line.and_then(|(line, reused)| {
-                                    let mut s =
-                                        speed_stage_of(&problem, v, &line, Some(deadline), detail)
-                                            .map_err(ServiceError::Core)?;
-                                    s.solver.reused = reused;
-                                    Ok(s)
-                                });
-                                runs.inner.sweep_variants.fetch_add(1, Ordering::SeqCst);
-                                out.push(match result {
-                                    Ok(s) => encode(i, v, &hash, Ok(s)),
-                                    Err(e) => encode(i, v, &hash, Err(&e)),
-                                });
-                            }
-                            metrics::counter!("raceline_sweep_variants_total")
-                                .increment(out.len() as u64);
-                            out
-                        })
-                        .await;
-                    chunk
+                                metrics::counter!("raceline_sweep_variants_total")
+                                    .increment(out.len() as u64);
+                                (out, late)
+                            })
+                            .await
+                    };
+                    // a refused chunk (the pool full of single requests, or shutting down)
+                    // ends the sweep with that error on its first variant
+                    let (mut out, ended) = match chunk {
+                        Ok((out, None)) => (out, None),
+                        Ok((out, Some(i))) => {
+                            (out, Some((i, ServiceError::SweepTimeout { timeout_s })))
+                        }
+                        Err(e) => (Vec::new(), Some((first, e))),
+                    };
+                    if let Some((i, e)) = &ended {
+                        tracing::warn!(error = %e, variant = i, "a sweep ended early");
+                        out.push(encode(*i, &vehicles[*i], &hash, Err(e)));
+                    }
+                    (out, ended.is_some())
                 }));
                 continue;
             }
@@ -767,13 +831,13 @@ impl AppState {
                 break;
             };
             let items = match next.await {
-                Ok(Ok(items)) => items,
-                // the pool refused the chunk (full, or shutting down) or a job panicked: the
-                // stream ends early, which the client sees as fewer lines than variants
-                Ok(Err(e)) => {
-                    tracing::warn!(error = %e, "a sweep stopped early");
-                    break;
+                Ok((items, ended)) => {
+                    // the line of the variant the sweep ended at is the last one sent
+                    stop = ended;
+                    items
                 }
+                // the chunk's task panicked (a job's panic is its `Internal` line): the stream
+                // ends early, which the client sees as fewer lines than variants
                 Err(_) => break,
             };
             for item in items {

@@ -8,7 +8,8 @@ use serde_json::{json, Value};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::harness::{
-    config, expect_error, post_json, quick_options, start, track_json, track_points, track_proto,
+    config, expect_error, optimize_body, post_json, quick_options, start, track_json, track_points,
+    track_proto,
 };
 
 fn lines(body: &[u8]) -> Vec<Value> {
@@ -382,5 +383,92 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     }
     // the singles found the sweep's lines in the stage cache
     assert_eq!(s.state.line_runs(), 4);
+    s.stop().await;
+}
+
+/// A sweep ends at `--sweep-timeout-s`: its last line is a `deadline_exceeded` error for the
+/// first variant it left out, after the lines of every variant before it in order. Without
+/// the deadline these 100 000 lap-time lines (one line stage each) would hold both workers
+/// for many minutes on behalf of one request of a few hundred bytes.
+#[tokio::test]
+async fn a_sweep_past_its_deadline_ends_with_a_deadline_line_for_the_first_variant_left_out() {
+    let mut c = config(2, 8);
+    c.sweep_timeout_s = 1;
+    let s = start(c).await;
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 },
+        "vary": { "accel_mps2": { "from": 1.0, "to": 10.9999, "step": 0.0001 } },
+    });
+    let reply = tokio::time::timeout(
+        Duration::from_secs(60),
+        post_json(s.http, "/v1/sweep", &body),
+    )
+    .await
+    .expect("the sweep ends at its deadline");
+    assert_eq!(reply.status, StatusCode::OK);
+    assert_eq!(reply.headers["x-raceline-variants"], "100000");
+    let got = lines(&reply.body);
+    let (last, answered) = got.split_last().expect("some lines");
+    assert!(got.len() < 100_000, "{} lines", got.len());
+    for (i, line) in answered.iter().enumerate() {
+        assert_eq!(line["index"], i, "{line}");
+        assert!(line.get("result").is_some(), "{line}");
+    }
+    assert_eq!(last["index"], answered.len());
+    assert_eq!(last["error"]["code"], "deadline_exceeded", "{last}");
+    let message = last["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("deadline of 1 s (--sweep-timeout-s)"),
+        "{message}"
+    );
+    s.stop().await;
+}
+
+/// Three sweeps at once on one worker with a queue of two: together they hold at most two
+/// pool jobs (one running, one waiting), so single requests still find room in the queue, and
+/// no sweep is cut short by a refused chunk. (Before, each sweep kept two chunks in the pool:
+/// three filled it, refusing the singles with 503 and ending sweeps early.)
+#[tokio::test]
+async fn sweeps_at_once_leave_the_queue_to_single_requests_and_all_run_to_their_end() {
+    let s = start(config(1, 2)).await;
+    // the sweeps' shared line stage, computed first
+    let warm = post_json(s.http, "/v1/optimize?include=metrics", &optimize_body()).await;
+    assert_eq!(warm.status, StatusCode::OK);
+    let sweeps: Vec<_> = (0..3)
+        .map(|k| {
+            let from = 1.0 + f64::from(k);
+            let body = sweep_body(
+                json!({ "accel_mps2": { "from": from, "to": from + 0.9999, "step": 0.0001 } }),
+            );
+            let addr = s.http;
+            tokio::spawn(async move { post_json(addr, "/v1/sweep", &body).await })
+        })
+        .collect();
+    super::harness::until(|| s.state.sweep_variants() >= 500).await;
+    for k in 0..5 {
+        // another track each time: a miss, a line stage and a speed stage
+        let other = json!({
+            "track": track_json(&super::harness::oval(150.0 + 10.0 * f64::from(k), 40.0, 6.0)),
+            "options": quick_options(),
+        });
+        let single = post_json(s.http, "/v1/optimize?include=metrics", &other).await;
+        assert_eq!(
+            single.status,
+            StatusCode::OK,
+            "single {k}: {:?}",
+            single.json()
+        );
+    }
+    for (k, sweep) in sweeps.into_iter().enumerate() {
+        let reply = tokio::time::timeout(Duration::from_secs(120), sweep)
+            .await
+            .expect("the sweeps end")
+            .unwrap();
+        assert_eq!(reply.status, StatusCode::OK, "sweep {k}");
+        let got = lines(&reply.body);
+        assert_eq!(got.len(), 10_000, "sweep {k} was cut short");
+        assert!(got.iter().all(|l| l.get("result").is_some()), "sweep {k}");
+    }
     s.stop().await;
 }
