@@ -130,6 +130,10 @@ pub struct ServeArgs {
     #[arg(long, value_name = "S", env = ServeConfig::ENV_SWEEP_TIMEOUT_S,
           default_value_t = ServeConfig::DEFAULT_SWEEP_TIMEOUT_S)]
     pub sweep_timeout_s: u64,
+    /// sweeps running at once; beyond it a sweep gets 503 and Retry-After.
+    #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEPS,
+          default_value_t = ServeConfig::DEFAULT_MAX_SWEEPS)]
+    pub max_sweeps: usize,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -207,6 +211,7 @@ impl ServeArgs {
             max_stations: self.max_stations,
             max_sweep_variants: self.max_sweep_variants,
             sweep_timeout_s: self.sweep_timeout_s,
+            max_sweeps: self.max_sweeps,
             ..c
         }
     }

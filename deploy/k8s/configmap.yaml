@@ -16,5 +16,9 @@ data:
   RACELINE_DRAIN_TIMEOUT_S: "25"
   RACELINE_CACHE_MB: "256"
   RACELINE_MAX_BODY_MB: "8"
+  # each running sweep holds its variants (up to 6.4 MB for 100 000): 8 stay far inside the
+  # Deployment's 1 GiB memory limit
+  RACELINE_MAX_SWEEPS: "8"
+  RACELINE_SWEEP_TIMEOUT_S: "300"
   RACELINE_LOG_JSON: "true"
   RUST_LOG: "info"

@@ -43,6 +43,12 @@ pub struct ServeConfig {
     /// first, within `job_timeout_ms`). `--sweep-timeout-s` / `RACELINE_SWEEP_TIMEOUT_S`
     /// (default [`Self::DEFAULT_SWEEP_TIMEOUT_S`]).
     pub sweep_timeout_s: u64,
+    /// Sweeps running at once, `--max-sweeps` / `RACELINE_MAX_SWEEPS` (default
+    /// [`Self::DEFAULT_MAX_SWEEPS`]); beyond it a sweep is refused with 503 + `Retry-After` /
+    /// `RESOURCE_EXHAUSTED` before its variants are made (a sweep holds each of its variants,
+    /// 64 bytes apiece, until it ends: 6.4 MB for a 100 000-variant grid of a few hundred
+    /// bytes).
+    pub max_sweeps: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
@@ -124,6 +130,8 @@ impl ServeConfig {
     pub const ENV_MAX_SWEEP_VARIANTS: &'static str = "RACELINE_MAX_SWEEP_VARIANTS";
     /// Env var of [`ServeConfig::sweep_timeout_s`].
     pub const ENV_SWEEP_TIMEOUT_S: &'static str = "RACELINE_SWEEP_TIMEOUT_S";
+    /// Env var of [`ServeConfig::max_sweeps`].
+    pub const ENV_MAX_SWEEPS: &'static str = "RACELINE_MAX_SWEEPS";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
     /// Env var of [`ServeConfig::header_timeout_s`].
@@ -153,6 +161,9 @@ impl ServeConfig {
     /// on two workers (each variant its own line; 26 a second measured), while variants that
     /// share a line run thousands a second.
     pub const DEFAULT_SWEEP_TIMEOUT_S: u64 = 300;
+    /// Default of [`ServeConfig::max_sweeps`]: sweeps share the workers anyway (at most one
+    /// chunk per worker and one more over all of them), so more would only wait.
+    pub const DEFAULT_MAX_SWEEPS: usize = 8;
     /// Default of [`ServeConfig::header_timeout_s`] (a reverse proxy's usual 10 s).
     pub const DEFAULT_HEADER_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::body_timeout_s`]: an 8 MiB body at ≥ 280 kB/s.
@@ -230,7 +241,7 @@ impl ServeConfig {
     /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
     /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
-        let positive: [(&'static str, u64); 10] = [
+        let positive: [(&'static str, u64); 11] = [
             ("--sweep-timeout-s", self.sweep_timeout_s),
             ("--header-timeout-s", self.header_timeout_s),
             ("--body-timeout-s", self.body_timeout_s),
@@ -243,6 +254,7 @@ impl ServeConfig {
             ("--grpc-keepalive-timeout-s", self.grpc_keepalive_timeout_s),
             ("--drain-timeout-s", self.drain_timeout_s),
             ("--max-connections", self.max_connections as u64),
+            ("--max-sweeps", self.max_sweeps as u64),
             ("--grpc-max-streams", u64::from(self.grpc_max_streams)),
         ];
         let refuse = |flag, message| Err(ConfigError { flag, message });
@@ -310,6 +322,7 @@ impl Default for ServeConfig {
             max_stations: DEFAULT_MAX_STATIONS,
             max_sweep_variants: crate::sweep::DEFAULT_MAX_VARIANTS,
             sweep_timeout_s: ServeConfig::DEFAULT_SWEEP_TIMEOUT_S,
+            max_sweeps: ServeConfig::DEFAULT_MAX_SWEEPS,
             json_logs: false,
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,

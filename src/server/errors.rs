@@ -51,6 +51,14 @@ pub enum ServiceError {
         /// Suggested wait before retrying, s.
         retry_after_s: u64,
     },
+    /// `--max-sweeps` sweeps are running already.
+    #[error("server busy: {limit} sweeps are running already (--max-sweeps); retry after {retry_after_s} s")]
+    TooManySweeps {
+        /// The cap.
+        limit: usize,
+        /// Suggested wait before retrying, s.
+        retry_after_s: u64,
+    },
     /// A content type the endpoint does not read.
     #[error("unsupported content type {content_type:?}; send application/json or text/csv")]
     UnsupportedMediaType {
@@ -82,7 +90,8 @@ impl ServiceError {
         match self {
             ServiceError::Overloaded { retry_after_s, .. }
             | ServiceError::BufferFull { retry_after_s, .. }
-            | ServiceError::TooManyConnections { retry_after_s, .. } => Some(*retry_after_s),
+            | ServiceError::TooManyConnections { retry_after_s, .. }
+            | ServiceError::TooManySweeps { retry_after_s, .. } => Some(*retry_after_s),
             ServiceError::ShuttingDown => Some(1),
             ServiceError::Core(_)
             | ServiceError::PayloadTooLarge { .. }
@@ -115,6 +124,7 @@ impl ServiceError {
             ServiceError::BodyTimeout { .. } => "body_timeout",
             ServiceError::BufferFull { .. } => "buffer_full",
             ServiceError::TooManyConnections { .. } => "too_many_connections",
+            ServiceError::TooManySweeps { .. } => "too_many_sweeps",
             ServiceError::UnsupportedMediaType { .. } => "unsupported_media_type",
             ServiceError::UnknownTrack { .. } => "unknown_track",
             ServiceError::SweepTimeout { .. } => "deadline_exceeded",
@@ -132,6 +142,7 @@ impl ServiceError {
             | ServiceError::BodyTimeout { .. }
             | ServiceError::BufferFull { .. }
             | ServiceError::TooManyConnections { .. }
+            | ServiceError::TooManySweeps { .. }
             | ServiceError::UnsupportedMediaType { .. }
             | ServiceError::SweepTimeout { .. }
             | ServiceError::Internal => None,

@@ -38,7 +38,8 @@ pub fn status_of(error: &ServiceError) -> Status {
         ServiceError::Overloaded { .. }
         | ServiceError::PayloadTooLarge { .. }
         | ServiceError::BufferFull { .. }
-        | ServiceError::TooManyConnections { .. } => Code::ResourceExhausted,
+        | ServiceError::TooManyConnections { .. }
+        | ServiceError::TooManySweeps { .. } => Code::ResourceExhausted,
         ServiceError::ShuttingDown => Code::Unavailable,
         ServiceError::BodyTimeout { .. } | ServiceError::SweepTimeout { .. } => {
             Code::DeadlineExceeded
@@ -157,12 +158,13 @@ impl Raceline for RacelineService {
         let start = Instant::now();
         let result = async {
             let request = convert::request_json(&request.into_inner(), "raceline.v1.SweepRequest")?;
-            let (track, options, variants, include) =
+            let (permit, track, options, variants, include) =
                 input::sweep_request(request, None, &self.state)?;
             let detail = include.detail();
             let (track_hash, rx) = self
                 .state
                 .sweep(
+                    permit,
                     track,
                     options,
                     variants.vehicles,
@@ -313,6 +315,13 @@ mod tests {
             (
                 ServiceError::SweepTimeout { timeout_s: 1 },
                 Code::DeadlineExceeded,
+            ),
+            (
+                ServiceError::TooManySweeps {
+                    limit: 1,
+                    retry_after_s: 1,
+                },
+                Code::ResourceExhausted,
             ),
             (
                 ServiceError::BufferFull {

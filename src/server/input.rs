@@ -16,7 +16,8 @@ use serde_json::{Map, Value};
 
 use super::errors::ServiceError;
 use super::service::{
-    sweep_parts, AppState, Include, KnownTrack, TrackInput, EVALUATE_PARTS, OPTIMIZE_PARTS,
+    sweep_parts, AppState, Include, KnownTrack, SweepPermit, TrackInput, EVALUATE_PARTS,
+    OPTIMIZE_PARTS,
 };
 use crate::error::{Error, Result};
 use crate::options::{EvaluateParams, Options, OptionsParams};
@@ -30,7 +31,13 @@ use crate::vehicle::{Vehicle, VehicleParams};
 pub type OptimizeInput = (KnownTrack, Vehicle, Options, Include);
 
 /// A checked sweep request: the track, the options, the variants and each answer's parts.
-pub type SweepInput = (KnownTrack, Options, crate::sweep::Variants, Include);
+pub type SweepInput = (
+    SweepPermit,
+    KnownTrack,
+    Options,
+    crate::sweep::Variants,
+    Include,
+);
 
 /// A checked evaluate request: the line, its track (if given), the vehicle, the station step.
 pub type EvaluateInput = (Evaluand, Option<Track>, Vehicle, f64, Include);
@@ -218,6 +225,8 @@ pub fn sweep_request(
     state: &AppState,
 ) -> std::result::Result<SweepInput, ServiceError> {
     use crate::sweep::{grid, grid_variants, list_variants};
+    // before the variants are made: their memory is bounded by --max-sweeps
+    let permit = state.admit_sweep()?;
     let mut m = members(request, SWEEP_KEYS)?;
     let base = decode_section::<VehicleParams>(m.remove("vehicle"))?;
     Vehicle::new(base.clone())?;
@@ -252,7 +261,7 @@ pub fn sweep_request(
         }
     };
     let track = required_track(m.remove("track"))?;
-    Ok((state.resolve(track)?, options, variants, include))
+    Ok((permit, state.resolve(track)?, options, variants, include))
 }
 
 /// An empty list or object: absent (proto3 prints an unset map or list so).

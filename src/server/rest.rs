@@ -171,7 +171,8 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
         ServiceError::Overloaded { .. }
         | ServiceError::ShuttingDown
         | ServiceError::BufferFull { .. }
-        | ServiceError::TooManyConnections { .. } => StatusCode::SERVICE_UNAVAILABLE,
+        | ServiceError::TooManyConnections { .. }
+        | ServiceError::TooManySweeps { .. } => StatusCode::SERVICE_UNAVAILABLE,
         ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
         ServiceError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
         ServiceError::SweepTimeout { .. } => StatusCode::GATEWAY_TIMEOUT,
@@ -389,12 +390,13 @@ async fn sweep(
             });
         }
         only_include_in_query(&query)?;
-        let (track, options, variants, include) =
+        let (permit, track, options, variants, include) =
             input::sweep_request(decode_json(&bytes)?, query_include(&query), &state)?;
         let count = variants.vehicles.len();
         let detail = include.detail();
         let (track_hash, rx) = state
             .sweep(
+                permit,
                 track,
                 options,
                 variants.vehicles,
@@ -1038,6 +1040,13 @@ mod tests {
             (ServiceError::PayloadTooLarge { limit_bytes: 1 }, 413),
             (ServiceError::BodyTimeout { timeout_s: 1 }, 408),
             (ServiceError::SweepTimeout { timeout_s: 1 }, 504),
+            (
+                ServiceError::TooManySweeps {
+                    limit: 1,
+                    retry_after_s: 1,
+                },
+                503,
+            ),
             (
                 ServiceError::BufferFull {
                     budget_bytes: 1,

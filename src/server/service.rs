@@ -80,6 +80,14 @@ fn sweep_slots(workers: usize) -> usize {
     workers.max(1) + 1
 }
 
+/// A sweep's admission under `--max-sweeps` ([`AppState::admit_sweep`]): [`AppState::sweep`]
+/// takes it and holds it until the sweep ends.
+#[derive(Debug)]
+pub struct SweepPermit {
+    /// Released when the sweep ends (dropped).
+    _held: tokio::sync::OwnedSemaphorePermit,
+}
+
 /// The parts a sweep's answers may include: an optimization's, but the track (the same for
 /// every variant). The default is `metrics` alone.
 pub fn sweep_parts() -> Vec<&'static str> {
@@ -282,6 +290,9 @@ struct Inner {
     /// sweep's chunk holds one from its first pool job to its last. One per worker and one
     /// more, so that any number of sweeps leaves the pool's queue to single requests.
     sweep_slots: Arc<Semaphore>,
+    /// One permit per sweep that may run at once (`--max-sweeps`), held from before its
+    /// variants are made until it ends ([`SweepPermit`]).
+    sweeps: Arc<Semaphore>,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -308,6 +319,7 @@ impl AppState {
                 line_runs: AtomicU64::new(0),
                 sweep_variants: AtomicU64::new(0),
                 sweep_slots: Arc::new(Semaphore::new(sweep_slots(config.workers))),
+                sweeps: Arc::new(Semaphore::new(config.max_sweeps)),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -581,6 +593,7 @@ impl AppState {
     /// [`ServiceError::Overloaded`]) on the first variant left out.
     pub async fn sweep<T, E>(
         &self,
+        permit: SweepPermit,
         track: impl Into<KnownTrack>,
         options: Options,
         vehicles: Vec<Vehicle>,
@@ -616,6 +629,8 @@ impl AppState {
         let encode = Arc::new(encode);
         let line_hash = Arc::clone(&hash);
         tokio::spawn(async move {
+            // the sweep counts against --max-sweeps until it ends
+            let _permit = permit;
             let first = (first_key, first_line);
             state
                 .run_sweep(
@@ -926,6 +941,27 @@ impl AppState {
         let (result, lookup) = self.inner.cache.get_or_compute(key, compute).await;
         count_lookup(lookup);
         result.map(|c| (c, lookup))
+    }
+
+    /// Sweeps running now (at most `--max-sweeps`).
+    pub fn sweeps_running(&self) -> usize {
+        self.inner
+            .config
+            .max_sweeps
+            .saturating_sub(self.inner.sweeps.available_permits())
+    }
+
+    /// A sweep's admission, or [`ServiceError::TooManySweeps`] when `--max-sweeps` run
+    /// already: taken before a sweep's variants are made, so that the memory they hold is
+    /// bounded by the cap.
+    pub fn admit_sweep(&self) -> Result<SweepPermit, ServiceError> {
+        Arc::clone(&self.inner.sweeps)
+            .try_acquire_owned()
+            .map(|held| SweepPermit { _held: held })
+            .map_err(|_| ServiceError::TooManySweeps {
+                limit: self.inner.config.max_sweeps,
+                retry_after_s: 1,
+            })
     }
 
     /// Run `job` on the worker pool with the job deadline (`--job-timeout-ms` from when it

@@ -17,6 +17,7 @@
 //! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
 //! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`) |
 //! | `raceline_request_bytes_buffered` | gauge | |
+//! | `raceline_sweeps_running` | gauge | |
 
 use std::sync::OnceLock;
 
@@ -113,6 +114,10 @@ fn describe() {
         metrics::Unit::Bytes,
         "Request body bytes being buffered now (at most --max-buffered-mb)."
     );
+    metrics::describe_gauge!(
+        "raceline_sweeps_running",
+        "Sweeps running now (at most --max-sweeps)."
+    );
     metrics::describe_histogram!(
         "raceline_solver_duration_seconds",
         metrics::Unit::Seconds,
@@ -135,6 +140,7 @@ pub fn render(state: &AppState) -> String {
     metrics::gauge!("raceline_queue_depth").set(state.pool().queued() as f64);
     metrics::gauge!("raceline_jobs_running").set(state.pool().running() as f64);
     metrics::gauge!("raceline_request_bytes_buffered").set(state.buffered_bytes() as f64);
+    metrics::gauge!("raceline_sweeps_running").set(state.sweeps_running() as f64);
     handle.run_upkeep();
     handle.render()
 }

@@ -472,3 +472,67 @@ async fn sweeps_at_once_leave_the_queue_to_single_requests_and_all_run_to_their_
     }
     s.stop().await;
 }
+
+/// `--max-sweeps` bounds the sweeps held at once (each holds its variants until it ends, 6.4
+/// MB for a 100 000-variant grid of a few hundred bytes): one more is refused with 503,
+/// `too_many_sweeps` and `Retry-After`, and a sweep is admitted again once the running one
+/// ends (here: its client leaves).
+#[tokio::test]
+async fn a_sweep_beyond_max_sweeps_is_a_503_with_retry_after_until_one_ends() {
+    let mut c = config(2, 8);
+    c.max_sweeps = 1;
+    let s = start(c).await;
+    let long = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": "path" },
+        "vary": { "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } },
+    });
+    let long = serde_json::to_vec(&long).unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    let head = format!(
+        "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        long.len()
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    tcp.write_all(&long).await.unwrap();
+    let mut buf = vec![0u8; 1 << 16];
+    let n = tokio::time::timeout(Duration::from_secs(60), tcp.read(&mut buf))
+        .await
+        .expect("the first sweep answers")
+        .unwrap();
+    assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 200"));
+    // (the process-wide gauge is set from whichever test's server renders last)
+    assert_eq!(s.state.sweeps_running(), 1);
+    let metrics = super::harness::get(s.http, "/metrics").await;
+    assert!(String::from_utf8_lossy(&metrics.body).contains("raceline_sweeps_running "));
+    let short = sweep_body(json!({ "accel_mps2": [8.0, 9.0] }));
+    let refused = post_json(s.http, "/v1/sweep", &short).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(refused.headers["retry-after"], "1");
+    let error = &refused.json()["error"];
+    assert_eq!(error["code"], "too_many_sweeps", "{error}");
+    assert!(
+        error["message"]
+            .as_str()
+            .unwrap()
+            .contains("(--max-sweeps)"),
+        "{error}"
+    );
+    drop(tcp);
+    let mut admitted = false;
+    for _ in 0..600 {
+        let reply = post_json(s.http, "/v1/sweep", &short).await;
+        if reply.status == StatusCode::OK {
+            assert_eq!(lines(&reply.body).len(), 2);
+            admitted = true;
+            break;
+        }
+        assert_eq!(reply.json()["error"]["code"], "too_many_sweeps");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        admitted,
+        "no sweep admitted after the first one's client left"
+    );
+    s.stop().await;
+}
