@@ -306,17 +306,33 @@ pub(crate) fn json_parts(
 
 /// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact.
 pub(crate) fn document(track_hash: &str, parts: &[(&str, &Bytes)]) -> Bytes {
-    let size: usize = parts.iter().map(|(k, v)| k.len() + v.len() + 4).sum();
-    let mut out = Vec::with_capacity(size + 128);
-    out.extend_from_slice(b"{\"track_hash\":");
-    out.extend_from_slice(&encode(track_hash));
+    concat(&document_chunks(track_hash, parts))
+}
+
+/// [`document`] as the chunks it is made of: the text between the parts, and the parts
+/// themselves, shared (a clone of a `Bytes` is a reference to the same memory). An answer
+/// sent as these chunks holds no copy of the result's large parts, however many answers of
+/// one result are in flight.
+pub(crate) fn document_chunks(track_hash: &str, parts: &[(&str, &Bytes)]) -> Vec<Bytes> {
+    let mut chunks = Vec::with_capacity(2 * parts.len() + 1);
+    let mut glue = b"{\"track_hash\":".to_vec();
+    glue.extend_from_slice(&encode(track_hash));
     for (name, bytes) in parts {
-        out.push(b',');
-        out.extend_from_slice(&encode(*name));
-        out.push(b':');
-        out.extend_from_slice(bytes);
+        glue.push(b',');
+        glue.extend_from_slice(&encode(*name));
+        glue.push(b':');
+        chunks.push(Bytes::from(std::mem::take(&mut glue)));
+        chunks.push((*bytes).clone());
     }
-    out.push(b'}');
+    glue.push(b'}');
+    chunks.push(Bytes::from(glue));
+    chunks
+}
+
+/// The chunks one after another, in one buffer.
+pub(crate) fn concat(chunks: &[Bytes]) -> Bytes {
+    let mut out = Vec::with_capacity(chunks.iter().map(Bytes::len).sum());
+    chunks.iter().for_each(|c| out.extend_from_slice(c));
     Bytes::from(out)
 }
 
@@ -332,7 +348,18 @@ pub struct Computed {
     output: Output,
     track: Option<Arc<TrackView>>,
     json_parts: Vec<(&'static str, OnceLock<Bytes>)>,
+    /// The line as TUM CSV, written the first time an answer asks for it (`None`: it could
+    /// not be written).
+    csv: OnceLock<Option<Bytes>>,
     weight: usize,
+}
+
+/// The line of a result: an optimization's path or an evaluation's.
+fn path_of(output: &Output) -> &crate::solution::Path {
+    match output {
+        Output::Optimize(s) => &s.path,
+        Output::Evaluate(e) => &e.path,
+    }
 }
 
 /// JSON bytes per number of a result, about (a column's number is ~18 characters and a
@@ -357,14 +384,17 @@ impl Computed {
             Output::Optimize(s) => s.numbers(),
             Output::Evaluate(e) => e.numbers(),
         } + track.as_deref().map_or(0, TrackView::numbers);
-        // the core value (8 bytes a number) and every JSON part once encoded
-        let weight = numbers * (8 + JSON_BYTES_PER_NUMBER) + 512;
+        // the core value (8 bytes a number), every JSON part once encoded, and the CSV
+        let csv_numbers = path_of(&output).numbers();
+        let weight =
+            numbers * (8 + JSON_BYTES_PER_NUMBER) + csv_numbers * JSON_BYTES_PER_NUMBER + 512;
         Computed {
             key,
             track_hash,
             output,
             track,
             json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
+            csv: OnceLock::new(),
             weight,
         }
     }
@@ -384,8 +414,28 @@ impl Computed {
         &self.output
     }
 
+    /// The line (an optimization's or an evaluation's path) as TUM CSV, written once and
+    /// shared by every answer, or why it cannot be written.
+    pub fn csv(&self) -> Option<Bytes> {
+        self.csv
+            .get_or_init(|| match path_of(&self.output).tum_csv() {
+                Ok(csv) => Some(Bytes::from(csv)),
+                Err(why) => {
+                    tracing::error!(why, "cannot write a result's path as CSV");
+                    None
+                }
+            })
+            .clone()
+    }
+
     /// The JSON result document: `track_hash` and the included parts, compact.
     pub fn json(&self, include: &Include) -> Bytes {
+        concat(&self.json_chunks(include))
+    }
+
+    /// [`Computed::json`] as its chunks ([`document_chunks`]): what an answer sends, so that
+    /// the answers in flight share the result's parts instead of holding a copy each.
+    pub fn json_chunks(&self, include: &Include) -> Vec<Bytes> {
         let parts: Vec<(&str, &Bytes)> = self
             .json_parts
             .iter()
@@ -400,7 +450,7 @@ impl Computed {
                 (*name, bytes)
             })
             .collect();
-        document(&self.track_hash, &parts)
+        document_chunks(&self.track_hash, &parts)
     }
 
     /// The gRPC `OptimizeResponse` with only the included parts set.

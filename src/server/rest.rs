@@ -26,6 +26,7 @@ use tokio::net::TcpListener;
 
 use super::body::BodyError;
 use super::conn;
+use super::convert::Computed;
 use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
@@ -206,8 +207,51 @@ fn error_body(error: &ServiceError) -> Value {
     })
 }
 
-fn document_response(body: Bytes, lookup: Lookup, track_hash: &str) -> Response {
-    let mut response = Response::new(Body::from(body));
+/// A response body sent as `chunks`, its length known (so it goes with a `Content-Length`):
+/// a result document's parts stay shared with the cache while the answer is in flight
+/// ([`crate::server::convert::document_chunks`]). Before, each answer held its own copy: 100
+/// clients of a 17 MB Monza document that read nothing held 1.7 GB.
+struct Chunks {
+    chunks: std::collections::VecDeque<Bytes>,
+    remaining: u64,
+}
+
+impl http_body::Body for Chunks {
+    type Data = Bytes;
+    type Error = std::convert::Infallible;
+
+    fn poll_frame(
+        self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, Self::Error>>> {
+        let this = self.get_mut();
+        let frame = this.chunks.pop_front().map(|chunk| {
+            this.remaining -= chunk.len() as u64;
+            Ok(http_body::Frame::data(chunk))
+        });
+        std::task::Poll::Ready(frame)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.chunks.is_empty()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        http_body::SizeHint::with_exact(self.remaining)
+    }
+}
+
+impl From<Vec<Bytes>> for Chunks {
+    fn from(chunks: Vec<Bytes>) -> Chunks {
+        Chunks {
+            remaining: chunks.iter().map(|c| c.len() as u64).sum(),
+            chunks: chunks.into_iter().filter(|c| !c.is_empty()).collect(),
+        }
+    }
+}
+
+fn document_response(body: impl Into<Chunks>, lookup: Lookup, track_hash: &str) -> Response {
+    let mut response = Response::new(Body::new(body.into()));
     let headers = response.headers_mut();
     if let Ok(v) = HeaderValue::from_str(track_hash) {
         headers.insert(TRACK_HASH_HEADER, v);
@@ -241,7 +285,7 @@ async fn optimize(
             .then(|| cache::request_key("optimize", &query, &bytes));
         if let Some((computed, include)) = request.as_ref().and_then(|r| state.answered(r)) {
             return Ok(document_response(
-                computed.json(&include),
+                computed.json_chunks(&include),
                 Lookup::Hit,
                 computed.track_hash(),
             ));
@@ -312,13 +356,13 @@ async fn answer_optimize(
     };
     let (view, problem) = match answer {
         Answer::Picture(view, problem) => (view, problem),
-        Answer::Csv => return csv_response(&solution.path, lookup, computed.track_hash()),
+        Answer::Csv => return csv_response(&computed, lookup),
         Answer::Document => {
             if let Some(request) = request {
                 state.remember_answer(request, &computed, &include).await;
             }
             return Ok(document_response(
-                computed.json(&include),
+                computed.json_chunks(&include),
                 lookup,
                 computed.track_hash(),
             ));
@@ -328,7 +372,7 @@ async fn answer_optimize(
     let svg = state
         .run_job(move |deadline| picture_svg(view, &problem, &solution, deadline))
         .await??;
-    let mut response = document_response(Bytes::from(svg), lookup, computed.track_hash());
+    let mut response = document_response(vec![Bytes::from(svg)], lookup, computed.track_hash());
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("image/svg+xml"),
@@ -356,11 +400,9 @@ async fn evaluate_line(
         };
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
         match (format, computed.output()) {
-            (Format::Csv, Output::Evaluate(e)) => {
-                csv_response(&e.path, lookup, computed.track_hash())
-            }
+            (Format::Csv, Output::Evaluate(_)) => csv_response(&computed, lookup),
             _ => Ok::<_, ServiceError>(document_response(
-                computed.json(&include),
+                computed.json_chunks(&include),
                 lookup,
                 computed.track_hash(),
             )),
@@ -732,17 +774,11 @@ fn answer_format(
     }
 }
 
-/// The line of a result as TUM raceline CSV, with the document's headers.
-fn csv_response(
-    path: &crate::solution::Path,
-    lookup: Lookup,
-    track_hash: &str,
-) -> Result<Response, ServiceError> {
-    let csv = path.tum_csv().map_err(|why| {
-        tracing::error!(why, "cannot write a result's path as CSV");
-        ServiceError::Internal
-    })?;
-    let mut response = document_response(Bytes::from(csv), lookup, track_hash);
+/// The line of a result as TUM raceline CSV (written once, shared by every answer), with the
+/// document's headers.
+fn csv_response(computed: &Computed, lookup: Lookup) -> Result<Response, ServiceError> {
+    let csv = computed.csv().ok_or(ServiceError::Internal)?;
+    let mut response = document_response(vec![csv], lookup, computed.track_hash());
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/csv; charset=utf-8"),

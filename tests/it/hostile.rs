@@ -587,3 +587,75 @@ async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do(
     assert!(status.success(), "{status}");
     hostile.all_closed().await;
 }
+
+/// The process's resident memory, bytes (Linux).
+#[cfg(target_os = "linux")]
+fn resident_bytes(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap();
+    kb * 1024
+}
+
+/// The answers of one cached result share its memory while they are in flight: 40 clients
+/// that ask for a large document by hash (a few hundred bytes each) and read none of it add
+/// far less than one copy of it to the process. Each answer held a copy of its own before: 100
+/// such clients of a 17 MB Monza document held 1.7 GB.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unread_answers_of_one_large_result_share_its_memory() {
+    let child = spawn_serve(&["--workers", "1"]).await;
+    let options = serde_json::json!({ "step_m": 0.1, "include": ["path", "reference_path"] });
+    let first = serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
+        "options": options,
+    });
+    let first = bounded(
+        "the first answer",
+        post_json(child.http, "/v1/optimize", &first),
+    )
+    .await;
+    assert_eq!(first.status, StatusCode::OK);
+    let doc_len = first.body.len() as u64;
+    assert!(doc_len > 5_000_000, "a large document: {doc_len} bytes");
+    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let body =
+        serde_json::to_vec(&serde_json::json!({ "track": { "hash": hash }, "options": options }))
+            .unwrap();
+    let request = [
+        format!(
+            "POST /v1/optimize HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+            body.len()
+        )
+        .into_bytes(),
+        body,
+    ]
+    .concat();
+    let before = resident_bytes(child.process.id());
+    let mut clients = Vec::new();
+    for _ in 0..40 {
+        // a small receive window, so the kernel does not take the answer off the server
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.set_recv_buffer_size(4096).unwrap();
+        let mut tcp = bounded("connect", socket.connect(child.http))
+            .await
+            .unwrap();
+        tcp.write_all(&request).await.unwrap();
+        let mut head = [0u8; 12];
+        bounded("the answer starts", tcp.read_exact(&mut head))
+            .await
+            .unwrap();
+        assert_eq!(&head, b"HTTP/1.1 200");
+        clients.push(tcp);
+    }
+    let grown = resident_bytes(child.process.id()).saturating_sub(before);
+    assert!(
+        grown < doc_len,
+        "40 unread answers of a {doc_len}-byte document grew the process by {grown} bytes"
+    );
+    drop(clients);
+}
