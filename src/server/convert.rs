@@ -415,7 +415,7 @@ impl Computed {
     }
 
     /// The line (an optimization's or an evaluation's path) as TUM CSV, written once and
-    /// shared by every answer, or why it cannot be written.
+    /// shared by every answer; `None` (logged once) when it cannot be written.
     pub fn csv(&self) -> Option<Bytes> {
         self.csv
             .get_or_init(|| match path_of(&self.output).tum_csv() {
@@ -433,8 +433,9 @@ impl Computed {
         concat(&self.json_chunks(include))
     }
 
-    /// [`Computed::json`] as its chunks ([`document_chunks`]): what an answer sends, so that
-    /// the answers in flight share the result's parts instead of holding a copy each.
+    /// [`Computed::json`] as its chunks (the text between the parts, and the parts, shared):
+    /// what an answer sends, so that the answers in flight share the result's parts instead
+    /// of holding a copy each.
     pub fn json_chunks(&self, include: &Include) -> Vec<Bytes> {
         let parts: Vec<(&str, &Bytes)> = self
             .json_parts

@@ -216,8 +216,9 @@ pub fn optimize_parts<T>(
     Ok((make_track()?, vehicle, options, include))
 }
 
-/// A sweep request → checked track, options, variants and parts, in the module's order
-/// (the base vehicle as check 2; `vary` or `variants`, at most `--max-sweep-variants`, after
+/// A sweep request → its admission under `--max-sweeps` (first: a refused sweep costs
+/// nothing), checked track, options, variants and parts, in the module's order (the base
+/// vehicle as check 2; `vary` or `variants`, at most `--max-sweep-variants`, after
 /// `include`). The parts default to `metrics`.
 pub fn sweep_request(
     request: Value,
