@@ -134,6 +134,11 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEPS,
           default_value_t = ServeConfig::DEFAULT_MAX_SWEEPS)]
     pub max_sweeps: usize,
+    /// gRPC answers being sent at once, MiB of their messages; beyond it an answer is
+    /// refused with RESOURCE_EXHAUSTED.
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_ANSWER_MB,
+          default_value_t = ServeConfig::DEFAULT_MAX_ANSWER_MB)]
+    pub max_answer_mb: usize,
     /// one JSON object per log line.
     #[arg(long, env = ServeConfig::ENV_LOG_JSON)]
     pub log_json: bool,
@@ -212,6 +217,7 @@ impl ServeArgs {
             max_sweep_variants: self.max_sweep_variants,
             sweep_timeout_s: self.sweep_timeout_s,
             max_sweeps: self.max_sweeps,
+            max_answer_mb: self.max_answer_mb,
             ..c
         }
     }

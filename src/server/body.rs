@@ -12,6 +12,11 @@
 //!
 //! `BodyLimits::wrap` puts an incoming body under them; REST's `read_body` and gRPC's
 //! decoder see a refusal as an error of the body (`BodyError`).
+//!
+//! gRPC answers go the other way under one more: the answer budget (`--max-answer-mb`). Each
+//! `Raceline` answer is charged its encoded size ([`AppState::charge_answer`]) and its body
+//! holds the charge until the connection has taken the whole answer, a chunk at a time as the
+//! client reads (`GrpcBodyLimitsLayer`).
 
 use std::future::Future;
 use std::pin::Pin;
@@ -26,7 +31,7 @@ use tokio::sync::Semaphore;
 use tokio::time::Sleep;
 
 use super::errors::ServiceError;
-use super::service::AppState;
+use super::service::{AnswerCharge, AppState};
 use super::shutdown::{Drain, Signal};
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
@@ -227,9 +232,69 @@ pub(crate) struct GrpcBodyLimits<S> {
 
 type GrpcRequest = axum::http::Request<tonic::body::Body>;
 
+/// Bytes of an answer handed to the connection at a time ([`Charged`]): HTTP/2's default
+/// frame size.
+const ANSWER_CHUNK: usize = 16 * 1024;
+
+/// A gRPC answer's body that holds its [`AnswerCharge`] until the connection has taken all of
+/// it. tonic encodes a message into one buffer and yields it whole, and the connection
+/// queues a frame whole whatever the client's flow-control window: the answer would leave
+/// its body (and its charge) at once while its bytes wait in the queue. So the body hands
+/// over copies of [`ANSWER_CHUNK`] bytes, each only when the connection has room (the
+/// connection polls a body only then): the encoding stays here, charged, until the client
+/// has read all but the last chunk.
+struct Charged {
+    body: tonic::body::Body,
+    /// What the connection has not taken yet of the last data frame.
+    pending: Bytes,
+    _charge: AnswerCharge,
+}
+
+impl Body for Charged {
+    type Data = Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, tonic::Status>>> {
+        loop {
+            if !self.pending.is_empty() {
+                let n = self.pending.len().min(ANSWER_CHUNK);
+                let chunk = Bytes::copy_from_slice(&self.pending[..n]);
+                // an empty slice is `Bytes::new()`: the encoding is freed with its last chunk
+                self.pending = self.pending.slice(n..);
+                return Poll::Ready(Some(Ok(Frame::data(chunk))));
+            }
+            match ready!(Pin::new(&mut self.body).poll_frame(cx)) {
+                Some(Ok(frame)) => match frame.into_data() {
+                    Ok(data) => self.pending = data,
+                    Err(frame) => return Poll::Ready(Some(Ok(frame))),
+                },
+                other => return Poll::Ready(other),
+            }
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.pending.is_empty() && self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        let hint = self.body.size_hint();
+        let pending = self.pending.len() as u64;
+        let mut out = SizeHint::new();
+        out.set_lower(hint.lower() + pending);
+        if let Some(upper) = hint.upper() {
+            out.set_upper(upper + pending);
+        }
+        out
+    }
+}
+
 impl<S> tower::Service<GrpcRequest> for GrpcBodyLimits<S>
 where
-    S: tower::Service<GrpcRequest>,
+    S: tower::Service<GrpcRequest, Response = axum::http::Response<tonic::body::Body>>,
     S::Future: Send + 'static,
 {
     type Response = S::Response;
@@ -250,7 +315,19 @@ where
         Box::pin(async move {
             let response = response.await;
             drop(charge);
-            response
+            // an answer's charge (`--max-answer-mb`) goes with its body
+            response.map(|response| {
+                let (mut parts, body) = response.into_parts();
+                let body = match parts.extensions.remove::<AnswerCharge>() {
+                    Some(charge) => tonic::body::Body::new(Charged {
+                        body,
+                        pending: Bytes::new(),
+                        _charge: charge,
+                    }),
+                    None => body,
+                };
+                axum::http::Response::from_parts(parts, body)
+            })
         })
     }
 }

@@ -49,6 +49,12 @@ pub struct ServeConfig {
     /// 64 bytes apiece, until it ends: 6.4 MB for a 100 000-variant grid of a few hundred
     /// bytes).
     pub max_sweeps: usize,
+    /// gRPC answers being sent at once, MiB of their encoded messages, over all calls: an
+    /// answer whose message would pass it is refused with `RESOURCE_EXHAUSTED` +
+    /// `retry-after`. tonic holds each answer's encoding until the client has read it, so
+    /// without it a few hundred calls that read nothing could hold gigabytes.
+    /// `--max-answer-mb` / `RACELINE_MAX_ANSWER_MB` (default [`Self::DEFAULT_MAX_ANSWER_MB`]).
+    pub max_answer_mb: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
     /// (default off). The level filter is `RUST_LOG` (default `info`).
     pub json_logs: bool,
@@ -132,6 +138,8 @@ impl ServeConfig {
     pub const ENV_SWEEP_TIMEOUT_S: &'static str = "RACELINE_SWEEP_TIMEOUT_S";
     /// Env var of [`ServeConfig::max_sweeps`].
     pub const ENV_MAX_SWEEPS: &'static str = "RACELINE_MAX_SWEEPS";
+    /// Env var of [`ServeConfig::max_answer_mb`].
+    pub const ENV_MAX_ANSWER_MB: &'static str = "RACELINE_MAX_ANSWER_MB";
     /// Env var of [`ServeConfig::json_logs`].
     pub const ENV_LOG_JSON: &'static str = "RACELINE_LOG_JSON";
     /// Env var of [`ServeConfig::header_timeout_s`].
@@ -164,6 +172,8 @@ impl ServeConfig {
     /// Default of [`ServeConfig::max_sweeps`]: sweeps share the workers anyway (at most one
     /// chunk per worker and one more over all of them), so more would only wait.
     pub const DEFAULT_MAX_SWEEPS: usize = 8;
+    /// Default of [`ServeConfig::max_answer_mb`]: the result cache's default budget.
+    pub const DEFAULT_MAX_ANSWER_MB: usize = 256;
     /// Default of [`ServeConfig::header_timeout_s`] (a reverse proxy's usual 10 s).
     pub const DEFAULT_HEADER_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::body_timeout_s`]: an 8 MiB body at ≥ 280 kB/s.
@@ -200,6 +210,11 @@ impl ServeConfig {
     /// Cache budget, bytes.
     pub fn cache_bytes(&self) -> usize {
         self.cache_mb.saturating_mul(1 << 20)
+    }
+
+    /// gRPC answer bytes that may be in flight at once, bytes.
+    pub fn max_answer_bytes(&self) -> usize {
+        self.max_answer_mb.saturating_mul(1 << 20)
     }
 
     /// Request body bytes that may be buffered at once, bytes.
@@ -241,7 +256,7 @@ impl ServeConfig {
     /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
     /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
-        let positive: [(&'static str, u64); 11] = [
+        let positive: [(&'static str, u64); 12] = [
             ("--sweep-timeout-s", self.sweep_timeout_s),
             ("--header-timeout-s", self.header_timeout_s),
             ("--body-timeout-s", self.body_timeout_s),
@@ -255,6 +270,7 @@ impl ServeConfig {
             ("--drain-timeout-s", self.drain_timeout_s),
             ("--max-connections", self.max_connections as u64),
             ("--max-sweeps", self.max_sweeps as u64),
+            ("--max-answer-mb", self.max_answer_mb as u64),
             ("--grpc-max-streams", u64::from(self.grpc_max_streams)),
         ];
         let refuse = |flag, message| Err(ConfigError { flag, message });
@@ -323,6 +339,7 @@ impl Default for ServeConfig {
             max_sweep_variants: crate::sweep::DEFAULT_MAX_VARIANTS,
             sweep_timeout_s: ServeConfig::DEFAULT_SWEEP_TIMEOUT_S,
             max_sweeps: ServeConfig::DEFAULT_MAX_SWEEPS,
+            max_answer_mb: ServeConfig::DEFAULT_MAX_ANSWER_MB,
             json_logs: false,
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,

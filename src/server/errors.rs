@@ -59,6 +59,14 @@ pub enum ServiceError {
         /// Suggested wait before retrying, s.
         retry_after_s: u64,
     },
+    /// gRPC answers being sent fill `--max-answer-mb` already.
+    #[error("server busy: answers of {budget_bytes} bytes are being sent already (--max-answer-mb); retry after {retry_after_s} s, or ask for fewer parts")]
+    AnswerBudgetFull {
+        /// The budget, bytes.
+        budget_bytes: usize,
+        /// Suggested wait before retrying, s.
+        retry_after_s: u64,
+    },
     /// A content type the endpoint does not read.
     #[error("unsupported content type {content_type:?}; send application/json or text/csv")]
     UnsupportedMediaType {
@@ -91,7 +99,8 @@ impl ServiceError {
             ServiceError::Overloaded { retry_after_s, .. }
             | ServiceError::BufferFull { retry_after_s, .. }
             | ServiceError::TooManyConnections { retry_after_s, .. }
-            | ServiceError::TooManySweeps { retry_after_s, .. } => Some(*retry_after_s),
+            | ServiceError::TooManySweeps { retry_after_s, .. }
+            | ServiceError::AnswerBudgetFull { retry_after_s, .. } => Some(*retry_after_s),
             ServiceError::ShuttingDown => Some(1),
             ServiceError::Core(_)
             | ServiceError::PayloadTooLarge { .. }
@@ -125,6 +134,7 @@ impl ServiceError {
             ServiceError::BufferFull { .. } => "buffer_full",
             ServiceError::TooManyConnections { .. } => "too_many_connections",
             ServiceError::TooManySweeps { .. } => "too_many_sweeps",
+            ServiceError::AnswerBudgetFull { .. } => "answer_budget_full",
             ServiceError::UnsupportedMediaType { .. } => "unsupported_media_type",
             ServiceError::UnknownTrack { .. } => "unknown_track",
             ServiceError::SweepTimeout { .. } => "deadline_exceeded",
@@ -143,6 +153,7 @@ impl ServiceError {
             | ServiceError::BufferFull { .. }
             | ServiceError::TooManyConnections { .. }
             | ServiceError::TooManySweeps { .. }
+            | ServiceError::AnswerBudgetFull { .. }
             | ServiceError::UnsupportedMediaType { .. }
             | ServiceError::SweepTimeout { .. }
             | ServiceError::Internal => None,

@@ -39,7 +39,8 @@ pub fn status_of(error: &ServiceError) -> Status {
         | ServiceError::PayloadTooLarge { .. }
         | ServiceError::BufferFull { .. }
         | ServiceError::TooManyConnections { .. }
-        | ServiceError::TooManySweeps { .. } => Code::ResourceExhausted,
+        | ServiceError::TooManySweeps { .. }
+        | ServiceError::AnswerBudgetFull { .. } => Code::ResourceExhausted,
         ServiceError::ShuttingDown => Code::Unavailable,
         ServiceError::BodyTimeout { .. } | ServiceError::SweepTimeout { .. } => {
             Code::DeadlineExceeded
@@ -77,8 +78,18 @@ impl RacelineService {
     }
 }
 
-fn with_cache_header<T>(message: T, lookup: Lookup, track_hash: &str) -> Response<T> {
+/// An answer with its cache and track-hash metadata, charged against `--max-answer-mb` for
+/// its encoded size until it has been sent (`GrpcBodyLimitsLayer` in `super::body` moves the
+/// charge onto the body).
+fn answer<T: Message>(
+    state: &AppState,
+    message: T,
+    lookup: Lookup,
+    track_hash: &str,
+) -> Result<Response<T>, ServiceError> {
+    let charge = state.charge_answer(message.encoded_len())?;
     let mut response = Response::new(message);
+    response.extensions_mut().insert(charge);
     if let Ok(v) = MetadataValue::try_from(track_hash) {
         response.metadata_mut().insert(TRACK_HASH_HEADER, v);
     }
@@ -86,7 +97,7 @@ fn with_cache_header<T>(message: T, lookup: Lookup, track_hash: &str) -> Respons
         CACHE_HEADER,
         MetadataValue::from_static(lookup.header_value()),
     );
-    response
+    Ok(response)
 }
 
 fn log_rpc<T>(method: &'static str, start: Instant, result: &Result<Response<T>, Status>) {
@@ -122,11 +133,7 @@ impl Raceline for RacelineService {
                 let message = computed
                     .optimize_proto(&include)
                     .ok_or(ServiceError::Internal)?;
-                return Ok(with_cache_header(
-                    message,
-                    Lookup::Hit,
-                    computed.track_hash(),
-                ));
+                return answer(&self.state, message, Lookup::Hit, computed.track_hash());
             }
             let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
             let (track, vehicle, options, include) =
@@ -139,7 +146,7 @@ impl Raceline for RacelineService {
             let message = computed
                 .optimize_proto(&include)
                 .ok_or(ServiceError::Internal)?;
-            Ok::<_, ServiceError>(with_cache_header(message, lookup, computed.track_hash()))
+            answer(&self.state, message, lookup, computed.track_hash())
         }
         .await
         .map_err(|e| status_of(&e));
@@ -207,7 +214,7 @@ impl Raceline for RacelineService {
             let message = computed
                 .evaluate_proto(&include)
                 .ok_or(ServiceError::Internal)?;
-            Ok::<_, ServiceError>(with_cache_header(message, lookup, computed.track_hash()))
+            answer(&self.state, message, lookup, computed.track_hash())
         }
         .await
         .map_err(|e| status_of(&e));
@@ -319,6 +326,13 @@ mod tests {
             (
                 ServiceError::TooManySweeps {
                     limit: 1,
+                    retry_after_s: 1,
+                },
+                Code::ResourceExhausted,
+            ),
+            (
+                ServiceError::AnswerBudgetFull {
+                    budget_bytes: 1,
                     retry_after_s: 1,
                 },
                 Code::ResourceExhausted,

@@ -173,7 +173,8 @@ pub fn status_of(error: &ServiceError) -> StatusCode {
         | ServiceError::ShuttingDown
         | ServiceError::BufferFull { .. }
         | ServiceError::TooManyConnections { .. }
-        | ServiceError::TooManySweeps { .. } => StatusCode::SERVICE_UNAVAILABLE,
+        | ServiceError::TooManySweeps { .. }
+        | ServiceError::AnswerBudgetFull { .. } => StatusCode::SERVICE_UNAVAILABLE,
         ServiceError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
         ServiceError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
         ServiceError::SweepTimeout { .. } => StatusCode::GATEWAY_TIMEOUT,
@@ -1079,6 +1080,13 @@ mod tests {
             (
                 ServiceError::TooManySweeps {
                     limit: 1,
+                    retry_after_s: 1,
+                },
+                503,
+            ),
+            (
+                ServiceError::AnswerBudgetFull {
+                    budget_bytes: 1,
                     retry_after_s: 1,
                 },
                 503,

@@ -88,6 +88,11 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
+/// A gRPC answer's charge against `--max-answer-mb` ([`AppState::charge_answer`]): held by
+/// the response (its extensions, then its body) until the answer has been sent or dropped.
+#[derive(Debug, Clone)]
+pub struct AnswerCharge(#[allow(dead_code)] Arc<tokio::sync::OwnedSemaphorePermit>);
+
 /// The parts a sweep's answers may include: an optimization's, but the track (the same for
 /// every variant). The default is `metrics` alone.
 pub fn sweep_parts() -> Vec<&'static str> {
@@ -293,6 +298,8 @@ struct Inner {
     /// One permit per sweep that may run at once (`--max-sweeps`), held from before its
     /// variants are made until it ends ([`SweepPermit`]).
     sweeps: Arc<Semaphore>,
+    /// One permit per byte of gRPC answers being sent at once (`--max-answer-mb`).
+    answer_budget: Arc<Semaphore>,
     job_timeout: Duration,
     budget: Budget,
     max_body_bytes: usize,
@@ -320,6 +327,9 @@ impl AppState {
                 sweep_variants: AtomicU64::new(0),
                 sweep_slots: Arc::new(Semaphore::new(sweep_slots(config.workers))),
                 sweeps: Arc::new(Semaphore::new(config.max_sweeps)),
+                answer_budget: Arc::new(Semaphore::new(
+                    config.max_answer_bytes().min(Semaphore::MAX_PERMITS),
+                )),
                 job_timeout: Duration::from_millis(config.job_timeout_ms),
                 budget: Budget {
                     max_stations: config.max_stations,
@@ -941,6 +951,26 @@ impl AppState {
         let (result, lookup) = self.inner.cache.get_or_compute(key, compute).await;
         count_lookup(lookup);
         result.map(|c| (c, lookup))
+    }
+
+    /// Charge a gRPC answer of `bytes` against `--max-answer-mb`, or
+    /// [`ServiceError::AnswerBudgetFull`] when the answers being sent leave no room for it (an
+    /// answer larger than the whole budget is charged the whole budget: it goes when no other
+    /// is in flight).
+    pub fn charge_answer(&self, bytes: usize) -> Result<AnswerCharge, ServiceError> {
+        let budget = self
+            .inner
+            .config
+            .max_answer_bytes()
+            .min(Semaphore::MAX_PERMITS);
+        let permits = u32::try_from(bytes.min(budget)).unwrap_or(u32::MAX);
+        Arc::clone(&self.inner.answer_budget)
+            .try_acquire_many_owned(permits)
+            .map(|held| AnswerCharge(Arc::new(held)))
+            .map_err(|_| ServiceError::AnswerBudgetFull {
+                budget_bytes: budget,
+                retry_after_s: 1,
+            })
     }
 
     /// Sweeps running now (at most `--max-sweeps`).

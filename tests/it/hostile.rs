@@ -659,3 +659,122 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     );
     drop(clients);
 }
+
+/// One gRPC `Optimize` by `hash` (path and reference path at 0.1 m) on a raw HTTP/2
+/// connection whose client never reads the answer's body: the connection (kept, with its
+/// response) and the call's `grpc-status` when the answer came as headers alone (a refusal).
+async fn unread_grpc_answer(
+    addr: SocketAddr,
+    hash: &str,
+) -> (
+    h2::client::SendRequest<bytes::Bytes>,
+    axum::http::Response<h2::RecvStream>,
+    Option<String>,
+) {
+    use prost::Message as _;
+    use raceline::server::proto;
+    let request = proto::OptimizeRequest {
+        track: Some(proto::Track {
+            hash: Some(hash.to_string()),
+            ..Default::default()
+        }),
+        options: Some(proto::Options {
+            step_m: Some(0.1),
+            include: vec!["path".into(), "reference_path".into()],
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+    .encode_to_vec();
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(request.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&request);
+    let tcp = connect(addr).await;
+    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
+        .await
+        .unwrap();
+    tokio::spawn(connection);
+    let mut client = bounded("a stream", client.ready()).await.unwrap();
+    let call = axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{addr}/raceline.v1.Raceline/Optimize"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let (response, mut send) = client.send_request(call, false).unwrap();
+    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    let response = bounded("the answer's head", response).await.unwrap();
+    let status = response
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().to_string());
+    (client, response, status)
+}
+
+/// tonic holds a gRPC answer's encoding until the client has read it, so calls that read
+/// nothing could hold gigabytes (40 unread 7.8 MB Monza answers held 312 MB): the answers
+/// being sent are charged against `--max-answer-mb`, and one that would pass it is refused
+/// with `RESOURCE_EXHAUSTED`; once the unread calls are gone, an answer goes again. (Without
+/// the charge held until the client has taken the answer, every unread call is answered.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
+    let s = start(ServeConfig {
+        max_answer_mb: 8,
+        ..super::harness::config(2, 8)
+    })
+    .await;
+    let first = serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    });
+    let first = bounded(
+        "the first answer",
+        post_json(s.http, "/v1/optimize", &first),
+    )
+    .await;
+    assert_eq!(first.status, StatusCode::OK);
+    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let mut held = Vec::new();
+    let mut statuses = Vec::new();
+    for _ in 0..6 {
+        let (client, response, status) = unread_grpc_answer(s.grpc, &hash).await;
+        statuses.push(status);
+        held.push((client, response));
+    }
+    // answered (status in the trailers, not read) or refused (8: RESOURCE_EXHAUSTED)
+    assert!(statuses[0].is_none(), "{statuses:?}");
+    assert!(
+        statuses.iter().any(|s| s.as_deref() == Some("8")),
+        "every unread answer was taken on: {statuses:?}"
+    );
+    drop(held);
+    let mut client = s.grpc_client().await;
+    let mut answered = false;
+    for _ in 0..200 {
+        let request = raceline::server::proto::OptimizeRequest {
+            track: Some(raceline::server::proto::Track {
+                hash: Some(hash.clone()),
+                ..Default::default()
+            }),
+            options: Some(raceline::server::proto::Options {
+                step_m: Some(0.1),
+                include: vec!["path".into()],
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        match client.optimize(request).await {
+            Ok(_) => {
+                answered = true;
+                break;
+            }
+            Err(status) => {
+                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    }
+    assert!(answered, "no answer went once the unread calls were gone");
+    s.stop().await;
+}
