@@ -206,24 +206,31 @@ async fn a_sweep_over_its_bound_or_with_a_bad_variant_is_a_400_before_any_work()
     s.stop().await;
 }
 
-/// A 10 000-variant sweep with large lines (`include=path`), whose client reads a few and
-/// hangs up: the variants not yet computed are not computed.
-#[tokio::test]
-async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
-    let s = start(config(2, 8)).await;
+/// A 10 000-variant sweep with large lines (`include=path`) sent on a raw connection, whose
+/// answer the caller reads as little of as it likes.
+async fn long_sweep_on_a_raw_connection(addr: std::net::SocketAddr) -> tokio::net::TcpStream {
     let body = json!({
         "track": track_json(&track_points()),
         "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": "path" },
         "vary": { "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } },
     });
     let body = serde_json::to_vec(&body).unwrap();
-    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
     let head = format!(
         "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
         body.len()
     );
     tcp.write_all(head.as_bytes()).await.unwrap();
     tcp.write_all(&body).await.unwrap();
+    tcp
+}
+
+/// A 10 000-variant sweep with large lines (`include=path`), whose client reads a few and
+/// hangs up: the variants not yet computed are not computed.
+#[tokio::test]
+async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
+    let s = start(config(2, 8)).await;
+    let mut tcp = long_sweep_on_a_raw_connection(s.http).await;
     let mut buf = vec![0u8; 1 << 16];
     let mut seen = 0;
     while seen < 200_000 {
@@ -482,19 +489,7 @@ async fn a_sweep_beyond_max_sweeps_is_a_503_with_retry_after_until_one_ends() {
     let mut c = config(2, 8);
     c.max_sweeps = 1;
     let s = start(c).await;
-    let long = json!({
-        "track": track_json(&track_points()),
-        "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "include": "path" },
-        "vary": { "accel_mps2": { "from": 1.0, "to": 10.999, "step": 0.001 } },
-    });
-    let long = serde_json::to_vec(&long).unwrap();
-    let mut tcp = tokio::net::TcpStream::connect(s.http).await.unwrap();
-    let head = format!(
-        "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
-        long.len()
-    );
-    tcp.write_all(head.as_bytes()).await.unwrap();
-    tcp.write_all(&long).await.unwrap();
+    let mut tcp = long_sweep_on_a_raw_connection(s.http).await;
     let mut buf = vec![0u8; 1 << 16];
     let n = tokio::time::timeout(Duration::from_secs(60), tcp.read(&mut buf))
         .await
