@@ -594,9 +594,9 @@ impl AppState {
     /// errors are this call's; a later variant's failure is its own answer
     /// (`encode(…, Err)`), and the sweep goes on. Variants run up to [`SWEEP_CHUNK`] to a
     /// pool job (a chunk also ends before a variant that needs a new line stage), with at
-    /// most one chunk per worker and one more at a time, over all sweeps together, so single
-    /// requests queue behind a few jobs at most however many sweeps run, and the line stages
-    /// of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels
+    /// most one chunk (or first line) per worker and one more at a time, over all sweeps
+    /// together, so single requests queue behind a few jobs at most however many sweeps run,
+    /// and the line stages of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels
     /// the rest, as do a receiver that takes nothing for a job timeout (a client that stopped
     /// reading) and the start of a drain. Past `--sweep-timeout-s`, or when the pool refuses
     /// a chunk, the sweep's last answer is that error ([`ServiceError::SweepTimeout`],
@@ -631,8 +631,13 @@ impl AppState {
         let first_key = cache::line_key(&hashed, &base.vehicle, &base.options);
         self.remember(digest, &base.track).await;
         let base = Arc::new(base);
-        // the first variant's line: its errors are the whole sweep's
-        let first_line = self.line(first_key, Arc::clone(&base)).await?;
+        // the first variant's line: its errors are the whole sweep's. It holds a sweep slot
+        // like the chunks do, so sweeps that start together do not fill the pool's queue
+        // with their first lines (the semaphore is never closed)
+        let first_line = {
+            let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
+            self.line(first_key, Arc::clone(&base)).await?
+        };
         let (tx, rx) = tokio::sync::mpsc::channel(2 * SWEEP_CHUNK);
         let state = self.clone();
         let hash: Arc<str> = digest.to_hex().into();

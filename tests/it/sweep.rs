@@ -531,3 +531,41 @@ async fn a_sweep_beyond_max_sweeps_is_a_503_with_retry_after_until_one_ends() {
     );
     s.stop().await;
 }
+
+/// Sweeps that start together, each with a first line of its own to compute (under the
+/// lap-time objective every variant's line is its own), on one worker with a queue of two:
+/// their first lines take sweep slots too, so none fills the queue and every sweep starts.
+/// (Before, the first lines went to the pool beside the chunks, and a sweep found it full:
+/// 503 at its start.)
+#[tokio::test]
+async fn sweeps_that_start_together_with_lines_to_compute_all_start() {
+    let s = start(config(1, 2)).await;
+    let sweeps: Vec<_> = (0..4)
+        .map(|k| {
+            let from = 4.0 + f64::from(k);
+            let body = json!({
+                "track": track_json(&track_points()),
+                "options": { "step_m": 5.0, "control_points": 24, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 },
+                "vary": { "accel_mps2": { "from": from, "to": from + 0.09, "step": 0.01 } },
+            });
+            let addr = s.http;
+            tokio::spawn(async move { post_json(addr, "/v1/sweep", &body).await })
+        })
+        .collect();
+    for (k, sweep) in sweeps.into_iter().enumerate() {
+        let reply = tokio::time::timeout(Duration::from_secs(120), sweep)
+            .await
+            .expect("the sweeps end")
+            .unwrap();
+        assert_eq!(
+            reply.status,
+            StatusCode::OK,
+            "sweep {k}: {:?}",
+            reply.json()
+        );
+        let got = lines(&reply.body);
+        assert_eq!(got.len(), 10, "sweep {k}");
+        assert!(got.iter().all(|l| l.get("result").is_some()), "sweep {k}");
+    }
+    s.stop().await;
+}
