@@ -304,13 +304,8 @@ pub(crate) fn json_parts(
         .collect()
 }
 
-/// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact.
-pub(crate) fn document(track_hash: &str, parts: &[(&str, &Bytes)]) -> Bytes {
-    concat(&document_chunks(track_hash, parts))
-}
-
-/// [`document`] as the chunks it is made of: the text between the parts, and the parts
-/// themselves, shared (a clone of a `Bytes` is a reference to the same memory). An answer
+/// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact, as the chunks it is
+/// made of: the text between the parts, and the parts themselves, shared (a clone of a `Bytes` is a reference to the same memory). An answer
 /// sent as these chunks holds no copy of the result's large parts, however many answers of
 /// one result are in flight.
 pub(crate) fn document_chunks(track_hash: &str, parts: &[(&str, &Bytes)]) -> Vec<Bytes> {
@@ -508,7 +503,9 @@ pub fn sweep_line(
             let parts = json_parts(&output, None, &|k| include.wants(k));
             let parts: Vec<(&str, &Bytes)> = parts.iter().map(|(k, v)| (*k, v)).collect();
             out.extend_from_slice(b",\"result\":");
-            out.extend_from_slice(&document(track_hash, &parts));
+            for chunk in document_chunks(track_hash, &parts) {
+                out.extend_from_slice(&chunk);
+            }
         }
         Err(error) => {
             out.extend_from_slice(b",\"error\":");
