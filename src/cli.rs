@@ -152,7 +152,7 @@ pub struct ServeArgs {
           default_value_t = ServeConfig::DEFAULT_BODY_TIMEOUT_S)]
     pub body_timeout_s: u64,
     /// seconds a kept-alive connection may idle (REST: between requests or with an answer
-    /// not read; gRPC: nothing read, pings included).
+    /// not read; gRPC: nothing read, pings included) and a gRPC answer may go unread.
     #[arg(long, value_name = "S", env = ServeConfig::ENV_IDLE_TIMEOUT_S,
           default_value_t = ServeConfig::DEFAULT_IDLE_TIMEOUT_S)]
     pub idle_timeout_s: u64,

@@ -16,19 +16,21 @@
 //! gRPC answers go the other way under one more: the answer budget (`--max-answer-mb`). Each
 //! `Raceline` answer is charged its encoded size ([`AppState::charge_answer`]) and its body
 //! holds the charge until the connection has taken the whole answer, a chunk at a time as the
-//! client reads (`GrpcBodyLimitsLayer`).
+//! client reads (`GrpcBodyLimitsLayer`), and every gRPC answer the connection takes nothing of
+//! for `--idle-timeout-s` is dropped with its charge (`Watched`).
 
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::task::{ready, Context, Poll};
+use std::time::Duration;
 
 use bytes::Bytes;
 use http_body::{Body, Frame, SizeHint};
 use http_body_util::BodyExt as _;
 use tokio::sync::Semaphore;
-use tokio::time::Sleep;
+use tokio::time::{Instant, Sleep};
 
 use super::errors::ServiceError;
 use super::service::{AnswerCharge, AppState};
@@ -57,6 +59,9 @@ pub(crate) struct BodyLimits {
     budget: Arc<Semaphore>,
     budget_bytes: usize,
     drain: Drain,
+    /// How long a gRPC answer may wait for the connection to take some of it
+    /// (`--idle-timeout-s`, [`Watched`]).
+    answer_stall: Duration,
 }
 
 impl BodyLimits {
@@ -69,6 +74,7 @@ impl BodyLimits {
             budget: Arc::clone(state.body_budget()),
             budget_bytes: config.max_buffered_bytes(),
             drain,
+            answer_stall: config.idle_timeout(),
         }
     }
 
@@ -232,43 +238,142 @@ pub(crate) struct GrpcBodyLimits<S> {
 
 type GrpcRequest = axum::http::Request<tonic::body::Body>;
 
-/// Bytes of an answer handed to the connection at a time ([`Charged`]): HTTP/2's default
+/// Bytes of an answer handed to the connection at a time ([`Watched`]): HTTP/2's default
 /// frame size.
 const ANSWER_CHUNK: usize = 16 * 1024;
 
-/// A gRPC answer's body that holds its [`AnswerCharge`] until the connection has taken all of
-/// it. tonic encodes a message into one buffer and yields it whole, and the connection
-/// queues a frame whole whatever the client's flow-control window: the answer would leave
-/// its body (and its charge) at once while its bytes wait in the queue. So the body hands
-/// over copies of [`ANSWER_CHUNK`] bytes, each only when the connection has room (the
-/// connection polls a body only then): the encoding stays here, charged, until the client
-/// has read all but the last chunk.
-struct Charged {
+/// A gRPC answer's body under the stall rule and, for a `Raceline` answer, holding its
+/// [`AnswerCharge`] until the connection has taken all of it.
+///
+/// - tonic encodes a message into one buffer and yields it whole, and the connection queues
+///   a frame whole whatever the client's flow-control window: the answer would leave its body
+///   (and its charge) at once while its bytes wait in the queue. So the body hands over copies
+///   of [`ANSWER_CHUNK`] bytes, each only when the connection has room (the connection polls
+///   a body only then): the encoding stays here, charged, until the client has read all but
+///   the last chunk.
+/// - A client that answers the server's pings but reads nothing keeps its connection alive
+///   (`GrpcIo` counts the pings' answers as reads) and would hold its answers, and their
+///   charges, for as long as it stays. So an answer that has something for the connection
+///   and of which the connection takes nothing for `--idle-timeout-s` is dropped by its
+///   watchdog (a task of its own: a connection with no room does not poll the body): its
+///   bytes and its charge go, and the stream is reset when next polled. An answer waiting
+///   for its own next frame (a sweep's next line, a health watch's next change) is not
+///   stalled.
+struct Watched {
+    watch: Arc<std::sync::Mutex<Watch>>,
+    /// Dropped with the body: ends its watchdog.
+    _watchdog: tokio::sync::oneshot::Sender<()>,
+}
+
+/// What a [`Watched`] body shares with its watchdog.
+struct Watch {
+    /// The answer, or `None` once the watchdog has dropped it.
+    answer: Option<Answer>,
+    /// Since when the answer has had something for the connection that it has not taken:
+    /// `None` while the answer waits for its own next frame.
+    offered_since: Option<Instant>,
+    /// The connection's task as of its last poll, woken when the answer is dropped.
+    waker: Option<std::task::Waker>,
+}
+
+struct Answer {
     body: tonic::body::Body,
     /// What the connection has not taken yet of the last data frame.
     pending: Bytes,
-    _charge: AnswerCharge,
+    _charge: Option<AnswerCharge>,
 }
 
-impl Body for Charged {
+impl Watched {
+    /// `body` (with `charge`, if any) under a watchdog that drops it once the connection
+    /// has taken nothing of it for `stall`.
+    fn new(body: tonic::body::Body, charge: Option<AnswerCharge>, stall: Duration) -> Watched {
+        let watch = Arc::new(std::sync::Mutex::new(Watch {
+            answer: Some(Answer {
+                body,
+                pending: Bytes::new(),
+                _charge: charge,
+            }),
+            offered_since: Some(Instant::now()),
+            waker: None,
+        }));
+        let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
+        let watched = Arc::clone(&watch);
+        tokio::spawn(async move {
+            let mut due = Instant::now() + stall;
+            loop {
+                tokio::select! {
+                    _ = &mut stopped => return,
+                    () = tokio::time::sleep_until(due) => {}
+                }
+                let mut watch = lock(&watched);
+                let now = Instant::now();
+                match watch.offered_since {
+                    Some(since) if since + stall <= now => {
+                        watch.answer = None;
+                        if let Some(waker) = watch.waker.take() {
+                            waker.wake();
+                        }
+                        metrics::counter!("raceline_grpc_answers_stalled_total").increment(1);
+                        return;
+                    }
+                    Some(since) => due = since + stall,
+                    None => due = now + stall,
+                }
+            }
+        });
+        Watched {
+            watch,
+            _watchdog: stop,
+        }
+    }
+}
+
+fn lock(watch: &std::sync::Mutex<Watch>) -> std::sync::MutexGuard<'_, Watch> {
+    // the state stays whole whatever panicked while it was held: take it as it is
+    watch
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl Body for Watched {
     type Data = Bytes;
     type Error = tonic::Status;
 
     fn poll_frame(
-        mut self: Pin<&mut Self>,
+        self: Pin<&mut Self>,
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, tonic::Status>>> {
+        let mut watch = lock(&self.watch);
+        let Watch {
+            answer,
+            offered_since,
+            waker,
+        } = &mut *watch;
+        if !waker.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
+            *waker = Some(cx.waker().clone());
+        }
+        let Some(answer) = answer else {
+            return Poll::Ready(Some(Err(tonic::Status::deadline_exceeded(
+                "the client read nothing of this answer for --idle-timeout-s; it was dropped",
+            ))));
+        };
         loop {
-            if !self.pending.is_empty() {
-                let n = self.pending.len().min(ANSWER_CHUNK);
-                let chunk = Bytes::copy_from_slice(&self.pending[..n]);
+            if !answer.pending.is_empty() {
+                let n = answer.pending.len().min(ANSWER_CHUNK);
+                let chunk = Bytes::copy_from_slice(&answer.pending[..n]);
                 // an empty slice is `Bytes::new()`: the encoding is freed with its last chunk
-                self.pending = self.pending.slice(n..);
+                answer.pending = answer.pending.slice(n..);
+                *offered_since = Some(Instant::now());
                 return Poll::Ready(Some(Ok(Frame::data(chunk))));
             }
-            match ready!(Pin::new(&mut self.body).poll_frame(cx)) {
+            let Poll::Ready(frame) = Pin::new(&mut answer.body).poll_frame(cx) else {
+                *offered_since = None;
+                return Poll::Pending;
+            };
+            *offered_since = Some(Instant::now());
+            match frame {
                 Some(Ok(frame)) => match frame.into_data() {
-                    Ok(data) => self.pending = data,
+                    Ok(data) => answer.pending = data,
                     Err(frame) => return Poll::Ready(Some(Ok(frame))),
                 },
                 other => return Poll::Ready(other),
@@ -277,12 +382,19 @@ impl Body for Charged {
     }
 
     fn is_end_stream(&self) -> bool {
-        self.pending.is_empty() && self.body.is_end_stream()
+        lock(&self.watch)
+            .answer
+            .as_ref()
+            .is_some_and(|a| a.pending.is_empty() && a.body.is_end_stream())
     }
 
     fn size_hint(&self) -> SizeHint {
-        let hint = self.body.size_hint();
-        let pending = self.pending.len() as u64;
+        let watch = lock(&self.watch);
+        let Some(answer) = &watch.answer else {
+            return SizeHint::default();
+        };
+        let hint = answer.body.size_hint();
+        let pending = answer.pending.len() as u64;
         let mut out = SizeHint::new();
         out.set_lower(hint.lower() + pending);
         if let Some(upper) = hint.upper() {
@@ -309,23 +421,18 @@ where
         let (parts, body) = request.into_parts();
         let (limited, charge) = self.limits.wrap(body);
         let body = tonic::body::Body::new(limited.map_err(BodyError::into_status));
+        let stall = self.limits.answer_stall;
         let response = self
             .inner
             .call(axum::http::Request::from_parts(parts, body));
         Box::pin(async move {
             let response = response.await;
             drop(charge);
-            // an answer's charge (`--max-answer-mb`) goes with its body
+            // an answer's charge (`--max-answer-mb`) goes with its body, under the stall rule
             response.map(|response| {
                 let (mut parts, body) = response.into_parts();
-                let body = match parts.extensions.remove::<AnswerCharge>() {
-                    Some(charge) => tonic::body::Body::new(Charged {
-                        body,
-                        pending: Bytes::new(),
-                        _charge: charge,
-                    }),
-                    None => body,
-                };
+                let charge = parts.extensions.remove::<AnswerCharge>();
+                let body = tonic::body::Body::new(Watched::new(body, charge, stall));
                 axum::http::Response::from_parts(parts, body)
             })
         })
@@ -384,5 +491,43 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    /// A gRPC answer body that yields `frames` frames of `len` bytes, `wait` apart.
+    fn slow_answer(frames: usize, len: usize, wait: Duration) -> tonic::body::Body {
+        let stream = tokio_stream::StreamExt::throttle(
+            tokio_stream::iter(
+                (0..frames)
+                    .map(move |_| Ok::<_, tonic::Status>(Frame::data(Bytes::from(vec![1u8; len])))),
+            ),
+            wait,
+        );
+        tonic::body::Body::new(StreamBody::new(stream))
+    }
+
+    #[tokio::test]
+    async fn an_answer_waiting_for_its_own_next_frame_is_not_stalled() {
+        // a sweep whose lines come 300 ms apart, under a stall rule of 100 ms
+        let stall = Duration::from_millis(100);
+        let body = Watched::new(slow_answer(4, 10, Duration::from_millis(300)), None, stall);
+        let bytes = body.collect().await.unwrap().to_bytes();
+        assert_eq!(bytes.len(), 40);
+    }
+
+    #[tokio::test]
+    async fn an_answer_the_connection_takes_nothing_of_is_dropped_after_the_stall() {
+        let stall = Duration::from_millis(100);
+        let mut body = Watched::new(
+            slow_answer(1, 3 * ANSWER_CHUNK, Duration::ZERO),
+            None,
+            stall,
+        );
+        let first = body.frame().await.unwrap().unwrap();
+        assert_eq!(first.into_data().unwrap().len(), ANSWER_CHUNK);
+        // the connection has no room for the next chunk for longer than the stall
+        tokio::time::sleep(4 * stall).await;
+        assert!(lock(&body.watch).answer.is_none(), "the answer was kept");
+        let refused = body.frame().await.unwrap();
+        assert_eq!(refused.unwrap_err().code(), tonic::Code::DeadlineExceeded);
     }
 }

@@ -69,7 +69,8 @@ pub struct ServeConfig {
     pub body_timeout_s: u64,
     /// REST: a kept-alive connection between requests, or one whose client stops reading its
     /// answer, is closed after this many seconds; gRPC: a connection from which nothing at
-    /// all is read for this long (a live client answers the keep-alive pings).
+    /// all is read for this long (a live client answers the keep-alive pings), and an answer
+    /// of which its connection takes nothing for this long is dropped (its stream reset).
     /// `--idle-timeout-s` / `RACELINE_IDLE_TIMEOUT_S` (default [`Self::DEFAULT_IDLE_TIMEOUT_S`]).
     pub idle_timeout_s: u64,
     /// Open connections per listener (REST and gRPC each); beyond it a new connection is

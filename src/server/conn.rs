@@ -15,7 +15,8 @@
 //! - `GrpcIo`: what tonic reads gRPC connections through. tonic has no handshake timeout:
 //!   a connection that has not sent the HTTP/2 preface `--grpc-handshake-timeout-s` after it
 //!   opened fails its reads, and so does one from which nothing at all is read for
-//!   `--idle-timeout-s` (the server's keep-alive pings make a live client's PING ACKs count).
+//!   `--idle-timeout-s` (the server's keep-alive pings make a live client's PING ACKs count;
+//!   an answer such a client does not read is dropped by its own watchdog, [`super::body`]).
 //!
 //! On the drain both close the idle and incomplete connections at once, let those with a
 //! request in flight finish, and close whatever is left when the drain expires.

@@ -109,6 +109,10 @@ fn describe() {
         "raceline_connections_closed_total",
         "Connections the server closed, by api and reason (a timeout or the drain)."
     );
+    metrics::describe_counter!(
+        "raceline_grpc_answers_stalled_total",
+        "gRPC answers dropped because their client read none of them for --idle-timeout-s."
+    );
     metrics::describe_gauge!(
         "raceline_request_bytes_buffered",
         metrics::Unit::Bytes,

@@ -778,3 +778,85 @@ async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
     assert!(answered, "no answer went once the unread calls were gone");
     s.stop().await;
 }
+
+/// A gRPC client that keeps its connection alive (it answers the server's pings, so the
+/// connection's reads never go quiet) but reads none of its answers held them, and their
+/// share of `--max-answer-mb`, for as long as it stayed: a few such clients refused every
+/// other gRPC answer for good. An answer the connection takes nothing of for
+/// `--idle-timeout-s` is dropped, and its charge with it, while its client is still there.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_client_answers_pings() {
+    let s = start(ServeConfig {
+        max_answer_mb: 8,
+        idle_timeout_s: 3,
+        grpc_keepalive_interval_s: 1,
+        ..super::harness::config(2, 8)
+    })
+    .await;
+    let first = serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    });
+    let first = bounded(
+        "the first answer",
+        post_json(s.http, "/v1/optimize", &first),
+    )
+    .await;
+    assert_eq!(first.status, StatusCode::OK);
+    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let mut held = Vec::new();
+    let mut refused = false;
+    for _ in 0..6 {
+        let (client, response, status) = unread_grpc_answer(s.grpc, &hash).await;
+        refused |= status.as_deref() == Some("8");
+        held.push((client, response));
+    }
+    assert!(refused, "the unread answers never filled the budget");
+    // the unread calls stay open (their clients answer pings) while a call reads its answer
+    let mut client = s.grpc_client().await;
+    let request = raceline::server::proto::OptimizeRequest {
+        track: Some(raceline::server::proto::Track {
+            hash: Some(hash.clone()),
+            ..Default::default()
+        }),
+        options: Some(raceline::server::proto::Options {
+            step_m: Some(0.1),
+            include: vec!["path".into(), "reference_path".into()],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    // the idle timeout is 3 s: 15 s of tries, of which the first is refused
+    let mut tries = Vec::new();
+    for _ in 0..150 {
+        match client.optimize(request.clone()).await {
+            Ok(_) => {
+                tries.push(tonic::Code::Ok);
+                break;
+            }
+            Err(status) => {
+                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status}");
+                tries.push(status.code());
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+    assert_eq!(
+        tries.first(),
+        Some(&tonic::Code::ResourceExhausted),
+        "the unread answers did not hold the budget"
+    );
+    assert_eq!(
+        tries.last(),
+        Some(&tonic::Code::Ok),
+        "the unread answers still held the budget 12 s after the idle timeout"
+    );
+    // their clients are still connected: each can open another call
+    for (sender, _) in &mut held {
+        bounded("a held connection is still open", sender.clone().ready())
+            .await
+            .unwrap();
+    }
+    drop(held);
+    s.stop().await;
+}
