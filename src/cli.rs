@@ -134,8 +134,8 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEPS,
           default_value_t = ServeConfig::DEFAULT_MAX_SWEEPS)]
     pub max_sweeps: usize,
-    /// gRPC answers being sent at once, MiB of their messages; beyond it an answer is
-    /// refused with RESOURCE_EXHAUSTED.
+    /// answers being sent at once, MiB (gRPC: their messages; REST: their results' bytes,
+    /// shared); beyond it an answer is refused with 503 / RESOURCE_EXHAUSTED.
     #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_ANSWER_MB,
           default_value_t = ServeConfig::DEFAULT_MAX_ANSWER_MB)]
     pub max_answer_mb: usize,

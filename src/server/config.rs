@@ -49,10 +49,12 @@ pub struct ServeConfig {
     /// 64 bytes apiece, until it ends: 6.4 MB for a 100 000-variant grid of a few hundred
     /// bytes).
     pub max_sweeps: usize,
-    /// gRPC answers being sent at once, MiB of their encoded messages, over all calls: an
-    /// answer whose message would pass it is refused with `RESOURCE_EXHAUSTED` +
-    /// `retry-after`. tonic holds each answer's encoding until the client has read it, so
-    /// without it a few hundred calls that read nothing could hold gigabytes.
+    /// Answers being sent at once, MiB, over all requests of both wires: a gRPC answer is
+    /// charged its encoded message, the REST answers of one result share one charge of its
+    /// weight in the cache (as they share its bytes), a picture its SVG. An answer that would
+    /// pass it is refused with 503 / `RESOURCE_EXHAUSTED` + `Retry-After`. An answer holds
+    /// its bytes until the client has read it (tonic's encoding; a result the cache has
+    /// evicted), so without it clients that read nothing could hold gigabytes.
     /// `--max-answer-mb` / `RACELINE_MAX_ANSWER_MB` (default [`Self::DEFAULT_MAX_ANSWER_MB`]).
     pub max_answer_mb: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`

@@ -12,7 +12,7 @@ use serde_json::Value;
 
 use super::errors::ServiceError;
 use super::proto;
-use super::service::{Include, Output};
+use super::service::{AnswerCharge, Include, Output};
 use crate::cache::{Digest, Weighted};
 use crate::solution::{Evaluation, Excursion, Path, Solution, Timings, TrackView};
 
@@ -304,24 +304,39 @@ pub(crate) fn json_parts(
         .collect()
 }
 
-/// `{"track_hash": …, "<part>": …}` of `parts` (name order), compact, as the chunks it is
-/// made of: the text between the parts, and the parts themselves, shared (a clone of a `Bytes` is a reference to the same memory). An answer
+/// `{"track_hash": …, "<part>": …}` of `parts` (name order, each as its [`segments`]),
+/// compact, as the chunks it is made of: the text between the parts, and the parts' segments
+/// themselves, shared (a clone of a `Bytes` is a reference to the same memory). An answer
 /// sent as these chunks holds no copy of the result's large parts, however many answers of
 /// one result are in flight.
-pub(crate) fn document_chunks(track_hash: &str, parts: &[(&str, &Bytes)]) -> Vec<Bytes> {
+pub(crate) fn document_chunks(track_hash: &str, parts: &[(&str, &[Bytes])]) -> Vec<Bytes> {
     let mut chunks = Vec::with_capacity(2 * parts.len() + 1);
     let mut glue = b"{\"track_hash\":".to_vec();
     glue.extend_from_slice(&encode(track_hash));
-    for (name, bytes) in parts {
+    for (name, segments) in parts {
         glue.push(b',');
         glue.extend_from_slice(&encode(*name));
         glue.push(b':');
         chunks.push(Bytes::from(std::mem::take(&mut glue)));
-        chunks.push((*bytes).clone());
+        chunks.extend(segments.iter().cloned());
     }
     glue.push(b'}');
     chunks.push(Bytes::from(glue));
     chunks
+}
+
+/// Bytes of one segment of a stored part ([`segments`]).
+pub(crate) const SEGMENT: usize = 64 * 1024;
+
+/// `bytes` as buffers of their own of at most [`SEGMENT`] bytes each (one copy, made once
+/// per part of a result). A connection that has taken all of an answer but the last of it
+/// holds only the buffers of what it has not written yet (hyper's write buffer, ~400 KB),
+/// not a whole part of tens of megabytes whose answer's charge is gone.
+pub(crate) fn segments(bytes: Bytes) -> Vec<Bytes> {
+    if bytes.len() <= SEGMENT {
+        return vec![bytes];
+    }
+    bytes.chunks(SEGMENT).map(Bytes::copy_from_slice).collect()
 }
 
 /// The chunks one after another, in one buffer.
@@ -342,11 +357,13 @@ pub struct Computed {
     track_hash: String,
     output: Output,
     track: Option<Arc<TrackView>>,
-    json_parts: Vec<(&'static str, OnceLock<Bytes>)>,
-    /// The line as TUM CSV, written the first time an answer asks for it (`None`: it could
-    /// not be written).
-    csv: OnceLock<Option<Bytes>>,
+    json_parts: Vec<(&'static str, OnceLock<Vec<Bytes>>)>,
+    /// The line as TUM CSV ([`segments`]), written the first time an answer asks for it
+    /// (`None`: it could not be written).
+    csv: OnceLock<Option<Vec<Bytes>>>,
     weight: usize,
+    /// The `--max-answer-mb` charge of the REST answers sending this result now, shared.
+    sending: std::sync::Mutex<std::sync::Weak<tokio::sync::OwnedSemaphorePermit>>,
 }
 
 /// The line of a result: an optimization's path or an evaluation's.
@@ -391,7 +408,26 @@ impl Computed {
             json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
             csv: OnceLock::new(),
             weight,
+            sending: std::sync::Mutex::new(std::sync::Weak::new()),
         }
+    }
+
+    /// The charge the answers sending this result share: the one held now, or the one
+    /// `charge` makes for the result's weight (kept while any answer holds it).
+    pub(crate) fn shared_charge(
+        &self,
+        charge: impl FnOnce(usize) -> Result<AnswerCharge, ServiceError>,
+    ) -> Result<AnswerCharge, ServiceError> {
+        let mut sending = self
+            .sending
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(held) = AnswerCharge::upgrade(&sending) {
+            return Ok(held);
+        }
+        let held = charge(self.weight)?;
+        *sending = held.downgrade();
+        Ok(held)
     }
 
     /// The result cache's key of the computation.
@@ -410,11 +446,12 @@ impl Computed {
     }
 
     /// The line (an optimization's or an evaluation's path) as TUM CSV, written once and
-    /// shared by every answer; `None` (logged once) when it cannot be written.
-    pub fn csv(&self) -> Option<Bytes> {
+    /// shared by every answer, as its [`segments`]; `None` (logged once) when it cannot be
+    /// written.
+    pub fn csv(&self) -> Option<Vec<Bytes>> {
         self.csv
             .get_or_init(|| match path_of(&self.output).tum_csv() {
-                Ok(csv) => Some(Bytes::from(csv)),
+                Ok(csv) => Some(segments(Bytes::from(csv))),
                 Err(why) => {
                     tracing::error!(why, "cannot write a result's path as CSV");
                     None
@@ -432,18 +469,20 @@ impl Computed {
     /// what an answer sends, so that the answers in flight share the result's parts instead
     /// of holding a copy each.
     pub fn json_chunks(&self, include: &Include) -> Vec<Bytes> {
-        let parts: Vec<(&str, &Bytes)> = self
+        let parts: Vec<(&str, &[Bytes])> = self
             .json_parts
             .iter()
             .filter(|(name, _)| include.wants(name))
             .map(|(name, bytes)| {
                 let bytes = bytes.get_or_init(|| {
-                    json_parts(&self.output, self.track.as_deref(), &|k| k == *name)
-                        .pop()
-                        .map(|(_, b)| b)
-                        .unwrap_or_else(|| Bytes::from_static(b"null"))
+                    segments(
+                        json_parts(&self.output, self.track.as_deref(), &|k| k == *name)
+                            .pop()
+                            .map(|(_, b)| b)
+                            .unwrap_or_else(|| Bytes::from_static(b"null")),
+                    )
                 });
-                (*name, bytes)
+                (*name, bytes.as_slice())
             })
             .collect();
         document_chunks(&self.track_hash, &parts)
@@ -501,7 +540,10 @@ pub fn sweep_line(
         Ok(solution) => {
             let output = Output::Optimize(Box::new(solution));
             let parts = json_parts(&output, None, &|k| include.wants(k));
-            let parts: Vec<(&str, &Bytes)> = parts.iter().map(|(k, v)| (*k, v)).collect();
+            let parts: Vec<(&str, &[Bytes])> = parts
+                .iter()
+                .map(|(k, v)| (*k, std::slice::from_ref(v)))
+                .collect();
             out.extend_from_slice(b",\"result\":");
             for chunk in document_chunks(track_hash, &parts) {
                 out.extend_from_slice(&chunk);
@@ -724,5 +766,24 @@ pub fn evaluate_response(
         } else {
             Vec::new()
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_large_part_is_stored_as_segments_of_their_own_that_make_it_up() {
+        let part = Bytes::from((0..(5 * SEGMENT / 2)).map(|i| i as u8).collect::<Vec<u8>>());
+        let stored = segments(part.clone());
+        assert_eq!(stored.len(), 3);
+        assert!(stored.iter().all(|s| s.len() <= SEGMENT));
+        assert_eq!(concat(&stored), part);
+        // none points into the part's buffer: holding the last keeps no more than itself
+        let whole = part.as_ptr_range();
+        assert!(stored.iter().all(|s| !whole.contains(&s.as_ptr())));
+        let small = Bytes::from_static(b"[1,2,3]");
+        assert_eq!(segments(small.clone()), vec![small]);
     }
 }

@@ -30,7 +30,7 @@ use super::convert::Computed;
 use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
-use super::service::{AppState, Output};
+use super::service::{AnswerCharge, AppState, Output};
 use super::shutdown::Drain;
 use super::workbench;
 use super::{telemetry, ServeError};
@@ -212,9 +212,26 @@ fn error_body(error: &ServiceError) -> Value {
 /// a result document's parts stay shared with the cache while the answer is in flight
 /// ([`crate::server::convert::document_chunks`]). Before, each answer held its own copy: 100
 /// clients of a 17 MB Monza document that read nothing held 1.7 GB.
+///
+/// It holds the answer's `--max-answer-mb` charge until the connection has taken its last
+/// chunk. The connection takes a chunk only when it has written all but its buffer's worth
+/// (hyper's ~400 KB) of the chunks before, and a stored part is made of segments of its own
+/// ([`crate::server::convert::segments`]), so once the body ends the connection holds no more
+/// than that much of the result's memory.
 struct Chunks {
     chunks: std::collections::VecDeque<Bytes>,
     remaining: u64,
+    charge: Option<AnswerCharge>,
+}
+
+impl Chunks {
+    fn new(chunks: Vec<Bytes>, charge: AnswerCharge) -> Chunks {
+        Chunks {
+            remaining: chunks.iter().map(|c| c.len() as u64).sum(),
+            chunks: chunks.into_iter().filter(|c| !c.is_empty()).collect(),
+            charge: Some(charge),
+        }
+    }
 }
 
 impl http_body::Body for Chunks {
@@ -230,6 +247,10 @@ impl http_body::Body for Chunks {
             this.remaining -= chunk.len() as u64;
             Ok(http_body::Frame::data(chunk))
         });
+        if this.chunks.is_empty() {
+            // the connection has all of the answer now
+            this.charge = None;
+        }
         std::task::Poll::Ready(frame)
     }
 
@@ -242,17 +263,15 @@ impl http_body::Body for Chunks {
     }
 }
 
-impl From<Vec<Bytes>> for Chunks {
-    fn from(chunks: Vec<Bytes>) -> Chunks {
-        Chunks {
-            remaining: chunks.iter().map(|c| c.len() as u64).sum(),
-            chunks: chunks.into_iter().filter(|c| !c.is_empty()).collect(),
-        }
-    }
-}
-
-fn document_response(body: impl Into<Chunks>, lookup: Lookup, track_hash: &str) -> Response {
-    let mut response = Response::new(Body::new(body.into()));
+/// A document's chunks under `charge` ([`AppState::charge_result`], or one of its own for a
+/// picture).
+fn document_response(
+    body: Vec<Bytes>,
+    charge: AnswerCharge,
+    lookup: Lookup,
+    track_hash: &str,
+) -> Response {
+    let mut response = Response::new(Body::new(Chunks::new(body, charge)));
     let headers = response.headers_mut();
     if let Ok(v) = HeaderValue::from_str(track_hash) {
         headers.insert(TRACK_HASH_HEADER, v);
@@ -287,6 +306,7 @@ async fn optimize(
         if let Some((computed, include)) = request.as_ref().and_then(|r| state.answered(r)) {
             return Ok(document_response(
                 computed.json_chunks(&include),
+                state.charge_result(&computed)?,
                 Lookup::Hit,
                 computed.track_hash(),
             ));
@@ -357,13 +377,14 @@ async fn answer_optimize(
     };
     let (view, problem) = match answer {
         Answer::Picture(view, problem) => (view, problem),
-        Answer::Csv => return csv_response(&computed, lookup),
+        Answer::Csv => return csv_response(state, &computed, lookup),
         Answer::Document => {
             if let Some(request) = request {
                 state.remember_answer(request, &computed, &include).await;
             }
             return Ok(document_response(
                 computed.json_chunks(&include),
+                state.charge_result(&computed)?,
                 lookup,
                 computed.track_hash(),
             ));
@@ -373,7 +394,13 @@ async fn answer_optimize(
     let svg = state
         .run_job(move |deadline| picture_svg(view, &problem, &solution, deadline))
         .await??;
-    let mut response = document_response(vec![Bytes::from(svg)], lookup, computed.track_hash());
+    let charge = state.charge_answer(svg.len())?;
+    let mut response = document_response(
+        vec![Bytes::from(svg)],
+        charge,
+        lookup,
+        computed.track_hash(),
+    );
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("image/svg+xml"),
@@ -401,9 +428,10 @@ async fn evaluate_line(
         };
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
         match (format, computed.output()) {
-            (Format::Csv, Output::Evaluate(_)) => csv_response(&computed, lookup),
+            (Format::Csv, Output::Evaluate(_)) => csv_response(&state, &computed, lookup),
             _ => Ok::<_, ServiceError>(document_response(
                 computed.json_chunks(&include),
+                state.charge_result(&computed)?,
                 lookup,
                 computed.track_hash(),
             )),
@@ -777,9 +805,14 @@ fn answer_format(
 
 /// The line of a result as TUM raceline CSV (written once, shared by every answer), with the
 /// document's headers.
-fn csv_response(computed: &Computed, lookup: Lookup) -> Result<Response, ServiceError> {
+fn csv_response(
+    state: &AppState,
+    computed: &Computed,
+    lookup: Lookup,
+) -> Result<Response, ServiceError> {
     let csv = computed.csv().ok_or(ServiceError::Internal)?;
-    let mut response = document_response(vec![csv], lookup, computed.track_hash());
+    let charge = state.charge_result(computed)?;
+    let mut response = document_response(csv, charge, lookup, computed.track_hash());
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/csv; charset=utf-8"),

@@ -88,10 +88,26 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
-/// A gRPC answer's charge against `--max-answer-mb` ([`AppState::charge_answer`]): held by
-/// the response (its extensions, then its body) until the answer has been sent or dropped.
+/// An answer's charge against `--max-answer-mb` ([`AppState::charge_answer`]): held by the
+/// response (a gRPC answer's extensions, then its body; a REST answer's body) until the
+/// answer has been sent or dropped. The REST answers of one result share one
+/// ([`AppState::charge_result`]), as they share its bytes.
 #[derive(Debug, Clone)]
-pub struct AnswerCharge(#[allow(dead_code)] Arc<tokio::sync::OwnedSemaphorePermit>);
+pub struct AnswerCharge(Arc<tokio::sync::OwnedSemaphorePermit>);
+
+impl AnswerCharge {
+    /// What [`AnswerCharge::upgrade`] takes back while some answer still holds the charge.
+    pub(crate) fn downgrade(&self) -> std::sync::Weak<tokio::sync::OwnedSemaphorePermit> {
+        Arc::downgrade(&self.0)
+    }
+
+    /// The charge `weak` came from, while some answer still holds it.
+    pub(crate) fn upgrade(
+        weak: &std::sync::Weak<tokio::sync::OwnedSemaphorePermit>,
+    ) -> Option<AnswerCharge> {
+        weak.upgrade().map(AnswerCharge)
+    }
+}
 
 /// The parts a sweep's answers may include: an optimization's, but the track (the same for
 /// every variant). The default is `metrics` alone.
@@ -976,6 +992,14 @@ impl AppState {
                 budget_bytes: budget,
                 retry_after_s: 1,
             })
+    }
+
+    /// The charge of a REST answer that sends `computed`'s bytes: the one its answers being
+    /// sent share, or a new one of its weight in the cache (every part and the CSV), as
+    /// [`AppState::charge_answer`]. The bytes stay in memory while any answer holds them, in
+    /// the cache or not, so a result evicted from the cache is charged here all the same.
+    pub fn charge_result(&self, computed: &Computed) -> Result<AnswerCharge, ServiceError> {
+        computed.shared_charge(|bytes| self.charge_answer(bytes))
     }
 
     /// Sweeps running now (at most `--max-sweeps`).

@@ -660,6 +660,83 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     drop(clients);
 }
 
+/// A REST optimize of `body` on a raw connection with a small receive window whose client
+/// reads only the status line of its answer: the connection (kept) and that line.
+async fn unread_rest_answer(addr: SocketAddr, body: &Value) -> (TcpStream, String) {
+    let body = serde_json::to_vec(body).unwrap();
+    let request = [
+        format!(
+            "POST /v1/optimize HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+            body.len()
+        )
+        .into_bytes(),
+        body,
+    ]
+    .concat();
+    // a small receive window, so the kernel does not take the answer off the server
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.set_recv_buffer_size(4096).unwrap();
+    let mut tcp = bounded("connect", socket.connect(addr)).await.unwrap();
+    tcp.write_all(&request).await.unwrap();
+    let mut head = [0u8; 12];
+    bounded("the answer starts", tcp.read_exact(&mut head))
+        .await
+        .unwrap();
+    (tcp, String::from_utf8_lossy(&head).into_owned())
+}
+
+/// The REST answers being sent share `--max-answer-mb` with gRPC's: a client that asked for
+/// one large result after another and read none held every one of them (the cache evicts a
+/// result, its unread answers keep its bytes): twelve 55 MB answers of a dense 19.7 km track,
+/// one a second from one client, took the process to 986 MB. Answers of one result share one
+/// charge, as they share its bytes; an answer of another result that would pass the budget is
+/// a 503 `answer_budget_full` with `Retry-After`, and goes once the unread ones are gone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budget() {
+    let s = start(ServeConfig {
+        max_answer_mb: 8,
+        ..super::harness::config(2, 8)
+    })
+    .await;
+    let track = super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0));
+    let ask = |step_m: f64| {
+        serde_json::json!({
+            "track": track,
+            "options": { "step_m": step_m, "include": ["path", "reference_path"] },
+        })
+    };
+    // two unread answers of one result share its charge
+    let (first, head) = unread_rest_answer(s.http, &ask(0.1)).await;
+    assert_eq!(head, "HTTP/1.1 200");
+    let (again, head) = unread_rest_answer(s.http, &ask(0.1)).await;
+    assert_eq!(
+        head, "HTTP/1.1 200",
+        "an unread answer of the same result was refused"
+    );
+    // another large result is refused while they are unread
+    let other = ask(0.11);
+    let refused = bounded("the refusal", post_json(s.http, "/v1/optimize", &other)).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(refused.json()["error"]["code"], "answer_budget_full");
+    assert!(refused.headers.contains_key("retry-after"));
+    drop((first, again));
+    let mut answered = None;
+    for _ in 0..200 {
+        let reply = bounded("the answer", post_json(s.http, "/v1/optimize", &other)).await;
+        if reply.status != StatusCode::SERVICE_UNAVAILABLE {
+            answered = Some(reply.status);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        answered,
+        Some(StatusCode::OK),
+        "no answer went once the unread ones were gone"
+    );
+    s.stop().await;
+}
+
 /// One gRPC `Optimize` by `hash` (path and reference path at 0.1 m) on a raw HTTP/2
 /// connection whose client never reads the answer's body: the connection (kept, with its
 /// response) and the call's `grpc-status` when the answer came as headers alone (a refusal).
