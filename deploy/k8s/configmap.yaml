@@ -14,7 +14,14 @@ data:
   # below RACELINE_DRAIN_TIMEOUT_S, itself below the Deployment's 30 s grace period
   RACELINE_JOB_TIMEOUT_MS: "20000"
   RACELINE_DRAIN_TIMEOUT_S: "25"
+  # The memory budgets, with the jobs' working memory, must fit the Deployment's 1 GiB limit:
+  # results cached, answers being sent (both wires; an unread answer of an evicted result is
+  # charged here) and request bodies being received. Clients that read nothing of 55 MB
+  # answers, one after another, held a replica at a 631 MB peak with these
+  # (docs/hostile-clients.md).
   RACELINE_CACHE_MB: "256"
+  RACELINE_MAX_ANSWER_MB: "256"
+  RACELINE_MAX_BUFFERED_MB: "64"
   RACELINE_MAX_BODY_MB: "8"
   # each running sweep holds its variants (up to 6.4 MB for 100 000): 8 stay far inside the
   # Deployment's 1 GiB memory limit
