@@ -737,6 +737,35 @@ async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budge
     s.stop().await;
 }
 
+/// The track hash of a large result, optimized over REST (an oval's path and reference path
+/// at 0.1 m: a document of more than 5 MB, a proto answer of a few MB).
+async fn large_result_hash(http: SocketAddr) -> String {
+    let first = serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    });
+    let first = bounded("the first answer", post_json(http, "/v1/optimize", &first)).await;
+    assert_eq!(first.status, StatusCode::OK);
+    first.json()["track_hash"].as_str().unwrap().to_string()
+}
+
+/// A gRPC optimize of the track `hash` names at 0.1 m, with the `include` parts.
+fn by_hash(hash: &str, include: &[&str]) -> raceline::server::proto::OptimizeRequest {
+    use raceline::server::proto;
+    proto::OptimizeRequest {
+        track: Some(proto::Track {
+            hash: Some(hash.to_string()),
+            ..Default::default()
+        }),
+        options: Some(proto::Options {
+            step_m: Some(0.1),
+            include: include.iter().map(|p| p.to_string()).collect(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
 /// One gRPC `Optimize` by `hash` (path and reference path at 0.1 m) on a raw HTTP/2
 /// connection whose client never reads the answer's body: the connection (kept, with its
 /// response) and the call's `grpc-status` when the answer came as headers alone (a refusal).
@@ -749,20 +778,7 @@ async fn unread_grpc_answer(
     Option<String>,
 ) {
     use prost::Message as _;
-    use raceline::server::proto;
-    let request = proto::OptimizeRequest {
-        track: Some(proto::Track {
-            hash: Some(hash.to_string()),
-            ..Default::default()
-        }),
-        options: Some(proto::Options {
-            step_m: Some(0.1),
-            include: vec!["path".into(), "reference_path".into()],
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-    .encode_to_vec();
+    let request = by_hash(hash, &["path", "reference_path"]).encode_to_vec();
     let mut frame = vec![0u8];
     frame.extend_from_slice(&(request.len() as u32).to_be_bytes());
     frame.extend_from_slice(&request);
@@ -801,17 +817,7 @@ async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
         ..super::harness::config(2, 8)
     })
     .await;
-    let first = serde_json::json!({
-        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
-        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
-    });
-    let first = bounded(
-        "the first answer",
-        post_json(s.http, "/v1/optimize", &first),
-    )
-    .await;
-    assert_eq!(first.status, StatusCode::OK);
-    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let hash = large_result_hash(s.http).await;
     let mut held = Vec::new();
     let mut statuses = Vec::new();
     for _ in 0..6 {
@@ -829,18 +835,7 @@ async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
     let mut client = s.grpc_client().await;
     let mut answered = false;
     for _ in 0..200 {
-        let request = raceline::server::proto::OptimizeRequest {
-            track: Some(raceline::server::proto::Track {
-                hash: Some(hash.clone()),
-                ..Default::default()
-            }),
-            options: Some(raceline::server::proto::Options {
-                step_m: Some(0.1),
-                include: vec!["path".into()],
-                ..Default::default()
-            }),
-            ..Default::default()
-        };
+        let request = by_hash(&hash, &["path"]);
         match client.optimize(request).await {
             Ok(_) => {
                 answered = true;
@@ -870,17 +865,7 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
         ..super::harness::config(2, 8)
     })
     .await;
-    let first = serde_json::json!({
-        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
-        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
-    });
-    let first = bounded(
-        "the first answer",
-        post_json(s.http, "/v1/optimize", &first),
-    )
-    .await;
-    assert_eq!(first.status, StatusCode::OK);
-    let hash = first.json()["track_hash"].as_str().unwrap().to_string();
+    let hash = large_result_hash(s.http).await;
     let mut held = Vec::new();
     let mut refused = false;
     for _ in 0..6 {
@@ -891,18 +876,7 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
     assert!(refused, "the unread answers never filled the budget");
     // the unread calls stay open (their clients answer pings) while a call reads its answer
     let mut client = s.grpc_client().await;
-    let request = raceline::server::proto::OptimizeRequest {
-        track: Some(raceline::server::proto::Track {
-            hash: Some(hash.clone()),
-            ..Default::default()
-        }),
-        options: Some(raceline::server::proto::Options {
-            step_m: Some(0.1),
-            include: vec!["path".into(), "reference_path".into()],
-            ..Default::default()
-        }),
-        ..Default::default()
-    };
+    let request = by_hash(&hash, &["path", "reference_path"]);
     // the idle timeout is 3 s: 15 s of tries, of which the first is refused
     let mut tries = Vec::new();
     for _ in 0..150 {
