@@ -446,8 +446,8 @@ impl Computed {
     }
 
     /// The line (an optimization's or an evaluation's path) as TUM CSV, written once and
-    /// shared by every answer, as its [`segments`]; `None` (logged once) when it cannot be
-    /// written.
+    /// shared by every answer, as segments of at most 64 KiB; `None` (logged once) when it
+    /// cannot be written.
     pub fn csv(&self) -> Option<Vec<Bytes>> {
         self.csv
             .get_or_init(|| match path_of(&self.output).tum_csv() {

@@ -623,33 +623,12 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     let doc_len = first.body.len() as u64;
     assert!(doc_len > 5_000_000, "a large document: {doc_len} bytes");
     let hash = first.json()["track_hash"].as_str().unwrap().to_string();
-    let body =
-        serde_json::to_vec(&serde_json::json!({ "track": { "hash": hash }, "options": options }))
-            .unwrap();
-    let request = [
-        format!(
-            "POST /v1/optimize HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
-            body.len()
-        )
-        .into_bytes(),
-        body,
-    ]
-    .concat();
+    let by_hash = serde_json::json!({ "track": { "hash": hash }, "options": options });
     let before = resident_bytes(child.process.id());
     let mut clients = Vec::new();
     for _ in 0..40 {
-        // a small receive window, so the kernel does not take the answer off the server
-        let socket = tokio::net::TcpSocket::new_v4().unwrap();
-        socket.set_recv_buffer_size(4096).unwrap();
-        let mut tcp = bounded("connect", socket.connect(child.http))
-            .await
-            .unwrap();
-        tcp.write_all(&request).await.unwrap();
-        let mut head = [0u8; 12];
-        bounded("the answer starts", tcp.read_exact(&mut head))
-            .await
-            .unwrap();
-        assert_eq!(&head, b"HTTP/1.1 200");
+        let (tcp, head) = unread_rest_answer(child.http, &by_hash).await;
+        assert_eq!(head, "HTTP/1.1 200");
         clients.push(tcp);
     }
     let grown = resident_bytes(child.process.id()).saturating_sub(before);
