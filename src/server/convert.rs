@@ -581,6 +581,20 @@ pub fn sweep_message(
     }
 }
 
+/// A REST sweep's line.
+impl Weighted for Bytes {
+    fn weight_bytes(&self) -> usize {
+        self.len()
+    }
+}
+
+/// A gRPC sweep's answer.
+impl Weighted for proto::SweepResponse {
+    fn weight_bytes(&self) -> usize {
+        self.encoded_len()
+    }
+}
+
 impl Weighted for Computed {
     fn weight_bytes(&self) -> usize {
         self.weight

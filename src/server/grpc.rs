@@ -186,8 +186,7 @@ impl Raceline for RacelineService {
                     },
                 )
                 .await?;
-            let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
-            let stream: Self::SweepStream = Box::pin(tokio_stream::StreamExt::map(stream, Ok));
+            let stream: Self::SweepStream = Box::pin(tokio_stream::StreamExt::map(rx, Ok));
             let mut response = Response::new(stream);
             if let Ok(v) = MetadataValue::try_from(track_hash.as_str()) {
                 response.metadata_mut().insert(TRACK_HASH_HEADER, v);

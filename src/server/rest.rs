@@ -478,8 +478,7 @@ async fn sweep(
                 },
             )
             .await?;
-        let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
-        let stream = tokio_stream::StreamExt::map(stream, Ok::<Bytes, std::convert::Infallible>);
+        let stream = tokio_stream::StreamExt::map(rx, Ok::<Bytes, std::convert::Infallible>);
         let mut response = Response::new(Body::from_stream(stream));
         let h = response.headers_mut();
         h.insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));

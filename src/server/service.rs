@@ -17,7 +17,7 @@ use tokio::sync::Semaphore;
 use super::config::ServeConfig;
 use super::convert::Computed;
 use super::errors::ServiceError;
-use crate::cache::{self, Cache, Digest, HashedTrack, Lookup};
+use crate::cache::{self, Cache, Digest, HashedTrack, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
@@ -73,6 +73,44 @@ pub const REQUEST_ALIAS_SHARE: usize = 64;
 /// sweep waits for at most a few of them (each a speed stage, ~0.2 ms on Monza), large
 /// enough that the job's overhead is amortized.
 pub const SWEEP_CHUNK: usize = 32;
+
+/// Bytes of answers a sweep's chunk may make: a sweep's first chunk is one variant, and its
+/// answer's size sets how many variants the next ones take (at most [`SWEEP_CHUNK`], at least
+/// one). A sweep holds at most its chunks in flight, one chunk in its channel and the one its
+/// connection is taking, so its memory stays near five times this (or five answers, for
+/// answers larger than this): a sweep that asked for the path at 0.1 m on Monza (8 MB an
+/// answer) and read nothing held 1.4 GB in chunks of 32.
+pub const SWEEP_CHUNK_BYTES: usize = 4 << 20;
+
+/// A sweep's answers as its connection takes them: the chunks of its channel, one after
+/// another ([`AppState::sweep`]).
+pub struct SweepLines<T> {
+    chunks: tokio::sync::mpsc::Receiver<Vec<T>>,
+    chunk: std::vec::IntoIter<T>,
+}
+
+// its answers are moved out whole, never pinned
+impl<T> Unpin for SweepLines<T> {}
+
+impl<T> tokio_stream::Stream for SweepLines<T> {
+    type Item = T;
+
+    fn poll_next(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<T>> {
+        let this = self.get_mut();
+        loop {
+            if let Some(line) = this.chunk.next() {
+                return std::task::Poll::Ready(Some(line));
+            }
+            match std::task::ready!(this.chunks.poll_recv(cx)) {
+                Some(chunk) => this.chunk = chunk.into_iter(),
+                None => return std::task::Poll::Ready(None),
+            }
+        }
+    }
+}
 
 /// Pool jobs all sweeps together may have submitted at once ([`AppState::sweep`]): one per
 /// worker and one waiting, so that a worker that finishes a chunk finds the next one queued.
@@ -625,9 +663,9 @@ impl AppState {
         vehicles: Vec<Vehicle>,
         detail: Detail,
         encode: E,
-    ) -> Result<(String, tokio::sync::mpsc::Receiver<T>), ServiceError>
+    ) -> Result<(String, SweepLines<T>), ServiceError>
     where
-        T: Send + 'static,
+        T: Weighted + Send + 'static,
         E: SweepEncoder<T>,
     {
         if self.is_draining() {
@@ -654,7 +692,8 @@ impl AppState {
             let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
             self.line(first_key, Arc::clone(&base)).await?
         };
-        let (tx, rx) = tokio::sync::mpsc::channel(2 * SWEEP_CHUNK);
+        // one chunk waits in the channel while the connection takes the one before
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
         let state = self.clone();
         let hash: Arc<str> = digest.to_hex().into();
         let encode = Arc::new(encode);
@@ -674,7 +713,13 @@ impl AppState {
                 )
                 .await;
         });
-        Ok((hash.to_string(), rx))
+        Ok((
+            hash.to_string(),
+            SweepLines {
+                chunks: rx,
+                chunk: Vec::new().into_iter(),
+            },
+        ))
     }
 
     async fn run_sweep<T, E>(
@@ -685,9 +730,9 @@ impl AppState {
         detail: Detail,
         (encode, hash): (Arc<E>, Arc<str>),
         // where the answers go, and until when
-        (tx, deadline): (tokio::sync::mpsc::Sender<T>, Instant),
+        (tx, deadline): (tokio::sync::mpsc::Sender<Vec<T>>, Instant),
     ) where
-        T: Send + 'static,
+        T: Weighted + Send + 'static,
         E: SweepEncoder<T>,
     {
         type Line = Result<(Arc<LineStage>, Vec<String>), ServiceError>;
@@ -721,6 +766,8 @@ impl AppState {
         let send_timeout = self.inner.job_timeout;
         let mut start = 0;
         let mut stop = false;
+        // variants a chunk takes: one until the first chunk's answers say how large they are
+        let mut chunk_variants = None;
         while !stop && (start < vehicles.len() || !in_flight.is_empty()) {
             // a drain stops a sweep at its next chunk: the stream ends short (the client sees
             // fewer lines than `x-raceline-variants`), so a long sweep does not hold it up
@@ -728,8 +775,10 @@ impl AppState {
                 stop = true;
                 continue;
             }
-            if start < vehicles.len() && in_flight.len() < in_flight_max && !tx.is_closed() {
-                let last = (start + SWEEP_CHUNK).min(vehicles.len());
+            let sized = chunk_variants.is_some() || in_flight.is_empty();
+            if start < vehicles.len() && in_flight.len() < in_flight_max && sized && !tx.is_closed()
+            {
+                let last = (start + chunk_variants.unwrap_or(1)).min(vehicles.len());
                 let mut jobs = Vec::with_capacity(last - start);
                 let mut end = start;
                 for i in start..last {
@@ -886,14 +935,15 @@ impl AppState {
                 // ends early, which the client sees as fewer lines than variants
                 Err(_) => break,
             };
-            for item in items {
-                match tokio::time::timeout(send_timeout, tx.send(item)).await {
-                    Ok(Ok(())) => {}
-                    _ => {
-                        stop = true;
-                        break;
-                    }
-                }
+            if chunk_variants.is_none() {
+                let largest = items.iter().map(Weighted::weight_bytes).max().unwrap_or(0);
+                chunk_variants = Some((SWEEP_CHUNK_BYTES / largest.max(1)).clamp(1, SWEEP_CHUNK));
+            }
+            if !matches!(
+                tokio::time::timeout(send_timeout, tx.send(items)).await,
+                Ok(Ok(()))
+            ) {
+                stop = true;
             }
         }
         cancelled.store(true, Ordering::Relaxed);

@@ -745,6 +745,84 @@ fn by_hash(hash: &str, include: &[&str]) -> raceline::server::proto::OptimizeReq
     }
 }
 
+/// The sweep variants the server at `http` has computed (`raceline_sweep_variants_total`).
+async fn sweep_variants(http: SocketAddr) -> u64 {
+    let metrics = bounded("the metrics", super::harness::get(http, "/metrics")).await;
+    String::from_utf8_lossy(&metrics.body)
+        .lines()
+        .find_map(|l| l.strip_prefix("raceline_sweep_variants_total "))
+        .map_or(0, |v| v.trim().parse().unwrap())
+}
+
+/// A sweep whose client reads none of it holds a few of its answers, not its chunks of 32:
+/// one sweep that asked for the path at 0.1 m on Monza (8 MB an answer) and read nothing took
+/// the server to 1.4 GB (eight, to 10.7 GB). A chunk now makes about 4 MiB of answers, sized
+/// by the sweep's first, and one chunk waits in the channel.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unread_sweep_of_large_answers_holds_a_few_of_them_not_its_chunks() {
+    let child = spawn_serve(&["--workers", "2"]).await;
+    let hash = large_result_hash(child.http).await;
+    let sweep = |to: f64| {
+        serde_json::json!({
+            "track": { "hash": hash },
+            "options": { "step_m": 0.1, "include": ["path"] },
+            "vary": { "accel_mps2": { "from": 5.0, "to": to, "step": 0.05 } },
+        })
+    };
+    // the size of one answer, from a sweep of one variant read whole
+    let one = bounded(
+        "a sweep of one",
+        post_json(child.http, "/v1/sweep", &sweep(5.0)),
+    )
+    .await;
+    assert_eq!(one.status, StatusCode::OK);
+    let line = one.body.len() as u64;
+    assert!(line > 1_000_000, "a large answer: {line} bytes");
+    let before = resident_bytes(child.process.id());
+    let (held, head) = {
+        let body = serde_json::to_vec(&sweep(14.95)).unwrap();
+        let request = [
+            format!(
+                "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+                body.len()
+            )
+            .into_bytes(),
+            body,
+        ]
+        .concat();
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.set_recv_buffer_size(4096).unwrap();
+        let mut tcp = bounded("connect", socket.connect(child.http))
+            .await
+            .unwrap();
+        tcp.write_all(&request).await.unwrap();
+        let mut head = [0u8; 12];
+        bounded("the sweep starts", tcp.read_exact(&mut head))
+            .await
+            .unwrap();
+        (tcp, head)
+    };
+    assert_eq!(&head, b"HTTP/1.1 200");
+    // until the sweep stops computing: its buffers are full
+    let mut last = u64::MAX;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let now = sweep_variants(child.http).await;
+        if now == last {
+            break;
+        }
+        last = now;
+    }
+    let grown = resident_bytes(child.process.id()).saturating_sub(before);
+    assert!(
+        grown < 16 * line,
+        "an unread sweep of {line}-byte answers grew the process by {grown} bytes ({} answers)",
+        grown / line
+    );
+    drop(held);
+}
+
 /// One gRPC `Optimize` by `hash` (path and reference path at 0.1 m) on a raw HTTP/2
 /// connection whose client never reads the answer's body: the connection (kept, with its
 /// response) and the call's `grpc-status` when the answer came as headers alone (a refusal).
