@@ -79,9 +79,9 @@ try:
             at = head.find(b'"code":"')
             what = head[9:12].decode() + " " + head[at + 8:head.find(b'"', at + 8)].decode()
             s.close()
-        print(f"{time.time() - start:6.1f} s  request {j:2}: {what:24} resident {memory('VmRSS'):5} MB"
-              f"  peak {memory('VmHWM'):5} MB", flush=True)
-    print(f"{len(held)} answers unread; peak resident {memory('VmHWM')} MB")
+        print(f"{time.time() - start:6.1f} s  request {j:2}: {what:24} resident {memory('VmRSS'):5} MiB"
+              f"  peak {memory('VmHWM'):5} MiB", flush=True)
+    print(f"{len(held)} answers unread; peak resident {memory('VmHWM')} MiB")
 finally:
     server.terminate()
     server.wait()

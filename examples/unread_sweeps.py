@@ -60,7 +60,7 @@ try:
         held.append(s)
     for _ in range(12):
         time.sleep(2.5)
-        print(f"{time.time() - start:5.1f} s  resident {memory('VmRSS'):6} MB  peak {memory('VmHWM'):6} MB",
+        print(f"{time.time() - start:5.1f} s  resident {memory('VmRSS'):6} MiB  peak {memory('VmHWM'):6} MiB",
               flush=True)
 finally:
     server.terminate()

@@ -79,7 +79,7 @@ pub const SWEEP_CHUNK: usize = 32;
 /// one). A sweep holds at most its chunks in flight, one chunk in its channel and the one its
 /// connection is taking, so its memory stays near five times this (or five answers, for
 /// answers larger than this): a sweep that asked for the path at 0.1 m on Monza (8 MB an
-/// answer) and read nothing held 1.4 GB in chunks of 32.
+/// answer) and read nothing held 1.4 GiB in chunks of 32.
 pub const SWEEP_CHUNK_BYTES: usize = 4 << 20;
 
 /// A sweep's answers as its connection takes them: the chunks of its channel, one after

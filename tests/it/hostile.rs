@@ -756,7 +756,7 @@ async fn sweep_variants(http: SocketAddr) -> u64 {
 
 /// A sweep whose client reads none of it holds a few of its answers, not its chunks of 32:
 /// one sweep that asked for the path at 0.1 m on Monza (8 MB an answer) and read nothing took
-/// the server to 1.4 GB (eight, to 10.7 GB). A chunk now makes about 4 MiB of answers, sized
+/// the server to 1.4 GiB (eight, to 10.4 GiB). A chunk now makes about 4 MiB of answers, sized
 /// by the sweep's first, and one chunk waits in the channel.
 #[cfg(target_os = "linux")]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
