@@ -418,6 +418,9 @@ fn schemas() -> Value {
     })
 }
 
+/// What a 503 says: the errors that pass with time share it.
+const BUSY: &str = "Overloaded (queue full, the body or answer budget, the connection or sweep cap) or draining; retry after Retry-After seconds.";
+
 /// What each error status means, from one representative [`ServiceError`] per status (so a
 /// status here is one [`status_of`] gives).
 fn error_statuses() -> Vec<(u16, &'static str)> {
@@ -459,7 +462,7 @@ fn error_statuses() -> Vec<(u16, &'static str)> {
         ),
         (
             ServiceError::ShuttingDown,
-            "Overloaded (queue full, body budget, connection cap) or draining; retry after Retry-After seconds.",
+            BUSY,
         ),
         (
             ServiceError::Core(Error::DeadlineExceeded {
@@ -473,7 +476,7 @@ fn error_statuses() -> Vec<(u16, &'static str)> {
                 limit: 0,
                 retry_after_s: 0,
             },
-            "Overloaded (queue full, body budget, connection cap) or draining; retry after Retry-After seconds.",
+            BUSY,
         ),
     ];
     let mut statuses: Vec<(u16, &str)> = cases
