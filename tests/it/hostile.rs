@@ -862,6 +862,56 @@ async fn unread_grpc_answer(
     (client, response, status)
 }
 
+/// `n` unread gRPC answers of the result `hash` names ([`unread_grpc_answer`]): their
+/// connections and answers (kept), and each call's `grpc-status` if it came as headers alone.
+async fn unread_grpc_answers(
+    addr: SocketAddr,
+    hash: &str,
+    n: usize,
+) -> (
+    Vec<(
+        h2::client::SendRequest<bytes::Bytes>,
+        axum::http::Response<h2::RecvStream>,
+    )>,
+    Vec<Option<String>>,
+) {
+    let mut held = Vec::new();
+    let mut statuses = Vec::new();
+    for _ in 0..n {
+        let (client, response, status) = unread_grpc_answer(addr, hash).await;
+        statuses.push(status);
+        held.push((client, response));
+    }
+    (held, statuses)
+}
+
+/// `request` sent until it is answered, at most `tries` times `pause` apart: the code of each
+/// try (every refusal must be `RESOURCE_EXHAUSTED`).
+async fn tries_until_answered(
+    client: &mut raceline::server::proto::raceline_client::RacelineClient<
+        tonic::transport::Channel,
+    >,
+    request: &raceline::server::proto::OptimizeRequest,
+    tries: usize,
+    pause: Duration,
+) -> Vec<tonic::Code> {
+    let mut codes = Vec::new();
+    for _ in 0..tries {
+        match client.optimize(request.clone()).await {
+            Ok(_) => {
+                codes.push(tonic::Code::Ok);
+                break;
+            }
+            Err(status) => {
+                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status}");
+                codes.push(status.code());
+                tokio::time::sleep(pause).await;
+            }
+        }
+    }
+    codes
+}
+
 /// tonic holds a gRPC answer's encoding until the client has read it, so calls that read
 /// nothing could hold gigabytes (40 unread 7.8 MB Monza answers held 312 MB): the answers
 /// being sent are charged against `--max-answer-mb`, and one that would pass it is refused
@@ -875,13 +925,7 @@ async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
     })
     .await;
     let hash = large_result_hash(s.http).await;
-    let mut held = Vec::new();
-    let mut statuses = Vec::new();
-    for _ in 0..6 {
-        let (client, response, status) = unread_grpc_answer(s.grpc, &hash).await;
-        statuses.push(status);
-        held.push((client, response));
-    }
+    let (held, statuses) = unread_grpc_answers(s.grpc, &hash, 6).await;
     // answered (status in the trailers, not read) or refused (8: RESOURCE_EXHAUSTED)
     assert!(statuses[0].is_none(), "{statuses:?}");
     assert!(
@@ -890,21 +934,13 @@ async fn unread_grpc_answers_are_bounded_by_the_answer_budget() {
     );
     drop(held);
     let mut client = s.grpc_client().await;
-    let mut answered = false;
-    for _ in 0..200 {
-        let request = by_hash(&hash, &["path"]);
-        match client.optimize(request).await {
-            Ok(_) => {
-                answered = true;
-                break;
-            }
-            Err(status) => {
-                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status}");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        }
-    }
-    assert!(answered, "no answer went once the unread calls were gone");
+    let request = by_hash(&hash, &["path"]);
+    let tries = tries_until_answered(&mut client, &request, 200, Duration::from_millis(50)).await;
+    assert_eq!(
+        tries.last(),
+        Some(&tonic::Code::Ok),
+        "no answer went once the unread calls were gone"
+    );
     s.stop().await;
 }
 
@@ -923,32 +959,16 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
     })
     .await;
     let hash = large_result_hash(s.http).await;
-    let mut held = Vec::new();
-    let mut refused = false;
-    for _ in 0..6 {
-        let (client, response, status) = unread_grpc_answer(s.grpc, &hash).await;
-        refused |= status.as_deref() == Some("8");
-        held.push((client, response));
-    }
-    assert!(refused, "the unread answers never filled the budget");
+    let (mut held, statuses) = unread_grpc_answers(s.grpc, &hash, 6).await;
+    assert!(
+        statuses.iter().any(|s| s.as_deref() == Some("8")),
+        "the unread answers never filled the budget"
+    );
     // the unread calls stay open (their clients answer pings) while a call reads its answer
     let mut client = s.grpc_client().await;
     let request = by_hash(&hash, &["path", "reference_path"]);
     // the idle timeout is 3 s: 15 s of tries, of which the first is refused
-    let mut tries = Vec::new();
-    for _ in 0..150 {
-        match client.optimize(request.clone()).await {
-            Ok(_) => {
-                tries.push(tonic::Code::Ok);
-                break;
-            }
-            Err(status) => {
-                assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status}");
-                tries.push(status.code());
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        }
-    }
+    let tries = tries_until_answered(&mut client, &request, 150, Duration::from_millis(100)).await;
     assert_eq!(
         tries.first(),
         Some(&tonic::Code::ResourceExhausted),
