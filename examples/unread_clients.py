@@ -15,8 +15,10 @@ Measured, not asserted: machines here are shared.
 - `sweeps`: Monza once to learn its hash, then N sweeps of it by hash (default 1) at step
   0.1 m with the path (397 values of `accel_mps2`, 8 MB an answer). Prints the server's
   resident and peak memory every 2.5 s for 30 s.
+- `large-sweeps`: the same, of the dense track of `answers` at 5 000 control points with the
+  path, the reference path and the spline (20 values of `accel_mps2`, 56 MB an answer).
 
-    python3 examples/unread_clients.py answers|sweeps [BINARY] [N] [SERVE_ARGS...]
+    python3 examples/unread_clients.py answers|sweeps|large-sweeps [BINARY] [N] [SERVE_ARGS...]
 """
 import json
 import os
@@ -96,13 +98,20 @@ def answers(start):
     print(f"{len(held)} answers unread; peak resident {memory('VmHWM')} MiB")
 
 
-def sweeps(start):
-    monza = open(os.path.join(tracks, "Monza.csv"), "rb").read()
-    request = urllib.request.Request(f"http://127.0.0.1:{http}/v1/optimize?step_m=0.1", data=monza,
+def sweeps(start, large=False):
+    if large:
+        csv, options = dense_track(), {"control_points": 5000, "include": ["path", "reference_path", "spline"]}
+        accel = {"from": 5, "to": 14.9, "step": 0.5}
+    else:
+        csv, options = open(os.path.join(tracks, "Monza.csv"), "rb").read(), {"include": ["path"]}
+        accel = {"from": 5, "to": 14.9, "step": 0.025}
+    query = "&control_points=5000" if large else ""
+    request = urllib.request.Request(f"http://127.0.0.1:{http}/v1/optimize?step_m=0.1{query}", data=csv,
                                      headers={"content-type": "text/csv"})
     track_hash = json.loads(urllib.request.urlopen(request, timeout=300).read())["track_hash"]
-    body = json.dumps({"track": {"hash": track_hash}, "options": {"step_m": 0.1, "include": ["path"]},
-                       "vary": {"accel_mps2": {"from": 5, "to": 14.9, "step": 0.025}}}).encode()
+    print(f"after the optimize: resident {memory('VmRSS')} MiB  peak {memory('VmHWM')} MiB", flush=True)
+    body = json.dumps({"track": {"hash": track_hash}, "options": {"step_m": 0.1, **options},
+                       "vary": {"accel_mps2": accel}}).encode()
     held = []
     for i in range(count):
         s, head = unread("/v1/sweep", "application/json", body)
@@ -116,7 +125,8 @@ def sweeps(start):
 
 try:
     time.sleep(1.5)
-    {"answers": answers, "sweeps": sweeps}[mode](time.time())
+    {"answers": answers, "sweeps": sweeps,
+     "large-sweeps": lambda start: sweeps(start, large=True)}[mode](time.time())
 finally:
     server.terminate()
     server.wait()

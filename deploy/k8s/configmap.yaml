@@ -15,8 +15,8 @@ data:
   RACELINE_JOB_TIMEOUT_MS: "20000"
   RACELINE_DRAIN_TIMEOUT_S: "25"
   # The memory budgets, with the jobs' working memory, must fit the Deployment's 1 GiB limit:
-  # results cached, answers being sent (both wires; an unread answer of an evicted result is
-  # charged here) and request bodies being received. Clients that read nothing of 55 MB
+  # results cached, answers being sent (both wires and sweeps; an unread answer of an evicted
+  # result is charged here) and request bodies being received. Clients that read nothing of 55 MB
   # answers, one after another, held a replica at a 631 MiB peak with these
   # (docs/hostile-clients.md).
   RACELINE_CACHE_MB: "256"

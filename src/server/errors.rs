@@ -59,7 +59,7 @@ pub enum ServiceError {
         /// Suggested wait before retrying, s.
         retry_after_s: u64,
     },
-    /// gRPC answers being sent fill `--max-answer-mb` already.
+    /// Answers being sent (both wires, sweeps included) fill `--max-answer-mb` already.
     #[error("server busy: answers of {budget_bytes} bytes are being sent already (--max-answer-mb); retry after {retry_after_s} s, or ask for fewer parts")]
     AnswerBudgetFull {
         /// The budget, bytes.

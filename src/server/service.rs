@@ -79,14 +79,26 @@ pub const SWEEP_CHUNK: usize = 32;
 /// one). A sweep holds at most its chunks in flight, one chunk in its channel and the one its
 /// connection is taking, so its memory stays near five times this (or five answers, for
 /// answers larger than this): a sweep that asked for the path at 0.1 m on Monza (8 MB an
-/// answer) and read nothing held 1.4 GiB in chunks of 32.
+/// answer) and read nothing held 1.4 GiB in chunks of 32. Those answers are charged against
+/// `--max-answer-mb` too ([`AppState::sweep`]), so all sweeps together hold at most that
+/// budget of answers and the chunks being computed.
 pub const SWEEP_CHUNK_BYTES: usize = 4 << 20;
 
+/// How often a sweep's chunk waiting for room in `--max-answer-mb` tries again
+/// ([`AppState::answer_room`]).
+const ANSWER_ROOM_RETRY: Duration = Duration::from_millis(20);
+
+/// A chunk of a sweep's answers and their charge against `--max-answer-mb` (none for an
+/// error line alone).
+type SweepChunk<T> = (Vec<T>, Option<AnswerCharge>);
+
 /// A sweep's answers as its connection takes them: the chunks of its channel, one after
-/// another ([`AppState::sweep`]).
+/// another ([`AppState::sweep`]). A chunk's charge goes when the connection asks for the
+/// answer after its last.
 pub struct SweepLines<T> {
-    chunks: tokio::sync::mpsc::Receiver<Vec<T>>,
+    chunks: tokio::sync::mpsc::Receiver<SweepChunk<T>>,
     chunk: std::vec::IntoIter<T>,
+    charge: Option<AnswerCharge>,
 }
 
 // its answers are moved out whole, never pinned
@@ -104,8 +116,13 @@ impl<T> tokio_stream::Stream for SweepLines<T> {
             if let Some(line) = this.chunk.next() {
                 return std::task::Poll::Ready(Some(line));
             }
+            // the connection has taken the chunk's every answer
+            this.charge = None;
             match std::task::ready!(this.chunks.poll_recv(cx)) {
-                Some(chunk) => this.chunk = chunk.into_iter(),
+                Some((chunk, charge)) => {
+                    this.chunk = chunk.into_iter();
+                    this.charge = charge;
+                }
                 None => return std::task::Poll::Ready(None),
             }
         }
@@ -652,9 +669,13 @@ impl AppState {
     /// together, so single requests queue behind a few jobs at most however many sweeps run,
     /// and the line stages of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels
     /// the rest, as do a receiver that takes nothing for a job timeout (a client that stopped
-    /// reading) and the start of a drain. Past `--sweep-timeout-s`, or when the pool refuses
-    /// a chunk, the sweep's last answer is that error ([`ServiceError::SweepTimeout`],
-    /// [`ServiceError::Overloaded`]) on the first variant left out.
+    /// reading) and the start of a drain. A chunk's answers are charged against
+    /// `--max-answer-mb` until the receiver has taken them ([`AppState::answer_room`]: room
+    /// for a chunk after the first is taken before it computes, without a slot; the first
+    /// answer is charged or refused at once). Past `--sweep-timeout-s`, when the pool refuses
+    /// a chunk, or when the answer budget has no room for one, the sweep's last answer is
+    /// that error ([`ServiceError::SweepTimeout`], [`ServiceError::Overloaded`],
+    /// [`ServiceError::AnswerBudgetFull`]) on the first variant left out.
     pub async fn sweep<T, E>(
         &self,
         permit: SweepPermit,
@@ -718,6 +739,7 @@ impl AppState {
             SweepLines {
                 chunks: rx,
                 chunk: Vec::new().into_iter(),
+                charge: None,
             },
         ))
     }
@@ -730,7 +752,7 @@ impl AppState {
         detail: Detail,
         (encode, hash): (Arc<E>, Arc<str>),
         // where the answers go, and until when
-        (tx, deadline): (tokio::sync::mpsc::Sender<Vec<T>>, Instant),
+        (tx, deadline): (tokio::sync::mpsc::Sender<SweepChunk<T>>, Instant),
     ) where
         T: Weighted + Send + 'static,
         E: SweepEncoder<T>,
@@ -766,8 +788,9 @@ impl AppState {
         let send_timeout = self.inner.job_timeout;
         let mut start = 0;
         let mut stop = false;
-        // variants a chunk takes: one until the first chunk's answers say how large they are
-        let mut chunk_variants = None;
+        // the largest answer of the first chunk (one variant): how many variants the next
+        // chunks take, and the room they take for their answers
+        let mut answer_bytes = None;
         while !stop && (start < vehicles.len() || !in_flight.is_empty()) {
             // a drain stops a sweep at its next chunk: the stream ends short (the client sees
             // fewer lines than `x-raceline-variants`), so a long sweep does not hold it up
@@ -775,10 +798,13 @@ impl AppState {
                 stop = true;
                 continue;
             }
-            let sized = chunk_variants.is_some() || in_flight.is_empty();
+            let sized = answer_bytes.is_some() || in_flight.is_empty();
             if start < vehicles.len() && in_flight.len() < in_flight_max && sized && !tx.is_closed()
             {
-                let last = (start + chunk_variants.unwrap_or(1)).min(vehicles.len());
+                let variants = answer_bytes.map_or(1, |b: usize| {
+                    (SWEEP_CHUNK_BYTES / b.max(1)).clamp(1, SWEEP_CHUNK)
+                });
+                let last = (start + variants).min(vehicles.len());
                 let mut jobs = Vec::with_capacity(last - start);
                 let mut end = start;
                 for i in start..last {
@@ -831,14 +857,39 @@ impl AppState {
                     Arc::clone(&hash),
                     Arc::clone(&cancelled),
                 );
+                // the room the chunk's answers take before they are made, by the first chunk's
+                // answer and an eighth more (answers vary a little in size), and how long
+                // they may wait for what they lack once made: the first chunk's answer is
+                // charged as a single answer is, or refused at once
+                let (expected, wait) = match answer_bytes {
+                    Some(b) => (
+                        b.saturating_add(b / 8).saturating_mul(jobs.len()),
+                        send_timeout,
+                    ),
+                    None => (0, Duration::ZERO),
+                };
                 in_flight.push_back(tokio::spawn(async move {
-                    // a slot from the chunk's first pool job to its last: all sweeps together
-                    // leave the pool's queue to single requests (the semaphore is never closed)
+                    let first = jobs.first().map_or(0, |job| job.0);
+                    // the sweep's last line: the error it ended with at variant `i`
+                    let last_line = |i: usize, e: &ServiceError| {
+                        tracing::warn!(error = %e, variant = i, "a sweep ended early");
+                        encode(i, &vehicles[i], &hash, Err(e))
+                    };
+                    // room in `--max-answer-mb` for the answers expected (a chunk after the
+                    // first), taken before a slot: a sweep waits for its answers' room
+                    // without holding up the other sweeps' chunks
+                    let reserved = match state.answer_room(None, expected, send_timeout).await {
+                        Ok(reserved) => reserved,
+                        Err(e) => return (vec![last_line(first, &e)], None, true),
+                    };
+                    // a slot from the chunk's first pool job to its answers' charge: all
+                    // sweeps together leave the pool's queue to single requests, and the
+                    // answers no charge covers are those of the chunks holding one (the
+                    // semaphore is never closed)
                     let _slot = Arc::clone(&state.inner.sweep_slots).acquire_owned().await;
                     // the line stages this chunk needs (under the lap-time objective each
                     // variant's own), computed as jobs of their own: chunks in flight run
                     // them side by side
-                    let first = jobs.first().map_or(0, |job| job.0);
                     let mut ready = Vec::with_capacity(jobs.len());
                     // the first variant the sweep's deadline left out
                     let mut late = None;
@@ -907,46 +958,69 @@ impl AppState {
                     };
                     // a refused chunk (the pool full of single requests, or shutting down)
                     // ends the sweep with that error on its first variant
-                    let (mut out, ended) = match chunk {
+                    let (mut out, mut ended) = match chunk {
                         Ok((out, None)) => (out, None),
                         Ok((out, Some(i))) => {
                             (out, Some((i, ServiceError::SweepTimeout { timeout_s })))
                         }
                         Err(e) => (Vec::new(), Some((first, e))),
                     };
+                    // the room taken is made the answers' weight; without room for what they
+                    // lack within `wait` they go, and the sweep ends with that error on the
+                    // chunk's first variant
+                    let bytes = out.iter().map(Weighted::weight_bytes).sum();
+                    let charge = match state.answer_room(Some(reserved), bytes, wait).await {
+                        Ok(held) => Some(AnswerCharge(Arc::new(held))),
+                        Err(e) => {
+                            out.clear();
+                            ended = Some((first, e));
+                            None
+                        }
+                    };
                     if let Some((i, e)) = &ended {
-                        tracing::warn!(error = %e, variant = i, "a sweep ended early");
-                        out.push(encode(*i, &vehicles[*i], &hash, Err(e)));
+                        out.push(last_line(*i, e));
                     }
-                    (out, ended.is_some())
+                    (out, charge, ended.is_some())
                 }));
                 continue;
             }
-            let Some(next) = in_flight.pop_front() else {
+            let Some(mut next) = in_flight.pop_front() else {
                 break;
             };
-            let items = match next.await {
-                Ok((items, ended)) => {
+            // a client gone while the chunk waits for room in the budget ends the sweep
+            let done = tokio::select! {
+                done = &mut next => done,
+                () = tx.closed() => {
+                    next.abort();
+                    break;
+                }
+            };
+            let (items, charge) = match done {
+                Ok((items, charge, ended)) => {
                     // the line of the variant the sweep ended at is the last one sent
                     stop = ended;
-                    items
+                    (items, charge)
                 }
                 // the chunk's task panicked (a job's panic is its `Internal` line): the stream
                 // ends early, which the client sees as fewer lines than variants
                 Err(_) => break,
             };
-            if chunk_variants.is_none() {
-                let largest = items.iter().map(Weighted::weight_bytes).max().unwrap_or(0);
-                chunk_variants = Some((SWEEP_CHUNK_BYTES / largest.max(1)).clamp(1, SWEEP_CHUNK));
+            if answer_bytes.is_none() {
+                answer_bytes = Some(items.iter().map(Weighted::weight_bytes).max().unwrap_or(0));
             }
             if !matches!(
-                tokio::time::timeout(send_timeout, tx.send(items)).await,
+                tokio::time::timeout(send_timeout, tx.send((items, charge))).await,
                 Ok(Ok(()))
             ) {
                 stop = true;
             }
         }
         cancelled.store(true, Ordering::Relaxed);
+        // the chunks left waiting for a slot or for room in the budget go now, not after
+        // their waits: their jobs see `cancelled`
+        for chunk in in_flight {
+            chunk.abort();
+        }
     }
 
     /// Evaluate a line or a spline (optionally against `track`) for `vehicle` at `step_m`,
@@ -1029,19 +1103,69 @@ impl AppState {
     /// answer larger than the whole budget is charged the whole budget: it goes when no other
     /// is in flight).
     pub fn charge_answer(&self, bytes: usize) -> Result<AnswerCharge, ServiceError> {
+        let (permits, full) = self.answer_permits(bytes);
+        Arc::clone(&self.inner.answer_budget)
+            .try_acquire_many_owned(permits)
+            .map(|held| AnswerCharge(Arc::new(held)))
+            .map_err(|_| full)
+    }
+
+    /// The permits of an answer of `bytes` (at most the whole budget) and the error of a
+    /// budget with no room for them.
+    fn answer_permits(&self, bytes: usize) -> (u32, ServiceError) {
         let budget = self
             .inner
             .config
             .max_answer_bytes()
             .min(Semaphore::MAX_PERMITS);
         let permits = u32::try_from(bytes.min(budget)).unwrap_or(u32::MAX);
-        Arc::clone(&self.inner.answer_budget)
-            .try_acquire_many_owned(permits)
-            .map(|held| AnswerCharge(Arc::new(held)))
-            .map_err(|_| ServiceError::AnswerBudgetFull {
-                budget_bytes: budget,
-                retry_after_s: 1,
-            })
+        let full = ServiceError::AnswerBudgetFull {
+            budget_bytes: budget,
+            retry_after_s: 1,
+        };
+        (permits, full)
+    }
+
+    /// `held` made room for `bytes` of answers in `--max-answer-mb` (at most the whole
+    /// budget, as [`AppState::charge_answer`]): what it holds beyond them goes back, and what
+    /// it lacks is waited for up to `wait` (a sweep's chunk: its answers wait for their
+    /// connection like any other, and a sweep waits while it can rather than fail), else
+    /// [`ServiceError::AnswerBudgetFull`]. A wait takes no room from answers that fit in
+    /// what is left meanwhile.
+    pub async fn answer_room(
+        &self,
+        held: Option<tokio::sync::OwnedSemaphorePermit>,
+        bytes: usize,
+        wait: Duration,
+    ) -> Result<tokio::sync::OwnedSemaphorePermit, ServiceError> {
+        let (permits, full) = self.answer_permits(bytes);
+        let budget = &self.inner.answer_budget;
+        let mut held = match held {
+            Some(held) => held,
+            // the semaphore is never closed
+            None => Arc::clone(budget)
+                .try_acquire_many_owned(0)
+                .map_err(|_| full.clone())?,
+        };
+        let (want, have) = (permits as usize, held.num_permits());
+        if want <= have {
+            drop(held.split(have - want));
+            return Ok(held);
+        }
+        // tried again and again rather than queued for: a queued wait would be handed each
+        // permit freed, and the answers that fit meanwhile would be refused
+        let until = Instant::now() + wait;
+        loop {
+            if let Ok(more) = Arc::clone(budget).try_acquire_many_owned((want - have) as u32) {
+                held.merge(more);
+                return Ok(held);
+            }
+            let now = Instant::now();
+            if now >= until {
+                return Err(full);
+            }
+            tokio::time::sleep(ANSWER_ROOM_RETRY.min(until - now)).await;
+        }
     }
 
     /// The charge of a REST answer that sends `computed`'s bytes: the one its answers being

@@ -642,10 +642,15 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
 /// A REST optimize of `body` on a raw connection with a small receive window whose client
 /// reads only the status line of its answer: the connection (kept) and that line.
 async fn unread_rest_answer(addr: SocketAddr, body: &Value) -> (TcpStream, String) {
+    unread_rest(addr, "/v1/optimize", body).await
+}
+
+/// [`unread_rest_answer`] of a POST of `body` to `path`.
+async fn unread_rest(addr: SocketAddr, path: &str, body: &Value) -> (TcpStream, String) {
     let body = serde_json::to_vec(body).unwrap();
     let request = [
         format!(
-            "POST /v1/optimize HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+            "POST {path} HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
             body.len()
         )
         .into_bytes(),
@@ -754,6 +759,30 @@ async fn sweep_variants(http: SocketAddr) -> u64 {
         .map_or(0, |v| v.trim().parse().unwrap())
 }
 
+/// Waits until the sweeps of the server at `http` stop computing (their buffers full, or
+/// their waits for room in the answer budget begun).
+async fn until_sweeps_stop(http: SocketAddr) {
+    let mut last = u64::MAX;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let now = sweep_variants(http).await;
+        if now == last {
+            break;
+        }
+        last = now;
+    }
+}
+
+/// A sweep of the track `hash` names asking for the path at 0.1 m, over `accel_mps2` from 5
+/// to `to` by 0.05 (the answers of [`large_result_hash`]'s track are a few MB).
+fn large_sweep(hash: &str, to: f64) -> Value {
+    serde_json::json!({
+        "track": { "hash": hash },
+        "options": { "step_m": 0.1, "include": ["path"] },
+        "vary": { "accel_mps2": { "from": 5.0, "to": to, "step": 0.05 } },
+    })
+}
+
 /// A sweep whose client reads none of it holds a few of its answers, not its chunks of 32:
 /// one sweep that asked for the path at 0.1 m on Monza (8 MB an answer) and read nothing took
 /// the server to 1.4 GiB (eight, to 10.4 GiB). A chunk now makes about 4 MiB of answers, sized
@@ -763,13 +792,7 @@ async fn sweep_variants(http: SocketAddr) -> u64 {
 async fn an_unread_sweep_of_large_answers_holds_a_few_of_them_not_its_chunks() {
     let child = spawn_serve(&["--workers", "2"]).await;
     let hash = large_result_hash(child.http).await;
-    let sweep = |to: f64| {
-        serde_json::json!({
-            "track": { "hash": hash },
-            "options": { "step_m": 0.1, "include": ["path"] },
-            "vary": { "accel_mps2": { "from": 5.0, "to": to, "step": 0.05 } },
-        })
-    };
+    let sweep = |to: f64| large_sweep(&hash, to);
     // the size of one answer, from a sweep of one variant read whole
     let one = bounded(
         "a sweep of one",
@@ -780,40 +803,9 @@ async fn an_unread_sweep_of_large_answers_holds_a_few_of_them_not_its_chunks() {
     let line = one.body.len() as u64;
     assert!(line > 1_000_000, "a large answer: {line} bytes");
     let before = resident_bytes(child.process.id());
-    let (held, head) = {
-        let body = serde_json::to_vec(&sweep(14.95)).unwrap();
-        let request = [
-            format!(
-                "POST /v1/sweep HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
-                body.len()
-            )
-            .into_bytes(),
-            body,
-        ]
-        .concat();
-        let socket = tokio::net::TcpSocket::new_v4().unwrap();
-        socket.set_recv_buffer_size(4096).unwrap();
-        let mut tcp = bounded("connect", socket.connect(child.http))
-            .await
-            .unwrap();
-        tcp.write_all(&request).await.unwrap();
-        let mut head = [0u8; 12];
-        bounded("the sweep starts", tcp.read_exact(&mut head))
-            .await
-            .unwrap();
-        (tcp, head)
-    };
-    assert_eq!(&head, b"HTTP/1.1 200");
-    // until the sweep stops computing: its buffers are full
-    let mut last = u64::MAX;
-    for _ in 0..100 {
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let now = sweep_variants(child.http).await;
-        if now == last {
-            break;
-        }
-        last = now;
-    }
+    let (held, head) = unread_rest(child.http, "/v1/sweep", &sweep(14.95)).await;
+    assert_eq!(head, "HTTP/1.1 200");
+    until_sweeps_stop(child.http).await;
     let grown = resident_bytes(child.process.id()).saturating_sub(before);
     assert!(
         grown < 16 * line,
@@ -821,6 +813,112 @@ async fn an_unread_sweep_of_large_answers_holds_a_few_of_them_not_its_chunks() {
         grown / line
     );
     drop(held);
+}
+
+/// A server with a 12 MiB answer budget and a sweep of large answers (a few MB each) whose
+/// client reads none of it, stopped: its answers hold the budget but for less than its next
+/// chunk, which waits for room. The server, the track's hash and the sweep's connection.
+async fn a_budget_held_by_an_unread_sweep() -> (Child, String, TcpStream) {
+    let child = spawn_serve(&["--workers", "2", "--max-answer-mb", "12"]).await;
+    let hash = large_result_hash(child.http).await;
+    let (held, head) = unread_rest(child.http, "/v1/sweep", &large_sweep(&hash, 14.95)).await;
+    assert_eq!(head, "HTTP/1.1 200");
+    until_sweeps_stop(child.http).await;
+    (child, hash, held)
+}
+
+/// A sweep's answers waiting for their connection count against `--max-answer-mb` like any
+/// other answer: four sweeps of 56 MB answers whose clients read nothing took a server to
+/// 1.4 GiB (eight: 2.5 GiB) past every budget. While one holds the budget, a large REST
+/// answer is refused with `answer_budget_full`, and goes once the sweep's client is gone.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unread_sweeps_answers_count_against_the_answer_budget() {
+    let (child, hash, held) = a_budget_held_by_an_unread_sweep().await;
+    let large = serde_json::json!({
+        "track": { "hash": hash },
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    });
+    let refused = bounded("the refusal", post_json(child.http, "/v1/optimize", &large)).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(refused.json()["error"]["code"], "answer_budget_full");
+    drop(held);
+    let mut answered = None;
+    for _ in 0..200 {
+        let reply = bounded("the answer", post_json(child.http, "/v1/optimize", &large)).await;
+        if reply.status != StatusCode::SERVICE_UNAVAILABLE {
+            answered = Some(reply.status);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        answered,
+        Some(StatusCode::OK),
+        "no answer went once the sweep's client was gone"
+    );
+}
+
+/// A sweep's chunk that waits for room in the answer budget takes none of what is left
+/// meanwhile: a small gRPC answer still goes. (A waiter queued on the budget would be handed
+/// every byte freed, and every other answer refused while it waits.)
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_waiting_for_room_in_the_answer_budget_leaves_what_is_left_to_other_answers() {
+    let (child, hash, held) = a_budget_held_by_an_unread_sweep().await;
+    let mut client = bounded(
+        "the gRPC client",
+        raceline::server::proto::raceline_client::RacelineClient::connect(format!(
+            "http://{}",
+            child.grpc
+        )),
+    )
+    .await
+    .unwrap();
+    let answer = bounded(
+        "a small answer",
+        client.optimize(by_hash(&hash, &["metrics"])),
+    )
+    .await;
+    assert!(answer.is_ok(), "{answer:?}");
+    drop(held);
+}
+
+/// A sweep whose first answer finds no room in the answer budget ends at once with an
+/// `answer_budget_full` line, as a single answer is refused: here the budget is held by one
+/// unread REST answer larger than it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_whose_first_answer_finds_the_answer_budget_full_ends_with_answer_budget_full() {
+    let s = start(ServeConfig {
+        max_answer_mb: 4,
+        ..super::harness::config(2, 8)
+    })
+    .await;
+    let hash = large_result_hash(s.http).await;
+    let large = serde_json::json!({
+        "track": { "hash": hash },
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    });
+    let (held, head) = unread_rest_answer(s.http, &large).await;
+    assert_eq!(head, "HTTP/1.1 200");
+    let sweep = bounded(
+        "the sweep",
+        post_json(s.http, "/v1/sweep", &large_sweep(&hash, 6.0)),
+    )
+    .await;
+    assert_eq!(sweep.status, StatusCode::OK);
+    let lines: Vec<Value> = String::from_utf8_lossy(&sweep.body)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 1, "the sweep went on: {} lines", lines.len());
+    assert_eq!(
+        lines[0]["error"]["code"], "answer_budget_full",
+        "{}",
+        lines[0]
+    );
+    drop(held);
+    s.stop().await;
 }
 
 /// One gRPC `Optimize` by `hash` (path and reference path at 0.1 m) on a raw HTTP/2
