@@ -623,7 +623,7 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     let doc_len = first.body.len() as u64;
     assert!(doc_len > 5_000_000, "a large document: {doc_len} bytes");
     let hash = first.json()["track_hash"].as_str().unwrap().to_string();
-    let by_hash = serde_json::json!({ "track": { "hash": hash }, "options": options });
+    let by_hash = large_by_hash(&hash);
     let before = resident_bytes(child.process.id());
     let mut clients = Vec::new();
     for _ in 0..40 {
@@ -704,21 +704,25 @@ async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budge
     assert_eq!(refused.json()["error"]["code"], "answer_budget_full");
     assert!(refused.headers.contains_key("retry-after"));
     drop((first, again));
-    let mut answered = None;
-    for _ in 0..200 {
-        let reply = bounded("the answer", post_json(s.http, "/v1/optimize", &other)).await;
-        if reply.status != StatusCode::SERVICE_UNAVAILABLE {
-            answered = Some(reply.status);
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
     assert_eq!(
-        answered,
+        rest_tries_until_answered(s.http, &other).await,
         Some(StatusCode::OK),
         "no answer went once the unread ones were gone"
     );
     s.stop().await;
+}
+
+/// A REST optimize of `body` sent until it is not a 503, at most 200 times 50 ms apart: the
+/// status of the last try, if any was not a 503.
+async fn rest_tries_until_answered(http: SocketAddr, body: &Value) -> Option<StatusCode> {
+    for _ in 0..200 {
+        let reply = bounded("the answer", post_json(http, "/v1/optimize", body)).await;
+        if reply.status != StatusCode::SERVICE_UNAVAILABLE {
+            return Some(reply.status);
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    None
 }
 
 /// The track hash of a large result, optimized over REST (an oval's path and reference path
@@ -771,6 +775,14 @@ async fn until_sweeps_stop(http: SocketAddr) {
         }
         last = now;
     }
+}
+
+/// [`large_result_hash`]'s REST request, by the track's `hash`.
+fn large_by_hash(hash: &str) -> Value {
+    serde_json::json!({
+        "track": { "hash": hash },
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    })
 }
 
 /// A sweep of the track `hash` names asking for the path at 0.1 m, over `accel_mps2` from 5
@@ -835,25 +847,13 @@ async fn a_budget_held_by_an_unread_sweep() -> (Child, String, TcpStream) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unread_sweeps_answers_count_against_the_answer_budget() {
     let (child, hash, held) = a_budget_held_by_an_unread_sweep().await;
-    let large = serde_json::json!({
-        "track": { "hash": hash },
-        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
-    });
+    let large = large_by_hash(&hash);
     let refused = bounded("the refusal", post_json(child.http, "/v1/optimize", &large)).await;
     assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(refused.json()["error"]["code"], "answer_budget_full");
     drop(held);
-    let mut answered = None;
-    for _ in 0..200 {
-        let reply = bounded("the answer", post_json(child.http, "/v1/optimize", &large)).await;
-        if reply.status != StatusCode::SERVICE_UNAVAILABLE {
-            answered = Some(reply.status);
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
     assert_eq!(
-        answered,
+        rest_tries_until_answered(child.http, &large).await,
         Some(StatusCode::OK),
         "no answer went once the sweep's client was gone"
     );
@@ -895,11 +895,7 @@ async fn a_sweep_whose_first_answer_finds_the_answer_budget_full_ends_with_answe
     })
     .await;
     let hash = large_result_hash(s.http).await;
-    let large = serde_json::json!({
-        "track": { "hash": hash },
-        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
-    });
-    let (held, head) = unread_rest_answer(s.http, &large).await;
+    let (held, head) = unread_rest_answer(s.http, &large_by_hash(&hash)).await;
     assert_eq!(head, "HTTP/1.1 200");
     let sweep = bounded(
         "the sweep",
