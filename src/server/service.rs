@@ -1271,6 +1271,54 @@ mod tests {
         assert_eq!(state.answered_by_bytes(), 2);
     }
 
+    /// The room a sweep's chunk took before it computed is made its answers' weight once they
+    /// are made: what it took beyond them goes back to the budget.
+    #[tokio::test]
+    async fn the_room_a_sweep_chunk_took_is_made_its_answers_weight() {
+        let state = AppState::new(&ServeConfig {
+            max_answer_mb: 1,
+            ..ServeConfig::default()
+        });
+        let free = || state.inner.answer_budget.available_permits();
+        let reserved = state.answer_room(None, 300_000, Duration::ZERO).await;
+        let reserved = reserved.unwrap();
+        assert_eq!(free(), (1 << 20) - 300_000);
+        let charge = state
+            .answer_room(Some(reserved), 100_000, Duration::ZERO)
+            .await;
+        assert_eq!(charge.unwrap().num_permits(), 100_000);
+        assert_eq!(free(), 1 << 20, "the charge dropped, all of it back");
+    }
+
+    /// A wait for room ends with `answer_budget_full` when none is freed within it, and takes
+    /// the room once it is freed.
+    #[tokio::test]
+    async fn a_wait_for_room_in_the_answer_budget_ends_full_or_takes_the_room_freed() {
+        let state = AppState::new(&ServeConfig {
+            max_answer_mb: 1,
+            ..ServeConfig::default()
+        });
+        let held = state.charge_answer(900_000).unwrap();
+        let wait = Duration::from_millis(100);
+        let refused = state.answer_room(None, 200_000, wait).await.unwrap_err();
+        assert!(
+            matches!(refused, ServiceError::AnswerBudgetFull { .. }),
+            "{refused}"
+        );
+        let waiting = {
+            let state = state.clone();
+            tokio::spawn(async move {
+                state
+                    .answer_room(None, 200_000, Duration::from_secs(60))
+                    .await
+            })
+        };
+        tokio::time::sleep(wait).await;
+        drop(held);
+        let taken = tokio::time::timeout(Duration::from_secs(60), waiting).await;
+        assert_eq!(taken.unwrap().unwrap().unwrap().num_permits(), 200_000);
+    }
+
     #[test]
     fn include_checks_names_and_splits_commas() {
         let inc = Include::parse(["metrics,solver", "metrics"], OPTIMIZE_PARTS).unwrap();
