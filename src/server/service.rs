@@ -437,6 +437,21 @@ impl AppState {
         budget.saturating_sub(self.inner.body_budget.available_permits())
     }
 
+    /// Bytes of answers being sent now, both wires and sweeps (at most `--max-answer-mb`): what
+    /// their charges hold ([`AppState::charge_answer`], [`AppState::answer_room`]).
+    pub fn answer_bytes_held(&self) -> usize {
+        self.answer_budget_bytes()
+            .saturating_sub(self.inner.answer_budget.available_permits())
+    }
+
+    /// `--max-answer-mb` in bytes, as the semaphore holds it.
+    fn answer_budget_bytes(&self) -> usize {
+        self.inner
+            .config
+            .max_answer_bytes()
+            .min(Semaphore::MAX_PERMITS)
+    }
+
     /// The worker pool (tests occupy it to provoke a full queue).
     pub fn pool(&self) -> &WorkerPool {
         &self.inner.pool
@@ -1113,11 +1128,7 @@ impl AppState {
     /// The permits of an answer of `bytes` (at most the whole budget) and the error of a
     /// budget with no room for them.
     fn answer_permits(&self, bytes: usize) -> (u32, ServiceError) {
-        let budget = self
-            .inner
-            .config
-            .max_answer_bytes()
-            .min(Semaphore::MAX_PERMITS);
+        let budget = self.answer_budget_bytes();
         let permits = u32::try_from(bytes.min(budget)).unwrap_or(u32::MAX);
         let full = ServiceError::AnswerBudgetFull {
             budget_bytes: budget,

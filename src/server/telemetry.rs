@@ -17,6 +17,7 @@
 //! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
 //! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`) |
 //! | `raceline_request_bytes_buffered` | gauge | |
+//! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
 
 use std::sync::OnceLock;
@@ -119,6 +120,11 @@ fn describe() {
         "Request body bytes being buffered now (at most --max-buffered-mb)."
     );
     metrics::describe_gauge!(
+        "raceline_answer_bytes_held",
+        metrics::Unit::Bytes,
+        "Bytes of answers being sent now, both wires and sweeps (at most --max-answer-mb)."
+    );
+    metrics::describe_gauge!(
         "raceline_sweeps_running",
         "Sweeps running now (at most --max-sweeps)."
     );
@@ -145,6 +151,7 @@ pub fn render(state: &AppState) -> String {
     metrics::gauge!("raceline_jobs_running").set(state.pool().running() as f64);
     metrics::gauge!("raceline_request_bytes_buffered").set(state.buffered_bytes() as f64);
     metrics::gauge!("raceline_sweeps_running").set(state.sweeps_running() as f64);
+    metrics::gauge!("raceline_answer_bytes_held").set(state.answer_bytes_held() as f64);
     handle.run_upkeep();
     handle.render()
 }

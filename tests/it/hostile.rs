@@ -756,11 +756,18 @@ fn by_hash(hash: &str, include: &[&str]) -> raceline::server::proto::OptimizeReq
 
 /// The sweep variants the server at `http` has computed (`raceline_sweep_variants_total`).
 async fn sweep_variants(http: SocketAddr) -> u64 {
+    metric(http, "raceline_sweep_variants_total")
+        .await
+        .unwrap_or(0.0) as u64
+}
+
+/// The value of the unlabelled metric `name` on the server at `http`'s `/metrics`.
+async fn metric(http: SocketAddr, name: &str) -> Option<f64> {
     let metrics = bounded("the metrics", super::harness::get(http, "/metrics")).await;
     String::from_utf8_lossy(&metrics.body)
         .lines()
-        .find_map(|l| l.strip_prefix("raceline_sweep_variants_total "))
-        .map_or(0, |v| v.trim().parse().unwrap())
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ').map(str::to_string))
+        .map(|v| v.trim().parse().unwrap())
 }
 
 /// Waits until the sweeps of the server at `http` stop computing (their buffers full, or
@@ -856,6 +863,33 @@ async fn an_unread_sweeps_answers_count_against_the_answer_budget() {
         rest_tries_until_answered(child.http, &large).await,
         Some(StatusCode::OK),
         "no answer went once the sweep's client was gone"
+    );
+}
+
+/// `raceline_answer_bytes_held` shows what the answers being sent hold of `--max-answer-mb`:
+/// an unread sweep's, at most the budget, and nothing once its client is gone.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_answer_bytes_held_gauge_shows_what_unread_answers_hold() {
+    let (child, _, held) = a_budget_held_by_an_unread_sweep().await;
+    let now = metric(child.http, "raceline_answer_bytes_held").await;
+    assert!(
+        now.is_some_and(|b| b > 0.0 && b <= (12 << 20) as f64),
+        "{now:?}"
+    );
+    drop(held);
+    let mut last = now;
+    for _ in 0..200 {
+        last = metric(child.http, "raceline_answer_bytes_held").await;
+        if last == Some(0.0) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        last,
+        Some(0.0),
+        "the sweep's answers still held once its client was gone"
     );
 }
 
