@@ -54,9 +54,9 @@ pub struct ServeConfig {
     /// weight in the cache (as they share its bytes), a picture its SVG, a sweep's chunk its
     /// answers until the connection has taken them. An answer that would pass it is refused
     /// with 503 / `RESOURCE_EXHAUSTED` + `Retry-After`; a sweep's chunk after the first waits
-    /// for room up to a job timeout, then the sweep ends with that error as its last line. An answer holds
-    /// its bytes until the client has read it (tonic's encoding; a result the cache has
-    /// evicted), so without it clients that read nothing could hold gigabytes.
+    /// for room up to a job timeout, then the sweep ends with that error as its last line.
+    /// An answer holds its bytes until the client has read it (tonic's encoding; a result the
+    /// cache has evicted), so without it clients that read nothing could hold gigabytes.
     /// `--max-answer-mb` / `RACELINE_MAX_ANSWER_MB` (default [`Self::DEFAULT_MAX_ANSWER_MB`]).
     pub max_answer_mb: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
