@@ -101,11 +101,10 @@ def answers(start):
 def sweeps(start, large=False):
     if large:
         csv, options = dense_track(), {"control_points": 5000, "include": ["path", "reference_path", "spline"]}
-        accel = {"from": 5, "to": 14.9, "step": 0.5}
+        query, accel = "&control_points=5000", {"from": 5, "to": 14.9, "step": 0.5}
     else:
         csv, options = open(os.path.join(tracks, "Monza.csv"), "rb").read(), {"include": ["path"]}
-        accel = {"from": 5, "to": 14.9, "step": 0.025}
-    query = "&control_points=5000" if large else ""
+        query, accel = "", {"from": 5, "to": 14.9, "step": 0.025}
     request = urllib.request.Request(f"http://127.0.0.1:{http}/v1/optimize?step_m=0.1{query}", data=csv,
                                      headers={"content-type": "text/csv"})
     track_hash = json.loads(urllib.request.urlopen(request, timeout=300).read())["track_hash"]

@@ -557,15 +557,7 @@ async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do(
     let hostile = hostile_clients(child.http, child.grpc).await;
     // The stalled body is being received (so its request is under way, not a head).
     bounded("the stalled body to be buffered", async {
-        loop {
-            let metrics = get(child.http, "/metrics").await;
-            let text = String::from_utf8_lossy(&metrics.body).to_string();
-            if text
-                .lines()
-                .any(|l| l == "raceline_request_bytes_buffered 1")
-            {
-                return;
-            }
+        while metric(child.http, "raceline_request_bytes_buffered").await != Some(1.0) {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     })
@@ -627,7 +619,7 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     let before = resident_bytes(child.process.id());
     let mut clients = Vec::new();
     for _ in 0..40 {
-        let (tcp, head) = unread_rest_answer(child.http, &by_hash).await;
+        let (tcp, head) = unread_rest(child.http, "/v1/optimize", &by_hash).await;
         assert_eq!(head, "HTTP/1.1 200");
         clients.push(tcp);
     }
@@ -639,13 +631,9 @@ async fn unread_answers_of_one_large_result_share_its_memory() {
     drop(clients);
 }
 
-/// A REST optimize of `body` on a raw connection with a small receive window whose client
-/// reads only the status line of its answer: the connection (kept) and that line.
-async fn unread_rest_answer(addr: SocketAddr, body: &Value) -> (TcpStream, String) {
-    unread_rest(addr, "/v1/optimize", body).await
-}
-
-/// [`unread_rest_answer`] of a POST of `body` to `path`.
+/// A POST of `body` to `path` (an optimize, a sweep) on a raw connection with a small
+/// receive window whose client reads only the status line of its answer: the connection
+/// (kept) and that line.
 async fn unread_rest(addr: SocketAddr, path: &str, body: &Value) -> (TcpStream, String) {
     let body = serde_json::to_vec(body).unwrap();
     let request = [
@@ -690,9 +678,9 @@ async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budge
         })
     };
     // two unread answers of one result share its charge
-    let (first, head) = unread_rest_answer(s.http, &ask(0.1)).await;
+    let (first, head) = unread_rest(s.http, "/v1/optimize", &ask(0.1)).await;
     assert_eq!(head, "HTTP/1.1 200");
-    let (again, head) = unread_rest_answer(s.http, &ask(0.1)).await;
+    let (again, head) = unread_rest(s.http, "/v1/optimize", &ask(0.1)).await;
     assert_eq!(
         head, "HTTP/1.1 200",
         "an unread answer of the same result was refused"
@@ -929,7 +917,7 @@ async fn a_sweep_whose_first_answer_finds_the_answer_budget_full_ends_with_answe
     })
     .await;
     let hash = large_result_hash(s.http).await;
-    let (held, head) = unread_rest_answer(s.http, &large_by_hash(&hash)).await;
+    let (held, head) = unread_rest(s.http, "/v1/optimize", &large_by_hash(&hash)).await;
     assert_eq!(head, "HTTP/1.1 200");
     let sweep = bounded(
         "the sweep",
