@@ -26,7 +26,7 @@ use crate::geometry::TrackGeometry;
 use crate::laptime::{self, Ends};
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints, NearEdges};
 use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
-use crate::qp::formulate::{exact_cost, linearize, row_value, Linearized};
+use crate::qp::formulate::{dot, exact_cost, linearize, row_value, Linearized, UpperCsc};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpMethod, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::{SolverReport, SolverStatus};
@@ -104,6 +104,9 @@ const LT_WEIGHT_FLOOR: f64 = 1e-2;
 /// While repairing a dense-check violation, a lap-time step may lengthen the lap by this
 /// fraction.
 const LT_REPAIR_SLACK: f64 = 1e-3;
+/// How many of the last accepted lap-time steps (each with its gradient's change) correct
+/// the step's metric by damped BFGS updates ([`quasi_newton`]).
+const LT_QN_MEMORY: usize = 10;
 
 /// The optimized spline before discretization, with what the solver did.
 #[derive(Debug, Clone)]
@@ -745,19 +748,25 @@ impl Setup<'_> {
         g
     }
 
-    /// One lap-time QP (FORMULATION.md §9): `min qᵀΔ + ½ Δᵀ λP Δ` with `q` the lap time's
-    /// gradient `g` scaled to a unit largest entry, `P` the curvature Gauss–Newton matrix at
-    /// the current line (unit mean diagonal), the screened limit rows and `|Δ_i| ≤ box_m`.
-    /// Returns the step and the decrease of the lap time the model predicts, s.
+    /// One lap-time QP (FORMULATION.md §9): `min qᵀΔ + ½ Δᵀ λ(P + C) Δ` with `q` the lap
+    /// time's gradient `g` scaled to a unit largest entry, `P` the weighted-curvature
+    /// Gauss–Newton matrix at the current line (unit mean diagonal), `C` the quasi-Newton
+    /// correction from `metric.steps` ([`quasi_newton`]), the screened limit rows and
+    /// `|Δ_i| ≤ metric.box_m`. Returns the step and the decrease of the lap time the model
+    /// predicts, s.
     fn lap_time_step(
         &self,
         st: &mut State,
         grad: &laptime::LapGradient,
-        lambda: f64,
-        box_m: f64,
+        metric: LapMetric<'_>,
         iteration: usize,
         clock: &Clock,
     ) -> Result<(Vec<f64>, f64, f64)> {
+        let LapMetric {
+            lambda,
+            box_m,
+            steps,
+        } = metric;
         let g = &grad.g;
         let mut lin = self.linearize(st);
         let w = grad.curvature_weights(LT_WEIGHT_FLOOR);
@@ -770,6 +779,7 @@ impl Setup<'_> {
         if scale == 0.0 {
             return Ok((vec![0.0; g.len()], 0.0, 0.0));
         }
+        qp.low_rank = quasi_newton(&qp.p, scale, lambda, steps);
         qp.p.nzval.iter_mut().for_each(|v| *v *= lambda);
         qp.q = g.iter().map(|x| x / scale).collect();
         let step = match self.screened_solve(st, &qp, Some(box_m), false, iteration, clock) {
@@ -787,8 +797,9 @@ impl Setup<'_> {
 
     /// The lap-time iterations from the current (minimum-curvature) line, with `check` its
     /// last dense check: each iteration solves [`Setup::lap_time_step`] at the gradient of
-    /// the lap time, accepts on the true QSS lap time (adapting λ and the box by the ratio
-    /// of actual to predicted decrease, up to [`LT_TRIES`] steps), and checks the line
+    /// the lap time with the metric corrected by the last [`LT_QN_MEMORY`] accepted steps
+    /// ([`quasi_newton`]), accepts on the true QSS lap time (adapting λ and the box by the
+    /// ratio of actual to predicted decrease, up to [`LT_TRIES`] steps), and checks the line
     /// densely, cutting where it leaves the limits. Ends by the same [`Stopping`] rule as
     /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`], where
     /// only a conclusive step's small decrease settles the lap time
@@ -800,6 +811,8 @@ impl Setup<'_> {
         let mut history = vec![t];
         let (mut lambda, mut box_m) = (LT_LAMBDA_START, LT_BOX_START_M);
         let mut iterations = 0;
+        // the last accepted steps and their gradients' changes, for the quasi-Newton metric
+        let mut steps: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
         loop {
             iterations += 1;
             let repairing = check.repairing();
@@ -807,9 +820,14 @@ impl Setup<'_> {
             let mut conclusive = false;
             // the QSS of the accepted line: the next gradient is taken from it
             let mut at_accepted = None;
+            let z_before = st.z.clone();
             'tries: for first_try in (0..LT_TRIES).map(|k| k == 0) {
-                let (step, linear, quad) =
-                    self.lap_time_step(st, &g, lambda, box_m, iterations, clock)?;
+                let metric = LapMetric {
+                    lambda,
+                    box_m,
+                    steps: &steps,
+                };
+                let (step, linear, quad) = self.lap_time_step(st, &g, metric, iterations, clock)?;
                 for alpha in LT_STEP_LENGTHS {
                     let trial: Vec<f64> =
                         st.z.iter().zip(&step).map(|(a, b)| a + alpha * b).collect();
@@ -858,10 +876,71 @@ impl Setup<'_> {
                 });
             }
             if let Some(at) = at_accepted {
-                g = self.lap_gradient(at, &st.ctrl);
+                let before = std::mem::replace(&mut g, self.lap_gradient(at, &st.ctrl));
+                let dz: Vec<f64> = st.z.iter().zip(&z_before).map(|(a, b)| a - b).collect();
+                let dg: Vec<f64> = g.g.iter().zip(&before.g).map(|(a, b)| a - b).collect();
+                if steps.len() == LT_QN_MEMORY {
+                    steps.remove(0);
+                }
+                steps.push((dz, dg));
             }
         }
     }
+}
+
+/// What shapes a lap-time step besides the gradient: the metric's factor λ, the trust
+/// region's half-width (m), and the last accepted steps with their gradients' changes.
+#[derive(Clone, Copy)]
+struct LapMetric<'a> {
+    lambda: f64,
+    box_m: f64,
+    steps: &'a [(Vec<f64>, Vec<f64>)],
+}
+
+/// The quasi-Newton correction of a lap-time step's metric, as the QP's low-rank part: from
+/// `B = scale · p` (the weighted-curvature metric `p` in the lap time's units, `scale` the
+/// gradient's largest entry), each `(s, y)` of `steps` in turn (a step and the change of the
+/// lap time's gradient over it) updates `B += r rᵀ / sᵀr − (Bs)(Bs)ᵀ / sᵀBs` with Powell's
+/// damping `r = θ y + (1 − θ) Bs`, θ the largest in `(0, 1]` that keeps `sᵀr ≥ 0.2 sᵀBs` (so
+/// `B` stays positive definite where the lap time is not convex). The terms come scaled by
+/// `λ / scale`, the QP's units. The weighted metric alone sees only where curvature costs
+/// time; the updates add what the steps showed of the rest (braking points, exits).
+fn quasi_newton(
+    p: &UpperCsc,
+    scale: f64,
+    lambda: f64,
+    steps: &[(Vec<f64>, Vec<f64>)],
+) -> Vec<(f64, Vec<f64>)> {
+    let mut terms: Vec<(f64, Vec<f64>)> = Vec::with_capacity(2 * steps.len());
+    for (s, y) in steps {
+        let mut bs: Vec<f64> = p.sym_times(s).iter().map(|v| scale * v).collect();
+        for (sign, u) in &terms {
+            let f = sign * dot(u, s);
+            bs.iter_mut().zip(u).for_each(|(b, ui)| *b += f * ui);
+        }
+        let (sbs, sy) = (dot(s, &bs), dot(s, y));
+        let theta = if sy >= 0.2 * sbs {
+            1.0
+        } else {
+            0.8 * sbs / (sbs - sy)
+        };
+        let r: Vec<f64> = y
+            .iter()
+            .zip(&bs)
+            .map(|(yi, bi)| theta * yi + (1.0 - theta) * bi)
+            .collect();
+        let sr = dot(s, &r);
+        if sbs > 0.0 && sr > 0.0 {
+            let (fr, fb) = (sr.sqrt().recip(), sbs.sqrt().recip());
+            terms.push((1.0, r.iter().map(|v| v * fr).collect()));
+            terms.push((-1.0, bs.iter().map(|v| v * fb).collect()));
+        }
+    }
+    let f = (lambda / scale).sqrt();
+    for (_, u) in &mut terms {
+        u.iter_mut().for_each(|v| *v *= f);
+    }
+    terms
 }
 
 /// Whether an accepted lap-time step may end the iterations with a small decrease: the
@@ -1213,6 +1292,92 @@ mod tests {
     use super::*;
     use crate::options::Options;
     use crate::track::Track;
+
+    /// A tridiagonal positive definite metric on `n` variables, as an upper triangle.
+    fn tridiagonal(n: usize) -> UpperCsc {
+        let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+        for c in 0..n {
+            if c > 0 {
+                rowval.push(c - 1);
+                nzval.push(-0.5);
+            }
+            rowval.push(c);
+            nzval.push(2.0);
+            colptr.push(rowval.len());
+        }
+        UpperCsc {
+            colptr,
+            rowval,
+            nzval,
+        }
+    }
+
+    /// `B x` for the corrected metric: `scale · p` plus the terms (returned at λ = scale,
+    /// so unscaled).
+    fn corrected_times(p: &UpperCsc, scale: f64, terms: &[(f64, Vec<f64>)], x: &[f64]) -> Vec<f64> {
+        let mut y: Vec<f64> = p.sym_times(x).iter().map(|v| scale * v).collect();
+        for (sign, u) in terms {
+            let f = sign * dot(u, x);
+            y.iter_mut().zip(u).for_each(|(yi, ui)| *yi += f * ui);
+        }
+        y
+    }
+
+    #[test]
+    fn the_quasi_newton_metric_maps_the_last_step_to_its_gradient_change() {
+        let (n, scale) = (6, 2.5);
+        let p = tridiagonal(n);
+        let steps: Vec<(Vec<f64>, Vec<f64>)> = (0..3)
+            .map(|k| {
+                let s: Vec<f64> = (0..n).map(|i| ((i * 7 + k * 3) % 5) as f64 - 1.5).collect();
+                // a gradient change of positive curvature, unlike the metric's
+                let y: Vec<f64> = s
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| (4.0 + i as f64) * v + 0.3 * k as f64)
+                    .collect();
+                (s, y)
+            })
+            .collect();
+        let terms = quasi_newton(&p, scale, scale, &steps);
+        assert_eq!(terms.len(), 6);
+        let (s, y) = steps.last().unwrap();
+        let bs = corrected_times(&p, scale, &terms, s);
+        for (a, b) in bs.iter().zip(y) {
+            assert!(
+                (a - b).abs() < 1e-9 * (1.0 + b.abs()),
+                "B s = {bs:?}, y = {y:?}"
+            );
+        }
+        // and the terms come in the QP's units, λ / scale of these
+        let half = quasi_newton(&p, scale, 0.5 * scale, &steps);
+        let ratio = dot(&half[0].1, &half[0].1) / dot(&terms[0].1, &terms[0].1);
+        assert!((ratio - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_step_of_negative_curvature_leaves_the_quasi_newton_metric_positive_definite() {
+        let (n, scale) = (5, 1.0);
+        let p = tridiagonal(n);
+        let s: Vec<f64> = vec![1.0, -0.5, 0.25, 0.0, 0.75];
+        // the lap time's gradient fell along the step: sᵀy < 0
+        let y: Vec<f64> = s.iter().map(|v| -0.8 * v).collect();
+        let terms = quasi_newton(&p, scale, scale, &[(s.clone(), y)]);
+        assert_eq!(terms.len(), 2);
+        // Powell's damping keeps sᵀBs at a fifth of the metric's own (an undamped update
+        // would give sᵀy < 0)
+        let sbs = dot(&s, &corrected_times(&p, scale, &terms, &s));
+        let own = dot(&s, &p.sym_times(&s));
+        assert!((sbs - 0.2 * own).abs() < 1e-12 * own, "{sbs} vs {own}");
+        for k in 0..40 {
+            let x: Vec<f64> = (0..n)
+                .map(|i| ((i * 13 + k * 7) % 11) as f64 - 5.0)
+                .collect();
+            if dot(&x, &x) > 0.0 {
+                assert!(dot(&x, &corrected_times(&p, scale, &terms, &x)) > 0.0);
+            }
+        }
+    }
 
     /// A dense check's finding: outside by `excess_m` (with `new_cuts` cuts), or clean.
     fn outside(excess_m: f64, new_cuts: usize) -> Check {

@@ -19,7 +19,7 @@
 
 use std::time::Instant;
 
-use super::formulate::Qp;
+use super::formulate::{dot, Qp};
 use super::solve::{Accuracy, QpMethod, QpOutcome, QpStatus, COARSE_TOL};
 
 /// Interior-point iterations before the QP is handed on (Clarabel's own limit is 200; these
@@ -236,6 +236,15 @@ struct Shape {
     /// `(position, a_i a_j)` of row `k`'s products `j ≤ i` at `pairs[start[k]..start[k + 1]]`.
     pairs: Vec<(usize, f64)>,
     start: Vec<usize>,
+    /// [`Qp::low_rank`] in the band's order, `(σ_k, u_k)`: the normal matrix is the band plus
+    /// `U diag(σ) Uᵀ`, solved by Woodbury's identity.
+    low: Vec<(f64, Vec<f64>)>,
+    /// After [`Shape::factor`], with a low-rank part: `B⁻¹ u_k` (B the band) for each `u_k`.
+    band_inv_u: Vec<Vec<f64>>,
+    /// … and the LU factors (row-major, unit lower) of the capacitance `diag(σ) + Uᵀ B⁻¹ U`,
+    /// with its row permutation.
+    cap: Vec<f64>,
+    cap_perm: Vec<usize>,
 }
 
 impl Shape {
@@ -285,6 +294,17 @@ impl Shape {
         for (i, &v) in qp.q.iter().enumerate() {
             q[order[i]] = v;
         }
+        let low: Vec<(f64, Vec<f64>)> = qp
+            .low_rank
+            .iter()
+            .map(|(sign, u)| {
+                let mut ub = vec![0.0; qp.n];
+                for (i, &v) in u.iter().enumerate() {
+                    ub[order[i]] = v;
+                }
+                (*sign, ub)
+            })
+            .collect();
         Ok(Shape {
             order,
             q,
@@ -296,6 +316,10 @@ impl Shape {
             p_at,
             pairs,
             start,
+            low,
+            band_inv_u: Vec::new(),
+            cap: Vec::new(),
+            cap_perm: Vec::new(),
         })
     }
 
@@ -304,7 +328,8 @@ impl Shape {
         self.order.iter().map(|&k| x[k]).collect()
     }
 
-    /// Assemble `P + Aᵀ diag(w) A` and factor it.
+    /// Assemble `P + Aᵀ diag(w) A` and factor it (its band by Cholesky, a low-rank part by
+    /// the capacitance matrix of Woodbury's identity).
     fn factor(&mut self, w: &[f64]) -> Result<(), Handoff> {
         let band = &mut self.band.val;
         band.iter_mut().for_each(|v| *v = 0.0);
@@ -316,10 +341,52 @@ impl Shape {
                 band[p] += wk * v;
             }
         }
-        self.band.factor()
+        self.band.factor()?;
+        if self.low.is_empty() {
+            return Ok(());
+        }
+        let r = self.low.len();
+        self.band_inv_u.clear();
+        for (_, u) in &self.low {
+            let mut x = u.clone();
+            self.band.solve(&mut x);
+            self.band_inv_u.push(x);
+        }
+        // Uᵀ B⁻¹ U is symmetric: each pair once
+        self.cap = vec![0.0; r * r];
+        for (i, (sign, u)) in self.low.iter().enumerate() {
+            self.cap[i * r + i] = sign + dot(u, &self.band_inv_u[i]);
+            for (j, x) in self.band_inv_u.iter().enumerate().skip(i + 1) {
+                let v = dot(u, x);
+                self.cap[i * r + j] = v;
+                self.cap[j * r + i] = v;
+            }
+        }
+        self.cap_perm = lu_in_place(&mut self.cap, r).ok_or(Handoff::Breakdown)?;
+        Ok(())
     }
 
-    /// `y = Px`.
+    /// Solve the factored normal equations for `b`, in place.
+    fn solve(&mut self, b: &mut [f64]) {
+        self.band.solve(b);
+        if self.low.is_empty() {
+            return;
+        }
+        let r = self.low.len();
+        let t: Vec<f64> = self
+            .cap_perm
+            .iter()
+            .map(|&i| dot(&self.low[i].1, b))
+            .collect();
+        let t = lu_solve(&self.cap, r, t);
+        for (x, tk) in self.band_inv_u.iter().zip(&t) {
+            for (bi, xi) in b.iter_mut().zip(x) {
+                *bi -= tk * xi;
+            }
+        }
+    }
+
+    /// `y = Px`, the low-rank part included.
     fn p_times(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
         for &(r, c, v) in &self.p {
@@ -327,6 +394,10 @@ impl Shape {
             if r != c {
                 y[c] += v * x[r];
             }
+        }
+        for (sign, u) in &self.low {
+            let f = sign * dot(u, x);
+            y.iter_mut().zip(u).for_each(|(yi, ui)| *yi += f * ui);
         }
     }
 
@@ -350,6 +421,48 @@ impl Shape {
             }
         }
     }
+}
+
+/// LU factorisation with partial pivoting of the row-major `r × r` matrix `a`, in place
+/// (unit lower factor below the diagonal); the rows' order, or `None` for a pivot below
+/// [`PIVOT_FLOOR`] of the matrix's largest entry.
+fn lu_in_place(a: &mut [f64], r: usize) -> Option<Vec<usize>> {
+    let scale = inf_norm(a);
+    let mut perm: Vec<usize> = (0..r).collect();
+    for k in 0..r {
+        let p = (k..r).max_by(|&i, &j| a[i * r + k].abs().total_cmp(&a[j * r + k].abs()))?;
+        let pivot = a[p * r + k].abs();
+        if pivot.is_nan() || pivot <= PIVOT_FLOOR * scale {
+            return None;
+        }
+        if p != k {
+            for c in 0..r {
+                a.swap(k * r + c, p * r + c);
+            }
+            perm.swap(k, p);
+        }
+        for i in k + 1..r {
+            let f = a[i * r + k] / a[k * r + k];
+            a[i * r + k] = f;
+            for c in k + 1..r {
+                a[i * r + c] -= f * a[k * r + c];
+            }
+        }
+    }
+    Some(perm)
+}
+
+/// Solve `LU x = t` for the factors of [`lu_in_place`] (`t` already in its rows' order).
+fn lu_solve(lu: &[f64], r: usize, mut t: Vec<f64>) -> Vec<f64> {
+    for i in 0..r {
+        let s: f64 = (0..i).map(|c| lu[i * r + c] * t[c]).sum();
+        t[i] -= s;
+    }
+    for i in (0..r).rev() {
+        let s: f64 = (i + 1..r).map(|c| lu[i * r + c] * t[c]).sum();
+        t[i] = (t[i] - s) / lu[i * r + i];
+    }
+    t
 }
 
 fn inf_norm(v: &[f64]) -> f64 {
@@ -397,7 +510,7 @@ impl Iterate {
         }
         dx.iter_mut().zip(rd.iter()).for_each(|(d, r)| *d = -r);
         shape.at_times_add(t, dx);
-        shape.band.solve(dx);
+        shape.solve(dx);
         shape.a_times(dx, |k| rp[k], ds);
         for k in 0..s.len() {
             ds[k] = -ds[k];
@@ -429,7 +542,7 @@ pub fn solve(qp: &Qp, deadline: Option<Instant>, accuracy: Accuracy) -> Result<Q
     shape.factor(&vec![1.0; m])?;
     let mut x: Vec<f64> = shape.q.iter().map(|v| -v).collect();
     shape.at_times_add(&qp.b, &mut x);
-    shape.band.solve(&mut x);
+    shape.solve(&mut x);
     if m == 0 {
         return Ok(outcome(&shape, QpStatus::Solved, &x, Vec::new(), 0));
     }
@@ -591,6 +704,7 @@ mod tests {
             q,
             a,
             b,
+            low_rank: Vec::new(),
         }
     }
 
@@ -642,6 +756,46 @@ mod tests {
         band.val[1] = 2.0;
         band.val[4] = 1.0;
         assert_eq!(band.factor(), Err(Handoff::Breakdown));
+    }
+
+    #[test]
+    fn a_low_rank_part_is_solved_as_clarabel_solves_it_on_the_dense_matrix() {
+        for seed in 0..4 {
+            let n = 30 + 9 * seed as usize;
+            let mut qp = cyclic_qp(n, seed);
+            let plain = solve(&qp, None, Accuracy::Full).unwrap();
+            // dense terms, one of them negative (kept positive definite: it takes back a
+            // quarter of a positive one)
+            let u = |k: usize| -> Vec<f64> {
+                (0..n)
+                    .map(|i| (((i + 3 * k) * 37 % 17) as f64 / 17.0 - 0.4) * 0.8)
+                    .collect()
+            };
+            qp.low_rank = vec![
+                (1.0, u(0)),
+                (1.0, u(1)),
+                (-1.0, u(0).iter().map(|v| 0.5 * v).collect()),
+                (1.0, u(2)),
+            ];
+            let ours = solve(&qp, None, Accuracy::Full).unwrap();
+            let theirs = crate::qp::solve::clarabel(&qp, None, Accuracy::Full);
+            assert_eq!(ours.status, QpStatus::Solved);
+            assert_eq!(theirs.status, QpStatus::Solved);
+            let dx = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()))
+            };
+            let d = dx(&ours.x, &theirs.x);
+            assert!(d < 1e-3, "seed {seed}: steps differ by {d}");
+            let (fo, ft) = (qp.model(&ours.x), qp.model(&theirs.x));
+            assert!(
+                (fo - ft).abs() <= 1e-7 * (1.0 + ft.abs()),
+                "seed {seed}: {fo} vs {ft}"
+            );
+            // the part matters: without it the step is another
+            assert!(dx(&plain.x, &ours.x) > 1e-2, "seed {seed}");
+        }
     }
 
     #[test]

@@ -278,6 +278,18 @@ impl UpperCsc {
         out
     }
 
+    /// `P x` for the symmetric P whose upper triangle this is.
+    pub fn sym_times(&self, x: &[f64]) -> Vec<f64> {
+        let mut y = vec![0.0; x.len()];
+        for (r, c, v) in self.triplets() {
+            y[r] += v * x[c];
+            if r != c {
+                y[c] += v * x[r];
+            }
+        }
+        y
+    }
+
     /// The entries as `(row, column, value)`.
     pub fn triplets(&self) -> impl Iterator<Item = (usize, usize, f64)> + '_ {
         (0..self.colptr.len() - 1).flat_map(move |j| {
@@ -300,6 +312,10 @@ pub struct Qp {
     pub a: Vec<Vec<(usize, f64)>>,
     /// Right-hand sides.
     pub b: Vec<f64>,
+    /// A low-rank part of the objective's matrix, `Σ σ_k u_k u_kᵀ` with `σ_k = ±1`, added to
+    /// P (the lap-time steps' quasi-Newton correction); empty for most QPs. `P` with it must
+    /// be positive definite.
+    pub low_rank: Vec<(f64, Vec<f64>)>,
 }
 
 impl Qp {
@@ -356,6 +372,7 @@ impl Qp {
             q,
             a: Vec::new(),
             b: Vec::new(),
+            low_rank: Vec::new(),
         }
     }
 
@@ -382,19 +399,50 @@ impl Qp {
         }
     }
 
-    /// The objective's value `½ xᵀPx + qᵀx` at `x`.
-    pub fn model(&self, x: &[f64]) -> f64 {
-        let quad: f64 = self
-            .p
-            .triplets()
-            .map(|(i, j, v)| {
-                if i == j {
-                    0.5 * v * x[i] * x[i]
-                } else {
-                    v * x[i] * x[j]
+    /// P with [`Qp::low_rank`] added, as an upper triangle: P itself when there is none,
+    /// otherwise dense (for a solver that takes P only as a matrix).
+    pub fn p_with_low_rank(&self) -> UpperCsc {
+        if self.low_rank.is_empty() {
+            return self.p.clone();
+        }
+        let n = self.n;
+        let mut dense = vec![0.0; n * n];
+        for (r, c, v) in self.p.triplets() {
+            dense[r.min(c) * n + r.max(c)] += v;
+        }
+        for (sign, u) in &self.low_rank {
+            for c in 0..n {
+                for r in 0..=c {
+                    dense[r * n + c] += sign * u[r] * u[c];
                 }
-            })
+            }
+        }
+        UpperCsc::from_columns(
+            (0..n)
+                .map(|c| (0..=c).map(|r| (r, dense[r * n + c])).collect())
+                .collect(),
+        )
+    }
+
+    /// The objective's value `½ xᵀPx + qᵀx` at `x`, [`Qp::low_rank`] included.
+    pub fn model(&self, x: &[f64]) -> f64 {
+        let low: f64 = self
+            .low_rank
+            .iter()
+            .map(|(sign, u)| 0.5 * sign * dot(u, x).powi(2))
             .sum();
+        let quad: f64 = low
+            + self
+                .p
+                .triplets()
+                .map(|(i, j, v)| {
+                    if i == j {
+                        0.5 * v * x[i] * x[i]
+                    } else {
+                        v * x[i] * x[j]
+                    }
+                })
+                .sum::<f64>();
         quad + self.q.iter().zip(x).map(|(a, b)| a * b).sum::<f64>()
     }
 
@@ -452,6 +500,11 @@ pub fn row_value(row: &LimitRow, knots: &Knots, ctrl: &[[f64; 2]]) -> f64 {
         p[1] += row.b0[k] * c[1];
     }
     row.g[0] * p[0] + row.g[1] * p[1]
+}
+
+/// `a · b`.
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
 use super::banded;
-use super::formulate::Qp;
+use super::formulate::{Qp, UpperCsc};
 
 /// What came of a solve, read from the solver's status every time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -113,13 +113,12 @@ pub fn solve_to(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOut
 /// Solve `qp` by Clarabel alone.
 pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
-    let p = CscMatrix::new(
-        n,
-        n,
-        qp.p.colptr.clone(),
-        qp.p.rowval.clone(),
-        qp.p.nzval.clone(),
-    );
+    let UpperCsc {
+        colptr,
+        rowval,
+        nzval,
+    } = qp.p_with_low_rank();
+    let p = CscMatrix::new(n, n, colptr, rowval, nzval);
     let m = qp.a.len();
     let a = csc_from_rows(&qp.a, n);
     let cones = if m > 0 {
@@ -208,7 +207,6 @@ fn solve_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::qp::formulate::UpperCsc;
 
     /// `min x0² + x0 x1 + x1² − 2 x0 − 4 x1` (unconstrained optimum (0, 2)) subject to rows.
     fn small_qp(a: Vec<Vec<(usize, f64)>>, b: Vec<f64>) -> Qp {
@@ -222,6 +220,7 @@ mod tests {
             q: vec![-2.0, -4.0],
             a,
             b,
+            low_rank: Vec::new(),
         }
     }
 
@@ -273,6 +272,7 @@ mod tests {
             q: vec![0.0],
             a: vec![vec![(0, 1.0)], vec![(0, -1.0)]],
             b: vec![-1.0, -1.0], // x ≤ −1 and x ≥ 1
+            low_rank: Vec::new(),
         };
         assert!(banded::solve(&qp, None, Accuracy::Full).is_err());
         let out = solve(&qp, None);
