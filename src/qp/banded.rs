@@ -142,38 +142,74 @@ impl Band {
 
     /// Solve `LLᵀ x = b` in place after [`Band::factor`].
     pub fn solve(&mut self, b: &mut [f64]) {
+        self.sweep(b, true, true);
+    }
+
+    /// `L⁻¹ b` in place after [`Band::factor`].
+    fn forward(&mut self, b: &mut [f64]) {
+        self.sweep(b, true, false);
+    }
+
+    /// `L⁻ᵀ b` in place after [`Band::factor`].
+    fn backward(&mut self, b: &mut [f64]) {
+        self.sweep(b, false, true);
+    }
+
+    fn sweep(&mut self, b: &mut [f64], forward: bool, backward: bool) {
         match self.w {
-            3 => self.solve_w::<3>(b),
-            6 => self.solve_w::<6>(b),
-            8 => self.solve_w::<8>(b),
-            16 => self.solve_w::<16>(b),
-            _ => self.solve_w::<32>(b),
+            3 => self.sweep_w::<3>(b, forward, backward),
+            6 => self.sweep_w::<6>(b, forward, backward),
+            8 => self.sweep_w::<8>(b, forward, backward),
+            16 => self.sweep_w::<16>(b, forward, backward),
+            _ => self.sweep_w::<32>(b, forward, backward),
         }
     }
 
-    /// [`Band::solve`] at half-width `W`, on a copy of `b` padded with `W` zeros, so that
-    /// every column's loop has the length `W` (the factor is zero in the padding rows).
-    fn solve_w<const W: usize>(&mut self, b: &mut [f64]) {
+    /// The forward (`L⁻¹`) and backward (`L⁻ᵀ`) substitutions at half-width `W`, either or
+    /// both, on a copy of `b` padded with `W` zeros, so that every column's loop has the
+    /// length `W` (the factor is zero in the padding rows).
+    fn sweep_w<const W: usize>(&mut self, b: &mut [f64], forward: bool, backward: bool) {
         debug_assert_eq!(self.w, W);
         let (n, stride) = (self.n, W + 1);
         let work = &mut self.work;
         work.clear();
         work.extend_from_slice(&b[..n]);
         work.resize(n + W, 0.0);
-        for (j, col) in self.val.chunks_exact(stride).take(n).enumerate() {
-            let (head, tail) = work.split_at_mut(j + 1);
-            let yj = head[j] / col[0];
-            head[j] = yj;
-            for (v, l) in tail[..W].iter_mut().zip(&col[1..]) {
-                *v -= l * yj;
+        if forward {
+            for (j, col) in self.val.chunks_exact(stride).take(n).enumerate() {
+                let (head, tail) = work.split_at_mut(j + 1);
+                let yj = head[j] / col[0];
+                head[j] = yj;
+                for (v, l) in tail[..W].iter_mut().zip(&col[1..]) {
+                    *v -= l * yj;
+                }
             }
         }
-        for (j, col) in self.val.chunks_exact(stride).take(n).enumerate().rev() {
-            let (head, tail) = work.split_at_mut(j + 1);
-            let dot: f64 = tail[..W].iter().zip(&col[1..]).map(|(v, l)| v * l).sum();
-            head[j] = (head[j] - dot) / col[0];
+        if backward {
+            for (j, col) in self.val.chunks_exact(stride).take(n).enumerate().rev() {
+                let (head, tail) = work.split_at_mut(j + 1);
+                let dot: f64 = tail[..W].iter().zip(&col[1..]).map(|(v, l)| v * l).sum();
+                head[j] = (head[j] - dot) / col[0];
+            }
         }
         b[..n].copy_from_slice(&work[..n]);
+    }
+
+    /// `L⁻¹` applied in place to the `r` columns of `v`, row-major with `n + w` rows (the
+    /// last `w` zero), after [`Band::factor`]: each factor column updates the rows below it
+    /// `r` entries at a time.
+    fn forward_many(&self, v: &mut [f64], r: usize) {
+        let stride = self.w + 1;
+        for (j, col) in self.val.chunks_exact(stride).take(self.n).enumerate() {
+            let (head, tail) = v.split_at_mut((j + 1) * r);
+            let y = &mut head[j * r..];
+            y.iter_mut().for_each(|e| *e /= col[0]);
+            for (row, l) in tail.chunks_exact_mut(r).zip(&col[1..]) {
+                row.iter_mut()
+                    .zip(y.iter())
+                    .for_each(|(e, yk)| *e -= l * yk);
+            }
+        }
     }
 }
 
@@ -239,8 +275,9 @@ struct Shape {
     /// [`Qp::low_rank`] in the band's order, `(σ_k, u_k)`: the normal matrix is the band plus
     /// `U diag(σ) Uᵀ`, solved by Woodbury's identity.
     low: Vec<(f64, Vec<f64>)>,
-    /// After [`Shape::factor`], with a low-rank part: `B⁻¹ u_k` (B the band) for each `u_k`.
-    band_inv_u: Vec<Vec<f64>>,
+    /// After [`Shape::factor`], with a low-rank part: `V = L⁻¹ U` (`LLᵀ` the band's factor),
+    /// row-major, `n + w` rows of one entry a term.
+    low_v: Vec<f64>,
     /// … and the LU factors (row-major, unit lower) of the capacitance `diag(σ) + Uᵀ B⁻¹ U`,
     /// with its row permutation.
     cap: Vec<f64>,
@@ -317,7 +354,7 @@ impl Shape {
             pairs,
             start,
             low,
-            band_inv_u: Vec::new(),
+            low_v: Vec::new(),
             cap: Vec::new(),
             cap_perm: Vec::new(),
         })
@@ -345,45 +382,57 @@ impl Shape {
         if self.low.is_empty() {
             return Ok(());
         }
-        let r = self.low.len();
-        self.band_inv_u.clear();
-        for (_, u) in &self.low {
-            let mut x = u.clone();
-            self.band.solve(&mut x);
-            self.band_inv_u.push(x);
+        let (n, r) = (self.order.len(), self.low.len());
+        self.low_v.clear();
+        self.low_v.resize((n + self.band.w) * r, 0.0);
+        for (k, (_, u)) in self.low.iter().enumerate() {
+            for (i, &v) in u.iter().enumerate() {
+                self.low_v[i * r + k] = v;
+            }
         }
-        // Uᵀ B⁻¹ U is symmetric: each pair once
-        self.cap = vec![0.0; r * r];
-        for (i, (sign, u)) in self.low.iter().enumerate() {
-            self.cap[i * r + i] = sign + dot(u, &self.band_inv_u[i]);
-            for (j, x) in self.band_inv_u.iter().enumerate().skip(i + 1) {
-                let v = dot(u, x);
-                self.cap[i * r + j] = v;
-                self.cap[j * r + i] = v;
+        self.band.forward_many(&mut self.low_v, r);
+        // the capacitance `diag(σ) + VᵀV`, a row of V at a time, its upper triangle, then
+        // mirrored
+        self.cap.clear();
+        self.cap.resize(r * r, 0.0);
+        for row in self.low_v.chunks_exact(r).take(n) {
+            for (i, &vi) in row.iter().enumerate() {
+                let cap_row = &mut self.cap[i * r + i..(i + 1) * r];
+                cap_row
+                    .iter_mut()
+                    .zip(&row[i..])
+                    .for_each(|(c, vj)| *c += vi * vj);
+            }
+        }
+        for (i, (sign, _)) in self.low.iter().enumerate() {
+            self.cap[i * r + i] += sign;
+            for j in i + 1..r {
+                self.cap[j * r + i] = self.cap[i * r + j];
             }
         }
         self.cap_perm = lu_in_place(&mut self.cap, r).ok_or(Handoff::Breakdown)?;
         Ok(())
     }
 
-    /// Solve the factored normal equations for `b`, in place.
+    /// Solve the factored normal equations for `b`, in place: with a low-rank part by
+    /// Woodbury's identity, `L⁻ᵀ (c − V S⁻¹ Vᵀ c)` for `c = L⁻¹ b` and `S` the capacitance.
     fn solve(&mut self, b: &mut [f64]) {
-        self.band.solve(b);
         if self.low.is_empty() {
+            self.band.solve(b);
             return;
         }
-        let r = self.low.len();
-        let t: Vec<f64> = self
-            .cap_perm
-            .iter()
-            .map(|&i| dot(&self.low[i].1, b))
-            .collect();
-        let t = lu_solve(&self.cap, r, t);
-        for (x, tk) in self.band_inv_u.iter().zip(&t) {
-            for (bi, xi) in b.iter_mut().zip(x) {
-                *bi -= tk * xi;
-            }
+        let (n, r) = (self.order.len(), self.low.len());
+        self.band.forward(b);
+        let mut t = vec![0.0; r];
+        for (row, &c) in self.low_v.chunks_exact(r).take(n).zip(b.iter()) {
+            t.iter_mut().zip(row).for_each(|(tk, v)| *tk += c * v);
         }
+        let t: Vec<f64> = self.cap_perm.iter().map(|&i| t[i]).collect();
+        let t = lu_solve(&self.cap, r, t);
+        for (row, c) in self.low_v.chunks_exact(r).take(n).zip(b.iter_mut()) {
+            *c -= dot(row, &t);
+        }
+        self.band.backward(b);
     }
 
     /// `y = Px`, the low-rank part included.
