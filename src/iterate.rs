@@ -797,14 +797,20 @@ impl Setup<'_> {
 
     /// The lap-time iterations from the current (minimum-curvature) line, with `check` its
     /// last dense check: each iteration solves [`Setup::lap_time_step`] at the gradient of
-    /// the lap time with the metric corrected by the last [`LT_QN_MEMORY`] accepted steps
+    /// the lap time with the metric corrected by the last `memory` accepted steps
     /// ([`quasi_newton`]), accepts on the true QSS lap time (adapting λ and the box by the
     /// ratio of actual to predicted decrease, up to [`LT_TRIES`] steps), and checks the line
     /// densely, cutting where it leaves the limits. Ends by the same [`Stopping`] rule as
     /// the curvature loop, over `options.lap_time_iterations` and [`LT_TOLERANCE`], where
     /// only a conclusive step's small decrease settles the lap time
     /// ([`conclusive_lap_time_step`]).
-    fn lap_time_loop(&self, st: &mut State, mut check: Check, clock: &Clock) -> Result<LapTimeRun> {
+    fn lap_time_loop(
+        &self,
+        st: &mut State,
+        mut check: Check,
+        memory: usize,
+        clock: &Clock,
+    ) -> Result<LapTimeRun> {
         let mut stop = Stopping::new(self.opts.lap_time_iterations, LT_TOLERANCE);
         let mut g = self.lap_gradient(self.lap_time(&st.ctrl), &st.ctrl);
         let mut t = g.lap_time_s;
@@ -879,10 +885,12 @@ impl Setup<'_> {
                 let before = std::mem::replace(&mut g, self.lap_gradient(at, &st.ctrl));
                 let dz: Vec<f64> = st.z.iter().zip(&z_before).map(|(a, b)| a - b).collect();
                 let dg: Vec<f64> = g.g.iter().zip(&before.g).map(|(a, b)| a - b).collect();
-                if steps.len() == LT_QN_MEMORY {
-                    steps.remove(0);
+                if memory > 0 {
+                    if steps.len() == memory {
+                        steps.remove(0);
+                    }
+                    steps.push((dz, dg));
                 }
-                steps.push((dz, dg));
             }
         }
     }
@@ -1044,7 +1052,7 @@ pub(crate) fn optimize_line_from(
     };
     let mut lap_time_history = Vec::new();
     if opts.objective == Objective::LapTime {
-        let run = setup.lap_time_loop(&mut end.st, end.last_check, clock)?;
+        let run = setup.lap_time_loop(&mut end.st, end.last_check, LT_QN_MEMORY, clock)?;
         end.iterations += run.iterations;
         end.status = run.status;
         end.min_clearance = run.min_clearance;
@@ -1631,6 +1639,33 @@ mod tests {
             ends: Ends::Closed,
         };
         prepare(input, &clock).unwrap()
+    }
+
+    /// The memory of the quasi-Newton metric is what makes the lap-time line faster than
+    /// the weighted-curvature metric alone, from the same curvature line (fails with the
+    /// correction left out of the step).
+    #[test]
+    fn the_quasi_newton_memory_makes_the_lap_time_line_faster_than_the_metric_alone() {
+        let options = Options::new(OptionsParams {
+            objective: Objective::LapTime,
+            ..Default::default()
+        })
+        .unwrap();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let end = curvature_loop(&setup, rows, &clock).unwrap();
+        let lap = |memory| {
+            let mut end = end.clone();
+            let run = setup
+                .lap_time_loop(&mut end.st, end.last_check, memory, &clock)
+                .unwrap();
+            *run.history.last().unwrap()
+        };
+        let (plain, learned) = (lap(0), lap(LT_QN_MEMORY));
+        assert!(
+            learned < plain,
+            "{learned} s with the memory, {plain} s without"
+        );
     }
 
     #[test]
