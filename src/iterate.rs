@@ -26,7 +26,9 @@ use crate::geometry::TrackGeometry;
 use crate::laptime::{self, Ends};
 use crate::limits::{dense_check, dense_check_spans, station_rows, Hints, NearEdges};
 use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
-use crate::qp::formulate::{dot, exact_cost, linearize, row_value, Linearized, UpperCsc};
+use crate::qp::formulate::{
+    dot, exact_cost, linearize, low_rank_times_add, row_value, Linearized, UpperCsc,
+};
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpMethod, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
 use crate::solution::{SolverReport, SolverStatus};
@@ -883,12 +885,12 @@ impl Setup<'_> {
             }
             if let Some(at) = at_accepted {
                 let before = std::mem::replace(&mut g, self.lap_gradient(at, &st.ctrl));
-                let dz: Vec<f64> = st.z.iter().zip(&z_before).map(|(a, b)| a - b).collect();
-                let dg: Vec<f64> = g.g.iter().zip(&before.g).map(|(a, b)| a - b).collect();
                 if memory > 0 {
                     if steps.len() == memory {
                         steps.remove(0);
                     }
+                    let dz = st.z.iter().zip(&z_before).map(|(a, b)| a - b).collect();
+                    let dg = g.g.iter().zip(&before.g).map(|(a, b)| a - b).collect();
                     steps.push((dz, dg));
                 }
             }
@@ -922,10 +924,7 @@ fn quasi_newton(
     let mut terms: Vec<(f64, Vec<f64>)> = Vec::with_capacity(2 * steps.len());
     for (s, y) in steps {
         let mut bs: Vec<f64> = p.sym_times(s).iter().map(|v| scale * v).collect();
-        for (sign, u) in &terms {
-            let f = sign * dot(u, s);
-            bs.iter_mut().zip(u).for_each(|(b, ui)| *b += f * ui);
-        }
+        low_rank_times_add(&terms, s, &mut bs);
         let (sbs, sy) = (dot(s, &bs), dot(s, y));
         let theta = if sy >= 0.2 * sbs {
             1.0
@@ -1324,10 +1323,7 @@ mod tests {
     /// so unscaled).
     fn corrected_times(p: &UpperCsc, scale: f64, terms: &[(f64, Vec<f64>)], x: &[f64]) -> Vec<f64> {
         let mut y: Vec<f64> = p.sym_times(x).iter().map(|v| scale * v).collect();
-        for (sign, u) in terms {
-            let f = sign * dot(u, x);
-            y.iter_mut().zip(u).for_each(|(yi, ui)| *yi += f * ui);
-        }
+        low_rank_times_add(terms, x, &mut y);
         y
     }
 

@@ -19,7 +19,7 @@
 
 use std::time::Instant;
 
-use super::formulate::{dot, Qp};
+use super::formulate::{dot, low_rank_times_add, Qp};
 use super::solve::{Accuracy, QpMethod, QpOutcome, QpStatus, COARSE_TOL};
 
 /// Interior-point iterations before the QP is handed on (Clarabel's own limit is 200; these
@@ -444,10 +444,7 @@ impl Shape {
                 y[c] += v * x[r];
             }
         }
-        for (sign, u) in &self.low {
-            let f = sign * dot(u, x);
-            y.iter_mut().zip(u).for_each(|(yi, ui)| *yi += f * ui);
-        }
+        low_rank_times_add(&self.low, x, y);
     }
 
     /// `y_k = (Ax)_k + add_k`.

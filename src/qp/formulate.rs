@@ -507,6 +507,14 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// `y += Σ σ_k u_k (u_kᵀ x)`: a low-rank part `(σ_k, u_k)` ([`Qp::low_rank`]) times `x`.
+pub fn low_rank_times_add(terms: &[(f64, Vec<f64>)], x: &[f64], y: &mut [f64]) {
+    for (sign, u) in terms {
+        let f = sign * dot(u, x);
+        y.iter_mut().zip(u).for_each(|(yi, ui)| *yi += f * ui);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
