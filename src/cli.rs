@@ -1081,6 +1081,25 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             s.lap_time_history_s.len() - 1
         );
     }
+    if !s.lap_time_starts.is_empty() {
+        let starts: Vec<String> = s
+            .lap_time_starts
+            .iter()
+            .map(|t| {
+                let mark = if t.chosen { " (chosen)" } else { "" };
+                format!(
+                    "{} control points {:.3} s{mark}",
+                    t.control_points, t.lap_time_s
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            out,
+            "{}{}",
+            pad("lap-time starts", LABEL_WIDTH),
+            starts.join(", ")
+        );
+    }
     let _ = writeln!(
         out,
         "{}max violation {:.3} m, min edge distance {:.3} m",
@@ -1655,6 +1674,7 @@ mod tests {
                 lap_time_history_s: vec![81.0, 80.5, 80.25],
                 qp_solve_ms: vec![1.0],
                 reused: Vec::new(),
+                lap_time_starts: Vec::new(),
             },
             timings_ms: Timings {
                 fit: 1.0,

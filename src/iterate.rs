@@ -1083,6 +1083,7 @@ pub(crate) fn optimize_line_from(
             lap_time_history_s: lap_time_history,
             qp_solve_ms: st.qp_ms.clone(),
             reused: Vec::new(),
+            lap_time_starts: Vec::new(),
         },
         min_clearance_m: min_clearance,
         near_edges,

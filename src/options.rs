@@ -88,6 +88,12 @@ params! {
         /// With the lap-time objective: maximum lap-time iterations after the curvature line
         /// (each one or more QPs).
         lap_time_iterations: usize = 30, Kind::Count { range: ITERATION_RANGE };
+        /// With the lap-time objective: how many starts to run, each the curvature line and
+        /// the lap-time iterations at another control-point count (1, 1.2, 0.9 and 1.1 times
+        /// the given or default count); the answer is the fastest line that holds the limits.
+        /// The lap-time line is a local optimum, and which one depends on the spline. A
+        /// section or an initial spline fixes the control points: one start.
+        lap_time_starts: usize = 3, Kind::Count { range: LAP_TIME_START_RANGE };
         /// Stop when the curvature integral falls by less than this fraction in an iteration.
         tolerance: f64 = 1e-4, Kind::Number { unit: "fraction", range: Some(TOLERANCE_RANGE) };
         /// Tangential trust region for free_xy, m.
@@ -307,6 +313,15 @@ pub const CONTROL_SPACING_RANGE_M: RangeInclusive<f64> = 1.0..=1000.0;
 
 /// The accepted range of `options.iterations`.
 pub const ITERATION_RANGE: RangeInclusive<usize> = 1..=100;
+
+/// The accepted range of `options.lap_time_starts`: one start per entry of
+/// [`LAP_TIME_START_CONTROL_FACTORS`].
+pub const LAP_TIME_START_RANGE: RangeInclusive<usize> = 1..=LAP_TIME_START_CONTROL_FACTORS.len();
+
+/// The control-point count of each lap-time start, as a factor of the given or default
+/// count, in start order (measured on the 20 circuits, see the README: 1.2 times the count
+/// gave the fastest line on 10 of them, 0.9 times on 6).
+pub const LAP_TIME_START_CONTROL_FACTORS: [f64; 4] = [1.0, 1.2, 0.9, 1.1];
 
 /// The accepted range of `options.tolerance` (a fraction; 0 runs every iteration).
 pub const TOLERANCE_RANGE: RangeInclusive<f64> = 0.0..=0.999;

@@ -19,11 +19,11 @@ use crate::iterate::{self, optimize_line_from, CurvatureEnd};
 use crate::laptime::Ends;
 use crate::limits::{dense_check, Hints, NearEdges};
 use crate::metrics::{self, Metrics};
-use crate::options::{Options, MIN_STATIONS_PER_CONTROL_POINT};
+use crate::options::{Options, LAP_TIME_START_CONTROL_FACTORS, MIN_STATIONS_PER_CONTROL_POINT};
 use crate::reference::{self, Reference};
 use crate::solution::{
-    Evaluation, Excursion, Path, Reference as RefDoc, Solution, SplineDoc, Timings, TrackView,
-    EXCURSION_REPORT_M,
+    Evaluation, Excursion, LapTimeStart, Path, Reference as RefDoc, Solution, SplineDoc, Timings,
+    TrackView, EXCURSION_REPORT_M,
 };
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::interpolating_spline;
@@ -378,6 +378,7 @@ pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
     let options = Options::new(OptionsParams {
         objective: Objective::Curvature,
         lap_time_iterations: OptionsParams::default().lap_time_iterations,
+        lap_time_starts: OptionsParams::default().lap_time_starts,
         ..problem.options.params().clone()
     })
     .ok()?;
@@ -421,7 +422,140 @@ pub fn line_stage(
 /// [`line_stage`] gives (the lap-time loop continues from a copy of where the curvature
 /// loop ended). A `start` without a curvature end (another objective's stage), or of
 /// another shape (another track's), is ignored.
+///
+/// With more than one of `options.lap_time_starts` ([`lap_time_starts`]), the first start is
+/// that line, and each further start runs the curvature and lap-time loops afresh at its
+/// own control-point count; the stage is the fastest start's line within the limits, its
+/// report listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp`
+/// the other starts' time too. A further start at
+/// which no line fits (infeasible), or which a budget refuses, is left out; any other
+/// error (the deadline) ends the job.
 pub fn line_stage_from(
+    problem: &Problem,
+    start: Option<&LineStage>,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<LineStage> {
+    let first = one_line_stage(problem, start, deadline, budget)?;
+    let others = lap_time_starts(problem);
+    if others.is_empty() {
+        return Ok(first);
+    }
+    let clearance = problem.vehicle.clearance_m();
+    let ends = Ends::of(
+        problem.track.is_closed(),
+        problem.options.params(),
+        &problem.vehicle,
+    );
+    let summary = |stage: &LineStage| {
+        let st = &stage.stations;
+        let profile = profile(&st.path, st.length, &problem.vehicle, ends);
+        let lap = metrics::compute(&st.path.s_m, &st.path.kappa_radpm, st.length, &profile);
+        LapTimeStart {
+            control_points: stage.line.spline.ctrl.len(),
+            lap_time_s: lap.lap_time_s,
+            max_track_limit_violation_m: (clearance - stage.line.min_clearance_m).max(0.0),
+            qp_count: stage.line.report.qp_count,
+            chosen: false,
+        }
+    };
+    // ms of every start: the chosen stage's loop time becomes the whole job's, less its
+    // own fit and resampling
+    let ms = |stage: &LineStage| stage.line.fit_ms + stage.line.qp_ms + stage.stations.ms;
+    // the job continued from the cached curvature line if its first start did
+    let continued = first.continued;
+    let mut stages = vec![first];
+    for other in &others {
+        match one_line_stage(other, None, deadline, budget) {
+            Ok(stage) => stages.push(stage),
+            // a count at which no line fits, or beyond a budget: this start is left out
+            Err(Error::Infeasible { .. } | Error::InvalidInput { .. }) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    let mut starts: Vec<LapTimeStart> = stages.iter().map(summary).collect();
+    let all_ms: f64 = stages.iter().map(ms).sum();
+    let chosen = fastest_within_limits(&starts);
+    starts[chosen].chosen = true;
+    let mut stage = stages.swap_remove(chosen);
+    stage.line.qp_ms = all_ms - stage.line.fit_ms - stage.stations.ms;
+    stage.continued = continued;
+    stage.line.report.lap_time_starts = starts;
+    Ok(stage)
+}
+
+/// Which of `starts` (not empty) answers: the fastest line within [`EXCURSION_REPORT_M`] of
+/// the limits (the solver's tolerance), or the fastest of all when none is; the first of
+/// equals.
+fn fastest_within_limits(starts: &[LapTimeStart]) -> usize {
+    let rank = |s: &LapTimeStart| {
+        (
+            s.max_track_limit_violation_m > EXCURSION_REPORT_M,
+            s.lap_time_s,
+        )
+    };
+    (1..starts.len()).fold(0, |best, k| {
+        if rank(&starts[k]) < rank(&starts[best]) {
+            k
+        } else {
+            best
+        }
+    })
+}
+
+/// The further starts of a lap-time `problem` (`options.lap_time_starts`, after the first,
+/// which is `problem` itself): the same problem with one start, at the station step of
+/// `problem` and the control-point count [`LAP_TIME_START_CONTROL_FACTORS`] gives, counts
+/// the first or an earlier start already has left out. None for the curvature objective, and
+/// where the control points are fixed: a section (the rest of the line must stay as it is)
+/// or an initial spline (its control points are the base).
+pub fn lap_time_starts(problem: &Problem) -> Vec<Problem> {
+    use crate::options::{Objective, OptionsParams, CONTROL_POINT_RANGE};
+    let p = problem.options.params();
+    if p.objective != Objective::LapTime
+        || p.lap_time_starts <= 1
+        || p.section.is_some()
+        || p.initial_spline.is_some()
+    {
+        return Vec::new();
+    }
+    let track = &problem.track;
+    let n0 = problem
+        .options
+        .control_point_count(track.centre_length_m(), track.length_scale());
+    let mut counts = vec![n0];
+    let mut out = Vec::new();
+    for f in LAP_TIME_START_CONTROL_FACTORS
+        .iter()
+        .take(p.lap_time_starts)
+        .skip(1)
+    {
+        let n = ((n0 as f64 * f).round() as usize)
+            .clamp(*CONTROL_POINT_RANGE.start(), *CONTROL_POINT_RANGE.end());
+        if counts.contains(&n) {
+            continue;
+        }
+        counts.push(n);
+        let Ok(options) = Options::new(OptionsParams {
+            control_points: Some(n),
+            control_spacing_m: None,
+            step_m: Some(problem.step_m()),
+            lap_time_starts: 1,
+            ..p.clone()
+        }) else {
+            continue;
+        };
+        out.push(Problem {
+            track: track.clone(),
+            vehicle: problem.vehicle.clone(),
+            options,
+        });
+    }
+    out
+}
+
+/// [`line_stage_from`] for one start.
+fn one_line_stage(
     problem: &Problem,
     start: Option<&LineStage>,
     deadline: Option<Instant>,
@@ -1107,6 +1241,147 @@ mod tests {
         assert!(Arc::ptr_eq(&first, &stage.track_view(&p.track)));
         assert_eq!(first.points, p.track.points());
         assert_eq!(first.left_edge, stage.line.geometry.left.pts);
+    }
+
+    /// Under `lap_time_starts = 3` the demo runs three starts at 1, 1.2 and 0.9 times the
+    /// default control-point count; each listed start is, bit for bit, the one-start run at
+    /// its count (and the same station step), the answer is the chosen start's line, and the
+    /// chosen start is the fastest within the limits.
+    #[test]
+    fn the_fastest_lap_time_start_answers_and_each_start_is_its_own_one_start_run() {
+        let lap = demo(OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            lap_time_starts: 3,
+            lap_time_iterations: 8,
+            ..Default::default()
+        });
+        let budget = Budget::default();
+        let stage = line_stage(&lap, None, &budget).unwrap();
+        let starts = &stage.line.report.lap_time_starts;
+        let n0 = lap
+            .options
+            .control_point_count(lap.track.centre_length_m(), lap.track.length_scale());
+        let counts: Vec<usize> = starts.iter().map(|s| s.control_points).collect();
+        let expected: Vec<usize> = LAP_TIME_START_CONTROL_FACTORS[..3]
+            .iter()
+            .map(|f| (n0 as f64 * f).round() as usize)
+            .collect();
+        assert_eq!(counts, expected);
+        for s in starts {
+            let one = demo(OptionsParams {
+                objective: crate::options::Objective::LapTime,
+                lap_time_starts: 1,
+                lap_time_iterations: 8,
+                control_points: Some(s.control_points),
+                step_m: Some(lap.step_m()),
+                ..Default::default()
+            });
+            let alone = line_stage(&one, None, &budget).unwrap();
+            assert!(alone.line.report.lap_time_starts.is_empty());
+            let answer = speed_stage(&one, &alone, None).unwrap();
+            assert_eq!(answer.metrics.lap_time_s, s.lap_time_s, "{s:?}");
+            assert_eq!(alone.line.report.qp_count, s.qp_count);
+            if s.chosen {
+                assert_eq!(alone.line.spline.ctrl, stage.line.spline.ctrl);
+                assert_eq!(
+                    alone.line.report.lap_time_history_s,
+                    stage.line.report.lap_time_history_s
+                );
+            }
+        }
+        let chosen: Vec<usize> = (0..starts.len()).filter(|&k| starts[k].chosen).collect();
+        assert_eq!(chosen, vec![fastest_within_limits(starts)]);
+        let answer = speed_stage(&lap, &stage, None).unwrap();
+        assert_eq!(answer.metrics.lap_time_s, starts[chosen[0]].lap_time_s);
+        // on the demo the starts differ, and the first is not the fastest
+        assert!(starts
+            .iter()
+            .all(|s| s.max_track_limit_violation_m <= EXCURSION_REPORT_M));
+        assert!(
+            starts[chosen[0]].lap_time_s < starts[0].lap_time_s,
+            "{starts:?}"
+        );
+    }
+
+    /// The answer is the fastest start within the limits: a faster one outside loses, and
+    /// when every start is outside, the fastest of all wins; the first of equals.
+    #[test]
+    fn a_faster_lap_time_start_outside_the_limits_loses_to_a_slower_one_inside() {
+        let start = |lap_time_s: f64, violation: f64| LapTimeStart {
+            control_points: 10,
+            lap_time_s,
+            max_track_limit_violation_m: violation,
+            qp_count: 1,
+            chosen: false,
+        };
+        let inside = EXCURSION_REPORT_M;
+        let outside = 2.0 * EXCURSION_REPORT_M;
+        assert_eq!(
+            fastest_within_limits(&[start(80.0, 0.0), start(79.0, outside)]),
+            0
+        );
+        assert_eq!(
+            fastest_within_limits(&[
+                start(80.0, outside),
+                start(79.5, inside),
+                start(79.0, outside)
+            ]),
+            1
+        );
+        assert_eq!(
+            fastest_within_limits(&[start(80.0, outside), start(79.0, outside)]),
+            1
+        );
+        assert_eq!(
+            fastest_within_limits(&[start(79.0, 0.0), start(79.0, 0.0)]),
+            0
+        );
+        assert_eq!(fastest_within_limits(&[start(79.0, 0.0)]), 0);
+    }
+
+    /// Starts vary the control points, so only a lap-time problem whose control points are
+    /// free has further starts: not a section's (its rest must stay), not an initial
+    /// spline's, not the curvature objective's, not one start's.
+    #[test]
+    fn only_a_lap_time_problem_with_free_control_points_has_further_starts() {
+        let lap = OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            ..Default::default()
+        };
+        assert_eq!(lap.lap_time_starts, 3, "the default");
+        let others = lap_time_starts(&demo(lap.clone()));
+        assert_eq!(others.len(), 2);
+        assert!(others
+            .iter()
+            .all(|p| p.options.params().lap_time_starts == 1));
+        let section = OptionsParams {
+            section: Some(crate::options::Section {
+                s_start_m: 100.0,
+                s_end_m: 300.0,
+            }),
+            ..lap.clone()
+        };
+        assert!(lap_time_starts(&demo(section.clone())).is_empty());
+        let stage = line_stage(&demo(section), None, &Budget::default()).unwrap();
+        assert!(stage.line.report.lap_time_starts.is_empty());
+        let plain = demo(OptionsParams::default());
+        let spline = spline_doc(
+            &line_stage(&plain, None, &Budget::default())
+                .unwrap()
+                .line
+                .spline,
+        );
+        let from_spline = OptionsParams {
+            initial_spline: Some(spline),
+            ..lap.clone()
+        };
+        assert!(lap_time_starts(&demo(from_spline)).is_empty());
+        assert!(lap_time_starts(&plain).is_empty());
+        let one = OptionsParams {
+            lap_time_starts: 1,
+            ..lap
+        };
+        assert!(lap_time_starts(&demo(one)).is_empty());
     }
 
     /// A lap-time problem with a different vehicle from the curvature stage's (same

@@ -229,6 +229,29 @@ pub struct SolverReport {
     /// iterations continued from); empty when everything was computed, and on the CLI.
     #[serde(default)]
     pub reused: Vec<String>,
+    /// With the lap-time objective and more than one start (`options.lap_time_starts`):
+    /// each start that ran, in start order; the answer is the one marked `chosen`, and the
+    /// rest of this report is its own. Empty otherwise.
+    #[serde(default)]
+    pub lap_time_starts: Vec<LapTimeStart>,
+}
+
+/// One start of a lap-time optimization (`options.lap_time_starts`): the curvature line and
+/// the lap-time iterations at one control-point count.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LapTimeStart {
+    /// Spline control points of this start.
+    pub control_points: usize,
+    /// Its line's lap time, evaluated as `metrics.lap_time_s` is, s.
+    pub lap_time_s: f64,
+    /// Its line's largest excursion beyond the clearance to an edge, m.
+    pub max_track_limit_violation_m: f64,
+    /// QP solves of this start, its curvature loop's included.
+    pub qp_count: usize,
+    /// Whether this start's line is the answer: the fastest of those within 1 cm of the
+    /// limits ([`EXCURSION_REPORT_M`]), or of all when none is.
+    pub chosen: bool,
 }
 
 /// Wall-clock per stage, ms.
@@ -298,6 +321,7 @@ impl Solution {
             + r.objective_history.len()
             + r.lap_time_history_s.len()
             + r.qp_solve_ms.len()
+            + 5 * r.lap_time_starts.len()
             + SCALAR_NUMBERS
     }
 }
@@ -388,6 +412,7 @@ mod tests {
             lap_time_history_s: Vec::new(),
             qp_solve_ms: vec![0.7],
             reused: Vec::new(),
+            lap_time_starts: Vec::new(),
         }
     }
 

@@ -222,6 +222,20 @@ fn schemas() -> Value {
             "qp_solve_ms": numbers("Wall-clock of each QP, ms."),
             "reused": { "type": "array", "items": { "type": "string", "enum": crate::pipeline::REUSED_STAGES }, "description": "Stages taken from the service's stage cache instead of computed (line: the optimized spline of an earlier request that differed only in what the line does not depend on, e.g. the acceleration limits; curvature_line: under the lap-time objective, the minimum-curvature line of the same track, clearance and options, which the lap-time iterations continue from); empty when everything was computed." },
             "lap_time_history_s": numbers("With the lap_time objective: the QSS lap time on the cost stations of the minimum-curvature line, then after each accepted lap-time iteration, s (empty otherwise)."),
+            "lap_time_starts": {
+                "type": "array",
+                "description": "With the lap_time objective and more than one start (options.lap_time_starts): each start that ran, in start order; the answer is the one marked chosen, and the rest of this report is its own (empty otherwise).",
+                "items": object(
+                    "One start: the curvature line and the lap-time iterations at one control-point count.",
+                    json!({
+                        "control_points": count("Spline control points of this start."),
+                        "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
+                        "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
+                        "qp_count": count("QP solves of this start, its curvature loop's included."),
+                        "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest of those within 1 cm of the limits (of all, when none is)." },
+                    }),
+                ),
+            },
         }),
     );
     let spline = input_object(
