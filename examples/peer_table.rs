@@ -4,8 +4,9 @@
 //! an edge. `cargo run --release --example peer_table [-- --control-points N | --control-spacing-m M]`
 //!
 //! With `--lap-time`, the lap-time objective's table instead: our curvature line, our
-//! lap-time line and TUM's line through the same evaluation, the gains, the lap-time run's
-//! QPs and milliseconds (the median of `--repeat N` runs, default 1).
+//! lap-time line and TUM's line through the same evaluation, the gains, which of the
+//! lap-time starts answered (`options.lap_time_starts`), the QPs of all starts and the
+//! lap-time run's milliseconds (the median of `--repeat N` runs, default 1).
 //!
 //! Reads `RACELINE_TRACKS` (default `../shared/tracks`) and `RACELINE_PEER` (default
 //! `../shared/peer`).
@@ -119,8 +120,8 @@ fn lap_time_table(
     options: &Options,
     repeat: usize,
 ) {
-    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | QPs | lap_time ms | curvature ms | max violation (m) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | chosen start (control points) | QPs, all starts | lap_time ms | curvature ms | max violation (m) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut gains, mut worst) = (Vec::new(), f64::INFINITY);
     let mut lap_params = options.params().clone();
     lap_params.objective = raceline::options::Objective::LapTime;
@@ -158,11 +159,23 @@ fn lap_time_table(
         let (g_c, g_t) = (1.0 - t_l / t_c, 1.0 - t_l / tum);
         gains.push(g_t);
         worst = worst.min(g_t.min(g_c));
+        let starts = &lap.solver.lap_time_starts;
+        let (chosen, qps) = match starts.iter().position(|s| s.chosen) {
+            Some(k) => (
+                format!(
+                    "{} of {} ({})",
+                    k + 1,
+                    starts.len(),
+                    starts[k].control_points
+                ),
+                starts.iter().map(|s| s.qp_count).sum(),
+            ),
+            None => ("1 of 1".to_string(), lap.solver.qp_count),
+        };
         println!(
-            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
+            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {chosen} | {qps} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
             g_c * 100.0,
             g_t * 100.0,
-            lap.solver.qp_count,
             lap.max_track_limit_violation_m,
         );
     }

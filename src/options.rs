@@ -319,8 +319,8 @@ pub const ITERATION_RANGE: RangeInclusive<usize> = 1..=100;
 pub const LAP_TIME_START_RANGE: RangeInclusive<usize> = 1..=LAP_TIME_START_CONTROL_FACTORS.len();
 
 /// The control-point count of each lap-time start, as a factor of the given or default
-/// count, in start order (measured on the 20 circuits, see the README: 1.2 times the count
-/// gave the fastest line on 10 of them, 0.9 times on 6).
+/// count, in start order (measured on the 20 circuits with all four, docs/lap-time.md: 1.2
+/// times the count gave the fastest line on 9 of them, 0.9 times on 6, 1.1 times on 1).
 pub const LAP_TIME_START_CONTROL_FACTORS: [f64; 4] = [1.0, 1.2, 0.9, 1.1];
 
 /// The accepted range of `options.tolerance` (a fraction; 0 runs every iteration).
