@@ -67,6 +67,18 @@ fn pipeline(c: &mut Criterion) {
     c.bench_function(&format!("pipeline/{name}/lap_time"), |b| {
         b.iter(|| optimize(&lap).unwrap())
     });
+    // one start: the lap-time loop alone, comparable with the runs before the starts
+    let lap_one = problem(
+        p.track.clone(),
+        OptionsParams {
+            objective: raceline::options::Objective::LapTime,
+            lap_time_starts: 1,
+            ..Default::default()
+        },
+    );
+    c.bench_function(&format!("pipeline/{name}/lap_time_one_start"), |b| {
+        b.iter(|| optimize(&lap_one).unwrap())
+    });
 }
 
 /// Re-optimizing one corner of a previous result (Monza's first chicane, stations
