@@ -730,6 +730,25 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         rest["metrics"]["lap_time_s"].as_f64().unwrap(),
         grpc.metrics.unwrap().lap_time_s
     );
+    // the default three starts, the same on both wires, the answer the chosen one
+    let starts = rest["solver"]["lap_time_starts"].as_array().unwrap();
+    assert_eq!(starts.len(), 3, "{starts:?}");
+    assert_eq!(solver.lap_time_starts.len(), 3);
+    for (r, g) in starts.iter().zip(&solver.lap_time_starts) {
+        assert_eq!(
+            r["control_points"].as_u64().unwrap(),
+            u64::from(g.control_points)
+        );
+        assert_eq!(r["lap_time_s"].as_f64().unwrap(), g.lap_time_s);
+        assert_eq!(r["qp_count"].as_u64().unwrap(), u64::from(g.qp_count));
+        assert_eq!(r["chosen"].as_bool().unwrap(), g.chosen);
+    }
+    let chosen: Vec<&serde_json::Value> = starts
+        .iter()
+        .filter(|s| s["chosen"] == json!(true))
+        .collect();
+    assert_eq!(chosen.len(), 1);
+    assert_eq!(chosen[0]["lap_time_s"], rest["metrics"]["lap_time_s"]);
     // OBJECTIVE_UNSPECIFIED is the default: the curvature problem (a hit on the first entry)
     let response = client
         .optimize(with_objective(proto::Objective::Unspecified))
