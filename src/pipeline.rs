@@ -331,6 +331,7 @@ impl LineStage {
             + 32 * g.centre.pts.len()
             + 16 * (g.left.pts.len() + g.right.pts.len())
             + 8 * (l.report.objective_history.len() + l.report.qp_solve_ms.len())
+            + 48 * l.report.lap_time_starts.len()
             + 64 * (self.stations.path.s_m.len() + self.stations.reference.s_m.len())
             + 48 * self.stations.excursions.len()
             + self.start.as_ref().map_or(0, |e| e.weight_bytes())
@@ -427,9 +428,9 @@ pub fn line_stage(
 /// that line, and each further start runs the curvature and lap-time loops afresh at its
 /// own control-point count; the stage is the fastest start's line within the limits, its
 /// report listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp`
-/// the other starts' time too. A further start at
-/// which no line fits (infeasible), or which a budget refuses, is left out; any other
-/// error (the deadline) ends the job.
+/// the other starts' time too. A further start at which no line fits (infeasible), or
+/// whose problem a check refuses (a budget, or too few stations per control point on a
+/// small track), is left out; any other error (the deadline) ends the job.
 pub fn line_stage_from(
     problem: &Problem,
     start: Option<&LineStage>,
@@ -468,7 +469,7 @@ pub fn line_stage_from(
     for other in &others {
         match one_line_stage(other, None, deadline, budget) {
             Ok(stage) => stages.push(stage),
-            // a count at which no line fits, or beyond a budget: this start is left out
+            // a count at which no line fits, or one a check refuses: this start is left out
             Err(Error::Infeasible { .. } | Error::InvalidInput { .. }) => {}
             Err(e) => return Err(e),
         }
