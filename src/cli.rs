@@ -646,7 +646,7 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
 /// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     use raceline::pipeline::{
-        curvature_problem, line_reads, line_stage, line_stage_from, speed_stage_of, Budget, Detail,
+        curvature_problems, line_reads, line_stage, line_stage_from, speed_stage_of, Budget, Detail,
     };
     use raceline::sweep::{axis_text, grid, grid_variants};
     let base = problem_of(
@@ -666,9 +666,9 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     let vehicles = &variants.vehicles;
     info!(variants = vehicles.len(), "sweeping");
     // one line stage per group, in order of first use; under the lap-time objective each
-    // continues from the curvature line of its clearance, computed once
+    // continues from the curvature lines (one per start) of its clearance, computed once
     let mut groups: Vec<(usize, raceline::pipeline::LineStage)> = Vec::new();
-    let mut starts: Vec<(f64, raceline::pipeline::LineStage)> = Vec::new();
+    let mut starts: Vec<(f64, Vec<raceline::pipeline::LineStage>)> = Vec::new();
     let mut group_of = Vec::with_capacity(vehicles.len());
     for (i, v) in vehicles.iter().enumerate() {
         let reads = line_reads(v, &base.options);
@@ -682,17 +682,19 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                     vehicle: v.clone(),
                     ..base.clone()
                 };
-                let start = match curvature_problem(&problem) {
-                    Some(c) => {
-                        let m = c.vehicle.clearance_m();
-                        if !starts.iter().any(|(k, _)| *k == m) {
-                            starts.push((m, line_stage(&c, None, &Budget::default())?));
-                        }
-                        starts.iter().find(|(k, _)| *k == m).map(|(_, s)| s)
-                    }
-                    None => None,
-                };
-                let stage = line_stage_from(&problem, start, None, &Budget::default())?;
+                let m = v.clearance_m();
+                if !starts.iter().any(|(k, _)| *k == m) {
+                    let lines = curvature_problems(&problem)
+                        .iter()
+                        .map(|c| line_stage(c, None, &Budget::default()))
+                        .collect::<raceline::Result<Vec<_>>>()?;
+                    starts.push((m, lines));
+                }
+                let start: Vec<&raceline::pipeline::LineStage> = starts
+                    .iter()
+                    .find(|(k, _)| *k == m)
+                    .map_or(Vec::new(), |(_, s)| s.iter().collect());
+                let stage = line_stage_from(&problem, &start, None, &Budget::default())?;
                 groups.push((i, stage));
                 groups.len() - 1
             }

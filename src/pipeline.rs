@@ -339,7 +339,8 @@ impl LineStage {
     }
 
     /// Whether this stage continued from another stage's curvature end ([`line_stage_from`])
-    /// instead of running the curvature loop itself.
+    /// instead of running the curvature loop itself (with several lap-time starts: every
+    /// start did).
     pub fn continued(&self) -> bool {
         self.continued
     }
@@ -390,6 +391,23 @@ pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
     })
 }
 
+/// Under the lap-time objective, the [`curvature_problem`] of each of `problem`'s starts
+/// (`problem` itself, then [`lap_time_starts`]), in start order: their line stages, given to
+/// [`line_stage_from`] in this order, are where the starts' lap-time loops begin. Empty
+/// otherwise.
+pub fn curvature_problems(problem: &Problem) -> Vec<Problem> {
+    let Some(first) = curvature_problem(problem) else {
+        return Vec::new();
+    };
+    std::iter::once(first)
+        .chain(
+            lap_time_starts(problem)
+                .iter()
+                .filter_map(curvature_problem),
+        )
+        .collect()
+}
+
 /// What an optimization's line reads of its vehicle ([`line_reads`]): variants equal in it
 /// share one [`LineStage`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -415,29 +433,30 @@ pub fn line_stage(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    line_stage_from(problem, None, deadline, budget)
+    line_stage_from(problem, &[], deadline, budget)
 }
 
-/// [`line_stage`], for a lap-time `problem` continuing from `start`, the line stage of its
-/// [`curvature_problem`]: the curvature loop is not run again, and the line is the one
-/// [`line_stage`] gives (the lap-time loop continues from a copy of where the curvature
-/// loop ended). A `start` without a curvature end (another objective's stage), or of
-/// another shape (another track's), is ignored.
+/// [`line_stage`], for a lap-time `problem` whose starts continue from `starts`, the line
+/// stages of its [`curvature_problems`] in their order (or fewer: a start without one runs
+/// its curvature loop): the curvature loop is not run again, and the line is the one
+/// [`line_stage`] gives (each lap-time loop continues from a copy of where its curvature
+/// loop ended). A stage without a curvature end (another objective's stage), or of
+/// another shape (another track's, another start's), is ignored.
 ///
 /// With more than one of `options.lap_time_starts` ([`lap_time_starts`]), the first start is
-/// that line, and each further start runs the curvature and lap-time loops afresh at its
-/// own control-point count; the stage is the fastest start's line within the limits, its
+/// `problem`'s own line, and each further start runs the lap-time loop at its own
+/// control-point count; the stage is the fastest start's line within the limits, its
 /// report listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp`
 /// the other starts' time too. A further start at which no line fits (infeasible), or
 /// whose problem a check refuses (a budget, or too few stations per control point on a
 /// small track), is left out; any other error (the deadline) ends the job.
 pub fn line_stage_from(
     problem: &Problem,
-    start: Option<&LineStage>,
+    starts: &[&LineStage],
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    let first = one_line_stage(problem, start, deadline, budget)?;
+    let first = one_line_stage(problem, starts.first().copied(), deadline, budget)?;
     let others = lap_time_starts(problem);
     if others.is_empty() {
         return Ok(first);
@@ -463,17 +482,17 @@ pub fn line_stage_from(
     // ms of every start: the chosen stage's loop time becomes the whole job's, less its
     // own fit and resampling
     let ms = |stage: &LineStage| stage.line.fit_ms + stage.line.qp_ms + stage.stations.ms;
-    // the job continued from the cached curvature line if its first start did
-    let continued = first.continued;
     let mut stages = vec![first];
-    for other in &others {
-        match one_line_stage(other, None, deadline, budget) {
+    for (k, other) in others.iter().enumerate() {
+        match one_line_stage(other, starts.get(k + 1).copied(), deadline, budget) {
             Ok(stage) => stages.push(stage),
             // a count at which no line fits, or one a check refuses: this start is left out
             Err(Error::Infeasible { .. } | Error::InvalidInput { .. }) => {}
             Err(e) => return Err(e),
         }
     }
+    // the job continued from curvature stages if every start did
+    let continued = stages.iter().all(|s| s.continued);
     let mut starts: Vec<LapTimeStart> = stages.iter().map(summary).collect();
     let all_ms: f64 = stages.iter().map(ms).sum();
     let chosen = fastest_within_limits(&starts);
@@ -1408,8 +1427,9 @@ mod tests {
             crate::options::Objective::Curvature
         );
         let start = line_stage(&curvature, None, &budget).unwrap();
-        let warm = line_stage_from(&lap, Some(&start), None, &budget).unwrap();
-        assert!(warm.continued());
+        // the first start's curvature line alone: the further starts run their own
+        let warm = line_stage_from(&lap, &[&start], None, &budget).unwrap();
+        assert!(!warm.continued());
         assert_eq!(warm.line.spline.ctrl, cold.line.spline.ctrl);
         assert_eq!(
             warm.line.report.lap_time_history_s,
@@ -1417,10 +1437,34 @@ mod tests {
         );
         assert_eq!(warm.line.report.qp_count, cold.line.report.qp_count);
         assert!(warm.line.report.lap_time_history_s.len() > 1);
+        // every start from its own cached curvature line, and from the lines of other
+        // starts (their shapes differ: ignored), is the same line again
+        let curvatures: Vec<LineStage> = curvature_problems(&lap)
+            .iter()
+            .map(|c| line_stage(c, None, &budget).unwrap())
+            .collect();
+        assert_eq!(curvatures.len(), 3);
+        let mut refs: Vec<&LineStage> = curvatures.iter().collect();
+        for aligned in [true, false] {
+            let warmer = line_stage_from(&lap, &refs, None, &budget).unwrap();
+            assert_eq!(warmer.continued(), aligned);
+            assert_eq!(warmer.line.spline.ctrl, cold.line.spline.ctrl);
+            assert_eq!(
+                warmer.line.report.lap_time_starts,
+                cold.line.report.lap_time_starts
+            );
+            refs.reverse();
+        }
         // the start is the curvature line's own loop: its line is the curvature stage's
         assert!(start.start.is_some() && cold.start.is_none());
         // a lap-time stage has no curvature end to give: a start from it is ignored
-        let again = line_stage_from(&lap, Some(&cold), None, &budget).unwrap();
+        let again = line_stage_from(
+            &lap,
+            &[&cold, &curvatures[1], &curvatures[2]],
+            None,
+            &budget,
+        )
+        .unwrap();
         assert!(!again.continued());
         assert_eq!(again.line.spline.ctrl, cold.line.spline.ctrl);
         // a curvature line of another clearance is not this line's start
@@ -1431,11 +1475,17 @@ mod tests {
         })
         .unwrap();
         let wide_start = line_stage(&wider, None, &budget).unwrap();
-        let ignored = line_stage_from(&lap, Some(&wide_start), None, &budget).unwrap();
+        let ignored = line_stage_from(
+            &lap,
+            &[&wide_start, &curvatures[1], &curvatures[2]],
+            None,
+            &budget,
+        )
+        .unwrap();
         assert!(!ignored.continued());
         assert_eq!(ignored.line.spline.ctrl, cold.line.spline.ctrl);
         // and a curvature problem never continues
-        assert!(!line_stage_from(&curvature, Some(&start), None, &budget)
+        assert!(!line_stage_from(&curvature, &[&start], None, &budget)
             .unwrap()
             .continued());
         assert!(curvature_problem(&curvature).is_none());

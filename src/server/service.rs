@@ -21,7 +21,7 @@ use crate::cache::{self, Cache, Digest, HashedTrack, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, curvature_problem, evaluate_within, line_reads, line_stage_from,
+    check_evaluation, curvature_problems, evaluate_within, line_reads, line_stage_from,
     speed_stage_of, Budget, Detail, Evaluand, LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
@@ -630,8 +630,8 @@ impl AppState {
     /// The line stage of `problem` (whose [`cache::line_key`] is `key`) from its cache
     /// (single flight), else computed as a job of its own (counted as a pipeline run), and
     /// what `solver.reused` lists for it ([`LineStage::reused`]). A lap-time stage that is
-    /// computed starts from the line stage of its [`curvature_problem`], itself from the
-    /// cache or computed (and cached) first.
+    /// computed starts from the line stages of its [`curvature_problems`] (one per start),
+    /// each from the cache or computed (and cached) first.
     async fn line(
         &self,
         key: Digest,
@@ -644,22 +644,24 @@ impl AppState {
             .inner
             .lines
             .get_or_compute(key, || async move {
-                let start = match curvature_problem(&problem) {
-                    Some(c) => {
-                        let k =
-                            cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
-                        let (stage, reused) = Box::pin(self.line(k, Arc::new(c))).await?;
+                // each start's curvature line, from the cache or computed (and cached) first;
+                // `curvature_line` is reused when the first, the request's own, was cached
+                let mut starts = Vec::new();
+                for (k, c) in curvature_problems(&problem).into_iter().enumerate() {
+                    let key = cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
+                    let (stage, reused) = Box::pin(self.line(key, Arc::new(c))).await?;
+                    if k == 0 {
                         hit.store(!reused.is_empty(), Ordering::SeqCst);
-                        Some(stage)
                     }
-                    None => None,
-                };
+                    starts.push(stage);
+                }
                 let runs = self.clone();
                 self.run_job(move |deadline| {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                     runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
                     drop(runs);
-                    line_stage_from(&problem, start.as_deref(), Some(deadline), &budget)
+                    let starts: Vec<&LineStage> = starts.iter().map(|s| s.as_ref()).collect();
+                    line_stage_from(&problem, &starts, Some(deadline), &budget)
                 })
                 .await?
                 .map_err(ServiceError::Core)

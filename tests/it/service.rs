@@ -755,7 +755,8 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         .await
         .unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
-    assert_eq!(s.state.pipeline_runs(), 2);
+    // the curvature line, then the two further starts' curvature lines and the lap-time line
+    assert_eq!(s.state.pipeline_runs(), 4);
     s.stop().await;
 }
 
@@ -1248,7 +1249,9 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
 /// The lap-time objective starts from the minimum-curvature line: a lap-time request after a
 /// curvature one on the same track continues from the cached line instead of running the
 /// curvature loop again, and answers what a server that never saw the curvature request
-/// answers; that server, in turn, caches the curvature line it computed on the way.
+/// answers; that server, in turn, caches the curvature line it computed on the way. The
+/// further starts' curvature lines are cached too: a request for another vehicle computes
+/// only its lap-time line.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     let lap = || {
@@ -1270,14 +1273,24 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     assert_eq!(warm["solver"]["reused"], json!(["curvature_line"]));
     assert_eq!(
         s.state.line_runs(),
-        2,
-        "only the lap-time line was computed"
+        4,
+        "the request's own curvature line not again: the two further starts' and the lap-time line"
     );
-    // from nothing: the curvature line and then the lap-time line, the same answer
+    // another vehicle: every start's curvature line is cached, only its lap-time line runs
+    let mut other = lap();
+    other["vehicle"]["accel_mps2"] = json!(6.0);
+    let other = post_json(s.http, "/v1/optimize", &other).await.json();
+    assert_eq!(other["solver"]["reused"], json!(["curvature_line"]));
+    assert_eq!(
+        other["solver"]["lap_time_starts"].as_array().unwrap().len(),
+        3
+    );
+    assert_eq!(s.state.line_runs(), 5);
+    // from nothing: the three curvature lines and then the lap-time line, the same answer
     let fresh = start(config(1, 4)).await;
     let cold = post_json(fresh.http, "/v1/optimize", &lap()).await.json();
     assert_eq!(cold["solver"]["reused"], json!([]));
-    assert_eq!(fresh.state.line_runs(), 2);
+    assert_eq!(fresh.state.line_runs(), 4);
     assert!(
         cold["solver"]["lap_time_history_s"]
             .as_array()
@@ -1291,7 +1304,7 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         .await
         .json();
     assert_eq!(curvature["solver"]["reused"], json!(["line"]));
-    assert_eq!(fresh.state.line_runs(), 2);
+    assert_eq!(fresh.state.line_runs(), 4);
     fresh.stop().await;
     s.stop().await;
 }

@@ -360,7 +360,7 @@ async fn a_drain_ends_a_running_sweep_early() {
 }
 
 /// Under the lap-time objective the line reads the whole vehicle: every variant gets its
-/// own line stage (each continuing from one shared curvature line), and each answer is
+/// own line stage (each continuing from the shared curvature lines of its starts), and each answer is
 /// still that of a single optimize of its vehicle.
 #[tokio::test]
 async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
@@ -375,8 +375,8 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     assert_eq!(got.len(), 3);
     assert_eq!(
         s.state.line_runs(),
-        4,
-        "one line stage per variant, and the curvature line all three start from"
+        6,
+        "one line stage per variant, and the curvature lines (one per start) all three start from"
     );
     for line in &got {
         let single = post_json(
@@ -389,7 +389,7 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
         assert_eq!(line["result"], single, "variant {}", line["index"]);
     }
     // the singles found the sweep's lines in the stage cache
-    assert_eq!(s.state.line_runs(), 4);
+    assert_eq!(s.state.line_runs(), 6);
     s.stop().await;
 }
 
