@@ -226,7 +226,8 @@ pub struct SolverReport {
     /// (`line`: the optimized spline of an earlier request that differed only in what the
     /// line does not depend on; `curvature_line`: under the lap-time objective, the
     /// minimum-curvature line of the same track, clearance and options, which the lap-time
-    /// iterations continued from); empty when everything was computed, and on the CLI.
+    /// iterations continued from, every further start from its own curvature line too);
+    /// empty when everything was computed, and on the CLI.
     #[serde(default)]
     pub reused: Vec<String>,
     /// With the lap-time objective and more than one start (`options.lap_time_starts`):

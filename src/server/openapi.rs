@@ -220,7 +220,7 @@ fn schemas() -> Value {
             "candidate_constraints": count("Candidate track-limit rows."),
             "objective_history": numbers("True ∫κ² ds after each accepted iteration, the reference first."),
             "qp_solve_ms": numbers("Wall-clock of each QP, ms."),
-            "reused": { "type": "array", "items": { "type": "string", "enum": crate::pipeline::REUSED_STAGES }, "description": "Stages taken from the service's stage cache instead of computed (line: the optimized spline of an earlier request that differed only in what the line does not depend on, e.g. the acceleration limits; curvature_line: under the lap-time objective, the minimum-curvature line of the same track, clearance and options, which the lap-time iterations continue from); empty when everything was computed." },
+            "reused": { "type": "array", "items": { "type": "string", "enum": crate::pipeline::REUSED_STAGES }, "description": "Stages taken from the service's stage cache instead of computed (line: the optimized spline of an earlier request that differed only in what the line does not depend on, e.g. the acceleration limits; curvature_line: under the lap-time objective, the minimum-curvature line of the same track, clearance and options, which the lap-time iterations continue from, every further start from its own curvature line too); empty when everything was computed." },
             "lap_time_history_s": numbers("With the lap_time objective: the QSS lap time on the cost stations of the minimum-curvature line, then after each accepted lap-time iteration, s (empty otherwise)."),
             "lap_time_starts": {
                 "type": "array",
