@@ -1457,14 +1457,18 @@ mod tests {
         }
         // the start is the curvature line's own loop: its line is the curvature stage's
         assert!(start.start.is_some() && cold.start.is_none());
+        // the line with `first` as the first start's curvature stage, the others their own
+        let with_first = |first: &LineStage| {
+            line_stage_from(
+                &lap,
+                &[first, &curvatures[1], &curvatures[2]],
+                None,
+                &budget,
+            )
+            .unwrap()
+        };
         // a lap-time stage has no curvature end to give: a start from it is ignored
-        let again = line_stage_from(
-            &lap,
-            &[&cold, &curvatures[1], &curvatures[2]],
-            None,
-            &budget,
-        )
-        .unwrap();
+        let again = with_first(&cold);
         assert!(!again.continued());
         assert_eq!(again.line.spline.ctrl, cold.line.spline.ctrl);
         // a curvature line of another clearance is not this line's start
@@ -1475,13 +1479,7 @@ mod tests {
         })
         .unwrap();
         let wide_start = line_stage(&wider, None, &budget).unwrap();
-        let ignored = line_stage_from(
-            &lap,
-            &[&wide_start, &curvatures[1], &curvatures[2]],
-            None,
-            &budget,
-        )
-        .unwrap();
+        let ignored = with_first(&wide_start);
         assert!(!ignored.continued());
         assert_eq!(ignored.line.spline.ctrl, cold.line.spline.ctrl);
         // and a curvature problem never continues
