@@ -338,6 +338,12 @@ impl LineStage {
             + 512
     }
 
+    /// The line's largest excursion beyond `clearance_m` to an edge on the final dense check,
+    /// m (0 inside): a result's `max_track_limit_violation_m`.
+    pub fn max_track_limit_violation_m(&self, clearance_m: f64) -> f64 {
+        (clearance_m - self.line.min_clearance_m).max(0.0)
+    }
+
     /// Whether this stage continued from another stage's curvature end ([`line_stage_from`])
     /// instead of running the curvature loop itself (with several lap-time starts: every
     /// start did).
@@ -469,12 +475,12 @@ pub fn line_stage_from(
     );
     let summary = |stage: &LineStage| {
         let st = &stage.stations;
-        let profile = profile(&st.path, st.length, &problem.vehicle, ends);
-        let lap = metrics::compute(&st.path.s_m, &st.path.kappa_radpm, st.length, &profile);
+        // the metrics the speed stage gives this line (without keeping its profile)
+        let (_, lap) = profiled(&st.path, st.length, &problem.vehicle, ends, false);
         LapTimeStart {
             control_points: stage.line.spline.ctrl.len(),
             lap_time_s: lap.lap_time_s,
-            max_track_limit_violation_m: (clearance - stage.line.min_clearance_m).max(0.0),
+            max_track_limit_violation_m: stage.max_track_limit_violation_m(clearance),
             qp_count: stage.line.report.qp_count,
             chosen: false,
         }
@@ -736,7 +742,7 @@ pub fn speed_stage_of(
             qss: total - t_qp,
             total,
         },
-        max_track_limit_violation_m: (m - line.min_clearance_m).max(0.0),
+        max_track_limit_violation_m: stage.max_track_limit_violation_m(m),
         max_custom_limit_violation_m: line.max_custom_limit_violation_m,
         min_edge_distance_m: line.min_clearance_m,
         track_limit_excursions: st.excursions.clone(),
