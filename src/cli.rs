@@ -632,7 +632,8 @@ fn serve(args: &ServeArgs) -> Result<(), Failure> {
 fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
     let problem = args.problem()?;
     info!(points = problem.track.points().len(), "optimizing");
-    let solution = raceline::optimize(&problem)?;
+    let line = line_stage_side_by_side(&problem, &[])?;
+    let solution = raceline::pipeline::speed_stage(&problem, &line, None)?;
     let written = write_out(args.output.out.as_deref(), &solution.path)?;
     let pictures = optimize_pictures(args, &problem, &solution)?;
     if args.output.json {
@@ -642,11 +643,46 @@ fn optimize(args: &OptimizeArgs) -> Result<(), Failure> {
     }
 }
 
+/// `problem`'s line stage ([`raceline::pipeline::line_stage_from`] of `curvature`, the line
+/// stages of its curvature problems or fewer), each lap-time start on a thread of its own:
+/// the same line, in the time of the slowest start on a machine with a core per start.
+fn line_stage_side_by_side(
+    problem: &Problem,
+    curvature: &[&raceline::pipeline::LineStage],
+) -> raceline::Result<raceline::pipeline::LineStage> {
+    use raceline::pipeline::{chosen_start, line_stage_from, start_line_stage, start_problems};
+    let budget = raceline::pipeline::Budget::default();
+    let problems = start_problems(problem);
+    let Some((own, further)) = problems.split_first().filter(|(_, f)| !f.is_empty()) else {
+        return line_stage_from(problem, curvature, None, &budget);
+    };
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = further
+            .iter()
+            .enumerate()
+            .map(|(k, start)| {
+                let curvature = curvature.get(k + 1).copied();
+                scope.spawn(move || start_line_stage(start, curvature, None, &budget))
+            })
+            .collect();
+        // the request's own start on this thread
+        let first = start_line_stage(own, curvature.first().copied(), None, &budget);
+        let further = handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            })
+            .collect();
+        chosen_start(problem, first?, further)
+    })
+}
+
 /// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
 /// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     use raceline::pipeline::{
-        curvature_problems, line_reads, line_stage, line_stage_from, speed_stage_of, Budget, Detail,
+        curvature_problems, line_reads, line_stage, speed_stage_of, Budget, Detail,
     };
     use raceline::sweep::{axis_text, grid, grid_variants};
     let base = problem_of(
@@ -694,7 +730,7 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                     .iter()
                     .find(|(k, _)| *k == m)
                     .map_or(Vec::new(), |(_, s)| s.iter().collect());
-                let stage = line_stage_from(&problem, &start, None, &Budget::default())?;
+                let stage = line_stage_side_by_side(&problem, &start)?;
                 groups.push((i, stage));
                 groups.len() - 1
             }

@@ -397,20 +397,28 @@ pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
     })
 }
 
-/// Under the lap-time objective, the [`curvature_problem`] of each of `problem`'s starts
-/// (`problem` itself, then [`lap_time_starts`]), in start order: their line stages, given to
-/// [`line_stage_from`] in this order, are where the starts' lap-time loops begin. Empty
-/// otherwise.
+/// Under the lap-time objective, the [`curvature_problem`] of each of `problem`'s
+/// [`start_problems`], in start order: their line stages, given to [`line_stage_from`] in
+/// this order, are where the starts' lap-time loops begin. Empty otherwise.
 pub fn curvature_problems(problem: &Problem) -> Vec<Problem> {
-    let Some(first) = curvature_problem(problem) else {
+    start_problems(problem)
+        .iter()
+        .filter_map(curvature_problem)
+        .collect()
+}
+
+/// Under the lap-time objective, the problem each start's loop solves, in start order:
+/// `problem` itself, then its further [`lap_time_starts`]. Each start's line is
+/// [`start_line_stage`] of its problem, and [`chosen_start`] makes the stage of `problem`
+/// from them: so an adapter may compute the starts one after another ([`line_stage_from`])
+/// or side by side (the service, the CLI), with the same line. Empty under the curvature
+/// objective.
+pub fn start_problems(problem: &Problem) -> Vec<Problem> {
+    if problem.options.params().objective != crate::options::Objective::LapTime {
         return Vec::new();
-    };
-    std::iter::once(first)
-        .chain(
-            lap_time_starts(problem)
-                .iter()
-                .filter_map(curvature_problem),
-        )
+    }
+    std::iter::once(problem.clone())
+        .chain(lap_time_starts(problem))
         .collect()
 }
 
@@ -449,23 +457,63 @@ pub fn line_stage(
 /// loop ended). A stage without a curvature end (another objective's stage), or of
 /// another shape (another track's, another start's), is ignored.
 ///
-/// With more than one of `options.lap_time_starts` ([`lap_time_starts`]), the first start is
-/// `problem`'s own line, and each further start runs the lap-time loop at its own
-/// control-point count; the stage is the fastest start's line within the limits, its
-/// report listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp`
-/// the other starts' time too. A further start at which no line fits (infeasible), or
-/// whose problem a check refuses (a budget, or too few stations per control point on a
-/// small track), is left out; any other error (the deadline) ends the job.
+/// The starts ([`start_problems`]) run one after another, and [`chosen_start`] makes the
+/// stage from their lines; the first error that is not a start's to leave out ends the job
+/// at once.
 pub fn line_stage_from(
     problem: &Problem,
     starts: &[&LineStage],
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    let first = one_line_stage(problem, starts.first().copied(), deadline, budget)?;
-    let others = lap_time_starts(problem);
-    if others.is_empty() {
+    let problems = start_problems(problem);
+    let Some((own, further)) = problems.split_first() else {
+        return start_line_stage(problem, starts.first().copied(), deadline, budget);
+    };
+    let first = start_line_stage(own, starts.first().copied(), deadline, budget)?;
+    let mut lines = Vec::with_capacity(further.len());
+    for (k, start) in further.iter().enumerate() {
+        let line = start_line_stage(start, starts.get(k + 1).copied(), deadline, budget);
+        let ends = matches!(&line, Err(e) if !start_left_out(e));
+        lines.push(line);
+        if ends {
+            break;
+        }
+    }
+    chosen_start(problem, first, lines)
+}
+
+/// Whether the error `e` of a further start (after the first, the request's own:
+/// [`start_problems`]) leaves that start out instead of ending the job: no line fits at its
+/// control-point count (infeasible), or a check refuses its problem (a budget, or too few
+/// stations per control point on a small track). Any other error (the deadline) ends the
+/// job, as every error of the first start does.
+pub fn start_left_out(e: &Error) -> bool {
+    matches!(e, Error::Infeasible { .. } | Error::InvalidInput { .. })
+}
+
+/// The line stage of a lap-time `problem` from the line of its first start, `first`, and
+/// `further`, the outcomes of the further [`start_problems`]' [`start_line_stage`]s in their
+/// order (the list may end early at an error). The first error that is not
+/// [`start_left_out`] is the answer. With one start, `first` is the stage. With more, the
+/// stage is the fastest start's line within the limits ([`EXCURSION_REPORT_M`]), its report
+/// listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the
+/// other starts' time too.
+pub fn chosen_start(
+    problem: &Problem,
+    first: LineStage,
+    further: Vec<Result<LineStage>>,
+) -> Result<LineStage> {
+    if further.is_empty() {
         return Ok(first);
+    }
+    let mut stages = vec![first];
+    for line in further {
+        match line {
+            Ok(stage) => stages.push(stage),
+            Err(e) if start_left_out(&e) => {}
+            Err(e) => return Err(e),
+        }
     }
     let clearance = problem.vehicle.clearance_m();
     let ends = Ends::of(
@@ -488,15 +536,6 @@ pub fn line_stage_from(
     // ms of every start: the chosen stage's loop time becomes the whole job's, less its
     // own fit and resampling
     let ms = |stage: &LineStage| stage.line.fit_ms + stage.line.qp_ms + stage.stations.ms;
-    let mut stages = vec![first];
-    for (k, other) in others.iter().enumerate() {
-        match one_line_stage(other, starts.get(k + 1).copied(), deadline, budget) {
-            Ok(stage) => stages.push(stage),
-            // a count at which no line fits, or one a check refuses: this start is left out
-            Err(Error::Infeasible { .. } | Error::InvalidInput { .. }) => {}
-            Err(e) => return Err(e),
-        }
-    }
     // the job continued from curvature stages if every start did
     let continued = stages.iter().all(|s| s.continued);
     let mut starts: Vec<LapTimeStart> = stages.iter().map(summary).collect();
@@ -580,8 +619,10 @@ pub fn lap_time_starts(problem: &Problem) -> Vec<Problem> {
     out
 }
 
-/// [`line_stage_from`] for one start.
-fn one_line_stage(
+/// The line of one start ([`start_problems`]): `problem`'s checks and loop, continued from
+/// `start`'s curvature end where it has one of the same shape, and its stations; under the
+/// curvature objective, the whole line stage.
+pub fn start_line_stage(
     problem: &Problem,
     start: Option<&LineStage>,
     deadline: Option<Instant>,

@@ -41,6 +41,8 @@ pub struct JobPanicked;
 struct Queue {
     jobs: VecDeque<Job>,
     running: usize,
+    /// The most jobs admitted at once (queued or running), for [`WorkerPool::most_admitted`].
+    most: usize,
     closed: bool,
     /// Worker threads that have not returned yet.
     alive: usize,
@@ -134,6 +136,17 @@ impl WorkerPool {
         self.shared.lock().running
     }
 
+    /// Workers with nothing to do now: neither running a job nor with one queued for them.
+    pub fn idle(&self) -> usize {
+        let q = self.shared.lock();
+        self.workers.saturating_sub(q.running + q.jobs.len())
+    }
+
+    /// The most jobs that were admitted at once (queued or running) since the pool started.
+    pub fn most_admitted(&self) -> usize {
+        self.shared.lock().most
+    }
+
     /// Whether a job submitted now would be admitted.
     pub fn has_room(&self) -> bool {
         self.shared.admits(&self.shared.lock())
@@ -161,6 +174,7 @@ impl WorkerPool {
             return Err(SubmitError::Full);
         }
         q.jobs.push_back(boxed);
+        q.most = q.most.max(q.jobs.len() + q.running);
         drop(q);
         self.shared.wake.notify_one();
         Ok(JobHandle { rx })
@@ -286,6 +300,23 @@ mod tests {
             h.await.unwrap();
         }
         assert_eq!(pool.submit(|| 7).unwrap().await, Ok(7));
+    }
+
+    #[tokio::test]
+    async fn idle_counts_workers_without_a_job_and_the_most_admitted_stays() {
+        let pool = WorkerPool::new(2, 2);
+        assert_eq!((pool.idle(), pool.most_admitted()), (2, 0));
+        let (one, first) = block(&pool, 1);
+        assert_eq!(pool.idle(), 1, "a job queued or running takes a worker");
+        let (more, rest) = block(&pool, 2);
+        assert_eq!((pool.idle(), pool.most_admitted()), (0, 3));
+        first.send(()).unwrap();
+        rest.send(()).unwrap();
+        rest.send(()).unwrap();
+        for h in one.into_iter().chain(more) {
+            h.await.unwrap();
+        }
+        assert_eq!((pool.idle(), pool.most_admitted()), (2, 3));
     }
 
     #[tokio::test]

@@ -21,8 +21,9 @@ use crate::cache::{self, Cache, Digest, HashedTrack, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, curvature_problems, evaluate_within, line_reads, line_stage_from,
-    speed_stage_of, Budget, Detail, Evaluand, LineStage, Problem, REUSED_LINE,
+    check_evaluation, chosen_start, curvature_problem, evaluate_within, line_reads, line_stage,
+    speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail, Evaluand,
+    LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -602,7 +603,7 @@ impl AppState {
         self.compute_with(key, || async move {
             // the line stage from its cache (single flight), each stage a job of its own; an
             // optimization counts as a run once its first job starts
-            let (line, reused) = self.line(line_key, Arc::clone(&problem)).await?;
+            let (line, reused) = self.line(line_key, Arc::clone(&problem), true).await?;
             let runs = self.clone();
             let line_reused = reused.iter().any(|r| r == REUSED_LINE);
             self.run_job(move |deadline| {
@@ -628,14 +629,19 @@ impl AppState {
     }
 
     /// The line stage of `problem` (whose [`cache::line_key`] is `key`) from its cache
-    /// (single flight), else computed as a job of its own (counted as a pipeline run), and
-    /// what `solver.reused` lists for it ([`LineStage::reused`]). A lap-time stage that is
-    /// computed starts from the line stages of its [`curvature_problems`] (one per start),
-    /// each from the cache or computed (and cached) first.
+    /// (single flight), else computed, and what `solver.reused` lists for it
+    /// ([`LineStage::reused`]). Under the curvature objective the stage is one job. Under the
+    /// lap-time objective each start ([`start_problems`]) is a job of its own
+    /// ([`AppState::start_line`]), continued from its curvature line, and a last job chooses
+    /// ([`chosen_start`]): the same line as [`crate::pipeline::line_stage_from`] gives. With
+    /// `side_by_side` (a single request), and two workers or more idle when the stage starts,
+    /// the starts run at once; otherwise (a sweep's chunk, which holds one slot of the
+    /// pool, or a busy pool) one after another.
     async fn line(
         &self,
         key: Digest,
         problem: Arc<Problem>,
+        side_by_side: bool,
     ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
         let budget = self.inner.budget;
         let start_hit = Arc::new(AtomicBool::new(false));
@@ -644,33 +650,90 @@ impl AppState {
             .inner
             .lines
             .get_or_compute(key, || async move {
-                // each start's curvature line, from the cache or computed (and cached) first;
-                // `curvature_line` is reused when the first, the request's own, was cached
-                let mut starts = Vec::new();
-                for (k, c) in curvature_problems(&problem).into_iter().enumerate() {
-                    let key = cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
-                    let (stage, reused) = Box::pin(self.line(key, Arc::new(c))).await?;
-                    if k == 0 {
-                        hit.store(!reused.is_empty(), Ordering::SeqCst);
+                let mut starts = start_problems(&problem).into_iter();
+                let Some(own) = starts.next() else {
+                    // the curvature objective: the whole stage, one job
+                    let runs = self.clone();
+                    return self
+                        .run_job(move |deadline| {
+                            runs.count_line_run();
+                            line_stage(&problem, Some(deadline), &budget)
+                        })
+                        .await?
+                        .map_err(ServiceError::Core);
+                };
+                // side by side only with a free worker beside the one the first start takes:
+                // on a busy pool more jobs at once would only queue (and be refused sooner)
+                let (first, further) = if side_by_side && self.inner.pool.idle() >= 2 {
+                    let further =
+                        futures_util::future::join_all(starts.map(|s| self.start_line(s)));
+                    let (first, further) = tokio::join!(self.start_line(own), further);
+                    let further = further.into_iter().collect::<Result<Vec<_>, _>>()?;
+                    (first?, further)
+                } else {
+                    // the first start's error ends the line before the others run, as does a
+                    // further start's that is not one to leave out
+                    let first = self.start_line(own).await?;
+                    let mut further = Vec::new();
+                    if first.0.is_ok() {
+                        for start in starts {
+                            let line = self.start_line(start).await?;
+                            let ends = matches!(&line.0, Err(e) if !start_left_out(e));
+                            further.push(line);
+                            if ends {
+                                break;
+                            }
+                        }
                     }
-                    starts.push(stage);
-                }
-                let runs = self.clone();
-                self.run_job(move |deadline| {
-                    runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
-                    runs.inner.line_runs.fetch_add(1, Ordering::SeqCst);
-                    drop(runs);
-                    let starts: Vec<&LineStage> = starts.iter().map(|s| s.as_ref()).collect();
-                    line_stage_from(&problem, &starts, Some(deadline), &budget)
-                })
-                .await?
-                .map_err(ServiceError::Core)
+                    (first, further)
+                };
+                // `curvature_line` is reused when the first start's, the request's own, was
+                hit.store(first.1, Ordering::SeqCst);
+                let first = first.0.map_err(ServiceError::Core)?;
+                let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
+                self.run_job(move |_| chosen_start(&problem, first, further))
+                    .await?
+                    .map_err(ServiceError::Core)
             })
             .await;
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
         let line = line?;
         let reused = line.reused(lookup != Lookup::Miss, start_hit.load(Ordering::SeqCst));
         Ok((line, reused))
+    }
+
+    /// One lap-time start's line ([`start_line_stage`] of `start`, one of
+    /// [`start_problems`]) as a job of its own, counted as a line run, continued from the
+    /// start's curvature line, which comes from the stage cache or is computed (and cached)
+    /// first; with whether that curvature line was reused. The job's own outcome is inside
+    /// (a further start may be left out: [`start_left_out`]); the pool's refusals outside.
+    async fn start_line(&self, start: Problem) -> Result<(Result<LineStage>, bool), ServiceError> {
+        let curvature = match curvature_problem(&start) {
+            Some(c) => {
+                let key = cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
+                Some(Box::pin(self.line(key, Arc::new(c), false)).await?)
+            }
+            None => None,
+        };
+        let reused = curvature.as_ref().is_some_and(|(_, r)| !r.is_empty());
+        let budget = self.inner.budget;
+        let runs = self.clone();
+        let line = self
+            .run_job(move |deadline| {
+                runs.count_line_run();
+                let curvature = curvature.as_ref().map(|(c, _)| c.as_ref());
+                start_line_stage(&start, curvature, Some(deadline), &budget)
+            })
+            .await?;
+        Ok((line, reused))
+    }
+
+    /// A job that computes a line (a curvature stage, or one lap-time start's line) has
+    /// started: a core computation ([`AppState::pipeline_runs`]) and a line run
+    /// ([`AppState::line_runs`]).
+    fn count_line_run(&self) {
+        self.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
+        self.inner.line_runs.fetch_add(1, Ordering::SeqCst);
     }
 
     /// Sweep `vehicles` on `track` under `options`: every variant's speed stage (filling what
@@ -728,7 +791,7 @@ impl AppState {
         // with their first lines (the semaphore is never closed)
         let first_line = {
             let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
-            self.line(first_key, Arc::clone(&base)).await?
+            self.line(first_key, Arc::clone(&base), false).await?
         };
         // one chunk waits in the channel while the connection takes the one before
         let (tx, rx) = tokio::sync::mpsc::channel(1);
@@ -919,7 +982,7 @@ impl AppState {
                             break;
                         }
                         let line = cell
-                            .get_or_init(|| state.line(key, Arc::clone(&problem)))
+                            .get_or_init(|| state.line(key, Arc::clone(&problem), false))
                             .await
                             .clone()
                             // a later variant of the group reuses the stage the first made

@@ -755,8 +755,9 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         .await
         .unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
-    // the curvature line, then the two further starts' curvature lines and the lap-time line
-    assert_eq!(s.state.pipeline_runs(), 4);
+    // the curvature line, then the two further starts' curvature lines and the three starts'
+    // lap-time lines
+    assert_eq!(s.state.pipeline_runs(), 6);
     s.stop().await;
 }
 
@@ -1239,11 +1240,64 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     post_json(s.http, "/v1/optimize", &lap(8.0)).await;
     let runs = s.state.line_runs();
     let other = post_json(s.http, "/v1/optimize", &lap(6.0)).await.json();
-    // its own line, continued from the curvature line the first one cached
-    assert_eq!(s.state.line_runs(), runs + 1);
+    // its own line (a job per start), continued from the curvature lines the first one cached
+    assert_eq!(s.state.line_runs(), runs + 3);
     assert_eq!(other["solver"]["reused"], json!(["curvature_line"]));
     fresh_server.stop().await;
     s.stop().await;
+}
+
+/// A lone lap-time request runs its starts side by side when the pool has a free worker
+/// beside the one it takes: each start's curvature line, then its lap-time line, are jobs in
+/// the pool at once. On one worker, or with a worker busy, they run one after another. The
+/// answer is the same every way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() {
+    let lap = || {
+        let mut body = optimize_body();
+        body["options"]["objective"] = json!("lap_time");
+        body["options"]["lap_time_iterations"] = json!(3);
+        body["vehicle"] = json!({ "accel_mps2": 8.0 });
+        body
+    };
+    let one = start(config(1, 4)).await;
+    let serial = without_timings(post_json(one.http, "/v1/optimize", &lap()).await.json());
+    assert_eq!(one.state.pool().most_admitted(), 1, "one job at a time");
+    assert_eq!(
+        serial["solver"]["lap_time_starts"]
+            .as_array()
+            .unwrap()
+            .len(),
+        3
+    );
+    // two workers, one of them busy: one job at a time beside the busy one
+    let busy = start(config(2, 4)).await;
+    let (release, gate) = std::sync::mpsc::channel::<()>();
+    let blocker = busy
+        .state
+        .pool()
+        .submit(move || {
+            let _ = gate.recv();
+        })
+        .unwrap();
+    let beside = without_timings(post_json(busy.http, "/v1/optimize", &lap()).await.json());
+    assert_eq!(busy.state.pool().most_admitted(), 2);
+    release.send(()).unwrap();
+    blocker.await.unwrap();
+    // two idle workers: the three starts' curvature jobs are admitted at once
+    let idle = start(config(2, 4)).await;
+    let parallel = without_timings(post_json(idle.http, "/v1/optimize", &lap()).await.json());
+    assert!(
+        idle.state.pool().most_admitted() >= 3,
+        "{} jobs at most",
+        idle.state.pool().most_admitted()
+    );
+    assert_eq!(idle.state.line_runs(), 6);
+    assert_eq!(serial, beside);
+    assert_eq!(serial, parallel);
+    for s in [one, busy, idle] {
+        s.stop().await;
+    }
 }
 
 /// The lap-time objective starts from the minimum-curvature line: a lap-time request after a
@@ -1273,10 +1327,11 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     assert_eq!(warm["solver"]["reused"], json!(["curvature_line"]));
     assert_eq!(
         s.state.line_runs(),
-        4,
-        "the request's own curvature line not again: the two further starts' and the lap-time line"
+        6,
+        "the request's own curvature line not again: the two further starts' and the three starts' lap-time lines"
     );
-    // another vehicle: every start's curvature line is cached, only its lap-time line runs
+    // another vehicle: every start's curvature line is cached, only its starts' lap-time lines
+    // run
     let mut other = lap();
     other["vehicle"]["accel_mps2"] = json!(6.0);
     let other = post_json(s.http, "/v1/optimize", &other).await.json();
@@ -1285,12 +1340,12 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         other["solver"]["lap_time_starts"].as_array().unwrap().len(),
         3
     );
-    assert_eq!(s.state.line_runs(), 5);
-    // from nothing: the three curvature lines and then the lap-time line, the same answer
+    assert_eq!(s.state.line_runs(), 9);
+    // from nothing: each start's curvature line and then its lap-time line, the same answer
     let fresh = start(config(1, 4)).await;
     let cold = post_json(fresh.http, "/v1/optimize", &lap()).await.json();
     assert_eq!(cold["solver"]["reused"], json!([]));
-    assert_eq!(fresh.state.line_runs(), 4);
+    assert_eq!(fresh.state.line_runs(), 6);
     assert!(
         cold["solver"]["lap_time_history_s"]
             .as_array()
@@ -1304,7 +1359,7 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         .await
         .json();
     assert_eq!(curvature["solver"]["reused"], json!(["line"]));
-    assert_eq!(fresh.state.line_runs(), 4);
+    assert_eq!(fresh.state.line_runs(), 6);
     fresh.stop().await;
     s.stop().await;
 }
