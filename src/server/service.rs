@@ -1,7 +1,8 @@
 //! [`AppState`]: the one path every request takes, whichever adapter it came through —
 //! cache lookup (single flight) → worker pool (bounded, with a deadline) → the core's
-//! [`line_stage_from`] (itself from a stage cache) and [`speed_stage_of`], or [`evaluate_within`]
-//! (with the configured budget) → a [`Computed`], the result encoded once for both wires by
+//! line stage (from a stage cache; under the lap-time objective a [`start_line_stage`] job per
+//! start and a [`chosen_start`]) and [`speed_stage_of`], or [`evaluate_within`] (with the
+//! configured budget) → a [`Computed`], the result encoded once for both wires by
 //! [`super::convert`]. This layer knows no wire type.
 //!
 //! Adapters turn their requests into checked core types through [`super::input`], call
