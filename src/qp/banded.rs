@@ -391,19 +391,10 @@ impl Shape {
             }
         }
         self.band.forward_many(&mut self.low_v, r);
-        // the capacitance `diag(σ) + VᵀV`, a row of V at a time, its upper triangle, then
-        // mirrored
+        // the capacitance `diag(σ) + VᵀV`: its upper triangle, then mirrored
         self.cap.clear();
         self.cap.resize(r * r, 0.0);
-        for row in self.low_v.chunks_exact(r).take(n) {
-            for (i, &vi) in row.iter().enumerate() {
-                let cap_row = &mut self.cap[i * r + i..(i + 1) * r];
-                cap_row
-                    .iter_mut()
-                    .zip(&row[i..])
-                    .for_each(|(c, vj)| *c += vi * vj);
-            }
-        }
+        gram_upper(&self.low_v[..n * r], r, &mut self.cap);
         for (i, (sign, _)) in self.low.iter().enumerate() {
             self.cap[i * r + i] += sign;
             for j in i + 1..r {
@@ -467,6 +458,37 @@ impl Shape {
             }
         }
     }
+}
+
+/// The upper triangle of `VᵀV` into `out` (`r × r`, row-major), for `v` row-major with `r`
+/// columns. Each entry is summed over the rows in their order, as a row-at-a-time update
+/// sums it, so the matrix is the same to the bit; four entries of a row of `out` at a time
+/// share the pass over `v`.
+fn gram_upper(v: &[f64], r: usize, out: &mut [f64]) {
+    for i in 0..r {
+        let mut j = i;
+        while j < r {
+            match r - j {
+                1 => gram_tile::<1>(v, r, i, j, out),
+                2 => gram_tile::<2>(v, r, i, j, out),
+                3 => gram_tile::<3>(v, r, i, j, out),
+                _ => gram_tile::<4>(v, r, i, j, out),
+            }
+            j += 4;
+        }
+    }
+}
+
+/// `out[i][j..j + W] = Σ_rows v[row][i] v[row][j..j + W]`, summed in row order.
+fn gram_tile<const W: usize>(v: &[f64], r: usize, i: usize, j: usize, out: &mut [f64]) {
+    let mut acc = [0.0; W];
+    for row in v.chunks_exact(r) {
+        let vi = row[i];
+        for (a, &b) in acc.iter_mut().zip(&row[j..j + W]) {
+            *a += vi * b;
+        }
+    }
+    out[i * r + j..i * r + j + W].copy_from_slice(&acc);
 }
 
 /// LU factorisation with partial pivoting of the row-major `r × r` matrix `a`, in place
@@ -802,6 +824,33 @@ mod tests {
         band.val[1] = 2.0;
         band.val[4] = 1.0;
         assert_eq!(band.factor(), Err(Handoff::Breakdown));
+    }
+
+    /// The capacitance's Gram matrix, four entries at a time, is the row-at-a-time update it
+    /// replaced, bit for bit, for every remainder of the tiles.
+    #[test]
+    fn the_tiled_gram_matrix_is_the_row_at_a_time_sum_bit_for_bit() {
+        let mut x = 0.37_f64;
+        let mut next = || {
+            x = (x * 3.9 * (1.0 - x)).clamp(1e-6, 1.0 - 1e-6);
+            x - 0.5
+        };
+        for r in 1..=11 {
+            let n = 37;
+            let v: Vec<f64> = (0..n * r).map(|_| next() * 1e3).collect();
+            let mut rows = vec![0.0; r * r];
+            for row in v.chunks_exact(r) {
+                for (i, &vi) in row.iter().enumerate() {
+                    for (j, &vj) in row.iter().enumerate().skip(i) {
+                        rows[i * r + j] += vi * vj;
+                    }
+                }
+            }
+            let mut tiled = vec![0.0; r * r];
+            gram_upper(&v, r, &mut tiled);
+            let bits = |m: &[f64]| m.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&tiled), bits(&rows), "r = {r}");
+        }
     }
 
     #[test]
