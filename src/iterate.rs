@@ -31,7 +31,7 @@ use crate::qp::formulate::{
 };
 use crate::qp::{solve_to, Accuracy, Dof, LimitRow, Qp, QpMethod, QpOutcome, QpStatus};
 use crate::reference::{self, Reference};
-use crate::solution::{SolverReport, SolverStatus};
+use crate::solution::{SolverReport, SolverStatus, LIMIT_TOLERANCE_M};
 use crate::spline::arclength::ArcTable;
 use crate::spline::{Knots, Spline};
 use crate::vehicle::Vehicle;
@@ -61,8 +61,6 @@ const REPAIR_COST_SLACK: f64 = 0.05;
 /// Repair steps of a converged line go on while each shrinks the excursion beyond the
 /// clearance to at most this fraction of the previous one.
 const STALL_RATIO: f64 = 0.75;
-/// Dense-check violations below this are accepted as converged, m.
-const DENSE_TOL_M: f64 = 1e-2;
 /// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
 /// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
 /// lines within 0.01% of ∫κ², one QP fewer on Monza, and no stride rows needed).
@@ -231,7 +229,7 @@ enum Settled {
 /// What an iteration's dense check found.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Check {
-    /// The line leaves the limits by more than [`DENSE_TOL_M`].
+    /// The line leaves the limits by more than [`LIMIT_TOLERANCE_M`].
     violated: bool,
     /// Cut rows the check added.
     new_cuts: usize,
@@ -702,7 +700,8 @@ impl Setup<'_> {
     fn check_line(&self, st: &mut State, clock: &Clock) -> Result<(Check, f64, f64)> {
         let (min_clearance, custom_violation, new_cuts) = self.cut(st, clock)?;
         let check = Check {
-            violated: min_clearance < self.m - DENSE_TOL_M || custom_violation > DENSE_TOL_M,
+            violated: min_clearance < self.m - LIMIT_TOLERANCE_M
+                || custom_violation > LIMIT_TOLERANCE_M,
             new_cuts,
             excess_m: (self.m - min_clearance).max(custom_violation),
         };

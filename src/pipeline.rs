@@ -23,7 +23,7 @@ use crate::options::{Options, LAP_TIME_START_CONTROL_FACTORS, MIN_STATIONS_PER_C
 use crate::reference::{self, Reference};
 use crate::solution::{
     Evaluation, Excursion, LapTimeStart, Path, Reference as RefDoc, Solution, SplineDoc, Timings,
-    TrackView, EXCURSION_REPORT_M,
+    TrackView, LIMIT_TOLERANCE_M,
 };
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::interpolating_spline;
@@ -496,7 +496,7 @@ pub fn start_left_out(e: &Error) -> bool {
 /// `further`, the outcomes of the further [`start_problems`]' [`start_line_stage`]s in their
 /// order (the list may end early at an error). The first error that is not
 /// [`start_left_out`] is the answer. With one start, `first` is the stage. With more, the
-/// stage is the fastest start's line within the limits ([`EXCURSION_REPORT_M`]), its report
+/// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), its report
 /// listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the
 /// other starts' time too.
 pub fn chosen_start(
@@ -549,13 +549,13 @@ pub fn chosen_start(
     Ok(stage)
 }
 
-/// Which of `starts` (not empty) answers: the fastest line within [`EXCURSION_REPORT_M`] of
+/// Which of `starts` (not empty) answers: the fastest line within [`LIMIT_TOLERANCE_M`] of
 /// the limits (the solver's tolerance), or the fastest of all when none is; the first of
 /// equals.
 fn fastest_within_limits(starts: &[LapTimeStart]) -> usize {
     let rank = |s: &LapTimeStart| {
         (
-            s.max_track_limit_violation_m > EXCURSION_REPORT_M,
+            s.max_track_limit_violation_m > LIMIT_TOLERANCE_M,
             s.lap_time_s,
         )
     };
@@ -1208,7 +1208,7 @@ fn evaluate_built(
 
 /// The stretches of `path` (its stations, at the spline parameters `us`, found along the
 /// track as `hints` says) whose clearance to the edges of `geo` falls short of `m` by more
-/// than [`EXCURSION_REPORT_M`], in order, measured where the line's dense check found it
+/// than [`LIMIT_TOLERANCE_M`], in order, measured where the line's dense check found it
 /// `near` an edge; on a `closed` line a stretch over the start line is one, listed first,
 /// ending below where it starts.
 fn excursions(
@@ -1241,7 +1241,7 @@ fn excursions(
         } else {
             f64::NEG_INFINITY
         };
-        match (&mut open, excess > EXCURSION_REPORT_M) {
+        match (&mut open, excess > LIMIT_TOLERANCE_M) {
             (Some((_, worst)), true) => *worst = worst.max(excess),
             (None, true) => open = Some((j, excess)),
             (Some((start, worst)), false) => {
@@ -1363,7 +1363,7 @@ mod tests {
         // on the demo the starts differ, and the first is not the fastest
         assert!(starts
             .iter()
-            .all(|s| s.max_track_limit_violation_m <= EXCURSION_REPORT_M));
+            .all(|s| s.max_track_limit_violation_m <= LIMIT_TOLERANCE_M));
         assert!(
             starts[chosen[0]].lap_time_s < starts[0].lap_time_s,
             "{starts:?}"
@@ -1381,8 +1381,8 @@ mod tests {
             qp_count: 1,
             chosen: false,
         };
-        let inside = EXCURSION_REPORT_M;
-        let outside = 2.0 * EXCURSION_REPORT_M;
+        let inside = LIMIT_TOLERANCE_M;
+        let outside = 2.0 * LIMIT_TOLERANCE_M;
         assert_eq!(
             fastest_within_limits(&[start(80.0, 0.0), start(79.0, outside)]),
             0

@@ -251,7 +251,7 @@ pub struct LapTimeStart {
     /// QP solves of this start, its curvature loop's included.
     pub qp_count: usize,
     /// Whether this start's line is the answer: the fastest of those within 1 cm of the
-    /// limits ([`EXCURSION_REPORT_M`]), or of all when none is.
+    /// limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.
     pub chosen: bool,
 }
 
@@ -295,7 +295,7 @@ pub struct Solution {
     /// check of the final spline over their sections (0 when they hold).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_custom_limit_violation_m: Option<f64>,
-    /// Where the line leaves the track limits by more than [`EXCURSION_REPORT_M`], at its
+    /// Where the line leaves the track limits by more than [`LIMIT_TOLERANCE_M`], at its
     /// stations (`path`), in order along the line; empty when it holds them.
     #[serde(default)]
     pub track_limit_excursions: Vec<Excursion>,
@@ -327,13 +327,15 @@ impl Solution {
     }
 }
 
-/// Excursions smaller than this are not listed in `track_limit_excursions`, m: the
-/// tolerance within which the solver counts a line as holding the limits (1 cm).
-pub const EXCURSION_REPORT_M: f64 = 0.01;
+/// The tolerance within which a line counts as holding the limits, m (1 cm): the loop
+/// accepts a line whose dense check finds it no closer to an edge than the clearance less
+/// this, `track_limit_excursions` lists only excursions beyond it, and a lap-time start
+/// beyond it loses to one within.
+pub const LIMIT_TOLERANCE_M: f64 = 0.01;
 
 /// A stretch of a line outside the track limits: consecutive stations where the car's
 /// centre is closer to an edge than half the vehicle width plus the margin (or beyond it) by
-/// more than [`EXCURSION_REPORT_M`].
+/// more than [`LIMIT_TOLERANCE_M`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Excursion {

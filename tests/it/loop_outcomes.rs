@@ -3,13 +3,10 @@
 //! is driven by constructed dense checks in `iterate.rs`'s unit tests; these pin that the loop
 //! reaches every outcome on real input. The real-track cases are measured ones (README).
 
-use raceline::solution::SolverStatus;
+use raceline::solution::{SolverStatus, LIMIT_TOLERANCE_M};
 use raceline::{optimize, Options, OptionsParams, Problem, Solution, Track, Vehicle};
 
 use super::fixtures::{annulus, load, tracks_dir};
-
-/// Dense-check violations below this count as holding the limits (the loop's tolerance), m.
-const DENSE_TOL_M: f64 = 0.01;
 
 fn solve(track: Track, options: OptionsParams) -> (Solution, OptionsParams) {
     let sol = optimize(&Problem {
@@ -38,21 +35,21 @@ fn assert_means(label: &str, (sol, options): &(Solution, OptionsParams)) {
     let every_iteration_accepted = steps.len() == s.iterations;
     match s.status {
         SolverStatus::Converged => {
-            assert!(violation <= DENSE_TOL_M, "{label}: {violation}");
+            assert!(violation <= LIMIT_TOLERANCE_M, "{label}: {violation}");
             assert!(
                 steps.iter().any(|r| r.abs() < options.tolerance),
                 "{label}: no step below the tolerance in {steps:?}"
             );
         }
         SolverStatus::NoDescent => {
-            assert!(violation <= DENSE_TOL_M, "{label}: {violation}");
+            assert!(violation <= LIMIT_TOLERANCE_M, "{label}: {violation}");
             assert!(
                 !every_iteration_accepted,
                 "{label}: every iteration took a step"
             );
         }
         SolverStatus::StalledRepair { excess_m } | SolverStatus::RepairUnfinished { excess_m } => {
-            assert!(excess_m > DENSE_TOL_M, "{label}: {excess_m}");
+            assert!(excess_m > LIMIT_TOLERANCE_M, "{label}: {excess_m}");
             assert_eq!(
                 excess_m, violation,
                 "{label}: the excursion is the violation"
