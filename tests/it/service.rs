@@ -1230,13 +1230,7 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     assert_eq!(c["solver"]["reused"], json!([]));
     assert_eq!(s.state.line_runs(), 2);
     // under the lap-time objective the limits shape the line too
-    let lap = |accel: f64| {
-        let mut body = optimize_body();
-        body["options"]["objective"] = json!("lap_time");
-        body["options"]["lap_time_iterations"] = json!(3);
-        body["vehicle"] = json!({ "accel_mps2": accel });
-        body
-    };
+    let lap = lap_time_body;
     post_json(s.http, "/v1/optimize", &lap(8.0)).await;
     let runs = s.state.line_runs();
     let other = post_json(s.http, "/v1/optimize", &lap(6.0)).await.json();
@@ -1247,19 +1241,23 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     s.stop().await;
 }
 
+/// The quick optimize body under the lap-time objective (3 of its iterations), for a vehicle
+/// of `accel_mps2`.
+fn lap_time_body(accel_mps2: f64) -> Value {
+    let mut body = optimize_body();
+    body["options"]["objective"] = json!("lap_time");
+    body["options"]["lap_time_iterations"] = json!(3);
+    body["vehicle"] = json!({ "accel_mps2": accel_mps2 });
+    body
+}
+
 /// A lone lap-time request runs its starts side by side when the pool has a free worker
 /// beside the one it takes: each start's curvature line, then its lap-time line, are jobs in
 /// the pool at once. On one worker, or with a worker busy, they run one after another. The
 /// answer is the same every way.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() {
-    let lap = || {
-        let mut body = optimize_body();
-        body["options"]["objective"] = json!("lap_time");
-        body["options"]["lap_time_iterations"] = json!(3);
-        body["vehicle"] = json!({ "accel_mps2": 8.0 });
-        body
-    };
+    let lap = || lap_time_body(8.0);
     let one = start(config(1, 4)).await;
     let serial = without_timings(post_json(one.http, "/v1/optimize", &lap()).await.json());
     assert_eq!(one.state.pool().most_admitted(), 1, "one job at a time");
@@ -1308,13 +1306,7 @@ async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() 
 /// only its lap-time line.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
-    let lap = || {
-        let mut body = optimize_body();
-        body["options"]["objective"] = json!("lap_time");
-        body["options"]["lap_time_iterations"] = json!(3);
-        body["vehicle"] = json!({ "accel_mps2": 8.0 });
-        body
-    };
+    let lap = || lap_time_body(8.0);
     let strip = |v: Value| {
         let mut v = without_timings(v);
         v["solver"].as_object_mut().unwrap().remove("reused");
