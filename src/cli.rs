@@ -674,7 +674,7 @@ fn line_stage_side_by_side(
                     .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
             })
             .collect();
-        chosen_start(problem, first?, further)
+        chosen_start(problem, first?, further, None, &budget)
     })
 }
 
@@ -1136,6 +1136,20 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             "{}{}",
             pad("lap-time starts", LABEL_WIDTH),
             starts.join(", ")
+        );
+    }
+    if let Some(t) = &s.lap_time_refine {
+        let mark = if t.chosen {
+            " (answers)"
+        } else {
+            " (the chosen start answers)"
+        };
+        let _ = writeln!(
+            out,
+            "{}{} control points {:.3} s{mark}",
+            pad("lap-time refine", LABEL_WIDTH),
+            t.control_points,
+            t.lap_time_s
         );
     }
     let _ = writeln!(
@@ -1713,6 +1727,7 @@ mod tests {
                 qp_solve_ms: vec![1.0],
                 reused: Vec::new(),
                 lap_time_starts: Vec::new(),
+                lap_time_refine: None,
             },
             timings_ms: Timings {
                 fit: 1.0,

@@ -1026,10 +1026,13 @@ fn curvature_loop(setup: &Setup<'_>, rows: Vec<LimitRow>, clock: &Clock) -> Resu
 /// run again: the lap-time loop continues from a copy of it, so the line is the one the run
 /// without `start` gives. A `start` whose clearance or shape does not match this problem's
 /// (another width, another track) is ignored, as is any `start` under the curvature
-/// objective.
+/// objective. With `from_base` (under the lap-time objective) neither is run: the lap-time
+/// loop starts from the base line itself (an initial spline that is already a lap-time
+/// line: [`crate::pipeline`]'s refinement).
 pub(crate) fn optimize_line_from(
     input: Input<'_>,
     start: Option<&CurvatureEnd>,
+    from_base: bool,
     clock: &Clock,
 ) -> Result<(OptimizedLine, Option<CurvatureEnd>, bool)> {
     let (setup, rows) = prepare(input, clock)?;
@@ -1046,6 +1049,19 @@ pub(crate) fn optimize_line_from(
     let continued = start.is_some();
     let mut end = match start {
         Some(end) => end.clone(),
+        None if from_base && opts.objective == Objective::LapTime => {
+            let mut st = State::start(&setup, rows);
+            let (last_check, min_clearance, max_custom) = setup.check_line(&mut st, clock)?;
+            CurvatureEnd {
+                st,
+                m: setup.m,
+                iterations: 0,
+                status: SolverStatus::Converged,
+                min_clearance,
+                max_custom,
+                last_check,
+            }
+        }
         None => curvature_loop(&setup, rows, clock)?,
     };
     let mut lap_time_history = Vec::new();
@@ -1083,6 +1099,7 @@ pub(crate) fn optimize_line_from(
             qp_solve_ms: st.qp_ms.clone(),
             reused: Vec::new(),
             lap_time_starts: Vec::new(),
+            lap_time_refine: None,
         },
         min_clearance_m: min_clearance,
         near_edges,

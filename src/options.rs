@@ -94,6 +94,12 @@ params! {
         /// The lap-time line is a local optimum, and which one depends on the spline. A
         /// section or an initial spline fixes the control points: one start.
         lap_time_starts: usize = 3, Kind::Count { range: LAP_TIME_START_RANGE };
+        /// With the lap-time objective: lap-time iterations after the starts, from the chosen
+        /// start's line with a knot at the middle of every span (the same line, twice the
+        /// control points); the refined line answers if it is faster within the limits. 0
+        /// skips the refinement, as do a section and an initial spline (their control points
+        /// are fixed).
+        lap_time_refine_iterations: usize = 30, Kind::Count { range: REFINE_ITERATION_RANGE };
         /// Stop when the curvature integral falls by less than this fraction in an iteration.
         tolerance: f64 = 1e-4, Kind::Number { unit: "fraction", range: Some(TOLERANCE_RANGE) };
         /// Tangential trust region for free_xy, m.
@@ -313,6 +319,8 @@ pub const CONTROL_SPACING_RANGE_M: RangeInclusive<f64> = 1.0..=1000.0;
 
 /// The accepted range of `options.iterations`.
 pub const ITERATION_RANGE: RangeInclusive<usize> = 1..=100;
+/// The accepted range of `options.lap_time_refine_iterations` (0: no refinement).
+pub const REFINE_ITERATION_RANGE: RangeInclusive<usize> = 0..=*ITERATION_RANGE.end();
 
 /// The accepted range of `options.lap_time_starts`: one start per entry of
 /// [`LAP_TIME_START_CONTROL_FACTORS`].

@@ -344,6 +344,17 @@ impl LineStage {
         (clearance_m - self.line.min_clearance_m).max(0.0)
     }
 
+    /// The time of the work that made this stage, ms: its fit, its loop and its resampling.
+    fn job_ms(&self) -> f64 {
+        self.line.fit_ms + self.line.qp_ms + self.stations.ms
+    }
+
+    /// Make `ms` this stage's whole time ([`LineStage::job_ms`]), the difference counted
+    /// as loop time (`timings_ms.qp`): the time of the starts and runs it was chosen from.
+    fn set_job_ms(&mut self, ms: f64) {
+        self.line.qp_ms = ms - self.line.fit_ms - self.stations.ms;
+    }
+
     /// Whether this stage continued from another stage's curvature end ([`line_stage_from`])
     /// instead of running the curvature loop itself (with several lap-time starts: every
     /// start did).
@@ -480,7 +491,7 @@ pub fn line_stage_from(
             break;
         }
     }
-    chosen_start(problem, first, lines)
+    chosen_start(problem, first, lines, deadline, budget)
 }
 
 /// Whether the error `e` of a further start (after the first, the request's own:
@@ -503,49 +514,160 @@ pub fn chosen_start(
     problem: &Problem,
     first: LineStage,
     further: Vec<Result<LineStage>>,
+    deadline: Option<Instant>,
+    budget: &Budget,
 ) -> Result<LineStage> {
-    if further.is_empty() {
-        return Ok(first);
-    }
-    let mut stages = vec![first];
-    for line in further {
-        match line {
-            Ok(stage) => stages.push(stage),
-            Err(e) if start_left_out(&e) => {}
-            Err(e) => return Err(e),
+    let chosen = if further.is_empty() {
+        first
+    } else {
+        let mut stages = vec![first];
+        for line in further {
+            match line {
+                Ok(stage) => stages.push(stage),
+                Err(e) if start_left_out(&e) => {}
+                Err(e) => return Err(e),
+            }
         }
-    }
-    let clearance = problem.vehicle.clearance_m();
+        // the job continued from curvature stages if every start did
+        let continued = stages.iter().all(|s| s.continued);
+        let mut starts: Vec<LapTimeStart> =
+            stages.iter().map(|s| start_summary(problem, s)).collect();
+        let all_ms: f64 = stages.iter().map(LineStage::job_ms).sum();
+        let chosen = fastest_within_limits(&starts);
+        starts[chosen].chosen = true;
+        let mut stage = stages.swap_remove(chosen);
+        stage.set_job_ms(all_ms);
+        stage.continued = continued;
+        stage.line.report.lap_time_starts = starts;
+        stage
+    };
+    refined(problem, chosen, deadline, budget)
+}
+
+/// What `solver.lap_time_starts` (or `lap_time_refine`) says of `stage`, a line of
+/// `problem`'s: its control points, the lap the speed stage gives it, its excursion and QPs.
+fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
     let ends = Ends::of(
         problem.track.is_closed(),
         problem.options.params(),
         &problem.vehicle,
     );
-    let summary = |stage: &LineStage| {
-        let st = &stage.stations;
-        // the metrics the speed stage gives this line (without keeping its profile)
-        let (_, lap) = profiled(&st.path, st.length, &problem.vehicle, ends, false);
-        LapTimeStart {
-            control_points: stage.line.spline.ctrl.len(),
-            lap_time_s: lap.lap_time_s,
-            max_track_limit_violation_m: stage.max_track_limit_violation_m(clearance),
-            qp_count: stage.line.report.qp_count,
-            chosen: false,
-        }
+    let st = &stage.stations;
+    // the metrics the speed stage gives this line (without keeping its profile)
+    let (_, lap) = profiled(&st.path, st.length, &problem.vehicle, ends, false);
+    LapTimeStart {
+        control_points: stage.line.spline.ctrl.len(),
+        lap_time_s: lap.lap_time_s,
+        max_track_limit_violation_m: stage
+            .max_track_limit_violation_m(problem.vehicle.clearance_m()),
+        qp_count: stage.line.report.qp_count,
+        chosen: false,
+    }
+}
+
+/// The lap-time refinement of `problem` from `chosen`, the line of its chosen start: the
+/// same problem from that line with a knot at the middle of every span (the same curve,
+/// [`Spline::with_halved_spans`]), run for `options.lap_time_refine_iterations` lap-time
+/// iterations and no curvature loop. None for the curvature objective, with 0 iterations,
+/// and where the control points are fixed (a section, an initial spline).
+pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> {
+    use crate::options::OptionsParams;
+    if !refines(problem) {
+        return None;
+    }
+    let p = problem.options.params();
+    let options = Options::new(OptionsParams {
+        control_points: None,
+        control_spacing_m: None,
+        step_m: Some(problem.step_m()),
+        lap_time_iterations: p.lap_time_refine_iterations,
+        lap_time_starts: 1,
+        lap_time_refine_iterations: 0,
+        initial_spline: Some(spline_doc(&chosen.line.spline.with_halved_spans())),
+        ..p.clone()
+    })
+    .ok()?;
+    Some(Problem {
+        track: problem.track.clone(),
+        vehicle: problem.vehicle.clone(),
+        options,
+    })
+}
+
+/// Whether a lap-time job of `problem` refines its chosen start's line ([`refine_problem`]):
+/// under the lap-time objective, with refinement iterations, and free control points.
+pub fn refines(problem: &Problem) -> bool {
+    let p = problem.options.params();
+    p.objective == crate::options::Objective::LapTime
+        && p.lap_time_refine_iterations > 0
+        && p.section.is_none()
+        && p.initial_spline.is_none()
+}
+
+/// `chosen` (the line of `problem`'s chosen start), or its refinement ([`refine_problem`])
+/// where that is faster within the limits ([`fastest_within_limits`]; the chosen start wins
+/// a tie), `solver.lap_time_refine` saying which. A refinement a check refuses (too few
+/// stations per control point on a small track, a budget) or at which no line fits is left
+/// out, as a further start is; any other error (the deadline) ends the job. The answer
+/// keeps the chosen start's reference line, its starts and its fit time; its loop time is
+/// both runs', and its report goes on from the chosen start's (`qp_count`, `iterations` and
+/// the histories both runs'; `lap_time_refine.qp_count` the refinement's own).
+fn refined(
+    problem: &Problem,
+    chosen: LineStage,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<LineStage> {
+    let Some(fine) = refine_problem(problem, &chosen) else {
+        return Ok(chosen);
     };
-    // ms of every start: the chosen stage's loop time becomes the whole job's, less its
-    // own fit and resampling
-    let ms = |stage: &LineStage| stage.line.fit_ms + stage.line.qp_ms + stage.stations.ms;
-    // the job continued from curvature stages if every start did
-    let continued = stages.iter().all(|s| s.continued);
-    let mut starts: Vec<LapTimeStart> = stages.iter().map(summary).collect();
-    let all_ms: f64 = stages.iter().map(ms).sum();
-    let chosen = fastest_within_limits(&starts);
-    starts[chosen].chosen = true;
-    let mut stage = stages.swap_remove(chosen);
-    stage.line.qp_ms = all_ms - stage.line.fit_ms - stage.stations.ms;
-    stage.continued = continued;
-    stage.line.report.lap_time_starts = starts;
+    let mut fine_stage = match line_stage_of(&fine, None, true, deadline, budget) {
+        Ok(stage) => stage,
+        Err(e) if start_left_out(&e) => return Ok(chosen),
+        Err(e) => return Err(e),
+    };
+    let mut summaries = [
+        start_summary(problem, &chosen),
+        start_summary(problem, &fine_stage),
+    ];
+    let wins = fastest_within_limits(&summaries) == 1;
+    summaries[1].chosen = wins;
+    let all_ms = chosen.job_ms() + fine_stage.line.qp_ms + fine_stage.stations.ms;
+    let mut stage = if wins {
+        let c = chosen;
+        let line = &mut fine_stage.line;
+        // the reference line, its stations and the fit are the chosen start's: the
+        // refinement's base was that start's line
+        line.reference = c.line.reference;
+        line.reference_arc = c.line.reference_arc;
+        line.fit_ms = c.line.fit_ms;
+        // the report goes on from the chosen start's: its QPs and iterations, then the
+        // refinement's, and their histories after that start's (the refinement's first
+        // entry, that start's line on the finer spline's cost stations, left out)
+        let (r, from) = (&mut line.report, c.line.report);
+        r.qp_count += from.qp_count;
+        r.qp_fallbacks += from.qp_fallbacks;
+        r.iterations += from.iterations;
+        for (own, before) in [
+            (&mut r.objective_history, from.objective_history),
+            (&mut r.lap_time_history_s, from.lap_time_history_s),
+        ] {
+            let after = own.split_off(own.len().min(1));
+            *own = before;
+            own.extend(after);
+        }
+        r.qp_solve_ms = [from.qp_solve_ms, std::mem::take(&mut r.qp_solve_ms)].concat();
+        r.lap_time_starts = from.lap_time_starts;
+        fine_stage.stations.reference = c.stations.reference;
+        fine_stage.stations.reference_length = c.stations.reference_length;
+        fine_stage.continued = c.continued;
+        fine_stage
+    } else {
+        chosen
+    };
+    stage.set_job_ms(all_ms);
+    let [_, refine] = summaries;
+    stage.line.report.lap_time_refine = Some(refine);
     Ok(stage)
 }
 
@@ -628,10 +750,23 @@ pub fn start_line_stage(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
+    line_stage_of(problem, start, false, deadline, budget)
+}
+
+/// [`start_line_stage`]; with `from_base`, under the lap-time objective, the lap-time loop
+/// starts from the base line (the initial spline) itself, without a curvature loop.
+fn line_stage_of(
+    problem: &Problem,
+    start: Option<&LineStage>,
+    from_base: bool,
+    deadline: Option<Instant>,
+    budget: &Budget,
+) -> Result<LineStage> {
     let clock = Clock::new(deadline);
     problem.check(budget)?;
     let end = start.and_then(|s| s.start.as_deref());
-    let (line, kept, continued) = optimize_line_from(problem.loop_input(&clock)?, end, &clock)?;
+    let (line, kept, continued) =
+        optimize_line_from(problem.loop_input(&clock)?, end, from_base, &clock)?;
     let t0 = clock.ms();
     let step_m = problem.step_m();
     let (path, length, us) = discretize(
@@ -1320,6 +1455,7 @@ mod tests {
             objective: crate::options::Objective::LapTime,
             lap_time_starts: 3,
             lap_time_iterations: 8,
+            lap_time_refine_iterations: 0,
             ..Default::default()
         });
         let budget = Budget::default();
@@ -1339,6 +1475,7 @@ mod tests {
                 objective: crate::options::Objective::LapTime,
                 lap_time_starts: 1,
                 lap_time_iterations: 8,
+                lap_time_refine_iterations: 0,
                 control_points: Some(s.control_points),
                 step_m: Some(lap.step_m()),
                 ..Default::default()
@@ -1367,6 +1504,56 @@ mod tests {
         assert!(
             starts[chosen[0]].lap_time_s < starts[0].lap_time_s,
             "{starts:?}"
+        );
+    }
+
+    /// The refinement continues from the chosen start's line at twice its control points
+    /// (the same curve to begin with): on the demo it is faster within the limits, so it
+    /// answers, with the chosen start's starts and reference line; without refinement
+    /// iterations the chosen start answers, and no refinement is listed.
+    #[test]
+    fn the_refinement_of_the_chosen_line_answers_when_faster_within_the_limits() {
+        let params = |refine: usize| OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            lap_time_starts: 3,
+            lap_time_iterations: 8,
+            lap_time_refine_iterations: refine,
+            ..Default::default()
+        };
+        let budget = Budget::default();
+        let (plain, lap) = (demo(params(0)), demo(params(8)));
+        let unrefined = line_stage(&plain, None, &budget).unwrap();
+        assert_eq!(unrefined.line.report.lap_time_refine, None);
+        let stage = line_stage(&lap, None, &budget).unwrap();
+        let refine = stage.line.report.lap_time_refine.clone().unwrap();
+        assert_eq!(refine.control_points, 2 * unrefined.line.spline.ctrl.len());
+        assert_eq!(stage.line.spline.ctrl.len(), refine.control_points);
+        assert_eq!(
+            stage.line.report.lap_time_starts,
+            unrefined.line.report.lap_time_starts
+        );
+        let (before, after) = (
+            speed_stage(&plain, &unrefined, None).unwrap(),
+            speed_stage(&lap, &stage, None).unwrap(),
+        );
+        assert!(refine.chosen);
+        assert_eq!(after.metrics.lap_time_s, refine.lap_time_s);
+        assert!(after.metrics.lap_time_s < before.metrics.lap_time_s);
+        assert!(after.max_track_limit_violation_m <= LIMIT_TOLERANCE_M);
+        assert_eq!(after.reference, before.reference);
+        // its report goes on from the chosen start's, and its loop began where that start's
+        // ended: its first accepted lap is no slower than that line's (a refinement from
+        // the centre line or the curvature line would be seconds slower)
+        let (h, before_h) = (
+            &stage.line.report.lap_time_history_s,
+            &unrefined.line.report.lap_time_history_s,
+        );
+        assert_eq!(h[..before_h.len()], before_h[..]);
+        let (next, chosen_end) = (h[before_h.len()], before_h[before_h.len() - 1]);
+        assert!(next < chosen_end * (1.0 + 1e-4), "{next} {chosen_end}");
+        assert_eq!(
+            stage.line.report.qp_count,
+            unrefined.line.report.qp_count + refine.qp_count
         );
     }
 

@@ -235,6 +235,13 @@ pub struct SolverReport {
     /// rest of this report is its own. Empty otherwise.
     #[serde(default)]
     pub lap_time_starts: Vec<LapTimeStart>,
+    /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the
+    /// refinement, the lap-time iterations from the chosen start's line with twice its
+    /// control points. It is `chosen` when its line answers (faster within the limits), and
+    /// the rest of this report is then its own; otherwise the chosen start's line answers.
+    /// Absent when no refinement ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lap_time_refine: Option<LapTimeStart>,
 }
 
 /// One start of a lap-time optimization (`options.lap_time_starts`): the curvature line and
@@ -323,6 +330,7 @@ impl Solution {
             + r.lap_time_history_s.len()
             + r.qp_solve_ms.len()
             + 5 * r.lap_time_starts.len()
+            + 5 * usize::from(r.lap_time_refine.is_some())
             + SCALAR_NUMBERS
     }
 }
@@ -416,6 +424,7 @@ mod tests {
             qp_solve_ms: vec![0.7],
             reused: Vec::new(),
             lap_time_starts: Vec::new(),
+            lap_time_refine: None,
         }
     }
 

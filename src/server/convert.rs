@@ -669,17 +669,19 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         objective: objective(r.objective) as i32,
         lap_time_history_s: r.lap_time_history_s.clone(),
         reused: r.reused.clone(),
-        lap_time_starts: r
-            .lap_time_starts
-            .iter()
-            .map(|s| proto::LapTimeStart {
-                control_points: s.control_points as u32,
-                lap_time_s: s.lap_time_s,
-                max_track_limit_violation_m: s.max_track_limit_violation_m,
-                qp_count: s.qp_count as u32,
-                chosen: s.chosen,
-            })
-            .collect(),
+        lap_time_starts: r.lap_time_starts.iter().map(lap_time_start).collect(),
+        lap_time_refine: r.lap_time_refine.as_ref().map(lap_time_start),
+    }
+}
+
+/// The proto message of a lap-time start (or refinement).
+fn lap_time_start(s: &crate::solution::LapTimeStart) -> proto::LapTimeStart {
+    proto::LapTimeStart {
+        control_points: s.control_points as u32,
+        lap_time_s: s.lap_time_s,
+        max_track_limit_violation_m: s.max_track_limit_violation_m,
+        qp_count: s.qp_count as u32,
+        chosen: s.chosen,
     }
 }
 

@@ -207,7 +207,7 @@ fn schemas() -> Value {
             "total": number("Everything, ms."),
         }),
     );
-    let solver = object(
+    let mut solver = object(
         "What the solver did.",
         json!({
             "status": { "type": "string", "description": "How the iterations ended (a snake_case name, e.g. converged or max_iterations)." },
@@ -236,8 +236,22 @@ fn schemas() -> Value {
                     }),
                 ),
             },
+            "lap_time_refine": object(
+                "With the lap_time objective and options.lap_time_refine_iterations above 0: the refinement, the lap-time iterations from the chosen start's line with twice its control points (absent when none ran).",
+                json!({
+                    "control_points": count("Spline control points of the refinement."),
+                    "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
+                    "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
+                    "qp_count": count("QP solves of the refinement."),
+                    "chosen": { "type": "boolean", "description": "Whether the refined line is the answer (faster within 1 cm of the limits than the chosen start's); the rest of this report is then its own." },
+                }),
+            ),
         }),
     );
+    // present only when a refinement ran
+    if let Some(required) = solver["required"].as_array_mut() {
+        required.retain(|name| name != "lap_time_refine");
+    }
     let spline = input_object(
         "A cubic B-spline: periodic (closed tracks, S+1 knots) or clamped (open tracks, S+4 \
          knots with the first and last repeated four times); the parameter is metres of chord \

@@ -23,8 +23,8 @@ use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
     check_evaluation, chosen_start, curvature_problem, evaluate_within, line_reads, line_stage,
-    speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail, Evaluand,
-    LineStage, Problem, REUSED_LINE,
+    refines, speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail,
+    Evaluand, LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -692,9 +692,16 @@ impl AppState {
                 hit.store(first.1, Ordering::SeqCst);
                 let first = first.0.map_err(ServiceError::Core)?;
                 let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
-                self.run_job(move |_| chosen_start(&problem, first, further))
-                    .await?
-                    .map_err(ServiceError::Core)
+                // the choice, and the refinement of the chosen start's line, a job of its own
+                let runs = self.clone();
+                self.run_job(move |deadline| {
+                    if refines(&problem) {
+                        runs.count_line_run();
+                    }
+                    chosen_start(&problem, first, further, Some(deadline), &budget)
+                })
+                .await?
+                .map_err(ServiceError::Core)
             })
             .await;
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);

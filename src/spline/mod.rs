@@ -520,6 +520,57 @@ impl Spline {
         let (span, b) = self.knots.basis(u);
         self.eval_basis(span, &b)
     }
+
+    /// The same curve with a knot at the middle of every span (Boehm's knot insertion): twice
+    /// the spans and control points (periodic; a clamped spline gains one per span), so a
+    /// loop that starts from it has finer control of the line it already has.
+    pub fn with_halved_spans(&self) -> Spline {
+        let periodic = self.knots.is_periodic();
+        let mut t = self.knots.as_slice().to_vec();
+        let mut ctrl = self.ctrl.clone();
+        let (first, last) = if periodic {
+            (0, t.len() - 1)
+        } else {
+            (3, t.len() - 4)
+        };
+        let mids: Vec<f64> = (first..last).map(|k| 0.5 * (t[k] + t[k + 1])).collect();
+        for x in mids {
+            (t, ctrl) = insert_knot(&t, &ctrl, periodic, x);
+        }
+        Spline::from_parts(t, periodic, ctrl)
+    }
+}
+
+/// Insert the knot `x` (inside the domain, not at a knot) into the cubic B-spline of knot
+/// vector `t` and control points `p` (periodic: `t_0..t_S` with one control point per span;
+/// clamped: the full vector): the same curve, one knot and one control point more. With
+/// `x` in span `k`, control points `k − 2..=k` become `(1 − a_i) p_{i−1} + a_i p_i`,
+/// `a_i = (x − t_i) / (t_{i+3} − t_i)`, indices of a periodic spline taken around the lap.
+fn insert_knot(t: &[f64], p: &[[f64; 2]], periodic: bool, x: f64) -> (Vec<f64>, Vec<[f64; 2]>) {
+    let n = p.len();
+    let k = t.partition_point(|&v| v <= x) - 1;
+    let knots = if periodic {
+        Knots::new(t.to_vec())
+    } else {
+        Knots::clamped_from_vector(t.to_vec())
+    };
+    let at = |i: isize| p[i.rem_euclid(n as isize) as usize];
+    let new: Vec<[f64; 2]> = (k as isize - 2..=k as isize)
+        .map(|i| {
+            let a = (x - knots.knot(i)) / (knots.knot(i + 3) - knots.knot(i));
+            let (pm, pi) = (at(i - 1), at(i));
+            [(1.0 - a) * pm[0] + a * pi[0], (1.0 - a) * pm[1] + a * pi[1]]
+        })
+        .collect();
+    let mut q: Vec<[f64; 2]> = (0..=n)
+        .map(|j| if j + 3 <= k { p[j] } else { p[(j + n - 1) % n] })
+        .collect();
+    for (r, i) in (k as isize - 2..=k as isize).enumerate() {
+        q[i.rem_euclid(n as isize + 1) as usize] = new[r];
+    }
+    let mut t2 = t.to_vec();
+    t2.insert(k + 1, x);
+    (t2, q)
 }
 
 /// `u` wrapped into `[t0, t0 + p)` by a floating remainder: out of line, or the compiler
@@ -657,6 +708,37 @@ impl PolySpline {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Halving every span keeps the curve: a periodic spline of uneven knots (and a
+    /// clamped one) evaluates to the same points, with its knots and twice (or one per span
+    /// more) control points.
+    #[test]
+    fn halving_the_spans_keeps_the_curve() {
+        let knots = vec![0.0, 7.0, 11.0, 20.0, 26.0, 37.0, 41.0, 50.0];
+        let ctrl: Vec<[f64; 2]> = (0..7)
+            .map(|i| {
+                let a = i as f64 * 0.9;
+                [10.0 * a.cos() + i as f64, 6.0 * a.sin() - 0.5 * i as f64]
+            })
+            .collect();
+        let clamped = [0.0, 0.0, 0.0, 0.0, 3.0, 8.0, 9.5, 14.0, 14.0, 14.0, 14.0];
+        for (spline, spans) in [
+            (Spline::from_parts(knots.clone(), true, ctrl.clone()), 7),
+            (Spline::from_parts(clamped.to_vec(), false, ctrl.clone()), 4),
+        ] {
+            let fine = spline.with_halved_spans();
+            assert_eq!(fine.ctrl.len(), spline.ctrl.len() + spans);
+            let (t0, p) = (spline.knots.start(), spline.knots.period());
+            for j in 0..=500 {
+                let u = t0 + p * j as f64 / 500.0 * 0.999_999;
+                let (a, b) = (spline.eval(u), fine.eval(u));
+                for d in 0..2 {
+                    assert!((a.p[d] - b.p[d]).abs() < 1e-9, "u = {u}: {a:?} {b:?}");
+                    assert!((a.d2[d] - b.d2[d]).abs() < 1e-9, "u = {u}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn periodic_check_reports_how_many_knots_were_too_few() {
