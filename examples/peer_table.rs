@@ -5,8 +5,10 @@
 //!
 //! With `--lap-time`, the lap-time objective's table instead: our curvature line, our
 //! lap-time line and TUM's line through the same evaluation, the gains, which of the
-//! lap-time starts answered (`options.lap_time_starts`), the QPs of all starts and the
-//! lap-time run's milliseconds (the median of `--repeat N` runs, default 1).
+//! lap-time starts answered (`options.lap_time_starts`), whether its refinement at twice
+//! the control points answered (`options.lap_time_refine_iterations`), the QPs of all
+//! starts and the refinement, and the lap-time run's milliseconds (the median of
+//! `--repeat N` runs, default 1).
 //!
 //! Reads `RACELINE_TRACKS` (default `../shared/tracks`) and `RACELINE_PEER` (default
 //! `../shared/peer`).
@@ -120,8 +122,8 @@ fn lap_time_table(
     options: &Options,
     repeat: usize,
 ) {
-    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | chosen start (control points) | QPs, all starts | lap_time ms | curvature ms | max violation (m) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | chosen start (control points) | refined (control points) | QPs, all runs | lap_time ms | curvature ms | max violation (m) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut gains, mut worst) = (Vec::new(), f64::INFINITY);
     let mut lap_params = options.params().clone();
     lap_params.objective = raceline::options::Objective::LapTime;
@@ -172,8 +174,14 @@ fn lap_time_table(
             ),
             None => ("1 of 1".to_string(), lap.solver.qp_count),
         };
+        // the refinement of the chosen start's line: its control points when it answers
+        let (refined, qps) = match &lap.solver.lap_time_refine {
+            Some(r) if r.chosen => (r.control_points.to_string(), qps + r.qp_count),
+            Some(r) => ("no (slower)".to_string(), qps + r.qp_count),
+            None => ("–".to_string(), qps),
+        };
         println!(
-            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {chosen} | {qps} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
+            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {chosen} | {refined} | {qps} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
             g_c * 100.0,
             g_t * 100.0,
             lap.max_track_limit_violation_m,
