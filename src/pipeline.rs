@@ -355,6 +355,12 @@ impl LineStage {
         self.line.qp_ms = ms - self.line.fit_ms - self.stations.ms;
     }
 
+    /// Whether a refinement of the chosen lap-time start ran for this stage
+    /// (`solver.lap_time_refine`, [`refine_problem`]), whichever line answers.
+    pub fn refinement_ran(&self) -> bool {
+        self.line.report.lap_time_refine.is_some()
+    }
+
     /// Whether this stage continued from another stage's curvature end ([`line_stage_from`])
     /// instead of running the curvature loop itself (with several lap-time starts: every
     /// start did).
@@ -569,13 +575,24 @@ fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
 /// same problem from that line with a knot at the middle of every span (the same curve,
 /// [`Spline::with_halved_spans`]), run for `options.lap_time_refine_iterations` lap-time
 /// iterations and no curvature loop. None for the curvature objective, with 0 iterations,
-/// and where the control points are fixed (a section, an initial spline).
+/// where the control points are fixed (a section, an initial spline), and where the finer
+/// spline would have fewer than [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control
+/// point.
 pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> {
     use crate::options::OptionsParams;
     if !refines(problem) {
         return None;
     }
     let p = problem.options.params();
+    let fine = chosen.line.spline.with_halved_spans();
+    // the bound of `Problem::check` on stations per control point, which a problem with an
+    // initial spline is not held to: with fewer the loop's line wiggles between its
+    // stations (at four times the control points Austin's loop saw a lap of 108.6 s on its
+    // own stations for a line the speed stage gave 152.5 s)
+    let stations = problem.track.centre_length_m() / problem.step_m();
+    if fine.ctrl.len() as f64 * MIN_STATIONS_PER_CONTROL_POINT > stations {
+        return None;
+    }
     let options = Options::new(OptionsParams {
         control_points: None,
         control_spacing_m: None,
@@ -583,7 +600,7 @@ pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> 
         lap_time_iterations: p.lap_time_refine_iterations,
         lap_time_starts: 1,
         lap_time_refine_iterations: 0,
-        initial_spline: Some(spline_doc(&chosen.line.spline.with_halved_spans())),
+        initial_spline: Some(spline_doc(&fine)),
         ..p.clone()
     })
     .ok()?;
@@ -594,9 +611,10 @@ pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> 
     })
 }
 
-/// Whether a lap-time job of `problem` refines its chosen start's line ([`refine_problem`]):
-/// under the lap-time objective, with refinement iterations, and free control points.
-pub fn refines(problem: &Problem) -> bool {
+/// Whether a lap-time job of `problem` may refine its chosen start's line
+/// ([`refine_problem`]): under the lap-time objective, with refinement iterations, and free
+/// control points.
+fn refines(problem: &Problem) -> bool {
     let p = problem.options.params();
     p.objective == crate::options::Objective::LapTime
         && p.lap_time_refine_iterations > 0
@@ -1555,6 +1573,38 @@ mod tests {
             stage.line.report.qp_count,
             unrefined.line.report.qp_count + refine.qp_count
         );
+    }
+
+    /// A refinement whose finer spline would have fewer than three stations per control
+    /// point (the bound every problem without an initial spline is held to) does not run;
+    /// with twice the stations it does.
+    #[test]
+    fn no_refinement_runs_with_fewer_than_three_stations_per_fine_control_point() {
+        let at = |step_m: Option<f64>| {
+            demo(OptionsParams {
+                objective: crate::options::Objective::LapTime,
+                lap_time_starts: 1,
+                lap_time_iterations: 4,
+                lap_time_refine_iterations: 4,
+                step_m,
+                ..Default::default()
+            })
+        };
+        let p = at(None);
+        let (length, n) = (
+            p.track.centre_length_m(),
+            p.options
+                .control_point_count(p.track.centre_length_m(), p.track.length_scale()),
+        );
+        let report = |step_m: f64| {
+            line_stage(&at(Some(step_m)), None, &Budget::default())
+                .unwrap()
+                .line
+                .report
+        };
+        // four stations per control point: enough for the starts, too few for twice the points
+        assert_eq!(report(length / (4.0 * n as f64)).lap_time_refine, None);
+        assert!(report(length / (8.0 * n as f64)).lap_time_refine.is_some());
     }
 
     /// The answer is the fastest start within the limits: a faster one outside loses, and

@@ -23,8 +23,8 @@ use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
     check_evaluation, chosen_start, curvature_problem, evaluate_within, line_reads, line_stage,
-    refines, speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail,
-    Evaluand, LineStage, Problem, REUSED_LINE,
+    speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail, Evaluand,
+    LineStage, Problem, REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
@@ -695,10 +695,11 @@ impl AppState {
                 // the choice, and the refinement of the chosen start's line, a job of its own
                 let runs = self.clone();
                 self.run_job(move |deadline| {
-                    if refines(&problem) {
+                    let stage = chosen_start(&problem, first, further, Some(deadline), &budget);
+                    if stage.as_ref().is_ok_and(LineStage::refinement_ran) {
                         runs.count_line_run();
                     }
-                    chosen_start(&problem, first, further, Some(deadline), &budget)
+                    stage
                 })
                 .await?
                 .map_err(ServiceError::Core)

@@ -677,10 +677,10 @@ async fn section_and_limits_reach_the_core_over_both_wires() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_key() {
     let s = start(config(1, 4)).await;
-    let plain = post_json(s.http, "/v1/optimize", &optimize_body())
+    let plain = post_json(s.http, "/v1/optimize", &body_for_refinement())
         .await
         .json();
-    let mut body = optimize_body();
+    let mut body = body_for_refinement();
     body["options"]["objective"] = json!("lap_time");
     let rest = post_json(s.http, "/v1/optimize", &body).await;
     assert_eq!(
@@ -710,6 +710,7 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         vehicle: None,
         options: Some(proto::Options {
             objective: Some(objective as i32),
+            control_points: Some(20),
             ..quick_options_proto()
         }),
     };
@@ -1254,10 +1255,18 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     s.stop().await;
 }
 
-/// The quick optimize body under the lap-time objective (3 of its iterations), for a vehicle
+/// The quick optimize body on 20 control points (so that each start's refinement, at twice
+/// its points, keeps three stations per control point on the fixture's 5 m step).
+fn body_for_refinement() -> Value {
+    let mut body = optimize_body();
+    body["options"]["control_points"] = json!(20);
+    body
+}
+
+/// [`body_for_refinement`] under the lap-time objective (3 of its iterations), for a vehicle
 /// of `accel_mps2`.
 fn lap_time_body(accel_mps2: f64) -> Value {
-    let mut body = optimize_body();
+    let mut body = body_for_refinement();
     body["options"]["objective"] = json!("lap_time");
     body["options"]["lap_time_iterations"] = json!(3);
     body["vehicle"] = json!({ "accel_mps2": accel_mps2 });
@@ -1326,7 +1335,7 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         v
     };
     let s = start(config(1, 4)).await;
-    post_json(s.http, "/v1/optimize", &optimize_body()).await;
+    post_json(s.http, "/v1/optimize", &body_for_refinement()).await;
     assert_eq!(s.state.line_runs(), 1);
     let warm = post_json(s.http, "/v1/optimize", &lap()).await.json();
     assert_eq!(warm["solver"]["reused"], json!(["curvature_line"]));
@@ -1360,7 +1369,7 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     );
     assert_eq!(strip(warm), strip(cold));
     // and the curvature line it went through is in the stage cache
-    let curvature = post_json(fresh.http, "/v1/optimize", &optimize_body())
+    let curvature = post_json(fresh.http, "/v1/optimize", &body_for_refinement())
         .await
         .json();
     assert_eq!(curvature["solver"]["reused"], json!(["line"]));

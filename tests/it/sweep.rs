@@ -365,7 +365,8 @@ async fn a_drain_ends_a_running_sweep_early() {
 #[tokio::test]
 async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     let s = start(config(2, 8)).await;
-    let options = json!({ "step_m": 5.0, "control_points": 24, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 });
+    // 20 control points: each start's refinement keeps three stations per control point
+    let options = json!({ "step_m": 5.0, "control_points": 20, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 });
     let body = json!({
         "track": track_json(&track_points()),
         "options": options,
