@@ -231,8 +231,9 @@ pub struct SolverReport {
     #[serde(default)]
     pub reused: Vec<String>,
     /// With the lap-time objective and more than one start (`options.lap_time_starts`):
-    /// each start that ran, in start order; the answer is the one marked `chosen`, and the
-    /// rest of this report is its own. Empty otherwise.
+    /// each start that ran, in start order; the one marked `chosen` answers, and the rest of
+    /// this report is its own, unless its refinement (`lap_time_refine`) answers instead.
+    /// Empty otherwise.
     #[serde(default)]
     pub lap_time_starts: Vec<LapTimeStart>,
     /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the

@@ -224,7 +224,7 @@ fn schemas() -> Value {
             "lap_time_history_s": numbers("With the lap_time objective: the QSS lap time on the cost stations of the minimum-curvature line, then after each accepted lap-time iteration, s (empty otherwise)."),
             "lap_time_starts": {
                 "type": "array",
-                "description": "With the lap_time objective and more than one start (options.lap_time_starts): each start that ran, in start order; the answer is the one marked chosen, and the rest of this report is its own (empty otherwise).",
+                "description": "With the lap_time objective and more than one start (options.lap_time_starts): each start that ran, in start order; the one marked chosen answers, and the rest of this report is its own, unless its refinement (lap_time_refine) answers instead (empty otherwise).",
                 "items": object(
                     "One start: the curvature line and the lap-time iterations at one control-point count.",
                     json!({
