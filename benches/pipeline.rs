@@ -67,12 +67,14 @@ fn pipeline(c: &mut Criterion) {
     c.bench_function(&format!("pipeline/{name}/lap_time"), |b| {
         b.iter(|| optimize(&lap).unwrap())
     });
-    // one start: the lap-time loop alone, comparable with the runs before the starts
+    // one start and no refinement: the lap-time loop alone, comparable with the runs
+    // before the starts
     let lap_one = problem(
         p.track.clone(),
         OptionsParams {
             objective: raceline::options::Objective::LapTime,
             lap_time_starts: 1,
+            lap_time_refine_iterations: 0,
             ..Default::default()
         },
     );
