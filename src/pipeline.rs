@@ -404,6 +404,7 @@ pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
         objective: Objective::Curvature,
         lap_time_iterations: OptionsParams::default().lap_time_iterations,
         lap_time_starts: OptionsParams::default().lap_time_starts,
+        lap_time_refine_iterations: OptionsParams::default().lap_time_refine_iterations,
         ..problem.options.params().clone()
     })
     .ok()?;
@@ -1771,6 +1772,19 @@ mod tests {
             .unwrap()
             .continued());
         assert!(curvature_problem(&curvature).is_none());
+        // whatever the options only the lap-time loop reads, the curvature problem is a plain
+        // curvature request's (one stage-cache key)
+        let tuned = demo(OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            lap_time_iterations: 7,
+            lap_time_starts: 2,
+            lap_time_refine_iterations: 0,
+            ..Default::default()
+        });
+        assert_eq!(
+            curvature_problem(&tuned).unwrap().options,
+            demo(OptionsParams::default()).options
+        );
     }
 
     /// A section run from an initial spline that leaves the track elsewhere: the fixed rest
