@@ -1119,17 +1119,18 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             s.lap_time_history_s.len() - 1
         );
     }
+    // a start or the refinement: its control points and lap, and what became of it
+    let run = |t: &raceline::solution::LapTimeStart, mark: &str| {
+        format!(
+            "{} control points {:.3} s{mark}",
+            t.control_points, t.lap_time_s
+        )
+    };
     if !s.lap_time_starts.is_empty() {
         let starts: Vec<String> = s
             .lap_time_starts
             .iter()
-            .map(|t| {
-                let mark = if t.chosen { " (chosen)" } else { "" };
-                format!(
-                    "{} control points {:.3} s{mark}",
-                    t.control_points, t.lap_time_s
-                )
-            })
+            .map(|t| run(t, if t.chosen { " (chosen)" } else { "" }))
             .collect();
         let _ = writeln!(
             out,
@@ -1146,10 +1147,9 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
         };
         let _ = writeln!(
             out,
-            "{}{} control points {:.3} s{mark}",
+            "{}{}",
             pad("lap-time refine", LABEL_WIDTH),
-            t.control_points,
-            t.lap_time_s
+            run(t, mark)
         );
     }
     let _ = writeln!(

@@ -616,9 +616,15 @@ pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> 
 /// ([`refine_problem`]): under the lap-time objective, with refinement iterations, and free
 /// control points.
 fn refines(problem: &Problem) -> bool {
+    lap_time_control_points_free(problem) && problem.options.params().lap_time_refine_iterations > 0
+}
+
+/// Whether `problem` is a lap-time problem whose control points are free to move: what
+/// further starts ([`lap_time_starts`]) and the refinement ([`refine_problem`]) need. A
+/// section fixes the rest of the line, and an initial spline's control points are the base.
+fn lap_time_control_points_free(problem: &Problem) -> bool {
     let p = problem.options.params();
     p.objective == crate::options::Objective::LapTime
-        && p.lap_time_refine_iterations > 0
         && p.section.is_none()
         && p.initial_spline.is_none()
 }
@@ -645,8 +651,16 @@ fn refined(
         Err(e) if start_left_out(&e) => return Ok(chosen),
         Err(e) => return Err(e),
     };
+    // the chosen start's summary, as the starts listed it (with one start, made here)
+    let listed = chosen.line.report.lap_time_starts.iter().find(|s| s.chosen);
     let mut summaries = [
-        start_summary(problem, &chosen),
+        listed.map_or_else(
+            || start_summary(problem, &chosen),
+            |s| LapTimeStart {
+                chosen: false,
+                ..s.clone()
+            },
+        ),
         start_summary(problem, &fine_stage),
     ];
     let wins = fastest_within_limits(&summaries) == 1;
@@ -716,13 +730,9 @@ fn fastest_within_limits(starts: &[LapTimeStart]) -> usize {
 /// where the control points are fixed: a section (the rest of the line must stay as it is)
 /// or an initial spline (its control points are the base).
 pub fn lap_time_starts(problem: &Problem) -> Vec<Problem> {
-    use crate::options::{Objective, OptionsParams, CONTROL_POINT_RANGE};
+    use crate::options::{OptionsParams, CONTROL_POINT_RANGE};
     let p = problem.options.params();
-    if p.objective != Objective::LapTime
-        || p.lap_time_starts <= 1
-        || p.section.is_some()
-        || p.initial_spline.is_some()
-    {
+    if !lap_time_control_points_free(problem) || p.lap_time_starts <= 1 {
         return Vec::new();
     }
     let track = &problem.track;
