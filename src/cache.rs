@@ -643,11 +643,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn every_field_of_the_vehicle_and_the_options_changes_the_key() {
-        use crate::schema::{decode_section, Params};
-        use crate::vehicle::VehicleParams;
-        let track = Track::new(
+    /// A circle of radius 100 m, 10 m wide.
+    fn circle() -> Track {
+        Track::new(
             (0..40)
                 .map(|i| {
                     let a = i as f64 * std::f64::consts::TAU / 40.0;
@@ -660,7 +658,14 @@ mod tests {
                 })
                 .collect(),
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn every_field_of_the_vehicle_and_the_options_changes_the_key() {
+        use crate::schema::{decode_section, Params};
+        use crate::vehicle::VehicleParams;
+        let track = circle();
         let key = |v: VehicleParams, p: OptionsParams| {
             optimize_key(
                 &HashedTrack::new(&track),
@@ -724,6 +729,69 @@ mod tests {
             );
             assert_ne!(other, base, "detail member {i}");
         }
+    }
+
+    /// The curvature line a lap-time request starts from is keyed by what the curvature
+    /// objective reads: every option declared `only "lap_time"` leaves its key alone, and
+    /// every other option changes it. Driven by the schema's table, so an option added there
+    /// is covered unedited.
+    #[test]
+    fn only_the_options_the_curvature_objective_reads_key_a_lap_time_requests_curvature_line() {
+        use crate::pipeline::{curvature_problem, Problem};
+        use crate::schema::{decode_section, Params};
+        let track = circle();
+        let curvature_key = |mut options: serde_json::Value| {
+            options["objective"] = serde_json::json!("lap_time");
+            let problem = Problem {
+                track: track.clone(),
+                vehicle: Vehicle::default(),
+                options: Options::new(decode_section(Some(options)).unwrap()).unwrap(),
+            };
+            let curvature = curvature_problem(&problem).unwrap();
+            line_key(
+                &HashedTrack::new(&curvature.track),
+                &curvature.vehicle,
+                &curvature.options,
+            )
+        };
+        let base = curvature_key(serde_json::json!({}));
+        let defaults = OptionsParams::defaults();
+        let mut lap_time_only = 0;
+        for field in OptionsParams::FIELDS
+            .iter()
+            .filter(|f| f.name != "objective")
+        {
+            let value = other_value(field, &defaults[field.name]);
+            let key = curvature_key(serde_json::json!({ field.name: value }));
+            assert_eq!(
+                field.only == Some("lap_time"),
+                field.text().starts_with("With the lap-time objective"),
+                "options.{}: its declaration and its documentation say the same",
+                field.name
+            );
+            if field.only == Some("lap_time") {
+                lap_time_only += 1;
+                assert_eq!(
+                    key, base,
+                    "options.{} is read only by the lap-time loop",
+                    field.name
+                );
+            } else {
+                assert_ne!(
+                    key, base,
+                    "options.{} shapes the curvature line",
+                    field.name
+                );
+            }
+        }
+        assert!(
+            lap_time_only >= 3,
+            "the lap-time loop's own options are declared so"
+        );
+        let objectives = crate::options::Objective::NAMES;
+        assert!(OptionsParams::FIELDS
+            .iter()
+            .all(|f| f.only.is_none_or(|o| objectives.contains(&o))));
     }
 
     #[tokio::test]

@@ -392,7 +392,7 @@ pub const REUSED_CURVATURE_LINE: &str = "curvature_line";
 pub const REUSED_STAGES: [&str; 2] = [REUSED_LINE, REUSED_CURVATURE_LINE];
 
 /// Under the lap-time objective, the same problem under the curvature objective (with the
-/// default of what only the lap-time loop reads, so its stage is a plain curvature
+/// default of every option declared `only "lap_time"`, so its stage is a plain curvature
 /// request's): its line stage is where the lap-time loop starts ([`line_stage_from`]);
 /// `None` otherwise.
 pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
@@ -402,10 +402,10 @@ pub fn curvature_problem(problem: &Problem) -> Option<Problem> {
     }
     let options = Options::new(OptionsParams {
         objective: Objective::Curvature,
-        lap_time_iterations: OptionsParams::default().lap_time_iterations,
-        lap_time_starts: OptionsParams::default().lap_time_starts,
-        lap_time_refine_iterations: OptionsParams::default().lap_time_refine_iterations,
-        ..problem.options.params().clone()
+        ..problem
+            .options
+            .params()
+            .read_under(Objective::Curvature.as_str())
     })
     .ok()?;
     Some(Problem {
@@ -1782,19 +1782,8 @@ mod tests {
             .unwrap()
             .continued());
         assert!(curvature_problem(&curvature).is_none());
-        // whatever the options only the lap-time loop reads, the curvature problem is a plain
-        // curvature request's (one stage-cache key)
-        let tuned = demo(OptionsParams {
-            objective: crate::options::Objective::LapTime,
-            lap_time_iterations: 7,
-            lap_time_starts: 2,
-            lap_time_refine_iterations: 0,
-            ..Default::default()
-        });
-        assert_eq!(
-            curvature_problem(&tuned).unwrap().options,
-            demo(OptionsParams::default()).options
-        );
+        // (that the options only the lap-time loop reads leave its key alone is
+        // `cache::tests::only_the_options_the_curvature_objective_reads_key_a_lap_time_requests_curvature_line`)
     }
 
     /// A section run from an initial spline that leaves the track elsewhere: the fixed rest

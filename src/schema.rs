@@ -8,7 +8,9 @@
 //!
 //! Adding an option: one line in the `params!` block of `options.rs` (plus its use in the
 //! core, and its line in `proto/raceline/v1/raceline.proto`, which a test compares with the
-//! table).
+//! table). An option that only one objective reads is declared with `only "<objective>"`
+//! (its [`Field::only`]): a problem under another objective reads its default instead
+//! (`read_under`), so that option is no part of the other problem's stage-cache key.
 
 use std::ops::RangeInclusive;
 
@@ -53,6 +55,10 @@ pub struct Field {
     pub doc: &'static str,
     /// How it is written and checked.
     pub kind: Kind,
+    /// The wire name of the only objective that reads it (`only "lap_time"` in its
+    /// declaration), if one alone does: a problem under another objective sets it to its
+    /// default (`read_under`), so it is no part of that problem's stage-cache key.
+    pub only: Option<&'static str>,
 }
 
 impl Field {
@@ -235,7 +241,7 @@ macro_rules! params {
         pub struct $name:ident in $section:literal {
             $(
                 $(#[doc = $doc:literal])*
-                $field:ident : $ty:ty = $default:expr, $kind:expr;
+                $field:ident : $ty:ty = $default:expr, $kind:expr $(, only $only:literal)?;
             )*
         }
     ) => {
@@ -255,6 +261,23 @@ macro_rules! params {
             }
         }
 
+        impl $name {
+            /// A copy with every field declared `only` under another objective than
+            /// `objective` (a wire name) set to its default: what a problem under `objective`
+            /// reads of these options, so one that differs only in the other objective's
+            /// options has the same key.
+            #[allow(unused_variables, unused_mut)]
+            pub fn read_under(&self, objective: &str) -> Self {
+                let mut read = self.clone();
+                $($(
+                    if $only != objective {
+                        read.$field = $default;
+                    }
+                )?)*
+                read
+            }
+        }
+
         impl $crate::schema::Params for $name {
             const SECTION: &'static str = $section;
             const FIELDS: &'static [$crate::schema::Field] = &[
@@ -262,6 +285,7 @@ macro_rules! params {
                     name: stringify!($field),
                     doc: concat!($($doc, "\n",)*),
                     kind: $kind,
+                    only: $crate::schema::only!($($only)?),
                 },)*
             ];
 
@@ -279,6 +303,17 @@ macro_rules! params {
     };
 }
 pub(crate) use params;
+
+/// A field's [`Field::only`], from its optional `only` clause.
+macro_rules! only {
+    () => {
+        None
+    };
+    ($objective:literal) => {
+        Some($objective)
+    };
+}
+pub(crate) use only;
 
 /// Declare a wire enum once: its variants with their snake_case names, its default, serde,
 /// `Display` (the name) and the list of names for the [`Field`] table.
