@@ -6,9 +6,9 @@
 //! With `--lap-time`, the lap-time objective's table instead: our curvature line, our
 //! lap-time line and TUM's line through the same evaluation, the gains, which of the
 //! lap-time starts answered (`options.lap_time_starts`), whether its refinement at twice
-//! the control points answered (`options.lap_time_refine_iterations`), the QPs of all
-//! starts and the refinement, and the lap-time run's milliseconds (the median of
-//! `--repeat N` runs, default 1).
+//! the control points answered (`options.lap_time_refine_iterations`; every start is
+//! refined), the answer's control points, the QPs of all starts and their refinements, and
+//! the lap-time run's milliseconds (the median of `--repeat N` runs, default 1).
 //!
 //! Reads `RACELINE_TRACKS` (default `../shared/tracks`) and `RACELINE_PEER` (default
 //! `../shared/peer`).
@@ -122,8 +122,8 @@ fn lap_time_table(
     options: &Options,
     repeat: usize,
 ) {
-    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | chosen start (control points) | refined (control points) | QPs, all runs | lap_time ms | curvature ms | max violation (m) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| track | curvature (s) | lap_time (s) | TUM (s) | gain vs curvature | gain vs TUM | chosen start | refined | control points | QPs, all runs | lap_time ms | curvature ms | max violation (m) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut gains, mut worst) = (Vec::new(), f64::INFINITY);
     let mut lap_params = options.params().clone();
     lap_params.objective = raceline::options::Objective::LapTime;
@@ -162,26 +162,23 @@ fn lap_time_table(
         gains.push(g_t);
         worst = worst.min(g_t.min(g_c));
         let starts = &lap.solver.lap_time_starts;
-        let (chosen, qps) = match starts.iter().position(|s| s.chosen) {
+        // each start's QPs count its refinement's
+        let (chosen, qps): (String, usize) = match starts.iter().position(|s| s.chosen) {
             Some(k) => (
-                format!(
-                    "{} of {} ({})",
-                    k + 1,
-                    starts.len(),
-                    starts[k].control_points
-                ),
+                format!("{} of {}", k + 1, starts.len()),
                 starts.iter().map(|s| s.qp_count).sum(),
             ),
             None => ("1 of 1".to_string(), lap.solver.qp_count),
         };
-        // the refinement of the chosen start's line: its control points when it answers
-        let (refined, qps) = match &lap.solver.lap_time_refine {
-            Some(r) if r.chosen => (r.control_points.to_string(), qps + r.qp_count),
-            Some(r) => ("no (slower)".to_string(), qps + r.qp_count),
-            None => ("–".to_string(), qps),
+        // the chosen start's refinement: whether its line answers
+        let refined = match &lap.solver.lap_time_refine {
+            Some(r) if r.chosen => "yes",
+            Some(_) => "no (slower)",
+            None => "–",
         };
+        let points = lap.spline.control_points.len();
         println!(
-            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {chosen} | {refined} | {qps} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
+            "| {name} | {t_c:.3} | {t_l:.3} | {tum:.3} | {:.2}% | {:.2}% | {chosen} | {refined} | {points} | {qps} | {lap_ms:.0} | {curv_ms:.0} | {:.3} |",
             g_c * 100.0,
             g_t * 100.0,
             lap.max_track_limit_violation_m,

@@ -674,7 +674,7 @@ fn line_stage_side_by_side(
                     .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
             })
             .collect();
-        chosen_start(problem, first?, further, None, &budget)
+        chosen_start(problem, first?, further)
     })
 }
 
@@ -1143,7 +1143,7 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
         let mark = if t.chosen {
             " (answers)"
         } else {
-            " (the chosen start answers)"
+            " (the start's own line answers)"
         };
         let _ = writeln!(
             out,

@@ -355,7 +355,7 @@ impl LineStage {
         self.line.qp_ms = ms - self.line.fit_ms - self.stations.ms;
     }
 
-    /// Whether a refinement of the chosen lap-time start ran for this stage
+    /// Whether a refinement of this lap-time start (of the chosen one, after the choice) ran
     /// (`solver.lap_time_refine`, [`refine_problem`]), whichever line answers.
     pub fn refinement_ran(&self) -> bool {
         self.line.report.lap_time_refine.is_some()
@@ -498,7 +498,7 @@ pub fn line_stage_from(
             break;
         }
     }
-    chosen_start(problem, first, lines, deadline, budget)
+    chosen_start(problem, first, lines)
 }
 
 /// Whether the error `e` of a further start (after the first, the request's own:
@@ -514,41 +514,37 @@ pub fn start_left_out(e: &Error) -> bool {
 /// `further`, the outcomes of the further [`start_problems`]' [`start_line_stage`]s in their
 /// order (the list may end early at an error). The first error that is not
 /// [`start_left_out`] is the answer. With one start, `first` is the stage. With more, the
-/// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), its report
-/// listing every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the
-/// other starts' time too.
+/// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), a start's
+/// line being its refinement where that answered ([`start_line_stage`]), its report listing
+/// every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the other
+/// starts' time too.
 pub fn chosen_start(
     problem: &Problem,
     first: LineStage,
     further: Vec<Result<LineStage>>,
-    deadline: Option<Instant>,
-    budget: &Budget,
 ) -> Result<LineStage> {
-    let chosen = if further.is_empty() {
-        first
-    } else {
-        let mut stages = vec![first];
-        for line in further {
-            match line {
-                Ok(stage) => stages.push(stage),
-                Err(e) if start_left_out(&e) => {}
-                Err(e) => return Err(e),
-            }
+    if further.is_empty() {
+        return Ok(first);
+    }
+    let mut stages = vec![first];
+    for line in further {
+        match line {
+            Ok(stage) => stages.push(stage),
+            Err(e) if start_left_out(&e) => {}
+            Err(e) => return Err(e),
         }
-        // the job continued from curvature stages if every start did
-        let continued = stages.iter().all(|s| s.continued);
-        let mut starts: Vec<LapTimeStart> =
-            stages.iter().map(|s| start_summary(problem, s)).collect();
-        let all_ms: f64 = stages.iter().map(LineStage::job_ms).sum();
-        let chosen = fastest_within_limits(&starts);
-        starts[chosen].chosen = true;
-        let mut stage = stages.swap_remove(chosen);
-        stage.set_job_ms(all_ms);
-        stage.continued = continued;
-        stage.line.report.lap_time_starts = starts;
-        stage
-    };
-    refined(problem, chosen, deadline, budget)
+    }
+    // the job continued from curvature stages if every start did
+    let continued = stages.iter().all(|s| s.continued);
+    let mut starts: Vec<LapTimeStart> = stages.iter().map(|s| start_summary(problem, s)).collect();
+    let all_ms: f64 = stages.iter().map(LineStage::job_ms).sum();
+    let chosen = fastest_within_limits(&starts);
+    starts[chosen].chosen = true;
+    let mut stage = stages.swap_remove(chosen);
+    stage.set_job_ms(all_ms);
+    stage.continued = continued;
+    stage.line.report.lap_time_starts = starts;
+    Ok(stage)
 }
 
 /// What `solver.lap_time_starts` (or `lap_time_refine`) says of `stage`, a line of
@@ -572,20 +568,20 @@ fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
     }
 }
 
-/// The lap-time refinement of `problem` from `chosen`, the line of its chosen start: the
-/// same problem from that line with a knot at the middle of every span (the same curve,
+/// The lap-time refinement of `problem` from `start`, the line of that lap-time start
+/// ([`start_problems`]): the same problem from that line with a knot at the middle of every span (the same curve,
 /// [`Spline::with_halved_spans`]), run for `options.lap_time_refine_iterations` lap-time
 /// iterations and no curvature loop. None for the curvature objective, with 0 iterations,
 /// where the control points are fixed (a section, an initial spline), and where the finer
 /// spline would have fewer than [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control
 /// point.
-pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> {
+pub fn refine_problem(problem: &Problem, start: &LineStage) -> Option<Problem> {
     use crate::options::OptionsParams;
     if !refines(problem) {
         return None;
     }
     let p = problem.options.params();
-    let fine = chosen.line.spline.with_halved_spans();
+    let fine = start.line.spline.with_halved_spans();
     // the bound of `Problem::check` on stations per control point, which a problem with an
     // initial spline is not held to: with fewer the loop's line wiggles between its
     // stations (at four times the control points Austin's loop saw a lap of 108.6 s on its
@@ -612,7 +608,7 @@ pub fn refine_problem(problem: &Problem, chosen: &LineStage) -> Option<Problem> 
     })
 }
 
-/// Whether a lap-time job of `problem` may refine its chosen start's line
+/// Whether a lap-time start `problem` may refine its line
 /// ([`refine_problem`]): under the lap-time objective, with refinement iterations, and free
 /// control points.
 fn refines(problem: &Problem) -> bool {
@@ -629,52 +625,47 @@ fn lap_time_control_points_free(problem: &Problem) -> bool {
         && p.initial_spline.is_none()
 }
 
-/// `chosen` (the line of `problem`'s chosen start), or its refinement ([`refine_problem`])
-/// where that is faster within the limits ([`fastest_within_limits`]; the chosen start wins
-/// a tie), `solver.lap_time_refine` saying which. A refinement a check refuses (too few
+/// `start` (the line of the lap-time start `problem`), or its refinement
+/// ([`refine_problem`]) where that is faster within the limits ([`fastest_within_limits`];
+/// the start's own line wins a tie), `solver.lap_time_refine` saying which. Each start is
+/// refined, as each may reach another optimum at twice its control points, and so the
+/// refinements run side by side where the starts do. A refinement a check refuses (too few
 /// stations per control point on a small track, a budget) or at which no line fits is left
 /// out, as a further start is; any other error (the deadline) ends the job. The answer
-/// keeps the chosen start's reference line, its starts and its fit time; its loop time is
-/// both runs', and its report goes on from the chosen start's (`qp_count`, `iterations` and
-/// the histories both runs'; `lap_time_refine.qp_count` the refinement's own).
+/// keeps the start's reference line and its fit time; its loop time and QPs (`qp_count`,
+/// `qp_fallbacks`, `qp_solve_ms`) are both runs' whichever line answers, and a refined
+/// answer's report goes on from the start's (`iterations` and the histories both runs';
+/// `lap_time_refine.qp_count` the refinement's own).
 fn refined(
     problem: &Problem,
-    chosen: LineStage,
+    start: LineStage,
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    let Some(fine) = refine_problem(problem, &chosen) else {
-        return Ok(chosen);
+    let Some(fine) = refine_problem(problem, &start) else {
+        return Ok(start);
     };
     let mut fine_stage = match line_stage_of(&fine, None, true, deadline, budget) {
         Ok(stage) => stage,
-        Err(e) if start_left_out(&e) => return Ok(chosen),
+        Err(e) if start_left_out(&e) => return Ok(start),
         Err(e) => return Err(e),
     };
-    // the chosen start's summary, as the starts listed it (with one start, made here)
-    let listed = chosen.line.report.lap_time_starts.iter().find(|s| s.chosen);
     let mut summaries = [
-        listed.map_or_else(
-            || start_summary(problem, &chosen),
-            |s| LapTimeStart {
-                chosen: false,
-                ..s.clone()
-            },
-        ),
+        start_summary(problem, &start),
         start_summary(problem, &fine_stage),
     ];
     let wins = fastest_within_limits(&summaries) == 1;
     summaries[1].chosen = wins;
-    let all_ms = chosen.job_ms() + fine_stage.line.qp_ms + fine_stage.stations.ms;
+    let all_ms = start.job_ms() + fine_stage.line.qp_ms + fine_stage.stations.ms;
     let mut stage = if wins {
-        let c = chosen;
+        let c = start;
         let line = &mut fine_stage.line;
-        // the reference line, its stations and the fit are the chosen start's: the
-        // refinement's base was that start's line
+        // the reference line, its stations and the fit are the start's: the refinement's
+        // base was the start's line
         line.reference = c.line.reference;
         line.reference_arc = c.line.reference_arc;
         line.fit_ms = c.line.fit_ms;
-        // the report goes on from the chosen start's: its QPs and iterations, then the
+        // the report goes on from the start's: its QPs and iterations, then the
         // refinement's, and their histories after that start's (the refinement's first
         // entry, that start's line on the finer spline's cost stations, left out)
         let (r, from) = (&mut line.report, c.line.report);
@@ -690,13 +681,18 @@ fn refined(
             own.extend(after);
         }
         r.qp_solve_ms = [from.qp_solve_ms, std::mem::take(&mut r.qp_solve_ms)].concat();
-        r.lap_time_starts = from.lap_time_starts;
         fine_stage.stations.reference = c.stations.reference;
         fine_stage.stations.reference_length = c.stations.reference_length;
         fine_stage.continued = c.continued;
         fine_stage
     } else {
-        chosen
+        // the start's line answers; its QPs count the refinement's too, as its time does
+        let (mut c, fine) = (start, fine_stage.line.report);
+        let r = &mut c.line.report;
+        r.qp_count += fine.qp_count;
+        r.qp_fallbacks += fine.qp_fallbacks;
+        r.qp_solve_ms.extend(fine.qp_solve_ms);
+        c
     };
     stage.set_job_ms(all_ms);
     let [_, refine] = summaries;
@@ -771,15 +767,17 @@ pub fn lap_time_starts(problem: &Problem) -> Vec<Problem> {
 }
 
 /// The line of one start ([`start_problems`]): `problem`'s checks and loop, continued from
-/// `start`'s curvature end where it has one of the same shape, and its stations; under the
-/// curvature objective, the whole line stage.
+/// `start`'s curvature end where it has one of the same shape, and its stations, then its
+/// refinement ([`refine_problem`]), which answers where it is faster within the limits;
+/// under the curvature objective, the whole line stage.
 pub fn start_line_stage(
     problem: &Problem,
     start: Option<&LineStage>,
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    line_stage_of(problem, start, false, deadline, budget)
+    let line = line_stage_of(problem, start, false, deadline, budget)?;
+    refined(problem, line, deadline, budget)
 }
 
 /// [`start_line_stage`]; with `from_base`, under the lap-time objective, the lap-time loop
@@ -1476,15 +1474,15 @@ mod tests {
 
     /// Under `lap_time_starts = 3` the demo runs three starts at 1, 1.2 and 0.9 times the
     /// default control-point count; each listed start is, bit for bit, the one-start run at
-    /// its count (and the same station step), the answer is the chosen start's line, and the
-    /// chosen start is the fastest within the limits.
+    /// its count (and the same station step), its refinement included, the answer is the
+    /// chosen start's line, and the chosen start is the fastest within the limits.
     #[test]
     fn the_fastest_lap_time_start_answers_and_each_start_is_its_own_one_start_run() {
         let lap = demo(OptionsParams {
             objective: crate::options::Objective::LapTime,
             lap_time_starts: 3,
             lap_time_iterations: 8,
-            lap_time_refine_iterations: 0,
+            lap_time_refine_iterations: 4,
             ..Default::default()
         });
         let budget = Budget::default();
@@ -1493,19 +1491,19 @@ mod tests {
         let n0 = lap
             .options
             .control_point_count(lap.track.centre_length_m(), lap.track.length_scale());
-        let counts: Vec<usize> = starts.iter().map(|s| s.control_points).collect();
-        let expected: Vec<usize> = LAP_TIME_START_CONTROL_FACTORS[..3]
+        let counts: Vec<usize> = LAP_TIME_START_CONTROL_FACTORS[..3]
             .iter()
             .map(|f| (n0 as f64 * f).round() as usize)
             .collect();
-        assert_eq!(counts, expected);
-        for s in starts {
+        assert_eq!(starts.len(), counts.len());
+        let mut refined_wins = 0;
+        for (s, &count) in starts.iter().zip(&counts) {
             let one = demo(OptionsParams {
                 objective: crate::options::Objective::LapTime,
                 lap_time_starts: 1,
                 lap_time_iterations: 8,
-                lap_time_refine_iterations: 0,
-                control_points: Some(s.control_points),
+                lap_time_refine_iterations: 4,
+                control_points: Some(count),
                 step_m: Some(lap.step_m()),
                 ..Default::default()
             });
@@ -1514,6 +1512,15 @@ mod tests {
             let answer = speed_stage(&one, &alone, None).unwrap();
             assert_eq!(answer.metrics.lap_time_s, s.lap_time_s, "{s:?}");
             assert_eq!(alone.line.report.qp_count, s.qp_count);
+            // the start's line, its refinement where that answered
+            assert_eq!(alone.line.spline.ctrl.len(), s.control_points);
+            let refine = alone.line.report.lap_time_refine.as_ref().unwrap();
+            if refine.chosen {
+                refined_wins += 1;
+                assert_eq!(s.control_points, 2 * count);
+            } else {
+                assert_eq!(s.control_points, count);
+            }
             if s.chosen {
                 assert_eq!(alone.line.spline.ctrl, stage.line.spline.ctrl);
                 assert_eq!(
@@ -1534,17 +1541,18 @@ mod tests {
             starts[chosen[0]].lap_time_s < starts[0].lap_time_s,
             "{starts:?}"
         );
+        assert!(refined_wins > 0, "every start's refinement ran: {starts:?}");
     }
 
-    /// The refinement continues from the chosen start's line at twice its control points
-    /// (the same curve to begin with): on the demo it is faster within the limits, so it
-    /// answers, with the chosen start's starts and reference line; without refinement
-    /// iterations the chosen start answers, and no refinement is listed.
+    /// The refinement continues from the start's line at twice its control points (the same
+    /// curve to begin with): on the demo it is faster within the limits, so it answers, with
+    /// the start's reference line; without refinement iterations the start's line answers,
+    /// and no refinement is listed.
     #[test]
-    fn the_refinement_of_the_chosen_line_answers_when_faster_within_the_limits() {
+    fn the_refinement_of_a_starts_line_answers_when_faster_within_the_limits() {
         let params = |refine: usize| OptionsParams {
             objective: crate::options::Objective::LapTime,
-            lap_time_starts: 3,
+            lap_time_starts: 1,
             lap_time_iterations: 8,
             lap_time_refine_iterations: refine,
             ..Default::default()
@@ -1557,10 +1565,6 @@ mod tests {
         let refine = stage.line.report.lap_time_refine.clone().unwrap();
         assert_eq!(refine.control_points, 2 * unrefined.line.spline.ctrl.len());
         assert_eq!(stage.line.spline.ctrl.len(), refine.control_points);
-        assert_eq!(
-            stage.line.report.lap_time_starts,
-            unrefined.line.report.lap_time_starts
-        );
         let (before, after) = (
             speed_stage(&plain, &unrefined, None).unwrap(),
             speed_stage(&lap, &stage, None).unwrap(),
@@ -1570,7 +1574,7 @@ mod tests {
         assert!(after.metrics.lap_time_s < before.metrics.lap_time_s);
         assert!(after.max_track_limit_violation_m <= LIMIT_TOLERANCE_M);
         assert_eq!(after.reference, before.reference);
-        // its report goes on from the chosen start's, and its loop began where that start's
+        // its report goes on from the start's, and its loop began where that start's line
         // ended: its first accepted lap is no slower than that line's (a refinement from
         // the centre line or the curvature line would be seconds slower)
         let (h, before_h) = (
@@ -1578,8 +1582,8 @@ mod tests {
             &unrefined.line.report.lap_time_history_s,
         );
         assert_eq!(h[..before_h.len()], before_h[..]);
-        let (next, chosen_end) = (h[before_h.len()], before_h[before_h.len() - 1]);
-        assert!(next < chosen_end * (1.0 + 1e-4), "{next} {chosen_end}");
+        let (next, start_end) = (h[before_h.len()], before_h[before_h.len() - 1]);
+        assert!(next < start_end * (1.0 + 1e-4), "{next} {start_end}");
         assert_eq!(
             stage.line.report.qp_count,
             unrefined.line.report.qp_count + refine.qp_count

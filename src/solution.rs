@@ -231,32 +231,35 @@ pub struct SolverReport {
     #[serde(default)]
     pub reused: Vec<String>,
     /// With the lap-time objective and more than one start (`options.lap_time_starts`):
-    /// each start that ran, in start order; the one marked `chosen` answers, and the rest of
-    /// this report is its own, unless its refinement (`lap_time_refine`) answers instead.
-    /// Empty otherwise.
+    /// each start that ran, in start order, with its line (its refinement's where that
+    /// answered: `lap_time_refine`); the one marked `chosen` answers, and the rest of this
+    /// report is its own. Empty otherwise.
     #[serde(default)]
     pub lap_time_starts: Vec<LapTimeStart>,
     /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the
-    /// refinement, the lap-time iterations from the chosen start's line with twice its
-    /// control points. It is `chosen` when its line answers (faster within the limits), and
-    /// the rest of this report is then its own; otherwise the chosen start's line answers.
-    /// Absent when no refinement ran.
+    /// chosen start's refinement (every start is refined), the lap-time iterations from its
+    /// line with twice its control points. It is `chosen` when its line answers (faster
+    /// within the limits), and the rest of this report is then its own; otherwise the
+    /// start's own line answers. Absent when no refinement ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lap_time_refine: Option<LapTimeStart>,
 }
 
 /// One start of a lap-time optimization (`options.lap_time_starts`): the curvature line and
-/// the lap-time iterations at one control-point count.
+/// the lap-time iterations at one control-point count, then its refinement; or (as
+/// `lap_time_refine`) that refinement alone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LapTimeStart {
-    /// Spline control points of this start.
+    /// Spline control points of this start's line (twice the start's count when its
+    /// refinement answered).
     pub control_points: usize,
     /// Its line's lap time, evaluated as `metrics.lap_time_s` is, s.
     pub lap_time_s: f64,
     /// Its line's largest excursion beyond the clearance to an edge, m.
     pub max_track_limit_violation_m: f64,
-    /// QP solves of this start, its curvature loop's included.
+    /// QP solves of this start, its curvature loop's and its refinement's included (of the
+    /// refinement alone, as `lap_time_refine`).
     pub qp_count: usize,
     /// Whether this start's line is the answer: the fastest of those within 1 cm of the
     /// limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.

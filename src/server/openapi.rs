@@ -224,26 +224,26 @@ fn schemas() -> Value {
             "lap_time_history_s": numbers("With the lap_time objective: the QSS lap time on the cost stations of the minimum-curvature line, then after each accepted lap-time iteration, s (empty otherwise)."),
             "lap_time_starts": {
                 "type": "array",
-                "description": "With the lap_time objective and more than one start (options.lap_time_starts): each start that ran, in start order; the one marked chosen answers, and the rest of this report is its own, unless its refinement (lap_time_refine) answers instead (empty otherwise).",
+                "description": "With the lap_time objective and more than one start (options.lap_time_starts): each start that ran, in start order, with its line (its refinement's where that answered); the one marked chosen answers, and the rest of this report is its own (empty otherwise).",
                 "items": object(
-                    "One start: the curvature line and the lap-time iterations at one control-point count.",
+                    "One start: the curvature line and the lap-time iterations at one control-point count, then its refinement at twice the count where that is faster.",
                     json!({
-                        "control_points": count("Spline control points of this start."),
+                        "control_points": count("Spline control points of this start's line (twice the start's count when its refinement answered)."),
                         "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
                         "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
-                        "qp_count": count("QP solves of this start, its curvature loop's included."),
+                        "qp_count": count("QP solves of this start, its curvature loop's and its refinement's included."),
                         "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest of those within 1 cm of the limits (of all, when none is)." },
                     }),
                 ),
             },
             "lap_time_refine": object(
-                "With the lap_time objective and options.lap_time_refine_iterations above 0: the refinement, the lap-time iterations from the chosen start's line with twice its control points (absent when none ran).",
+                "With the lap_time objective and options.lap_time_refine_iterations above 0: the chosen start's refinement (every start is refined), the lap-time iterations from its line with twice its control points (absent when none ran).",
                 json!({
                     "control_points": count("Spline control points of the refinement."),
                     "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
                     "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
                     "qp_count": count("QP solves of the refinement."),
-                    "chosen": { "type": "boolean", "description": "Whether the refined line is the answer (faster within 1 cm of the limits than the chosen start's); the rest of this report is then its own." },
+                    "chosen": { "type": "boolean", "description": "Whether the refined line is the answer (faster within 1 cm of the limits than the start's own); the rest of this report is then its own." },
                 }),
             ),
         }),

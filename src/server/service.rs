@@ -692,17 +692,10 @@ impl AppState {
                 hit.store(first.1, Ordering::SeqCst);
                 let first = first.0.map_err(ServiceError::Core)?;
                 let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
-                // the choice, and the refinement of the chosen start's line, a job of its own
-                let runs = self.clone();
-                self.run_job(move |deadline| {
-                    let stage = chosen_start(&problem, first, further, Some(deadline), &budget);
-                    if stage.as_ref().is_ok_and(LineStage::refinement_ran) {
-                        runs.count_line_run();
-                    }
-                    stage
-                })
-                .await?
-                .map_err(ServiceError::Core)
+                // the choice (a speed stage of each start's line), a job of its own
+                self.run_job(move |_| chosen_start(&problem, first, further))
+                    .await?
+                    .map_err(ServiceError::Core)
             })
             .await;
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
@@ -712,7 +705,8 @@ impl AppState {
     }
 
     /// One lap-time start's line ([`start_line_stage`] of `start`, one of
-    /// [`start_problems`]) as a job of its own, counted as a line run, continued from the
+    /// [`start_problems`]) as a job of its own, counted as a line run (two when the start's
+    /// refinement ran, in the same job), continued from the
     /// start's curvature line, which comes from the stage cache or is computed (and cached)
     /// first; with whether that curvature line was reused. The job's own outcome is inside
     /// (a further start may be left out: [`start_left_out`]); the pool's refusals outside.
@@ -731,7 +725,12 @@ impl AppState {
             .run_job(move |deadline| {
                 runs.count_line_run();
                 let curvature = curvature.as_ref().map(|(c, _)| c.as_ref());
-                start_line_stage(&start, curvature, Some(deadline), &budget)
+                let line = start_line_stage(&start, curvature, Some(deadline), &budget);
+                // the start's refinement ran in this job too: a second line run
+                if line.as_ref().is_ok_and(LineStage::refinement_ran) {
+                    runs.count_line_run();
+                }
+                line
             })
             .await?;
         Ok((line, reused))

@@ -749,19 +749,21 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         .filter(|s| s["chosen"] == json!(true))
         .collect();
     assert_eq!(chosen.len(), 1);
-    // the refinement of the chosen start's line, the same on both wires; the answer is its
-    // line when it is chosen, else the chosen start's
+    // the chosen start's refinement, the same on both wires; the chosen start's line (the
+    // answer) is the refinement's when that is chosen
     let refine = &rest["solver"]["lap_time_refine"];
     let g = solver.lap_time_refine.unwrap();
     assert_eq!(refine["lap_time_s"].as_f64().unwrap(), g.lap_time_s);
     assert_eq!(refine["qp_count"].as_u64().unwrap(), u64::from(g.qp_count));
     assert_eq!(refine["chosen"].as_bool().unwrap(), g.chosen);
-    assert_eq!(
-        refine["control_points"].as_u64().unwrap(),
-        2 * chosen[0]["control_points"].as_u64().unwrap()
-    );
-    let answer = if g.chosen { refine } else { chosen[0] };
-    assert_eq!(answer["lap_time_s"], rest["metrics"]["lap_time_s"]);
+    assert_eq!(chosen[0]["lap_time_s"], rest["metrics"]["lap_time_s"]);
+    let points = chosen[0]["control_points"].as_u64().unwrap();
+    if g.chosen {
+        assert_eq!(refine["control_points"].as_u64().unwrap(), points);
+        assert_eq!(refine["lap_time_s"], chosen[0]["lap_time_s"]);
+    } else {
+        assert_eq!(refine["control_points"].as_u64().unwrap(), 2 * points);
+    }
     // OBJECTIVE_UNSPECIFIED is the default: the curvature problem (a hit on the first entry)
     let response = client
         .optimize(with_objective(proto::Objective::Unspecified))
@@ -769,8 +771,8 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
         .unwrap();
     assert_eq!(response.metadata().get("x-raceline-cache").unwrap(), "hit");
     // the curvature line, then the two further starts' curvature lines, the three starts'
-    // lap-time lines and the refinement
-    assert_eq!(s.state.pipeline_runs(), 7);
+    // lap-time lines and their refinements
+    assert_eq!(s.state.pipeline_runs(), 9);
     s.stop().await;
 }
 
@@ -1247,9 +1249,9 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     post_json(s.http, "/v1/optimize", &lap(8.0)).await;
     let runs = s.state.line_runs();
     let other = post_json(s.http, "/v1/optimize", &lap(6.0)).await.json();
-    // its own line (a job per start and the refinement), continued from the curvature lines
-    // the first one cached
-    assert_eq!(s.state.line_runs(), runs + 4);
+    // its own line (a job per start, each with its refinement), continued from the
+    // curvature lines the first one cached
+    assert_eq!(s.state.line_runs(), runs + 6);
     assert_eq!(other["solver"]["reused"], json!(["curvature_line"]));
     fresh_server.stop().await;
     s.stop().await;
@@ -1312,7 +1314,7 @@ async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() 
         "{} jobs at most",
         idle.state.pool().most_admitted()
     );
-    assert_eq!(idle.state.line_runs(), 7);
+    assert_eq!(idle.state.line_runs(), 9);
     assert_eq!(serial, beside);
     assert_eq!(serial, parallel);
     for s in [one, busy, idle] {
@@ -1341,11 +1343,11 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     assert_eq!(warm["solver"]["reused"], json!(["curvature_line"]));
     assert_eq!(
         s.state.line_runs(),
-        7,
-        "the request's own curvature line not again: the two further starts', the three starts' lap-time lines and the refinement"
+        9,
+        "the request's own curvature line not again: the two further starts', the three starts' lap-time lines and their refinements"
     );
     // another vehicle: every start's curvature line is cached, only its starts' lap-time lines
-    // and the refinement run
+    // and their refinements run
     let mut other = lap();
     other["vehicle"]["accel_mps2"] = json!(6.0);
     let other = post_json(s.http, "/v1/optimize", &other).await.json();
@@ -1354,12 +1356,13 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         other["solver"]["lap_time_starts"].as_array().unwrap().len(),
         3
     );
-    assert_eq!(s.state.line_runs(), 11);
-    // from nothing: each start's curvature line and then its lap-time line, the same answer
+    assert_eq!(s.state.line_runs(), 15);
+    // from nothing: each start's curvature line and then its lap-time line and its
+    // refinement, the same answer
     let fresh = start(config(1, 4)).await;
     let cold = post_json(fresh.http, "/v1/optimize", &lap()).await.json();
     assert_eq!(cold["solver"]["reused"], json!([]));
-    assert_eq!(fresh.state.line_runs(), 7);
+    assert_eq!(fresh.state.line_runs(), 9);
     assert!(
         cold["solver"]["lap_time_history_s"]
             .as_array()
@@ -1373,7 +1376,7 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
         .await
         .json();
     assert_eq!(curvature["solver"]["reused"], json!(["line"]));
-    assert_eq!(fresh.state.line_runs(), 7);
+    assert_eq!(fresh.state.line_runs(), 9);
     fresh.stop().await;
     s.stop().await;
 }

@@ -376,8 +376,8 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     assert_eq!(got.len(), 3);
     assert_eq!(
         s.state.line_runs(),
-        15,
-        "a lap-time line per variant and start and a refinement per variant, and the curvature lines (one per start) all three start from"
+        21,
+        "a lap-time line and its refinement per variant and start, and the curvature lines (one per start) all three start from"
     );
     for line in &got {
         let single = post_json(
@@ -390,7 +390,7 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
         assert_eq!(line["result"], single, "variant {}", line["index"]);
     }
     // the singles found the sweep's lines in the stage cache
-    assert_eq!(s.state.line_runs(), 15);
+    assert_eq!(s.state.line_runs(), 21);
     s.stop().await;
 }
 
