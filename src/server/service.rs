@@ -604,7 +604,9 @@ impl AppState {
         self.compute_with(key, || async move {
             // the line stage from its cache (single flight), each stage a job of its own; an
             // optimization counts as a run once its first job starts
-            let (line, reused) = self.line(line_key, Arc::clone(&problem), true).await?;
+            let (line, reused) = self
+                .line(line_key, digest, Arc::clone(&problem), true)
+                .await?;
             let runs = self.clone();
             let line_reused = reused.iter().any(|r| r == REUSED_LINE);
             self.run_job(move |deadline| {
@@ -629,18 +631,20 @@ impl AppState {
         .await
     }
 
-    /// The line stage of `problem` (whose [`cache::line_key`] is `key`) from its cache
+    /// The line stage of `problem` (whose [`cache::line_key`] is `key`, and whose track's
+    /// [`cache::track_hash`] is `track`: the starts' curvature keys read it) from its cache
     /// (single flight), else computed, and what `solver.reused` lists for it
     /// ([`LineStage::reused`]). Under the curvature objective the stage is one job. Under the
     /// lap-time objective each start ([`start_problems`]) is a job of its own
     /// ([`AppState::start_line`]), continued from its curvature line, and a last job chooses
     /// ([`chosen_start`]): the same line as [`crate::pipeline::line_stage_from`] gives. With
-    /// `side_by_side` (a single request), and two workers or more idle when the stage starts,
-    /// the starts run at once; otherwise (a sweep's chunk, which holds one slot of the
-    /// pool, or a busy pool) one after another.
+    /// `side_by_side` (a single request), and two workers or more idle when the stage
+    /// starts, the starts run at once; otherwise (a sweep's chunk, which
+    /// holds one slot of the pool, or a busy pool) one after another.
     async fn line(
         &self,
         key: Digest,
+        track: Digest,
         problem: Arc<Problem>,
         side_by_side: bool,
     ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
@@ -667,18 +671,18 @@ impl AppState {
                 // on a busy pool more jobs at once would only queue (and be refused sooner)
                 let (first, further) = if side_by_side && self.inner.pool.idle() >= 2 {
                     let further =
-                        futures_util::future::join_all(starts.map(|s| self.start_line(s)));
-                    let (first, further) = tokio::join!(self.start_line(own), further);
+                        futures_util::future::join_all(starts.map(|s| self.start_line(track, s)));
+                    let (first, further) = tokio::join!(self.start_line(track, own), further);
                     let further = further.into_iter().collect::<Result<Vec<_>, _>>()?;
                     (first?, further)
                 } else {
                     // the first start's error ends the line before the others run, as does a
                     // further start's that is not one to leave out
-                    let first = self.start_line(own).await?;
+                    let first = self.start_line(track, own).await?;
                     let mut further = Vec::new();
                     if first.0.is_ok() {
                         for start in starts {
-                            let line = self.start_line(start).await?;
+                            let line = self.start_line(track, start).await?;
                             let ends = matches!(&line.0, Err(e) if !start_left_out(e));
                             further.push(line);
                             if ends {
@@ -710,11 +714,17 @@ impl AppState {
     /// start's curvature line, which comes from the stage cache or is computed (and cached)
     /// first; with whether that curvature line was reused. The job's own outcome is inside
     /// (a further start may be left out: [`start_left_out`]); the pool's refusals outside.
-    async fn start_line(&self, start: Problem) -> Result<(Result<LineStage>, bool), ServiceError> {
+    async fn start_line(
+        &self,
+        track: Digest,
+        start: Problem,
+    ) -> Result<(Result<LineStage>, bool), ServiceError> {
         let curvature = match curvature_problem(&start) {
             Some(c) => {
-                let key = cache::line_key(&HashedTrack::new(&c.track), &c.vehicle, &c.options);
-                Some(Box::pin(self.line(key, Arc::new(c), false)).await?)
+                // the start's track is the request's: its hash is known
+                let hashed = HashedTrack::known(&c.track, Some(track));
+                let key = cache::line_key(&hashed, &c.vehicle, &c.options);
+                Some(Box::pin(self.line(key, track, Arc::new(c), false)).await?)
             }
             None => None,
         };
@@ -799,7 +809,8 @@ impl AppState {
         // with their first lines (the semaphore is never closed)
         let first_line = {
             let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
-            self.line(first_key, Arc::clone(&base), false).await?
+            self.line(first_key, digest, Arc::clone(&base), false)
+                .await?
         };
         // one chunk waits in the channel while the connection takes the one before
         let (tx, rx) = tokio::sync::mpsc::channel(1);
@@ -817,7 +828,7 @@ impl AppState {
                     vehicles,
                     first,
                     detail,
-                    (encode, line_hash),
+                    (encode, line_hash, digest),
                     (tx, deadline),
                 )
                 .await;
@@ -838,7 +849,8 @@ impl AppState {
         vehicles: Vec<Vehicle>,
         first: (Digest, (Arc<LineStage>, Vec<String>)),
         detail: Detail,
-        (encode, hash): (Arc<E>, Arc<str>),
+        // how an answer is encoded, and the track's hash (as text, and as the digest)
+        (encode, hash, digest): (Arc<E>, Arc<str>, Digest),
         // where the answers go, and until when
         (tx, deadline): (tokio::sync::mpsc::Sender<SweepChunk<T>>, Instant),
     ) where
@@ -866,8 +878,8 @@ impl AppState {
             line: Arc::new(tokio::sync::OnceCell::new_with(Some(Ok(first.1)))),
             used: false,
         }];
-        // the track's hash for the keys of new groups, made when the first one appears
-        let mut hashed: Option<HashedTrack<'_>> = None;
+        // the track and its hash, for the keys of new groups
+        let hashed = HashedTrack::known(&base.track, Some(digest));
         let mut in_flight = std::collections::VecDeque::new();
         // one chunk per worker and one waiting, so a worker that finishes a chunk finds the
         // next in the queue while this task forwards the answers
@@ -915,11 +927,7 @@ impl AppState {
                                     vehicle: v.clone(),
                                     options: base.options.clone(),
                                 }),
-                                key: cache::line_key(
-                                    hashed.get_or_insert_with(|| HashedTrack::new(&base.track)),
-                                    v,
-                                    &base.options,
-                                ),
+                                key: cache::line_key(&hashed, v, &base.options),
                                 line: Arc::new(tokio::sync::OnceCell::new()),
                                 used: false,
                             });
@@ -990,7 +998,7 @@ impl AppState {
                             break;
                         }
                         let line = cell
-                            .get_or_init(|| state.line(key, Arc::clone(&problem), false))
+                            .get_or_init(|| state.line(key, digest, Arc::clone(&problem), false))
                             .await
                             .clone()
                             // a later variant of the group reuses the stage the first made
