@@ -638,8 +638,8 @@ impl AppState {
     /// lap-time objective each start ([`start_problems`]) is a job of its own
     /// ([`AppState::start_line`]), continued from its curvature line, and a last job chooses
     /// ([`chosen_start`]): the same line as [`crate::pipeline::line_stage_from`] gives. With
-    /// `side_by_side` (a single request), and two workers or more idle when the stage
-    /// starts, the starts run at once; otherwise (a sweep's chunk, which
+    /// `side_by_side` (a single request, or a sweep's first line), and two workers or more
+    /// idle when the stage starts, the starts run at once; otherwise (a sweep's chunk, which
     /// holds one slot of the pool, or a busy pool) one after another.
     async fn line(
         &self,
@@ -806,10 +806,12 @@ impl AppState {
         let base = Arc::new(base);
         // the first variant's line: its errors are the whole sweep's. It holds a sweep slot
         // like the chunks do, so sweeps that start together do not fill the pool's queue
-        // with their first lines (the semaphore is never closed)
+        // with their first lines (the semaphore is never closed). Nothing else of the sweep
+        // runs meanwhile, so its lap-time starts run side by side as a single request's do
+        // (while two workers or more are idle)
         let first_line = {
             let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
-            self.line(first_key, digest, Arc::clone(&base), false)
+            self.line(first_key, digest, Arc::clone(&base), true)
                 .await?
         };
         // one chunk waits in the channel while the connection takes the one before

@@ -394,6 +394,34 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     s.stop().await;
 }
 
+/// A lap-time sweep's first line runs its starts side by side on an idle pool, as a single
+/// request does: with one variant (its first line, then its speed stage) the three starts'
+/// curvature jobs are admitted at once on two idle workers, and on one worker one job at a
+/// time; the answer is the same.
+#[tokio::test]
+async fn a_lap_time_sweeps_first_line_runs_its_starts_side_by_side_on_an_idle_pool() {
+    let body = json!({
+        "track": track_json(&track_points()),
+        "options": { "step_m": 5.0, "control_points": 20, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 },
+        "vary": { "accel_mps2": [8.0] },
+    });
+    let one = start(config(1, 8)).await;
+    let serial = lines(&post_json(one.http, "/v1/sweep", &body).await.body);
+    assert_eq!(one.state.pool().most_admitted(), 1, "one job at a time");
+    let idle = start(config(2, 8)).await;
+    let parallel = lines(&post_json(idle.http, "/v1/sweep", &body).await.body);
+    assert!(
+        idle.state.pool().most_admitted() >= 3,
+        "{} jobs at most",
+        idle.state.pool().most_admitted()
+    );
+    assert_eq!(serial.len(), 1);
+    assert_eq!(serial[0]["result"], parallel[0]["result"]);
+    for s in [one, idle] {
+        s.stop().await;
+    }
+}
+
 /// A sweep ends at `--sweep-timeout-s`: its last line is a `deadline_exceeded` error for the
 /// first variant it left out, after the lines of every variant before it in order. Without
 /// the deadline these 100 000 lap-time lines (one line stage each) would hold both workers
