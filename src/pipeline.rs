@@ -569,9 +569,9 @@ fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
 }
 
 /// The lap-time refinement of `problem` from `start`, the line of that lap-time start
-/// ([`start_problems`]): the same problem from that line with a knot at the middle of every span (the same curve,
-/// [`Spline::with_halved_spans`]), run for `options.lap_time_refine_iterations` lap-time
-/// iterations and no curvature loop. None for the curvature objective, with 0 iterations,
+/// ([`start_problems`]): the same problem from that line with a knot at the middle of every
+/// span (the same curve, [`Spline::with_halved_spans`]), run for
+/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop. None for the curvature objective, with 0 iterations,
 /// where the control points are fixed (a section, an initial spline), and where the finer
 /// spline would have fewer than [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control
 /// point.
@@ -687,11 +687,11 @@ fn refined(
         fine_stage
     } else {
         // the start's line answers; its QPs count the refinement's too, as its time does
-        let (mut c, fine) = (start, fine_stage.line.report);
+        let (mut c, refinement) = (start, fine_stage.line.report);
         let r = &mut c.line.report;
-        r.qp_count += fine.qp_count;
-        r.qp_fallbacks += fine.qp_fallbacks;
-        r.qp_solve_ms.extend(fine.qp_solve_ms);
+        r.qp_count += refinement.qp_count;
+        r.qp_fallbacks += refinement.qp_fallbacks;
+        r.qp_solve_ms.extend(refinement.qp_solve_ms);
         c
     };
     stage.set_job_ms(all_ms);
