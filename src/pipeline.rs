@@ -1512,8 +1512,11 @@ mod tests {
             let answer = speed_stage(&one, &alone, None).unwrap();
             assert_eq!(answer.metrics.lap_time_s, s.lap_time_s, "{s:?}");
             assert_eq!(alone.line.report.qp_count, s.qp_count);
-            // the start's line, its refinement where that answered
+            // the start's line, its refinement where that answered; its QPs count the
+            // refinement's either way, each with its time
             assert_eq!(alone.line.spline.ctrl.len(), s.control_points);
+            let r = &alone.line.report;
+            assert_eq!(r.qp_solve_ms.len(), r.qp_count);
             let refine = alone.line.report.lap_time_refine.as_ref().unwrap();
             if refine.chosen {
                 refined_wins += 1;
