@@ -571,10 +571,10 @@ fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
 /// The lap-time refinement of `problem` from `start`, the line of that lap-time start
 /// ([`start_problems`]): the same problem from that line with a knot at the middle of every
 /// span (the same curve, [`Spline::with_halved_spans`]), run for
-/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop. None for the curvature objective, with 0 iterations,
-/// where the control points are fixed (a section, an initial spline), and where the finer
-/// spline would have fewer than [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control
-/// point.
+/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop. None for
+/// the curvature objective, with 0 iterations, where the control points are fixed (a
+/// section, an initial spline), and where the finer spline would have fewer than
+/// [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control point.
 pub fn refine_problem(problem: &Problem, start: &LineStage) -> Option<Problem> {
     use crate::options::OptionsParams;
     if !refines(problem) {
