@@ -338,6 +338,29 @@ pub enum Output {
     Evaluate(Box<Evaluation>),
 }
 
+/// What a line run computed: the `kind` label of `raceline_line_runs_total`, so that a
+/// dashboard shows where the line work goes (a cold lap-time request is three of each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LineRun {
+    /// A minimum-curvature line: a curvature request's, or a lap-time start's first stage.
+    Curvature,
+    /// A lap-time start's loop ([`start_line_stage`]), from its curvature line.
+    LapTimeStart,
+    /// A lap-time start's refinement at twice its control points, in the start's job.
+    Refinement,
+}
+
+impl LineRun {
+    /// The label value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LineRun::Curvature => "curvature",
+            LineRun::LapTimeStart => "lap_time_start",
+            LineRun::Refinement => "refinement",
+        }
+    }
+}
+
 /// The state shared by both servers: pool, cache, limits and counters. Cheap to clone.
 #[derive(Debug, Clone)]
 pub struct AppState {
@@ -661,7 +684,7 @@ impl AppState {
                     let runs = self.clone();
                     return self
                         .run_job(move |deadline| {
-                            runs.count_line_run();
+                            runs.count_line_run(LineRun::Curvature);
                             line_stage(&problem, Some(deadline), &budget)
                         })
                         .await?
@@ -733,12 +756,12 @@ impl AppState {
         let runs = self.clone();
         let line = self
             .run_job(move |deadline| {
-                runs.count_line_run();
+                runs.count_line_run(LineRun::LapTimeStart);
                 let curvature = curvature.as_ref().map(|(c, _)| c.as_ref());
                 let line = start_line_stage(&start, curvature, Some(deadline), &budget);
                 // the start's refinement ran in this job too: a second line run
                 if line.as_ref().is_ok_and(LineStage::refinement_ran) {
-                    runs.count_line_run();
+                    runs.count_line_run(LineRun::Refinement);
                 }
                 line
             })
@@ -746,12 +769,13 @@ impl AppState {
         Ok((line, reused))
     }
 
-    /// A job that computes a line (a curvature stage, or one lap-time start's line) has
-    /// started: a core computation ([`AppState::pipeline_runs`]) and a line run
-    /// ([`AppState::line_runs`]).
-    fn count_line_run(&self) {
+    /// A job that computes a line (a curvature stage, one lap-time start's line, or its
+    /// refinement) has started: a core computation ([`AppState::pipeline_runs`]), a line run
+    /// ([`AppState::line_runs`]), and one of `raceline_line_runs_total` of its `kind`.
+    fn count_line_run(&self, kind: LineRun) {
         self.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
         self.inner.line_runs.fetch_add(1, Ordering::SeqCst);
+        metrics::counter!("raceline_line_runs_total", "kind" => kind.as_str()).increment(1);
     }
 
     /// Sweep `vehicles` on `track` under `options`: every variant's speed stage (filling what

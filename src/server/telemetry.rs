@@ -8,6 +8,7 @@
 //! | `raceline_request_duration_seconds` | histogram | `api`, `route` |
 //! | `raceline_cache_lookups_total` | counter | `result` (hit/miss/joined) |
 //! | `raceline_stage_lookups_total` | counter | `stage` (line), `result` (hit/miss/joined) |
+//! | `raceline_line_runs_total` | counter | `kind` (`curvature`, `lap_time_start`, `refinement`) |
 //! | `raceline_sweep_variants_total` | counter | |
 //! | `raceline_cache_entries`, `raceline_cache_bytes` | gauge | |
 //! | `raceline_queue_depth`, `raceline_jobs_running` | gauge | |

@@ -1358,11 +1358,21 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     );
     assert_eq!(s.state.line_runs(), 15);
     // from nothing: each start's curvature line and then its lap-time line and its
-    // refinement, the same answer
+    // refinement, the same answer, and `raceline_line_runs_total` says which was which (the
+    // recorder is the process's, so other tests may add to it meanwhile)
     let fresh = start(config(1, 4)).await;
+    let kinds = ["curvature", "lap_time_start", "refinement"];
+    let mut before = Vec::new();
+    for kind in kinds {
+        before.push(line_runs_metric(fresh.http, kind).await);
+    }
     let cold = post_json(fresh.http, "/v1/optimize", &lap()).await.json();
     assert_eq!(cold["solver"]["reused"], json!([]));
     assert_eq!(fresh.state.line_runs(), 9);
+    for (kind, before) in kinds.into_iter().zip(before) {
+        let after = line_runs_metric(fresh.http, kind).await;
+        assert!(after >= before + 3.0, "{kind}: {before} -> {after}");
+    }
     assert!(
         cold["solver"]["lap_time_history_s"]
             .as_array()
@@ -1379,4 +1389,15 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     assert_eq!(fresh.state.line_runs(), 9);
     fresh.stop().await;
     s.stop().await;
+}
+
+/// `raceline_line_runs_total{kind="<kind>"}` on the server at `http`'s `/metrics` (0 before
+/// the first such run).
+async fn line_runs_metric(http: std::net::SocketAddr, kind: &str) -> f64 {
+    let metrics = get(http, "/metrics").await;
+    let prefix = format!("raceline_line_runs_total{{kind=\"{kind}\"}} ");
+    String::from_utf8_lossy(&metrics.body)
+        .lines()
+        .find_map(|l| l.strip_prefix(&prefix).map(|v| v.trim().parse().unwrap()))
+        .unwrap_or(0.0)
 }
