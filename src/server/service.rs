@@ -732,10 +732,10 @@ impl AppState {
     }
 
     /// One lap-time start's line ([`start_line_stage`] of `start`, one of
-    /// [`start_problems`]) as a job of its own, counted as a line run (two when the start's
-    /// refinement ran, in the same job), continued from the
-    /// start's curvature line, which comes from the stage cache or is computed (and cached)
-    /// first; with whether that curvature line was reused. The job's own outcome is inside
+    /// [`start_problems`]) as a job of its own, counted as a line run (and a second once the
+    /// start's refinement ran, in the same job), continued from the start's curvature line,
+    /// which comes from the stage cache or is computed (and cached) first; with whether that
+    /// curvature line was reused. The job's own outcome is inside
     /// (a further start may be left out: [`start_left_out`]); the pool's refusals outside.
     async fn start_line(
         &self,
@@ -769,9 +769,10 @@ impl AppState {
         Ok((line, reused))
     }
 
-    /// A job that computes a line (a curvature stage, one lap-time start's line, or its
-    /// refinement) has started: a core computation ([`AppState::pipeline_runs`]), a line run
-    /// ([`AppState::line_runs`]), and one of `raceline_line_runs_total` of its `kind`.
+    /// A job that computes a line (a curvature stage, or one lap-time start's line) has
+    /// started, or a start's refinement has run: a core computation
+    /// ([`AppState::pipeline_runs`]), a line run ([`AppState::line_runs`]), and one of
+    /// `raceline_line_runs_total` of its `kind`.
     fn count_line_run(&self, kind: LineRun) {
         self.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
         self.inner.line_runs.fetch_add(1, Ordering::SeqCst);
