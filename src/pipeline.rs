@@ -107,6 +107,14 @@ impl Problem {
         Ok(problem)
     }
 
+    /// Whether the centre line at the station step has [`MIN_STATIONS_PER_CONTROL_POINT`]
+    /// stations for each of `count` control points: the bound of [`Problem::check`], and of
+    /// the refinement's finer spline ([`refine_problem`]).
+    fn has_stations_for(&self, count: usize) -> bool {
+        self.track.centre_length_m() / self.step_m()
+            >= MIN_STATIONS_PER_CONTROL_POINT * count as f64
+    }
+
     /// The cross-field checks that need no fit, made before a job is queued: the stations
     /// within `budget`, an initial spline that is periodic exactly when the track is closed
     /// and no longer than the budget allows, enough stations per control point, and a
@@ -133,7 +141,7 @@ impl Problem {
             let scale = self.track.length_scale();
             let count = self.options.control_point_count(length, scale);
             let stations = length / step;
-            if stations < MIN_STATIONS_PER_CONTROL_POINT * count as f64 {
+            if !self.has_stations_for(count) {
                 return Err(Error::invalid(
                     "options.step_m",
                     format!(
@@ -586,8 +594,7 @@ pub fn refine_problem(problem: &Problem, start: &LineStage) -> Option<Problem> {
     // initial spline is not held to: with fewer the loop's line wiggles between its
     // stations (at four times the control points Austin's loop saw a lap of 108.6 s on its
     // own stations for a line the speed stage gave 152.5 s)
-    let stations = problem.track.centre_length_m() / problem.step_m();
-    if fine.ctrl.len() as f64 * MIN_STATIONS_PER_CONTROL_POINT > stations {
+    if !problem.has_stations_for(fine.ctrl.len()) {
         return None;
     }
     let options = Options::new(OptionsParams {
@@ -669,8 +676,7 @@ fn refined(
         // refinement's, and their histories after that start's (the refinement's first
         // entry, that start's line on the finer spline's cost stations, left out)
         let (r, from) = (&mut line.report, c.line.report);
-        r.qp_count += from.qp_count;
-        r.qp_fallbacks += from.qp_fallbacks;
+        (r.qp_count, r.qp_fallbacks, r.qp_solve_ms) = joined_qps(&from, r);
         r.iterations += from.iterations;
         for (own, before) in [
             (&mut r.objective_history, from.objective_history),
@@ -680,24 +686,34 @@ fn refined(
             *own = before;
             own.extend(after);
         }
-        r.qp_solve_ms = [from.qp_solve_ms, std::mem::take(&mut r.qp_solve_ms)].concat();
         fine_stage.stations.reference = c.stations.reference;
         fine_stage.stations.reference_length = c.stations.reference_length;
         fine_stage.continued = c.continued;
         fine_stage
     } else {
         // the start's line answers; its QPs count the refinement's too, as its time does
-        let (mut c, refinement) = (start, fine_stage.line.report);
+        let mut c = start;
         let r = &mut c.line.report;
-        r.qp_count += refinement.qp_count;
-        r.qp_fallbacks += refinement.qp_fallbacks;
-        r.qp_solve_ms.extend(refinement.qp_solve_ms);
+        (r.qp_count, r.qp_fallbacks, r.qp_solve_ms) = joined_qps(r, &fine_stage.line.report);
         c
     };
     stage.set_job_ms(all_ms);
     let [_, refine] = summaries;
     stage.line.report.lap_time_refine = Some(refine);
     Ok(stage)
+}
+
+/// The QP work of two runs of one job, `earlier` then `later`: their QPs, their fallbacks
+/// and each QP's time in order (`qp_count`, `qp_fallbacks`, `qp_solve_ms`).
+fn joined_qps(
+    earlier: &crate::solution::SolverReport,
+    later: &crate::solution::SolverReport,
+) -> (usize, usize, Vec<f64>) {
+    (
+        earlier.qp_count + later.qp_count,
+        earlier.qp_fallbacks + later.qp_fallbacks,
+        [earlier.qp_solve_ms.as_slice(), &later.qp_solve_ms].concat(),
+    )
 }
 
 /// Which of `starts` (not empty) answers: the fastest line within [`LIMIT_TOLERANCE_M`] of
