@@ -77,6 +77,20 @@ pub fn track_json(points: &[[f64; 4]]) -> Value {
 pub fn quick_options() -> Value {
     json!({ "step_m": 5.0, "control_points": 24, "iterations": 3 })
 }
+/// [`quick_options`] on 20 control points, so that a lap-time start's refinement (at twice
+/// the points) keeps three stations per control point on the 5 m step.
+pub fn refinable_options() -> Value {
+    let mut options = quick_options();
+    options["control_points"] = json!(20);
+    options
+}
+/// [`refinable_options`] under the lap-time objective, with 3 lap-time iterations.
+pub fn lap_time_options() -> Value {
+    let mut options = refinable_options();
+    options["objective"] = json!("lap_time");
+    options["lap_time_iterations"] = json!(3);
+    options
+}
 pub fn optimize_body() -> Value {
     json!({ "track": track_json(&track_points()), "options": quick_options() })
 }

@@ -1257,22 +1257,18 @@ async fn a_variant_in_what_the_line_does_not_depend_on_reruns_only_the_speed_sta
     s.stop().await;
 }
 
-/// The quick optimize body on 20 control points (so that each start's refinement, at twice
-/// its points, keeps three stations per control point on the fixture's 5 m step).
+/// The quick optimize body on [`super::harness::refinable_options`].
 fn body_for_refinement() -> Value {
-    let mut body = optimize_body();
-    body["options"]["control_points"] = json!(20);
-    body
+    json!({ "track": track_json(&track_points()), "options": super::harness::refinable_options() })
 }
 
-/// [`body_for_refinement`] under the lap-time objective (3 of its iterations), for a vehicle
-/// of `accel_mps2`.
+/// The body of [`super::harness::lap_time_options`], for a vehicle of `accel_mps2`.
 fn lap_time_body(accel_mps2: f64) -> Value {
-    let mut body = body_for_refinement();
-    body["options"]["objective"] = json!("lap_time");
-    body["options"]["lap_time_iterations"] = json!(3);
-    body["vehicle"] = json!({ "accel_mps2": accel_mps2 });
-    body
+    json!({
+        "track": track_json(&track_points()),
+        "options": super::harness::lap_time_options(),
+        "vehicle": { "accel_mps2": accel_mps2 },
+    })
 }
 
 /// A lone lap-time request runs its starts side by side when the pool has a free worker

@@ -365,8 +365,7 @@ async fn a_drain_ends_a_running_sweep_early() {
 #[tokio::test]
 async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
     let s = start(config(2, 8)).await;
-    // 20 control points: each start's refinement keeps three stations per control point
-    let options = json!({ "step_m": 5.0, "control_points": 20, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 });
+    let options = super::harness::lap_time_options();
     let body = json!({
         "track": track_json(&track_points()),
         "options": options,
@@ -402,7 +401,7 @@ async fn a_lap_time_sweep_gives_each_variant_its_own_line() {
 async fn a_lap_time_sweeps_first_line_runs_its_starts_side_by_side_on_an_idle_pool() {
     let body = json!({
         "track": track_json(&track_points()),
-        "options": { "step_m": 5.0, "control_points": 20, "iterations": 3, "objective": "lap_time", "lap_time_iterations": 3 },
+        "options": super::harness::lap_time_options(),
         "vary": { "accel_mps2": [8.0] },
     });
     let one = start(config(1, 8)).await;
