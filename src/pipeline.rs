@@ -652,11 +652,16 @@ fn refined(
     let Some(fine) = refine_problem(problem, &start) else {
         return Ok(start);
     };
-    let mut fine_stage = match line_stage_of(&fine, None, true, deadline, budget) {
-        Ok(stage) => stage,
-        Err(e) if start_left_out(&e) => return Ok(start),
-        Err(e) => return Err(e),
-    };
+    match line_stage_of(&fine, None, true, deadline, budget) {
+        Ok(fine_stage) => Ok(settled(problem, start, fine_stage)),
+        Err(e) if start_left_out(&e) => Ok(start),
+        Err(e) => Err(e),
+    }
+}
+
+/// Which of `start` (the line of the lap-time start `problem`) and `fine_stage` (its
+/// refinement's) answers, as [`refined`] says, with the report and times of both runs.
+fn settled(problem: &Problem, start: LineStage, mut fine_stage: LineStage) -> LineStage {
     let mut summaries = [
         start_summary(problem, &start),
         start_summary(problem, &fine_stage),
@@ -700,7 +705,7 @@ fn refined(
     stage.set_job_ms(all_ms);
     let [_, refine] = summaries;
     stage.line.report.lap_time_refine = Some(refine);
-    Ok(stage)
+    stage
 }
 
 /// The QP work of two runs of one job, `earlier` then `later`: their QPs, their fallbacks
@@ -1607,6 +1612,49 @@ mod tests {
             stage.line.report.qp_count,
             unrefined.line.report.qp_count + refine.qp_count
         );
+    }
+
+    /// A refinement slower than its start loses: the start's line answers, unchanged, its
+    /// QPs and time counting the refinement's too, and `lap_time_refine` lists the slower
+    /// line, not chosen (on the demo and the 20 circuits a refinement wins, so the slower
+    /// run here is the curvature line, whose lap is the lap-time line's start).
+    #[test]
+    fn a_refinement_slower_than_its_start_leaves_the_starts_line_and_counts_both_runs() {
+        let lap = demo(OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            lap_time_starts: 1,
+            lap_time_iterations: 8,
+            lap_time_refine_iterations: 0,
+            ..Default::default()
+        });
+        let budget = Budget::default();
+        let start = line_stage(&lap, None, &budget).unwrap();
+        let slower = line_stage(&demo(OptionsParams::default()), None, &budget).unwrap();
+        let (start_lap, slower_lap) = (
+            speed_stage(&lap, &start, None).unwrap().metrics.lap_time_s,
+            speed_stage(&lap, &slower, None).unwrap().metrics.lap_time_s,
+        );
+        assert!(slower_lap > start_lap, "{slower_lap} {start_lap}");
+        let (own, other) = (start.line.report.clone(), slower.line.report.clone());
+        let (start_ms, slower_ms) = (start.job_ms(), slower.line.qp_ms + slower.stations.ms);
+        let stage = settled(&lap, start.clone(), slower);
+        assert_eq!(stage.line.spline.ctrl, start.line.spline.ctrl);
+        assert_eq!(
+            speed_stage(&lap, &stage, None).unwrap().metrics.lap_time_s,
+            start_lap
+        );
+        let refine = stage.line.report.lap_time_refine.clone().unwrap();
+        assert!(!refine.chosen);
+        assert_eq!(refine.lap_time_s, slower_lap);
+        assert_eq!(refine.qp_count, other.qp_count);
+        let r = &stage.line.report;
+        assert_eq!(r.qp_count, own.qp_count + other.qp_count);
+        assert_eq!(r.qp_solve_ms, [own.qp_solve_ms, other.qp_solve_ms].concat());
+        assert_eq!(r.qp_solve_ms.len(), r.qp_count);
+        // the start's own history: the slower line's loop is not the answer's
+        assert_eq!(r.lap_time_history_s, own.lap_time_history_s);
+        assert_eq!(r.iterations, own.iterations);
+        assert!((stage.job_ms() - (start_ms + slower_ms)).abs() < 1e-9);
     }
 
     /// A refinement whose finer spline would have fewer than three stations per control
