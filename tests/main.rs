@@ -43,6 +43,7 @@ mod it {
     pub mod cli;
     #[cfg(feature = "service")]
     pub mod contract;
+    pub mod curves;
     pub mod features;
     pub mod fidelity;
     pub mod fixtures;
