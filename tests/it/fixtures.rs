@@ -105,6 +105,27 @@ pub fn peer_dir() -> Option<PathBuf> {
     shared("RACELINE_PEER", "peer")
 }
 
+/// The circuits `peer` has TUM's iterative line for (a folder with `iqp.csv`), sorted: all
+/// 20, or the peer set is incomplete and the test using it fails.
+pub fn peer_circuits(peer: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(peer)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            p.join("iqp.csv")
+                .is_file()
+                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
+        })
+        .collect();
+    names.sort();
+    assert!(
+        names.len() >= 20,
+        "expected the 20 circuits, found {}",
+        names.len()
+    );
+    names
+}
+
 /// Relative difference `a / b − 1`.
 pub fn rel(a: f64, b: f64) -> f64 {
     a / b - 1.0

@@ -5,7 +5,9 @@ use std::path::Path;
 
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
 
-use super::fixtures::{assert_inside_and_faster, load, peer_dir, rel, tracks_dir, tracks_in};
+use super::fixtures::{
+    assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
+};
 
 /// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
 /// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
@@ -87,22 +89,7 @@ fn our_qss_of_tums_line_is_a_little_faster_than_tums_own_on_every_circuit() {
     let (Some(peer), Some(_)) = (peer_dir(), tracks_dir()) else {
         return;
     };
-    let mut names: Vec<String> = std::fs::read_dir(&peer)
-        .unwrap()
-        .filter_map(|e| {
-            let p = e.unwrap().path();
-            p.join("iqp.csv")
-                .is_file()
-                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
-        })
-        .collect();
-    names.sort();
-    assert!(
-        names.len() >= 20,
-        "expected the 20 circuits, found {}",
-        names.len()
-    );
-    for name in names {
+    for name in peer_circuits(&peer) {
         let line =
             Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
                 .unwrap();
@@ -128,19 +115,8 @@ fn defaults_are_within_one_percent_of_tums_iterative_line() {
     let (Some(peer), Some(tracks)) = (peer_dir(), tracks_dir()) else {
         return;
     };
-    let mut names: Vec<String> = std::fs::read_dir(&peer)
-        .unwrap()
-        .filter_map(|e| {
-            let p = e.unwrap().path();
-            p.join("iqp.csv")
-                .is_file()
-                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
-        })
-        .collect();
-    names.sort();
-    assert!(!names.is_empty());
     let mut failures = Vec::new();
-    for name in names {
+    for name in peer_circuits(&peer) {
         let track = load(&tracks.join(format!("{name}.csv")));
         let ours = optimize(&Problem {
             track: track.clone(),
