@@ -694,14 +694,7 @@ mod tests {
     use std::f64::consts::TAU;
 
     use super::*;
-    use crate::vehicle::VehicleParams;
     use crate::velocity::{closed_profile, open_profile};
-
-    fn vehicle(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
-        let mut p = VehicleParams::default();
-        f(&mut p);
-        Vehicle::new(p).unwrap()
-    }
 
     /// Smoothly varying curvature with straights at `v_max`, corners of both signs and
     /// combined braking and turning: every branch of the QSS occurs.
@@ -731,16 +724,21 @@ mod tests {
         (s, acc)
     }
 
-    #[test]
-    fn the_taped_profile_is_the_velocity_modules_profile() {
-        for car in [
+    /// The default car, a diamond-traction one and one with unequal lateral limits.
+    fn three_cars() -> [Vehicle; 3] {
+        [
             Vehicle::default(),
-            vehicle(|p| p.traction = Traction::Diamond),
-            vehicle(|p| {
+            Vehicle::with(|p| p.traction = Traction::Diamond),
+            Vehicle::with(|p| {
                 p.lat_left_mps2 = 20.0;
                 p.lat_right_mps2 = 9.0;
             }),
-        ] {
+        ]
+    }
+
+    #[test]
+    fn the_taped_profile_is_the_velocity_modules_profile() {
+        for car in three_cars() {
             let (kappa, ds) = wavy(900);
             let (s, length) = stations_of(&ds, true);
             let want = closed_profile(&s, &kappa, length, &car);
@@ -802,14 +800,7 @@ mod tests {
     #[test]
     fn the_adjoint_matches_finite_differences_of_the_lap_time() {
         let (kappa, ds) = wavy(900);
-        for car in [
-            Vehicle::default(),
-            vehicle(|p| p.traction = Traction::Diamond),
-            vehicle(|p| {
-                p.lat_left_mps2 = 20.0;
-                p.lat_right_mps2 = 9.0;
-            }),
-        ] {
+        for car in three_cars() {
             let checked = check_adjoint(&kappa, &ds, Ends::Closed, &car);
             assert!(checked > 180, "only {checked} partials away from switches");
             let ends = Ends::Open {

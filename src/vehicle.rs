@@ -64,6 +64,16 @@ pub struct Vehicle {
     params: VehicleParams,
 }
 
+/// A test's car: the defaults, changed by `f` (valid, or the test fails).
+#[cfg(test)]
+impl Vehicle {
+    pub(crate) fn with(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
+        let mut p = VehicleParams::default();
+        f(&mut p);
+        Vehicle::new(p).unwrap()
+    }
+}
+
 impl Vehicle {
     /// Check `params`; the only way to get a [`Vehicle`].
     pub fn new(params: VehicleParams) -> Result<Vehicle> {

@@ -456,13 +456,6 @@ mod tests {
     use std::f64::consts::{PI, TAU};
 
     use super::*;
-    use crate::vehicle::VehicleParams;
-
-    fn vehicle(f: impl FnOnce(&mut VehicleParams)) -> Vehicle {
-        let mut p = VehicleParams::default();
-        f(&mut p);
-        Vehicle::new(p).unwrap()
-    }
 
     fn close(a: f64, b: f64, tol: f64) -> bool {
         (a - b).abs() <= tol * b.abs().max(1.0)
@@ -499,7 +492,7 @@ mod tests {
     #[test]
     fn circle_oracle_speed_and_lap_time() {
         for (r, v_max) in [(50.0, 100.0), (2000.0, 100.0), (2000.0, 60.0)] {
-            let car = vehicle(|p| p.v_max_mps = v_max);
+            let car = Vehicle::with(|p| p.v_max_mps = v_max);
             let (s, k, length) = circle(r, 400, true);
             let profile = closed_profile(&s, &k, length, &car);
             let v = v_max.min((15.0 * r).sqrt());
@@ -514,7 +507,7 @@ mod tests {
 
     #[test]
     fn asymmetric_lateral_limits_pick_the_turn_side() {
-        let car = vehicle(|p| {
+        let car = Vehicle::with(|p| {
             p.lat_left_mps2 = 20.0;
             p.lat_right_mps2 = 5.0;
         });
@@ -568,13 +561,18 @@ mod tests {
             .map(|x| 0.02 * (TAU * 4.0 * x / length).sin().powi(2))
             .collect();
         let ellipse = closed_profile(&s, &k, length, &Vehicle::default());
-        let diamond = closed_profile(&s, &k, length, &vehicle(|p| p.traction = Traction::Diamond));
+        let diamond = closed_profile(
+            &s,
+            &k,
+            length,
+            &Vehicle::with(|p| p.traction = Traction::Diamond),
+        );
         assert!(diamond.lap_time_s > ellipse.lap_time_s);
         for (d, e) in diamond.vx_mps.iter().zip(&ellipse.vx_mps) {
             assert!(d <= &(e + 1e-12));
         }
         assert!(available_long_accel_mps2(10.0, 20.0, 0.02, &Vehicle::default()) > 0.0);
-        let car = vehicle(|p| p.traction = Traction::Diamond);
+        let car = Vehicle::with(|p| p.traction = Traction::Diamond);
         assert!(close(
             available_long_accel_mps2(10.0, 10.0, 0.075, &car),
             5.0,
@@ -599,7 +597,7 @@ mod tests {
             .map(|j| 0.02 * (j as f64 * 0.05).sin() * (j as f64 * 0.013).cos().powi(3))
             .collect();
         for (s, k, length) in [(s1, k1, l1), (s2, k2, l2)] {
-            for car in [Vehicle::default(), vehicle(|p| p.brake_mps2 = 4.0)] {
+            for car in [Vehicle::default(), Vehicle::with(|p| p.brake_mps2 = 4.0)] {
                 let n = s.len();
                 let ds = closed_ds(&s, length);
                 let v_lim: Vec<f64> = k.iter().map(|&k| speed_limit_mps(k, &car)).collect();
@@ -696,7 +694,7 @@ mod tests {
     fn a_step_solves_the_trapezoidal_rule_for_both_traction_models() {
         for car in [
             Vehicle::default(),
-            vehicle(|p| p.traction = Traction::Diamond),
+            Vehicle::with(|p| p.traction = Traction::Diamond),
         ] {
             for (v, k_from, k_to, ds) in [
                 (20.0, 1.0 / 30.0, 1.0 / 40.0, 3.0),
