@@ -111,15 +111,7 @@ fn load_tracks(dir: &PathBuf, limit: usize) -> Result<Vec<Fixture>, String> {
                 .unwrap_or_default(),
             json_points: serde_json::to_string(points).map_err(|e| e.to_string())?,
             proto: proto::Track {
-                points: points
-                    .iter()
-                    .map(|p| proto::TrackPoint {
-                        x_m: p.x_m,
-                        y_m: p.y_m,
-                        w_tr_right_m: p.w_tr_right_m,
-                        w_tr_left_m: p.w_tr_left_m,
-                    })
-                    .collect(),
+                points: points.iter().map(proto::TrackPoint::from).collect(),
                 closed: Some(track.is_closed()),
                 ..Default::default()
             },

@@ -1152,13 +1152,10 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             run(t, mark)
         );
     }
-    let _ = writeln!(
-        out,
-        "{}max violation {:.3} m, min edge distance {:.3} m",
-        pad("track limits", LABEL_WIDTH),
+    out.push_str(&track_limits_line(
         solution.max_track_limit_violation_m,
-        solution.min_edge_distance_m
-    );
+        solution.min_edge_distance_m,
+    ));
     if let Some(v) = solution.max_custom_limit_violation_m {
         let _ = writeln!(
             out,
@@ -1171,6 +1168,15 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
     out
 }
 
+/// The report's line of the track-limit check: the largest violation and the smallest
+/// distance to an edge.
+fn track_limits_line(violation_m: f64, distance_m: f64) -> String {
+    format!(
+        "{}max violation {violation_m:.3} m, min edge distance {distance_m:.3} m\n",
+        pad("track limits", LABEL_WIDTH)
+    )
+}
+
 /// The readable report of `evaluate`: the metrics table, the track-limit check when a track
 /// was given, and the stage timings.
 pub fn evaluation_report(evaluation: &Evaluation, written: Option<&FsPath>) -> String {
@@ -1180,11 +1186,7 @@ pub fn evaluation_report(evaluation: &Evaluation, written: Option<&FsPath>) -> S
         evaluation.max_track_limit_violation_m,
         evaluation.min_edge_distance_m,
     ) {
-        let _ = writeln!(
-            out,
-            "{}max violation {violation:.3} m, min edge distance {distance:.3} m",
-            pad("track limits", LABEL_WIDTH)
-        );
+        out.push_str(&track_limits_line(violation, distance));
     }
     out.push_str(&timings_line(&evaluation.timings_ms));
     out.push_str(&written_line(written, evaluation.path.s_m.len()));

@@ -712,19 +712,22 @@ fn excursions(list: &[Excursion]) -> Vec<proto::Excursion> {
         .collect()
 }
 
+/// A track point on the wire: the same four fields.
+impl From<&crate::track::TrackPoint> for proto::TrackPoint {
+    fn from(p: &crate::track::TrackPoint) -> Self {
+        proto::TrackPoint {
+            x_m: p.x_m,
+            y_m: p.y_m,
+            w_tr_right_m: p.w_tr_right_m,
+            w_tr_left_m: p.w_tr_left_m,
+        }
+    }
+}
+
 fn track_view(t: &TrackView) -> proto::TrackView {
     proto::TrackView {
         closed: t.closed,
-        points: t
-            .points
-            .iter()
-            .map(|p| proto::TrackPoint {
-                x_m: p.x_m,
-                y_m: p.y_m,
-                w_tr_right_m: p.w_tr_right_m,
-                w_tr_left_m: p.w_tr_left_m,
-            })
-            .collect(),
+        points: t.points.iter().map(proto::TrackPoint::from).collect(),
         left_edge: points(&t.left_edge),
         right_edge: points(&t.right_edge),
     }
