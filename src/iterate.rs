@@ -842,8 +842,11 @@ impl Setup<'_> {
                     let at = self.lap_time(&ctrl);
                     let t_new = at.lap_time_s();
                     let predicted = -(alpha * linear + alpha * alpha * quad);
+                    // a line that turns between the cost stations more than their
+                    // curvature says (a cusp) has a lap time the QSS there does not give
                     let admissible = t_new.is_finite()
-                        && (t_new < t || (repairing && t_new < t * (1.0 + LT_REPAIR_SLACK)));
+                        && (t_new < t || (repairing && t_new < t * (1.0 + LT_REPAIR_SLACK)))
+                        && at.unresolved_turn().is_none();
                     if !admissible {
                         continue;
                     }

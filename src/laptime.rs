@@ -494,7 +494,35 @@ struct Sampled {
     ds: Vec<f64>,
 }
 
+/// A line turns between two cost stations by at most [`RESOLVED_TURN_FACTOR`] times what its
+/// curvature there says (the trapezoid `½(|κ_j| + |κ_{j+1}|) Δs_j`), plus this, where the
+/// stations resolve it ([`AtLine::unresolved_turn`]). On the paths of the 20 circuits'
+/// lap-time lines and of their F1TENTH copies' curvature lines, the tangent turns by at
+/// most 0.063 rad more than that; the cusps the lap-time loop once took
+/// between stations turned by 1.2–2.7 rad more (docs/lap-time.md).
+pub const RESOLVED_TURN_SLACK_RAD: f64 = 0.2;
+/// See [`RESOLVED_TURN_SLACK_RAD`].
+pub const RESOLVED_TURN_FACTOR: f64 = 1.5;
+
 impl Sampled {
+    /// The first segment over which the tangent turns by more than the curvature at its two
+    /// stations accounts for ([`RESOLVED_TURN_SLACK_RAD`]).
+    fn unresolved_turn(&self) -> Option<usize> {
+        let n = self.d1.len();
+        let cos_slack = RESOLVED_TURN_SLACK_RAD.cos();
+        (0..self.ds.len()).find(|&j| {
+            let k = (j + 1) % n;
+            let (a, b) = (self.d1[j], self.d1[k]);
+            let (dot, cross) = (a[0] * b[0] + a[1] * b[1], a[0] * b[1] - a[1] * b[0]);
+            // most segments turn by less than the slack alone: no angle needed
+            if dot >= cos_slack * self.speed[j] * self.speed[k] {
+                return false;
+            }
+            let resolved = 0.5 * (self.kappa[j].abs() + self.kappa[k].abs()) * self.ds[j];
+            cross.atan2(dot).abs() > RESOLVED_TURN_FACTOR * resolved + RESOLVED_TURN_SLACK_RAD
+        })
+    }
+
     /// The segments that share station j: the one after it and the one before it (an open
     /// line's end stations have only one).
     fn around(&self, j: usize) -> impl Iterator<Item = usize> {
@@ -565,6 +593,15 @@ impl AtLine {
     /// The lap time, s.
     pub fn lap_time_s(&self) -> f64 {
         self.qss.lap_time_s
+    }
+
+    /// The first segment between cost stations (from station `j` to the next) over which the
+    /// line turns by more than its curvature at those stations accounts for: a cusp or a
+    /// kink between them, where the curve's curvature, which the QSS sees only at the
+    /// stations, is far higher. A lap time over such a segment is not the curve's. None
+    /// where the stations resolve the line.
+    pub fn unresolved_turn(&self) -> Option<usize> {
+        self.s.unresolved_turn()
     }
 }
 
@@ -722,6 +759,50 @@ mod tests {
             }
         }
         (s, acc)
+    }
+
+    /// A periodic uniform cubic spline of `ctrl` and stations at the middle of every span:
+    /// the turn check there.
+    fn turn_check(ctrl: Vec<[f64; 2]>) -> Option<usize> {
+        let n = ctrl.len();
+        let knots = Knots::new((0..=n).map(|i| i as f64).collect());
+        let stations: Vec<Station> = (0..n)
+            .map(|j| {
+                let u = j as f64 + 0.5;
+                let (span, b) = knots.basis(u);
+                Station {
+                    u,
+                    du: 1.0,
+                    span,
+                    b,
+                }
+            })
+            .collect();
+        AtLine::new(&stations, &knots, &ctrl, Ends::Closed, &Vehicle::default()).unresolved_turn()
+    }
+
+    /// A smooth line turns between stations as its curvature there says; a cusp between two
+    /// stations (a control point sticking out, its neighbours made one point, so that the
+    /// tangent vanishes at the knot between) turns by about π there, which the curvature at
+    /// the stations misses: the check names that segment.
+    #[test]
+    fn a_cusp_between_cost_stations_is_an_unresolved_turn() {
+        let n = 40;
+        let circle: Vec<[f64; 2]> = (0..n)
+            .map(|i| {
+                let a = TAU * i as f64 / n as f64;
+                [100.0 * a.cos(), 100.0 * a.sin()]
+            })
+            .collect();
+        assert_eq!(turn_check(circle.clone()), None);
+        let mut cusp = circle;
+        cusp[21] = cusp[19];
+        cusp[20] = [130.0 * cusp[20][0] / 100.0, 130.0 * cusp[20][1] / 100.0];
+        let at = turn_check(cusp).expect("the cusp is found");
+        assert!(
+            (18..=22).contains(&at),
+            "segment {at}, the spike at control point 20"
+        );
     }
 
     /// The default car, a diamond-traction one and one with unequal lateral limits.

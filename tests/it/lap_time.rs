@@ -252,6 +252,68 @@ fn on_real_circuits_the_lap_time_line_beats_the_curvature_line() {
     }
 }
 
+/// A line's lap through the same QSS at 0.1 m stations: fine enough to resolve the
+/// tightest hairpins of the lap-time lines on the F1TENTH copies.
+fn lap_at_fine_stations(what: raceline::Evaluand, track: &Track, car: &Vehicle) -> f64 {
+    raceline::evaluate_any(&what, Some(track), car, 0.1)
+        .unwrap()
+        .metrics
+        .lap_time_s
+}
+
+/// On F1TENTH copies (a 0.3 m car, the length-scaled defaults) the lap-time line beats our
+/// curvature line and, by at least 1%, the F1TENTH repository's own minimum-curvature
+/// raceline, both scored at 0.1 m stations: measured 1.6% on Spielberg and 2.2% on Sepang,
+/// the two smallest gains of the 17 copies with a raceline (docs/lap-time.md). The curvature
+/// line alone is within 0.8% of that raceline on both, so the bar fails without the lap-time
+/// loop.
+#[test]
+fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let dir = dir.join("extra/f1tenth_racetracks");
+    let car = vehicle(|p| p.vehicle_width_m = 0.3);
+    for name in ["Spielberg", "Sepang"] {
+        let track = super::fixtures::load(&dir.join(format!("{name}_centerline.csv")));
+        let (curvature, lap) = both(&track, &car, |_| {});
+        assert_faster_and_inside(name, &curvature, &lap);
+        let text = std::fs::read_to_string(dir.join(format!("{name}_raceline.csv"))).unwrap();
+        let theirs = lap_at_fine_stations(
+            raceline::Evaluand::Points(raceline::Line::from_csv(&text).unwrap()),
+            &track,
+            &car,
+        );
+        let ours = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
+        assert!(
+            ours < theirs * (1.0 - 1e-2),
+            "{name}: {ours} s against the F1TENTH raceline's {theirs} s"
+        );
+    }
+}
+
+/// On the F1TENTH copy of Hockenheim the lap-time loop once took a hairpin through a cusp
+/// between two of its stations, which their curvature did not show: 21.884 s at its own
+/// stations, 24.180 s at 0.1 m. A step whose line turns between stations by more than their
+/// curvature says is rejected now, and the line's lap at its stations is within 1.5% of its
+/// lap at 0.1 m (measured 0.8%: its hairpin is tighter than the default step resolves).
+#[test]
+fn a_lap_time_line_takes_no_cusp_between_its_stations() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let track =
+        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
+    let car = vehicle(|p| p.vehicle_width_m = 0.3);
+    let lap = solve(&track, &car, lap_time_options(|_| {}));
+    let own = lap.metrics.lap_time_s;
+    let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
+    assert!(
+        (fine / own - 1.0).abs() < 1.5e-2,
+        "{own} s at its stations, {fine} s at 0.1 m"
+    );
+}
+
 /// The lap-time line hardly depends on where the track's points start: six cyclic
 /// rotations of São Paulo (the same circuit, other rounding) end within 0.25 s of each
 /// other (measured 0.115 s). When a small decrease from any step, also one shortened after
