@@ -1481,6 +1481,18 @@ mod tests {
         }
     }
 
+    /// Lap-time options: `starts` starts, `iterations` lap-time iterations and `refine`
+    /// refinement iterations.
+    fn lap_params(starts: usize, iterations: usize, refine: usize) -> OptionsParams {
+        OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            lap_time_starts: starts,
+            lap_time_iterations: iterations,
+            lap_time_refine_iterations: refine,
+            ..Default::default()
+        }
+    }
+
     /// Every result on one line stage shares the stage's one track view: a sweep's or a
     /// speed-only request's result does not copy the track's points and edges again.
     #[test]
@@ -1499,13 +1511,7 @@ mod tests {
     /// chosen start's line, and the chosen start is the fastest within the limits.
     #[test]
     fn the_fastest_lap_time_start_answers_and_each_start_is_its_own_one_start_run() {
-        let lap = demo(OptionsParams {
-            objective: crate::options::Objective::LapTime,
-            lap_time_starts: 3,
-            lap_time_iterations: 8,
-            lap_time_refine_iterations: 4,
-            ..Default::default()
-        });
+        let lap = demo(lap_params(3, 8, 4));
         let budget = Budget::default();
         let stage = line_stage(&lap, None, &budget).unwrap();
         let starts = &stage.line.report.lap_time_starts;
@@ -1520,13 +1526,9 @@ mod tests {
         let mut refined_wins = 0;
         for (s, &count) in starts.iter().zip(&counts) {
             let one = demo(OptionsParams {
-                objective: crate::options::Objective::LapTime,
-                lap_time_starts: 1,
-                lap_time_iterations: 8,
-                lap_time_refine_iterations: 4,
                 control_points: Some(count),
                 step_m: Some(lap.step_m()),
-                ..Default::default()
+                ..lap_params(1, 8, 4)
             });
             let alone = line_stage(&one, None, &budget).unwrap();
             assert!(alone.line.report.lap_time_starts.is_empty());
@@ -1574,13 +1576,7 @@ mod tests {
     /// and no refinement is listed.
     #[test]
     fn the_refinement_of_a_starts_line_answers_when_faster_within_the_limits() {
-        let params = |refine: usize| OptionsParams {
-            objective: crate::options::Objective::LapTime,
-            lap_time_starts: 1,
-            lap_time_iterations: 8,
-            lap_time_refine_iterations: refine,
-            ..Default::default()
-        };
+        let params = |refine: usize| lap_params(1, 8, refine);
         let budget = Budget::default();
         let (plain, lap) = (demo(params(0)), demo(params(8)));
         let unrefined = line_stage(&plain, None, &budget).unwrap();
@@ -1620,13 +1616,7 @@ mod tests {
     /// run here is the curvature line, whose lap is the lap-time line's start).
     #[test]
     fn a_refinement_slower_than_its_start_leaves_the_starts_line_and_counts_both_runs() {
-        let lap = demo(OptionsParams {
-            objective: crate::options::Objective::LapTime,
-            lap_time_starts: 1,
-            lap_time_iterations: 8,
-            lap_time_refine_iterations: 0,
-            ..Default::default()
-        });
+        let lap = demo(lap_params(1, 8, 0));
         let budget = Budget::default();
         let start = line_stage(&lap, None, &budget).unwrap();
         let slower = line_stage(&demo(OptionsParams::default()), None, &budget).unwrap();
@@ -1664,12 +1654,8 @@ mod tests {
     fn no_refinement_runs_with_fewer_than_three_stations_per_fine_control_point() {
         let at = |step_m: Option<f64>| {
             demo(OptionsParams {
-                objective: crate::options::Objective::LapTime,
-                lap_time_starts: 1,
-                lap_time_iterations: 4,
-                lap_time_refine_iterations: 4,
                 step_m,
-                ..Default::default()
+                ..lap_params(1, 4, 4)
             })
         };
         let p = at(None);
