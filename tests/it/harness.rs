@@ -213,6 +213,16 @@ pub async fn get(addr: SocketAddr, path: &str) -> Reply {
     request(addr, "GET", path, "application/json", Vec::new()).await
 }
 
+/// The value of the sample `name` (with its labels, as `/metrics` writes them:
+/// `raceline_line_runs_total{kind="curvature"}`) on the server at `http`, if it has one.
+pub async fn metric(http: SocketAddr, name: &str) -> Option<f64> {
+    let metrics = get(http, "/metrics").await;
+    String::from_utf8_lossy(&metrics.body)
+        .lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ').map(str::to_string))
+        .map(|v| v.trim().parse().unwrap())
+}
+
 /// Occupies every worker with jobs that wait on the returned gate.
 pub struct Gate {
     open: mpsc::Sender<()>,

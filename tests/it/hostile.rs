@@ -749,13 +749,9 @@ async fn sweep_variants(http: SocketAddr) -> u64 {
         .unwrap_or(0.0) as u64
 }
 
-/// The value of the unlabelled metric `name` on the server at `http`'s `/metrics`.
+/// [`super::harness::metric`], bounded in time.
 async fn metric(http: SocketAddr, name: &str) -> Option<f64> {
-    let metrics = bounded("the metrics", super::harness::get(http, "/metrics")).await;
-    String::from_utf8_lossy(&metrics.body)
-        .lines()
-        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ').map(str::to_string))
-        .map(|v| v.trim().parse().unwrap())
+    bounded("the metrics", super::harness::metric(http, name)).await
 }
 
 /// Waits until the sweeps of the server at `http` stop computing (their buffers full, or

@@ -1387,13 +1387,9 @@ async fn a_lap_time_request_continues_from_the_cached_curvature_line() {
     s.stop().await;
 }
 
-/// `raceline_line_runs_total{kind="<kind>"}` on the server at `http`'s `/metrics` (0 before
-/// the first such run).
+/// `raceline_line_runs_total{kind="<kind>"}` on the server at `http` (0 before the first
+/// such run).
 async fn line_runs_metric(http: std::net::SocketAddr, kind: &str) -> f64 {
-    let metrics = get(http, "/metrics").await;
-    let prefix = format!("raceline_line_runs_total{{kind=\"{kind}\"}} ");
-    String::from_utf8_lossy(&metrics.body)
-        .lines()
-        .find_map(|l| l.strip_prefix(&prefix).map(|v| v.trim().parse().unwrap()))
-        .unwrap_or(0.0)
+    let name = format!("raceline_line_runs_total{{kind=\"{kind}\"}}");
+    super::harness::metric(http, &name).await.unwrap_or(0.0)
 }
