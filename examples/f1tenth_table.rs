@@ -42,16 +42,14 @@ fn main() {
     println!("| copy | σ | S | step (m) | lap ours (s) | centre line (s) | Δ | ∫κ² ours | violation (m) | F1TENTH line lap (s) | its ∫κ² | its min edge distance (m) |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for name in names {
-        let read = |f: String| std::fs::read_to_string(dir.join(f)).expect("readable");
-        let track = Track::from_csv(&read(format!("{name}_centerline.csv"))).expect("a track");
+        let (track, raceline) = copy(&dir, &name);
         let sol = optimize(&Problem {
             track: track.clone(),
             vehicle: vehicle.clone(),
             options: Options::default(),
         })
         .unwrap_or_else(|e| panic!("{name}: {e}"));
-        let theirs = if dir.join(format!("{name}_raceline.csv")).is_file() {
-            let line = Line::from_csv(&read(format!("{name}_raceline.csv"))).expect("a line");
+        let theirs = if let Some(line) = raceline {
             let ev = evaluate(&line, Some(&track), &vehicle, sol.path.s_m[1]).expect("evaluated");
             format!(
                 "{:.3} | {:.3} | {:.3}",
@@ -73,6 +71,18 @@ fn main() {
             sol.max_track_limit_violation_m,
         );
     }
+}
+
+/// The copy `name` in `dir`: its track (`<name>_centerline.csv`) and the F1TENTH
+/// repository's raceline on it (`<name>_raceline.csv`), where it has one.
+fn copy(dir: &std::path::Path, name: &str) -> (Track, Option<Line>) {
+    let read = |f: String| std::fs::read_to_string(dir.join(f)).expect("readable");
+    let track = Track::from_csv(&read(format!("{name}_centerline.csv"))).expect("a track");
+    let raceline = dir
+        .join(format!("{name}_raceline.csv"))
+        .is_file()
+        .then(|| Line::from_csv(&read(format!("{name}_raceline.csv"))).expect("a line"));
+    (track, raceline)
 }
 
 /// The station step every line of the lap-time table is scored at as well, m: fine enough to
@@ -98,8 +108,7 @@ fn lap_time_table(dir: &std::path::Path, names: &[String], vehicle: &Vehicle) {
         .expect("valid options")
     };
     for name in names {
-        let read = |f: String| std::fs::read_to_string(dir.join(f)).expect("readable");
-        let track = Track::from_csv(&read(format!("{name}_centerline.csv"))).expect("a track");
+        let (track, raceline) = copy(dir, name);
         let solve = |options: &Options| {
             optimize(&Problem {
                 track: track.clone(),
@@ -122,8 +131,7 @@ fn lap_time_table(dir: &std::path::Path, names: &[String], vehicle: &Vehicle) {
         let base = fine(Evaluand::Spline(curvature.spline.clone()));
         let coarse_fine = fine(Evaluand::Spline(coarse.spline.clone()));
         let lap = fine(Evaluand::Spline(fast.spline.clone()));
-        let theirs = if dir.join(format!("{name}_raceline.csv")).is_file() {
-            let line = Line::from_csv(&read(format!("{name}_raceline.csv"))).expect("a line");
+        let theirs = if let Some(line) = raceline {
             let t = fine(Evaluand::Points(line));
             format!("{t:.3} | {:+.1}%", 100.0 * (lap / t - 1.0))
         } else {
