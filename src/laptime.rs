@@ -500,9 +500,9 @@ struct Sampled {
 /// lap-time lines and of their F1TENTH copies' curvature lines, the tangent turns by at
 /// most 0.063 rad more than that; the cusps the lap-time loop once took
 /// between stations turned by 1.2–2.7 rad more (docs/lap-time.md).
-pub const RESOLVED_TURN_SLACK_RAD: f64 = 0.2;
+const RESOLVED_TURN_SLACK_RAD: f64 = 0.2;
 /// See [`RESOLVED_TURN_SLACK_RAD`].
-pub const RESOLVED_TURN_FACTOR: f64 = 1.5;
+const RESOLVED_TURN_FACTOR: f64 = 1.5;
 
 impl Sampled {
     /// The first segment over which the tangent turns by more than the curvature at its two
