@@ -674,7 +674,7 @@ fn line_stage_side_by_side(
                     .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
             })
             .collect();
-        chosen_start(problem, first?, further)
+        chosen_start(problem, first?, further, None)
     })
 }
 
@@ -1119,11 +1119,12 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             s.lap_time_history_s.len() - 1
         );
     }
-    // a start or the refinement: its control points and lap, and what became of it
+    // a start or the refinement: its control points, its lap and the lap it is ranked by,
+    // and what became of it
     let run = |t: &raceline::solution::LapTimeStart, mark: &str| {
         format!(
-            "{} control points {:.3} s{mark}",
-            t.control_points, t.lap_time_s
+            "{} control points {:.3} s ({:.3} s finer){mark}",
+            t.control_points, t.lap_time_s, t.fine_lap_time_s
         )
     };
     if !s.lap_time_starts.is_empty() {

@@ -19,11 +19,13 @@ use crate::iterate::{self, optimize_line_from, CurvatureEnd};
 use crate::laptime::Ends;
 use crate::limits::{dense_check, Hints, NearEdges};
 use crate::metrics::{self, Metrics};
-use crate::options::{Options, LAP_TIME_START_CONTROL_FACTORS, MIN_STATIONS_PER_CONTROL_POINT};
+use crate::options::{
+    Options, LAP_TIME_START_CONTROL_FACTORS, MIN_STATIONS_PER_CONTROL_POINT, STEP_RANGE_M,
+};
 use crate::reference::{self, Reference};
 use crate::solution::{
     Evaluation, Excursion, LapTimeStart, Path, Reference as RefDoc, Solution, SplineDoc, Timings,
-    TrackView, LIMIT_TOLERANCE_M,
+    TrackView, LAP_RANKING_SUBDIVISION, LIMIT_TOLERANCE_M,
 };
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::interpolating_spline;
@@ -506,7 +508,7 @@ pub fn line_stage_from(
             break;
         }
     }
-    chosen_start(problem, first, lines)
+    chosen_start(problem, first, lines, deadline)
 }
 
 /// Whether the error `e` of a further start (after the first, the request's own:
@@ -525,11 +527,12 @@ pub fn start_left_out(e: &Error) -> bool {
 /// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), a start's
 /// line being its refinement where that answered ([`start_line_stage`]), its report listing
 /// every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the other
-/// starts' time too.
+/// starts' time too. Ranking the starts (a QSS at finer stations each) honours `deadline`.
 pub fn chosen_start(
     problem: &Problem,
     first: LineStage,
     further: Vec<Result<LineStage>>,
+    deadline: Option<Instant>,
 ) -> Result<LineStage> {
     if further.is_empty() {
         return Ok(first);
@@ -544,7 +547,11 @@ pub fn chosen_start(
     }
     // the job continued from curvature stages if every start did
     let continued = stages.iter().all(|s| s.continued);
-    let mut starts: Vec<LapTimeStart> = stages.iter().map(|s| start_summary(problem, s)).collect();
+    let clock = Clock::new(deadline);
+    let mut starts: Vec<LapTimeStart> = stages
+        .iter()
+        .map(|s| start_summary(problem, s, &clock))
+        .collect::<Result<_>>()?;
     let all_ms: f64 = stages.iter().map(LineStage::job_ms).sum();
     let chosen = fastest_within_limits(&starts);
     starts[chosen].chosen = true;
@@ -556,8 +563,10 @@ pub fn chosen_start(
 }
 
 /// What `solver.lap_time_starts` (or `lap_time_refine`) says of `stage`, a line of
-/// `problem`'s: its control points, the lap the speed stage gives it, its excursion and QPs.
-fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
+/// `problem`'s: its control points, the lap the speed stage gives it and its lap at
+/// [`LAP_RANKING_SUBDIVISION`] times finer stations, its excursion and QPs. Fails only past
+/// the deadline of `clock`.
+fn start_summary(problem: &Problem, stage: &LineStage, clock: &Clock) -> Result<LapTimeStart> {
     let ends = Ends::of(
         problem.track.is_closed(),
         problem.options.params(),
@@ -566,14 +575,19 @@ fn start_summary(problem: &Problem, stage: &LineStage) -> LapTimeStart {
     let st = &stage.stations;
     // the metrics the speed stage gives this line (without keeping its profile)
     let (_, lap) = profiled(&st.path, st.length, &problem.vehicle, ends, false);
-    LapTimeStart {
+    let fine_step = (problem.step_m() / LAP_RANKING_SUBDIVISION).max(*STEP_RANGE_M.start());
+    let (fine, length, _) =
+        discretize(&stage.line.spline, fine_step, None, Hints::Parameter, clock)?;
+    let (_, fine_lap) = profiled(&fine, length, &problem.vehicle, ends, false);
+    Ok(LapTimeStart {
         control_points: stage.line.spline.ctrl.len(),
         lap_time_s: lap.lap_time_s,
+        fine_lap_time_s: fine_lap.lap_time_s,
         max_track_limit_violation_m: stage
             .max_track_limit_violation_m(problem.vehicle.clearance_m()),
         qp_count: stage.line.report.qp_count,
         chosen: false,
-    }
+    })
 }
 
 /// The lap-time refinement of `problem` from `start`, the line of that lap-time start
@@ -653,7 +667,7 @@ fn refined(
         return Ok(start);
     };
     match line_stage_of(&fine, None, true, deadline, budget) {
-        Ok(fine_stage) => Ok(settled(problem, start, fine_stage)),
+        Ok(fine_stage) => settled(problem, start, fine_stage, deadline),
         Err(e) if start_left_out(&e) => Ok(start),
         Err(e) => Err(e),
     }
@@ -661,10 +675,16 @@ fn refined(
 
 /// Which of `start` (the line of the lap-time start `problem`) and `fine_stage` (its
 /// refinement's) answers, as [`refined`] says, with the report and times of both runs.
-fn settled(problem: &Problem, start: LineStage, mut fine_stage: LineStage) -> LineStage {
+fn settled(
+    problem: &Problem,
+    start: LineStage,
+    mut fine_stage: LineStage,
+    deadline: Option<Instant>,
+) -> Result<LineStage> {
+    let clock = Clock::new(deadline);
     let mut summaries = [
-        start_summary(problem, &start),
-        start_summary(problem, &fine_stage),
+        start_summary(problem, &start, &clock)?,
+        start_summary(problem, &fine_stage, &clock)?,
     ];
     let wins = fastest_within_limits(&summaries) == 1;
     summaries[1].chosen = wins;
@@ -705,7 +725,7 @@ fn settled(problem: &Problem, start: LineStage, mut fine_stage: LineStage) -> Li
     stage.set_job_ms(all_ms);
     let [_, refine] = summaries;
     stage.line.report.lap_time_refine = Some(refine);
-    stage
+    Ok(stage)
 }
 
 /// The QP work of two runs of one job, `earlier` then `later`: their QPs, their fallbacks
@@ -722,13 +742,13 @@ fn joined_qps(
 }
 
 /// Which of `starts` (not empty) answers: the fastest line within [`LIMIT_TOLERANCE_M`] of
-/// the limits (the solver's tolerance), or the fastest of all when none is; the first of
-/// equals.
+/// the limits (the solver's tolerance), or the fastest of all when none is, by its lap at
+/// the finer stations (`fine_lap_time_s`, [`LAP_RANKING_SUBDIVISION`]); the first of equals.
 fn fastest_within_limits(starts: &[LapTimeStart]) -> usize {
     let rank = |s: &LapTimeStart| {
         (
             s.max_track_limit_violation_m > LIMIT_TOLERANCE_M,
-            s.lap_time_s,
+            s.fine_lap_time_s,
         )
     };
     (1..starts.len()).fold(0, |best, k| {
@@ -1627,7 +1647,7 @@ mod tests {
         assert!(slower_lap > start_lap, "{slower_lap} {start_lap}");
         let (own, other) = (start.line.report.clone(), slower.line.report.clone());
         let (start_ms, slower_ms) = (start.job_ms(), slower.line.qp_ms + slower.stations.ms);
-        let stage = settled(&lap, start.clone(), slower);
+        let stage = settled(&lap, start.clone(), slower, None).unwrap();
         assert_eq!(stage.line.spline.ctrl, start.line.spline.ctrl);
         assert_eq!(
             speed_stage(&lap, &stage, None).unwrap().metrics.lap_time_s,
@@ -1682,6 +1702,7 @@ mod tests {
         let start = |lap_time_s: f64, violation: f64| LapTimeStart {
             control_points: 10,
             lap_time_s,
+            fine_lap_time_s: lap_time_s,
             max_track_limit_violation_m: violation,
             qp_count: 1,
             chosen: false,
@@ -1709,6 +1730,27 @@ mod tests {
             0
         );
         assert_eq!(fastest_within_limits(&[start(79.0, 0.0)]), 0);
+    }
+
+    /// Starts are ranked by their lap at the finer stations: one that is faster only at its
+    /// own stations (where a hairpin tighter between them goes unseen) loses.
+    #[test]
+    fn a_start_faster_only_at_its_own_stations_loses_to_one_faster_at_finer_ones() {
+        let start = |lap_time_s: f64, fine_lap_time_s: f64| LapTimeStart {
+            control_points: 10,
+            lap_time_s,
+            fine_lap_time_s,
+            max_track_limit_violation_m: 0.0,
+            qp_count: 1,
+            chosen: false,
+        };
+        let coarse_fast = start(23.747, 23.937);
+        let resolved = start(23.820, 23.837);
+        assert_eq!(
+            fastest_within_limits(&[coarse_fast.clone(), resolved.clone()]),
+            1
+        );
+        assert_eq!(fastest_within_limits(&[resolved, coarse_fast]), 0);
     }
 
     /// Starts vary the control points, so only a lap-time problem whose control points are

@@ -256,13 +256,17 @@ pub struct LapTimeStart {
     pub control_points: usize,
     /// Its line's lap time, evaluated as `metrics.lap_time_s` is, s.
     pub lap_time_s: f64,
+    /// Its line's lap time at stations [`LAP_RANKING_SUBDIVISION`] times finer than that
+    /// (at least 0.1 m apart), s: the lap the starts and a refinement are ranked by, so that
+    /// a line that is fast only between its stations does not win.
+    pub fine_lap_time_s: f64,
     /// Its line's largest excursion beyond the clearance to an edge, m.
     pub max_track_limit_violation_m: f64,
     /// QP solves of this start, its curvature loop's and its refinement's included (of the
     /// refinement alone, as `lap_time_refine`).
     pub qp_count: usize,
-    /// Whether this start's line is the answer: the fastest of those within 1 cm of the
-    /// limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.
+    /// Whether this start's line is the answer: the fastest (by `fine_lap_time_s`) of those
+    /// within 1 cm of the limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.
     pub chosen: bool,
 }
 
@@ -344,6 +348,14 @@ impl Solution {
 /// this, `track_limit_excursions` lists only excursions beyond it, and a lap-time start
 /// beyond it loses to one within.
 pub const LIMIT_TOLERANCE_M: f64 = 0.01;
+
+/// How many times finer than its own stations a lap-time start's line (or its refinement's)
+/// is evaluated for the lap it is ranked by (`LapTimeStart::fine_lap_time_s`). The
+/// lap-time loop sees curvature only at its stations, and a line can take a hairpin tighter
+/// between them than they say: on the F1TENTH copy of Hockenheim the start whose lap at its
+/// own stations was fastest (23.747 s) took 23.937 s at 0.1 m stations, and another start's
+/// line 23.837 s. Three points inside each segment see such a turn.
+pub const LAP_RANKING_SUBDIVISION: f64 = 4.0;
 
 /// A stretch of a line outside the track limits: consecutive stations where the car's
 /// centre is closer to an edge than half the vehicle width plus the margin (or beyond it) by

@@ -679,6 +679,7 @@ fn lap_time_start(s: &crate::solution::LapTimeStart) -> proto::LapTimeStart {
     proto::LapTimeStart {
         control_points: s.control_points as u32,
         lap_time_s: s.lap_time_s,
+        fine_lap_time_s: s.fine_lap_time_s,
         max_track_limit_violation_m: s.max_track_limit_violation_m,
         qp_count: s.qp_count as u32,
         chosen: s.chosen,

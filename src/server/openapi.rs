@@ -116,6 +116,15 @@ fn number(description: &str) -> Value {
     json!({ "type": "number", "description": description })
 }
 
+/// What `fine_lap_time_s` of a lap-time start (or refinement) is.
+fn fine_lap() -> String {
+    format!(
+        "Its line's lap time at stations {} times finer than metrics.lap_time_s's (at least {} m apart), s: the lap the starts and a refinement are ranked by, so that a line fast only between its stations does not win.",
+        crate::solution::LAP_RANKING_SUBDIVISION,
+        crate::options::STEP_RANGE_M.start()
+    )
+}
+
 /// An array of numbers with a description.
 fn numbers(description: &str) -> Value {
     json!({ "type": "array", "items": { "type": "number" }, "description": description })
@@ -230,9 +239,10 @@ fn schemas() -> Value {
                     json!({
                         "control_points": count("Spline control points of this start's line (twice the start's count when its refinement answered)."),
                         "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
+                        "fine_lap_time_s": number(&fine_lap()),
                         "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
                         "qp_count": count("QP solves of this start, its curvature loop's and its refinement's included."),
-                        "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest of those within 1 cm of the limits (of all, when none is)." },
+                        "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest (by fine_lap_time_s) of those within 1 cm of the limits (of all, when none is)." },
                     }),
                 ),
             },
@@ -241,9 +251,10 @@ fn schemas() -> Value {
                 json!({
                     "control_points": count("Spline control points of the refinement."),
                     "lap_time_s": number("Its line's lap time, evaluated as metrics.lap_time_s is, s."),
+                    "fine_lap_time_s": number(&fine_lap()),
                     "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
                     "qp_count": count("QP solves of the refinement."),
-                    "chosen": { "type": "boolean", "description": "Whether the refined line is the answer (faster within 1 cm of the limits than the start's own); the rest of this report is then its own." },
+                    "chosen": { "type": "boolean", "description": "Whether the refined line is the answer (faster by fine_lap_time_s within 1 cm of the limits than the start's own); the rest of this report is then its own." },
                 }),
             ),
         }),

@@ -720,7 +720,7 @@ impl AppState {
                 let first = first.0.map_err(ServiceError::Core)?;
                 let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
                 // the choice (a speed stage of each start's line), a job of its own
-                self.run_job(move |_| chosen_start(&problem, first, further))
+                self.run_job(move |deadline| chosen_start(&problem, first, further, Some(deadline)))
                     .await?
                     .map_err(ServiceError::Core)
             })

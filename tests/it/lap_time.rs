@@ -296,7 +296,7 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
 /// between two of its stations, which their curvature did not show: 21.884 s at its own
 /// stations, 24.180 s at 0.1 m. A step whose line turns between stations by more than their
 /// curvature says is rejected now, and the line's lap at its stations is within 1.5% of its
-/// lap at 0.1 m (measured 0.8%: its hairpin is tighter than the default step resolves).
+/// lap at 0.1 m (measured 0.8% before the starts were ranked at finer stations, 0.07% now).
 #[test]
 fn a_lap_time_line_takes_no_cusp_between_its_stations() {
     let Some(dir) = super::fixtures::tracks_dir() else {
@@ -310,6 +310,35 @@ fn a_lap_time_line_takes_no_cusp_between_its_stations() {
     let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
     assert!(
         (fine / own - 1.0).abs() < 1.5e-2,
+        "{own} s at its stations, {fine} s at 0.1 m"
+    );
+}
+
+/// The starts are ranked by their laps at stations a quarter of the step apart, where a
+/// hairpin tighter between the loop's stations than they say shows. On the F1TENTH copy of
+/// Hockenheim the start fastest at its own stations (23.747 s) takes 23.937 s at 0.1 m;
+/// another start's line (23.820 s) takes 23.837 s, and answers. So the answer's lap at its
+/// own stations is within 0.2% of its lap at 0.1 m (measured 0.07%; 0.80% when the starts
+/// were ranked at their own stations).
+#[test]
+fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let track =
+        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
+    let car = vehicle(|p| p.vehicle_width_m = 0.3);
+    let lap = solve(&track, &car, lap_time_options(|_| {}));
+    let starts = &lap.solver.lap_time_starts;
+    assert!(starts.len() > 1, "{starts:?}");
+    let chosen = starts.iter().find(|s| s.chosen).unwrap();
+    for s in starts {
+        assert!(chosen.fine_lap_time_s <= s.fine_lap_time_s, "{starts:?}");
+    }
+    let own = lap.metrics.lap_time_s;
+    let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
+    assert!(
+        (fine / own - 1.0).abs() < 2e-3,
         "{own} s at its stations, {fine} s at 0.1 m"
     );
 }

@@ -741,6 +741,7 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
             u64::from(g.control_points)
         );
         assert_eq!(r["lap_time_s"].as_f64().unwrap(), g.lap_time_s);
+        assert_eq!(r["fine_lap_time_s"].as_f64().unwrap(), g.fine_lap_time_s);
         assert_eq!(r["qp_count"].as_u64().unwrap(), u64::from(g.qp_count));
         assert_eq!(r["chosen"].as_bool().unwrap(), g.chosen);
     }
@@ -754,6 +755,10 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
     let refine = &rest["solver"]["lap_time_refine"];
     let g = solver.lap_time_refine.unwrap();
     assert_eq!(refine["lap_time_s"].as_f64().unwrap(), g.lap_time_s);
+    assert_eq!(
+        refine["fine_lap_time_s"].as_f64().unwrap(),
+        g.fine_lap_time_s
+    );
     assert_eq!(refine["qp_count"].as_u64().unwrap(), u64::from(g.qp_count));
     assert_eq!(refine["chosen"].as_bool().unwrap(), g.chosen);
     assert_eq!(chosen[0]["lap_time_s"], rest["metrics"]["lap_time_s"]);
