@@ -292,6 +292,17 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
     }
 }
 
+/// The F1TENTH copy of Hockenheim, a 0.3 m car and its lap-time answer on the defaults
+/// (None without the real tracks).
+fn hockenheim_copy_lap_time() -> Option<(Track, Vehicle, Solution)> {
+    let dir = super::fixtures::tracks_dir()?;
+    let track =
+        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
+    let car = vehicle(|p| p.vehicle_width_m = 0.3);
+    let lap = solve(&track, &car, lap_time_options(|_| {}));
+    Some((track, car, lap))
+}
+
 /// On the F1TENTH copy of Hockenheim the lap-time loop once took a hairpin through a cusp
 /// between two of its stations, which their curvature did not show: 21.884 s at its own
 /// stations, 24.180 s at 0.1 m. A step whose line turns between stations by more than their
@@ -299,13 +310,9 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
 /// lap at 0.1 m (measured 0.8% before the starts were ranked at finer stations, 0.07% now).
 #[test]
 fn a_lap_time_line_takes_no_cusp_between_its_stations() {
-    let Some(dir) = super::fixtures::tracks_dir() else {
+    let Some((track, car, lap)) = hockenheim_copy_lap_time() else {
         return;
     };
-    let track =
-        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
-    let car = vehicle(|p| p.vehicle_width_m = 0.3);
-    let lap = solve(&track, &car, lap_time_options(|_| {}));
     let own = lap.metrics.lap_time_s;
     let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
     assert!(
@@ -322,13 +329,9 @@ fn a_lap_time_line_takes_no_cusp_between_its_stations() {
 /// were ranked at their own stations).
 #[test]
 fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
-    let Some(dir) = super::fixtures::tracks_dir() else {
+    let Some((track, car, lap)) = hockenheim_copy_lap_time() else {
         return;
     };
-    let track =
-        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
-    let car = vehicle(|p| p.vehicle_width_m = 0.3);
-    let lap = solve(&track, &car, lap_time_options(|_| {}));
     let starts = &lap.solver.lap_time_starts;
     assert!(starts.len() > 1, "{starts:?}");
     let chosen = starts.iter().find(|s| s.chosen).unwrap();
