@@ -90,7 +90,8 @@ params! {
         lap_time_iterations: usize = 30, Kind::Count { range: ITERATION_RANGE }, only "lap_time";
         /// With the lap-time objective: how many starts to run, each the curvature line and
         /// the lap-time iterations at another control-point count (1, 1.2, 0.9 and 1.1 times
-        /// the given or default count); the answer is the fastest line that holds the limits.
+        /// the given or default count); the answer is the fastest line that holds the limits,
+        /// ranked by its lap at four times finer stations.
         /// The lap-time line is a local optimum, and which one depends on the spline. A
         /// section or an initial spline fixes the control points: one start.
         lap_time_starts: usize = 3, Kind::Count { range: LAP_TIME_START_RANGE }, only "lap_time";
