@@ -593,11 +593,12 @@ fn start_summary(problem: &Problem, stage: &LineStage, clock: &Clock) -> Result<
 /// The lap-time refinement of `problem` from `start`, the line of that lap-time start
 /// ([`start_problems`]): the same problem from that line with a knot at the middle of every
 /// span (the same curve, [`Spline::with_halved_spans`]), run for
-/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop. None for
+/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop, at the
+/// station step `step_m`. None for
 /// the curvature objective, with 0 iterations, where the control points are fixed (a
 /// section, an initial spline), and where the finer spline would have fewer than
 /// [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control point.
-pub fn refine_problem(problem: &Problem, start: &LineStage) -> Option<Problem> {
+pub fn refine_problem(problem: &Problem, start: &LineStage, step_m: f64) -> Option<Problem> {
     use crate::options::OptionsParams;
     if !refines(problem) {
         return None;
@@ -614,7 +615,7 @@ pub fn refine_problem(problem: &Problem, start: &LineStage) -> Option<Problem> {
     let options = Options::new(OptionsParams {
         control_points: None,
         control_spacing_m: None,
-        step_m: Some(problem.step_m()),
+        step_m: Some(step_m),
         lap_time_iterations: p.lap_time_refine_iterations,
         lap_time_starts: 1,
         lap_time_refine_iterations: 0,
@@ -650,7 +651,10 @@ fn lap_time_control_points_free(problem: &Problem) -> bool {
 /// ([`refine_problem`]) where that is faster within the limits ([`fastest_within_limits`];
 /// the start's own line wins a tie), `solver.lap_time_refine` saying which. Each start is
 /// refined, as each may reach another optimum at twice its control points, and so the
-/// refinements run side by side where the starts do. A refinement a check refuses (too few
+/// refinements run side by side where the starts do. The refinement runs at the start's
+/// step, or at half the default step where the start's line is not resolved by its
+/// stations ([`UNRESOLVED_LAP_EXCESS`]; a step the request gives is kept), and a refined
+/// line that answers is then at that step. A refinement a check refuses (too few
 /// stations per control point on a small track, a budget) or at which no line fits is left
 /// out, as a further start is; any other error (the deadline) ends the job. The answer
 /// keeps the start's reference line and its fit time; its loop time and QPs (`qp_count`,
@@ -663,29 +667,47 @@ fn refined(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    let Some(fine) = refine_problem(problem, &start) else {
+    if !refines(problem) {
+        return Ok(start);
+    }
+    let clock = Clock::new(deadline);
+    let own = start_summary(problem, &start, &clock)?;
+    let step = problem.step_m();
+    let unresolved = problem.options.params().step_m.is_none()
+        && own.fine_lap_time_s > own.lap_time_s * (1.0 + UNRESOLVED_LAP_EXCESS);
+    let step = if unresolved {
+        (0.5 * step).max(*STEP_RANGE_M.start())
+    } else {
+        step
+    };
+    let Some(fine) = refine_problem(problem, &start, step) else {
         return Ok(start);
     };
     match line_stage_of(&fine, None, true, deadline, budget) {
-        Ok(fine_stage) => settled(problem, start, fine_stage, deadline),
+        Ok(fine_stage) => settled(problem, (start, own), fine_stage, deadline),
         Err(e) if start_left_out(&e) => Ok(start),
         Err(e) => Err(e),
     }
 }
 
-/// Which of `start` (the line of the lap-time start `problem`) and `fine_stage` (its
-/// refinement's) answers, as [`refined`] says, with the report and times of both runs.
+/// A lap-time start's line whose lap at [`LAP_RANKING_SUBDIVISION`] times finer stations
+/// exceeds its lap at its own by more than this fraction is not resolved by its stations
+/// (a hairpin tighter between them than they say), and its refinement runs at half the
+/// default step ([`refined`]). No start's line passes it on the 20 circuits, nor on the
+/// F1TENTH copies but Yas Marina's, where every start's line was 0.7–1.3% out.
+const UNRESOLVED_LAP_EXCESS: f64 = 2.5e-3;
+
+/// Which of `start` (the line of the lap-time start `problem`, with `own`, its
+/// [`start_summary`]) and `fine_stage` (its refinement's) answers, as [`refined`] says, with
+/// the report and times of both runs.
 fn settled(
     problem: &Problem,
-    start: LineStage,
+    (start, own): (LineStage, LapTimeStart),
     mut fine_stage: LineStage,
     deadline: Option<Instant>,
 ) -> Result<LineStage> {
     let clock = Clock::new(deadline);
-    let mut summaries = [
-        start_summary(problem, &start, &clock)?,
-        start_summary(problem, &fine_stage, &clock)?,
-    ];
+    let mut summaries = [own, start_summary(problem, &fine_stage, &clock)?];
     let wins = fastest_within_limits(&summaries) == 1;
     summaries[1].chosen = wins;
     let all_ms = start.job_ms() + fine_stage.line.qp_ms + fine_stage.stations.ms;
@@ -1647,7 +1669,8 @@ mod tests {
         assert!(slower_lap > start_lap, "{slower_lap} {start_lap}");
         let (own, other) = (start.line.report.clone(), slower.line.report.clone());
         let (start_ms, slower_ms) = (start.job_ms(), slower.line.qp_ms + slower.stations.ms);
-        let stage = settled(&lap, start.clone(), slower, None).unwrap();
+        let summary = start_summary(&lap, &start, &Clock::new(None)).unwrap();
+        let stage = settled(&lap, (start.clone(), summary), slower, None).unwrap();
         assert_eq!(stage.line.spline.ctrl, start.line.spline.ctrl);
         assert_eq!(
             speed_stage(&lap, &stage, None).unwrap().metrics.lap_time_s,

@@ -292,12 +292,23 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
     }
 }
 
-/// The F1TENTH copy of Hockenheim, a 0.3 m car and its lap-time answer on the defaults
-/// (None without the real tracks).
-fn hockenheim_copy_lap_time() -> Option<(Track, Vehicle, Solution)> {
+/// That `lap`'s lap at its own stations is within the fraction `within` of its lap at 0.1 m
+/// stations.
+fn assert_lap_resolved(lap: Solution, track: &Track, car: &Vehicle, within: f64) {
+    let own = lap.metrics.lap_time_s;
+    let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), track, car);
+    assert!(
+        (fine / own - 1.0).abs() < within,
+        "{own} s at its stations, {fine} s at 0.1 m"
+    );
+}
+
+/// The F1TENTH copy of the circuit `name`, a 0.3 m car and its lap-time answer on the
+/// defaults (None without the real tracks).
+fn f1tenth_copy_lap_time(name: &str) -> Option<(Track, Vehicle, Solution)> {
     let dir = super::fixtures::tracks_dir()?;
     let track =
-        super::fixtures::load(&dir.join("extra/f1tenth_racetracks/Hockenheim_centerline.csv"));
+        super::fixtures::load(&dir.join(format!("extra/f1tenth_racetracks/{name}_centerline.csv")));
     let car = vehicle(|p| p.vehicle_width_m = 0.3);
     let lap = solve(&track, &car, lap_time_options(|_| {}));
     Some((track, car, lap))
@@ -310,15 +321,10 @@ fn hockenheim_copy_lap_time() -> Option<(Track, Vehicle, Solution)> {
 /// lap at 0.1 m (measured 0.8% before the starts were ranked at finer stations, 0.07% now).
 #[test]
 fn a_lap_time_line_takes_no_cusp_between_its_stations() {
-    let Some((track, car, lap)) = hockenheim_copy_lap_time() else {
+    let Some((track, car, lap)) = f1tenth_copy_lap_time("Hockenheim") else {
         return;
     };
-    let own = lap.metrics.lap_time_s;
-    let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
-    assert!(
-        (fine / own - 1.0).abs() < 1.5e-2,
-        "{own} s at its stations, {fine} s at 0.1 m"
-    );
+    assert_lap_resolved(lap, &track, &car, 1.5e-2);
 }
 
 /// The starts are ranked by their laps at stations a quarter of the step apart, where a
@@ -329,7 +335,7 @@ fn a_lap_time_line_takes_no_cusp_between_its_stations() {
 /// were ranked at their own stations).
 #[test]
 fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
-    let Some((track, car, lap)) = hockenheim_copy_lap_time() else {
+    let Some((track, car, lap)) = f1tenth_copy_lap_time("Hockenheim") else {
         return;
     };
     let starts = &lap.solver.lap_time_starts;
@@ -338,11 +344,36 @@ fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
     for s in starts {
         assert!(chosen.fine_lap_time_s <= s.fine_lap_time_s, "{starts:?}");
     }
-    let own = lap.metrics.lap_time_s;
-    let fine = lap_at_fine_stations(raceline::Evaluand::Spline(lap.spline), &track, &car);
+    assert_lap_resolved(lap, &track, &car, 2e-3);
+}
+
+/// A start whose line its stations do not resolve (its lap at four times finer stations
+/// more than 0.25% above its own) is refined at half the default step. On the F1TENTH copy
+/// of Yas Marina every start's line is 0.7–1.3% slower at finer stations; refined at half
+/// the step, the answer's path is at that step and its lap within 0.5% of its lap at 0.1 m
+/// (measured 0.27%; 1.32% refined at the default step). A step the request gives is kept.
+#[test]
+fn an_unresolved_start_is_refined_at_half_the_default_step() {
+    let Some((track, car, lap)) = f1tenth_copy_lap_time("YasMarina") else {
+        return;
+    };
+    let step = Options::default().step_m(&track);
+    let spacing = |s: &Solution| {
+        let s_m = &s.path.s_m;
+        (s_m[s_m.len() - 1] - s_m[0]) / (s_m.len() - 1) as f64
+    };
+    assert!(lap.solver.lap_time_refine.as_ref().unwrap().chosen);
+    let half = spacing(&lap);
     assert!(
-        (fine / own - 1.0).abs() < 2e-3,
-        "{own} s at its stations, {fine} s at 0.1 m"
+        (half / (0.5 * step) - 1.0).abs() < 0.02,
+        "{half} m against {step} m"
+    );
+    assert_lap_resolved(lap, &track, &car, 5e-3);
+    let given = solve(&track, &car, lap_time_options(|p| p.step_m = Some(step)));
+    let kept = spacing(&given);
+    assert!(
+        (kept / step - 1.0).abs() < 0.02,
+        "{kept} m against {step} m"
     );
 }
 
