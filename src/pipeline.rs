@@ -652,9 +652,8 @@ fn lap_time_control_points_free(problem: &Problem) -> bool {
 /// the start's own line wins a tie), `solver.lap_time_refine` saying which. Each start is
 /// refined, as each may reach another optimum at twice its control points, and so the
 /// refinements run side by side where the starts do. The refinement runs at the start's
-/// step, or at half the default step where the start's line is not resolved by its
-/// stations ([`UNRESOLVED_LAP_EXCESS`]; a step the request gives is kept), and a refined
-/// line that answers is then at that step. A refinement a check refuses (too few
+/// step, or at half of it where the start's line is not resolved by its stations
+/// ([`UNRESOLVED_LAP_EXCESS`]), and a refined line that answers is then at that step. A refinement a check refuses (too few
 /// stations per control point on a small track, a budget) or at which no line fits is left
 /// out, as a further start is; any other error (the deadline) ends the job. The answer
 /// keeps the start's reference line and its fit time; its loop time and QPs (`qp_count`,
@@ -673,8 +672,7 @@ fn refined(
     let clock = Clock::new(deadline);
     let own = start_summary(problem, &start, &clock)?;
     let step = problem.step_m();
-    let unresolved = problem.options.params().step_m.is_none()
-        && own.fine_lap_time_s > own.lap_time_s * (1.0 + UNRESOLVED_LAP_EXCESS);
+    let unresolved = own.fine_lap_time_s > own.lap_time_s * (1.0 + UNRESOLVED_LAP_EXCESS);
     let step = if unresolved {
         (0.5 * step).max(*STEP_RANGE_M.start())
     } else {
@@ -693,7 +691,7 @@ fn refined(
 /// A lap-time start's line whose lap at [`LAP_RANKING_SUBDIVISION`] times finer stations
 /// exceeds its lap at its own by more than this fraction is not resolved by its stations
 /// (a hairpin tighter between them than they say), and its refinement runs at half the
-/// default step ([`refined`]). No start's line passes it on the 20 circuits, nor on the
+/// step ([`refined`]). No start's line passes it on the 20 circuits, nor on the
 /// F1TENTH copies but Yas Marina's, where every start's line was 0.7–1.3% out.
 const UNRESOLVED_LAP_EXCESS: f64 = 2.5e-3;
 

@@ -332,7 +332,7 @@ fn a_lap_time_line_takes_no_cusp_between_its_stations() {
 /// Hockenheim the start fastest at its own stations (23.747 s) takes 23.937 s at 0.1 m;
 /// another start's line (23.820 s) takes 23.837 s, and answers. So the answer's lap at its
 /// own stations is within 0.2% of its lap at 0.1 m (measured 0.07%; 0.80% when the starts
-/// were ranked at their own stations).
+/// were ranked at their own stations), and, resolved, at the default step.
 #[test]
 fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
     let Some((track, car, lap)) = f1tenth_copy_lap_time("Hockenheim") else {
@@ -344,36 +344,32 @@ fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
     for s in starts {
         assert!(chosen.fine_lap_time_s <= s.fine_lap_time_s, "{starts:?}");
     }
+    assert_path_step(&lap, Options::default().step_m(&track));
     assert_lap_resolved(lap, &track, &car, 2e-3);
 }
 
 /// A start whose line its stations do not resolve (its lap at four times finer stations
-/// more than 0.25% above its own) is refined at half the default step. On the F1TENTH copy
-/// of Yas Marina every start's line is 0.7–1.3% slower at finer stations; refined at half
-/// the step, the answer's path is at that step and its lap within 0.5% of its lap at 0.1 m
-/// (measured 0.27%; 1.32% refined at the default step). A step the request gives is kept.
+/// more than 0.25% above its own) is refined at half the step. On the F1TENTH copy of Yas
+/// Marina every start's line is 0.7–1.3% slower at finer stations; refined at half the
+/// step, the answer's path is at that step and its lap within 0.5% of its lap at 0.1 m
+/// (measured 0.27%; 1.32% refined at the default step).
 #[test]
-fn an_unresolved_start_is_refined_at_half_the_default_step() {
+fn an_unresolved_start_is_refined_at_half_the_step() {
     let Some((track, car, lap)) = f1tenth_copy_lap_time("YasMarina") else {
         return;
     };
-    let step = Options::default().step_m(&track);
-    let spacing = |s: &Solution| {
-        let s_m = &s.path.s_m;
-        (s_m[s_m.len() - 1] - s_m[0]) / (s_m.len() - 1) as f64
-    };
     assert!(lap.solver.lap_time_refine.as_ref().unwrap().chosen);
-    let half = spacing(&lap);
-    assert!(
-        (half / (0.5 * step) - 1.0).abs() < 0.02,
-        "{half} m against {step} m"
-    );
+    assert_path_step(&lap, 0.5 * Options::default().step_m(&track));
     assert_lap_resolved(lap, &track, &car, 5e-3);
-    let given = solve(&track, &car, lap_time_options(|p| p.step_m = Some(step)));
-    let kept = spacing(&given);
+}
+
+/// That `s`'s path has its stations `step_m` apart (within 2%).
+fn assert_path_step(s: &Solution, step_m: f64) {
+    let s_m = &s.path.s_m;
+    let spacing = (s_m[s_m.len() - 1] - s_m[0]) / (s_m.len() - 1) as f64;
     assert!(
-        (kept / step - 1.0).abs() < 0.02,
-        "{kept} m against {step} m"
+        (spacing / step_m - 1.0).abs() < 0.02,
+        "stations {spacing} m apart, not {step_m} m"
     );
 }
 
