@@ -96,8 +96,9 @@ params! {
         /// section or an initial spline fixes the control points: one start.
         lap_time_starts: usize = 3, Kind::Count { range: LAP_TIME_START_RANGE }, only "lap_time";
         /// With the lap-time objective: lap-time iterations after each start, from its line
-        /// with a knot at the middle of every span (the same line, twice the control points);
-        /// the refined line is the start's if it is faster within the limits. 0 skips the
+        /// with a knot at the middle of every span (the same line, twice the control points),
+        /// at half the station step where that line's stations do not resolve it; the
+        /// refined line is the start's if it is faster within the limits. 0 skips the
         /// refinement, as do a section and an initial spline (their control points are
         /// fixed).
         lap_time_refine_iterations: usize = 60, Kind::Count { range: REFINE_ITERATION_RANGE }, only "lap_time";
