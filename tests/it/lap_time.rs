@@ -314,25 +314,15 @@ fn f1tenth_copy_lap_time(name: &str) -> Option<(Track, Vehicle, Solution)> {
     Some((track, car, lap))
 }
 
-/// On the F1TENTH copy of Hockenheim the lap-time loop once took a hairpin through a cusp
-/// between two of its stations, which their curvature did not show: 21.884 s at its own
-/// stations, 24.180 s at 0.1 m. A step whose line turns between stations by more than their
-/// curvature says is rejected now, and the line's lap at its stations is within 1.5% of its
-/// lap at 0.1 m (measured 0.8% before the starts were ranked at finer stations, 0.07% now).
-#[test]
-fn a_lap_time_line_takes_no_cusp_between_its_stations() {
-    let Some((track, car, lap)) = f1tenth_copy_lap_time("Hockenheim") else {
-        return;
-    };
-    assert_lap_resolved(lap, &track, &car, 1.5e-2);
-}
-
 /// The starts are ranked by their laps at stations a quarter of the step apart, where a
 /// hairpin tighter between the loop's stations than they say shows. On the F1TENTH copy of
 /// Hockenheim the start fastest at its own stations (23.747 s) takes 23.937 s at 0.1 m;
 /// another start's line (23.820 s) takes 23.837 s, and answers. So the answer's lap at its
 /// own stations is within 0.2% of its lap at 0.1 m (measured 0.07%; 0.80% when the starts
-/// were ranked at their own stations), and, resolved, at the default step.
+/// were ranked at their own stations), and, resolved, at the default step. The loop once
+/// took that hairpin through a cusp between two stations (21.884 s at its stations, 24.180 s
+/// at 0.1 m); with the loop's turn check off, a start takes it again, and this fails: that
+/// start is then refined at half the step, so the answer is not at the default step.
 #[test]
 fn the_lap_time_answer_is_the_start_fastest_at_finer_stations() {
     let Some((track, car, lap)) = f1tenth_copy_lap_time("Hockenheim") else {
