@@ -4,8 +4,6 @@
 //! built-in demo circuit stands in. Run: `cargo bench --bench pipeline` (one core is enough;
 //! criterion reports medians in `target/criterion`).
 
-use std::path::PathBuf;
-
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use raceline::geometry::TrackGeometry;
 use raceline::limits::{dense_check, station_rows, Hints};
@@ -13,10 +11,12 @@ use raceline::options::OptionsParams;
 use raceline::qp::solve_to;
 use raceline::{demo, optimize, reference, velocity, Options, Problem, Track, Vehicle};
 
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
+
 fn track(name: &str) -> (String, Track) {
-    let dir = std::env::var_os("RACELINE_TRACKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"));
+    let dir = data_dirs::tracks();
     match std::fs::read_to_string(dir.join(format!("{name}.csv"))) {
         Ok(text) => (
             name.to_string(),

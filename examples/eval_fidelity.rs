@@ -9,8 +9,6 @@
 //! `cargo run --release --example eval_fidelity [-- --step-m M]`; reads `RACELINE_PEER`
 //! (default `../shared/peer`).
 
-use std::path::PathBuf;
-
 use raceline::{evaluate, velocity, Line, Vehicle};
 
 // the curves and their sampling, as the fidelity tests score them
@@ -18,13 +16,9 @@ use raceline::{evaluate, velocity, Line, Vehicle};
 mod curves;
 use curves::{ellipse, fourier, kappa, sample, table, true_lap_time, Curve};
 
-fn dir(var: &str, sub: &str) -> PathBuf {
-    std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    })
-}
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -34,7 +28,7 @@ fn main() {
         .map(|i| args[i + 1].parse::<f64>().expect("metres"))
         .unwrap_or(3.0);
     let vehicle = Vehicle::default();
-    let peer = dir("RACELINE_PEER", "peer");
+    let peer = data_dirs::peer();
     let mut names: Vec<String> = std::fs::read_dir(&peer)
         .map(|d| {
             d.filter_map(|e| {

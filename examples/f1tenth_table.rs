@@ -9,19 +9,18 @@
 //! and at 0.2 m, against our curvature line and the F1TENTH raceline, every line also scored
 //! at 0.1 m stations (docs/lap-time.md).
 
-use std::path::PathBuf;
-
 use raceline::options::Objective;
 use raceline::{
     evaluate, evaluate_any, optimize, Evaluand, Line, Options, OptionsParams, Problem, Track,
     Vehicle, VehicleParams,
 };
 
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
+
 fn main() {
-    let dir = std::env::var_os("RACELINE_TRACKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"))
-        .join("extra/f1tenth_racetracks");
+    let dir = data_dirs::tracks().join(data_dirs::F1TENTH_COPIES);
     let vehicle = Vehicle::new(VehicleParams {
         vehicle_width_m: 0.3,
         ..Default::default()

@@ -15,6 +15,10 @@ use raceline::render::{profile_svg, track_map_svg, MapOptions, ProfileOptions};
 use raceline::solution::Path;
 use raceline::{optimize, Options, OptionsParams, Problem, Track, Vehicle};
 
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
+
 /// Half the side of the window drawn around the corner, m.
 const WINDOW_M: f64 = 160.0;
 
@@ -25,9 +29,7 @@ fn main() {
         || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs"),
         PathBuf::from,
     );
-    let tracks = std::env::var_os("RACELINE_TRACKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"));
+    let tracks = data_dirs::tracks();
     let track = Track::from_csv(
         &std::fs::read_to_string(tracks.join(format!("{name}.csv"))).expect("the track file"),
     )

@@ -34,6 +34,10 @@ use raceline::server::proto::raceline_client::RacelineClient;
 use raceline::server::{proto, AppState, ServeConfig};
 use tokio::net::TcpListener;
 
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
+
 /// Settings from the command line.
 #[derive(Debug, Clone)]
 struct Settings {
@@ -53,9 +57,7 @@ fn parse_args() -> Result<Settings, String> {
         workers,
         queue: 2 * workers,
         max_requests: 200_000,
-        tracks_dir: std::env::var_os("RACELINE_TRACKS")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from("../shared/tracks")),
+        tracks_dir: data_dirs::tracks(),
     };
     let mut args = std::env::args().skip(1);
     let mut seconds = None;
@@ -89,8 +91,9 @@ fn load_tracks(dir: &PathBuf, limit: usize) -> Result<Vec<Fixture>, String> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| {
             format!(
-                "cannot read tracks from {}: {e}; set RACELINE_TRACKS",
-                dir.display()
+                "cannot read tracks from {}: {e}; set {}",
+                dir.display(),
+                data_dirs::TRACKS_VAR
             )
         })?
         .filter_map(|e| e.ok().map(|e| e.path()))

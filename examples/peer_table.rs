@@ -13,17 +13,11 @@
 //! Reads `RACELINE_TRACKS` (default `../shared/tracks`) and `RACELINE_PEER` (default
 //! `../shared/peer`).
 
-use std::path::PathBuf;
-
 use raceline::{evaluate, optimize, Line, Options, OptionsParams, Problem, Track, Vehicle};
 
-fn dir(var: &str, sub: &str) -> PathBuf {
-    std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    })
-}
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -49,10 +43,7 @@ fn main() {
         i += 2;
     }
     let options = Options::new(options).expect("valid options");
-    let (tracks, peer) = (
-        dir("RACELINE_TRACKS", "tracks"),
-        dir("RACELINE_PEER", "peer"),
-    );
+    let (tracks, peer) = (data_dirs::tracks(), data_dirs::peer());
     let mut names: Vec<String> = std::fs::read_dir(&peer)
         .expect("peer directory")
         .filter_map(|e| {

@@ -6,10 +6,13 @@
 //! `cargo run --release --example timing_loop -- [TRACK|all] [RUNS]` (default Monza, 300);
 //! tracks come from `RACELINE_TRACKS` (default `../shared/tracks`).
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use raceline::{optimize, Options, Problem, Track, Vehicle};
+
+// where the shared real-track data lives, as the tests find it
+#[path = "../tests/it/data_dirs.rs"]
+mod data_dirs;
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -65,9 +68,7 @@ fn main() {
         .map(|s| s.parse().expect("RUNS is a count"))
         .unwrap_or(300)
         .max(1);
-    let dir = std::env::var_os("RACELINE_TRACKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tracks"));
+    let dir = data_dirs::tracks();
     if which != "all" {
         run(&dir, &which, runs);
         return;

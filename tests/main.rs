@@ -1,7 +1,9 @@
 //! The integration tests: one binary, modules by concern.
 //!
-//! - `fixtures`: synthetic tracks of our own making (circle, annulus, transforms) and the
-//!   paths of the shared real-track data (`RACELINE_TRACKS`, `RACELINE_PEER`).
+//! - `fixtures`: synthetic tracks of our own making (circle, annulus, transforms), and the
+//!   shared real-track data when it is there.
+//! - `data_dirs`: where that data lives (`RACELINE_TRACKS`, `RACELINE_PEER`, their defaults,
+//!   the F1TENTH copies' folder); the examples and benchmarks include the same file.
 //! - `oracles`: FORMULATION.md §8: circle, annulus, rigid motion, cyclic shift, reversal.
 //! - `real_tracks`: every circuit of the developer set stays inside its limits and beats its
 //!   centre line; against TUM's iterative line (the peer) within 1% on lap time and ∫κ² ds.
@@ -44,6 +46,7 @@ mod it {
     #[cfg(feature = "service")]
     pub mod contract;
     pub mod curves;
+    pub mod data_dirs;
     pub mod features;
     pub mod fidelity;
     pub mod fixtures;

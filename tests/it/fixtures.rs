@@ -4,6 +4,8 @@ use std::path::{Path, PathBuf};
 
 use raceline::{Solution, Track, TrackPoint};
 
+use super::data_dirs;
+
 /// A closed circle of radius `r` with `w_right`/`w_left` widths, counter-clockwise (left is
 /// the inside), points every ~`spacing` m, starting at angle `phase`.
 pub fn annulus(r: f64, w_right: f64, w_left: f64, spacing: f64, phase: f64) -> Track {
@@ -59,12 +61,8 @@ pub fn reversed(track: &Track) -> Track {
     Track::new(pts).unwrap()
 }
 
-fn shared(var: &str, sub: &str) -> Option<PathBuf> {
-    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    });
+/// `dir`, the folder `var` names or its default, if it is there.
+fn present(dir: PathBuf, var: &str) -> Option<PathBuf> {
     if dir.is_dir() {
         Some(dir)
     } else if std::env::var_os("CI").is_some() {
@@ -97,12 +95,12 @@ pub fn track_from_rows(rows: &[[f64; 4]]) -> Result<Track, raceline::Error> {
 /// The real tracks (`RACELINE_TRACKS`, default `../shared/tracks`); `None` outside CI when
 /// they are absent, so a fresh clone's tests still run.
 pub fn tracks_dir() -> Option<PathBuf> {
-    shared("RACELINE_TRACKS", "tracks")
+    present(data_dirs::tracks(), data_dirs::TRACKS_VAR)
 }
 
 /// TUM's lines on the same tracks (`RACELINE_PEER`, default `../shared/peer`).
 pub fn peer_dir() -> Option<PathBuf> {
-    shared("RACELINE_PEER", "peer")
+    present(data_dirs::peer(), data_dirs::PEER_VAR)
 }
 
 /// The circuits `peer` has TUM's iterative line for (a folder with `iqp.csv`), sorted: all

@@ -12,6 +12,8 @@ use raceline::solution::{Solution, SolverStatus};
 use raceline::vehicle::{Traction, VehicleParams};
 use raceline::{optimize, Options, OptionsParams, Problem, Track, Vehicle};
 
+use super::data_dirs::{f1tenth_copy, F1TENTH_COPIES};
+
 fn lap_time_options(f: impl FnOnce(&mut OptionsParams)) -> OptionsParams {
     let mut o = OptionsParams {
         objective: Objective::LapTime,
@@ -272,13 +274,15 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
     let Some(dir) = super::fixtures::tracks_dir() else {
         return;
     };
-    let dir = dir.join("extra/f1tenth_racetracks");
     let car = vehicle(|p| p.vehicle_width_m = 0.3);
     for name in ["Spielberg", "Sepang"] {
-        let track = super::fixtures::load(&dir.join(format!("{name}_centerline.csv")));
+        let track = super::fixtures::load(&f1tenth_copy(&dir, name));
         let (curvature, lap) = both(&track, &car, |_| {});
         assert_faster_and_inside(name, &curvature, &lap);
-        let text = std::fs::read_to_string(dir.join(format!("{name}_raceline.csv"))).unwrap();
+        let raceline = dir
+            .join(F1TENTH_COPIES)
+            .join(format!("{name}_raceline.csv"));
+        let text = std::fs::read_to_string(raceline).unwrap();
         let theirs = lap_at_fine_stations(
             raceline::Evaluand::Points(raceline::Line::from_csv(&text).unwrap()),
             &track,
@@ -307,8 +311,7 @@ fn assert_lap_resolved(lap: Solution, track: &Track, car: &Vehicle, within: f64)
 /// defaults (None without the real tracks).
 fn f1tenth_copy_lap_time(name: &str) -> Option<(Track, Vehicle, Solution)> {
     let dir = super::fixtures::tracks_dir()?;
-    let track =
-        super::fixtures::load(&dir.join(format!("extra/f1tenth_racetracks/{name}_centerline.csv")));
+    let track = super::fixtures::load(&f1tenth_copy(&dir, name));
     let car = vehicle(|p| p.vehicle_width_m = 0.3);
     let lap = solve(&track, &car, lap_time_options(|_| {}));
     Some((track, car, lap))

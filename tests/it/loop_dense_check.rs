@@ -24,6 +24,7 @@ use raceline::limits::{
 use raceline::spline::{PolySpline, Spline};
 use raceline::{Options, Track};
 
+use super::data_dirs::f1tenth_copy;
 use super::fixtures::{annulus, load, scaled, tracks_dir};
 
 /// Spacing of the naive reference, m of parameter.
@@ -350,16 +351,12 @@ fn the_dense_check_agrees_with_every_sample_on_random_splines_around_real_tracks
     // the parameter's hints keep each branch apart), a 1:13 F1TENTH copy (folded inside
     // edges, half-metre segments)
     for (name, path, seed) in [
-        ("Monza", "Monza.csv", 11),
-        ("Shanghai", "Shanghai.csv", 12),
-        ("Suzuka", "Suzuka.csv", 13),
-        (
-            "F1TENTH Monza",
-            "extra/f1tenth_racetracks/Monza_centerline.csv",
-            14,
-        ),
+        ("Monza", dir.join("Monza.csv"), 11),
+        ("Shanghai", dir.join("Shanghai.csv"), 12),
+        ("Suzuka", dir.join("Suzuka.csv"), 13),
+        ("F1TENTH Monza", f1tenth_copy(&dir, "Monza"), 14),
     ] {
-        let track = load(&dir.join(path));
+        let track = load(&path);
         random_splines_agree(name, &track, 4, seed, Hints::Parameter, 0.75);
     }
     // following a foreign line along the track (no self-crossing: following is local)

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
 
+use super::data_dirs::F1TENTH_COPIES;
 use super::fixtures::{
     assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
 };
@@ -152,13 +153,14 @@ fn every_shared_track_and_line_file_parses() {
     if let Some(text) = read("Monza.csv") {
         assert_eq!(Track::from_csv(&text).unwrap().points().len(), 1159);
     }
-    if let Some(text) = read("extra/f1tenth_racetracks/Monza_centerline.csv") {
+    let copies = |file: &str| format!("{F1TENTH_COPIES}/{file}");
+    if let Some(text) = read(&copies("Monza_centerline.csv")) {
         Track::from_csv(&text).unwrap();
     }
     if let Some(text) = read("racelines/Monza.csv") {
         assert_eq!(Line::from_csv(&text).unwrap().points().len(), 1152);
     }
-    if let Some(text) = read("extra/f1tenth_racetracks/Monza_raceline.csv") {
+    if let Some(text) = read(&copies("Monza_raceline.csv")) {
         let rows = text.lines().filter(|l| !l.starts_with('#')).count();
         assert_eq!(Line::from_csv(&text).unwrap().points().len(), rows - 1);
     }
@@ -171,15 +173,12 @@ fn every_shared_track_and_line_file_parses() {
             assert!(line.is_none_or(|l| l.is_ok()), "racelines/{name}");
         }
     }
-    for entry in std::fs::read_dir(dir.join("extra/f1tenth_racetracks"))
+    for entry in std::fs::read_dir(dir.join(F1TENTH_COPIES))
         .into_iter()
         .flatten()
         .flatten()
     {
-        let name = format!(
-            "extra/f1tenth_racetracks/{}",
-            entry.file_name().to_string_lossy()
-        );
+        let name = copies(&entry.file_name().to_string_lossy());
         if name.ends_with("_centerline.csv") {
             assert!(
                 read(&name).map(|t| Track::from_csv(&t).is_ok()) == Some(true),

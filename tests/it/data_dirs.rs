@@ -1,0 +1,44 @@
+//! Where the shared real-track data lives: the one place for its variables, their defaults
+//! and the folders inside. The tests' fixtures use it, and the examples and benchmarks
+//! include this file (`#[path = "../tests/it/data_dirs.rs"]`), so a tool run from any folder
+//! finds the same data.
+
+// each crate that includes this file uses part of it
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// The variable that names the real tracks' folder.
+pub const TRACKS_VAR: &str = "RACELINE_TRACKS";
+/// The variable that names the folder of TUM's lines on the same tracks (the peer).
+pub const PEER_VAR: &str = "RACELINE_PEER";
+/// The F1TENTH copies of the circuits (`<Name>_centerline.csv`, `<Name>_raceline.csv`),
+/// inside the tracks folder.
+pub const F1TENTH_COPIES: &str = "extra/f1tenth_racetracks";
+
+/// The folder `var` names, or else `sub` of `../shared` beside the repository (not of the
+/// working folder).
+pub fn dir(var: &str, sub: &str) -> PathBuf {
+    std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared")
+            .join(sub)
+    })
+}
+
+/// The real tracks' folder ([`TRACKS_VAR`], default `../shared/tracks`).
+pub fn tracks() -> PathBuf {
+    dir(TRACKS_VAR, "tracks")
+}
+
+/// The peer's folder ([`PEER_VAR`], default `../shared/peer`).
+pub fn peer() -> PathBuf {
+    dir(PEER_VAR, "peer")
+}
+
+/// The centre line of the F1TENTH copy of the circuit `name`, in the tracks folder `tracks`.
+pub fn f1tenth_copy(tracks: &std::path::Path, name: &str) -> PathBuf {
+    tracks
+        .join(F1TENTH_COPIES)
+        .join(format!("{name}_centerline.csv"))
+}
