@@ -1,6 +1,7 @@
 //! Property tests over hostile input (issue 8): arbitrary bytes through the CSV and JSON
 //! parsers, arbitrary structured requests through the REST request conversion (the router,
-//! in process), and arbitrary small problems through the core's `optimize` and `evaluate`.
+//! in process), and arbitrary small problems through the core's `optimize` and `evaluate`,
+//! with the curvature objective and with the lap-time one.
 //! The properties: no panic, no non-finite number in a success, an invalid input names a
 //! field, and no request is a 5xx.
 //!
@@ -334,5 +335,87 @@ fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
         })
         .unwrap();
     eprintln!("small problems: {} optimized", solved.get());
+    assert!(solved.get() > 0, "no problem reached the optimizer");
+}
+
+/// The lap-time objective on arbitrary small problems: closed or open, with or without a
+/// section and a custom limit, few iterations, any number of starts and refinements, either
+/// traction shape. The lap-time loop, its starts, their ranking at finer stations and the
+/// refinements add paths of their own beyond the curvature loop; none may panic, return a
+/// non-finite line or lap, or fail in the solver on bounded input.
+#[test]
+fn arbitrary_lap_time_problems_never_panic_the_core_and_successes_are_finite() {
+    let shape = (
+        small_track(),
+        0.05..3.0f64,
+        prop::bool::weighted(0.25),
+        prop::bool::weighted(0.3),
+    );
+    let run = (
+        1usize..8,
+        1usize..5,
+        0usize..8,
+        prop::option::weighted(0.25, (0.0..1.0f64, 0.0..1.0f64)),
+        prop::option::weighted(0.2, (0.0..1.0f64, 0.05..0.5f64, -1.0..1.0f64)),
+    );
+    let mut runner = runner(32);
+    let solved = std::cell::Cell::new(0);
+    runner
+        .run(&(shape, run), |((points, width, open, diamond), run)| {
+            let (iterations, starts, refine, section, limit) = run;
+            let outcome = (|| -> Result<(), Error> {
+                let track = track_from_rows(&points)?.into_closed(!open)?;
+                let length = track.centre_length_m();
+                let vehicle = Vehicle::new(VehicleParams {
+                    vehicle_width_m: width,
+                    traction: if diamond {
+                        raceline::vehicle::Traction::Diamond
+                    } else {
+                        raceline::vehicle::Traction::Ellipse
+                    },
+                    ..Default::default()
+                })?;
+                let options = Options::new(OptionsParams {
+                    objective: raceline::options::Objective::LapTime,
+                    lap_time_iterations: iterations,
+                    lap_time_starts: starts,
+                    lap_time_refine_iterations: refine,
+                    section: section.map(|(a, b)| raceline::options::Section {
+                        s_start_m: a * length,
+                        s_end_m: b * length,
+                    }),
+                    limits: limit
+                        .map(|(at, long, offset)| {
+                            let w = points[0][2].min(points[0][3]);
+                            raceline::options::LimitOverride {
+                                s_start_m: at * length,
+                                s_end_m: (at + long).min(0.99) * length,
+                                left_m: (offset + 0.5) * w,
+                                right_m: (offset - 0.5) * w,
+                            }
+                        })
+                        .into_iter()
+                        .collect(),
+                    ..Default::default()
+                })?;
+                let s = optimize(&Problem::new(track, vehicle, options)?)?;
+                for (name, column) in s.path.columns() {
+                    assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
+                }
+                assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
+                solved.set(solved.get() + 1);
+                Ok(())
+            })();
+            if let Err(e) = outcome {
+                prop_assert!(names_a_field(&e), "{e}");
+                prop_assert!(
+                    !matches!(e, Error::Solver { .. }),
+                    "a solver failure on bounded input: {e}"
+                );
+            }
+            Ok(())
+        })
+        .unwrap();
+    eprintln!("small lap-time problems: {} optimized", solved.get());
     assert!(solved.get() > 0, "no problem reached the optimizer");
 }
