@@ -29,24 +29,15 @@ fn main() {
         .unwrap_or(3.0);
     let vehicle = Vehicle::default();
     let peer = data_dirs::peer();
-    let mut names: Vec<String> = std::fs::read_dir(&peer)
-        .map(|d| {
-            d.filter_map(|e| {
-                let p = e.ok()?.path();
-                p.join("iqp.csv")
-                    .is_file()
-                    .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
-            })
-            .collect()
-        })
-        .unwrap_or_default();
-    names.sort();
+    let names = data_dirs::peer_circuits(&peer);
     println!("TUM's iterative line, evaluate at {step} m against peer.json's lap time");
     println!("| track | ours (s) | TUM (s) | Δ |");
     println!("|---|---:|---:|---:|");
     for name in names {
         let d = peer.join(&name);
-        let line = Line::from_csv(&std::fs::read_to_string(d.join("iqp.csv")).unwrap()).unwrap();
+        let line =
+            Line::from_csv(&std::fs::read_to_string(data_dirs::peer_line(&peer, &name)).unwrap())
+                .unwrap();
         let json: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(d.join("peer.json")).unwrap()).unwrap();
         let theirs = json["standard"]["iqp"]["lap_time_s"].as_f64().unwrap();

@@ -44,16 +44,8 @@ fn main() {
     }
     let options = Options::new(options).expect("valid options");
     let (tracks, peer) = (data_dirs::tracks(), data_dirs::peer());
-    let mut names: Vec<String> = std::fs::read_dir(&peer)
-        .expect("peer directory")
-        .filter_map(|e| {
-            let p = e.ok()?.path();
-            p.join("iqp.csv")
-                .is_file()
-                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
-        })
-        .collect();
-    names.sort();
+    let names = data_dirs::peer_circuits(&peer);
+    assert!(!names.is_empty(), "no circuit in {}", peer.display());
     if lap_time {
         lap_time_table(&names, &tracks, &peer, &options, repeat);
         return;
@@ -78,7 +70,7 @@ fn main() {
             }
         };
         let line =
-            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
+            Line::from_csv(&std::fs::read_to_string(data_dirs::peer_line(&peer, &name)).unwrap())
                 .unwrap();
         let theirs = evaluate(&line, Some(&track), &Vehicle::default(), 3.0).unwrap();
         let dl = ours.metrics.lap_time_s / theirs.metrics.lap_time_s - 1.0;
@@ -142,7 +134,7 @@ fn lap_time_table(
         let (curv, curv_ms) = run(options);
         let (lap, lap_ms) = run(&lap_options);
         let line =
-            Line::from_csv(&std::fs::read_to_string(peer.join(name).join("iqp.csv")).unwrap())
+            Line::from_csv(&std::fs::read_to_string(data_dirs::peer_line(peer, name)).unwrap())
                 .unwrap();
         let tum = evaluate(&line, Some(&track), &Vehicle::default(), 3.0)
             .unwrap()

@@ -36,6 +36,32 @@ pub fn peer() -> PathBuf {
     dir(PEER_VAR, "peer")
 }
 
+/// TUM's iterative line of each circuit in the peer folder `peer`: the file in a circuit's
+/// folder.
+pub const PEER_LINE: &str = "iqp.csv";
+
+/// The circuits the peer folder `peer` has TUM's iterative line for ([`PEER_LINE`]),
+/// sorted; none when it cannot be read.
+pub fn peer_circuits(peer: &std::path::Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(peer)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| {
+            let p = e.ok()?.path();
+            p.join(PEER_LINE)
+                .is_file()
+                .then(|| p.file_name()?.to_str().map(str::to_owned))?
+        })
+        .collect();
+    names.sort();
+    names
+}
+
+/// TUM's iterative line of the circuit `name` in the peer folder `peer`.
+pub fn peer_line(peer: &std::path::Path, name: &str) -> PathBuf {
+    peer.join(name).join(PEER_LINE)
+}
+
 /// The centre line of the F1TENTH copy of the circuit `name`, in the tracks folder `tracks`.
 pub fn f1tenth_copy(tracks: &std::path::Path, name: &str) -> PathBuf {
     tracks

@@ -103,19 +103,10 @@ pub fn peer_dir() -> Option<PathBuf> {
     present(data_dirs::peer(), data_dirs::PEER_VAR)
 }
 
-/// The circuits `peer` has TUM's iterative line for (a folder with `iqp.csv`), sorted: all
+/// The circuits `peer` has TUM's iterative line for ([`data_dirs::peer_circuits`]): all
 /// 20, or the peer set is incomplete and the test using it fails.
 pub fn peer_circuits(peer: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(peer)
-        .unwrap()
-        .filter_map(|e| {
-            let p = e.unwrap().path();
-            p.join("iqp.csv")
-                .is_file()
-                .then(|| p.file_name().unwrap().to_string_lossy().into_owned())
-        })
-        .collect();
-    names.sort();
+    let names = data_dirs::peer_circuits(peer);
     assert!(
         names.len() >= 20,
         "expected the 20 circuits, found {}",

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
 
-use super::data_dirs::F1TENTH_COPIES;
+use super::data_dirs::{peer_line, F1TENTH_COPIES};
 use super::fixtures::{
     assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
 };
@@ -92,8 +92,7 @@ fn our_qss_of_tums_line_is_a_little_faster_than_tums_own_on_every_circuit() {
     };
     for name in peer_circuits(&peer) {
         let line =
-            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
-                .unwrap();
+            Line::from_csv(&std::fs::read_to_string(peer_line(&peer, &name)).unwrap()).unwrap();
         let ev = evaluate(&line, None, &Vehicle::default(), 3.0).unwrap();
         let theirs = peer_json(&peer, &name)["standard"]["iqp"]["lap_time_s"]
             .as_f64()
@@ -126,8 +125,7 @@ fn defaults_are_within_one_percent_of_tums_iterative_line() {
         })
         .unwrap();
         let line =
-            Line::from_csv(&std::fs::read_to_string(peer.join(&name).join("iqp.csv")).unwrap())
-                .unwrap();
+            Line::from_csv(&std::fs::read_to_string(peer_line(&peer, &name)).unwrap()).unwrap();
         let theirs = evaluate(&line, Some(&track), &Vehicle::default(), 3.0).unwrap();
         let dl = rel(ours.metrics.lap_time_s, theirs.metrics.lap_time_s);
         let dk = rel(
