@@ -8,8 +8,10 @@ simulator would: the first request of a track sends its points; every later one 
 track by the answer's hash (`{"track": {"hash": …}}`) and sends it in `x-raceline-track-hash`;
 an `unknown_track` answer (the replica does not hold that track) is answered by resending
 the points. Reports, per setup, the second sweep's cache hit rate and how many requests had
-to resend their points. Measured, not asserted: it fails only on a wrong status or an
-answer for another track. Loopback only, bounded in time.
+to resend their points. Measured, not asserted: it fails only on a wrong status, an
+answer for another track, or a request id lost on the way (a client's x-request-id must come
+back; without one, the answer must carry NGINX's, the one its access log names the request
+by). Loopback only, bounded in time.
 
     python3 deploy/nginx/affinity.py --bin target/release/raceline --tracks ../shared/tracks
 """
@@ -98,6 +100,21 @@ def sweep(base, tracks, variants, hashes, counts):
     return hits
 
 
+def check_request_ids(base, access_log):
+    """The client's x-request-id comes back through the proxy; without one, NGINX's own does,
+    the one its access log names the request by."""
+    req = urllib.request.Request(base + "/healthz", headers={"x-request-id": "through-nginx-1"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        kept = r.headers.get("x-request-id")
+    with urllib.request.urlopen(base + "/readyz", timeout=10) as r:
+        made = r.headers.get("x-request-id") or ""
+    logged = [line.split("request_id=")[1].split()[0] for line in open(access_log)
+              if "request_id=" in line and ("/healthz" in line or "/readyz" in line)]
+    if kept != "through-nginx-1" or len(made) != 32 or logged[-2:] != [kept, made]:
+        sys.exit(f"request ids through the proxy: {kept!r} for 'through-nginx-1', {made!r} for none; "
+                 f"the access log has {logged[-2:]}")
+
+
 def run_setup(args, tracks, variants, affinity):
     work = tempfile.mkdtemp(prefix="raceline-nginx-")
     p1, g1, p2, g2, front = free_ports(5)
@@ -124,6 +141,7 @@ def run_setup(args, tracks, variants, affinity):
             wait_up(f"http://127.0.0.1:{p}/healthz", "raceline serve")
         wait_up(f"http://127.0.0.1:{front}/healthz", "nginx")
         base = f"http://127.0.0.1:{front}"
+        check_request_ids(base, os.path.join(work, "access.log"))
         hashes = {}
         counts = {"points": 0, "resent": 0}
         t0 = time.time()

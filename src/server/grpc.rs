@@ -18,6 +18,7 @@ use super::conn;
 use super::errors::ServiceError;
 use super::proto::raceline_server::{Raceline, RacelineServer};
 use super::proto::{self};
+use super::request_id::{RequestId, RequestIdLayer};
 use super::rest::{CACHE_HEADER, TRACK_HASH_HEADER};
 use super::service::AppState;
 use super::shutdown::Drain;
@@ -100,7 +101,12 @@ fn answer<T: Message>(
     Ok(response)
 }
 
-fn log_rpc<T>(method: &'static str, start: Instant, result: &Result<Response<T>, Status>) {
+fn log_rpc<T>(
+    method: &'static str,
+    request_id: &str,
+    start: Instant,
+    result: &Result<Response<T>, Status>,
+) {
     let seconds = start.elapsed().as_secs_f64();
     let (code, cache) = match result {
         Ok(r) => (
@@ -113,7 +119,7 @@ fn log_rpc<T>(method: &'static str, start: Instant, result: &Result<Response<T>,
         ),
         Err(s) => (s.code(), "-".to_string()),
     };
-    tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, "request");
+    tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, request_id, "request");
     telemetry::record_request("grpc", method.to_string(), format!("{code:?}"), seconds);
 }
 
@@ -124,6 +130,7 @@ impl Raceline for RacelineService {
         request: Request<proto::OptimizeRequest>,
     ) -> Result<Response<proto::OptimizeResponse>, Status> {
         let start = Instant::now();
+        let request_id = RequestId::of(request.extensions()).to_string();
         let result = async {
             let request = request.into_inner();
             // as on REST: a request whose bytes (its message, encoded again: prost encodes a
@@ -150,7 +157,12 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc("/raceline.v1.Raceline/Optimize", start, &result);
+        log_rpc(
+            "/raceline.v1.Raceline/Optimize",
+            &request_id,
+            start,
+            &result,
+        );
         result
     }
 
@@ -163,6 +175,7 @@ impl Raceline for RacelineService {
         request: Request<proto::SweepRequest>,
     ) -> Result<Response<Self::SweepStream>, Status> {
         let start = Instant::now();
+        let request_id = RequestId::of(request.extensions()).to_string();
         let result = async {
             let request = convert::request_json(&request.into_inner(), "raceline.v1.SweepRequest")?;
             let (permit, track, options, variants, include) =
@@ -195,7 +208,7 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc("/raceline.v1.Raceline/Sweep", start, &result);
+        log_rpc("/raceline.v1.Raceline/Sweep", &request_id, start, &result);
         result
     }
 
@@ -204,6 +217,7 @@ impl Raceline for RacelineService {
         request: Request<proto::EvaluateRequest>,
     ) -> Result<Response<proto::EvaluateResponse>, Status> {
         let start = Instant::now();
+        let request_id = RequestId::of(request.extensions()).to_string();
         let result = async {
             let request =
                 convert::request_json(&request.into_inner(), "raceline.v1.EvaluateRequest")?;
@@ -217,7 +231,12 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc("/raceline.v1.Raceline/Evaluate", start, &result);
+        log_rpc(
+            "/raceline.v1.Raceline/Evaluate",
+            &request_id,
+            start,
+            &result,
+        );
         result
     }
 }
@@ -267,6 +286,7 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .http2_keepalive_timeout(Some(seconds(config.grpc_keepalive_timeout_s)))
         .max_concurrent_streams(config.grpc_max_streams)
         .layer(GrpcBodyLimitsLayer(body_limits))
+        .layer(RequestIdLayer)
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

@@ -14,6 +14,7 @@
 //! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
 //! | [`shutdown`] | SIGTERM/Ctrl-C and the drain, bounded by `--drain-timeout-s` |
 //! | `telemetry` | tracing (one line per request) and the Prometheus recorder |
+//! | [`request_id`] | `x-request-id` on every answer and in its log line, on both listeners |
 //! | [`proto`] | the generated `raceline.v1` messages, client and server |
 //!
 //! [`run`] takes already-bound listeners and a shutdown future (mini-redis's
@@ -28,6 +29,7 @@ mod errors;
 pub mod grpc;
 pub mod input;
 pub mod openapi;
+pub mod request_id;
 pub mod rest;
 pub mod service;
 pub mod shutdown;

@@ -14,6 +14,7 @@
 use serde_json::{json, Map, Value};
 
 use super::input::query_fields;
+use super::request_id::{REQUEST_ID_HEADER, REQUEST_ID_MAX_CHARS, REQUEST_ID_PUNCTUATION};
 use super::rest::{
     status_of, CACHE_HEADER, NDJSON, ROUTES, SWEEP_VARIANTS_HEADER, TRACK_HASH_HEADER,
 };
@@ -651,6 +652,20 @@ fn cache_header() -> (&'static str, Value) {
     (CACHE_HEADER, doc)
 }
 
+/// The request id every answer carries ([`super::request_id`]).
+fn request_id_header() -> (&'static str, Value) {
+    let doc = header(
+        &format!(
+            "The request's id, as its log line names it: the client's own {REQUEST_ID_HEADER} \
+             where it has 1 to {REQUEST_ID_MAX_CHARS} ASCII letters, digits or \
+             {REQUEST_ID_PUNCTUATION}, else a new one (32 hex digits; an unusable id is \
+             replaced, not refused)."
+        ),
+        "string",
+    );
+    (REQUEST_ID_HEADER, doc)
+}
+
 /// The 200 of an optimize form: the document, or with `format=svg` the picture.
 fn optimize_ok() -> Value {
     json!({
@@ -840,6 +855,11 @@ fn operation(path: &str, method: &str) -> Option<Value> {
         _ => return None,
     };
     let mut op = op;
+    // every answer of the router, an error included, carries the request id
+    for response in responses.values_mut() {
+        let (name, doc) = request_id_header();
+        response["headers"][name] = doc;
+    }
     op["responses"] = Value::Object(responses);
     Some(op)
 }

@@ -30,6 +30,7 @@ use super::convert::Computed;
 use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
+use super::request_id::{RequestId, RequestIdLayer};
 use super::service::{AnswerCharge, AppState, Output};
 use super::shutdown::Drain;
 use super::workbench;
@@ -123,6 +124,7 @@ pub fn router(state: AppState) -> Router {
     router
         .fallback(not_found)
         .layer(middleware::from_fn(log_request))
+        .layer(RequestIdLayer)
         // Bodies are read with our own limit so the 413 has the JSON error body.
         .layer(DefaultBodyLimit::disable())
         .with_state(state)
@@ -627,6 +629,7 @@ async fn log_request(request: Request, next: Next) -> Response {
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| "unmatched".into());
+    let request_id = RequestId::of(request.extensions()).to_string();
     let response = next.run(request).await;
     let seconds = start.elapsed().as_secs_f64();
     let status = response.status();
@@ -635,7 +638,7 @@ async fn log_request(request: Request, next: Next) -> Response {
         .get(CACHE_HEADER)
         .and_then(|v| v.to_str().ok())
         .unwrap_or("-");
-    tracing::info!(api = "rest", %method, path, status = status.as_u16(), latency_ms = seconds * 1e3, cache, "request");
+    tracing::info!(api = "rest", %method, path, status = status.as_u16(), latency_ms = seconds * 1e3, cache, request_id, "request");
     telemetry::record_request("rest", route, status.as_u16().to_string(), seconds);
     response
 }

@@ -176,13 +176,28 @@ pub async fn request(
     content_type: &str,
     body: Vec<u8>,
 ) -> Reply {
+    request_with(addr, method, path, &[("content-type", content_type)], body).await
+}
+
+/// [`request`] with the request headers `headers` (raw bytes, as a careless client sends them).
+pub async fn request_with(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Vec<u8>,
+) -> Reply {
     let client = Client::builder(TokioExecutor::new()).build_http::<Full<Bytes>>();
-    let req = hyper::Request::builder()
+    let mut req = hyper::Request::builder()
         .method(method)
-        .uri(format!("http://{addr}{path}"))
-        .header("content-type", content_type)
-        .body(Full::new(Bytes::from(body)))
-        .unwrap();
+        .uri(format!("http://{addr}{path}"));
+    for (name, value) in headers {
+        req = req.header(
+            *name,
+            hyper::header::HeaderValue::from_bytes(value.as_bytes()).unwrap(),
+        );
+    }
+    let req = req.body(Full::new(Bytes::from(body))).unwrap();
     let response = client.request(req).await.unwrap();
     let status = response.status();
     let headers = response.headers().clone();

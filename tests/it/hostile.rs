@@ -19,7 +19,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
 use super::harness::{
-    get, hold_workers, optimize_body, post_json, post_owned, start, track_points, until, Server,
+    get, hold_workers, optimize_body, post_json, post_owned, request_with, start, track_points,
+    until, Server,
 };
 
 /// How long any wait may take before the test fails: far beyond every timeout configured
@@ -476,6 +477,8 @@ struct Child {
     process: std::process::Child,
     http: SocketAddr,
     grpc: SocketAddr,
+    /// Its log lines after the startup line, as it writes them.
+    logs: std::sync::mpsc::Receiver<String>,
 }
 
 impl Drop for Child {
@@ -519,10 +522,15 @@ async fn spawn_serve(args: &[&str]) -> Child {
             }
         };
         // Keep draining its log so that it never blocks on a full pipe.
-        std::thread::spawn(move || lines.for_each(drop));
-        fields
+        let (tx, logs) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in lines.map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        (fields, logs)
     });
-    let fields = bounded("the startup log line", read_addresses)
+    let (fields, logs) = bounded("the startup log line", read_addresses)
         .await
         .unwrap();
     let addr = |name: &str| fields[name].as_str().unwrap().parse().unwrap();
@@ -530,7 +538,57 @@ async fn spawn_serve(args: &[&str]) -> Child {
         http: addr("http"),
         grpc: addr("grpc"),
         process,
+        logs,
     }
+}
+
+/// The log line of each request names the request id its answer carries, on both listeners
+/// (the real binary's JSON log): an operator finds a request by the id its client saw.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_request_log_line_names_the_request_id_its_answer_carries() {
+    let child = spawn_serve(&[]).await;
+    let sent = [("x-request-id", "from-the-client-1")];
+    let theirs = request_with(child.http, "GET", "/healthz", &sent, Vec::new()).await;
+    let made = get(child.http, "/nowhere").await;
+    let mut client = raceline::server::proto::raceline_client::RacelineClient::connect(format!(
+        "http://{}",
+        child.grpc
+    ))
+    .await
+    .unwrap();
+    let refused = client
+        .evaluate(raceline::server::proto::EvaluateRequest::default())
+        .await
+        .unwrap_err();
+    let ids: Vec<String> = [
+        theirs.headers["x-request-id"].to_str().unwrap(),
+        made.headers["x-request-id"].to_str().unwrap(),
+        refused
+            .metadata()
+            .get("x-request-id")
+            .unwrap()
+            .to_str()
+            .unwrap(),
+    ]
+    .map(str::to_string)
+    .into();
+    assert_eq!(ids[0], "from-the-client-1");
+    let Child { logs, .. } = &child;
+    let mut logged: Vec<String> = Vec::new();
+    bounded("the request log lines", async {
+        while !ids.iter().all(|id| logged.contains(id)) {
+            match logs.try_recv() {
+                Ok(line) => {
+                    let log: Value = serde_json::from_str(&line).unwrap_or_default();
+                    if log["fields"]["message"] == "request" {
+                        logged.push(log["fields"]["request_id"].as_str().unwrap_or("").into());
+                    }
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        }
+    })
+    .await;
 }
 
 #[cfg(unix)]

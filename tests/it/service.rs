@@ -22,7 +22,8 @@ use tokio::net::TcpListener;
 
 use super::harness::{
     config, expect_error, get, hold_workers, optimize_body, oval, post_json, post_owned,
-    quick_options, request, start, track_csv, track_json, track_points, track_proto, until,
+    quick_options, request, request_with, start, track_csv, track_json, track_points, track_proto,
+    until,
 };
 
 // ---- fixtures (the shared ones are in `harness`) ------------------------------------
@@ -1133,6 +1134,85 @@ async fn a_panicking_job_is_a_500_without_internals_and_the_server_goes_on() {
 }
 
 // ---- ops ----------------------------------------------------------------------------------
+
+/// Every answer of both listeners carries a request id in `x-request-id`: the client's own
+/// where it is usable (a result, a refused request and an unknown path alike), else one made
+/// by the server, 32 hex digits and another each answer, also in place of an unusable one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_answer_carries_the_clients_request_id_or_a_new_one_on_both_listeners() {
+    let s = start(config(1, 4)).await;
+    let id = |headers: &hyper::HeaderMap| {
+        let v = headers.get("x-request-id").expect("an x-request-id");
+        v.to_str().unwrap().to_string()
+    };
+    let made = |id: &str| id.len() == 32 && id.bytes().all(|b| b.is_ascii_hexdigit());
+    let json_body = |v: Value| serde_json::to_vec(&v).unwrap();
+    for (i, (method, path, body, status)) in [
+        (
+            "POST",
+            "/v1/optimize",
+            json_body(optimize_body()),
+            StatusCode::OK,
+        ),
+        (
+            "POST",
+            "/v1/optimize",
+            json_body(json!({"bad": 1})),
+            StatusCode::BAD_REQUEST,
+        ),
+        ("GET", "/nowhere", Vec::new(), StatusCode::NOT_FOUND),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let sent = format!("trace:{i}/span=a-b_c.d+e");
+        let headers = [
+            ("content-type", "application/json"),
+            ("x-request-id", &sent),
+        ];
+        let reply = request_with(s.http, method, path, &headers, body.clone()).await;
+        assert_eq!(reply.status, status, "{path}");
+        assert_eq!(id(&reply.headers), sent, "{path}");
+        let (a, b) = (
+            request_with(s.http, method, path, &headers[..1], body.clone()).await,
+            request_with(s.http, method, path, &headers[..1], body.clone()).await,
+        );
+        assert!(made(&id(&a.headers)) && made(&id(&b.headers)), "{path}");
+        assert_ne!(id(&a.headers), id(&b.headers), "{path}");
+        let too_long = "x".repeat(129);
+        for unusable in ["two words", "semi;colon", too_long.as_str()] {
+            let headers = [headers[0], ("x-request-id", unusable)];
+            let reply = request_with(s.http, method, path, &headers, body.clone()).await;
+            assert!(made(&id(&reply.headers)), "{path} {unusable}");
+        }
+    }
+
+    let mut client = s.grpc_client().await;
+    let with_id = |id: &str, message: proto::OptimizeRequest| {
+        let mut request = tonic::Request::new(message);
+        request
+            .metadata_mut()
+            .insert("x-request-id", id.parse().unwrap());
+        request
+    };
+    let good = || proto::OptimizeRequest {
+        track: Some(track_proto(&track_points())),
+        vehicle: None,
+        options: Some(quick_options_proto()),
+    };
+    let answer = client.optimize(with_id("grpc-1", good())).await.unwrap();
+    assert_eq!(id(&answer.metadata().clone().into_headers()), "grpc-1");
+    let bad = proto::OptimizeRequest {
+        track: None,
+        ..good()
+    };
+    let refused = client.optimize(with_id("grpc-2", bad)).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument);
+    assert_eq!(id(&refused.metadata().clone().into_headers()), "grpc-2");
+    let plain = client.optimize(good()).await.unwrap();
+    assert!(made(&id(&plain.metadata().clone().into_headers())));
+    s.stop().await;
+}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_readiness_metrics_and_grpc_health() {
