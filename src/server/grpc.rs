@@ -108,18 +108,24 @@ fn log_rpc<T>(
     result: &Result<Response<T>, Status>,
 ) {
     let seconds = start.elapsed().as_secs_f64();
-    let (code, cache) = match result {
-        Ok(r) => (
-            Code::Ok,
-            r.metadata()
-                .get(CACHE_HEADER)
-                .and_then(|v| v.to_str().ok())
-                .unwrap_or("-")
-                .to_string(),
-        ),
-        Err(s) => (s.code(), "-".to_string()),
+    let (code, cache, track_hash) = match result {
+        Ok(r) => {
+            let metadata = |name| {
+                r.metadata()
+                    .get(name)
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("-")
+                    .to_string()
+            };
+            (
+                Code::Ok,
+                metadata(CACHE_HEADER),
+                metadata(TRACK_HASH_HEADER),
+            )
+        }
+        Err(s) => (s.code(), "-".to_string(), "-".to_string()),
     };
-    tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, request_id, "request");
+    tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, track_hash, request_id, "request");
     telemetry::record_request("grpc", method.to_string(), format!("{code:?}"), seconds);
 }
 

@@ -633,12 +633,15 @@ async fn log_request(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
     let seconds = start.elapsed().as_secs_f64();
     let status = response.status();
-    let cache = response
-        .headers()
-        .get(CACHE_HEADER)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("-");
-    tracing::info!(api = "rest", %method, path, status = status.as_u16(), latency_ms = seconds * 1e3, cache, request_id, "request");
+    let header = |name| {
+        response
+            .headers()
+            .get(name)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("-")
+    };
+    let (cache, track_hash) = (header(CACHE_HEADER), header(TRACK_HASH_HEADER));
+    tracing::info!(api = "rest", %method, path, status = status.as_u16(), latency_ms = seconds * 1e3, cache, track_hash, request_id, "request");
     telemetry::record_request("rest", route, status.as_u16().to_string(), seconds);
     response
 }

@@ -542,46 +542,64 @@ async fn spawn_serve(args: &[&str]) -> Child {
     }
 }
 
-/// The log line of each request names the request id its answer carries, on both listeners
-/// (the real binary's JSON log): an operator finds a request by the id its client saw.
+/// The log line of each request names the request id its answer carries, and the track hash
+/// where the answer has one, on both listeners (the real binary's JSON log): an operator finds
+/// a request by the id its client saw, and the track it was for.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn each_request_log_line_names_the_request_id_its_answer_carries() {
+async fn each_request_log_line_names_the_request_id_and_track_hash_its_answer_carries() {
+    use raceline::server::proto;
     let child = spawn_serve(&[]).await;
+    let pair = |h: &hyper::HeaderMap| {
+        let text = |name| h.get(name).map_or("-", |v| v.to_str().unwrap()).to_string();
+        (text("x-request-id"), text("x-raceline-track-hash"))
+    };
     let sent = [("x-request-id", "from-the-client-1")];
-    let theirs = request_with(child.http, "GET", "/healthz", &sent, Vec::new()).await;
-    let made = get(child.http, "/nowhere").await;
-    let mut client = raceline::server::proto::raceline_client::RacelineClient::connect(format!(
-        "http://{}",
-        child.grpc
-    ))
-    .await
-    .unwrap();
+    let mut expected = vec![
+        pair(
+            &request_with(child.http, "GET", "/healthz", &sent, Vec::new())
+                .await
+                .headers,
+        ),
+        pair(&get(child.http, "/nowhere").await.headers),
+        pair(
+            &post_json(child.http, "/v1/optimize", &optimize_body())
+                .await
+                .headers,
+        ),
+    ];
+    assert_eq!(expected[0].0, "from-the-client-1");
+    let mut client =
+        proto::raceline_client::RacelineClient::connect(format!("http://{}", child.grpc))
+            .await
+            .unwrap();
     let refused = client
-        .evaluate(raceline::server::proto::EvaluateRequest::default())
+        .evaluate(proto::EvaluateRequest::default())
         .await
         .unwrap_err();
-    let ids: Vec<String> = [
-        theirs.headers["x-request-id"].to_str().unwrap(),
-        made.headers["x-request-id"].to_str().unwrap(),
-        refused
-            .metadata()
-            .get("x-request-id")
-            .unwrap()
-            .to_str()
-            .unwrap(),
-    ]
-    .map(str::to_string)
-    .into();
-    assert_eq!(ids[0], "from-the-client-1");
+    expected.push(pair(&refused.metadata().clone().into_headers()));
+    let answered = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(super::harness::track_proto(&track_points())),
+            vehicle: None,
+            options: None,
+        })
+        .await
+        .unwrap();
+    expected.push(pair(&answered.metadata().clone().into_headers()));
+    assert!(
+        expected[2].1.len() > 1 && expected[4].1 == expected[2].1,
+        "{expected:?}"
+    );
     let Child { logs, .. } = &child;
-    let mut logged: Vec<String> = Vec::new();
+    let mut logged: Vec<(String, String)> = Vec::new();
     bounded("the request log lines", async {
-        while !ids.iter().all(|id| logged.contains(id)) {
+        while !expected.iter().all(|p| logged.contains(p)) {
             match logs.try_recv() {
                 Ok(line) => {
                     let log: Value = serde_json::from_str(&line).unwrap_or_default();
+                    let field = |name: &str| log["fields"][name].as_str().unwrap_or("").to_string();
                     if log["fields"]["message"] == "request" {
-                        logged.push(log["fields"]["request_id"].as_str().unwrap_or("").into());
+                        logged.push((field("request_id"), field("track_hash")));
                     }
                 }
                 Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
