@@ -846,7 +846,7 @@ impl Setup<'_> {
                     // curvature says (a cusp) has a lap time the QSS there does not give
                     let admissible = t_new.is_finite()
                         && (t_new < t || (repairing && t_new < t * (1.0 + LT_REPAIR_SLACK)))
-                        && at.unresolved_turn().is_none();
+                        && at.unresolved_turn(&self.knots, &ctrl).is_none();
                     if !admissible {
                         continue;
                     }

@@ -485,6 +485,9 @@ impl Qss {
 
 /// The line at the cost stations: curvature, speed `|T'|`, first and second derivatives.
 struct Sampled {
+    /// Each station's parameter and knot span.
+    u: Vec<f64>,
+    span: Vec<usize>,
     kappa: Vec<f64>,
     speed: Vec<f64>,
     d1: Vec<[f64; 2]>,
@@ -505,21 +508,33 @@ const RESOLVED_TURN_SLACK_RAD: f64 = 0.2;
 const RESOLVED_TURN_FACTOR: f64 = 1.5;
 
 impl Sampled {
-    /// The first segment over which the tangent turns by more than the curvature at its two
-    /// stations accounts for ([`RESOLVED_TURN_SLACK_RAD`]).
-    fn unresolved_turn(&self) -> Option<usize> {
+    /// The first segment over which the tangent of the spline `(knots, ctrl)` (the one
+    /// sampled) turns by more than the curvature at its two stations accounts for
+    /// ([`RESOLVED_TURN_SLACK_RAD`]). The turn is the curve's whole turn, a full loop between
+    /// two stations included, not only the angle between the tangents at the two.
+    fn unresolved_turn(&self, knots: &Knots, ctrl: &[[f64; 2]]) -> Option<usize> {
         let n = self.d1.len();
-        let cos_slack = RESOLVED_TURN_SLACK_RAD.cos();
         (0..self.ds.len()).find(|&j| {
             let k = (j + 1) % n;
-            let (a, b) = (self.d1[j], self.d1[k]);
-            let (dot, cross) = (a[0] * b[0] + a[1] * b[1], a[0] * b[1] - a[1] * b[0]);
-            // most segments turn by less than the slack alone: no angle needed
-            if dot >= cos_slack * self.speed[j] * self.speed[k] {
-                return false;
-            }
             let resolved = 0.5 * (self.kappa[j].abs() + self.kappa[k].abs()) * self.ds[j];
-            cross.atan2(dot).abs() > RESOLVED_TURN_FACTOR * resolved + RESOLVED_TURN_SLACK_RAD
+            let allowed = RESOLVED_TURN_FACTOR * resolved + RESOLVED_TURN_SLACK_RAD;
+            // |T''| on the segment: at its ends and at the knots between (it is linear on a
+            // knot span)
+            let (u0, u1) = (self.u[j], self.u[j] + self.du[j]);
+            let mut d2_max = norm(self.d2[j]).max(norm(self.d2[k]));
+            for t in knots_between(knots, self.span[j], u1) {
+                d2_max = d2_max.max(norm(derivs_at(knots, ctrl, t).1));
+            }
+            let bound = turn_bound(self.speed[j], self.speed[k], d2_max, self.du[j]);
+            if bound <= allowed {
+                // most segments: the bound alone shows them resolved
+                false
+            } else if bound < std::f64::consts::PI {
+                // less than half a turn: the angle between the end tangents is the turn
+                angle(self.d1[j], self.d1[k]).abs() > allowed
+            } else {
+                exact_turn(knots, ctrl, self.span[j], u0, u1).is_none_or(|t| t.abs() > allowed)
+            }
         })
     }
 
@@ -536,9 +551,88 @@ impl Sampled {
     }
 }
 
+/// The signed angle from `a` to `b`, rad, in `(−π, π]`.
+fn angle(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] * b[1] - a[1] * b[0]).atan2(a[0] * b[0] + a[1] * b[1])
+}
+
+fn norm(v: [f64; 2]) -> f64 {
+    v[0].hypot(v[1])
+}
+
+/// `(T'(u), T''(u))` of the spline `(knots, ctrl)` at any `u` (wrapped onto the spline).
+fn derivs_at(knots: &Knots, ctrl: &[[f64; 2]], u: f64) -> ([f64; 2], [f64; 2]) {
+    let u = knots.wrap(u);
+    let (span, b) = knots.basis(u);
+    derivs(
+        knots,
+        ctrl,
+        &Station {
+            u,
+            du: 0.0,
+            span,
+            b,
+        },
+    )
+}
+
+/// The knots after the start of `span` and before `u1` (periodically continued): where a
+/// segment from a station on `span` to `u1` passes from one span to the next.
+fn knots_between(knots: &Knots, span: usize, u1: f64) -> impl Iterator<Item = f64> + '_ {
+    // a segment never passes a whole period of knots
+    (span as isize + 1..span as isize + 1 + knots.as_slice().len() as isize)
+        .map(|i| knots.knot(i))
+        .take_while(move |&t| t < u1)
+}
+
+/// A bound of the tangent's turn over `du` of parameter where `|T'|` is `s0` and `s1` at the
+/// ends and `|T''| ≤ d2_max`: the turn is `∫ |T' × T''| / |T'|² du ≤ d2_max du / min |T'|`,
+/// and `|T'|` stays above `(s0 + s1 − d2_max du) / 2` (it changes no faster than `d2_max`).
+/// Infinite where that is no bound (the tangent may vanish).
+fn turn_bound(s0: f64, s1: f64, d2_max: f64, du: f64) -> f64 {
+    let low = 0.5 * (s0 + s1 - d2_max * du);
+    if low > 0.0 {
+        d2_max * du / low
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// How many times [`exact_turn`] may halve a piece: far below rounding on any segment.
+const TURN_BISECTIONS: usize = 48;
+
+/// The tangent's whole (signed) turn over `[u0, u1]`, rad, `u0` a parameter on knot `span`:
+/// the sum over pieces, split at the knots and halved until [`turn_bound`] keeps each below
+/// half a turn, of the angles between their end tangents (the tangent of a piece that turns
+/// by less than π turns by the angle between its end tangents). None where the tangent
+/// vanishes (a cusp: no piece gets small enough).
+fn exact_turn(knots: &Knots, ctrl: &[[f64; 2]], span: usize, u0: f64, u1: f64) -> Option<f64> {
+    fn piece(knots: &Knots, ctrl: &[[f64; 2]], a: f64, b: f64, depth: usize) -> Option<f64> {
+        let ((ta, sa), (tb, sb)) = (derivs_at(knots, ctrl, a), derivs_at(knots, ctrl, b));
+        let bound = turn_bound(norm(ta), norm(tb), norm(sa).max(norm(sb)), b - a);
+        if bound < std::f64::consts::PI {
+            return Some(angle(ta, tb));
+        }
+        let mid = 0.5 * (a + b);
+        if depth == 0 || mid <= a || mid >= b {
+            return None;
+        }
+        Some(piece(knots, ctrl, a, mid, depth - 1)? + piece(knots, ctrl, mid, b, depth - 1)?)
+    }
+    let ends: Vec<f64> = std::iter::once(u0)
+        .chain(knots_between(knots, span, u1))
+        .chain(std::iter::once(u1))
+        .collect();
+    ends.windows(2)
+        .map(|w| piece(knots, ctrl, w[0], w[1], TURN_BISECTIONS))
+        .sum()
+}
+
 fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) -> Sampled {
     let n = stations.len();
     let mut out = Sampled {
+        u: Vec::with_capacity(n),
+        span: Vec::with_capacity(n),
         kappa: Vec::with_capacity(n),
         speed: Vec::with_capacity(n),
         d1: Vec::with_capacity(n),
@@ -547,6 +641,8 @@ fn sample(stations: &[Station], knots: &Knots, ctrl: &[[f64; 2]], closed: bool) 
         ds: Vec::with_capacity(n),
     };
     for st in stations {
+        out.u.push(st.u);
+        out.span.push(st.span);
         let (d1, d2) = derivs(knots, ctrl, st);
         let sp = d1[0].hypot(d1[1]);
         out.kappa
@@ -596,12 +692,13 @@ impl AtLine {
     }
 
     /// The first segment between cost stations (from station `j` to the next) over which the
-    /// line turns by more than its curvature at those stations accounts for: a cusp or a
-    /// kink between them, where the curve's curvature, which the QSS sees only at the
-    /// stations, is far higher. A lap time over such a segment is not the curve's. None
-    /// where the stations resolve the line.
-    pub fn unresolved_turn(&self) -> Option<usize> {
-        self.s.unresolved_turn()
+    /// line turns by more than its curvature at those stations accounts for: a cusp, a kink
+    /// or a whole loop between them, where the curve's curvature, which the QSS sees only at
+    /// the stations, is far higher. A lap time over such a segment is not the curve's. None
+    /// where the stations resolve the line. `(knots, ctrl)` is the spline [`AtLine::new`]
+    /// sampled.
+    pub fn unresolved_turn(&self, knots: &Knots, ctrl: &[[f64; 2]]) -> Option<usize> {
+        self.s.unresolved_turn(knots, ctrl)
     }
 }
 
@@ -764,11 +861,16 @@ mod tests {
     /// A periodic uniform cubic spline of `ctrl` and stations at the middle of every span:
     /// the turn check there.
     fn turn_check(ctrl: Vec<[f64; 2]>) -> Option<usize> {
+        turn_check_every(ctrl, 1, 0.5)
+    }
+
+    /// [`turn_check`] with stations `spans` spans apart, the first at `first`.
+    fn turn_check_every(ctrl: Vec<[f64; 2]>, spans: usize, first: f64) -> Option<usize> {
         let n = ctrl.len();
         let knots = Knots::new((0..=n).map(|i| i as f64).collect());
-        let stations: Vec<Station> = (0..n)
+        let stations: Vec<Station> = (0..n / spans)
             .map(|j| {
-                let u = j as f64 + 0.5;
+                let u = first + (j * spans) as f64;
                 let (span, b) = knots.basis(u);
                 Station {
                     u,
@@ -778,7 +880,8 @@ mod tests {
                 }
             })
             .collect();
-        AtLine::new(&stations, &knots, &ctrl, Ends::Closed, &Vehicle::default()).unresolved_turn()
+        AtLine::new(&stations, &knots, &ctrl, Ends::Closed, &Vehicle::default())
+            .unresolved_turn(&knots, &ctrl)
     }
 
     /// A smooth line turns between stations as its curvature there says; a cusp between two
@@ -802,6 +905,34 @@ mod tests {
         assert!(
             (18..=22).contains(&at),
             "segment {at}, the spike at control point 20"
+        );
+    }
+
+    /// A loop between two stations turns the tangent by a whole turn more than the curvature
+    /// at the stations says, while the angle between the tangents there is small: two control
+    /// points of a circle crossed over each other, with stations two spans apart, make a loop
+    /// of 5.99 rad (measured by sampling) between the stations at u = 21.5 and 23.5, whose end
+    /// tangents are 0.30 rad apart (the curvature there allows 0.82). The check names that
+    /// segment, and only it.
+    #[test]
+    fn a_whole_loop_between_cost_stations_is_an_unresolved_turn() {
+        let n = 40;
+        let at = |i: usize| TAU * i as f64 / n as f64;
+        let circle: Vec<[f64; 2]> = (0..n)
+            .map(|i| [100.0 * at(i).cos(), 100.0 * at(i).sin()])
+            .collect();
+        assert_eq!(turn_check_every(circle.clone(), 2, 1.5), None);
+        let mut looped = circle;
+        // along the circle's tangent (ahead, behind) and 10 m towards its centre
+        for (i, along) in [(20, 20.0), (21, -20.0)] {
+            let (s, c) = at(i).sin_cos();
+            looped[i][0] += -along * s - 10.0 * c;
+            looped[i][1] += along * c - 10.0 * s;
+        }
+        assert_eq!(
+            turn_check_every(looped, 2, 1.5),
+            Some(10),
+            "the segment from u = 21.5"
         );
     }
 
