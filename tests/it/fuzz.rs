@@ -12,7 +12,7 @@
 use axum::body::Body;
 use http_body_util::BodyExt;
 use proptest::prelude::*;
-use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
 use raceline::server::{rest, AppState, ServeConfig};
 use raceline::{
     evaluate, optimize, Error, Line, Options, OptionsParams, Problem, Track, Vehicle, VehicleParams,
@@ -294,6 +294,27 @@ fn arbitrary_structured_requests_are_never_5xx_and_successes_are_finite() {
     );
 }
 
+/// A solution's path is finite and its lap time positive.
+fn assert_finite(s: &raceline::Solution) {
+    for (name, column) in s.path.columns() {
+        assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
+    }
+    assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
+}
+
+/// What the core may answer to bounded input: a success, or an error that names what to
+/// change and is not the solver's failure.
+fn bounded_input_outcome(outcome: Result<(), Error>) -> Result<(), TestCaseError> {
+    if let Err(e) = outcome {
+        prop_assert!(names_a_field(&e), "{e}");
+        prop_assert!(
+            !matches!(e, Error::Solver { .. }),
+            "a solver failure on bounded input: {e}"
+        );
+    }
+    Ok(())
+}
+
 #[test]
 fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
     let problem = (small_track(), 0.05..3.0f64, prop::option::of(8usize..40));
@@ -317,21 +338,11 @@ fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
                     assert!(column.iter().all(|x| x.is_finite()), "evaluate {name}");
                 }
                 let s = optimize(&Problem::new(track, vehicle, options)?)?;
-                for (name, column) in s.path.columns() {
-                    assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
-                }
-                assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
+                assert_finite(&s);
                 solved.set(solved.get() + 1);
                 Ok(())
             })();
-            if let Err(e) = outcome {
-                prop_assert!(names_a_field(&e), "{e}");
-                prop_assert!(
-                    !matches!(e, Error::Solver { .. }),
-                    "a solver failure on bounded input: {e}"
-                );
-            }
-            Ok(())
+            bounded_input_outcome(outcome)
         })
         .unwrap();
     eprintln!("small problems: {} optimized", solved.get());
@@ -399,21 +410,11 @@ fn arbitrary_lap_time_problems_never_panic_the_core_and_successes_are_finite() {
                     ..Default::default()
                 })?;
                 let s = optimize(&Problem::new(track, vehicle, options)?)?;
-                for (name, column) in s.path.columns() {
-                    assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
-                }
-                assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
+                assert_finite(&s);
                 solved.set(solved.get() + 1);
                 Ok(())
             })();
-            if let Err(e) = outcome {
-                prop_assert!(names_a_field(&e), "{e}");
-                prop_assert!(
-                    !matches!(e, Error::Solver { .. }),
-                    "a solver failure on bounded input: {e}"
-                );
-            }
-            Ok(())
+            bounded_input_outcome(outcome)
         })
         .unwrap();
     eprintln!("small lap-time problems: {} optimized", solved.get());
