@@ -1,11 +1,11 @@
 //! The request id: every answer of either listener carries one in `x-request-id` (gRPC: in
 //! its initial metadata, errors included), and the request's log line names it. It is the
 //! client's own when the client sends a usable one ([`REQUEST_ID_MAX_CHARS`] characters at
-//! most, of letters, digits and [`REQUEST_ID_PUNCTUATION`]), so a client, a proxy in front (`deploy/nginx`
-//! passes one on) and this service's logs name the same request; otherwise, an unusable one
-//! included, a new one made here: 32 hex digits, unique to this process and, through a random
-//! prefix drawn at start, to this replica. An unusable id is replaced, never refused: the id
-//! is for tracing a request, not part of it.
+//! most, of letters, digits and [`REQUEST_ID_PUNCTUATION`]), so a client, a proxy in front
+//! (`deploy/nginx` passes one on) and this service's logs name the same request; otherwise,
+//! an unusable one included, a new one made here: 32 hex digits, unique to this process and,
+//! through a random prefix drawn at start, to this replica. An unusable id is replaced, never
+//! refused: the id is for tracing a request, not part of it.
 //!
 //! One tower layer ([`RequestIdLayer`]) serves both listeners: the REST router and the gRPC
 //! server wrap their services in it, and their log lines read the id it leaves in the
