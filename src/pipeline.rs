@@ -590,28 +590,30 @@ fn start_summary(problem: &Problem, stage: &LineStage, clock: &Clock) -> Result<
     })
 }
 
-/// The lap-time refinement of `problem` from `start`, the line of that lap-time start
-/// ([`start_problems`]): the same problem from that line with a knot at the middle of every
-/// span (the same curve, [`Spline::with_halved_spans`]), run for
-/// `options.lap_time_refine_iterations` lap-time iterations and no curvature loop, at the
-/// station step `step_m`. None for
-/// the curvature objective, with 0 iterations, where the control points are fixed (a
+/// The spline the lap-time refinement of `problem` starts from ([`refine_problem`]):
+/// `start`'s line (the line of that lap-time start, [`start_problems`]) with a knot at the
+/// middle of every span (the same curve, [`Spline::with_halved_spans`]). None for the
+/// curvature objective, with 0 refinement iterations, where the control points are fixed (a
 /// section, an initial spline), and where the finer spline would have fewer than
 /// [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control point.
-pub fn refine_problem(problem: &Problem, start: &LineStage, step_m: f64) -> Option<Problem> {
-    use crate::options::OptionsParams;
+pub fn refinable(problem: &Problem, start: &LineStage) -> Option<Spline> {
     if !refines(problem) {
         return None;
     }
-    let p = problem.options.params();
     let fine = start.line.spline.with_halved_spans();
-    // the bound of `Problem::check` on stations per control point, which a problem with an
-    // initial spline is not held to: with fewer the loop's line wiggles between its
-    // stations (at four times the control points Austin's loop saw a lap of 108.6 s on its
-    // own stations for a line the speed stage gave 152.5 s)
-    if !problem.has_stations_for(fine.ctrl.len()) {
-        return None;
-    }
+    // the bound of `Problem::check` on stations per control point (at the problem's own
+    // step), which a problem with an initial spline is not held to: with fewer the loop's
+    // line wiggles between its stations (at four times the control points Austin's loop
+    // saw a lap of 108.6 s on its own stations for a line the speed stage gave 152.5 s)
+    problem.has_stations_for(fine.ctrl.len()).then_some(fine)
+}
+
+/// The lap-time refinement of `problem` from `fine` ([`refinable`]): the same problem from
+/// that spline, run for `options.lap_time_refine_iterations` lap-time iterations and no
+/// curvature loop, at the station step `step_m`.
+pub fn refine_problem(problem: &Problem, fine: Spline, step_m: f64) -> Option<Problem> {
+    use crate::options::OptionsParams;
+    let p = problem.options.params();
     let options = Options::new(OptionsParams {
         control_points: None,
         control_spacing_m: None,
@@ -666,9 +668,10 @@ fn refined(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    if !refines(problem) {
+    // the checks first: the start's summary is for choosing the refinement's step
+    let Some(fine) = refinable(problem, &start) else {
         return Ok(start);
-    }
+    };
     let clock = Clock::new(deadline);
     let own = start_summary(problem, &start, &clock)?;
     let step = problem.step_m();
@@ -678,7 +681,7 @@ fn refined(
     } else {
         step
     };
-    let Some(fine) = refine_problem(problem, &start, step) else {
+    let Some(fine) = refine_problem(problem, fine, step) else {
         return Ok(start);
     };
     match line_stage_of(&fine, None, true, deadline, budget) {
