@@ -101,32 +101,50 @@ fn answer<T: Message>(
     Ok(response)
 }
 
-fn log_rpc<T>(
+/// One RPC's log line and request metrics, begun when the call arrives (its request id is
+/// read then: the handler consumes the request) and written by [`RpcLog::finish`].
+struct RpcLog {
     method: &'static str,
-    request_id: &str,
+    request_id: String,
     start: Instant,
-    result: &Result<Response<T>, Status>,
-) {
-    let seconds = start.elapsed().as_secs_f64();
-    let (code, cache, track_hash) = match result {
-        Ok(r) => {
-            let metadata = |name| {
-                r.metadata()
-                    .get(name)
-                    .and_then(|v| v.to_str().ok())
-                    .unwrap_or("-")
-                    .to_string()
-            };
-            (
-                Code::Ok,
-                metadata(CACHE_HEADER),
-                metadata(TRACK_HASH_HEADER),
-            )
+}
+
+impl RpcLog {
+    fn begin<M>(method: &'static str, request: &Request<M>) -> RpcLog {
+        RpcLog {
+            method,
+            request_id: RequestId::of(request.extensions()).to_string(),
+            start: Instant::now(),
         }
-        Err(s) => (s.code(), "-".to_string(), "-".to_string()),
-    };
-    tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, track_hash, request_id, "request");
-    telemetry::record_request("grpc", method.to_string(), format!("{code:?}"), seconds);
+    }
+
+    fn finish<T>(self, result: &Result<Response<T>, Status>) {
+        let RpcLog {
+            method,
+            request_id,
+            start,
+        } = self;
+        let seconds = start.elapsed().as_secs_f64();
+        let (code, cache, track_hash) = match result {
+            Ok(r) => {
+                let metadata = |name| {
+                    r.metadata()
+                        .get(name)
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-")
+                        .to_string()
+                };
+                (
+                    Code::Ok,
+                    metadata(CACHE_HEADER),
+                    metadata(TRACK_HASH_HEADER),
+                )
+            }
+            Err(s) => (s.code(), "-".to_string(), "-".to_string()),
+        };
+        tracing::info!(api = "grpc", method, status = ?code, latency_ms = seconds * 1e3, cache, track_hash, request_id, "request");
+        telemetry::record_request("grpc", method.to_string(), format!("{code:?}"), seconds);
+    }
 }
 
 #[tonic::async_trait]
@@ -135,8 +153,7 @@ impl Raceline for RacelineService {
         &self,
         request: Request<proto::OptimizeRequest>,
     ) -> Result<Response<proto::OptimizeResponse>, Status> {
-        let start = Instant::now();
-        let request_id = RequestId::of(request.extensions()).to_string();
+        let log = RpcLog::begin("/raceline.v1.Raceline/Optimize", &request);
         let result = async {
             let request = request.into_inner();
             // as on REST: a request whose bytes (its message, encoded again: prost encodes a
@@ -163,12 +180,7 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc(
-            "/raceline.v1.Raceline/Optimize",
-            &request_id,
-            start,
-            &result,
-        );
+        log.finish(&result);
         result
     }
 
@@ -180,8 +192,7 @@ impl Raceline for RacelineService {
         &self,
         request: Request<proto::SweepRequest>,
     ) -> Result<Response<Self::SweepStream>, Status> {
-        let start = Instant::now();
-        let request_id = RequestId::of(request.extensions()).to_string();
+        let log = RpcLog::begin("/raceline.v1.Raceline/Sweep", &request);
         let result = async {
             let request = convert::request_json(&request.into_inner(), "raceline.v1.SweepRequest")?;
             let (permit, track, options, variants, include) =
@@ -214,7 +225,7 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc("/raceline.v1.Raceline/Sweep", &request_id, start, &result);
+        log.finish(&result);
         result
     }
 
@@ -222,8 +233,7 @@ impl Raceline for RacelineService {
         &self,
         request: Request<proto::EvaluateRequest>,
     ) -> Result<Response<proto::EvaluateResponse>, Status> {
-        let start = Instant::now();
-        let request_id = RequestId::of(request.extensions()).to_string();
+        let log = RpcLog::begin("/raceline.v1.Raceline/Evaluate", &request);
         let result = async {
             let request =
                 convert::request_json(&request.into_inner(), "raceline.v1.EvaluateRequest")?;
@@ -237,12 +247,7 @@ impl Raceline for RacelineService {
         }
         .await
         .map_err(|e| status_of(&e));
-        log_rpc(
-            "/raceline.v1.Raceline/Evaluate",
-            &request_id,
-            start,
-            &result,
-        );
+        log.finish(&result);
         result
     }
 }
