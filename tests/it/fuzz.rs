@@ -12,7 +12,7 @@
 use axum::body::Body;
 use http_body_util::BodyExt;
 use proptest::prelude::*;
-use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
+use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use raceline::server::{rest, AppState, ServeConfig};
 use raceline::{
     evaluate, optimize, Error, Line, Options, OptionsParams, Problem, Track, Vehicle, VehicleParams,
@@ -294,59 +294,67 @@ fn arbitrary_structured_requests_are_never_5xx_and_successes_are_finite() {
     );
 }
 
-/// A solution's path is finite and its lap time positive.
-fn assert_finite(s: &raceline::Solution) {
-    for (name, column) in s.path.columns() {
-        assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
-    }
-    assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
-}
-
-/// What the core may answer to bounded input: a success, or an error that names what to
-/// change and is not the solver's failure.
-fn bounded_input_outcome(outcome: Result<(), Error>) -> Result<(), TestCaseError> {
-    if let Err(e) = outcome {
-        prop_assert!(names_a_field(&e), "{e}");
-        prop_assert!(
-            !matches!(e, Error::Solver { .. }),
-            "a solver failure on bounded input: {e}"
-        );
-    }
-    Ok(())
+/// `cases` cases of `strategy` through `solve`, which builds a problem from each and optimizes
+/// it. What the core may answer to bounded input: a solution whose path is finite and whose
+/// lap time is positive, or an error that names what to change and is not the solver's
+/// failure. At least one case must reach a solution; `what` names them in the count printed.
+fn core_cases<S: Strategy>(
+    what: &str,
+    cases: u32,
+    strategy: S,
+    solve: impl Fn(S::Value) -> Result<raceline::Solution, Error>,
+) {
+    let solved = std::cell::Cell::new(0);
+    runner(cases)
+        .run(&strategy, |value| {
+            match solve(value) {
+                Ok(s) => {
+                    for (name, column) in s.path.columns() {
+                        assert!(column.iter().all(|x| x.is_finite()), "optimize {name}");
+                    }
+                    assert!(s.metrics.lap_time_s.is_finite() && s.metrics.lap_time_s > 0.0);
+                    solved.set(solved.get() + 1);
+                }
+                Err(e) => {
+                    prop_assert!(names_a_field(&e), "{e}");
+                    prop_assert!(
+                        !matches!(e, Error::Solver { .. }),
+                        "a solver failure on bounded input: {e}"
+                    );
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
+    eprintln!("{what}: {} optimized", solved.get());
+    assert!(solved.get() > 0, "no problem reached the optimizer");
 }
 
 #[test]
 fn arbitrary_small_problems_never_panic_the_core_and_successes_are_finite() {
     let problem = (small_track(), 0.05..3.0f64, prop::option::of(8usize..40));
-    let mut runner = runner(64);
-    let solved = std::cell::Cell::new(0);
-    runner
-        .run(&problem, |(points, width, control_points)| {
-            let outcome = (|| -> Result<(), Error> {
-                let track = track_from_rows(&points)?;
-                let vehicle = Vehicle::new(VehicleParams {
-                    vehicle_width_m: width,
-                    ..Default::default()
-                })?;
-                let options = Options::new(OptionsParams {
-                    control_points,
-                    ..Default::default()
-                })?;
-                let line = Line::new(points.iter().map(|p| [p[0], p[1]]).collect())?;
-                let e = evaluate(&line, Some(&track), &vehicle, 1.0)?;
-                for (name, column) in e.path.columns() {
-                    assert!(column.iter().all(|x| x.is_finite()), "evaluate {name}");
-                }
-                let s = optimize(&Problem::new(track, vehicle, options)?)?;
-                assert_finite(&s);
-                solved.set(solved.get() + 1);
-                Ok(())
-            })();
-            bounded_input_outcome(outcome)
-        })
-        .unwrap();
-    eprintln!("small problems: {} optimized", solved.get());
-    assert!(solved.get() > 0, "no problem reached the optimizer");
+    core_cases(
+        "small problems",
+        64,
+        problem,
+        |(points, width, control_points)| {
+            let track = track_from_rows(&points)?;
+            let vehicle = Vehicle::new(VehicleParams {
+                vehicle_width_m: width,
+                ..Default::default()
+            })?;
+            let options = Options::new(OptionsParams {
+                control_points,
+                ..Default::default()
+            })?;
+            let line = Line::new(points.iter().map(|p| [p[0], p[1]]).collect())?;
+            let e = evaluate(&line, Some(&track), &vehicle, 1.0)?;
+            for (name, column) in e.path.columns() {
+                assert!(column.iter().all(|x| x.is_finite()), "evaluate {name}");
+            }
+            optimize(&Problem::new(track, vehicle, options)?)
+        },
+    );
 }
 
 /// The lap-time objective on arbitrary small problems: closed or open, with or without a
@@ -369,54 +377,47 @@ fn arbitrary_lap_time_problems_never_panic_the_core_and_successes_are_finite() {
         prop::option::weighted(0.25, (0.0..1.0f64, 0.0..1.0f64)),
         prop::option::weighted(0.2, (0.0..1.0f64, 0.05..0.5f64, -1.0..1.0f64)),
     );
-    let mut runner = runner(32);
-    let solved = std::cell::Cell::new(0);
-    runner
-        .run(&(shape, run), |((points, width, open, diamond), run)| {
+    core_cases(
+        "small lap-time problems",
+        32,
+        (shape, run),
+        |((points, width, open, diamond), run)| {
             let (iterations, starts, refine, section, limit) = run;
-            let outcome = (|| -> Result<(), Error> {
-                let track = track_from_rows(&points)?.into_closed(!open)?;
-                let length = track.centre_length_m();
-                let vehicle = Vehicle::new(VehicleParams {
-                    vehicle_width_m: width,
-                    traction: if diamond {
-                        raceline::vehicle::Traction::Diamond
-                    } else {
-                        raceline::vehicle::Traction::Ellipse
-                    },
-                    ..Default::default()
-                })?;
-                let options = Options::new(OptionsParams {
-                    objective: raceline::options::Objective::LapTime,
-                    lap_time_iterations: iterations,
-                    lap_time_starts: starts,
-                    lap_time_refine_iterations: refine,
-                    section: section.map(|(a, b)| raceline::options::Section {
-                        s_start_m: a * length,
-                        s_end_m: b * length,
-                    }),
-                    limits: limit
-                        .map(|(at, long, offset)| {
-                            let w = points[0][2].min(points[0][3]);
-                            raceline::options::LimitOverride {
-                                s_start_m: at * length,
-                                s_end_m: (at + long).min(0.99) * length,
-                                left_m: (offset + 0.5) * w,
-                                right_m: (offset - 0.5) * w,
-                            }
-                        })
-                        .into_iter()
-                        .collect(),
-                    ..Default::default()
-                })?;
-                let s = optimize(&Problem::new(track, vehicle, options)?)?;
-                assert_finite(&s);
-                solved.set(solved.get() + 1);
-                Ok(())
-            })();
-            bounded_input_outcome(outcome)
-        })
-        .unwrap();
-    eprintln!("small lap-time problems: {} optimized", solved.get());
-    assert!(solved.get() > 0, "no problem reached the optimizer");
+            let track = track_from_rows(&points)?.into_closed(!open)?;
+            let length = track.centre_length_m();
+            let vehicle = Vehicle::new(VehicleParams {
+                vehicle_width_m: width,
+                traction: if diamond {
+                    raceline::vehicle::Traction::Diamond
+                } else {
+                    raceline::vehicle::Traction::Ellipse
+                },
+                ..Default::default()
+            })?;
+            let options = Options::new(OptionsParams {
+                objective: raceline::options::Objective::LapTime,
+                lap_time_iterations: iterations,
+                lap_time_starts: starts,
+                lap_time_refine_iterations: refine,
+                section: section.map(|(a, b)| raceline::options::Section {
+                    s_start_m: a * length,
+                    s_end_m: b * length,
+                }),
+                limits: limit
+                    .map(|(at, long, offset)| {
+                        let w = points[0][2].min(points[0][3]);
+                        raceline::options::LimitOverride {
+                            s_start_m: at * length,
+                            s_end_m: (at + long).min(0.99) * length,
+                            left_m: (offset + 0.5) * w,
+                            right_m: (offset - 0.5) * w,
+                        }
+                    })
+                    .into_iter()
+                    .collect(),
+                ..Default::default()
+            })?;
+            optimize(&Problem::new(track, vehicle, options)?)
+        },
+    );
 }
