@@ -30,18 +30,21 @@ fn main() {
         .expect("the f1tenth directory")
         .filter_map(|e| {
             let name = e.ok()?.file_name().to_string_lossy().into_owned();
-            Some(name.strip_suffix("_centerline.csv")?.to_string())
+            Some(
+                name.strip_suffix(data_dirs::F1TENTH_CENTRE_LINE)?
+                    .to_string(),
+            )
         })
         .collect();
     names.sort();
     if std::env::args().any(|a| a == "--lap-time") {
-        lap_time_table(&dir, &names, &vehicle);
+        lap_time_table(&names, &vehicle);
         return;
     }
     println!("| copy | σ | S | step (m) | lap ours (s) | centre line (s) | Δ | ∫κ² ours | violation (m) | F1TENTH line lap (s) | its ∫κ² | its min edge distance (m) |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for name in names {
-        let (track, raceline) = copy(&dir, &name);
+        let (track, raceline) = copy(&name);
         let sol = optimize(&Problem {
             track: track.clone(),
             vehicle: vehicle.clone(),
@@ -72,15 +75,15 @@ fn main() {
     }
 }
 
-/// The copy `name` in `dir`: its track (`<name>_centerline.csv`) and the F1TENTH
-/// repository's raceline on it (`<name>_raceline.csv`), where it has one.
-fn copy(dir: &std::path::Path, name: &str) -> (Track, Option<Line>) {
-    let read = |f: String| std::fs::read_to_string(dir.join(f)).expect("readable");
-    let track = Track::from_csv(&read(format!("{name}_centerline.csv"))).expect("a track");
-    let raceline = dir
-        .join(format!("{name}_raceline.csv"))
+/// The copy `name`: its track and the F1TENTH repository's raceline on it, where it has one.
+fn copy(name: &str) -> (Track, Option<Line>) {
+    let tracks = data_dirs::tracks();
+    let read = |f: std::path::PathBuf| std::fs::read_to_string(f).expect("readable");
+    let track = Track::from_csv(&read(data_dirs::f1tenth_copy(&tracks, name))).expect("a track");
+    let raceline = data_dirs::f1tenth_raceline(&tracks, name);
+    let raceline = raceline
         .is_file()
-        .then(|| Line::from_csv(&read(format!("{name}_raceline.csv"))).expect("a line"));
+        .then(|| Line::from_csv(&read(raceline)).expect("a line"));
     (track, raceline)
 }
 
@@ -95,7 +98,7 @@ const LAP_TIME_STEP_M: f64 = 0.2;
 /// has one). Every lap is also scored at [`FINE_STEP_M`] through the same QSS; a lap-time line
 /// whose lap at its own stations is faster than at the fine step turns tighter than those
 /// stations resolve.
-fn lap_time_table(dir: &std::path::Path, names: &[String], vehicle: &Vehicle) {
+fn lap_time_table(names: &[String], vehicle: &Vehicle) {
     println!("| copy | curvature lap (s) | lap-time, default step: lap (s) | its lap at {FINE_STEP_M} m (s) | lap-time, {LAP_TIME_STEP_M} m step: lap at {FINE_STEP_M} m (s) | Δ against the curvature line | F1TENTH line lap (s) | Δ against it | violation (m) | QPs | status |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     let lap_time = |step_m: Option<f64>| {
@@ -107,7 +110,7 @@ fn lap_time_table(dir: &std::path::Path, names: &[String], vehicle: &Vehicle) {
         .expect("valid options")
     };
     for name in names {
-        let (track, raceline) = copy(dir, name);
+        let (track, raceline) = copy(name);
         let solve = |options: &Options| {
             optimize(&Problem {
                 track: track.clone(),

@@ -12,13 +12,18 @@ use std::path::PathBuf;
 pub const TRACKS_VAR: &str = "RACELINE_TRACKS";
 /// The variable that names the folder of TUM's lines on the same tracks (the peer).
 pub const PEER_VAR: &str = "RACELINE_PEER";
-/// The F1TENTH copies of the circuits (`<Name>_centerline.csv`, `<Name>_raceline.csv`),
-/// inside the tracks folder.
+/// The F1TENTH copies of the circuits, inside the tracks folder: `<Name>` followed by
+/// [`F1TENTH_CENTRE_LINE`] (the track) and [`F1TENTH_RACELINE`] (the F1TENTH repository's
+/// raceline, where it has one).
 pub const F1TENTH_COPIES: &str = "extra/f1tenth_racetracks";
+/// How a copy's track file ends.
+pub const F1TENTH_CENTRE_LINE: &str = "_centerline.csv";
+/// How a copy's raceline file ends.
+pub const F1TENTH_RACELINE: &str = "_raceline.csv";
 
 /// The folder `var` names, or else `sub` of `../shared` beside the repository (not of the
 /// working folder).
-pub fn dir(var: &str, sub: &str) -> PathBuf {
+fn dir(var: &str, sub: &str) -> PathBuf {
     std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
         PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("../shared")
@@ -66,5 +71,12 @@ pub fn peer_line(peer: &std::path::Path, name: &str) -> PathBuf {
 pub fn f1tenth_copy(tracks: &std::path::Path, name: &str) -> PathBuf {
     tracks
         .join(F1TENTH_COPIES)
-        .join(format!("{name}_centerline.csv"))
+        .join(format!("{name}{F1TENTH_CENTRE_LINE}"))
+}
+
+/// The F1TENTH repository's raceline on its copy of `name`, in the tracks folder `tracks`.
+pub fn f1tenth_raceline(tracks: &std::path::Path, name: &str) -> PathBuf {
+    tracks
+        .join(F1TENTH_COPIES)
+        .join(format!("{name}{F1TENTH_RACELINE}"))
 }

@@ -12,7 +12,7 @@ use raceline::solution::{Solution, SolverStatus};
 use raceline::vehicle::{Traction, VehicleParams};
 use raceline::{optimize, Options, OptionsParams, Problem, Track, Vehicle};
 
-use super::data_dirs::{f1tenth_copy, F1TENTH_COPIES};
+use super::data_dirs::{f1tenth_copy, f1tenth_raceline};
 
 fn lap_time_options(f: impl FnOnce(&mut OptionsParams)) -> OptionsParams {
     let mut o = OptionsParams {
@@ -279,10 +279,7 @@ fn on_f1tenth_copies_the_lap_time_line_beats_the_f1tenth_raceline() {
         let track = super::fixtures::load(&f1tenth_copy(&dir, name));
         let (curvature, lap) = both(&track, &car, |_| {});
         assert_faster_and_inside(name, &curvature, &lap);
-        let raceline = dir
-            .join(F1TENTH_COPIES)
-            .join(format!("{name}_raceline.csv"));
-        let text = std::fs::read_to_string(raceline).unwrap();
+        let text = std::fs::read_to_string(f1tenth_raceline(&dir, name)).unwrap();
         let theirs = lap_at_fine_stations(
             raceline::Evaluand::Points(raceline::Line::from_csv(&text).unwrap()),
             &track,

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
 
-use super::data_dirs::{peer_line, F1TENTH_COPIES};
+use super::data_dirs::{peer_line, F1TENTH_CENTRE_LINE, F1TENTH_COPIES, F1TENTH_RACELINE};
 use super::fixtures::{
     assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
 };
@@ -152,13 +152,13 @@ fn every_shared_track_and_line_file_parses() {
         assert_eq!(Track::from_csv(&text).unwrap().points().len(), 1159);
     }
     let copies = |file: &str| format!("{F1TENTH_COPIES}/{file}");
-    if let Some(text) = read(&copies("Monza_centerline.csv")) {
+    if let Some(text) = read(&copies(&format!("Monza{F1TENTH_CENTRE_LINE}"))) {
         Track::from_csv(&text).unwrap();
     }
     if let Some(text) = read("racelines/Monza.csv") {
         assert_eq!(Line::from_csv(&text).unwrap().points().len(), 1152);
     }
-    if let Some(text) = read(&copies("Monza_raceline.csv")) {
+    if let Some(text) = read(&copies(&format!("Monza{F1TENTH_RACELINE}"))) {
         let rows = text.lines().filter(|l| !l.starts_with('#')).count();
         assert_eq!(Line::from_csv(&text).unwrap().points().len(), rows - 1);
     }
@@ -177,12 +177,12 @@ fn every_shared_track_and_line_file_parses() {
         .flatten()
     {
         let name = copies(&entry.file_name().to_string_lossy());
-        if name.ends_with("_centerline.csv") {
+        if name.ends_with(F1TENTH_CENTRE_LINE) {
             assert!(
                 read(&name).map(|t| Track::from_csv(&t).is_ok()) == Some(true),
                 "{name}"
             );
-        } else if name.ends_with("_raceline.csv") {
+        } else if name.ends_with(F1TENTH_RACELINE) {
             assert!(
                 read(&name).map(|t| Line::from_csv(&t).is_ok()) == Some(true),
                 "{name}"

@@ -4,7 +4,7 @@
 use raceline::demo::demo_track;
 use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle, VehicleParams};
 
-use super::data_dirs::F1TENTH_COPIES;
+use super::data_dirs::{F1TENTH_CENTRE_LINE, F1TENTH_COPIES};
 use super::fixtures::{
     assert_inside_and_faster, rel, rounded_square, scaled, tracks_dir, tracks_in,
 };
@@ -101,7 +101,7 @@ fn a_corner_tighter_than_the_width_folds_the_inside_edge_and_still_solves() {
 #[test]
 fn the_f1tenth_copies_solve_on_the_defaults() {
     let Some(dir) = tracks_dir() else { return };
-    let all = tracks_in(&dir.join(F1TENTH_COPIES), "_centerline.csv");
+    let all = tracks_in(&dir.join(F1TENTH_COPIES), F1TENTH_CENTRE_LINE);
     assert_eq!(all.len(), 18);
     for (name, track) in all {
         assert!(
