@@ -108,9 +108,16 @@ def check_request_ids(base, access_log):
         kept = r.headers.get("x-request-id")
     with urllib.request.urlopen(base + "/readyz", timeout=10) as r:
         made = r.headers.get("x-request-id") or ""
-    logged = [line.split("request_id=")[1].split()[0] for line in open(access_log)
-              if "request_id=" in line and ("/healthz" in line or "/readyz" in line)]
-    if kept != "through-nginx-1" or len(made) != 32 or logged[-2:] != [kept, made]:
+    # NGINX writes a request's access-log line after it has sent the answer, so the line of the
+    # request just answered may not be there yet: wait for it, boundedly.
+    deadline = time.time() + 10
+    while True:
+        logged = [line.split("request_id=")[1].split()[0] for line in open(access_log)
+                  if "request_id=" in line and ("/healthz" in line or "/readyz" in line)]
+        if {kept, made} <= set(logged[-2:]) or time.time() > deadline:
+            break
+        time.sleep(0.05)
+    if kept != "through-nginx-1" or len(made) != 32 or {kept, made} != set(logged[-2:]):
         sys.exit(f"request ids through the proxy: {kept!r} for 'through-nginx-1', {made!r} for none; "
                  f"the access log has {logged[-2:]}")
 
