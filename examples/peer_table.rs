@@ -50,8 +50,8 @@ fn main() {
         lap_time_table(&names, &tracks, &peer, &options, repeat);
         return;
     }
-    println!("| track | S | lap ours (s) | lap TUM (s) | Δ lap | ∫κ² ours | ∫κ² TUM | Δ ∫κ² | our max violation (m) | TUM min edge distance (m) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| track | S | lap ours (s) | lap TUM (s) | Δ lap | ∫κ² ours | ∫κ² TUM | Δ ∫κ² | our max violation (m) | TUM min edge distance (m) | our status |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     let (mut worst_lap, mut worst_k2) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
     for name in names {
         let track =
@@ -65,7 +65,7 @@ fn main() {
         let ours = match optimize(&p) {
             Ok(s) => s,
             Err(e) => {
-                println!("| {name} | | error: {e} | | | | | | | |");
+                println!("| {name} | | error: {e} | | | | | | | | |");
                 continue;
             }
         };
@@ -78,7 +78,7 @@ fn main() {
         worst_lap = worst_lap.max(dl);
         worst_k2 = worst_k2.max(dk);
         println!(
-            "| {name} | {} | {:.3} | {:.3} | {:+.2}% | {:.4} | {:.4} | {:+.2}% | {:.3} | {:.3} |",
+            "| {name} | {} | {:.3} | {:.3} | {:+.2}% | {:.4} | {:.4} | {:+.2}% | {:.3} | {:.3} | {} |",
             ours.spline.control_points.len(),
             ours.metrics.lap_time_s,
             theirs.metrics.lap_time_s,
@@ -88,6 +88,7 @@ fn main() {
             dk * 100.0,
             ours.max_track_limit_violation_m,
             theirs.min_edge_distance_m.unwrap_or(f64::NAN),
+            ours.solver.status,
         );
     }
     println!(
