@@ -626,7 +626,7 @@ mod tests {
                 json!(other.copied().unwrap_or_default())
             }
             Kind::Section => json!({"s_start_m": 10.0, "s_end_m": 200.0}),
-            Kind::Limits => {
+            Kind::Limits { .. } => {
                 json!([{"s_start_m": 10.0, "s_end_m": 200.0, "left_m": 1.0, "right_m": -1.0}])
             }
             Kind::Spline => {

@@ -314,7 +314,7 @@ fn value_name(kind: &Kind) -> String {
         Kind::Count { .. } => "N".into(),
         Kind::Choice(names) => names.join("|"),
         Kind::Section => "START:END".into(),
-        Kind::Limits => "START:END:LEFT:RIGHT".into(),
+        Kind::Limits { .. } => "START:END:LEFT:RIGHT".into(),
         Kind::Spline => "RESULT.json".into(),
     }
 }
@@ -340,7 +340,7 @@ fn flag(field: &'static Field, default: Option<&Value>) -> Arg {
             Kind::Choice(_) => field.parse_text(&text.replace('-', "_")),
             _ => field.parse_text(text),
         });
-    if field.kind == Kind::Limits {
+    if matches!(field.kind, Kind::Limits { .. }) {
         arg.action(ArgAction::Append)
     } else {
         arg.action(ArgAction::Set)
@@ -368,7 +368,7 @@ impl<P: Params> clap::FromArgMatches for Flags<P> {
             };
             let given: Vec<Value> = given.cloned().collect();
             let value = match field.kind {
-                Kind::Limits => Value::Array(given),
+                Kind::Limits { .. } => Value::Array(given),
                 _ => given.into_iter().next_back().unwrap_or(Value::Null),
             };
             values.insert(field.name.to_string(), value);
@@ -1452,7 +1452,7 @@ mod tests {
                 "10:200".into(),
                 serde_json::json!({"s_start_m": 10.0, "s_end_m": 200.0}),
             ),
-            Kind::Limits => (
+            Kind::Limits { .. } => (
                 "10:200:1:-2".into(),
                 serde_json::json!([{"s_start_m": 10.0, "s_end_m": 200.0, "left_m": 1.0, "right_m": -2.0}]),
             ),

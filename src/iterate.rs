@@ -412,7 +412,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         clock,
     )?;
     let n_station_rows = rows.len();
-    let overrides = custom_rows(&refl, &opts.limits, &geo);
+    let overrides = custom_rows(&refl, &opts.limits, &geo, clock)?;
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
 
     let dof = match opts.parameterization {
@@ -674,7 +674,8 @@ impl Setup<'_> {
             self.live.as_deref(),
             clock,
         )?;
-        let (custom_violation, custom_cuts) = custom_check(&spline, &self.overrides, &self.geo);
+        let (custom_violation, custom_cuts) =
+            custom_check(&spline, &self.overrides, &self.geo, clock)?;
         check.cuts.extend(custom_cuts);
         st.near = check.near;
         let mut new_cuts = 0;
@@ -1206,11 +1207,39 @@ fn touches_free(row: &LimitRow, knots: &Knots, dof: &Dof) -> bool {
     (0..4).any(|k| dof.is_free(knots.ctrl_index(row.span, k)))
 }
 
-/// A custom lateral range over a section, with its rows.
+/// How near a section's end a custom check's sample counts as on it: above the rounding of
+/// a station's place through the arc length and back.
+const SAMPLE_TOL_M: f64 = 1e-6;
+
+/// A custom lateral range over a section: its rows, and where the dense check samples it.
 struct Override {
-    limit: LimitOverride,
-    u_range: (f64, f64),
     rows: Vec<LimitRow>,
+    /// The section's samples every 0.5 m of parameter that no earlier limit covers, in runs
+    /// of consecutive samples, each with the narrowest range there.
+    runs: Vec<Vec<(f64, LimitOverride)>>,
+}
+
+/// At station `s`, which limit `k` covers: `None` where an earlier one covers it too (the
+/// station is that one's), else `limits[k]`'s range narrowed by every later one that covers
+/// it (where they overlap, the car must keep within each). A section covers `s` within
+/// `tol_m` of its ends.
+fn narrowest(limits: &[LimitOverride], k: usize, s: f64, tol_m: f64) -> Option<LimitOverride> {
+    let covers = |l: &&LimitOverride| {
+        let sec = l.section();
+        [s, s - tol_m, s + tol_m].iter().any(|&x| sec.contains(x))
+    };
+    if limits[..k].iter().any(|l| covers(&l)) {
+        return None;
+    }
+    let range = limits[k + 1..]
+        .iter()
+        .filter(covers)
+        .fold(limits[k], |a, b| LimitOverride {
+            left_m: a.left_m.min(b.left_m),
+            right_m: a.right_m.max(b.right_m),
+            ..a
+        });
+    Some(range)
 }
 
 /// Rows `right_m ≤ ν_c · (T(u) − p_c) ≤ left_m` with `p_c`, `ν_c` the nearest centre-line point
@@ -1253,30 +1282,57 @@ fn offset_rows(
 }
 
 /// The custom limits' rows at every cost station of their sections (each range checked
-/// against the base line's length and the track's edges with the problem).
+/// against the base line's length and the track's edges with the problem), and their dense
+/// check's samples. A station or sample that several sections cover is the first's, with the
+/// narrowest range there: overlapping limits add no rows and no samples, so their count does
+/// not multiply the QP's or the checks' work.
 fn custom_rows(
     refl: &reference::Reference,
     limits: &[LimitOverride],
     geo: &TrackGeometry,
-) -> Vec<Override> {
-    limits
+    clock: &Clock,
+) -> Result<Vec<Override>> {
+    let mut overrides: Vec<Override> = limits
         .iter()
-        .map(|l| {
-            let mut rows = Vec::new();
-            for st in &refl.stations {
-                if !l.section().contains(refl.arc.s_at(st.u)) {
-                    continue;
-                }
-                let q = refl.spline.eval_basis(st.span, &st.b).p;
-                rows.extend(offset_rows(&refl.spline, geo, st.u, q, l));
-            }
-            Override {
-                limit: *l,
-                u_range: refl.u_range(&l.section()),
-                rows,
-            }
+        .map(|_| Override {
+            rows: Vec::new(),
+            runs: Vec::new(),
         })
-        .collect()
+        .collect();
+    for (i, st) in refl.stations.iter().enumerate() {
+        clock.check_every(i)?;
+        let s = refl.arc.s_at(st.u);
+        let Some(first) = limits.iter().position(|l| l.section().contains(s)) else {
+            continue;
+        };
+        if let Some(range) = narrowest(limits, first, s, 0.0) {
+            let q = refl.spline.eval_basis(st.span, &st.b).p;
+            let rows = offset_rows(&refl.spline, geo, st.u, q, &range);
+            overrides[first].rows.extend(rows);
+        }
+    }
+    let knots = &refl.spline.knots;
+    for (k, (l, o)) in limits.iter().zip(&mut overrides).enumerate() {
+        let (ua, ub) = refl.u_range(&l.section());
+        let n = ((ub - ua) / 0.5).ceil().max(1.0) as usize;
+        let mut run = Vec::new();
+        for i in 0..=n {
+            clock.check_every(i)?;
+            let u = ua + (ub - ua) * i as f64 / n as f64;
+            // the sample is on `l`'s section by construction, whatever the rounding of `s`;
+            // where an earlier section ends at the same station, the rounding must not
+            // give the sample to both
+            match narrowest(limits, k, refl.arc.s_at(knots.wrap(u)), SAMPLE_TOL_M) {
+                Some(range) => run.push((u, range)),
+                None if !run.is_empty() => o.runs.push(std::mem::take(&mut run)),
+                None => {}
+            }
+        }
+        if !run.is_empty() {
+            o.runs.push(run);
+        }
+    }
+    Ok(overrides)
 }
 
 /// The largest excursion of `spline` beyond the custom ranges, sampled every 0.5 m of
@@ -1285,33 +1341,34 @@ fn custom_check(
     spline: &Spline,
     overrides: &[Override],
     geo: &TrackGeometry,
-) -> (f64, Vec<LimitRow>) {
+    clock: &Clock,
+) -> Result<(f64, Vec<LimitRow>)> {
     let mut worst = 0.0f64;
     let mut cuts = Vec::new();
-    for o in overrides {
-        let (ua, ub) = o.u_range;
-        let n = ((ub - ua) / 0.5).ceil().max(1.0) as usize;
-        let samples: Vec<(f64, [f64; 2], f64)> = (0..=n)
-            .map(|i| {
-                let u = ua + (ub - ua) * i as f64 / n as f64;
+    for run in overrides.iter().flat_map(|o| &o.runs) {
+        let samples = run
+            .iter()
+            .enumerate()
+            .map(|(i, &(u, range))| {
+                clock.check_every(i)?;
                 let q = spline.eval(u).p;
                 let off = geo.offset(q, geo.hint(u)).0;
-                (u, q, (off - o.limit.left_m).max(o.limit.right_m - off))
+                Ok((u, q, (off - range.left_m).max(range.right_m - off), range))
             })
-            .collect();
+            .collect::<Result<Vec<(f64, [f64; 2], f64, LimitOverride)>>>()?;
         for j in 0..samples.len() {
             let v = samples[j].2;
             worst = worst.max(v);
             let lo = j == 0 || samples[j - 1].2 <= v;
             let hi = j + 1 == samples.len() || samples[j + 1].2 < v;
             if lo && hi && v > -0.01 {
-                let (u, q, _) = samples[j];
+                let (u, q, _, range) = samples[j];
                 let u = spline.knots.wrap(u);
-                cuts.extend(offset_rows(spline, geo, u, q, &o.limit));
+                cuts.extend(offset_rows(spline, geo, u, q, &range));
             }
         }
     }
-    (worst, cuts)
+    Ok((worst, cuts))
 }
 
 #[cfg(test)]
@@ -1655,6 +1712,100 @@ mod tests {
             ends: Ends::Closed,
         };
         prepare(input, &clock).unwrap()
+    }
+
+    /// The demo's base line and edges, for the custom limits' rows.
+    fn demo_base() -> (reference::Reference, TrackGeometry) {
+        let track: Track = crate::demo::demo_track();
+        let clock = Clock::new(None);
+        let base = reference::build(&track, &Options::default(), &clock).unwrap();
+        (base, TrackGeometry::new(&track, &clock).unwrap())
+    }
+
+    fn limit(s_start_m: f64, s_end_m: f64, left_m: f64, right_m: f64) -> LimitOverride {
+        LimitOverride {
+            s_start_m,
+            s_end_m,
+            left_m,
+            right_m,
+        }
+    }
+
+    /// Where custom limits overlap, a station has one pair of rows, of the narrowest range
+    /// there, and one dense-check sample: a hundred limits over one stretch cost what one
+    /// does (before, each added its rows and samples: 100 full-lap limits at a 0.1 m step
+    /// took 15 s and 2.3 GB).
+    #[test]
+    fn overlapping_custom_limits_add_one_pair_of_rows_per_station_of_the_narrowest_range() {
+        let (base, geo) = demo_base();
+        let clock = Clock::new(None);
+        let (wide, narrow) = (
+            limit(500.0, 900.0, 2.0, -2.0),
+            limit(600.0, 800.0, 1.0, -1.5),
+        );
+        let rows_of = |limits: &[LimitOverride]| -> Vec<Vec<(f64, f64)>> {
+            custom_rows(&base, limits, &geo, &clock)
+                .unwrap()
+                .iter()
+                .map(|o| o.rows.iter().map(|r| (r.u, r.bound)).collect())
+                .collect()
+        };
+        let alone = |l: LimitOverride| rows_of(&[l]).remove(0);
+        let both = rows_of(&[wide, narrow]);
+        assert!(
+            both[1].is_empty(),
+            "the narrow limit's stations are the wide one's"
+        );
+        assert_eq!(
+            both[0].len(),
+            alone(wide).len(),
+            "one pair of rows per station"
+        );
+        // inside the narrow stretch the rows are the narrow limit's, elsewhere the wide one's
+        let (wide_rows, narrow_rows) = (alone(wide), alone(narrow));
+        let inside: Vec<_> = both[0]
+            .iter()
+            .filter(|r| narrow_rows.iter().any(|n| n.0 == r.0))
+            .copied()
+            .collect();
+        assert_eq!(inside, narrow_rows);
+        let outside: Vec<_> = both[0].iter().filter(|r| !inside.contains(r)).collect();
+        assert!(outside.iter().all(|r| wide_rows.contains(r)));
+
+        let copies = vec![narrow; crate::options::MAX_LIMITS];
+        let overrides = custom_rows(&base, &copies, &geo, &clock).unwrap();
+        let single = custom_rows(&base, &[narrow], &geo, &clock).unwrap();
+        let samples = |o: &[Override]| o.iter().flat_map(|o| &o.runs).map(Vec::len).sum::<usize>();
+        assert_eq!(samples(&overrides), samples(&single));
+        assert_eq!(
+            overrides.iter().map(|o| o.rows.len()).sum::<usize>(),
+            single[0].rows.len()
+        );
+        // and the narrow limit's samples inside the wide one are checked at its range
+        let overrides = custom_rows(&base, &[wide, narrow], &geo, &clock).unwrap();
+        let ranges: Vec<f64> = overrides[0]
+            .runs
+            .iter()
+            .flatten()
+            .map(|s| s.1.left_m)
+            .collect();
+        assert!(ranges.contains(&1.0) && ranges.contains(&2.0), "{ranges:?}");
+        assert!(overrides[1].runs.is_empty());
+    }
+
+    #[test]
+    fn the_custom_limits_rows_and_their_check_stop_at_an_expired_deadline() {
+        let (base, geo) = demo_base();
+        let limits = [limit(500.0, 900.0, 2.0, -2.0)];
+        let expired = Clock::new(Some(Instant::now()));
+        let is_deadline = |e: &Error| matches!(e, Error::DeadlineExceeded { .. });
+        assert!(custom_rows(&base, &limits, &geo, &expired)
+            .err()
+            .is_some_and(|e| is_deadline(&e)));
+        let overrides = custom_rows(&base, &limits, &geo, &Clock::new(None)).unwrap();
+        assert!(custom_check(&base.spline, &overrides, &geo, &expired)
+            .err()
+            .is_some_and(|e| is_deadline(&e)));
     }
 
     /// The memory of the quasi-Newton metric is what makes the lap-time line faster than

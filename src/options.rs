@@ -6,7 +6,7 @@ use std::ops::RangeInclusive;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::schema::{params, unbounded, wire_enum, Kind, Params};
+use crate::schema::{params, unbounded, wire_enum, Bounded, Kind, Params};
 use crate::solution::SplineDoc;
 use crate::spline::Knots;
 use crate::track::MAX_LENGTH_M;
@@ -54,7 +54,25 @@ wire_enum! {
     } default Curvature
 }
 
-unbounded!(Section, Vec<LimitOverride>, SplineDoc);
+unbounded!(Section, SplineDoc);
+
+/// The most custom limits (`options.limits`) one request may carry. Each is checked against
+/// the base line and the track's edges at every station of its section, and each section is
+/// checked densely after every QP, so their count multiplies a job's work; where they overlap,
+/// the narrowest range at a station is the one the QP holds.
+pub const MAX_LIMITS: usize = 100;
+
+impl Bounded for Vec<LimitOverride> {
+    fn check_bound(&self, field: &str, kind: &Kind) -> Result<()> {
+        match kind {
+            Kind::Limits { max } if self.len() > *max => Err(Error::invalid(
+                field,
+                format!("at most {max} custom limits, got {}", self.len()),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
 
 const fn metres(range: RangeInclusive<f64>) -> Kind {
     Kind::Number {
@@ -111,7 +129,7 @@ params! {
         section: Option<Section> = None, Kind::Section;
         /// Per-section overrides of the admissible lateral range; they narrow the track limits,
         /// never widen them.
-        limits: Vec<LimitOverride> = Vec::new(), Kind::Limits;
+        limits: Vec<LimitOverride> = Vec::new(), Kind::Limits { max: MAX_LIMITS };
         /// Start from this spline (e.g. a previous result's spline) instead of the centre-line
         /// fit: its knots, control points and normals become the base of the optimization.
         initial_spline: Option<SplineDoc> = None, Kind::Spline;

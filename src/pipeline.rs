@@ -175,24 +175,32 @@ impl Problem {
     /// spline), which a job makes once it has fitted it: the section and each custom limit
     /// lie on the base line, and each custom range leaves the car room between the track's
     /// edges at every station of its section.
-    fn check_base(&self, base: &Reference, geo: &TrackGeometry) -> Result<()> {
+    fn check_base(&self, base: &Reference, geo: &TrackGeometry, clock: &Clock) -> Result<()> {
         let params = self.options.params();
         let length = base.arc.length();
         if let Some(sec) = &params.section {
             sec.check("options.section", length)?;
         }
         let m = self.vehicle.clearance_m();
+        // where a station lies, and the car's room there, once whatever the limits' overlap
+        let s_at: Vec<f64> = base.stations.iter().map(|st| base.arc.s_at(st.u)).collect();
+        let mut room: Vec<Option<(f64, f64)>> = vec![None; base.stations.len()];
+        let mut visited = 0usize;
         for (k, l) in params.limits.iter().enumerate() {
             let field = format!("options.limits[{k}]");
             l.section().check(&field, length)?;
-            for st in &base.stations {
-                let s = base.arc.s_at(st.u);
+            for (i, st) in base.stations.iter().enumerate() {
+                let s = s_at[i];
                 if !l.section().contains(s) {
                     continue;
                 }
-                let q = base.spline.eval_basis(st.span, &st.b).p;
-                let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
-                let (lo, hi) = (-(wr - m), wl - m);
+                visited += 1;
+                clock.check_every(visited)?;
+                let (lo, hi) = *room[i].get_or_insert_with(|| {
+                    let q = base.spline.eval_basis(st.span, &st.b).p;
+                    let (_, wl, wr) = geo.offset(q, geo.hint(st.u));
+                    (-(wr - m), wl - m)
+                });
                 if l.left_m < lo || l.right_m > hi {
                     return Err(Error::invalid(
                         field,
@@ -214,7 +222,7 @@ impl Problem {
     fn loop_input(&self, clock: &Clock) -> Result<iterate::Input<'_>> {
         let geometry = TrackGeometry::new(&self.track, clock)?;
         let base = reference::build(&self.track, &self.options, clock)?;
-        self.check_base(&base, &geometry)?;
+        self.check_base(&base, &geometry, clock)?;
         Ok(iterate::Input {
             options: self.options.params(),
             base,
@@ -2059,7 +2067,37 @@ mod tests {
         let clock = Clock::new(None);
         let base = reference::build(&problem.track, &problem.options, &clock).unwrap();
         let geo = TrackGeometry::new(&problem.track, &clock).unwrap();
-        (problem.check_base(&base, &geo), base.arc.length())
+        (
+            problem.check_base(&base, &geo, &Clock::new(None)),
+            base.arc.length(),
+        )
+    }
+
+    /// Each custom limit is checked against the edges at every station of its section, so
+    /// with many limits that check is long, and it honours the job's deadline.
+    #[test]
+    fn the_custom_limits_check_against_the_edges_stops_at_an_expired_deadline() {
+        let problem = demo(OptionsParams {
+            limits: vec![
+                LimitOverride {
+                    s_start_m: 100.0,
+                    s_end_m: 900.0,
+                    left_m: 1.0,
+                    right_m: -1.0,
+                };
+                3
+            ],
+            ..Default::default()
+        });
+        let clock = Clock::new(None);
+        let base = reference::build(&problem.track, &problem.options, &clock).unwrap();
+        let geo = TrackGeometry::new(&problem.track, &clock).unwrap();
+        assert!(problem.check_base(&base, &geo, &clock).is_ok());
+        let expired = Clock::new(Some(std::time::Instant::now()));
+        assert!(matches!(
+            problem.check_base(&base, &geo, &expired),
+            Err(Error::DeadlineExceeded { .. })
+        ));
     }
 
     #[test]

@@ -38,9 +38,12 @@ pub enum Kind {
     Choice(&'static [&'static str]),
     /// A stretch of the lap, `{s_start_m, s_end_m}`; as text `START:END` (metres).
     Section,
-    /// A list of limit overrides `{s_start_m, s_end_m, left_m, right_m}`; as text one
-    /// `START:END:LEFT:RIGHT` per occurrence (the CLI's repeatable `--limit`).
-    Limits,
+    /// A list of at most `max` limit overrides `{s_start_m, s_end_m, left_m, right_m}`; as
+    /// text one `START:END:LEFT:RIGHT` per occurrence (the CLI's repeatable `--limit`).
+    Limits {
+        /// The most overrides one request may carry.
+        max: usize,
+    },
     /// A spline document (`{degree, periodic, knots, control_points}`); as text the path of
     /// a file holding one (CLI only).
     Spline,
@@ -86,6 +89,7 @@ impl Field {
             } => Some(format!("{} to {} {unit}", r.start(), r.end())),
             Kind::Count { range } => Some(format!("{} to {}", range.start(), range.end())),
             Kind::Choice(names) => Some(names.join(" | ")),
+            Kind::Limits { max } => Some(format!("at most {max}")),
             _ => None,
         }
     }
@@ -128,7 +132,7 @@ impl Field {
                 let v = numbers(2, "START:END in metres")?;
                 Ok(serde_json::json!({ "s_start_m": v[0], "s_end_m": v[1] }))
             }
-            Kind::Limits => {
+            Kind::Limits { .. } => {
                 let v = numbers(4, "START:END:LEFT:RIGHT in metres")?;
                 Ok(serde_json::json!({
                     "s_start_m": v[0], "s_end_m": v[1], "left_m": v[2], "right_m": v[3]
@@ -441,7 +445,7 @@ pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {
 /// A field's name in a query string and on the command line: `limit` (repeatable) for
 /// `limits`, else the field's name.
 pub fn text_name(field: &Field) -> &'static str {
-    if field.kind == Kind::Limits {
+    if matches!(field.kind, Kind::Limits { .. }) {
         "limit"
     } else {
         field.name

@@ -416,9 +416,8 @@ pub fn query_members(
         }
         let found = match k.as_str() {
             "limit" => OptionsParams::field("limits").map(|f| (OptionsParams::SECTION, f)),
-            name => {
-                flat_field(name).filter(|(_, f)| !matches!(f.kind, Kind::Spline | Kind::Limits))
-            }
+            name => flat_field(name)
+                .filter(|(_, f)| !matches!(f.kind, Kind::Spline | Kind::Limits { .. })),
         };
         let Some((section, field)) = found else {
             let names: Vec<&str> = extra
@@ -441,7 +440,7 @@ pub fn query_members(
             .entry(section)
             .or_insert_with(|| Value::Object(Map::new()));
         if let Value::Object(object) = object {
-            if field.kind == Kind::Limits {
+            if matches!(field.kind, Kind::Limits { .. }) {
                 let list = object
                     .entry(field.name)
                     .or_insert_with(|| Value::Array(Vec::new()));

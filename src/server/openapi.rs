@@ -52,7 +52,9 @@ fn field_schema(field: &Field, default: Option<&Value>) -> Value {
         }
         Kind::Choice(names) => json!({ "type": "string", "enum": names }),
         Kind::Section => schema_ref("Section"),
-        Kind::Limits => json!({ "type": "array", "items": schema_ref("LimitOverride") }),
+        Kind::Limits { max } => {
+            json!({ "type": "array", "maxItems": max, "items": schema_ref("LimitOverride") })
+        }
         Kind::Spline => schema_ref("SplineDoc"),
     };
     let mut description = field.text();
@@ -565,8 +567,9 @@ fn query_parameters(csv_only: bool) -> Vec<Value> {
                     "pattern": format!("^{number}:{number}$"),
                     "description": "START:END, metres along the base line.",
                 }),
-                Kind::Limits => json!({
+                Kind::Limits { max } => json!({
                     "type": "array",
+                    "maxItems": max,
                     "items": { "type": "string", "pattern": format!("^{number}:{number}:{number}:{number}$") },
                     "description": "START:END:LEFT:RIGHT in metres, once per override.",
                 }),

@@ -137,6 +137,16 @@ async fn requests_implying_unbounded_work_are_400s_before_any_work() {
             "options.step_m",
             "use a step of at least",
         ),
+        (
+            "/v1/optimize",
+            edited(&|b| {
+                let limit =
+                    json!({"s_start_m": 0.0, "s_end_m": 50.0, "left_m": 1.0, "right_m": -1.0});
+                b["options"]["limits"] = json!(vec![limit; raceline::options::MAX_LIMITS + 1]);
+            }),
+            "options.limits",
+            "at most 100 custom limits, got 101",
+        ),
     ];
     for (path, body, field, says) in &cases {
         expect_error(&s, path, body, bad, "invalid_input", Some(field), says).await;
@@ -440,6 +450,28 @@ fn edge_distances_are_right_on_circles_of_every_radius() {
             .unwrap_or_else(|e| panic!("radius {radius}: {e}"));
         assert!(sol.max_track_limit_violation_m < 0.01, "radius {radius}");
     }
+}
+
+#[test]
+fn more_custom_limits_than_the_bound_are_refused_before_any_work() {
+    let limit = raceline::options::LimitOverride {
+        s_start_m: 0.0,
+        s_end_m: 50.0,
+        left_m: 1.0,
+        right_m: -1.0,
+    };
+    let with = |n| {
+        Options::new(raceline::options::OptionsParams {
+            limits: vec![limit; n],
+            ..Default::default()
+        })
+    };
+    assert!(with(raceline::options::MAX_LIMITS).is_ok());
+    let refused = with(raceline::options::MAX_LIMITS + 1).unwrap_err();
+    assert!(
+        matches!(&refused, Error::InvalidInput { field, .. } if field.to_string() == "options.limits"),
+        "{refused:?}"
+    );
 }
 
 #[test]

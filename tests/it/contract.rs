@@ -191,7 +191,7 @@ async fn every_text_field_of_the_schema_is_a_query_parameter_with_a_csv_body() {
                 Kind::Count { .. } => (field.name, "1000000".to_string()),
                 Kind::Choice(_) => (field.name, "no_such_value".to_string()),
                 Kind::Section => (field.name, "5:5".to_string()),
-                Kind::Limits => ("limit", "10:20:1:2".to_string()),
+                Kind::Limits { .. } => ("limit", "10:20:1:2".to_string()),
             };
             let reply = request(
                 s.http,

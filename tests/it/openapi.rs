@@ -117,7 +117,7 @@ fn check_component<P: Params>(doc: &Value, name: &str) {
                 assert_eq!(p["enum"], json!(names), "{name}.{}", field.name);
             }
             Kind::Section => assert_eq!(p["$ref"], "#/components/schemas/Section"),
-            Kind::Limits => {
+            Kind::Limits { .. } => {
                 assert_eq!(p["items"]["$ref"], "#/components/schemas/LimitOverride")
             }
             Kind::Spline => assert_eq!(p["$ref"], "#/components/schemas/SplineDoc"),
