@@ -91,7 +91,39 @@ pub enum ServiceError {
     Internal,
 }
 
+/// The most bytes of an error's message that an answer carries, and of its field's name: a
+/// longer one is cut at a character boundary and ends in `...`. Messages quote the offending
+/// input (a CSV line, an unknown key, a choice's value), and a hostile one may be megabytes:
+/// its answer was a multiple of the request's size, outside every memory budget, and gRPC
+/// clients refuse metadata of more than 8–16 KiB.
+pub const MAX_MESSAGE_BYTES: usize = 1024;
+
+/// See [`MAX_MESSAGE_BYTES`].
+pub const MAX_FIELD_BYTES: usize = 256;
+
+/// `text` cut to at most `max` bytes, ending in `...` where it was cut.
+fn clipped(text: &str, max: usize) -> String {
+    if text.len() <= max {
+        return text.to_string();
+    }
+    let mut end = max.saturating_sub(3);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &text[..end])
+}
+
 impl ServiceError {
+    /// What an answer says of the error: its text, at most [`MAX_MESSAGE_BYTES`].
+    pub fn message(&self) -> String {
+        clipped(&self.to_string(), MAX_MESSAGE_BYTES)
+    }
+
+    /// The field an answer names, at most [`MAX_FIELD_BYTES`].
+    pub fn field_shown(&self) -> Option<String> {
+        self.field().map(|f| clipped(f, MAX_FIELD_BYTES))
+    }
+
     /// Seconds a client should wait before retrying (`Retry-After`), for the errors that
     /// pass with time.
     pub fn retry_after_s(&self) -> Option<u64> {

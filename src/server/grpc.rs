@@ -50,13 +50,13 @@ pub fn status_of(error: &ServiceError) -> Status {
         ServiceError::UnknownTrack { .. } => Code::NotFound,
         ServiceError::Internal => Code::Internal,
     };
-    let mut status = Status::new(code, error.to_string());
+    let mut status = Status::new(code, error.message());
     let md = status.metadata_mut();
     if let Ok(v) = MetadataValue::try_from(error.code()) {
         md.insert("x-raceline-error-code", v);
     }
-    if let Some(field) = error.field() {
-        if let Ok(v) = MetadataValue::try_from(field) {
+    if let Some(field) = error.field_shown() {
+        if let Ok(v) = MetadataValue::try_from(field.as_str()) {
             md.insert("x-raceline-error-field", v);
         }
     }
@@ -209,8 +209,8 @@ impl Raceline for RacelineService {
                     move |i, vehicle, hash, result| {
                         let result = result.map_err(|e| proto::SweepError {
                             code: e.code().to_string(),
-                            message: e.to_string(),
-                            field: e.field().map(str::to_string),
+                            message: e.message(),
+                            field: e.field_shown(),
                         });
                         convert::sweep_message(i, vehicle.params(), result, hash, &include)
                     },

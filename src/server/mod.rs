@@ -52,7 +52,7 @@ use tokio::net::TcpListener;
 use tokio::time::Instant;
 
 pub use config::{ConfigError, ServeConfig};
-pub use errors::ServiceError;
+pub use errors::{ServiceError, MAX_FIELD_BYTES, MAX_MESSAGE_BYTES};
 pub use service::AppState;
 
 /// Why the service could not start or stopped abnormally.

@@ -206,7 +206,7 @@ pub fn error_response(error: &ServiceError) -> Response {
 /// `{error: {code, message, field}}`.
 fn error_body(error: &ServiceError) -> Value {
     serde_json::json!({
-        "error": { "code": error.code(), "message": error.to_string(), "field": error.field() }
+        "error": { "code": error.code(), "message": error.message(), "field": error.field_shown() }
     })
 }
 

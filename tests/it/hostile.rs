@@ -1176,3 +1176,66 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
     drop(held);
     s.stop().await;
 }
+
+/// An error's message quotes the offending input, and its field names it: a request of
+/// megabytes made an answer three times its size (a 4 MiB unknown key: a 12 MiB 400, outside
+/// every memory budget) and, on gRPC, metadata its clients refuse. Both are cut now.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_error_quoting_megabytes_of_input_answers_a_bounded_message_on_both_listeners() {
+    use raceline::server::proto;
+    use raceline::server::{MAX_FIELD_BYTES, MAX_MESSAGE_BYTES};
+    let s = start(patient(1)).await;
+    let key = "k".repeat(1 << 20);
+    let body = format!("{{\"{key}\": 1}}").into_bytes();
+    let reply = bounded(
+        "a 1 MiB unknown key",
+        request_with(
+            s.http,
+            "POST",
+            "/v1/optimize",
+            &[("content-type", "application/json")],
+            body,
+        ),
+    )
+    .await;
+    assert_eq!(reply.status, StatusCode::BAD_REQUEST);
+    assert!(
+        reply.body.len() < MAX_MESSAGE_BYTES + MAX_FIELD_BYTES + 200,
+        "{} bytes",
+        reply.body.len()
+    );
+    let doc = reply.json();
+    let (message, field) = (
+        doc["error"]["message"].as_str().unwrap(),
+        doc["error"]["field"].as_str().unwrap(),
+    );
+    assert!(
+        message.len() <= MAX_MESSAGE_BYTES && message.ends_with("..."),
+        "{message}"
+    );
+    assert!(
+        field.len() <= MAX_FIELD_BYTES && field.starts_with("kkk"),
+        "{field}"
+    );
+
+    let mut client = s.grpc_client().await;
+    let status = bounded(
+        "a 20 000-character CSV line",
+        client.optimize(proto::OptimizeRequest {
+            track: Some(proto::Track {
+                csv: Some("x".repeat(20_000)),
+                ..Default::default()
+            }),
+            ..Default::default()
+        }),
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().len() <= MAX_MESSAGE_BYTES,
+        "{} bytes",
+        status.message().len()
+    );
+    s.stop().await;
+}
