@@ -37,7 +37,8 @@ use raceline::demo::demo_track;
 #[derive(Debug, Parser)]
 #[command(name = "raceline", version, about, long_about = None)]
 pub struct Cli {
-    /// more log output on stderr: -v info, -vv debug, -vvv trace (RUST_LOG overrides).
+    /// more log output: -v info, -vv debug, -vvv trace, on stderr; `serve` logs on stdout,
+    /// from info: -v debug, -vv trace (a non-empty RUST_LOG overrides).
     #[arg(short, long, action = ArgAction::Count, global = true)]
     pub verbose: u8,
     /// What to do.
@@ -607,7 +608,7 @@ pub fn run(cli: Cli) -> ExitCode {
     let outcome = match &cli.command {
         Command::Optimize(args) => optimize(args),
         Command::Evaluate(args) => evaluate(args),
-        Command::Serve(args) => serve(args),
+        Command::Serve(args) => serve(args, cli.verbose),
         Command::Sweep(args) => sweep(args),
     };
     match outcome {
@@ -621,8 +622,11 @@ pub fn run(cli: Cli) -> ExitCode {
 }
 
 /// `raceline serve`: a configuration that cannot work is invalid input (exit code 2).
-fn serve(args: &ServeArgs) -> Result<(), Failure> {
-    let config = args.config();
+fn serve(args: &ServeArgs, verbose: u8) -> Result<(), Failure> {
+    let config = ServeConfig {
+        log_verbosity: verbose,
+        ..args.config()
+    };
     config
         .check()
         .map_err(|e| Failure::from(Error::invalid(e.flag, e.message)))?;
@@ -1278,7 +1282,7 @@ mod tests {
 
     #[test]
     fn a_serve_config_that_cannot_work_is_invalid_input_with_exit_code_2() {
-        let failure = serve(&serve_args(&["--job-timeout-ms", "30000"])).unwrap_err();
+        let failure = serve(&serve_args(&["--job-timeout-ms", "30000"]), 0).unwrap_err();
         assert_eq!(failure.exit_code(), 2);
         assert!(
             failure

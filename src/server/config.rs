@@ -60,8 +60,11 @@ pub struct ServeConfig {
     /// `--max-answer-mb` / `RACELINE_MAX_ANSWER_MB` (default [`Self::DEFAULT_MAX_ANSWER_MB`]).
     pub max_answer_mb: usize,
     /// One JSON object per log line instead of text, `--log-json` / `RACELINE_LOG_JSON`
-    /// (default off). The level filter is `RUST_LOG` (default `info`).
+    /// (default off). The lines go to stdout, coloured only on a terminal.
     pub json_logs: bool,
+    /// More log detail than `info`: 1 `debug`, 2 or more `trace` (`-v`, `-vv`). A
+    /// non-empty `RUST_LOG` is the filter instead.
+    pub log_verbosity: u8,
     /// REST: a request head must be complete this many seconds after the connection opened,
     /// or after its first byte on a kept-alive connection; else the connection is closed.
     /// `--header-timeout-s` / `RACELINE_HEADER_TIMEOUT_S` (default
@@ -346,6 +349,7 @@ impl Default for ServeConfig {
             max_sweeps: ServeConfig::DEFAULT_MAX_SWEEPS,
             max_answer_mb: ServeConfig::DEFAULT_MAX_ANSWER_MB,
             json_logs: false,
+            log_verbosity: 0,
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,
             idle_timeout_s: ServeConfig::DEFAULT_IDLE_TIMEOUT_S,

@@ -152,7 +152,7 @@ pub async fn serve(
 /// Ctrl-C, drain, return. Blocks the calling thread (it builds its own tokio runtime).
 pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
     config.check()?;
-    telemetry::init_tracing(config.json_logs);
+    telemetry::init_tracing(config.json_logs, config.log_verbosity);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -35,11 +35,18 @@ const BUCKETS_S: &[f64] = &[
 
 /// Install the global `tracing` subscriber (level from `RUST_LOG`, default `info`). Does
 /// nothing if one is already installed.
-pub fn init_tracing(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+pub fn init_tracing(json: bool, verbosity: u8) {
+    use std::io::IsTerminal;
+    let level = ["info", "debug", "trace"][usize::from(verbosity.min(2))];
+    // an empty RUST_LOG (`RUST_LOG=`) would filter out every line
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .filter(|v| !v.trim().is_empty())
+        .and_then(|v| tracing_subscriber::EnvFilter::try_new(v).ok())
+        .unwrap_or_else(|| tracing_subscriber::EnvFilter::new(level));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::stdout().is_terminal())
         .with_target(false);
     let _ = if json {
         builder.json().try_init()

@@ -491,6 +491,11 @@ impl Drop for Child {
 /// Start the real binary on 127.0.0.1:0 with `args`; its listen addresses come from its
 /// JSON startup log line (the service logs to stdout).
 async fn spawn_serve(args: &[&str]) -> Child {
+    spawn_serve_logging(args, "info").await
+}
+
+/// [`spawn_serve`] with `rust_log` as `RUST_LOG`.
+async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
     use std::io::BufRead;
     let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
         .args([
@@ -502,7 +507,7 @@ async fn spawn_serve(args: &[&str]) -> Child {
             "--log-json",
         ])
         .args(args)
-        .env("RUST_LOG", "info")
+        .env("RUST_LOG", rust_log)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -1238,4 +1243,81 @@ async fn an_error_quoting_megabytes_of_input_answers_a_bounded_message_on_both_l
         status.message().len()
     );
     s.stop().await;
+}
+
+/// The levels of the lines `child` logs, until one at `until_level` or two seconds without a
+/// line.
+async fn logged_levels(child: &Child, until_level: &str) -> Vec<String> {
+    let Child { logs, .. } = child;
+    let mut levels = Vec::new();
+    let mut quiet = 0;
+    bounded("the log lines", async {
+        while quiet < 100 && !levels.iter().any(|l| l == until_level) {
+            match logs.try_recv() {
+                Ok(line) => {
+                    let log: Value = serde_json::from_str(&line).unwrap_or_default();
+                    levels.push(log["level"].as_str().unwrap_or("").to_string());
+                    quiet = 0;
+                }
+                Err(_) => {
+                    quiet += 1;
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+            }
+        }
+    })
+    .await;
+    levels
+}
+
+/// `serve -v` logs at debug (a connection the header timeout closes is a debug line),
+/// without it at info; an empty `RUST_LOG` is no filter at all, not one that drops every line.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_serve_log_level_follows_v_and_an_empty_rust_log_filters_nothing() {
+    for (verbose, debug) in [(true, true), (false, false)] {
+        let mut args = vec!["--header-timeout-s", "1"];
+        if verbose {
+            args.push("-v");
+        }
+        let child = spawn_serve_logging(&args, "").await;
+        assert_eq!(get(child.http, "/healthz").await.status, StatusCode::OK);
+        let mut silent = connect(child.http).await;
+        read_until_closed(&mut silent, "a connection that sends nothing").await;
+        let levels = logged_levels(&child, "DEBUG").await;
+        assert!(levels.iter().any(|l| l == "INFO"), "{args:?}: {levels:?}");
+        assert_eq!(
+            levels.iter().any(|l| l == "DEBUG"),
+            debug,
+            "{args:?}: {levels:?}"
+        );
+        drop(silent);
+    }
+}
+
+/// Text log lines into a pipe or a file carry no terminal colour codes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn text_log_lines_into_a_pipe_carry_no_colour_codes() {
+    use std::io::BufRead;
+    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
+        .args(["serve", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0"])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = process.stdout.take().unwrap();
+    let line = bounded(
+        "the startup log line",
+        tokio::task::spawn_blocking(move || {
+            std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+                .find(|l| l.contains("raceline serving"))
+        }),
+    )
+    .await
+    .unwrap()
+    .expect("a startup line");
+    let _ = process.kill();
+    let _ = process.wait();
+    assert!(!line.contains('\x1b'), "{line:?}");
 }
