@@ -144,16 +144,34 @@ impl Problem {
             let count = self.options.control_point_count(length, scale);
             let stations = length / step;
             if !self.has_stations_for(count) {
-                return Err(Error::invalid(
-                    "options.step_m",
+                let needs = format!(
+                    "a {step} m step gives {stations:.0} stations on the {length:.3} m centre \
+                     line for {count} control points; the optimization needs at least \
+                     {MIN_STATIONS_PER_CONTROL_POINT} stations per control point"
+                );
+                let (min_step, fewest) = (
+                    *crate::options::STEP_RANGE_M.start(),
+                    *crate::options::CONTROL_POINT_RANGE.start(),
+                );
+                let step_for = |n: usize| length / (MIN_STATIONS_PER_CONTROL_POINT * n as f64);
+                let fix = if step_for(count) >= min_step {
                     format!(
-                        "a {step} m step gives {stations:.0} stations on the {length:.1} m centre \
-                         line for {count} control points; the optimization needs at least \
-                         {MIN_STATIONS_PER_CONTROL_POINT} stations per control point: use a step \
-                         of at most {:.2} m, or fewer control points (control_spacing_m)",
-                        length / (MIN_STATIONS_PER_CONTROL_POINT * count as f64)
-                    ),
-                ));
+                        "use a step of at most {:.3} m, or fewer control points \
+                         (control_spacing_m)",
+                        step_for(count)
+                    )
+                } else if step_for(fewest) >= min_step {
+                    let most = (length / (MIN_STATIONS_PER_CONTROL_POINT * min_step)) as usize;
+                    format!("use at most {most} control points (control_points)")
+                } else {
+                    format!(
+                        "the track is too short for any step: {fewest} control points at the \
+                         smallest step, {min_step} m, need a centre line of {:.1} m (coordinates \
+                         are metres)",
+                        MIN_STATIONS_PER_CONTROL_POINT * fewest as f64 * min_step
+                    )
+                };
+                return Err(Error::invalid("options.step_m", format!("{needs}: {fix}")));
             }
         }
         if let Some(doc) = &params.initial_spline {
@@ -2044,9 +2062,52 @@ mod tests {
         let (field, message) = invalid(coarse.check(&Budget::default()));
         assert_eq!(field, "options.step_m");
         assert!(message.contains("stations per control point"), "{message}");
+        assert!(message.contains("use a step of at most 10.02"), "{message}");
         demo(OptionsParams::default())
             .check(&Budget::default())
             .unwrap();
+    }
+
+    /// The refusal's advice is one the bounds allow: a step no finer than the finest
+    /// accepted, else fewer control points, else a track in metres (a 1 mm circle was told
+    /// to use "a step of at most 0.00 m", below the 0.1 m bound).
+    #[test]
+    fn too_few_stations_per_control_point_are_refused_with_advice_the_bounds_allow() {
+        let circle = |radius_m: f64| {
+            let rows: String = (0..40)
+                .map(|i| {
+                    let a = std::f64::consts::TAU * i as f64 / 40.0;
+                    let (x, y) = (radius_m * a.cos(), radius_m * a.sin());
+                    format!("{x},{y},{h},{h}\n", h = radius_m / 4.0)
+                })
+                .collect();
+            Track::from_csv(&rows).unwrap()
+        };
+        let refusal = |radius_m: f64, control_points: Option<usize>| {
+            let options = Options::new(OptionsParams {
+                control_points,
+                ..Default::default()
+            })
+            .unwrap();
+            let vehicle = Vehicle::new(crate::vehicle::VehicleParams {
+                vehicle_width_m: 0.01,
+                margin_m: 0.0,
+                ..Default::default()
+            })
+            .unwrap();
+            match Problem::new(circle(radius_m), vehicle, options) {
+                Err(Error::InvalidInput { field, reason }) => {
+                    assert_eq!(field.to_string(), "options.step_m");
+                    reason.to_string()
+                }
+                other => panic!("{radius_m} m: {other:?}"),
+            }
+        };
+        let fewer = refusal(2.0, Some(100));
+        assert!(fewer.contains("use at most 41 control points"), "{fewer}");
+        let tiny = refusal(0.001, None);
+        assert!(tiny.contains("too short for any step"), "{tiny}");
+        assert!(!tiny.contains("at most 0.0"), "{tiny}");
     }
 
     #[test]
