@@ -67,11 +67,13 @@ pub enum ServiceError {
         /// Suggested wait before retrying, s.
         retry_after_s: u64,
     },
-    /// A content type the endpoint does not read.
-    #[error("unsupported content type {content_type:?}; send application/json or text/csv")]
+    /// A content type the endpoint does not read (or a charset other than UTF-8).
+    #[error("unsupported content type {content_type:?}; send {accepted} (in UTF-8)")]
     UnsupportedMediaType {
         /// What was sent.
         content_type: String,
+        /// What the endpoint reads (`application/json or text/csv`).
+        accepted: String,
     },
     /// `track.hash` names no track this server holds (never sent here, or evicted).
     #[error("no track with hash {hash} on this server (never sent here, or evicted); send track.points (or track.csv) again")]

@@ -389,6 +389,7 @@ mod tests {
             (
                 ServiceError::UnsupportedMediaType {
                     content_type: "text/xml".into(),
+                    accepted: "application/json".into(),
                 },
                 Code::InvalidArgument,
             ),

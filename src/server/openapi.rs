@@ -489,8 +489,9 @@ fn error_statuses() -> Vec<(u16, &'static str)> {
         (
             ServiceError::UnsupportedMediaType {
                 content_type: String::new(),
+                accepted: String::new(),
             },
-            "A content type other than application/json or text/csv.",
+            "A content type the operation does not read (optimize: application/json or text/csv; evaluate and sweep: application/json), or a charset other than UTF-8.",
         ),
         (
             ServiceError::Core(Error::Infeasible {

@@ -299,7 +299,7 @@ async fn optimize(
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, true)?;
-        let kind = body_kind(&headers)?;
+        let kind = body_kind(&headers, BodyKind::JSON_OR_CSV)?;
         // A JSON request whose bytes were answered before names that answer's result: a hit
         // without decoding or checking the body again (a full Monza body costs ~1.5 ms to
         // decode, more than the rest of a hit).
@@ -420,14 +420,8 @@ async fn evaluate_line(
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, false)?;
-        let (line, track, vehicle, step_m, include) = match body_kind(&headers)? {
-            BodyKind::Json => evaluate_from_json(&bytes, &query, &state)?,
-            BodyKind::Csv => {
-                return Err(ServiceError::UnsupportedMediaType {
-                    content_type: "text/csv (evaluate takes JSON)".into(),
-                })
-            }
-        };
+        body_kind(&headers, BodyKind::JSON)?;
+        let (line, track, vehicle, step_m, include) = evaluate_from_json(&bytes, &query, &state)?;
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
         match (format, computed.output()) {
             (Format::Csv, Output::Evaluate(_)) => csv_response(&state, &computed, lookup),
@@ -457,11 +451,7 @@ async fn sweep(
     let result = async {
         let bytes = read_body(body, &headers, state.max_body_bytes()).await?;
         let query = parse_query(query.as_deref())?;
-        if body_kind(&headers)? != BodyKind::Json {
-            return Err(ServiceError::UnsupportedMediaType {
-                content_type: "text/csv (a sweep takes JSON)".into(),
-            });
-        }
+        body_kind(&headers, BodyKind::JSON)?;
         only_include_in_query(&query)?;
         let (permit, track, options, variants, include) =
             input::sweep_request(decode_json(&bytes)?, query_include(&query), &state)?;
@@ -611,10 +601,16 @@ async fn method_not_allowed(request: Request) -> Response {
 }
 
 async fn not_found(request: Request) -> Response {
+    let calls: Vec<String> = ROUTES
+        .iter()
+        .filter(|r| r.path.starts_with("/v1/"))
+        .flat_map(|r| r.methods.iter().map(move |m| format!("{m} {}", r.path)))
+        .collect();
     let message = format!(
-        "no endpoint {} {}; use POST /v1/optimize or POST /v1/evaluate",
+        "no endpoint {} {}; the API is {} (GET /docs describes it)",
         request.method(),
-        request.uri().path()
+        request.uri().path(),
+        calls.join(", ")
     );
     routing_error(StatusCode::NOT_FOUND, "not_found", message)
 }
@@ -652,24 +648,55 @@ enum BodyKind {
     Csv,
 }
 
-fn body_kind(headers: &HeaderMap) -> Result<BodyKind, ServiceError> {
+impl BodyKind {
+    /// What `POST /v1/optimize` reads.
+    const JSON_OR_CSV: &'static [BodyKind] = &[BodyKind::Json, BodyKind::Csv];
+    /// What `POST /v1/evaluate` and `POST /v1/sweep` read.
+    const JSON: &'static [BodyKind] = &[BodyKind::Json];
+
+    fn media_type(self) -> &'static str {
+        match self {
+            BodyKind::Json => "application/json",
+            BodyKind::Csv => "text/csv",
+        }
+    }
+}
+
+/// The body's kind by its `Content-Type` (none or an empty one: JSON), one of `accepted`,
+/// in UTF-8 (a `charset` parameter, if given, must say so).
+fn body_kind(headers: &HeaderMap, accepted: &[BodyKind]) -> Result<BodyKind, ServiceError> {
     let Some(value) = headers.get(header::CONTENT_TYPE) else {
         return Ok(BodyKind::Json);
     };
-    let text = value.to_str().unwrap_or("");
-    let mime = text
-        .split(';')
-        .next()
-        .unwrap_or("")
-        .trim()
-        .to_ascii_lowercase();
-    match mime.as_str() {
-        "application/json" | "" => Ok(BodyKind::Json),
-        "text/csv" => Ok(BodyKind::Csv),
-        _ => Err(ServiceError::UnsupportedMediaType {
-            content_type: text.to_string(),
-        }),
+    let refused = |content_type: String| ServiceError::UnsupportedMediaType {
+        content_type,
+        accepted: accepted
+            .iter()
+            .map(|k| k.media_type())
+            .collect::<Vec<_>>()
+            .join(" or "),
+    };
+    let text = value
+        .to_str()
+        .map_err(|_| refused(String::from_utf8_lossy(value.as_bytes()).into_owned()))?;
+    let mut parts = text.split(';');
+    let mime = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+    let kind = match mime.as_str() {
+        "application/json" | "" => BodyKind::Json,
+        "text/csv" => BodyKind::Csv,
+        _ => return Err(refused(text.to_string())),
+    };
+    let charset_ok = parts.all(|p| match p.split_once('=') {
+        Some((name, value)) if name.trim().eq_ignore_ascii_case("charset") => {
+            let value = value.trim().trim_matches('"');
+            value.eq_ignore_ascii_case("utf-8") || value.eq_ignore_ascii_case("utf8")
+        }
+        _ => true,
+    });
+    if !charset_ok || !accepted.contains(&kind) {
+        return Err(refused(text.to_string()));
     }
+    Ok(kind)
 }
 
 /// Past the limit, read and drop up to this much more before answering 413, so the client
@@ -875,8 +902,11 @@ fn parse_query(query: Option<&str>) -> Result<Vec<(String, String)>, ServiceErro
             format!("malformed query string: {e}"),
         ))
     })?;
-    for (i, (k, _)) in pairs.iter().enumerate() {
-        if k != "include" && k != "limit" && pairs[..i].iter().any(|(seen, _)| seen == k) {
+    // a set, not a search of the keys before: a 64 KiB query holds some 16 000 keys, and
+    // this runs on the async threads
+    let mut seen = std::collections::HashSet::with_capacity(pairs.len());
+    for (k, _) in &pairs {
+        if k != "include" && k != "limit" && !seen.insert(k.as_str()) {
             return Err(Error::invalid(
                 format!("query.{k}"),
                 format!("duplicate query parameter {k}: give it once"),
@@ -1147,6 +1177,7 @@ mod tests {
             (
                 ServiceError::UnsupportedMediaType {
                     content_type: "text/xml".into(),
+                    accepted: "application/json".into(),
                 },
                 415,
             ),

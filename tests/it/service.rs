@@ -1033,6 +1033,58 @@ async fn malformed_requests_are_400s_that_name_the_field() {
     s.stop().await;
 }
 
+/// Each endpoint refuses with 415 a body type it does not read, and says what it reads:
+/// evaluate and sweep told a CSV sender to send "application/json or text/csv". A charset
+/// other than UTF-8 was decoded as UTF-8, and a type that is not ASCII was read as JSON.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_endpoint_refuses_a_body_type_it_does_not_read_and_names_what_it_reads() {
+    let s = start(config(1, 4)).await;
+    let json_body = serde_json::to_vec(&optimize_body()).unwrap();
+    let cases: [(&str, &str, &str); 5] = [
+        (
+            "/v1/evaluate",
+            "text/csv",
+            "send application/json (in UTF-8)",
+        ),
+        ("/v1/sweep", "text/csv", "send application/json (in UTF-8)"),
+        (
+            "/v1/optimize",
+            "application/xml",
+            "send application/json or text/csv (in UTF-8)",
+        ),
+        (
+            "/v1/optimize",
+            "application/json; charset=utf-16",
+            "application/json or text/csv",
+        ),
+        ("/v1/optimize", "\u{ff}json", "application/json or text/csv"),
+    ];
+    for (path, content_type, says) in cases {
+        let headers = [("content-type", content_type)];
+        let reply = request_with(s.http, "POST", path, &headers, json_body.clone()).await;
+        assert_eq!(
+            reply.status,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "{path} {content_type:?}"
+        );
+        let message = reply.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        assert!(message.contains(says), "{path} {content_type:?}: {message}");
+    }
+    // what they do read, with the charset said either way
+    for content_type in [
+        "application/json; charset=UTF-8",
+        "application/json;charset=\"utf-8\"",
+    ] {
+        let headers = [("content-type", content_type)];
+        let reply = request_with(s.http, "POST", "/v1/optimize", &headers, json_body.clone()).await;
+        assert_eq!(reply.status, StatusCode::OK, "{content_type}");
+    }
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_bad_track_point_is_a_400_naming_the_point() {
     let s = start(config(1, 4)).await;
@@ -1219,7 +1271,16 @@ async fn health_readiness_metrics_and_grpc_health() {
     let s = start(config(1, 4)).await;
     assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
     assert_eq!(get(s.http, "/readyz").await.status, StatusCode::OK);
-    assert_eq!(get(s.http, "/nowhere").await.status, StatusCode::NOT_FOUND);
+    let nowhere = get(s.http, "/nowhere").await;
+    assert_eq!(nowhere.status, StatusCode::NOT_FOUND);
+    // the hint names every call of the API (it once left the sweep out)
+    let hint = nowhere.json()["error"]["message"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    for call in ["POST /v1/optimize", "POST /v1/evaluate", "POST /v1/sweep"] {
+        assert!(hint.contains(call), "{hint}");
+    }
     let wrong_method = get(s.http, "/v1/evaluate").await;
     assert_eq!(wrong_method.status, StatusCode::METHOD_NOT_ALLOWED);
     assert_eq!(wrong_method.json()["error"]["code"], "method_not_allowed");
