@@ -158,16 +158,22 @@ impl Raceline for RacelineService {
             let request = request.into_inner();
             // as on REST: a request whose bytes (its message, encoded again: prost encodes a
             // message one way) were answered before is a hit without converting and checking it
-            let bytes = cache::request_key("grpc optimize", &[], &request.encode_to_vec());
+            let encoded = request.encode_to_vec();
+            let bytes = cache::request_key("grpc optimize", &[], &encoded);
             if let Some((computed, include)) = self.state.answered(&bytes) {
                 let message = computed
                     .optimize_proto(&include)
                     .ok_or(ServiceError::Internal)?;
                 return answer(&self.state, message, Lookup::Hit, computed.track_hash());
             }
-            let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
-            let (track, vehicle, options, include) =
-                input::optimize_request(request, None, &self.state)?;
+            let state = self.state.clone();
+            let (track, vehicle, options, include) = self
+                .state
+                .decode(encoded.len(), move || {
+                    let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
+                    input::optimize_request(request, None, &state)
+                })
+                .await?;
             let (computed, lookup) = self
                 .state
                 .optimize(track, vehicle, options, include.detail())
@@ -194,9 +200,15 @@ impl Raceline for RacelineService {
     ) -> Result<Response<Self::SweepStream>, Status> {
         let log = RpcLog::begin("/raceline.v1.Raceline/Sweep", &request);
         let result = async {
-            let request = convert::request_json(&request.into_inner(), "raceline.v1.SweepRequest")?;
-            let (permit, track, options, variants, include) =
-                input::sweep_request(request, None, &self.state)?;
+            let request = request.into_inner();
+            let state = self.state.clone();
+            let (permit, track, options, variants, include) = self
+                .state
+                .decode(request.encoded_len(), move || {
+                    let request = convert::request_json(&request, "raceline.v1.SweepRequest")?;
+                    input::sweep_request(request, None, &state)
+                })
+                .await?;
             let detail = include.detail();
             let (track_hash, rx) = self
                 .state
@@ -235,10 +247,15 @@ impl Raceline for RacelineService {
     ) -> Result<Response<proto::EvaluateResponse>, Status> {
         let log = RpcLog::begin("/raceline.v1.Raceline/Evaluate", &request);
         let result = async {
-            let request =
-                convert::request_json(&request.into_inner(), "raceline.v1.EvaluateRequest")?;
-            let (line, track, vehicle, step_m, include) =
-                input::evaluate_request(request, None, &self.state)?;
+            let request = request.into_inner();
+            let state = self.state.clone();
+            let (line, track, vehicle, step_m, include) = self
+                .state
+                .decode(request.encoded_len(), move || {
+                    let request = convert::request_json(&request, "raceline.v1.EvaluateRequest")?;
+                    input::evaluate_request(request, None, &state)
+                })
+                .await?;
             let (computed, lookup) = self.state.evaluate(line, track, vehicle, step_m).await?;
             let message = computed
                 .evaluate_proto(&include)

@@ -145,6 +145,11 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
+/// Requests up to this size are decoded and checked on the async thread that read them
+/// ([`AppState::decode`]): a full-size circuit's body (Monza's is 100 KB) takes about a
+/// millisecond, less than a hop to another thread and back.
+pub const DECODE_INLINE_BYTES: usize = 256 << 10;
+
 /// An answer's charge against `--max-answer-mb` ([`AppState::charge_answer`]): held by the
 /// response (a gRPC answer's extensions, then its body; a REST answer's body) until the
 /// answer has been sent or dropped. The REST answers of one result share one
@@ -1316,6 +1321,25 @@ impl AppState {
             })
     }
 
+    /// Decode and check a request of `bytes` with `work`: inline when it is small, else on
+    /// tokio's blocking threads, so that the two async threads keep answering (`/healthz`
+    /// above all) while large bodies are decoded: eight 8 MiB bodies decoded on them held
+    /// `/healthz` for up to 1.5 s, past a liveness probe's default timeout. The bodies being
+    /// received are bounded by `--max-buffered-mb`, so are these decodes.
+    pub async fn decode<T, F>(&self, bytes: usize, work: F) -> Result<T, ServiceError>
+    where
+        T: Send + 'static,
+        F: FnOnce() -> Result<T, ServiceError> + Send + 'static,
+    {
+        if bytes < DECODE_INLINE_BYTES {
+            return work();
+        }
+        tokio::task::spawn_blocking(work).await.unwrap_or_else(|_| {
+            tracing::error!("decoding a request panicked; answering with an internal error");
+            Err(ServiceError::Internal)
+        })
+    }
+
     /// Run `job` on the worker pool with the job deadline (`--job-timeout-ms` from when it
     /// starts), as every computation runs: refused at once with [`ServiceError::Overloaded`]
     /// when the queue is full, and a panic becomes [`ServiceError::Internal`] (logged here,
@@ -1356,6 +1380,28 @@ impl AppState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A large request is decoded off the async threads, a small one on the thread that
+    /// read it; a panic while decoding is an internal error, not a crash of the handler.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_large_request_is_decoded_off_the_async_threads() {
+        let state = AppState::new(&ServeConfig::default());
+        let here = std::thread::current().id();
+        let on_this_thread = move || Ok::<_, ServiceError>(std::thread::current().id() == here);
+        assert!(state
+            .decode(DECODE_INLINE_BYTES - 1, on_this_thread)
+            .await
+            .unwrap());
+        assert!(!state
+            .decode(DECODE_INLINE_BYTES, on_this_thread)
+            .await
+            .unwrap());
+        let panics = || -> Result<(), ServiceError> { panic!("a decoder's bug") };
+        assert_eq!(
+            state.decode(DECODE_INLINE_BYTES, panics).await,
+            Err(ServiceError::Internal)
+        );
+    }
 
     /// A request's bytes answer it only while its track is still held (its `track_hash`
     /// must name a track here) and its result still cached; otherwise it goes the whole way.
