@@ -66,6 +66,31 @@ pub fn status_of(error: &ServiceError) -> Status {
     status
 }
 
+/// An input path's check of a request's JSON (`input::optimize_request`, …).
+type Check<T> = fn(serde_json::Value, Option<Vec<String>>, &AppState) -> Result<T, ServiceError>;
+
+/// `request` (of `size` bytes encoded) as proto3 JSON through the one input path, `check`
+/// (`input::optimize_request`, …): off the async threads when it is large
+/// ([`AppState::decode`]).
+async fn checked<M, T>(
+    state: &AppState,
+    request: M,
+    size: usize,
+    full_name: &'static str,
+    check: Check<T>,
+) -> Result<T, ServiceError>
+where
+    M: prost::Message + Send + 'static,
+    T: Send + 'static,
+{
+    let decoder = state.clone();
+    state
+        .decode(size, move || {
+            check(convert::request_json(&request, full_name)?, None, &decoder)
+        })
+        .await
+}
+
 /// The `raceline.v1.Raceline` service over the shared state.
 #[derive(Debug, Clone)]
 pub struct RacelineService {
@@ -166,14 +191,14 @@ impl Raceline for RacelineService {
                     .ok_or(ServiceError::Internal)?;
                 return answer(&self.state, message, Lookup::Hit, computed.track_hash());
             }
-            let state = self.state.clone();
-            let (track, vehicle, options, include) = self
-                .state
-                .decode(encoded.len(), move || {
-                    let request = convert::request_json(&request, "raceline.v1.OptimizeRequest")?;
-                    input::optimize_request(request, None, &state)
-                })
-                .await?;
+            let (track, vehicle, options, include) = checked(
+                &self.state,
+                request,
+                encoded.len(),
+                "raceline.v1.OptimizeRequest",
+                input::optimize_request,
+            )
+            .await?;
             let (computed, lookup) = self
                 .state
                 .optimize(track, vehicle, options, include.detail())
@@ -201,14 +226,15 @@ impl Raceline for RacelineService {
         let log = RpcLog::begin("/raceline.v1.Raceline/Sweep", &request);
         let result = async {
             let request = request.into_inner();
-            let state = self.state.clone();
-            let (permit, track, options, variants, include) = self
-                .state
-                .decode(request.encoded_len(), move || {
-                    let request = convert::request_json(&request, "raceline.v1.SweepRequest")?;
-                    input::sweep_request(request, None, &state)
-                })
-                .await?;
+            let size = request.encoded_len();
+            let (permit, track, options, variants, include) = checked(
+                &self.state,
+                request,
+                size,
+                "raceline.v1.SweepRequest",
+                input::sweep_request,
+            )
+            .await?;
             let detail = include.detail();
             let (track_hash, rx) = self
                 .state
@@ -248,14 +274,15 @@ impl Raceline for RacelineService {
         let log = RpcLog::begin("/raceline.v1.Raceline/Evaluate", &request);
         let result = async {
             let request = request.into_inner();
-            let state = self.state.clone();
-            let (line, track, vehicle, step_m, include) = self
-                .state
-                .decode(request.encoded_len(), move || {
-                    let request = convert::request_json(&request, "raceline.v1.EvaluateRequest")?;
-                    input::evaluate_request(request, None, &state)
-                })
-                .await?;
+            let size = request.encoded_len();
+            let (line, track, vehicle, step_m, include) = checked(
+                &self.state,
+                request,
+                size,
+                "raceline.v1.EvaluateRequest",
+                input::evaluate_request,
+            )
+            .await?;
             let (computed, lookup) = self.state.evaluate(line, track, vehicle, step_m).await?;
             let message = computed
                 .evaluate_proto(&include)
