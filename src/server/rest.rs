@@ -313,17 +313,13 @@ async fn optimize(
                 computed.track_hash(),
             ));
         }
-        let input = {
-            let (state, query) = (state.clone(), query.clone());
-            let size = bytes.len();
-            state
-                .clone()
-                .decode(size, move || match kind {
-                    BodyKind::Json => optimize_from_json(&bytes, &query, &state),
-                    BodyKind::Csv => Ok(optimize_from_csv(&bytes, &query)?),
-                })
-                .await?
-        };
+        let decoder = state.clone();
+        let input = state
+            .decode(bytes.len(), move || match kind {
+                BodyKind::Json => optimize_from_json(&bytes, &query, &decoder),
+                BodyKind::Csv => Ok(optimize_from_csv(&bytes, &query)?),
+            })
+            .await?;
         answer_optimize(&state, input, format, request).await
     };
     result.await.unwrap_or_else(|e| error_response(&e))
@@ -428,14 +424,12 @@ async fn evaluate_line(
         let mut query = parse_query(query.as_deref())?;
         let format = answer_format(&headers, &mut query, false)?;
         body_kind(&headers, BodyKind::JSON)?;
-        let (line, track, vehicle, step_m, include) = {
-            let (decoder, query) = (state.clone(), query.clone());
-            state
-                .decode(bytes.len(), move || {
-                    evaluate_from_json(&bytes, &query, &decoder)
-                })
-                .await?
-        };
+        let decoder = state.clone();
+        let (line, track, vehicle, step_m, include) = state
+            .decode(bytes.len(), move || {
+                evaluate_from_json(&bytes, &query, &decoder)
+            })
+            .await?;
         let (computed, lookup) = state.evaluate(line, track, vehicle, step_m).await?;
         match (format, computed.output()) {
             (Format::Csv, Output::Evaluate(_)) => csv_response(&state, &computed, lookup),
@@ -467,14 +461,12 @@ async fn sweep(
         let query = parse_query(query.as_deref())?;
         body_kind(&headers, BodyKind::JSON)?;
         only_include_in_query(&query)?;
-        let (permit, track, options, variants, include) = {
-            let (decoder, include) = (state.clone(), query_include(&query));
-            state
-                .decode(bytes.len(), move || {
-                    input::sweep_request(decode_json(&bytes)?, include, &decoder)
-                })
-                .await?
-        };
+        let (decoder, include) = (state.clone(), query_include(&query));
+        let (permit, track, options, variants, include) = state
+            .decode(bytes.len(), move || {
+                input::sweep_request(decode_json(&bytes)?, include, &decoder)
+            })
+            .await?;
         let count = variants.vehicles.len();
         let detail = include.detail();
         let (track_hash, rx) = state
