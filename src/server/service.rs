@@ -492,6 +492,18 @@ impl AppState {
         &self.inner.cache
     }
 
+    /// Each store's name and bytes charged: the results, the checked tracks, the line stages
+    /// and the answers by request bytes, each within its share of `--cache-mb`.
+    pub fn store_bytes(&self) -> [(&'static str, usize); 4] {
+        let i = &self.inner;
+        [
+            ("results", i.cache.usage().1),
+            ("tracks", i.tracks.usage().1),
+            ("lines", i.lines.usage().1),
+            ("requests", i.answers.usage().1),
+        ]
+    }
+
     /// How many core computations (optimize or evaluate) have started.
     pub fn pipeline_runs(&self) -> u64 {
         self.inner.pipeline_runs.load(Ordering::SeqCst)

@@ -96,6 +96,11 @@ fn describe() {
     );
     metrics::describe_gauge!("raceline_cache_entries", "Results stored in the cache.");
     metrics::describe_gauge!(
+        "raceline_store_bytes",
+        metrics::Unit::Bytes,
+        "Bytes charged to each store of --cache-mb: results, tracks, lines, requests."
+    );
+    metrics::describe_gauge!(
         "raceline_cache_bytes",
         metrics::Unit::Bytes,
         "Bytes charged to the cache."
@@ -155,6 +160,9 @@ pub fn render(state: &AppState) -> String {
     let (entries, bytes) = state.cache().usage();
     metrics::gauge!("raceline_cache_entries").set(entries as f64);
     metrics::gauge!("raceline_cache_bytes").set(bytes as f64);
+    for (store, bytes) in state.store_bytes() {
+        metrics::gauge!("raceline_store_bytes", "store" => store).set(bytes as f64);
+    }
     metrics::gauge!("raceline_queue_depth").set(state.pool().queued() as f64);
     metrics::gauge!("raceline_jobs_running").set(state.pool().running() as f64);
     metrics::gauge!("raceline_request_bytes_buffered").set(state.buffered_bytes() as f64);

@@ -1285,6 +1285,12 @@ async fn health_readiness_metrics_and_grpc_health() {
     assert_eq!(wrong_method.status, StatusCode::METHOD_NOT_ALLOWED);
     assert_eq!(wrong_method.json()["error"]["code"], "method_not_allowed");
     let _ = post_json(s.http, "/v1/optimize", &json!({"bad": 1})).await;
+    assert_eq!(
+        post_json(s.http, "/v1/optimize", &optimize_body())
+            .await
+            .status,
+        StatusCode::OK
+    );
     let metrics = get(s.http, "/metrics").await;
     let text = String::from_utf8_lossy(&metrics.body);
     for name in [
@@ -1294,6 +1300,16 @@ async fn health_readiness_metrics_and_grpc_health() {
         "raceline_cache_entries",
     ] {
         assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
+    }
+    // every store of --cache-mb shows what it holds: after one optimization, each holds some
+    for store in ["results", "tracks", "lines", "requests"] {
+        let line = format!("raceline_store_bytes{{store=\"{store}\"}} ");
+        let held: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(line.as_str()))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {line} in /metrics:\n{text}"));
+        assert!(held > 0.0, "{store}: {held}");
     }
 
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
