@@ -54,6 +54,7 @@ use tokio::time::Instant;
 pub use config::{ConfigError, ServeConfig};
 pub use errors::{ServiceError, MAX_FIELD_BYTES, MAX_MESSAGE_BYTES};
 pub use service::AppState;
+pub use telemetry::log_filter;
 
 /// Why the service could not start or stopped abnormally.
 #[derive(Debug, thiserror::Error)]

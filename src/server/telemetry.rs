@@ -33,19 +33,27 @@ const BUCKETS_S: &[f64] = &[
     60.0,
 ];
 
-/// Install the global `tracing` subscriber (level from `RUST_LOG`, default `info`). Does
-/// nothing if one is already installed.
-pub fn init_tracing(json: bool, verbosity: u8) {
-    use std::io::IsTerminal;
-    let level = ["info", "debug", "trace"][usize::from(verbosity.min(2))];
-    // an empty RUST_LOG (`RUST_LOG=`) would filter out every line
-    let filter = std::env::var("RUST_LOG")
+/// The levels `-v` steps through: the command line's logs start at `warn`, `serve`'s at
+/// `info` ([`log_filter`]).
+const LOG_LEVELS: [&str; 4] = ["warn", "info", "debug", "trace"];
+
+/// The log filter of both front ends: a non-empty `RUST_LOG` (an empty one would filter
+/// out every line), else the level `verbosity` steps above `LOG_LEVELS[from]`.
+pub fn log_filter(from: usize, verbosity: u8) -> tracing_subscriber::EnvFilter {
+    let level = LOG_LEVELS[(from + usize::from(verbosity)).min(LOG_LEVELS.len() - 1)];
+    std::env::var("RUST_LOG")
         .ok()
         .filter(|v| !v.trim().is_empty())
         .and_then(|v| tracing_subscriber::EnvFilter::try_new(v).ok())
-        .unwrap_or_else(|| tracing_subscriber::EnvFilter::new(level));
+        .unwrap_or_else(|| tracing_subscriber::EnvFilter::new(level))
+}
+
+/// Install the global `tracing` subscriber on stdout ([`log_filter`] from `info`), coloured
+/// only on a terminal. Does nothing if one is already installed.
+pub fn init_tracing(json: bool, verbosity: u8) {
+    use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+        .with_env_filter(log_filter(1, verbosity))
         .with_ansi(std::io::stdout().is_terminal())
         .with_target(false);
     let _ = if json {
