@@ -1224,22 +1224,26 @@ struct Override {
 /// it (where they overlap, the car must keep within each). A section covers `s` within
 /// `tol_m` of its ends.
 fn narrowest(limits: &[LimitOverride], k: usize, s: f64, tol_m: f64) -> Option<LimitOverride> {
-    let covers = |l: &&LimitOverride| {
-        let sec = l.section();
-        [s, s - tol_m, s + tol_m].iter().any(|&x| sec.contains(x))
-    };
-    if limits[..k].iter().any(|l| covers(&l)) {
-        return None;
-    }
-    let range = limits[k + 1..]
+    let covered_before = limits[..k].iter().any(|l| covers(l, s, tol_m));
+    (!covered_before).then(|| narrowed(limits, k, s, tol_m))
+}
+
+/// Whether `l`'s section covers station `s` within `tol_m` of its ends.
+fn covers(l: &LimitOverride, s: f64, tol_m: f64) -> bool {
+    let sec = l.section();
+    [s, s - tol_m, s + tol_m].iter().any(|&x| sec.contains(x))
+}
+
+/// `limits[k]`'s range narrowed by every later limit that covers `s` (within `tol_m`).
+fn narrowed(limits: &[LimitOverride], k: usize, s: f64, tol_m: f64) -> LimitOverride {
+    limits[k + 1..]
         .iter()
-        .filter(covers)
+        .filter(|l| covers(l, s, tol_m))
         .fold(limits[k], |a, b| LimitOverride {
             left_m: a.left_m.min(b.left_m),
             right_m: a.right_m.max(b.right_m),
             ..a
-        });
-    Some(range)
+        })
 }
 
 /// Rows `right_m ≤ ν_c · (T(u) − p_c) ≤ left_m` with `p_c`, `ν_c` the nearest centre-line point
@@ -1302,14 +1306,13 @@ fn custom_rows(
     for (i, st) in refl.stations.iter().enumerate() {
         clock.check_every(i)?;
         let s = refl.arc.s_at(st.u);
-        let Some(first) = limits.iter().position(|l| l.section().contains(s)) else {
+        let Some(first) = limits.iter().position(|l| covers(l, s, 0.0)) else {
             continue;
         };
-        if let Some(range) = narrowest(limits, first, s, 0.0) {
-            let q = refl.spline.eval_basis(st.span, &st.b).p;
-            let rows = offset_rows(&refl.spline, geo, st.u, q, &range);
-            overrides[first].rows.extend(rows);
-        }
+        let range = narrowed(limits, first, s, 0.0);
+        let q = refl.spline.eval_basis(st.span, &st.b).p;
+        let rows = offset_rows(&refl.spline, geo, st.u, q, &range);
+        overrides[first].rows.extend(rows);
     }
     let knots = &refl.spline.knots;
     for (k, (l, o)) in limits.iter().zip(&mut overrides).enumerate() {
