@@ -8,8 +8,9 @@
 //! last check's cuts, the rows the previous step leaned on, and on the first QP every 8th
 //! station), adding any rows the step violates together with their neighbours and solving
 //! again; accepts the step on the true `∫κ² ds` with backtracking (or, while repairing a
-//! dense-check violation, with up to 5% more); and then checks the spline densely, adding
-//! cut rows where it comes within the clearance. The first iteration, from the centre line,
+//! dense-check violation, with up to 5% more: the check found the line outside and rows
+//! hold it there, its new cuts or the violated rows a cut would duplicate); and then checks
+//! the spline densely, adding cut rows where it comes within the clearance. The first iteration, from the centre line,
 //! is only a start: two screening rounds solved to a 1e-3 gap, its remaining violations left
 //! to the next.
 //!
@@ -231,17 +232,19 @@ enum Settled {
 struct Check {
     /// The line leaves the limits by more than [`LIMIT_TOLERANCE_M`].
     violated: bool,
-    /// Cut rows the check added.
-    new_cuts: usize,
+    /// Rows that hold the line where the check found it outside: the cut rows it added,
+    /// and the candidate rows it found violated where a cut would have duplicated one (at a
+    /// fine `step_m` a custom limit has a row at every station, so its cuts all duplicate).
+    holding: usize,
     /// The excursion beyond the clearance or a custom range, m (negative: inside).
     excess_m: f64,
 }
 
 impl Check {
-    /// Whether the next iteration repairs: the line is outside and the check added rows
-    /// where (its step may then raise `∫κ² ds` by [`REPAIR_COST_SLACK`]).
+    /// Whether the next iteration repairs: the line is outside and rows hold it there
+    /// (its step may then raise `∫κ² ds` by [`REPAIR_COST_SLACK`]).
     fn repairing(&self) -> bool {
-        self.violated && self.new_cuts > 0
+        self.violated && self.holding > 0
     }
 }
 
@@ -663,7 +666,7 @@ impl Setup<'_> {
 
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
     /// comes within the clearance; returns the smallest clearance, the largest custom-limit
-    /// excursion and the number of new cuts.
+    /// excursion and how many rows hold the line where it is outside ([`Check::holding`]).
     fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize)> {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
         let mut check = dense_check_spans(
@@ -678,32 +681,40 @@ impl Setup<'_> {
             custom_check(&spline, &self.overrides, &self.geo, clock)?;
         check.cuts.extend(custom_cuts);
         st.near = check.near;
-        let mut new_cuts = 0;
+        let mut holding = 0;
         for cut in check
             .cuts
             .into_iter()
             .filter(|c| touches_free(c, &self.knots, &self.dof))
         {
-            let dup = st.rows[self.n_station_rows..]
-                .iter()
-                .any(|r| r.left == cut.left && (r.u - cut.u).abs() < self.dup_u);
+            let mut dup = false;
+            let mut violated = false;
+            for r in &st.rows[self.n_station_rows..] {
+                if r.left == cut.left && (r.u - cut.u).abs() < self.dup_u {
+                    dup = true;
+                    violated |= row_value(r, &self.knots, &st.ctrl) - r.bound < -ROW_TOL_M;
+                }
+            }
             if !dup {
                 st.rows.push(cut);
                 st.active.push(true);
-                new_cuts += 1;
+                holding += 1;
+            } else if violated {
+                // the duplicated row is violated, so the next screen takes it in
+                holding += 1;
             }
         }
-        Ok((check.min_clearance_m, custom_violation, new_cuts))
+        Ok((check.min_clearance_m, custom_violation, holding))
     }
 
     /// The dense check of the current line as a [`Check`], cutting where it comes within the
     /// clearance; also returns the smallest clearance and the largest custom excursion.
     fn check_line(&self, st: &mut State, clock: &Clock) -> Result<(Check, f64, f64)> {
-        let (min_clearance, custom_violation, new_cuts) = self.cut(st, clock)?;
+        let (min_clearance, custom_violation, holding) = self.cut(st, clock)?;
         let check = Check {
             violated: min_clearance < self.m - LIMIT_TOLERANCE_M
                 || custom_violation > LIMIT_TOLERANCE_M,
-            new_cuts,
+            holding,
             excess_m: (self.m - min_clearance).max(custom_violation),
         };
         Ok((check, min_clearance, custom_violation))
@@ -1463,11 +1474,12 @@ mod tests {
         }
     }
 
-    /// A dense check's finding: outside by `excess_m` (with `new_cuts` cuts), or clean.
-    fn outside(excess_m: f64, new_cuts: usize) -> Check {
+    /// A dense check's finding: outside by `excess_m` (with `holding` rows holding it), or
+    /// clean.
+    fn outside(excess_m: f64, holding: usize) -> Check {
         Check {
             violated: true,
-            new_cuts,
+            holding,
             excess_m,
         }
     }
@@ -1475,7 +1487,7 @@ mod tests {
     fn clean() -> Check {
         Check {
             violated: false,
-            new_cuts: 0,
+            holding: 0,
             excess_m: -0.5,
         }
     }

@@ -5,7 +5,7 @@ use raceline::demo::demo_track;
 use raceline::geometry::TrackGeometry;
 use raceline::options::{LimitOverride, Section};
 use raceline::reference;
-use raceline::solution::SplineDoc;
+use raceline::solution::{SolverStatus, SplineDoc, LIMIT_TOLERANCE_M};
 use raceline::spline::{Knots, Spline};
 use raceline::{evaluate_spline, optimize, Error, Options, OptionsParams, Problem, Vehicle};
 
@@ -168,6 +168,40 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
         }
         other => panic!("{other:?}"),
     }
+}
+
+#[test]
+fn a_whole_lap_custom_limit_at_a_fine_step_is_repaired_not_stalled() {
+    // at a 0.5 m step the limit has a row at every station, so the dense check's cuts all
+    // duplicate one: the rows it found violated must still make the next step a repair
+    // (before, that step could not raise ∫κ² ds, found no admissible length, and the line
+    // ended 2.8 m outside the range and 1 m outside the track)
+    let sol = optimize(&problem(OptionsParams {
+        limits: vec![LimitOverride {
+            s_start_m: 0.0,
+            s_end_m: 3899.0,
+            left_m: 3.0,
+            right_m: -3.0,
+        }],
+        step_m: Some(0.5),
+        ..Default::default()
+    }))
+    .unwrap();
+    assert!(
+        !matches!(sol.solver.status, SolverStatus::StalledRepair { .. }),
+        "{:?}",
+        sol.solver.status
+    );
+    let custom = sol.max_custom_limit_violation_m.unwrap();
+    assert!(
+        custom <= LIMIT_TOLERANCE_M,
+        "custom limit left by {custom} m"
+    );
+    assert!(
+        sol.max_track_limit_violation_m <= LIMIT_TOLERANCE_M,
+        "track left by {} m",
+        sol.max_track_limit_violation_m
+    );
 }
 
 #[test]
