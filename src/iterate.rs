@@ -9,8 +9,10 @@
 //! station), adding any rows the step violates together with their neighbours and solving
 //! again; accepts the step on the true `∫κ² ds` with backtracking (or, while repairing a
 //! dense-check violation, with up to 5% more: the check found the line outside and rows
-//! hold it there, its new cuts or the violated rows a cut would duplicate); and then checks
-//! the spline densely, adding cut rows where it comes within the clearance. The first iteration, from the centre line,
+//! hold it there, its new cuts or the violated earlier cuts a new one would duplicate); and
+//! then checks the spline densely, adding cut rows where it comes within the clearance or
+//! leaves a custom range (a cut duplicates only an earlier cut of its kind, edge or custom,
+//! on its side within 0.2 m times the track's length scale). The first iteration, from the centre line,
 //! is only a start: two screening rounds solved to a 1e-3 gap, its remaining violations left
 //! to the next.
 //!
@@ -151,6 +153,8 @@ struct Setup<'a> {
     m: f64,
     /// Station rows come first in the candidate rows, left and right alternating.
     n_station_rows: usize,
+    /// The station rows and the custom limits' rows: the cuts follow them.
+    n_fixed_rows: usize,
     overrides: Vec<Override>,
     /// Frozen weights of the paper's linearization.
     frozen_w: Vec<f64>,
@@ -183,6 +187,8 @@ struct State {
     history: Vec<f64>,
     /// Candidate rows: station rows, custom rows, then cuts as the dense check adds them.
     rows: Vec<LimitRow>,
+    /// For each cut (`rows[n_fixed_rows..]`): whether it holds a custom range (else an edge).
+    custom_cut: Vec<bool>,
     /// Rows in the current QP.
     active: Vec<bool>,
     /// Rows the last step leaned on (active dual or zero slack).
@@ -208,6 +214,7 @@ impl State {
             history: vec![cost],
             active: vec![false; rows.len()],
             rows,
+            custom_cut: Vec::new(),
             tight: Vec::new(),
             qp_count: 0,
             qp_fallbacks: 0,
@@ -233,8 +240,8 @@ struct Check {
     /// The line leaves the limits by more than [`LIMIT_TOLERANCE_M`].
     violated: bool,
     /// Rows that hold the line where the check found it outside: the cut rows it added,
-    /// and the candidate rows it found violated where a cut would have duplicated one (at a
-    /// fine `step_m` a custom limit has a row at every station, so its cuts all duplicate).
+    /// and the earlier cuts it found violated where a new one would have duplicated them
+    /// (after a step shortened by the backtracking, say).
     holding: usize,
     /// The excursion beyond the clearance or a custom range, m (negative: inside).
     excess_m: f64,
@@ -417,6 +424,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
     let n_station_rows = rows.len();
     let overrides = custom_rows(&refl, &opts.limits, &geo, clock)?;
     rows.extend(overrides.iter().flat_map(|o| o.rows.iter().cloned()));
+    let n_fixed_rows = rows.len();
 
     let dof = match opts.parameterization {
         Parameterization::Normal => Dof::normal(
@@ -451,6 +459,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         geo,
         m,
         n_station_rows,
+        n_fixed_rows,
         overrides,
         frozen_w,
         tangents,
@@ -669,7 +678,7 @@ impl Setup<'_> {
     /// excursion and how many rows hold the line where it is outside ([`Check::holding`]).
     fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize)> {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
-        let mut check = dense_check_spans(
+        let check = dense_check_spans(
             &spline,
             &self.geo,
             self.m,
@@ -679,25 +688,24 @@ impl Setup<'_> {
         )?;
         let (custom_violation, custom_cuts) =
             custom_check(&spline, &self.overrides, &self.geo, clock)?;
-        check.cuts.extend(custom_cuts);
         st.near = check.near;
+        let edge_cuts = check.cuts.into_iter().map(|c| (c, false));
         let mut holding = 0;
-        for cut in check
-            .cuts
-            .into_iter()
-            .filter(|c| touches_free(c, &self.knots, &self.dof))
+        for (cut, custom) in edge_cuts
+            .chain(custom_cuts.into_iter().map(|c| (c, true)))
+            .filter(|(c, _)| touches_free(c, &self.knots, &self.dof))
         {
+            let cuts = &st.rows[self.n_fixed_rows..];
             let mut dup = false;
             let mut violated = false;
-            for r in &st.rows[self.n_station_rows..] {
-                if r.left == cut.left && (r.u - cut.u).abs() < self.dup_u {
-                    dup = true;
-                    violated |= row_value(r, &self.knots, &st.ctrl) - r.bound < -ROW_TOL_M;
-                }
+            for r in duplicated(cuts, &st.custom_cut, &cut, custom, self.dup_u) {
+                dup = true;
+                violated |= row_value(r, &self.knots, &st.ctrl) - r.bound < -ROW_TOL_M;
             }
             if !dup {
                 st.rows.push(cut);
                 st.active.push(true);
+                st.custom_cut.push(custom);
                 holding += 1;
             } else if violated {
                 // the duplicated row is violated, so the next screen takes it in
@@ -1138,6 +1146,26 @@ fn accuracy(first: bool) -> Accuracy {
     } else {
         Accuracy::Full
     }
+}
+
+/// The earlier cuts (`cuts`, of kinds `custom_cut`) that a new `cut` of kind `custom`
+/// duplicates: cuts of its kind on its side within `dup_u` of parameter. Only cuts: the rows
+/// of the stations are linearized at the base line, and a cut at the current line is what
+/// holds it where they do not. Only its kind: an edge's row does not hold a narrower custom
+/// range, nor a custom range's row an edge's clearance.
+fn duplicated<'r>(
+    cuts: &'r [LimitRow],
+    custom_cut: &'r [bool],
+    cut: &'r LimitRow,
+    custom: bool,
+    dup_u: f64,
+) -> impl Iterator<Item = &'r LimitRow> {
+    cuts.iter()
+        .zip(custom_cut)
+        .filter(move |&(r, &kind)| {
+            kind == custom && r.left == cut.left && (r.u - cut.u).abs() < dup_u
+        })
+        .map(|(r, _)| r)
 }
 
 /// The screening rule: every inactive row that `violated(i)` says a trial step violates
@@ -1750,6 +1778,73 @@ mod tests {
     /// there, and one dense-check sample: a hundred limits over one stretch cost what one
     /// does (before, each added its rows and samples: 100 full-lap limits at a 0.1 m step
     /// took 15 s and 2.3 GB).
+    #[test]
+    fn a_check_whose_cuts_duplicate_violated_cuts_counts_those_as_holding_the_line() {
+        // the centre line is 2 m right of this range all lap
+        let options = Options::new(OptionsParams {
+            limits: vec![limit(0.0, 3899.0, 3.0, 2.0)],
+            ..Default::default()
+        })
+        .unwrap();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let mut st = State::start(&setup, rows);
+        let (first, ..) = setup.check_line(&mut st, &clock).unwrap();
+        let added = st.rows.len() - setup.n_fixed_rows;
+        assert!(first.violated && first.holding == added && added > 0);
+        // the line has not moved (as after a step shortened to nothing): every cut is a
+        // duplicate of one the line still violates, and the next step is still a repair
+        let (again, ..) = setup.check_line(&mut st, &clock).unwrap();
+        assert_eq!(
+            st.rows.len() - setup.n_fixed_rows,
+            added,
+            "no cut added twice"
+        );
+        assert!(again.violated && again.repairing(), "{again:?}");
+    }
+
+    #[test]
+    fn a_cut_duplicates_only_an_earlier_cut_of_its_kind_on_its_side_nearby() {
+        let row = |u: f64, left: bool| LimitRow {
+            u,
+            span: 3,
+            b0: [0.0; 4],
+            g: [0.0, 1.0],
+            bound: 0.0,
+            left,
+        };
+        // an edge cut and a custom cut on the left at 10 m, a custom cut on the right at 20 m
+        let cuts = [row(10.0, true), row(10.0, true), row(20.0, false)];
+        let kinds = [false, true, true];
+        let dups = |cut: LimitRow, custom: bool| -> Vec<usize> {
+            duplicated(&cuts, &kinds, &cut, custom, 0.2)
+                .map(|r| cuts.iter().position(|c| std::ptr::eq(c, r)).unwrap())
+                .collect()
+        };
+        assert_eq!(
+            dups(row(10.1, true), true),
+            vec![1],
+            "custom: the custom cut only"
+        );
+        assert_eq!(
+            dups(row(10.1, true), false),
+            vec![0],
+            "edge: the edge cut only"
+        );
+        assert_eq!(
+            dups(row(10.3, true), true),
+            Vec::<usize>::new(),
+            "beyond dup_u"
+        );
+        assert_eq!(
+            dups(row(10.0, false), true),
+            Vec::<usize>::new(),
+            "the other side"
+        );
+        assert_eq!(dups(row(19.9, false), true), vec![2]);
+        assert_eq!(dups(row(19.9, false), false), Vec::<usize>::new());
+    }
+
     #[test]
     fn overlapping_custom_limits_add_one_pair_of_rows_per_station_of_the_narrowest_range() {
         let (base, geo) = demo_base();

@@ -172,36 +172,40 @@ fn custom_limits_hold_on_a_dense_check_and_bad_ranges_are_rejected() {
 
 #[test]
 fn a_whole_lap_custom_limit_at_a_fine_step_is_repaired_not_stalled() {
-    // at a 0.5 m step the limit has a row at every station, so the dense check's cuts all
-    // duplicate one: the rows it found violated must still make the next step a repair
-    // (before, that step could not raise ∫κ² ds, found no admissible length, and the line
-    // ended 2.8 m outside the range and 1 m outside the track)
-    let sol = optimize(&problem(OptionsParams {
-        limits: vec![LimitOverride {
-            s_start_m: 0.0,
-            s_end_m: 3899.0,
-            left_m: 3.0,
-            right_m: -3.0,
-        }],
-        step_m: Some(0.5),
-        ..Default::default()
-    }))
-    .unwrap();
-    assert!(
-        !matches!(sol.solver.status, SolverStatus::StalledRepair { .. }),
-        "{:?}",
-        sol.solver.status
-    );
-    let custom = sol.max_custom_limit_violation_m.unwrap();
-    assert!(
-        custom <= LIMIT_TOLERANCE_M,
-        "custom limit left by {custom} m"
-    );
-    assert!(
-        sol.max_track_limit_violation_m <= LIMIT_TOLERANCE_M,
-        "track left by {} m",
-        sol.max_track_limit_violation_m
-    );
+    // the dense check's cuts hold the line where the stations' rows, made at the centre
+    // line, do not: once a cut within 0.2 m of any such row was taken for its duplicate, so
+    // at a 0.5 m step every cut was dropped, the next step was not a repair (it could not
+    // raise ∫κ² ds), no length was admissible, and the line ended 2.8 m outside the range
+    // and 1 m outside the track; at 1 m, 1.9 cm outside it
+    for (half_width_m, step_m) in [(3.0, 0.5), (1.0, 1.0)] {
+        let sol = optimize(&problem(OptionsParams {
+            limits: vec![LimitOverride {
+                s_start_m: 0.0,
+                s_end_m: 3899.0,
+                left_m: half_width_m,
+                right_m: -half_width_m,
+            }],
+            step_m: Some(step_m),
+            ..Default::default()
+        }))
+        .unwrap();
+        let at = format!("±{half_width_m} m at a {step_m} m step");
+        assert!(
+            !matches!(sol.solver.status, SolverStatus::StalledRepair { .. }),
+            "{at}: {:?}",
+            sol.solver.status
+        );
+        let custom = sol.max_custom_limit_violation_m.unwrap();
+        assert!(
+            custom <= LIMIT_TOLERANCE_M,
+            "{at}: custom limit left by {custom} m"
+        );
+        assert!(
+            sol.max_track_limit_violation_m <= LIMIT_TOLERANCE_M,
+            "{at}: track left by {} m",
+            sol.max_track_limit_violation_m
+        );
+    }
 }
 
 #[test]

@@ -40,6 +40,35 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line_with_banded_q
     }
 }
 
+/// A custom limit's cuts are not lost to the edges' cuts beside them: on Mexico City a cut of
+/// the range was once taken for a duplicate of an edge's cut 0.2 m away, which held nothing
+/// of the range, and the line ended 8.3 cm outside it (`stalled_repair`).
+#[test]
+fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
+    let Some(dir) = tracks_dir() else { return };
+    let sol = optimize(&Problem {
+        track: load(&dir.join("MexicoCity.csv")),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams {
+            limits: vec![raceline::options::LimitOverride {
+                s_start_m: 0.0,
+                s_end_m: 3000.0,
+                left_m: 2.0,
+                right_m: -2.0,
+            }],
+            ..Default::default()
+        })
+        .unwrap(),
+    })
+    .unwrap();
+    let custom = sol.max_custom_limit_violation_m.unwrap();
+    assert!(
+        custom <= raceline::solution::LIMIT_TOLERANCE_M,
+        "custom limit left by {custom} m: {:?}",
+        sol.solver.status
+    );
+}
+
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
 /// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex.
 #[test]
