@@ -12,9 +12,9 @@
 //! hold it there, its new cuts or the violated earlier cuts a new one would duplicate); and
 //! then checks the spline densely, adding cut rows where it comes within the clearance or
 //! leaves a custom range (a cut duplicates only an earlier cut of its kind, edge or custom,
-//! on its side within 0.2 m times the track's length scale). The first iteration, from the centre line,
-//! is only a start: two screening rounds solved to a 1e-3 gap, its remaining violations left
-//! to the next.
+//! on its side within 0.2 m times the track's length scale). The first iteration, from the
+//! centre line, is only a start: two screening rounds solved to a 1e-3 gap, its remaining
+//! violations left to the next.
 //!
 //! The loop ends with a [`SolverStatus`]: once the objective settles (an accepted step
 //! changes it by less than the tolerance, or no step length is admissible) and the dense
@@ -173,8 +173,8 @@ struct Setup<'a> {
     /// `∫κ² ds` of the stations on spans no free control point reaches (constant).
     dead_cost: f64,
     damping: f64,
-    /// A new cut within this much parameter of an old one on the same side duplicates it:
-    /// 0.2 m times the track's length scale.
+    /// A new cut within this much parameter of an old one of its kind on the same side
+    /// duplicates it ([`duplicated`]): 0.2 m times the track's length scale.
     dup_u: f64,
 }
 
@@ -1774,10 +1774,6 @@ mod tests {
         }
     }
 
-    /// Where custom limits overlap, a station has one pair of rows, of the narrowest range
-    /// there, and one dense-check sample: a hundred limits over one stretch cost what one
-    /// does (before, each added its rows and samples: 100 full-lap limits at a 0.1 m step
-    /// took 15 s and 2.3 GB).
     #[test]
     fn a_check_whose_cuts_duplicate_violated_cuts_counts_those_as_holding_the_line() {
         // the centre line is 2 m right of this range all lap
@@ -1845,6 +1841,10 @@ mod tests {
         assert_eq!(dups(row(19.9, false), false), Vec::<usize>::new());
     }
 
+    /// Where custom limits overlap, a station has one pair of rows, of the narrowest range
+    /// there, and one dense-check sample: a hundred limits over one stretch cost what one
+    /// does (before, each added its rows and samples: 100 full-lap limits at a 0.1 m step
+    /// took 15 s and 2.3 GB).
     #[test]
     fn overlapping_custom_limits_add_one_pair_of_rows_per_station_of_the_narrowest_range() {
         let (base, geo) = demo_base();
