@@ -539,18 +539,34 @@ impl Setup<'_> {
     ) -> Result<()> {
         match out.status {
             QpStatus::Solved => Ok(()),
-            QpStatus::Infeasible => Err(Error::Infeasible {
-                message: format!(
-                    "no line with {} control points keeps {:.2} m from both edges (QP {qp_count} reported {}); the reference fit is off the centre line by up to {:.2} m: use more control points or adaptive knots, or the track is too narrow for the vehicle",
-                    self.c0.len(),
-                    self.m,
-                    out.raw_status,
-                    self.refl.fit_residual_max_m
-                ),
-            }),
+            QpStatus::Infeasible => {
+                // with custom limits, their ranges may be what no line of this spline keeps
+                let (within, wider) = match self.opts.limits.len() {
+                    0 => (String::new(), ""),
+                    n => (
+                        format!(
+                            " and within the {n} custom limit{}",
+                            if n == 1 { "" } else { "s" }
+                        ),
+                        ", wider custom ranges",
+                    ),
+                };
+                Err(Error::Infeasible {
+                    message: format!(
+                        "no line with {} control points keeps {:.2} m from both edges{within} (QP {qp_count} reported {}); the reference fit is off the centre line by up to {:.2} m: use more control points or adaptive knots{wider}, or the track is too narrow for the vehicle",
+                        self.c0.len(),
+                        self.m,
+                        out.raw_status,
+                        self.refl.fit_residual_max_m
+                    ),
+                })
+            }
             QpStatus::TimeLimit => Err(clock.exceeded()),
             QpStatus::Failed => Err(Error::Solver {
-                message: format!("QP {qp_count} (iteration {iteration}) ended with status {}", out.raw_status),
+                message: format!(
+                    "QP {qp_count} (iteration {iteration}) ended with status {}",
+                    out.raw_status
+                ),
             }),
         }
     }

@@ -209,6 +209,30 @@ fn a_whole_lap_custom_limit_at_a_fine_step_is_repaired_not_stalled() {
 }
 
 #[test]
+fn a_custom_range_no_line_of_the_spline_keeps_is_infeasible_naming_the_custom_limits() {
+    // uniform knots fit the demo's hairpins 1.7 m off the centre line: no line of theirs
+    // keeps within ±1 m over 1000–2000 m (it does without the limit, and within ±3 m)
+    let p = problem(OptionsParams {
+        knots: raceline::options::KnotPlacement::Uniform,
+        limits: vec![LimitOverride {
+            s_start_m: 1000.0,
+            s_end_m: 2000.0,
+            left_m: 1.0,
+            right_m: -1.0,
+        }],
+        ..Default::default()
+    });
+    match optimize(&p) {
+        Err(Error::Infeasible { message }) => assert!(
+            message.contains("within the 1 custom limit (")
+                && message.contains("wider custom ranges"),
+            "{message}"
+        ),
+        other => panic!("expected infeasible, got {other:?}"),
+    }
+}
+
+#[test]
 fn the_spline_round_trip_gives_the_same_metrics_and_edits_are_evaluated() {
     let p = problem(OptionsParams::default());
     let sol = optimize(&p).unwrap();
