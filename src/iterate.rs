@@ -702,8 +702,13 @@ impl Setup<'_> {
             self.live.as_deref(),
             clock,
         )?;
-        let (custom_violation, custom_cuts) =
-            custom_check(&spline, &self.overrides, &self.geo, clock)?;
+        let (custom_violation, custom_cuts) = custom_check(
+            &spline,
+            &self.overrides,
+            &self.geo,
+            self.live.as_deref(),
+            clock,
+        )?;
         st.near = check.near;
         let edge_cuts = check.cuts.into_iter().map(|c| (c, false));
         let mut holding = 0;
@@ -1114,12 +1119,13 @@ pub(crate) fn optimize_line_from(
     }
     let st = &end.st;
     // a section run checked only the spans it can move; the report covers the whole line
-    let (min_clearance, near_edges) = if setup.live.is_some() {
+    let (min_clearance, near_edges, max_custom) = if setup.live.is_some() {
         let spline = Spline::new(setup.knots.clone(), st.ctrl.clone());
         let check = dense_check(&spline, &setup.geo, setup.m, Hints::Parameter, clock)?;
-        (check.min_clearance_m, check.near)
+        let (custom, _) = custom_check(&spline, &setup.overrides, &setup.geo, None, clock)?;
+        (check.min_clearance_m, check.near, custom)
     } else {
-        (end.min_clearance, st.near.clone())
+        (end.min_clearance, st.near.clone(), end.max_custom)
     };
     let t_qp = clock.ms();
     let line = OptimizedLine {
@@ -1142,7 +1148,7 @@ pub(crate) fn optimize_line_from(
         },
         min_clearance_m: min_clearance,
         near_edges,
-        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(end.max_custom),
+        max_custom_limit_violation_m: (!opts.limits.is_empty()).then_some(max_custom),
         fit_ms: t_fit,
         qp_ms: t_qp - t_fit,
         reference: setup.refl.spline,
@@ -1395,12 +1401,17 @@ fn custom_rows(
 
 /// The largest excursion of `spline` beyond the custom ranges, sampled every 0.5 m of
 /// parameter over each section, and cut rows at the local maxima of excursion above −1 cm.
+/// With `live` (a section run's movable knot spans), only samples on live spans count: the
+/// fixed rest of the line is what it is, and no step can repair it (the report measures it
+/// with `live` absent).
 fn custom_check(
     spline: &Spline,
     overrides: &[Override],
     geo: &TrackGeometry,
+    live: Option<&[bool]>,
     clock: &Clock,
 ) -> Result<(f64, Vec<LimitRow>)> {
+    let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
     let mut worst = 0.0f64;
     let mut cuts = Vec::new();
     for run in overrides.iter().flat_map(|o| &o.runs) {
@@ -1410,8 +1421,13 @@ fn custom_check(
             .map(|(i, &(u, range))| {
                 clock.check_every(i)?;
                 let q = spline.eval(u).p;
-                let off = geo.offset(q, geo.hint(u)).0;
-                Ok((u, q, (off - range.left_m).max(range.right_m - off), range))
+                let v = if dead(u) {
+                    f64::NEG_INFINITY
+                } else {
+                    let off = geo.offset(q, geo.hint(u)).0;
+                    (off - range.left_m).max(range.right_m - off)
+                };
+                Ok((u, q, v, range))
             })
             .collect::<Result<Vec<(f64, [f64; 2], f64, LimitOverride)>>>()?;
         for j in 0..samples.len() {
@@ -1929,7 +1945,7 @@ mod tests {
             .err()
             .is_some_and(|e| is_deadline(&e)));
         let overrides = custom_rows(&base, &limits, &geo, &Clock::new(None)).unwrap();
-        assert!(custom_check(&base.spline, &overrides, &geo, &expired)
+        assert!(custom_check(&base.spline, &overrides, &geo, None, &expired)
             .err()
             .is_some_and(|e| is_deadline(&e)));
     }

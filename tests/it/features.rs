@@ -209,6 +209,35 @@ fn a_whole_lap_custom_limit_at_a_fine_step_is_repaired_not_stalled() {
 }
 
 #[test]
+fn a_section_run_repairs_custom_limits_only_where_it_can_and_reports_the_whole_line() {
+    // the demo's centre-line fit runs up to 11 cm left of the centre line over 2700–3899 m,
+    // outside a range of [-2, 0] m there, and a section over 1500–2600 m cannot move it:
+    // once the iterations tried to repair it and ended `stalled_repair`
+    let sol = optimize(&problem(OptionsParams {
+        section: Some(Section {
+            s_start_m: 1500.0,
+            s_end_m: 2600.0,
+        }),
+        limits: vec![LimitOverride {
+            s_start_m: 2700.0,
+            s_end_m: 3899.0,
+            left_m: 0.0,
+            right_m: -2.0,
+        }],
+        ..Default::default()
+    }))
+    .unwrap();
+    assert!(
+        !matches!(sol.solver.status, SolverStatus::StalledRepair { .. }),
+        "{:?}",
+        sol.solver.status
+    );
+    // the report measures the whole line: the fixed rest's excursion is there
+    let custom = sol.max_custom_limit_violation_m.unwrap();
+    assert!(custom > 0.1, "{custom}");
+}
+
+#[test]
 fn a_custom_range_no_line_of_the_spline_keeps_is_infeasible_naming_the_custom_limits() {
     // uniform knots fit the demo's hairpins 1.7 m off the centre line: no line of theirs
     // keeps within ±1 m over 1000–2000 m (it does without the limit, and within ±3 m)
