@@ -27,7 +27,7 @@ use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::TrackGeometry;
 use crate::laptime::{self, Ends};
-use crate::limits::{dense_check, dense_check_spans, station_rows, Hints, NearEdges};
+use crate::limits::{dense_check, dense_check_spans, on_live_span, station_rows, Hints, NearEdges};
 use crate::options::{LimitOverride, Objective, OptionsParams, Parameterization};
 use crate::qp::formulate::{
     dot, exact_cost, linearize, low_rank_times_add, row_value, Linearized, UpperCsc,
@@ -387,7 +387,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         }
         live
     });
-    let is_live = |u: f64| live.as_ref().is_none_or(|l| l[knots.span(knots.wrap(u))]);
+    let is_live = |u: f64| on_live_span(live.as_deref(), &knots, u);
     let live_stations: Vec<crate::qp::Station> = refl
         .stations
         .iter()
@@ -1411,7 +1411,7 @@ fn custom_check(
     live: Option<&[bool]>,
     clock: &Clock,
 ) -> Result<(f64, Vec<LimitRow>)> {
-    let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
+    let dead = |u: f64| !on_live_span(live, &spline.knots, u);
     let mut worst = 0.0f64;
     let mut cuts = Vec::new();
     for run in overrides.iter().flat_map(|o| &o.runs) {

@@ -24,7 +24,7 @@ use crate::clock::Clock;
 use crate::error::{Error, Result};
 use crate::geometry::{RayHit, TrackGeometry};
 use crate::qp::LimitRow;
-use crate::spline::{PolySpline, Spline};
+use crate::spline::{Knots, PolySpline, Spline};
 
 /// Coarse spacing of the dense check, m of parameter.
 pub const COARSE_M: f64 = 1.0;
@@ -281,8 +281,15 @@ pub fn dense_check(
     dense_check_spans(spline, geo, m, hints, None, clock)
 }
 
-/// [`dense_check`] of only the knot spans flagged in `live` (by span index), when given: a
-/// section optimization moves the spline only on the spans of its free control points.
+/// Whether parameter `u` lies on a knot span that `live` flags (by span index), or `live` is
+/// absent (every span is): a section optimization moves the spline only on the spans of its
+/// free control points.
+pub fn on_live_span(live: Option<&[bool]>, knots: &Knots, u: f64) -> bool {
+    live.is_none_or(|l| l[knots.span(knots.wrap(u))])
+}
+
+/// [`dense_check`] of only the knot spans flagged in `live` (by span index), when given
+/// ([`on_live_span`]).
 pub fn dense_check_spans(
     spline: &Spline,
     geo: &TrackGeometry,
@@ -317,7 +324,7 @@ pub fn dense_check_spans(
     let mut skipped = [0usize; 2];
     // the knot span of the last evaluation (samples walk along the curve)
     let mut cursor = spline.knots.spans().start;
-    let dead = |u: f64| live.is_some_and(|l| !l[spline.knots.span(spline.knots.wrap(u))]);
+    let dead = |u: f64| !on_live_span(live, &spline.knots, u);
     let far = Coarse {
         clearance: f64::INFINITY,
         seg: 0,
