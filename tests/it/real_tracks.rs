@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use raceline::{evaluate, optimize, Line, Options, Problem, Track, Vehicle};
+use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, Vehicle};
 
 use super::data_dirs::{peer_line, F1TENTH_CENTRE_LINE, F1TENTH_COPIES, F1TENTH_RACELINE};
 use super::fixtures::{
@@ -40,16 +40,26 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line_with_banded_q
     }
 }
 
+/// The circuit `name` of `dir` optimized with the default vehicle and `options`.
+fn optimize_circuit(dir: &Path, name: &str, options: raceline::OptionsParams) -> Solution {
+    optimize(&Problem {
+        track: load(&dir.join(format!("{name}.csv"))),
+        vehicle: Vehicle::default(),
+        options: Options::new(options).unwrap(),
+    })
+    .unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
 /// A custom limit's cuts are not lost to the edges' cuts beside them: on Mexico City a cut of
 /// the range was once taken for a duplicate of an edge's cut 0.2 m away, which held nothing
 /// of the range, and the line ended 8.3 cm outside it (`stalled_repair`).
 #[test]
 fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
     let Some(dir) = tracks_dir() else { return };
-    let sol = optimize(&Problem {
-        track: load(&dir.join("MexicoCity.csv")),
-        vehicle: Vehicle::default(),
-        options: Options::new(raceline::OptionsParams {
+    let sol = optimize_circuit(
+        &dir,
+        "MexicoCity",
+        raceline::OptionsParams {
             limits: vec![raceline::options::LimitOverride {
                 s_start_m: 0.0,
                 s_end_m: 3000.0,
@@ -57,10 +67,8 @@ fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
                 right_m: -2.0,
             }],
             ..Default::default()
-        })
-        .unwrap(),
-    })
-    .unwrap();
+        },
+    );
     let custom = sol.max_custom_limit_violation_m.unwrap();
     assert!(
         custom <= raceline::solution::LIMIT_TOLERANCE_M,
@@ -74,16 +82,14 @@ fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
 #[test]
 fn stalled_repairs_stop_with_the_excursion_reported() {
     let Some(dir) = tracks_dir() else { return };
-    let sol = optimize(&Problem {
-        track: load(&dir.join("Monza.csv")),
-        vehicle: Vehicle::default(),
-        options: Options::new(raceline::OptionsParams {
+    let sol = optimize_circuit(
+        &dir,
+        "Monza",
+        raceline::OptionsParams {
             control_points: Some(200),
             ..Default::default()
-        })
-        .unwrap(),
-    })
-    .unwrap();
+        },
+    );
     // the excursion is reported twice: in the status, and as the dense check's violation
     assert_eq!(
         sol.solver.status,
