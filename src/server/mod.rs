@@ -14,6 +14,7 @@
 //! | [`body`] | request bodies under the body deadline and the buffered-bytes budget |
 //! | [`shutdown`] | SIGTERM/Ctrl-C and the drain, bounded by `--drain-timeout-s` |
 //! | `telemetry` | tracing (one line per request) and the Prometheus recorder |
+//! | `process` | the standard `process_*` series (memory, CPU, file descriptors) from `/proc` |
 //! | [`request_id`] | `x-request-id` on every answer and in its log line, on both listeners |
 //! | [`proto`] | the generated `raceline.v1` messages, client and server |
 //!
@@ -29,6 +30,7 @@ mod errors;
 pub mod grpc;
 pub mod input;
 pub mod openapi;
+mod process;
 pub mod request_id;
 pub mod rest;
 pub mod service;

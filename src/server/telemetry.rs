@@ -20,6 +20,10 @@
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
+//!
+//! After them come the standard `process_*` series of Prometheus' client libraries (resident
+//! and virtual memory, CPU seconds, open and maximum file descriptors, threads, start time),
+//! sampled from `/proc` at each scrape (`process.rs`; Linux only).
 
 use std::sync::OnceLock;
 
@@ -177,5 +181,7 @@ pub fn render(state: &AppState) -> String {
     metrics::gauge!("raceline_sweeps_running").set(state.sweeps_running() as f64);
     metrics::gauge!("raceline_answer_bytes_held").set(state.answer_bytes_held() as f64);
     handle.run_upkeep();
-    handle.render()
+    let mut text = handle.render();
+    super::process::Sample::now().render_into(&mut text);
+    text
 }

@@ -1294,6 +1294,57 @@ async fn the_serve_log_level_follows_v_and_an_empty_rust_log_filters_nothing() {
     }
 }
 
+/// The real binary's `/metrics` carries the standard process series, sampled at each
+/// scrape: the file descriptors count the connections clients hold open (and drop again when
+/// they close), beside the resident memory and the start time an operator sets against the
+/// container's limits.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_count_the_open_connections_in_the_process_file_descriptors() {
+    use super::harness::metric;
+    const HELD: usize = 40;
+    let child = spawn_serve(&[]).await;
+    let fds = || metric(child.http, "process_open_fds");
+    let before = fds().await.expect("process_open_fds");
+    let resident = metric(child.http, "process_resident_memory_bytes").await;
+    assert!(resident.is_some_and(|b| b > 1e6), "{resident:?}");
+    let started = metric(child.http, "process_start_time_seconds")
+        .await
+        .unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    // ticks of 10 ms, and a boot time in whole seconds
+    assert!(
+        started <= now + 1.0 && started > now - BOUND.as_secs_f64() - 60.0,
+        "{started} {now}"
+    );
+    let cpu = metric(child.http, "process_cpu_seconds_total").await;
+    assert!(cpu.is_some_and(|c| c >= 0.0), "{cpu:?}");
+
+    let mut held = Vec::new();
+    for _ in 0..HELD {
+        let mut c = connect(child.http).await;
+        c.write_all(b"GET /healthz HTTP/1.1\r\n").await.unwrap();
+        held.push(c);
+    }
+    // the server accepts them as it gets to them: each scrape is a fresh sample
+    bounded("the held connections counted", async {
+        while fds().await.unwrap() < before + HELD as f64 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    drop(held);
+    bounded("the closed connections no longer counted", async {
+        while fds().await.unwrap() >= before + HELD as f64 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+}
+
 /// Text log lines into a pipe or a file carry no terminal colour codes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn text_log_lines_into_a_pipe_carry_no_colour_codes() {
