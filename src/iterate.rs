@@ -64,6 +64,9 @@ const REPAIR_COST_SLACK: f64 = 0.05;
 /// Repair steps of a converged line go on while each shrinks the excursion beyond the
 /// clearance to at most this fraction of the previous one.
 const STALL_RATIO: f64 = 0.75;
+/// A cut farther than this from every earlier cut, in parameter (m, times the track's length
+/// scale), marks a fresh excursion: the stall rule compares only excursions at one place.
+const FRESH_CUT_M: f64 = 10.0;
 /// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
 /// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
 /// lines within 0.01% of ∫κ², one QP fewer on Monza, and no stride rows needed).
@@ -176,6 +179,9 @@ struct Setup<'a> {
     /// A new cut within this much parameter of an old one of its kind on the same side
     /// duplicates it ([`duplicated`]): 0.2 m times the track's length scale.
     dup_u: f64,
+    /// A new cut farther than this from every earlier cut is at a fresh place:
+    /// [`FRESH_CUT_M`] times the track's length scale.
+    fresh_u: f64,
 }
 
 /// What the iterations change.
@@ -245,6 +251,9 @@ struct Check {
     holding: usize,
     /// The excursion beyond the clearance or a custom range, m (negative: inside).
     excess_m: f64,
+    /// A cut it added lies farther than [`FRESH_CUT_M`] from every earlier cut: the line
+    /// left the limits at a place no repair has worked on yet.
+    fresh: bool,
 }
 
 impl Check {
@@ -303,7 +312,9 @@ impl Stopping {
         // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
         // more iterations at 1.1 cm); only against a previous excursion: a fresh one after
         // a clean check is repaired
-        let stalled = self.settled.is_some() && check.excess_m > STALL_RATIO * self.prev_excess_m;
+        let stalled = self.settled.is_some()
+            && !check.fresh
+            && check.excess_m > STALL_RATIO * self.prev_excess_m;
         self.prev_excess_m = if check.violated {
             check.excess_m
         } else {
@@ -471,6 +482,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         damping,
         refl,
         dup_u: 0.2 * scale,
+        fresh_u: FRESH_CUT_M * scale,
     };
     Ok((setup, rows))
 }
@@ -692,7 +704,7 @@ impl Setup<'_> {
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
     /// comes within the clearance; returns the smallest clearance, the largest custom-limit
     /// excursion and how many rows hold the line where it is outside ([`Check::holding`]).
-    fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize)> {
+    fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize, bool)> {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
         let check = dense_check_spans(
             &spline,
@@ -712,6 +724,8 @@ impl Setup<'_> {
         st.near = check.near;
         let edge_cuts = check.cuts.into_iter().map(|c| (c, false));
         let mut holding = 0;
+        let n_earlier = st.rows.len();
+        let mut fresh = false;
         for (cut, custom) in edge_cuts
             .chain(custom_cuts.into_iter().map(|c| (c, true)))
             .filter(|(c, _)| touches_free(c, &self.knots, &self.dof))
@@ -724,6 +738,9 @@ impl Setup<'_> {
                 violated |= row_value(r, &self.knots, &st.ctrl) - r.bound < -ROW_TOL_M;
             }
             if !dup {
+                fresh |= st.rows[self.n_fixed_rows..n_earlier]
+                    .iter()
+                    .all(|r| (r.u - cut.u).abs() > self.fresh_u);
                 st.rows.push(cut);
                 st.active.push(true);
                 st.custom_cut.push(custom);
@@ -733,18 +750,19 @@ impl Setup<'_> {
                 holding += 1;
             }
         }
-        Ok((check.min_clearance_m, custom_violation, holding))
+        Ok((check.min_clearance_m, custom_violation, holding, fresh))
     }
 
     /// The dense check of the current line as a [`Check`], cutting where it comes within the
     /// clearance; also returns the smallest clearance and the largest custom excursion.
     fn check_line(&self, st: &mut State, clock: &Clock) -> Result<(Check, f64, f64)> {
-        let (min_clearance, custom_violation, holding) = self.cut(st, clock)?;
+        let (min_clearance, custom_violation, holding, fresh) = self.cut(st, clock)?;
         let check = Check {
             violated: min_clearance < self.m - LIMIT_TOLERANCE_M
                 || custom_violation > LIMIT_TOLERANCE_M,
             holding,
             excess_m: (self.m - min_clearance).max(custom_violation),
+            fresh,
         };
         Ok((check, min_clearance, custom_violation))
     }
@@ -1541,6 +1559,7 @@ mod tests {
             violated: true,
             holding,
             excess_m,
+            fresh: false,
         }
     }
 
@@ -1549,6 +1568,7 @@ mod tests {
             violated: false,
             holding: 0,
             excess_m: -0.5,
+            fresh: false,
         }
     }
 
@@ -1652,6 +1672,35 @@ mod tests {
             (Some(0.1), outside(0.030, 3)),
         ];
         assert_eq!(run(6, &unsettled), None);
+    }
+
+    #[test]
+    fn a_repair_that_finds_the_line_outside_at_a_fresh_place_is_not_a_stall() {
+        // the third excursion is larger than ¾ of the second, but at a place no cut has
+        // held yet: repaired (measured: Yas Marina with a ±2 m range stalled 1.8 cm out)
+        let elsewhere = [
+            (Some(1e-5), outside(0.020, 3)),
+            (Some(-0.01), outside(0.0149, 2)),
+            (
+                Some(-0.01),
+                Check {
+                    fresh: true,
+                    ..outside(0.0176, 1)
+                },
+            ),
+        ];
+        assert_eq!(run(6, &elsewhere), None);
+        // and the excursion after it is compared with the fresh one
+        let then_stalling = [
+            elsewhere[0],
+            elsewhere[1],
+            elsewhere[2],
+            (Some(-0.01), outside(0.0150, 1)),
+        ];
+        assert_eq!(
+            run(6, &then_stalling),
+            Some((4, SolverStatus::StalledRepair { excess_m: 0.0150 }))
+        );
     }
 
     #[test]

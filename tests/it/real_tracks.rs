@@ -50,15 +50,11 @@ fn optimize_circuit(dir: &Path, name: &str, options: raceline::OptionsParams) ->
     .unwrap_or_else(|e| panic!("{name}: {e}"))
 }
 
-/// A custom limit's cuts are not lost to the edges' cuts beside them: on Mexico City a cut of
-/// the range was once taken for a duplicate of an edge's cut 0.2 m away, which held nothing
-/// of the range, and the line ended 8.3 cm outside it (`stalled_repair`).
-#[test]
-fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
-    let Some(dir) = tracks_dir() else { return };
+/// The line of `circuit` with a ±2 m range over its first 3 km holds the range.
+fn assert_two_metre_range_held(dir: &Path, circuit: &str) {
     let sol = optimize_circuit(
-        &dir,
-        "MexicoCity",
+        dir,
+        circuit,
         raceline::OptionsParams {
             limits: vec![raceline::options::LimitOverride {
                 s_start_m: 0.0,
@@ -72,9 +68,28 @@ fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
     let custom = sol.max_custom_limit_violation_m.unwrap();
     assert!(
         custom <= raceline::solution::LIMIT_TOLERANCE_M,
-        "custom limit left by {custom} m: {:?}",
+        "{circuit}: custom limit left by {custom} m: {:?}",
         sol.solver.status
     );
+}
+
+/// A custom limit's cuts are not lost to the edges' cuts beside them: on Mexico City a cut of
+/// the range was once taken for a duplicate of an edge's cut 0.2 m away, which held nothing
+/// of the range, and the line ended 8.3 cm outside it (`stalled_repair`).
+#[test]
+fn a_custom_limit_beside_the_edges_cuts_is_held_on_mexico_city() {
+    let Some(dir) = tracks_dir() else { return };
+    assert_two_metre_range_held(&dir, "MexicoCity");
+}
+
+/// A repair that finds the line outside at a place no cut has held yet goes on: on Yas
+/// Marina the fourth check once found the range left by 1.8 cm at 1518 m, after the third
+/// had found the line 1.1 cm inside its clearance elsewhere, and the stall rule, comparing
+/// only the sizes, ended the run there (`stalled_repair`).
+#[test]
+fn a_fresh_excursion_after_a_repair_is_repaired_on_yas_marina() {
+    let Some(dir) = tracks_dir() else { return };
+    assert_two_metre_range_held(&dir, "YasMarina");
 }
 
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
