@@ -178,6 +178,7 @@ pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
             grpc = %grpc.local_addr().map(|a| a.to_string()).unwrap_or_default(),
             workers = config.workers,
             queue = config.queue,
+            algorithm = crate::cache::ALGORITHM_VERSION,
             "raceline serving"
         );
         run(http, grpc, config, shutdown::terminate_signal()).await

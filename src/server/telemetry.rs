@@ -20,6 +20,7 @@
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
+//! | `raceline_build_info` | gauge (1) | `version` (the crate's), `algorithm` (the cache keys' algorithm version) |
 //!
 //! After them come the standard `process_*` series of Prometheus' client libraries (resident
 //! and virtual memory, CPU seconds, open and maximum file descriptors, threads, start time),
@@ -158,6 +159,17 @@ fn describe() {
         metrics::Unit::Seconds,
         "Time of one core computation on a worker."
     );
+    metrics::describe_gauge!(
+        "raceline_build_info",
+        "1, labelled with the crate version and the algorithm version in every cache key: \
+         replicas of different algorithms give different lines for one request."
+    );
+    metrics::gauge!(
+        "raceline_build_info",
+        "version" => env!("CARGO_PKG_VERSION"),
+        "algorithm" => crate::cache::ALGORITHM_VERSION
+    )
+    .set(1.0);
 }
 
 /// Record one answered request.

@@ -1301,6 +1301,16 @@ async fn health_readiness_metrics_and_grpc_health() {
     ] {
         assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
     }
+    // which version and algorithm the replica runs (a rollout that changes lines shows)
+    let build = format!(
+        "raceline_build_info{{version=\"{v}\",algorithm=\"raceline/{v}/algorithm-",
+        v = env!("CARGO_PKG_VERSION")
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with(&build) && l.ends_with("\"} 1")),
+        "no {build}…\"}} 1 in /metrics:\n{text}"
+    );
     // every store of --cache-mb shows what it holds: after one optimization, each holds some
     for store in ["results", "tracks", "lines", "requests"] {
         let line = format!("raceline_store_bytes{{store=\"{store}\"}} ");
