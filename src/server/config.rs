@@ -332,6 +332,43 @@ impl ServeConfig {
     }
 }
 
+impl ServeConfig {
+    /// The memory the budgets may hold at once, bytes: the cache, the answers being sent and
+    /// the request bodies being received (the jobs' working memory comes on top).
+    pub fn memory_budget_bytes(&self) -> u64 {
+        [
+            self.cache_bytes(),
+            self.max_answer_bytes(),
+            self.max_buffered_bytes(),
+        ]
+        .iter()
+        .map(|&b| b as u64)
+        .sum()
+    }
+
+    /// A warning when the memory budgets together exceed `limit_bytes`, the container's
+    /// memory limit (`None`: no limit): full, they would have the process killed for memory.
+    /// A warning, not a refusal: the budgets are ceilings that hostile or heavy traffic
+    /// reaches, not what the process holds at rest.
+    pub fn memory_warning(&self, limit_bytes: Option<u64>) -> Option<String> {
+        let limit = limit_bytes?;
+        let budget = self.memory_budget_bytes();
+        (budget > limit).then(|| {
+            format!(
+                "the memory budgets, --cache-mb {} + --max-answer-mb {} + --max-buffered-mb {} \
+                 = {} MiB, exceed the container's memory limit of {} MiB: full, they would have \
+                 the process killed; lower them (deploy/k8s/configmap.yaml sizes them for a \
+                 1 GiB limit)",
+                self.cache_mb,
+                self.max_answer_mb,
+                self.max_buffered_mb,
+                budget >> 20,
+                limit >> 20
+            )
+        })
+    }
+}
+
 impl Default for ServeConfig {
     fn default() -> Self {
         let workers = ServeConfig::available_cores();
@@ -371,6 +408,29 @@ mod tests {
     #[test]
     fn the_defaults_pass_their_own_check() {
         assert_eq!(ServeConfig::default().check(), Ok(()));
+    }
+
+    #[test]
+    fn budgets_beyond_the_container_memory_limit_are_warned_of_with_each_flag() {
+        let defaults = ServeConfig::default();
+        let budget = defaults.memory_budget_bytes();
+        assert_eq!(
+            budget,
+            (defaults.cache_mb + defaults.max_answer_mb + defaults.max_buffered_mb) as u64
+                * (1 << 20)
+        );
+        assert_eq!(defaults.memory_warning(None), None, "no limit");
+        assert_eq!(defaults.memory_warning(Some(budget)), None, "exactly at it");
+        let warning = defaults.memory_warning(Some(512 << 20)).unwrap();
+        for part in [
+            "--cache-mb 256",
+            "--max-answer-mb 256",
+            "--max-buffered-mb 64",
+            "= 576 MiB",
+            "limit of 512 MiB",
+        ] {
+            assert!(warning.contains(part), "{part}: {warning}");
+        }
     }
 
     #[test]

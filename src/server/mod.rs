@@ -156,6 +156,10 @@ pub async fn serve(
 pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
     config.check()?;
     telemetry::init_tracing(config.json_logs, config.log_verbosity);
+    let memory_limit = process::container_memory_limit_bytes();
+    if let Some(warning) = config.memory_warning(memory_limit) {
+        tracing::warn!(memory_limit_bytes = memory_limit, "{warning}");
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -181,6 +181,56 @@ fn max_open_files(limits: &str) -> Option<f64> {
         .ok()
 }
 
+/// The memory limit of the process, bytes: the smallest of cgroup v2's `memory.max` and
+/// cgroup v1's `memory.limit_in_bytes` over its own cgroup and each ancestor
+/// ([`limit_files`]). `None` without a cgroup file or without a limit.
+pub(crate) fn container_memory_limit_bytes() -> Option<u64> {
+    let own = std::fs::read_to_string("/proc/self/cgroup").unwrap_or_default();
+    limit_files(&own)
+        .iter()
+        .filter_map(|file| std::fs::read_to_string(file).ok())
+        .filter_map(|text| memory_limit(&text))
+        .min()
+}
+
+/// The memory limit files that may bound the process, from `/proc/self/cgroup` (`own`):
+/// those of the root of `/sys/fs/cgroup` (where a container sees its own cgroup), then of
+/// its cgroup and each ancestor, v2 (`0::/path`) and v1 (`N:…memory…:/path`).
+fn limit_files(own: &str) -> Vec<String> {
+    let mut files = vec![
+        "/sys/fs/cgroup/memory.max".to_string(),
+        "/sys/fs/cgroup/memory/memory.limit_in_bytes".to_string(),
+    ];
+    for line in own.lines() {
+        let mut fields = line.splitn(3, ':');
+        let (Some(_), Some(controllers), Some(path)) =
+            (fields.next(), fields.next(), fields.next())
+        else {
+            continue;
+        };
+        let (root, file) = if controllers.is_empty() {
+            ("/sys/fs/cgroup", "memory.max")
+        } else if controllers.split(',').any(|c| c == "memory") {
+            ("/sys/fs/cgroup/memory", "memory.limit_in_bytes")
+        } else {
+            continue;
+        };
+        let mut dir = path.trim_end_matches('/');
+        while !dir.is_empty() {
+            files.push(format!("{root}{dir}/{file}"));
+            dir = &dir[..dir.rfind('/').unwrap_or(0)];
+        }
+    }
+    files
+}
+
+/// A cgroup memory limit file's value: `max` (v2) or a page-rounded `i64::MAX` (v1) is no
+/// limit.
+fn memory_limit(text: &str) -> Option<u64> {
+    let bytes: u64 = text.trim().parse().ok()?;
+    (bytes < 1 << 62).then_some(bytes)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -218,6 +268,36 @@ mod tests {
             boot_time_s("cpu  1 2 3\nbtime 1798114530\n"),
             Some(1798114530.0)
         );
+    }
+
+    #[test]
+    fn a_cgroup_memory_file_gives_its_limit_and_no_limit_for_max() {
+        assert_eq!(memory_limit("1073741824\n"), Some(1 << 30));
+        assert_eq!(memory_limit("max\n"), None, "cgroup v2 without a limit");
+        assert_eq!(
+            memory_limit("9223372036854771712\n"),
+            None,
+            "cgroup v1 without a limit"
+        );
+        assert_eq!(memory_limit(""), None);
+    }
+
+    #[test]
+    fn the_limit_files_are_the_roots_then_each_cgroup_of_the_process_up_to_the_top() {
+        let own = "12:cpu,cpuacct:/pod\n4:memory:/kubepods/pod1/\n0::/user.slice/app\n";
+        assert_eq!(
+            limit_files(own),
+            [
+                "/sys/fs/cgroup/memory.max",
+                "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                "/sys/fs/cgroup/memory/kubepods/pod1/memory.limit_in_bytes",
+                "/sys/fs/cgroup/memory/kubepods/memory.limit_in_bytes",
+                "/sys/fs/cgroup/user.slice/app/memory.max",
+                "/sys/fs/cgroup/user.slice/memory.max",
+            ]
+        );
+        // a container's own cgroup is the root: nothing more to walk
+        assert_eq!(limit_files("0::/\n").len(), 2);
     }
 
     #[test]

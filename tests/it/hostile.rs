@@ -1345,6 +1345,106 @@ async fn metrics_count_the_open_connections_in_the_process_file_descriptors() {
     .await;
 }
 
+/// A cgroup v1 memory cgroup of its own, removed on drop: `None` where this machine does not
+/// let the tests make one (no v1 memory controller, or not root).
+struct MemoryCgroup(std::path::PathBuf);
+
+impl MemoryCgroup {
+    fn new(limit_bytes: u64) -> Option<MemoryCgroup> {
+        let dir = std::path::Path::new("/sys/fs/cgroup/memory")
+            .join(format!("raceline-test-{}", std::process::id()));
+        std::fs::create_dir(&dir).ok()?;
+        let cgroup = MemoryCgroup(dir);
+        std::fs::write(
+            cgroup.0.join("memory.limit_in_bytes"),
+            limit_bytes.to_string(),
+        )
+        .ok()?;
+        Some(cgroup)
+    }
+}
+
+impl Drop for MemoryCgroup {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir(&self.0);
+    }
+}
+
+/// The log lines `raceline serve args` writes up to its startup line, run in `cgroup`.
+async fn startup_lines_in(cgroup: &MemoryCgroup, args: &str) -> Vec<String> {
+    use std::io::BufRead;
+    let script = format!(
+        "echo $$ > {}/cgroup.procs && exec {} serve --http 127.0.0.1:0 --grpc 127.0.0.1:0 \
+         --log-json {args}",
+        cgroup.0.display(),
+        env!("CARGO_BIN_EXE_raceline")
+    );
+    let mut process = std::process::Command::new("sh")
+        .args(["-c", &script])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = process.stdout.take().unwrap();
+    let lines = bounded(
+        "the startup log line",
+        tokio::task::spawn_blocking(move || {
+            let mut lines = Vec::new();
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+            {
+                let serving = line.contains("raceline serving");
+                lines.push(line);
+                if serving {
+                    break;
+                }
+            }
+            lines
+        }),
+    )
+    .await
+    .unwrap();
+    let _ = process.kill();
+    let _ = process.wait();
+    assert!(
+        lines.last().is_some_and(|l| l.contains("raceline serving")),
+        "{lines:?}"
+    );
+    lines
+}
+
+/// Started inside a 512 MiB memory cgroup with the default budgets (576 MiB together), the
+/// real binary warns that full budgets would get it killed, naming each flag; with budgets
+/// that fit, it does not. Runs where the machine lets a test make a cgroup v1 memory cgroup
+/// (root), and says so where it does not.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn budgets_beyond_the_memory_cgroups_limit_are_warned_of_at_startup() {
+    let Some(cgroup) = MemoryCgroup::new(512 << 20) else {
+        eprintln!("skipped: no cgroup v1 memory cgroup can be made here");
+        return;
+    };
+    let lines = startup_lines_in(&cgroup, "").await;
+    let warning = lines
+        .iter()
+        .find(|l| l.contains("\"WARN\"") && l.contains("memory limit"))
+        .unwrap_or_else(|| panic!("no warning: {lines:?}"));
+    for part in [
+        "--cache-mb 256",
+        "--max-answer-mb 256",
+        "--max-buffered-mb 64",
+        "of 512 MiB",
+    ] {
+        assert!(warning.contains(part), "{part}: {warning}");
+    }
+    let fitting = startup_lines_in(&cgroup, "--cache-mb 128 --max-answer-mb 128").await;
+    assert!(
+        !fitting.iter().any(|l| l.contains("memory limit")),
+        "{fitting:?}"
+    );
+}
+
 /// Text log lines into a pipe or a file carry no terminal colour codes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn text_log_lines_into_a_pipe_carry_no_colour_codes() {
