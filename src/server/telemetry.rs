@@ -20,6 +20,7 @@
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
+//! | `raceline_log_lines_lost_total` | counter | |
 //! | `raceline_build_info` | gauge (1) | `version` (the crate's), `algorithm` (the cache keys' algorithm version) |
 //!
 //! After them come the standard `process_*` series of Prometheus' client libraries (resident
@@ -53,13 +54,36 @@ pub fn log_filter(from: usize, verbosity: u8) -> tracing_subscriber::EnvFilter {
         .unwrap_or_else(|| tracing_subscriber::EnvFilter::new(level))
 }
 
-/// Install the global `tracing` subscriber on stdout ([`log_filter`] from `info`), coloured
-/// only on a terminal. Does nothing if one is already installed.
+/// Where the service's log lines go: stdout, but a line stdout cannot take (its reader gone,
+/// a full disk) is counted in `raceline_log_lines_lost_total` and dropped. Reporting the
+/// failure is what tracing-subscriber would do, with `eprintln!`, which panics when stderr
+/// is gone too: every task that logged (each request's, the drain's) then died, and after
+/// SIGTERM the server never exited.
+struct LogOut;
+
+impl std::io::Write for LogOut {
+    fn write(&mut self, line: &[u8]) -> std::io::Result<usize> {
+        if std::io::stdout().lock().write_all(line).is_err() {
+            metrics::counter!("raceline_log_lines_lost_total").increment(1);
+        }
+        Ok(line.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stdout().flush();
+        Ok(())
+    }
+}
+
+/// Install the global `tracing` subscriber on stdout ([`log_filter`] from `info`, [`LogOut`]),
+/// coloured only on a terminal. Does nothing if one is already installed.
 pub fn init_tracing(json: bool, verbosity: u8) {
     use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()
         .with_env_filter(log_filter(1, verbosity))
         .with_ansi(std::io::stdout().is_terminal())
+        .with_writer(|| LogOut)
+        .log_internal_errors(false)
         .with_target(false);
     let _ = if json {
         builder.json().try_init()
@@ -158,6 +182,10 @@ fn describe() {
         "raceline_solver_duration_seconds",
         metrics::Unit::Seconds,
         "Time of one core computation on a worker."
+    );
+    metrics::describe_counter!(
+        "raceline_log_lines_lost_total",
+        "Log lines stdout could not take (its reader gone, a full disk), dropped."
     );
     metrics::describe_gauge!(
         "raceline_build_info",

@@ -661,6 +661,80 @@ async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do(
     hostile.all_closed().await;
 }
 
+/// With its log pipes gone (stdout and stderr both closed, as when the log collector reading
+/// them dies), the real binary still answers, counts the lines it could not write, and exits
+/// on SIGTERM. Before, tracing-subscriber reported each failed write with `eprintln!`, which
+/// panicked on the closed stderr: every request's connection was dropped unanswered, and
+/// after SIGTERM the process never exited.
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_whose_log_pipes_are_gone_still_answers_and_exits_on_sigterm() {
+    use super::harness::metric;
+    use std::io::BufRead;
+    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
+        .args([
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--log-json",
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (stdout, stderr) = (
+        process.stdout.take().unwrap(),
+        process.stderr.take().unwrap(),
+    );
+    let fields = bounded(
+        "the startup log line",
+        tokio::task::spawn_blocking(move || {
+            let line = std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+                .find(|l| l.contains("raceline serving"))
+                .expect("a startup line");
+            // the reader goes here: nothing reads either pipe any more
+            serde_json::from_str::<Value>(&line).unwrap()["fields"].clone()
+        }),
+    )
+    .await
+    .unwrap();
+    drop(stderr);
+    let addr = |name: &str| fields[name].as_str().unwrap().parse().unwrap();
+    let (_, logs) = std::sync::mpsc::channel();
+    let mut child = Child {
+        http: addr("http"),
+        grpc: addr("grpc"),
+        process,
+        logs,
+    };
+    for _ in 0..3 {
+        let reply = bounded("an answer", get(child.http, "/healthz")).await;
+        assert_eq!(reply.status, StatusCode::OK);
+    }
+    let lost = metric(child.http, "raceline_log_lines_lost_total").await;
+    assert!(lost.is_some_and(|n| n >= 3.0), "{lost:?}");
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &child.process.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let status = bounded("the process to exit", async {
+        loop {
+            if let Some(status) = child.process.try_wait().unwrap() {
+                return status;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert!(status.success(), "{status}");
+}
+
 /// The process's resident memory, bytes (Linux).
 #[cfg(target_os = "linux")]
 fn resident_bytes(pid: u32) -> u64 {
