@@ -18,6 +18,9 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(raceline::server::log_filter(0, args.verbose))
+        // a log line stderr cannot take (its reader gone) is dropped: reporting the failure
+        // would `eprintln!` to that same stderr, and panic
+        .log_internal_errors(false)
         .init();
     cli::run(args)
 }

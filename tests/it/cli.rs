@@ -32,6 +32,24 @@ fn optimize_without_a_track_runs_the_demo_circuit_and_prints_the_table() {
     );
 }
 
+/// With its stderr pipe closed (the reader gone), `-v`'s log lines are dropped: the command
+/// still prints its result and succeeds. It once panicked (exit 101): tracing-subscriber
+/// reported each failed write with `eprintln!` to that same stderr.
+#[test]
+fn a_closed_stderr_pipe_drops_the_log_lines_and_the_command_still_succeeds() {
+    let mut child = raceline()
+        .args(["-v", "optimize"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", out.status);
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("lap time (s)"), "{text}");
+}
+
 #[test]
 fn json_output_is_the_result_document_and_csv_output_is_tums_raceline_format() {
     let dir = std::env::temp_dir().join(format!("raceline-cli-{}", std::process::id()));
