@@ -488,6 +488,42 @@ impl Drop for Child {
     }
 }
 
+impl Child {
+    /// Send SIGTERM and wait (bounded) for the process to exit.
+    async fn terminate(&mut self) -> std::process::ExitStatus {
+        let kill = std::process::Command::new("kill")
+            .args(["-TERM", &self.process.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(kill.success());
+        bounded("the process to exit", async {
+            loop {
+                if let Some(status) = self.process.try_wait().unwrap() {
+                    return status;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await
+    }
+}
+
+/// `raceline serve` on 127.0.0.1:0 for both listeners, JSON logs, with `args` after.
+fn serve_command(args: &[&str]) -> std::process::Command {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"));
+    command
+        .args([
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--log-json",
+        ])
+        .args(args);
+    command
+}
+
 /// Start the real binary on 127.0.0.1:0 with `args`; its listen addresses come from its
 /// JSON startup log line (the service logs to stdout).
 async fn spawn_serve(args: &[&str]) -> Child {
@@ -497,16 +533,7 @@ async fn spawn_serve(args: &[&str]) -> Child {
 /// [`spawn_serve`] with `rust_log` as `RUST_LOG`.
 async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
     use std::io::BufRead;
-    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
-        .args([
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--log-json",
-        ])
-        .args(args)
+    let mut process = serve_command(args)
         .env("RUST_LOG", rust_log)
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -643,20 +670,7 @@ async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do(
         }
     })
     .await;
-    let kill = std::process::Command::new("kill")
-        .args(["-TERM", &child.process.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let status = bounded("the process to exit", async {
-        loop {
-            if let Some(status) = child.process.try_wait().unwrap() {
-                return status;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await;
+    let status = child.terminate().await;
     assert!(status.success(), "{status}");
     hostile.all_closed().await;
 }
@@ -671,15 +685,7 @@ async fn sigterm_exits_the_process_within_the_drain_timeout_whatever_clients_do(
 async fn a_server_whose_log_pipes_are_gone_still_answers_and_exits_on_sigterm() {
     use super::harness::metric;
     use std::io::BufRead;
-    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"))
-        .args([
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--log-json",
-        ])
+    let mut process = serve_command(&[])
         .env("RUST_LOG", "info")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -718,20 +724,7 @@ async fn a_server_whose_log_pipes_are_gone_still_answers_and_exits_on_sigterm() 
     }
     let lost = metric(child.http, "raceline_log_lines_lost_total").await;
     assert!(lost.is_some_and(|n| n >= 3.0), "{lost:?}");
-    let kill = std::process::Command::new("kill")
-        .args(["-TERM", &child.process.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let status = bounded("the process to exit", async {
-        loop {
-            if let Some(status) = child.process.try_wait().unwrap() {
-                return status;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await;
+    let status = child.terminate().await;
     assert!(status.success(), "{status}");
 }
 
