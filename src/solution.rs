@@ -142,7 +142,8 @@ pub enum SolverStatus {
     /// The objective settled (as for [`SolverStatus::Converged`] or
     /// [`SolverStatus::NoDescent`]), but the line still leaves the limits, and the repair
     /// steps that add rows where it does stopped shrinking the excursion (each must bring it
-    /// below ¾ of the previous one): more iterations would not help. Use more control points,
+    /// below ¾ of the previous one, unless it is at a fresh place, farther than 10 m from
+    /// every earlier row it added): more iterations would not help. Use more control points,
     /// a smaller margin, or accept the excursion.
     StalledRepair {
         /// The excursion at the end, m: beyond the clearance to an edge, or beyond a custom
