@@ -135,9 +135,10 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_SWEEPS,
           default_value_t = ServeConfig::DEFAULT_MAX_SWEEPS)]
     pub max_sweeps: usize,
-    /// answers being sent at once, MiB (gRPC: their messages; REST: their results' bytes,
-    /// shared; sweeps: their answers until taken); beyond it an answer is refused with 503 /
-    /// RESOURCE_EXHAUSTED, and a sweep ends with that error after a job timeout's wait.
+    /// answers being sent at once, MiB (gRPC: their messages; REST: the bytes of the parts
+    /// they send, shared; sweeps: their answers until taken); beyond it an answer is refused
+    /// with 503 / RESOURCE_EXHAUSTED, and a sweep ends with that error after a job timeout's
+    /// wait.
     #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_ANSWER_MB,
           default_value_t = ServeConfig::DEFAULT_MAX_ANSWER_MB)]
     pub max_answer_mb: usize,

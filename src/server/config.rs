@@ -50,11 +50,12 @@ pub struct ServeConfig {
     /// bytes).
     pub max_sweeps: usize,
     /// Answers being sent at once, MiB, over all requests of both wires: a gRPC answer is
-    /// charged its encoded message, the REST answers of one result share one charge of its
-    /// weight in the cache (as they share its bytes), a picture its SVG, a sweep's chunk its
-    /// answers until the connection has taken them. An answer that would pass it is refused
-    /// with 503 / `RESOURCE_EXHAUSTED` + `Retry-After`; a sweep's chunk after the first waits
-    /// for room up to a job timeout, then the sweep ends with that error as its last line.
+    /// charged its encoded message, a REST answer the bytes of the parts it sends (the
+    /// answers sending one part share its charge, as they share its bytes), a picture its
+    /// SVG, a sweep's chunk its answers until the connection has taken them. An answer that
+    /// would pass it is refused with 503 / `RESOURCE_EXHAUSTED` + `Retry-After`; a sweep's
+    /// chunk after the first waits for room up to a job timeout, then the sweep ends with
+    /// that error as its last line.
     /// An answer holds its bytes until the client has read it (tonic's encoding; a result the
     /// cache has evicted), so without it clients that read nothing could hold gigabytes.
     /// `--max-answer-mb` / `RACELINE_MAX_ANSWER_MB` (default [`Self::DEFAULT_MAX_ANSWER_MB`]).

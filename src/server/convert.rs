@@ -357,13 +357,67 @@ pub struct Computed {
     track_hash: String,
     output: Output,
     track: Option<Arc<TrackView>>,
-    json_parts: Vec<(&'static str, OnceLock<Vec<Bytes>>)>,
+    json_parts: Vec<Part>,
     /// The line as TUM CSV ([`segments`]), written the first time an answer asks for it
     /// (`None`: it could not be written).
     csv: OnceLock<Option<Vec<Bytes>>>,
+    /// The charge of the REST answers sending the CSV now.
+    csv_sending: Sending,
     weight: usize,
-    /// The `--max-answer-mb` charge of the REST answers sending this result now, shared.
-    sending: std::sync::Mutex<std::sync::Weak<tokio::sync::OwnedSemaphorePermit>>,
+}
+
+/// One JSON part of a [`Computed`]: its name, its bytes once encoded ([`segments`]), and the
+/// `--max-answer-mb` charge of the REST answers sending it now.
+#[derive(Debug)]
+struct Part {
+    name: &'static str,
+    bytes: OnceLock<Vec<Bytes>>,
+    sending: Sending,
+}
+
+/// The `--max-answer-mb` charge of a stored part's bytes, shared by the REST answers sending
+/// them now (they share the bytes) and gone with the last of them.
+#[derive(Debug, Default)]
+struct Sending(std::sync::Mutex<std::sync::Weak<tokio::sync::OwnedSemaphorePermit>>);
+
+impl Sending {
+    fn lock(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::sync::Weak<tokio::sync::OwnedSemaphorePermit>> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+}
+
+/// The charges that hold `parts` (each a part's bytes and its [`Sending`]) for one answer:
+/// those the answers sending a part now hold, and for the others one new charge of their
+/// bytes together, made by `charge` (so an answer larger than the whole budget still goes
+/// when nothing else is in flight) and shared from then on by the answers of any of them.
+/// The parts' locks are taken in the order given, the same for every answer of a result.
+fn charge_parts(
+    parts: &[(&[Bytes], &Sending)],
+    charge: &dyn Fn(usize) -> Result<AnswerCharge, ServiceError>,
+) -> Result<Vec<AnswerCharge>, ServiceError> {
+    let mut slots: Vec<_> = parts.iter().map(|(_, sending)| sending.lock()).collect();
+    let mut charges = Vec::with_capacity(parts.len());
+    let mut unheld = 0;
+    for ((bytes, _), slot) in parts.iter().zip(&slots) {
+        match AnswerCharge::upgrade(slot) {
+            Some(held) => charges.push(held),
+            None => unheld += bytes.iter().map(Bytes::len).sum::<usize>(),
+        }
+    }
+    if charges.len() < parts.len() {
+        let held = charge(unheld)?;
+        for slot in &mut slots {
+            if AnswerCharge::upgrade(slot).is_none() {
+                **slot = held.downgrade();
+            }
+        }
+        charges.push(held);
+    }
+    Ok(charges)
 }
 
 /// The line of a result: an optimization's path or an evaluation's.
@@ -405,29 +459,18 @@ impl Computed {
             track_hash,
             output,
             track,
-            json_parts: names.into_iter().map(|n| (n, OnceLock::new())).collect(),
+            json_parts: names
+                .into_iter()
+                .map(|name| Part {
+                    name,
+                    bytes: OnceLock::new(),
+                    sending: Sending::default(),
+                })
+                .collect(),
             csv: OnceLock::new(),
+            csv_sending: Sending::default(),
             weight,
-            sending: std::sync::Mutex::new(std::sync::Weak::new()),
         }
-    }
-
-    /// The charge the answers sending this result share: the one held now, or the one
-    /// `charge` makes for the result's weight (kept while any answer holds it).
-    pub(crate) fn shared_charge(
-        &self,
-        charge: impl FnOnce(usize) -> Result<AnswerCharge, ServiceError>,
-    ) -> Result<AnswerCharge, ServiceError> {
-        let mut sending = self
-            .sending
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        if let Some(held) = AnswerCharge::upgrade(&sending) {
-            return Ok(held);
-        }
-        let held = charge(self.weight)?;
-        *sending = held.downgrade();
-        Ok(held)
     }
 
     /// The result cache's key of the computation.
@@ -470,22 +513,60 @@ impl Computed {
     /// of holding a copy each.
     pub fn json_chunks(&self, include: &Include) -> Vec<Bytes> {
         let parts: Vec<(&str, &[Bytes])> = self
-            .json_parts
+            .included(include)
+            .map(|(part, bytes)| (part.name, bytes))
+            .collect();
+        document_chunks(&self.track_hash, &parts)
+    }
+
+    /// The included parts with their bytes, each encoded the first time it is asked for.
+    fn included<'a>(
+        &'a self,
+        include: &'a Include,
+    ) -> impl Iterator<Item = (&'a Part, &'a [Bytes])> {
+        self.json_parts
             .iter()
-            .filter(|(name, _)| include.wants(name))
-            .map(|(name, bytes)| {
-                let bytes = bytes.get_or_init(|| {
+            .filter(|part| include.wants(part.name))
+            .map(|part| {
+                let bytes = part.bytes.get_or_init(|| {
                     segments(
-                        json_parts(&self.output, self.track.as_deref(), &|k| k == *name)
+                        json_parts(&self.output, self.track.as_deref(), &|k| k == part.name)
                             .pop()
                             .map(|(_, b)| b)
                             .unwrap_or_else(|| Bytes::from_static(b"null")),
                     )
                 });
-                (*name, bytes.as_slice())
+                (part, bytes.as_slice())
             })
+    }
+
+    /// A REST answer of the included parts: [`Computed::json_chunks`] and the charges that
+    /// hold them ([`charge_parts`]): each part is charged its bytes once, shared by the
+    /// answers sending it now, so an answer of a few parts is charged only their bytes.
+    pub(crate) fn json_answer(
+        &self,
+        include: &Include,
+        charge: &dyn Fn(usize) -> Result<AnswerCharge, ServiceError>,
+    ) -> Result<(Vec<Bytes>, Vec<AnswerCharge>), ServiceError> {
+        let parts: Vec<(&[Bytes], &Sending)> = self
+            .included(include)
+            .map(|(part, bytes)| (bytes, &part.sending))
             .collect();
-        document_chunks(&self.track_hash, &parts)
+        let charges = charge_parts(&parts, charge)?;
+        Ok((self.json_chunks(include), charges))
+    }
+
+    /// A REST answer of the line as TUM CSV ([`Computed::csv`]) and the charge that holds
+    /// it, shared as [`Computed::json_answer`]'s; `None` when it cannot be written.
+    pub(crate) fn csv_answer(
+        &self,
+        charge: &dyn Fn(usize) -> Result<AnswerCharge, ServiceError>,
+    ) -> Result<Option<(Vec<Bytes>, AnswerCharge)>, ServiceError> {
+        let Some(csv) = self.csv() else {
+            return Ok(None);
+        };
+        let mut held = charge_parts(&[(&csv, &self.csv_sending)], charge)?;
+        Ok(Some((csv, held.remove(0))))
     }
 
     /// The gRPC `OptimizeResponse` with only the included parts set.

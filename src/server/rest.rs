@@ -215,23 +215,23 @@ fn error_body(error: &ServiceError) -> Value {
 /// ([`crate::server::convert::document_chunks`]). Before, each answer held its own copy: 100
 /// clients of a 17 MB Monza document that read nothing held 1.7 GB.
 ///
-/// It holds the answer's `--max-answer-mb` charge until the connection has taken its last
-/// chunk. The connection takes a chunk only when it has written all but its buffer's worth
-/// (hyper's ~400 KB) of the chunks before, and a stored part is made of segments of its own
-/// ([`crate::server::convert::segments`]), so once the body ends the connection holds no more
-/// than that much of the result's memory.
+/// It holds the answer's `--max-answer-mb` charges (of the parts it sends) until the
+/// connection has taken its last chunk. The connection takes a chunk only when it has
+/// written all but its buffer's worth (hyper's ~400 KB) of the chunks before, and a stored
+/// part is made of segments of its own ([`crate::server::convert::segments`]), so once the
+/// body ends the connection holds no more than that much of the result's memory.
 struct Chunks {
     chunks: std::collections::VecDeque<Bytes>,
     remaining: u64,
-    charge: Option<AnswerCharge>,
+    charges: Vec<AnswerCharge>,
 }
 
 impl Chunks {
-    fn new(chunks: Vec<Bytes>, charge: AnswerCharge) -> Chunks {
+    fn new(chunks: Vec<Bytes>, charges: Vec<AnswerCharge>) -> Chunks {
         Chunks {
             remaining: chunks.iter().map(|c| c.len() as u64).sum(),
             chunks: chunks.into_iter().filter(|c| !c.is_empty()).collect(),
-            charge: Some(charge),
+            charges,
         }
     }
 }
@@ -251,7 +251,7 @@ impl http_body::Body for Chunks {
         });
         if this.chunks.is_empty() {
             // the connection has all of the answer now
-            this.charge = None;
+            this.charges.clear();
         }
         std::task::Poll::Ready(frame)
     }
@@ -265,15 +265,14 @@ impl http_body::Body for Chunks {
     }
 }
 
-/// A document's chunks under `charge` ([`AppState::charge_result`], or one of its own for a
+/// A document's chunks under `charges` ([`AppState::answer_json`]'s, or one of its own for a
 /// picture).
 fn document_response(
-    body: Vec<Bytes>,
-    charge: AnswerCharge,
+    (body, charges): (Vec<Bytes>, Vec<AnswerCharge>),
     lookup: Lookup,
     track_hash: &str,
 ) -> Response {
-    let mut response = Response::new(Body::new(Chunks::new(body, charge)));
+    let mut response = Response::new(Body::new(Chunks::new(body, charges)));
     let headers = response.headers_mut();
     if let Ok(v) = HeaderValue::from_str(track_hash) {
         headers.insert(TRACK_HASH_HEADER, v);
@@ -307,8 +306,7 @@ async fn optimize(
             .then(|| cache::request_key("optimize", &query, &bytes));
         if let Some((computed, include)) = request.as_ref().and_then(|r| state.answered(r)) {
             return Ok(document_response(
-                computed.json_chunks(&include),
-                state.charge_result(&computed)?,
+                state.answer_json(&computed, &include)?,
                 Lookup::Hit,
                 computed.track_hash(),
             ));
@@ -388,8 +386,7 @@ async fn answer_optimize(
                 state.remember_answer(request, &computed, &include).await;
             }
             return Ok(document_response(
-                computed.json_chunks(&include),
-                state.charge_result(&computed)?,
+                state.answer_json(&computed, &include)?,
                 lookup,
                 computed.track_hash(),
             ));
@@ -401,8 +398,7 @@ async fn answer_optimize(
         .await??;
     let charge = state.charge_answer(svg.len())?;
     let mut response = document_response(
-        vec![Bytes::from(svg)],
-        charge,
+        (vec![Bytes::from(svg)], vec![charge]),
         lookup,
         computed.track_hash(),
     );
@@ -434,8 +430,7 @@ async fn evaluate_line(
         match (format, computed.output()) {
             (Format::Csv, Output::Evaluate(_)) => csv_response(&state, &computed, lookup),
             _ => Ok::<_, ServiceError>(document_response(
-                computed.json_chunks(&include),
-                state.charge_result(&computed)?,
+                state.answer_json(&computed, &include)?,
                 lookup,
                 computed.track_hash(),
             )),
@@ -854,9 +849,8 @@ fn csv_response(
     computed: &Computed,
     lookup: Lookup,
 ) -> Result<Response, ServiceError> {
-    let csv = computed.csv().ok_or(ServiceError::Internal)?;
-    let charge = state.charge_result(computed)?;
-    let mut response = document_response(csv, charge, lookup, computed.track_hash());
+    let (csv, charge) = state.answer_csv(computed)?.ok_or(ServiceError::Internal)?;
+    let mut response = document_response((csv, vec![charge]), lookup, computed.track_hash());
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/csv; charset=utf-8"),

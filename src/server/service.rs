@@ -152,8 +152,8 @@ pub const DECODE_INLINE_BYTES: usize = 256 << 10;
 
 /// An answer's charge against `--max-answer-mb` ([`AppState::charge_answer`]): held by the
 /// response (a gRPC answer's extensions, then its body; a REST answer's body) until the
-/// answer has been sent or dropped. The REST answers of one result share one
-/// ([`AppState::charge_result`]), as they share its bytes.
+/// answer has been sent or dropped. The REST answers sending one part of a result share one
+/// ([`AppState::answer_json`]), as they share its bytes.
 #[derive(Debug, Clone)]
 pub struct AnswerCharge(Arc<tokio::sync::OwnedSemaphorePermit>);
 
@@ -1304,12 +1304,26 @@ impl AppState {
         }
     }
 
-    /// The charge of a REST answer that sends `computed`'s bytes: the one its answers being
-    /// sent share, or a new one of its weight in the cache (every part and the CSV), as
+    /// A REST answer of `computed`'s `include`d parts, with its charges: each part is charged
+    /// its bytes once, shared by the answers sending it now (as they share the bytes), as
     /// [`AppState::charge_answer`]. The bytes stay in memory while any answer holds them, in
-    /// the cache or not, so a result evicted from the cache is charged here all the same.
-    pub fn charge_result(&self, computed: &Computed) -> Result<AnswerCharge, ServiceError> {
-        computed.shared_charge(|bytes| self.charge_answer(bytes))
+    /// the cache or not, so a part of a result evicted from the cache is charged here all the
+    /// same; the parts an answer leaves out are not.
+    pub fn answer_json(
+        &self,
+        computed: &Computed,
+        include: &Include,
+    ) -> Result<(Vec<bytes::Bytes>, Vec<AnswerCharge>), ServiceError> {
+        computed.json_answer(include, &|bytes| self.charge_answer(bytes))
+    }
+
+    /// A REST answer of `computed`'s line as TUM CSV, charged as [`AppState::answer_json`]'s
+    /// parts; `None` when it cannot be written.
+    pub fn answer_csv(
+        &self,
+        computed: &Computed,
+    ) -> Result<Option<(Vec<bytes::Bytes>, AnswerCharge)>, ServiceError> {
+        computed.csv_answer(&|bytes| self.charge_answer(bytes))
     }
 
     /// Sweeps running now (at most `--max-sweeps`).

@@ -848,6 +848,45 @@ async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budge
     s.stop().await;
 }
 
+/// An unread REST answer holds the budget only for the parts it sends: two unread answers of
+/// the path alone of two large results (3.7 and 3.3 MB) fit an 8 MiB budget together, and a
+/// third result's path and reference path (6 MB) does not fit beside them. Each was charged
+/// its result's whole weight before (every part and the CSV, over 8 MiB), so the second was
+/// refused though what it held was less than half the budget.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unread_rest_answers_are_charged_the_parts_they_send() {
+    let s = start(ServeConfig {
+        max_answer_mb: 8,
+        ..super::harness::config(2, 8)
+    })
+    .await;
+    let track = super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0));
+    let ask = |step_m: f64, include: &[&str]| {
+        serde_json::json!({
+            "track": track,
+            "options": { "step_m": step_m, "include": include },
+        })
+    };
+    let (first, head) = unread_rest(s.http, "/v1/optimize", &ask(0.1, &["path"])).await;
+    assert_eq!(head, "HTTP/1.1 200");
+    let (second, head) = unread_rest(s.http, "/v1/optimize", &ask(0.11, &["path"])).await;
+    assert_eq!(
+        head, "HTTP/1.1 200",
+        "the path of another result was refused"
+    );
+    let both = ask(0.12, &["path", "reference_path"]);
+    let refused = bounded("the refusal", post_json(s.http, "/v1/optimize", &both)).await;
+    assert_eq!(refused.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(refused.json()["error"]["code"], "answer_budget_full");
+    drop((first, second));
+    assert_eq!(
+        rest_tries_until_answered(s.http, &both).await,
+        Some(StatusCode::OK),
+        "no answer went once the unread ones were gone"
+    );
+    s.stop().await;
+}
+
 /// A REST optimize of `body` sent until it is not a 503, at most 200 times 50 ms apart: the
 /// status of the last try, if any was not a 503.
 async fn rest_tries_until_answered(http: SocketAddr, body: &Value) -> Option<StatusCode> {
