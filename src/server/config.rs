@@ -331,9 +331,7 @@ impl ServeConfig {
         }
         Ok(())
     }
-}
 
-impl ServeConfig {
     /// The memory the budgets may hold at once, bytes: the cache, the answers being sent and
     /// the request bodies being received (the jobs' working memory comes on top).
     pub fn memory_budget_bytes(&self) -> u64 {

@@ -548,12 +548,17 @@ impl Computed {
         include: &Include,
         charge: &dyn Fn(usize) -> Result<AnswerCharge, ServiceError>,
     ) -> Result<(Vec<Bytes>, Vec<AnswerCharge>), ServiceError> {
-        let parts: Vec<(&[Bytes], &Sending)> = self
-            .included(include)
-            .map(|(part, bytes)| (bytes, &part.sending))
+        let included: Vec<(&Part, &[Bytes])> = self.included(include).collect();
+        let sending: Vec<(&[Bytes], &Sending)> = included
+            .iter()
+            .map(|&(part, bytes)| (bytes, &part.sending))
             .collect();
-        let charges = charge_parts(&parts, charge)?;
-        Ok((self.json_chunks(include), charges))
+        let charges = charge_parts(&sending, charge)?;
+        let parts: Vec<(&str, &[Bytes])> = included
+            .iter()
+            .map(|&(part, bytes)| (part.name, bytes))
+            .collect();
+        Ok((document_chunks(&self.track_hash, &parts), charges))
     }
 
     /// A REST answer of the line as TUM CSV ([`Computed::csv`]) and the charge that holds

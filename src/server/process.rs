@@ -91,16 +91,16 @@ impl Sample {
         let read = |path: &str| std::fs::read_to_string(path).ok();
         let stat = read("/proc/self/stat").and_then(|t| Stat::parse(&t));
         let status = read("/proc/self/status").unwrap_or_default();
-        let boot_s = read("/proc/stat").and_then(|t| boot_time_s(&t));
+        let boot_s = read("/proc/stat").and_then(|t| number_after(&t, "btime "));
         Sample {
             cpu_seconds: stat.map(|s| (s.utime + s.stime) as f64 / USER_HZ),
-            resident_bytes: status_number(&status, "VmRSS:").map(|k| k * 1024.0),
-            virtual_bytes: status_number(&status, "VmSize:").map(|k| k * 1024.0),
+            resident_bytes: number_after(&status, "VmRSS:").map(|k| k * 1024.0),
+            virtual_bytes: number_after(&status, "VmSize:").map(|k| k * 1024.0),
             open_fds: std::fs::read_dir("/proc/self/fd")
                 .ok()
                 .map(|d| d.count() as f64),
-            max_fds: read("/proc/self/limits").and_then(|t| max_open_files(&t)),
-            threads: status_number(&status, "Threads:"),
+            max_fds: read("/proc/self/limits").and_then(|t| number_after(&t, "Max open files")),
+            threads: number_after(&status, "Threads:"),
             start_time_seconds: stat
                 .zip(boot_s)
                 .map(|(s, boot)| boot + s.start_ticks as f64 / USER_HZ),
@@ -149,32 +149,12 @@ impl Stat {
     }
 }
 
-/// The number after `key` on its line of `/proc/self/status` (`VmRSS:  1234 kB`: kB for
-/// the memory lines, a count for `Threads:`).
-fn status_number(status: &str, key: &str) -> Option<f64> {
-    status
-        .lines()
+/// The first number after `key` on the line that starts with it: `VmRSS:  1234 kB` (kB)
+/// and `Threads:` in `/proc/self/status`, `btime` in `/proc/stat` (s since the Unix epoch),
+/// `Max open files` in `/proc/self/limits` (its soft limit; `None` when unlimited).
+fn number_after(text: &str, key: &str) -> Option<f64> {
+    text.lines()
         .find_map(|l| l.strip_prefix(key))?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
-}
-
-/// The boot time, s since the Unix epoch, from `/proc/stat`'s `btime` line.
-fn boot_time_s(stat: &str) -> Option<f64> {
-    stat.lines()
-        .find_map(|l| l.strip_prefix("btime "))?
-        .trim()
-        .parse()
-        .ok()
-}
-
-/// The soft limit of `Max open files` in `/proc/self/limits` (`None` when unlimited).
-fn max_open_files(limits: &str) -> Option<f64> {
-    limits
-        .lines()
-        .find_map(|l| l.strip_prefix("Max open files"))?
         .split_whitespace()
         .next()?
         .parse()
@@ -254,18 +234,18 @@ mod tests {
     #[test]
     fn status_limits_and_boot_time_lines_give_their_numbers() {
         let status = "Name:\traceline\nVmSize:\t  204800 kB\nVmRSS:\t   10240 kB\nThreads:\t7\n";
-        assert_eq!(status_number(status, "VmRSS:"), Some(10240.0));
-        assert_eq!(status_number(status, "VmSize:"), Some(204800.0));
-        assert_eq!(status_number(status, "Threads:"), Some(7.0));
-        assert_eq!(status_number(status, "VmSwap:"), None);
+        assert_eq!(number_after(status, "VmRSS:"), Some(10240.0));
+        assert_eq!(number_after(status, "VmSize:"), Some(204800.0));
+        assert_eq!(number_after(status, "Threads:"), Some(7.0));
+        assert_eq!(number_after(status, "VmSwap:"), None);
         let limits = "Limit                     Soft Limit           Hard Limit           Units\n\
                       Max open files            1024                 524288               files\n";
-        assert_eq!(max_open_files(limits), Some(1024.0));
+        assert_eq!(number_after(limits, "Max open files"), Some(1024.0));
         let unlimited =
             "Max open files            unlimited            unlimited            files\n";
-        assert_eq!(max_open_files(unlimited), None);
+        assert_eq!(number_after(unlimited, "Max open files"), None);
         assert_eq!(
-            boot_time_s("cpu  1 2 3\nbtime 1798114530\n"),
+            number_after("cpu  1 2 3\nbtime 1798114530\n", "btime "),
             Some(1798114530.0)
         );
     }

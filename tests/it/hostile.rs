@@ -749,11 +749,7 @@ fn resident_bytes(pid: u32) -> u64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unread_answers_of_one_large_result_share_its_memory() {
     let child = spawn_serve(&["--workers", "1"]).await;
-    let options = serde_json::json!({ "step_m": 0.1, "include": ["path", "reference_path"] });
-    let first = serde_json::json!({
-        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
-        "options": options,
-    });
+    let first = large_oval(0.1, &["path", "reference_path"]);
     let first = bounded(
         "the first answer",
         post_json(child.http, "/v1/optimize", &first),
@@ -808,8 +804,8 @@ async fn unread_rest(addr: SocketAddr, path: &str, body: &Value) -> (TcpStream, 
 /// The REST answers being sent share `--max-answer-mb` with gRPC's: a client that asked for
 /// one large result after another and read none held every one of them (the cache evicts a
 /// result, its unread answers keep its bytes): twelve 55 MB answers of a dense 19.7 km track,
-/// one a second from one client, took the process to 986 MB. Answers of one result share one
-/// charge, as they share its bytes; an answer of another result that would pass the budget is
+/// one a second from one client, took the process to 986 MB. Answers of one result share the
+/// charges of its parts, as they share their bytes; an answer of another result that would pass the budget is
 /// a 503 `answer_budget_full` with `Retry-After`, and goes once the unread ones are gone.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budget() {
@@ -818,13 +814,7 @@ async fn unread_rest_answers_of_distinct_results_are_bounded_by_the_answer_budge
         ..super::harness::config(2, 8)
     })
     .await;
-    let track = super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0));
-    let ask = |step_m: f64| {
-        serde_json::json!({
-            "track": track,
-            "options": { "step_m": step_m, "include": ["path", "reference_path"] },
-        })
-    };
+    let ask = |step_m: f64| large_oval(step_m, &["path", "reference_path"]);
     // two unread answers of one result share its charge
     let (first, head) = unread_rest(s.http, "/v1/optimize", &ask(0.1)).await;
     assert_eq!(head, "HTTP/1.1 200");
@@ -860,13 +850,7 @@ async fn unread_rest_answers_are_charged_the_parts_they_send() {
         ..super::harness::config(2, 8)
     })
     .await;
-    let track = super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0));
-    let ask = |step_m: f64, include: &[&str]| {
-        serde_json::json!({
-            "track": track,
-            "options": { "step_m": step_m, "include": include },
-        })
-    };
+    let ask = large_oval;
     let (first, head) = unread_rest(s.http, "/v1/optimize", &ask(0.1, &["path"])).await;
     assert_eq!(head, "HTTP/1.1 200");
     let (second, head) = unread_rest(s.http, "/v1/optimize", &ask(0.11, &["path"])).await;
@@ -900,13 +884,19 @@ async fn rest_tries_until_answered(http: SocketAddr, body: &Value) -> Option<Sta
     None
 }
 
+/// An optimize of a 2.5 km oval (600 m straights, 200 m radius, 6 m half width) at `step_m`
+/// with the `include` parts: at 0.1 m its path alone is 3.7 MB.
+fn large_oval(step_m: f64, include: &[&str]) -> Value {
+    serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
+        "options": { "step_m": step_m, "include": include },
+    })
+}
+
 /// The track hash of a large result, optimized over REST (an oval's path and reference path
 /// at 0.1 m: a document of more than 5 MB, a proto answer of a few MB).
 async fn large_result_hash(http: SocketAddr) -> String {
-    let first = serde_json::json!({
-        "track": super::harness::track_json(&super::harness::oval(600.0, 200.0, 6.0)),
-        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
-    });
+    let first = large_oval(0.1, &["path", "reference_path"]);
     let first = bounded("the first answer", post_json(http, "/v1/optimize", &first)).await;
     assert_eq!(first.status, StatusCode::OK);
     first.json()["track_hash"].as_str().unwrap().to_string()
