@@ -193,6 +193,12 @@ impl ServeConfig {
     pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
     /// Default of [`ServeConfig::max_buffered_mb`]: eight bodies of the default largest size.
     pub const DEFAULT_MAX_BUFFERED_MB: usize = 64;
+    /// The largest REST request head (request line and header fields), bytes; a larger one
+    /// is answered 431 (414 for its request line alone) and its connection closed. Real heads
+    /// are a few hundred bytes, a query of the most custom limits a few KiB; hyper's own
+    /// bound, ~400 KiB, let 500 connections hold 200 MiB of unfinished heads outside every
+    /// budget. hyper also refuses more than 100 header fields with 431.
+    pub const MAX_HEAD_BYTES: usize = 64 << 10;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].
@@ -332,13 +338,21 @@ impl ServeConfig {
         Ok(())
     }
 
-    /// The memory the budgets may hold at once, bytes: the cache, the answers being sent and
-    /// the request bodies being received (the jobs' working memory comes on top).
+    /// REST request heads that may be held at once, bytes: a head of at most
+    /// [`Self::MAX_HEAD_BYTES`] on each of `--max-connections` connections.
+    pub fn max_head_bytes(&self) -> usize {
+        self.max_connections.saturating_mul(Self::MAX_HEAD_BYTES)
+    }
+
+    /// The memory the budgets may hold at once, bytes: the cache, the answers being sent,
+    /// the request bodies being received and the REST request heads being received (the
+    /// jobs' working memory comes on top).
     pub fn memory_budget_bytes(&self) -> u64 {
         [
             self.cache_bytes(),
             self.max_answer_bytes(),
             self.max_buffered_bytes(),
+            self.max_head_bytes(),
         ]
         .iter()
         .map(|&b| b as u64)
@@ -355,12 +369,15 @@ impl ServeConfig {
         (budget > limit).then(|| {
             format!(
                 "the memory budgets, --cache-mb {} + --max-answer-mb {} + --max-buffered-mb {} \
-                 = {} MiB, exceed the container's memory limit of {} MiB: full, they would have \
+                 + request heads of {} MiB (--max-connections {} × {} KiB) = {} MiB, exceed the container's memory limit of {} MiB: full, they would have \
                  the process killed; lower them (deploy/k8s/configmap.yaml sizes them for a \
                  1 GiB limit)",
                 self.cache_mb,
                 self.max_answer_mb,
                 self.max_buffered_mb,
+                self.max_head_bytes() >> 20,
+                self.max_connections,
+                Self::MAX_HEAD_BYTES >> 10,
                 budget >> 20,
                 limit >> 20
             )
@@ -417,6 +434,7 @@ mod tests {
             budget,
             (defaults.cache_mb + defaults.max_answer_mb + defaults.max_buffered_mb) as u64
                 * (1 << 20)
+                + (defaults.max_connections * ServeConfig::MAX_HEAD_BYTES) as u64
         );
         assert_eq!(defaults.memory_warning(None), None, "no limit");
         assert_eq!(defaults.memory_warning(Some(budget)), None, "exactly at it");
@@ -425,7 +443,8 @@ mod tests {
             "--cache-mb 256",
             "--max-answer-mb 256",
             "--max-buffered-mb 64",
-            "= 576 MiB",
+            "request heads of 64 MiB (--max-connections 1024 × 64 KiB)",
+            "= 640 MiB",
             "limit of 512 MiB",
         ] {
             assert!(warning.contains(part), "{part}: {warning}");

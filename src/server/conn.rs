@@ -45,6 +45,7 @@ use tonic::transport::server::{Connected, TcpConnectInfo};
 use tower::ServiceExt;
 
 use super::body::{BodyLimits, Charge};
+use super::config::ServeConfig;
 use super::service::AppState;
 use super::shutdown::{Drain, Signal};
 
@@ -67,6 +68,11 @@ enum CloseReason {
     Drain,
     /// Still open when the drain expired.
     DrainTimeout,
+    /// REST: a request head over [`ServeConfig::MAX_HEAD_BYTES`] or hyper's 100 header
+    /// fields (hyper answered 431, or 414 for a request line alone).
+    HeadTooLarge,
+    /// REST: a request head that is not HTTP/1.1 (hyper answered 400).
+    MalformedHead,
 }
 
 impl CloseReason {
@@ -77,6 +83,21 @@ impl CloseReason {
             CloseReason::HandshakeTimeout => "handshake_timeout",
             CloseReason::Drain => "drain",
             CloseReason::DrainTimeout => "drain_timeout",
+            CloseReason::HeadTooLarge => "head_too_large",
+            CloseReason::MalformedHead => "malformed_head",
+        }
+    }
+
+    /// The reason a REST connection ended with `error`, where it is the client's request head
+    /// that hyper refused: such a request never reaches the router, so it has no request id
+    /// and no request line of the log, and this is where it is counted and logged.
+    fn of_refused_head(error: &hyper::Error) -> Option<CloseReason> {
+        if error.is_parse_too_large() {
+            Some(CloseReason::HeadTooLarge)
+        } else if error.is_parse() {
+            Some(CloseReason::MalformedHead)
+        } else {
+            None
         }
     }
 
@@ -473,6 +494,7 @@ async fn http1_connection(
     drain: Drain,
 ) {
     let Accepted { tcp, slot: _slot } = accepted;
+    let peer = tcp.peer_addr().ok();
     let activity = Arc::new(Activity::new());
     let io = TokioIo::new(Tracked {
         tcp,
@@ -501,8 +523,12 @@ async fn http1_connection(
         })
     };
     // The watchdog below replaces hyper's header timeout (see the module docs).
+    // A head is refused past its bound, and the read buffer grows no larger while it waits
+    // for one (hyper's own bound is ~400 KiB).
     let connection = http1::Builder::new()
         .header_read_timeout(None)
+        .max_header_size(ServeConfig::MAX_HEAD_BYTES)
+        .max_buf_size(ServeConfig::MAX_HEAD_BYTES)
         .serve_connection(io, service);
     let mut connection = pin!(connection);
     let mut drain_started = pin!(drain.signal());
@@ -524,7 +550,20 @@ async fn http1_connection(
         tokio::select! {
             result = connection.as_mut() => {
                 if let Err(e) = result {
-                    tracing::debug!(error = %e, "REST connection ended with an error");
+                    match CloseReason::of_refused_head(&e) {
+                        Some(reason) => {
+                            reason.record("rest", 1);
+                            let peer = peer.map(|p| p.to_string());
+                            tracing::info!(
+                                api = "rest",
+                                reason = reason.as_str(),
+                                peer = peer.as_deref().unwrap_or("-"),
+                                error = %e,
+                                "request head refused"
+                            );
+                        }
+                        None => tracing::debug!(error = %e, "REST connection ended with an error"),
+                    }
                 }
                 return;
             }
@@ -614,6 +653,8 @@ impl GrpcIo {
             | CloseReason::IdleTimeout
             | CloseReason::HandshakeTimeout => io::ErrorKind::TimedOut,
             CloseReason::Drain | CloseReason::DrainTimeout => io::ErrorKind::ConnectionAborted,
+            // REST's own (hyper parses no gRPC head)
+            CloseReason::HeadTooLarge | CloseReason::MalformedHead => io::ErrorKind::InvalidData,
         };
         io::Error::new(kind, format!("connection closed: {}", reason.as_str()))
     }

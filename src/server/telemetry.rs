@@ -16,7 +16,7 @@
 //! | `raceline_solver_duration_seconds` | histogram | |
 //! | `raceline_connections_open` | gauge | `api` |
 //! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
-//! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`) |
+//! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`; REST: `head_too_large`, `malformed_head`, a head hyper refused) |
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
@@ -158,7 +158,7 @@ fn describe() {
     );
     metrics::describe_counter!(
         "raceline_connections_closed_total",
-        "Connections the server closed, by api and reason (a timeout or the drain)."
+        "Connections the server closed, by api and reason (a timeout, the drain, a refused request head)."
     );
     metrics::describe_counter!(
         "raceline_grpc_answers_stalled_total",

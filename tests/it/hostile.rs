@@ -574,6 +574,81 @@ async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
     }
 }
 
+/// A REST request head is bounded by `ServeConfig::MAX_HEAD_BYTES`: one within it is
+/// answered; one over it, finished or not, is refused with 431 at once (long before the
+/// header timeout) instead of being buffered; a head that is not HTTP is a 400. Each refusal,
+/// which never reaches the router, is counted by its reason and logged with its peer (the
+/// real binary, so that only this test's refusals are counted).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn request_heads_over_their_bound_are_refused_with_431_counted_and_logged() {
+    let child = spawn_serve(&["--header-timeout-s", "60", "--idle-timeout-s", "60"]).await;
+    let head = |pad: usize, end: &str| {
+        let start = "GET /healthz HTTP/1.1\r\nhost: raceline\r\nconnection: close\r\nx-pad: ";
+        format!("{start}{}{end}", "a".repeat(pad - start.len()))
+    };
+    let status = |answer: &[u8]| {
+        String::from_utf8_lossy(answer)
+            .get(..12)
+            .map(str::to_string)
+    };
+    let max = ServeConfig::MAX_HEAD_BYTES;
+    let mut within = connect(child.http).await;
+    within
+        .write_all(head(max - 100, "\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let answer = read_until_closed(&mut within, "a head within the bound").await;
+    assert_eq!(status(&answer).as_deref(), Some("HTTP/1.1 200"));
+    // finished, and a byte over, and unfinished (a client holding the server's memory)
+    for (what, request) in [
+        ("finished", head(max + 1, "\r\n\r\n")),
+        ("unfinished", head(max + 1000, "")),
+    ] {
+        let mut over = connect(child.http).await;
+        let _ = over.write_all(request.as_bytes()).await;
+        let answer = read_until_closed(&mut over, what).await;
+        assert_eq!(status(&answer).as_deref(), Some("HTTP/1.1 431"), "{what}");
+    }
+    let mut garbage = connect(child.http).await;
+    garbage.write_all(b"NOT HTTP AT ALL\r\n\r\n").await.unwrap();
+    let answer = read_until_closed(&mut garbage, "a malformed head").await;
+    assert_eq!(status(&answer).as_deref(), Some("HTTP/1.1 400"));
+    let closed = |reason: &str| {
+        format!("raceline_connections_closed_total{{api=\"rest\",reason=\"{reason}\"}}")
+    };
+    assert_eq!(
+        metric(child.http, &closed("head_too_large")).await,
+        Some(2.0)
+    );
+    assert_eq!(
+        metric(child.http, &closed("malformed_head")).await,
+        Some(1.0)
+    );
+    let Child { logs, .. } = &child;
+    let mut refused = Vec::new();
+    bounded("the refusals' log lines", async {
+        while refused.len() < 3 {
+            match logs.try_recv() {
+                Ok(line) => {
+                    let log: Value = serde_json::from_str(&line).unwrap_or_default();
+                    if log["fields"]["message"] == "request head refused" {
+                        let peer = log["fields"]["peer"].as_str().unwrap_or("");
+                        assert!(peer.starts_with("127.0.0.1:"), "{line}");
+                        refused.push(log["fields"]["reason"].as_str().unwrap().to_string());
+                    }
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        }
+    })
+    .await;
+    refused.sort();
+    assert_eq!(
+        refused,
+        ["head_too_large", "head_too_large", "malformed_head"]
+    );
+}
+
 /// The log line of each request names the request id its answer carries, and the track hash
 /// where the answer has one, on both listeners (the real binary's JSON log): an operator finds
 /// a request by the id its client saw, and the track it was for.
@@ -1510,7 +1585,7 @@ async fn startup_lines_in(cgroup: &MemoryCgroup, args: &str) -> Vec<String> {
     lines
 }
 
-/// Started inside a 512 MiB memory cgroup with the default budgets (576 MiB together), the
+/// Started inside a 512 MiB memory cgroup with the default budgets (640 MiB together), the
 /// real binary warns that full budgets would get it killed, naming each flag; with budgets
 /// that fit, it does not. Runs where the machine lets a test make a cgroup v1 memory cgroup
 /// (root), and says so where it does not.
