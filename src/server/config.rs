@@ -338,6 +338,37 @@ impl ServeConfig {
         Ok(())
     }
 
+    /// Open files the process holds besides its connections: the two listeners, stdio, the
+    /// runtime's poller and wakers, the `/proc` and cgroup files it reads, with room to spare.
+    pub const FILES_RESERVE: u64 = 64;
+
+    /// The open files the connection caps need: `--max-connections` on each listener, plus
+    /// [`Self::FILES_RESERVE`]. Under a lower limit, a flood of one listener takes the files
+    /// the other needs to accept (it fails with "too many open files" until the flood's
+    /// connections time out), so `serve` raises its soft limit to this where it can.
+    pub fn open_files_needed(&self) -> u64 {
+        (self.max_connections as u64)
+            .saturating_mul(2)
+            .saturating_add(Self::FILES_RESERVE)
+    }
+
+    /// A warning when `limit`, the process's open-files limit once raised as far as its hard
+    /// limit allows (`None`: no limit), is below [`Self::open_files_needed`].
+    pub fn open_files_warning(&self, limit: Option<u64>) -> Option<String> {
+        let limit = limit?;
+        let needed = self.open_files_needed();
+        (limit < needed).then(|| {
+            format!(
+                "the open-files limit of {limit} is below the {needed} the connection caps need \
+                 (2 listeners × --max-connections {} + {}), and the hard limit allows no more: a \
+                 flood of one listener can keep the other from accepting; raise the hard limit \
+                 (ulimit -Hn, systemd's LimitNOFILE) or lower --max-connections",
+                self.max_connections,
+                Self::FILES_RESERVE
+            )
+        })
+    }
+
     /// REST request heads that may be held at once, bytes: a head of at most
     /// [`Self::MAX_HEAD_BYTES`] on each of `--max-connections` connections.
     pub fn max_head_bytes(&self) -> usize {
@@ -447,6 +478,21 @@ mod tests {
             "= 640 MiB",
             "limit of 512 MiB",
         ] {
+            assert!(warning.contains(part), "{part}: {warning}");
+        }
+    }
+
+    #[test]
+    fn an_open_files_limit_below_the_connection_caps_is_warned_of_with_the_flag() {
+        let config = ServeConfig {
+            max_connections: 100,
+            ..ServeConfig::default()
+        };
+        assert_eq!(config.open_files_needed(), 264);
+        assert_eq!(config.open_files_warning(None), None, "no limit");
+        assert_eq!(config.open_files_warning(Some(264)), None, "exactly at it");
+        let warning = config.open_files_warning(Some(263)).unwrap();
+        for part in ["limit of 263", "the 264", "--max-connections 100 + 64"] {
             assert!(warning.contains(part), "{part}: {warning}");
         }
     }

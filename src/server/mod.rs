@@ -160,6 +160,17 @@ pub fn serve_main(config: ServeConfig) -> Result<(), ServeError> {
     if let Some(warning) = config.memory_warning(memory_limit) {
         tracing::warn!(memory_limit_bytes = memory_limit, "{warning}");
     }
+    let files = process::raise_open_files_limit(config.open_files_needed());
+    if files.after != files.before {
+        tracing::info!(
+            from = files.before,
+            to = files.after,
+            "raised the open-files limit to what the connection caps need"
+        );
+    }
+    if let Some(warning) = config.open_files_warning(files.after) {
+        tracing::warn!(open_files_limit = files.after, "{warning}");
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

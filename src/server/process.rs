@@ -161,6 +161,57 @@ fn number_after(text: &str, key: &str) -> Option<f64> {
         .ok()
 }
 
+/// The process's soft limit of open files before and after [`raise_open_files_limit`]
+/// (`None`: no limit, or not known).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct OpenFiles {
+    pub(crate) before: Option<u64>,
+    pub(crate) after: Option<u64>,
+}
+
+/// Raise the soft limit of open files to `needed`, or to the hard limit where that is lower;
+/// a limit already at or above `needed` is left as it is (as Go's runtime and NGINX's
+/// `worker_rlimit_nofile` do, so that the limit the service's caps assume is the one it has).
+/// Off Unix, nothing is read or changed.
+pub(crate) fn raise_open_files_limit(needed: u64) -> OpenFiles {
+    #[cfg(unix)]
+    {
+        use rustix::process::{getrlimit, setrlimit, Resource, Rlimit};
+        let limit = getrlimit(Resource::Nofile);
+        let before = limit.current;
+        let target = match (before, limit.maximum) {
+            (Some(soft), _) if soft >= needed => None,
+            (Some(_), Some(hard)) => Some(needed.min(hard)),
+            (Some(_), None) => Some(needed),
+            (None, _) => None,
+        };
+        let after = match target {
+            Some(target)
+                if setrlimit(
+                    Resource::Nofile,
+                    Rlimit {
+                        current: Some(target),
+                        maximum: limit.maximum,
+                    },
+                )
+                .is_ok() =>
+            {
+                Some(target)
+            }
+            _ => before,
+        };
+        OpenFiles { before, after }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = needed;
+        OpenFiles {
+            before: None,
+            after: None,
+        }
+    }
+}
+
 /// The memory limit of the process, bytes: the smallest of cgroup v2's `memory.max` and
 /// cgroup v1's `memory.limit_in_bytes` over its own cgroup and each ancestor
 /// ([`limit_files`]). `None` without a cgroup file or without a limit.

@@ -479,6 +479,8 @@ struct Child {
     grpc: SocketAddr,
     /// Its log lines after the startup line, as it writes them.
     logs: std::sync::mpsc::Receiver<String>,
+    /// Its log lines before the startup line.
+    startup: Vec<String>,
 }
 
 impl Drop for Child {
@@ -532,15 +534,21 @@ async fn spawn_serve(args: &[&str]) -> Child {
 
 /// [`spawn_serve`] with `rust_log` as `RUST_LOG`.
 async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
+    spawn_child(serve_command(args).env("RUST_LOG", rust_log)).await
+}
+
+/// Start `command`, a [`serve_command`] (or a shell that execs one), and read its listen
+/// addresses from its JSON startup log line.
+async fn spawn_child(command: &mut std::process::Command) -> Child {
     use std::io::BufRead;
-    let mut process = serve_command(args)
-        .env("RUST_LOG", rust_log)
+    let mut process = command
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     let stdout = process.stdout.take().unwrap();
     let read_addresses = tokio::task::spawn_blocking(move || {
         let mut lines = std::io::BufReader::new(stdout).lines();
+        let mut startup = Vec::new();
         let fields = loop {
             let line = lines
                 .next()
@@ -552,6 +560,7 @@ async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
             if log["fields"]["message"] == "raceline serving" {
                 break log["fields"].clone();
             }
+            startup.push(line);
         };
         // Keep draining its log so that it never blocks on a full pipe.
         let (tx, logs) = std::sync::mpsc::channel();
@@ -560,9 +569,9 @@ async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
                 let _ = tx.send(line);
             }
         });
-        (fields, logs)
+        (fields, logs, startup)
     });
-    let (fields, logs) = bounded("the startup log line", read_addresses)
+    let (fields, logs, startup) = bounded("the startup log line", read_addresses)
         .await
         .unwrap();
     let addr = |name: &str| fields[name].as_str().unwrap().parse().unwrap();
@@ -571,6 +580,92 @@ async fn spawn_serve_logging(args: &[&str], rust_log: &str) -> Child {
         grpc: addr("grpc"),
         process,
         logs,
+        startup,
+    }
+}
+
+/// [`serve_command`] with `args`, run by `sh` after `ulimit {limits}` (say `-S -n 100`).
+fn serve_command_under_ulimit(limits: &str, args: &[&str]) -> std::process::Command {
+    let serve = serve_command(args);
+    let mut command = std::process::Command::new("sh");
+    command
+        .arg("-c")
+        .arg(format!("ulimit {limits} && exec \"$0\" \"$@\""))
+        .arg(serve.get_program())
+        .args(serve.get_args())
+        .env("RUST_LOG", "info");
+    command
+}
+
+/// The soft and hard limits of open files of this process, from `/proc/self/limits`.
+#[cfg(target_os = "linux")]
+fn own_open_files_limits() -> (Option<u64>, Option<u64>) {
+    let limits = std::fs::read_to_string("/proc/self/limits").unwrap();
+    let line = limits
+        .lines()
+        .find_map(|l| l.strip_prefix("Max open files"))
+        .unwrap();
+    let mut values = line.split_whitespace().map(|v| v.parse().ok());
+    (values.next().flatten(), values.next().flatten())
+}
+
+/// Started with a soft open-files limit of 100, below the 264 that two listeners of
+/// `--max-connections 100` and the reserve need, the real binary raises it to 264 and logs
+/// so. A flood that fills the gRPC listener's cap then leaves REST answering: under 100 open
+/// files the flood alone would take every one, and REST could accept nothing. With the hard
+/// limit at 100 as well it cannot raise it, and warns naming `--max-connections`.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_low_open_files_limit_is_raised_so_a_flood_of_one_listener_leaves_the_other_answering() {
+    let (soft, hard) = own_open_files_limits();
+    if hard.is_some_and(|h| h < 264) || soft.is_some_and(|s| s < 200) {
+        eprintln!("skipped: this process may hold too few files ({soft:?}, {hard:?})");
+        return;
+    }
+    let patient = [
+        "--max-connections",
+        "100",
+        "--header-timeout-s",
+        "60",
+        "--grpc-handshake-timeout-s",
+        "60",
+        "--idle-timeout-s",
+        "60",
+    ];
+    let child = spawn_child(&mut serve_command_under_ulimit("-S -n 100", &patient)).await;
+    let raised = child
+        .startup
+        .iter()
+        .find(|l| l.contains("raised the open-files limit"))
+        .unwrap_or_else(|| panic!("no line of the raise: {:?}", child.startup));
+    let fields = &serde_json::from_str::<Value>(raised).unwrap()["fields"];
+    assert_eq!(
+        (fields["from"].as_u64(), fields["to"].as_u64()),
+        (Some(100), Some(264))
+    );
+    assert_eq!(metric(child.http, "process_max_fds").await, Some(264.0));
+    let mut flood = Vec::new();
+    for _ in 0..100 {
+        flood.push(connect(child.grpc).await);
+    }
+    bounded("the gRPC listener to hold the flood", async {
+        let open = "raceline_connections_open{api=\"grpc\"}";
+        while metric(child.http, open).await != Some(100.0) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert_eq!(healthz_status(child.http).await, Some(200));
+    drop(flood);
+    drop(child);
+    let capped = spawn_child(&mut serve_command_under_ulimit("-n 100", &patient)).await;
+    let warning = capped
+        .startup
+        .iter()
+        .find(|l| l.contains("\"WARN\"") && l.contains("open-files limit"))
+        .unwrap_or_else(|| panic!("no warning: {:?}", capped.startup));
+    for part in ["limit of 100", "the 264", "--max-connections 100"] {
+        assert!(warning.contains(part), "{part}: {warning}");
     }
 }
 
@@ -792,6 +887,7 @@ async fn a_server_whose_log_pipes_are_gone_still_answers_and_exits_on_sigterm() 
         grpc: addr("grpc"),
         process,
         logs,
+        startup: Vec::new(),
     };
     for _ in 0..3 {
         let reply = bounded("an answer", get(child.http, "/healthz")).await;
