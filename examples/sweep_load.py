@@ -14,27 +14,19 @@ machines here are shared.
 """
 import json
 import os
-import socket
 import statistics
-import subprocess
 import sys
 import threading
 import time
 import urllib.request
 
+import local_server
+
 binary = sys.argv[1] if len(sys.argv) > 1 else "target/release/raceline"
 tracks = sys.argv[2] if len(sys.argv) > 2 else os.environ.get("RACELINE_TRACKS", "../shared/tracks")
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-http, grpc = free_port(), free_port()
-server = subprocess.Popen([binary, "serve", "--http", f"127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc}"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+server, http, _ = local_server.start(binary)
 base = f"http://127.0.0.1:{http}"
 
 

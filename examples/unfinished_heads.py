@@ -12,30 +12,21 @@ shared. The whole run takes a few seconds, well inside the 10 s header timeout.
     python3 examples/unfinished_heads.py [BINARY] [N] [SIZE]
 """
 import socket
-import subprocess
 import sys
 import time
+
+import local_server
 
 binary = sys.argv[1] if len(sys.argv) > 1 else "target/release/raceline"
 count = int(sys.argv[2]) if len(sys.argv) > 2 else 1000
 size = int(sys.argv[3]) if len(sys.argv) > 3 else 400_000
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-http, grpc = free_port(), free_port()
-server = subprocess.Popen([binary, "serve", "--http", f"127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc}"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+server, http, _ = local_server.start(binary)
 
 
 def resident():
-    for line in open(f"/proc/{server.pid}/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) // 1024
+    return local_server.memory_mib(server)
 
 
 def wait_listening():

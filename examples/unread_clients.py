@@ -23,10 +23,11 @@ Measured, not asserted: machines here are shared.
 import json
 import os
 import socket
-import subprocess
 import sys
 import time
 import urllib.request
+
+import local_server
 
 mode = sys.argv[1] if len(sys.argv) > 1 else "answers"
 binary = sys.argv[2] if len(sys.argv) > 2 else "target/release/raceline"
@@ -34,21 +35,11 @@ count = int(sys.argv[3]) if len(sys.argv) > 3 else (24 if mode == "answers" else
 tracks = os.environ.get("RACELINE_TRACKS", "../shared/tracks")
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-http, grpc = free_port(), free_port()
-server = subprocess.Popen([binary, "serve", "--http", f"127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc}",
-                           *sys.argv[4:]], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+server, http, _ = local_server.start(binary, *sys.argv[4:])
 
 
 def memory(key):
-    for line in open(f"/proc/{server.pid}/status"):
-        if line.startswith(key):
-            return int(line.split()[1]) // 1024
+    return local_server.memory_mib(server, key)
 
 
 def unread(path, content_type, body):
