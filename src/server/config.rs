@@ -194,7 +194,7 @@ impl ServeConfig {
     /// Default of [`ServeConfig::max_buffered_mb`]: eight bodies of the default largest size.
     pub const DEFAULT_MAX_BUFFERED_MB: usize = 64;
     /// The largest REST request head (request line and header fields), bytes; a larger one
-    /// is answered 431 (414 for its request line alone) and its connection closed. Real heads
+    /// is answered 431 (a long request line too) and its connection closed. Real heads
     /// are a few hundred bytes, a query of the most custom limits a few KiB; hyper's own
     /// bound, ~400 KiB, let 500 connections hold 200 MiB of unfinished heads outside every
     /// budget. hyper also refuses more than 100 header fields with 431.

@@ -69,7 +69,7 @@ enum CloseReason {
     /// Still open when the drain expired.
     DrainTimeout,
     /// REST: a request head over [`ServeConfig::MAX_HEAD_BYTES`] or hyper's 100 header
-    /// fields (hyper answered 431, or 414 for a request line alone).
+    /// fields (hyper answered 431).
     HeadTooLarge,
     /// REST: a request head that is not HTTP/1.1 (hyper answered 400).
     MalformedHead,
