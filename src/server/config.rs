@@ -199,6 +199,11 @@ impl ServeConfig {
     /// bound, ~400 KiB, let 500 connections hold 200 MiB of unfinished heads outside every
     /// budget. hyper also refuses more than 100 header fields with 431.
     pub const MAX_HEAD_BYTES: usize = 64 << 10;
+    /// The bound of one gRPC call's header list (its metadata), bytes, as HTTP/2 counts it
+    /// (each field's name and value plus 32): a list must be smaller; one of this size or more
+    /// is answered 431, its stream refused and the rest of it not decoded. hyper's default,
+    /// made ours so that it is documented.
+    pub const MAX_GRPC_METADATA_BYTES: u32 = 16 << 10;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].

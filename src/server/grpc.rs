@@ -14,6 +14,7 @@ use tonic::metadata::MetadataValue;
 use tonic::{Code, Request, Response, Status};
 
 use super::body::{BodyLimits, GrpcBodyLimitsLayer};
+use super::config::ServeConfig;
 use super::conn;
 use super::errors::ServiceError;
 use super::proto::raceline_server::{Raceline, RacelineServer};
@@ -340,6 +341,7 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .http2_keepalive_interval(Some(seconds(config.grpc_keepalive_interval_s)))
         .http2_keepalive_timeout(Some(seconds(config.grpc_keepalive_timeout_s)))
         .max_concurrent_streams(config.grpc_max_streams)
+        .http2_max_header_list_size(ServeConfig::MAX_GRPC_METADATA_BYTES)
         .layer(GrpcBodyLimitsLayer(body_limits))
         .layer(RequestIdLayer)
         .add_service(health_service)

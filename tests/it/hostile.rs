@@ -744,6 +744,63 @@ async fn request_heads_over_their_bound_are_refused_with_431_counted_and_logged(
     );
 }
 
+/// A gRPC call's metadata is bounded by `ServeConfig::MAX_GRPC_METADATA_BYTES`: a call
+/// whose header list is a byte under it is answered, one at it is answered 431 with its stream
+/// refused (a raw HTTP/2 client, which sends what it is given), and the connection serves the
+/// next call.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_metadata_over_its_bound_is_refused_and_the_connection_serves_on() {
+    let s = start(patient(1)).await;
+    let tcp = connect(s.grpc).await;
+    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
+        .await
+        .unwrap();
+    tokio::spawn(connection);
+    let max = ServeConfig::MAX_GRPC_METADATA_BYTES as usize;
+    // a health check whose one extra field takes the header list to `size` bytes
+    let call = |client: h2::client::SendRequest<bytes::Bytes>, size: usize| async move {
+        let mut client = bounded("a stream", client.ready()).await.unwrap();
+        let fields = [
+            (":method", "POST".len()),
+            (":scheme", "http".len()),
+            (":path", "/grpc.health.v1.Health/Check".len()),
+            (":authority", s.grpc.to_string().len()),
+            ("content-type", "application/grpc".len()),
+            ("te", "trailers".len()),
+        ];
+        let used: usize = fields.iter().map(|(n, v)| n.len() + v + 32).sum();
+        let pad = size - used - "x-pad".len() - 32;
+        let request = axum::http::Request::builder()
+            .method("POST")
+            .uri(format!("http://{}/grpc.health.v1.Health/Check", s.grpc))
+            .header("content-type", "application/grpc")
+            .header("te", "trailers")
+            .header("x-pad", "a".repeat(pad))
+            .body(())
+            .unwrap();
+        let (response, mut send) = client.send_request(request, false).unwrap();
+        // an empty HealthCheckRequest, as one uncompressed gRPC message
+        send.send_data(bytes::Bytes::from_static(&[0, 0, 0, 0, 0]), true)
+            .unwrap();
+        let response = bounded("the answer", response).await;
+        (client, response)
+    };
+    let (client, within) = call(client, max - 1).await;
+    let within = within.unwrap();
+    assert_eq!(within.status(), StatusCode::OK);
+    let (client, over) = call(client, max).await;
+    match over {
+        Ok(response) => assert_eq!(
+            response.status(),
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE
+        ),
+        Err(e) => assert_eq!(e.reason(), Some(h2::Reason::REFUSED_STREAM), "{e}"),
+    }
+    let (_, after) = call(client, 1000).await;
+    assert_eq!(after.unwrap().status(), StatusCode::OK);
+    s.stop().await;
+}
+
 /// The log line of each request names the request id its answer carries, and the track hash
 /// where the answer has one, on both listeners (the real binary's JSON log): an operator finds
 /// a request by the id its client saw, and the track it was for.
