@@ -159,6 +159,12 @@ pub struct ServeArgs {
     #[arg(long, value_name = "S", env = ServeConfig::ENV_IDLE_TIMEOUT_S,
           default_value_t = ServeConfig::DEFAULT_IDLE_TIMEOUT_S)]
     pub idle_timeout_s: u64,
+    /// KiB/s: an answer its client takes more slowly than this on average, while the answer
+    /// waits on it, is cut once that waiting exceeds the idle timeout plus what this rate
+    /// would have taken (REST: the connection closed; gRPC: the stream reset).
+    #[arg(long, value_name = "KIB_S", env = ServeConfig::ENV_MIN_ANSWER_RATE_KIB_S,
+          default_value_t = ServeConfig::DEFAULT_MIN_ANSWER_RATE_KIB_S)]
+    pub min_answer_rate_kib_s: u64,
     /// open connections per listener; beyond, new ones are closed at once (REST: 503).
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_CONNECTIONS,
           default_value_t = ServeConfig::DEFAULT_MAX_CONNECTIONS)]
@@ -209,6 +215,7 @@ impl ServeArgs {
             header_timeout_s: self.header_timeout_s,
             body_timeout_s: self.body_timeout_s,
             idle_timeout_s: self.idle_timeout_s,
+            min_answer_rate_kib_s: self.min_answer_rate_kib_s,
             max_connections: self.max_connections,
             max_buffered_mb: self.max_buffered_mb,
             grpc_handshake_timeout_s: self.grpc_handshake_timeout_s,

@@ -25,6 +25,9 @@ data:
   RACELINE_MAX_ANSWER_MB: "256"
   RACELINE_MAX_BUFFERED_MB: "64"
   RACELINE_MAX_BODY_MB: "8"
+  # an answer its client takes more slowly than this (KiB/s, on average, past the idle
+  # timeout) is cut, so that slow readers cannot keep RACELINE_MAX_ANSWER_MB held
+  RACELINE_MIN_ANSWER_RATE_KIB_S: "128"
   # each running sweep holds its variants (up to 6.4 MB for 100 000): 8 stay far inside the
   # Deployment's 1 GiB memory limit
   RACELINE_MAX_SWEEPS: "8"

@@ -62,6 +62,9 @@ pub(crate) struct BodyLimits {
     /// How long a gRPC answer may wait for the connection to take some of it
     /// (`--idle-timeout-s`, [`Watched`]).
     answer_stall: Duration,
+    /// The slowest average rate at which a connection may take a gRPC answer while the answer
+    /// waits on it (`--min-answer-rate-kib-s`), bytes a second ([`Watched`]).
+    answer_min_rate: f64,
 }
 
 impl BodyLimits {
@@ -75,6 +78,7 @@ impl BodyLimits {
             budget_bytes: config.max_buffered_bytes(),
             drain,
             answer_stall: config.idle_timeout(),
+            answer_min_rate: config.min_answer_rate_bytes_per_s(),
         }
     }
 
@@ -267,13 +271,71 @@ struct Watched {
 
 /// What a [`Watched`] body shares with its watchdog.
 struct Watch {
-    /// The answer, or `None` once the watchdog has dropped it.
+    /// The answer, or `None` once the watchdog has dropped it (and why).
     answer: Option<Answer>,
+    dropped: Option<Dropped>,
     /// Since when the answer has had something for the connection that it has not taken:
     /// `None` while the answer waits for its own next frame.
     offered_since: Option<Instant>,
+    /// The bytes the connection has taken, and the time the answer waited on it before, over
+    /// the spells that ended.
+    taken: u64,
+    waited: Duration,
     /// The connection's task as of its last poll, woken when the answer is dropped.
     waker: Option<std::task::Waker>,
+}
+
+/// How much longer an answer may wait on its client, from now, under the minimum answer
+/// rate (`--min-answer-rate-kib-s`, both wires): `idle`, plus what `rate` (bytes a second)
+/// allows for the `taken` bytes, less what it has `waited` already.
+pub(crate) fn wait_left(idle: Duration, taken: u64, rate: f64, waited: Duration) -> Duration {
+    let for_taken = Duration::try_from_secs_f64(taken as f64 / rate).unwrap_or(Duration::MAX);
+    idle.saturating_add(for_taken).saturating_sub(waited)
+}
+
+/// Why a watchdog dropped an answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Dropped {
+    /// Nothing taken for the stall time.
+    Stalled,
+    /// Taken more slowly than the minimum answer rate.
+    Slow,
+}
+
+impl Dropped {
+    fn status(self) -> tonic::Status {
+        match self {
+            Dropped::Stalled => tonic::Status::deadline_exceeded(
+                "the client read nothing of this answer for --idle-timeout-s; it was dropped",
+            ),
+            Dropped::Slow => tonic::Status::deadline_exceeded(
+                "the client read this answer more slowly than --min-answer-rate-kib-s; it was dropped",
+            ),
+        }
+    }
+}
+
+impl Watch {
+    /// When the answer must go, and why, if it waits on the connection: `stall` after the
+    /// last take, or once its waiting in all exceeds `stall` plus what `min_rate` allows for
+    /// the bytes taken.
+    fn due(&self, stall: Duration, min_rate: f64) -> Option<(Instant, Dropped)> {
+        let since = self.offered_since?;
+        let allowed = wait_left(stall, self.taken, min_rate, self.waited);
+        Some(if allowed < stall {
+            (since + allowed, Dropped::Slow)
+        } else {
+            (since + stall, Dropped::Stalled)
+        })
+    }
+
+    /// The connection took `n` bytes now.
+    fn took(&mut self, n: usize, now: Instant) {
+        if let Some(since) = self.offered_since {
+            self.waited += now - since;
+        }
+        self.taken += n as u64;
+    }
 }
 
 struct Answer {
@@ -285,15 +347,24 @@ struct Answer {
 
 impl Watched {
     /// `body` (with `charge`, if any) under a watchdog that drops it once the connection
-    /// has taken nothing of it for `stall`.
-    fn new(body: tonic::body::Body, charge: Option<AnswerCharge>, stall: Duration) -> Watched {
+    /// has taken nothing of it for `stall`, or has taken it more slowly than `min_rate`
+    /// (bytes a second; [`Watch::due`]).
+    fn new(
+        body: tonic::body::Body,
+        charge: Option<AnswerCharge>,
+        stall: Duration,
+        min_rate: f64,
+    ) -> Watched {
         let watch = Arc::new(std::sync::Mutex::new(Watch {
             answer: Some(Answer {
                 body,
                 pending: Bytes::new(),
                 _charge: charge,
             }),
+            dropped: None,
             offered_since: Some(Instant::now()),
+            taken: 0,
+            waited: Duration::ZERO,
             waker: None,
         }));
         let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
@@ -307,16 +378,25 @@ impl Watched {
                 }
                 let mut watch = lock(&watched);
                 let now = Instant::now();
-                match watch.offered_since {
-                    Some(since) if since + stall <= now => {
+                match watch.due(stall, min_rate) {
+                    Some((at, why)) if at <= now => {
                         watch.answer = None;
+                        watch.dropped = Some(why);
                         if let Some(waker) = watch.waker.take() {
                             waker.wake();
                         }
-                        metrics::counter!("raceline_grpc_answers_stalled_total").increment(1);
+                        match why {
+                            Dropped::Stalled => {
+                                metrics::counter!("raceline_grpc_answers_stalled_total")
+                                    .increment(1)
+                            }
+                            Dropped::Slow => {
+                                metrics::counter!("raceline_grpc_answers_slow_total").increment(1)
+                            }
+                        }
                         return;
                     }
-                    Some(since) => due = since + stall,
+                    Some((at, _)) => due = at,
                     None => due = now + stall,
                 }
             }
@@ -344,18 +424,14 @@ impl Body for Watched {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, tonic::Status>>> {
         let mut watch = lock(&self.watch);
-        let Watch {
-            answer,
-            offered_since,
-            waker,
-        } = &mut *watch;
+        let watch = &mut *watch;
+        let Watch { answer, waker, .. } = watch;
         if !waker.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
             *waker = Some(cx.waker().clone());
         }
         let Some(answer) = answer else {
-            return Poll::Ready(Some(Err(tonic::Status::deadline_exceeded(
-                "the client read nothing of this answer for --idle-timeout-s; it was dropped",
-            ))));
+            let why = watch.dropped.unwrap_or(Dropped::Stalled);
+            return Poll::Ready(Some(Err(why.status())));
         };
         loop {
             if !answer.pending.is_empty() {
@@ -363,14 +439,17 @@ impl Body for Watched {
                 let chunk = Bytes::copy_from_slice(&answer.pending[..n]);
                 // an empty slice is `Bytes::new()`: the encoding is freed with its last chunk
                 answer.pending = answer.pending.slice(n..);
-                *offered_since = Some(Instant::now());
+                let now = Instant::now();
+                // taking this chunk ends a spell of waiting on the connection
+                watch.took(n, now);
+                watch.offered_since = Some(now);
                 return Poll::Ready(Some(Ok(Frame::data(chunk))));
             }
             let Poll::Ready(frame) = Pin::new(&mut answer.body).poll_frame(cx) else {
-                *offered_since = None;
+                watch.offered_since = None;
                 return Poll::Pending;
             };
-            *offered_since = Some(Instant::now());
+            watch.offered_since = Some(Instant::now());
             match frame {
                 Some(Ok(frame)) => match frame.into_data() {
                     Ok(data) => answer.pending = data,
@@ -421,7 +500,7 @@ where
         let (parts, body) = request.into_parts();
         let (limited, charge) = self.limits.wrap(body);
         let body = tonic::body::Body::new(limited.map_err(BodyError::into_status));
-        let stall = self.limits.answer_stall;
+        let (stall, min_rate) = (self.limits.answer_stall, self.limits.answer_min_rate);
         let response = self
             .inner
             .call(axum::http::Request::from_parts(parts, body));
@@ -432,7 +511,7 @@ where
             response.map(|response| {
                 let (mut parts, body) = response.into_parts();
                 let charge = parts.extensions.remove::<AnswerCharge>();
-                let body = tonic::body::Body::new(Watched::new(body, charge, stall));
+                let body = tonic::body::Body::new(Watched::new(body, charge, stall, min_rate));
                 axum::http::Response::from_parts(parts, body)
             })
         })
@@ -505,11 +584,49 @@ mod tests {
         tonic::body::Body::new(StreamBody::new(stream))
     }
 
+    /// A minimum answer rate no test's answer falls below: only the stall rule applies.
+    const NO_RATE: f64 = 1.0;
+
+    #[tokio::test]
+    async fn an_answer_taken_a_chunk_at_a_time_more_slowly_than_the_minimum_rate_is_dropped() {
+        // each chunk taken 60 ms after the last, under a stall rule of 200 ms: the stall rule
+        // alone never fires. At a minimum rate of 20 chunks a second, k chunks may wait
+        // 200 + 50 k ms in all and have waited 60 k ms (more on a slow machine), so the
+        // answer goes at about the 20th of its 40 chunks
+        let stall = Duration::from_millis(200);
+        let mut body = Watched::new(
+            slow_answer(1, 40 * ANSWER_CHUNK, Duration::ZERO),
+            None,
+            stall,
+            (ANSWER_CHUNK * 20) as f64,
+        );
+        let mut taken = 0;
+        let refused = loop {
+            match body.frame().await {
+                Some(Ok(frame)) => taken += frame.into_data().unwrap().len(),
+                Some(Err(status)) => break status,
+                None => panic!("the whole answer was taken: {taken} bytes"),
+            }
+            tokio::time::sleep(Duration::from_millis(60)).await;
+        };
+        assert_eq!(refused.code(), tonic::Code::DeadlineExceeded);
+        assert!(
+            refused.message().contains("--min-answer-rate-kib-s"),
+            "{refused}"
+        );
+        assert!(taken < 40 * ANSWER_CHUNK, "{taken}");
+    }
+
     #[tokio::test]
     async fn an_answer_waiting_for_its_own_next_frame_is_not_stalled() {
         // a sweep whose lines come 300 ms apart, under a stall rule of 100 ms
         let stall = Duration::from_millis(100);
-        let body = Watched::new(slow_answer(4, 10, Duration::from_millis(300)), None, stall);
+        let body = Watched::new(
+            slow_answer(4, 10, Duration::from_millis(300)),
+            None,
+            stall,
+            NO_RATE,
+        );
         let bytes = body.collect().await.unwrap().to_bytes();
         assert_eq!(bytes.len(), 40);
     }
@@ -521,6 +638,7 @@ mod tests {
             slow_answer(1, 3 * ANSWER_CHUNK, Duration::ZERO),
             None,
             stall,
+            NO_RATE,
         );
         let first = body.frame().await.unwrap().unwrap();
         assert_eq!(first.into_data().unwrap().len(), ANSWER_CHUNK);

@@ -81,6 +81,16 @@ pub struct ServeConfig {
     /// of which its connection takes nothing for this long is dropped (its stream reset).
     /// `--idle-timeout-s` / `RACELINE_IDLE_TIMEOUT_S` (default [`Self::DEFAULT_IDLE_TIMEOUT_S`]).
     pub idle_timeout_s: u64,
+    /// The slowest average rate, KiB/s, at which a client may take an answer while the
+    /// answer waits on it: past `idle_timeout_s` of such waiting plus the time this rate
+    /// would have taken for what the client did take, the connection is closed (REST) or the
+    /// answer dropped and its stream reset (gRPC), giving back its share of
+    /// `max_answer_mb`. A client reading a little now and then never lets the idle timeout
+    /// fire, and would hold that share for as long as it likes. Time an answer waits for its
+    /// own next part (a sweep's next line) does not count.
+    /// `--min-answer-rate-kib-s` / `RACELINE_MIN_ANSWER_RATE_KIB_S` (default
+    /// [`Self::DEFAULT_MIN_ANSWER_RATE_KIB_S`]).
+    pub min_answer_rate_kib_s: u64,
     /// Open connections per listener (REST and gRPC each); beyond it a new connection is
     /// closed at once (REST first gets a bare 503 with `Retry-After`), so file descriptors
     /// stay bounded. `--max-connections` / `RACELINE_MAX_CONNECTIONS` (default
@@ -157,6 +167,8 @@ impl ServeConfig {
     pub const ENV_BODY_TIMEOUT_S: &'static str = "RACELINE_BODY_TIMEOUT_S";
     /// Env var of [`ServeConfig::idle_timeout_s`].
     pub const ENV_IDLE_TIMEOUT_S: &'static str = "RACELINE_IDLE_TIMEOUT_S";
+    /// Env var of [`ServeConfig::min_answer_rate_kib_s`].
+    pub const ENV_MIN_ANSWER_RATE_KIB_S: &'static str = "RACELINE_MIN_ANSWER_RATE_KIB_S";
     /// Env var of [`ServeConfig::max_connections`].
     pub const ENV_MAX_CONNECTIONS: &'static str = "RACELINE_MAX_CONNECTIONS";
     /// Env var of [`ServeConfig::max_buffered_mb`].
@@ -189,6 +201,9 @@ impl ServeConfig {
     pub const DEFAULT_BODY_TIMEOUT_S: u64 = 30;
     /// Default of [`ServeConfig::idle_timeout_s`].
     pub const DEFAULT_IDLE_TIMEOUT_S: u64 = 60;
+    /// Default of [`ServeConfig::min_answer_rate_kib_s`]: 1 Mbit/s, so a 55 MB answer may
+    /// take 7 minutes beyond the idle timeout.
+    pub const DEFAULT_MIN_ANSWER_RATE_KIB_S: u64 = 128;
     /// Default of [`ServeConfig::max_connections`], per listener.
     pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
     /// Default of [`ServeConfig::max_buffered_mb`]: eight bodies of the default largest size.
@@ -252,6 +267,11 @@ impl ServeConfig {
         Duration::from_secs(self.body_timeout_s)
     }
 
+    /// [`ServeConfig::min_answer_rate_kib_s`], bytes a second.
+    pub fn min_answer_rate_bytes_per_s(&self) -> f64 {
+        self.min_answer_rate_kib_s as f64 * 1024.0
+    }
+
     /// [`ServeConfig::idle_timeout_s`] as a duration.
     pub fn idle_timeout(&self) -> Duration {
         Duration::from_secs(self.idle_timeout_s)
@@ -276,8 +296,9 @@ impl ServeConfig {
     /// outlasts the drain, keep-alive pings too rare to keep a quiet gRPC connection from
     /// its idle timeout, or a buffer budget smaller than one largest body.
     pub fn check(&self) -> Result<(), ConfigError> {
-        let positive: [(&'static str, u64); 12] = [
+        let positive: [(&'static str, u64); 13] = [
             ("--sweep-timeout-s", self.sweep_timeout_s),
+            ("--min-answer-rate-kib-s", self.min_answer_rate_kib_s),
             ("--header-timeout-s", self.header_timeout_s),
             ("--body-timeout-s", self.body_timeout_s),
             ("--idle-timeout-s", self.idle_timeout_s),
@@ -442,6 +463,7 @@ impl Default for ServeConfig {
             header_timeout_s: ServeConfig::DEFAULT_HEADER_TIMEOUT_S,
             body_timeout_s: ServeConfig::DEFAULT_BODY_TIMEOUT_S,
             idle_timeout_s: ServeConfig::DEFAULT_IDLE_TIMEOUT_S,
+            min_answer_rate_kib_s: ServeConfig::DEFAULT_MIN_ANSWER_RATE_KIB_S,
             max_connections: ServeConfig::DEFAULT_MAX_CONNECTIONS,
             max_buffered_mb: ServeConfig::DEFAULT_MAX_BUFFERED_MB,
             grpc_handshake_timeout_s: ServeConfig::DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S,

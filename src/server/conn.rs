@@ -44,7 +44,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::transport::server::{Connected, TcpConnectInfo};
 use tower::ServiceExt;
 
-use super::body::{BodyLimits, Charge};
+use super::body::{wait_left, BodyLimits, Charge};
 use super::config::ServeConfig;
 use super::service::AppState;
 use super::shutdown::{Drain, Signal};
@@ -73,6 +73,8 @@ enum CloseReason {
     HeadTooLarge,
     /// REST: a request head that is not HTTP/1.1 (hyper answered 400).
     MalformedHead,
+    /// REST: a client took its answer more slowly than `--min-answer-rate-kib-s`.
+    SlowAnswer,
 }
 
 impl CloseReason {
@@ -85,6 +87,7 @@ impl CloseReason {
             CloseReason::DrainTimeout => "drain_timeout",
             CloseReason::HeadTooLarge => "head_too_large",
             CloseReason::MalformedHead => "malformed_head",
+            CloseReason::SlowAnswer => "slow_answer",
         }
     }
 
@@ -227,6 +230,8 @@ fn is_connection_error(e: &io::Error) -> bool {
 struct Http1Timeouts {
     header: Duration,
     idle: Duration,
+    /// `--min-answer-rate-kib-s`, bytes a second.
+    min_answer_rate: f64,
 }
 
 /// Serve `app` over HTTP/1.1 on `listener` under `state`'s connection limits until `drain`
@@ -243,6 +248,7 @@ pub(crate) async fn serve_http1(
     let timeouts = Http1Timeouts {
         header: config.header_timeout(),
         idle: config.idle_timeout(),
+        min_answer_rate: config.min_answer_rate_bytes_per_s(),
     };
     let body_limits = BodyLimits::new(state, drain.clone());
     let mut incoming = Incoming::new(listener, config.max_connections, "rest", Some(refusal));
@@ -291,10 +297,31 @@ enum Phase {
     Head { since: Instant },
     /// A request is being handled: bounded by the body and job deadlines, not here.
     Handling,
-    /// The answer is being written: closed `idle` after the last byte written.
-    Responding { since: Instant },
+    /// The answer is being written: closed `idle` after the last byte written, or once the
+    /// time the answer has waited on the client exceeds `idle` plus what the minimum answer
+    /// rate allows for the bytes it took ([`Sending`]).
+    Responding { since: Instant, sending: Sending },
     /// Between requests: closed `idle` after `since`.
     Idle { since: Instant },
+}
+
+/// How an answer is being taken: the bytes written, and the time spent waiting for the
+/// client to make room (the socket full). Time waiting for the answer's own next part (a
+/// sweep's next line) is not counted: nothing is being written then.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sending {
+    written: u64,
+    waited: Duration,
+    /// Since when the socket has been full, if it is.
+    waiting_since: Option<Instant>,
+}
+
+impl Sending {
+    /// When the waiting will have exceeded `idle` plus `written / rate` (`None`: not waiting).
+    fn due(&self, idle: Duration, rate: f64) -> Option<Instant> {
+        let since = self.waiting_since?;
+        since.checked_add(wait_left(idle, self.written, rate, self.waited))
+    }
 }
 
 #[derive(Debug)]
@@ -336,10 +363,41 @@ impl Activity {
         }
     }
 
-    /// Bytes were written: the answer (or its tail) is moving.
-    fn on_write(&self) {
-        if let Phase::Responding { since } | Phase::Idle { since } = &mut *self.phase() {
-            *since = Instant::now();
+    /// `n` bytes were written: the answer (or its tail) is moving.
+    fn on_write(&self, n: usize) {
+        let now = Instant::now();
+        match &mut *self.phase() {
+            Phase::Responding { since, sending } => {
+                *since = now;
+                sending.written += n as u64;
+                if let Some(waiting) = sending.waiting_since.take() {
+                    sending.waited += now - waiting;
+                }
+            }
+            Phase::Idle { since } => *since = now,
+            Phase::Head { .. } | Phase::Handling => {}
+        }
+    }
+
+    /// What a write to the socket returned.
+    fn on_polled_write(&self, polled: &Poll<io::Result<usize>>) {
+        match polled {
+            Poll::Ready(Ok(n)) if *n > 0 => self.on_write(*n),
+            Poll::Pending => self.on_full(),
+            Poll::Ready(_) => {}
+        }
+    }
+
+    /// A write found the socket full: the answer waits on its client.
+    fn on_full(&self) {
+        let mut phase = self.phase();
+        if let Phase::Responding { sending, .. } = &mut *phase {
+            if sending.waiting_since.is_none() {
+                sending.waiting_since = Some(Instant::now());
+                drop(phase);
+                // the watchdog has a new deadline to keep
+                self.changed.notify_one();
+            }
         }
     }
 
@@ -356,9 +414,14 @@ impl Activity {
             Phase::Head { since } => (since + timeouts.header, CloseReason::HeaderTimeout),
             Phase::Handling => return Ok(None),
             // Draining, hyper closes an idle connection itself once its answer is flushed.
-            Phase::Responding { since } | Phase::Idle { since } => {
-                (since + timeouts.idle, CloseReason::IdleTimeout)
+            Phase::Responding { since, sending } => {
+                let idle = (since + timeouts.idle, CloseReason::IdleTimeout);
+                match sending.due(timeouts.idle, timeouts.min_answer_rate) {
+                    Some(slow) if slow < idle.0 => (slow, CloseReason::SlowAnswer),
+                    _ => idle,
+                }
             }
+            Phase::Idle { since } => (since + timeouts.idle, CloseReason::IdleTimeout),
         };
         if now >= due {
             Err(reason)
@@ -383,6 +446,7 @@ impl Exchange {
     fn responding(&self) {
         self.activity.set(Phase::Responding {
             since: Instant::now(),
+            sending: Sending::default(),
         });
     }
 }
@@ -453,9 +517,7 @@ impl AsyncWrite for Tracked {
     ) -> Poll<io::Result<usize>> {
         let this = self.get_mut();
         let polled = Pin::new(&mut this.tcp).poll_write(cx, buf);
-        if matches!(polled, Poll::Ready(Ok(n)) if n > 0) {
-            this.activity.on_write();
-        }
+        this.activity.on_polled_write(&polled);
         polled
     }
 
@@ -466,9 +528,7 @@ impl AsyncWrite for Tracked {
     ) -> Poll<io::Result<usize>> {
         let this = self.get_mut();
         let polled = Pin::new(&mut this.tcp).poll_write_vectored(cx, bufs);
-        if matches!(polled, Poll::Ready(Ok(n)) if n > 0) {
-            this.activity.on_write();
-        }
+        this.activity.on_polled_write(&polled);
         polled
     }
 
@@ -538,6 +598,15 @@ async fn http1_connection(
             Ok(deadline) => deadline,
             Err(reason) => {
                 reason.record("rest", 1);
+                if reason == CloseReason::SlowAnswer {
+                    let peer = peer.map(|p| p.to_string());
+                    tracing::info!(
+                        api = "rest",
+                        reason = reason.as_str(),
+                        peer = peer.as_deref().unwrap_or("-"),
+                        "answer cut: its client took it more slowly than --min-answer-rate-kib-s"
+                    );
+                }
                 return;
             }
         };
@@ -654,7 +723,9 @@ impl GrpcIo {
             | CloseReason::HandshakeTimeout => io::ErrorKind::TimedOut,
             CloseReason::Drain | CloseReason::DrainTimeout => io::ErrorKind::ConnectionAborted,
             // REST's own (hyper parses no gRPC head)
-            CloseReason::HeadTooLarge | CloseReason::MalformedHead => io::ErrorKind::InvalidData,
+            CloseReason::HeadTooLarge | CloseReason::MalformedHead | CloseReason::SlowAnswer => {
+                io::ErrorKind::InvalidData
+            }
         };
         io::Error::new(kind, format!("connection closed: {}", reason.as_str()))
     }

@@ -16,7 +16,8 @@
 //! | `raceline_solver_duration_seconds` | histogram | |
 //! | `raceline_connections_open` | gauge | `api` |
 //! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
-//! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`; REST: `head_too_large`, `malformed_head`, a head hyper refused) |
+//! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`; REST: `head_too_large`, `malformed_head`, a head hyper refused; `slow_answer`, an answer taken more slowly than `--min-answer-rate-kib-s`) |
+//! | `raceline_grpc_answers_stalled_total`, `raceline_grpc_answers_slow_total` | counter | |
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
@@ -163,6 +164,10 @@ fn describe() {
     metrics::describe_counter!(
         "raceline_grpc_answers_stalled_total",
         "gRPC answers dropped because their client read none of them for --idle-timeout-s."
+    );
+    metrics::describe_counter!(
+        "raceline_grpc_answers_slow_total",
+        "gRPC answers dropped because their client took them more slowly than --min-answer-rate-kib-s."
     );
     metrics::describe_gauge!(
         "raceline_request_bytes_buffered",

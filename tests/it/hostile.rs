@@ -189,6 +189,65 @@ async fn a_stalled_body_gets_408_after_the_body_timeout() {
     s.stop().await;
 }
 
+/// A client that reads its answer steadily but more slowly than `--min-answer-rate-kib-s`
+/// never lets the idle timeout fire: each read makes room for the next write. Once the
+/// answer has waited on it for the idle timeout plus what the rate allows for what it took,
+/// the connection is closed, counted as `slow_answer`, before the answer is complete. (The
+/// rate is set far above what the test reads, so that only the rule, not the machine's
+/// speed, decides; the idle timeout is set well above the gaps between the server's writes.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_answer_read_more_slowly_than_the_minimum_rate_is_cut_before_it_completes() {
+    let s = start(ServeConfig {
+        idle_timeout_s: 8,
+        grpc_keepalive_interval_s: 4,
+        min_answer_rate_kib_s: 64 << 10,
+        ..patient(1)
+    })
+    .await;
+    let slow = "raceline_connections_closed_total{api=\"rest\",reason=\"slow_answer\"}";
+    let before = metric(s.http, slow).await.unwrap_or(0.0);
+    // an 11 km oval's path and reference path at 0.1 m: a document of about 25 MB
+    let body = serde_json::json!({
+        "track": super::harness::track_json(&super::harness::oval(4000.0, 500.0, 6.0)),
+        "options": { "step_m": 0.1, "include": ["path", "reference_path"] },
+    })
+    .to_string();
+    let mut client = connect(s.http).await;
+    let head = format!(
+        "POST /v1/optimize HTTP/1.1\r\nhost: raceline\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        body.len()
+    );
+    client.write_all(head.as_bytes()).await.unwrap();
+    client.write_all(body.as_bytes()).await.unwrap();
+    // 16 KiB every 10 ms at most: well under a tenth of the rate
+    let received = bounded("the answer, read slowly", async {
+        let mut received = Vec::new();
+        let mut buf = vec![0u8; 16 << 10];
+        loop {
+            match client.read(&mut buf).await {
+                Ok(0) | Err(_) => return received,
+                Ok(n) => received.extend_from_slice(&buf[..n]),
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+    let text = String::from_utf8_lossy(&received);
+    let (head, rest) = text.split_once("\r\n\r\n").expect("an answer's head");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    let complete = match head
+        .to_ascii_lowercase()
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length: ").map(str::to_string))
+    {
+        Some(length) => rest.len() >= length.trim().parse::<usize>().unwrap(),
+        None => rest.ends_with("\r\n0\r\n\r\n"),
+    };
+    assert!(!complete, "the whole answer arrived: {} bytes", rest.len());
+    assert_eq!(metric(s.http, slow).await, Some(before + 1.0));
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_idle_keep_alive_connection_is_closed_after_the_idle_timeout_not_the_header_timeout() {
     let s = start(ServeConfig {
@@ -1503,6 +1562,79 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
             .unwrap();
     }
     drop(held);
+    s.stop().await;
+}
+
+/// A gRPC client that takes its answer steadily but slowly (it opens the stream's flow-control
+/// window 16 KiB at a time, 100 ms apart) never lets the stall rule fire. Once the answer has
+/// waited on it for the idle timeout plus what `--min-answer-rate-kib-s` allows for what it
+/// took, the answer is dropped, its stream ends without an OK, and
+/// `raceline_grpc_answers_slow_total` counts it. (The rate is set far above what the client
+/// takes, so that only the rule, not the machine's speed, decides.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_answer_taken_more_slowly_than_the_minimum_rate_is_dropped() {
+    use prost::Message as _;
+    let s = start(ServeConfig {
+        idle_timeout_s: 4,
+        grpc_keepalive_interval_s: 2,
+        min_answer_rate_kib_s: 64 << 10,
+        ..patient(1)
+    })
+    .await;
+    let before = metric(s.http, "raceline_grpc_answers_slow_total")
+        .await
+        .unwrap_or(0.0);
+    let hash = large_result_hash(s.http).await;
+    let request = by_hash(&hash, &["path", "reference_path"]).encode_to_vec();
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(request.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&request);
+    let tcp = connect(s.grpc).await;
+    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
+        .await
+        .unwrap();
+    tokio::spawn(connection);
+    let mut client = bounded("a stream", client.ready()).await.unwrap();
+    let call = axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{}/raceline.v1.Raceline/Optimize", s.grpc))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let (response, mut send) = client.send_request(call, false).unwrap();
+    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    let response = bounded("the answer's head", response).await.unwrap();
+    assert_eq!(
+        response.headers().get("grpc-status"),
+        None,
+        "refused at once"
+    );
+    let mut body = response.into_body();
+    let (taken, status) = bounded("the answer, taken slowly", async {
+        let mut taken = 0;
+        while let Some(data) = body.data().await {
+            let Ok(data) = data else {
+                return (taken, None);
+            };
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            taken += data.len();
+            let _ = body.flow_control().release_capacity(data.len());
+        }
+        let trailers = body.trailers().await.ok().flatten();
+        let status = trailers.and_then(|t| t.get("grpc-status").cloned());
+        (taken, status.map(|s| s.to_str().unwrap().to_string()))
+    })
+    .await;
+    assert_ne!(
+        status.as_deref(),
+        Some("0"),
+        "the whole answer was taken: {taken} bytes"
+    );
+    assert_eq!(
+        metric(s.http, "raceline_grpc_answers_slow_total").await,
+        Some(before + 1.0)
+    );
     s.stop().await;
 }
 
