@@ -189,6 +189,18 @@ async fn a_stalled_body_gets_408_after_the_body_timeout() {
     s.stop().await;
 }
 
+/// Every timeout long but the idle timeout, `idle_s`, and a minimum answer rate (64 MiB/s)
+/// far above what a test's slow reader takes, so that the rate rule, not the machine's
+/// speed, decides when its answer is cut.
+fn far_above_the_minimum_answer_rate(idle_s: u64) -> ServeConfig {
+    ServeConfig {
+        idle_timeout_s: idle_s,
+        grpc_keepalive_interval_s: idle_s / 2,
+        min_answer_rate_kib_s: 64 << 10,
+        ..patient(1)
+    }
+}
+
 /// A client that reads its answer steadily but more slowly than `--min-answer-rate-kib-s`
 /// never lets the idle timeout fire: each read makes room for the next write. Once the
 /// answer has waited on it for the idle timeout plus what the rate allows for what it took,
@@ -197,13 +209,7 @@ async fn a_stalled_body_gets_408_after_the_body_timeout() {
 /// speed, decides; the idle timeout is set well above the gaps between the server's writes.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_answer_read_more_slowly_than_the_minimum_rate_is_cut_before_it_completes() {
-    let s = start(ServeConfig {
-        idle_timeout_s: 8,
-        grpc_keepalive_interval_s: 4,
-        min_answer_rate_kib_s: 64 << 10,
-        ..patient(1)
-    })
-    .await;
+    let s = start(far_above_the_minimum_answer_rate(8)).await;
     let slow = "raceline_connections_closed_total{api=\"rest\",reason=\"slow_answer\"}";
     let before = metric(s.http, slow).await.unwrap_or(0.0);
     // an 11 km oval's path and reference path at 0.1 m: a document of about 25 MB
@@ -1573,43 +1579,13 @@ async fn an_unread_grpc_answer_is_dropped_after_the_idle_timeout_though_its_clie
 /// takes, so that only the rule, not the machine's speed, decides.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_grpc_answer_taken_more_slowly_than_the_minimum_rate_is_dropped() {
-    use prost::Message as _;
-    let s = start(ServeConfig {
-        idle_timeout_s: 4,
-        grpc_keepalive_interval_s: 2,
-        min_answer_rate_kib_s: 64 << 10,
-        ..patient(1)
-    })
-    .await;
+    let s = start(far_above_the_minimum_answer_rate(4)).await;
     let before = metric(s.http, "raceline_grpc_answers_slow_total")
         .await
         .unwrap_or(0.0);
     let hash = large_result_hash(s.http).await;
-    let request = by_hash(&hash, &["path", "reference_path"]).encode_to_vec();
-    let mut frame = vec![0u8];
-    frame.extend_from_slice(&(request.len() as u32).to_be_bytes());
-    frame.extend_from_slice(&request);
-    let tcp = connect(s.grpc).await;
-    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
-        .await
-        .unwrap();
-    tokio::spawn(connection);
-    let mut client = bounded("a stream", client.ready()).await.unwrap();
-    let call = axum::http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{}/raceline.v1.Raceline/Optimize", s.grpc))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .body(())
-        .unwrap();
-    let (response, mut send) = client.send_request(call, false).unwrap();
-    send.send_data(bytes::Bytes::from(frame), true).unwrap();
-    let response = bounded("the answer's head", response).await.unwrap();
-    assert_eq!(
-        response.headers().get("grpc-status"),
-        None,
-        "refused at once"
-    );
+    let (_client, response, status) = unread_grpc_answer(s.grpc, &hash).await;
+    assert_eq!(status, None, "refused at once");
     let mut body = response.into_body();
     let (taken, status) = bounded("the answer, taken slowly", async {
         let mut taken = 0;
