@@ -271,8 +271,9 @@ struct Watched {
 
 /// What a [`Watched`] body shares with its watchdog.
 struct Watch {
-    /// The answer, or `None` once the watchdog has dropped it (and why).
+    /// The answer, or `None` once the watchdog has dropped it.
     answer: Option<Answer>,
+    /// Why the watchdog dropped it.
     dropped: Option<Dropped>,
     /// Since when the answer has had something for the connection that it has not taken:
     /// `None` while the answer waits for its own next frame.
