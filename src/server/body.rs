@@ -275,23 +275,69 @@ struct Watch {
     answer: Option<Answer>,
     /// Why the watchdog dropped it.
     dropped: Option<Dropped>,
-    /// Since when the answer has had something for the connection that it has not taken:
-    /// `None` while the answer waits for its own next frame.
-    offered_since: Option<Instant>,
-    /// The bytes the connection has taken, and the time the answer waited on it before, over
-    /// the spells that ended.
-    taken: u64,
-    waited: Duration,
+    /// How the connection is taking the answer. A spell of waiting runs while the answer has
+    /// something for the connection that it has not taken; none runs while the answer waits
+    /// for its own next frame.
+    taking: Taking,
     /// The connection's task as of its last poll, woken when the answer is dropped.
     waker: Option<std::task::Waker>,
 }
 
-/// How much longer an answer may wait on its client, from now, under the minimum answer
-/// rate (`--min-answer-rate-kib-s`, both wires): `idle`, plus what `rate` (bytes a second)
-/// allows for the `taken` bytes, less what it has `waited` already.
-pub(crate) fn wait_left(idle: Duration, taken: u64, rate: f64, waited: Duration) -> Duration {
-    let for_taken = Duration::try_from_secs_f64(taken as f64 / rate).unwrap_or(Duration::MAX);
-    idle.saturating_add(for_taken).saturating_sub(waited)
+/// How a client is taking an answer, for the minimum answer rate (`--min-answer-rate-kib-s`,
+/// both wires: REST's socket, gRPC's stream): the bytes taken, the time the answer waited on
+/// the client over the spells of waiting that ended, and since when it waits now, if it does.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Taking {
+    taken: u64,
+    waited: Duration,
+    waiting_since: Option<Instant>,
+}
+
+impl Taking {
+    /// Waiting on the client from `now`.
+    fn waiting_from(now: Instant) -> Taking {
+        Taking {
+            waiting_since: Some(now),
+            ..Taking::default()
+        }
+    }
+
+    /// The client took `n` bytes `now`: the spell of waiting, if one runs, ends.
+    pub(crate) fn took(&mut self, n: usize, now: Instant) {
+        if let Some(since) = self.waiting_since.take() {
+            self.waited += now - since;
+        }
+        self.taken += n as u64;
+    }
+
+    /// The answer waits on its client from `now`, unless a spell already runs; whether one
+    /// started.
+    pub(crate) fn wait(&mut self, now: Instant) -> bool {
+        let started = self.waiting_since.is_none();
+        if started {
+            self.waiting_since = Some(now);
+        }
+        started
+    }
+
+    /// The answer waits for its own next part: the spell ends, not counted.
+    fn pause(&mut self) {
+        self.waiting_since = None;
+    }
+
+    /// Since when the answer waits on its client, if it does.
+    fn waiting_since(&self) -> Option<Instant> {
+        self.waiting_since
+    }
+
+    /// When the waiting will have exceeded `idle` plus what `rate` (bytes a second) allows
+    /// for the bytes taken (`None`: no spell runs).
+    pub(crate) fn due(&self, idle: Duration, rate: f64) -> Option<Instant> {
+        let for_taken =
+            Duration::try_from_secs_f64(self.taken as f64 / rate).unwrap_or(Duration::MAX);
+        let left = idle.saturating_add(for_taken).saturating_sub(self.waited);
+        self.waiting_since?.checked_add(left)
+    }
 }
 
 /// Why a watchdog dropped an answer.
@@ -321,21 +367,11 @@ impl Watch {
     /// last take, or once its waiting in all exceeds `stall` plus what `min_rate` allows for
     /// the bytes taken.
     fn due(&self, stall: Duration, min_rate: f64) -> Option<(Instant, Dropped)> {
-        let since = self.offered_since?;
-        let allowed = wait_left(stall, self.taken, min_rate, self.waited);
-        Some(if allowed < stall {
-            (since + allowed, Dropped::Slow)
-        } else {
-            (since + stall, Dropped::Stalled)
+        let stalled = self.taking.waiting_since()? + stall;
+        Some(match self.taking.due(stall, min_rate) {
+            Some(slow) if slow < stalled => (slow, Dropped::Slow),
+            _ => (stalled, Dropped::Stalled),
         })
-    }
-
-    /// The connection took `n` bytes now.
-    fn took(&mut self, n: usize, now: Instant) {
-        if let Some(since) = self.offered_since {
-            self.waited += now - since;
-        }
-        self.taken += n as u64;
     }
 }
 
@@ -363,9 +399,7 @@ impl Watched {
                 _charge: charge,
             }),
             dropped: None,
-            offered_since: Some(Instant::now()),
-            taken: 0,
-            waited: Duration::ZERO,
+            taking: Taking::waiting_from(Instant::now()),
             waker: None,
         }));
         let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
@@ -441,16 +475,19 @@ impl Body for Watched {
                 // an empty slice is `Bytes::new()`: the encoding is freed with its last chunk
                 answer.pending = answer.pending.slice(n..);
                 let now = Instant::now();
-                // taking this chunk ends a spell of waiting on the connection
-                watch.took(n, now);
-                watch.offered_since = Some(now);
+                // taking this chunk ends a spell of waiting on the connection, and the rest
+                // of the frame starts the next
+                watch.taking.took(n, now);
+                watch.taking.wait(now);
                 return Poll::Ready(Some(Ok(Frame::data(chunk))));
             }
             let Poll::Ready(frame) = Pin::new(&mut answer.body).poll_frame(cx) else {
-                watch.offered_since = None;
+                watch.taking.pause();
                 return Poll::Pending;
             };
-            watch.offered_since = Some(Instant::now());
+            // a new frame to offer: waiting starts afresh
+            watch.taking.pause();
+            watch.taking.wait(Instant::now());
             match frame {
                 Some(Ok(frame)) => match frame.into_data() {
                     Ok(data) => answer.pending = data,

@@ -211,7 +211,7 @@ impl ServeConfig {
     /// The largest REST request head (request line and header fields), bytes; a larger one
     /// is answered 431 (a long request line too) and its connection closed. Real heads
     /// are a few hundred bytes, a query of the most custom limits a few KiB; hyper's own
-    /// bound, ~400 KiB, let 500 connections hold 200 MiB of unfinished heads outside every
+    /// bound, ~400 KiB, let 1 000 connections hold 416 MiB of unfinished heads outside every
     /// budget. hyper also refuses more than 100 header fields with 431.
     pub const MAX_HEAD_BYTES: usize = 64 << 10;
     /// The bound of one gRPC call's header list (its metadata), bytes, as HTTP/2 counts it

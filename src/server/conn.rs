@@ -24,6 +24,7 @@
 use std::convert::Infallible;
 use std::future::Future as _;
 use std::io;
+use std::net::SocketAddr;
 use std::pin::{pin, Pin};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::task::{Context, Poll};
@@ -44,7 +45,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::transport::server::{Connected, TcpConnectInfo};
 use tower::ServiceExt;
 
-use super::body::{wait_left, BodyLimits, Charge};
+use super::body::{BodyLimits, Charge, Taking};
 use super::config::ServeConfig;
 use super::service::AppState;
 use super::shutdown::{Drain, Signal};
@@ -104,6 +105,19 @@ impl CloseReason {
         }
     }
 
+    /// The info line of a REST connection cut for `self`, a client's doing, with its `peer`
+    /// (an operator's only handle on it: such a connection may have no request id).
+    fn log_cut(self, peer: SocketAddr, message: &str, error: Option<&hyper::Error>) {
+        let error = error.map(|e| e.to_string());
+        tracing::info!(
+            api = "rest",
+            reason = self.as_str(),
+            %peer,
+            error = error.as_deref().unwrap_or("-"),
+            "{message}"
+        );
+    }
+
     fn record(self, api: &'static str, count: usize) {
         metrics::counter!("raceline_connections_closed_total", "api" => api, "reason" => self.as_str())
             .increment(count as u64);
@@ -126,6 +140,8 @@ pub(crate) struct Incoming {
 /// An accepted connection and its place under the cap, given back when dropped.
 pub(crate) struct Accepted {
     tcp: TcpStream,
+    /// The client's address, as the accept gave it (the log lines of a cut connection).
+    peer: SocketAddr,
     slot: Slot,
 }
 
@@ -172,9 +188,9 @@ impl Incoming {
             }
             // tokio's cooperative budget makes this return Pending now and then, so a flood
             // of refused connections cannot starve the other tasks of this worker.
-            let tcp = match self.listener.poll_accept(cx) {
+            let (tcp, peer) = match self.listener.poll_accept(cx) {
                 Poll::Pending => return Poll::Pending,
-                Poll::Ready(Ok((tcp, _peer))) => tcp,
+                Poll::Ready(Ok(accepted)) => accepted,
                 Poll::Ready(Err(e)) if is_connection_error(&e) => continue,
                 Poll::Ready(Err(e)) => {
                     tracing::warn!(api = self.api, error = %e, "accept failed; retrying shortly");
@@ -190,7 +206,7 @@ impl Incoming {
                         _permit: permit,
                         api: self.api,
                     };
-                    return Poll::Ready(Accepted { tcp, slot });
+                    return Poll::Ready(Accepted { tcp, peer, slot });
                 }
                 Err(_) => {
                     if let Some(refusal) = &self.refusal {
@@ -298,30 +314,12 @@ enum Phase {
     /// A request is being handled: bounded by the body and job deadlines, not here.
     Handling,
     /// The answer is being written: closed `idle` after the last byte written, or once the
-    /// time the answer has waited on the client exceeds `idle` plus what the minimum answer
-    /// rate allows for the bytes it took ([`Sending`]).
-    Responding { since: Instant, sending: Sending },
+    /// time the answer has waited on the client (the socket full; waiting for the answer's own
+    /// next part, a sweep's next line, does not count) exceeds `idle` plus what the minimum
+    /// answer rate allows for the bytes written ([`Taking`]).
+    Responding { since: Instant, sending: Taking },
     /// Between requests: closed `idle` after `since`.
     Idle { since: Instant },
-}
-
-/// How an answer is being taken: the bytes written, and the time spent waiting for the
-/// client to make room (the socket full). Time waiting for the answer's own next part (a
-/// sweep's next line) is not counted: nothing is being written then.
-#[derive(Debug, Clone, Copy, Default)]
-struct Sending {
-    written: u64,
-    waited: Duration,
-    /// Since when the socket has been full, if it is.
-    waiting_since: Option<Instant>,
-}
-
-impl Sending {
-    /// When the waiting will have exceeded `idle` plus `written / rate` (`None`: not waiting).
-    fn due(&self, idle: Duration, rate: f64) -> Option<Instant> {
-        let since = self.waiting_since?;
-        since.checked_add(wait_left(idle, self.written, rate, self.waited))
-    }
 }
 
 #[derive(Debug)]
@@ -369,10 +367,7 @@ impl Activity {
         match &mut *self.phase() {
             Phase::Responding { since, sending } => {
                 *since = now;
-                sending.written += n as u64;
-                if let Some(waiting) = sending.waiting_since.take() {
-                    sending.waited += now - waiting;
-                }
+                sending.took(n, now);
             }
             Phase::Idle { since } => *since = now,
             Phase::Head { .. } | Phase::Handling => {}
@@ -392,8 +387,7 @@ impl Activity {
     fn on_full(&self) {
         let mut phase = self.phase();
         if let Phase::Responding { sending, .. } = &mut *phase {
-            if sending.waiting_since.is_none() {
-                sending.waiting_since = Some(Instant::now());
+            if sending.wait(Instant::now()) {
                 drop(phase);
                 // the watchdog has a new deadline to keep
                 self.changed.notify_one();
@@ -446,7 +440,7 @@ impl Exchange {
     fn responding(&self) {
         self.activity.set(Phase::Responding {
             since: Instant::now(),
-            sending: Sending::default(),
+            sending: Taking::default(),
         });
     }
 }
@@ -553,8 +547,11 @@ async fn http1_connection(
     body_limits: BodyLimits,
     drain: Drain,
 ) {
-    let Accepted { tcp, slot: _slot } = accepted;
-    let peer = tcp.peer_addr().ok();
+    let Accepted {
+        tcp,
+        peer,
+        slot: _slot,
+    } = accepted;
     let activity = Arc::new(Activity::new());
     let io = TokioIo::new(Tracked {
         tcp,
@@ -599,12 +596,10 @@ async fn http1_connection(
             Err(reason) => {
                 reason.record("rest", 1);
                 if reason == CloseReason::SlowAnswer {
-                    let peer = peer.map(|p| p.to_string());
-                    tracing::info!(
-                        api = "rest",
-                        reason = reason.as_str(),
-                        peer = peer.as_deref().unwrap_or("-"),
-                        "answer cut: its client took it more slowly than --min-answer-rate-kib-s"
+                    reason.log_cut(
+                        peer,
+                        "answer cut: its client took it more slowly than --min-answer-rate-kib-s",
+                        None,
                     );
                 }
                 return;
@@ -622,14 +617,7 @@ async fn http1_connection(
                     match CloseReason::of_refused_head(&e) {
                         Some(reason) => {
                             reason.record("rest", 1);
-                            let peer = peer.map(|p| p.to_string());
-                            tracing::info!(
-                                api = "rest",
-                                reason = reason.as_str(),
-                                peer = peer.as_deref().unwrap_or("-"),
-                                error = %e,
-                                "request head refused"
-                            );
+                            reason.log_cut(peer, "request head refused", Some(&e));
                         }
                         None => tracing::debug!(error = %e, "REST connection ended with an error"),
                     }

@@ -649,13 +649,14 @@ async fn spawn_child(command: &mut std::process::Command) -> Child {
     }
 }
 
-/// [`serve_command`] with `args`, run by `sh` after `ulimit {limits}` (say `-S -n 100`).
-fn serve_command_under_ulimit(limits: &str, args: &[&str]) -> std::process::Command {
+/// [`serve_command`] with `args`, run by `sh` after the shell command `first` (a `ulimit`,
+/// a move into a cgroup), which must succeed.
+fn serve_command_after(first: &str, args: &[&str]) -> std::process::Command {
     let serve = serve_command(args);
     let mut command = std::process::Command::new("sh");
     command
         .arg("-c")
-        .arg(format!("ulimit {limits} && exec \"$0\" \"$@\""))
+        .arg(format!("{first} && exec \"$0\" \"$@\""))
         .arg(serve.get_program())
         .args(serve.get_args())
         .env("RUST_LOG", "info");
@@ -697,7 +698,7 @@ async fn a_low_open_files_limit_is_raised_so_a_flood_of_one_listener_leaves_the_
         "--idle-timeout-s",
         "60",
     ];
-    let child = spawn_child(&mut serve_command_under_ulimit("-S -n 100", &patient)).await;
+    let child = spawn_child(&mut serve_command_after("ulimit -S -n 100", &patient)).await;
     let raised = child
         .startup
         .iter()
@@ -723,7 +724,7 @@ async fn a_low_open_files_limit_is_raised_so_a_flood_of_one_listener_leaves_the_
     assert_eq!(healthz_status(child.http).await, Some(200));
     drop(flood);
     drop(child);
-    let capped = spawn_child(&mut serve_command_under_ulimit("-n 100", &patient)).await;
+    let capped = spawn_child(&mut serve_command_after("ulimit -n 100", &patient)).await;
     let warning = capped
         .startup
         .iter()
@@ -1802,48 +1803,11 @@ impl Drop for MemoryCgroup {
     }
 }
 
-/// The log lines `raceline serve args` writes up to its startup line, run in `cgroup`.
-async fn startup_lines_in(cgroup: &MemoryCgroup, args: &str) -> Vec<String> {
-    use std::io::BufRead;
-    let script = format!(
-        "echo $$ > {}/cgroup.procs && exec {} serve --http 127.0.0.1:0 --grpc 127.0.0.1:0 \
-         --log-json {args}",
-        cgroup.0.display(),
-        env!("CARGO_BIN_EXE_raceline")
-    );
-    let mut process = std::process::Command::new("sh")
-        .args(["-c", &script])
-        .env("RUST_LOG", "info")
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stdout = process.stdout.take().unwrap();
-    let lines = bounded(
-        "the startup log line",
-        tokio::task::spawn_blocking(move || {
-            let mut lines = Vec::new();
-            for line in std::io::BufReader::new(stdout)
-                .lines()
-                .map_while(Result::ok)
-            {
-                let serving = line.contains("raceline serving");
-                lines.push(line);
-                if serving {
-                    break;
-                }
-            }
-            lines
-        }),
-    )
-    .await
-    .unwrap();
-    let _ = process.kill();
-    let _ = process.wait();
-    assert!(
-        lines.last().is_some_and(|l| l.contains("raceline serving")),
-        "{lines:?}"
-    );
-    lines
+/// The log lines `raceline serve args` writes before its startup line, run in `cgroup`.
+async fn startup_lines_in(cgroup: &MemoryCgroup, args: &[&str]) -> Vec<String> {
+    let into = format!("echo $$ > {}/cgroup.procs", cgroup.0.display());
+    let child = spawn_child(&mut serve_command_after(&into, args)).await;
+    child.startup.clone()
 }
 
 /// Started inside a 512 MiB memory cgroup with the default budgets (640 MiB together), the
@@ -1857,7 +1821,7 @@ async fn budgets_beyond_the_memory_cgroups_limit_are_warned_of_at_startup() {
         eprintln!("skipped: no cgroup v1 memory cgroup can be made here");
         return;
     };
-    let lines = startup_lines_in(&cgroup, "").await;
+    let lines = startup_lines_in(&cgroup, &[]).await;
     let warning = lines
         .iter()
         .find(|l| l.contains("\"WARN\"") && l.contains("memory limit"))
@@ -1870,7 +1834,7 @@ async fn budgets_beyond_the_memory_cgroups_limit_are_warned_of_at_startup() {
     ] {
         assert!(warning.contains(part), "{part}: {warning}");
     }
-    let fitting = startup_lines_in(&cgroup, "--cache-mb 128 --max-answer-mb 128").await;
+    let fitting = startup_lines_in(&cgroup, &["--cache-mb", "128", "--max-answer-mb", "128"]).await;
     assert!(
         !fitting.iter().any(|l| l.contains("memory limit")),
         "{fitting:?}"
