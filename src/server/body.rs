@@ -35,6 +35,7 @@ use tokio::time::{Instant, Sleep};
 use super::errors::ServiceError;
 use super::service::{AnswerCharge, AppState};
 use super::shutdown::{Drain, Signal};
+use super::ServeConfig;
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
@@ -65,6 +66,9 @@ pub(crate) struct BodyLimits {
     /// The slowest average rate at which a connection may take a gRPC answer while the answer
     /// waits on it (`--min-answer-rate-kib-s`), bytes a second ([`Watched`]).
     answer_min_rate: f64,
+    /// Where a gRPC answer without a charge of its own (health, reflection) is charged its
+    /// call's state.
+    state: AppState,
 }
 
 impl BodyLimits {
@@ -79,6 +83,7 @@ impl BodyLimits {
             drain,
             answer_stall: config.idle_timeout(),
             answer_min_rate: config.min_answer_rate_bytes_per_s(),
+            state: state.clone(),
         }
     }
 
@@ -86,6 +91,16 @@ impl BodyLimits {
     /// budget taken by the bytes received, given back when both the body and the charge are
     /// dropped (the caller holds it until the request is done).
     pub(crate) fn wrap<B>(&self, body: B) -> (LimitedBody<B>, Arc<Charge>) {
+        self.wrap_as(body, Charging::Received)
+    }
+
+    /// [`Self::wrap`] for a gRPC call's body: each message is charged the length its prefix
+    /// declares once the prefix has arrived ([`Charging::Declared`]).
+    pub(crate) fn wrap_grpc<B>(&self, body: B) -> (LimitedBody<B>, Arc<Charge>) {
+        self.wrap_as(body, Charging::Declared(Frames::default()))
+    }
+
+    fn wrap_as<B>(&self, body: B, charging: Charging) -> (LimitedBody<B>, Arc<Charge>) {
         let charge = Arc::new(Charge {
             budget: Arc::clone(&self.budget),
             held: AtomicUsize::new(0),
@@ -99,6 +114,8 @@ impl BodyLimits {
             draining: self.drain.started_signal(),
             charge: Arc::clone(&charge),
             chargeable: self.max_body_bytes,
+            max_message_bytes: self.max_body_bytes,
+            charging,
             budget_bytes: self.budget_bytes,
         };
         (limited, charge)
@@ -145,11 +162,75 @@ pub(crate) struct LimitedBody<B> {
     timeout_s: u64,
     draining: Signal,
     charge: Arc<Charge>,
+    /// What is left of the request's charge, at most the largest body.
     chargeable: usize,
+    /// The largest gRPC message the decoder accepts (the largest body): a longer declared
+    /// length is refused by the decoder itself (`OUT_OF_RANGE`), so it is not charged.
+    max_message_bytes: usize,
+    charging: Charging,
     budget_bytes: usize,
 }
 
+/// What a body's chunk is charged.
+#[derive(Debug)]
+enum Charging {
+    /// Its bytes as they arrive (REST: `read_body` keeps what it receives, no more).
+    Received,
+    /// gRPC: the message lengths the chunk's 5-byte prefixes declare. tonic's decoder
+    /// reserves a message's declared length as soon as its prefix has arrived, before the
+    /// message does; charged only what had arrived, 4 784 calls that each declared 8 MB and
+    /// sent 10 kB of it had 35.7 GB reserved under a 64 MiB budget.
+    Declared(Frames),
+}
+
+/// Where a gRPC request body's framing stands: the prefix bytes of the next message seen so
+/// far, or the bytes of the current message still to come.
+#[derive(Debug, Default)]
+struct Frames {
+    prefix: [u8; 5],
+    prefix_seen: usize,
+    message_left: usize,
+}
+
+impl Frames {
+    /// What `data`, the body's next chunk, is charged: the lengths (plus prefix) of the
+    /// messages whose prefixes complete in it, but for those longer than `max_message`.
+    fn charge(&mut self, mut data: &[u8], max_message: usize) -> usize {
+        let mut charge = 0;
+        while !data.is_empty() {
+            if self.message_left > 0 {
+                let n = self.message_left.min(data.len());
+                self.message_left -= n;
+                data = &data[n..];
+                continue;
+            }
+            let n = (self.prefix.len() - self.prefix_seen).min(data.len());
+            self.prefix[self.prefix_seen..self.prefix_seen + n].copy_from_slice(&data[..n]);
+            self.prefix_seen += n;
+            data = &data[n..];
+            if self.prefix_seen == self.prefix.len() {
+                let [_, a, b, c, d] = self.prefix;
+                let length = u32::from_be_bytes([a, b, c, d]) as usize;
+                self.prefix_seen = 0;
+                self.message_left = length;
+                if length <= max_message {
+                    charge += self.prefix.len() + length;
+                }
+            }
+        }
+        charge
+    }
+}
+
 impl<B> LimitedBody<B> {
+    /// The bytes of the budget `data` takes ([`Charging`]), before the request's cap.
+    fn wanted(&mut self, data: &[u8]) -> usize {
+        match &mut self.charging {
+            Charging::Received => data.len(),
+            Charging::Declared(frames) => frames.charge(data, self.max_message_bytes),
+        }
+    }
+
     fn refuse(error: ServiceError) -> Poll<Option<Result<Frame<Bytes>, BodyError>>> {
         Poll::Ready(Some(Err(BodyError::Refused(error))))
     }
@@ -183,7 +264,7 @@ where
             Some(Ok(frame)) => frame,
         };
         if let Some(data) = frame.data_ref() {
-            let n = data.len().min(this.chargeable);
+            let n = this.wanted(data).min(this.chargeable);
             if n > 0 {
                 if !this.charge.take(n) {
                     return Self::refuse(ServiceError::BufferFull {
@@ -536,19 +617,40 @@ where
 
     fn call(&mut self, request: GrpcRequest) -> Self::Future {
         let (parts, body) = request.into_parts();
-        let (limited, charge) = self.limits.wrap(body);
+        let (limited, charge) = self.limits.wrap_grpc(body);
+        // the call's own state comes first: without room for it the call is refused before
+        // its route runs, so a flood of stalled calls holds no more than the budget
+        if !charge.take(ServeConfig::GRPC_CALL_STATE_BYTES) {
+            let refused = ServiceError::BufferFull {
+                budget_bytes: self.limits.budget_bytes,
+                retry_after_s: 1,
+            };
+            let response = super::grpc::status_of(&refused).into_http();
+            return Box::pin(async move { Ok(response) });
+        }
         let body = tonic::body::Body::new(limited.map_err(BodyError::into_status));
         let (stall, min_rate) = (self.limits.answer_stall, self.limits.answer_min_rate);
+        let state = self.limits.state.clone();
         let response = self
             .inner
             .call(axum::http::Request::from_parts(parts, body));
         Box::pin(async move {
             let response = response.await;
             drop(charge);
-            // an answer's charge (`--max-answer-mb`) goes with its body, under the stall rule
+            // an answer's charge (`--max-answer-mb`) goes with its body, under the stall rule:
+            // a `Raceline` answer's own (its message and its call's state), else its call's
+            // state, without room for which the answer is a refusal. A refusal (its status in
+            // its head, its body empty) is sent at once and needs none
             response.map(|response| {
                 let (mut parts, body) = response.into_parts();
-                let charge = parts.extensions.remove::<AnswerCharge>();
+                let charge = match parts.extensions.remove::<AnswerCharge>() {
+                    Some(charge) => Some(charge),
+                    None if parts.headers.contains_key("grpc-status") => None,
+                    None => match state.charge_answer(ServeConfig::GRPC_CALL_STATE_BYTES) {
+                        Ok(charge) => Some(charge),
+                        Err(full) => return super::grpc::status_of(&full).into_http(),
+                    },
+                };
                 let body = tonic::body::Body::new(Watched::new(body, charge, stall, min_rate));
                 axum::http::Response::from_parts(parts, body)
             })
@@ -595,6 +697,28 @@ mod tests {
             Err(BodyError::Refused(ServiceError::BufferFull { .. })) => {}
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn a_grpc_prefix_is_charged_its_declared_length_however_the_chunks_split_it() {
+        let mut body = Vec::new();
+        for length in [3u32, 0, 70_000, 2] {
+            body.push(0u8);
+            body.extend_from_slice(&length.to_be_bytes());
+            body.extend(std::iter::repeat_n(9u8, length as usize));
+        }
+        let declared = 5 + 3 + 5 + 5 + 70_000 + 5 + 2;
+        for chunk in [1, 2, 4, 5, 6, 7, 1000, body.len()] {
+            let mut frames = Frames::default();
+            let charged: usize = body.chunks(chunk).map(|c| frames.charge(c, 1 << 20)).sum();
+            assert_eq!(charged, declared, "chunks of {chunk}");
+            // the whole charge comes with the prefixes, before the messages' bytes
+            let mut frames = Frames::default();
+            assert_eq!(frames.charge(&body[..5], 1 << 20), 8, "chunks of {chunk}");
+        }
+        // a message longer than the decoder takes is the decoder's to refuse, uncharged
+        let mut frames = Frames::default();
+        assert_eq!(frames.charge(&body, 60_000), declared - 70_005);
     }
 
     #[tokio::test]

@@ -219,6 +219,13 @@ impl ServeConfig {
     /// is answered 431, its stream refused and the rest of it not decoded. hyper's default,
     /// made ours so that it is documented.
     pub const MAX_GRPC_METADATA_BYTES: u32 = 16 << 10;
+    /// What one gRPC call in progress holds besides its message, bytes: its HTTP/2 stream,
+    /// its tasks and futures, its headers and the decoder's buffer (8 KiB of it). Charged to
+    /// `--max-buffered-mb` from its first frame until its answer's head, then to
+    /// `--max-answer-mb` until the answer has been taken (health and reflection too). Measured:
+    /// 64 000 calls that each sent 55 bytes and then stalled held 662 MB (10.3 kB a call) under
+    /// a budget of 64 MiB; `--max-connections` × `--grpc-max-streams` allows 65 536 of them.
+    pub const GRPC_CALL_STATE_BYTES: usize = 16 << 10;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].

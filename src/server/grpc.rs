@@ -106,15 +106,15 @@ impl RacelineService {
 }
 
 /// An answer with its cache and track-hash metadata, charged against `--max-answer-mb` for
-/// its encoded size until it has been sent (`GrpcBodyLimitsLayer` in `super::body` moves the
-/// charge onto the body).
+/// its encoded size and its call's state ([`ServeConfig::GRPC_CALL_STATE_BYTES`]) until it
+/// has been sent (`GrpcBodyLimitsLayer` in `super::body` moves the charge onto the body).
 fn answer<T: Message>(
     state: &AppState,
     message: T,
     lookup: Lookup,
     track_hash: &str,
 ) -> Result<Response<T>, ServiceError> {
-    let charge = state.charge_answer(message.encoded_len())?;
+    let charge = state.charge_answer(message.encoded_len() + ServeConfig::GRPC_CALL_STATE_BYTES)?;
     let mut response = Response::new(message);
     response.extensions_mut().insert(charge);
     if let Ok(v) = MetadataValue::try_from(track_hash) {

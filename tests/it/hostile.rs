@@ -1868,3 +1868,192 @@ async fn text_log_lines_into_a_pipe_carry_no_colour_codes() {
     let _ = process.wait();
     assert!(!line.contains('\x1b'), "{line:?}");
 }
+
+/// A raw HTTP/2 connection to the gRPC listener whose client grants the server `window`
+/// bytes per stream for its answers (0: the server may send no answer's data at all).
+async fn raw_grpc_connection(
+    addr: SocketAddr,
+    window: u32,
+) -> h2::client::SendRequest<bytes::Bytes> {
+    let tcp = connect(addr).await;
+    let (client, connection) = bounded(
+        "the handshake",
+        h2::client::Builder::new()
+            .initial_window_size(window)
+            .handshake::<_, bytes::Bytes>(tcp),
+    )
+    .await
+    .unwrap();
+    tokio::spawn(connection);
+    client
+}
+
+/// A call to `path` on `client` whose body is `data` and goes on (the stream is left open
+/// unless `end`): its response future and its send half, which the caller keeps.
+async fn raw_grpc_call(
+    client: &h2::client::SendRequest<bytes::Bytes>,
+    path: &str,
+    data: Vec<u8>,
+    end: bool,
+) -> (h2::client::ResponseFuture, h2::SendStream<bytes::Bytes>) {
+    let mut client = bounded("a stream", client.clone().ready()).await.unwrap();
+    let request = axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("http://raceline{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let (response, mut send) = client.send_request(request, false).unwrap();
+    send.send_data(bytes::Bytes::from(data), end).unwrap();
+    (response, send)
+}
+
+/// The 5-byte prefix of an uncompressed gRPC message of `length` bytes.
+fn grpc_prefix(length: u32) -> Vec<u8> {
+    let mut prefix = vec![0u8];
+    prefix.extend_from_slice(&length.to_be_bytes());
+    prefix
+}
+
+/// The `grpc-status` a call's answer carries in its head: `None` for an answer on its way
+/// (its status comes in the trailers), `Some` for a refusal.
+async fn head_status(response: h2::client::ResponseFuture) -> Option<String> {
+    let response = bounded("the answer's head", response).await.unwrap();
+    response
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().to_string())
+}
+
+/// tonic's decoder reserves a message's declared length as soon as its 5-byte prefix is in,
+/// so that is what the prefix is charged against `--max-buffered-mb`, with the call's state:
+/// a call that declares 900 000 bytes and sends none of them holds 900 005 + 16 KiB, and a
+/// second that declares 200 000 is refused at once. (Charged by the bytes that had arrived,
+/// the first held 5 bytes and the second waited for its message.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_message_is_charged_its_declared_length_once_its_prefix_arrives() {
+    let s = start(ServeConfig {
+        max_body_mb: 1,
+        max_buffered_mb: 1,
+        ..patient(1)
+    })
+    .await;
+    let client = raw_grpc_connection(s.grpc, 65_535).await;
+    let path = "/raceline.v1.Raceline/Optimize";
+    let (_first, _held) = raw_grpc_call(&client, path, grpc_prefix(900_000), false).await;
+    let charged = 900_005 + ServeConfig::GRPC_CALL_STATE_BYTES;
+    bounded(
+        "the first call's declared length charged",
+        until(|| s.state.buffered_bytes() == charged),
+    )
+    .await;
+    let (second, _open) = raw_grpc_call(&client, path, grpc_prefix(200_000), false).await;
+    assert_eq!(head_status(second).await.as_deref(), Some("8"));
+    assert_eq!(s.state.buffered_bytes(), charged);
+    s.stop().await;
+}
+
+/// Each gRPC call in progress holds its own state (its stream, tasks, headers, the decoder's
+/// buffer: 10.3 kB measured), which no budget counted: 64 000 calls that each sent a prefix
+/// and stalled held 662 MB under a 64 MiB body budget. Each call now takes
+/// `ServeConfig::GRPC_CALL_STATE_BYTES` of `--max-buffered-mb` before its route runs: with
+/// 1 MiB, 63 stalled calls fit and the 64th and later are refused at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_grpc_calls_are_refused_once_their_state_fills_the_body_budget() {
+    let s = start(ServeConfig {
+        max_body_mb: 1,
+        max_buffered_mb: 1,
+        ..patient(1)
+    })
+    .await;
+    let per_call = ServeConfig::GRPC_CALL_STATE_BYTES + 5 + 10;
+    let fit = (1 << 20) / per_call;
+    let mut calls = Vec::new();
+    for c in 0..2 {
+        let client = raw_grpc_connection(s.grpc, 65_535).await;
+        for _ in 0..40 {
+            // a message of 10 bytes declared, none of it sent
+            let call = raw_grpc_call(
+                &client,
+                "/raceline.v1.Raceline/Optimize",
+                grpc_prefix(10),
+                false,
+            );
+            calls.push(call.await);
+        }
+        if c == 0 {
+            bounded(
+                "the first connection's calls charged",
+                until(|| s.state.buffered_bytes() == 40 * per_call),
+            )
+            .await;
+        }
+    }
+    bounded(
+        "the calls that fit charged",
+        until(|| s.state.buffered_bytes() == fit * per_call),
+    )
+    .await;
+    // the second connection's answers, each waited for 2 s at once: a refusal comes at once
+    let mut answers = tokio::task::JoinSet::new();
+    let mut open = Vec::new();
+    for (response, send) in calls.drain(40..) {
+        answers.spawn(tokio::time::timeout(Duration::from_secs(2), response));
+        open.push(send);
+    }
+    let mut refused = 0;
+    while let Some(answered) = answers.join_next().await {
+        if let Ok(response) = answered.unwrap() {
+            let status = response.unwrap().headers().get("grpc-status").cloned();
+            assert_eq!(status.unwrap(), "8");
+            refused += 1;
+        }
+    }
+    assert_eq!(refused, 80 - fit, "{} calls held", 80 - refused);
+    drop((calls, open));
+    s.stop().await;
+}
+
+/// A gRPC answer is charged its call's state against `--max-answer-mb` until the client has
+/// taken it, health and reflection answers too, so a client that grants the server no window
+/// (it never takes an answer's data) holds at most the budget: with 1 MiB, 64 health answers
+/// wait and the rest are refused. (Uncharged, 64 000 such answers held 475 MB.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_answers_a_client_never_takes_are_charged_their_calls_state() {
+    let s = start(ServeConfig {
+        max_answer_mb: 1,
+        ..patient(1)
+    })
+    .await;
+    let fit = (1 << 20) / ServeConfig::GRPC_CALL_STATE_BYTES;
+    let (mut statuses, mut held, mut clients) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..2 {
+        let client = raw_grpc_connection(s.grpc, 0).await;
+        for _ in 0..40 {
+            // an empty HealthCheckRequest, the whole call
+            let (response, send) = raw_grpc_call(
+                &client,
+                "/grpc.health.v1.Health/Check",
+                grpc_prefix(0),
+                true,
+            )
+            .await;
+            statuses.push(head_status(response).await);
+            held.push(send);
+        }
+        clients.push(client);
+    }
+    let waiting = statuses.iter().filter(|s| s.is_none()).count();
+    let refused = statuses
+        .iter()
+        .filter(|s| s.as_deref() == Some("8"))
+        .count();
+    assert_eq!((waiting, refused), (fit, 80 - fit), "{statuses:?}");
+    assert_eq!(
+        s.state.answer_bytes_held(),
+        fit * ServeConfig::GRPC_CALL_STATE_BYTES
+    );
+    drop((held, clients));
+    s.stop().await;
+}
