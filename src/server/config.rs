@@ -226,6 +226,13 @@ impl ServeConfig {
     /// 64 000 calls that each sent 55 bytes and then stalled held 662 MB (10.3 kB a call) under
     /// a budget of 64 MiB; `--max-connections` × `--grpc-max-streams` allows 65 536 of them.
     pub const GRPC_CALL_STATE_BYTES: usize = 16 << 10;
+    /// gRPC: the HTTP/2 flow-control window the server grants each connection, and each
+    /// call within it, bytes: what a client may send that no call has read yet. Such bytes
+    /// sit in the connection's buffers outside every budget until a call reads them; at
+    /// hyper's 1 MiB, 1 000 connections each pushing calls as fast as their windows allowed
+    /// held 233 MB resident under a 64 MiB body budget. At this size an upload runs at up to
+    /// 128 KiB per round trip (6.5 MB/s at 20 ms: a 100 kB track in one round trip).
+    pub const GRPC_WINDOW_BYTES: u32 = 128 << 10;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].
@@ -408,15 +415,23 @@ impl ServeConfig {
         self.max_connections.saturating_mul(Self::MAX_HEAD_BYTES)
     }
 
+    /// gRPC request bytes that may wait unread in the connections' windows, bytes:
+    /// [`Self::GRPC_WINDOW_BYTES`] on each of `--max-connections` connections.
+    pub fn max_grpc_window_bytes(&self) -> usize {
+        self.max_connections
+            .saturating_mul(Self::GRPC_WINDOW_BYTES as usize)
+    }
+
     /// The memory the budgets may hold at once, bytes: the cache, the answers being sent,
-    /// the request bodies being received and the REST request heads being received (the
-    /// jobs' working memory comes on top).
+    /// the request bodies being received, the REST request heads being received and the
+    /// gRPC bytes not yet read (the jobs' working memory comes on top).
     pub fn memory_budget_bytes(&self) -> u64 {
         [
             self.cache_bytes(),
             self.max_answer_bytes(),
             self.max_buffered_bytes(),
             self.max_head_bytes(),
+            self.max_grpc_window_bytes(),
         ]
         .iter()
         .map(|&b| b as u64)
@@ -433,15 +448,17 @@ impl ServeConfig {
         (budget > limit).then(|| {
             format!(
                 "the memory budgets, --cache-mb {} + --max-answer-mb {} + --max-buffered-mb {} \
-                 + request heads of {} MiB (--max-connections {} × {} KiB) = {} MiB, exceed the container's memory limit of {} MiB: full, they would have \
-                 the process killed; lower them (deploy/k8s/configmap.yaml sizes them for a \
+                 + request heads and gRPC windows of {} MiB (--max-connections {} × ({} + {}) \
+                 KiB) = {} MiB, exceed the container's memory limit of {} MiB: full, they would \
+                 have the process killed; lower them (deploy/k8s/configmap.yaml sizes them for a \
                  1 GiB limit)",
                 self.cache_mb,
                 self.max_answer_mb,
                 self.max_buffered_mb,
-                self.max_head_bytes() >> 20,
+                (self.max_head_bytes() + self.max_grpc_window_bytes()) >> 20,
                 self.max_connections,
                 Self::MAX_HEAD_BYTES >> 10,
+                Self::GRPC_WINDOW_BYTES >> 10,
                 budget >> 20,
                 limit >> 20
             )
@@ -499,7 +516,9 @@ mod tests {
             budget,
             (defaults.cache_mb + defaults.max_answer_mb + defaults.max_buffered_mb) as u64
                 * (1 << 20)
-                + (defaults.max_connections * ServeConfig::MAX_HEAD_BYTES) as u64
+                + (defaults.max_connections
+                    * (ServeConfig::MAX_HEAD_BYTES + ServeConfig::GRPC_WINDOW_BYTES as usize))
+                    as u64
         );
         assert_eq!(defaults.memory_warning(None), None, "no limit");
         assert_eq!(defaults.memory_warning(Some(budget)), None, "exactly at it");
@@ -508,8 +527,8 @@ mod tests {
             "--cache-mb 256",
             "--max-answer-mb 256",
             "--max-buffered-mb 64",
-            "request heads of 64 MiB (--max-connections 1024 × 64 KiB)",
-            "= 640 MiB",
+            "request heads and gRPC windows of 192 MiB (--max-connections 1024 × (64 + 128) KiB)",
+            "= 768 MiB",
             "limit of 512 MiB",
         ] {
             assert!(warning.contains(part), "{part}: {warning}");

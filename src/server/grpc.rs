@@ -342,6 +342,8 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .http2_keepalive_timeout(Some(seconds(config.grpc_keepalive_timeout_s)))
         .max_concurrent_streams(config.grpc_max_streams)
         .http2_max_header_list_size(ServeConfig::MAX_GRPC_METADATA_BYTES)
+        .initial_connection_window_size(ServeConfig::GRPC_WINDOW_BYTES)
+        .initial_stream_window_size(ServeConfig::GRPC_WINDOW_BYTES)
         .layer(GrpcBodyLimitsLayer(body_limits))
         .layer(RequestIdLayer)
         .add_service(health_service)

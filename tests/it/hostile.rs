@@ -2057,3 +2057,49 @@ async fn grpc_answers_a_client_never_takes_are_charged_their_calls_state() {
     drop((held, clients));
     s.stop().await;
 }
+
+/// The gRPC listener grants each connection, and each call, `ServeConfig::GRPC_WINDOW_BYTES`
+/// of flow-control window, so that what 1 024 connections may send before any call reads it
+/// is bounded and counted in the memory warning (at hyper's 1 MiB, 1 000 connections pushing
+/// calls as fast as their windows allowed held 233 MB beyond the body budget). Read from the
+/// server's own SETTINGS and connection WINDOW_UPDATE frames.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_grpc_listener_grants_each_connection_and_call_its_documented_window() {
+    let s = start(patient(1)).await;
+    let mut tcp = connect(s.grpc).await;
+    tcp.write_all(H2_HANDSHAKE).await.unwrap();
+    let (mut stream_window, mut connection_window) = (None, None);
+    bounded("the server's SETTINGS and WINDOW_UPDATE", async {
+        while stream_window.is_none() || connection_window.is_none() {
+            let mut head = [0u8; 9];
+            tcp.read_exact(&mut head).await.unwrap();
+            let length = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
+            let (kind, flags) = (head[3], head[4]);
+            let stream = u32::from_be_bytes([head[5], head[6], head[7], head[8]]) & 0x7fff_ffff;
+            let mut payload = vec![0u8; length];
+            tcp.read_exact(&mut payload).await.unwrap();
+            match kind {
+                // SETTINGS, not its ACK: SETTINGS_INITIAL_WINDOW_SIZE is 0x4 (HTTP/2's
+                // default, 65 535, when absent)
+                0x4 if flags & 0x1 == 0 => {
+                    let initial = payload
+                        .chunks(6)
+                        .find(|p| p[..2] == [0, 4])
+                        .map_or(65_535, |p| u32::from_be_bytes([p[2], p[3], p[4], p[5]]));
+                    stream_window = Some(initial);
+                }
+                // WINDOW_UPDATE of the connection: its window starts at 65 535
+                0x8 if stream == 0 => {
+                    let increment =
+                        u32::from_be_bytes([payload[0], payload[1], payload[2], payload[3]]);
+                    connection_window = Some(65_535 + increment);
+                }
+                _ => {}
+            }
+        }
+    })
+    .await;
+    assert_eq!(stream_window, Some(ServeConfig::GRPC_WINDOW_BYTES));
+    assert_eq!(connection_window, Some(ServeConfig::GRPC_WINDOW_BYTES));
+    s.stop().await;
+}
