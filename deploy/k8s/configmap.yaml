@@ -16,8 +16,10 @@ data:
   RACELINE_DRAIN_TIMEOUT_S: "25"
   # The memory budgets, with the jobs' working memory, must fit the Deployment's 1 GiB limit:
   # results cached, answers being sent (both wires and sweeps; an unread answer of an evicted
-  # result is charged here) and request bodies being received; unfinished REST request heads add
-  # at most 64 KiB on each of the 1024 connections (64 MiB). Clients that read nothing of 55 MB
+  # result is charged here) and request bodies being received (a gRPC call is charged 16 KiB for
+  # its own state on top, first here, then in the answers); unfinished REST request heads add at
+  # most 64 KiB on each of the 1024 connections (64 MiB), and gRPC bytes no call has read yet at
+  # most 128 KiB on each of the 1024 gRPC connections (128 MiB). Clients that read nothing of 55 MB
   # answers, one after another, held a replica at a 779 MiB peak with these
   # (docs/hostile-clients.md). /metrics shows both sides: the budgets' raceline_*_bytes gauges
   # and the process's process_resident_memory_bytes.

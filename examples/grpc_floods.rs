@@ -1,0 +1,266 @@
+//! Measure what gRPC calls that never finish make `raceline serve` hold, over loopback only,
+//! bounded in count and time (the numbers of `docs/hostile-clients.md`, stop 36). It starts
+//! BINARY with its defaults, opens CONNECTIONS raw HTTP/2 connections with CALLS calls each,
+//! holds them for 15 s, and prints the server's peak resident memory and what the calls were
+//! answered. Three floods:
+//!
+//! - `push DECLARED BYTES`: each call's message prefix declares DECLARED bytes, and the call
+//!   sends BYTES of its body as fast as the server's flow-control windows allow;
+//! - `stall`: each call declares a 100-byte message, sends 50 bytes of it, and stalls;
+//! - `unread`: each call is a whole health check, on a connection that grants the server no
+//!   window, so no answer's data can be sent.
+//!
+//! `cargo build --release && cargo run --release --example grpc_floods -- BINARY
+//! CONNECTIONS CALLS push|stall|unread [DECLARED BYTES]`; `ulimit -n` must allow
+//! CONNECTIONS sockets in both processes.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use bytes::Bytes;
+use tokio::net::TcpStream;
+
+/// How long the calls are held.
+const HOLD: Duration = Duration::from_secs(15);
+/// The most connections and calls this tool opens, whatever it is asked.
+const MAX_CONNECTIONS: usize = 1_024;
+const MAX_CALLS: usize = 64;
+
+#[derive(Clone, Copy)]
+enum Flood {
+    Push { declared: u32, bytes: usize },
+    Stall,
+    Unread,
+}
+
+impl Flood {
+    fn path(self) -> &'static str {
+        match self {
+            Flood::Unread => "/grpc.health.v1.Health/Check",
+            _ => "/raceline.v1.Raceline/Optimize",
+        }
+    }
+
+    /// The call's body: a message prefix and what follows of it, and whether it ends there.
+    fn body(self) -> (Vec<u8>, bool) {
+        let (declared, bytes, end) = match self {
+            Flood::Push { declared, bytes } => (declared, bytes, false),
+            Flood::Stall => (100, 55, false),
+            Flood::Unread => (0, 5, true),
+        };
+        let mut body = vec![0u8];
+        body.extend_from_slice(&declared.to_be_bytes());
+        body.resize(bytes.max(5), b'x');
+        (body, end)
+    }
+
+    /// The window this client grants the server for each call's answer.
+    fn window(self) -> u32 {
+        match self {
+            Flood::Unread => 0,
+            _ => 1 << 20,
+        }
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "BINARY CONNECTIONS CALLS push|stall|unread [DECLARED BYTES]";
+    let number = |i: usize| -> usize { args.get(i).and_then(|a| a.parse().ok()).expect(usage) };
+    let (binary, connections, calls) = (args.first().expect(usage).clone(), number(1), number(2));
+    let flood = match args.get(3).map(String::as_str) {
+        Some("push") => Flood::Push {
+            declared: number(4) as u32,
+            bytes: number(5),
+        },
+        Some("stall") => Flood::Stall,
+        Some("unread") => Flood::Unread,
+        _ => panic!("{usage}"),
+    };
+    let (connections, calls) = (connections.min(MAX_CONNECTIONS), calls.min(MAX_CALLS));
+    let mut child = Command::new(&binary)
+        .args([
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--log-json",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{binary}: {e}"));
+    let mut lines = BufReader::new(child.stdout.take().expect("piped")).lines();
+    let grpc: SocketAddr = loop {
+        let line = lines
+            .next()
+            .expect("the server exited")
+            .expect("a log line");
+        let Ok(log) = serde_json::from_str::<serde_json::Value>(&line) else {
+            continue;
+        };
+        if log["fields"]["message"] == "raceline serving" {
+            break log["fields"]["grpc"]
+                .as_str()
+                .expect("grpc")
+                .parse()
+                .expect("grpc");
+        }
+    };
+    std::thread::spawn(move || lines.for_each(drop));
+    let pid = child.id();
+    let runtime = tokio::runtime::Runtime::new().expect("a runtime");
+    let (sent, answers) = runtime.block_on(run(grpc, connections, calls, flood, pid));
+    let peak = status_kib(pid, "VmHWM");
+    let _ = child.kill();
+    let _ = child.wait();
+    println!(
+        "{binary}: {connections} connections × {calls} calls, {}: peak resident {} MiB; \
+         {} MB sent; answers {answers:?}",
+        args[3..].join(" "),
+        peak >> 10,
+        sent >> 20
+    );
+}
+
+/// A `/proc/PID/status` field in KiB.
+fn status_kib(pid: u32, field: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix(field)?
+                .trim_start_matches(':')
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        })
+        .unwrap_or(0)
+}
+
+type Tally = Arc<Mutex<BTreeMap<String, usize>>>;
+
+fn count(tally: &Tally, what: String) {
+    *tally.lock().expect("the tally").entry(what).or_default() += 1;
+}
+
+/// Open the connections and their calls, hold them for [`HOLD`], then drop them all: the
+/// bytes sent and what each call was answered within the hold.
+async fn run(
+    grpc: SocketAddr,
+    connections: usize,
+    calls: usize,
+    flood: Flood,
+    pid: u32,
+) -> (u64, BTreeMap<String, usize>) {
+    let sent = Arc::new(AtomicU64::new(0));
+    let tally: Tally = Arc::default();
+    let mut tasks = tokio::task::JoinSet::new();
+    for _ in 0..connections {
+        let (sent, tally) = (Arc::clone(&sent), Arc::clone(&tally));
+        tasks.spawn(async move {
+            let Ok(tcp) = TcpStream::connect(grpc).await else {
+                return count(&tally, "connect failed".into());
+            };
+            let handshake = h2::client::Builder::new()
+                .initial_window_size(flood.window())
+                .handshake::<_, Bytes>(tcp);
+            let Ok((client, connection)) = handshake.await else {
+                return count(&tally, "handshake failed".into());
+            };
+            tokio::spawn(connection);
+            let mut streams = tokio::task::JoinSet::new();
+            for _ in 0..calls {
+                let Ok(mut ready) = client.clone().ready().await else {
+                    return count(&tally, "connection closed".into());
+                };
+                let request = axum::http::Request::builder()
+                    .method("POST")
+                    .uri(format!("http://raceline{}", flood.path()))
+                    .header("content-type", "application/grpc")
+                    .header("te", "trailers")
+                    .body(())
+                    .expect("a request");
+                let Ok((response, send)) = ready.send_request(request, false) else {
+                    count(&tally, "refused stream".into());
+                    continue;
+                };
+                streams.spawn(call(
+                    response,
+                    send,
+                    flood,
+                    Arc::clone(&sent),
+                    Arc::clone(&tally),
+                ));
+            }
+            tokio::time::sleep(HOLD).await;
+            streams.abort_all();
+        });
+    }
+    let mut peak = 0;
+    for _ in 0..HOLD.as_millis() / 250 {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        peak = peak.max(status_kib(pid, "VmRSS"));
+    }
+    tasks.abort_all();
+    while tasks.join_next().await.is_some() {}
+    let answers = tally.lock().expect("the tally").clone();
+    (sent.load(Ordering::Relaxed), answers)
+}
+
+/// One call: send its body as the windows allow, and note its answer's `grpc-status` (in
+/// its head: a refusal), `answer` (an answer on its way), or how it ended.
+async fn call(
+    response: h2::client::ResponseFuture,
+    mut send: h2::SendStream<Bytes>,
+    flood: Flood,
+    sent: Arc<AtomicU64>,
+    tally: Tally,
+) {
+    let (body, end) = flood.body();
+    let mut left = Bytes::from(body);
+    let push = async {
+        while !left.is_empty() {
+            send.reserve_capacity(left.len());
+            match std::future::poll_fn(|cx| send.poll_capacity(cx)).await {
+                Some(Ok(0)) => continue,
+                Some(Ok(room)) => {
+                    let chunk = left.split_to(room.min(left.len()));
+                    let n = chunk.len() as u64;
+                    if send.send_data(chunk, end && left.is_empty()).is_err() {
+                        return "reset while sending".to_string();
+                    }
+                    sent.fetch_add(n, Ordering::Relaxed);
+                }
+                _ => return "reset while sending".to_string(),
+            }
+        }
+        std::future::pending().await
+    };
+    let answer = async {
+        match response.await {
+            Ok(head) => match head.headers().get("grpc-status") {
+                Some(status) => format!("grpc-status {}", status.to_str().unwrap_or("?")),
+                None => "answer".to_string(),
+            },
+            Err(e) => format!(
+                "reset: {}",
+                e.reason().map_or("-".into(), |r| r.to_string())
+            ),
+        }
+    };
+    let what = tokio::select! {
+        what = push => what,
+        what = answer => what,
+    };
+    count(&tally, what);
+    // keep the stream open until the hold ends
+    std::future::pending::<()>().await;
+    drop(send);
+}
