@@ -314,6 +314,12 @@ impl<S> tower::Layer<S> for GrpcBodyLimitsLayer {
     }
 }
 
+/// The counter of the calls [`GrpcBodyLimits`] refuses before their routes run or answer:
+/// no room for a call's state in `--max-buffered-mb` (`budget="buffered"`), or for a health
+/// or reflection answer's in `--max-answer-mb` (`budget="answers"`). Such a call has no
+/// request log line.
+pub(crate) const CALLS_REFUSED: &str = "raceline_grpc_calls_refused_total";
+
 /// The service of [`GrpcBodyLimitsLayer`].
 #[derive(Debug, Clone)]
 pub(crate) struct GrpcBodyLimits<S> {
@@ -621,6 +627,7 @@ where
         // the call's own state comes first: without room for it the call is refused before
         // its route runs, so a flood of stalled calls holds no more than the budget
         if !charge.take(ServeConfig::GRPC_CALL_STATE_BYTES) {
+            metrics::counter!(CALLS_REFUSED, "budget" => "buffered").increment(1);
             let refused = ServiceError::BufferFull {
                 budget_bytes: self.limits.budget_bytes,
                 retry_after_s: 1,
@@ -648,7 +655,10 @@ where
                     None if parts.headers.contains_key("grpc-status") => None,
                     None => match state.charge_answer(ServeConfig::GRPC_CALL_STATE_BYTES) {
                         Ok(charge) => Some(charge),
-                        Err(full) => return super::grpc::status_of(&full).into_http(),
+                        Err(full) => {
+                            metrics::counter!(CALLS_REFUSED, "budget" => "answers").increment(1);
+                            return super::grpc::status_of(&full).into_http();
+                        }
                     },
                 };
                 let body = tonic::body::Body::new(Watched::new(body, charge, stall, min_rate));

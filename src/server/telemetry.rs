@@ -18,6 +18,7 @@
 //! | `raceline_connections_refused_total` | counter | `api` (over `--max-connections`) |
 //! | `raceline_connections_closed_total` | counter | `api`, `reason` (`header_timeout`, `idle_timeout`, `handshake_timeout`, `drain`, `drain_timeout`; REST: `head_too_large`, `malformed_head`, a head hyper refused; `slow_answer`, an answer taken more slowly than `--min-answer-rate-kib-s`) |
 //! | `raceline_grpc_answers_stalled_total`, `raceline_grpc_answers_slow_total` | counter | |
+//! | `raceline_grpc_calls_refused_total` | counter | `budget` (`buffered`: no room for a call's state; `answers`: none for a health or reflection answer's) |
 //! | `raceline_request_bytes_buffered` | gauge | |
 //! | `raceline_answer_bytes_held` | gauge | |
 //! | `raceline_sweeps_running` | gauge | |
@@ -168,6 +169,10 @@ fn describe() {
     metrics::describe_counter!(
         "raceline_grpc_answers_slow_total",
         "gRPC answers dropped because their client took them more slowly than --min-answer-rate-kib-s."
+    );
+    metrics::describe_counter!(
+        super::body::CALLS_REFUSED,
+        "gRPC calls refused before their route ran or answered, by the budget without room for their state (they have no request log line)."
     );
     metrics::describe_gauge!(
         "raceline_request_bytes_buffered",

@@ -1969,6 +1969,8 @@ async fn stalled_grpc_calls_are_refused_once_their_state_fills_the_body_budget()
     .await;
     let per_call = ServeConfig::GRPC_CALL_STATE_BYTES + 5 + 10;
     let fit = (1 << 20) / per_call;
+    let counted = r#"raceline_grpc_calls_refused_total{budget="buffered"}"#;
+    let before = metric(s.http, counted).await.unwrap_or(0.0);
     let mut calls = Vec::new();
     for c in 0..2 {
         let client = raw_grpc_connection(s.grpc, 65_535).await;
@@ -2011,6 +2013,9 @@ async fn stalled_grpc_calls_are_refused_once_their_state_fills_the_body_budget()
         }
     }
     assert_eq!(refused, 80 - fit, "{} calls held", 80 - refused);
+    // counted (other tests may refuse calls meanwhile: the counter is the process's)
+    let after = metric(s.http, counted).await.unwrap_or(0.0);
+    assert!(after >= before + refused as f64, "{before} → {after}");
     drop((calls, open));
     s.stop().await;
 }
@@ -2027,6 +2032,8 @@ async fn grpc_answers_a_client_never_takes_are_charged_their_calls_state() {
     })
     .await;
     let fit = (1 << 20) / ServeConfig::GRPC_CALL_STATE_BYTES;
+    let counted = r#"raceline_grpc_calls_refused_total{budget="answers"}"#;
+    let before = metric(s.http, counted).await.unwrap_or(0.0);
     let (mut statuses, mut held, mut clients) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..2 {
         let client = raw_grpc_connection(s.grpc, 0).await;
@@ -2054,6 +2061,8 @@ async fn grpc_answers_a_client_never_takes_are_charged_their_calls_state() {
         s.state.answer_bytes_held(),
         fit * ServeConfig::GRPC_CALL_STATE_BYTES
     );
+    let after = metric(s.http, counted).await.unwrap_or(0.0);
+    assert!(after >= before + refused as f64, "{before} → {after}");
     drop((held, clients));
     s.stop().await;
 }
