@@ -15,15 +15,17 @@
 //! CONNECTIONS sockets in both processes.
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use bytes::Bytes;
 use tokio::net::TcpStream;
+
+#[path = "common/served.rs"]
+mod served;
+use served::Served;
 
 /// How long the calls are held.
 const HOLD: Duration = Duration::from_secs(15);
@@ -83,42 +85,16 @@ fn main() {
         _ => panic!("{usage}"),
     };
     let (connections, calls) = (connections.min(MAX_CONNECTIONS), calls.min(MAX_CALLS));
-    let mut child = Command::new(&binary)
-        .args([
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--log-json",
-        ])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{binary}: {e}"));
-    let mut lines = BufReader::new(child.stdout.take().expect("piped")).lines();
-    let grpc: SocketAddr = loop {
-        let line = lines
-            .next()
-            .expect("the server exited")
-            .expect("a log line");
-        let Ok(log) = serde_json::from_str::<serde_json::Value>(&line) else {
-            continue;
-        };
-        if log["fields"]["message"] == "raceline serving" {
-            break log["fields"]["grpc"]
-                .as_str()
-                .expect("grpc")
-                .parse()
-                .expect("grpc");
-        }
-    };
-    std::thread::spawn(move || lines.for_each(drop));
-    let pid = child.id();
+    let server = Served::start(&binary, &[]);
+    eprintln!(
+        "# {binary} serving: REST {} gRPC {}",
+        server.http, server.grpc
+    );
+    let pid = server.child.id();
     let runtime = tokio::runtime::Runtime::new().expect("a runtime");
-    let (sent, answers) = runtime.block_on(run(grpc, connections, calls, flood, pid));
+    let (sent, answers) = runtime.block_on(run(server.grpc, connections, calls, flood, pid));
     let peak = status_kib(pid, "VmHWM");
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(server);
     println!(
         "{binary}: {connections} connections × {calls} calls, {}: peak resident {} MiB; \
          {} MB sent; answers {answers:?}",

@@ -24,6 +24,10 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
+#[path = "common/served.rs"]
+mod served;
+use served::Served as Server;
+
 /// Sockets per holder process: well below the 20 000 descriptors a process may hold here.
 const PER_HOLDER: usize = 5_000;
 /// The most sockets this tool opens, whatever it is asked.
@@ -61,7 +65,7 @@ fn main() {
     let binary = binary.unwrap_or_else(|| "target/release/raceline".into());
     let runtime = tokio::runtime::Runtime::new().expect("a runtime");
     runtime.block_on(async {
-        let server = Server::start(&binary, old);
+        let server = start(&binary, old);
         println!(
             "# {binary} serving: REST {} gRPC {}",
             server.http, server.grpc
@@ -73,62 +77,13 @@ fn main() {
 
 // ---- the server ---------------------------------------------------------------------------
 
-struct Server {
-    child: Child,
-    http: SocketAddr,
-    grpc: SocketAddr,
-}
-
-impl Server {
-    fn start(binary: &str, old: bool) -> Server {
-        let mut command = Command::new(binary);
-        command.args([
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--log-json",
-            "--workers",
-            "1",
-            "--queue",
-            "64",
-        ]);
-        if !old {
-            command.args(["--job-timeout-ms", "20000"]);
-        }
-        let mut child = command
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("{binary}: {e}"));
-        let mut lines = BufReader::new(child.stdout.take().expect("piped")).lines();
-        let fields = loop {
-            let line = lines
-                .next()
-                .expect("the server exited")
-                .expect("a log line");
-            let Ok(log) = serde_json::from_str::<serde_json::Value>(&line) else {
-                continue;
-            };
-            if log["fields"]["message"] == "raceline serving" {
-                break log["fields"].clone();
-            }
-        };
-        std::thread::spawn(move || lines.for_each(drop));
-        let addr = |name: &str| fields[name].as_str().expect(name).parse().expect(name);
-        Server {
-            http: addr("http"),
-            grpc: addr("grpc"),
-            child,
-        }
+/// `BINARY serve` as this tool runs it: one worker, a long queue.
+fn start(binary: &str, old: bool) -> Server {
+    let mut args = vec!["--workers", "1", "--queue", "64"];
+    if !old {
+        args.extend(["--job-timeout-ms", "20000"]);
     }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+    Server::start(binary, &args)
 }
 
 // ---- holders: child processes keeping sockets open ----------------------------------------
