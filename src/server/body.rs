@@ -6,15 +6,20 @@
 //! - the buffered-bytes budget (`--max-buffered-mb` over all requests at once, one semaphore
 //!   permit per byte, taken with `try_acquire` as each chunk arrives and given back when the
 //!   request is done): exhausted, [`ServiceError::BufferFull`] (503 + `Retry-After` /
-//!   `RESOURCE_EXHAUSTED`), so a few hundred unfinished uploads cannot exhaust memory;
+//!   `RESOURCE_EXHAUSTED`), so a few hundred unfinished uploads cannot exhaust memory. A REST
+//!   chunk is charged its bytes; a gRPC call is charged its own state
+//!   ([`ServeConfig::GRPC_CALL_STATE_BYTES`]) before its route runs, and each message the
+//!   length its prefix declares as soon as the prefix is in (`Charging`), which is what
+//!   tonic's decoder reserves for it;
 //! - the drain: a body still arriving when it starts is [`ServiceError::ShuttingDown`] at
 //!   once (its request could not start a job any more).
 //!
-//! `BodyLimits::wrap` puts an incoming body under them; REST's `read_body` and gRPC's
+//! `BodyLimits::wrap` (`wrap_grpc` for a gRPC call) puts an incoming body under them; REST's `read_body` and gRPC's
 //! decoder see a refusal as an error of the body (`BodyError`).
 //!
 //! gRPC answers go the other way under one more: the answer budget (`--max-answer-mb`). Each
-//! `Raceline` answer is charged its encoded size ([`AppState::charge_answer`]) and its body
+//! `Raceline` answer is charged its encoded size and its call's state
+//! ([`AppState::charge_answer`]; any other answer with a body, its call's state) and its body
 //! holds the charge until the connection has taken the whole answer, a chunk at a time as the
 //! client reads (`GrpcBodyLimitsLayer`), and every gRPC answer the connection takes nothing of
 //! for `--idle-timeout-s` is dropped with its charge (`Watched`).
