@@ -8,7 +8,11 @@
 //!   sends BYTES of its body as fast as the server's flow-control windows allow;
 //! - `stall`: each call declares a 100-byte message, sends 50 bytes of it, and stalls;
 //! - `unread`: each call is a whole health check, on a connection that grants the server no
-//!   window, so no answer's data can be sent.
+//!   window, so no answer's data can be sent;
+//! - `reset` ("rapid reset", CVE-2023-44487): each of CONNECTIONS connections opens calls and
+//!   resets each at once, reconnecting whenever the server closes it, for 10 s (CALLS is
+//!   ignored); every second it prints the resets sent, the reconnections, the server's CPU
+//!   and how long `/healthz` and a gRPC health check on fresh connections took.
 //!
 //! `cargo build --release && cargo run --release --example grpc_floods -- BINARY
 //! CONNECTIONS CALLS push|stall|unread [DECLARED BYTES]`; `ulimit -n` must allow
@@ -72,7 +76,7 @@ impl Flood {
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let usage = "BINARY CONNECTIONS CALLS push|stall|unread [DECLARED BYTES]";
+    let usage = "BINARY CONNECTIONS CALLS push|stall|unread|reset [DECLARED BYTES]";
     let number = |i: usize| -> usize { args.get(i).and_then(|a| a.parse().ok()).expect(usage) };
     let (binary, connections, calls) = (args.first().expect(usage).clone(), number(1), number(2));
     let flood = match args.get(3).map(String::as_str) {
@@ -82,6 +86,12 @@ fn main() {
         },
         Some("stall") => Flood::Stall,
         Some("unread") => Flood::Unread,
+        Some("reset") => {
+            let server = Served::start(&binary, &[]);
+            let runtime = tokio::runtime::Runtime::new().expect("a runtime");
+            let connections = connections.min(MAX_CONNECTIONS);
+            return runtime.block_on(rapid_reset(&server, connections));
+        }
         _ => panic!("{usage}"),
     };
     let (connections, calls) = (connections.min(MAX_CONNECTIONS), calls.min(MAX_CALLS));
@@ -156,14 +166,7 @@ async fn run(
                 let Ok(mut ready) = client.clone().ready().await else {
                     return count(&tally, "connection closed".into());
                 };
-                let request = axum::http::Request::builder()
-                    .method("POST")
-                    .uri(format!("http://raceline{}", flood.path()))
-                    .header("content-type", "application/grpc")
-                    .header("te", "trailers")
-                    .body(())
-                    .expect("a request");
-                let Ok((response, send)) = ready.send_request(request, false) else {
+                let Ok((response, send)) = ready.send_request(grpc_request(flood), false) else {
                     count(&tally, "refused stream".into());
                     continue;
                 };
@@ -239,4 +242,140 @@ async fn call(
     // keep the stream open until the hold ends
     std::future::pending::<()>().await;
     drop(send);
+}
+
+/// How long the `reset` flood runs.
+const RESET_FOR: Duration = Duration::from_secs(10);
+
+/// The `reset` flood: `connections` clients opening and resetting calls as fast as they can,
+/// and a line a second of what the server did meanwhile.
+async fn rapid_reset(server: &Served, connections: usize) {
+    let (resets, reconnects) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let end = tokio::time::Instant::now() + RESET_FOR;
+    let grpc = server.grpc;
+    let mut tasks = tokio::task::JoinSet::new();
+    for _ in 0..connections {
+        let (resets, reconnects) = (Arc::clone(&resets), Arc::clone(&reconnects));
+        tasks.spawn(async move {
+            while tokio::time::Instant::now() < end {
+                let Ok(tcp) = TcpStream::connect(grpc).await else {
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                    continue;
+                };
+                let Ok((mut client, connection)) = h2::client::handshake(tcp).await else {
+                    continue;
+                };
+                tokio::spawn(connection);
+                reconnects.fetch_add(1, Ordering::Relaxed);
+                while tokio::time::Instant::now() < end {
+                    let Ok(ready) = client.clone().ready().await else {
+                        break;
+                    };
+                    client = ready;
+                    let Ok((_, mut send)) = client.send_request(grpc_request(Flood::Stall), false)
+                    else {
+                        break;
+                    };
+                    send.send_reset(h2::Reason::CANCEL);
+                    resets.fetch_add(1, Ordering::Relaxed);
+                    tokio::task::yield_now().await;
+                }
+            }
+        });
+    }
+    let pid = server.child.id();
+    let started = std::time::Instant::now();
+    let (mut resets_before, mut cpu_before) = (0, cpu_ticks(pid));
+    let mut before = started;
+    while started.elapsed() < RESET_FOR {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let (healthz, health) = tokio::join!(healthz_ms(server.http), grpc_health_ms(grpc));
+        let (sent, cpu, now) = (
+            resets.load(Ordering::Relaxed),
+            cpu_ticks(pid),
+            std::time::Instant::now(),
+        );
+        // a probe may take up to 2 s: rates are over the time since the last line
+        let per_s = |n: u64| n as f64 / (now - before).as_secs_f64();
+        let ms = |t: Option<f64>| t.map_or("no answer in 2 s".into(), |t| format!("{t:.1} ms"));
+        println!(
+            "t={:>4.1} s  resets sent {:>7.0}/s  connections so far {:>6}  server CPU {:>3.0}% \
+             of a core  /healthz {}  gRPC health {}",
+            started.elapsed().as_secs_f64(),
+            per_s(sent - resets_before),
+            reconnects.load(Ordering::Relaxed),
+            per_s(cpu - cpu_before),
+            ms(healthz),
+            ms(health)
+        );
+        (resets_before, cpu_before, before) = (sent, cpu, now);
+    }
+    tasks.abort_all();
+}
+
+/// A gRPC request head for `flood`'s path.
+fn grpc_request(flood: Flood) -> axum::http::Request<()> {
+    axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("http://raceline{}", flood.path()))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .expect("a request")
+}
+
+/// The process's user and system CPU time, in clock ticks (1/100 s here).
+fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let fields: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let field = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    field(11) + field(12)
+}
+
+/// A `/healthz` on a fresh connection: how long its 200 took, or `None` past 2 s.
+async fn healthz_ms(http: SocketAddr) -> Option<f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let start = std::time::Instant::now();
+    let answered = tokio::time::timeout(Duration::from_secs(2), async {
+        let mut tcp = TcpStream::connect(http).await.ok()?;
+        let head = b"GET /healthz HTTP/1.1\r\nhost: raceline\r\nconnection: close\r\n\r\n";
+        tcp.write_all(head).await.ok()?;
+        let mut answer = Vec::new();
+        tcp.read_to_end(&mut answer).await.ok()?;
+        answer.starts_with(b"HTTP/1.1 200").then_some(())
+    });
+    matches!(answered.await, Ok(Some(()))).then(|| start.elapsed().as_secs_f64() * 1e3)
+}
+
+/// A gRPC health check on a fresh connection: how long its `SERVING` took, or `None` past 2 s.
+async fn grpc_health_ms(grpc: SocketAddr) -> Option<f64> {
+    let start = std::time::Instant::now();
+    let answered = tokio::time::timeout(Duration::from_secs(2), async {
+        let tcp = TcpStream::connect(grpc).await.ok()?;
+        let (client, connection) = h2::client::handshake(tcp).await.ok()?;
+        tokio::spawn(connection);
+        let mut client = client.ready().await.ok()?;
+        let (response, mut send) = client
+            .send_request(grpc_request(Flood::Unread), false)
+            .ok()?;
+        send.send_data(Bytes::from_static(&[0, 0, 0, 0, 0]), true)
+            .ok()?;
+        let mut body = response.await.ok()?.into_body();
+        while let Some(data) = body.data().await {
+            data.ok()?;
+        }
+        let trailers = body.trailers().await.ok()??;
+        (trailers.get("grpc-status")?.to_str().ok()? == "0").then_some(())
+    });
+    matches!(answered.await, Ok(Some(()))).then(|| start.elapsed().as_secs_f64() * 1e3)
 }

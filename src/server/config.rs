@@ -233,6 +233,15 @@ impl ServeConfig {
     /// held 233 MB resident under a 64 MiB body budget. At this size an upload runs at up to
     /// 128 KiB per round trip (6.5 MB/s at 20 ms: a 100 kB track in one round trip).
     pub const GRPC_WINDOW_BYTES: u32 = 128 << 10;
+    /// gRPC: the calls a client may open and reset before the server has taken them up, per
+    /// connection; one more and the connection is closed (GOAWAY `ENHANCE_YOUR_CALM`). This
+    /// is HTTP/2's "rapid reset" attack (CVE-2023-44487): without a bound, each such call costs
+    /// the server its headers' decoding and a task while the client spends two frames. h2's
+    /// default, made ours so that it is documented: 8 clients resetting 78 000–137 000 calls
+    /// a second and reconnecting ~1 200 times a second held the server at 0.7–0.9 of a core,
+    /// while `/healthz` and gRPC health answered in 0.5–10 ms; with the bound lifted neither
+    /// answered within 2 s.
+    pub const GRPC_MAX_PENDING_RESETS: usize = 20;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].

@@ -344,6 +344,7 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .http2_max_header_list_size(ServeConfig::MAX_GRPC_METADATA_BYTES)
         .initial_connection_window_size(ServeConfig::GRPC_WINDOW_BYTES)
         .initial_stream_window_size(ServeConfig::GRPC_WINDOW_BYTES)
+        .http2_max_pending_accept_reset_streams(Some(ServeConfig::GRPC_MAX_PENDING_RESETS))
         .layer(GrpcBodyLimitsLayer(body_limits))
         .layer(RequestIdLayer)
         .add_service(health_service)

@@ -2112,3 +2112,46 @@ async fn the_grpc_listener_grants_each_connection_and_call_its_documented_window
     assert_eq!(connection_window, Some(ServeConfig::GRPC_WINDOW_BYTES));
     s.stop().await;
 }
+
+/// A client that opens calls and resets them at once ("rapid reset", CVE-2023-44487) has its
+/// connection closed once `ServeConfig::GRPC_MAX_PENDING_RESETS` such calls wait for the
+/// server, and the listener answers the next client. (With a bound of 1 000 the connection
+/// takes all 200 resets and stays open.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_client_resetting_calls_faster_than_they_are_taken_up_loses_its_connection() {
+    let s = start(patient(1)).await;
+    let tcp = connect(s.grpc).await;
+    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
+        .await
+        .unwrap();
+    let connection = tokio::spawn(connection);
+    let mut client = client;
+    for _ in 0..200 {
+        let Ok(ready) = bounded("a stream", client.clone().ready()).await else {
+            break;
+        };
+        client = ready;
+        let request = axum::http::Request::builder()
+            .method("POST")
+            .uri("http://raceline/raceline.v1.Raceline/Optimize")
+            .header("content-type", "application/grpc")
+            .header("te", "trailers")
+            .body(())
+            .unwrap();
+        let Ok((_response, mut send)) = client.send_request(request, false) else {
+            break;
+        };
+        send.send_reset(h2::Reason::CANCEL);
+    }
+    // the client keeps its end open: only the server can end the connection
+    let closed = bounded("the connection's end", connection).await.unwrap();
+    drop(client);
+    let error = closed.expect_err("the connection took every reset");
+    assert_eq!(
+        error.reason(),
+        Some(h2::Reason::ENHANCE_YOUR_CALM),
+        "{error}"
+    );
+    assert_eq!(grpc_health(s.grpc).await, SERVING);
+    s.stop().await;
+}
