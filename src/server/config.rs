@@ -242,6 +242,11 @@ impl ServeConfig {
     /// while `/healthz` and gRPC health answered in 0.5–10 ms; with the bound lifted neither
     /// answered within 2 s.
     pub const GRPC_MAX_PENDING_RESETS: usize = 20;
+    /// gRPC: the calls per connection the server may reset because their client broke the
+    /// protocol on them (a forbidden frame on a call); one more and the connection is closed
+    /// (GOAWAY `ENHANCE_YOUR_CALM`). This is "MadeYouReset" (CVE-2025-8671), rapid reset
+    /// through the server's own resets. hyper's default, made ours so that it is documented.
+    pub const GRPC_MAX_LOCAL_RESETS: usize = 1024;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
     /// Default of [`ServeConfig::grpc_max_streams`].

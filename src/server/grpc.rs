@@ -345,6 +345,7 @@ pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Resu
         .initial_connection_window_size(ServeConfig::GRPC_WINDOW_BYTES)
         .initial_stream_window_size(ServeConfig::GRPC_WINDOW_BYTES)
         .http2_max_pending_accept_reset_streams(Some(ServeConfig::GRPC_MAX_PENDING_RESETS))
+        .http2_max_local_error_reset_streams(Some(ServeConfig::GRPC_MAX_LOCAL_RESETS))
         .layer(GrpcBodyLimitsLayer(body_limits))
         .layer(RequestIdLayer)
         .add_service(health_service)

@@ -2155,3 +2155,75 @@ async fn a_grpc_client_resetting_calls_faster_than_they_are_taken_up_loses_its_c
     assert_eq!(grpc_health(s.grpc).await, SERVING);
     s.stop().await;
 }
+
+/// ("MadeYouReset", CVE-2025-8671) A client that makes the server reset its calls, each with
+/// a frame the protocol forbids (here a WINDOW_UPDATE that overflows the call's window), has its connection
+/// closed once `ServeConfig::GRPC_MAX_LOCAL_RESETS` such resets are reached, and the
+/// listener answers the next client. Raw frames: no HTTP/2 library sends a forbidden one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_client_making_the_server_reset_its_calls_loses_its_connection() {
+    let s = start(patient(1)).await;
+    let tcp = connect(s.grpc).await;
+    // a call's HEADERS, HPACK without indexing: :method POST (2+1 static), :scheme http (6),
+    // :path, content-type and te as literals
+    let mut block = vec![0x83, 0x86];
+    let mut literal = |name: &[u8], value: &[u8]| {
+        block.push(0x00);
+        block.push(name.len() as u8);
+        block.extend_from_slice(name);
+        block.push(value.len() as u8);
+        block.extend_from_slice(value);
+    };
+    literal(b":path", b"/raceline.v1.Raceline/Optimize");
+    literal(b"content-type", b"application/grpc");
+    literal(b"te", b"trailers");
+    let frame = |kind: u8, flags: u8, stream: u32, payload: &[u8]| {
+        let mut f = (payload.len() as u32).to_be_bytes()[1..].to_vec();
+        f.extend_from_slice(&[kind, flags]);
+        f.extend_from_slice(&stream.to_be_bytes());
+        f.extend_from_slice(payload);
+        f
+    };
+    let calls = 2 * ServeConfig::GRPC_MAX_LOCAL_RESETS as u32;
+    let mut out = H2_HANDSHAKE.to_vec();
+    for call in 0..calls {
+        let stream = 2 * call + 1;
+        out.extend(frame(0x1, 0x4, stream, &block)); // HEADERS, END_HEADERS
+                                                     // a WINDOW_UPDATE that takes the call's send window past 2^31 - 1
+        out.extend(frame(0x8, 0x0, stream, &0x7fff_ffffu32.to_be_bytes()));
+    }
+    let exchange = tokio::spawn(async move {
+        let (mut read, mut write) = tcp.into_split();
+        let _ = write.write_all(&out).await;
+        // the frames the server sends until it closes: (type, error code of a GOAWAY)
+        let mut resets = 0;
+        let mut goaway = None;
+        loop {
+            let mut head = [0u8; 9];
+            if read.read_exact(&mut head).await.is_err() {
+                break;
+            }
+            let length = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
+            let mut payload = vec![0u8; length];
+            if read.read_exact(&mut payload).await.is_err() {
+                break;
+            }
+            match head[3] {
+                0x3 => resets += 1,
+                0x7 => {
+                    goaway = Some(u32::from_be_bytes([
+                        payload[4], payload[5], payload[6], payload[7],
+                    ]))
+                }
+                _ => {}
+            }
+        }
+        (resets, goaway)
+    });
+    let (resets, goaway) = bounded("the connection's end", exchange).await.unwrap();
+    // ENHANCE_YOUR_CALM (with a bound of 100 000 the server resets each call and no GOAWAY
+    // comes)
+    assert_eq!(goaway, Some(0xb), "{resets} resets");
+    assert_eq!(grpc_health(s.grpc).await, SERVING);
+    s.stop().await;
+}
