@@ -12,7 +12,8 @@
 //! - `reset` ("rapid reset", CVE-2023-44487): each of CONNECTIONS connections opens calls and
 //!   resets each at once, reconnecting whenever the server closes it, for 10 s (CALLS is
 //!   ignored); every second it prints the resets sent, the reconnections, the server's CPU
-//!   and how long `/healthz` and a gRPC health check on fresh connections took.
+//!   and what `/healthz` and a gRPC health check on fresh connections answered (within 2 s)
+//!   and when.
 //!
 //! `cargo build --release && cargo run --release --example grpc_floods -- BINARY
 //! CONNECTIONS CALLS push|stall|unread [DECLARED BYTES]`; `ulimit -n` must allow
@@ -27,8 +28,11 @@ use std::time::Duration;
 use bytes::Bytes;
 use tokio::net::TcpStream;
 
+#[path = "common/probes.rs"]
+mod probes;
 #[path = "common/served.rs"]
 mod served;
+use probes::{grpc_health, healthz};
 use served::Served;
 
 /// How long the calls are held.
@@ -289,7 +293,7 @@ async fn rapid_reset(server: &Served, connections: usize) {
     let mut before = started;
     while started.elapsed() < RESET_FOR {
         tokio::time::sleep(Duration::from_secs(1)).await;
-        let (healthz, health) = tokio::join!(healthz_ms(server.http), grpc_health_ms(grpc));
+        let (healthz, health) = tokio::join!(timed(healthz(server.http)), timed(grpc_health(grpc)));
         let (sent, cpu, now) = (
             resets.load(Ordering::Relaxed),
             cpu_ticks(pid),
@@ -297,7 +301,6 @@ async fn rapid_reset(server: &Served, connections: usize) {
         );
         // a probe may take up to 2 s: rates are over the time since the last line
         let per_s = |n: u64| n as f64 / (now - before).as_secs_f64();
-        let ms = |t: Option<f64>| t.map_or("no answer in 2 s".into(), |t| format!("{t:.1} ms"));
         println!(
             "t={:>4.1} s  resets sent {:>7.0}/s  connections so far {:>6}  server CPU {:>3.0}% \
              of a core  /healthz {}  gRPC health {}",
@@ -305,8 +308,8 @@ async fn rapid_reset(server: &Served, connections: usize) {
             per_s(sent - resets_before),
             reconnects.load(Ordering::Relaxed),
             per_s(cpu - cpu_before),
-            ms(healthz),
-            ms(health)
+            healthz,
+            health
         );
         (resets_before, cpu_before, before) = (sent, cpu, now);
     }
@@ -342,40 +345,9 @@ fn cpu_ticks(pid: u32) -> u64 {
     field(11) + field(12)
 }
 
-/// A `/healthz` on a fresh connection: how long its 200 took, or `None` past 2 s.
-async fn healthz_ms(http: SocketAddr) -> Option<f64> {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+/// What `probe` answered and how long it took.
+async fn timed(probe: impl std::future::Future<Output = String>) -> String {
     let start = std::time::Instant::now();
-    let answered = tokio::time::timeout(Duration::from_secs(2), async {
-        let mut tcp = TcpStream::connect(http).await.ok()?;
-        let head = b"GET /healthz HTTP/1.1\r\nhost: raceline\r\nconnection: close\r\n\r\n";
-        tcp.write_all(head).await.ok()?;
-        let mut answer = Vec::new();
-        tcp.read_to_end(&mut answer).await.ok()?;
-        answer.starts_with(b"HTTP/1.1 200").then_some(())
-    });
-    matches!(answered.await, Ok(Some(()))).then(|| start.elapsed().as_secs_f64() * 1e3)
-}
-
-/// A gRPC health check on a fresh connection: how long its `SERVING` took, or `None` past 2 s.
-async fn grpc_health_ms(grpc: SocketAddr) -> Option<f64> {
-    let start = std::time::Instant::now();
-    let answered = tokio::time::timeout(Duration::from_secs(2), async {
-        let tcp = TcpStream::connect(grpc).await.ok()?;
-        let (client, connection) = h2::client::handshake(tcp).await.ok()?;
-        tokio::spawn(connection);
-        let mut client = client.ready().await.ok()?;
-        let (response, mut send) = client
-            .send_request(grpc_request(Flood::Unread), false)
-            .ok()?;
-        send.send_data(Bytes::from_static(&[0, 0, 0, 0, 0]), true)
-            .ok()?;
-        let mut body = response.await.ok()?.into_body();
-        while let Some(data) = body.data().await {
-            data.ok()?;
-        }
-        let trailers = body.trailers().await.ok()??;
-        (trailers.get("grpc-status")?.to_str().ok()? == "0").then_some(())
-    });
-    matches!(answered.await, Ok(Some(()))).then(|| start.elapsed().as_secs_f64() * 1e3)
+    let answer = probe.await;
+    format!("{answer} in {:.1} ms", start.elapsed().as_secs_f64() * 1e3)
 }

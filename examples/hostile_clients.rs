@@ -24,8 +24,11 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
+#[path = "common/probes.rs"]
+mod probes;
 #[path = "common/served.rs"]
 mod served;
+use probes::{grpc_health, healthz};
 use served::Served as Server;
 
 /// Sockets per holder process: well below the 20 000 descriptors a process may hold here.
@@ -34,8 +37,6 @@ const PER_HOLDER: usize = 5_000;
 const MAX_SOCKETS: usize = 30_000;
 /// How long a holder keeps its sockets at most.
 const HOLD_S: u64 = 120;
-/// How long a probe may take before it counts as unanswered.
-const PROBE_TIMEOUT: Duration = Duration::from_secs(2);
 
 const PARTIAL_HEAD: &[u8] = b"GET /healthz HTTP/1.1\r\nhost: raceline\r\n";
 const STALLED_BODY: &[u8] =
@@ -225,53 +226,6 @@ impl Drop for Holders {
             drop(child.stdin.take());
             let _ = child.wait();
         }
-    }
-}
-
-// ---- probes -------------------------------------------------------------------------------
-
-/// `GET /healthz` on a fresh connection: the status, or what went wrong.
-async fn healthz(addr: SocketAddr) -> String {
-    let probe = async {
-        let mut stream = TcpStream::connect(addr).await.ok()?;
-        stream
-            .write_all(b"GET /healthz HTTP/1.1\r\nhost: raceline\r\nconnection: close\r\n\r\n")
-            .await
-            .ok()?;
-        let mut head = [0u8; 12];
-        stream.read_exact(&mut head).await.ok()?;
-        Some(String::from_utf8_lossy(&head[9..12]).to_string())
-    };
-    match tokio::time::timeout(PROBE_TIMEOUT, probe).await {
-        Ok(Some(status)) => status,
-        Ok(None) => "closed".into(),
-        Err(_) => "timeout".into(),
-    }
-}
-
-/// gRPC health on a fresh connection: `SERVING`, or what went wrong.
-async fn grpc_health(addr: SocketAddr) -> String {
-    use tonic_health::pb::health_client::HealthClient;
-    use tonic_health::pb::HealthCheckRequest;
-    let probe = async {
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
-            .ok()?
-            .connect()
-            .await
-            .ok()?;
-        let reply = HealthClient::new(channel)
-            .check(HealthCheckRequest {
-                service: String::new(),
-            })
-            .await
-            .ok()?;
-        Some(reply.into_inner().status)
-    };
-    match tokio::time::timeout(PROBE_TIMEOUT, probe).await {
-        Ok(Some(1)) => "SERVING".into(),
-        Ok(Some(other)) => format!("status {other}"),
-        Ok(None) => "error".into(),
-        Err(_) => "timeout".into(),
     }
 }
 

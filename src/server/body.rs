@@ -227,6 +227,15 @@ impl Frames {
     }
 }
 
+/// The refusal of a request for which `--max-buffered-mb` (`budget_bytes`) has no room: its
+/// bytes or, on gRPC, its call's state. Room comes back as requests end, so "retry in 1 s".
+fn buffer_full(budget_bytes: usize) -> ServiceError {
+    ServiceError::BufferFull {
+        budget_bytes,
+        retry_after_s: 1,
+    }
+}
+
 impl<B> LimitedBody<B> {
     /// The bytes of the budget `data` takes ([`Charging`]), before the request's cap.
     fn wanted(&mut self, data: &[u8]) -> usize {
@@ -272,10 +281,7 @@ where
             let n = this.wanted(data).min(this.chargeable);
             if n > 0 {
                 if !this.charge.take(n) {
-                    return Self::refuse(ServiceError::BufferFull {
-                        budget_bytes: this.budget_bytes,
-                        retry_after_s: 1,
-                    });
+                    return Self::refuse(buffer_full(this.budget_bytes));
                 }
                 this.chargeable -= n;
             }
@@ -633,10 +639,7 @@ where
         // its route runs, so a flood of stalled calls holds no more than the budget
         if !charge.take(ServeConfig::GRPC_CALL_STATE_BYTES) {
             metrics::counter!(CALLS_REFUSED, "budget" => "buffered").increment(1);
-            let refused = ServiceError::BufferFull {
-                budget_bytes: self.limits.budget_bytes,
-                retry_after_s: 1,
-            };
+            let refused = buffer_full(self.limits.budget_bytes);
             let response = super::grpc::status_of(&refused).into_http();
             return Box::pin(async move { Ok(response) });
         }

@@ -1422,21 +1422,8 @@ async fn unread_grpc_answer(
     let mut frame = vec![0u8];
     frame.extend_from_slice(&(request.len() as u32).to_be_bytes());
     frame.extend_from_slice(&request);
-    let tcp = connect(addr).await;
-    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
-        .await
-        .unwrap();
-    tokio::spawn(connection);
-    let mut client = bounded("a stream", client.ready()).await.unwrap();
-    let call = axum::http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{addr}/raceline.v1.Raceline/Optimize"))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .body(())
-        .unwrap();
-    let (response, mut send) = client.send_request(call, false).unwrap();
-    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    let (client, _) = raw_grpc_connection(addr, 65_535).await;
+    let (response, _) = raw_grpc_call(&client, "/raceline.v1.Raceline/Optimize", frame, true).await;
     let response = bounded("the answer's head", response).await.unwrap();
     let status = response
         .headers()
@@ -1869,12 +1856,16 @@ async fn text_log_lines_into_a_pipe_carry_no_colour_codes() {
     assert!(!line.contains('\x1b'), "{line:?}");
 }
 
+/// The connection task of [`raw_grpc_connection`]: it ends when the connection does.
+type H2Connection = tokio::task::JoinHandle<Result<(), h2::Error>>;
+
 /// A raw HTTP/2 connection to the gRPC listener whose client grants the server `window`
-/// bytes per stream for its answers (0: the server may send no answer's data at all).
+/// bytes per stream for its answers (0: the server may send no answer's data at all), and
+/// its running connection task.
 async fn raw_grpc_connection(
     addr: SocketAddr,
     window: u32,
-) -> h2::client::SendRequest<bytes::Bytes> {
+) -> (h2::client::SendRequest<bytes::Bytes>, H2Connection) {
     let tcp = connect(addr).await;
     let (client, connection) = bounded(
         "the handshake",
@@ -1884,8 +1875,18 @@ async fn raw_grpc_connection(
     )
     .await
     .unwrap();
-    tokio::spawn(connection);
-    client
+    (client, tokio::spawn(connection))
+}
+
+/// The head of a gRPC call to `path`, as a raw HTTP/2 client sends it.
+fn grpc_call_head(path: &str) -> axum::http::Request<()> {
+    axum::http::Request::builder()
+        .method("POST")
+        .uri(format!("http://raceline{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap()
 }
 
 /// A call to `path` on `client` whose body is `data` and goes on (the stream is left open
@@ -1897,14 +1898,7 @@ async fn raw_grpc_call(
     end: bool,
 ) -> (h2::client::ResponseFuture, h2::SendStream<bytes::Bytes>) {
     let mut client = bounded("a stream", client.clone().ready()).await.unwrap();
-    let request = axum::http::Request::builder()
-        .method("POST")
-        .uri(format!("http://raceline{path}"))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .body(())
-        .unwrap();
-    let (response, mut send) = client.send_request(request, false).unwrap();
+    let (response, mut send) = client.send_request(grpc_call_head(path), false).unwrap();
     send.send_data(bytes::Bytes::from(data), end).unwrap();
     (response, send)
 }
@@ -1939,7 +1933,7 @@ async fn a_grpc_message_is_charged_its_declared_length_once_its_prefix_arrives()
         ..patient(1)
     })
     .await;
-    let client = raw_grpc_connection(s.grpc, 65_535).await;
+    let (client, _) = raw_grpc_connection(s.grpc, 65_535).await;
     let path = "/raceline.v1.Raceline/Optimize";
     let (_first, _held) = raw_grpc_call(&client, path, grpc_prefix(900_000), false).await;
     let charged = 900_005 + ServeConfig::GRPC_CALL_STATE_BYTES;
@@ -1973,7 +1967,7 @@ async fn stalled_grpc_calls_are_refused_once_their_state_fills_the_body_budget()
     let before = metric(s.http, counted).await.unwrap_or(0.0);
     let mut calls = Vec::new();
     for c in 0..2 {
-        let client = raw_grpc_connection(s.grpc, 65_535).await;
+        let (client, _) = raw_grpc_connection(s.grpc, 65_535).await;
         for _ in 0..40 {
             // a message of 10 bytes declared, none of it sent
             let call = raw_grpc_call(
@@ -2036,7 +2030,7 @@ async fn grpc_answers_a_client_never_takes_are_charged_their_calls_state() {
     let before = metric(s.http, counted).await.unwrap_or(0.0);
     let (mut statuses, mut held, mut clients) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..2 {
-        let client = raw_grpc_connection(s.grpc, 0).await;
+        let (client, _) = raw_grpc_connection(s.grpc, 0).await;
         for _ in 0..40 {
             // an empty HealthCheckRequest, the whole call
             let (response, send) = raw_grpc_call(
@@ -2080,13 +2074,12 @@ async fn the_grpc_listener_grants_each_connection_and_call_its_documented_window
     let (mut stream_window, mut connection_window) = (None, None);
     bounded("the server's SETTINGS and WINDOW_UPDATE", async {
         while stream_window.is_none() || connection_window.is_none() {
-            let mut head = [0u8; 9];
-            tcp.read_exact(&mut head).await.unwrap();
-            let length = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
-            let (kind, flags) = (head[3], head[4]);
-            let stream = u32::from_be_bytes([head[5], head[6], head[7], head[8]]) & 0x7fff_ffff;
-            let mut payload = vec![0u8; length];
-            tcp.read_exact(&mut payload).await.unwrap();
+            let Frame {
+                kind,
+                flags,
+                stream,
+                payload,
+            } = read_frame(&mut tcp).await.expect("a frame");
             match kind {
                 // SETTINGS, not its ACK: SETTINGS_INITIAL_WINDOW_SIZE is 0x4 (HTTP/2's
                 // default, 65 535, when absent)
@@ -2113,6 +2106,29 @@ async fn the_grpc_listener_grants_each_connection_and_call_its_documented_window
     s.stop().await;
 }
 
+/// An HTTP/2 frame as read off the wire.
+struct Frame {
+    kind: u8,
+    flags: u8,
+    stream: u32,
+    payload: Vec<u8>,
+}
+
+/// The next frame `from` sends, or `None` once it is closed.
+async fn read_frame(from: &mut (impl AsyncReadExt + Unpin)) -> Option<Frame> {
+    let mut head = [0u8; 9];
+    from.read_exact(&mut head).await.ok()?;
+    let length = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
+    let mut payload = vec![0u8; length];
+    from.read_exact(&mut payload).await.ok()?;
+    Some(Frame {
+        kind: head[3],
+        flags: head[4],
+        stream: u32::from_be_bytes([head[5], head[6], head[7], head[8]]) & 0x7fff_ffff,
+        payload,
+    })
+}
+
 /// A client that opens calls and resets them at once ("rapid reset", CVE-2023-44487) has its
 /// connection closed once `ServeConfig::GRPC_MAX_PENDING_RESETS` such calls wait for the
 /// server, and the listener answers the next client. (With a bound of 1 000 the connection
@@ -2120,25 +2136,14 @@ async fn the_grpc_listener_grants_each_connection_and_call_its_documented_window
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_grpc_client_resetting_calls_faster_than_they_are_taken_up_loses_its_connection() {
     let s = start(patient(1)).await;
-    let tcp = connect(s.grpc).await;
-    let (client, connection) = bounded("the handshake", h2::client::handshake(tcp))
-        .await
-        .unwrap();
-    let connection = tokio::spawn(connection);
-    let mut client = client;
+    let (mut client, connection) = raw_grpc_connection(s.grpc, 65_535).await;
     for _ in 0..200 {
         let Ok(ready) = bounded("a stream", client.clone().ready()).await else {
             break;
         };
         client = ready;
-        let request = axum::http::Request::builder()
-            .method("POST")
-            .uri("http://raceline/raceline.v1.Raceline/Optimize")
-            .header("content-type", "application/grpc")
-            .header("te", "trailers")
-            .body(())
-            .unwrap();
-        let Ok((_response, mut send)) = client.send_request(request, false) else {
+        let head = grpc_call_head("/raceline.v1.Raceline/Optimize");
+        let Ok((_response, mut send)) = client.send_request(head, false) else {
             break;
         };
         send.send_reset(h2::Reason::CANCEL);
@@ -2198,17 +2203,8 @@ async fn a_grpc_client_making_the_server_reset_its_calls_loses_its_connection() 
         // the frames the server sends until it closes: (type, error code of a GOAWAY)
         let mut resets = 0;
         let mut goaway = None;
-        loop {
-            let mut head = [0u8; 9];
-            if read.read_exact(&mut head).await.is_err() {
-                break;
-            }
-            let length = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
-            let mut payload = vec![0u8; length];
-            if read.read_exact(&mut payload).await.is_err() {
-                break;
-            }
-            match head[3] {
+        while let Some(Frame { kind, payload, .. }) = read_frame(&mut read).await {
+            match kind {
                 0x3 => resets += 1,
                 0x7 => {
                     goaway = Some(u32::from_be_bytes([
