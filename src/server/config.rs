@@ -245,7 +245,9 @@ impl ServeConfig {
     /// gRPC: the calls per connection the server may reset because their client broke the
     /// protocol on them (a forbidden frame on a call); one more and the connection is closed
     /// (GOAWAY `ENHANCE_YOUR_CALM`). This is "MadeYouReset" (CVE-2025-8671), rapid reset
-    /// through the server's own resets. hyper's default, made ours so that it is documented.
+    /// through the server's own resets. hyper's own default, which tonic's builder replaced
+    /// with none: without this setting, a client whose 2 048 calls were each reset this way
+    /// kept its connection.
     pub const GRPC_MAX_LOCAL_RESETS: usize = 1024;
     /// Default of [`ServeConfig::grpc_handshake_timeout_s`] (as the header timeout).
     pub const DEFAULT_GRPC_HANDSHAKE_TIMEOUT_S: u64 = 10;
