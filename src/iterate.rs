@@ -245,9 +245,10 @@ enum Settled {
 struct Check {
     /// The line leaves the limits by more than [`LIMIT_TOLERANCE_M`].
     violated: bool,
-    /// Rows that hold the line where the check found it outside: the cut rows it added,
-    /// and the earlier cuts it found violated where a new one would have duplicated them
-    /// (after a step shortened by the backtracking, say).
+    /// Rows that hold the line where the check found it outside: the cut rows it added
+    /// (new, or in place of a stale cut nearby), and the earlier cuts it found violated
+    /// where a new one would have duplicated them (after a step shortened by the
+    /// backtracking, say).
     holding: usize,
     /// The excursion beyond the clearance or a custom range, m (negative: inside).
     excess_m: f64,
@@ -310,8 +311,9 @@ impl Stopping {
     fn after(&mut self, iterations: usize, check: &Check) -> Option<SolverStatus> {
         // a settled line whose repair steps stopped shrinking the excursion: more cuts only
         // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
-        // more iterations at 1.1 cm); only against a previous excursion: a fresh one after
-        // a clean check is repaired
+        // more iterations at 1.1 cm, until stale cuts gave way to cuts at the line; Suzuka
+        // at 380 still settles 1.15 cm outside, 4 m from a cut that held it there before);
+        // only against a previous excursion: a fresh one after a clean check is repaired
         let stalled = self.settled.is_some()
             && !check.fresh
             && check.excess_m > STALL_RATIO * self.prev_excess_m;
@@ -702,8 +704,10 @@ impl Setup<'_> {
     }
 
     /// Check the current spline densely (edges and custom limits) and add cut rows where it
-    /// comes within the clearance; returns the smallest clearance, the largest custom-limit
-    /// excursion and how many rows hold the line where it is outside ([`Check::holding`]).
+    /// comes within the clearance (in place of an earlier cut nearby where the line is
+    /// outside: that cut, linearized at an earlier line, no longer holds it); returns the
+    /// smallest clearance, the largest custom-limit excursion and how many rows hold the
+    /// line where it is outside ([`Check::holding`]).
     fn cut(&self, st: &mut State, clock: &Clock) -> Result<(f64, f64, usize, bool)> {
         let spline = Spline::new(self.knots.clone(), st.ctrl.clone());
         let check = dense_check_spans(
@@ -726,6 +730,7 @@ impl Setup<'_> {
         let mut holding = 0;
         let n_earlier = st.rows.len();
         let mut fresh = false;
+        let mut replaced = Vec::new();
         for (cut, custom) in edge_cuts
             .chain(custom_cuts.into_iter().map(|c| (c, true)))
             .filter(|(c, _)| touches_free(c, &self.knots, &self.dof))
@@ -733,11 +738,31 @@ impl Setup<'_> {
             let cuts = &st.rows[self.n_fixed_rows..];
             let mut dup = false;
             let mut violated = false;
-            for r in duplicated(cuts, &st.custom_cut, &cut, custom, self.dup_u) {
+            // the duplicated cut nearest in parameter, its index among the cuts
+            let mut nearest: Option<usize> = None;
+            // a cut of this check (added or replacing) stays: the new one duplicates it
+            let mut of_this_check = false;
+            for k in duplicated(cuts, &st.custom_cut, &cut, custom, self.dup_u) {
+                let r = &cuts[k];
                 dup = true;
+                of_this_check |= self.n_fixed_rows + k >= n_earlier || replaced.contains(&k);
                 violated |= row_value(r, &self.knots, &st.ctrl) - r.bound < -ROW_TOL_M;
+                if nearest.is_none_or(|j| (r.u - cut.u).abs() < (cuts[j].u - cut.u).abs()) {
+                    nearest = Some(k);
+                }
             }
-            if !dup {
+            // the line leaves the limits where the new cut lies, beyond what the check
+            // accepts, so the earlier cuts nearby (each linearized at the line of its own
+            // iteration, at its own parameter) do not hold it here: the nearest of them is
+            // replaced by the new cut, one row for one
+            let outside = row_value(&cut, &self.knots, &st.ctrl) - cut.bound < -LIMIT_TOLERANCE_M;
+            if let (true, false, Some(k)) = (outside, of_this_check, nearest) {
+                let i = self.n_fixed_rows + k;
+                st.rows[i] = cut;
+                st.active[i] = true;
+                replaced.push(k);
+                holding += 1;
+            } else if !dup {
                 fresh |= st.rows[self.n_fixed_rows..n_earlier]
                     .iter()
                     .all(|r| (r.u - cut.u).abs() > self.fresh_u);
@@ -1199,13 +1224,14 @@ fn duplicated<'r>(
     cut: &'r LimitRow,
     custom: bool,
     dup_u: f64,
-) -> impl Iterator<Item = &'r LimitRow> {
+) -> impl Iterator<Item = usize> + 'r {
     cuts.iter()
         .zip(custom_cut)
-        .filter(move |&(r, &kind)| {
+        .enumerate()
+        .filter(move |&(_, (r, &kind))| {
             kind == custom && r.left == cut.left && (r.u - cut.u).abs() < dup_u
         })
-        .map(|(r, _)| r)
+        .map(|(k, _)| k)
 }
 
 /// The screening rule: every inactive row that `violated(i)` says a trial step violates
@@ -1880,6 +1906,50 @@ mod tests {
         assert!(again.violated && again.repairing(), "{again:?}");
     }
 
+    /// An earlier cut near a place where the line leaves the limits, but one the line keeps
+    /// (linearized at another line, at its own parameter), is replaced by the cut at the
+    /// line's place: the stale cut let a repair stall at 1.1–1.2 cm outside (Austin and
+    /// Budapest with the defaults, Monza at 200 control points).
+    #[test]
+    fn a_stale_cut_where_the_line_is_outside_is_replaced_by_the_new_cut() {
+        // the centre line is 2 m right of this range all lap
+        let options = Options::new(OptionsParams {
+            limits: vec![limit(0.0, 3899.0, 3.0, 2.0)],
+            ..Default::default()
+        })
+        .unwrap();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let mut st = State::start(&setup, rows);
+        setup.check_line(&mut st, &clock).unwrap();
+        let fresh: Vec<LimitRow> = st.rows[setup.n_fixed_rows..].to_vec();
+        assert!(!fresh.is_empty());
+        // make every cut stale: half the duplicate distance away, and kept by the line
+        for r in &mut st.rows[setup.n_fixed_rows..] {
+            r.u += 0.5 * setup.dup_u;
+            r.bound -= 10.0;
+        }
+        let stale: Vec<LimitRow> = st.rows[setup.n_fixed_rows..].to_vec();
+        let (again, ..) = setup.check_line(&mut st, &clock).unwrap();
+        let cuts = &st.rows[setup.n_fixed_rows..];
+        assert_eq!(cuts.len(), fresh.len(), "one row for one");
+        let mut replaced = 0;
+        for ((have, want), old) in cuts.iter().zip(&fresh).zip(&stale) {
+            let outside = row_value(want, &setup.knots, &st.ctrl) - want.bound < -LIMIT_TOLERANCE_M;
+            // where the line is inside (the range's other side), the earlier cut stays
+            let expected = if outside { want } else { old };
+            assert_eq!(
+                (have.u, have.bound),
+                (expected.u, expected.bound),
+                "{outside}"
+            );
+            replaced += usize::from(outside);
+        }
+        assert!(replaced > 0);
+        assert!(again.violated && again.repairing(), "{again:?}");
+        assert_eq!(again.holding, replaced);
+    }
+
     #[test]
     fn a_cut_duplicates_only_an_earlier_cut_of_its_kind_on_its_side_nearby() {
         let row = |u: f64, left: bool| LimitRow {
@@ -1894,9 +1964,7 @@ mod tests {
         let cuts = [row(10.0, true), row(10.0, true), row(20.0, false)];
         let kinds = [false, true, true];
         let dups = |cut: LimitRow, custom: bool| -> Vec<usize> {
-            duplicated(&cuts, &kinds, &cut, custom, 0.2)
-                .map(|r| cuts.iter().position(|c| std::ptr::eq(c, r)).unwrap())
-                .collect()
+            duplicated(&cuts, &kinds, &cut, custom, 0.2).collect()
         };
         assert_eq!(
             dups(row(10.1, true), true),

@@ -112,11 +112,11 @@ fn the_iteration_cap_before_the_objective_settles_is_max_iterations() {
 #[test]
 fn repairs_that_stop_shrinking_the_excursion_end_as_a_stalled_repair() {
     let Some(dir) = tracks_dir() else { return };
-    // 200 control points on Monza settle 1.1 cm outside an edge vertex
+    // 380 control points on Suzuka settle 1.15 cm outside
     let case = solve(
-        load(&dir.join("Monza.csv")),
+        load(&dir.join("Suzuka.csv")),
         OptionsParams {
-            control_points: Some(200),
+            control_points: Some(380),
             ..Default::default()
         },
     );
@@ -125,18 +125,18 @@ fn repairs_that_stop_shrinking_the_excursion_end_as_a_stalled_repair() {
         "{:?}",
         case.0.solver.status
     );
-    assert_means("Monza, 200 control points", &case);
+    assert_means("Suzuka, 380 control points", &case);
 }
 
 #[test]
 fn the_cap_during_a_repair_that_still_shrinks_is_repair_unfinished() {
     let Some(dir) = tracks_dir() else { return };
-    // Austin at 200 control points settles in its first iteration 1.1 cm outside, and its
-    // four repair iterations are not enough
+    // Moscow Raceway at 390 control points and a cap of one iteration is still 21 cm outside
+    // when its four repair iterations end (with the default cap it ends inside)
     let case = solve(
-        load(&dir.join("Austin.csv")),
+        load(&dir.join("MoscowRaceway.csv")),
         OptionsParams {
-            control_points: Some(200),
+            control_points: Some(390),
             iterations: 1,
             ..Default::default()
         },
@@ -146,7 +146,7 @@ fn the_cap_during_a_repair_that_still_shrinks_is_repair_unfinished() {
         "{:?}",
         case.0.solver.status
     );
-    assert_means("Austin, 200 control points, 1 iteration", &case);
+    assert_means("Moscow Raceway, 390 control points, 1 iteration", &case);
 }
 
 #[test]

@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use raceline::solution::SolverStatus;
 use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, Vehicle};
 
 use super::data_dirs::{peer_line, F1TENTH_CENTRE_LINE, F1TENTH_COPIES, F1TENTH_RACELINE};
@@ -11,10 +12,12 @@ use super::fixtures::{
 };
 
 /// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
-/// run of a single coarse sample): inside the limits on the dense check within 0.05 m, and
+/// run of a single coarse sample): inside the limits on the dense check within the 1 cm
+/// tolerance, a finished or usable line (no repair left outside: Austin and Budapest ended
+/// `stalled_repair` 1.1 and 1.2 cm outside while a stale cut stood where the line left), and
 /// faster than its centre line.
 #[test]
-fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line_with_banded_qps() {
+fn every_circuit_ends_inside_its_limits_and_beats_its_centre_line_with_banded_qps() {
     let Some(dir) = tracks_dir() else { return };
     let all = tracks_in(&dir, ".csv");
     assert!(
@@ -29,7 +32,15 @@ fn every_circuit_stays_inside_its_limits_and_beats_its_centre_line_with_banded_q
             options: Options::default(),
         })
         .unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_inside_and_faster(&name, &sol, 0.05);
+        assert_inside_and_faster(&name, &sol, raceline::solution::LIMIT_TOLERANCE_M);
+        assert!(
+            !matches!(
+                sol.solver.status,
+                SolverStatus::StalledRepair { .. } | SolverStatus::RepairUnfinished { .. }
+            ),
+            "{name}: {:?}",
+            sol.solver.status
+        );
         assert!(
             sol.metrics.kappa_sq_integral < sol.reference.metrics.kappa_sq_integral,
             "{name}"
@@ -93,22 +104,25 @@ fn a_fresh_excursion_after_a_repair_is_repaired_on_yas_marina() {
 }
 
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
-/// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex.
+/// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex. Since
+/// a stale cut gives way to the cut at the line, Monza at 200 ends inside; Suzuka at 380
+/// control points still settles 1.15 cm outside (of the 20 circuits at 80 to 400 control
+/// points in steps of 10, capped at 1 and 6 iterations, one run in 1 316 ends so; 25 did).
 #[test]
 fn stalled_repairs_stop_with_the_excursion_reported() {
     let Some(dir) = tracks_dir() else { return };
     let sol = optimize_circuit(
         &dir,
-        "Monza",
+        "Suzuka",
         raceline::OptionsParams {
-            control_points: Some(200),
+            control_points: Some(380),
             ..Default::default()
         },
     );
     // the excursion is reported twice: in the status, and as the dense check's violation
     assert_eq!(
         sol.solver.status,
-        raceline::solution::SolverStatus::StalledRepair {
+        SolverStatus::StalledRepair {
             excess_m: sol.max_track_limit_violation_m
         }
     );
