@@ -1881,17 +1881,20 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_check_whose_cuts_duplicate_violated_cuts_counts_those_as_holding_the_line() {
-        // the centre line is 2 m right of this range all lap
-        let options = Options::new(OptionsParams {
+    /// Options with a custom range on the demo that its centre line is 2 m right of, all lap.
+    fn left_of_the_line() -> Options {
+        Options::new(OptionsParams {
             limits: vec![limit(0.0, 3899.0, 3.0, 2.0)],
             ..Default::default()
         })
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn a_check_whose_cuts_duplicate_violated_cuts_counts_those_as_holding_the_line() {
+        let options = left_of_the_line();
         let (setup, rows) = demo_setup(&options);
-        let clock = Clock::new(None);
-        let mut st = State::start(&setup, rows);
+        let (clock, mut st) = (Clock::new(None), State::start(&setup, rows));
         let (first, ..) = setup.check_line(&mut st, &clock).unwrap();
         let added = st.rows.len() - setup.n_fixed_rows;
         assert!(first.violated && first.holding == added && added > 0);
@@ -1912,15 +1915,9 @@ mod tests {
     /// Budapest with the defaults, Monza at 200 control points).
     #[test]
     fn a_stale_cut_where_the_line_is_outside_is_replaced_by_the_new_cut() {
-        // the centre line is 2 m right of this range all lap
-        let options = Options::new(OptionsParams {
-            limits: vec![limit(0.0, 3899.0, 3.0, 2.0)],
-            ..Default::default()
-        })
-        .unwrap();
+        let options = left_of_the_line();
         let (setup, rows) = demo_setup(&options);
-        let clock = Clock::new(None);
-        let mut st = State::start(&setup, rows);
+        let (clock, mut st) = (Clock::new(None), State::start(&setup, rows));
         setup.check_line(&mut st, &clock).unwrap();
         let fresh: Vec<LimitRow> = st.rows[setup.n_fixed_rows..].to_vec();
         assert!(!fresh.is_empty());
