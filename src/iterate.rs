@@ -64,8 +64,10 @@ const REPAIR_COST_SLACK: f64 = 0.05;
 /// Repair steps of a converged line go on while each shrinks the excursion beyond the
 /// clearance to at most this fraction of the previous one.
 const STALL_RATIO: f64 = 0.75;
-/// A cut farther than this from every earlier cut, in parameter (m, times the track's length
-/// scale), marks a fresh excursion: the stall rule compares only excursions at one place.
+/// A cut farther than this from every cut of the check before, in parameter (m, times the
+/// track's length scale), marks a fresh excursion: the stall rule compares only excursions at
+/// one place. Against every earlier cut instead, an excursion beside a cut that still held
+/// the line counted as a stall (Budapest, Spa and Yas Marina under `free_xy`, 1.5–2.2 cm).
 const FRESH_CUT_M: f64 = 10.0;
 /// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
 /// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
@@ -179,7 +181,7 @@ struct Setup<'a> {
     /// A new cut within this much parameter of an old one of its kind on the same side
     /// duplicates it ([`duplicated`]): 0.2 m times the track's length scale.
     dup_u: f64,
-    /// A new cut farther than this from every earlier cut is at a fresh place:
+    /// A new cut farther than this from every cut of the check before is at a fresh place:
     /// [`FRESH_CUT_M`] times the track's length scale.
     fresh_u: f64,
 }
@@ -206,6 +208,8 @@ struct State {
     last_rows: usize,
     /// Where the last dense check found the line may come near an edge.
     near: NearEdges,
+    /// The parameters of the cuts the last dense check added or replaced.
+    last_cut_us: Vec<f64>,
 }
 
 impl State {
@@ -227,6 +231,7 @@ impl State {
             qp_ms: Vec::new(),
             last_rows: 0,
             near: NearEdges::default(),
+            last_cut_us: Vec::new(),
         }
     }
 }
@@ -252,8 +257,8 @@ struct Check {
     holding: usize,
     /// The excursion beyond the clearance or a custom range, m (negative: inside).
     excess_m: f64,
-    /// A cut it added lies farther than [`FRESH_CUT_M`] from every earlier cut: the line
-    /// left the limits at a place no repair has worked on yet.
+    /// A cut it added lies farther than [`FRESH_CUT_M`] from every cut of the check before:
+    /// the line left the limits at a place the last repair did not work on.
     fresh: bool,
 }
 
@@ -763,9 +768,10 @@ impl Setup<'_> {
                 replaced.push(k);
                 holding += 1;
             } else if !dup {
-                fresh |= st.rows[self.n_fixed_rows..n_earlier]
+                fresh |= st
+                    .last_cut_us
                     .iter()
-                    .all(|r| (r.u - cut.u).abs() > self.fresh_u);
+                    .all(|u| (u - cut.u).abs() > self.fresh_u);
                 st.rows.push(cut);
                 st.active.push(true);
                 st.custom_cut.push(custom);
@@ -775,6 +781,11 @@ impl Setup<'_> {
                 holding += 1;
             }
         }
+        st.last_cut_us = st.rows[n_earlier..]
+            .iter()
+            .chain(replaced.iter().map(|&k| &st.rows[self.n_fixed_rows + k]))
+            .map(|r| r.u)
+            .collect();
         Ok((check.min_clearance_m, custom_violation, holding, fresh))
     }
 
@@ -1945,6 +1956,44 @@ mod tests {
         assert!(replaced > 0);
         assert!(again.violated && again.repairing(), "{again:?}");
         assert_eq!(again.holding, replaced);
+    }
+
+    /// A cut is at a fresh place when it lies farther than `fresh_u` from every cut of the
+    /// check before, however near older cuts are: those held the line where the repair
+    /// worked, and an excursion beside them is a new one, not a stall.
+    #[test]
+    fn a_cut_far_from_the_last_checks_cuts_is_fresh_even_beside_older_cuts() {
+        let options = left_of_the_line();
+        let (setup, rows) = demo_setup(&options);
+        let clock = Clock::new(None);
+        let cuts_moved_off = |last_cut_us: Vec<f64>| {
+            let mut st = State::start(&setup, rows.clone());
+            setup.check_line(&mut st, &clock).unwrap();
+            // the earlier cuts a quarter of `fresh_u` away: no duplicates, but near
+            for r in &mut st.rows[setup.n_fixed_rows..] {
+                r.u += 0.25 * setup.fresh_u;
+            }
+            st.last_cut_us = last_cut_us;
+            let (check, ..) = setup.check_line(&mut st, &clock).unwrap();
+            check.fresh
+        };
+        let moved: Vec<f64> = {
+            let mut st = State::start(&setup, rows.clone());
+            setup.check_line(&mut st, &clock).unwrap();
+            st.rows[setup.n_fixed_rows..]
+                .iter()
+                .map(|r| r.u + 0.25 * setup.fresh_u)
+                .collect()
+        };
+        assert!(!moved.is_empty());
+        assert!(
+            !cuts_moved_off(moved),
+            "the last check cut beside them: no fresh place"
+        );
+        assert!(
+            cuts_moved_off(Vec::new()),
+            "the last check cut nowhere: a fresh place, older cuts beside it or not"
+        );
     }
 
     #[test]

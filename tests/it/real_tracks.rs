@@ -103,6 +103,32 @@ fn a_fresh_excursion_after_a_repair_is_repaired_on_yas_marina() {
     assert_two_metre_range_held(&dir, "YasMarina");
 }
 
+/// An excursion beside a cut that held the line, but away from every cut of the check
+/// before, is repaired: under `free_xy` Budapest, Spa and Yas Marina once ended
+/// `stalled_repair` 1.8, 1.5 and 2.2 cm outside, the stall rule taking any earlier cut
+/// within 10 m for the same place. Now each converges inside.
+#[test]
+fn an_excursion_beside_an_older_cut_is_repaired_under_free_xy() {
+    let Some(dir) = tracks_dir() else { return };
+    for circuit in ["Budapest", "Spa", "YasMarina"] {
+        let sol = optimize_circuit(
+            &dir,
+            circuit,
+            raceline::OptionsParams {
+                parameterization: raceline::options::Parameterization::FreeXy,
+                ..Default::default()
+            },
+        );
+        assert!(
+            sol.max_track_limit_violation_m <= raceline::solution::LIMIT_TOLERANCE_M,
+            "{circuit}: {} m, {:?}",
+            sol.max_track_limit_violation_m,
+            sol.solver.status
+        );
+        assert_eq!(sol.solver.status, SolverStatus::Converged, "{circuit}");
+    }
+}
+
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
 /// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex. Since
 /// a stale cut gives way to the cut at the line, Monza at 200 ends inside; Suzuka at 380
