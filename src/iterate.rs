@@ -317,8 +317,8 @@ impl Stopping {
         // a settled line whose repair steps stopped shrinking the excursion: more cuts only
         // zig-zag around an edge vertex (measured: 200 control points on Monza spent six
         // more iterations at 1.1 cm, until stale cuts gave way to cuts at the line; Suzuka
-        // at 380 still settles 1.15 cm outside, 4 m from a cut that held it there before);
-        // only against a previous excursion: a fresh one after a clean check is repaired
+        // at 380 still settles 1.15 cm outside, within 10 m of the last check's cuts); only
+        // against a previous excursion: a fresh one after a clean check is repaired
         let stalled = self.settled.is_some()
             && !check.fresh
             && check.excess_m > STALL_RATIO * self.prev_excess_m;
@@ -1086,7 +1086,12 @@ impl CurvatureEnd {
     pub(crate) fn weight_bytes(&self) -> usize {
         let st = &self.st;
         st.rows.len() * (std::mem::size_of::<LimitRow>() + 2)
-            + (st.z.len() + 2 * st.ctrl.len() + st.history.len() + st.qp_ms.len()) * 8
+            + (st.z.len()
+                + 2 * st.ctrl.len()
+                + st.history.len()
+                + st.qp_ms.len()
+                + st.last_cut_us.len())
+                * 8
             + st.near.weight_bytes()
     }
 }
