@@ -2152,11 +2152,16 @@ async fn a_grpc_client_resetting_calls_faster_than_they_are_taken_up_loses_its_c
     let closed = bounded("the connection's end", connection).await.unwrap();
     drop(client);
     let error = closed.expect_err("the connection took every reset");
-    assert_eq!(
-        error.reason(),
-        Some(h2::Reason::ENHANCE_YOUR_CALM),
-        "{error}"
-    );
+    // the server's GOAWAY, or, when the client's next frames meet the closed socket before
+    // it reads that GOAWAY, the broken pipe of the close (seen once in some hundred runs)
+    let closed_by_server = error.reason() == Some(h2::Reason::ENHANCE_YOUR_CALM)
+        || error.get_io().is_some_and(|e| {
+            matches!(
+                e.kind(),
+                std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset
+            )
+        });
+    assert!(closed_by_server, "{error}");
     assert_eq!(grpc_health(s.grpc).await, SERVING);
     s.stop().await;
 }
