@@ -2153,7 +2153,7 @@ async fn a_grpc_client_resetting_calls_faster_than_they_are_taken_up_loses_its_c
     drop(client);
     let error = closed.expect_err("the connection took every reset");
     // the server's GOAWAY, or, when the client's next frames meet the closed socket before
-    // it reads that GOAWAY, the broken pipe of the close (seen once in some hundred runs)
+    // it reads that GOAWAY, the broken pipe of the close (seen once in stop 37's test runs)
     let closed_by_server = error.reason() == Some(h2::Reason::ENHANCE_YOUR_CALM)
         || error.get_io().is_some_and(|e| {
             matches!(
