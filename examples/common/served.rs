@@ -5,6 +5,9 @@ use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};
 
+#[path = "loopback.rs"]
+mod loopback;
+
 /// The served process and its listen addresses; killed when dropped.
 pub struct Served {
     pub child: Child,
@@ -17,14 +20,7 @@ impl Served {
     /// after, and wait for its "raceline serving" line; its later lines are read and dropped.
     pub fn start(binary: &str, args: &[&str]) -> Served {
         let mut child = Command::new(binary)
-            .args([
-                "serve",
-                "--http",
-                "127.0.0.1:0",
-                "--grpc",
-                "127.0.0.1:0",
-                "--log-json",
-            ])
+            .args(loopback::SERVE_ON_LOOPBACK)
             .args(args)
             .stdout(Stdio::piped())
             .spawn()

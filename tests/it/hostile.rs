@@ -18,6 +18,9 @@ use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
+#[path = "../../examples/common/loopback.rs"]
+mod loopback;
+
 use super::harness::{
     get, hold_workers, optimize_body, post_json, post_owned, request_with, start, track_points,
     until, Server,
@@ -578,16 +581,7 @@ impl Child {
 /// `raceline serve` on 127.0.0.1:0 for both listeners, JSON logs, with `args` after.
 fn serve_command(args: &[&str]) -> std::process::Command {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_raceline"));
-    command
-        .args([
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--log-json",
-        ])
-        .args(args);
+    command.args(loopback::SERVE_ON_LOOPBACK).args(args);
     command
 }
 
