@@ -1971,32 +1971,29 @@ mod tests {
         let options = left_of_the_line();
         let (setup, rows) = demo_setup(&options);
         let clock = Clock::new(None);
-        let cuts_moved_off = |last_cut_us: Vec<f64>| {
+        // with the earlier cuts moved a quarter of `fresh_u` off (no duplicates, but near),
+        // whether the next check is fresh when the last check made them (`last`) or none
+        let fresh_after = |last: bool| {
             let mut st = State::start(&setup, rows.clone());
             setup.check_line(&mut st, &clock).unwrap();
-            // the earlier cuts a quarter of `fresh_u` away: no duplicates, but near
+            assert!(st.rows.len() > setup.n_fixed_rows, "no cuts");
             for r in &mut st.rows[setup.n_fixed_rows..] {
                 r.u += 0.25 * setup.fresh_u;
             }
-            st.last_cut_us = last_cut_us;
+            st.last_cut_us = if last {
+                st.rows[setup.n_fixed_rows..].iter().map(|r| r.u).collect()
+            } else {
+                Vec::new()
+            };
             let (check, ..) = setup.check_line(&mut st, &clock).unwrap();
             check.fresh
         };
-        let moved: Vec<f64> = {
-            let mut st = State::start(&setup, rows.clone());
-            setup.check_line(&mut st, &clock).unwrap();
-            st.rows[setup.n_fixed_rows..]
-                .iter()
-                .map(|r| r.u + 0.25 * setup.fresh_u)
-                .collect()
-        };
-        assert!(!moved.is_empty());
         assert!(
-            !cuts_moved_off(moved),
+            !fresh_after(true),
             "the last check cut beside them: no fresh place"
         );
         assert!(
-            cuts_moved_off(Vec::new()),
+            fresh_after(false),
             "the last check cut nowhere: a fresh place, older cuts beside it or not"
         );
     }
