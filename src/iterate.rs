@@ -69,6 +69,15 @@ const STALL_RATIO: f64 = 0.75;
 /// one place. Against every earlier cut instead, an excursion beside a cut that still held
 /// the line counted as a stall (Budapest, Spa and Yas Marina under `free_xy`, 1.5–2.2 cm).
 const FRESH_CUT_M: f64 = 10.0;
+/// A QP that neither solver finishes is solved once more with every step within this many
+/// track widths (the widest place's). A line inside the track has its control points within
+/// a few widths of the centre line (at a knot, a cubic B-spline is `(P₋ + 4P + P₊)/6`, whose
+/// inverse around a closed loop is bounded by 3), so no step that keeps the line's rows is
+/// longer: infeasible rows within the bound are infeasible rows. Measured: on Hockenheim
+/// with a 0.3 m custom range (`--limit 2781:3158:2.2:1.9`) the rows held only with steps of
+/// 10⁵ m and more, the interior point stalled (`InsufficientProgress`), and the answer was
+/// an internal error; within the bound they are infeasible, which the answer now says.
+const STEP_BOUND_WIDTHS: f64 = 10.0;
 /// Relative Levenberg–Marquardt damping of every QP after the first: it bounds steps along
 /// the directions the Gauss–Newton model barely sees (measured on the 20 circuits: the same
 /// lines within 0.01% of ∫κ², one QP fewer on Monza, and no stride rows needed).
@@ -184,6 +193,8 @@ struct Setup<'a> {
     /// A new cut farther than this from every cut of the check before is at a fresh place:
     /// [`FRESH_CUT_M`] times the track's length scale.
     fresh_u: f64,
+    /// The bound of a failed QP's second solve ([`STEP_BOUND_WIDTHS`] track widths), m.
+    step_bound_m: f64,
 }
 
 /// What the iterations change.
@@ -467,6 +478,12 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         .map(|st| refl.spline.eval_basis(st.span, &st.b).tangent())
         .collect();
     let c0 = refl.spline.ctrl.clone();
+    let widest = geo
+        .w_left
+        .iter()
+        .zip(&geo.w_right)
+        .fold(0.0f64, |w, (l, r)| w.max(l + r));
+    let step_bound_m = STEP_BOUND_WIDTHS * widest;
     let setup = Setup {
         opts,
         vehicle,
@@ -490,6 +507,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         refl,
         dup_u: 0.2 * scale,
         fresh_u: FRESH_CUT_M * scale,
+        step_bound_m,
     };
     Ok((setup, rows))
 }
@@ -665,7 +683,10 @@ impl Setup<'_> {
             let (qp, qp_rows) = self.qp(objective, st, &values, box_m);
             st.last_rows = st.active.iter().filter(|&&a| a).count();
             let accuracy = accuracy(first);
-            let out = solve_to(&qp, clock.remaining_s()?, accuracy);
+            let mut out = solve_to(&qp, clock.remaining_s()?, accuracy);
+            if out.status == QpStatus::Failed && box_m.is_none() {
+                out = self.bounded_solve(qp, out, accuracy, clock)?;
+            }
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
             st.qp_fallbacks += usize::from(out.method == QpMethod::Clarabel);
@@ -691,6 +712,23 @@ impl Setup<'_> {
                 return Ok(out.x);
             }
         }
+    }
+
+    /// `qp`, which neither solver finished (`failed`), solved once more with every step
+    /// within [`Setup::step_bound_m`]: its rows infeasible there are infeasible rows
+    /// ([`STEP_BOUND_WIDTHS`]); a step that reaches the bound is still a failure (the bound
+    /// is not the problem's), and one inside it is the problem's solution.
+    fn bounded_solve(
+        &self,
+        mut qp: Qp,
+        failed: QpOutcome,
+        accuracy: Accuracy,
+        clock: &Clock,
+    ) -> Result<QpOutcome> {
+        let (bound, rows) = (self.step_bound_m, qp.a.len());
+        qp.push_box(bound);
+        let out = solve_to(&qp, clock.remaining_s()?, accuracy);
+        Ok(within_bound(&failed, out, rows, bound))
     }
 
     /// Accept `step` on the true objective ([`backtrack`]) and move the state there; returns
@@ -1323,6 +1361,33 @@ pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)
     Ok((setup.qp(&objective, &st, &values, None).0, accuracy(true)))
 }
 
+/// The outcome of a QP that neither solver finished (`failed`) from `out`, its solve with
+/// every step within `bound` (the rows after the first `rows` are the bound's): solved
+/// inside the bound, it is the problem's solution (a convex QP's optimum inside the box is
+/// the optimum without it); solved only at the bound, it is still a failure; infeasible
+/// there, the problem's rows are infeasible ([`STEP_BOUND_WIDTHS`]). The status names both
+/// solves.
+fn within_bound(failed: &QpOutcome, mut out: QpOutcome, rows: usize, bound: f64) -> QpOutcome {
+    // the bound's rows are not the problem's: their duals go
+    out.z.truncate(rows);
+    let at_bound = out.x.iter().any(|x| x.abs() > 0.999 * bound);
+    out.raw_status = match out.status {
+        QpStatus::Solved if !at_bound => return out,
+        QpStatus::Solved => {
+            out.status = QpStatus::Failed;
+            format!(
+                "{}, and with every step within {bound:.0} m a solution at that bound",
+                failed.raw_status
+            )
+        }
+        QpStatus::Infeasible | QpStatus::Failed | QpStatus::TimeLimit => format!(
+            "{}, and {} with every step within {bound:.0} m",
+            failed.raw_status, out.raw_status
+        ),
+    };
+    out
+}
+
 /// Whether a row involves any control point that may move.
 fn touches_free(row: &LimitRow, knots: &Knots, dof: &Dof) -> bool {
     (0..4).any(|k| dof.is_free(knots.ctrl_index(row.span, k)))
@@ -1536,6 +1601,63 @@ mod tests {
         let mut y: Vec<f64> = p.sym_times(x).iter().map(|v| scale * v).collect();
         low_rank_times_add(terms, x, &mut y);
         y
+    }
+
+    /// A QP outcome of `status` at `x`, with one dual per row of `z`.
+    fn outcome(status: QpStatus, raw: &str, x: Vec<f64>, z: Vec<f64>) -> QpOutcome {
+        QpOutcome {
+            status,
+            raw_status: raw.to_string(),
+            x,
+            iterations: 10,
+            z,
+            method: QpMethod::Clarabel,
+        }
+    }
+
+    #[test]
+    fn a_failed_qp_solved_inside_the_step_bound_is_the_problems_solution() {
+        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
+        // two rows of the problem, then four of the bound
+        let out = outcome(
+            QpStatus::Solved,
+            "Solved",
+            vec![3.0, -40.0],
+            vec![0.5, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
+        let got = within_bound(&failed, out, 2, 50.0);
+        assert_eq!(got.status, QpStatus::Solved);
+        assert_eq!(got.x, vec![3.0, -40.0]);
+        assert_eq!(got.z, vec![0.5, 0.0], "the bound's duals are dropped");
+    }
+
+    #[test]
+    fn a_failed_qp_solved_only_at_the_step_bound_stays_a_failure_naming_both_solves() {
+        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
+        let out = outcome(QpStatus::Solved, "Solved", vec![3.0, -50.0], vec![0.5; 6]);
+        let got = within_bound(&failed, out, 2, 50.0);
+        assert_eq!(got.status, QpStatus::Failed);
+        assert_eq!(
+            got.raw_status,
+            "InsufficientProgress, and with every step within 50 m a solution at that bound"
+        );
+    }
+
+    #[test]
+    fn a_failed_qp_infeasible_within_the_step_bound_is_infeasible_naming_both_solves() {
+        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
+        let out = outcome(
+            QpStatus::Infeasible,
+            "PrimalInfeasible",
+            vec![0.0; 2],
+            vec![0.0; 6],
+        );
+        let got = within_bound(&failed, out, 2, 184.0);
+        assert_eq!(got.status, QpStatus::Infeasible);
+        assert_eq!(
+            got.raw_status,
+            "InsufficientProgress, and PrimalInfeasible with every step within 184 m"
+        );
     }
 
     #[test]

@@ -129,6 +129,92 @@ fn an_excursion_beside_an_older_cut_is_repaired_under_free_xy() {
     }
 }
 
+/// The problem of `circuit` with one custom range over `s_start_m..s_end_m`, `left_m` to
+/// `right_m` from the centre line, at `control_points` (the default count when `None`).
+fn with_range(
+    dir: &Path,
+    circuit: &str,
+    (s_start_m, s_end_m, left_m, right_m): (f64, f64, f64, f64),
+    control_points: Option<usize>,
+) -> raceline::Result<Solution> {
+    optimize(&Problem {
+        track: load(&dir.join(format!("{circuit}.csv"))),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams {
+            limits: vec![raceline::options::LimitOverride {
+                s_start_m,
+                s_end_m,
+                left_m,
+                right_m,
+            }],
+            control_points,
+            ..Default::default()
+        })
+        .unwrap(),
+    })
+}
+
+/// A 0.3 m range that Hockenheim's spline of 152 control points can keep only with steps of
+/// 10⁵ m and more (its fit is 0.34 m off the centre line): the interior point stalled on the QP,
+/// and the answer was a solver failure (an internal error, "not worth retrying"). Solved
+/// again with every step within ten track widths, the rows are infeasible: the answer says
+/// so, and what to change.
+#[test]
+fn a_range_the_rows_hold_only_far_off_is_infeasible_not_a_solver_failure() {
+    let Some(dir) = tracks_dir() else { return };
+    match with_range(&dir, "Hockenheim", (2781.0, 3158.0, 2.2, 1.9), None) {
+        Err(raceline::Error::Infeasible { message }) => assert!(
+            message.contains("InsufficientProgress, and PrimalInfeasible with every step within")
+                && message.contains("use more control points"),
+            "{message}"
+        ),
+        other => panic!("expected infeasible, got {other:?}"),
+    }
+}
+
+/// A further lap-time start whose QP the interior point stalls on is left out, not the
+/// job's failure: on Yas Marina with a 0.4 m range, the start at 222 control points (1.2
+/// times the default) once ended the whole job with `InsufficientProgress`. Solved again
+/// within the step bound its rows are infeasible, so the start is left out like any other
+/// infeasible start, and the answer comes from the other two, inside the range.
+#[test]
+fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
+    let Some(dir) = tracks_dir() else { return };
+    let own = with_range(&dir, "YasMarina", (1452.0, 1911.0, -0.63, -1.03), Some(222));
+    assert!(
+        matches!(&own, Err(raceline::Error::Infeasible { message })
+            if message.contains("InsufficientProgress, and PrimalInfeasible")),
+        "{own:?}"
+    );
+    let sol = optimize(&Problem {
+        track: load(&dir.join("YasMarina.csv")),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams {
+            objective: raceline::options::Objective::LapTime,
+            limits: vec![raceline::options::LimitOverride {
+                s_start_m: 1452.0,
+                s_end_m: 1911.0,
+                left_m: -0.63,
+                right_m: -1.03,
+            }],
+            ..Default::default()
+        })
+        .unwrap(),
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        sol.solver.lap_time_starts.len(),
+        2,
+        "{:?}",
+        sol.solver.lap_time_starts
+    );
+    let custom = sol.max_custom_limit_violation_m.unwrap();
+    assert!(
+        custom <= raceline::solution::LIMIT_TOLERANCE_M,
+        "{custom} m"
+    );
+}
+
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
 /// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex. Since
 /// a stale cut gives way to the cut at the line, Monza at 200 ends inside; Suzuka at 380
