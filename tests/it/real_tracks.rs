@@ -129,13 +129,13 @@ fn an_excursion_beside_an_older_cut_is_repaired_under_free_xy() {
     }
 }
 
-/// The problem of `circuit` with one custom range over `s_start_m..s_end_m`, `left_m` to
-/// `right_m` from the centre line, at `control_points` (the default count when `None`).
+/// `circuit` optimized with `options` and one custom range over `s_start_m..s_end_m`,
+/// `left_m` to `right_m` from the centre line.
 fn with_range(
     dir: &Path,
     circuit: &str,
     (s_start_m, s_end_m, left_m, right_m): (f64, f64, f64, f64),
-    control_points: Option<usize>,
+    options: raceline::OptionsParams,
 ) -> raceline::Result<Solution> {
     optimize(&Problem {
         track: load(&dir.join(format!("{circuit}.csv"))),
@@ -147,8 +147,7 @@ fn with_range(
                 left_m,
                 right_m,
             }],
-            control_points,
-            ..Default::default()
+            ..options
         })
         .unwrap(),
     })
@@ -162,7 +161,8 @@ fn with_range(
 #[test]
 fn a_range_the_rows_hold_only_far_off_is_infeasible_not_a_solver_failure() {
     let Some(dir) = tracks_dir() else { return };
-    match with_range(&dir, "Hockenheim", (2781.0, 3158.0, 2.2, 1.9), None) {
+    let range = (2781.0, 3158.0, 2.2, 1.9);
+    match with_range(&dir, "Hockenheim", range, Default::default()) {
         Err(raceline::Error::Infeasible { message }) => assert!(
             message.contains("InsufficientProgress, and PrimalInfeasible with every step within")
                 && message.contains("use more control points"),
@@ -180,28 +180,26 @@ fn a_range_the_rows_hold_only_far_off_is_infeasible_not_a_solver_failure() {
 #[test]
 fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
     let Some(dir) = tracks_dir() else { return };
-    let own = with_range(&dir, "YasMarina", (1452.0, 1911.0, -0.63, -1.03), Some(222));
+    let range = (1452.0, 1911.0, -0.63, -1.03);
+    let own = with_range(
+        &dir,
+        "YasMarina",
+        range,
+        raceline::OptionsParams {
+            control_points: Some(222),
+            ..Default::default()
+        },
+    );
     assert!(
         matches!(&own, Err(raceline::Error::Infeasible { message })
             if message.contains("InsufficientProgress, and PrimalInfeasible")),
         "{own:?}"
     );
-    let sol = optimize(&Problem {
-        track: load(&dir.join("YasMarina.csv")),
-        vehicle: Vehicle::default(),
-        options: Options::new(raceline::OptionsParams {
-            objective: raceline::options::Objective::LapTime,
-            limits: vec![raceline::options::LimitOverride {
-                s_start_m: 1452.0,
-                s_end_m: 1911.0,
-                left_m: -0.63,
-                right_m: -1.03,
-            }],
-            ..Default::default()
-        })
-        .unwrap(),
-    })
-    .unwrap_or_else(|e| panic!("{e}"));
+    let lap_time = raceline::OptionsParams {
+        objective: raceline::options::Objective::LapTime,
+        ..Default::default()
+    };
+    let sol = with_range(&dir, "YasMarina", range, lap_time).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(
         sol.solver.lap_time_starts.len(),
         2,
