@@ -113,8 +113,12 @@ impl Problem {
     /// stations for each of `count` control points: the bound of [`Problem::check`], and of
     /// the refinement's finer spline ([`refine_problem`]).
     fn has_stations_for(&self, count: usize) -> bool {
-        self.track.centre_length_m() / self.step_m()
-            >= MIN_STATIONS_PER_CONTROL_POINT * count as f64
+        // the step against the longest that gives them, the expression the default step
+        // takes for many control points ([`Options::step_m`]), so that step passes exactly:
+        // `length / step >= 3 count` rounded below `3 count` for one count in 17 or so
+        // (Norisring's 341 control points were refused their own default step, 2.244 m)
+        self.step_m()
+            <= self.track.centre_length_m() / (MIN_STATIONS_PER_CONTROL_POINT * count as f64)
     }
 
     /// The cross-field checks that need no fit, made before a job is queued: the stations
@@ -2066,6 +2070,30 @@ mod tests {
         demo(OptionsParams::default())
             .check(&Budget::default())
             .unwrap();
+    }
+
+    /// Every control-point count the bounds allow passes the stations check at its default
+    /// step wherever that step is above the finest accepted: the default shrinks the step to
+    /// `length / (3 count)` for many control points, and the check once computed
+    /// `length / step` and found it just below `3 count`: 268 of the demo's 4 563 such counts
+    /// were refused.
+    #[test]
+    fn every_count_passes_the_stations_check_at_its_own_default_step() {
+        let min_step = *crate::options::STEP_RANGE_M.start();
+        let mut shrunk = 0;
+        for count in crate::options::CONTROL_POINT_RANGE {
+            let p = demo(OptionsParams {
+                control_points: Some(count),
+                ..Default::default()
+            });
+            if p.step_m() <= min_step {
+                continue;
+            }
+            shrunk += usize::from(p.step_m() < crate::options::DEFAULT_STEP_M);
+            p.check(&Budget::default())
+                .unwrap_or_else(|e| panic!("{count} control points, step {}: {e}", p.step_m()));
+        }
+        assert!(shrunk > 1000, "{shrunk} counts with a shrunk default step");
     }
 
     /// The refusal's advice is one the bounds allow: a step no finer than the finest
