@@ -236,6 +236,18 @@ impl Error {
     }
 }
 
+/// `x` to the millimetre below, for a message's upper bound: the value a client copies from
+/// it is then accepted (rounded to the nearest, Hockenheim's lap of 4569.582 m read
+/// 4569.6 m, which was refused).
+pub(crate) fn mm_below(x: f64) -> f64 {
+    (x * 1e3).floor() / 1e3
+}
+
+/// `x` to the millimetre above, for a message's lower bound ([`mm_below`]).
+pub(crate) fn mm_above(x: f64) -> f64 {
+    (x * 1e3).ceil() / 1e3
+}
+
 /// `value` finite and in `range`, else an error naming `field` with the range and `unit`.
 pub(crate) fn in_range(
     field: &str,

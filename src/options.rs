@@ -194,7 +194,8 @@ impl Section {
                 return Err(Error::invalid(
                     format!("{field}.{name}"),
                     format!(
-                        "must be a station between 0 and the lap length {length_m:.1} m, got {v}"
+                        "must be a station between 0 and the lap length {:.3} m, got {v}",
+                        crate::error::mm_below(length_m)
                     ),
                 ));
             }

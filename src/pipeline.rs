@@ -70,17 +70,19 @@ impl Budget {
     /// Refuse a line of `length_m` sampled every `step_m` beyond [`Budget::max_stations`];
     /// `what` names the line in the message.
     fn check_stations(&self, what: &str, length_m: f64, step_m: f64) -> Result<()> {
-        let stations = length_m / step_m;
-        if stations <= self.max_stations as f64 {
+        // the step against the shortest the budget allows, the bound the advice names
+        let shortest = length_m / self.max_stations as f64;
+        if step_m >= shortest {
             return Ok(());
         }
         Err(Error::invalid(
             "options.step_m",
             format!(
-                "{what} of {length_m:.1} m at a {step_m} m step needs {stations:.0} stations, more \
+                "{what} of {length_m:.1} m at a {step_m} m step needs {:.0} stations, more \
                  than the limit of {}; use a step of at least {:.3} m",
+                length_m / step_m,
                 self.max_stations,
-                length_m / self.max_stations as f64
+                crate::error::mm_above(shortest)
             ),
         ))
     }
@@ -162,7 +164,7 @@ impl Problem {
                     format!(
                         "use a step of at most {:.3} m, or fewer control points \
                          (control_spacing_m)",
-                        step_for(count)
+                        crate::error::mm_below(step_for(count))
                     )
                 } else if step_for(fewest) >= min_step {
                     let most = (length / (MIN_STATIONS_PER_CONTROL_POINT * min_step)) as usize;
@@ -2150,6 +2152,46 @@ mod tests {
         );
     }
 
+    /// The step a refusal advises, as printed, is accepted: the stations budget's shortest
+    /// step to the millimetre above, and the stations-per-control-point check's longest to
+    /// the millimetre below (rounded to the nearest, about half of them were refused again).
+    #[test]
+    fn the_step_a_refusal_advises_is_accepted() {
+        let advised = |message: &str, after: &str| -> f64 {
+            let rest = &message
+                [message.find(after).unwrap_or_else(|| panic!("{message}")) + after.len()..];
+            rest.split(' ').next().unwrap().parse().unwrap()
+        };
+        for length in [1000.0, 1234.5678, 5790.511, 4569.582] {
+            for max_stations in [7, 100, 333, 1001] {
+                let budget = Budget { max_stations };
+                let (_, message) = invalid(budget.check_stations("the line", length, 0.5));
+                let step = advised(&message, "use a step of at least ");
+                budget
+                    .check_stations("the line", length, step)
+                    .unwrap_or_else(|e| {
+                        panic!("{length} m, {max_stations} stations, step {step}: {e}")
+                    });
+            }
+        }
+        for count in [300, 341, 457, 1000, 1999] {
+            let coarse = demo(OptionsParams {
+                control_points: Some(count),
+                step_m: Some(10.0),
+                ..Default::default()
+            });
+            let (_, message) = invalid(coarse.check(&Budget::default()));
+            let step = advised(&message, "use a step of at most ");
+            demo(OptionsParams {
+                control_points: Some(count),
+                step_m: Some(step),
+                ..Default::default()
+            })
+            .check(&Budget::default())
+            .unwrap_or_else(|e| panic!("{count} control points, step {step}: {e}"));
+        }
+    }
+
     /// The demo's base line and edges, and `check_base` of `params` against them.
     fn check_base(params: OptionsParams) -> (Result<()>, f64) {
         let problem = demo(params);
@@ -2200,10 +2242,20 @@ mod tests {
         });
         let (field, message) = invalid(result);
         assert_eq!(field, "options.section.s_end_m");
+        // the length to the millimetre below: a section that ends there is accepted
+        let shown = format!("{:.3}", crate::error::mm_below(length));
         assert!(
-            message.contains(&format!("the lap length {length:.1} m")),
+            message.contains(&format!("the lap length {shown} m")),
             "{message}"
         );
+        let (to_the_end, _) = check_base(OptionsParams {
+            section: Some(Section {
+                s_start_m: 100.0,
+                s_end_m: shown.parse().unwrap(),
+            }),
+            ..Default::default()
+        });
+        to_the_end.unwrap();
         let inside = LimitOverride {
             s_start_m: 100.0,
             s_end_m: 300.0,
