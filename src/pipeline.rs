@@ -2154,7 +2154,7 @@ mod tests {
 
     /// The step a refusal advises, as printed, is accepted: the stations budget's shortest
     /// step to the millimetre above, and the stations-per-control-point check's longest to
-    /// the millimetre below (rounded to the nearest, about half of them were refused again).
+    /// the millimetre below (rounded to the nearest, some of these were refused again).
     #[test]
     fn the_step_a_refusal_advises_is_accepted() {
         let advised = |message: &str, after: &str| -> f64 {
