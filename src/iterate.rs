@@ -193,8 +193,6 @@ struct Setup<'a> {
     /// A new cut farther than this from every cut of the check before is at a fresh place:
     /// [`FRESH_CUT_M`] times the track's length scale.
     fresh_u: f64,
-    /// The bound of a failed QP's second solve ([`STEP_BOUND_WIDTHS`] track widths), m.
-    step_bound_m: f64,
 }
 
 /// What the iterations change.
@@ -478,12 +476,6 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         .map(|st| refl.spline.eval_basis(st.span, &st.b).tangent())
         .collect();
     let c0 = refl.spline.ctrl.clone();
-    let widest = geo
-        .w_left
-        .iter()
-        .zip(&geo.w_right)
-        .fold(0.0f64, |w, (l, r)| w.max(l + r));
-    let step_bound_m = STEP_BOUND_WIDTHS * widest;
     let setup = Setup {
         opts,
         vehicle,
@@ -507,7 +499,6 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         refl,
         dup_u: 0.2 * scale,
         fresh_u: FRESH_CUT_M * scale,
-        step_bound_m,
     };
     Ok((setup, rows))
 }
@@ -685,7 +676,7 @@ impl Setup<'_> {
             let accuracy = accuracy(first);
             let mut out = solve_to(&qp, clock.remaining_s()?, accuracy);
             if out.status == QpStatus::Failed && box_m.is_none() {
-                out = self.bounded_solve(qp, out, accuracy, clock)?;
+                out = self.bounded_solve(qp, &out.raw_status, accuracy, clock)?;
             }
             st.qp_ms.push(tq.elapsed().as_secs_f64() * 1e3);
             st.qp_count += 1;
@@ -714,21 +705,24 @@ impl Setup<'_> {
         }
     }
 
-    /// `qp`, which neither solver finished (`failed`), solved once more with every step
-    /// within [`Setup::step_bound_m`]: its rows infeasible there are infeasible rows
-    /// ([`STEP_BOUND_WIDTHS`]); a step that reaches the bound is still a failure (the bound
-    /// is not the problem's), and one inside it is the problem's solution.
+    /// `qp`, which neither solver finished (its status `failed`), solved once more with
+    /// every step within [`STEP_BOUND_WIDTHS`] times the track's widest place: its rows
+    /// infeasible there are infeasible rows; a step that reaches the bound is still a failure
+    /// (the bound is not the problem's), and one inside it is the problem's solution
+    /// ([`within_bound`]).
     fn bounded_solve(
         &self,
         mut qp: Qp,
-        failed: QpOutcome,
+        failed: &str,
         accuracy: Accuracy,
         clock: &Clock,
     ) -> Result<QpOutcome> {
-        let (bound, rows) = (self.step_bound_m, qp.a.len());
+        let widest =
+            (self.geo.w_left.iter().zip(&self.geo.w_right)).fold(0.0f64, |w, (l, r)| w.max(l + r));
+        let (bound, rows) = (STEP_BOUND_WIDTHS * widest, qp.a.len());
         qp.push_box(bound);
         let out = solve_to(&qp, clock.remaining_s()?, accuracy);
-        Ok(within_bound(&failed, out, rows, bound))
+        Ok(within_bound(failed, out, rows, bound))
     }
 
     /// Accept `step` on the true objective ([`backtrack`]) and move the state there; returns
@@ -1361,13 +1355,13 @@ pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)
     Ok((setup.qp(&objective, &st, &values, None).0, accuracy(true)))
 }
 
-/// The outcome of a QP that neither solver finished (`failed`) from `out`, its solve with
+/// The outcome of a QP that neither solver finished (its status `failed`) from `out`, its solve with
 /// every step within `bound` (the rows after the first `rows` are the bound's): solved
 /// inside the bound, it is the problem's solution (a convex QP's optimum inside the box is
 /// the optimum without it); solved only at the bound, it is still a failure; infeasible
 /// there, the problem's rows are infeasible ([`STEP_BOUND_WIDTHS`]). The status names both
 /// solves.
-fn within_bound(failed: &QpOutcome, mut out: QpOutcome, rows: usize, bound: f64) -> QpOutcome {
+fn within_bound(failed: &str, mut out: QpOutcome, rows: usize, bound: f64) -> QpOutcome {
     // the bound's rows are not the problem's: their duals go
     out.z.truncate(rows);
     let at_bound = out.x.iter().any(|x| x.abs() > 0.999 * bound);
@@ -1375,14 +1369,11 @@ fn within_bound(failed: &QpOutcome, mut out: QpOutcome, rows: usize, bound: f64)
         QpStatus::Solved if !at_bound => return out,
         QpStatus::Solved => {
             out.status = QpStatus::Failed;
-            format!(
-                "{}, and with every step within {bound:.0} m a solution at that bound",
-                failed.raw_status
-            )
+            format!("{failed}, and with every step within {bound:.0} m a solution at that bound")
         }
         QpStatus::Infeasible | QpStatus::Failed | QpStatus::TimeLimit => format!(
-            "{}, and {} with every step within {bound:.0} m",
-            failed.raw_status, out.raw_status
+            "{failed}, and {} with every step within {bound:.0} m",
+            out.raw_status
         ),
     };
     out
@@ -1617,7 +1608,6 @@ mod tests {
 
     #[test]
     fn a_failed_qp_solved_inside_the_step_bound_is_the_problems_solution() {
-        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
         // two rows of the problem, then four of the bound
         let out = outcome(
             QpStatus::Solved,
@@ -1625,7 +1615,7 @@ mod tests {
             vec![3.0, -40.0],
             vec![0.5, 0.0, 0.0, 0.0, 0.0, 0.0],
         );
-        let got = within_bound(&failed, out, 2, 50.0);
+        let got = within_bound("InsufficientProgress", out, 2, 50.0);
         assert_eq!(got.status, QpStatus::Solved);
         assert_eq!(got.x, vec![3.0, -40.0]);
         assert_eq!(got.z, vec![0.5, 0.0], "the bound's duals are dropped");
@@ -1633,9 +1623,8 @@ mod tests {
 
     #[test]
     fn a_failed_qp_solved_only_at_the_step_bound_stays_a_failure_naming_both_solves() {
-        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
         let out = outcome(QpStatus::Solved, "Solved", vec![3.0, -50.0], vec![0.5; 6]);
-        let got = within_bound(&failed, out, 2, 50.0);
+        let got = within_bound("InsufficientProgress", out, 2, 50.0);
         assert_eq!(got.status, QpStatus::Failed);
         assert_eq!(
             got.raw_status,
@@ -1645,14 +1634,13 @@ mod tests {
 
     #[test]
     fn a_failed_qp_infeasible_within_the_step_bound_is_infeasible_naming_both_solves() {
-        let failed = outcome(QpStatus::Failed, "InsufficientProgress", vec![], vec![]);
         let out = outcome(
             QpStatus::Infeasible,
             "PrimalInfeasible",
             vec![0.0; 2],
             vec![0.0; 6],
         );
-        let got = within_bound(&failed, out, 2, 184.0);
+        let got = within_bound("InsufficientProgress", out, 2, 184.0);
         assert_eq!(got.status, QpStatus::Infeasible);
         assert_eq!(
             got.raw_status,
