@@ -18,9 +18,10 @@ pub enum Error {
         /// What is wrong with it, including the value.
         reason: Invalid,
     },
-    /// The track cannot hold the vehicle: somewhere its width is below the vehicle width plus
-    /// twice the margin, so no line can stay inside the limits.
-    #[error("infeasible track: {message}")]
+    /// No line fits: somewhere the track is narrower than the vehicle width plus twice the
+    /// margin, or no line of the spline keeps the clearance there (or within the custom
+    /// ranges); the message says where and why.
+    #[error("infeasible: {message}")]
     Infeasible {
         /// Where and by how much.
         message: String,
