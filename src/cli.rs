@@ -1152,6 +1152,19 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             starts.join(", ")
         );
     }
+    if !s.lap_time_starts_left_out.is_empty() {
+        let left: Vec<String> = s
+            .lap_time_starts_left_out
+            .iter()
+            .map(|l| format!("{} control points ({})", l.control_points, l.error))
+            .collect();
+        let _ = writeln!(
+            out,
+            "{}{}",
+            pad("starts left out", LABEL_WIDTH),
+            left.join(", ")
+        );
+    }
     if let Some(t) = &s.lap_time_refine {
         let mark = if t.chosen {
             " (answers)"
@@ -1742,6 +1755,7 @@ mod tests {
                 qp_solve_ms: vec![1.0],
                 reused: Vec::new(),
                 lap_time_starts: Vec::new(),
+                lap_time_starts_left_out: Vec::new(),
                 lap_time_refine: None,
             },
             timings_ms: Timings {

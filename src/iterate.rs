@@ -1235,6 +1235,7 @@ pub(crate) fn optimize_line_from(
             qp_solve_ms: st.qp_ms.clone(),
             reused: Vec::new(),
             lap_time_starts: Vec::new(),
+            lap_time_starts_left_out: Vec::new(),
             lap_time_refine: None,
         },
         min_clearance_m: min_clearance,

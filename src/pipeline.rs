@@ -24,8 +24,8 @@ use crate::options::{
 };
 use crate::reference::{self, Reference};
 use crate::solution::{
-    Evaluation, Excursion, LapTimeStart, Path, Reference as RefDoc, Solution, SplineDoc, Timings,
-    TrackView, LAP_RANKING_SUBDIVISION, LIMIT_TOLERANCE_M,
+    Evaluation, Excursion, LapTimeStart, LeftOutStart, Path, Reference as RefDoc, Solution,
+    SplineDoc, Timings, TrackView, LAP_RANKING_SUBDIVISION, LIMIT_TOLERANCE_M,
 };
 use crate::spline::arclength::ArcTable;
 use crate::spline::fit::interpolating_spline;
@@ -111,6 +111,13 @@ impl Problem {
         Ok(problem)
     }
 
+    /// The spline's control points: `options.control_points`, or the count its spacing
+    /// gives on the centre line.
+    pub fn control_point_count(&self) -> usize {
+        self.options
+            .control_point_count(self.track.centre_length_m(), self.track.length_scale())
+    }
+
     /// Whether the centre line at the station step has [`MIN_STATIONS_PER_CONTROL_POINT`]
     /// stations for each of `count` control points: the bound of [`Problem::check`], and of
     /// the refinement's finer spline ([`refine_problem`]).
@@ -146,8 +153,7 @@ impl Problem {
             // the QP sees curvature only at the stations: with fewer than a few per control
             // point the spline wiggles between them (Monza's 193 control points at a 15 m
             // step: a line 35% slower than the centre line), or no step keeps it inside
-            let scale = self.track.length_scale();
-            let count = self.options.control_point_count(length, scale);
+            let count = self.control_point_count();
             let stations = length / step;
             if !self.has_stations_for(count) {
                 let needs = format!(
@@ -545,11 +551,41 @@ pub fn line_stage_from(
 
 /// Whether the error `e` of a further start (after the first, the request's own:
 /// [`start_problems`]) leaves that start out instead of ending the job: no line fits at its
-/// control-point count (infeasible), or a check refuses its problem (a budget, or too few
-/// stations per control point on a small track). Any other error (the deadline) ends the
-/// job, as every error of the first start does.
+/// control-point count (infeasible), a check refuses its problem (a budget, or too few
+/// stations per control point on a small track), or its QP failed (the request's own
+/// start has a line, and a narrow custom range at another count can stall a QP). The
+/// answer lists it (`solver.lap_time_starts_left_out`). Any other error (the deadline)
+/// ends the job, as every error of the first start does.
 pub fn start_left_out(e: &Error) -> bool {
-    matches!(e, Error::Infeasible { .. } | Error::InvalidInput { .. })
+    matches!(
+        e,
+        Error::Infeasible { .. } | Error::InvalidInput { .. } | Error::Solver { .. }
+    )
+}
+
+/// The codes ([`Error::code`]) of the errors that leave a further start out
+/// ([`start_left_out`]): what `solver.lap_time_starts_left_out[].error` may say, for the
+/// schema.
+pub fn left_out_codes() -> Vec<&'static str> {
+    // one error of each kind
+    let every = [
+        Error::invalid("options", ""),
+        Error::Infeasible {
+            message: String::new(),
+        },
+        Error::Solver {
+            message: String::new(),
+        },
+        Error::DeadlineExceeded {
+            elapsed_ms: 0.0,
+            limit_ms: 0.0,
+        },
+    ];
+    every
+        .iter()
+        .filter(|e| start_left_out(e))
+        .map(Error::code)
+        .collect()
 }
 
 /// The line stage of a lap-time `problem` from the line of its first start, `first`, and
@@ -558,8 +594,9 @@ pub fn start_left_out(e: &Error) -> bool {
 /// [`start_left_out`] is the answer. With one start, `first` is the stage. With more, the
 /// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), a start's
 /// line being its refinement where that answered ([`start_line_stage`]), its report listing
-/// every start that ran (`solver.lap_time_starts`), and its `timings_ms.qp` the other
-/// starts' time too. Ranking the starts (a QSS at finer stations each) honours `deadline`.
+/// every start that gave a line (`solver.lap_time_starts`) and every one left out
+/// (`solver.lap_time_starts_left_out`), and its `timings_ms.qp` the other starts' time
+/// too. Ranking the starts (a QSS at finer stations each) honours `deadline`.
 pub fn chosen_start(
     problem: &Problem,
     first: LineStage,
@@ -570,10 +607,17 @@ pub fn chosen_start(
         return Ok(first);
     }
     let mut stages = vec![first];
-    for line in further {
+    let mut left_out = Vec::new();
+    // the further starts' problems, for the control points of those left out
+    let problems = start_problems(problem);
+    for (line, start) in further.into_iter().zip(problems.iter().skip(1)) {
         match line {
             Ok(stage) => stages.push(stage),
-            Err(e) if start_left_out(&e) => {}
+            Err(e) if start_left_out(&e) => left_out.push(LeftOutStart {
+                control_points: start.control_point_count(),
+                error: e.code().to_string(),
+                message: e.to_string(),
+            }),
             Err(e) => return Err(e),
         }
     }
@@ -591,6 +635,7 @@ pub fn chosen_start(
     stage.set_job_ms(all_ms);
     stage.continued = continued;
     stage.line.report.lap_time_starts = starts;
+    stage.line.report.lap_time_starts_left_out = left_out;
     Ok(stage)
 }
 
@@ -828,9 +873,7 @@ pub fn lap_time_starts(problem: &Problem) -> Vec<Problem> {
         return Vec::new();
     }
     let track = &problem.track;
-    let n0 = problem
-        .options
-        .control_point_count(track.centre_length_m(), track.length_scale());
+    let n0 = problem.control_point_count();
     let mut counts = vec![n0];
     let mut out = Vec::new();
     for f in LAP_TIME_START_CONTROL_FACTORS
@@ -1590,9 +1633,7 @@ mod tests {
         let budget = Budget::default();
         let stage = line_stage(&lap, None, &budget).unwrap();
         let starts = &stage.line.report.lap_time_starts;
-        let n0 = lap
-            .options
-            .control_point_count(lap.track.centre_length_m(), lap.track.length_scale());
+        let n0 = lap.control_point_count();
         let counts: Vec<usize> = LAP_TIME_START_CONTROL_FACTORS[..3]
             .iter()
             .map(|f| (n0 as f64 * f).round() as usize)
@@ -1643,6 +1684,55 @@ mod tests {
             "{starts:?}"
         );
         assert!(refined_wins > 0, "every start's refinement ran: {starts:?}");
+    }
+
+    /// A further start whose QP fails is left out as an infeasible one is: the request's
+    /// own start has a line, which answers, and the answer names the start left out, its
+    /// control points and its error. The deadline still ends the job.
+    #[test]
+    fn a_further_start_whose_qp_fails_is_left_out_and_listed() {
+        let lap = demo(lap_params(3, 2, 0));
+        let budget = Budget::default();
+        let problems = start_problems(&lap);
+        let first = start_line_stage(&problems[0], None, None, &budget).unwrap();
+        let third = start_line_stage(&problems[2], None, None, &budget).unwrap();
+        let failed = || Error::Solver {
+            message: "QP 3 (iteration 2) ended with status InsufficientProgress".into(),
+        };
+        let stage = chosen_start(
+            &lap,
+            first.clone(),
+            vec![Err(failed()), Ok(third.clone())],
+            None,
+        )
+        .unwrap();
+        let r = &stage.line.report;
+        let ran: Vec<usize> = r.lap_time_starts.iter().map(|s| s.control_points).collect();
+        assert_eq!(
+            ran,
+            [
+                problems[0].control_point_count(),
+                problems[2].control_point_count()
+            ]
+        );
+        assert_eq!(
+            r.lap_time_starts_left_out,
+            [LeftOutStart {
+                control_points: problems[1].control_point_count(),
+                error: "solver_failed".into(),
+                message: failed().to_string(),
+            }]
+        );
+        let all = chosen_start(&lap, first.clone(), vec![Ok(third.clone())], None).unwrap();
+        assert!(all.line.report.lap_time_starts_left_out.is_empty());
+        let late = Error::DeadlineExceeded {
+            elapsed_ms: 1.0,
+            limit_ms: 1.0,
+        };
+        assert!(matches!(
+            chosen_start(&lap, first, vec![Err(late), Ok(third)], None),
+            Err(Error::DeadlineExceeded { .. })
+        ));
     }
 
     /// The refinement continues from the start's line at twice its control points (the same
@@ -1735,11 +1825,7 @@ mod tests {
             })
         };
         let p = at(None);
-        let (length, n) = (
-            p.track.centre_length_m(),
-            p.options
-                .control_point_count(p.track.centre_length_m(), p.track.length_scale()),
-        );
+        let (length, n) = (p.track.centre_length_m(), p.control_point_count());
         let report = |step_m: f64| {
             line_stage(&at(Some(step_m)), None, &Budget::default())
                 .unwrap()

@@ -237,6 +237,12 @@ pub struct SolverReport {
     /// report is its own. Empty otherwise.
     #[serde(default)]
     pub lap_time_starts: Vec<LapTimeStart>,
+    /// With the lap-time objective and more than one start: each further start that gave
+    /// no line, in start order, and why (no line fits at its control-point count, a check
+    /// refuses its problem, or its QP failed). The request's own start is never left out:
+    /// its error is the answer's. Empty otherwise.
+    #[serde(default)]
+    pub lap_time_starts_left_out: Vec<LeftOutStart>,
     /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the
     /// chosen start's refinement (every start is refined), the lap-time iterations from its
     /// line with twice its control points. It is `chosen` when its line answers (faster
@@ -269,6 +275,19 @@ pub struct LapTimeStart {
     /// Whether this start's line is the answer: the fastest (by `fine_lap_time_s`) of those
     /// within 1 cm of the limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.
     pub chosen: bool,
+}
+
+/// A further lap-time start that gave no line (`solver.lap_time_starts_left_out`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeftOutStart {
+    /// Spline control points of the start.
+    pub control_points: usize,
+    /// The code of its error (`Error::code`: `infeasible`, `invalid_input` or
+    /// `solver_failed`), as an answer of that start alone would carry it.
+    pub error: String,
+    /// Its error's message.
+    pub message: String,
 }
 
 /// Wall-clock per stage, ms.
@@ -339,6 +358,8 @@ impl Solution {
             + r.lap_time_history_s.len()
             + r.qp_solve_ms.len()
             + 5 * r.lap_time_starts.len()
+            // a count and a message of a few hundred characters each
+            + 16 * r.lap_time_starts_left_out.len()
             + 5 * usize::from(r.lap_time_refine.is_some())
             + SCALAR_NUMBERS
     }
@@ -441,6 +462,7 @@ mod tests {
             qp_solve_ms: vec![0.7],
             reused: Vec::new(),
             lap_time_starts: Vec::new(),
+            lap_time_starts_left_out: Vec::new(),
             lap_time_refine: None,
         }
     }

@@ -757,6 +757,15 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         reused: r.reused.clone(),
         lap_time_starts: r.lap_time_starts.iter().map(lap_time_start).collect(),
         lap_time_refine: r.lap_time_refine.as_ref().map(lap_time_start),
+        lap_time_starts_left_out: r
+            .lap_time_starts_left_out
+            .iter()
+            .map(|l| proto::LeftOutStart {
+                control_points: l.control_points as u32,
+                error: l.error.clone(),
+                message: l.message.clone(),
+            })
+            .collect(),
     }
 }
 

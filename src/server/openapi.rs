@@ -249,6 +249,18 @@ fn schemas() -> Value {
                     }),
                 ),
             },
+            "lap_time_starts_left_out": {
+                "type": "array",
+                "description": "With the lap_time objective and more than one start: each further start that gave no line, in start order, and why (no line fits at its control-point count, a check refuses its problem, or its QP failed); the request's own start is never left out: its error is the answer's (empty otherwise).",
+                "items": object(
+                    "A further lap-time start that gave no line.",
+                    json!({
+                        "control_points": count("Spline control points of the start."),
+                        "error": { "type": "string", "enum": crate::pipeline::left_out_codes(), "description": "The code of its error, as an answer of that start alone would carry it in error.code." },
+                        "message": { "type": "string", "description": "Its error's message." },
+                    }),
+                ),
+            },
             "lap_time_refine": object(
                 "With the lap_time objective and options.lap_time_refine_iterations above 0: the chosen start's refinement (every start is refined), the lap-time iterations from its line with twice its control points (absent when none ran).",
                 json!({

@@ -176,7 +176,8 @@ fn a_range_the_rows_hold_only_far_off_is_infeasible_not_a_solver_failure() {
 /// job's failure: on Yas Marina with a 0.4 m range, the start at 222 control points (1.2
 /// times the default) once ended the whole job with `InsufficientProgress`. Solved again
 /// within the step bound its rows are infeasible, so the start is left out like any other
-/// infeasible start, and the answer comes from the other two, inside the range.
+/// infeasible start, listed with its error, and the answer comes from the other two, inside
+/// the range.
 #[test]
 fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
     let Some(dir) = tracks_dir() else { return };
@@ -205,6 +206,12 @@ fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
         2,
         "{:?}",
         sol.solver.lap_time_starts
+    );
+    let left = &sol.solver.lap_time_starts_left_out;
+    assert!(
+        matches!(left.as_slice(), [l] if l.control_points == 222 && l.error == "infeasible"
+            && l.message.contains("InsufficientProgress, and PrimalInfeasible")),
+        "{left:?}"
     );
     let custom = sol.max_custom_limit_violation_m.unwrap();
     assert!(

@@ -618,6 +618,7 @@ function drawTables() {
     `∫κ² ds        ${s.objective_history.map((v) => v.toFixed(5)).join(" → ")}`,
     s.lap_time_history_s.length ? `lap time      ${s.lap_time_history_s.map((v) => v.toFixed(3)).join(" → ")} s` : null,
     (s.lap_time_starts || []).length ? `starts        ${s.lap_time_starts.map((t) => `${t.control_points} control points ${t.lap_time_s.toFixed(3)} s (${t.fine_lap_time_s.toFixed(3)} s finer)${t.chosen ? " (chosen)" : ""}`).join(", ")}` : null,
+    (s.lap_time_starts_left_out || []).length ? `left out      ${s.lap_time_starts_left_out.map((t) => `${t.control_points} control points (${t.error})`).join(", ")}` : null,
     s.lap_time_refine ? `refine        ${s.lap_time_refine.control_points} control points ${s.lap_time_refine.lap_time_s.toFixed(3)} s${s.lap_time_refine.chosen ? " (answers)" : " (the start's own line answers)"}` : null,
     `track limits  max violation ${doc.max_track_limit_violation_m.toFixed(3)} m, min edge distance ${doc.min_edge_distance_m.toFixed(3)} m`,
     `timings       fit ${doc.timings_ms.fit.toFixed(1)} ms, qp ${doc.timings_ms.qp.toFixed(1)} ms, qss ${doc.timings_ms.qss.toFixed(1)} ms, total ${doc.timings_ms.total.toFixed(1)} ms`,
