@@ -764,7 +764,13 @@ impl AppState {
                 // the start's track is the request's: its hash is known
                 let hashed = HashedTrack::known(&c.track, Some(track));
                 let key = cache::line_key(&hashed, &c.vehicle, &c.options);
-                Some(Box::pin(self.line(key, track, Arc::new(c), false)).await?)
+                match Box::pin(self.line(key, track, Arc::new(c), false)).await {
+                    Ok(line) => Some(line),
+                    // the start's own outcome (its checks, or no line at its count), which
+                    // a further start may be left out for, as in the one-job path
+                    Err(ServiceError::Core(e)) => return Ok((Err(e), false)),
+                    Err(e) => return Err(e),
+                }
             }
             None => None,
         };

@@ -1490,6 +1490,76 @@ async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() 
     }
 }
 
+/// A further lap-time start that a check refuses is left out, not the request's failure, and
+/// the answer lists it the same on both wires: on the 777 m oval at a 2 m step, 125 control
+/// points pass the stations check (3 stations per control point) and the start at 1.2 times
+/// that, 150, does not. Its error is the one a request for it alone gets.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wires() {
+    let s = start(config(2, 4)).await;
+    let options = |control_points: u32| {
+        json!({
+            "objective": "lap_time",
+            "step_m": 2.0,
+            "control_points": control_points,
+            "lap_time_iterations": 2,
+            "lap_time_refine_iterations": 0,
+        })
+    };
+    let body = |control_points| json!({ "track": track_json(&track_points()), "options": options(control_points) });
+    let rest = post_json(s.http, "/v1/optimize", &body(125)).await;
+    assert_eq!(
+        rest.status,
+        StatusCode::OK,
+        "{}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    let rest = rest.json();
+    let ran: Vec<u64> = rest["solver"]["lap_time_starts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["control_points"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ran, [125, 113]);
+    let alone = post_json(s.http, "/v1/optimize", &body(150)).await;
+    assert_eq!(alone.status, StatusCode::BAD_REQUEST);
+    let alone = alone.json();
+    assert_eq!(
+        rest["solver"]["lap_time_starts_left_out"],
+        json!([{
+            "control_points": 150,
+            "error": alone["error"]["code"],
+            "message": alone["error"]["message"],
+        }])
+    );
+    assert_eq!(alone["error"]["code"], json!("invalid_input"));
+    // gRPC: the same problem (a hit on REST's entry), the same list
+    let mut client = s.grpc_client().await;
+    let grpc = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: None,
+            options: Some(proto::Options {
+                objective: Some(proto::Objective::LapTime as i32),
+                step_m: Some(2.0),
+                control_points: Some(125),
+                lap_time_iterations: Some(2),
+                lap_time_refine_iterations: Some(0),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap();
+    assert_eq!(grpc.metadata().get("x-raceline-cache").unwrap(), "hit");
+    let left = grpc.into_inner().solver.unwrap().lap_time_starts_left_out;
+    assert_eq!(left.len(), 1);
+    assert_eq!(left[0].control_points, 150);
+    assert_eq!(left[0].error, "invalid_input");
+    assert_eq!(json!(left[0].message), alone["error"]["message"]);
+    s.stop().await;
+}
+
 /// The lap-time objective starts from the minimum-curvature line: a lap-time request after a
 /// curvature one on the same track continues from the cached line instead of running the
 /// curvature loop again, and answers what a server that never saw the curvature request
