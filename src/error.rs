@@ -282,6 +282,13 @@ pub fn num(value: f64) -> String {
     }
 }
 
+/// `x` to the millimetre for a message, without trailing zeros (`2.704`, `3`): a derived
+/// value such as a step made from a length, which would print seventeen digits.
+pub(crate) fn num_mm(x: f64) -> String {
+    let text = format!("{x:.3}");
+    text.trim_end_matches('0').trim_end_matches('.').to_string()
+}
+
 /// Result with the core's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 

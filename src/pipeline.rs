@@ -78,8 +78,9 @@ impl Budget {
         Err(Error::invalid(
             "options.step_m",
             format!(
-                "{what} of {length_m:.1} m at a {step_m} m step needs {:.0} stations, more \
+                "{what} of {length_m:.1} m at a {} m step needs {:.0} stations, more \
                  than the limit of {}; use a step of at least {:.3} m",
+                crate::error::num_mm(step_m),
                 length_m / step_m,
                 self.max_stations,
                 crate::error::mm_above(shortest)
@@ -157,33 +158,48 @@ impl Problem {
             let stations = length / step;
             if !self.has_stations_for(count) {
                 let needs = format!(
-                    "a {step} m step gives {stations:.0} stations on the {length:.3} m centre \
+                    "a {} m step gives {stations:.0} stations on the {length:.3} m centre \
                      line for {count} control points; the optimization needs at least \
-                     {MIN_STATIONS_PER_CONTROL_POINT} stations per control point"
+                     {MIN_STATIONS_PER_CONTROL_POINT} stations per control point",
+                    crate::error::num_mm(step)
                 );
                 let (min_step, fewest) = (
                     *crate::options::STEP_RANGE_M.start(),
                     *crate::options::CONTROL_POINT_RANGE.start(),
                 );
                 let step_for = |n: usize| length / (MIN_STATIONS_PER_CONTROL_POINT * n as f64);
-                let fix = if step_for(count) >= min_step {
-                    format!(
-                        "use a step of at most {:.3} m, or fewer control points \
-                         (control_spacing_m)",
-                        crate::error::mm_below(step_for(count))
+                // the field is the one the advice changes
+                let (field, fix) = if step_for(count) >= min_step {
+                    let fewer = if params.control_points.is_some() {
+                        "control_points"
+                    } else {
+                        "control_points or control_spacing_m"
+                    };
+                    (
+                        "options.step_m",
+                        format!(
+                            "use a step of at most {:.3} m, or fewer control points ({fewer})",
+                            crate::error::mm_below(step_for(count))
+                        ),
                     )
                 } else if step_for(fewest) >= min_step {
                     let most = (length / (MIN_STATIONS_PER_CONTROL_POINT * min_step)) as usize;
-                    format!("use at most {most} control points (control_points)")
+                    (
+                        "options.control_points",
+                        format!("use at most {most} control points (control_points)"),
+                    )
                 } else {
-                    format!(
-                        "the track is too short for any step: {fewest} control points at the \
-                         smallest step, {min_step} m, need a centre line of {:.1} m (coordinates \
-                         are metres)",
-                        MIN_STATIONS_PER_CONTROL_POINT * fewest as f64 * min_step
+                    (
+                        "track.points",
+                        format!(
+                            "the track is too short for any step: {fewest} control points at \
+                             the smallest step, {min_step} m, need a centre line of {:.1} m \
+                             (coordinates are metres)",
+                            MIN_STATIONS_PER_CONTROL_POINT * fewest as f64 * min_step
+                        ),
                     )
                 };
-                return Err(Error::invalid("options.step_m", format!("{needs}: {fix}")));
+                return Err(Error::invalid(field, format!("{needs}: {fix}")));
             }
         }
         if let Some(doc) = &params.initial_spline {
@@ -2155,6 +2171,24 @@ mod tests {
         assert_eq!(field, "options.step_m");
         assert!(message.contains("stations per control point"), "{message}");
         assert!(message.contains("use a step of at most 10.02"), "{message}");
+        assert!(
+            message.contains("(control_points or control_spacing_m)"),
+            "{message}"
+        );
+        // a step the default count's spacing made is printed to the millimetre, and a
+        // request's own count is the one the advice names
+        let pinned = demo(OptionsParams {
+            step_m: Some(2.0 + 1.0 / 3.0),
+            control_points: Some(600),
+            ..Default::default()
+        });
+        let (field, message) = invalid(pinned.check(&Budget::default()));
+        assert_eq!(field, "options.step_m");
+        assert!(message.starts_with("a 2.333 m step gives"), "{message}");
+        assert!(
+            message.ends_with("fewer control points (control_points)"),
+            "{message}"
+        );
         demo(OptionsParams::default())
             .check(&Budget::default())
             .unwrap();
@@ -2213,17 +2247,19 @@ mod tests {
             .unwrap();
             match Problem::new(circle(radius_m), vehicle, options) {
                 Err(Error::InvalidInput { field, reason }) => {
-                    assert_eq!(field.to_string(), "options.step_m");
-                    reason.to_string()
+                    (field.to_string(), reason.to_string())
                 }
                 other => panic!("{radius_m} m: {other:?}"),
             }
         };
-        let fewer = refusal(2.0, Some(100));
+        // the field named is the one the advice changes
+        let (field, fewer) = refusal(2.0, Some(100));
         assert!(fewer.contains("use at most 41 control points"), "{fewer}");
-        let tiny = refusal(0.001, None);
+        assert_eq!(field, "options.control_points");
+        let (field, tiny) = refusal(0.001, None);
         assert!(tiny.contains("too short for any step"), "{tiny}");
         assert!(!tiny.contains("at most 0.0"), "{tiny}");
+        assert_eq!(field, "track.points");
     }
 
     #[test]
