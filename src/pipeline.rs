@@ -748,9 +748,11 @@ fn lap_time_control_points_free(problem: &Problem) -> bool {
 /// refined, as each may reach another optimum at twice its control points, and so the
 /// refinements run side by side where the starts do. The refinement runs at the start's
 /// step, or at half of it where the start's line is not resolved by its stations
-/// ([`UNRESOLVED_LAP_EXCESS`]), and a refined line that answers is then at that step. A refinement a check refuses (too few
-/// stations per control point on a small track, a budget) or at which no line fits is left
-/// out, as a further start is; any other error (the deadline) ends the job. The answer
+/// ([`UNRESOLVED_LAP_EXCESS`]), and a refined line that answers is then at that step. A
+/// refinement a check refuses (too few stations per control point on a small track, a
+/// budget), at which no line fits, or whose QP fails is left out, as a further start is
+/// ([`start_left_out`]), and `solver.lap_time_refine` is then absent; any other error (the
+/// deadline) ends the job. The answer
 /// keeps the start's reference line and its fit time; its loop time and QPs (`qp_count`,
 /// `qp_fallbacks`, `qp_solve_ms`) are both runs' whichever line answers, and a refined
 /// answer's report goes on from the start's (`iterations` and the histories both runs';
