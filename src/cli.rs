@@ -694,7 +694,7 @@ fn line_stage_side_by_side(
 /// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     use raceline::pipeline::{
-        curvature_problems, line_reads, line_stage, speed_stage_of, Budget, Detail,
+        curvature_problems, line_reads, line_stage, speed_stage_of, start_left_out, Budget, Detail,
     };
     use raceline::sweep::{axis_text, grid, grid_variants};
     let base = problem_of(
@@ -732,10 +732,17 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                 };
                 let m = v.clearance_m();
                 if !starts.iter().any(|(k, _)| *k == m) {
-                    let lines = curvature_problems(&problem)
-                        .iter()
-                        .map(|c| line_stage(c, None, &Budget::default()))
-                        .collect::<raceline::Result<Vec<_>>>()?;
+                    let mut lines = Vec::new();
+                    for (k, c) in curvature_problems(&problem).iter().enumerate() {
+                        match line_stage(c, None, &Budget::default()) {
+                            Ok(line) => lines.push(line),
+                            // a further start's: the line stage runs that start again and
+                            // leaves it out, as `optimize` does, and the starts after it
+                            // their own curvature loops
+                            Err(e) if k > 0 && start_left_out(&e) => break,
+                            Err(e) => return Err(e.into()),
+                        }
+                    }
                     starts.push((m, lines));
                 }
                 let start: Vec<&raceline::pipeline::LineStage> = starts

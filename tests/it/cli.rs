@@ -223,6 +223,44 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
     assert!(String::from_utf8_lossy(&out.stderr).contains("vary.accel_mps2"));
 }
 
+/// A lap-time sweep leaves out a further start as `optimize` does, instead of failing: on the
+/// demo at a 3 m step, 400 control points pass the stations check and the start at 480 does
+/// not. The sweep once computed every start's curvature line first and stopped at that
+/// start's error.
+#[test]
+fn a_lap_time_sweep_leaves_out_a_refused_further_start_as_optimize_does() {
+    let options = [
+        "--objective",
+        "lap_time",
+        "--step-m",
+        "3",
+        "--control-points",
+        "400",
+        "--lap-time-iterations",
+        "2",
+        "--lap-time-refine-iterations",
+        "0",
+    ];
+    let sweep = [&["sweep", "--vary", "accel_mps2=8,10"][..], &options].concat();
+    fn os<'a>(args: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
+        args.iter().map(|a| std::ffi::OsStr::new(*a)).collect()
+    }
+    let table = String::from_utf8(run_ok(&os(&sweep))).unwrap();
+    let mut rows = table.lines();
+    let header: Vec<&str> = rows.next().unwrap().split(',').collect();
+    let lap = header.iter().position(|h| *h == "lap_time_s").unwrap();
+    let rows: Vec<Vec<&str>> = rows.map(|r| r.split(',').collect()).collect();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        let one = [&["optimize", "--json", "--accel-mps2", r[1]][..], &options].concat();
+        let doc: serde_json::Value = serde_json::from_slice(&run_ok(&os(&one))).unwrap();
+        let left = &doc["solver"]["lap_time_starts_left_out"];
+        assert_eq!(left[0]["control_points"], 480, "{left}");
+        assert_eq!(r[lap], doc["metrics"]["lap_time_s"].to_string(), "{r:?}");
+        assert_eq!(r.last(), Some(&""));
+    }
+}
+
 /// The README's sample of `raceline optimize ../shared/tracks/Monza.csv` is what the command
 /// prints (timings aside): a change to the results has to update it (it had fallen two
 /// algorithm versions behind before this test).
