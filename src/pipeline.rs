@@ -860,12 +860,21 @@ fn joined_qps(
 }
 
 /// Which of `starts` (not empty) answers: the fastest line within [`LIMIT_TOLERANCE_M`] of
-/// the limits (the solver's tolerance), or the fastest of all when none is, by its lap at
-/// the finer stations (`fine_lap_time_s`, [`LAP_RANKING_SUBDIVISION`]); the first of equals.
+/// the limits (the solver's tolerance), by its lap at the finer stations
+/// (`fine_lap_time_s`, [`LAP_RANKING_SUBDIVISION`]); when none is, the least outside (a
+/// line outside is often faster for the corner it cuts: on Sepang with two lap-time
+/// iterations, a start 18.5 cm outside was 0.49 s faster than one 1.9 cm outside); the
+/// first of equals.
 fn fastest_within_limits(starts: &[LapTimeStart]) -> usize {
     let rank = |s: &LapTimeStart| {
+        let outside = s.max_track_limit_violation_m > LIMIT_TOLERANCE_M;
         (
-            s.max_track_limit_violation_m > LIMIT_TOLERANCE_M,
+            outside,
+            if outside {
+                s.max_track_limit_violation_m
+            } else {
+                0.0
+            },
             s.fine_lap_time_s,
         )
     };
@@ -1856,7 +1865,8 @@ mod tests {
     }
 
     /// The answer is the fastest start within the limits: a faster one outside loses, and
-    /// when every start is outside, the fastest of all wins; the first of equals.
+    /// when every start is outside, the least outside wins, faster or not; the first of
+    /// equals.
     #[test]
     fn a_faster_lap_time_start_outside_the_limits_loses_to_a_slower_one_inside() {
         let start = |lap_time_s: f64, violation: f64| LapTimeStart {
@@ -1884,6 +1894,10 @@ mod tests {
         assert_eq!(
             fastest_within_limits(&[start(80.0, outside), start(79.0, outside)]),
             1
+        );
+        assert_eq!(
+            fastest_within_limits(&[start(80.0, outside), start(79.0, 2.0 * outside)]),
+            0
         );
         assert_eq!(
             fastest_within_limits(&[start(79.0, 0.0), start(79.0, 0.0)]),

@@ -273,7 +273,7 @@ pub struct LapTimeStart {
     /// refinement alone, as `lap_time_refine`).
     pub qp_count: usize,
     /// Whether this start's line is the answer: the fastest (by `fine_lap_time_s`) of those
-    /// within 1 cm of the limits ([`LIMIT_TOLERANCE_M`]), or of all when none is.
+    /// within 1 cm of the limits ([`LIMIT_TOLERANCE_M`]), or the least outside when none is.
     pub chosen: bool,
 }
 

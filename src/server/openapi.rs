@@ -245,7 +245,7 @@ fn schemas() -> Value {
                         "fine_lap_time_s": number(&fine_lap()),
                         "max_track_limit_violation_m": number("Its line's largest excursion beyond the clearance to an edge, m."),
                         "qp_count": count("QP solves of this start, its curvature loop's and its refinement's included."),
-                        "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest (by fine_lap_time_s) of those within 1 cm of the limits (of all, when none is)." },
+                        "chosen": { "type": "boolean", "description": "Whether this start's line is the answer: the fastest (by fine_lap_time_s) of those within 1 cm of the limits (the least outside, when none is)." },
                     }),
                 ),
             },
