@@ -346,10 +346,12 @@ impl Stopping {
         if iterations >= self.cap + REPAIR_ITERATIONS
             || (iterations >= self.cap && !check.repairing())
         {
-            return Some(match self.settled {
-                // settled and still violated (a clean settled line ended above)
-                Some(_) => SolverStatus::RepairUnfinished { excess_m },
-                None => SolverStatus::MaxIterations,
+            // a line outside says so, settled or not (a clean settled line ended above):
+            // `max_iterations` is a line within the limits
+            return Some(if check.violated {
+                SolverStatus::RepairUnfinished { excess_m }
+            } else {
+                SolverStatus::MaxIterations
             });
         }
         None
@@ -1857,19 +1859,36 @@ mod tests {
     }
 
     #[test]
-    fn the_cap_ends_an_unsettled_loop_with_max_iterations() {
+    fn the_cap_ends_an_unsettled_loop_inside_with_max_iterations() {
         let falling = [(Some(0.5), clean()), (Some(0.1), clean())];
         assert_eq!(run(2, &falling), Some((2, SolverStatus::MaxIterations)));
-        // a repair under way (outside, new cuts) may go on for REPAIR_ITERATIONS more
+        // a repair under way (outside, new cuts) may go on for REPAIR_ITERATIONS more, and
+        // ends inside
+        let mut repaired = vec![(Some(0.1), outside(0.05, 2)); REPAIR_ITERATIONS];
+        repaired.push((Some(0.1), clean()));
+        assert_eq!(
+            run(1, &repaired),
+            Some((1 + REPAIR_ITERATIONS, SolverStatus::MaxIterations))
+        );
+    }
+
+    /// An unsettled line the cap leaves outside is `repair_unfinished` with its excursion,
+    /// not `max_iterations`, which a client may take for a line within the limits (a
+    /// lap-time line on Sepang once ended so 18.5 cm outside).
+    #[test]
+    fn the_cap_ends_an_unsettled_loop_outside_with_repair_unfinished() {
         let repairing = vec![(Some(0.1), outside(0.05, 2)); 1 + REPAIR_ITERATIONS];
         assert_eq!(
             run(1, &repairing),
-            Some((1 + REPAIR_ITERATIONS, SolverStatus::MaxIterations))
+            Some((
+                1 + REPAIR_ITERATIONS,
+                SolverStatus::RepairUnfinished { excess_m: 0.05 }
+            ))
         );
         // outside with nothing new to add: no repair, the cap holds
         assert_eq!(
             run(1, &[(Some(0.1), outside(0.05, 0))]),
-            Some((1, SolverStatus::MaxIterations))
+            Some((1, SolverStatus::RepairUnfinished { excess_m: 0.05 }))
         );
     }
 

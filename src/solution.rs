@@ -150,16 +150,16 @@ pub enum SolverStatus {
         /// range, whichever is larger.
         excess_m: f64,
     },
-    /// The objective settled, but the line still leaves the limits when the iteration cap
-    /// (`options.iterations`, plus up to 4 repair iterations) ended the repair, which was
-    /// still shrinking the excursion or had no new row to add: more iterations may clean it.
+    /// The line still leaves the limits when the iteration cap (`options.iterations`, plus
+    /// up to 4 repair iterations) ended the loop, settled or not, with the repair still
+    /// shrinking the excursion or without a new row to add: more iterations may clean it.
     RepairUnfinished {
         /// The excursion at the end, m, as for [`SolverStatus::StalledRepair`].
         excess_m: f64,
     },
     /// `options.iterations` (plus up to 4 iterations of a repair under way) stopped the loop
     /// while every accepted step still changed the objective by more than the tolerance: a
-    /// usable line, not yet settled (see `max_track_limit_violation_m` for the limits).
+    /// usable line within the limits (1 cm, [`LIMIT_TOLERANCE_M`]), not yet settled.
     MaxIterations,
 }
 
