@@ -686,7 +686,7 @@ fn line_stage_side_by_side(
                     .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
             })
             .collect();
-        chosen_start(problem, first?, further, None)
+        chosen_start(problem, first, further, None)
     })
 }
 
@@ -733,13 +733,13 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                 let m = v.clearance_m();
                 if !starts.iter().any(|(k, _)| *k == m) {
                     let mut lines = Vec::new();
-                    for (k, c) in curvature_problems(&problem).iter().enumerate() {
+                    for c in curvature_problems(&problem).iter() {
                         match line_stage(c, None, &Budget::default()) {
                             Ok(line) => lines.push(line),
-                            // a further start's: the line stage runs that start again and
-                            // leaves it out, as `optimize` does, and the starts after it
+                            // a start's to leave out: the line stage runs that start again
+                            // and leaves it out, as `optimize` does, and the starts after it
                             // their own curvature loops
-                            Err(e) if k > 0 && start_left_out(&e) => break,
+                            Err(e) if start_left_out(&e) => break,
                             Err(e) => return Err(e.into()),
                         }
                     }

@@ -541,7 +541,7 @@ pub fn line_stage(
 ///
 /// The starts ([`start_problems`]) run one after another, and [`chosen_start`] makes the
 /// stage from their lines; the first error that is not a start's to leave out ends the job
-/// at once.
+/// at once, and when no start gives a line the request's own start's error is the answer.
 pub fn line_stage_from(
     problem: &Problem,
     starts: &[&LineStage],
@@ -552,7 +552,10 @@ pub fn line_stage_from(
     let Some((own, further)) = problems.split_first() else {
         return start_line_stage(problem, starts.first().copied(), deadline, budget);
     };
-    let first = start_line_stage(own, starts.first().copied(), deadline, budget)?;
+    let first = start_line_stage(own, starts.first().copied(), deadline, budget);
+    if matches!(&first, Err(e) if !start_left_out(e)) {
+        return first;
+    }
     let mut lines = Vec::with_capacity(further.len());
     for (k, start) in further.iter().enumerate() {
         let line = start_line_stage(start, starts.get(k + 1).copied(), deadline, budget);
@@ -565,13 +568,13 @@ pub fn line_stage_from(
     chosen_start(problem, first, lines, deadline)
 }
 
-/// Whether the error `e` of a further start (after the first, the request's own:
-/// [`start_problems`]) leaves that start out instead of ending the job: no line fits at its
-/// control-point count (infeasible), a check refuses its problem (a budget, or too few
-/// stations per control point on a small track), or its QP failed (the request's own
-/// start has a line, and a narrow custom range at another count can stall a QP). The
-/// answer lists it (`solver.lap_time_starts_left_out`). Any other error (the deadline)
-/// ends the job, as every error of the first start does.
+/// Whether the error `e` of a lap-time start ([`start_problems`], the request's own
+/// included, when there are more than one) leaves that start out instead of ending the job:
+/// no line fits at its control-point count (infeasible), a check refuses its problem (a
+/// budget, or too few stations per control point on a small track), or its QP failed (a
+/// narrow custom range at one count can stall a QP that another count solves). The answer
+/// lists it (`solver.lap_time_starts_left_out`), and is the request's own start's error
+/// when no start gives a line. Any other error (the deadline) ends the job.
 pub fn start_left_out(e: &Error) -> bool {
     matches!(
         e,
@@ -604,38 +607,55 @@ pub fn left_out_codes() -> Vec<&'static str> {
         .collect()
 }
 
-/// The line stage of a lap-time `problem` from the line of its first start, `first`, and
-/// `further`, the outcomes of the further [`start_problems`]' [`start_line_stage`]s in their
-/// order (the list may end early at an error). The first error that is not
-/// [`start_left_out`] is the answer. With one start, `first` is the stage. With more, the
-/// stage is the fastest start's line within the limits ([`LIMIT_TOLERANCE_M`]), a start's
-/// line being its refinement where that answered ([`start_line_stage`]), its report listing
-/// every start that gave a line (`solver.lap_time_starts`) and every one left out
-/// (`solver.lap_time_starts_left_out`), and its `timings_ms.qp` the other starts' time
-/// too. Ranking the starts (a QSS at finer stations each) honours `deadline`.
+/// The line stage of a lap-time `problem` from the outcome of its first start, `first` (the
+/// request's own), and `further`, the outcomes of the further [`start_problems`]'
+/// [`start_line_stage`]s in their order (the list may end early at an error). The first
+/// error in start order that is not [`start_left_out`] is the answer. With one start,
+/// `first` is the answer. With more, the stage is the fastest start's line within the
+/// limits ([`LIMIT_TOLERANCE_M`]), a start's line being its refinement where that answered
+/// ([`start_line_stage`]), its report listing every start that gave a line
+/// (`solver.lap_time_starts`) and every one left out (`solver.lap_time_starts_left_out`, the
+/// request's own included: its count is one the starts try, as 1.2 times it is), and its
+/// `timings_ms.qp` the other starts' time too; when no start gives a line, the answer is
+/// the first start's error. Ranking the starts (a QSS at finer stations each) honours
+/// `deadline`.
 pub fn chosen_start(
     problem: &Problem,
-    first: LineStage,
+    first: Result<LineStage>,
     further: Vec<Result<LineStage>>,
     deadline: Option<Instant>,
 ) -> Result<LineStage> {
     if further.is_empty() {
-        return Ok(first);
+        return first;
     }
-    let mut stages = vec![first];
-    let mut left_out = Vec::new();
+    let left = |start: &Problem, e: &Error| LeftOutStart {
+        control_points: start.control_point_count(),
+        error: e.code().to_string(),
+        message: e.to_string(),
+    };
+    let mut stages = Vec::with_capacity(1 + further.len());
+    // the first start is `problem` itself
+    let first_error = match first {
+        Ok(stage) => {
+            stages.push(stage);
+            None
+        }
+        Err(e) if start_left_out(&e) => Some(e),
+        Err(e) => return Err(e),
+    };
+    let mut left_out: Vec<LeftOutStart> = first_error.iter().map(|e| left(problem, e)).collect();
     // the further starts' problems, for the control points of those left out
     let problems = start_problems(problem);
     for (line, start) in further.into_iter().zip(problems.iter().skip(1)) {
         match line {
             Ok(stage) => stages.push(stage),
-            Err(e) if start_left_out(&e) => left_out.push(LeftOutStart {
-                control_points: start.control_point_count(),
-                error: e.code().to_string(),
-                message: e.to_string(),
-            }),
+            Err(e) if start_left_out(&e) => left_out.push(left(start, &e)),
             Err(e) => return Err(e),
         }
+    }
+    if let Some(e) = first_error.filter(|_| stages.is_empty()) {
+        // no start gave a line: the request's own start's error is the answer's
+        return Err(e);
     }
     // the job continued from curvature stages if every start did
     let continued = stages.iter().all(|s| s.continued);
@@ -1728,7 +1748,7 @@ mod tests {
         };
         let stage = chosen_start(
             &lap,
-            first.clone(),
+            Ok(first.clone()),
             vec![Err(failed()), Ok(third.clone())],
             None,
         )
@@ -1750,14 +1770,66 @@ mod tests {
                 message: failed().to_string(),
             }]
         );
-        let all = chosen_start(&lap, first.clone(), vec![Ok(third.clone())], None).unwrap();
+        let all = chosen_start(&lap, Ok(first.clone()), vec![Ok(third.clone())], None).unwrap();
         assert!(all.line.report.lap_time_starts_left_out.is_empty());
         let late = Error::DeadlineExceeded {
             elapsed_ms: 1.0,
             limit_ms: 1.0,
         };
         assert!(matches!(
-            chosen_start(&lap, first, vec![Err(late), Ok(third)], None),
+            chosen_start(&lap, Ok(first), vec![Err(late), Ok(third)], None),
+            Err(Error::DeadlineExceeded { .. })
+        ));
+    }
+
+    /// The request's own start is left out as a further one is when another start gives a
+    /// line (its count is one the starts try, as 1.2 times it is); when none does, its error
+    /// is the answer, and the deadline ends the job from any start.
+    #[test]
+    fn the_requests_own_start_is_left_out_when_another_start_gives_a_line() {
+        let lap = demo(lap_params(3, 2, 0));
+        let budget = Budget::default();
+        let problems = start_problems(&lap);
+        let third = start_line_stage(&problems[2], None, None, &budget).unwrap();
+        let infeasible = |n: usize| Error::Infeasible {
+            message: format!("no line with {n} control points keeps 1.00 m from both edges"),
+        };
+        let own = lap.control_point_count();
+        let stage = chosen_start(
+            &lap,
+            Err(infeasible(own)),
+            vec![
+                Err(infeasible(problems[1].control_point_count())),
+                Ok(third.clone()),
+            ],
+            None,
+        )
+        .unwrap();
+        let r = &stage.line.report;
+        assert_eq!(r.lap_time_starts.len(), 1);
+        assert!(r.lap_time_starts[0].chosen);
+        let left: Vec<(usize, &str)> = r
+            .lap_time_starts_left_out
+            .iter()
+            .map(|l| (l.control_points, l.error.as_str()))
+            .collect();
+        assert_eq!(
+            left,
+            [
+                (own, "infeasible"),
+                (problems[1].control_point_count(), "infeasible")
+            ]
+        );
+        assert_eq!(stage.line.spline, third.line.spline);
+        // no start gives a line: the request's own error
+        let none = chosen_start(&lap, Err(infeasible(own)), vec![Err(infeasible(1))], None);
+        assert!(matches!(&none, Err(e) if *e == infeasible(own)), "{none:?}");
+        let late = Error::DeadlineExceeded {
+            elapsed_ms: 1.0,
+            limit_ms: 1.0,
+        };
+        assert!(matches!(
+            chosen_start(&lap, Err(late), vec![Ok(third)], None),
             Err(Error::DeadlineExceeded { .. })
         ));
     }

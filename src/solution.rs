@@ -237,10 +237,11 @@ pub struct SolverReport {
     /// report is its own. Empty otherwise.
     #[serde(default)]
     pub lap_time_starts: Vec<LapTimeStart>,
-    /// With the lap-time objective and more than one start: each further start that gave
-    /// no line, in start order, and why (no line fits at its control-point count, a check
-    /// refuses its problem, or its QP failed). The request's own start is never left out:
-    /// its error is the answer's. Empty otherwise.
+    /// With the lap-time objective and more than one start: each start that gave no line
+    /// (the request's own included, when another start gave one), in start order, and why
+    /// (no line fits at its control-point count, a check refuses its problem, or its QP
+    /// failed). When no start gives a line, the request's own start's error is the
+    /// answer's. Empty otherwise.
     #[serde(default)]
     pub lap_time_starts_left_out: Vec<LeftOutStart>,
     /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the
@@ -277,7 +278,7 @@ pub struct LapTimeStart {
     pub chosen: bool,
 }
 
-/// A further lap-time start that gave no line (`solver.lap_time_starts_left_out`).
+/// A lap-time start that gave no line (`solver.lap_time_starts_left_out`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LeftOutStart {

@@ -251,9 +251,9 @@ fn schemas() -> Value {
             },
             "lap_time_starts_left_out": {
                 "type": "array",
-                "description": "With the lap_time objective and more than one start: each further start that gave no line, in start order, and why (no line fits at its control-point count, a check refuses its problem, or its QP failed); the request's own start is never left out: its error is the answer's (empty otherwise).",
+                "description": "With the lap_time objective and more than one start: each start that gave no line (the request's own included, when another start gave one), in start order, and why (no line fits at its control-point count, a check refuses its problem, or its QP failed); when no start gives a line, the request's own start's error is the answer's (empty otherwise).",
                 "items": object(
-                    "A further lap-time start that gave no line.",
+                    "A lap-time start that gave no line.",
                     json!({
                         "control_points": count("Spline control points of the start."),
                         "error": { "type": "string", "enum": crate::pipeline::left_out_codes(), "description": "The code of its error, as an answer of that start alone would carry it in error.code." },

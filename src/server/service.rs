@@ -716,11 +716,11 @@ impl AppState {
                     let further = further.into_iter().collect::<Result<Vec<_>, _>>()?;
                     (first?, further)
                 } else {
-                    // the first start's error ends the line before the others run, as does a
-                    // further start's that is not one to leave out
+                    // an error that is not a start's to leave out ends the line before the
+                    // starts after it run
                     let first = self.start_line(track, own).await?;
                     let mut further = Vec::new();
-                    if first.0.is_ok() {
+                    if !matches!(&first.0, Err(e) if !start_left_out(e)) {
                         for start in starts {
                             let line = self.start_line(track, start).await?;
                             let ends = matches!(&line.0, Err(e) if !start_left_out(e));
@@ -734,7 +734,7 @@ impl AppState {
                 };
                 // `curvature_line` is reused when the first start's, the request's own, was
                 hit.store(first.1, Ordering::SeqCst);
-                let first = first.0.map_err(ServiceError::Core)?;
+                let first = first.0;
                 let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
                 // the choice (a speed stage of each start's line), a job of its own
                 self.run_job(move |deadline| chosen_start(&problem, first, further, Some(deadline)))

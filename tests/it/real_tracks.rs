@@ -220,6 +220,73 @@ fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
     );
 }
 
+/// The request's own start may be the one left out: on Yas Marina with a 0.3 m range at
+/// 2360–2734 m, no line of the default 185 control points keeps it, nor one of 167; one of
+/// 222 (1.2 times the default, a count the starts try) does. The job answered `infeasible`
+/// although one of its own starts fits; now that start answers, the other two are listed,
+/// and REST on a real listener answers the same.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_line() {
+    let Some(dir) = tracks_dir() else { return };
+    let range = (2360.0, 2734.0, 0.11, -0.19);
+    let lap_time = raceline::OptionsParams {
+        objective: raceline::options::Objective::LapTime,
+        lap_time_iterations: 3,
+        lap_time_refine_iterations: 0,
+        ..Default::default()
+    };
+    let sol = with_range(&dir, "YasMarina", range, lap_time).unwrap_or_else(|e| panic!("{e}"));
+    let ran: Vec<usize> = sol
+        .solver
+        .lap_time_starts
+        .iter()
+        .map(|s| s.control_points)
+        .collect();
+    assert_eq!(ran, [222]);
+    let left: Vec<(usize, &str)> = sol
+        .solver
+        .lap_time_starts_left_out
+        .iter()
+        .map(|l| (l.control_points, l.error.as_str()))
+        .collect();
+    assert_eq!(left, [(185, "infeasible"), (167, "infeasible")]);
+    let custom = sol.max_custom_limit_violation_m.unwrap();
+    assert!(
+        custom <= raceline::solution::LIMIT_TOLERANCE_M,
+        "{custom} m"
+    );
+    // the service: its starts side by side on two idle workers, the same answer
+    let s = super::harness::start(super::harness::config(2, 4)).await;
+    let csv = std::fs::read_to_string(dir.join("YasMarina.csv")).unwrap();
+    let (s_start_m, s_end_m, left_m, right_m) = range;
+    let body = serde_json::json!({
+        "track": { "csv": csv },
+        "options": {
+            "objective": "lap_time",
+            "lap_time_iterations": 3,
+            "lap_time_refine_iterations": 0,
+            "limits": [{ "s_start_m": s_start_m, "s_end_m": s_end_m, "left_m": left_m, "right_m": right_m }],
+        },
+    });
+    let rest = super::harness::post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(
+        rest.status.as_u16(),
+        200,
+        "{}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    let rest = rest.json();
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64(),
+        Some(sol.metrics.lap_time_s)
+    );
+    assert_eq!(
+        rest["solver"]["lap_time_starts_left_out"],
+        serde_json::to_value(&sol.solver.lap_time_starts_left_out).unwrap()
+    );
+    s.stop().await;
+}
+
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once
 /// spent six more iterations at 1.1 cm, each adding cuts around the same edge vertex. Since
 /// a stale cut gives way to the cut at the line, Monza at 200 ends inside; Suzuka at 380
