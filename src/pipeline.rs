@@ -582,7 +582,7 @@ pub fn start_left_out(e: &Error) -> bool {
     )
 }
 
-/// The codes ([`Error::code`]) of the errors that leave a further start out
+/// The codes ([`Error::code`]) of the errors that leave a lap-time start out
 /// ([`start_left_out`]): what `solver.lap_time_starts_left_out[].error` may say, for the
 /// schema.
 pub fn left_out_codes() -> Vec<&'static str> {
@@ -1733,16 +1733,27 @@ mod tests {
         assert!(refined_wins > 0, "every start's refinement ran: {starts:?}");
     }
 
+    /// The demo under three lap-time starts (two lap-time iterations, no refinement), and
+    /// its starts' problems.
+    fn demo_starts() -> (Problem, Vec<Problem>) {
+        let lap = demo(lap_params(3, 2, 0));
+        let problems = start_problems(&lap);
+        (lap, problems)
+    }
+
+    /// The line of one of [`demo_starts`].
+    fn start_line(start: &Problem) -> LineStage {
+        start_line_stage(start, None, None, &Budget::default()).unwrap()
+    }
+
     /// A further start whose QP fails is left out as an infeasible one is: the request's
     /// own start has a line, which answers, and the answer names the start left out, its
     /// control points and its error. The deadline still ends the job.
     #[test]
     fn a_further_start_whose_qp_fails_is_left_out_and_listed() {
-        let lap = demo(lap_params(3, 2, 0));
-        let budget = Budget::default();
-        let problems = start_problems(&lap);
-        let first = start_line_stage(&problems[0], None, None, &budget).unwrap();
-        let third = start_line_stage(&problems[2], None, None, &budget).unwrap();
+        let (lap, problems) = demo_starts();
+        let first = start_line(&problems[0]);
+        let third = start_line(&problems[2]);
         let failed = || Error::Solver {
             message: "QP 3 (iteration 2) ended with status InsufficientProgress".into(),
         };
@@ -1787,10 +1798,8 @@ mod tests {
     /// is the answer, and the deadline ends the job from any start.
     #[test]
     fn the_requests_own_start_is_left_out_when_another_start_gives_a_line() {
-        let lap = demo(lap_params(3, 2, 0));
-        let budget = Budget::default();
-        let problems = start_problems(&lap);
-        let third = start_line_stage(&problems[2], None, None, &budget).unwrap();
+        let (lap, problems) = demo_starts();
+        let third = start_line(&problems[2]);
         let infeasible = |n: usize| Error::Infeasible {
             message: format!("no line with {n} control points keeps 1.00 m from both edges"),
         };

@@ -753,7 +753,7 @@ impl AppState {
     /// start's refinement ran, in the same job), continued from the start's curvature line,
     /// which comes from the stage cache or is computed (and cached) first; with whether that
     /// curvature line was reused. The job's own outcome is inside
-    /// (a further start may be left out: [`start_left_out`]); the pool's refusals outside.
+    /// (a start may be left out: [`start_left_out`]); the pool's refusals outside.
     async fn start_line(
         &self,
         track: Digest,
@@ -767,7 +767,7 @@ impl AppState {
                 match Box::pin(self.line(key, track, Arc::new(c), false)).await {
                     Ok(line) => Some(line),
                     // the start's own outcome (its checks, or no line at its count), which
-                    // a further start may be left out for, as in the one-job path
+                    // a start may be left out for, as in the one-job path
                     Err(ServiceError::Core(e)) => return Ok((Err(e), false)),
                     Err(e) => return Err(e),
                 }
