@@ -134,23 +134,10 @@ fn an_excursion_beside_an_older_cut_is_repaired_under_free_xy() {
 fn with_range(
     dir: &Path,
     circuit: &str,
-    (s_start_m, s_end_m, left_m, right_m): (f64, f64, f64, f64),
+    range: (f64, f64, f64, f64),
     options: raceline::OptionsParams,
 ) -> raceline::Result<Solution> {
-    optimize(&Problem {
-        track: load(&dir.join(format!("{circuit}.csv"))),
-        vehicle: Vehicle::default(),
-        options: Options::new(raceline::OptionsParams {
-            limits: vec![raceline::options::LimitOverride {
-                s_start_m,
-                s_end_m,
-                left_m,
-                right_m,
-            }],
-            ..options
-        })
-        .unwrap(),
-    })
+    optimize(&range_problem(dir, circuit, range, options))
 }
 
 /// A 0.3 m range that Hockenheim's spline of 152 control points can keep only with steps of
@@ -223,19 +210,13 @@ fn a_lap_time_start_whose_qp_stalls_is_left_out_not_the_jobs_failure() {
 /// The request's own start may be the one left out: on Yas Marina with a 0.3 m range at
 /// 2360–2734 m, no line of the default 185 control points keeps it, nor one of 167; one of
 /// 222 (1.2 times the default, a count the starts try) does. The job answered `infeasible`
-/// although one of its own starts fits; now that start answers, the other two are listed,
-/// and REST on a real listener answers the same.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_line() {
+/// although one of its own starts fits; now that start answers, and the other two are
+/// listed. (`a_lap_time_request_answers_from_a_further_start_as_the_library_does` holds
+/// REST to this answer.)
+#[test]
+fn a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_line() {
     let Some(dir) = tracks_dir() else { return };
-    let range = (2360.0, 2734.0, 0.11, -0.19);
-    let lap_time = raceline::OptionsParams {
-        objective: raceline::options::Objective::LapTime,
-        lap_time_iterations: 3,
-        lap_time_refine_iterations: 0,
-        ..Default::default()
-    };
-    let sol = with_range(&dir, "YasMarina", range, lap_time).unwrap_or_else(|e| panic!("{e}"));
+    let sol = optimize(&own_start_left_out(&dir)).unwrap_or_else(|e| panic!("{e}"));
     let ran: Vec<usize> = sol
         .solver
         .lap_time_starts
@@ -255,36 +236,43 @@ async fn a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_l
         custom <= raceline::solution::LIMIT_TOLERANCE_M,
         "{custom} m"
     );
-    // the service: its starts side by side on two idle workers, the same answer
-    let s = super::harness::start(super::harness::config(2, 4)).await;
-    let csv = std::fs::read_to_string(dir.join("YasMarina.csv")).unwrap();
-    let (s_start_m, s_end_m, left_m, right_m) = range;
-    let body = serde_json::json!({
-        "track": { "csv": csv },
-        "options": {
-            "objective": "lap_time",
-            "lap_time_iterations": 3,
-            "lap_time_refine_iterations": 0,
-            "limits": [{ "s_start_m": s_start_m, "s_end_m": s_end_m, "left_m": left_m, "right_m": right_m }],
-        },
-    });
-    let rest = super::harness::post_json(s.http, "/v1/optimize", &body).await;
-    assert_eq!(
-        rest.status.as_u16(),
-        200,
-        "{}",
-        String::from_utf8_lossy(&rest.body)
-    );
-    let rest = rest.json();
-    assert_eq!(
-        rest["metrics"]["lap_time_s"].as_f64(),
-        Some(sol.metrics.lap_time_s)
-    );
-    assert_eq!(
-        rest["solver"]["lap_time_starts_left_out"],
-        serde_json::to_value(&sol.solver.lap_time_starts_left_out).unwrap()
-    );
-    s.stop().await;
+}
+
+/// The problem of [`a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_line`]:
+/// Yas Marina, its range, three lap-time iterations and no refinement (shared with the
+/// service's test).
+pub fn own_start_left_out(dir: &Path) -> Problem {
+    let lap_time = raceline::OptionsParams {
+        objective: raceline::options::Objective::LapTime,
+        lap_time_iterations: 3,
+        lap_time_refine_iterations: 0,
+        ..Default::default()
+    };
+    range_problem(dir, "YasMarina", (2360.0, 2734.0, 0.11, -0.19), lap_time)
+}
+
+/// `circuit` (of the tracks folder) under one custom range and `options`: the problem
+/// [`with_range`] optimizes.
+pub fn range_problem(
+    dir: &Path,
+    circuit: &str,
+    (s_start_m, s_end_m, left_m, right_m): (f64, f64, f64, f64),
+    options: raceline::OptionsParams,
+) -> Problem {
+    Problem {
+        track: load(&dir.join(format!("{circuit}.csv"))),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams {
+            limits: vec![raceline::options::LimitOverride {
+                s_start_m,
+                s_end_m,
+                left_m,
+                right_m,
+            }],
+            ..options
+        })
+        .unwrap(),
+    }
 }
 
 /// Repairs stop once they stop shrinking the excursion: 200 control points on Monza once

@@ -1560,6 +1560,43 @@ async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wir
     s.stop().await;
 }
 
+/// REST answers a lap-time request whose own start has no line from a further start, as
+/// the library does (`a_lap_time_job_answers_from_a_further_start_when_its_own_start_has_no_line`):
+/// its starts side by side on two idle workers, the same lap and the same starts left out.
+/// The service once ended the request with its own start's error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lap_time_request_answers_from_a_further_start_as_the_library_does() {
+    let Some(dir) = super::fixtures::tracks_dir() else {
+        return;
+    };
+    let problem = super::real_tracks::own_start_left_out(&dir);
+    let sol = raceline::optimize(&problem).unwrap_or_else(|e| panic!("{e}"));
+    let s = start(config(2, 4)).await;
+    let body = json!({
+        "track": { "csv": std::fs::read_to_string(dir.join("YasMarina.csv")).unwrap() },
+        "options": serde_json::to_value(problem.options.params()).unwrap(),
+    });
+    let rest = post_json(s.http, "/v1/optimize", &body).await;
+    assert_eq!(
+        rest.status,
+        StatusCode::OK,
+        "{}",
+        String::from_utf8_lossy(&rest.body)
+    );
+    let rest = rest.json();
+    assert_eq!(
+        rest["metrics"]["lap_time_s"].as_f64(),
+        Some(sol.metrics.lap_time_s)
+    );
+    let left = &rest["solver"]["lap_time_starts_left_out"];
+    assert_eq!(
+        *left,
+        serde_json::to_value(&sol.solver.lap_time_starts_left_out).unwrap()
+    );
+    assert_eq!(left.as_array().map(Vec::len), Some(2), "{left}");
+    s.stop().await;
+}
+
 /// The lap-time objective starts from the minimum-curvature line: a lap-time request after a
 /// curvature one on the same track continues from the cached line instead of running the
 /// curvature loop again, and answers what a server that never saw the curvature request
