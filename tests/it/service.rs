@@ -440,12 +440,7 @@ async fn evaluate_over_rest_and_grpc_agree_and_cache() {
         "options": {"step_m": 5.0},
     });
     let miss = post_json(s.http, "/v1/evaluate", &body).await;
-    assert_eq!(
-        miss.status,
-        StatusCode::OK,
-        "{:?}",
-        String::from_utf8_lossy(&miss.body)
-    );
+    miss.assert_ok();
     let hit = post_json(s.http, "/v1/evaluate", &body).await;
     assert_eq!((miss.cache(), hit.cache()), ("miss", "hit"));
     assert_eq!(miss.body, hit.body);
@@ -499,12 +494,7 @@ async fn a_returned_spline_evaluates_to_the_same_metrics_over_both_wires() {
         "options": {"step_m": quick_options()["step_m"]},
     });
     let rest = post_json(s.http, "/v1/evaluate", &body).await;
-    assert_eq!(
-        rest.status,
-        StatusCode::OK,
-        "{:?}",
-        String::from_utf8_lossy(&rest.body)
-    );
+    rest.assert_ok();
     let rest = rest.json();
     assert_eq!(
         rest["metrics"], opt["metrics"],
@@ -592,12 +582,7 @@ async fn format_svg_returns_the_pictures_of_the_cached_result() {
         "/v1/optimize?format=svg&step_m=5&control_points=40&iterations=3",
     )
     .await;
-    assert_eq!(
-        demo.status,
-        StatusCode::OK,
-        "{:?}",
-        String::from_utf8_lossy(&demo.body)
-    );
+    demo.assert_ok();
     assert!(String::from_utf8(demo.body.to_vec())
         .unwrap()
         .contains("speed (m/s)"));
@@ -624,12 +609,7 @@ async fn section_and_limits_reach_the_core_over_both_wires() {
     body["options"]["limits"] =
         json!([{"s_start_m": 150.0, "s_end_m": 250.0, "left_m": 2.0, "right_m": -2.0}]);
     let rest = post_json(s.http, "/v1/optimize", &body).await;
-    assert_eq!(
-        rest.status,
-        StatusCode::OK,
-        "{}",
-        String::from_utf8_lossy(&rest.body)
-    );
+    rest.assert_ok();
     assert_eq!(
         rest.cache(),
         "miss",
@@ -684,12 +664,7 @@ async fn the_lap_time_objective_reaches_the_core_over_both_wires_and_the_cache_k
     let mut body = body_for_refinement();
     body["options"]["objective"] = json!("lap_time");
     let rest = post_json(s.http, "/v1/optimize", &body).await;
-    assert_eq!(
-        rest.status,
-        StatusCode::OK,
-        "{}",
-        String::from_utf8_lossy(&rest.body)
-    );
+    rest.assert_ok();
     assert_eq!(rest.cache(), "miss", "the objective is part of the key");
     let rest = rest.json();
     assert_eq!(rest["solver"]["objective"], json!("lap_time"));
@@ -790,12 +765,7 @@ async fn an_open_track_is_a_different_problem_on_both_wires() {
     body["track"]["closed"] = json!(false);
     body["options"]["start_speed_mps"] = json!(20.0);
     let open = post_json(s.http, "/v1/optimize", &body).await;
-    assert_eq!(
-        open.status,
-        StatusCode::OK,
-        "{}",
-        String::from_utf8_lossy(&open.body)
-    );
+    open.assert_ok();
     assert_eq!((closed.cache(), open.cache()), ("miss", "miss"));
     assert_ne!(closed.json()["track_hash"], open.json()["track_hash"]);
     let mut track = track_proto(&track_points());
@@ -1508,12 +1478,7 @@ async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wir
     };
     let body = |control_points| json!({ "track": track_json(&track_points()), "options": options(control_points) });
     let rest = post_json(s.http, "/v1/optimize", &body(125)).await;
-    assert_eq!(
-        rest.status,
-        StatusCode::OK,
-        "{}",
-        String::from_utf8_lossy(&rest.body)
-    );
+    rest.assert_ok();
     let rest = rest.json();
     let ran: Vec<u64> = rest["solver"]["lap_time_starts"]
         .as_array()
@@ -1577,12 +1542,7 @@ async fn a_lap_time_request_answers_from_a_further_start_as_the_library_does() {
         "options": serde_json::to_value(problem.options.params()).unwrap(),
     });
     let rest = post_json(s.http, "/v1/optimize", &body).await;
-    assert_eq!(
-        rest.status,
-        StatusCode::OK,
-        "{}",
-        String::from_utf8_lossy(&rest.body)
-    );
+    rest.assert_ok();
     let rest = rest.json();
     assert_eq!(
         rest["metrics"]["lap_time_s"].as_f64(),
