@@ -693,9 +693,7 @@ fn line_stage_side_by_side(
 /// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
 /// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
-    use raceline::pipeline::{
-        curvature_problems, line_reads, line_stage, speed_stage_of, start_left_out, Budget, Detail,
-    };
+    use raceline::pipeline::{line_reads, speed_stage_of, Detail};
     use raceline::sweep::{axis_text, grid, grid_variants};
     let base = problem_of(
         args.track.as_deref(),
@@ -714,8 +712,10 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     let vehicles = &variants.vehicles;
     info!(variants = vehicles.len(), "sweeping");
     // one line stage per group, in order of first use; under the lap-time objective each
-    // continues from the curvature lines (one per start) of its clearance, computed once
-    let mut groups: Vec<(usize, raceline::pipeline::LineStage)> = Vec::new();
+    // continues from the curvature lines (one per start) of its clearance, computed once.
+    // The first variant's line error is the sweep's, as on the service; a later group's is
+    // the error of each of its variants, and the sweep goes on
+    let mut groups: Vec<(usize, raceline::Result<raceline::pipeline::LineStage>)> = Vec::new();
     let mut starts: Vec<(f64, Vec<raceline::pipeline::LineStage>)> = Vec::new();
     let mut group_of = Vec::with_capacity(vehicles.len());
     for (i, v) in vehicles.iter().enumerate() {
@@ -730,26 +730,10 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                     vehicle: v.clone(),
                     ..base.clone()
                 };
-                let m = v.clearance_m();
-                if !starts.iter().any(|(k, _)| *k == m) {
-                    let mut lines = Vec::new();
-                    for c in curvature_problems(&problem).iter() {
-                        match line_stage(c, None, &Budget::default()) {
-                            Ok(line) => lines.push(line),
-                            // a start's to leave out: the line stage runs that start again
-                            // and leaves it out, as `optimize` does, and the starts after it
-                            // their own curvature loops
-                            Err(e) if start_left_out(&e) => break,
-                            Err(e) => return Err(e.into()),
-                        }
-                    }
-                    starts.push((m, lines));
+                let stage = group_line(&problem, &mut starts);
+                if i == 0 {
+                    stage.as_ref().map_err(|e| Failure::from(e.clone()))?;
                 }
-                let start: Vec<&raceline::pipeline::LineStage> = starts
-                    .iter()
-                    .find(|(k, _)| *k == m)
-                    .map_or(Vec::new(), |(_, s)| s.iter().collect());
-                let stage = line_stage_side_by_side(&problem, &start)?;
                 groups.push((i, stage));
                 groups.len() - 1
             }
@@ -767,8 +751,13 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
             scope.spawn(move || {
                 for (j, slot) in slots.iter_mut().enumerate() {
                     let i = k * chunk + j;
-                    let stage = &groups[group_of[i]].1;
-                    let r = speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS);
+                    let r = groups[group_of[i]]
+                        .1
+                        .as_ref()
+                        .map_err(Clone::clone)
+                        .and_then(|stage| {
+                            speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS)
+                        });
                     *slot = Some(r.map(|s| s.metrics).map_err(|e| e.to_string()));
                     bar.inc(1);
                 }
@@ -785,6 +774,36 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
         }),
         None => print(&table),
     }
+}
+
+/// The line stage of a sweep's group of variants, `problem` (its first variant's): under the
+/// lap-time objective from the curvature lines of its clearance in `starts`, computed once
+/// per clearance. A start's curvature error that a lap-time job leaves out
+/// ([`raceline::pipeline::start_left_out`]) ends that clearance's lines there: the line
+/// stage runs that start again and leaves it out, as `optimize` does, and the starts after
+/// it their own curvature loops.
+fn group_line(
+    problem: &Problem,
+    starts: &mut Vec<(f64, Vec<raceline::pipeline::LineStage>)>,
+) -> raceline::Result<raceline::pipeline::LineStage> {
+    use raceline::pipeline::{curvature_problems, line_stage, start_left_out, Budget};
+    let m = problem.vehicle.clearance_m();
+    if !starts.iter().any(|(k, _)| *k == m) {
+        let mut lines = Vec::new();
+        for c in curvature_problems(problem).iter() {
+            match line_stage(c, None, &Budget::default()) {
+                Ok(line) => lines.push(line),
+                Err(e) if start_left_out(&e) => break,
+                Err(e) => return Err(e),
+            }
+        }
+        starts.push((m, lines));
+    }
+    let start: Vec<&raceline::pipeline::LineStage> = starts
+        .iter()
+        .find(|(k, _)| *k == m)
+        .map_or(Vec::new(), |(_, s)| s.iter().collect());
+    line_stage_side_by_side(problem, &start)
 }
 
 /// The sweep's CSV: `index`, the varied fields, the metrics (by name), `error`.

@@ -223,6 +223,47 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
     assert!(String::from_utf8_lossy(&out.stderr).contains("vary.accel_mps2"));
 }
 
+/// A later variant with no line (a car wider than the demo circuit) is an error in its own
+/// row, with `optimize`'s message, and the rows after it are computed, as on the service;
+/// the first variant's error is the run's. The sweep once failed whole at any group's line.
+#[test]
+fn a_sweep_writes_a_later_variants_line_error_in_its_row_and_goes_on() {
+    let table = String::from_utf8(run_ok(
+        &[
+            "sweep",
+            "--vary",
+            "accel_mps2=8,10",
+            "--vary",
+            "vehicle_width_m=2,99",
+        ]
+        .map(std::ffi::OsStr::new),
+    ))
+    .unwrap();
+    let rows: Vec<&str> = table.lines().skip(1).collect();
+    assert_eq!(rows.len(), 4, "{table}");
+    let wide = raceline()
+        .args(["optimize", "--vehicle-width-m", "99"])
+        .output()
+        .unwrap();
+    assert_eq!(wide.status.code(), Some(1));
+    let message = String::from_utf8_lossy(&wide.stderr);
+    let message = message.trim().trim_start_matches("error: ");
+    for (r, row) in rows.iter().enumerate() {
+        if r % 2 == 1 {
+            assert!(row.ends_with(&format!(",\"{message}\"")), "{row}");
+        } else {
+            assert!(row.ends_with(','), "{row}");
+        }
+    }
+    let first = raceline()
+        .args(["sweep", "--vary", "vehicle_width_m=99,2"])
+        .output()
+        .unwrap();
+    assert_eq!(first.status.code(), Some(1));
+    assert!(first.stdout.is_empty());
+    assert!(String::from_utf8_lossy(&first.stderr).contains(message));
+}
+
 /// A lap-time sweep leaves out a further start as `optimize` does, instead of failing: on the
 /// demo at a 3 m step, 400 control points pass the stations check and the start at 480 does
 /// not. The sweep once computed every start's curvature line first and stopped at that

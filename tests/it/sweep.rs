@@ -87,6 +87,40 @@ async fn a_sweep_answers_each_variant_in_order_as_a_single_optimize_would() {
     s.stop().await;
 }
 
+/// A later variant with no line (a car wider than the track) is that variant's error line,
+/// and the variants after it answer; the first variant's is the request's status.
+#[tokio::test]
+async fn a_later_variant_with_no_line_is_its_own_error_line_and_the_sweep_goes_on() {
+    let s = start(config(2, 8)).await;
+    let vary = json!({ "accel_mps2": [8.0, 10.0], "vehicle_width_m": [2.0, 99.0] });
+    let reply = post_json(s.http, "/v1/sweep", &sweep_body(vary)).await;
+    reply.assert_ok();
+    let got = lines(&reply.body);
+    assert_eq!(got.len(), 4);
+    for (line, wide) in got.iter().zip([false, true, false, true]) {
+        if wide {
+            assert_eq!(line["error"]["code"], "infeasible", "{line}");
+            assert!(line.get("result").is_none(), "{line}");
+        } else {
+            assert!(line["result"]["metrics"]["lap_time_s"].is_f64(), "{line}");
+        }
+    }
+    // the same message on each, as the CLI's table prints it
+    assert_eq!(got[1]["error"], got[3]["error"]);
+    let vary = json!({ "vehicle_width_m": [99.0, 2.0] });
+    expect_error(
+        &s,
+        "/v1/sweep",
+        &sweep_body(vary),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "infeasible",
+        None,
+        "the vehicle needs 99.00 m",
+    )
+    .await;
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn the_grpc_sweep_gives_the_rest_sweep_s_answers() {
     let s = start(config(2, 8)).await;
