@@ -88,7 +88,8 @@ async fn a_sweep_answers_each_variant_in_order_as_a_single_optimize_would() {
 }
 
 /// A later variant with no line (a car wider than the track) is that variant's error line,
-/// and the variants after it answer; the first variant's is the request's status.
+/// and the variants after it answer, on both wires; the first variant's is the request's
+/// status.
 #[tokio::test]
 async fn a_later_variant_with_no_line_is_its_own_error_line_and_the_sweep_goes_on() {
     let s = start(config(2, 8)).await;
@@ -107,6 +108,53 @@ async fn a_later_variant_with_no_line_is_its_own_error_line_and_the_sweep_goes_o
     }
     // the same message on each, as the CLI's table prints it
     assert_eq!(got[1]["error"], got[3]["error"]);
+    // gRPC: the same lines
+    let axis = |values: Vec<f64>| proto::Axis {
+        values,
+        ..Default::default()
+    };
+    let request = proto::SweepRequest {
+        track: Some(track_proto(&track_points())),
+        options: Some(proto::Options {
+            step_m: Some(5.0),
+            control_points: Some(24),
+            iterations: Some(3),
+            ..Default::default()
+        }),
+        vary: [
+            ("accel_mps2".to_string(), axis(vec![8.0, 10.0])),
+            ("vehicle_width_m".to_string(), axis(vec![2.0, 99.0])),
+        ]
+        .into_iter()
+        .collect(),
+        ..Default::default()
+    };
+    let mut client = s.grpc_client().await;
+    let mut stream = client.sweep(request).await.unwrap().into_inner();
+    let mut grpc = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        grpc.push(m);
+    }
+    assert_eq!(grpc.len(), 4);
+    for (g, r) in grpc.iter().zip(&got) {
+        match &g.error {
+            Some(e) => {
+                assert_eq!(e.code, r["error"]["code"].as_str().unwrap());
+                assert_eq!(e.message, r["error"]["message"].as_str().unwrap());
+                assert!(g.result.is_none());
+            }
+            None => assert_eq!(
+                g.result
+                    .as_ref()
+                    .unwrap()
+                    .metrics
+                    .as_ref()
+                    .unwrap()
+                    .lap_time_s,
+                r["result"]["metrics"]["lap_time_s"].as_f64().unwrap()
+            ),
+        }
+    }
     let vary = json!({ "vehicle_width_m": [99.0, 2.0] });
     expect_error(
         &s,
