@@ -33,7 +33,7 @@ use crate::vehicle::Vehicle;
 /// Version of the numerical algorithm, part of every key: bump it when the same input would
 /// give a different result.
 pub const ALGORITHM_VERSION: &str =
-    concat!("raceline/", env!("CARGO_PKG_VERSION"), "/algorithm-11");
+    concat!("raceline/", env!("CARGO_PKG_VERSION"), "/algorithm-12");
 
 /// A 32-byte blake3 digest.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

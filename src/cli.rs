@@ -1204,6 +1204,15 @@ pub fn solution_report(solution: &Solution, written: Option<&FsPath>) -> String 
             run(t, mark)
         );
     }
+    if let Some(l) = &s.lap_time_refine_left_out {
+        let _ = writeln!(
+            out,
+            "{}{} control points ({}), the start's own line answers",
+            pad("refine left out", LABEL_WIDTH),
+            l.control_points,
+            l.error
+        );
+    }
     out.push_str(&track_limits_line(
         solution.max_track_limit_violation_m,
         solution.min_edge_distance_m,
@@ -1781,8 +1790,17 @@ mod tests {
                 qp_solve_ms: vec![1.0],
                 reused: Vec::new(),
                 lap_time_starts: Vec::new(),
-                lap_time_starts_left_out: Vec::new(),
+                lap_time_starts_left_out: vec![raceline::solution::LeftOutStart {
+                    control_points: 84,
+                    error: "infeasible".into(),
+                    message: "infeasible: …".into(),
+                }],
                 lap_time_refine: None,
+                lap_time_refine_left_out: Some(raceline::solution::LeftOutStart {
+                    control_points: 140,
+                    error: "invalid_input".into(),
+                    message: "invalid options.step_m: …".into(),
+                }),
             },
             timings_ms: Timings {
                 fit: 1.0,
@@ -1814,6 +1832,12 @@ mod tests {
         assert!(text.contains("max violation 0.000 m, min edge distance 1.000 m"));
         assert!(text.contains("fit 1.0, qp 20.0, qss 2.0, total 23.5"));
         assert!(text.contains("out.csv (2 stations)"));
+        // what gave no line, and why
+        assert!(text.contains("starts left out           84 control points (infeasible)\n"));
+        assert!(text.contains(
+            "refine left out           140 control points (invalid_input), the start's own line \
+             answers\n"
+        ));
         // Labels with multi-byte characters line up with the others.
         let columns: Vec<usize> = text.lines().take(11).map(|l| l.chars().count()).collect();
         assert!(columns[1..].iter().all(|&c| c == columns[1]), "{text}");

@@ -1239,6 +1239,7 @@ pub(crate) fn optimize_line_from(
             lap_time_starts: Vec::new(),
             lap_time_starts_left_out: Vec::new(),
             lap_time_refine: None,
+            lap_time_refine_left_out: None,
         },
         min_clearance_m: min_clearance,
         near_edges,

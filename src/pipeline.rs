@@ -131,6 +131,63 @@ impl Problem {
             <= self.track.centre_length_m() / (MIN_STATIONS_PER_CONTROL_POINT * count as f64)
     }
 
+    /// The refusal of `count` control points at the station step: too few stations per
+    /// control point ([`MIN_STATIONS_PER_CONTROL_POINT`]) for [`Problem::check`], and for a
+    /// lap-time refinement's finer spline ([`refined`]); the error names the field its advice
+    /// changes. None when the stations suffice.
+    fn stations_refusal(&self, count: usize) -> Option<Error> {
+        if self.has_stations_for(count) {
+            return None;
+        }
+        let step = self.step_m();
+        let length = self.track.centre_length_m();
+        let params = self.options.params();
+        let stations = length / step;
+        let needs = format!(
+            "a {} m step gives {stations:.0} stations on the {length:.3} m centre \
+             line for {count} control points; the optimization needs at least \
+             {MIN_STATIONS_PER_CONTROL_POINT} stations per control point",
+            crate::error::num_mm(step)
+        );
+        let (min_step, fewest) = (
+            *crate::options::STEP_RANGE_M.start(),
+            *crate::options::CONTROL_POINT_RANGE.start(),
+        );
+        let step_for = |n: usize| length / (MIN_STATIONS_PER_CONTROL_POINT * n as f64);
+        // the field is the one the advice changes
+        let (field, fix) = if step_for(count) >= min_step {
+            let fewer = if params.control_points.is_some() {
+                "control_points"
+            } else {
+                "control_points or control_spacing_m"
+            };
+            (
+                "options.step_m",
+                format!(
+                    "use a step of at most {:.3} m, or fewer control points ({fewer})",
+                    crate::error::mm_below(step_for(count))
+                ),
+            )
+        } else if step_for(fewest) >= min_step {
+            let most = (length / (MIN_STATIONS_PER_CONTROL_POINT * min_step)) as usize;
+            (
+                "options.control_points",
+                format!("use at most {most} control points (control_points)"),
+            )
+        } else {
+            (
+                "track.points",
+                format!(
+                    "the track is too short for any step: {fewest} control points at \
+                     the smallest step, {min_step} m, need a centre line of {:.1} m \
+                     (coordinates are metres)",
+                    MIN_STATIONS_PER_CONTROL_POINT * fewest as f64 * min_step
+                ),
+            )
+        };
+        Some(Error::invalid(field, format!("{needs}: {fix}")))
+    }
+
     /// The cross-field checks that need no fit, made before a job is queued: the stations
     /// within `budget`, an initial spline that is periodic exactly when the track is closed
     /// and no longer than the budget allows, enough stations per control point, and a
@@ -154,52 +211,8 @@ impl Problem {
             // the QP sees curvature only at the stations: with fewer than a few per control
             // point the spline wiggles between them (Monza's 193 control points at a 15 m
             // step: a line 35% slower than the centre line), or no step keeps it inside
-            let count = self.control_point_count();
-            let stations = length / step;
-            if !self.has_stations_for(count) {
-                let needs = format!(
-                    "a {} m step gives {stations:.0} stations on the {length:.3} m centre \
-                     line for {count} control points; the optimization needs at least \
-                     {MIN_STATIONS_PER_CONTROL_POINT} stations per control point",
-                    crate::error::num_mm(step)
-                );
-                let (min_step, fewest) = (
-                    *crate::options::STEP_RANGE_M.start(),
-                    *crate::options::CONTROL_POINT_RANGE.start(),
-                );
-                let step_for = |n: usize| length / (MIN_STATIONS_PER_CONTROL_POINT * n as f64);
-                // the field is the one the advice changes
-                let (field, fix) = if step_for(count) >= min_step {
-                    let fewer = if params.control_points.is_some() {
-                        "control_points"
-                    } else {
-                        "control_points or control_spacing_m"
-                    };
-                    (
-                        "options.step_m",
-                        format!(
-                            "use a step of at most {:.3} m, or fewer control points ({fewer})",
-                            crate::error::mm_below(step_for(count))
-                        ),
-                    )
-                } else if step_for(fewest) >= min_step {
-                    let most = (length / (MIN_STATIONS_PER_CONTROL_POINT * min_step)) as usize;
-                    (
-                        "options.control_points",
-                        format!("use at most {most} control points (control_points)"),
-                    )
-                } else {
-                    (
-                        "track.points",
-                        format!(
-                            "the track is too short for any step: {fewest} control points at \
-                             the smallest step, {min_step} m, need a centre line of {:.1} m \
-                             (coordinates are metres)",
-                            MIN_STATIONS_PER_CONTROL_POINT * fewest as f64 * min_step
-                        ),
-                    )
-                };
-                return Err(Error::invalid(field, format!("{needs}: {fix}")));
+            if let Some(e) = self.stations_refusal(self.control_point_count()) {
+                return Err(e);
             }
         }
         if let Some(doc) = &params.initial_spline {
@@ -628,11 +641,7 @@ pub fn chosen_start(
     if further.is_empty() {
         return first;
     }
-    let left = |start: &Problem, e: &Error| LeftOutStart {
-        control_points: start.control_point_count(),
-        error: e.code().to_string(),
-        message: e.to_string(),
-    };
+    let left = |start: &Problem, e: &Error| LeftOutStart::new(start.control_point_count(), e);
     let mut stages = Vec::with_capacity(1 + further.len());
     // the first start is `problem` itself
     let first_error = match first {
@@ -706,25 +715,17 @@ fn start_summary(problem: &Problem, stage: &LineStage, clock: &Clock) -> Result<
 /// The spline the lap-time refinement of `problem` starts from ([`refine_problem`]):
 /// `start`'s line (the line of that lap-time start, [`start_problems`]) with a knot at the
 /// middle of every span (the same curve, [`Spline::with_halved_spans`]). None for the
-/// curvature objective, with 0 refinement iterations, where the control points are fixed (a
-/// section, an initial spline), and where the finer spline would have fewer than
-/// [`MIN_STATIONS_PER_CONTROL_POINT`] stations per control point.
+/// curvature objective, with 0 refinement iterations, and where the control points are
+/// fixed (a section, an initial spline). [`refined`] then holds its control points to
+/// [`MIN_STATIONS_PER_CONTROL_POINT`] stations each.
 pub fn refinable(problem: &Problem, start: &LineStage) -> Option<Spline> {
-    if !refines(problem) {
-        return None;
-    }
-    let fine = start.line.spline.with_halved_spans();
-    // the bound of `Problem::check` on stations per control point (at the problem's own
-    // step), which a problem with an initial spline is not held to: with fewer the loop's
-    // line wiggles between its stations (at four times the control points Austin's loop
-    // saw a lap of 108.6 s on its own stations for a line the speed stage gave 152.5 s)
-    problem.has_stations_for(fine.ctrl.len()).then_some(fine)
+    refines(problem).then(|| start.line.spline.with_halved_spans())
 }
 
 /// The lap-time refinement of `problem` from `fine` ([`refinable`]): the same problem from
 /// that spline, run for `options.lap_time_refine_iterations` lap-time iterations and no
-/// curvature loop, at the station step `step_m`.
-pub fn refine_problem(problem: &Problem, fine: Spline, step_m: f64) -> Option<Problem> {
+/// curvature loop, at the station step `step_m` (an error where that is out of range).
+pub fn refine_problem(problem: &Problem, fine: Spline, step_m: f64) -> Result<Problem> {
     use crate::options::OptionsParams;
     let p = problem.options.params();
     let options = Options::new(OptionsParams {
@@ -736,9 +737,8 @@ pub fn refine_problem(problem: &Problem, fine: Spline, step_m: f64) -> Option<Pr
         lap_time_refine_iterations: 0,
         initial_spline: Some(spline_doc(&fine)),
         ..p.clone()
-    })
-    .ok()?;
-    Some(Problem {
+    })?;
+    Ok(Problem {
         track: problem.track.clone(),
         vehicle: problem.vehicle.clone(),
         options,
@@ -769,10 +769,13 @@ fn lap_time_control_points_free(problem: &Problem) -> bool {
 /// refinements run side by side where the starts do. The refinement runs at the start's
 /// step, or at half of it where the start's line is not resolved by its stations
 /// ([`UNRESOLVED_LAP_EXCESS`]), and a refined line that answers is then at that step. A
-/// refinement a check refuses (too few stations per control point on a small track, a
-/// budget), at which no line fits, or whose QP fails is left out, as a further start is
-/// ([`start_left_out`]), and `solver.lap_time_refine` is then absent; any other error (the
-/// deadline) ends the job. The answer
+/// refinement whose finer spline has too few stations per control point at the start's step
+/// (with fewer the loop's line wiggles between its stations: at four times the control
+/// points Austin's loop saw a lap of 108.6 s on its own stations for a line the speed stage
+/// gave 152.5 s), at which no line fits, or whose QP fails is left out, as a further start
+/// is ([`start_left_out`]): the start's line answers, and `solver.lap_time_refine_left_out`
+/// says why instead of `solver.lap_time_refine`. Any other error (the deadline) ends the
+/// job. The answer
 /// keeps the start's reference line and its fit time; its loop time and QPs (`qp_count`,
 /// `qp_fallbacks`, `qp_solve_ms`) are both runs' whichever line answers, and a refined
 /// answer's report goes on from the start's (`iterations` and the histories both runs';
@@ -783,10 +786,18 @@ fn refined(
     deadline: Option<Instant>,
     budget: &Budget,
 ) -> Result<LineStage> {
-    // the checks first: the start's summary is for choosing the refinement's step
     let Some(fine) = refinable(problem, &start) else {
         return Ok(start);
     };
+    let count = fine.ctrl.len();
+    let left_out = |mut start: LineStage, e: &Error| {
+        start.line.report.lap_time_refine_left_out = Some(LeftOutStart::new(count, e));
+        start
+    };
+    // the checks first: the start's summary is for choosing the refinement's step
+    if let Some(e) = problem.stations_refusal(count) {
+        return Ok(left_out(start, &e));
+    }
     let clock = Clock::new(deadline);
     let own = start_summary(problem, &start, &clock)?;
     let step = problem.step_m();
@@ -796,12 +807,11 @@ fn refined(
     } else {
         step
     };
-    let Some(fine) = refine_problem(problem, fine, step) else {
-        return Ok(start);
-    };
-    match line_stage_of(&fine, None, true, deadline, budget) {
+    let outcome = refine_problem(problem, fine, step)
+        .and_then(|p| line_stage_of(&p, None, true, deadline, budget));
+    match outcome {
         Ok(fine_stage) => settled(problem, (start, own), fine_stage, deadline),
-        Err(e) if start_left_out(&e) => Ok(start),
+        Err(e) if start_left_out(&e) => Ok(left_out(start, &e)),
         Err(e) => Err(e),
     }
 }
@@ -1922,10 +1932,11 @@ mod tests {
     }
 
     /// A refinement whose finer spline would have fewer than three stations per control
-    /// point (the bound every problem without an initial spline is held to) does not run;
-    /// with twice the stations it does.
+    /// point (the bound every problem without an initial spline is held to) does not run:
+    /// it is listed left out with the stations check's error, and the start's line answers;
+    /// with twice the stations it runs. It was once left out without a word.
     #[test]
-    fn no_refinement_runs_with_fewer_than_three_stations_per_fine_control_point() {
+    fn a_refinement_with_too_few_stations_per_fine_control_point_is_left_out_and_listed() {
         let at = |step_m: Option<f64>| {
             demo(OptionsParams {
                 step_m,
@@ -1941,8 +1952,25 @@ mod tests {
                 .report
         };
         // four stations per control point: enough for the starts, too few for twice the points
-        assert_eq!(report(length / (4.0 * n as f64)).lap_time_refine, None);
-        assert!(report(length / (8.0 * n as f64)).lap_time_refine.is_some());
+        let few = report(length / (4.0 * n as f64));
+        assert_eq!(few.lap_time_refine, None);
+        let left = few.lap_time_refine_left_out.unwrap();
+        assert_eq!(
+            (left.control_points, &*left.error),
+            (2 * n, "invalid_input")
+        );
+        let says = format!(
+            "for {} control points; the optimization needs at least 3",
+            2 * n
+        );
+        assert!(
+            left.message.starts_with("invalid options.step_m: ") && left.message.contains(&says),
+            "{}",
+            left.message
+        );
+        let enough = report(length / (8.0 * n as f64));
+        assert!(enough.lap_time_refine.is_some());
+        assert_eq!(enough.lap_time_refine_left_out, None);
     }
 
     /// The answer is the fastest start within the limits: a faster one outside loses, and

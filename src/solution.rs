@@ -251,6 +251,12 @@ pub struct SolverReport {
     /// start's own line answers. Absent when no refinement ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lap_time_refine: Option<LapTimeStart>,
+    /// With the lap-time objective and `options.lap_time_refine_iterations` above 0: the
+    /// chosen start's refinement when it gave no line (too few stations per control point
+    /// at twice the start's count, no line fits, or its QP failed), and why; the start's own
+    /// line answers. Absent when the refinement ran, or was not asked for.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lap_time_refine_left_out: Option<LeftOutStart>,
 }
 
 /// One start of a lap-time optimization (`options.lap_time_starts`): the curvature line and
@@ -278,7 +284,8 @@ pub struct LapTimeStart {
     pub chosen: bool,
 }
 
-/// A lap-time start that gave no line (`solver.lap_time_starts_left_out`).
+/// A lap-time start that gave no line (`solver.lap_time_starts_left_out`), or a refinement
+/// (`solver.lap_time_refine_left_out`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LeftOutStart {
@@ -289,6 +296,17 @@ pub struct LeftOutStart {
     pub error: String,
     /// Its error's message.
     pub message: String,
+}
+
+impl LeftOutStart {
+    /// A start (or a refinement) of `control_points` left out for `e`.
+    pub fn new(control_points: usize, e: &crate::error::Error) -> LeftOutStart {
+        LeftOutStart {
+            control_points,
+            error: e.code().to_string(),
+            message: e.to_string(),
+        }
+    }
 }
 
 /// Wall-clock per stage, ms.
@@ -465,6 +483,7 @@ mod tests {
             lap_time_starts: Vec::new(),
             lap_time_starts_left_out: Vec::new(),
             lap_time_refine: None,
+            lap_time_refine_left_out: None,
         }
     }
 

@@ -760,12 +760,18 @@ fn solver_report(r: &crate::solution::SolverReport) -> proto::SolverReport {
         lap_time_starts_left_out: r
             .lap_time_starts_left_out
             .iter()
-            .map(|l| proto::LeftOutStart {
-                control_points: l.control_points as u32,
-                error: l.error.clone(),
-                message: l.message.clone(),
-            })
+            .map(left_out_start)
             .collect(),
+        lap_time_refine_left_out: r.lap_time_refine_left_out.as_ref().map(left_out_start),
+    }
+}
+
+/// The proto message of a lap-time start (or refinement) left out.
+fn left_out_start(l: &crate::solution::LeftOutStart) -> proto::LeftOutStart {
+    proto::LeftOutStart {
+        control_points: l.control_points as u32,
+        error: l.error.clone(),
+        message: l.message.clone(),
     }
 }
 

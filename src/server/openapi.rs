@@ -152,6 +152,19 @@ fn object(description: &str, properties: Value) -> Value {
     })
 }
 
+/// A lap-time start (or refinement) left out: its control points (`points`), its error's code
+/// (one of [`crate::pipeline::left_out_codes`]) and message.
+fn left_out(description: &str, points: &str) -> Value {
+    object(
+        description,
+        json!({
+            "control_points": count(points),
+            "error": { "type": "string", "enum": crate::pipeline::left_out_codes(), "description": "The code of its error, as an answer of that start alone would carry it in error.code." },
+            "message": { "type": "string", "description": "Its error's message." },
+        }),
+    )
+}
+
 /// An input object: every listed property required but those in `optional`, no other.
 fn input_object(description: &str, properties: Value, optional: &[&str]) -> Value {
     let mut schema = object(description, properties);
@@ -252,15 +265,12 @@ fn schemas() -> Value {
             "lap_time_starts_left_out": {
                 "type": "array",
                 "description": "With the lap_time objective and more than one start: each start that gave no line (the request's own included, when another start gave one), in start order, and why (no line fits at its control-point count, a check refuses its problem, or its QP failed); when no start gives a line, the request's own start's error is the answer's (empty otherwise).",
-                "items": object(
-                    "A lap-time start that gave no line.",
-                    json!({
-                        "control_points": count("Spline control points of the start."),
-                        "error": { "type": "string", "enum": crate::pipeline::left_out_codes(), "description": "The code of its error, as an answer of that start alone would carry it in error.code." },
-                        "message": { "type": "string", "description": "Its error's message." },
-                    }),
-                ),
+                "items": left_out("A lap-time start that gave no line.", "Spline control points of the start."),
             },
+            "lap_time_refine_left_out": left_out(
+                "With the lap_time objective and options.lap_time_refine_iterations above 0: the chosen start's refinement when it gave no line (too few stations per control point at twice the start's count, no line fits, or its QP failed), and why; the start's own line answers (absent when the refinement ran, or was not asked for).",
+                "Spline control points of the refinement.",
+            ),
             "lap_time_refine": object(
                 "With the lap_time objective and options.lap_time_refine_iterations above 0: the chosen start's refinement (every start is refined), the lap-time iterations from its line with twice its control points (absent when none ran).",
                 json!({
@@ -274,9 +284,9 @@ fn schemas() -> Value {
             ),
         }),
     );
-    // present only when a refinement ran
+    // present only when a refinement ran, or when one gave no line
     if let Some(required) = solver["required"].as_array_mut() {
-        required.retain(|name| name != "lap_time_refine");
+        required.retain(|name| name != "lap_time_refine" && name != "lap_time_refine_left_out");
     }
     let spline = input_object(
         "A cubic B-spline: periodic (closed tracks, S+1 knots) or clamped (open tracks, S+4 \

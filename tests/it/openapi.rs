@@ -269,6 +269,24 @@ async fn real_answers_conform_to_their_documented_schemas() {
     let whole = reply.json();
     assert!(whole["track"].is_object() && whole["reference_path"].is_object());
     check("/v1/optimize", "post", 200, &whole);
+    // a lap-time answer: its starts, and its refinement left out (32 control points on 75
+    // stations)
+    let lap_time = json!({ "track": track_json(&points), "options": {
+        "step_m": 5.0, "control_points": 16, "iterations": 2, "objective": "lap_time",
+        "lap_time_iterations": 2, "lap_time_refine_iterations": 2,
+    } });
+    let reply = post_json(server.http, "/v1/optimize", &lap_time).await;
+    reply.assert_ok();
+    let lap = reply.json();
+    assert!(
+        lap["solver"]["lap_time_refine_left_out"].is_object(),
+        "{lap}"
+    );
+    assert!(!lap["solver"]["lap_time_starts"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+    check("/v1/optimize", "post", 200, &lap);
 
     let line: Vec<Value> = points
         .iter()

@@ -1463,9 +1463,11 @@ async fn a_lone_lap_time_request_runs_its_starts_side_by_side_on_free_workers() 
 /// A further lap-time start that a check refuses is left out, not the request's failure, and
 /// the answer lists it the same on both wires: on the 777 m oval at a 2 m step, 125 control
 /// points pass the stations check (3 stations per control point) and the start at 1.2 times
-/// that, 150, does not. Its error is the one a request for it alone gets.
+/// that, 150, does not. Its error is the one a request for it alone gets. The chosen start's
+/// refinement, at twice its control points, is refused the same way and listed too.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wires() {
+async fn a_further_start_or_a_refinement_a_check_refuses_is_listed_left_out_the_same_on_both_wires()
+{
     let s = start(config(2, 4)).await;
     let options = |control_points: u32| {
         json!({
@@ -1473,7 +1475,7 @@ async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wir
             "step_m": 2.0,
             "control_points": control_points,
             "lap_time_iterations": 2,
-            "lap_time_refine_iterations": 0,
+            "lap_time_refine_iterations": 2,
         })
     };
     let body = |control_points| json!({ "track": track_json(&track_points()), "options": options(control_points) });
@@ -1499,7 +1501,19 @@ async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wir
         }])
     );
     assert_eq!(alone["error"]["code"], json!("invalid_input"));
-    // gRPC: the same problem (a hit on REST's entry), the same list
+    let chosen = rest["solver"]["lap_time_starts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["chosen"] == json!(true))
+        .unwrap()["control_points"]
+        .as_u64()
+        .unwrap();
+    let refine = &rest["solver"]["lap_time_refine_left_out"];
+    assert_eq!(refine["control_points"], json!(2 * chosen), "{refine}");
+    assert_eq!(refine["error"], json!("invalid_input"), "{refine}");
+    assert!(rest["solver"].get("lap_time_refine").is_none());
+    // gRPC: the same problem (a hit on REST's entry), the same lists
     let mut client = s.grpc_client().await;
     let grpc = client
         .optimize(proto::OptimizeRequest {
@@ -1510,14 +1524,20 @@ async fn a_further_start_a_check_refuses_is_listed_left_out_the_same_on_both_wir
                 step_m: Some(2.0),
                 control_points: Some(125),
                 lap_time_iterations: Some(2),
-                lap_time_refine_iterations: Some(0),
+                lap_time_refine_iterations: Some(2),
                 ..Default::default()
             }),
         })
         .await
         .unwrap();
     assert_eq!(grpc.metadata().get("x-raceline-cache").unwrap(), "hit");
-    let left = grpc.into_inner().solver.unwrap().lap_time_starts_left_out;
+    let solver = grpc.into_inner().solver.unwrap();
+    let grpc_refine = solver.lap_time_refine_left_out.unwrap();
+    assert_eq!(json!(grpc_refine.control_points), refine["control_points"]);
+    assert_eq!(json!(grpc_refine.error), refine["error"]);
+    assert_eq!(json!(grpc_refine.message), refine["message"]);
+    assert!(solver.lap_time_refine.is_none());
+    let left = solver.lap_time_starts_left_out;
     assert_eq!(left.len(), 1);
     assert_eq!(left[0].control_points, 150);
     assert_eq!(left[0].error, "invalid_input");

@@ -620,6 +620,7 @@ function drawTables() {
     (s.lap_time_starts || []).length ? `starts        ${s.lap_time_starts.map((t) => `${t.control_points} control points ${t.lap_time_s.toFixed(3)} s (${t.fine_lap_time_s.toFixed(3)} s finer)${t.chosen ? " (chosen)" : ""}`).join(", ")}` : null,
     (s.lap_time_starts_left_out || []).length ? `left out      ${s.lap_time_starts_left_out.map((t) => `${t.control_points} control points (${t.error})`).join(", ")}` : null,
     s.lap_time_refine ? `refine        ${s.lap_time_refine.control_points} control points ${s.lap_time_refine.lap_time_s.toFixed(3)} s${s.lap_time_refine.chosen ? " (answers)" : " (the start's own line answers)"}` : null,
+    s.lap_time_refine_left_out ? `refine        left out at ${s.lap_time_refine_left_out.control_points} control points (${s.lap_time_refine_left_out.error}: ${s.lap_time_refine_left_out.message})` : null,
     `track limits  max violation ${doc.max_track_limit_violation_m.toFixed(3)} m, min edge distance ${doc.min_edge_distance_m.toFixed(3)} m`,
     `timings       fit ${doc.timings_ms.fit.toFixed(1)} ms, qp ${doc.timings_ms.qp.toFixed(1)} ms, qss ${doc.timings_ms.qss.toFixed(1)} ms, total ${doc.timings_ms.total.toFixed(1)} ms`,
   ].filter(Boolean).join("\n");
