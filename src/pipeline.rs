@@ -589,10 +589,12 @@ pub fn line_stage_from(
 /// lists it (`solver.lap_time_starts_left_out`), and is the request's own start's error
 /// when no start gives a line. Any other error (the deadline) ends the job.
 pub fn start_left_out(e: &Error) -> bool {
-    matches!(
-        e,
-        Error::Infeasible { .. } | Error::InvalidInput { .. } | Error::Solver { .. }
-    )
+    // exhaustive, so that a new kind of error is a decision here (and a line of
+    // `left_out_codes`), not a silent `false`
+    match e {
+        Error::Infeasible { .. } | Error::InvalidInput { .. } | Error::Solver { .. } => true,
+        Error::DeadlineExceeded { .. } => false,
+    }
 }
 
 /// The codes ([`Error::code`]) of the errors that leave a lap-time start out
@@ -716,8 +718,8 @@ fn start_summary(problem: &Problem, stage: &LineStage, clock: &Clock) -> Result<
 /// `start`'s line (the line of that lap-time start, [`start_problems`]) with a knot at the
 /// middle of every span (the same curve, [`Spline::with_halved_spans`]). None for the
 /// curvature objective, with 0 refinement iterations, and where the control points are
-/// fixed (a section, an initial spline). [`refined`] then holds its control points to
-/// [`MIN_STATIONS_PER_CONTROL_POINT`] stations each.
+/// fixed (a section, an initial spline). The refinement then holds its control points to
+/// [`MIN_STATIONS_PER_CONTROL_POINT`] stations each, and is left out where they have fewer.
 pub fn refinable(problem: &Problem, start: &LineStage) -> Option<Spline> {
     refines(problem).then(|| start.line.spline.with_halved_spans())
 }
