@@ -253,14 +253,9 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
             fit_residual_max_m: 0.0,
         });
     }
-    let pts: Vec<[f64; 2]> = track.points().iter().map(|p| [p.x_m, p.y_m]).collect();
-    let period = if track.is_closed() {
-        chord_params(&pts).1
-    } else {
-        chord_params_open(&pts).1
-    };
-    let scale = track.length_scale();
-    let count = options.control_point_count(period, scale);
+    // the count `Problem::control_point_count` gives, which the checks and the lap-time
+    // starts use: the centre line's length is the chord sum the fit parameterizes by
+    let count = options.control_point_count(track.centre_length_m(), track.length_scale());
     let (spline, resid) = fit_centre_line(track, count, options.params().knots, clock)?;
     check_fit(track, &resid, count, options)?;
     let fit_residual_max_m = resid.iter().copied().fold(0.0, f64::max);
