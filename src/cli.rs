@@ -106,8 +106,9 @@ pub struct ServeArgs {
     /// jobs that may wait for a worker; beyond it requests get 503 [default: 2 × workers].
     #[arg(long, value_name = "N", env = ServeConfig::ENV_QUEUE)]
     pub queue: Option<usize>,
-    /// deadline of one job once it runs, ms; below --drain-timeout-s, so that a job started
-    /// just before SIGTERM can finish.
+    /// deadline of a request's computation once its first job runs, ms (every job of it, a
+    /// lap-time request's starts included, ends by then); below --drain-timeout-s, so that a
+    /// request started just before SIGTERM can finish.
     #[arg(long, value_name = "MS", env = ServeConfig::ENV_JOB_TIMEOUT_MS,
           default_value_t = ServeConfig::DEFAULT_JOB_TIMEOUT_MS)]
     pub job_timeout_ms: u64,

@@ -19,10 +19,12 @@ pub struct ServeConfig {
     /// Jobs that may wait for a worker, `--queue` / `RACELINE_QUEUE` (default 2 × workers);
     /// beyond it requests are refused with 503 / `RESOURCE_EXHAUSTED`.
     pub queue: usize,
-    /// Deadline of one job once it runs, ms, `--job-timeout-ms` / `RACELINE_JOB_TIMEOUT_MS`
-    /// (default [`Self::DEFAULT_JOB_TIMEOUT_MS`]); past it the answer is 504 /
-    /// `DEADLINE_EXCEEDED`. Must be below the drain timeout, so that a job started just
-    /// before SIGTERM still finishes ([`Self::check`]).
+    /// Deadline of a request's computation once its first job runs, ms, `--job-timeout-ms` /
+    /// `RACELINE_JOB_TIMEOUT_MS` (default [`Self::DEFAULT_JOB_TIMEOUT_MS`]): every job of the
+    /// request (a lap-time request's curvature lines, starts, choice and speed stage) ends by
+    /// then (`RequestDeadline`); past it the answer is 504 / `DEADLINE_EXCEEDED`. Must be
+    /// below the drain timeout, so that a request started just before SIGTERM still finishes
+    /// ([`Self::check`]).
     pub job_timeout_ms: u64,
     /// Result cache budget, MiB, `--cache-mb` / `RACELINE_CACHE_MB` (default 256; 0 disables).
     pub cache_mb: usize,
@@ -352,8 +354,8 @@ impl ServeConfig {
             return refuse(
                 "--job-timeout-ms",
                 format!(
-                    "{} must be below --drain-timeout-s ({} s) so that a job started just \
-                     before SIGTERM can finish; lower it, or raise the drain timeout (and the \
+                    "{} must be below --drain-timeout-s ({} s) so that a request whose jobs \
+                     started just before SIGTERM can finish; lower it, or raise the drain timeout (and the \
                      pod's terminationGracePeriodSeconds with it)",
                     self.job_timeout_ms, self.drain_timeout_s
                 ),

@@ -145,6 +145,44 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
+/// How many times [`AppState::line`] runs again a computation it joined in flight that ran
+/// out of the other request's time: enough for a few requests' flights in a row to expire,
+/// few enough that a request cannot loop.
+const JOINED_DEADLINE_RETRIES: usize = 3;
+
+/// The computation deadline of one request, which all its jobs share: `--job-timeout-ms`
+/// from when its first job starts running ([`AppState::run_job_for`]). A lap-time request is
+/// several jobs (each start's curvature line and line, the choice, the speed stage); each once
+/// had a deadline of its own, so one request could compute for several job timeouts (three
+/// starts on two workers: 238–273 ms against a 100 ms timeout), past the drain's bound.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct RequestDeadline(Arc<std::sync::OnceLock<Instant>>);
+
+impl RequestDeadline {
+    /// When the request's first job started: `now`, if none has yet.
+    fn started(&self, now: Instant) -> Instant {
+        *self.0.get_or_init(|| now)
+    }
+
+    /// Whether the request's deadline (`timeout` from its first job's start) has passed; not
+    /// before its first job has started.
+    fn passed(&self, timeout: Duration) -> bool {
+        self.0.get().is_some_and(|start| start.elapsed() >= timeout)
+    }
+
+    /// `e` as the request's outcome: a deadline error counts from the request's first job
+    /// against the whole timeout, not from the stage that noticed it against what was left.
+    fn restated(&self, e: Error, timeout: Duration) -> Error {
+        match (e, self.0.get()) {
+            (Error::DeadlineExceeded { .. }, Some(start)) => Error::DeadlineExceeded {
+                elapsed_ms: start.elapsed().as_secs_f64() * 1e3,
+                limit_ms: timeout.as_secs_f64() * 1e3,
+            },
+            (e, _) => e,
+        }
+    }
+}
+
 /// Requests up to this size are decoded and checked on the async thread that read them
 /// ([`AppState::decode`]): a full-size circuit's body (Monza's is 100 KB) takes about a
 /// millisecond, less than a hop to another thread and back.
@@ -642,14 +680,15 @@ impl AppState {
         let track_hash = digest.to_hex();
         let problem = Arc::new(problem);
         self.compute_with(key, || async move {
-            // the line stage from its cache (single flight), each stage a job of its own; an
-            // optimization counts as a run once its first job starts
+            // the line stage from its cache (single flight), each stage a job of its own, all
+            // within one deadline; an optimization counts as a run once its first job starts
+            let request = RequestDeadline::default();
             let (line, reused) = self
-                .line(line_key, digest, Arc::clone(&problem), true)
+                .line(line_key, digest, Arc::clone(&problem), true, &request)
                 .await?;
             let runs = self.clone();
             let line_reused = reused.iter().any(|r| r == REUSED_LINE);
-            self.run_job(move |deadline| {
+            self.run_core_job(&request, move |deadline| {
                 if line_reused {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                 }
@@ -665,106 +704,138 @@ impl AppState {
                     Some(track),
                 ))
             })
-            .await?
-            .map_err(ServiceError::Core)
+            .await
         })
         .await
     }
 
     /// The line stage of `problem` (whose [`cache::line_key`] is `key`, and whose track's
     /// [`cache::track_hash`] is `track`: the starts' curvature keys read it) from its cache
-    /// (single flight), else computed, and what `solver.reused` lists for it
-    /// ([`LineStage::reused`]). Under the curvature objective the stage is one job. Under the
-    /// lap-time objective each start ([`start_problems`]) is a job of its own
+    /// (single flight), else computed within `request`'s deadline, and what `solver.reused`
+    /// lists for it ([`LineStage::reused`]). Under the curvature objective the stage is one
+    /// job. Under the lap-time objective each start ([`start_problems`]) is a job of its own
     /// ([`AppState::start_line`]), continued from its curvature line, and a last job chooses
     /// ([`chosen_start`]): the same line as [`crate::pipeline::line_stage_from`] gives. With
     /// `side_by_side` (a single request, or a sweep's first line), and two workers or more
     /// idle when the stage starts, the starts run at once; otherwise (a sweep's chunk, which
-    /// holds one slot of the pool, or a busy pool) one after another.
+    /// holds one slot of the pool, or a busy pool) one after another. A computation joined
+    /// in flight that ran out of its own request's time is run again (up to
+    /// [`JOINED_DEADLINE_RETRIES`] times) while this request's deadline has not passed.
     async fn line(
         &self,
         key: Digest,
         track: Digest,
         problem: Arc<Problem>,
         side_by_side: bool,
+        request: &RequestDeadline,
     ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
-        let budget = self.inner.budget;
         let start_hit = Arc::new(AtomicBool::new(false));
-        let hit = Arc::clone(&start_hit);
-        let (line, lookup) = self
-            .inner
-            .lines
-            .get_or_compute(key, || async move {
-                let mut starts = start_problems(&problem).into_iter();
-                let Some(own) = starts.next() else {
-                    // the curvature objective: the whole stage, one job
-                    let runs = self.clone();
-                    return self
-                        .run_job(move |deadline| {
-                            runs.count_line_run(LineRun::Curvature);
-                            line_stage(&problem, Some(deadline), &budget)
-                        })
-                        .await?
-                        .map_err(ServiceError::Core);
-                };
-                // side by side only with a free worker beside the one the first start takes:
-                // on a busy pool more jobs at once would only queue (and be refused sooner)
-                let (first, further) = if side_by_side && self.inner.pool.idle() >= 2 {
-                    let further =
-                        futures_util::future::join_all(starts.map(|s| self.start_line(track, s)));
-                    let (first, further) = tokio::join!(self.start_line(track, own), further);
-                    let further = further.into_iter().collect::<Result<Vec<_>, _>>()?;
-                    (first?, further)
-                } else {
-                    // an error that is not a start's to leave out ends the line before the
-                    // starts after it run
-                    let first = self.start_line(track, own).await?;
-                    let mut further = Vec::new();
-                    if !matches!(&first.0, Err(e) if !start_left_out(e)) {
-                        for start in starts {
-                            let line = self.start_line(track, start).await?;
-                            let ends = matches!(&line.0, Err(e) if !start_left_out(e));
-                            further.push(line);
-                            if ends {
-                                break;
-                            }
-                        }
-                    }
-                    (first, further)
-                };
-                // `curvature_line` is reused when the first start's, the request's own, was
-                hit.store(first.1, Ordering::SeqCst);
-                let first = first.0;
-                let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
-                // the choice (a speed stage of each start's line), a job of its own
-                self.run_job(move |deadline| chosen_start(&problem, first, further, Some(deadline)))
-                    .await?
-                    .map_err(ServiceError::Core)
-            })
-            .await;
+        let mut retries = 0;
+        let (line, lookup) = loop {
+            let (problem, hit) = (Arc::clone(&problem), Arc::clone(&start_hit));
+            let (line, lookup) = self
+                .inner
+                .lines
+                .get_or_compute(key, || {
+                    self.compute_line(track, problem, side_by_side, request, hit)
+                })
+                .await;
+            let late = matches!(
+                &line,
+                Err(ServiceError::Core(Error::DeadlineExceeded { .. }))
+            );
+            if lookup == Lookup::Joined
+                && late
+                && retries < JOINED_DEADLINE_RETRIES
+                && !request.passed(self.inner.job_timeout)
+            {
+                retries += 1;
+                continue;
+            }
+            break (line, lookup);
+        };
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
         let line = line?;
         let reused = line.reused(lookup != Lookup::Miss, start_hit.load(Ordering::SeqCst));
         Ok((line, reused))
     }
 
+    /// [`AppState::line`]'s computation of `problem`'s line stage, within `request`'s
+    /// deadline; `hit` is set when the first start's curvature line was reused.
+    async fn compute_line(
+        &self,
+        track: Digest,
+        problem: Arc<Problem>,
+        side_by_side: bool,
+        request: &RequestDeadline,
+        hit: Arc<AtomicBool>,
+    ) -> Result<LineStage, ServiceError> {
+        let budget = self.inner.budget;
+        let mut starts = start_problems(&problem).into_iter();
+        let Some(own) = starts.next() else {
+            // the curvature objective: the whole stage, one job
+            let runs = self.clone();
+            return self
+                .run_core_job(request, move |deadline| {
+                    runs.count_line_run(LineRun::Curvature);
+                    line_stage(&problem, Some(deadline), &budget)
+                })
+                .await;
+        };
+        // side by side only with a free worker beside the one the first start takes: on a
+        // busy pool more jobs at once would only queue (and be refused sooner)
+        let (first, further) = if side_by_side && self.inner.pool.idle() >= 2 {
+            let further =
+                futures_util::future::join_all(starts.map(|s| self.start_line(track, s, request)));
+            let (first, further) = tokio::join!(self.start_line(track, own, request), further);
+            let further = further.into_iter().collect::<Result<Vec<_>, _>>()?;
+            (first?, further)
+        } else {
+            // an error that is not a start's to leave out ends the line before the starts
+            // after it run
+            let first = self.start_line(track, own, request).await?;
+            let mut further = Vec::new();
+            if !matches!(&first.0, Err(e) if !start_left_out(e)) {
+                for start in starts {
+                    let line = self.start_line(track, start, request).await?;
+                    let ends = matches!(&line.0, Err(e) if !start_left_out(e));
+                    further.push(line);
+                    if ends {
+                        break;
+                    }
+                }
+            }
+            (first, further)
+        };
+        // `curvature_line` is reused when the first start's, the request's own, was
+        hit.store(first.1, Ordering::SeqCst);
+        let first = first.0;
+        let further: Vec<Result<LineStage>> = further.into_iter().map(|l| l.0).collect();
+        // the choice (a speed stage of each start's line), a job of its own
+        self.run_core_job(request, move |deadline| {
+            chosen_start(&problem, first, further, Some(deadline))
+        })
+        .await
+    }
+
     /// One lap-time start's line ([`start_line_stage`] of `start`, one of
-    /// [`start_problems`]) as a job of its own, counted as a line run (and a second once the
-    /// start's refinement ran, in the same job), continued from the start's curvature line,
-    /// which comes from the stage cache or is computed (and cached) first; with whether that
-    /// curvature line was reused. The job's own outcome is inside
-    /// (a start may be left out: [`start_left_out`]); the pool's refusals outside.
+    /// [`start_problems`]) as a job of its own within `request`'s deadline, counted as a line
+    /// run (and a second once the start's refinement ran, in the same job), continued from
+    /// the start's curvature line, which comes from the stage cache or is computed (and
+    /// cached) first; with whether that curvature line was reused. The job's own outcome is
+    /// inside (a start may be left out: [`start_left_out`]); the pool's refusals outside.
     async fn start_line(
         &self,
         track: Digest,
         start: Problem,
+        request: &RequestDeadline,
     ) -> Result<(Result<LineStage>, bool), ServiceError> {
         let curvature = match curvature_problem(&start) {
             Some(c) => {
                 // the start's track is the request's: its hash is known
                 let hashed = HashedTrack::known(&c.track, Some(track));
                 let key = cache::line_key(&hashed, &c.vehicle, &c.options);
-                match Box::pin(self.line(key, track, Arc::new(c), false)).await {
+                match Box::pin(self.line(key, track, Arc::new(c), false, request)).await {
                     Ok(line) => Some(line),
                     // the start's own outcome (its checks, or no line at its count), which
                     // a start may be left out for, as in the one-job path
@@ -778,7 +849,7 @@ impl AppState {
         let budget = self.inner.budget;
         let runs = self.clone();
         let line = self
-            .run_job(move |deadline| {
+            .run_job_for(request, move |deadline| {
                 runs.count_line_run(LineRun::LapTimeStart);
                 let curvature = curvature.as_ref().map(|(c, _)| c.as_ref());
                 let line = start_line_stage(&start, curvature, Some(deadline), &budget);
@@ -789,6 +860,7 @@ impl AppState {
                 line
             })
             .await?;
+        let line = line.map_err(|e| request.restated(e, self.inner.job_timeout));
         Ok((line, reused))
     }
 
@@ -859,8 +931,14 @@ impl AppState {
         // (while two workers or more are idle)
         let first_line = {
             let _slot = Arc::clone(&self.inner.sweep_slots).acquire_owned().await;
-            self.line(first_key, digest, Arc::clone(&base), true)
-                .await?
+            self.line(
+                first_key,
+                digest,
+                Arc::clone(&base),
+                true,
+                &RequestDeadline::default(),
+            )
+            .await?
         };
         // one chunk waits in the channel while the connection takes the one before
         let (tx, rx) = tokio::sync::mpsc::channel(1);
@@ -1048,7 +1126,13 @@ impl AppState {
                             break;
                         }
                         let line = cell
-                            .get_or_init(|| state.line(key, digest, Arc::clone(&problem), false))
+                            .get_or_init(|| async {
+                                // the group's line stage, within a deadline of its own
+                                let request = RequestDeadline::default();
+                                state
+                                    .line(key, digest, Arc::clone(&problem), false, &request)
+                                    .await
+                            })
                             .await
                             .clone()
                             // a later variant of the group reuses the stage the first made
@@ -1381,12 +1465,23 @@ impl AppState {
         T: Send + 'static,
         F: FnOnce(Instant) -> T + Send + 'static,
     {
+        self.run_job_for(&RequestDeadline::default(), job).await
+    }
+
+    /// [`AppState::run_job`] as one of `request`'s jobs: its deadline is the request's
+    /// (`--job-timeout-ms` from when the request's first job started), not one of its own.
+    async fn run_job_for<T, F>(&self, request: &RequestDeadline, job: F) -> Result<T, ServiceError>
+    where
+        T: Send + 'static,
+        F: FnOnce(Instant) -> T + Send + 'static,
+    {
         let pool = &self.inner.pool;
         let timeout = self.inner.job_timeout;
+        let request = request.clone();
         let handle = pool
             .submit(move || {
                 let t0 = Instant::now();
-                let result = job(t0 + timeout);
+                let result = job(request.started(t0) + timeout);
                 metrics::histogram!("raceline_solver_duration_seconds")
                     .record(t0.elapsed().as_secs_f64());
                 result
@@ -1406,6 +1501,18 @@ impl AppState {
             tracing::error!("a job panicked; answering with an internal error");
             ServiceError::Internal
         })
+    }
+
+    /// A core computation as one of `request`'s jobs ([`AppState::run_job_for`]), its error
+    /// the request's ([`RequestDeadline::restated`]).
+    async fn run_core_job<T, F>(&self, request: &RequestDeadline, job: F) -> Result<T, ServiceError>
+    where
+        T: Send + 'static,
+        F: FnOnce(Instant) -> Result<T> + Send + 'static,
+    {
+        self.run_job_for(request, job)
+            .await?
+            .map_err(|e| ServiceError::Core(request.restated(e, self.inner.job_timeout)))
     }
 }
 
@@ -1466,6 +1573,105 @@ mod tests {
         assert_eq!(state.cache().usage(), (0, 0), "evicted with its bytes");
         assert!(state.answered(&request).is_none(), "its result is gone");
         assert_eq!(state.answered_by_bytes(), 2);
+    }
+
+    /// A request's jobs share the deadline its first job set (`--job-timeout-ms` from that
+    /// start), where a job alone has one of its own: a lap-time request's starts, choice and
+    /// speed stage once each had a fresh one, so the request could compute for several job
+    /// timeouts. A deadline error is the request's: from its first job, against the timeout.
+    #[tokio::test]
+    async fn a_requests_jobs_share_the_deadline_its_first_job_set() {
+        let state = AppState::new(&ServeConfig {
+            workers: 1,
+            ..ServeConfig::default()
+        });
+        let request = RequestDeadline::default();
+        let first = state.run_job_for(&request, |d| d).await.unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+        let second = state.run_job_for(&request, |d| d).await.unwrap();
+        assert_eq!(first, second);
+        let alone = state.run_job(|d| d).await.unwrap();
+        assert!(alone > first);
+        // a stage that noticed the deadline late says what was left to it; the answer says
+        // the request's time against the whole timeout
+        let timeout = state.inner.job_timeout;
+        let late = Error::DeadlineExceeded {
+            elapsed_ms: 0.5,
+            limit_ms: 0.25,
+        };
+        let Error::DeadlineExceeded {
+            elapsed_ms,
+            limit_ms,
+        } = request.restated(late, timeout)
+        else {
+            panic!("a deadline error stays one")
+        };
+        assert_eq!(limit_ms, timeout.as_secs_f64() * 1e3);
+        assert!(elapsed_ms >= 2.0, "{elapsed_ms}");
+        let other = Error::invalid("options", "x");
+        assert_eq!(request.restated(other.clone(), timeout), other);
+    }
+
+    /// A line stage joined in flight that ran out of the other request's time is computed
+    /// again for this request, within its own: a request whose first job started long ago
+    /// leads the computation (queued behind a busy worker), a fresh one joins it, and only
+    /// the first gets the deadline error.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_line_joined_in_flight_past_the_other_requests_deadline_is_computed_again() {
+        let state = AppState::new(&ServeConfig {
+            workers: 1,
+            ..ServeConfig::default()
+        });
+        let problem = Arc::new(Problem {
+            track: crate::demo::demo_track(),
+            vehicle: Vehicle::default(),
+            options: Options::default(),
+        });
+        let hashed = HashedTrack::known(&problem.track, None);
+        let (key, track) = (
+            cache::line_key(&hashed, &problem.vehicle, &problem.options),
+            hashed.hash(),
+        );
+        // the one worker busy until told
+        let (release, held) = std::sync::mpsc::channel::<()>();
+        let busy = {
+            let state = state.clone();
+            tokio::spawn(async move { state.run_job(move |_| held.recv()).await })
+        };
+        while state.inner.pool.running() == 0 {
+            tokio::task::yield_now().await;
+        }
+        // a request whose time ran out before its line's job starts
+        let old = RequestDeadline::default();
+        let long_ago = Instant::now()
+            .checked_sub(2 * state.inner.job_timeout)
+            .unwrap_or_else(Instant::now);
+        old.started(long_ago);
+        let leader = {
+            let (state, problem) = (state.clone(), Arc::clone(&problem));
+            tokio::spawn(async move { state.line(key, track, problem, false, &old).await })
+        };
+        while state.inner.pool.queued() == 0 {
+            tokio::task::yield_now().await;
+        }
+        let joiner = {
+            let (state, problem) = (state.clone(), Arc::clone(&problem));
+            tokio::spawn(async move {
+                let fresh = RequestDeadline::default();
+                state.line(key, track, problem, false, &fresh).await
+            })
+        };
+        // time for the joiner to find the computation in flight
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        release.send(()).unwrap();
+        busy.await.unwrap().unwrap().unwrap();
+        let led = leader.await.unwrap();
+        assert!(
+            matches!(led, Err(ServiceError::Core(Error::DeadlineExceeded { .. }))),
+            "{led:?}"
+        );
+        let joined = joiner.await.unwrap();
+        assert!(joined.is_ok(), "{joined:?}");
     }
 
     /// The room a sweep's chunk took before it computed is made its answers' weight once they
