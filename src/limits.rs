@@ -96,11 +96,13 @@ pub fn station_rows(
         }
         if cl.min() < m {
             return Err(Error::Infeasible {
+                // the width to the mm below, so that it never reads as what the car needs
+                // (Sakhir's 11.796 m had read "11.80 m wide … needs 11.80 m")
                 message: format!(
-                    "the track is {:.2} m wide near s = {:.0} m of the centre line, the vehicle needs {:.2} m (vehicle_width_m + 2 margin_m)",
-                    cl.left + cl.right,
+                    "the track is {} m wide near s = {:.0} m of the centre line, the vehicle needs {} m (vehicle_width_m + 2 margin_m)",
+                    crate::error::num_mm(crate::error::mm_below(cl.left + cl.right)),
                     s_of_u(u),
-                    2.0 * m
+                    crate::error::num_mm(2.0 * m)
                 ),
             });
         }

@@ -159,6 +159,33 @@ fn a_range_the_rows_hold_only_far_off_is_infeasible_not_a_solver_failure() {
     }
 }
 
+/// A track a little narrower than the car says by how much: Sakhir is 11.796 m wide near
+/// s = 2592 m, and a 2 m car with 4.9 m margins needs 11.8 m. The message once printed both
+/// to the centimetre, "11.80 m wide … needs 11.80 m".
+#[test]
+fn a_track_a_millimetre_narrower_than_the_car_says_so_to_the_millimetre() {
+    let Some(dir) = tracks_dir() else { return };
+    let options = raceline::OptionsParams::default();
+    let vehicle = Vehicle::new(raceline::VehicleParams {
+        margin_m: 4.9,
+        ..Default::default()
+    })
+    .unwrap();
+    let problem = Problem {
+        track: load(&dir.join("Sakhir.csv")),
+        vehicle,
+        options: Options::new(options).unwrap(),
+    };
+    match optimize(&problem) {
+        Err(raceline::Error::Infeasible { message }) => assert!(
+            message.starts_with("the track is 11.796 m wide near s = 2592 m")
+                && message.contains("the vehicle needs 11.8 m"),
+            "{message}"
+        ),
+        other => panic!("expected infeasible, got {other:?}"),
+    }
+}
+
 /// A further lap-time start whose QP the interior point stalls on is left out, not the
 /// job's failure: on Yas Marina with a 0.4 m range, the start at 222 control points (1.2
 /// times the default) once ended the whole job with `InsufficientProgress`. Solved again

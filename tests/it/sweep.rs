@@ -163,7 +163,7 @@ async fn a_later_variant_with_no_line_is_its_own_error_line_and_the_sweep_goes_o
         StatusCode::UNPROCESSABLE_ENTITY,
         "infeasible",
         None,
-        "the vehicle needs 99.00 m",
+        "the vehicle needs 99 m",
     )
     .await;
     s.stop().await;
