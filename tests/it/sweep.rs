@@ -23,6 +23,40 @@ fn sweep_body(vary: Value) -> Value {
     json!({ "track": track_json(&track_points()), "options": quick_options(), "vary": vary })
 }
 
+/// The gRPC `Sweep` of the fixture under [`quick_options`] over the grid `vary` (each axis
+/// its values): every message of the stream.
+async fn grpc_sweep(
+    s: &super::harness::Server,
+    vary: &[(&str, &[f64])],
+) -> Vec<proto::SweepResponse> {
+    let options = proto::Options {
+        step_m: Some(5.0),
+        control_points: Some(24),
+        iterations: Some(3),
+        ..Default::default()
+    };
+    let axis = |values: &[f64]| proto::Axis {
+        values: values.to_vec(),
+        ..Default::default()
+    };
+    let request = proto::SweepRequest {
+        track: Some(track_proto(&track_points())),
+        options: Some(options),
+        vary: vary
+            .iter()
+            .map(|(name, values)| (name.to_string(), axis(values)))
+            .collect(),
+        ..Default::default()
+    };
+    let mut client = s.grpc_client().await;
+    let mut stream = client.sweep(request).await.unwrap().into_inner();
+    let mut grpc = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        grpc.push(m);
+    }
+    grpc
+}
+
 #[tokio::test]
 async fn a_sweep_answers_each_variant_in_order_as_a_single_optimize_would() {
     let s = start(config(2, 8)).await;
@@ -109,32 +143,14 @@ async fn a_later_variant_with_no_line_is_its_own_error_line_and_the_sweep_goes_o
     // the same message on each, as the CLI's table prints it
     assert_eq!(got[1]["error"], got[3]["error"]);
     // gRPC: the same lines
-    let axis = |values: Vec<f64>| proto::Axis {
-        values,
-        ..Default::default()
-    };
-    let request = proto::SweepRequest {
-        track: Some(track_proto(&track_points())),
-        options: Some(proto::Options {
-            step_m: Some(5.0),
-            control_points: Some(24),
-            iterations: Some(3),
-            ..Default::default()
-        }),
-        vary: [
-            ("accel_mps2".to_string(), axis(vec![8.0, 10.0])),
-            ("vehicle_width_m".to_string(), axis(vec![2.0, 99.0])),
-        ]
-        .into_iter()
-        .collect(),
-        ..Default::default()
-    };
-    let mut client = s.grpc_client().await;
-    let mut stream = client.sweep(request).await.unwrap().into_inner();
-    let mut grpc = Vec::new();
-    while let Some(m) = stream.message().await.unwrap() {
-        grpc.push(m);
-    }
+    let grpc = grpc_sweep(
+        &s,
+        &[
+            ("accel_mps2", &[8.0, 10.0]),
+            ("vehicle_width_m", &[2.0, 99.0]),
+        ],
+    )
+    .await;
     assert_eq!(grpc.len(), 4);
     for (g, r) in grpc.iter().zip(&got) {
         match &g.error {
@@ -174,33 +190,11 @@ async fn the_grpc_sweep_gives_the_rest_sweep_s_answers() {
     let s = start(config(2, 8)).await;
     let vary = json!({ "brake_mps2": [15.0, 25.0], "v_max_mps": { "values": [40.0, 60.0] } });
     let rest = lines(&post_json(s.http, "/v1/sweep", &sweep_body(vary)).await.body);
-    let mut client = s.grpc_client().await;
-    let options = proto::Options {
-        step_m: Some(5.0),
-        control_points: Some(24),
-        iterations: Some(3),
-        ..Default::default()
-    };
-    let axis = |values: Vec<f64>| proto::Axis {
-        values,
-        ..Default::default()
-    };
-    let request = proto::SweepRequest {
-        track: Some(track_proto(&track_points())),
-        options: Some(options),
-        vary: [
-            ("brake_mps2".to_string(), axis(vec![15.0, 25.0])),
-            ("v_max_mps".to_string(), axis(vec![40.0, 60.0])),
-        ]
-        .into_iter()
-        .collect(),
-        ..Default::default()
-    };
-    let mut stream = client.sweep(request).await.unwrap().into_inner();
-    let mut grpc = Vec::new();
-    while let Some(m) = stream.message().await.unwrap() {
-        grpc.push(m);
-    }
+    let grpc = grpc_sweep(
+        &s,
+        &[("brake_mps2", &[15.0, 25.0]), ("v_max_mps", &[40.0, 60.0])],
+    )
+    .await;
     assert_eq!(grpc.len(), rest.len());
     for (g, r) in grpc.iter().zip(&rest) {
         assert_eq!(g.index as u64, r["index"].as_u64().unwrap());
