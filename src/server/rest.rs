@@ -31,7 +31,7 @@ use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
 use super::request_id::{RequestId, RequestIdLayer};
-use super::service::{AnswerCharge, AppState, Output};
+use super::service::{AnswerCharge, AppState, Output, RequestDeadline};
 use super::shutdown::Drain;
 use super::workbench;
 use super::{telemetry, ServeError};
@@ -373,7 +373,11 @@ async fn answer_optimize(
         Answer::Document => include.detail(),
         Answer::Csv | Answer::Picture(..) => Detail::ALL,
     };
-    let (computed, lookup) = state.optimize(track, vehicle, options, detail).await?;
+    // a picture is drawn within the deadline of the optimization it draws
+    let deadline = RequestDeadline::default();
+    let (computed, lookup) = state
+        .optimize_for(&deadline, track, vehicle, options, detail)
+        .await?;
     let Output::Optimize(solution) = computed.output() else {
         tracing::error!("an optimize cache key held an evaluate result");
         return Err(ServiceError::Internal);
@@ -394,7 +398,9 @@ async fn answer_optimize(
     };
     let solution = solution.clone();
     let svg = state
-        .run_job(move |deadline| picture_svg(view, &problem, &solution, deadline))
+        .run_job_for(&deadline, move |deadline| {
+            picture_svg(view, &problem, &solution, deadline)
+        })
         .await??;
     let charge = state.charge_answer(svg.len())?;
     let mut response = document_response(

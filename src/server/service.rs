@@ -658,6 +658,21 @@ impl AppState {
         options: Options,
         detail: Detail,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
+        let request = RequestDeadline::default();
+        self.optimize_for(&request, track, vehicle, options, detail)
+            .await
+    }
+
+    /// [`AppState::optimize`] within `request`'s deadline, which the request's later jobs
+    /// share (a map picture drawn from the result, [`AppState::run_job_for`]).
+    pub(crate) async fn optimize_for(
+        &self,
+        request: &RequestDeadline,
+        track: impl Into<KnownTrack>,
+        vehicle: Vehicle,
+        options: Options,
+        detail: Detail,
+    ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
         let KnownTrack { track, hash } = track.into();
         // every cross-field check and the work bound, before the job is queued
         let problem = Problem::with_budget(track, vehicle, options, &self.inner.budget)?;
@@ -681,14 +696,14 @@ impl AppState {
         let problem = Arc::new(problem);
         self.compute_with(key, || async move {
             // the line stage from its cache (single flight), each stage a job of its own, all
-            // within one deadline; an optimization counts as a run once its first job starts
-            let request = RequestDeadline::default();
+            // within the request's deadline; an optimization counts as a run once its first
+            // job starts
             let (line, reused) = self
-                .line(line_key, digest, Arc::clone(&problem), true, &request)
+                .line(line_key, digest, Arc::clone(&problem), true, request)
                 .await?;
             let runs = self.clone();
             let line_reused = reused.iter().any(|r| r == REUSED_LINE);
-            self.run_core_job(&request, move |deadline| {
+            self.run_core_job(request, move |deadline| {
                 if line_reused {
                     runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                 }
@@ -1470,7 +1485,11 @@ impl AppState {
 
     /// [`AppState::run_job`] as one of `request`'s jobs: its deadline is the request's
     /// (`--job-timeout-ms` from when the request's first job started), not one of its own.
-    async fn run_job_for<T, F>(&self, request: &RequestDeadline, job: F) -> Result<T, ServiceError>
+    pub(crate) async fn run_job_for<T, F>(
+        &self,
+        request: &RequestDeadline,
+        job: F,
+    ) -> Result<T, ServiceError>
     where
         T: Send + 'static,
         F: FnOnce(Instant) -> T + Send + 'static,
@@ -1610,6 +1629,34 @@ mod tests {
         assert!(elapsed_ms >= 2.0, "{elapsed_ms}");
         let other = Error::invalid("options", "x");
         assert_eq!(request.restated(other.clone(), timeout), other);
+    }
+
+    /// An optimization runs within the deadline its caller holds, and a later job of the same
+    /// request (a map picture drawn from the result) ends by it too.
+    #[tokio::test]
+    async fn a_job_after_an_optimization_of_the_request_shares_its_deadline() {
+        let state = AppState::new(&ServeConfig {
+            workers: 1,
+            ..ServeConfig::default()
+        });
+        let request = RequestDeadline::default();
+        state
+            .optimize_for(
+                &request,
+                crate::demo::demo_track(),
+                Vehicle::default(),
+                Options::default(),
+                Detail::ALL,
+            )
+            .await
+            .unwrap();
+        let started = request
+            .0
+            .get()
+            .copied()
+            .expect("the optimization's jobs started it");
+        let picture = state.run_job_for(&request, |d| d).await.unwrap();
+        assert_eq!(picture, started + state.inner.job_timeout);
     }
 
     /// A line stage joined in flight that ran out of the other request's time is computed
