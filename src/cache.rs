@@ -492,6 +492,10 @@ impl Weighted for Track {
     }
 }
 
+/// How many times [`Cache::get_or_compute_unless`] passes over a joined computation's error
+/// to compute (or join) again: a few flights in a row, never a loop.
+pub const REJOINS: usize = 3;
+
 impl<V: Weighted, E: Clone> Cache<V, E> {
     /// The value for `key`: a stored one, the result of an identical computation in flight,
     /// or `compute()`'s, which is then stored if it succeeded.
@@ -504,7 +508,26 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
         F: FnOnce() -> Fut,
         Fut: Future<Output = Result<V, E>>,
     {
+        self.get_or_compute_unless(key, compute, |_| false).await
+    }
+
+    /// [`Cache::get_or_compute`], but an error of a computation this call joined for which
+    /// `rejoin` holds (another request's deadline, where this one's has time left) is not
+    /// taken: the call computes, or joins a newer computation, again, up to [`REJOINS`]
+    /// times.
+    pub async fn get_or_compute_unless<F, Fut, R>(
+        &self,
+        key: Digest,
+        compute: F,
+        rejoin: R,
+    ) -> (Result<Arc<V>, E>, Lookup)
+    where
+        F: FnOnce() -> Fut,
+        Fut: Future<Output = Result<V, E>>,
+        R: Fn(&E) -> bool,
+    {
         let mut compute = Some(compute);
+        let mut rejoins = 0;
         loop {
             let step = {
                 let mut inner = self.lock();
@@ -543,11 +566,13 @@ impl<V: Weighted, E: Clone> Cache<V, E> {
                         Ok(shared) => shared.clone(),
                         Err(_) => None,
                     };
-                    if let Some(result) = outcome {
-                        return (result, Lookup::Joined);
+                    match outcome {
+                        Some(Err(e)) if rejoins < REJOINS && rejoin(&e) => rejoins += 1,
+                        Some(result) => return (result, Lookup::Joined),
+                        None => {}
                     }
-                    // The computing request was cancelled before it finished: try again,
-                    // possibly computing ourselves.
+                    // The computing request was cancelled before it finished, or its error
+                    // is not this call's to take: try again, possibly computing ourselves.
                 }
             }
         }
@@ -912,6 +937,49 @@ mod tests {
         }
         assert_eq!(runs.load(Ordering::SeqCst), 1);
         assert_eq!(lookups.iter().filter(|l| **l == Lookup::Miss).count(), 1);
+    }
+
+    /// A joined computation's error that the waiter's `rejoin` holds (another request's
+    /// deadline) is not its answer: it computes itself. A waiter that does not pass over it
+    /// shares it, as before.
+    #[tokio::test]
+    async fn a_joined_error_the_waiter_passes_over_is_computed_again() {
+        let cache: Arc<Cache<Blob, &'static str>> = Arc::new(Cache::new(100));
+        let (release, gate) = watch::channel(false);
+        let leader = {
+            let (cache, mut gate) = (Arc::clone(&cache), gate.clone());
+            tokio::spawn(async move {
+                cache
+                    .get_or_compute(key(9), || async move {
+                        let _ = gate.wait_for(|open| *open).await;
+                        Err("late")
+                    })
+                    .await
+            })
+        };
+        tokio::task::yield_now().await;
+        let waiter = |passes_over: bool| {
+            let cache = Arc::clone(&cache);
+            tokio::spawn(async move {
+                cache
+                    .get_or_compute_unless(
+                        key(9),
+                        || async { Ok(Blob(3)) },
+                        move |e| passes_over && *e == "late",
+                    )
+                    .await
+            })
+        };
+        let (again, shares) = (waiter(true), waiter(false));
+        tokio::task::yield_now().await;
+        release.send_replace(true);
+        let (led, l) = leader.await.unwrap();
+        assert_eq!((led.err(), l), (Some("late"), Lookup::Miss));
+        let (shared, l) = shares.await.unwrap();
+        assert_eq!((shared.err(), l), (Some("late"), Lookup::Joined));
+        let (own, l) = again.await.unwrap();
+        assert_eq!(l, Lookup::Miss);
+        assert!(own.is_ok());
     }
 
     #[tokio::test]

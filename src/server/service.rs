@@ -145,11 +145,6 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
-/// How many times [`AppState::line`] runs again a computation it joined in flight that ran
-/// out of the other request's time: enough for a few requests' flights in a row to expire,
-/// few enough that a request cannot loop.
-const JOINED_DEADLINE_RETRIES: usize = 3;
-
 /// The computation deadline of one request, which all its jobs share: `--job-timeout-ms`
 /// from when its first job starts running ([`AppState::run_job_for`]). A lap-time request is
 /// several jobs (each start's curvature line and line, the choice, the speed stage); each once
@@ -694,7 +689,7 @@ impl AppState {
         }
         let track_hash = digest.to_hex();
         let problem = Arc::new(problem);
-        self.compute_with(key, || async move {
+        self.compute_with(key, request, || async move {
             // the line stage from its cache (single flight), each stage a job of its own, all
             // within the request's deadline; an optimization counts as a run once its first
             // job starts
@@ -734,8 +729,8 @@ impl AppState {
     /// `side_by_side` (a single request, or a sweep's first line), and two workers or more
     /// idle when the stage starts, the starts run at once; otherwise (a sweep's chunk, which
     /// holds one slot of the pool, or a busy pool) one after another. A computation joined
-    /// in flight that ran out of its own request's time is run again (up to
-    /// [`JOINED_DEADLINE_RETRIES`] times) while this request's deadline has not passed.
+    /// in flight that ran out of its own request's time is run again
+    /// ([`AppState::not_this_requests`]).
     async fn line(
         &self,
         key: Digest,
@@ -745,30 +740,16 @@ impl AppState {
         request: &RequestDeadline,
     ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
         let start_hit = Arc::new(AtomicBool::new(false));
-        let mut retries = 0;
-        let (line, lookup) = loop {
-            let (problem, hit) = (Arc::clone(&problem), Arc::clone(&start_hit));
-            let (line, lookup) = self
-                .inner
-                .lines
-                .get_or_compute(key, || {
-                    self.compute_line(track, problem, side_by_side, request, hit)
-                })
-                .await;
-            let late = matches!(
-                &line,
-                Err(ServiceError::Core(Error::DeadlineExceeded { .. }))
-            );
-            if lookup == Lookup::Joined
-                && late
-                && retries < JOINED_DEADLINE_RETRIES
-                && !request.passed(self.inner.job_timeout)
-            {
-                retries += 1;
-                continue;
-            }
-            break (line, lookup);
-        };
+        let hit = Arc::clone(&start_hit);
+        let (line, lookup) = self
+            .inner
+            .lines
+            .get_or_compute_unless(
+                key,
+                || self.compute_line(track, problem, side_by_side, request, hit),
+                |e| self.not_this_requests(e, request),
+            )
+            .await;
         metrics::counter!("raceline_stage_lookups_total", "stage" => "line", "result" => lookup.as_str()).increment(1);
         let line = line?;
         let reused = line.reused(lookup != Lookup::Miss, start_hit.load(Ordering::SeqCst));
@@ -1312,23 +1293,26 @@ impl AppState {
     where
         F: FnOnce(Instant) -> Result<Computed> + Send + 'static,
     {
-        self.compute_with(key, || async move {
+        let request = RequestDeadline::default();
+        self.compute_with(key, &request, || async {
             let runs = self.clone();
-            self.run_job(move |deadline| {
+            self.run_core_job(&request, move |deadline| {
                 runs.inner.pipeline_runs.fetch_add(1, Ordering::SeqCst);
                 drop(runs);
                 job(deadline)
             })
-            .await?
-            .map_err(ServiceError::Core)
+            .await
         })
         .await
     }
 
-    /// The result for `key` from the cache (single flight), else `compute()`'s.
+    /// The result for `key` from the cache (single flight), else `compute()`'s (within
+    /// `request`'s deadline: a joined computation's deadline error is not taken while that
+    /// lasts, [`AppState::not_this_requests`]).
     async fn compute_with<F, Fut>(
         &self,
         key: Digest,
+        request: &RequestDeadline,
         compute: F,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError>
     where
@@ -1338,7 +1322,11 @@ impl AppState {
         if self.is_draining() {
             return Err(ServiceError::ShuttingDown);
         }
-        let (result, lookup) = self.inner.cache.get_or_compute(key, compute).await;
+        let (result, lookup) = self
+            .inner
+            .cache
+            .get_or_compute_unless(key, compute, |e| self.not_this_requests(e, request))
+            .await;
         count_lookup(lookup);
         result.map(|c| (c, lookup))
     }
@@ -1469,6 +1457,17 @@ impl AppState {
             tracing::error!("decoding a request panicked; answering with an internal error");
             Err(ServiceError::Internal)
         })
+    }
+
+    /// Whether `e`, the outcome of a computation `request` joined in flight, is another
+    /// request's to keep: a deadline error while `request`'s own time lasts (its first job
+    /// not started, or started less than a job timeout ago). The deadline is one per request
+    /// ([`RequestDeadline`]), so a computation led late in another request's time could
+    /// otherwise hand a fresh request that request's timeout; the call computes again
+    /// ([`Cache::get_or_compute_unless`]).
+    fn not_this_requests(&self, e: &ServiceError, request: &RequestDeadline) -> bool {
+        matches!(e, ServiceError::Core(Error::DeadlineExceeded { .. }))
+            && !request.passed(self.inner.job_timeout)
     }
 
     /// Run `job` on the worker pool with the job deadline (`--job-timeout-ms` from when it
