@@ -729,7 +729,7 @@ impl AppState {
     /// `side_by_side` (a single request, or a sweep's first line), and two workers or more
     /// idle when the stage starts, the starts run at once; otherwise (a sweep's chunk, which
     /// holds one slot of the pool, or a busy pool) one after another. A computation joined
-    /// in flight that ran out of its own request's time is run again
+    /// in flight that ran out of the time of the request that led it is run again
     /// ([`AppState::not_this_requests`]).
     async fn line(
         &self,
