@@ -120,8 +120,7 @@ impl Problem {
     }
 
     /// Whether the centre line at the station step has [`MIN_STATIONS_PER_CONTROL_POINT`]
-    /// stations for each of `count` control points: the bound of [`Problem::check`], and of
-    /// the refinement's finer spline ([`refine_problem`]).
+    /// stations for each of `count` control points ([`Problem::stations_refusal`]).
     fn has_stations_for(&self, count: usize) -> bool {
         // the step against the longest that gives them, the expression the default step
         // takes for many control points ([`Options::step_m`]), so that step passes exactly:

@@ -374,9 +374,9 @@ async fn answer_optimize(
         Answer::Csv | Answer::Picture(..) => Detail::ALL,
     };
     // a picture is drawn within the deadline of the optimization it draws
-    let deadline = RequestDeadline::default();
+    let within = RequestDeadline::default();
     let (computed, lookup) = state
-        .optimize_for(&deadline, track, vehicle, options, detail)
+        .optimize_for(&within, track, vehicle, options, detail)
         .await?;
     let Output::Optimize(solution) = computed.output() else {
         tracing::error!("an optimize cache key held an evaluate result");
@@ -398,7 +398,7 @@ async fn answer_optimize(
     };
     let solution = solution.clone();
     let svg = state
-        .run_job_for(&deadline, move |deadline| {
+        .run_job_for(&within, move |deadline| {
             picture_svg(view, &problem, &solution, deadline)
         })
         .await??;
