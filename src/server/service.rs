@@ -1593,16 +1593,22 @@ mod tests {
         assert_eq!(state.answered_by_bytes(), 2);
     }
 
+    /// A service with one worker (the deadline tests' jobs run one after another) and the
+    /// default job timeout.
+    fn one_worker() -> AppState {
+        AppState::new(&ServeConfig {
+            workers: 1,
+            ..ServeConfig::default()
+        })
+    }
+
     /// A request's jobs share the deadline its first job set (`--job-timeout-ms` from that
     /// start), where a job alone has one of its own: a lap-time request's starts, choice and
     /// speed stage once each had a fresh one, so the request could compute for several job
     /// timeouts. A deadline error is the request's: from its first job, against the timeout.
     #[tokio::test]
     async fn a_requests_jobs_share_the_deadline_its_first_job_set() {
-        let state = AppState::new(&ServeConfig {
-            workers: 1,
-            ..ServeConfig::default()
-        });
+        let state = one_worker();
         let request = RequestDeadline::default();
         let first = state.run_job_for(&request, |d| d).await.unwrap();
         std::thread::sleep(Duration::from_millis(2));
@@ -1634,10 +1640,7 @@ mod tests {
     /// request (a map picture drawn from the result) ends by it too.
     #[tokio::test]
     async fn a_job_after_an_optimization_of_the_request_shares_its_deadline() {
-        let state = AppState::new(&ServeConfig {
-            workers: 1,
-            ..ServeConfig::default()
-        });
+        let state = one_worker();
         let request = RequestDeadline::default();
         state
             .optimize_for(
@@ -1664,10 +1667,7 @@ mod tests {
     /// the first gets the deadline error.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_line_joined_in_flight_past_the_other_requests_deadline_is_computed_again() {
-        let state = AppState::new(&ServeConfig {
-            workers: 1,
-            ..ServeConfig::default()
-        });
+        let state = one_worker();
         let problem = Arc::new(Problem {
             track: crate::demo::demo_track(),
             vehicle: Vehicle::default(),
