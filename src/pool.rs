@@ -5,6 +5,12 @@
 //! running, so `queue = 0` still accepts work for an idle worker. A refused job is [`SubmitError::Full`]: the caller
 //! answers 503 / `RESOURCE_EXHAUSTED` instead of letting the request hang.
 //!
+//! A later job of work already admitted ([`WorkerPool::submit_next`]: a request's next stage)
+//! is never refused for a full queue, and waits ahead of the new jobs: work once started is
+//! finished before new work starts, so an overload sheds whole requests instead of half-done
+//! ones. Such jobs are bounded by the work admitted, one at a time per request in flight (a
+//! lap-time request's starts a few at once) by the caller's rule.
+//!
 //! A job that panics is caught on its worker ([`std::panic::catch_unwind`]); the caller gets
 //! [`JobPanicked`] and the worker goes on with the next job.
 
@@ -33,13 +39,25 @@ pub enum SubmitError {
     ShutDown,
 }
 
+/// Which rule admits a job ([`WorkerPool::submit`], [`WorkerPool::submit_next`]).
+#[derive(Debug, Clone, Copy)]
+enum Admission {
+    /// While the queue has room, behind every job waiting.
+    New,
+    /// Past a full queue, ahead of the new jobs waiting.
+    Next,
+}
+
 /// The job panicked; the payload is dropped on purpose (no internals reach a client).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct JobPanicked;
 
 #[derive(Default)]
 struct Queue {
+    /// New jobs, in order.
     jobs: VecDeque<Job>,
+    /// Later jobs of admitted work ([`WorkerPool::submit_next`]), in order, run before `jobs`.
+    next: VecDeque<Job>,
     running: usize,
     /// The most jobs admitted at once (queued or running), for [`WorkerPool::most_admitted`].
     most: usize,
@@ -57,9 +75,16 @@ struct Shared {
     workers: usize,
 }
 
+impl Queue {
+    /// Jobs admitted but not yet picked up by a worker.
+    fn waiting(&self) -> usize {
+        self.jobs.len() + self.next.len()
+    }
+}
+
 impl Shared {
     fn admits(&self, q: &Queue) -> bool {
-        !q.closed && q.jobs.len() + q.running < self.capacity + self.workers
+        !q.closed && q.waiting() + q.running < self.capacity + self.workers
     }
 
     fn lock(&self) -> MutexGuard<'_, Queue> {
@@ -128,7 +153,7 @@ impl WorkerPool {
 
     /// Jobs admitted but not yet picked up by a worker.
     pub fn queued(&self) -> usize {
-        self.shared.lock().jobs.len()
+        self.shared.lock().waiting()
     }
 
     /// Jobs running now.
@@ -139,7 +164,7 @@ impl WorkerPool {
     /// Workers with nothing to do now: neither running a job nor with one queued for them.
     pub fn idle(&self) -> usize {
         let q = self.shared.lock();
-        self.workers.saturating_sub(q.running + q.jobs.len())
+        self.workers.saturating_sub(q.running + q.waiting())
     }
 
     /// The most jobs that were admitted at once (queued or running) since the pool started.
@@ -147,13 +172,32 @@ impl WorkerPool {
         self.shared.lock().most
     }
 
-    /// Whether a job submitted now would be admitted.
+    /// Whether a new job submitted now would be admitted ([`WorkerPool::submit`]).
     pub fn has_room(&self) -> bool {
         self.shared.admits(&self.shared.lock())
     }
 
     /// Admit `job`, or refuse it at once. The returned handle resolves to its result.
     pub fn submit<T, F>(&self, job: F) -> Result<JobHandle<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce() -> T + Send + 'static,
+    {
+        self.enqueue(job, Admission::New)
+    }
+
+    /// Admit `job`, a later job of work already admitted (the next stage of a request whose
+    /// first job was), past a full queue: it runs before every new job waiting, after the
+    /// later jobs submitted before it. Refused only once the pool is closed.
+    pub fn submit_next<T, F>(&self, job: F) -> Result<JobHandle<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce() -> T + Send + 'static,
+    {
+        self.enqueue(job, Admission::Next)
+    }
+
+    fn enqueue<T, F>(&self, job: F, admission: Admission) -> Result<JobHandle<T>, SubmitError>
     where
         T: Send + 'static,
         F: FnOnce() -> T + Send + 'static,
@@ -170,11 +214,12 @@ impl WorkerPool {
         if q.closed {
             return Err(SubmitError::ShutDown);
         }
-        if !self.shared.admits(&q) {
-            return Err(SubmitError::Full);
+        match admission {
+            Admission::New if !self.shared.admits(&q) => return Err(SubmitError::Full),
+            Admission::New => q.jobs.push_back(boxed),
+            Admission::Next => q.next.push_back(boxed),
         }
-        q.jobs.push_back(boxed);
-        q.most = q.most.max(q.jobs.len() + q.running);
+        q.most = q.most.max(q.waiting() + q.running);
         drop(q);
         self.shared.wake.notify_one();
         Ok(JobHandle { rx })
@@ -232,7 +277,7 @@ fn worker_loop(shared: &Shared) {
         let job = {
             let mut q = shared.lock();
             loop {
-                if let Some(job) = q.jobs.pop_front() {
+                if let Some(job) = q.next.pop_front().or_else(|| q.jobs.pop_front()) {
                     q.running += 1;
                     break job;
                 }
@@ -300,6 +345,37 @@ mod tests {
             h.await.unwrap();
         }
         assert_eq!(pool.submit(|| 7).unwrap().await, Ok(7));
+    }
+
+    /// A later job of admitted work is admitted with every worker busy and the queue full,
+    /// and runs before the new jobs that waited longer, in the order such jobs came.
+    #[tokio::test]
+    async fn a_later_job_of_admitted_work_passes_a_full_queue_and_runs_before_new_jobs() {
+        let pool = WorkerPool::new(1, 1);
+        let (held, gate) = block(&pool, 1);
+        while pool.running() == 0 {
+            tokio::task::yield_now().await;
+        }
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let job = |name: &'static str| {
+            let order = Arc::clone(&order);
+            move || order.lock().unwrap().push(name)
+        };
+        let new = pool.submit(job("new")).unwrap();
+        assert_eq!(pool.submit(job("refused")).unwrap_err(), SubmitError::Full);
+        let next = [
+            pool.submit_next(job("next 1")).unwrap(),
+            pool.submit_next(job("next 2")).unwrap(),
+        ];
+        assert_eq!((pool.queued(), pool.idle(), pool.has_room()), (3, 0, false));
+        assert_eq!(pool.most_admitted(), 4, "counted past the bound");
+        gate.send(()).unwrap();
+        for h in held.into_iter().chain([new]).chain(next) {
+            h.await.unwrap();
+        }
+        assert_eq!(*order.lock().unwrap(), ["next 1", "next 2", "new"]);
+        pool.close();
+        assert_eq!(pool.submit_next(|| ()).unwrap_err(), SubmitError::ShutDown);
     }
 
     #[tokio::test]
