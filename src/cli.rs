@@ -103,7 +103,9 @@ pub struct ServeArgs {
     /// worker threads running jobs [default: the available cores].
     #[arg(long, value_name = "N", env = ServeConfig::ENV_WORKERS)]
     pub workers: Option<usize>,
-    /// jobs that may wait for a worker; beyond it requests get 503 [default: 2 × workers].
+    /// jobs that may wait for a worker; beyond it a new request gets 503 (a request whose
+    /// first job was admitted is not refused later: its next jobs wait ahead of new ones)
+    /// [default: 2 × workers].
     #[arg(long, value_name = "N", env = ServeConfig::ENV_QUEUE)]
     pub queue: Option<usize>,
     /// deadline of a request's computation once its first job runs, ms (every job of it, a

@@ -17,12 +17,14 @@ pub struct ServeConfig {
     /// Worker threads running jobs, `--workers` / `RACELINE_WORKERS` (default: available cores).
     pub workers: usize,
     /// Jobs that may wait for a worker, `--queue` / `RACELINE_QUEUE` (default 2 × workers);
-    /// beyond it requests are refused with 503 / `RESOURCE_EXHAUSTED`.
+    /// beyond it a new request is refused with 503 / `RESOURCE_EXHAUSTED`. A request whose
+    /// first job was admitted is not refused later: its next jobs pass the bound and wait
+    /// ahead of new ones (`WorkerPool::submit_next`).
     pub queue: usize,
     /// Deadline of a request's computation once its first job runs, ms, `--job-timeout-ms` /
     /// `RACELINE_JOB_TIMEOUT_MS` (default [`Self::DEFAULT_JOB_TIMEOUT_MS`]): every job of the
     /// request (a lap-time request's curvature lines, starts, choice and speed stage) ends by
-    /// then (`RequestDeadline`); past it the answer is 504 / `DEADLINE_EXCEEDED`. Must be
+    /// then (`RequestJobs`); past it the answer is 504 / `DEADLINE_EXCEEDED`. Must be
     /// below the drain timeout, so that a request started just before SIGTERM still finishes
     /// ([`Self::check`]).
     pub job_timeout_ms: u64,

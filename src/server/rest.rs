@@ -31,7 +31,7 @@ use super::errors::ServiceError;
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
 use super::request_id::{RequestId, RequestIdLayer};
-use super::service::{AnswerCharge, AppState, Output, RequestDeadline};
+use super::service::{AnswerCharge, AppState, Output, RequestJobs};
 use super::shutdown::Drain;
 use super::workbench;
 use super::{telemetry, ServeError};
@@ -374,7 +374,7 @@ async fn answer_optimize(
         Answer::Csv | Answer::Picture(..) => Detail::ALL,
     };
     // a picture is drawn within the deadline of the optimization it draws
-    let within = RequestDeadline::default();
+    let within = RequestJobs::default();
     let (computed, lookup) = state
         .optimize_for(&within, track, vehicle, options, detail)
         .await?;

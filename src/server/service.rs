@@ -145,30 +145,47 @@ pub struct SweepPermit {
     _held: tokio::sync::OwnedSemaphorePermit,
 }
 
-/// The computation deadline of one request, which all its jobs share: `--job-timeout-ms`
-/// from when its first job starts running ([`AppState::run_job_for`]). A lap-time request is
+/// The jobs of one request, which share its computation deadline: `--job-timeout-ms` from
+/// when its first job starts running ([`AppState::run_job_for`]). A lap-time request is
 /// several jobs (each start's curvature line and line, the choice, the speed stage); each once
 /// had a deadline of its own, so one request could compute for several job timeouts (three
 /// starts on two workers: 238–273 ms against a 100 ms timeout), past the drain's bound.
+///
+/// Once one of its jobs is admitted, the request's later jobs pass a full queue, ahead of new
+/// work ([`WorkerPool::submit_next`](crate::pool::WorkerPool::submit_next)): an overload
+/// refuses a request at its first job or not at all. Before, a burst of 40 lap-time requests
+/// on Monza against 2 workers and no queue was answered 0 times, and the requests refused at
+/// a later job had thrown 6 line runs away.
 #[derive(Debug, Clone, Default)]
-pub(crate) struct RequestDeadline(Arc<std::sync::OnceLock<Instant>>);
+pub(crate) struct RequestJobs(Arc<RequestJobsState>);
 
-impl RequestDeadline {
+#[derive(Debug, Default)]
+struct RequestJobsState {
+    /// When the request's first job started.
+    started: std::sync::OnceLock<Instant>,
+    /// Whether one of the request's jobs was admitted to the pool.
+    admitted: AtomicBool,
+}
+
+impl RequestJobs {
     /// When the request's first job started: `now`, if none has yet.
     fn started(&self, now: Instant) -> Instant {
-        *self.0.get_or_init(|| now)
+        *self.0.started.get_or_init(|| now)
     }
 
     /// Whether the request's deadline (`timeout` from its first job's start) has passed; not
     /// before its first job has started.
     fn passed(&self, timeout: Duration) -> bool {
-        self.0.get().is_some_and(|start| start.elapsed() >= timeout)
+        self.0
+            .started
+            .get()
+            .is_some_and(|start| start.elapsed() >= timeout)
     }
 
     /// `e` as the request's outcome: a deadline error counts from the request's first job
     /// against the whole timeout, not from the stage that noticed it against what was left.
     fn restated(&self, e: Error, timeout: Duration) -> Error {
-        match (e, self.0.get()) {
+        match (e, self.0.started.get()) {
             (Error::DeadlineExceeded { .. }, Some(start)) => Error::DeadlineExceeded {
                 elapsed_ms: start.elapsed().as_secs_f64() * 1e3,
                 limit_ms: timeout.as_secs_f64() * 1e3,
@@ -653,7 +670,7 @@ impl AppState {
         options: Options,
         detail: Detail,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError> {
-        let request = RequestDeadline::default();
+        let request = RequestJobs::default();
         self.optimize_for(&request, track, vehicle, options, detail)
             .await
     }
@@ -662,7 +679,7 @@ impl AppState {
     /// share (a map picture drawn from the result, [`AppState::run_job_for`]).
     pub(crate) async fn optimize_for(
         &self,
-        request: &RequestDeadline,
+        request: &RequestJobs,
         track: impl Into<KnownTrack>,
         vehicle: Vehicle,
         options: Options,
@@ -737,7 +754,7 @@ impl AppState {
         track: Digest,
         problem: Arc<Problem>,
         side_by_side: bool,
-        request: &RequestDeadline,
+        request: &RequestJobs,
     ) -> Result<(Arc<LineStage>, Vec<String>), ServiceError> {
         let start_hit = Arc::new(AtomicBool::new(false));
         let hit = Arc::clone(&start_hit);
@@ -763,7 +780,7 @@ impl AppState {
         track: Digest,
         problem: Arc<Problem>,
         side_by_side: bool,
-        request: &RequestDeadline,
+        request: &RequestJobs,
         hit: Arc<AtomicBool>,
     ) -> Result<LineStage, ServiceError> {
         let budget = self.inner.budget;
@@ -779,7 +796,8 @@ impl AppState {
                 .await;
         };
         // side by side only with a free worker beside the one the first start takes: on a
-        // busy pool more jobs at once would only queue (and be refused sooner)
+        // busy pool more jobs at once would only queue, ahead of other requests' new work
+        // (the request's later jobs pass a full queue)
         let (first, further) = if side_by_side && self.inner.pool.idle() >= 2 {
             let further =
                 futures_util::future::join_all(starts.map(|s| self.start_line(track, s, request)));
@@ -824,7 +842,7 @@ impl AppState {
         &self,
         track: Digest,
         start: Problem,
-        request: &RequestDeadline,
+        request: &RequestJobs,
     ) -> Result<(Result<LineStage>, bool), ServiceError> {
         let curvature = match curvature_problem(&start) {
             Some(c) => {
@@ -932,7 +950,7 @@ impl AppState {
                 digest,
                 Arc::clone(&base),
                 true,
-                &RequestDeadline::default(),
+                &RequestJobs::default(),
             )
             .await?
         };
@@ -1124,7 +1142,7 @@ impl AppState {
                         let line = cell
                             .get_or_init(|| async {
                                 // the group's line stage, within a deadline of its own
-                                let request = RequestDeadline::default();
+                                let request = RequestJobs::default();
                                 state
                                     .line(key, digest, Arc::clone(&problem), false, &request)
                                     .await
@@ -1293,7 +1311,7 @@ impl AppState {
     where
         F: FnOnce(Instant) -> Result<Computed> + Send + 'static,
     {
-        let request = RequestDeadline::default();
+        let request = RequestJobs::default();
         self.compute_with(key, &request, || async {
             let runs = self.clone();
             self.run_core_job(&request, move |deadline| {
@@ -1312,7 +1330,7 @@ impl AppState {
     async fn compute_with<F, Fut>(
         &self,
         key: Digest,
-        request: &RequestDeadline,
+        request: &RequestJobs,
         compute: F,
     ) -> Result<(Arc<Computed>, Lookup), ServiceError>
     where
@@ -1462,10 +1480,10 @@ impl AppState {
     /// Whether `e`, the outcome of a computation `request` joined in flight, is another
     /// request's to keep: a deadline error while `request`'s own time lasts (its first job
     /// not started, or started less than a job timeout ago). The deadline is one per request
-    /// ([`RequestDeadline`]), so a computation led late in another request's time could
+    /// ([`RequestJobs`]), so a computation led late in another request's time could
     /// otherwise hand a fresh request that request's timeout; the call computes again
     /// ([`Cache::get_or_compute_unless`]).
-    fn not_this_requests(&self, e: &ServiceError, request: &RequestDeadline) -> bool {
+    fn not_this_requests(&self, e: &ServiceError, request: &RequestJobs) -> bool {
         matches!(e, ServiceError::Core(Error::DeadlineExceeded { .. }))
             && !request.passed(self.inner.job_timeout)
     }
@@ -1479,14 +1497,14 @@ impl AppState {
         T: Send + 'static,
         F: FnOnce(Instant) -> T + Send + 'static,
     {
-        self.run_job_for(&RequestDeadline::default(), job).await
+        self.run_job_for(&RequestJobs::default(), job).await
     }
 
     /// [`AppState::run_job`] as one of `request`'s jobs: its deadline is the request's
     /// (`--job-timeout-ms` from when the request's first job started), not one of its own.
     pub(crate) async fn run_job_for<T, F>(
         &self,
-        request: &RequestDeadline,
+        request: &RequestJobs,
         job: F,
     ) -> Result<T, ServiceError>
     where
@@ -1495,26 +1513,32 @@ impl AppState {
     {
         let pool = &self.inner.pool;
         let timeout = self.inner.job_timeout;
-        let request = request.clone();
-        let handle = pool
-            .submit(move || {
-                let t0 = Instant::now();
-                let result = job(request.started(t0) + timeout);
-                metrics::histogram!("raceline_solver_duration_seconds")
-                    .record(t0.elapsed().as_secs_f64());
-                result
-            })
-            .map_err(|e| match e {
-                SubmitError::Full => {
-                    metrics::counter!("raceline_jobs_rejected_total").increment(1);
-                    ServiceError::Overloaded {
-                        workers: pool.workers(),
-                        queue: pool.capacity(),
-                        retry_after_s: 1,
-                    }
+        let jobs = request.clone();
+        let job = move || {
+            let t0 = Instant::now();
+            let result = job(jobs.started(t0) + timeout);
+            metrics::histogram!("raceline_solver_duration_seconds")
+                .record(t0.elapsed().as_secs_f64());
+            result
+        };
+        // a later job of the request passes a full queue; its first is admitted or refused
+        let admitted = if request.0.admitted.load(Ordering::SeqCst) {
+            pool.submit_next(job)
+        } else {
+            pool.submit(job)
+        };
+        let handle = admitted.map_err(|e| match e {
+            SubmitError::Full => {
+                metrics::counter!("raceline_jobs_rejected_total").increment(1);
+                ServiceError::Overloaded {
+                    workers: pool.workers(),
+                    queue: pool.capacity(),
+                    retry_after_s: 1,
                 }
-                SubmitError::ShutDown => ServiceError::ShuttingDown,
-            })?;
+            }
+            SubmitError::ShutDown => ServiceError::ShuttingDown,
+        })?;
+        request.0.admitted.store(true, Ordering::SeqCst);
         handle.await.map_err(|JobPanicked| {
             tracing::error!("a job panicked; answering with an internal error");
             ServiceError::Internal
@@ -1522,8 +1546,8 @@ impl AppState {
     }
 
     /// A core computation as one of `request`'s jobs ([`AppState::run_job_for`]), its error
-    /// the request's ([`RequestDeadline::restated`]).
-    async fn run_core_job<T, F>(&self, request: &RequestDeadline, job: F) -> Result<T, ServiceError>
+    /// the request's ([`RequestJobs::restated`]).
+    async fn run_core_job<T, F>(&self, request: &RequestJobs, job: F) -> Result<T, ServiceError>
     where
         T: Send + 'static,
         F: FnOnce(Instant) -> Result<T> + Send + 'static,
@@ -1609,7 +1633,7 @@ mod tests {
     #[tokio::test]
     async fn a_requests_jobs_share_the_deadline_its_first_job_set() {
         let state = one_worker();
-        let request = RequestDeadline::default();
+        let request = RequestJobs::default();
         let first = state.run_job_for(&request, |d| d).await.unwrap();
         std::thread::sleep(Duration::from_millis(2));
         let second = state.run_job_for(&request, |d| d).await.unwrap();
@@ -1636,12 +1660,57 @@ mod tests {
         assert_eq!(request.restated(other.clone(), timeout), other);
     }
 
+    /// A request's later job passes a full queue once one of its jobs was admitted, where
+    /// a new request's first job is refused: an overload sheds a request before its work
+    /// starts, not half-way (a lap-time burst once threw away the line runs of every request
+    /// it refused).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_requests_later_job_passes_a_full_queue_where_a_new_request_is_refused() {
+        let state = AppState::new(&ServeConfig {
+            workers: 1,
+            queue: 0,
+            ..ServeConfig::default()
+        });
+        let request = RequestJobs::default();
+        state.run_job_for(&request, |_| ()).await.unwrap();
+        // the one worker busy until told: the pool is full
+        let (release, held) = std::sync::mpsc::channel::<()>();
+        let busy = {
+            let state = state.clone();
+            tokio::spawn(async move { state.run_job(move |_| held.recv()).await })
+        };
+        while state.inner.pool.running() == 0 {
+            tokio::task::yield_now().await;
+        }
+        let refused = state.run_job(|_| ()).await;
+        assert!(
+            matches!(refused, Err(ServiceError::Overloaded { .. })),
+            "{refused:?}"
+        );
+        let later = {
+            let state = state.clone();
+            tokio::spawn(async move { state.run_job_for(&request, |_| 7).await })
+        };
+        // queued behind the held worker, or (refused) already done: bounded either way
+        let queued = tokio::time::timeout(Duration::from_secs(60), async {
+            while state.inner.pool.queued() == 0 && !later.is_finished() {
+                tokio::task::yield_now().await;
+            }
+        });
+        queued
+            .await
+            .expect("the later job neither queued nor answered");
+        release.send(()).unwrap();
+        busy.await.unwrap().unwrap().unwrap();
+        assert_eq!(later.await.unwrap(), Ok(7));
+    }
+
     /// An optimization runs within the deadline its caller holds, and a later job of the same
     /// request (a map picture drawn from the result) ends by it too.
     #[tokio::test]
     async fn a_job_after_an_optimization_of_the_request_shares_its_deadline() {
         let state = one_worker();
-        let request = RequestDeadline::default();
+        let request = RequestJobs::default();
         state
             .optimize_for(
                 &request,
@@ -1654,6 +1723,7 @@ mod tests {
             .unwrap();
         let started = request
             .0
+            .started
             .get()
             .copied()
             .expect("the optimization's jobs started it");
@@ -1688,7 +1758,7 @@ mod tests {
             tokio::task::yield_now().await;
         }
         // a request whose time ran out before its line's job starts
-        let old = RequestDeadline::default();
+        let old = RequestJobs::default();
         let long_ago = Instant::now()
             .checked_sub(2 * state.inner.job_timeout)
             .unwrap_or_else(Instant::now);
@@ -1703,7 +1773,7 @@ mod tests {
         let joiner = {
             let (state, problem) = (state.clone(), Arc::clone(&problem));
             tokio::spawn(async move {
-                let fresh = RequestDeadline::default();
+                let fresh = RequestJobs::default();
                 state.line(key, track, problem, false, &fresh).await
             })
         };

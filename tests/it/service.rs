@@ -815,6 +815,55 @@ async fn concurrent_identical_requests_run_the_pipeline_once() {
     s.stop().await;
 }
 
+/// A burst of distinct lap-time requests (each several jobs: the starts' lines, the choice,
+/// the speed stage) against two workers and no queue: the overload refuses requests before
+/// their work starts, never half-way. The burst's line runs are those of the requests it
+/// answered, each run again alone on a server of its own; before, a request refused at a
+/// later job had thrown its earlier jobs' work away (40 on Monza: 0 answered, 6 line runs).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_overload_refuses_a_request_at_its_first_job_not_after_its_work_ran() {
+    let body = |i: usize| {
+        json!({
+            "track": track_json(&track_points()),
+            "vehicle": { "vehicle_width_m": 1.0 + 0.01 * i as f64 },
+            "options": super::harness::lap_time_options(),
+        })
+    };
+    let s = start(config(2, 0)).await;
+    let burst = (0..24).map(|i| post_owned(s.http, "/v1/optimize?include=metrics", body(i)));
+    let replies = tokio::time::timeout(
+        std::time::Duration::from_secs(300),
+        futures_util::future::join_all(burst),
+    )
+    .await
+    .expect("the burst was answered");
+    let mut answered = Vec::new();
+    for (i, r) in replies.iter().enumerate() {
+        if r.status == StatusCode::OK {
+            answered.push(i);
+        } else {
+            assert_eq!(r.status, StatusCode::SERVICE_UNAVAILABLE);
+            assert_eq!(r.json()["error"]["code"], "overloaded");
+        }
+    }
+    assert!(!answered.is_empty());
+    let burst_runs = s.state.line_runs();
+    s.stop().await;
+    let alone = start(config(1, 4)).await;
+    for &i in &answered {
+        post_json(alone.http, "/v1/optimize?include=metrics", &body(i))
+            .await
+            .assert_ok();
+    }
+    assert_eq!(
+        burst_runs,
+        alone.state.line_runs(),
+        "{} of 24 answered",
+        answered.len()
+    );
+    alone.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_is_refused_at_once_and_the_server_recovers() {
     let s = start(config(1, 0)).await;
