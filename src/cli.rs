@@ -745,27 +745,34 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     }
     let bar = indicatif::ProgressBar::new(vehicles.len() as u64);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let mut results: Vec<Option<Result<raceline::metrics::Metrics, String>>> =
-        vec![None; vehicles.len()];
     let chunk = vehicles.len().div_ceil(threads).max(1);
-    std::thread::scope(|scope| {
-        for (k, slots) in results.chunks_mut(chunk).enumerate() {
-            let (groups, group_of, base, bar) = (&groups, &group_of, &base, &bar);
-            scope.spawn(move || {
-                for (j, slot) in slots.iter_mut().enumerate() {
-                    let i = k * chunk + j;
-                    let r = groups[group_of[i]]
-                        .1
-                        .as_ref()
-                        .map_err(Clone::clone)
-                        .and_then(|stage| {
-                            speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS)
-                        });
-                    *slot = Some(r.map(|s| s.metrics).map_err(|e| e.to_string()));
-                    bar.inc(1);
-                }
-            });
-        }
+    let results: Vec<raceline::Result<raceline::metrics::Metrics>> = std::thread::scope(|scope| {
+        let parts: Vec<_> = (0..vehicles.len())
+            .step_by(chunk)
+            .map(|from| {
+                let (groups, group_of, base, bar) = (&groups, &group_of, &base, &bar);
+                scope.spawn(move || {
+                    (from..(from + chunk).min(vehicles.len()))
+                        .map(|i| {
+                            let r = groups[group_of[i]]
+                                .1
+                                .as_ref()
+                                .map_err(Clone::clone)
+                                .and_then(|stage| {
+                                    speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS)
+                                });
+                            bar.inc(1);
+                            r.map(|s| s.metrics)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        // in variant order; a speed stage's panic is the CLI's (a bug), as on one thread
+        parts
+            .into_iter()
+            .flat_map(|p| p.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
     });
     bar.finish_and_clear();
     let table = sweep_table(&variants, &results);
@@ -809,10 +816,12 @@ fn group_line(
     line_stage_side_by_side(problem, &start)
 }
 
-/// The sweep's CSV: `index`, the varied fields, the metrics (by name), `error`.
+/// The sweep's CSV: `index`, the varied fields, the metrics (by name), `error_code` and
+/// `error`: a failed variant's [`raceline::Error::code`] (REST's `error.code`) and its
+/// message, quoted (RFC 4180), both empty on a row with metrics.
 fn sweep_table(
     variants: &raceline::sweep::Variants,
-    results: &[Option<Result<raceline::metrics::Metrics, String>>],
+    results: &[raceline::Result<raceline::metrics::Metrics>],
 ) -> String {
     use std::fmt::Write as _;
     let names: Vec<String> = match serde_json::to_value(raceline::metrics::Metrics::default()) {
@@ -829,7 +838,7 @@ fn sweep_table(
         out.push(',');
         out.push_str(&f);
     }
-    out.push_str(",error\n");
+    out.push_str(",error_code,error\n");
     for (i, (v, r)) in variants.vehicles.iter().zip(results).enumerate() {
         let params = serde_json::to_value(v.params()).unwrap_or_default();
         let _ = write!(out, "{i}");
@@ -837,20 +846,17 @@ fn sweep_table(
             let _ = write!(out, ",{}", params[*f]);
         }
         match r {
-            Some(Ok(m)) => {
+            Ok(m) => {
                 let m = serde_json::to_value(m).unwrap_or_default();
                 for n in &names {
                     let _ = write!(out, ",{}", m[n.as_str()]);
                 }
-                out.push_str(",\n");
+                out.push_str(",,\n");
             }
-            Some(Err(e)) => {
+            Err(e) => {
                 out.push_str(&",".repeat(names.len()));
-                let _ = writeln!(out, ",\"{}\"", e.replace('"', "'"));
-            }
-            None => {
-                out.push_str(&",".repeat(names.len()));
-                out.push_str(",not computed\n");
+                let message = e.to_string().replace('"', "\"\"");
+                let _ = writeln!(out, ",{},\"{message}\"", e.code());
             }
         }
     }

@@ -182,7 +182,7 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
     let header: Vec<&str> = rows.next().unwrap().split(',').collect();
     // the axes in the vehicle's field order (accel before v_max), then the metrics
     assert_eq!(header[..3], ["index", "accel_mps2", "v_max_mps"]);
-    assert_eq!(header.last(), Some(&"error"));
+    assert_eq!(header[header.len() - 2..], ["error_code", "error"]);
     let lap = header.iter().position(|h| *h == "lap_time_s").unwrap();
     let rows: Vec<Vec<String>> = rows
         .map(|r| r.split(',').map(str::to_string).collect())
@@ -224,8 +224,9 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
 }
 
 /// A later variant with no line (a car wider than the demo circuit) is an error in its own
-/// row, with `optimize`'s message, and the rows after it are computed, as on the service;
-/// the first variant's error is the run's. The sweep once failed whole at any group's line.
+/// row, with REST's code and `optimize`'s message, and the rows after it are computed, as on
+/// the service; the first variant's error is the run's. The sweep once failed whole at any
+/// group's line, and its rows once carried the message alone.
 #[test]
 fn a_sweep_writes_a_later_variants_line_error_in_its_row_and_goes_on() {
     let table = String::from_utf8(run_ok(
@@ -250,9 +251,12 @@ fn a_sweep_writes_a_later_variants_line_error_in_its_row_and_goes_on() {
     let message = message.trim().trim_start_matches("error: ");
     for (r, row) in rows.iter().enumerate() {
         if r % 2 == 1 {
-            assert!(row.ends_with(&format!(",\"{message}\"")), "{row}");
+            assert!(
+                row.ends_with(&format!(",infeasible,\"{message}\"")),
+                "{row}"
+            );
         } else {
-            assert!(row.ends_with(','), "{row}");
+            assert!(row.ends_with(",,"), "{row}");
         }
     }
     let first = raceline()
