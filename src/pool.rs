@@ -9,7 +9,10 @@
 //! is never refused for a full queue, and waits ahead of the new jobs: work once started is
 //! finished before new work starts, so an overload sheds whole requests instead of half-done
 //! ones. Such jobs are bounded by the work admitted, one at a time per request in flight (a
-//! lap-time request's starts a few at once) by the caller's rule.
+//! lap-time request's starts a few at once) by the caller's rule. A job in capacity the
+//! caller reserved and bounds itself ([`WorkerPool::submit_reserved`]: a sweep's chunk, under
+//! the sweep slots) is not refused for a full queue either, and waits in order with the new
+//! jobs: the queue's bound is the single requests', not the sweeps'.
 //!
 //! A job that panics is caught on its worker ([`std::panic::catch_unwind`]); the caller gets
 //! [`JobPanicked`] and the worker goes on with the next job.
@@ -39,11 +42,14 @@ pub enum SubmitError {
     ShutDown,
 }
 
-/// Which rule admits a job ([`WorkerPool::submit`], [`WorkerPool::submit_next`]).
+/// Which rule admits a job ([`WorkerPool::submit`], [`WorkerPool::submit_reserved`],
+/// [`WorkerPool::submit_next`]).
 #[derive(Debug, Clone, Copy)]
 enum Admission {
     /// While the queue has room, behind every job waiting.
     New,
+    /// Past a full queue, behind every job waiting.
+    Reserved,
     /// Past a full queue, ahead of the new jobs waiting.
     Next,
 }
@@ -186,6 +192,17 @@ impl WorkerPool {
         self.enqueue(job, Admission::New)
     }
 
+    /// Admit `job`, in capacity the caller reserved and bounds itself (a sweep's chunk, under
+    /// the sweep slots), past a full queue: it waits in order with the new jobs. Refused only
+    /// once the pool is closed.
+    pub fn submit_reserved<T, F>(&self, job: F) -> Result<JobHandle<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce() -> T + Send + 'static,
+    {
+        self.enqueue(job, Admission::Reserved)
+    }
+
     /// Admit `job`, a later job of work already admitted (the next stage of a request whose
     /// first job was), past a full queue: it runs before every new job waiting, after the
     /// later jobs submitted before it. Refused only once the pool is closed.
@@ -216,7 +233,7 @@ impl WorkerPool {
         }
         match admission {
             Admission::New if !self.shared.admits(&q) => return Err(SubmitError::Full),
-            Admission::New => q.jobs.push_back(boxed),
+            Admission::New | Admission::Reserved => q.jobs.push_back(boxed),
             Admission::Next => q.next.push_back(boxed),
         }
         q.most = q.most.max(q.waiting() + q.running);
@@ -348,9 +365,10 @@ mod tests {
     }
 
     /// A later job of admitted work is admitted with every worker busy and the queue full,
-    /// and runs before the new jobs that waited longer, in the order such jobs came.
+    /// and runs before the new jobs that waited longer, in the order such jobs came; a job in
+    /// reserved capacity is admitted too, and waits in order with the new jobs.
     #[tokio::test]
-    async fn a_later_job_of_admitted_work_passes_a_full_queue_and_runs_before_new_jobs() {
+    async fn later_and_reserved_jobs_pass_a_full_queue_and_later_ones_run_before_new_jobs() {
         let pool = WorkerPool::new(1, 1);
         let (held, gate) = block(&pool, 1);
         while pool.running() == 0 {
@@ -363,19 +381,27 @@ mod tests {
         };
         let new = pool.submit(job("new")).unwrap();
         assert_eq!(pool.submit(job("refused")).unwrap_err(), SubmitError::Full);
+        let reserved = pool.submit_reserved(job("reserved")).unwrap();
         let next = [
             pool.submit_next(job("next 1")).unwrap(),
             pool.submit_next(job("next 2")).unwrap(),
         ];
-        assert_eq!((pool.queued(), pool.idle(), pool.has_room()), (3, 0, false));
-        assert_eq!(pool.most_admitted(), 4, "counted past the bound");
+        assert_eq!((pool.queued(), pool.idle(), pool.has_room()), (4, 0, false));
+        assert_eq!(pool.most_admitted(), 5, "counted past the bound");
         gate.send(()).unwrap();
-        for h in held.into_iter().chain([new]).chain(next) {
+        for h in held.into_iter().chain([new, reserved]).chain(next) {
             h.await.unwrap();
         }
-        assert_eq!(*order.lock().unwrap(), ["next 1", "next 2", "new"]);
+        assert_eq!(
+            *order.lock().unwrap(),
+            ["next 1", "next 2", "new", "reserved"]
+        );
         pool.close();
         assert_eq!(pool.submit_next(|| ()).unwrap_err(), SubmitError::ShutDown);
+        assert_eq!(
+            pool.submit_reserved(|| ()).unwrap_err(),
+            SubmitError::ShutDown
+        );
     }
 
     #[tokio::test]
