@@ -772,7 +772,7 @@ fn operation(path: &str, method: &str) -> Option<Value> {
             responses.insert(
                 "200".into(),
                 json!({
-                    "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow. A sweep past --sweep-timeout-s (default {} s), whose next chunk of variants the pool refuses (the server overloaded), or whose answers find no room in --max-answer-mb (the first at once, a later chunk after a job timeout's wait) ends with a line whose error (deadline_exceeded, overloaded, answer_budget_full) is that of the first variant left out; a stream that ends earlier still (the server shutting down) has fewer lines.", ServeConfig::DEFAULT_SWEEP_TIMEOUT_S),
+                    "description": format!("One JSON line (SweepLine) per variant, in the sweep's order, streamed as they are computed. {SWEEP_VARIANTS_HEADER} says how many follow. A sweep past --sweep-timeout-s (default {} s), or whose answers find no room in --max-answer-mb (the first at once, a later chunk after a job timeout's wait), ends with a line whose error (deadline_exceeded, answer_budget_full) is that of the first variant left out; a stream that ends earlier still (the server shutting down) has fewer lines.", ServeConfig::DEFAULT_SWEEP_TIMEOUT_S),
                     "headers": headers([
                         (SWEEP_VARIANTS_HEADER, header("The number of variants.", "integer")),
                         (TRACK_HASH_HEADER, header("The track's hash.", "string")),

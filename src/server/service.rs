@@ -165,9 +165,25 @@ struct RequestJobsState {
     started: std::sync::OnceLock<Instant>,
     /// Whether one of the request's jobs was admitted to the pool.
     admitted: AtomicBool,
+    /// Whether the jobs run in capacity their caller reserved and bounds itself (a sweep's
+    /// chunk and the lines it computes, under the sweep slots): never refused for a full
+    /// queue ([`WorkerPool::submit_reserved`](crate::pool::WorkerPool::submit_reserved)).
+    reserved: bool,
 }
 
 impl RequestJobs {
+    /// The jobs of work in capacity the caller reserved and bounds itself: a sweep's chunk,
+    /// and the line stages it computes, under the sweep slots. A sweep once ended half-way
+    /// with `overloaded` when single requests filled the queue as it submitted a chunk (one
+    /// 10 010-variant Monza sweep of three, with 40 distinct optimizes sent meanwhile, after
+    /// 8 898 lines); its chunks are bounded by the slots, not by the queue.
+    fn reserved() -> RequestJobs {
+        RequestJobs(Arc::new(RequestJobsState {
+            reserved: true,
+            ..RequestJobsState::default()
+        }))
+    }
+
     /// When the request's first job started: `now`, if none has yet.
     fn started(&self, now: Instant) -> Instant {
         *self.0.started.get_or_init(|| now)
@@ -899,14 +915,15 @@ impl AppState {
     /// pool job (a chunk also ends before a variant that needs a new line stage), with at
     /// most one chunk (or first line) per worker and one more at a time, over all sweeps
     /// together, so single requests queue behind a few jobs at most however many sweeps run,
-    /// and the line stages of a lap-time sweep run side by side. Dropping the receiver (a client gone) cancels
-    /// the rest, as do a receiver that takes nothing for a job timeout (a client that stopped
-    /// reading) and the start of a drain. A chunk's answers are charged against
-    /// `--max-answer-mb` until the receiver has taken them ([`AppState::answer_room`]: room
-    /// for a chunk after the first is taken before it computes, without a slot; the first
-    /// answer is charged or refused at once). Past `--sweep-timeout-s`, when the pool refuses
-    /// a chunk, or when the answer budget has no room for one, the sweep's last answer is
-    /// that error ([`ServiceError::SweepTimeout`], [`ServiceError::Overloaded`],
+    /// and the line stages of a lap-time sweep run side by side. A chunk's jobs run in that
+    /// reserved capacity (`RequestJobs::reserved`): single requests that fill the queue do
+    /// not end a sweep. Dropping the receiver (a client gone) cancels the rest, as do a
+    /// receiver that takes nothing for a job timeout (a client that stopped reading) and the
+    /// start of a drain. A chunk's answers are charged against `--max-answer-mb` until the
+    /// receiver has taken them ([`AppState::answer_room`]: room for a chunk after the first
+    /// is taken before it computes, without a slot; the first answer is charged or refused
+    /// at once). Past `--sweep-timeout-s`, or when the answer budget has no room for a chunk,
+    /// the sweep's last answer is that error ([`ServiceError::SweepTimeout`],
     /// [`ServiceError::AnswerBudgetFull`]) on the first variant left out.
     pub async fn sweep<T, E>(
         &self,
@@ -1141,8 +1158,9 @@ impl AppState {
                         }
                         let line = cell
                             .get_or_init(|| async {
-                                // the group's line stage, within a deadline of its own
-                                let request = RequestJobs::default();
+                                // the group's line stage, within a deadline of its own, in
+                                // the chunk's slot
+                                let request = RequestJobs::reserved();
                                 state
                                     .line(key, digest, Arc::clone(&problem), false, &request)
                                     .await
@@ -1163,8 +1181,9 @@ impl AppState {
                     let chunk = if ready.is_empty() {
                         Ok((Vec::new(), late))
                     } else {
+                        // in the chunk's slot: not refused for a queue single requests fill
                         state
-                            .run_job(move |job_deadline| {
+                            .run_job_for(&RequestJobs::reserved(), move |job_deadline| {
                                 let mut out = Vec::with_capacity(ready.len());
                                 let mut late = late;
                                 for (i, problem, line) in ready {
@@ -1200,8 +1219,8 @@ impl AppState {
                             })
                             .await
                     };
-                    // a refused chunk (the pool full of single requests, or shutting down)
-                    // ends the sweep with that error on its first variant
+                    // a refused chunk (the pool shutting down) ends the sweep with that error
+                    // on its first variant
                     let (mut out, mut ended) = match chunk {
                         Ok((out, None)) => (out, None),
                         Ok((out, Some(i))) => {
@@ -1521,9 +1540,12 @@ impl AppState {
                 .record(t0.elapsed().as_secs_f64());
             result
         };
-        // a later job of the request passes a full queue; its first is admitted or refused
+        // a later job of the request passes a full queue; its first is admitted or refused,
+        // unless it runs in capacity reserved for it
         let admitted = if request.0.admitted.load(Ordering::SeqCst) {
             pool.submit_next(job)
+        } else if request.0.reserved {
+            pool.submit_reserved(job)
         } else {
             pool.submit(job)
         };

@@ -326,6 +326,46 @@ async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
     s.stop().await;
 }
 
+/// Single requests that fill the queue do not end a sweep: its chunks run in the capacity
+/// the sweep slots reserve, past a full queue, in order with the single jobs waiting. A
+/// sweep once ended with `overloaded` at the chunk the pool refused (one 10 010-variant
+/// Monza sweep of three, 40 distinct optimizes sent meanwhile). Here the one worker is held
+/// and the queue's one place taken by a single miss when the sweep (its line already
+/// cached) submits its first chunk.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn single_requests_that_fill_the_queue_do_not_end_a_sweep() {
+    let s = start(config(1, 1)).await;
+    post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .assert_ok();
+    let gate = super::harness::hold_workers(&s.state, 1).await;
+    let mut wide = optimize_body();
+    wide["vehicle"] = json!({ "vehicle_width_m": 1.5 });
+    let single = tokio::spawn(super::harness::post_owned(s.http, "/v1/optimize", wide));
+    super::harness::until(|| s.state.pool().queued() == 1).await;
+    let mut wider = optimize_body();
+    wider["vehicle"] = json!({ "vehicle_width_m": 1.6 });
+    let refused = post_json(s.http, "/v1/optimize", &wider).await;
+    assert_eq!(
+        refused.status,
+        StatusCode::SERVICE_UNAVAILABLE,
+        "the queue is full"
+    );
+    let body = sweep_body(json!({ "accel_mps2": [8.0, 9.0, 10.0] }));
+    let sweep = tokio::spawn(super::harness::post_owned(s.http, "/v1/sweep", body));
+    // the chunk queued past the bound, or (refused) the sweep already answered: bounded
+    // either way
+    super::harness::until(|| s.state.pool().queued() == 2 || sweep.is_finished()).await;
+    gate.release().await;
+    let sweep = sweep.await.unwrap();
+    sweep.assert_ok();
+    let got = lines(&sweep.body);
+    assert_eq!(got.len(), 3, "{got:?}");
+    assert!(got.iter().all(|l| l.get("result").is_some()), "{got:?}");
+    single.await.unwrap().assert_ok();
+    s.stop().await;
+}
+
 /// A single optimization (a miss: another track) sent while a 10 000-variant sweep runs on
 /// one worker is answered before the sweep ends: the sweep holds the worker one chunk at a
 /// time, so the single job queues behind one chunk, not behind the sweep.
