@@ -10,11 +10,13 @@
 //!    bound `workers / pipeline time`;
 //! 3. **mixed** — half hits, half misses, REST and gRPC alternating;
 //! 4. **overload** — many more clients than `workers + queue`: the excess must be shed with
-//!    503 / `RESOURCE_EXHAUSTED` and the p99 of what is served stay bounded.
+//!    503 / `RESOURCE_EXHAUSTED` (at a request's first job, never after its work ran: the
+//!    pipeline runs of the phase are its served requests) and the p99 of what is served stay
+//!    bounded.
 //!
 //! Every phase is bounded in time and in request count. Exits non-zero on any lost request
-//! (transport error, no answer) or unexpected status (anything but 200, or 503 / resource
-//! exhausted in the overload phase). `--quick` runs a short version for CI (well under 60 s).
+//! (transport error, no answer), unexpected status (anything but 200, or 503 / resource
+//! exhausted in the overload phase) or overload request refused after its work ran. `--quick` runs a short version for CI (well under 60 s).
 //!
 //! Usage: `cargo run --release --example loadgen -- [--quick] [--seconds S] [--workers N]
 //! [--queue N] [--max-requests N]`.
@@ -534,6 +536,7 @@ async fn run(settings: Settings) -> Result<bool, String> {
     let f = Arc::clone(&fresh);
     let clients = 4 * (settings.workers + settings.queue) + 8;
     let p = Arc::clone(&pick);
+    let runs_before = state.pipeline_runs();
     let overload = phase(
         &target,
         clients,
@@ -547,6 +550,9 @@ async fn run(settings: Settings) -> Result<bool, String> {
         }),
     )
     .await;
+    // every served request was a miss, one pipeline run; a run beyond them is a request
+    // refused after its work ran (its speed stage after its line), which must not happen
+    let overload_runs = state.pipeline_runs() - runs_before;
     phases.push(("overload", overload));
 
     println!();
@@ -596,6 +602,15 @@ async fn run(settings: Settings) -> Result<bool, String> {
             ov.quantile(0.99),
             (settings.queue / settings.workers.max(1)) + 1
         );
+        let thrown_away = overload_runs.saturating_sub(ov.ok as u64);
+        println!(
+            "overload work      {overload_runs} pipeline runs for {} served: {thrown_away} thrown away (refused after they ran)",
+            ov.ok
+        );
+        if thrown_away > 0 {
+            println!("    unexpected: {thrown_away} requests refused after their work ran");
+            all_ok = false;
+        }
     }
     println!("pipeline runs on the server: {}", state.pipeline_runs());
 
@@ -628,7 +643,7 @@ fn main() -> ExitCode {
     };
     match runtime.block_on(run(settings)) {
         Ok(true) => {
-            println!("loadgen: ok (no lost request, no unexpected status)");
+            println!("loadgen: ok (no lost request, no unexpected status, no work thrown away)");
             ExitCode::SUCCESS
         }
         Ok(false) => {
