@@ -1639,6 +1639,25 @@ mod tests {
         assert_eq!(state.answered_by_bytes(), 2);
     }
 
+    /// `state`'s one worker held by a job until the sender sends (or is dropped); the job's
+    /// task, once it runs.
+    async fn hold_the_worker(
+        state: &AppState,
+    ) -> (
+        std::sync::mpsc::Sender<()>,
+        tokio::task::JoinHandle<Result<Result<(), std::sync::mpsc::RecvError>, ServiceError>>,
+    ) {
+        let (release, held) = std::sync::mpsc::channel::<()>();
+        let busy = {
+            let state = state.clone();
+            tokio::spawn(async move { state.run_job(move |_| held.recv()).await })
+        };
+        while state.inner.pool.running() == 0 {
+            tokio::task::yield_now().await;
+        }
+        (release, busy)
+    }
+
     /// A service with one worker (the deadline tests' jobs run one after another) and the
     /// default job timeout.
     fn one_worker() -> AppState {
@@ -1696,14 +1715,7 @@ mod tests {
         let request = RequestJobs::default();
         state.run_job_for(&request, |_| ()).await.unwrap();
         // the one worker busy until told: the pool is full
-        let (release, held) = std::sync::mpsc::channel::<()>();
-        let busy = {
-            let state = state.clone();
-            tokio::spawn(async move { state.run_job(move |_| held.recv()).await })
-        };
-        while state.inner.pool.running() == 0 {
-            tokio::task::yield_now().await;
-        }
+        let (release, busy) = hold_the_worker(&state).await;
         let refused = state.run_job(|_| ()).await;
         assert!(
             matches!(refused, Err(ServiceError::Overloaded { .. })),
@@ -1771,14 +1783,7 @@ mod tests {
             hashed.hash(),
         );
         // the one worker busy until told
-        let (release, held) = std::sync::mpsc::channel::<()>();
-        let busy = {
-            let state = state.clone();
-            tokio::spawn(async move { state.run_job(move |_| held.recv()).await })
-        };
-        while state.inner.pool.running() == 0 {
-            tokio::task::yield_now().await;
-        }
+        let (release, busy) = hold_the_worker(&state).await;
         // a request whose time ran out before its line's job starts
         let old = RequestJobs::default();
         let long_ago = Instant::now()
