@@ -694,10 +694,10 @@ fn line_stage_side_by_side(
 }
 
 /// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
-/// line reads alike ([`raceline::pipeline::line_reads`]), the speed stages on every core.
+/// line reads alike ([`raceline::sweep::line_groups`]), the speed stages on every core.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
-    use raceline::pipeline::{line_reads, speed_stage_of, Detail};
-    use raceline::sweep::{axis_text, grid, grid_variants};
+    use raceline::pipeline::{speed_stage_of, Detail};
+    use raceline::sweep::{axis_text, grid, grid_variants, line_groups};
     let base = problem_of(
         args.track.as_deref(),
         args.open,
@@ -718,30 +718,22 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     // continues from the curvature lines (one per start) of its clearance, computed once.
     // The first variant's line error is the sweep's, as on the service; a later group's is
     // the error of each of its variants, and the sweep goes on
-    let mut groups: Vec<(usize, raceline::Result<raceline::pipeline::LineStage>)> = Vec::new();
+    let group_of = line_groups(vehicles, &base.options);
+    let mut groups: Vec<raceline::Result<raceline::pipeline::LineStage>> = Vec::new();
     let mut starts: Vec<(f64, Vec<raceline::pipeline::LineStage>)> = Vec::new();
-    let mut group_of = Vec::with_capacity(vehicles.len());
     for (i, v) in vehicles.iter().enumerate() {
-        let reads = line_reads(v, &base.options);
-        let found = groups
-            .iter()
-            .position(|(rep, _)| line_reads(&vehicles[*rep], &base.options) == reads);
-        let g = match found {
-            Some(g) => g,
-            None => {
-                let problem = Problem {
-                    vehicle: v.clone(),
-                    ..base.clone()
-                };
-                let stage = group_line(&problem, &mut starts);
-                if i == 0 {
-                    stage.as_ref().map_err(|e| Failure::from(e.clone()))?;
-                }
-                groups.push((i, stage));
-                groups.len() - 1
+        // the first variant of its group
+        if group_of[i] == groups.len() {
+            let problem = Problem {
+                vehicle: v.clone(),
+                ..base.clone()
+            };
+            let stage = group_line(&problem, &mut starts);
+            if i == 0 {
+                stage.as_ref().map_err(|e| Failure::from(e.clone()))?;
             }
-        };
-        group_of.push(g);
+            groups.push(stage);
+        }
     }
     let bar = indicatif::ProgressBar::new(vehicles.len() as u64);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -754,13 +746,11 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
                 scope.spawn(move || {
                     (from..(from + chunk).min(vehicles.len()))
                         .map(|i| {
-                            let r = groups[group_of[i]]
-                                .1
-                                .as_ref()
-                                .map_err(Clone::clone)
-                                .and_then(|stage| {
+                            let r = groups[group_of[i]].as_ref().map_err(Clone::clone).and_then(
+                                |stage| {
                                     speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS)
-                                });
+                                },
+                            );
                             bar.inc(1);
                             r.map(|s| s.metrics)
                         })

@@ -6,13 +6,16 @@
 //! first slowest and the last fastest, whatever order the request names them in; a list
 //! keeps its order. Variant `i` of a sweep is the `i`-th of that order on every wire.
 //!
-//! Which variants share a line: [`crate::pipeline::line_reads`].
+//! Which variants share a line: [`crate::pipeline::line_reads`], applied to a sweep's
+//! variants by [`LineGroups`] (the CLI's and the service's sweeps alike).
 
 use std::ops::RangeInclusive;
 
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
+use crate::options::Options;
+use crate::pipeline::line_reads;
 use crate::schema::{decode_section, Kind, Params};
 use crate::vehicle::{Vehicle, VehicleParams};
 
@@ -260,6 +263,42 @@ fn variant(
         })
 }
 
+/// A sweep's line groups, found variant by variant: variants whose line reads them alike
+/// ([`line_reads`]) share one line stage. Groups are numbered in the order of their first
+/// variants, so the first variant's is 0, and a variant starts a new group exactly when its
+/// number is the count of groups met before it. The one grouping of the CLI's and the
+/// service's sweeps ([`line_groups`] for all variants at once); the service asks chunk by
+/// chunk, so a sweep the deadline ends early compares no more than it ran.
+#[derive(Debug, Default)]
+pub struct LineGroups {
+    /// The first variant of each group, by number.
+    first: Vec<usize>,
+}
+
+impl LineGroups {
+    /// The group of `vehicles[i]` under `options`, of those met so far (`O(groups)`
+    /// comparisons); asked again for the same variant, the same group.
+    pub fn of(&mut self, vehicles: &[Vehicle], i: usize, options: &Options) -> usize {
+        let reads = line_reads(&vehicles[i], options);
+        let found = self
+            .first
+            .iter()
+            .position(|&f| line_reads(&vehicles[f], options) == reads);
+        found.unwrap_or_else(|| {
+            self.first.push(i);
+            self.first.len() - 1
+        })
+    }
+}
+
+/// The line group of each of `vehicles` under `options` ([`LineGroups`]), in order.
+pub fn line_groups(vehicles: &[Vehicle], options: &Options) -> Vec<usize> {
+    let mut groups = LineGroups::default();
+    (0..vehicles.len())
+        .map(|i| groups.of(vehicles, i, options))
+        .collect()
+}
+
 /// Every variant of the grid `axes` ([`grid`]) on `base`, in the module's order.
 pub fn grid_variants(base: &VehicleParams, axes: &[(Axis, usize)]) -> Result<Variants> {
     let base = base_object(base);
@@ -326,6 +365,31 @@ mod tests {
 
     fn range(from: f64, to: f64, step: f64) -> Values {
         Values::Range { from, to, step }
+    }
+
+    /// Variants share a line group when their line reads them alike: under the curvature
+    /// objective their clearance (not the acceleration), under the lap-time objective the
+    /// whole vehicle; groups are numbered in the order of their first variants.
+    #[test]
+    fn variants_share_a_line_group_when_their_line_reads_them_alike() {
+        let axes = grid(
+            vec![
+                ("accel_mps2".into(), Values::List(vec![8.0, 9.0])),
+                ("vehicle_width_m".into(), Values::List(vec![2.5, 2.0])),
+            ],
+            100,
+        )
+        .unwrap();
+        let vehicles = grid_variants(Vehicle::default().params(), &axes)
+            .unwrap()
+            .vehicles;
+        assert_eq!(line_groups(&vehicles, &Options::default()), [0, 1, 0, 1]);
+        let lap_time = Options::new(crate::options::OptionsParams {
+            objective: crate::options::Objective::LapTime,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(line_groups(&vehicles, &lap_time), [0, 1, 2, 3]);
     }
 
     #[test]

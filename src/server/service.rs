@@ -22,12 +22,13 @@ use crate::cache::{self, Cache, Digest, HashedTrack, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
 use crate::pipeline::{
-    check_evaluation, chosen_start, curvature_problem, evaluate_within, line_reads, line_stage,
-    speed_stage_of, start_left_out, start_line_stage, start_problems, Budget, Detail, Evaluand,
-    LineStage, Problem, REUSED_LINE,
+    check_evaluation, chosen_start, curvature_problem, evaluate_within, line_stage, speed_stage_of,
+    start_left_out, start_line_stage, start_problems, Budget, Detail, Evaluand, LineStage, Problem,
+    REUSED_LINE,
 };
 use crate::pool::{JobPanicked, SubmitError, WorkerPool};
 use crate::solution::{Evaluation, Solution};
+use crate::sweep::LineGroups;
 use crate::track::Track;
 use crate::vehicle::Vehicle;
 
@@ -905,7 +906,7 @@ impl AppState {
     }
 
     /// Sweep `vehicles` on `track` under `options`: every variant's speed stage (filling what
-    /// `detail` names) on its line stage (one per [`crate::pipeline::line_reads`] group, from
+    /// `detail` names) on its line stage (one per line group, [`crate::sweep::LineGroups`], from
     /// the stage cache), `encode`d on the worker with the track's hash, in order on the
     /// returned channel, which comes with that hash.
     ///
@@ -1020,7 +1021,6 @@ impl AppState {
         /// A group of variants that read the line alike: its problem, its key, its line stage
         /// (made once, by the first chunk that needs it), whether a variant used it already.
         struct Group {
-            rep: Option<usize>,
             problem: Arc<Problem>,
             key: Digest,
             line: Arc<tokio::sync::OnceCell<Line>>,
@@ -1028,15 +1028,15 @@ impl AppState {
         }
         let cancelled = Arc::new(AtomicBool::new(false));
         let vehicles = Arc::new(vehicles);
-        // found by what the line reads of the vehicle, so a key is hashed only for a new group;
-        // kept for the sweep (the stage cache may evict)
+        // by their numbers ([`LineGroups`]: the first variant's is 0), so a key is hashed only
+        // for a new group; kept for the sweep (the stage cache may evict)
         let mut groups = vec![Group {
-            rep: None,
             problem: Arc::clone(&base),
             key: first.0,
             line: Arc::new(tokio::sync::OnceCell::new_with(Some(Ok(first.1)))),
             used: false,
         }];
+        let mut grouping = LineGroups::default();
         // the track and its hash, for the keys of new groups
         let hashed = HashedTrack::known(&base.track, Some(digest));
         let mut in_flight = std::collections::VecDeque::new();
@@ -1068,31 +1068,24 @@ impl AppState {
                 let mut end = start;
                 for i in start..last {
                     let v = &vehicles[i];
-                    let reads = line_reads(v, &base.options);
-                    let alike = |g: &Group| {
-                        let rv = g.rep.map_or(&base.vehicle, |r| &vehicles[r]);
-                        line_reads(rv, &base.options) == reads
-                    };
-                    let at = match groups.iter().position(alike) {
-                        Some(at) => at,
+                    let at = grouping.of(&vehicles, i, &base.options);
+                    if at == groups.len() {
                         // a new line stage starts a chunk, so that chunks in flight compute
                         // theirs side by side (a lap-time sweep: one variant a chunk)
-                        None if i > start => break,
-                        None => {
-                            groups.push(Group {
-                                rep: Some(i),
-                                problem: Arc::new(Problem {
-                                    track: base.track.clone(),
-                                    vehicle: v.clone(),
-                                    options: base.options.clone(),
-                                }),
-                                key: cache::line_key(&hashed, v, &base.options),
-                                line: Arc::new(tokio::sync::OnceCell::new()),
-                                used: false,
-                            });
-                            groups.len() - 1
+                        if i > start {
+                            break;
                         }
-                    };
+                        groups.push(Group {
+                            problem: Arc::new(Problem {
+                                track: base.track.clone(),
+                                vehicle: v.clone(),
+                                options: base.options.clone(),
+                            }),
+                            key: cache::line_key(&hashed, v, &base.options),
+                            line: Arc::new(tokio::sync::OnceCell::new()),
+                            used: false,
+                        });
+                    }
                     let g = &mut groups[at];
                     jobs.push((
                         i,
