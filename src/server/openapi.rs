@@ -483,7 +483,7 @@ fn schemas() -> Value {
 }
 
 /// What a 503 says: the errors that pass with time share it.
-const BUSY: &str = "Overloaded (queue full, the body or answer budget, the connection or sweep cap) or draining; retry after Retry-After seconds.";
+const BUSY: &str = "Overloaded (the queue full at the request's first job, never at a later one; the body or answer budget; the connection or sweep cap) or draining; retry after Retry-After seconds.";
 
 /// What each error status means, from one representative [`ServiceError`] per status (so a
 /// status here is one [`status_of`] gives).
