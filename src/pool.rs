@@ -349,6 +349,15 @@ mod tests {
         (handles, gate_tx)
     }
 
+    /// [`block`] `n` jobs, one for each of the pool's `n` workers, once all of them run.
+    async fn hold(pool: &WorkerPool, n: usize) -> (Vec<JobHandle<()>>, mpsc::Sender<()>) {
+        let held = block(pool, n);
+        while pool.running() < n {
+            tokio::task::yield_now().await;
+        }
+        held
+    }
+
     #[tokio::test]
     async fn full_queue_refuses_at_once_and_recovers() {
         let pool = WorkerPool::new(2, 1);
@@ -370,10 +379,7 @@ mod tests {
     #[tokio::test]
     async fn later_and_reserved_jobs_pass_a_full_queue_and_later_ones_run_before_new_jobs() {
         let pool = WorkerPool::new(1, 1);
-        let (held, gate) = block(&pool, 1);
-        while pool.running() == 0 {
-            tokio::task::yield_now().await;
-        }
+        let (held, gate) = hold(&pool, 1).await;
         let order = Arc::new(Mutex::new(Vec::new()));
         let job = |name: &'static str| {
             let order = Arc::clone(&order);
@@ -448,10 +454,7 @@ mod tests {
     #[tokio::test]
     async fn join_within_gives_up_on_a_stuck_job_and_joins_idle_workers() {
         let pool = WorkerPool::new(1, 0);
-        let (handles, gate) = block(&pool, 1);
-        while pool.running() == 0 {
-            tokio::task::yield_now().await;
-        }
+        let (handles, gate) = hold(&pool, 1).await;
         assert!(!pool.join_within(Duration::ZERO), "a worker is held");
         gate.send(()).unwrap();
         for h in handles {

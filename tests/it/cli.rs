@@ -17,6 +17,17 @@ fn run_ok(args: &[&std::ffi::OsStr]) -> Vec<u8> {
     out.stdout
 }
 
+/// Run `raceline` with `args`, assert it exited with `code`, and return its stdout and stderr.
+fn run_fails<S: AsRef<std::ffi::OsStr>>(
+    args: impl IntoIterator<Item = S>,
+    code: i32,
+) -> (Vec<u8>, String) {
+    let out = raceline().args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(code), "{err}");
+    (out.stdout, err)
+}
+
 #[test]
 fn optimize_without_a_track_runs_the_demo_circuit_and_prints_the_table() {
     let out = raceline().arg("optimize").output().unwrap();
@@ -117,20 +128,14 @@ fn bad_input_is_an_error_message_and_exit_code_not_a_panic() {
         "# x_m,y_m,w_tr_right_m,w_tr_left_m\n0,0,5,5\n5,0,5,abc\n",
     )
     .unwrap();
-    let out = raceline().arg("optimize").arg(&bad).output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8(out.stderr).unwrap();
+    let (_, err) = run_fails(["optimize".as_ref(), bad.as_os_str()], 2);
     assert!(
         err.starts_with("error: ") && err.contains("line 3") && err.contains("abc"),
         "{err}"
     );
     assert!(!err.contains("panicked"));
-    let out = raceline()
-        .args(["optimize", "--step-m", "-1"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("step_m"));
+    let (_, err) = run_fails(["optimize", "--step-m", "-1"], 2);
+    assert!(err.contains("step_m"));
     let out = raceline()
         .arg("optimize")
         .arg(dir.join("missing.csv"))
@@ -156,12 +161,7 @@ fn objective_lap_time_is_a_flag_in_either_spelling_and_reaches_the_core() {
     let (hyphen, wire) = (run("lap-time"), run("lap_time"));
     assert_eq!(hyphen["solver"]["objective"], "lap_time");
     assert_eq!(hyphen["metrics"], wire["metrics"]);
-    let out = raceline()
-        .args(["optimize", "--objective", "fastest"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let (_, err) = run_fails(["optimize", "--objective", "fastest"], 2);
     assert!(
         err.contains("curvature") && err.contains("lap_time"),
         "{err}"
@@ -215,12 +215,8 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
         assert_eq!(r[lap], doc["metrics"]["lap_time_s"].to_string(), "{r:?}");
         assert_eq!(r.last().map(String::as_str), Some(""));
     }
-    let out = raceline()
-        .args(["sweep", "--vary", "accel_mps2=1:0:1"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("vary.accel_mps2"));
+    let (_, err) = run_fails(["sweep", "--vary", "accel_mps2=1:0:1"], 2);
+    assert!(err.contains("vary.accel_mps2"));
 }
 
 /// A later variant with no line (a car wider than the demo circuit) is an error in its own
@@ -242,13 +238,8 @@ fn a_sweep_writes_a_later_variants_line_error_in_its_row_and_goes_on() {
     .unwrap();
     let rows: Vec<&str> = table.lines().skip(1).collect();
     assert_eq!(rows.len(), 4, "{table}");
-    let wide = raceline()
-        .args(["optimize", "--vehicle-width-m", "99"])
-        .output()
-        .unwrap();
-    assert_eq!(wide.status.code(), Some(1));
-    let message = String::from_utf8_lossy(&wide.stderr);
-    let message = message.trim().trim_start_matches("error: ");
+    let (_, wide) = run_fails(["optimize", "--vehicle-width-m", "99"], 1);
+    let message = wide.trim().trim_start_matches("error: ");
     for (r, row) in rows.iter().enumerate() {
         if r % 2 == 1 {
             assert!(
@@ -259,13 +250,9 @@ fn a_sweep_writes_a_later_variants_line_error_in_its_row_and_goes_on() {
             assert!(row.ends_with(",,"), "{row}");
         }
     }
-    let first = raceline()
-        .args(["sweep", "--vary", "vehicle_width_m=99,2"])
-        .output()
-        .unwrap();
-    assert_eq!(first.status.code(), Some(1));
-    assert!(first.stdout.is_empty());
-    assert!(String::from_utf8_lossy(&first.stderr).contains(message));
+    let (stdout, err) = run_fails(["sweep", "--vary", "vehicle_width_m=99,2"], 1);
+    assert!(stdout.is_empty());
+    assert!(err.contains(message));
 }
 
 /// A lap-time sweep leaves out a further start as `optimize` does, instead of failing: on the
