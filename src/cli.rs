@@ -94,12 +94,14 @@ pub struct SweepArgs {
 /// [`ServeConfig::default`].
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// HTTP listen address [default: 127.0.0.1:8080].
-    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_HTTP)]
-    pub http: Option<String>,
-    /// gRPC listen address [default: 127.0.0.1:50051].
-    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_GRPC)]
-    pub grpc: Option<String>,
+    /// HTTP listen address.
+    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_HTTP,
+          default_value = ServeConfig::DEFAULT_HTTP)]
+    pub http: String,
+    /// gRPC listen address.
+    #[arg(long, value_name = "ADDR", env = ServeConfig::ENV_GRPC,
+          default_value = ServeConfig::DEFAULT_GRPC)]
+    pub grpc: String,
     /// worker threads running jobs [default: the available cores].
     #[arg(long, value_name = "N", env = ServeConfig::ENV_WORKERS)]
     pub workers: Option<usize>,
@@ -114,12 +116,14 @@ pub struct ServeArgs {
     #[arg(long, value_name = "MS", env = ServeConfig::ENV_JOB_TIMEOUT_MS,
           default_value_t = ServeConfig::DEFAULT_JOB_TIMEOUT_MS)]
     pub job_timeout_ms: u64,
-    /// result cache budget, MiB; 0 disables it [default: 256].
-    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_CACHE_MB)]
-    pub cache_mb: Option<usize>,
-    /// largest request body, MiB [default: 8].
-    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BODY_MB)]
-    pub max_body_mb: Option<usize>,
+    /// result cache budget, MiB; 0 disables it.
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_CACHE_MB,
+          default_value_t = ServeConfig::DEFAULT_CACHE_MB)]
+    pub cache_mb: usize,
+    /// largest request body, MiB.
+    #[arg(long, value_name = "MIB", env = ServeConfig::ENV_MAX_BODY_MB,
+          default_value_t = ServeConfig::DEFAULT_MAX_BODY_MB)]
+    pub max_body_mb: usize,
     /// the most stations (line length / step) of one job; beyond it a request is a 400
     /// naming options.step_m.
     #[arg(long, value_name = "N", env = ServeConfig::ENV_MAX_STATIONS,
@@ -207,13 +211,15 @@ impl ServeArgs {
             c.workers = w;
             c.queue = 2 * w;
         }
-        c.http = self.http.clone().unwrap_or(c.http);
-        c.grpc = self.grpc.clone().unwrap_or(c.grpc);
-        overlay(&mut c.queue, self.queue);
-        overlay(&mut c.cache_mb, self.cache_mb);
-        overlay(&mut c.max_body_mb, self.max_body_mb);
+        if let Some(q) = self.queue {
+            c.queue = q;
+        }
         c.json_logs = self.log_json;
         ServeConfig {
+            http: self.http.clone(),
+            grpc: self.grpc.clone(),
+            cache_mb: self.cache_mb,
+            max_body_mb: self.max_body_mb,
             job_timeout_ms: self.job_timeout_ms,
             header_timeout_s: self.header_timeout_s,
             body_timeout_s: self.body_timeout_s,
@@ -430,12 +436,6 @@ pub struct OutputArgs {
     /// also write the line as TUM raceline CSV (`# s_m,x_m,y_m,psi_rad,kappa_radpm,vx_mps,ax_mps2`).
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
-}
-
-fn overlay<T>(slot: &mut T, value: Option<T>) {
-    if let Some(value) = value {
-        *slot = value;
-    }
 }
 
 impl OptimizeArgs {
@@ -1347,12 +1347,39 @@ mod tests {
         );
     }
 
+    /// The README, read once by the tests of its tables.
+    fn readme() -> String {
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap()
+    }
+
+    /// The rows of the README table whose header line is `header`, each as its cells.
+    fn readme_table(readme: &str, header: &str) -> Vec<Vec<String>> {
+        let start = readme
+            .find(header)
+            .unwrap_or_else(|| panic!("README.md has no table headed {header:?}"));
+        readme[start..]
+            .lines()
+            .skip(2)
+            .take_while(|l| l.starts_with('|'))
+            .map(|l| {
+                let cells = l.trim().trim_matches('|').split('|');
+                cells.map(|c| c.trim().to_string()).collect()
+            })
+            .collect()
+    }
+
+    /// The `code spans` of a table cell, in order.
+    fn code_spans(cell: &str) -> Vec<&str> {
+        cell.split('`').skip(1).step_by(2).collect()
+    }
+
     /// The README's table of service flags is written by hand: every flag must have its row,
-    /// with its env var and clap's default (which is `ServeConfig`'s constant).
+    /// with its env var and clap's default (which is `ServeConfig`'s constant), and every row
+    /// must name a flag there is.
     #[test]
     fn the_readme_lists_every_serve_flag_with_its_env_var_and_default() {
-        let readme =
-            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+        let readme = readme();
+        let rows = readme_table(&readme, "| flag | env var | default | meaning |");
         let cli = Cli::command();
         let serve = cli.find_subcommand("serve").unwrap();
         for arg in serve.get_arguments() {
@@ -1361,14 +1388,29 @@ mod tests {
                 .get_env()
                 .map(|e| e.to_string_lossy().into_owned())
                 .unwrap_or_else(|| panic!("--{long} reads no environment variable"));
-            let row = readme
-                .lines()
-                .find(|l| l.starts_with(&format!("| `--{long}` |")))
-                .unwrap_or_else(|| panic!("README.md has no row for --{long}"));
-            let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-            assert_eq!(cells[2], format!("`{env}`"), "{row}");
+            let flag = format!("--{long}");
+            let row = rows
+                .iter()
+                .find(|r| code_spans(&r[0]) == [flag.as_str()])
+                .unwrap_or_else(|| panic!("README.md has no row for {flag}"));
+            assert_eq!(row[1], format!("`{env}`"), "{row:?}");
             if let ([default], true) = (arg.get_default_values(), arg.get_action().takes_values()) {
-                assert_eq!(cells[3], default.to_string_lossy(), "{row}");
+                assert_eq!(
+                    row[2].trim_matches('`'),
+                    default.to_string_lossy(),
+                    "{row:?}"
+                );
+            }
+        }
+        for row in &rows {
+            for flag in code_spans(&row[0])
+                .iter()
+                .filter_map(|f| f.strip_prefix("--"))
+            {
+                assert!(
+                    serve.get_arguments().any(|a| a.get_long() == Some(flag)),
+                    "README.md lists --{flag}, which `raceline serve` does not take"
+                );
             }
         }
     }

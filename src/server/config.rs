@@ -10,9 +10,9 @@ use crate::pipeline::DEFAULT_MAX_STATIONS;
 /// (the constants below name them); [`Default`] gives the documented defaults.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ServeConfig {
-    /// HTTP listen address, `--http` / `RACELINE_HTTP` (default `127.0.0.1:8080`).
+    /// HTTP listen address, `--http` / `RACELINE_HTTP` (default [`Self::DEFAULT_HTTP`]).
     pub http: String,
-    /// gRPC listen address, `--grpc` / `RACELINE_GRPC` (default `127.0.0.1:50051`).
+    /// gRPC listen address, `--grpc` / `RACELINE_GRPC` (default [`Self::DEFAULT_GRPC`]).
     pub grpc: String,
     /// Worker threads running jobs, `--workers` / `RACELINE_WORKERS` (default: available cores).
     pub workers: usize,
@@ -28,10 +28,11 @@ pub struct ServeConfig {
     /// below the drain timeout, so that a request started just before SIGTERM still finishes
     /// ([`Self::check`]).
     pub job_timeout_ms: u64,
-    /// Result cache budget, MiB, `--cache-mb` / `RACELINE_CACHE_MB` (default 256; 0 disables).
+    /// Result cache budget, MiB, `--cache-mb` / `RACELINE_CACHE_MB` (default
+    /// [`Self::DEFAULT_CACHE_MB`]; 0 disables).
     pub cache_mb: usize,
-    /// Largest request body, MiB, `--max-body-mb` / `RACELINE_MAX_BODY_MB` (default 8); larger
-    /// is 413 (gRPC: `OUT_OF_RANGE` from the message-size limit).
+    /// Largest request body, MiB, `--max-body-mb` / `RACELINE_MAX_BODY_MB` (default
+    /// [`Self::DEFAULT_MAX_BODY_MB`]); larger is 413 (gRPC: `OUT_OF_RANGE` from the message-size limit).
     pub max_body_mb: usize,
     /// The most stations (line length / step) of one job, `--max-stations` /
     /// `RACELINE_MAX_STATIONS` (default [`DEFAULT_MAX_STATIONS`]); a request beyond it is a
@@ -188,6 +189,14 @@ impl ServeConfig {
     /// Env var of [`ServeConfig::drain_timeout_s`].
     pub const ENV_DRAIN_TIMEOUT_S: &'static str = "RACELINE_DRAIN_TIMEOUT_S";
 
+    /// Default of [`ServeConfig::http`].
+    pub const DEFAULT_HTTP: &'static str = "127.0.0.1:8080";
+    /// Default of [`ServeConfig::grpc`].
+    pub const DEFAULT_GRPC: &'static str = "127.0.0.1:50051";
+    /// Default of [`ServeConfig::cache_mb`].
+    pub const DEFAULT_CACHE_MB: usize = 256;
+    /// Default of [`ServeConfig::max_body_mb`]: a full-size track is ~100 KB.
+    pub const DEFAULT_MAX_BODY_MB: usize = 8;
     /// Default of [`ServeConfig::job_timeout_ms`]: 20 s, so it ends before the drain does.
     pub const DEFAULT_JOB_TIMEOUT_MS: u64 = 20_000;
     /// Default of [`ServeConfig::sweep_timeout_s`]: 5 min, some 7 500 lap-time lines of Monza
@@ -198,10 +207,11 @@ impl ServeConfig {
     /// chunk per worker and one more over all of them), so more would only wait.
     pub const DEFAULT_MAX_SWEEPS: usize = 8;
     /// Default of [`ServeConfig::max_answer_mb`]: the result cache's default budget.
-    pub const DEFAULT_MAX_ANSWER_MB: usize = 256;
+    pub const DEFAULT_MAX_ANSWER_MB: usize = Self::DEFAULT_CACHE_MB;
     /// Default of [`ServeConfig::header_timeout_s`] (a reverse proxy's usual 10 s).
     pub const DEFAULT_HEADER_TIMEOUT_S: u64 = 10;
-    /// Default of [`ServeConfig::body_timeout_s`]: an 8 MiB body at ≥ 280 kB/s.
+    /// Default of [`ServeConfig::body_timeout_s`]: a body of the default largest size
+    /// ([`Self::DEFAULT_MAX_BODY_MB`], 8 MiB) at ≥ 280 kB/s.
     pub const DEFAULT_BODY_TIMEOUT_S: u64 = 30;
     /// Default of [`ServeConfig::idle_timeout_s`].
     pub const DEFAULT_IDLE_TIMEOUT_S: u64 = 60;
@@ -211,7 +221,7 @@ impl ServeConfig {
     /// Default of [`ServeConfig::max_connections`], per listener.
     pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
     /// Default of [`ServeConfig::max_buffered_mb`]: eight bodies of the default largest size.
-    pub const DEFAULT_MAX_BUFFERED_MB: usize = 64;
+    pub const DEFAULT_MAX_BUFFERED_MB: usize = 8 * Self::DEFAULT_MAX_BODY_MB;
     /// The largest REST request head (request line and header fields), bytes; a larger one
     /// is answered 431 (a long request line too) and its connection closed. Real heads
     /// are a few hundred bytes, a query of the most custom limits a few KiB; hyper's own
@@ -490,13 +500,13 @@ impl Default for ServeConfig {
     fn default() -> Self {
         let workers = ServeConfig::available_cores();
         ServeConfig {
-            http: "127.0.0.1:8080".into(),
-            grpc: "127.0.0.1:50051".into(),
+            http: ServeConfig::DEFAULT_HTTP.into(),
+            grpc: ServeConfig::DEFAULT_GRPC.into(),
             workers,
             queue: 2 * workers,
             job_timeout_ms: ServeConfig::DEFAULT_JOB_TIMEOUT_MS,
-            cache_mb: 256,
-            max_body_mb: 8,
+            cache_mb: ServeConfig::DEFAULT_CACHE_MB,
+            max_body_mb: ServeConfig::DEFAULT_MAX_BODY_MB,
             max_stations: DEFAULT_MAX_STATIONS,
             max_sweep_variants: crate::sweep::DEFAULT_MAX_VARIANTS,
             sweep_timeout_s: ServeConfig::DEFAULT_SWEEP_TIMEOUT_S,
