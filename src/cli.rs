@@ -1415,6 +1415,84 @@ mod tests {
         }
     }
 
+    /// Every field of `P` is a row of the README's vehicle and options table (`rows`: wire
+    /// name to flag and default cell), under the flag the CLI makes of it and with its
+    /// default; every row naming a field of `P`'s section names one there is.
+    fn readme_holds_the_fields<P: Params>(rows: &std::collections::BTreeMap<String, [String; 2]>) {
+        let defaults = P::defaults();
+        let section = format!("{}.", P::SECTION);
+        for name in rows.keys().filter_map(|n| n.strip_prefix(&section)) {
+            assert!(
+                P::field(name).is_some(),
+                "README.md lists {section}{name}, which is no field"
+            );
+        }
+        for field in P::FIELDS {
+            let wire = format!("{section}{}", field.name);
+            let Some([flag, default]) = rows.get(&wire) else {
+                panic!("README.md's vehicle and options table leaves out {wire}");
+            };
+            assert_eq!(flag, &format!("--{}", flag_name(field)), "{wire}'s flag");
+            match &defaults[field.name] {
+                serde_json::Value::Number(n) => {
+                    let readme = default.parse::<f64>().ok();
+                    assert_eq!(readme, n.as_f64(), "{wire}'s default");
+                }
+                serde_json::Value::String(s) => assert_eq!(default, s, "{wire}'s default"),
+                // a default the track decides (the station step, the control points) or
+                // none: the README says it in words
+                _ => assert!(
+                    default.parse::<f64>().is_err(),
+                    "{wire} has no fixed default, yet README.md gives {default}"
+                ),
+            }
+        }
+    }
+
+    /// The README's table of vehicle and options fields is written by hand: every field of
+    /// the schema must have its row, with the flag the CLI makes of it and its default.
+    #[test]
+    fn the_readme_lists_every_vehicle_and_option_field_with_its_flag_and_default() {
+        let readme = readme();
+        let mut rows = std::collections::BTreeMap::new();
+        for row in readme_table(&readme, "| flag | JSON | default | meaning |") {
+            // a flag's span may carry its value's form (`--section START:END`)
+            let flags: Vec<&str> = code_spans(&row[0])
+                .into_iter()
+                .filter_map(|f| f.split_whitespace().next())
+                .collect();
+            // `vehicle.lat_left_mps2`, `lat_right_mps2` (the section carries over), or
+            // `options.section: {…}` (the form after the name)
+            let mut section = "";
+            let names: Vec<String> = code_spans(&row[1])
+                .into_iter()
+                .map(|n| {
+                    let n = n.split(':').next().unwrap_or(n);
+                    if let Some((s, _)) = n.split_once('.') {
+                        section = s;
+                        n.to_string()
+                    } else {
+                        format!("{section}.{n}")
+                    }
+                })
+                .collect();
+            assert_eq!(flags.len(), names.len(), "a flag per name: {row:?}");
+            // a default per name (`15, 15`), or one for all of the row's names
+            let cell = row[2].replace('`', "");
+            let defaults: Vec<&str> = cell.split(", ").collect();
+            for (k, (flag, name)) in flags.iter().zip(names).enumerate() {
+                let default = if defaults.len() == flags.len() {
+                    defaults[k]
+                } else {
+                    &cell
+                };
+                rows.insert(name, [flag.to_string(), default.to_string()]);
+            }
+        }
+        readme_holds_the_fields::<VehicleParams>(&rows);
+        readme_holds_the_fields::<OptionsParams>(&rows);
+    }
+
     #[test]
     fn unset_flags_keep_the_core_defaults_and_no_track_means_the_demo() {
         let problem = optimize_args(&[]).problem().unwrap();
