@@ -1,15 +1,19 @@
 //! `raceline-healthcheck`: the container's HEALTHCHECK probe. Sends `GET /healthz` to the
-//! port of `RACELINE_HTTP` on 127.0.0.1 and exits 0 on a 200, 1 otherwise. Dependency-free,
-//! so the runtime image needs no shell, curl or wget.
+//! port of `RACELINE_HTTP` (the address `raceline serve` reads, with its default) on
+//! 127.0.0.1 and exits 0 on a 200, 1 otherwise. Std only, so the runtime image needs no
+//! shell, curl or wget.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use raceline::server::ServeConfig;
+
 fn main() -> ExitCode {
-    let addr = std::env::var("RACELINE_HTTP").unwrap_or_else(|_| "127.0.0.1:8080".into());
-    let port = addr.rsplit(':').next().unwrap_or("8080");
+    let addr =
+        std::env::var(ServeConfig::ENV_HTTP).unwrap_or_else(|_| ServeConfig::DEFAULT_HTTP.into());
+    let port = addr.rsplit(':').next().unwrap_or_default();
     let target = format!("127.0.0.1:{port}");
     let probe = || -> std::io::Result<bool> {
         let mut stream = TcpStream::connect(&target)?;

@@ -1701,3 +1701,32 @@ async fn line_runs_metric(http: std::net::SocketAddr, kind: &str) -> f64 {
     let name = format!("raceline_line_runs_total{{kind=\"{kind}\"}}");
     super::harness::metric(http, &name).await.unwrap_or(0.0)
 }
+
+/// The container's probe, `raceline-healthcheck`, exits 0 against a serving port named by
+/// `RACELINE_HTTP` (the variable `raceline serve` reads) and 1 against a port nobody serves.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_healthcheck_probe_passes_on_a_serving_port_and_fails_on_a_closed_one() {
+    let s = start(config(1, 4)).await;
+    let closed = {
+        let l = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        l.local_addr().unwrap()
+    };
+    let probe = |addr: std::net::SocketAddr| {
+        tokio::task::spawn_blocking(move || {
+            std::process::Command::new(env!("CARGO_BIN_EXE_raceline-healthcheck"))
+                .env_clear()
+                .env(ServeConfig::ENV_HTTP, addr.to_string())
+                .output()
+                .expect("running raceline-healthcheck")
+        })
+    };
+    let up = probe(s.http).await.unwrap();
+    assert!(up.status.success(), "{up:?}");
+    let down = probe(closed).await.unwrap();
+    assert_eq!(down.status.code(), Some(1), "{down:?}");
+    assert!(
+        String::from_utf8_lossy(&down.stderr).contains(&closed.to_string()),
+        "{down:?}"
+    );
+    s.stop().await;
+}
