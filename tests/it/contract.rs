@@ -4,7 +4,10 @@
 //!   input path, in its one order);
 //! - the proto's `Vehicle`, `Options` and `EvaluateOptions` messages have exactly the
 //!   schema's fields (plus `include`), so the gRPC request prints to the REST body;
+//! - the proto's comments state the schema's defaults;
 //! - every field of the tables is accepted as a query parameter with a CSV body.
+
+use std::collections::BTreeMap;
 
 use prost::Message;
 use prost_reflect::{DescriptorPool, DynamicMessage};
@@ -172,6 +175,90 @@ fn the_proto_messages_have_exactly_the_schema_fields() {
         proto_fields("raceline.v1.EvaluateOptions"),
         schema_fields::<EvaluateParams>(&["include"])
     );
+}
+
+/// The comment above each field of the proto message `message`, by field name, from the
+/// proto's source (what a gRPC client's generated code shows).
+fn proto_comments(message: &str) -> BTreeMap<String, String> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/proto/raceline/v1/raceline.proto"
+    );
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut comments = BTreeMap::new();
+    let mut lines = text.lines().map(str::trim);
+    lines
+        .by_ref()
+        .find(|l| l.strip_prefix("message ") == Some(&format!("{message} {{")))
+        .unwrap_or_else(|| panic!("the proto has no message {message}"));
+    let mut comment = String::new();
+    for line in lines.take_while(|l| *l != "}") {
+        if let Some(c) = line.strip_prefix("//") {
+            comment.push_str(c.trim());
+            comment.push(' ');
+        } else if let Some((declaration, _)) = line.split_once(" = ") {
+            let name = declaration.split_whitespace().last().unwrap_or_default();
+            comments.insert(name.to_string(), std::mem::take(&mut comment));
+        }
+    }
+    comments
+}
+
+/// The default a proto comment states: the value after "default " (`(default 10)`, `(count;
+/// default 6)`, `(default OBJECTIVE_CURVATURE; …)`), or the quoted choice that "(default)"
+/// follows (`"ellipse" (default)`).
+fn stated_default(comment: &str) -> Option<String> {
+    if let Some(at) = comment.find("\" (default)") {
+        let before = &comment[..at];
+        return Some(before[before.rfind('"')? + 1..].to_string());
+    }
+    let rest = &comment[comment.find("default ")? + "default ".len()..];
+    let value = rest
+        .split(|c: char| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '+' | '_')))
+        .next()?;
+    // an enum's value is named for the enum (`OBJECTIVE_CURVATURE` is `curvature`)
+    Some(match value.split_once('_') {
+        Some((prefix, name)) if prefix.chars().all(|c| c.is_ascii_uppercase()) => {
+            name.to_ascii_lowercase()
+        }
+        _ => value.to_string(),
+    })
+}
+
+/// Every field of `P` with a fixed default has a comment in the proto's `message` that
+/// states it (numbers compared as numbers); one whose default the track decides is left to
+/// the comment's words.
+fn proto_states_the_defaults<P: Params>(message: &str) {
+    let comments = proto_comments(message);
+    let defaults = P::defaults();
+    for field in P::FIELDS {
+        let comment = &comments[field.name];
+        let stated = stated_default(comment);
+        match &defaults[field.name] {
+            Value::Number(n) => assert_eq!(
+                stated.and_then(|s| s.parse::<f64>().ok()),
+                n.as_f64(),
+                "{message}.{}: {comment}",
+                field.name
+            ),
+            Value::String(s) => assert_eq!(
+                stated.as_ref(),
+                Some(s),
+                "{message}.{}: {comment}",
+                field.name
+            ),
+            _ => {}
+        }
+    }
+}
+
+/// The proto's comments say each field's default, and gRPC clients read them there: they
+/// are held to the schema's defaults, so that changing one without the other fails.
+#[test]
+fn the_proto_comments_state_the_schema_defaults() {
+    proto_states_the_defaults::<VehicleParams>("Vehicle");
+    proto_states_the_defaults::<OptionsParams>("Options");
+    proto_states_the_defaults::<EvaluateParams>("EvaluateOptions");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
