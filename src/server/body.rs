@@ -37,7 +37,7 @@ use http_body_util::BodyExt as _;
 use tokio::sync::Semaphore;
 use tokio::time::{Instant, Sleep};
 
-use super::errors::ServiceError;
+use super::errors::{ServiceError, RETRY_AFTER_S};
 use super::service::{AnswerCharge, AppState};
 use super::shutdown::{Drain, Signal};
 use super::ServeConfig;
@@ -228,11 +228,11 @@ impl Frames {
 }
 
 /// The refusal of a request for which `--max-buffered-mb` (`budget_bytes`) has no room: its
-/// bytes or, on gRPC, its call's state. Room comes back as requests end, so "retry in 1 s".
+/// bytes or, on gRPC, its call's state (room comes back as requests end: [`RETRY_AFTER_S`]).
 fn buffer_full(budget_bytes: usize) -> ServiceError {
     ServiceError::BufferFull {
         budget_bytes,
-        retry_after_s: 1,
+        retry_after_s: RETRY_AFTER_S,
     }
 }
 

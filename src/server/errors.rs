@@ -3,6 +3,11 @@
 
 use crate::error::Error;
 
+/// The wait, s, that every busy refusal suggests (its `retry_after_s`, the REST
+/// `Retry-After` header): what it lacks (a worker, room in a budget, a connection or sweep
+/// slot) comes back as requests in flight end, within a pipeline time or so.
+pub const RETRY_AFTER_S: u64 = 1;
+
 /// A failed request, as both adapters see it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ServiceError {

@@ -27,7 +27,7 @@ use tokio::net::TcpListener;
 use super::body::BodyError;
 use super::conn;
 use super::convert::Computed;
-use super::errors::ServiceError;
+use super::errors::{ServiceError, RETRY_AFTER_S};
 use super::input::{self, EvaluateInput, OptimizeInput};
 use super::openapi;
 use super::request_id::{RequestId, RequestIdLayer};
@@ -135,7 +135,7 @@ pub fn router(state: AppState) -> Router {
 pub async fn serve(state: AppState, listener: TcpListener, drain: Drain) -> Result<(), ServeError> {
     let over_cap = ServiceError::TooManyConnections {
         limit: state.config().max_connections,
-        retry_after_s: 1,
+        retry_after_s: RETRY_AFTER_S,
     };
     let refusal = raw_error_response(&over_cap);
     conn::serve_http1(listener, router(state.clone()), &state, drain, refusal).await;

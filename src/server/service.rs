@@ -17,7 +17,7 @@ use tokio::sync::Semaphore;
 
 use super::config::ServeConfig;
 use super::convert::Computed;
-use super::errors::ServiceError;
+use super::errors::{ServiceError, RETRY_AFTER_S};
 use crate::cache::{self, Cache, Digest, HashedTrack, Lookup, Weighted};
 use crate::error::{Error, Result};
 use crate::options::Options;
@@ -1380,7 +1380,7 @@ impl AppState {
         let permits = u32::try_from(bytes.min(budget)).unwrap_or(u32::MAX);
         let full = ServiceError::AnswerBudgetFull {
             budget_bytes: budget,
-            retry_after_s: 1,
+            retry_after_s: RETRY_AFTER_S,
         };
         (permits, full)
     }
@@ -1466,7 +1466,7 @@ impl AppState {
             .map(|held| SweepPermit { _held: held })
             .map_err(|_| ServiceError::TooManySweeps {
                 limit: self.inner.config.max_sweeps,
-                retry_after_s: 1,
+                retry_after_s: RETRY_AFTER_S,
             })
     }
 
@@ -1548,7 +1548,7 @@ impl AppState {
                 ServiceError::Overloaded {
                     workers: pool.workers(),
                     queue: pool.capacity(),
-                    retry_after_s: 1,
+                    retry_after_s: RETRY_AFTER_S,
                 }
             }
             SubmitError::ShutDown => ServiceError::ShuttingDown,
