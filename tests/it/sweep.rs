@@ -1,5 +1,7 @@
 //! `POST /v1/sweep` and the gRPC `Sweep` stream on real listeners (issue 12 item 3).
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use hyper::StatusCode;
@@ -363,6 +365,60 @@ async fn single_requests_that_fill_the_queue_do_not_end_a_sweep() {
     assert_eq!(got.len(), 3, "{got:?}");
     assert!(got.iter().all(|l| l.get("result").is_some()), "{got:?}");
     single.await.unwrap().assert_ok();
+    s.stop().await;
+}
+
+/// A sweep's later line stage (a variant of another width: a line group of its own) is
+/// computed in the capacity the sweep slots reserve, as its chunks are: a full queue does
+/// not end the sweep there. The one worker runs the first chunk and then a job that holds
+/// it, with another waiting in the queue's one place, when the sweep submits the second
+/// group's line.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_does_not_end_a_sweep_at_a_later_line_group() {
+    let s = start(config(1, 1)).await;
+    // the first group's line (the base width) is cached: the sweep starts without a job
+    post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .assert_ok();
+    let gate = super::harness::hold_workers(&s.state, 1).await;
+    let body = sweep_body(json!({ "vehicle_width_m": [2.0, 1.7] }));
+    let sweep = tokio::spawn(super::harness::post_owned(s.http, "/v1/sweep", body));
+    super::harness::until(|| s.state.pool().queued() == 1 || sweep.is_finished()).await;
+    // behind the first chunk, two jobs that hold the worker and the queue's place
+    let (open, wait) = std::sync::mpsc::channel::<()>();
+    let wait = Arc::new(Mutex::new(wait));
+    let started = Arc::new(AtomicUsize::new(0));
+    let holders: Vec<_> = (0..2)
+        .map(|_| {
+            let (wait, started) = (Arc::clone(&wait), Arc::clone(&started));
+            s.state
+                .pool()
+                .submit_reserved(move || {
+                    started.fetch_add(1, Ordering::SeqCst);
+                    let _ = wait.lock().unwrap().recv();
+                })
+                .unwrap()
+        })
+        .collect();
+    gate.release().await;
+    // the first chunk done, one holder runs and the other waits: the queue is full when
+    // the second group's line comes (queued past it, or refused and the sweep ended)
+    super::harness::until(|| {
+        started.load(Ordering::SeqCst) == 1 && s.state.pool().queued() == 2 || sweep.is_finished()
+    })
+    .await;
+    assert!(!s.state.pool().has_room(), "the queue is full");
+    for _ in &holders {
+        open.send(()).unwrap();
+    }
+    for h in holders {
+        h.await.unwrap();
+    }
+    let sweep = sweep.await.unwrap();
+    sweep.assert_ok();
+    let got = lines(&sweep.body);
+    assert_eq!(got.len(), 2, "{got:?}");
+    assert!(got.iter().all(|l| l.get("result").is_some()), "{got:?}");
     s.stop().await;
 }
 
