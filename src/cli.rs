@@ -694,9 +694,10 @@ fn line_stage_side_by_side(
 }
 
 /// `raceline sweep`: the grid's variants in order, one line stage per group of variants the
-/// line reads alike ([`raceline::sweep::line_groups`]), the speed stages on every core.
+/// line reads alike ([`raceline::sweep::line_groups`]), the line stages and then the speed
+/// stages on every core, with a progress bar over each on a terminal.
 fn sweep(args: &SweepArgs) -> Result<(), Failure> {
-    use raceline::pipeline::{speed_stage_of, Detail};
+    use raceline::pipeline::{speed_stage_of, Detail, LineStage};
     use raceline::sweep::{axis_text, grid, grid_variants, line_groups};
     let base = problem_of(
         args.track.as_deref(),
@@ -714,57 +715,81 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     let variants = grid_variants(base.vehicle.params(), &axes).map_err(Failure::from)?;
     let vehicles = &variants.vehicles;
     info!(variants = vehicles.len(), "sweeping");
-    // one line stage per group, in order of first use; under the lap-time objective each
-    // continues from the curvature lines (one per start) of its clearance, computed once.
-    // The first variant's line error is the sweep's, as on the service; a later group's is
-    // the error of each of its variants, and the sweep goes on
+    // one line stage per group, its problem its first variant's; under the lap-time
+    // objective each continues from the curvature lines (one per start) of its clearance,
+    // computed once per clearance. The first variant's line error is the sweep's, as on the
+    // service, so its line comes first and alone; a later group's is the error of each of
+    // its variants, and the sweep goes on
     let group_of = line_groups(vehicles, &base.options);
-    let mut groups: Vec<raceline::Result<raceline::pipeline::LineStage>> = Vec::new();
-    let mut starts: Vec<(f64, Vec<raceline::pipeline::LineStage>)> = Vec::new();
+    let mut problems: Vec<Problem> = Vec::new();
     for (i, v) in vehicles.iter().enumerate() {
-        // the first variant of its group
-        if group_of[i] == groups.len() {
-            let problem = Problem {
+        if group_of[i] == problems.len() {
+            problems.push(Problem {
                 vehicle: v.clone(),
                 ..base.clone()
-            };
-            let stage = group_line(&problem, &mut starts);
-            if i == 0 {
-                stage.as_ref().map_err(|e| Failure::from(e.clone()))?;
-            }
-            groups.push(stage);
+            });
         }
     }
-    let bar = indicatif::ProgressBar::new(vehicles.len() as u64);
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let chunk = vehicles.len().div_ceil(threads).max(1);
-    let results: Vec<raceline::Result<raceline::metrics::Metrics>> = std::thread::scope(|scope| {
-        let parts: Vec<_> = (0..vehicles.len())
-            .step_by(chunk)
-            .map(|from| {
-                let (groups, group_of, base, bar) = (&groups, &group_of, &base, &bar);
-                scope.spawn(move || {
-                    (from..(from + chunk).min(vehicles.len()))
-                        .map(|i| {
-                            let r = groups[group_of[i]].as_ref().map_err(Clone::clone).and_then(
-                                |stage| {
-                                    speed_stage_of(base, &vehicles[i], stage, None, Detail::METRICS)
-                                },
-                            );
-                            bar.inc(1);
-                            r.map(|s| s.metrics)
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        // in variant order; a speed stage's panic is the CLI's (a bug), as on one thread
-        parts
-            .into_iter()
-            .flat_map(|p| p.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
+    let first_starts = clearance_starts(&problems[0]);
+    let first = first_starts
+        .as_ref()
+        .map_err(Clone::clone)
+        .and_then(|starts| {
+            line_stage_side_by_side(&problems[0], &starts.iter().collect::<Vec<_>>())
+        })
+        .map_err(Failure::from)?;
+    let bar = |len: usize, what: &'static str| {
+        let bar = indicatif::ProgressBar::new(len as u64);
+        if let Ok(style) = indicatif::ProgressStyle::with_template("{msg} {wide_bar} {pos}/{len}") {
+            bar.set_style(style);
+        }
+        bar.set_message(what);
+        bar
+    };
+    // the other clearances' curvature lines, then the other groups' lines
+    let lines = bar(problems.len() - 1, "line stages");
+    let clearance = |p: &Problem| p.vehicle.clearance_m();
+    let mut clearances: Vec<f64> = Vec::new();
+    for m in problems[1..].iter().map(clearance) {
+        if m != clearance(&problems[0]) && !clearances.contains(&m) {
+            clearances.push(m);
+        }
+    }
+    let other_starts = on_every_core(&clearances, |&m| {
+        let problem = problems.iter().find(|p| clearance(p) == m);
+        problem.map_or(Ok(Vec::new()), clearance_starts)
     });
-    bar.finish_and_clear();
+    let starts_of = |p: &Problem| {
+        let m = clearance(p);
+        clearances
+            .iter()
+            .position(|&c| c == m)
+            .map_or(&first_starts, |k| &other_starts[k])
+    };
+    let later = on_every_core(&problems[1..], |problem| {
+        let line = starts_of(problem)
+            .as_ref()
+            .map_err(Clone::clone)
+            .and_then(|starts| {
+                line_stage_side_by_side(problem, &starts.iter().collect::<Vec<_>>())
+            });
+        lines.inc(1);
+        line
+    });
+    lines.finish_and_clear();
+    let groups: Vec<raceline::Result<LineStage>> =
+        std::iter::once(Ok(first)).chain(later).collect();
+    let speeds = bar(vehicles.len(), "variants");
+    let indices: Vec<usize> = (0..vehicles.len()).collect();
+    let results = on_every_core(&indices, |&i| {
+        let r = groups[group_of[i]]
+            .as_ref()
+            .map_err(Clone::clone)
+            .and_then(|stage| speed_stage_of(&base, &vehicles[i], stage, None, Detail::METRICS));
+        speeds.inc(1);
+        r.map(|s| s.metrics)
+    });
+    speeds.finish_and_clear();
     let table = sweep_table(&variants, &results);
     match &args.out {
         Some(path) => std::fs::write(path, table).map_err(|source| Failure::Io {
@@ -776,34 +801,52 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
     }
 }
 
-/// The line stage of a sweep's group of variants, `problem` (its first variant's): under the
-/// lap-time objective from the curvature lines of its clearance in `starts`, computed once
-/// per clearance. A start's curvature error that a lap-time job leaves out
-/// ([`raceline::pipeline::start_left_out`]) ends that clearance's lines there: the line
-/// stage runs that start again and leaves it out, as `optimize` does, and the starts after
-/// it their own curvature loops.
-fn group_line(
-    problem: &Problem,
-    starts: &mut Vec<(f64, Vec<raceline::pipeline::LineStage>)>,
-) -> raceline::Result<raceline::pipeline::LineStage> {
+/// `f` of each of `items`, in their order, computed on a thread per available core, each
+/// taking the next item left; a panic in `f` is the caller's (a bug), as on one thread.
+fn on_every_core<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let next = AtomicUsize::new(0);
+    let mut done: Vec<(usize, R)> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads.min(items.len()))
+            .map(|_| {
+                let (next, f) = (&next, &f);
+                scope.spawn(move || {
+                    let mut done = Vec::new();
+                    loop {
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(item) = items.get(k) else { break done };
+                        done.push((k, f(item)));
+                    }
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    done.sort_by_key(|(k, _)| *k);
+    done.into_iter().map(|(_, r)| r).collect()
+}
+
+/// The curvature lines a lap-time sweep's groups of `problem`'s clearance continue from,
+/// one per start ([`raceline::pipeline::curvature_problems`]; none under the curvature
+/// objective). A start's curvature error that a lap-time job leaves out
+/// ([`raceline::pipeline::start_left_out`]) ends the list there: the line stage runs that
+/// start again and leaves it out, as `optimize` does, and the starts after it their own
+/// curvature loops.
+fn clearance_starts(problem: &Problem) -> raceline::Result<Vec<raceline::pipeline::LineStage>> {
     use raceline::pipeline::{curvature_problems, line_stage, start_left_out, Budget};
-    let m = problem.vehicle.clearance_m();
-    if !starts.iter().any(|(k, _)| *k == m) {
-        let mut lines = Vec::new();
-        for c in curvature_problems(problem).iter() {
-            match line_stage(c, None, &Budget::default()) {
-                Ok(line) => lines.push(line),
-                Err(e) if start_left_out(&e) => break,
-                Err(e) => return Err(e),
-            }
+    let mut lines = Vec::new();
+    for c in curvature_problems(problem).iter() {
+        match line_stage(c, None, &Budget::default()) {
+            Ok(line) => lines.push(line),
+            Err(e) if start_left_out(&e) => break,
+            Err(e) => return Err(e),
         }
-        starts.push((m, lines));
     }
-    let start: Vec<&raceline::pipeline::LineStage> = starts
-        .iter()
-        .find(|(k, _)| *k == m)
-        .map_or(Vec::new(), |(_, s)| s.iter().collect());
-    line_stage_side_by_side(problem, &start)
+    Ok(lines)
 }
 
 /// The sweep's CSV: `index`, the varied fields, the metrics (by name), `error_code` and

@@ -219,6 +219,41 @@ fn sweep_writes_one_row_per_variant_in_grid_order_with_the_metrics_optimize_give
     assert!(err.contains("vary.accel_mps2"));
 }
 
+/// A sweep over widths (a line stage a width, computed on every core) gives each width the
+/// line `optimize` gives it, in the grid's order.
+#[test]
+fn a_sweep_over_widths_gives_each_width_the_line_optimize_gives() {
+    let widths = ["1.6", "1.8", "2.0", "2.2", "2.4"];
+    let table = String::from_utf8(run_ok(
+        &[
+            "sweep",
+            "--vary",
+            &format!("vehicle_width_m={}", widths.join(",")),
+        ]
+        .map(std::ffi::OsStr::new),
+    ))
+    .unwrap();
+    let mut rows = table.lines();
+    let header: Vec<&str> = rows.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (lap, kappa) = (column("lap_time_s"), column("kappa_sq_integral"));
+    let rows: Vec<Vec<&str>> = rows.map(|r| r.split(',').collect()).collect();
+    assert_eq!(rows.len(), widths.len(), "{table}");
+    for (row, width) in rows.iter().zip(widths) {
+        let doc =
+            run_ok(&["optimize", "--json", "--vehicle-width-m", width].map(std::ffi::OsStr::new));
+        let doc: serde_json::Value = serde_json::from_slice(&doc).unwrap();
+        let metrics = &doc["metrics"];
+        assert_eq!(row[1].parse::<f64>().ok(), width.parse().ok(), "{row:?}");
+        assert_eq!(row[lap], metrics["lap_time_s"].to_string(), "{row:?}");
+        assert_eq!(
+            row[kappa],
+            metrics["kappa_sq_integral"].to_string(),
+            "{row:?}"
+        );
+    }
+}
+
 /// A later variant with no line (a car wider than the demo circuit) is an error in its own
 /// row, with REST's code and `optimize`'s message, and the rows after it are computed, as on
 /// the service; the first variant's error is the run's. The sweep once failed whole at any
