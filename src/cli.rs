@@ -730,13 +730,14 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
             });
         }
     }
-    let first_starts = clearance_starts(&problems[0]);
+    let (own, others) = problems
+        .split_first()
+        .ok_or_else(|| Failure::from(raceline::sweep::no_variants("vary")))?;
+    let first_starts = clearance_starts(own);
     let first = first_starts
         .as_ref()
         .map_err(Clone::clone)
-        .and_then(|starts| {
-            line_stage_side_by_side(&problems[0], &starts.iter().collect::<Vec<_>>())
-        })
+        .and_then(|starts| line_stage_side_by_side(own, &starts.iter().collect::<Vec<_>>()))
         .map_err(Failure::from)?;
     let bar = |len: usize, what: &'static str| {
         let bar = indicatif::ProgressBar::new(len as u64);
@@ -747,16 +748,16 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
         bar
     };
     // the other clearances' curvature lines, then the other groups' lines
-    let lines = bar(problems.len() - 1, "line stages");
+    let lines = bar(others.len(), "line stages");
     let clearance = |p: &Problem| p.vehicle.clearance_m();
     let mut clearances: Vec<f64> = Vec::new();
-    for m in problems[1..].iter().map(clearance) {
-        if m != clearance(&problems[0]) && !clearances.contains(&m) {
+    for m in others.iter().map(clearance) {
+        if m != clearance(own) && !clearances.contains(&m) {
             clearances.push(m);
         }
     }
     let other_starts = on_every_core(&clearances, |&m| {
-        let problem = problems.iter().find(|p| clearance(p) == m);
+        let problem = others.iter().find(|p| clearance(p) == m);
         problem.map_or(Ok(Vec::new()), clearance_starts)
     });
     let starts_of = |p: &Problem| {
@@ -766,7 +767,7 @@ fn sweep(args: &SweepArgs) -> Result<(), Failure> {
             .position(|&c| c == m)
             .map_or(&first_starts, |k| &other_starts[k])
     };
-    let later = on_every_core(&problems[1..], |problem| {
+    let later = on_every_core(others, |problem| {
         let line = starts_of(problem)
             .as_ref()
             .map_err(Clone::clone)

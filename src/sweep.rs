@@ -326,10 +326,16 @@ pub fn grid_variants(base: &VehicleParams, axes: &[(Axis, usize)]) -> Result<Var
     })
 }
 
+/// The refusal of a sweep with no variant, naming `field` (`variants`, or `vary` where the
+/// variants come from a grid).
+pub fn no_variants(field: &'static str) -> Error {
+    Error::invalid(field, "a sweep needs at least one variant")
+}
+
 /// Every listed variant (each a partial vehicle object) on `base`, in order, at most `max`.
 pub fn list_variants(base: &VehicleParams, list: Vec<Value>, max: usize) -> Result<Variants> {
     if list.is_empty() {
-        return Err(Error::invalid("variants", "needs at least one variant"));
+        return Err(no_variants("variants"));
     }
     if list.len() > max {
         return Err(too_many("variants", list.len(), max));

@@ -944,10 +944,7 @@ impl AppState {
         }
         let deadline = Instant::now() + self.inner.config.sweep_timeout();
         let Some(first) = vehicles.first().cloned() else {
-            return Err(ServiceError::Core(Error::invalid(
-                "vary",
-                "a sweep needs at least one variant",
-            )));
+            return Err(ServiceError::Core(crate::sweep::no_variants("vary")));
         };
         let KnownTrack { track, hash } = track.into();
         let base = Problem::with_budget(track, first, options, &self.inner.budget)?;
