@@ -32,7 +32,8 @@ pub struct ServeConfig {
     /// [`Self::DEFAULT_CACHE_MB`]; 0 disables).
     pub cache_mb: usize,
     /// Largest request body, MiB, `--max-body-mb` / `RACELINE_MAX_BODY_MB` (default
-    /// [`Self::DEFAULT_MAX_BODY_MB`]); larger is 413 (gRPC: `OUT_OF_RANGE` from the message-size limit).
+    /// [`Self::DEFAULT_MAX_BODY_MB`]); larger is 413 (gRPC: `OUT_OF_RANGE` from the
+    /// message-size limit).
     pub max_body_mb: usize,
     /// The most stations (line length / step) of one job, `--max-stations` /
     /// `RACELINE_MAX_STATIONS` (default [`DEFAULT_MAX_STATIONS`]); a request beyond it is a
