@@ -5,7 +5,7 @@ use std::ops::RangeInclusive;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::error::{mm_below, Error, Result};
 use crate::schema::{params, unbounded, wire_enum, Bounded, Kind, Params};
 use crate::solution::SplineDoc;
 use crate::spline::Knots;
@@ -187,16 +187,19 @@ impl Section {
         }
     }
 
-    /// Check the section against a lap of `length_m`; `field` names it in errors.
-    pub fn check(&self, field: &str, length_m: f64) -> Result<()> {
+    /// Check the section against a lap of `length_m`, or, before the lap is known (`None`,
+    /// when the options are checked on their own), against no upper end; `field` names it
+    /// in errors.
+    pub fn check(&self, field: &str, length_m: Option<f64>) -> Result<()> {
         for (name, v) in [("s_start_m", self.s_start_m), ("s_end_m", self.s_end_m)] {
-            if !(v.is_finite() && v >= 0.0 && v <= length_m) {
+            if !(v.is_finite() && v >= 0.0 && length_m.is_none_or(|l| v <= l)) {
+                let bound = match length_m {
+                    Some(l) => format!("between 0 and the lap length {:.3} m", mm_below(l)),
+                    None => "of at least 0 m".to_string(),
+                };
                 return Err(Error::invalid(
                     format!("{field}.{name}"),
-                    format!(
-                        "must be a station between 0 and the lap length {:.3} m, got {v}",
-                        crate::error::mm_below(length_m)
-                    ),
+                    format!("must be a station {bound}, got {v}"),
                 ));
             }
         }
@@ -416,11 +419,11 @@ impl Options {
             ));
         }
         if let Some(sec) = &p.section {
-            sec.check("options.section", f64::INFINITY)?;
+            sec.check("options.section", None)?;
         }
         for (k, l) in p.limits.iter().enumerate() {
             let f = format!("options.limits[{k}]");
-            l.section().check(&f, f64::INFINITY)?;
+            l.section().check(&f, None)?;
             if !(l.left_m.is_finite() && l.right_m.is_finite()) {
                 return Err(Error::invalid(
                     f,

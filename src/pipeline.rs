@@ -237,7 +237,7 @@ impl Problem {
         let params = self.options.params();
         let length = base.arc.length();
         if let Some(sec) = &params.section {
-            sec.check("options.section", length)?;
+            sec.check("options.section", Some(length))?;
         }
         let m = self.vehicle.clearance_m();
         // where a station lies, and the car's room there, once whatever the limits' overlap
@@ -246,7 +246,7 @@ impl Problem {
         let mut visited = 0usize;
         for (k, l) in params.limits.iter().enumerate() {
             let field = format!("options.limits[{k}]");
-            l.section().check(&field, length)?;
+            l.section().check(&field, Some(length))?;
             for (i, st) in base.stations.iter().enumerate() {
                 let s = s_at[i];
                 if !l.section().contains(s) {
@@ -2526,6 +2526,45 @@ mod tests {
             ..Default::default()
         });
         result.unwrap();
+    }
+
+    #[test]
+    fn a_station_below_zero_is_refused_before_the_lap_is_known_without_naming_a_lap_length() {
+        let inside = LimitOverride {
+            s_start_m: 100.0,
+            s_end_m: 300.0,
+            left_m: 1.0,
+            right_m: -1.0,
+        };
+        for (params, field) in [
+            (
+                OptionsParams {
+                    section: Some(Section {
+                        s_start_m: -52.9,
+                        s_end_m: 400.0,
+                    }),
+                    ..Default::default()
+                },
+                "options.section.s_start_m",
+            ),
+            (
+                OptionsParams {
+                    limits: vec![LimitOverride {
+                        s_end_m: -2.5,
+                        ..inside
+                    }],
+                    ..Default::default()
+                },
+                "options.limits[0].s_end_m",
+            ),
+        ] {
+            let (got, message) = invalid(Options::new(params).map(|_| ()));
+            assert_eq!(got, field);
+            assert!(
+                message.contains("a station of at least 0 m") && !message.contains("lap length"),
+                "{message}"
+            );
+        }
     }
 
     #[test]
