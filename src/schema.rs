@@ -102,38 +102,35 @@ impl Field {
                 .parse::<f64>()
                 .ok()
                 .filter(|x| x.is_finite())
-                .ok_or_else(|| format!("expected {form}, {p:?} is not a number"))
+                .ok_or_else(|| expected(form, format_args!("{p:?}")))
         };
         let numbers = |count: usize, form: &str| -> std::result::Result<Vec<f64>, String> {
             let parts: Vec<&str> = text.split(':').collect();
             if parts.len() != count {
-                return Err(format!("expected {form}, got {text:?}"));
+                return Err(expected(form, format_args!("{text:?}")));
             }
             parts.iter().map(|p| number(p, form)).collect()
         };
         match &self.kind {
-            Kind::Number { .. } => number(text, "a number").map(Value::from),
+            Kind::Number { .. } => number(text, NUMBER).map(Value::from),
             Kind::Count { .. } => text
                 .trim()
                 .parse::<u64>()
                 .map(Value::from)
-                .map_err(|_| format!("expected a whole number, got {text:?}")),
+                .map_err(|_| expected(COUNT, format_args!("{text:?}"))),
             Kind::Choice(names) => {
                 if names.contains(&text) {
                     Ok(Value::from(text))
                 } else {
-                    Err(format!(
-                        "unknown value {text:?}; use one of {}",
-                        names.join(", ")
-                    ))
+                    Err(unknown_choice(format_args!("{text:?}"), names))
                 }
             }
             Kind::Section => {
-                let v = numbers(2, "START:END in metres")?;
+                let v = numbers(2, SECTION_TEXT)?;
                 Ok(serde_json::json!({ "s_start_m": v[0], "s_end_m": v[1] }))
             }
             Kind::Limits { .. } => {
-                let v = numbers(4, "START:END:LEFT:RIGHT in metres")?;
+                let v = numbers(4, LIMIT_TEXT)?;
                 Ok(serde_json::json!({
                     "s_start_m": v[0], "s_end_m": v[1], "left_m": v[2], "right_m": v[3]
                 }))
@@ -141,6 +138,56 @@ impl Field {
             Kind::Spline => Ok(Value::from(text)),
         }
     }
+
+    /// Whether `value`, the field's member in a JSON request (REST, gRPC's proto3 JSON), is
+    /// of the field's kind, refused in [`Field::parse_text`]'s words: a flag, a query
+    /// parameter and a JSON member given the wrong kind of value read alike, and no Rust
+    /// type (`usize`, `struct Section`) reaches a client. `null` is the default, as serde
+    /// reads it; the bounds are the checked type's ([`Params::check_bounds`]), and a
+    /// spline document's members are its own check's.
+    pub fn check_json(&self, value: &Value) -> std::result::Result<(), String> {
+        let takes = |fits: bool, form: &str| match fits || value.is_null() {
+            true => Ok(()),
+            false => Err(expected(form, value)),
+        };
+        match &self.kind {
+            Kind::Number { .. } => takes(value.is_number(), NUMBER),
+            Kind::Count { .. } => takes(value.is_u64(), COUNT),
+            Kind::Choice(names) => match value.as_str() {
+                Some(name) if !names.contains(&name) => Err(unknown_choice(value, names)),
+                Some(_) => Ok(()),
+                None => takes(false, &format!("one of {}", names.join(", "))),
+            },
+            Kind::Section => takes(value.is_object(), "an object {s_start_m, s_end_m}"),
+            Kind::Limits { .. } => takes(
+                value.is_array(),
+                "a list of {s_start_m, s_end_m, left_m, right_m}",
+            ),
+            Kind::Spline => takes(
+                value.is_object(),
+                "a spline document {degree, periodic, knots, control_points}",
+            ),
+        }
+    }
+}
+
+/// What a number field takes, in a refusal.
+const NUMBER: &str = "a number";
+/// What a count field takes, in a refusal.
+const COUNT: &str = "a whole number";
+/// What a section takes as text, in a refusal.
+const SECTION_TEXT: &str = "START:END in metres";
+/// What a limit override takes as text, in a refusal.
+const LIMIT_TEXT: &str = "START:END:LEFT:RIGHT in metres";
+
+/// The refusal of a value of the wrong kind, on every wire: `expected {form}, got {got}`.
+fn expected(form: &str, got: impl std::fmt::Display) -> String {
+    format!("expected {form}, got {got}")
+}
+
+/// The refusal of a name that is not one of a choice's `names`.
+fn unknown_choice(got: impl std::fmt::Display, names: &[&str]) -> String {
+    format!("unknown value {got}; use one of {}", names.join(", "))
 }
 
 /// A request section declared with `params!`: its wire name and its field table.
@@ -417,19 +464,62 @@ where
             Some(i) => message[..i].to_string(),
             None => message,
         };
-        Error::invalid(field, message)
+        Error::invalid(field, plain(message))
     })
 }
 
+/// serde's refusal of a value of the wrong type (`invalid type: string "a", expected f64`)
+/// in the words of [`expected`] (`expected a number, got "a"`), as a member a table does not
+/// describe (a track point's `x_m`, a section's `s_start_m`) is refused: a client reads no
+/// Rust type. Any other message is kept as serde wrote it.
+fn plain(message: String) -> String {
+    let Some((got, want)) = message
+        .strip_prefix("invalid type: ")
+        .or_else(|| message.strip_prefix("invalid value: "))
+        .and_then(|rest| rest.split_once(", expected "))
+    else {
+        return message;
+    };
+    let want = match want {
+        "f64" | "f32" => NUMBER,
+        "usize" | "u64" | "u32" | "u16" | "u8" | "isize" | "i64" | "i32" => COUNT,
+        "a sequence" => "a list",
+        "a boolean" => "true or false",
+        w if w.starts_with("struct ") => "an object",
+        w => w,
+    };
+    let quoted = |kind: &str| {
+        got.strip_prefix(kind)
+            .and_then(|g| g.strip_prefix('`'))
+            .and_then(|g| g.strip_suffix('`'))
+    };
+    let got = match got {
+        "map" => "an object",
+        "sequence" => "a list",
+        g => g
+            .strip_prefix("string ")
+            .or_else(|| quoted("integer "))
+            .or_else(|| quoted("floating point "))
+            .or_else(|| quoted("boolean "))
+            .unwrap_or(g),
+    };
+    expected(want, got)
+}
+
 /// Decode a request section declared with `params!`: an unknown field is refused by the
-/// table (naming every field it has), then serde decodes the types; the bounds are the
-/// checked type's to check ([`Params::check_bounds`]). `None` is the defaults.
+/// table (naming every field it has), a value of the wrong kind by its field
+/// ([`Field::check_json`]), then serde decodes the types; the bounds are the checked type's
+/// to check ([`Params::check_bounds`]). `None` is the defaults.
 pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {
     let Some(value) = value else {
         return Ok(P::default());
     };
-    if let Value::Object(map) = &value {
-        if let Some(k) = map.keys().find(|k| P::field(k).is_none()) {
+    let Value::Object(map) = &value else {
+        let form = format!("an object of {} fields", P::SECTION);
+        return Err(Error::invalid(P::SECTION, expected(&form, &value)));
+    };
+    for (k, v) in map {
+        let Some(field) = P::field(k) else {
             return Err(Error::InvalidInput {
                 field: FieldPath::root(P::SECTION).key(k),
                 reason: Invalid::UnknownField {
@@ -437,7 +527,10 @@ pub fn decode_section<P: Params>(value: Option<Value>) -> Result<P> {
                     expected: P::FIELDS.iter().map(|f| f.name).collect(),
                 },
             });
-        }
+        };
+        field
+            .check_json(v)
+            .map_err(|why| Error::invalid(FieldPath::root(P::SECTION).key(k), why))?;
     }
     decode(P::SECTION, value)
 }
@@ -449,5 +542,122 @@ pub fn text_name(field: &Field) -> &'static str {
         "limit"
     } else {
         field.name
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::options::OptionsParams;
+    use crate::vehicle::VehicleParams;
+    use serde_json::json;
+
+    fn refusal(result: Result<impl std::fmt::Debug>) -> (String, String) {
+        match result {
+            Err(Error::InvalidInput { field, reason }) => (field.to_string(), reason.to_string()),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_value_of_the_wrong_kind_reads_alike_as_a_flag_and_as_a_json_member() {
+        let fields = VehicleParams::FIELDS.iter().chain(OptionsParams::FIELDS);
+        let mut checked = 0;
+        for field in fields {
+            let (text, member) = match field.kind {
+                Kind::Number { .. } => ("east", json!("east")),
+                Kind::Choice(_) => ("circle", json!("circle")),
+                // a count's text is quoted, its JSON member a number
+                Kind::Count { .. } => ("-1", json!(-1)),
+                _ => continue,
+            };
+            let flag = field.parse_text(text).unwrap_err();
+            let json = field.check_json(&member).unwrap_err();
+            assert_eq!(
+                flag.replace('"', ""),
+                json.replace('"', ""),
+                "{}",
+                field.name
+            );
+            assert!(field.check_json(&Value::Null).is_ok(), "{}", field.name);
+            checked += 1;
+        }
+        assert!(checked > 10, "{checked} fields");
+    }
+
+    #[test]
+    fn a_section_that_is_no_object_or_a_member_of_the_wrong_kind_is_refused_by_its_field() {
+        let (field, message) = refusal(decode_section::<VehicleParams>(Some(json!(5))));
+        assert_eq!(field, "vehicle");
+        assert_eq!(message, "expected an object of vehicle fields, got 5");
+        let given = json!({ "iterations": 1.5 });
+        let (field, message) = refusal(decode_section::<OptionsParams>(Some(given)));
+        assert_eq!(field, "options.iterations");
+        assert_eq!(message, "expected a whole number, got 1.5");
+        let given = json!({ "section": [0, 10] });
+        let (field, message) = refusal(decode_section::<OptionsParams>(Some(given)));
+        assert_eq!(field, "options.section");
+        assert_eq!(
+            message,
+            "expected an object {s_start_m, s_end_m}, got [0,10]"
+        );
+    }
+
+    #[test]
+    fn serdes_refusal_of_a_member_no_table_describes_names_no_rust_type() {
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Point {
+            x_m: f64,
+            count: usize,
+            on: bool,
+            inner: Option<Inner>,
+        }
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Inner {
+            a: f64,
+        }
+        let point = |edit: Value| {
+            let mut p = json!({ "x_m": 1.0, "count": 2, "on": true });
+            p.as_object_mut()
+                .unwrap()
+                .extend(edit.as_object().unwrap().clone());
+            refusal(decode::<Vec<Point>>("points", json!([p])))
+        };
+        for (edit, field, message) in [
+            (
+                json!({"x_m": "east"}),
+                "x_m",
+                r#"expected a number, got "east""#,
+            ),
+            (
+                json!({"x_m": {}}),
+                "x_m",
+                "expected a number, got an object",
+            ),
+            (
+                json!({"count": -1}),
+                "count",
+                "expected a whole number, got -1",
+            ),
+            (
+                json!({"count": 2.5}),
+                "count",
+                "expected a whole number, got 2.5",
+            ),
+            (json!({"on": 1}), "on", "expected true or false, got 1"),
+            (
+                json!({"count": [1]}),
+                "count",
+                "expected a whole number, got a list",
+            ),
+            (json!({"inner": 5}), "inner", "expected an object, got 5"),
+        ] {
+            assert_eq!(point(edit), (format!("points[0].{field}"), message.into()));
+        }
+        // another refusal is serde's own
+        let (_, message) = point(json!({"x_m": null, "extra": 1}));
+        assert!(message.contains("null"), "{message}");
     }
 }

@@ -950,7 +950,7 @@ async fn malformed_requests_are_400s_that_name_the_field() {
         edit(&mut body);
         body
     };
-    let cases: [(Value, &str, &str); 7] = [
+    let cases: [(Value, &str, &str); 10] = [
         (
             edited(|b| b["vehicel"] = json!({})),
             "vehicel",
@@ -964,7 +964,22 @@ async fn malformed_requests_are_400s_that_name_the_field() {
         (
             edited(|b| b["track"]["points"][3]["x_m"] = json!("east")),
             "track.points[3].x_m",
-            "invalid type",
+            "expected a number, got \"east\"",
+        ),
+        (
+            edited(|b| b["options"]["iterations"] = json!(-1)),
+            "options.iterations",
+            "expected a whole number, got -1",
+        ),
+        (
+            edited(|b| b["vehicle"] = json!({"traction": "circle"})),
+            "vehicle.traction",
+            "unknown value \"circle\"; use one of ellipse, diamond",
+        ),
+        (
+            edited(|b| b["vehicle"] = json!(5)),
+            "vehicle",
+            "expected an object of vehicle fields, got 5",
         ),
         (json!({"options": {}}), "track", "missing field"),
         (
