@@ -206,6 +206,9 @@ impl Problem {
                 ));
             }
         }
+        if params.initial_spline.is_none() && params.control_points.is_none() {
+            self.check_spacing_count(length)?;
+        }
         if params.initial_spline.is_none() {
             // the QP sees curvature only at the stations: with fewer than a few per control
             // point the spline wiggles between them (Monza's 193 control points at a 15 m
@@ -227,6 +230,40 @@ impl Problem {
             budget.check_stations("the initial spline", polygon, step)?;
         }
         Ok(())
+    }
+
+    /// A count of control points made from a spacing (given, or the default times the
+    /// track's length scale) within the bound a given count has ([`CONTROL_POINT_RANGE`]):
+    /// a spacing of 1 m on a 31 km track made 31 287 control points, a line no later request
+    /// could take as its `initial_spline`, and six times the work of the most a count may ask.
+    ///
+    /// [`CONTROL_POINT_RANGE`]: crate::options::CONTROL_POINT_RANGE
+    fn check_spacing_count(&self, length: f64) -> Result<()> {
+        let count = self.control_point_count();
+        let most = *crate::options::CONTROL_POINT_RANGE.end();
+        if count <= most {
+            return Ok(());
+        }
+        let spacing = match self.options.params().control_spacing_m {
+            Some(h) => format!("a spacing of {} m", crate::error::num_mm(h)),
+            None => format!(
+                "the default spacing of {} m ({} m times the track's length scale {})",
+                crate::error::num_mm(
+                    crate::options::DEFAULT_CONTROL_SPACING_M * self.track.length_scale()
+                ),
+                crate::options::DEFAULT_CONTROL_SPACING_M,
+                crate::error::num_mm(self.track.length_scale()),
+            ),
+        };
+        Err(Error::invalid(
+            "options.control_spacing_m",
+            format!(
+                "{spacing} gives {count} control points on the {length:.3} m centre line, \
+                 at most {most} are accepted; use a spacing of at least {} m (or give \
+                 control_points)",
+                crate::error::mm_above(length / most as f64)
+            ),
+        ))
     }
 
     /// The cross-field checks against the base line (the centre-line fit, or the initial
@@ -2285,6 +2322,40 @@ mod tests {
         assert_eq!(field, "options.initial_spline.periodic");
         assert_eq!(message, "must be false for an open track");
         demo(given).check(&Budget::default()).unwrap();
+    }
+
+    #[test]
+    fn a_spacing_that_makes_more_control_points_than_a_count_may_ask_is_refused_before_work() {
+        // the demo at twice its size: 7.8 km, where 1 m makes 7 800 control points
+        let points: Vec<TrackPoint> = crate::demo::demo_track()
+            .points()
+            .iter()
+            .map(|p| TrackPoint {
+                x_m: 2.0 * p.x_m,
+                y_m: 2.0 * p.y_m,
+                ..*p
+            })
+            .collect();
+        let twice = |spacing: f64| Problem {
+            track: Track::new(points.clone()).unwrap(),
+            ..demo(OptionsParams {
+                control_spacing_m: Some(spacing),
+                ..Default::default()
+            })
+        };
+        let (field, message) = invalid(twice(1.0).check(&Budget::default()));
+        assert_eq!(field, "options.control_spacing_m");
+        assert!(message.starts_with("a spacing of 1 m gives 7"), "{message}");
+        let advised: f64 = message
+            .split("a spacing of at least ")
+            .nth(1)
+            .and_then(|rest| rest.split(' ').next())
+            .and_then(|m| m.parse().ok())
+            .unwrap_or_else(|| panic!("{message}"));
+        let at = twice(advised);
+        // the advice to the millimetre above: the most control points, or a few fewer
+        assert!((4990..=5000).contains(&at.control_point_count()));
+        at.check(&Budget::default()).unwrap();
     }
 
     #[test]
