@@ -110,14 +110,31 @@ pub fn solve_to(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOut
     }
 }
 
-/// Solve `qp` by Clarabel alone.
+/// The most variables for which Clarabel takes a QP's low-rank part ([`Qp::low_rank`], a
+/// lap-time step's quasi-Newton correction) added to P, which makes P dense: n² entries,
+/// and a factorisation of cubic cost in Clarabel's set-up, where its time limit is not
+/// checked. A lap-time step of 10 000 variables (5 000 control points, `free_xy`, a 0.1 m
+/// step on Catalunya) that the banded method handed on held a worker and 4.8 GB for about
+/// two minutes against a 3 s deadline. Beyond this count Clarabel solves the QP with P
+/// alone, the step's metric without its correction (as at a lap-time run's first step):
+/// the loop accepts a step on the lap time the QSS gives, not on the model. At this count
+/// the dense P is 8 MB.
+pub const DENSE_LOW_RANK_MAX_VARS: usize = 1000;
+
+/// Solve `qp` by Clarabel alone; beyond [`DENSE_LOW_RANK_MAX_VARS`] variables without its
+/// low-rank part (`raw_status` then says so).
 pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
+    let dense = qp.low_rank.is_empty() || n <= DENSE_LOW_RANK_MAX_VARS;
     let UpperCsc {
         colptr,
         rowval,
         nzval,
-    } = qp.p_with_low_rank();
+    } = if dense {
+        qp.p_with_low_rank()
+    } else {
+        qp.p.clone()
+    };
     let p = CscMatrix::new(n, n, colptr, rowval, nzval);
     let m = qp.a.len();
     let a = csc_from_rows(&qp.a, n);
@@ -126,10 +143,16 @@ pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOut
     } else {
         vec![]
     };
-    let out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, false);
+    let mut out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, false);
     if out.status == QpStatus::Failed {
         // numerical trouble: once more with iterative refinement of the KKT solves
-        return solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, true);
+        out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, true);
+    }
+    if !dense {
+        out.raw_status = format!(
+            "{} (P without its low-rank part: {n} variables, over {DENSE_LOW_RANK_MAX_VARS})",
+            out.raw_status
+        );
     }
     out
 }
@@ -255,6 +278,48 @@ mod tests {
         );
         for (a, b) in coarse.x.iter().zip(&full.x) {
             assert!((a - b).abs() < 1e-2, "{:?} vs {:?}", coarse.x, full.x);
+        }
+    }
+
+    /// A diagonal QP of `n` variables, `min ½ Σ x_i² − Σ x_i` subject to `x_i ≤ 0.8`, with a
+    /// low-rank part `(1, u)` of `u` all ones scaled by 0.1.
+    fn low_rank_box_qp(n: usize) -> Qp {
+        Qp {
+            n,
+            p: UpperCsc {
+                colptr: (0..=n).collect(),
+                rowval: (0..n).collect(),
+                nzval: vec![1.0; n],
+            },
+            q: vec![-1.0; n],
+            a: (0..n).map(|i| vec![(i, 1.0)]).collect(),
+            b: vec![0.8; n],
+            low_rank: vec![(1.0, vec![0.1; n])],
+        }
+    }
+
+    #[test]
+    fn clarabel_takes_the_low_rank_part_densely_only_up_to_its_bound() {
+        let solved = |qp: &Qp| {
+            let out = clarabel(qp, None, Accuracy::Full);
+            assert_eq!(out.status, QpStatus::Solved, "{}", out.raw_status);
+            out
+        };
+        for (n, dense) in [
+            (DENSE_LOW_RANK_MAX_VARS, true),
+            (DENSE_LOW_RANK_MAX_VARS + 1, false),
+        ] {
+            let qp = low_rank_box_qp(n);
+            let without = Qp {
+                low_rank: Vec::new(),
+                ..qp.clone()
+            };
+            let (with_part, alone) = (solved(&qp), solved(&without));
+            // P alone: x = 1 capped at 0.8; with the part, x_i + 0.01 Σ x = 1 pulls x below
+            assert!(alone.x.iter().all(|x| (x - 0.8).abs() < 1e-6));
+            let same = with_part.x == alone.x;
+            assert_eq!(same, !dense, "{n} variables: {:?}", &with_part.x[..2]);
+            assert_eq!(with_part.raw_status.contains("low-rank part"), !dense);
         }
     }
 
