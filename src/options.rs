@@ -468,13 +468,17 @@ impl Options {
     /// The control-point count for a centre line of `length_m` and length scale `scale`, at
     /// least 8.
     pub fn control_point_count(&self, length_m: f64, scale: f64) -> usize {
-        let spacing = self
-            .params
-            .control_spacing_m
-            .unwrap_or(DEFAULT_CONTROL_SPACING_M * scale);
         match self.params.control_points {
             Some(n) => n,
-            None => ((length_m / spacing).round() as usize).max(8),
+            None => ((length_m / self.control_spacing_m(scale)).round() as usize).max(8),
         }
+    }
+
+    /// The control-point spacing when no count is given: `control_spacing_m`, or
+    /// [`DEFAULT_CONTROL_SPACING_M`] times the length scale `scale`.
+    pub fn control_spacing_m(&self, scale: f64) -> f64 {
+        self.params
+            .control_spacing_m
+            .unwrap_or(DEFAULT_CONTROL_SPACING_M * scale)
     }
 }

@@ -244,15 +244,14 @@ impl Problem {
         if count <= most {
             return Ok(());
         }
+        let scale = self.track.length_scale();
+        let h = crate::error::num_mm(self.options.control_spacing_m(scale));
         let spacing = match self.options.params().control_spacing_m {
-            Some(h) => format!("a spacing of {} m", crate::error::num_mm(h)),
+            Some(_) => format!("a spacing of {h} m"),
             None => format!(
-                "the default spacing of {} m ({} m times the track's length scale {})",
-                crate::error::num_mm(
-                    crate::options::DEFAULT_CONTROL_SPACING_M * self.track.length_scale()
-                ),
+                "the default spacing of {h} m ({} m times the track's length scale {})",
                 crate::options::DEFAULT_CONTROL_SPACING_M,
-                crate::error::num_mm(self.track.length_scale()),
+                crate::error::num_mm(scale),
             ),
         };
         Err(Error::invalid(

@@ -125,12 +125,13 @@ pub const DENSE_LOW_RANK_MAX_VARS: usize = 1000;
 /// low-rank part (`raw_status` then says so).
 pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
-    let dense = qp.low_rank.is_empty() || n <= DENSE_LOW_RANK_MAX_VARS;
+    // P as the QP has it (its low-rank part, if any, added densely), or P alone
+    let whole = qp.low_rank.is_empty() || n <= DENSE_LOW_RANK_MAX_VARS;
     let UpperCsc {
         colptr,
         rowval,
         nzval,
-    } = if dense {
+    } = if whole {
         qp.p_with_low_rank()
     } else {
         qp.p.clone()
@@ -148,7 +149,7 @@ pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOut
         // numerical trouble: once more with iterative refinement of the KKT solves
         out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, true);
     }
-    if !dense {
+    if !whole {
         out.raw_status = format!(
             "{} (P without its low-rank part: {n} variables, over {DENSE_LOW_RANK_MAX_VARS})",
             out.raw_status

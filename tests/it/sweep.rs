@@ -11,7 +11,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::harness::{
     config, expect_error, optimize_body, post_json, quick_options, start, track_json, track_points,
-    track_proto,
+    track_proto, Gate, Server,
 };
 
 fn lines(body: &[u8]) -> Vec<Value> {
@@ -328,6 +328,18 @@ async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
     s.stop().await;
 }
 
+/// A server of one worker and one queue place whose base line (the optimize body's, the
+/// first line group of a sweep that varies no width away from it) is cached, so that a
+/// sweep starts without a job, with the worker held.
+async fn one_held_worker_with_the_base_line_cached() -> (Server, Gate) {
+    let s = start(config(1, 1)).await;
+    post_json(s.http, "/v1/optimize", &optimize_body())
+        .await
+        .assert_ok();
+    let gate = super::harness::hold_workers(&s.state, 1).await;
+    (s, gate)
+}
+
 /// Single requests that fill the queue do not end a sweep: its chunks run in the capacity
 /// the sweep slots reserve, past a full queue, in order with the single jobs waiting. A
 /// sweep once ended with `overloaded` at the chunk the pool refused (one 10 010-variant
@@ -336,11 +348,7 @@ async fn a_client_that_disconnects_cancels_the_rest_of_its_sweep() {
 /// cached) submits its first chunk.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn single_requests_that_fill_the_queue_do_not_end_a_sweep() {
-    let s = start(config(1, 1)).await;
-    post_json(s.http, "/v1/optimize", &optimize_body())
-        .await
-        .assert_ok();
-    let gate = super::harness::hold_workers(&s.state, 1).await;
+    let (s, gate) = one_held_worker_with_the_base_line_cached().await;
     let mut wide = optimize_body();
     wide["vehicle"] = json!({ "vehicle_width_m": 1.5 });
     let single = tokio::spawn(super::harness::post_owned(s.http, "/v1/optimize", wide));
@@ -375,12 +383,7 @@ async fn single_requests_that_fill_the_queue_do_not_end_a_sweep() {
 /// group's line.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_does_not_end_a_sweep_at_a_later_line_group() {
-    let s = start(config(1, 1)).await;
-    // the first group's line (the base width) is cached: the sweep starts without a job
-    post_json(s.http, "/v1/optimize", &optimize_body())
-        .await
-        .assert_ok();
-    let gate = super::harness::hold_workers(&s.state, 1).await;
+    let (s, gate) = one_held_worker_with_the_base_line_cached().await;
     let body = sweep_body(json!({ "vehicle_width_m": [2.0, 1.7] }));
     let sweep = tokio::spawn(super::harness::post_owned(s.http, "/v1/sweep", body));
     super::harness::until(|| s.state.pool().queued() == 1 || sweep.is_finished()).await;
