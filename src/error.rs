@@ -165,6 +165,12 @@ pub enum Invalid {
         /// Its unit (empty for counts).
         unit: &'static str,
     },
+    /// A number that is NaN or infinite, where every number must be finite (a JSON document
+    /// cannot hold one; a CSV line, a gRPC double and a flag can).
+    NotFinite {
+        /// The value given.
+        value: f64,
+    },
     /// A field the request section does not have.
     UnknownField {
         /// The name given.
@@ -196,6 +202,7 @@ impl std::fmt::Display for Invalid {
                     num(*value)
                 )
             }
+            Invalid::NotFinite { value } => write!(f, "must be finite, got {value}"),
             Invalid::UnknownField { name, expected } => write!(
                 f,
                 "unknown field `{name}`, expected one of {}",
@@ -207,6 +214,14 @@ impl std::fmt::Display for Invalid {
 }
 
 impl Error {
+    /// [`Error::InvalidInput`] for a non-finite `value` at `field` ([`Invalid::NotFinite`]).
+    pub fn not_finite(field: impl Into<FieldPath>, value: f64) -> Error {
+        Error::InvalidInput {
+            field: field.into(),
+            reason: Invalid::NotFinite { value },
+        }
+    }
+
     /// Shorthand for [`Error::InvalidInput`] with a reason in words.
     pub fn invalid(field: impl Into<FieldPath>, message: impl Into<String>) -> Error {
         Error::InvalidInput {

@@ -250,15 +250,13 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
             ),
         ));
     }
-    if let Some(i) = doc
-        .control_points
-        .iter()
-        .position(|c| !(c[0].is_finite() && c[1].is_finite()))
-    {
-        return Err(Error::invalid(
-            format!("{f}.control_points[{i}]"),
-            format!("must be finite, got {:?}", doc.control_points[i]),
-        ));
+    for (i, c) in doc.control_points.iter().enumerate() {
+        if let Some(j) = c.iter().position(|v| !v.is_finite()) {
+            return Err(Error::not_finite(
+                format!("{f}.control_points[{i}][{j}]"),
+                c[j],
+            ));
+        }
     }
     let n = doc.control_points.len();
     if n > *CONTROL_POINT_RANGE.end() {
@@ -424,14 +422,10 @@ impl Options {
         for (k, l) in p.limits.iter().enumerate() {
             let f = format!("options.limits[{k}]");
             l.section().check(&f, None)?;
-            if !(l.left_m.is_finite() && l.right_m.is_finite()) {
-                return Err(Error::invalid(
-                    f,
-                    format!(
-                        "left_m and right_m must be finite, got {} and {}",
-                        l.left_m, l.right_m
-                    ),
-                ));
+            for (name, value) in [("left_m", l.left_m), ("right_m", l.right_m)] {
+                if !value.is_finite() {
+                    return Err(Error::not_finite(format!("{f}.{name}"), value));
+                }
             }
             if l.right_m >= l.left_m {
                 return Err(Error::invalid(

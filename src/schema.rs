@@ -97,12 +97,11 @@ impl Field {
     /// The field's value from `text` (a CLI flag or a query parameter): a number, a count, a
     /// name, `START:END` or `START:END:LEFT:RIGHT`; a spline is the path of its file.
     pub fn parse_text(&self, text: &str) -> std::result::Result<Value, String> {
-        let number = |p: &str, form: &str| {
-            p.trim()
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| expected(form, format_args!("{p:?}")))
+        let number = |p: &str, form: &str| match p.trim().parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(x),
+            // `nan`, `inf`: numbers to Rust, refused in the words of every non-finite input
+            Ok(x) => Err(Invalid::NotFinite { value: x }.to_string()),
+            Err(_) => Err(expected(form, format_args!("{p:?}"))),
         };
         let numbers = |count: usize, form: &str| -> std::result::Result<Vec<f64>, String> {
             let parts: Vec<&str> = text.split(':').collect();
@@ -228,10 +227,7 @@ impl Bounded for f64 {
                 unit,
                 range: Some(r),
             } => in_range(field, *self, r, unit),
-            _ if !self.is_finite() => Err(Error::invalid(
-                field,
-                format!("must be a finite number, got {self}"),
-            )),
+            _ if !self.is_finite() => Err(Error::not_finite(field, *self)),
             _ => Ok(()),
         }
     }
@@ -580,6 +576,32 @@ mod tests {
                 field.name
             );
             assert!(field.check_json(&Value::Null).is_ok(), "{}", field.name);
+            checked += 1;
+        }
+        assert!(checked > 10, "{checked} fields");
+    }
+
+    #[test]
+    fn a_non_finite_flag_is_refused_in_the_words_of_every_non_finite_input() {
+        // Rust parses `nan` and `inf` as numbers: the refusal is the core's, not "expected
+        // a number", which a CLI user had typed
+        let fields = VehicleParams::FIELDS.iter().chain(OptionsParams::FIELDS);
+        let mut checked = 0;
+        for field in fields {
+            let (texts, said): (&[&str], &[&str]) = match field.kind {
+                Kind::Number { .. } => (&["nan", "inf", "-infinity"], &["NaN", "inf", "-inf"]),
+                Kind::Section => (&["nan:10"], &["NaN"]),
+                Kind::Limits { .. } => (&["0:10:inf:-1"], &["inf"]),
+                _ => continue,
+            };
+            for (text, value) in texts.iter().zip(said) {
+                assert_eq!(
+                    field.parse_text(text),
+                    Err(format!("must be finite, got {value}")),
+                    "{} {text}",
+                    field.name
+                );
+            }
             checked += 1;
         }
         assert!(checked > 10, "{checked} fields");

@@ -111,9 +111,9 @@ impl Track {
             ];
             for (name, value) in fields {
                 if !value.is_finite() {
-                    return Err(Error::invalid(
+                    return Err(Error::not_finite(
                         FieldPath::root("track").key("points").index(i).key(name),
-                        format!("must be finite, got {value}"),
+                        value,
                     ));
                 }
             }
@@ -281,9 +281,9 @@ impl Line {
         for (i, p) in points.iter().enumerate() {
             for (name, value) in [("x_m", p[0]), ("y_m", p[1])] {
                 if !value.is_finite() {
-                    return Err(Error::invalid(
-                        FieldPath::root("line").key("points").index(i),
-                        format!("{name} must be finite, got {value}"),
+                    return Err(Error::not_finite(
+                        FieldPath::root("line").key("points").index(i).key(name),
+                        value,
                     ));
                 }
                 check_coordinate(|| format!("line.points[{i}]"), value)?;
@@ -857,7 +857,7 @@ mod tests {
         let e = message(Line::from_csv("0,0\n1,0\n2,1\ninf,2\n0,1\n").unwrap_err());
         assert_eq!(
             e,
-            "invalid line.points[3]: x_m must be finite, got inf (csv line 4)"
+            "invalid line.points[3].x_m: must be finite, got inf (csv line 4)"
         );
     }
 }

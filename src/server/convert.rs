@@ -14,6 +14,7 @@ use super::errors::ServiceError;
 use super::proto;
 use super::service::{AnswerCharge, Include, Output};
 use crate::cache::{Digest, Weighted};
+use crate::error::{Error, FieldPath};
 use crate::solution::{Evaluation, Excursion, Path, Solution, Timings, TrackView};
 
 // ---- proto → the input path ---------------------------------------------------------------
@@ -41,6 +42,12 @@ pub fn request_json<M: Message>(message: &M, full_name: &str) -> Result<Value, S
         .ok_or_else(|| internal("no descriptor".into()))?;
     let dynamic = DynamicMessage::decode(descriptor.clone(), message.encode_to_vec().as_slice())
         .map_err(|e| internal(e.to_string()))?;
+    // JSON has no NaN or infinity: a gRPC double that is one is refused here, by its REST
+    // path, as every other non-finite input is (proto3 JSON would print it as a string, and
+    // cannot print it at all inside a `google.protobuf.Value`)
+    if let Some((field, value)) = non_finite(&dynamic, FieldPath::default()) {
+        return Err(ServiceError::Core(Error::not_finite(field, value)));
+    }
     let mut json = dynamic
         .serialize_with_options(
             serde_json::value::Serializer,
@@ -49,6 +56,57 @@ pub fn request_json<M: Message>(message: &M, full_name: &str) -> Result<Value, S
         .map_err(|e| internal(e.to_string()))?;
     wire_enums(&descriptor, &mut json);
     Ok(json)
+}
+
+/// The first double of `message` (depth first, in field order; a map's entries by key) that
+/// is NaN or infinite, with its path as the REST document names it: the proto's JSON names,
+/// and a `google.protobuf.ListValue` or `Value` as the JSON list or number it stands for
+/// (`spline.control_points[2][0]`).
+fn non_finite(message: &DynamicMessage, at: FieldPath) -> Option<(FieldPath, f64)> {
+    use prost_reflect::{MapKey, ReflectMessage, Value as Proto};
+    fn value(v: &Proto, at: FieldPath) -> Option<(FieldPath, f64)> {
+        match v {
+            Proto::F64(x) if !x.is_finite() => Some((at, *x)),
+            Proto::List(items) => items
+                .iter()
+                .enumerate()
+                .find_map(|(i, item)| value(item, at.clone().index(i))),
+            Proto::Map(entries) => {
+                let mut keyed: Vec<(String, &Proto)> = entries
+                    .iter()
+                    .map(|(k, v)| {
+                        let key = match k {
+                            MapKey::String(s) => s.clone(),
+                            MapKey::Bool(b) => b.to_string(),
+                            MapKey::I32(n) => n.to_string(),
+                            MapKey::I64(n) => n.to_string(),
+                            MapKey::U32(n) => n.to_string(),
+                            MapKey::U64(n) => n.to_string(),
+                        };
+                        (key, v)
+                    })
+                    .collect();
+                keyed.sort_by(|a, b| a.0.cmp(&b.0));
+                keyed
+                    .into_iter()
+                    .find_map(|(k, v)| value(v, at.clone().key(&k)))
+            }
+            Proto::Message(m) => non_finite(m, at),
+            _ => None,
+        }
+    }
+    let transparent = matches!(
+        message.descriptor().full_name(),
+        "google.protobuf.Value" | "google.protobuf.ListValue" | "google.protobuf.Struct"
+    );
+    message.fields().find_map(|(field, v)| {
+        let here = if transparent {
+            at.clone()
+        } else {
+            at.clone().key(field.json_name())
+        };
+        value(v, here)
+    })
 }
 
 /// Proto enum values as the REST document spells them: `OBJECTIVE_LAP_TIME` of enum

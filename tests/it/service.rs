@@ -1067,6 +1067,106 @@ async fn malformed_requests_are_400s_that_name_the_field() {
     s.stop().await;
 }
 
+/// A gRPC double can be NaN or infinite, which no JSON document can hold. Each is refused as
+/// INVALID_ARGUMENT naming the field by its REST path, in the core's one wording, whether it
+/// is a plain double, one in a list, one in a map or a `google.protobuf.Value`. A NaN in a
+/// spline's control points (a `Value`) was INTERNAL, with an ERROR in the log: proto3 JSON
+/// cannot print it there. Elsewhere it said `expected a number, got "NaN"`, which the client
+/// had sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_non_finite_grpc_double_is_refused_naming_its_field_as_rest_names_it() {
+    use prost_types::{value::Kind, ListValue, Value as Pv};
+    let s = start(config(1, 4)).await;
+    let mut client = s.grpc_client().await;
+    fn refused<T>(r: Result<T, tonic::Status>) -> (tonic::Code, String, Option<String>) {
+        let Err(status) = r else {
+            panic!("not refused")
+        };
+        let field = status
+            .metadata()
+            .get("x-raceline-error-field")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        (status.code(), status.message().to_string(), field)
+    }
+    let invalid = |field: &str, value: &str| {
+        (
+            tonic::Code::InvalidArgument,
+            format!("invalid {field}: must be finite, got {value}"),
+            Some(field.to_string()),
+        )
+    };
+
+    let mut points = track_points();
+    points[3][0] = f64::NAN;
+    let reply = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&points)),
+            ..Default::default()
+        })
+        .await;
+    assert_eq!(refused(reply), invalid("track.points[3].x_m", "NaN"));
+
+    let reply = client
+        .optimize(proto::OptimizeRequest {
+            track: Some(track_proto(&track_points())),
+            vehicle: Some(proto::Vehicle {
+                accel_mps2: Some(f64::INFINITY),
+                ..Default::default()
+            }),
+            options: None,
+        })
+        .await;
+    assert_eq!(refused(reply), invalid("vehicle.accel_mps2", "inf"));
+
+    let number = |x: f64| Pv {
+        kind: Some(Kind::NumberValue(x)),
+    };
+    let control_points = (0..8)
+        .map(|i| ListValue {
+            values: vec![
+                number(if i == 2 { f64::NAN } else { i as f64 }),
+                number(1.0),
+            ],
+        })
+        .collect();
+    let reply = client
+        .evaluate(proto::EvaluateRequest {
+            spline: Some(proto::Spline {
+                degree: 3,
+                periodic: true,
+                knots: (0..9).map(f64::from).collect(),
+                control_points,
+            }),
+            ..Default::default()
+        })
+        .await;
+    assert_eq!(
+        refused(reply),
+        invalid("spline.control_points[2][0]", "NaN")
+    );
+
+    let reply = client
+        .sweep(proto::SweepRequest {
+            track: Some(track_proto(&track_points())),
+            vary: [(
+                "accel_mps2".to_string(),
+                proto::Axis {
+                    values: vec![8.0, f64::NEG_INFINITY],
+                    ..Default::default()
+                },
+            )]
+            .into_iter()
+            .collect(),
+            ..Default::default()
+        })
+        .await;
+    assert_eq!(refused(reply), invalid("vary.accel_mps2.values[1]", "-inf"));
+
+    assert_eq!(get(s.http, "/healthz").await.status, StatusCode::OK);
+    s.stop().await;
+}
+
 /// Each endpoint refuses with 415 a body type it does not read, and says what it reads:
 /// evaluate and sweep told a CSV sender to send "application/json or text/csv". A charset
 /// other than UTF-8 was decoded as UTF-8, and a type that is not ASCII was read as JSON.
