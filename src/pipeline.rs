@@ -1479,7 +1479,7 @@ pub fn evaluate_within(
     let clock = Clock::new(deadline);
     check_evaluation(what, step_m, budget)?;
     let evaluation = match what {
-        Evaluand::Points(line) => evaluate_line(line, track, vehicle, step_m, &clock),
+        Evaluand::Points(line) => evaluate_line(line, track, vehicle, step_m, budget, &clock),
         Evaluand::Spline(doc) => evaluate_doc(doc, track, vehicle, step_m, &clock),
     }?;
     check_evaluation_result(&evaluation)?;
@@ -1546,11 +1546,39 @@ fn evaluate_line(
     track: Option<&Track>,
     vehicle: &Vehicle,
     step_m: f64,
+    budget: &Budget,
     clock: &Clock,
 ) -> Result<Evaluation> {
     let spline =
         interpolating_spline(line.points()).map_err(|e| Error::invalid("line", e.to_string()))?;
+    check_line_spline(line, &spline, step_m, budget)?;
     evaluate_built(&spline, track, vehicle, step_m, clock)
+}
+
+/// The bounds of a spline document ([`MAX_LENGTH_M`] of control polygon) and the station
+/// budget, on the spline through a line's points, before it is resampled: [`check_evaluation`]
+/// bounds the points' polyline, but a spline through unevenly spaced points swings far
+/// beyond it (30 points 1 m apart but one 5.6 km away: an 11 km polyline, a 1 983 km
+/// spline, 2 million stations at 1 m and a 240 MB answer).
+///
+/// [`MAX_LENGTH_M`]: crate::track::MAX_LENGTH_M
+fn check_line_spline(line: &Line, spline: &Spline, step_m: f64, budget: &Budget) -> Result<()> {
+    use crate::track::{polyline_length, MAX_LENGTH_M};
+    let polygon = polyline_length(&spline.ctrl, true);
+    if polygon > MAX_LENGTH_M {
+        return Err(Error::invalid(
+            "line.points",
+            format!(
+                "the spline through the line's points is {:.1} km long (their polyline {:.1} \
+                 km), at most {:.0} km is accepted: points spaced very unevenly make it swing \
+                 wide; space them evenly",
+                polygon / 1e3,
+                line.length_m() / 1e3,
+                MAX_LENGTH_M / 1e3
+            ),
+        ));
+    }
+    budget.check_stations("the spline through the line's points", polygon, step_m)
 }
 
 fn evaluate_built(
@@ -2752,5 +2780,54 @@ mod tests {
             Evaluand::one_of(None, None).unwrap_err().field(),
             Some("line")
         );
+    }
+
+    /// A zig-zag of 30 points 1 m apart but one `spike` m away: a polyline within every
+    /// bound, whose spline swings far beyond it.
+    fn spiked_line(spike: f64) -> Line {
+        let mut pts: Vec<[f64; 2]> = (0..30).map(|i| [i as f64, (i * i % 7) as f64]).collect();
+        pts[15][0] = spike;
+        Line::new(pts).unwrap()
+    }
+
+    #[test]
+    fn a_line_whose_spline_swings_far_beyond_its_points_is_refused_before_it_is_resampled() {
+        let vehicle = Vehicle::default();
+        // an 11 km polyline, a 4 656 km control polygon: past the length of any spline
+        let line = spiked_line(5632.0);
+        assert!(line.length_m() < crate::track::MAX_LENGTH_M);
+        let (field, reason) = match evaluate(&line, None, &vehicle, 1.0) {
+            Err(Error::InvalidInput { field, reason }) => (field.to_string(), reason.to_string()),
+            // its metrics, not its 2 million stations
+            other => panic!("not refused: {:?}", other.map(|e| e.metrics)),
+        };
+        assert_eq!(field, "line.points");
+        assert!(
+            reason.starts_with(
+                "the spline through the line's points is 4656.0 km long (their polyline 11.3 km)"
+            ),
+            "{reason}"
+        );
+        // within the length, past the stations: the budget counts the spline's, not the
+        // polyline's (which needs 1 306 at 1 m)
+        let line = spiked_line(600.0);
+        let what = Evaluand::Points(line);
+        let budget = Budget {
+            max_stations: 20_000,
+        };
+        assert!(check_evaluation(&what, 1.0, &budget).is_ok());
+        let refused = match evaluate_within(&what, None, &vehicle, 1.0, None, &budget) {
+            Err(e) => e,
+            Ok(e) => panic!("not refused: {:?}", e.metrics),
+        };
+        assert_eq!(refused.field(), Some("options.step_m"));
+        assert!(
+            refused
+                .to_string()
+                .contains("the spline through the line's points of"),
+            "{refused}"
+        );
+        // at a step within the budget, the same line is evaluated
+        assert!(evaluate_within(&what, None, &vehicle, 50.0, None, &budget).is_ok());
     }
 }

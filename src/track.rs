@@ -359,7 +359,7 @@ impl Line {
 }
 
 /// The length of the polyline through `xy`, closing segment included when `closed`, m.
-fn polyline_length(xy: &[[f64; 2]], closed: bool) -> f64 {
+pub(crate) fn polyline_length(xy: &[[f64; 2]], closed: bool) -> f64 {
     let n = xy.len();
     let segs = if closed { n } else { n.saturating_sub(1) };
     (0..segs).map(|i| distance(xy[i], xy[(i + 1) % n])).sum()
