@@ -433,6 +433,7 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         .cloned()
         .collect();
     let dead_cost = exact_cost(&dead, &knots, &refl.spline.ctrl);
+    clock.check()?;
     // a row pair every ~6 m (times the length scale) of the stations
     let stride = ((6.0 * scale / step_m).round() as usize).max(1);
     let limit_us: Vec<f64> = refl
@@ -648,7 +649,9 @@ impl Setup<'_> {
     /// One Gauss–Newton step: the screened QP at the current control points, solved until no
     /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
+        // each a pass over every station (12 and 15 ms at 200 000): a check after each
         let lin = self.linearize(st);
+        clock.check()?;
         let first = iteration == 1;
         let objective = self.objective(&lin, first);
         self.screened_solve(st, &objective, None, first, iteration, clock)
@@ -899,12 +902,14 @@ impl Setup<'_> {
         } = metric;
         let g = &grad.g;
         let mut lin = self.linearize(st);
+        clock.check()?;
         let w = grad.curvature_weights(LT_WEIGHT_FLOOR);
         for (row, &j) in lin.g.iter_mut().zip(&self.live_index) {
             let f = w[j].sqrt();
             row.0[..row.1].iter_mut().for_each(|e| e.1 *= f);
         }
         let mut qp = Qp::objective(&lin, self.dof.n_vars(), self.damping.max(DAMPING_LM));
+        clock.check()?;
         let scale = g.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         if scale == 0.0 {
             return Ok((vec![0.0; g.len()], 0.0, 0.0));

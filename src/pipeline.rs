@@ -275,9 +275,17 @@ impl Problem {
         if let Some(sec) = &params.section {
             sec.check("options.section", Some(length))?;
         }
+        if params.limits.is_empty() {
+            return Ok(());
+        }
         let m = self.vehicle.clearance_m();
         // where a station lies, and the car's room there, once whatever the limits' overlap
-        let s_at: Vec<f64> = base.stations.iter().map(|st| base.arc.s_at(st.u)).collect();
+        let s_at = base
+            .stations
+            .iter()
+            .enumerate()
+            .map(|(i, st)| clock.check_every(i).map(|()| base.arc.s_at(st.u)))
+            .collect::<Result<Vec<f64>>>()?;
         let mut room: Vec<Option<(f64, f64)>> = vec![None; base.stations.len()];
         let mut visited = 0usize;
         for (k, l) in params.limits.iter().enumerate() {

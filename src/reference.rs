@@ -203,38 +203,49 @@ fn check_fit(track: &Track, resid: &[f64], count: usize, options: &Options) -> R
     ))
 }
 
-/// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights.
-pub fn stations(spline: &Spline, arc: &ArcTable, step_m: f64) -> Vec<Station> {
+/// Stations on `spline` every ~`step_m` of arc length, with midpoint quadrature weights;
+/// [`Error::DeadlineExceeded`] once `clock`'s deadline has passed (a 100 km lap at 0.5 m is
+/// 200 000 stations, some 16 ms).
+pub fn stations(
+    spline: &Spline,
+    arc: &ArcTable,
+    step_m: f64,
+    clock: &Clock,
+) -> Result<Vec<Station>> {
     let m = ((arc.length() / step_m).round() as usize).max(8);
     if !spline.knots.is_periodic() {
         let (u, _) = arc.uniform_open(m);
+        clock.check()?;
         return (0..=m)
             .map(|j| {
+                clock.check_every(j)?;
                 let prev = u[j.saturating_sub(1)];
                 let next = u[(j + 1).min(m)];
                 let (span, b) = spline.knots.basis(u[j]);
-                Station {
+                Ok(Station {
                     u: u[j],
                     du: 0.5 * (next - prev),
                     span,
                     b,
-                }
+                })
             })
             .collect();
     }
     let (u, _) = arc.uniform(m);
+    clock.check()?;
     let period = spline.knots.period();
     (0..m)
         .map(|j| {
+            clock.check_every(j)?;
             let prev = if j == 0 { u[m - 1] - period } else { u[j - 1] };
             let next = if j + 1 == m { u[0] + period } else { u[j + 1] };
             let (span, b) = spline.knots.basis(u[j]);
-            Station {
+            Ok(Station {
                 u: u[j],
                 du: 0.5 * (next - prev),
                 span,
                 b,
-            }
+            })
         })
         .collect()
 }
@@ -245,7 +256,8 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
         let spline =
             Spline::from_parts(doc.knots.clone(), doc.periodic, doc.control_points.clone());
         let arc = ArcTable::new(&spline);
-        let stations = stations(&spline, &arc, options.step_m(track));
+        clock.check()?;
+        let stations = stations(&spline, &arc, options.step_m(track), clock)?;
         return Ok(Reference {
             spline,
             arc,
@@ -261,7 +273,8 @@ pub fn build(track: &Track, options: &Options, clock: &Clock) -> Result<Referenc
     let fit_residual_max_m = resid.iter().copied().fold(0.0, f64::max);
     clock.check()?;
     let arc = ArcTable::new(&spline);
-    let stations = stations(&spline, &arc, options.step_m(track));
+    clock.check()?;
+    let stations = stations(&spline, &arc, options.step_m(track), clock)?;
     Ok(Reference {
         spline,
         arc,
@@ -300,6 +313,19 @@ mod tests {
             &Clock::new(None),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn placing_stations_stops_at_an_expired_deadline() {
+        // a pass over every station (16 ms at the 200 000 a budget allows) ran unchecked
+        let refl = demo_reference();
+        let expired = Clock::new(Some(std::time::Instant::now()));
+        assert!(matches!(
+            stations(&refl.spline, &refl.arc, 0.5, &expired),
+            Err(Error::DeadlineExceeded { .. })
+        ));
+        let unbounded = stations(&refl.spline, &refl.arc, 0.5, &Clock::new(None)).unwrap();
+        assert_eq!(unbounded.len(), (refl.arc.length() / 0.5).round() as usize);
     }
 
     #[test]
