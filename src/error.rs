@@ -214,7 +214,7 @@ impl std::fmt::Display for Invalid {
 }
 
 impl Error {
-    /// [`Error::InvalidInput`] for a non-finite `value` at `field` ([`Invalid::NotFinite`]).
+    /// [`Error::InvalidInput`] for a non-finite `value` at `field` (`Invalid::NotFinite`).
     pub fn not_finite(field: impl Into<FieldPath>, value: f64) -> Error {
         Error::InvalidInput {
             field: field.into(),
