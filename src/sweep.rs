@@ -86,13 +86,17 @@ impl Values {
     /// How many values, refused past `max` (before any is made). `field` names it in errors.
     fn count(&self, field: &str, max: usize) -> Result<usize> {
         let n = match self {
-            Values::List(v) => v.len(),
+            Values::List(v) => {
+                if let Some((i, &x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+                    return Err(Error::not_finite(format!("{field}[{i}]"), x));
+                }
+                v.len()
+            }
             &Values::Range { from, to, step } => {
-                if !(from.is_finite() && to.is_finite() && step.is_finite()) {
-                    return Err(Error::invalid(
-                        field,
-                        "from, to and step must be finite numbers",
-                    ));
+                for (part, x) in [("from", from), ("to", to), ("step", step)] {
+                    if !x.is_finite() {
+                        return Err(Error::not_finite(format!("{field}.{part}"), x));
+                    }
                 }
                 if step <= 0.0 {
                     return Err(Error::invalid(
@@ -494,6 +498,36 @@ mod tests {
         assert_eq!(grid(vec![], 10).unwrap_err().field(), Some("vary"));
         let err = grid(vec![("accel_mps2".into(), range(3.0, 2.0, 1.0))], 10).unwrap_err();
         assert!(err.to_string().contains("at least from"), "{err}");
+    }
+
+    /// `nan` and `inf` parse as numbers on the command line (and a library caller can pass
+    /// them): an axis refuses them by the value's place, in the words of every non-finite
+    /// input, before a variant is made (a listed NaN was "expected a number, got null").
+    #[test]
+    fn a_non_finite_value_on_an_axis_is_refused_by_its_place() {
+        for (text, field, value) in [
+            ("accel_mps2=nan:12:1", "vary.accel_mps2.from", f64::NAN),
+            ("accel_mps2=8:inf:1", "vary.accel_mps2.to", f64::INFINITY),
+            (
+                "accel_mps2=8:12:-inf",
+                "vary.accel_mps2.step",
+                f64::NEG_INFINITY,
+            ),
+            ("accel_mps2=9,nan", "vary.accel_mps2[1]", f64::NAN),
+        ] {
+            let err = grid(vec![axis_text(text).unwrap()], 100).unwrap_err();
+            assert_eq!(err.field(), Some(field), "{text}: {err}");
+            assert_eq!(
+                err.to_string(),
+                Error::not_finite(field, value).to_string(),
+                "{text}"
+            );
+        }
+        let err = grid(vec![axis_text("accel_mps2=9,nan").unwrap()], 100).unwrap_err();
+        assert!(
+            err.to_string().ends_with("must be finite, got NaN"),
+            "{err}"
+        );
     }
 
     #[test]
