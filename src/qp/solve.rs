@@ -97,17 +97,18 @@ pub fn solve(qp: &Qp, time_limit_s: Option<f64>) -> QpOutcome {
 /// Solve `qp` to `accuracy` within `time_limit_s` seconds (infinite when `None`): by the
 /// banded method, and by Clarabel in the time left when that one hands the QP on.
 pub fn solve_to(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
-    let start = Instant::now();
-    let deadline = time_limit_s
-        .and_then(|t| Duration::try_from_secs_f64(t.max(0.0)).ok())
-        .and_then(|d| start.checked_add(d));
+    let deadline = deadline_after(time_limit_s);
     match banded::solve(qp, deadline, accuracy) {
         Ok(out) => out,
-        Err(_) => {
-            let left = time_limit_s.map(|t| t - start.elapsed().as_secs_f64());
-            clarabel(qp, left, accuracy)
-        }
+        Err(_) => clarabel_until(qp, deadline, accuracy),
     }
+}
+
+/// The instant `time_limit_s` seconds from now (none when `None`, or too far to represent).
+fn deadline_after(time_limit_s: Option<f64>) -> Option<Instant> {
+    time_limit_s
+        .and_then(|t| Duration::try_from_secs_f64(t.max(0.0)).ok())
+        .and_then(|d| Instant::now().checked_add(d))
 }
 
 /// The most variables for which Clarabel takes a QP's low-rank part ([`Qp::low_rank`], a
@@ -124,6 +125,12 @@ pub const DENSE_LOW_RANK_MAX_VARS: usize = 1000;
 /// Solve `qp` by Clarabel alone; beyond [`DENSE_LOW_RANK_MAX_VARS`] variables without its
 /// low-rank part (`raw_status` then says so).
 pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOutcome {
+    clarabel_until(qp, deadline_after(time_limit_s), accuracy)
+}
+
+/// [`clarabel`] until `deadline`: its set-up (P and A assembled, the KKT ordering and
+/// factorisation) and a retry with refinement spend the same time, not a fresh limit each.
+fn clarabel_until(qp: &Qp, deadline: Option<Instant>, accuracy: Accuracy) -> QpOutcome {
     let n = qp.n;
     // P as the QP has it (its low-rank part, if any, added densely), or P alone
     let whole = qp.low_rank.is_empty() || n <= DENSE_LOW_RANK_MAX_VARS;
@@ -144,10 +151,10 @@ pub fn clarabel(qp: &Qp, time_limit_s: Option<f64>, accuracy: Accuracy) -> QpOut
     } else {
         vec![]
     };
-    let mut out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, false);
+    let mut out = solve_with(qp, &p, &a, &cones, deadline, accuracy, false);
     if out.status == QpStatus::Failed {
         // numerical trouble: once more with iterative refinement of the KKT solves
-        out = solve_with(qp, &p, &a, &cones, time_limit_s, accuracy, true);
+        out = solve_with(qp, &p, &a, &cones, deadline, accuracy, true);
     }
     if !whole {
         out.raw_status = format!(
@@ -166,14 +173,24 @@ fn solve_with(
     p: &CscMatrix<f64>,
     a: &CscMatrix<f64>,
     cones: &[SupportedConeT<f64>],
-    time_limit_s: Option<f64>,
+    deadline: Option<Instant>,
     accuracy: Accuracy,
     refine: bool,
 ) -> QpOutcome {
     let (n, m) = (qp.n, qp.a.len());
+    // Clarabel's limit counts its iterations only: the seconds left once it is set up
+    let left_s = || deadline.map(|d| d.saturating_duration_since(Instant::now()).as_secs_f64());
+    let unsolved = |raw_status: String| QpOutcome {
+        status: QpStatus::Failed,
+        raw_status,
+        x: vec![0.0; n],
+        iterations: 0,
+        z: vec![0.0; m],
+        method: QpMethod::Clarabel,
+    };
     let mut settings = DefaultSettings::<f64> {
         verbose: false,
-        time_limit: time_limit_s.unwrap_or(f64::INFINITY).max(1e-6),
+        time_limit: f64::INFINITY,
         presolve_enable: false,
         iterative_refinement_enable: refine,
         // one Ruiz pass: the objective comes scaled to a unit mean diagonal and the rows
@@ -189,19 +206,22 @@ fn solve_with(
         settings.tol_feas = COARSE_TOL;
         settings.tol_ktratio = COARSE_TOL;
     }
-    let mut solver = match DefaultSolver::new(p, &qp.q, a, &qp.b, cones, settings) {
+    let mut solver = match DefaultSolver::new(p, &qp.q, a, &qp.b, cones, settings.clone()) {
         Ok(s) => s,
-        Err(e) => {
-            return QpOutcome {
-                status: QpStatus::Failed,
-                raw_status: format!("setup error: {e}"),
-                x: vec![0.0; n],
-                iterations: 0,
-                z: vec![0.0; m],
-                method: QpMethod::Clarabel,
-            }
-        }
+        Err(e) => return unsolved(format!("setup error: {e}")),
     };
+    if let Some(left) = left_s() {
+        if left <= 0.0 {
+            return QpOutcome {
+                status: QpStatus::TimeLimit,
+                ..unsolved("the time limit passed in Clarabel's set-up".into())
+            };
+        }
+        settings.time_limit = left;
+        if let Err(e) = solver.update_settings(settings) {
+            return unsolved(format!("settings error: {e}"));
+        }
+    }
     solver.solve();
     let sol = &solver.solution;
     let status = match sol.status {
@@ -322,6 +342,22 @@ mod tests {
             assert_eq!(same, !dense, "{n} variables: {:?}", &with_part.x[..2]);
             assert_eq!(with_part.raw_status.contains("low-rank part"), !dense);
         }
+    }
+
+    /// Clarabel's own limit counts its iterations only: a deadline that passes while it sets
+    /// up (a large lap-time step's dense P is factorised there) ends the QP before its first
+    /// iteration, and a deadline still ahead is handed to it as the seconds then left.
+    #[test]
+    fn a_deadline_that_passes_in_clarabels_set_up_ends_the_qp_before_it_iterates() {
+        let qp = low_rank_box_qp(4);
+        let out = clarabel_until(&qp, Some(Instant::now()), Accuracy::Full);
+        assert_eq!(out.status, QpStatus::TimeLimit);
+        assert_eq!(out.iterations, 0);
+        assert!(out.raw_status.contains("set-up"), "{}", out.raw_status);
+        let ahead = Instant::now() + Duration::from_secs(600);
+        let out = clarabel_until(&qp, Some(ahead), Accuracy::Full);
+        assert_eq!(out.status, QpStatus::Solved, "{}", out.raw_status);
+        assert!(out.iterations > 0);
     }
 
     /// The banded method cannot certify infeasible rows: it hands them to Clarabel, which
