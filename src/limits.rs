@@ -95,14 +95,30 @@ pub fn station_rows(
             cl = geo.clearance(q0, hint);
         }
         if cl.min() < m {
-            return Err(Error::Infeasible {
-                // the width to the mm below, so that it never reads as what the car needs
-                // (Sakhir's 11.796 m had read "11.80 m wide … needs 11.80 m")
-                message: format!(
-                    "the track is {} m wide near s = {:.0} m of the centre line, the vehicle needs {} m (vehicle_width_m + 2 margin_m)",
-                    crate::error::num_mm(crate::error::mm_below(cl.left + cl.right)),
+            use crate::error::{mm_below, num_mm};
+            let width = cl.left + cl.right;
+            // the width to the mm below, so that it never reads as what the car needs
+            // (Sakhir's 11.796 m had read "11.80 m wide … needs 11.80 m")
+            let place = if width < 0.0 {
+                // each edge lies beyond the other (a width wider than the turn's radius
+                // folds the inner edge across the centre line): not a width to print
+                format!(
+                    "the track's edges cross near s = {:.0} m of the centre line (they overlap \
+                     by {} m: is a width there wider than the turn's radius?)",
                     s_of_u(u),
-                    crate::error::num_mm(2.0 * m)
+                    num_mm(-width)
+                )
+            } else {
+                format!(
+                    "the track is {} m wide near s = {:.0} m of the centre line",
+                    num_mm(mm_below(width)),
+                    s_of_u(u)
+                )
+            };
+            return Err(Error::Infeasible {
+                message: format!(
+                    "{place}, the vehicle needs {} m (vehicle_width_m + 2 margin_m)",
+                    num_mm(2.0 * m)
                 ),
             });
         }

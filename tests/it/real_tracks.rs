@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use raceline::solution::SolverStatus;
-use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, Vehicle};
+use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, TrackPoint, Vehicle};
 
 use super::data_dirs::{peer_line, F1TENTH_CENTRE_LINE, F1TENTH_COPIES, F1TENTH_RACELINE};
 use super::fixtures::{
@@ -183,6 +183,39 @@ fn a_track_a_millimetre_narrower_than_the_car_says_so_to_the_millimetre() {
             "{message}"
         ),
         other => panic!("expected infeasible, got {other:?}"),
+    }
+}
+
+/// Edges that cross are said to cross, not printed as a negative width: on a circle of
+/// radius 50 m whose inner width is 120 m the inner edge folds across the centre line, and
+/// the message had read "the track is -1.243 m wide near s = 0 m".
+#[test]
+fn a_track_whose_edges_cross_says_they_cross_not_a_negative_width() {
+    let points = (0..100)
+        .map(|i| {
+            let t = std::f64::consts::TAU * i as f64 / 100.0;
+            TrackPoint {
+                x_m: 50.0 * t.cos(),
+                y_m: 50.0 * t.sin(),
+                w_tr_right_m: 5.0,
+                w_tr_left_m: 120.0,
+            }
+        })
+        .collect();
+    let problem = Problem {
+        track: Track::new(points).unwrap(),
+        vehicle: Vehicle::default(),
+        options: Options::new(raceline::OptionsParams::default()).unwrap(),
+    };
+    match optimize(&problem) {
+        Err(raceline::Error::Infeasible { message }) => assert!(
+            message.starts_with(
+                "the track's edges cross near s = 0 m of the centre line (they overlap by \
+                 1.243 m"
+            ) && message.ends_with("the vehicle needs 2 m (vehicle_width_m + 2 margin_m)"),
+            "{message}"
+        ),
+        other => panic!("expected infeasible, got {:?}", other.map(|s| s.metrics)),
     }
 }
 
