@@ -4,11 +4,11 @@
 use std::path::Path;
 
 use raceline::solution::SolverStatus;
-use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, TrackPoint, Vehicle};
+use raceline::{evaluate, optimize, Line, Options, Problem, Solution, Track, Vehicle};
 
 use super::data_dirs::{peer_line, F1TENTH_CENTRE_LINE, F1TENTH_COPIES, F1TENTH_RACELINE};
 use super::fixtures::{
-    assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
+    annulus, assert_inside_and_faster, load, peer_circuits, peer_dir, rel, tracks_dir, tracks_in,
 };
 
 /// Every circuit (Suzuka's figure-8 included, which also pinned a NaN from a dense-check
@@ -191,19 +191,9 @@ fn a_track_a_millimetre_narrower_than_the_car_says_so_to_the_millimetre() {
 /// the message had read "the track is -1.243 m wide near s = 0 m".
 #[test]
 fn a_track_whose_edges_cross_says_they_cross_not_a_negative_width() {
-    let points = (0..100)
-        .map(|i| {
-            let t = std::f64::consts::TAU * i as f64 / 100.0;
-            TrackPoint {
-                x_m: 50.0 * t.cos(),
-                y_m: 50.0 * t.sin(),
-                w_tr_right_m: 5.0,
-                w_tr_left_m: 120.0,
-            }
-        })
-        .collect();
+    // 100 points
     let problem = Problem {
-        track: Track::new(points).unwrap(),
+        track: annulus(50.0, 5.0, 120.0, std::f64::consts::PI, 0.0),
         vehicle: Vehicle::default(),
         options: Options::new(raceline::OptionsParams::default()).unwrap(),
     };
