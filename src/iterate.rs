@@ -417,12 +417,19 @@ fn prepare<'a>(input: Input<'a>, clock: &Clock) -> Result<(Setup<'a>, Vec<LimitR
         live
     });
     let is_live = |u: f64| on_live_span(live.as_deref(), &knots, u);
-    let live_stations: Vec<crate::qp::Station> = refl
-        .stations
-        .iter()
-        .filter(|st| is_live(st.u))
-        .cloned()
-        .collect();
+    // without a section a copy of every station (21 MB and 11-14 ms at 174 000): checked as
+    // it goes
+    let mut live_stations = Vec::with_capacity(match live {
+        None => refl.stations.len(),
+        Some(_) => 0,
+    });
+    for (i, st) in refl.stations.iter().enumerate() {
+        clock.check_every(i)?;
+        if is_live(st.u) {
+            live_stations.push(st.clone());
+        }
+    }
+    clock.check()?;
     let live_index: Vec<usize> = (0..refl.stations.len())
         .filter(|&j| is_live(refl.stations[j].u))
         .collect();
@@ -613,7 +620,7 @@ impl Setup<'_> {
     }
 
     /// The linearization of `√w κ` at the current control points.
-    fn linearize(&self, st: &State) -> Linearized {
+    fn linearize(&self, st: &State, clock: &Clock) -> Result<Linearized> {
         linearize(
             &self.live_stations,
             &self.knots,
@@ -621,6 +628,7 @@ impl Setup<'_> {
             &self.dof,
             self.opts.linearization,
             &self.frozen_w,
+            clock,
         )
     }
 
@@ -649,11 +657,12 @@ impl Setup<'_> {
     /// One Gauss–Newton step: the screened QP at the current control points, solved until no
     /// further row is violated (the first iteration stops after [`FIRST_ITERATION_ROUNDS`]).
     fn screened_step(&self, st: &mut State, iteration: usize, clock: &Clock) -> Result<Vec<f64>> {
-        // each a pass over every station (12 and 15 ms at 200 000): a check after each
-        let lin = self.linearize(st);
-        clock.check()?;
+        // each a pass over every station (12 and 15 ms at 200 000): the linearization checks
+        // the clock as it goes, the objective after it
+        let lin = self.linearize(st, clock)?;
         let first = iteration == 1;
         let objective = self.objective(&lin, first);
+        clock.check()?;
         self.screened_solve(st, &objective, None, first, iteration, clock)
     }
 
@@ -901,8 +910,7 @@ impl Setup<'_> {
             steps,
         } = metric;
         let g = &grad.g;
-        let mut lin = self.linearize(st);
-        clock.check()?;
+        let mut lin = self.linearize(st, clock)?;
         let w = grad.curvature_weights(LT_WEIGHT_FLOOR);
         for (row, &j) in lin.g.iter_mut().zip(&self.live_index) {
             let f = w[j].sqrt();
@@ -1139,6 +1147,7 @@ impl CurvatureEnd {
 fn curvature_loop(setup: &Setup<'_>, rows: Vec<LimitRow>, clock: &Clock) -> Result<CurvatureEnd> {
     let opts = setup.opts;
     let mut st = State::start(setup, rows);
+    clock.check()?;
     let mut stop = Stopping::new(opts.iterations, opts.tolerance);
     let (mut iterations, mut repairing) = (0, false);
     loop {
@@ -1357,7 +1366,7 @@ fn backtrack<T>(
 pub(crate) fn first_qp(input: Input<'_>, clock: &Clock) -> Result<(Qp, Accuracy)> {
     let (setup, rows) = prepare(input, clock)?;
     let mut st = State::start(&setup, rows);
-    let lin = setup.linearize(&st);
+    let lin = setup.linearize(&st, clock)?;
     let values = setup.row_values(&st);
     setup.screen(&mut st, &values, true);
     let objective = setup.objective(&lin, true);

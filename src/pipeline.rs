@@ -1327,6 +1327,7 @@ fn discretize_with(
     hints: Hints,
     clock: &Clock,
 ) -> Result<(Path, f64, Vec<f64>)> {
+    clock.check()?;
     let length = arc.length();
     let m = ((length / step_m).round() as usize).max(8);
     let (us, s) = if spline.knots.is_periodic() {

@@ -20,6 +20,8 @@
 //! and `q = 2 Gᵀ r`. The objective is scaled so the mean of P's diagonal is 1 (the argmin is
 //! unchanged, the solver's tolerances see a well-scaled problem).
 
+use crate::clock::Clock;
+use crate::error::Result;
 use crate::options::{Linearization, Parameterization};
 use crate::spline::{BasisDerivs, Knots};
 
@@ -187,7 +189,8 @@ pub(crate) fn derivs(knots: &Knots, ctrl: &[[f64; 2]], st: &Station) -> ([f64; 2
 }
 
 /// Linearize the residuals at `ctrl`. `frozen_w` holds the frozen weights `w_j` for the
-/// frozen linearization (ignored by the full one).
+/// frozen linearization (ignored by the full one). [`crate::Error::DeadlineExceeded`] once
+/// `clock`'s deadline has passed.
 pub fn linearize(
     stations: &[Station],
     knots: &Knots,
@@ -195,10 +198,13 @@ pub fn linearize(
     dof: &Dof,
     lin: Linearization,
     frozen_w: &[f64],
-) -> Linearized {
+    clock: &Clock,
+) -> Result<Linearized> {
     let mut r = Vec::with_capacity(stations.len());
     let mut g = Vec::with_capacity(stations.len());
     for (j, st) in stations.iter().enumerate() {
+        // a pass over every station: several ms at 174 000
+        clock.check_every(j)?;
         let (d1, d2) = derivs(knots, ctrl, st);
         let (x1, y1, x2, y2) = (d1[0], d1[1], d2[0], d2[1]);
         let d = x1 * x1 + y1 * y1;
@@ -242,7 +248,7 @@ pub fn linearize(
         }
         g.push((row, len));
     }
-    Linearized { r, g }
+    Ok(Linearized { r, g })
 }
 
 /// An upper triangle in compressed sparse columns: the entries of column `j` are
@@ -543,6 +549,24 @@ mod tests {
         (knots, ctrl, stations)
     }
 
+    /// A linearization is a pass over every station (several ms at the 174 000 of Monza 15x
+    /// at 0.5 m); it ran unchecked, so a deadline that passed in it was seen only after it.
+    #[test]
+    fn linearizing_stops_at_an_expired_deadline() {
+        let (knots, c0, st) = setup();
+        let dof = Dof::free_xy(16);
+        let expired = Clock::new(Some(std::time::Instant::now()));
+        for lin in [Linearization::Full, Linearization::Frozen] {
+            let w = vec![1.0; st.len()];
+            assert!(matches!(
+                linearize(&st, &knots, &c0, &dof, lin, &w, &expired),
+                Err(crate::Error::DeadlineExceeded { .. })
+            ));
+            let done = linearize(&st, &knots, &c0, &dof, lin, &w, &Clock::new(None)).unwrap();
+            assert_eq!(done.r.len(), st.len());
+        }
+    }
+
     #[test]
     fn full_jacobian_matches_finite_differences_of_the_exact_residual() {
         let (knots, c0, st) = setup();
@@ -559,7 +583,9 @@ mod tests {
                 &dof,
                 Linearization::Full,
                 &[],
-            );
+                &Clock::new(None),
+            )
+            .unwrap();
             let h = 1e-6;
             for col in [0, 3, n - 1] {
                 let mut zp = z.clone();
@@ -571,7 +597,9 @@ mod tests {
                     &dof,
                     Linearization::Full,
                     &[],
-                );
+                    &Clock::new(None),
+                )
+                .unwrap();
                 for j in 0..st.len() {
                     let fd = (lp.r[j] - lin.r[j]) / h;
                     let (row, len) = &lin.g[j];
@@ -593,7 +621,16 @@ mod tests {
     fn objective_is_upper_triangular_and_symmetric_in_value() {
         let (knots, c0, st) = setup();
         let dof = Dof::free_xy(16);
-        let lin = linearize(&st, &knots, &c0, &dof, Linearization::Full, &[]);
+        let lin = linearize(
+            &st,
+            &knots,
+            &c0,
+            &dof,
+            Linearization::Full,
+            &[],
+            &Clock::new(None),
+        )
+        .unwrap();
         let qp = Qp::objective(&lin, dof.n_vars(), 1e-6);
         assert!(qp.p.triplets().all(|(i, j, _)| i <= j));
         // P = σ(2GᵀG + 2εI): compare with the dense product
