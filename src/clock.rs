@@ -1,7 +1,8 @@
 //! [`Clock`]: a job's start and its deadline, checked by every stage of the core (the edges'
-//! loop cutting, the fit, the stations, the limit rows, each QP through the solver's time limit, the dense
-//! checks, the resampling; in the service also a map picture's edges) so that a job past its
-//! deadline ends with [`Error::DeadlineExceeded`] within a small part of a stage, not after it.
+//! loop cutting, the fit, the stations, the limit rows, each linearization, each QP through
+//! the solver's time limit, the dense checks, the resampling; in the service also a map
+//! picture's edges) so that a job past its deadline ends with [`Error::DeadlineExceeded`]
+//! within a small part of a stage, not after it.
 
 use std::time::Instant;
 

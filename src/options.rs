@@ -319,15 +319,7 @@ pub fn check_spline(doc: &SplineDoc, field: &str) -> Result<()> {
 /// The control polygon's length of a checked spline document, m: an upper bound of the
 /// curve's length (a B-spline is a limit of corner cutting of its control polygon).
 pub fn control_polygon_length(doc: &SplineDoc) -> f64 {
-    let pts = &doc.control_points;
-    let n = pts.len();
-    let segs = if doc.periodic { n } else { n.saturating_sub(1) };
-    (0..segs)
-        .map(|i| {
-            let (a, b) = (pts[i], pts[(i + 1) % n]);
-            (a[0] - b[0]).hypot(a[1] - b[1])
-        })
-        .sum()
+    crate::track::polyline_length(&doc.control_points, doc.periodic)
 }
 
 /// The smallest gap between two distinct knots of a spline document, m of parameter.

@@ -178,8 +178,6 @@ fn solve_with(
     refine: bool,
 ) -> QpOutcome {
     let (n, m) = (qp.n, qp.a.len());
-    // Clarabel's limit counts its iterations only: the seconds left once it is set up
-    let left_s = || deadline.map(|d| d.saturating_duration_since(Instant::now()).as_secs_f64());
     let unsolved = |raw_status: String| QpOutcome {
         status: QpStatus::Failed,
         raw_status,
@@ -210,7 +208,9 @@ fn solve_with(
         Ok(s) => s,
         Err(e) => return unsolved(format!("setup error: {e}")),
     };
-    if let Some(left) = left_s() {
+    // Clarabel's limit counts its iterations only: it gets the seconds left once set up
+    if let Some(d) = deadline {
+        let left = d.saturating_duration_since(Instant::now()).as_secs_f64();
         if left <= 0.0 {
             return QpOutcome {
                 status: QpStatus::TimeLimit,
